@@ -1,0 +1,110 @@
+"""Skull decoder: 50 PCA coefficients (+ jaw opening) -> skull vertices in mm, head frame.
+
+``V0 = mean + Σ_k coeff_k · sd_k · component_k`` (coefficients are in units of each component's
+SD, docs/contract.md), then every mandible and lower-teeth vertex is moved to
+``Rot(axis, jaw) · (V0 − hinge) + hinge`` (Rodrigues rotation about the condylar hinge, the same
+hinge and sign as the face decoder: positive jaw opens the mouth, chin moving down); the cranium and
+the upper teeth stay put.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+PART_NAMES = ("cranium", "mandible", "upper_teeth", "lower_teeth")
+MOVING_PARTS = (1, 3)  # mandible, lower teeth follow the jaw
+
+
+def jaw_weights_from_parts(parts: np.ndarray) -> np.ndarray:
+    parts = np.asarray(parts)
+    return np.isin(parts, MOVING_PARTS).astype(np.float32)
+
+
+def check_pca(mean, components, sd, parts, hinge) -> None:
+    mean = np.asarray(mean)
+    components = np.asarray(components)
+    if mean.ndim != 2 or mean.shape[1] != 3:
+        raise ValueError(f"skull decoder: mean must be [V,3], got {mean.shape}")
+    v = mean.shape[0]
+    if components.ndim != 3 or components.shape[1:] != (v, 3):
+        raise ValueError(f"skull decoder: components must be [C,{v},3], got {components.shape}")
+    if np.asarray(sd).shape != (components.shape[0],):
+        raise ValueError(f"skull decoder: sd must be [{components.shape[0]}], got {np.asarray(sd).shape}")
+    if np.asarray(parts).shape != (v,):
+        raise ValueError(f"skull decoder: parts must be [{v}], got {np.asarray(parts).shape}")
+    hinge = np.asarray(hinge)
+    if hinge.shape != (2, 3) or abs(np.linalg.norm(hinge[1]) - 1.0) > 1e-4:
+        raise ValueError(f"skull decoder: jaw_hinge must be [2,3] (point, unit axis), got {hinge!r}")
+    for name, a in (("mean", mean), ("components", components), ("sd", sd), ("jaw_hinge", hinge)):
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"skull decoder: {name} contains NaN or inf")
+
+
+def rotation_matrices(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """Rodrigues: R = I + sinθ K + (1 − cosθ) K², axis [3] unit, angle [N,1] -> [N,3,3]."""
+    ax, ay, az = axis[0], axis[1], axis[2]
+    zero = torch.zeros((), dtype=axis.dtype)
+    k = torch.stack([torch.stack([zero, -az, ay]), torch.stack([az, zero, -ax]), torch.stack([-ay, ax, zero])])
+    k2 = k @ k
+    s = torch.sin(angle).unsqueeze(-1)  # [N,1,1]
+    c = torch.cos(angle).unsqueeze(-1)
+    return torch.eye(3, dtype=axis.dtype) + s * k + (1.0 - c) * k2
+
+
+class SkullDecoder(nn.Module):
+    def __init__(self, mean, components, sd, parts, hinge):
+        super().__init__()
+        check_pca(mean, components, sd, parts, hinge)
+        mean = np.asarray(mean, np.float32)
+        comps = np.asarray(components, np.float32)
+        sd = np.asarray(sd, np.float32)
+        v = mean.shape[0]
+        self.num_vertices = v
+        self.num_coeffs = comps.shape[0]
+        # SD folded into the basis so the graph is one MatMul + Add.
+        basis = (comps * sd[:, None, None]).reshape(self.num_coeffs, v * 3)
+        self.register_buffer("mean", torch.from_numpy(mean.reshape(1, v * 3).copy()))
+        self.register_buffer("basis", torch.from_numpy(np.ascontiguousarray(basis)))
+        hinge = np.asarray(hinge, np.float32)
+        self.register_buffer("hinge_point", torch.from_numpy(hinge[0].copy()))
+        self.register_buffer("hinge_axis", torch.from_numpy(hinge[1].copy()))
+        self.register_buffer("jaw_weight", torch.from_numpy(jaw_weights_from_parts(parts).reshape(1, v, 1)))
+
+    def forward(self, skull_coeffs: torch.Tensor, jaw: torch.Tensor) -> torch.Tensor:
+        # float64 inside, rounded once at the end: vertices reach ~130 mm where one float32 ulp is
+        # ~1e-5, so float32 summation-order differences between torch and ONNX Runtime would break
+        # the 1e-5 parity bound. Weights stay float32 in the file (Cast in the graph).
+        d = torch.float64
+        n = skull_coeffs.shape[0]
+        v0 = (self.mean.to(d) + skull_coeffs.to(d) @ self.basis.to(d)).reshape(n, self.num_vertices, 3)
+        rot = rotation_matrices(self.hinge_axis.to(d), jaw.to(d))  # [N,3,3]
+        hinge = self.hinge_point.to(d)
+        posed = (v0 - hinge) @ rot.transpose(1, 2) + hinge
+        return (v0 + self.jaw_weight.to(d) * (posed - v0)).to(skull_coeffs.dtype)
+
+
+def decode_numpy(mean, components, sd, parts, hinge, coeffs, jaw=None) -> np.ndarray:
+    """float64 reference of SkullDecoder.forward for evaluation and tests."""
+    coeffs = np.atleast_2d(np.asarray(coeffs, np.float64))
+    comps = np.asarray(components, np.float64)
+    v0 = np.asarray(mean, np.float64)[None] + np.einsum("nc,cvk->nvk", coeffs * np.asarray(sd, np.float64), comps)
+    if jaw is None:
+        return v0
+    jaw = np.asarray(jaw, np.float64).reshape(-1)
+    h = np.asarray(hinge, np.float64)
+    a = h[1] / np.linalg.norm(h[1])
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    out = v0.copy()
+    w = jaw_weights_from_parts(parts).astype(bool)
+    for i, t in enumerate(jaw):
+        r = np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * (k @ k)
+        out[i, w] = (v0[i, w] - h[0]) @ r.T + h[0]
+    return out
+
+
+def project_numpy(mean, components, sd, vertices) -> np.ndarray:
+    """Closed-form PCA projection of skull meshes [S,V,3] -> coefficients [S,C] in SD units."""
+    x = np.asarray(vertices, np.float64) - np.asarray(mean, np.float64)[None]
+    comps = np.asarray(components, np.float64)
+    return np.einsum("svk,cvk->sc", x, comps) / np.asarray(sd, np.float64)[None]

@@ -1,0 +1,261 @@
+"""Skull error metrics in mm: symmetric Chamfer and point-to-surface distance, overall and per region,
+plus the skin–skull penetration check.
+
+Regions (``region_labels``), from the template's part labels and landmarks, in the head frame:
+
+* ``mandible``: part 1.
+* ``teeth``: parts 2 and 3 (upper and lower).
+* ``face``: cranium vertices anterior to the coronal plane through the porions (z > porion z) and
+  below the plane through nasion and both porions (the facial skeleton: orbits, nasal bones,
+  zygomas, maxillae, and the anterior cranial base beneath them).
+* ``cranial_vault``: the remaining cranium (vault and the posterior cranial base).
+
+Definitions:
+
+* symmetric Chamfer = ½ (mean_a min_b ‖a−b‖ + mean_b min_a ‖a−b‖) over the two vertex sets;
+* point-to-surface = mean over predicted vertices of the distance to the true triangle surface.
+  The closest triangle is searched among the triangles incident to the ``k`` nearest true vertices
+  (exact whenever the closest triangle touches one of them, which holds for the near-uniform
+  decimated template; tests check it against trimesh's exhaustive search).
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+REGION_NAMES = ("cranial_vault", "face", "mandible", "teeth")
+
+
+def _find_landmark(names, ids, vertices, *keys) -> np.ndarray:
+    low = [str(n).lower() for n in names]
+    for key in keys:
+        if key in low:
+            return vertices[int(ids[low.index(key)])]
+    for key in keys:
+        hits = [i for i, n in enumerate(low) if key in n]
+        if len(hits) == 1:
+            return vertices[int(ids[hits[0]])]
+    raise ValueError(f"region_labels: template has no landmark named like {keys}; have {list(names)}")
+
+
+def region_labels(vertices, parts, landmark_names, landmark_ids) -> np.ndarray:
+    """Region index per template vertex (order of REGION_NAMES)."""
+    v = np.asarray(vertices, np.float64)
+    parts = np.asarray(parts)
+    if parts.shape != (v.shape[0],):
+        raise ValueError(f"region_labels: parts must be [{v.shape[0]}], got {parts.shape}")
+    nasion = _find_landmark(landmark_names, landmark_ids, v, "nasion", "n")
+    por_l = _find_landmark(landmark_names, landmark_ids, v, "porion_l", "porion_left", "po_l", "left_porion")
+    por_r = _find_landmark(landmark_names, landmark_ids, v, "porion_r", "porion_right", "po_r", "right_porion")
+    normal = np.cross(por_r - por_l, nasion - por_l)
+    if normal[1] < 0:  # orient superior
+        normal = -normal
+    normal /= np.linalg.norm(normal)
+    below = (v - por_l) @ normal < 0
+    anterior = v[:, 2] > 0.5 * (por_l[2] + por_r[2])
+    labels = np.zeros(v.shape[0], np.uint8)
+    labels[(parts == 0) & below & anterior] = 1
+    labels[parts == 1] = 2
+    labels[np.isin(parts, (2, 3))] = 3
+    return labels
+
+
+def chamfer(a: np.ndarray, b: np.ndarray, tree_a: cKDTree | None = None, tree_b: cKDTree | None = None) -> float:
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    if len(a) == 0 or len(b) == 0:
+        raise ValueError("chamfer: empty point set")
+    tree_a = tree_a or cKDTree(a)
+    tree_b = tree_b or cKDTree(b)
+    d_ab = tree_b.query(a)[0]
+    d_ba = tree_a.query(b)[0]
+    return 0.5 * (float(d_ab.mean()) + float(d_ba.mean()))
+
+
+def closest_point_on_triangles(p, a, b, c):
+    """Closest points q on triangles (a,b,c) to p, all [M,3]; returns q and barycentrics [M,3].
+
+    Ericson, Real-Time Collision Detection §5.1.5, vectorised over M.
+    """
+    ab, ac, ap = b - a, c - a, p - a
+    d1 = np.einsum("ij,ij->i", ab, ap)
+    d2 = np.einsum("ij,ij->i", ac, ap)
+    bp = p - b
+    d3 = np.einsum("ij,ij->i", ab, bp)
+    d4 = np.einsum("ij,ij->i", ac, bp)
+    cp = p - c
+    d5 = np.einsum("ij,ij->i", ab, cp)
+    d6 = np.einsum("ij,ij->i", ac, cp)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    m = len(p)
+    bary = np.zeros((m, 3))
+    done = np.zeros(m, bool)
+
+    def assign(mask, u, v, w):
+        mask = mask & ~done
+        bary[mask, 0], bary[mask, 1], bary[mask, 2] = u[mask], v[mask], w[mask]
+        done[mask] = True
+
+    one, zero = np.ones(m), np.zeros(m)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        assign((d1 <= 0) & (d2 <= 0), one, zero, zero)  # vertex a
+        assign((d3 >= 0) & (d4 <= d3), zero, one, zero)  # vertex b
+        t = d1 / (d1 - d3)
+        assign((vc <= 0) & (d1 >= 0) & (d3 <= 0), 1 - t, t, zero)  # edge ab
+        assign((d6 >= 0) & (d5 <= d6), zero, zero, one)  # vertex c
+        t = d2 / (d2 - d6)
+        assign((vb <= 0) & (d2 >= 0) & (d6 <= 0), 1 - t, zero, t)  # edge ac
+        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        assign((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0), zero, 1 - t, t)  # edge bc
+        denom = va + vb + vc
+        v_, w_ = vb / denom, vc / denom
+        assign(np.ones(m, bool), 1 - v_ - w_, v_, w_)  # interior
+    bary = np.nan_to_num(bary)
+    q = bary[:, :1] * a + bary[:, 1:2] * b + bary[:, 2:] * c
+    return q, bary
+
+
+class Surface:
+    """A triangle topology with vertex→incident-face lookup, reused across meshes of one topology."""
+
+    def __init__(self, faces: np.ndarray, num_vertices: int, k: int = 8):
+        faces = np.asarray(faces, np.int64)
+        if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
+            raise ValueError(f"Surface: faces must be [F,3] and non-empty, got {faces.shape}")
+        if faces.min() < 0 or faces.max() >= num_vertices:
+            raise ValueError("Surface: face index out of range")
+        self.faces = faces
+        self.k = k
+        used = np.unique(faces)
+        self.used = used  # vertices that belong to at least one face
+        order = np.argsort(faces.ravel(), kind="stable")
+        vid = faces.ravel()[order]
+        counts = np.bincount(vid, minlength=num_vertices)
+        width = max(int(counts.max()), 1)
+        inc = np.full((num_vertices, width), -1, np.int64)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        rank = np.arange(len(vid)) - starts[vid]
+        inc[vid, rank] = order // 3
+        self.incident = inc
+
+    def closest(self, vertices: np.ndarray, points: np.ndarray, tree: cKDTree | None = None):
+        """Closest surface point for each query: returns (distance, face index, barycentrics)."""
+        verts = np.asarray(vertices, np.float64)
+        pts = np.asarray(points, np.float64)
+        used_v = verts[self.used]
+        tree = tree or cKDTree(used_v)
+        k = min(self.k, len(self.used))
+        _, nn = tree.query(pts, k=k)
+        nn = self.used[np.asarray(nn).reshape(len(pts), k)]
+        cand = self.incident[nn].reshape(len(pts), -1)  # [M, k*width], -1 padded
+        valid = cand >= 0
+        cand_safe = np.where(valid, cand, 0)
+        m, c = cand.shape
+        tri = self.faces[cand_safe.ravel()]
+        p_rep = np.repeat(pts, c, axis=0)
+        q, bary = closest_point_on_triangles(p_rep, verts[tri[:, 0]], verts[tri[:, 1]], verts[tri[:, 2]])
+        d = np.linalg.norm(p_rep - q, axis=1).reshape(m, c)
+        d[~valid] = np.inf
+        best = np.argmin(d, axis=1)
+        rows = np.arange(m)
+        return d[rows, best], cand_safe[rows, best], bary.reshape(m, c, 3)[rows, best]
+
+    def point_to_surface(self, vertices, points, tree=None) -> np.ndarray:
+        return self.closest(vertices, points, tree)[0]
+
+
+class SkullMetrics:
+    """Chamfer and point-to-surface per region for meshes in the template's topology."""
+
+    def __init__(self, faces, region: np.ndarray, k: int = 8):
+        region = np.asarray(region)
+        self.region = region
+        v = len(region)
+        faces = np.asarray(faces, np.int64)
+        self.masks = {"overall": np.ones(v, bool)}
+        self.surfaces = {"overall": Surface(faces, v, k)}
+        for i, name in enumerate(REGION_NAMES):
+            mask = region == i
+            if not mask.any():
+                raise ValueError(f"SkullMetrics: region '{name}' has no vertices")
+            self.masks[name] = mask
+            sel = faces[np.all(mask[faces], axis=1)]
+            self.surfaces[name] = Surface(sel, v, k)
+
+    def evaluate(self, pred: np.ndarray, true: np.ndarray) -> dict:
+        """{region: {'chamfer': mm, 'p2s': mm}} for one predicted vs true mesh ([V,3] each)."""
+        pred = np.asarray(pred, np.float64)
+        true = np.asarray(true, np.float64)
+        if pred.shape != true.shape or pred.shape != (len(self.region), 3):
+            raise ValueError(f"SkullMetrics: pred and true must be [{len(self.region)},3], got {pred.shape}, {true.shape}")
+        out = {}
+        for name, mask in self.masks.items():
+            p, t = pred[mask], true[mask]
+            surf = self.surfaces[name]
+            out[name] = {
+                "chamfer": chamfer(p, t),
+                "p2s": float(surf.point_to_surface(true, p).mean()),
+            }
+        return out
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # area-weighted
+    vn = np.zeros_like(v)
+    for j in range(3):
+        np.add.at(vn, f[:, j], fn)
+    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
+
+
+def boundary_vertices(faces: np.ndarray, num_vertices: int) -> np.ndarray:
+    f = np.asarray(faces, np.int64)
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    uniq, counts = np.unique(edges, axis=0, return_counts=True)
+    mask = np.zeros(num_vertices, bool)
+    mask[uniq[counts == 1].ravel()] = True
+    return mask
+
+
+def skin_penetration(skull_vertices, face_vertices, face_faces, max_depth_mm: float = 30.0, tol_mm: float = 0.0):
+    """Skull vertices lying outside the skin surface of the (open) 468-vertex face mesh.
+
+    For each skull vertex the closest point on the face surface is found; its signed offset along
+    the interpolated outward skin normal is > ``tol_mm`` if the bone pokes through. Vertices whose
+    closest point lies on the mesh boundary (forehead edge, eye and mouth openings) are outside the
+    skin's footprint and not judged; nor are those farther than ``max_depth_mm`` from the skin.
+    Returns dict(judged=count, penetrating=count, max_depth=mm).
+    """
+    sk = np.asarray(skull_vertices, np.float64)
+    fv = np.asarray(face_vertices, np.float64)
+    ff = np.asarray(face_faces, np.int64)
+    surf = Surface(ff, len(fv), k=8)
+    dist, fidx, bary = surf.closest(fv, sk)
+    tri = ff[fidx]
+    vn = vertex_normals(fv, ff)
+    # Outward = anterior on average (the face looks along +z in the head frame).
+    if (vn[surf.used, 2]).mean() < 0:
+        vn = -vn
+    n = np.einsum("mk,mkd->md", bary, vn[tri])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    q = np.einsum("mk,mkd->md", bary, fv[tri])
+    signed = np.einsum("md,md->m", sk - q, n)
+    bnd = boundary_vertices(ff, len(fv))
+    eps = 1e-6
+    on_boundary = np.zeros(len(sk), bool)
+    for j in range(3):  # closest feature is an edge/vertex made only of boundary vertices
+        a, b = (j + 1) % 3, (j + 2) % 3
+        on_edge = bary[:, j] < eps
+        on_boundary |= on_edge & bnd[tri[:, a]] & bnd[tri[:, b]]
+        at_vertex = bary[:, j] > 1 - eps
+        on_boundary |= at_vertex & bnd[tri[:, j]]
+    judged = (~on_boundary) & (dist <= max_depth_mm)
+    pen = judged & (signed > tol_mm)
+    return {
+        "judged": int(judged.sum()),
+        "penetrating": int(pen.sum()),
+        "max_depth": float(signed[pen].max()) if pen.any() else 0.0,
+    }

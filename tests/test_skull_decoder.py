@@ -1,0 +1,120 @@
+"""Skull decoder: PCA math, jaw rotation about the hinge, torch↔ONNX parity, export determinism."""
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from cranio_export.skull.decoder import SkullDecoder, decode_numpy, project_numpy
+from cranio_export.skull.onnx_export import export_decoder, export_regressor
+from cranio_export.skull.regressor import RegressorConfig, SkullRegressor
+
+torch.set_num_threads(1)
+
+
+def synthetic_pca(v=400, c=50, seed=0):
+    """A skull-sized point cloud with orthonormal components; front-bottom quarter is the 'mandible'."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(v, 3))
+    mean = 90.0 * d / np.linalg.norm(d, axis=1, keepdims=True) + np.array([0.0, 20.0, 10.0])
+    q, _ = np.linalg.qr(rng.normal(size=(v * 3, c)))
+    comps = q.T.reshape(c, v, 3)
+    sd = np.linspace(40, 1, c)
+    parts = np.zeros(v, np.uint8)
+    parts[(mean[:, 1] < 0) & (mean[:, 2] > 30)] = 1
+    parts[(mean[:, 1] < 0) & (mean[:, 2] > 80)] = 3
+    parts[(mean[:, 1] > 0) & (mean[:, 1] < 10) & (mean[:, 2] > 80)] = 2
+    hinge = np.array([[0.0, -10.0, 5.0], [1.0, 0.0, 0.0]])
+    return mean, comps, sd, parts, hinge
+
+
+def _ort(path):
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+
+def test_zero_coeffs_closed_jaw_is_mean_and_projection_inverts_decoding():
+    mean, comps, sd, parts, hinge = synthetic_pca()
+    dec = SkullDecoder(mean, comps, sd, parts, hinge)
+    with torch.no_grad():
+        out = dec(torch.zeros(2, 50), torch.zeros(2, 1)).numpy()
+    np.testing.assert_allclose(out, np.broadcast_to(mean, out.shape), atol=2e-5)
+    c = np.random.default_rng(1).normal(size=(4, 50))
+    verts = decode_numpy(mean, comps, sd, parts, hinge, c)
+    np.testing.assert_allclose(project_numpy(mean, comps, sd, verts), c, atol=1e-9)
+
+
+def test_jaw_opens_about_hinge_moving_only_mandible_and_lower_teeth():
+    mean, comps, sd, parts, hinge = synthetic_pca()
+    dec = SkullDecoder(mean, comps, sd, parts, hinge)
+    coeffs = torch.tensor(np.random.default_rng(2).normal(size=(1, 50)), dtype=torch.float32)
+    with torch.no_grad():
+        closed = dec(coeffs, torch.zeros(1, 1)).numpy()[0]
+        opened = dec(coeffs, torch.full((1, 1), 0.3)).numpy()[0]
+    moving = np.isin(parts, (1, 3))
+    assert moving.any() and (~moving).any()
+    np.testing.assert_array_equal(opened[~moving], closed[~moving])
+    # Rigid rotation about the hinge: distances to the hinge axis are kept, x unchanged.
+    r = lambda p: np.linalg.norm((p - hinge[0])[:, 1:], axis=1)  # noqa: E731
+    np.testing.assert_allclose(r(opened[moving]), r(closed[moving]), atol=1e-3)
+    np.testing.assert_allclose(opened[moving, 0], closed[moving, 0], atol=1e-4)
+    # Positive jaw = mouth opens: the chin (most anterior-inferior point) goes down.
+    chin = np.argmax(np.where(moving, closed[:, 2] - closed[:, 1], -np.inf))
+    assert opened[chin, 1] < closed[chin, 1] - 5
+    ref = decode_numpy(mean, comps, sd, parts, hinge, coeffs.numpy(), [0.3])[0]
+    np.testing.assert_allclose(opened, ref, atol=1e-4)
+
+
+def test_bad_pca_inputs_raise_clear_errors():
+    mean, comps, sd, parts, hinge = synthetic_pca()
+    with pytest.raises(ValueError, match="components must be"):
+        SkullDecoder(mean, comps[:, :-1], sd, parts, hinge)
+    with pytest.raises(ValueError, match="jaw_hinge"):
+        SkullDecoder(mean, comps, sd, parts, np.array([[0, 0, 0], [2.0, 0, 0]]))
+    bad = mean.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        SkullDecoder(bad, comps, sd, parts, hinge)
+
+
+def test_decoder_onnx_parity_dynamic_batch_and_determinism(tmp_path):
+    mean, comps, sd, parts, hinge = synthetic_pca()
+    dec = SkullDecoder(mean, comps, sd, parts, hinge)
+    p1 = export_decoder(dec, tmp_path / "a.onnx")
+    p2 = export_decoder(SkullDecoder(mean, comps, sd, parts, hinge), tmp_path / "b.onnx")
+    assert p1.read_bytes() == p2.read_bytes()
+    sess = _ort(p1)
+    rng = np.random.default_rng(3)
+    for n in (1, 3, 0):
+        c = rng.normal(size=(n, 50)).astype(np.float32) * 2
+        j = rng.uniform(0, 0.4, size=(n, 1)).astype(np.float32)
+        got = sess.run(None, {"skull_coeffs": c, "jaw": j})[0]
+        with torch.no_grad():
+            ref = dec(torch.from_numpy(c), torch.from_numpy(j)).numpy()
+        assert got.shape == (n, len(mean), 3)
+        if n:
+            assert np.abs(got - ref).max() <= 1e-5
+
+
+def test_regressor_onnx_parity_and_determinism(tmp_path):
+    torch.manual_seed(0)
+    m = SkullRegressor(RegressorConfig(num_shape=10, hidden=32, blocks=2)).eval()
+    with torch.no_grad():  # non-trivial weights everywhere, including the zero-initialised head
+        for p in m.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    p1 = export_regressor(m, tmp_path / "r1.onnx")
+    p2 = export_regressor(m, tmp_path / "r2.onnx")
+    assert p1.read_bytes() == p2.read_bytes()
+    sess = _ort(p1)
+    meta = sess.get_modelmeta().custom_metadata_map
+    assert meta["name"] == "skull_regressor" and meta["num_shape"] == "10" and "license" in meta
+    rng = np.random.default_rng(4)
+    for n in (1, 3):
+        s = rng.normal(size=(n, 10)).astype(np.float32)
+        x = rng.choice([0.0, 0.5, 1.0], size=(n, 1)).astype(np.float32)
+        got = sess.run(None, {"shape": s, "sex": x})[0]
+        with torch.no_grad():
+            ref = m(torch.from_numpy(s), torch.from_numpy(x)).numpy()
+        assert got.shape == (n, 50)
+        assert np.abs(got - ref).max() <= 1e-5

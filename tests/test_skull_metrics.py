@@ -1,0 +1,83 @@
+"""Skull metrics on analytic shapes: Chamfer, point-to-surface, regions, skin penetration."""
+import numpy as np
+import pytest
+import trimesh
+
+from cranio_export.skull.metrics import (REGION_NAMES, SkullMetrics, Surface, chamfer, region_labels,
+                                         skin_penetration)
+
+
+def test_chamfer_of_concentric_spheres_is_the_radius_gap():
+    s = trimesh.creation.icosphere(subdivisions=4, radius=50.0)
+    big = s.vertices * (53.0 / 50.0)
+    assert chamfer(s.vertices, big) == pytest.approx(3.0, abs=1e-9)
+    assert chamfer(s.vertices, s.vertices) == 0.0
+    with pytest.raises(ValueError, match="empty"):
+        chamfer(np.zeros((0, 3)), big)
+
+
+def test_point_to_surface_of_a_cube_is_exact_and_matches_trimesh():
+    cube = trimesh.creation.box(extents=(20, 20, 20)).subdivide().subdivide()
+    surf = Surface(cube.faces, len(cube.vertices))
+    rng = np.random.default_rng(0)
+    # Points straight out from face centres: distance is exactly the offset.
+    pts = np.array([[0, 0, 13.0], [0, -14.5, 0], [16.0, 2.0, -3.0]])
+    np.testing.assert_allclose(surf.point_to_surface(cube.vertices, pts), [3.0, 4.5, 6.0], atol=1e-9)
+    q = rng.uniform(-14, 14, size=(300, 3))
+    ref = np.abs(trimesh.proximity.signed_distance(cube, q))
+    np.testing.assert_allclose(surf.point_to_surface(cube.vertices, q), ref, atol=1e-6)
+
+
+def test_point_to_surface_on_a_sphere_matches_trimesh_exhaustive_search():
+    s = trimesh.creation.icosphere(subdivisions=3, radius=40.0)
+    q = np.random.default_rng(1).normal(size=(400, 3)) * 30
+    got = Surface(s.faces, len(s.vertices)).point_to_surface(s.vertices, q)
+    _, ref, _ = trimesh.proximity.closest_point(s, q)
+    np.testing.assert_allclose(got, ref, atol=1e-6)
+
+
+def _toy_skull():
+    s = trimesh.creation.icosphere(subdivisions=3, radius=80.0)
+    v = s.vertices
+    parts = np.zeros(len(v), np.uint8)
+    parts[(v[:, 1] < -40) & (v[:, 2] > 0)] = 1
+    parts[(v[:, 1] < -40) & (v[:, 2] > 60)] = 3
+    parts[(v[:, 1] > -40) & (v[:, 1] < -30) & (v[:, 2] > 60)] = 2
+    names = ["nasion", "porion_l", "porion_r"]
+    ids = [int(np.argmin(np.linalg.norm(v - p, axis=1))) for p in ([0, 20, 78], [78, 0, 0], [-78, 0, 0])]
+    return s, parts, names, ids
+
+
+def test_regions_and_per_region_metrics():
+    s, parts, names, ids = _toy_skull()
+    reg = region_labels(s.vertices, parts, names, ids)
+    for i, _ in enumerate(REGION_NAMES):
+        assert (reg == i).any()
+    assert np.all(reg[parts == 1] == 2) and np.all(reg[np.isin(parts, (2, 3))] == 3)
+    face = reg == 1
+    assert np.all(s.vertices[face, 2] > 0)  # face region lies anterior to the porions
+    m = SkullMetrics(s.faces, reg)
+    shifted = s.vertices.copy()
+    shifted[reg == 2] += [0, 0, 2.0]  # move only the mandible
+    res = m.evaluate(shifted, s.vertices)
+    assert res["cranial_vault"]["chamfer"] == 0 and res["face"]["p2s"] == 0
+    assert 0 < res["mandible"]["p2s"] <= 2.0 + 1e-9 and res["mandible"]["chamfer"] > 0.5
+    assert 0 < res["overall"]["chamfer"] < res["mandible"]["chamfer"]
+    with pytest.raises(ValueError, match="must be"):
+        m.evaluate(shifted[:-1], s.vertices)
+    with pytest.raises(ValueError, match="no landmark"):
+        region_labels(s.vertices, parts, ["glabella"], [0])
+
+
+def test_skin_penetration_counts_bone_outside_an_open_face_surface():
+    # Skin: a 160x160 mm open patch at z=0 facing +z (anterior); bone points behind and in front.
+    g = np.linspace(-80, 80, 17)
+    xx, yy = np.meshgrid(g, g)
+    fv = np.c_[xx.ravel(), yy.ravel(), np.zeros(xx.size)]
+    idx = np.arange(xx.size).reshape(17, 17)
+    f = np.r_[np.c_[idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel()],
+              np.c_[idx[:-1, :-1].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()]]
+    bone = np.array([[0, 0, -5.0], [10, 10, -6.0], [5, -5, 2.0], [0, 0, -100.0], [200, 0, 1.0]])
+    r = skin_penetration(bone, fv, f)
+    assert r["penetrating"] == 1 and r["judged"] == 3 and r["max_depth"] == pytest.approx(2.0)
+    assert skin_penetration(bone[:2], fv, f)["penetrating"] == 0
