@@ -1,0 +1,1 @@
+"""MediaPipe vision networks (BlazeFace, Face Mesh) as torch modules and their ONNX export."""

@@ -1,0 +1,104 @@
+"""Image geometry shared by the detector and landmarker graphs (torch, ONNX-exportable).
+
+Convention (docs/contract.md): image pixels with the origin at the top-left *corner* of the
+top-left pixel, pixel centres at half-integers. An affine `A` [2,3] maps image px to crop px in
+that convention; sampling a crop evaluates the image at A^-1(u + 0.5, v + 0.5) for crop pixel
+(u, v), which is exactly `grid_sample(..., align_corners=False)` on coordinates normalised by
+the image size. All functions take float32 tensors and avoid ops without an ONNX equivalent
+(no matrix inverse, no atan2).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+# MediaPipe face_detection_front_detection_to_roi: scale 1.5, square on the long side,
+# rotation from the right-eye -> left-eye line (keypoints 0 -> 1), target angle 0.
+ROI_SCALE = 1.5
+LANDMARK_INPUT = 192
+
+
+def image_hw(image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(H, W) of an [H, W, 3] image as float32 scalars that stay dynamic when traced."""
+    shp = torch._shape_as_tensor(image).to(torch.float32)
+    return shp[0], shp[1]
+
+
+def to_nchw_float(image: torch.Tensor) -> torch.Tensor:
+    """uint8 [H, W, 3] -> float32 [1, 3, H, W] with values 0..255."""
+    return image.permute(2, 0, 1).unsqueeze(0).to(torch.float32)
+
+
+def pixel_centres(size: int) -> torch.Tensor:
+    """Crop pixel centres (u + 0.5, v + 0.5) as a [size, size, 2] (x, y) grid."""
+    c = torch.arange(size, dtype=torch.float32) + 0.5
+    yy, xx = torch.meshgrid(c, c, indexing="ij")
+    return torch.stack([xx, yy], dim=-1)
+
+
+def invert_affine(a: torch.Tensor) -> torch.Tensor:
+    """Closed-form inverse of affines [..., 2, 3]."""
+    p, q, tx = a[..., 0, 0], a[..., 0, 1], a[..., 0, 2]
+    r, s, ty = a[..., 1, 0], a[..., 1, 1], a[..., 1, 2]
+    det = p * s - q * r
+    ip, iq, ir, is_ = s / det, -q / det, -r / det, p / det
+    itx = -(ip * tx + iq * ty)
+    ity = -(ir * tx + is_ * ty)
+    row0 = torch.stack([ip, iq, itx], dim=-1)
+    row1 = torch.stack([ir, is_, ity], dim=-1)
+    return torch.stack([row0, row1], dim=-2)
+
+
+def apply_affine(a: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
+    """Apply affines [N, 2, 3] to points [N, P, 2]."""
+    return pts @ a[:, :, :2].transpose(1, 2) + a[:, :, 2].unsqueeze(1)
+
+
+def warp_crops(img: torch.Tensor, inv_affine: torch.Tensor, size: int, h: torch.Tensor,
+               w: torch.Tensor, padding_mode: str) -> torch.Tensor:
+    """Bilinear crops [N, 3, size, size] of img [1, 3, H, W]; inv_affine maps crop px -> image px."""
+    n = inv_affine.shape[0]
+    grid = pixel_centres(size).reshape(1, size * size, 2).expand(n, size * size, 2)
+    p = apply_affine(inv_affine, grid)
+    scale = torch.stack([2.0 / w, 2.0 / h])
+    g = (p * scale - 1.0).reshape(n, size, size, 2)
+    return F.grid_sample(img.expand(n, -1, -1, -1), g, mode="bilinear", padding_mode=padding_mode,
+                         align_corners=False)
+
+
+def letterbox_affine(h: torch.Tensor, w: torch.Tensor, size: int) -> torch.Tensor:
+    """[1, 2, 3] affine image px -> size x size detector input: the image centred in a square of
+    side max(H, W) (zero padding), scaled to `size` (MediaPipe keep_aspect_ratio letterbox)."""
+    side = torch.maximum(h, w)
+    s = size / side
+    zero = torch.zeros_like(s)
+    tx = s * (side - w) * 0.5
+    ty = s * (side - h) * 0.5
+    return torch.stack([torch.stack([s, zero, tx]), torch.stack([zero, s, ty])]).unsqueeze(0)
+
+
+def face_roi_affine(boxes: torch.Tensor, keypoints: torch.Tensor,
+                    size: int = LANDMARK_INPUT, scale: float = ROI_SCALE) -> torch.Tensor:
+    """Landmarker ROI affines [N, 2, 3] (image px -> size x size crop px) from detections in image px.
+
+    MediaPipe's rules: centre = box centre; side = scale * max(box width, box height) (square_long);
+    rotation = angle of the line right eye (kp 0) -> left eye (kp 1), so the crop shows the eyes
+    level. The crop x axis runs along that eye line."""
+    cx = (boxes[:, 0] + boxes[:, 2]) * 0.5
+    cy = (boxes[:, 1] + boxes[:, 3]) * 0.5
+    side = torch.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]) * scale
+    d = keypoints[:, 1, :] - keypoints[:, 0, :]
+    norm = torch.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])  # no ReduceSum: ORT mis-shapes it on N = 0
+    # coincident eyes: angle 0 as atan2(0, 0) in MediaPipe (arithmetic, no *_like ops, whose
+    # traced shapes would be frozen)
+    degenerate = (norm <= 0).to(torch.float32)
+    safe = norm + degenerate
+    cos = d[:, 0] / safe + degenerate
+    sin = d[:, 1] / safe
+    k = size / side
+    a, b = k * cos, k * sin
+    c, e = -k * sin, k * cos
+    half = size * 0.5
+    tx = half - (a * cx + b * cy)
+    ty = half - (c * cx + e * cy)
+    return torch.stack([torch.stack([a, b, tx], -1), torch.stack([c, e, ty], -1)], -2)
