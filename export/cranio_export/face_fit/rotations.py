@@ -1,0 +1,148 @@
+"""Rotation helpers written with elementwise torch ops only, so they export to plain ONNX.
+
+ONNX has no SVD, eigen-solver or matrix inverse, so the nearest rotation is found by a fixed number
+of scaled Newton polar iterations with an explicit 3x3 cofactor inverse, and matrix -> axis-angle
+goes through a branch-free Shepperd quaternion (stable at angle pi, which a frontal face has:
+head -> camera is diag(1, -1, -1)).
+"""
+from __future__ import annotations
+
+import torch
+
+
+def skew(v: torch.Tensor) -> torch.Tensor:
+    """[..., 3] -> [..., 3, 3] cross-product matrix."""
+    x, y, z = v.unbind(-1)
+    o = torch.zeros_like(x)
+    return torch.stack([torch.stack([o, -z, y], -1),
+                        torch.stack([z, o, -x], -1),
+                        torch.stack([-y, x, o], -1)], -2)
+
+
+def axis_angle_to_matrix(aa: torch.Tensor) -> torch.Tensor:
+    """Rodrigues' formula, [..., 3] rad -> [..., 3, 3]; exact limit at angle 0."""
+    theta2 = (aa * aa).sum(-1, keepdim=True)
+    small = theta2 < 1e-12
+    theta2s = torch.where(small, torch.ones_like(theta2), theta2)
+    theta = torch.sqrt(theta2s)
+    a = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(theta) / theta)
+    b = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / theta2s)
+    k = skew(aa)
+    eye = torch.eye(3, dtype=aa.dtype, device=aa.device).expand(k.shape)
+    return eye + a[..., None] * k + b[..., None] * (k @ k)
+
+
+def matrix_to_quaternion(r: torch.Tensor) -> torch.Tensor:
+    """[..., 3, 3] rotation -> unit quaternion [..., 4] (w, x, y, z), w >= 0.
+
+    Shepperd's method: all four candidate formulas are evaluated and the best-conditioned one
+    (largest denominator) is picked with where(), so there is no data-dependent control flow.
+    """
+    m00, m01, m02 = r[..., 0, 0], r[..., 0, 1], r[..., 0, 2]
+    m10, m11, m12 = r[..., 1, 0], r[..., 1, 1], r[..., 1, 2]
+    m20, m21, m22 = r[..., 2, 0], r[..., 2, 1], r[..., 2, 2]
+    tr = m00 + m11 + m22
+    d = torch.stack([tr, m00, m11, m22], -1)
+    # 4*q_k^2 for each candidate k; the largest is >= 1, so sqrt is safe there.
+    s = torch.sqrt(torch.clamp(torch.stack([1 + tr, 1 + m00 - m11 - m22,
+                                            1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1), min=1e-12))
+    q_w = torch.stack([0.5 * s[..., 0], (m21 - m12) / (2 * s[..., 0]),
+                       (m02 - m20) / (2 * s[..., 0]), (m10 - m01) / (2 * s[..., 0])], -1)
+    q_x = torch.stack([(m21 - m12) / (2 * s[..., 1]), 0.5 * s[..., 1],
+                       (m01 + m10) / (2 * s[..., 1]), (m02 + m20) / (2 * s[..., 1])], -1)
+    q_y = torch.stack([(m02 - m20) / (2 * s[..., 2]), (m01 + m10) / (2 * s[..., 2]),
+                       0.5 * s[..., 2], (m12 + m21) / (2 * s[..., 2])], -1)
+    q_z = torch.stack([(m10 - m01) / (2 * s[..., 3]), (m02 + m20) / (2 * s[..., 3]),
+                       (m12 + m21) / (2 * s[..., 3]), 0.5 * s[..., 3]], -1)
+    # pick by the largest of (tr, m00, m11, m22), i.e. the largest 4*q_k^2
+    dw = d[..., 0:1]
+    dx, dy, dz = d[..., 1:2], d[..., 2:3], d[..., 3:4]
+    use_w = (dw >= dx) & (dw >= dy) & (dw >= dz)
+    use_x = (~use_w) & (dx >= dy) & (dx >= dz)
+    use_y = (~use_w) & (~use_x) & (dy >= dz)
+    q = torch.where(use_w, q_w, torch.where(use_x, q_x, torch.where(use_y, q_y, q_z)))
+    q = q * torch.where(q[..., 0:1] < 0, -torch.ones_like(q[..., 0:1]), torch.ones_like(q[..., 0:1]))
+    return q / torch.sqrt((q * q).sum(-1, keepdim=True))
+
+
+def matrix_to_axis_angle(r: torch.Tensor) -> torch.Tensor:
+    """[..., 3, 3] rotation -> axis-angle [..., 3] rad, angle in [0, pi]."""
+    q = matrix_to_quaternion(r)
+    w, v = q[..., :1], q[..., 1:]
+    n = torch.sqrt((v * v).sum(-1, keepdim=True))
+    small = n < 1e-7
+    angle = 2.0 * torch.atan2(n, w)
+    factor = torch.where(small, 2.0 / torch.clamp(w, min=1e-12), angle / torch.where(small, torch.ones_like(n), n))
+    return v * factor
+
+
+def _cofactor(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cofactor matrix (rows: cross products of the rows) and determinant of [..., 3, 3]."""
+    a, b, c = m[..., 0, :], m[..., 1, :], m[..., 2, :]
+    cof = torch.stack([_cross(b, c), _cross(c, a), _cross(a, b)], -2)
+    det = (a * cof[..., 0, :]).sum(-1)
+    return cof, det
+
+
+def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    ax, ay, az = a.unbind(-1)
+    bx, by, bz = b.unbind(-1)
+    return torch.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], -1)
+
+
+def nearest_rotation(h: torch.Tensor, iterations: int = 10) -> torch.Tensor:
+    """Orthogonal polar factor of [..., 3, 3] (the Procrustes rotation maximising tr(R^T h)).
+
+    Scaled Newton iteration X <- (g X + X^{-T} / g) / 2 with Frobenius scaling (Higham), which
+    converges quadratically from any nonsingular start; 10 steps reach float32 precision for
+    condition numbers up to ~1e6. If h has negative determinant (a reflection would fit better,
+    which a face never does unless the data are degenerate), the third row is replaced by the cross
+    product of the first two so the result is always a proper rotation that keeps the image-plane
+    rows.
+    """
+    fro = torch.sqrt((h * h).sum((-1, -2), keepdim=True))
+    x = h / torch.clamp(fro, min=1e-30)
+    for _ in range(iterations):
+        cof, det = _cofactor(x)
+        det = det[..., None, None]
+        det = torch.where(det.abs() < 1e-30, torch.full_like(det, 1e-30), det)
+        inv_t = cof / det  # X^{-T}
+        g = torch.sqrt(torch.sqrt((inv_t * inv_t).sum((-1, -2), keepdim=True) /
+                                  torch.clamp((x * x).sum((-1, -2), keepdim=True), min=1e-30)))
+        x = 0.5 * (g * x + inv_t / g)
+    r0, r1 = x[..., 0, :], x[..., 1, :]
+    r0 = r0 / torch.sqrt((r0 * r0).sum(-1, keepdim=True))
+    r1 = r1 - (r0 * r1).sum(-1, keepdim=True) * r0
+    r1 = r1 / torch.sqrt((r1 * r1).sum(-1, keepdim=True))
+    return torch.stack([r0, r1, _cross(r0, r1)], -2)
+
+
+def six_d_to_matrix(x: torch.Tensor) -> torch.Tensor:
+    """Zhou et al.'s continuous 6D rotation representation [..., 6] -> rows-orthonormal [..., 3, 3]."""
+    a, b = x[..., :3], x[..., 3:]
+    r0 = a / torch.sqrt(torch.clamp((a * a).sum(-1, keepdim=True), min=1e-12))
+    b = b - (r0 * b).sum(-1, keepdim=True) * r0
+    r1 = b / torch.sqrt(torch.clamp((b * b).sum(-1, keepdim=True), min=1e-12))
+    return torch.stack([r0, r1, _cross(r0, r1)], -2)
+
+
+def rotation_angle_deg(r_a: torch.Tensor, r_b: torch.Tensor) -> torch.Tensor:
+    """Geodesic angle between rotations [..., 3, 3], degrees."""
+    rel = r_a @ r_b.transpose(-1, -2)
+    return torch.rad2deg(torch.linalg.norm(matrix_to_axis_angle(rel), dim=-1))
+
+
+def euler_camera(yaw: torch.Tensor, pitch: torch.Tensor, roll: torch.Tensor) -> torch.Tensor:
+    """Head -> camera rotation for a head turned by yaw (about the camera's vertical axis),
+    pitch (about its horizontal axis) and roll (about the optical axis), applied to the frontal pose
+    diag(1, -1, -1). Radians; yaw > 0 turns the face toward the image's right."""
+    def rot(axis: int, ang: torch.Tensor) -> torch.Tensor:
+        v = torch.zeros(ang.shape + (3,), dtype=ang.dtype)
+        v[..., axis] = ang
+        return axis_angle_to_matrix(v)
+    frontal = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=yaw.dtype))
+    return rot(2, roll) @ rot(0, pitch) @ rot(1, -yaw) @ frontal
+
+
+__all__ = ["skew", "axis_angle_to_matrix", "matrix_to_quaternion", "matrix_to_axis_angle",
+           "nearest_rotation", "six_d_to_matrix", "rotation_angle_deg", "euler_camera"]
