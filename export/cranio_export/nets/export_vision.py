@@ -17,7 +17,7 @@ import numpy as np
 import onnx
 import torch
 
-from .blazeface import CONFIGS, FULL_RANGE, MAX_DETECTIONS, NMS_IOU, SHORT_RANGE, FaceDetector
+from .blazeface import FULL_RANGE, MAX_DETECTIONS, NMS_IOU, SHORT_RANGE, FaceDetector
 from .facemesh import FaceLandmarker
 from .tflite_weights import MODEL_FILES
 
@@ -70,6 +70,19 @@ def _landmarker_meta() -> dict:
     }
 
 
+def _fix_output_dims(model: onnx.ModelProto, dims: dict) -> None:
+    """Write the contract's fixed output dims (the tracer leaves them symbolic after NMS)."""
+    for out in model.graph.output:
+        shape = out.type.tensor_type.shape
+        for d, v in zip(shape.dim, dims[out.name]):
+            if isinstance(v, int):
+                d.ClearField("dim_param")
+                d.dim_value = v
+            else:
+                d.ClearField("dim_value")
+                d.dim_param = v
+
+
 def _add_metadata(model: onnx.ModelProto, key: str, meta: dict) -> None:
     meta = dict(meta)
     meta.update(version=VERSION, license=LICENSE, credit=CREDIT, source=SOURCE,
@@ -103,6 +116,8 @@ def export_detector(cfg, path: Path) -> Path:
                     ["boxes", "keypoints", "scores", "rois"],
                     {"image": {0: "H", 1: "W"}, "boxes": {0: "N"}, "keypoints": {0: "N"},
                      "scores": {0: "N"}, "rois": {0: "N"}})
+    _fix_output_dims(model, {"boxes": ["N", 4], "keypoints": ["N", 6, 2], "scores": ["N"],
+                             "rois": ["N", 2, 3]})
     _add_metadata(model, cfg.key, _detector_meta(cfg))
     onnx.checker.check_model(model)
     onnx.save(model, str(path))
@@ -116,6 +131,7 @@ def export_landmarker(path: Path) -> Path:
     model = _export(lmk, (_sample_image(), rois), ["image", "rois"], ["landmarks", "presence"],
                     {"image": {0: "H", 1: "W"}, "rois": {0: "N"}, "landmarks": {0: "N"},
                      "presence": {0: "N"}})
+    _fix_output_dims(model, {"landmarks": ["N", 468, 3], "presence": ["N"]})
     _add_metadata(model, "landmarker", _landmarker_meta())
     onnx.checker.check_model(model)
     onnx.save(model, str(path))

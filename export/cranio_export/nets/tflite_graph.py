@@ -131,7 +131,10 @@ class TfliteGraphNet(nn.Module):
                     self.register_buffer(f"{key}_{nm}", torch.from_numpy(arr), persistent=False)
                 self.steps.append(("resize", key, ins[0], out))
             elif op.op == "RESHAPE":
-                self.steps.append(("reshape", tuple(shapes[out]), len(shapes[ins[0]]), ins[0], out))
+                shape = tuple(shapes[out])
+                if shape and shape[0] == 1:
+                    shape = (-1,) + shape[1:]  # keep the batch dimension free
+                self.steps.append(("reshape", shape, len(shapes[ins[0]]), ins[0], out))
             elif op.op == "CONCATENATION":
                 nd = len(shapes[ins[0]])
                 axis = o["axis"]

@@ -1,0 +1,218 @@
+"""ONNX exports of the detector / landmarker: contract I/O and metadata, torch vs ONNX parity,
+ONNX pipeline vs the original MediaPipe pipeline in LiteRT, roll robustness, bad input.
+The ONNX files are built here into a temporary folder (about 10 s)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from cranio_export.nets import litert_reference as ref
+from cranio_export.nets.blazeface import FULL_RANGE, SHORT_RANGE, FaceDetector
+from cranio_export.nets.export_vision import export_all
+from cranio_export.nets.facemesh import FaceLandmarker
+from cranio_export.nets.onnx_pipeline import OnnxFacePipeline
+
+torch.set_num_threads(1)
+PHOTOS = Path(__file__).parent / "fixtures" / "photos"
+LM_TOL = 1e-3  # px
+
+
+def _photo(name: str) -> np.ndarray:
+    img = cv2.imread(str(PHOTOS / name), cv2.IMREAD_COLOR)
+    assert img is not None, name
+    return np.ascontiguousarray(img[:, :, ::-1])
+
+
+@pytest.fixture(scope="module")
+def onnx_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("vision")
+    paths = export_all(out)
+    assert set(paths) == {"detector", "detector_full", "landmarker"}
+    return out
+
+
+@pytest.fixture(scope="module")
+def astronaut():
+    return _photo("astronaut.png")
+
+
+@pytest.fixture(scope="module")
+def pipes(onnx_dir):
+    return {False: OnnxFacePipeline(onnx_dir, False), True: OnnxFacePipeline(onnx_dir, True)}
+
+
+def _rotate(img, centre, deg):
+    """Rotate about centre (corner-convention px); returns image and the 2x3 map of corner px."""
+    m = cv2.getRotationMatrix2D((float(centre[0]) - 0.5, float(centre[1]) - 0.5), deg, 1.0)
+    out = cv2.warpAffine(img, m, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR)
+    corner = m.copy()
+    corner[:, 2] += 0.5 - m[:, :2].sum(1) * 0.5
+    return out, corner
+
+
+def _iod(lm):
+    return float(np.linalg.norm(lm[33, :2] - lm[263, :2]))
+
+
+# ---------------------------------------------------------------- contract
+
+def _io(sig):
+    def dims(v):
+        return [d.dim_param or d.dim_value for d in v.type.tensor_type.shape.dim]
+    return {v.name: (onnx.TensorProto.DataType.Name(v.type.tensor_type.elem_type), dims(v)) for v in sig}
+
+
+def test_contract_inputs_outputs_and_metadata(onnx_dir):
+    det_io = ({"image": ("UINT8", ["H", "W", 3]), "score_threshold": ("FLOAT", [1])},
+              {"boxes": ("FLOAT", ["N", 4]), "keypoints": ("FLOAT", ["N", 6, 2]),
+               "scores": ("FLOAT", ["N"]), "rois": ("FLOAT", ["N", 2, 3])})
+    expect = {"detector.onnx": det_io, "detector_full.onnx": det_io,
+              "landmarker.onnx": ({"image": ("UINT8", ["H", "W", 3]), "rois": ("FLOAT", ["N", 2, 3])},
+                                  {"landmarks": ("FLOAT", ["N", 468, 3]), "presence": ("FLOAT", ["N"])})}
+    for fname, (ins, outs) in expect.items():
+        m = onnx.load(str(onnx_dir / fname))
+        assert _io(m.graph.input) == ins, fname
+        assert _io(m.graph.output) == outs, fname
+        meta = {p.key: p.value for p in m.metadata_props}
+        for k in ("name", "version", "description", "inputs", "license", "credit", "model_card"):
+            assert meta.get(k), (fname, k)
+        assert meta["license"] == "Apache-2.0"
+        assert meta["name"] == fname[:-5]
+        assert "mediapipe" in json.loads(meta["model_cards"])["detector"]
+        ops = {n.op_type for n in m.graph.node}
+        assert "GridSample" in ops
+        if fname.startswith("detector"):
+            assert "NonMaxSuppression" in ops
+
+
+# ---------------------------------------------------------------- torch vs ONNX
+
+@pytest.mark.parametrize("full", [False, True])
+def test_detector_torch_vs_onnx(pipes, astronaut, full):
+    det = FaceDetector(FULL_RANGE if full else SHORT_RANGE).eval()
+    canvas = np.zeros((400, 520, 3), np.uint8)
+    canvas[10:394, 120:504] = cv2.resize(astronaut, (384, 384), interpolation=cv2.INTER_AREA)
+    for img in (astronaut, canvas):
+        with torch.no_grad():
+            t = [x.numpy() for x in det(torch.from_numpy(img), torch.tensor([0.5]))]
+        o = pipes[full].detect(img, 0.5)
+        assert len(o["scores"]) == len(t[2]) >= 1
+        for a, k in zip(t, ("boxes", "keypoints", "scores", "rois")):
+            # rois: translations reach ~1e3, so allow float32 relative rounding too
+            np.testing.assert_allclose(o[k], a, atol=1e-3, rtol=1e-5 if k == "rois" else 0, err_msg=k)
+
+
+def test_landmarker_torch_vs_onnx(pipes, astronaut):
+    lmk = FaceLandmarker().eval()
+    rois = pipes[False].detect(astronaut)["rois"]
+    rot = ref.rect_to_affine(ref.Rect(0.45, 0.3, 0.4, 0.4, 0.7), 512, 512)[None]
+    rois = np.concatenate([rois, rot])
+    with torch.no_grad():
+        lm, pres = lmk(torch.from_numpy(astronaut), torch.from_numpy(rois))
+    olm, opres = pipes[False].landmarks(astronaut, rois)
+    assert np.abs(olm - lm.numpy()).max() <= LM_TOL
+    assert np.abs(opres - pres.numpy()).max() <= 1e-5
+
+
+# ---------------------------------------------------------------- ONNX vs original pipeline
+
+def _compare_with_litert(onnx_res, ref_res):
+    assert len(onnx_res["scores"]) == len(ref_res)
+    for i, r in enumerate(ref_res):
+        assert abs(onnx_res["scores"][i] - r["score"]) < 1e-4
+        assert np.abs(onnx_res["boxes"][i] - r["box"]).max() <= LM_TOL
+        assert np.abs(onnx_res["keypoints"][i] - r["keypoints"]).max() <= LM_TOL
+        # ROI: same crop positions of the face (crop px), within float32 rounding
+        a, b = onnx_res["rois"][i], ref.rect_to_affine(r["rect"], *onnx_res["hw"])
+        pts = r["landmarks"][:, :2]
+        assert np.abs((pts @ a[:, :2].T + a[:, 2]) - (pts @ b[:, :2].T + b[:, 2])).max() < 2e-3
+        err = np.abs(onnx_res["landmarks"][i] - r["landmarks"]).max()
+        assert err <= LM_TOL, f"face {i}: landmarks differ by {err:.2e} px"
+        assert abs(onnx_res["presence"][i] - r["presence"]) < 1e-4
+
+
+@pytest.mark.parametrize("full", [False, True])
+def test_onnx_pipeline_matches_litert_pipeline(pipes, astronaut, full):
+    reference = ref.ReferencePipeline("detector_full" if full else "detector")
+    rolled, _ = _rotate(astronaut, (225, 130), 30)
+    small = cv2.resize(astronaut, (300, 300), interpolation=cv2.INTER_AREA)
+    wide = np.zeros((360, 640, 3), np.uint8)
+    wide[40:340, 300:600] = small
+    for img in (astronaut, rolled, wide):
+        o = pipes[full](img, 0.5)
+        o["hw"] = img.shape[:2]
+        _compare_with_litert(o, reference(img, 0.5))
+
+
+# ---------------------------------------------------------------- behaviour
+
+@pytest.mark.parametrize("deg", [-45, -30, 30, 45])
+def test_rolled_face_gets_correct_landmarks(pipes, astronaut, deg):
+    base = pipes[False](astronaut)["landmarks"][0]
+    rolled, m = _rotate(astronaut, base[1, :2], deg)
+    o = pipes[False](rolled)
+    assert len(o["scores"]) >= 1, f"no face found at roll {deg}"
+    expect = base[:, :2] @ m[:, :2].T + m[:, 2]
+    nme = np.linalg.norm(o["landmarks"][0][:, :2] - expect, axis=1).mean() / _iod(base)
+    assert nme < 0.06, f"roll {deg}: NME {nme:.3f}"
+    # the ROI is de-rotated: its angle follows the roll (BlazeFace's eye keypoints lag by up to
+    # ~13 degrees at -45; Face Mesh absorbs the residual rotation)
+    ang = np.degrees(np.arctan2(-o["rois"][0][1, 0], o["rois"][0][0, 0]))
+    base_ang = np.degrees(np.arctan2(-pipes[False].detect(astronaut)["rois"][0][1, 0],
+                                     pipes[False].detect(astronaut)["rois"][0][0, 0]))
+    assert abs((ang - base_ang) - (-deg)) < 16
+
+
+def test_detections_follow_the_face(pipes, astronaut):
+    base = pipes[False].detect(astronaut)["boxes"][0]
+    canvas = np.zeros((512, 640, 3), np.uint8)
+    canvas[:, 100:612] = astronaut
+    moved = pipes[False].detect(canvas)["boxes"]
+    assert len(moved) == 1
+    np.testing.assert_allclose(moved[0], base + [100, 0, 100, 0], atol=0.05 * (base[2] - base[0]))
+
+
+@pytest.mark.parametrize("full,width", [(False, 560), (True, 900)])
+def test_multiple_faces_sorted(pipes, astronaut, full, width):
+    # short range needs faces of roughly >= 1/3 of the long image side; full range finds smaller
+    face = astronaut[40:300, 100:360]
+    canvas = np.zeros((300, width, 3), np.uint8)
+    canvas[20:280, 10:270] = face
+    canvas[20:280, width - 270:width - 10] = face[:, ::-1]
+    if full:
+        canvas[20:280, 320:580] = face
+    d = pipes[full].detect(canvas)
+    assert len(d["scores"]) == (3 if full else 2)
+    assert np.all(np.diff(d["scores"]) <= 0)
+    xs = sorted(((b[0] + b[2]) / 2) for b in d["boxes"])
+    assert xs[0] < 270 and xs[-1] > width - 270
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 3), (8, 5, 3), (480, 640, 3), (2048, 1536, 3)])
+def test_black_and_tiny_images_give_zero_faces(pipes, shape):
+    img = np.zeros(shape, np.uint8)
+    for full in (False, True):
+        d = pipes[full].detect(img)
+        assert d["boxes"].shape == (0, 4) and d["keypoints"].shape == (0, 6, 2)
+        assert d["scores"].shape == (0,) and d["rois"].shape == (0, 2, 3)
+
+
+def test_grayscale_replicated_by_caller_runs(pipes):
+    gray = _photo("camera.png")[:, :, 0]
+    img = np.repeat(gray[:, :, None], 3, axis=2)
+    d = pipes[False](img)
+    assert d["landmarks"].shape == (len(d["scores"]), 468, 3)
+    assert np.isfinite(d["landmarks"]).all()
+
+
+def test_wrong_input_rank_is_rejected(pipes):
+    import onnxruntime as ort
+    with pytest.raises((ort.capi.onnxruntime_pybind11_state.InvalidArgument, ValueError)):
+        pipes[False].detector.run(None, {"image": np.zeros((10, 10), np.uint8),
+                                         "score_threshold": np.array([0.5], np.float32)})
