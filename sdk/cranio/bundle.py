@@ -1,0 +1,407 @@
+"""Model bundle: a directory (or a .zip of one) with ``manifest.json`` and the files it names.
+
+Loading validates everything the contract (docs/contract.md, "manifest.json (schema version 1)") asks
+for before any model runs: schema, safe relative paths, byte counts, SHA-256, array dtypes/shapes/byte
+lengths, and (when sessions are opened) every model's input/output names, dtypes and fixed dims against
+what ONNX Runtime reports. Each file is read once; the bytes that were checksummed are the bytes that
+are used, so a file swapped after validation cannot slip in. Nothing is executed or unpickled.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib.resources
+import json
+import math
+import os
+import re
+import zipfile
+from pathlib import Path, PurePosixPath
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from .errors import BundleError
+
+SCHEMA = "cranio.bundle"
+SCHEMA_VERSION = 1
+MANIFEST = "manifest.json"
+#: dtypes allowed for raw arrays and model tensors (contract).
+DTYPES = {"uint8": np.uint8, "uint32": np.uint32, "float32": np.float32}
+_ORT_TYPES = {"tensor(uint8)": "uint8", "tensor(uint32)": "uint32", "tensor(float)": "float32",
+              "tensor(int64)": "int64", "tensor(int32)": "int32", "tensor(double)": "float64",
+              "tensor(float16)": "float16", "tensor(bool)": "bool"}
+#: models and arrays the photo pipeline needs; other keys (detector_full, face_decoder, face arrays) are optional.
+REQUIRED_MODELS = ("detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder")
+REQUIRED_ARRAYS = ("skull_faces", "skull_parts")
+_SHA256 = re.compile(r"^[0-9a-f]{64}$")
+#: no single bundle file may be larger than this (guards zip bombs and runaway manifests).
+MAX_FILE_BYTES = 1 << 30
+
+PathLike = Union[str, os.PathLike]
+
+
+@dataclasses.dataclass(frozen=True)
+class TensorSpec:
+    """One model input or output as the manifest declares it; string dims are symbolic (dynamic)."""
+
+    name: str
+    dtype: str
+    shape: Tuple[Union[int, str], ...]
+
+    def to_dict(self) -> Dict[str, Any]:
+        return {"name": self.name, "dtype": self.dtype, "shape": list(self.shape)}
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelSpec:
+    key: str
+    file: str
+    inputs: Tuple[TensorSpec, ...]
+    outputs: Tuple[TensorSpec, ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class FileEntry:
+    path: str
+    sha256: str
+    bytes: int
+
+
+def _fail(where: str, problem: str) -> BundleError:
+    return BundleError(f"{where}: {problem}")
+
+
+def _check_rel_path(where: str, p: Any) -> str:
+    """Manifest paths are relative POSIX paths without '..', absolute parts, drive letters or backslashes."""
+    if not isinstance(p, str) or not p:
+        raise _fail(where, f"path must be a non-empty string, got {p!r}")
+    if "\\" in p or "\x00" in p or p.startswith("/") or re.match(r"^[A-Za-z]:", p):
+        raise _fail(where, f"unsafe path {p!r} (must be relative, '/'-separated, no drive or backslash)")
+    parts = p.split("/")  # not PurePosixPath: it silently drops '.' and empty components
+    if any(part in ("..", ".", "") for part in parts):
+        raise _fail(where, f"unsafe path {p!r} (no '.', '..' or empty components allowed)")
+    return p
+
+
+class _DirSource:
+    def __init__(self, root: Path):
+        self.root = root
+        self.label = str(root)
+
+    def read(self, rel: str, limit: int) -> Optional[bytes]:
+        path = self.root.joinpath(*PurePosixPath(rel).parts)
+        # Refuse symlinks that leave the bundle directory.
+        try:
+            real = path.resolve(strict=True)
+        except (FileNotFoundError, OSError):
+            return None
+        root_real = self.root.resolve()
+        if root_real != real and root_real not in real.parents:
+            raise _fail(rel, f"resolves outside the bundle directory ({real})")
+        if not real.is_file():
+            raise _fail(rel, "is not a regular file")
+        size = real.stat().st_size
+        if size > limit:
+            raise _fail(rel, f"is {size} bytes, more than expected ({limit})")
+        return real.read_bytes()
+
+
+class _ZipSource:
+    def __init__(self, path: Path):
+        self.label = str(path)
+        try:
+            self.zf = zipfile.ZipFile(path)
+        except (zipfile.BadZipFile, OSError) as e:
+            raise _fail(str(path), f"not a readable zip archive ({e})") from None
+        names = [n for n in self.zf.namelist() if not n.endswith("/")]
+        if MANIFEST in names:
+            self.prefix = ""
+        else:
+            # "a .zip of one" directory: accept exactly one top-level folder holding manifest.json.
+            cands = [n for n in names if n.count("/") == 1 and n.endswith("/" + MANIFEST)]
+            if len(cands) != 1:
+                raise _fail(str(path), f"no {MANIFEST} at the top level or in a single top-level folder")
+            self.prefix = cands[0][: -len(MANIFEST)]
+        self.names = set(names)
+
+    def read(self, rel: str, limit: int) -> Optional[bytes]:
+        name = self.prefix + rel
+        if name not in self.names:
+            return None
+        info = self.zf.getinfo(name)
+        if info.file_size > limit:
+            raise _fail(rel, f"is {info.file_size} bytes in the zip, more than expected ({limit})")
+        with self.zf.open(info) as f:
+            data = f.read(limit + 1)
+        if len(data) > limit:
+            raise _fail(rel, f"decompresses to more than {limit} bytes")
+        return data
+
+
+def _tensor_specs(where: str, items: Any) -> Tuple[TensorSpec, ...]:
+    if not isinstance(items, list) or not items:
+        raise _fail(where, "must be a non-empty list of {name, dtype, shape}")
+    out = []
+    for i, t in enumerate(items):
+        w = f"{where}[{i}]"
+        if not isinstance(t, dict):
+            raise _fail(w, f"must be an object, got {t!r}")
+        name, dtype, shape = t.get("name"), t.get("dtype"), t.get("shape")
+        if not isinstance(name, str) or not name:
+            raise _fail(w, f"name must be a non-empty string, got {name!r}")
+        if dtype not in DTYPES:
+            raise _fail(w, f"dtype {dtype!r} of {name!r} is not one of {sorted(DTYPES)}")
+        if not isinstance(shape, list) or not all(
+            (isinstance(d, int) and not isinstance(d, bool) and d >= 0) or (isinstance(d, str) and d) for d in shape
+        ):
+            raise _fail(w, f"shape of {name!r} must be a list of non-negative ints or symbolic names, got {shape!r}")
+        out.append(TensorSpec(name, dtype, tuple(shape)))
+    names = [t.name for t in out]
+    if len(set(names)) != len(names):
+        raise _fail(where, f"duplicate tensor names {names}")
+    return tuple(out)
+
+
+class Bundle:
+    """A validated model bundle. Use :meth:`load` or :meth:`default`."""
+
+    def __init__(self, source_label: str, manifest: Dict[str, Any], files: Dict[str, FileEntry],
+                 models: Dict[str, ModelSpec], arrays: Dict[str, np.ndarray], blobs: Dict[str, bytes]):
+        self.source = source_label
+        self.manifest = manifest
+        self.files = files
+        self.models = models
+        self.arrays = arrays
+        self._blobs = blobs  # verified model bytes, by manifest model key
+
+    # -- convenience views of the manifest -------------------------------------------------------
+    @property
+    def name(self) -> str:
+        return self.manifest["name"]
+
+    @property
+    def version(self) -> str:
+        return self.manifest["version"]
+
+    @property
+    def thresholds(self) -> Dict[str, float]:
+        return dict(self.manifest.get("thresholds", {}))
+
+    @property
+    def part_names(self) -> List[str]:
+        return list(self.manifest["part_names"])
+
+    @property
+    def licenses(self) -> List[Dict[str, Any]]:
+        return list(self.manifest.get("licenses", []))
+
+    def model_bytes(self, key: str) -> bytes:
+        if key not in self._blobs:
+            raise BundleError(f"{self.source}: bundle has no model {key!r} (has {sorted(self._blobs)})")
+        return self._blobs[key]
+
+    def has_model(self, key: str) -> bool:
+        return key in self._blobs
+
+    def __repr__(self) -> str:
+        return f"Bundle({self.name!r} {self.version}, {len(self.models)} models, from {self.source})"
+
+    # -- loading -----------------------------------------------------------------------------------
+    @classmethod
+    def default_path(cls) -> Path:
+        """The embedded default bundle (package data under cranio/models/default)."""
+        ref = importlib.resources.files("cranio") / "models" / "default"
+        return Path(str(ref))
+
+    @classmethod
+    def default(cls) -> "Bundle":
+        path = cls.default_path()
+        if not (path / MANIFEST).is_file():
+            raise BundleError(
+                f"{path}: the embedded default bundle is missing ({MANIFEST} not found); "
+                "reinstall cranio or pass a bundle path")
+        return cls.load(path)
+
+    @classmethod
+    def load(cls, path: Optional[PathLike] = None) -> "Bundle":
+        """Load and validate a bundle directory or .zip. ``None`` = the embedded default bundle."""
+        if path is None:
+            return cls.default()
+        p = Path(path)
+        if not p.exists():
+            raise BundleError(f"{p}: bundle not found (expected a directory or a .zip with {MANIFEST})")
+        if p.is_dir():
+            src: Any = _DirSource(p)
+        elif p.is_file() and (p.suffix.lower() == ".zip" or zipfile.is_zipfile(p)):
+            src = _ZipSource(p)
+        elif p.is_file() and p.name == MANIFEST:
+            src = _DirSource(p.parent)
+        else:
+            raise BundleError(f"{p}: not a bundle (expected a directory or a .zip with {MANIFEST})")
+        return cls._from_source(src)
+
+    @classmethod
+    def _from_source(cls, src: Any) -> "Bundle":
+        raw = src.read(MANIFEST, 16 << 20)
+        if raw is None:
+            raise _fail(os.path.join(src.label, MANIFEST), "missing")
+        try:
+            m = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise _fail(MANIFEST, f"not valid UTF-8 JSON ({e})") from None
+        if not isinstance(m, dict):
+            raise _fail(MANIFEST, "must be a JSON object")
+        if m.get("schema") != SCHEMA:
+            raise _fail(MANIFEST, f"schema is {m.get('schema')!r}, expected {SCHEMA!r}")
+        if m.get("schema_version") != SCHEMA_VERSION or isinstance(m.get("schema_version"), bool):
+            raise _fail(MANIFEST, f"schema_version {m.get('schema_version')!r} is not supported "
+                                  f"(this runtime reads version {SCHEMA_VERSION})")
+        for key, typ in (("name", str), ("version", str), ("files", list), ("models", dict), ("arrays", dict),
+                         ("part_names", list)):
+            if not isinstance(m.get(key), typ):
+                raise _fail(MANIFEST, f"'{key}' is missing or not a {typ.__name__}")
+        if m.get("units", "mm") != "mm":
+            raise _fail(MANIFEST, f"units {m.get('units')!r} unsupported (mm expected)")
+        th = m.get("thresholds", {})
+        if not isinstance(th, dict) or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and 0 <= v <= 1
+                for v in th.values()):
+            raise _fail(MANIFEST, f"thresholds must map names to numbers in [0, 1], got {th!r}")
+        if not all(isinstance(n, str) and n for n in m["part_names"]) or not m["part_names"]:
+            raise _fail(MANIFEST, f"part_names must be a non-empty list of strings, got {m['part_names']!r}")
+
+        # files: safe paths, unique, byte counts and SHA-256 verified on the bytes we keep.
+        files: Dict[str, FileEntry] = {}
+        data: Dict[str, bytes] = {}
+        for i, f in enumerate(m["files"]):
+            w = f"{MANIFEST} files[{i}]"
+            if not isinstance(f, dict):
+                raise _fail(w, "must be an object {path, sha256, bytes}")
+            rel = _check_rel_path(w, f.get("path"))
+            if rel == MANIFEST:
+                raise _fail(w, "manifest.json cannot list itself")
+            if rel in files:
+                raise _fail(w, f"duplicate path {rel!r}")
+            sha, nbytes = f.get("sha256"), f.get("bytes")
+            if not isinstance(sha, str) or not _SHA256.match(sha):
+                raise _fail(rel, f"sha256 in the manifest must be 64 lowercase hex digits, got {sha!r}")
+            if not isinstance(nbytes, int) or isinstance(nbytes, bool) or not 0 <= nbytes <= MAX_FILE_BYTES:
+                raise _fail(rel, f"byte count in the manifest must be an integer in [0, {MAX_FILE_BYTES}], got {nbytes!r}")
+            blob = src.read(rel, nbytes)
+            if blob is None:
+                raise _fail(rel, f"listed in the manifest but missing from the bundle ({src.label})")
+            if len(blob) != nbytes:
+                raise _fail(rel, f"is {len(blob)} bytes, manifest says {nbytes} (truncated or replaced?)")
+            digest = hashlib.sha256(blob).hexdigest()
+            if digest != sha:
+                raise _fail(rel, f"SHA-256 mismatch: file has {digest}, manifest says {sha} (tampered or corrupt)")
+            files[rel] = FileEntry(rel, sha, nbytes)
+            data[rel] = blob
+
+        # models
+        models: Dict[str, ModelSpec] = {}
+        blobs: Dict[str, bytes] = {}
+        for key, spec in m["models"].items():
+            w = f"{MANIFEST} models.{key}"
+            if not isinstance(spec, dict):
+                raise _fail(w, "must be an object {file, inputs, outputs}")
+            rel = _check_rel_path(w + ".file", spec.get("file"))
+            if rel not in files:
+                raise _fail(w, f"file {rel!r} is not listed in 'files' (so it is not checksummed)")
+            models[key] = ModelSpec(key, rel, _tensor_specs(w + ".inputs", spec.get("inputs")),
+                                    _tensor_specs(w + ".outputs", spec.get("outputs")))
+            blobs[key] = data[rel]
+        missing = [k for k in REQUIRED_MODELS if k not in models]
+        if missing:
+            raise _fail(MANIFEST, f"models {missing} are required but missing (has {sorted(models)})")
+
+        # arrays
+        arrays: Dict[str, np.ndarray] = {}
+        for key, spec in m["arrays"].items():
+            w = f"{MANIFEST} arrays.{key}"
+            if not isinstance(spec, dict):
+                raise _fail(w, "must be an object {file, dtype, shape}")
+            rel = _check_rel_path(w + ".file", spec.get("file"))
+            if rel not in files:
+                raise _fail(w, f"file {rel!r} is not listed in 'files' (so it is not checksummed)")
+            dtype, shape = spec.get("dtype"), spec.get("shape")
+            if dtype not in DTYPES:
+                raise _fail(rel, f"dtype {dtype!r} is not one of {sorted(DTYPES)}")
+            if not isinstance(shape, list) or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0
+                                                      for d in shape):
+                raise _fail(rel, f"shape must be a list of non-negative integers, got {shape!r}")
+            dt = np.dtype(DTYPES[dtype]).newbyteorder("<")
+            expect = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+            if len(data[rel]) != expect:
+                raise _fail(rel, f"is {len(data[rel])} bytes but {dtype} {shape} needs {expect}")
+            arrays[key] = np.frombuffer(data[rel], dtype=dt).reshape(shape).astype(DTYPES[dtype])  # native copy
+        missing = [k for k in REQUIRED_ARRAYS if k not in arrays]
+        if missing:
+            raise _fail(MANIFEST, f"arrays {missing} are required but missing (has {sorted(arrays)})")
+        _check_skull_topology(m, arrays, models)
+        return cls(src.label, m, files, models, arrays, blobs)
+
+
+def _check_skull_topology(m: Dict[str, Any], arrays: Dict[str, np.ndarray], models: Dict[str, ModelSpec]) -> None:
+    faces, parts = arrays["skull_faces"], arrays["skull_parts"]
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise _fail("skull_faces", f"shape must be [F, 3], got {list(faces.shape)}")
+    if parts.ndim != 1:
+        raise _fail("skull_parts", f"shape must be [V], got {list(parts.shape)}")
+    nv = parts.shape[0]
+    if faces.size and int(faces.max()) >= nv:
+        raise _fail("skull_faces", f"index {int(faces.max())} out of range for {nv} skull vertices")
+    if parts.size and int(parts.max()) >= len(m["part_names"]):
+        raise _fail("skull_parts", f"label {int(parts.max())} has no entry in part_names {m['part_names']}")
+    declared = m.get("num_skull_vertices")
+    if isinstance(declared, int) and declared and declared != nv:
+        raise _fail(MANIFEST, f"num_skull_vertices is {declared} but skull_parts has {nv} entries")
+    out = {t.name: t for t in models["skull_decoder"].outputs}
+    v = out.get("vertices")
+    if v is not None and len(v.shape) == 3 and isinstance(v.shape[1], int) and v.shape[1] != nv:
+        raise _fail("skull_decoder", f"declares {v.shape[1]} output vertices but skull_parts has {nv}")
+
+
+def check_session_io(spec: ModelSpec, session: Any) -> None:
+    """Model input/output names, dtypes and fixed dims must match what ONNX Runtime reports."""
+    for kind, declared, actual in (("input", spec.inputs, session.get_inputs()),
+                                   ("output", spec.outputs, session.get_outputs())):
+        have = {a.name: a for a in actual}
+        want = {t.name: t for t in declared}
+        if set(have) != set(want):
+            raise _fail(spec.file, f"{kind}s are {sorted(have)} in the ONNX model but {sorted(want)} in the manifest")
+        for name, t in want.items():
+            a = have[name]
+            dtype = _ORT_TYPES.get(a.type, a.type)
+            if dtype != t.dtype:
+                raise _fail(spec.file, f"{kind} {name!r} is {dtype} in the ONNX model, manifest says {t.dtype}")
+            shape = list(a.shape)
+            if len(shape) != len(t.shape):
+                raise _fail(spec.file, f"{kind} {name!r} has rank {len(shape)} in the ONNX model "
+                                       f"({shape}), manifest says {list(t.shape)}")
+            for i, (d_model, d_man) in enumerate(zip(shape, t.shape)):
+                model_fixed = isinstance(d_model, int) and d_model >= 0
+                if isinstance(d_man, int) and model_fixed and d_model != d_man:
+                    raise _fail(spec.file, f"{kind} {name!r} dim {i} is {d_model} in the ONNX model, "
+                                           f"manifest says {d_man}")
+                if isinstance(d_man, str) and model_fixed:
+                    raise _fail(spec.file, f"{kind} {name!r} dim {i} is fixed to {d_model} in the ONNX model, "
+                                           f"manifest says it is dynamic ({d_man!r})")
+
+
+def tensor_spec(spec: ModelSpec, name: str, outputs: bool = False) -> TensorSpec:
+    for t in (spec.outputs if outputs else spec.inputs):
+        if t.name == name:
+            return t
+    raise _fail(spec.file, f"has no {'output' if outputs else 'input'} named {name!r}")
+
+
+def require_io(spec: ModelSpec, inputs: Sequence[str], outputs: Sequence[str]) -> None:
+    """The runtime feeds and fetches tensors by the contract's names; fail early and clearly if one is absent."""
+    have_in = {t.name for t in spec.inputs}
+    have_out = {t.name for t in spec.outputs}
+    miss_in = [n for n in inputs if n not in have_in]
+    miss_out = [n for n in outputs if n not in have_out]
+    if miss_in or miss_out:
+        raise _fail(spec.file, f"model {spec.key!r} lacks contract tensors: inputs {miss_in} outputs {miss_out}")

@@ -1,0 +1,25 @@
+"""Exception types of the cranio runtime.
+
+Every error names what was wrong and where, so a user can fix the input without reading the source.
+All of them are ``ValueError`` subclasses (bad input, not a bug) except ``CranioError`` itself.
+"""
+
+
+class CranioError(Exception):
+    """Base class of every error raised on purpose by the cranio runtime."""
+
+
+class BundleError(CranioError, ValueError):
+    """A model bundle is missing, incomplete, tampered with or inconsistent with its manifest."""
+
+
+class ImageError(CranioError, ValueError):
+    """An image could not be read or has an unsupported dtype, shape or content."""
+
+
+class ScanError(CranioError, ValueError):
+    """A 3D face scan (OBJ/PLY/STL) could not be read or is unusable."""
+
+
+class OptionsError(CranioError, ValueError):
+    """A predictor option is out of range or of the wrong type."""

@@ -1,0 +1,103 @@
+"""Per-face prediction results: :class:`Pose` (weak perspective) and :class:`Face`."""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+
+from .mesh import Mesh
+
+FACE_PARAM_KEYS = ("shape", "expression", "jaw", "rotation", "translation", "scale")
+
+
+def rotation_matrix(axis_angle: np.ndarray) -> np.ndarray:
+    """Rodrigues: axis-angle vector (rad) -> 3x3 rotation matrix (float64)."""
+    r = np.asarray(axis_angle, np.float64).reshape(3)
+    theta = float(np.linalg.norm(r))
+    if theta < 1e-12:
+        return np.eye(3)
+    k = r / theta
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(theta) * kx + (1 - np.cos(theta)) * (kx @ kx)
+
+
+@dataclasses.dataclass
+class Pose:
+    """Weak-perspective pose, head frame (mm) -> image (contract): ``p = scale * R(rotation) @ X + translation``.
+
+    rotation: axis-angle (rad, head -> OpenCV camera); translation: pixels (u, v, MediaPipe z);
+    scale: pixels per mm. ``p = (u, v, z)``: image pixels and MediaPipe-style relative depth.
+    """
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    scale: float
+
+    @property
+    def matrix(self) -> np.ndarray:
+        return rotation_matrix(self.rotation)
+
+    def project(self, points_mm: np.ndarray) -> np.ndarray:
+        """[P, 3] head-frame mm -> [P, 3] (u, v, z) image pixels, float32."""
+        x = np.asarray(points_mm, np.float64).reshape(-1, 3)
+        p = self.scale * (x @ self.matrix.T) + np.asarray(self.translation, np.float64).reshape(1, 3)
+        return p.astype(np.float32)
+
+    def euler_degrees(self) -> Dict[str, float]:
+        """Yaw / pitch / roll (deg) of the head relative to a frontal face (for display only)."""
+        frontal = np.diag([1.0, -1.0, -1.0])
+        r = frontal.T @ self.matrix  # rotation in the head frame, identity when frontal
+        yaw = np.degrees(np.arctan2(r[0, 2], r[2, 2]))
+        pitch = np.degrees(np.arcsin(np.clip(-r[1, 2], -1, 1)))
+        roll = np.degrees(np.arctan2(r[1, 0], r[1, 1]))
+        return {"yaw": float(yaw), "pitch": float(pitch), "roll": float(roll)}
+
+
+def _floats(a: np.ndarray) -> List[Any]:
+    return np.asarray(a, np.float32).tolist()  # float32 -> Python float keeps the exact value
+
+
+@dataclasses.dataclass
+class Face:
+    """One predicted face. Image-space quantities are in original-image pixels.
+
+    box: float32 [4] xmin, ymin, xmax, ymax; score: detector score; keypoints: float32 [6, 2];
+    landmarks: float32 [468, 3] (x, y px, z MediaPipe depth); presence: landmarker probability;
+    face_params: {shape [K], expression [E], jaw [1], rotation [3], translation [3], scale [1]} float32;
+    skull_coeffs: float32 [50]; skull: :class:`Mesh` in mm, head frame; pose: :class:`Pose`.
+    For scan input (``Predictor.predict_scan``) box/keypoints/landmarks are None and the skull is in the
+    scan's frame (see ``skull_frame``).
+    """
+
+    box: Optional[np.ndarray]
+    score: Optional[float]
+    keypoints: Optional[np.ndarray]
+    landmarks: Optional[np.ndarray]
+    presence: Optional[float]
+    face_params: Dict[str, np.ndarray]
+    skull_coeffs: np.ndarray
+    skull: Mesh
+    pose: Optional[Pose]
+    skull_frame: str = "head"
+
+    def skull_in_image(self) -> np.ndarray:
+        """Skull vertices projected into the image through the fitted pose: float32 [V, 3] (u, v, z)."""
+        if self.pose is None:
+            raise ValueError("this face has no image pose (scan input)")
+        return self.pose.project(self.skull.vertices)
+
+    def to_dict(self) -> Dict[str, Any]:
+        """The face entry of the JSON result (schema cranio.result v1, docs/result_schema.md)."""
+        d: Dict[str, Any] = {}
+        if self.box is not None:
+            d["box"] = _floats(self.box)
+            d["score"] = float(self.score)
+            d["keypoints"] = _floats(self.keypoints)
+            d["landmarks"] = _floats(self.landmarks)
+            d["presence"] = float(self.presence)
+        d["face_params"] = {k: _floats(self.face_params[k]) for k in FACE_PARAM_KEYS if k in self.face_params}
+        d["skull_coeffs"] = _floats(self.skull_coeffs)
+        if self.skull_frame != "head":
+            d["skull_frame"] = self.skull_frame
+        return d

@@ -1,0 +1,398 @@
+"""Triangle meshes: the predicted skull (with part labels) and scan input.
+
+Writers: Wavefront .obj (one ``o`` group per part), binary little-endian .ply (with a per-vertex
+``part`` property), binary .stl, and glTF 2.0 binary .glb (one node per part; positions stay in mm in
+the buffer, the root node scales by 0.001 because glTF's unit is the metre). Readers: .obj, .ply
+(ascii / binary) and .stl (ascii / binary) for face scans. numpy only.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import struct
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Union
+
+import numpy as np
+
+from .errors import ScanError
+
+FORMATS = ("obj", "ply", "stl", "glb")
+#: display colours per part (RGB 0..1): bone, a slightly darker mandible, ivory teeth
+PART_COLOURS = {"cranium": (0.91, 0.87, 0.78), "mandible": (0.84, 0.78, 0.66),
+                "upper_teeth": (1.0, 1.0, 0.94), "lower_teeth": (0.97, 0.97, 0.88)}
+
+
+@dataclasses.dataclass
+class Mesh:
+    """vertices float32 [V, 3] (mm, head frame unless stated), faces uint32 [F, 3], parts uint8 [V]."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    parts: Optional[np.ndarray] = None
+    part_names: Sequence[str] = ()
+
+    def __post_init__(self) -> None:
+        self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float32)
+        self.faces = np.ascontiguousarray(self.faces, dtype=np.uint32)
+        if self.vertices.ndim != 2 or self.vertices.shape[1] != 3:
+            raise ValueError(f"mesh vertices must be [V, 3], got {list(self.vertices.shape)}")
+        if self.faces.ndim != 2 or self.faces.shape[1] != 3:
+            raise ValueError(f"mesh faces must be [F, 3], got {list(self.faces.shape)}")
+        if self.faces.size and int(self.faces.max()) >= len(self.vertices):
+            raise ValueError(f"mesh face index {int(self.faces.max())} out of range for {len(self.vertices)} vertices")
+        if self.parts is not None:
+            self.parts = np.ascontiguousarray(self.parts, dtype=np.uint8)
+            if self.parts.shape != (len(self.vertices),):
+                raise ValueError(f"mesh parts must be [V], got {list(self.parts.shape)}")
+        self.part_names = tuple(self.part_names)
+
+    def __repr__(self) -> str:
+        return f"Mesh({len(self.vertices)} vertices, {len(self.faces)} faces, parts={list(self.part_names)})"
+
+    # -- parts -----------------------------------------------------------------------------------
+    def face_parts(self) -> np.ndarray:
+        """Part label of each triangle (that of its first vertex; parts are separate components)."""
+        if self.parts is None:
+            return np.zeros(len(self.faces), np.uint8)
+        return self.parts[self.faces[:, 0]] if len(self.faces) else np.zeros(0, np.uint8)
+
+    def part(self, which: Union[int, str]) -> "Mesh":
+        """The sub-mesh of one part (by index or name), vertices re-indexed compactly."""
+        if self.parts is None:
+            raise ValueError("mesh has no part labels")
+        idx = self.part_names.index(which) if isinstance(which, str) else int(which)
+        if not 0 <= idx < max(len(self.part_names), int(self.parts.max(initial=0)) + 1):
+            raise ValueError(f"no part {which!r} (parts: {list(self.part_names)})")
+        faces = self.faces[self.face_parts() == idx]
+        used = np.unique(faces) if faces.size else np.zeros(0, np.int64)
+        remap = np.full(len(self.vertices), -1, np.int64)
+        remap[used] = np.arange(len(used))
+        # keep the full part_names so the sub-mesh's labels still mean the same parts
+        return Mesh(self.vertices[used], remap[faces].astype(np.uint32), self.parts[used], self.part_names)
+
+    def split_parts(self) -> Dict[str, "Mesh"]:
+        """{part name: sub-mesh} for every part that has triangles."""
+        out = {}
+        labels = self.face_parts()
+        for i, name in enumerate(self.part_names):
+            if np.any(labels == i):
+                out[name] = self.part(i)
+        return out
+
+    def transformed(self, vertices: np.ndarray) -> "Mesh":
+        return Mesh(vertices, self.faces, self.parts, self.part_names)
+
+    # -- output ----------------------------------------------------------------------------------
+    def save(self, path: Union[str, os.PathLike], fmt: Optional[str] = None) -> Path:
+        """Write by extension (.obj, .ply, .stl, .glb) or explicit ``fmt``. Returns the path."""
+        p = Path(path)
+        fmt = (fmt or p.suffix.lstrip(".")).lower()
+        if fmt not in FORMATS:
+            raise ValueError(f"{p}: unknown mesh format {fmt!r} (use one of {', '.join(FORMATS)})")
+        data = {"obj": to_obj, "ply": to_ply, "stl": to_stl, "glb": to_glb}[fmt](self)
+        tmp = p.with_name(p.name + ".partial")
+        tmp.write_bytes(data)
+        os.replace(tmp, p)  # never leave a half-written mesh under the final name
+        return p
+
+    def save_parts(self, stem: Union[str, os.PathLike], fmt: str) -> Dict[str, Path]:
+        """Write one file per part: ``<stem>.<part>.<fmt>``. Returns {part: path}."""
+        stem = Path(stem)
+        return {name: m.save(stem.with_name(f"{stem.name}.{name}.{fmt}"), fmt)
+                for name, m in self.split_parts().items()}
+
+    def to_bytes(self, fmt: str) -> bytes:
+        fmt = fmt.lower()
+        if fmt not in FORMATS:
+            raise ValueError(f"unknown mesh format {fmt!r} (use one of {', '.join(FORMATS)})")
+        return {"obj": to_obj, "ply": to_ply, "stl": to_stl, "glb": to_glb}[fmt](self)
+
+
+# -- writers -------------------------------------------------------------------------------------
+
+def _groups(mesh: Mesh):
+    """(name, face indices) per part with triangles, or one unnamed group."""
+    if mesh.parts is None or not mesh.part_names:
+        return [("skull", np.arange(len(mesh.faces)))]
+    labels = mesh.face_parts()
+    out = []
+    for i, name in enumerate(mesh.part_names):
+        sel = np.nonzero(labels == i)[0]
+        if len(sel):
+            out.append((name, sel))
+    return out
+
+
+def to_obj(mesh: Mesh) -> bytes:
+    lines = ["# cranio skull mesh, millimetres, head frame (+x subject's left, +y up, +z anterior)"]
+    # %.9g round-trips float32 exactly
+    lines.append("\n".join("v %.9g %.9g %.9g" % tuple(v) for v in mesh.vertices.tolist()))
+    f1 = mesh.faces.astype(np.int64) + 1
+    for name, sel in _groups(mesh):
+        lines.append(f"o {name}")
+        lines.append("\n".join("f %d %d %d" % tuple(f) for f in f1[sel].tolist()))
+    return ("\n".join(x for x in lines if x) + "\n").encode("ascii")
+
+
+def to_ply(mesh: Mesh) -> bytes:
+    has_parts = mesh.parts is not None
+    head = ["ply", "format binary_little_endian 1.0", "comment cranio skull mesh, millimetres, head frame"]
+    if has_parts:
+        head.append("comment part labels: " + " ".join(f"{i}={n}" for i, n in enumerate(mesh.part_names)))
+    head += [f"element vertex {len(mesh.vertices)}", "property float x", "property float y", "property float z"]
+    if has_parts:
+        head.append("property uchar part")
+    head += [f"element face {len(mesh.faces)}", "property list uchar uint vertex_indices", "end_header"]
+    vdt = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")] + ([("part", "u1")] if has_parts else [])
+    v = np.empty(len(mesh.vertices), dtype=vdt)
+    v["x"], v["y"], v["z"] = mesh.vertices.T
+    if has_parts:
+        v["part"] = mesh.parts
+    f = np.empty(len(mesh.faces), dtype=[("n", "u1"), ("i", "<u4", (3,))])
+    f["n"] = 3
+    f["i"] = mesh.faces
+    return ("\n".join(head) + "\n").encode("ascii") + v.tobytes() + f.tobytes()
+
+
+def _normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    tri = v[f.astype(np.int64)]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    ln = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.where(ln > 0, n / np.where(ln > 0, ln, 1), 0).astype(np.float32)
+
+
+def to_stl(mesh: Mesh) -> bytes:
+    header = b"cranio skull mesh, millimetres, head frame".ljust(80, b" ")
+    rec = np.zeros(len(mesh.faces), dtype=[("n", "<f4", (3,)), ("v", "<f4", (3, 3)), ("attr", "<u2")])
+    rec["n"] = _normals(mesh.vertices, mesh.faces)
+    rec["v"] = mesh.vertices[mesh.faces.astype(np.int64)]
+    return header + struct.pack("<I", len(mesh.faces)) + rec.tobytes()
+
+
+def _pad4(b: bytes, fill: bytes = b"\x00") -> bytes:
+    return b + fill * (-len(b) % 4)
+
+
+def to_glb(mesh: Mesh) -> bytes:
+    """glTF 2.0 binary: one mesh/node per part, uint32 indices, float32 positions (mm) and normals."""
+    bin_parts: List[bytes] = []
+    offset = 0
+    buffer_views, accessors, meshes, nodes, materials = [], [], [], [], []
+
+    def add_view(data: bytes, target: int) -> int:
+        nonlocal offset
+        buffer_views.append({"buffer": 0, "byteOffset": offset, "byteLength": len(data), "target": target})
+        padded = _pad4(data)
+        bin_parts.append(padded)
+        offset += len(padded)
+        return len(buffer_views) - 1
+
+    vnorm = _vertex_normals(mesh.vertices, mesh.faces)
+    for name, sel in _groups(mesh):
+        faces = mesh.faces[sel]
+        used = np.unique(faces)
+        remap = np.full(len(mesh.vertices), 0, np.uint32)
+        remap[used] = np.arange(len(used), dtype=np.uint32)
+        pos = np.ascontiguousarray(mesh.vertices[used], dtype="<f4")
+        nrm = np.ascontiguousarray(vnorm[used], dtype="<f4")
+        idx = np.ascontiguousarray(remap[faces].reshape(-1), dtype="<u4")
+        pv = add_view(pos.tobytes(), 34962)
+        nv = add_view(nrm.tobytes(), 34962)
+        iv = add_view(idx.tobytes(), 34963)
+        accessors.append({"bufferView": pv, "componentType": 5126, "count": len(pos), "type": "VEC3",
+                          "min": pos.min(axis=0).tolist(), "max": pos.max(axis=0).tolist()})
+        accessors.append({"bufferView": nv, "componentType": 5126, "count": len(nrm), "type": "VEC3"})
+        accessors.append({"bufferView": iv, "componentType": 5125, "count": len(idx), "type": "SCALAR"})
+        colour = PART_COLOURS.get(name, (0.9, 0.9, 0.9))
+        materials.append({"name": name, "pbrMetallicRoughness": {"baseColorFactor": [*colour, 1.0],
+                                                                 "metallicFactor": 0.0, "roughnessFactor": 0.8}})
+        meshes.append({"name": name, "primitives": [{"attributes": {"POSITION": len(accessors) - 3,
+                                                                    "NORMAL": len(accessors) - 2},
+                                                     "indices": len(accessors) - 1, "mode": 4,
+                                                     "material": len(materials) - 1}]})
+        nodes.append({"name": name, "mesh": len(meshes) - 1})
+    root = {"name": "skull (mm, head frame)", "scale": [0.001, 0.001, 0.001],
+            "children": list(range(len(nodes)))}
+    nodes.append(root)
+    gltf = {"asset": {"version": "2.0", "generator": "cranio"}, "scene": 0,
+            "scenes": [{"nodes": [len(nodes) - 1]}], "nodes": nodes, "meshes": meshes, "materials": materials,
+            "accessors": accessors, "bufferViews": buffer_views, "buffers": [{"byteLength": offset}]}
+    js = _pad4(json.dumps(gltf, separators=(",", ":")).encode("utf-8"), b" ")
+    binary = b"".join(bin_parts)
+    total = 12 + 8 + len(js) + 8 + len(binary)
+    return (struct.pack("<III", 0x46546C67, 2, total) + struct.pack("<II", len(js), 0x4E4F534A) + js
+            + struct.pack("<II", len(binary), 0x004E4942) + binary)
+
+
+def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    tri = v[f.astype(np.int64)].astype(np.float64)
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # area-weighted
+    vn = np.zeros((len(v), 3))
+    for k in range(3):
+        np.add.at(vn, f[:, k].astype(np.int64), fn)
+    ln = np.linalg.norm(vn, axis=1, keepdims=True)
+    vn = np.where(ln > 0, vn / np.where(ln > 0, ln, 1), [0.0, 0.0, 1.0])
+    return vn.astype(np.float32)
+
+
+# -- readers (scan input) ------------------------------------------------------------------------
+
+SCAN_FORMATS = ("obj", "ply", "stl")
+
+
+def read_mesh(path: Union[str, os.PathLike]) -> Mesh:
+    """Read a triangle mesh from .obj / .ply / .stl (polygons are fan-triangulated)."""
+    p = Path(path)
+    if not p.exists():
+        raise ScanError(f"{p}: file not found")
+    if not p.is_file():
+        raise ScanError(f"{p}: not a regular file")
+    data = p.read_bytes()
+    if not data:
+        raise ScanError(f"{p}: file is empty (0 bytes)")
+    ext = p.suffix.lower().lstrip(".")
+    try:
+        if ext == "obj":
+            v, f = _read_obj(data)
+        elif ext == "ply":
+            v, f = _read_ply(data)
+        elif ext == "stl":
+            v, f = _read_stl(data)
+        else:
+            raise ScanError(f"{p}: unsupported mesh format {ext!r} (use .obj, .ply or .stl)")
+    except ScanError as e:
+        raise ScanError(f"{p}: {e}") from None
+    except (ValueError, IndexError, struct.error, UnicodeDecodeError) as e:
+        raise ScanError(f"{p}: malformed {ext.upper()} file ({e})") from None
+    if len(v) < 3 or len(f) < 1:
+        raise ScanError(f"{p}: mesh has {len(v)} vertices and {len(f)} triangles; need a surface")
+    if not np.isfinite(v).all():
+        raise ScanError(f"{p}: vertex coordinates contain NaN or inf")
+    if f.size and (f.min() < 0 or f.max() >= len(v)):
+        raise ScanError(f"{p}: face index out of range for {len(v)} vertices")
+    return Mesh(v, f)
+
+
+def _fan(polys: List[List[int]]) -> np.ndarray:
+    tris = [(poly[0], poly[i], poly[i + 1]) for poly in polys for i in range(1, len(poly) - 1)]
+    return np.asarray(tris, dtype=np.int64).reshape(-1, 3)
+
+
+def _read_obj(data: bytes):
+    verts, polys = [], []
+    for line in data.decode("utf-8", errors="replace").splitlines():
+        t = line.split()
+        if not t:
+            continue
+        if t[0] == "v":
+            verts.append([float(x) for x in t[1:4]])
+        elif t[0] == "f":
+            idx = [int(x.split("/")[0]) for x in t[1:]]
+            n = len(verts)
+            polys.append([i - 1 if i > 0 else n + i for i in idx])
+    return np.asarray(verts, np.float64).reshape(-1, 3), _fan(polys)
+
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def _read_ply(data: bytes):
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        raise ScanError("not a PLY file (no 'ply' magic or 'end_header')")
+    nl = data.find(b"\n", end)
+    header = data[:end].decode("ascii", errors="replace").splitlines()
+    body = data[nl + 1:]
+    fmt, elements = None, []
+    for line in header:
+        t = line.split()
+        if not t:
+            continue
+        if t[0] == "format":
+            fmt = t[1]
+        elif t[0] == "element":
+            elements.append([t[1], int(t[2]), []])
+        elif t[0] == "property" and elements:
+            elements[-1][2].append(t[1:])
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise ScanError(f"unsupported PLY format {fmt!r}")
+    verts, polys = None, []
+    if fmt == "ascii":
+        tokens = body.split()
+        pos = 0
+        for name, count, props in elements:
+            for _ in range(count):
+                row = []
+                for pr in props:
+                    if pr[0] == "list":
+                        n = int(tokens[pos]); pos += 1
+                        row.append([int(x) for x in tokens[pos:pos + n]]); pos += n
+                    else:
+                        row.append(float(tokens[pos])); pos += 1
+                if name == "vertex":
+                    verts = verts if verts is not None else []
+                    names = [pr[-1] for pr in props]
+                    verts.append([row[names.index(c)] for c in "xyz"])
+                elif name == "face":
+                    polys.append(row[0])
+        return np.asarray(verts or [], np.float64).reshape(-1, 3), _fan(polys)
+    end_c = "<" if fmt == "binary_little_endian" else ">"
+    pos = 0
+    for name, count, props in elements:
+        if all(pr[0] != "list" for pr in props):
+            dt = np.dtype([(pr[1], end_c + _PLY_TYPES[pr[0]]) for pr in props])
+            arr = np.frombuffer(body, dtype=dt, count=count, offset=pos)
+            pos += dt.itemsize * count
+            if name == "vertex":
+                verts = np.stack([arr[c].astype(np.float64) for c in "xyz"], axis=1)
+            continue
+        # list properties (faces): fast path for all-triangle meshes, general loop otherwise
+        if name == "face" and len(props) == 1:
+            ct, it = np.dtype(end_c + _PLY_TYPES[props[0][1]]), np.dtype(end_c + _PLY_TYPES[props[0][2]])
+            tri = np.dtype([("n", ct), ("i", it, (3,))])
+            if count and pos + tri.itemsize * count <= len(body):
+                arr = np.frombuffer(body, dtype=tri, count=count, offset=pos)
+                if np.all(arr["n"] == 3):
+                    polys_arr = arr["i"].astype(np.int64)
+                    pos += tri.itemsize * count
+                    return verts, polys_arr
+        for _ in range(count):
+            row = []
+            for pr in props:
+                if pr[0] == "list":
+                    ct, it = np.dtype(end_c + _PLY_TYPES[pr[1]]), np.dtype(end_c + _PLY_TYPES[pr[2]])
+                    n = int(np.frombuffer(body, ct, 1, pos)[0]); pos += ct.itemsize
+                    row.append(np.frombuffer(body, it, n, pos).astype(np.int64).tolist()); pos += it.itemsize * n
+                else:
+                    pos += np.dtype(_PLY_TYPES[pr[0]]).itemsize
+            if name == "face":
+                polys.append(row[0])
+    if verts is None:
+        raise ScanError("PLY has no vertex element")
+    return verts, _fan(polys)
+
+
+def _read_stl(data: bytes):
+    if len(data) >= 84:
+        n = struct.unpack_from("<I", data, 80)[0]
+        if 84 + 50 * n == len(data):
+            rec = np.frombuffer(data, dtype=[("n", "<f4", (3,)), ("v", "<f4", (3, 3)), ("a", "<u2")],
+                                count=n, offset=84)
+            return _weld(rec["v"].reshape(-1, 3).astype(np.float64))
+    text = data.decode("ascii", errors="replace")
+    if not text.lstrip().startswith("solid"):
+        raise ScanError("not an STL file (binary size mismatch and no 'solid' header)")
+    pts = [[float(x) for x in line.split()[1:4]] for line in text.splitlines() if line.strip().startswith("vertex")]
+    if len(pts) % 3:
+        raise ScanError("ASCII STL vertex count is not a multiple of 3")
+    return _weld(np.asarray(pts, np.float64).reshape(-1, 3))
+
+
+def _weld(corners: np.ndarray):
+    """STL stores triangle soup; merge identical corners so the scan fit sees a connected surface."""
+    uniq, inv = np.unique(corners, axis=0, return_inverse=True)
+    return uniq, inv.reshape(-1, 3).astype(np.int64)

@@ -1,0 +1,70 @@
+"""The JSON result document (schema ``cranio.result``, version 1; docs/result_schema.md)."""
+from __future__ import annotations
+
+import json
+from typing import Any, Dict, List, Optional, Sequence
+
+from .face import Face
+
+SCHEMA = "cranio.result"
+SCHEMA_VERSION = 1
+
+
+def result_dict(input_name: str, image_size: Optional[Sequence[int]], bundle: Any, faces: Sequence[Face],
+                outputs: Optional[Sequence[Dict[str, str]]] = None, input_type: str = "image",
+                extra: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
+    """One input's result. ``image_size`` is [W, H] (None for scans); ``outputs[i]`` names face i's files."""
+    d: Dict[str, Any] = {"schema": SCHEMA, "schema_version": SCHEMA_VERSION, "input": input_name,
+                         "input_type": input_type}
+    if image_size is not None:
+        d["image_size"] = [int(image_size[0]), int(image_size[1])]
+    d["bundle"] = {"name": bundle.name, "version": bundle.version}
+    fl: List[Dict[str, Any]] = []
+    for i, f in enumerate(faces):
+        fd = f.to_dict()
+        fd["outputs"] = dict(outputs[i]) if outputs is not None and i < len(outputs) else {}
+        fl.append(fd)
+    d["faces"] = fl
+    if extra:
+        d.update(extra)
+    return d
+
+
+def error_dict(input_name: str, message: str) -> Dict[str, Any]:
+    """The record printed (``cranio predict --json``) for an input that could not be read."""
+    return {"schema": SCHEMA, "schema_version": SCHEMA_VERSION, "input": input_name, "error": message, "faces": []}
+
+
+def dumps(d: Dict[str, Any], indent: Optional[int] = None) -> str:
+    # allow_nan=False: a NaN in a result is a bug upstream and must not produce invalid JSON silently
+    return json.dumps(d, indent=indent, allow_nan=False, ensure_ascii=False)
+
+
+def validate_result(d: Dict[str, Any]) -> None:
+    """Structural check of a result document (used by tests and by consumers that want to be strict)."""
+    def need(cond: bool, msg: str) -> None:
+        if not cond:
+            raise ValueError(f"invalid cranio.result: {msg}")
+    need(d.get("schema") == SCHEMA, f"schema is {d.get('schema')!r}")
+    need(d.get("schema_version") == SCHEMA_VERSION, f"schema_version is {d.get('schema_version')!r}")
+    need(isinstance(d.get("input"), str), "input must be a string")
+    need(isinstance(d.get("faces"), list), "faces must be a list")
+    if "error" in d:
+        return
+    need(isinstance(d.get("bundle"), dict) and {"name", "version"} <= set(d["bundle"]), "bundle name/version")
+    if d.get("input_type", "image") == "image":
+        need(isinstance(d.get("image_size"), list) and len(d["image_size"]) == 2, "image_size must be [W, H]")
+    for i, f in enumerate(d["faces"]):
+        w = f"faces[{i}]"
+        if d.get("input_type", "image") == "image":
+            need(len(f.get("box", [])) == 4, f"{w}.box must have 4 numbers")
+            need(isinstance(f.get("score"), float), f"{w}.score")
+            need(len(f.get("keypoints", [])) == 6 and all(len(k) == 2 for k in f["keypoints"]), f"{w}.keypoints")
+            need(len(f.get("landmarks", [])) == 468 and all(len(p) == 3 for p in f["landmarks"]), f"{w}.landmarks")
+            need(isinstance(f.get("presence"), float), f"{w}.presence")
+        fp = f.get("face_params", {})
+        for k, n in (("jaw", 1), ("rotation", 3), ("translation", 3), ("scale", 1)):
+            need(len(fp.get(k, [])) == n, f"{w}.face_params.{k} must have {n} numbers")
+        need(isinstance(fp.get("shape"), list) and isinstance(fp.get("expression"), list), f"{w}.face_params shape/expression")
+        need(len(f.get("skull_coeffs", [])) == 50, f"{w}.skull_coeffs must have 50 numbers")
+        need(isinstance(f.get("outputs"), dict), f"{w}.outputs must be an object")

@@ -1,0 +1,34 @@
+"""ONNX Runtime sessions with the contract's settings, checked against the bundle manifest."""
+from __future__ import annotations
+
+from typing import Any
+
+import onnxruntime as ort
+
+from .bundle import Bundle, check_session_io
+from .errors import BundleError
+
+
+def session_options(num_threads: int) -> ort.SessionOptions:
+    # Contract: ORT_ENABLE_ALL, CPU provider, intra-op threads from options, inter-op 1.
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.intra_op_num_threads = int(num_threads)
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.log_severity_level = 3  # errors only; warnings about unused initialisers are noise for users
+    return so
+
+
+def open_session(bundle: Bundle, key: str, num_threads: int = 1) -> Any:
+    """Create the session for model ``key`` from the bundle's verified bytes and check its I/O."""
+    spec = bundle.models.get(key)
+    if spec is None:
+        raise BundleError(f"{bundle.source}: bundle has no model {key!r} (has {sorted(bundle.models)})")
+    try:
+        sess = ort.InferenceSession(bundle.model_bytes(key), sess_options=session_options(num_threads),
+                                    providers=["CPUExecutionProvider"])
+    except Exception as e:  # ORT raises its own exception types (InvalidProtobuf, Fail, ...)
+        raise BundleError(f"{spec.file}: ONNX Runtime cannot load model {key!r}: {e}") from None
+    check_session_io(spec, sess)
+    return sess

@@ -1,0 +1,139 @@
+"""Mesh writers read back by an independent reader (trimesh), per-part export, and the scan readers."""
+import json
+import struct
+
+import numpy as np
+import pytest
+import trimesh
+
+from cranio.errors import ScanError
+from cranio.mesh import Mesh, read_mesh
+
+import bundle_fixtures as bf
+
+
+@pytest.fixture(scope="module")
+def skull():
+    v, f, p = bf.skull_template()
+    v = v + np.random.default_rng(0).normal(0, 0.01, v.shape).astype(np.float32)  # non-round coordinates
+    return Mesh(v, f, p, bf.PART_NAMES)
+
+
+def _same_mesh(tm: trimesh.Trimesh, ref: Mesh, atol=0.0):
+    """Same triangles (as vertex coordinate triples), irrespective of vertex order or merging."""
+    got = np.asarray(tm.vertices)[np.asarray(tm.faces)]
+    want = ref.vertices.astype(np.float64)[ref.faces.astype(np.int64)]
+    assert got.shape == want.shape
+    key = lambda t: np.lexsort(t.reshape(len(t), -1).T[::-1])
+    assert np.allclose(got[key(got)], want[key(want)], atol=atol, rtol=0)
+
+
+@pytest.mark.parametrize("fmt", ["obj", "ply", "stl"])
+def test_roundtrip_via_trimesh(skull, tmp_path, fmt):
+    path = skull.save(tmp_path / f"s.{fmt}")
+    tm = trimesh.load(path, force="mesh", process=False)
+    if fmt == "stl":
+        tm.merge_vertices()
+    _same_mesh(tm, skull, atol=0.0 if fmt != "obj" else 1e-6)
+    if fmt != "stl":
+        assert len(tm.vertices) == len(skull.vertices)
+        assert np.array_equal(np.asarray(tm.faces), skull.faces.astype(np.int64))
+
+
+def test_ply_is_binary_with_part_labels(skull, tmp_path):
+    path = skull.save(tmp_path / "s.ply")
+    data = path.read_bytes()
+    assert b"format binary_little_endian 1.0" in data[:200] and b"property uchar part" in data[:400]
+    tm = trimesh.load(path, process=False)
+    parts = tm.metadata["_ply_raw"]["vertex"]["data"]["part"]
+    assert np.array_equal(np.asarray(parts).reshape(-1), skull.parts)
+
+
+def test_stl_is_binary_with_unit_normals(skull, tmp_path):
+    data = (skull.save(tmp_path / "s.stl")).read_bytes()
+    n = struct.unpack_from("<I", data, 80)[0]
+    assert n == len(skull.faces) and len(data) == 84 + 50 * n
+    tm = trimesh.load(tmp_path / "s.stl", process=False)
+    assert np.allclose(np.linalg.norm(tm.face_normals, axis=1), 1, atol=1e-5)
+
+
+def test_glb_parts_and_metre_scale(skull, tmp_path):
+    path = skull.save(tmp_path / "s.glb")
+    scene = trimesh.load(path)
+    assert isinstance(scene, trimesh.Scene)
+    geoms = {name: g for name, g in scene.geometry.items()}
+    assert set(geoms) == set(bf.PART_NAMES)
+    for i, name in enumerate(bf.PART_NAMES):
+        _same_mesh(geoms[name], skull.part(name))  # buffer data stays in mm, exact
+    dumped = scene.to_geometry()  # node transform applied: metres
+    assert np.allclose(np.sort(dumped.vertices[:, 1]), np.sort(skull.vertices[:, 1].astype(np.float64)) / 1000,
+                       atol=1e-9)
+    # glTF JSON chunk is valid and declares the mandatory accessor min/max
+    js_len = struct.unpack_from("<I", path.read_bytes(), 12)[0]
+    gltf = json.loads(path.read_bytes()[20:20 + js_len])
+    assert gltf["asset"]["version"] == "2.0"
+    positions = [gltf["accessors"][m["primitives"][0]["attributes"]["POSITION"]] for m in gltf["meshes"]]
+    assert all("min" in a and "max" in a for a in positions)
+
+
+def test_split_parts_partition_the_mesh(skull, tmp_path):
+    parts = skull.split_parts()
+    assert list(parts) == bf.PART_NAMES
+    assert sum(len(m.faces) for m in parts.values()) == len(skull.faces)
+    assert sum(len(m.vertices) for m in parts.values()) == len(skull.vertices)
+    for i, (name, m) in enumerate(parts.items()):
+        assert np.all(m.parts == i)
+    written = skull.save_parts(tmp_path / "s.skull", "ply")
+    assert set(written) == set(bf.PART_NAMES)
+    for name, p in written.items():
+        assert p.name == f"s.skull.{name}.ply"
+        _same_mesh(trimesh.load(p, process=False), parts[name])
+    with pytest.raises(ValueError):
+        skull.part("ribcage")
+
+
+def test_unknown_format_and_bad_meshes(skull, tmp_path):
+    with pytest.raises(ValueError, match="unknown mesh format"):
+        skull.save(tmp_path / "s.fbx")
+    with pytest.raises(ValueError, match="out of range"):
+        Mesh(np.zeros((3, 3)), np.array([[0, 1, 5]]))
+
+
+@pytest.mark.parametrize("fmt", ["obj", "ply", "stl"])
+def test_scan_reader_on_trimesh_written_files(tmp_path, fmt):
+    tm = trimesh.creation.icosphere(subdivisions=2, radius=80.0)
+    path = tmp_path / f"scan.{fmt}"
+    tm.export(path)
+    m = read_mesh(path)
+    _same_mesh(trimesh.Trimesh(m.vertices, m.faces, process=False), Mesh(tm.vertices, tm.faces), atol=1e-4)
+    if fmt == "ply":  # ascii PLY too
+        tm.export(tmp_path / "a.ply", encoding="ascii")
+        m2 = read_mesh(tmp_path / "a.ply")
+        assert np.allclose(m2.vertices, m.vertices, atol=1e-4) and np.array_equal(m2.faces, m.faces)
+    if fmt == "stl":
+        (tmp_path / "a.stl").write_bytes(trimesh.exchange.stl.export_stl_ascii(tm).encode())
+        m2 = read_mesh(tmp_path / "a.stl")
+        assert len(m2.faces) == len(tm.faces) and len(m2.vertices) == len(tm.vertices)
+
+
+def test_scan_reader_quads_and_errors(tmp_path):
+    (tmp_path / "q.obj").write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1/1 2/2 3/3 4/4\n")
+    m = read_mesh(tmp_path / "q.obj")
+    assert m.faces.tolist() == [[0, 1, 2], [0, 2, 3]]
+    with pytest.raises(ScanError, match="file not found"):
+        read_mesh(tmp_path / "none.ply")
+    (tmp_path / "e.stl").write_bytes(b"")
+    with pytest.raises(ScanError, match="empty"):
+        read_mesh(tmp_path / "e.stl")
+    (tmp_path / "junk.ply").write_bytes(b"hello world")
+    with pytest.raises(ScanError, match="junk.ply"):
+        read_mesh(tmp_path / "junk.ply")
+    (tmp_path / "nan.obj").write_text("v 0 0 nan\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    with pytest.raises(ScanError, match="NaN"):
+        read_mesh(tmp_path / "nan.obj")
+    (tmp_path / "idx.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n")
+    with pytest.raises(ScanError, match="out of range"):
+        read_mesh(tmp_path / "idx.obj")
+    (tmp_path / "x.off").write_text("OFF\n")
+    with pytest.raises(ScanError, match="unsupported"):
+        read_mesh(tmp_path / "x.off")
