@@ -216,3 +216,14 @@ def test_wrong_input_rank_is_rejected(pipes):
     with pytest.raises((ort.capi.onnxruntime_pybind11_state.InvalidArgument, ValueError)):
         pipes[False].detector.run(None, {"image": np.zeros((10, 10), np.uint8),
                                          "score_threshold": np.array([0.5], np.float32)})
+
+
+def test_landmarker_batch_equals_single_calls(pipes, astronaut):
+    rois = np.stack([ref.rect_to_affine(ref.Rect(0.45, 0.3, w, w, r), 512, 512)
+                     for w, r in ((0.4, 0.0), (0.5, 0.5), (0.3, -0.9))])
+    lm, pres = pipes[False].landmarks(astronaut, rois)
+    assert lm.shape == (3, 468, 3) and pres.shape == (3,)
+    for i in range(3):
+        one, p1 = pipes[False].landmarks(astronaut, rois[i:i + 1])
+        np.testing.assert_allclose(lm[i], one[0], atol=1e-4)
+        np.testing.assert_allclose(pres[i], p1[0], atol=1e-6)

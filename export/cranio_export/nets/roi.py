@@ -50,20 +50,28 @@ def invert_affine(a: torch.Tensor) -> torch.Tensor:
 
 
 def apply_affine(a: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
-    """Apply affines [N, 2, 3] to points [N, P, 2]."""
-    return pts @ a[:, :, :2].transpose(1, 2) + a[:, :, 2].unsqueeze(1)
+    """Apply affines [N, 2, 3] to points [N or 1, P, 2]. Element-wise rather than MatMul, which
+    onnxruntime refuses to broadcast when N = 0."""
+    x, y = pts[..., 0], pts[..., 1]
+    a = a.unsqueeze(1)  # [N, 1, 2, 3]
+    u = a[..., 0, 0] * x + a[..., 0, 1] * y + a[..., 0, 2]
+    v = a[..., 1, 0] * x + a[..., 1, 1] * y + a[..., 1, 2]
+    return torch.stack([u, v], dim=-1)
 
 
 def warp_crops(img: torch.Tensor, inv_affine: torch.Tensor, size: int, h: torch.Tensor,
                w: torch.Tensor, padding_mode: str) -> torch.Tensor:
-    """Bilinear crops [N, 3, size, size] of img [1, 3, H, W]; inv_affine maps crop px -> image px."""
+    """Bilinear crops [N, 3, size, size] of img [1, 3, H, W]; inv_affine maps crop px -> image px.
+
+    All N crops are sampled in one GridSample call on the single image (grid [1, N*size, size]),
+    so memory does not grow with N x image size (an Expand of the image would copy it N times)."""
     n = inv_affine.shape[0]
-    grid = pixel_centres(size).reshape(1, size * size, 2).expand(n, size * size, 2)
-    p = apply_affine(inv_affine, grid)
+    grid = pixel_centres(size).reshape(1, size * size, 2)
+    p = apply_affine(inv_affine, grid)  # [N, size*size, 2]
     scale = torch.stack([2.0 / w, 2.0 / h])
-    g = (p * scale - 1.0).reshape(n, size, size, 2)
-    return F.grid_sample(img.expand(n, -1, -1, -1), g, mode="bilinear", padding_mode=padding_mode,
-                         align_corners=False)
+    g = (p * scale - 1.0).reshape(1, n * size, size, 2)
+    out = F.grid_sample(img, g, mode="bilinear", padding_mode=padding_mode, align_corners=False)
+    return out.reshape(3, n, size, size).permute(1, 0, 2, 3)
 
 
 def letterbox_affine(h: torch.Tensor, w: torch.Tensor, size: int) -> torch.Tensor:
