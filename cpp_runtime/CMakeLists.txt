@@ -1,0 +1,159 @@
+# cranio C++17 runtime: library (C++ API + C ABI), cranio-cli, gtest units, libFuzzer targets.
+# ONNX Runtime 1.29.0 is found under ONNXRUNTIME_ROOT (include/ + lib/), as assembled by
+# scripts/fetch_onnxruntime.sh (default: cpp_runtime/third_party/onnxruntime).
+cmake_minimum_required(VERSION 3.16)
+project(cranio VERSION 0.1.0 LANGUAGES C CXX)
+
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+  set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
+endif()
+
+option(CRANIO_BUILD_CLI "Build cranio-cli (needs libpng and libjpeg)" ON)
+option(CRANIO_BUILD_TESTS "Build the gtest unit tests" ON)
+option(CRANIO_BUILD_FUZZERS "Build libFuzzer targets (needs clang)" OFF)
+option(CRANIO_SANITIZE "Build with AddressSanitizer + UndefinedBehaviorSanitizer" OFF)
+set(ONNXRUNTIME_ROOT "${CMAKE_CURRENT_SOURCE_DIR}/third_party/onnxruntime" CACHE PATH
+    "ONNX Runtime 1.29.0 with include/onnxruntime_cxx_api.h and lib/libonnxruntime.so")
+
+include(GNUInstallDirs)
+
+# --- ONNX Runtime --------------------------------------------------------------------------------
+find_path(ORT_INCLUDE_DIR onnxruntime_cxx_api.h PATHS "${ONNXRUNTIME_ROOT}/include" NO_DEFAULT_PATH)
+find_library(ORT_LIBRARY NAMES onnxruntime PATHS "${ONNXRUNTIME_ROOT}/lib" NO_DEFAULT_PATH)
+if(NOT ORT_INCLUDE_DIR OR NOT ORT_LIBRARY)
+  message(FATAL_ERROR "ONNX Runtime not found under ONNXRUNTIME_ROOT=${ONNXRUNTIME_ROOT}; "
+                      "run scripts/fetch_onnxruntime.sh or pass -DONNXRUNTIME_ROOT=<dir with include/ and lib/>")
+endif()
+file(STRINGS "${ORT_INCLUDE_DIR}/onnxruntime_c_api.h" _ort_api REGEX "^#define ORT_API_VERSION [0-9]+")
+string(REGEX REPLACE ".* ([0-9]+)$" "\\1" ORT_API_VERSION "${_ort_api}")
+if(NOT ORT_API_VERSION EQUAL 29)
+  message(FATAL_ERROR "ONNX Runtime headers have ORT_API_VERSION=${ORT_API_VERSION}; cranio pins 1.29 (API 29)")
+endif()
+add_library(onnxruntime::onnxruntime SHARED IMPORTED)
+set_target_properties(onnxruntime::onnxruntime PROPERTIES
+  IMPORTED_LOCATION "${ORT_LIBRARY}"
+  IMPORTED_SONAME "libonnxruntime.so.1"
+  INTERFACE_INCLUDE_DIRECTORIES "${ORT_INCLUDE_DIR}")
+
+find_package(nlohmann_json 3.2 REQUIRED)
+
+# Deterministic float code: no FMA contraction (GCC contracts by default on ARM64), so the few float
+# operations done outside ONNX graphs (STL normals) match numpy bit for bit.
+set(CRANIO_FLAGS -Wall -Wextra -ffp-contract=off)
+if(CRANIO_SANITIZE)
+  list(APPEND CRANIO_FLAGS -fsanitize=address,undefined -fno-sanitize-recover=undefined -fno-omit-frame-pointer -g)
+  add_link_options(-fsanitize=address,undefined)
+endif()
+
+# --- library -------------------------------------------------------------------------------------
+set(CRANIO_SOURCES
+  src/bundle.cc src/sha256.cc src/image.cc src/model.cc src/detector.cc src/landmarker.cc
+  src/face_fit.cc src/skull.cc src/predictor.cc src/mesh_io.cc src/result_json.cc src/c_api.cc)
+# Compiled once, linked into the shared library (the product) and a static twin for tests/fuzzers
+# that reach internal headers (bundle loader, SHA-256).
+add_library(cranio_objects OBJECT ${CRANIO_SOURCES})
+set_target_properties(cranio_objects PROPERTIES POSITION_INDEPENDENT_CODE ON)
+target_include_directories(cranio_objects PUBLIC include PRIVATE src)
+target_link_libraries(cranio_objects PUBLIC onnxruntime::onnxruntime nlohmann_json::nlohmann_json)
+target_compile_options(cranio_objects PRIVATE ${CRANIO_FLAGS})
+
+add_library(cranio SHARED $<TARGET_OBJECTS:cranio_objects>)
+add_library(cranio::cranio ALIAS cranio)
+target_include_directories(cranio PUBLIC
+  $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/include> $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>)
+target_link_libraries(cranio PRIVATE onnxruntime::onnxruntime)
+set_target_properties(cranio PROPERTIES VERSION ${PROJECT_VERSION} SOVERSION 0
+  BUILD_RPATH "$<TARGET_FILE_DIR:cranio>;${ONNXRUNTIME_ROOT}/lib" INSTALL_RPATH "$ORIGIN")
+
+add_library(cranio_internal STATIC $<TARGET_OBJECTS:cranio_objects>)
+target_include_directories(cranio_internal PUBLIC include src)
+target_link_libraries(cranio_internal PUBLIC onnxruntime::onnxruntime nlohmann_json::nlohmann_json)
+
+# --- CLI -----------------------------------------------------------------------------------------
+if(CRANIO_BUILD_CLI OR CRANIO_BUILD_FUZZERS)
+  find_package(PNG REQUIRED)
+  find_package(JPEG REQUIRED)
+  add_library(cranio_image_io STATIC tools/image_io.cc)
+  target_include_directories(cranio_image_io PUBLIC tools include)
+  target_link_libraries(cranio_image_io PUBLIC PNG::PNG JPEG::JPEG)
+  target_compile_options(cranio_image_io PRIVATE ${CRANIO_FLAGS})
+endif()
+if(CRANIO_BUILD_CLI)
+  add_executable(cranio-cli tools/cranio_cli.cc)
+  target_include_directories(cranio-cli PRIVATE src)  # header-only pyjson.h
+  # Defaults when neither --bundle nor $CRANIO_BUNDLE is given: the repo's embedded bundle and sample photo.
+  get_filename_component(_repo "${CMAKE_CURRENT_SOURCE_DIR}/.." ABSOLUTE)
+  set(CRANIO_DEFAULT_BUNDLE "${_repo}/sdk/cranio/models/default" CACHE PATH "cranio-cli's default bundle")
+  set(CRANIO_SAMPLE_IMAGE "${_repo}/sdk/cranio/samples/astronaut_640x480.jpg" CACHE FILEPATH "cranio-cli bench's default photo")
+  target_compile_definitions(cranio-cli PRIVATE CRANIO_DEFAULT_BUNDLE="${CRANIO_DEFAULT_BUNDLE}"
+                                                CRANIO_SAMPLE_IMAGE="${CRANIO_SAMPLE_IMAGE}")
+  target_link_libraries(cranio-cli PRIVATE cranio cranio_image_io nlohmann_json::nlohmann_json)
+  target_compile_options(cranio-cli PRIVATE ${CRANIO_FLAGS})
+  set_target_properties(cranio-cli PROPERTIES BUILD_RPATH "$<TARGET_FILE_DIR:cranio>;${ONNXRUNTIME_ROOT}/lib"
+                                              INSTALL_RPATH "$ORIGIN/../${CMAKE_INSTALL_LIBDIR}")
+endif()
+
+# --- tests ---------------------------------------------------------------------------------------
+if(CRANIO_BUILD_TESTS)
+  enable_testing()
+  find_package(GTest REQUIRED)
+  find_package(Python3 COMPONENTS Interpreter REQUIRED)
+  add_executable(cranio_tests tests/test_sha256.cc tests/test_bundle.cc tests/test_image.cc tests/test_mesh.cc
+                              tests/test_c_api.cc tests/test_predictor.cc)
+  target_link_libraries(cranio_tests PRIVATE cranio_internal GTest::gtest GTest::gtest_main)
+  if(CRANIO_BUILD_CLI)
+    target_sources(cranio_tests PRIVATE tests/test_image_io.cc)
+    target_link_libraries(cranio_tests PRIVATE cranio_image_io)
+  endif()
+  target_compile_options(cranio_tests PRIVATE ${CRANIO_FLAGS})
+  set_target_properties(cranio_tests PROPERTIES BUILD_RPATH "${ONNXRUNTIME_ROOT}/lib")
+  # The fixture bundle: tiny real ONNX graphs with the contract's I/O, built by a Python script (onnx).
+  set(CRANIO_FIXTURE_BUNDLE "${CMAKE_CURRENT_BINARY_DIR}/fixture_bundle")
+  add_custom_command(OUTPUT "${CRANIO_FIXTURE_BUNDLE}/manifest.json"
+    COMMAND Python3::Interpreter "${CMAKE_CURRENT_SOURCE_DIR}/tests/make_fixture_bundle.py" "${CRANIO_FIXTURE_BUNDLE}"
+    DEPENDS tests/make_fixture_bundle.py COMMENT "Building the fixture bundle")
+  add_custom_target(fixture_bundle ALL DEPENDS "${CRANIO_FIXTURE_BUNDLE}/manifest.json")
+  add_test(NAME cranio_tests COMMAND cranio_tests)
+  set_tests_properties(cranio_tests PROPERTIES ENVIRONMENT "CRANIO_FIXTURE_BUNDLE=${CRANIO_FIXTURE_BUNDLE}")
+endif()
+
+# --- fuzzers -------------------------------------------------------------------------------------
+if(CRANIO_BUILD_FUZZERS)
+  if(NOT CMAKE_CXX_COMPILER_ID MATCHES "Clang")
+    message(FATAL_ERROR "CRANIO_BUILD_FUZZERS needs clang (CXX=clang++)")
+  endif()
+  foreach(fz fuzz_bundle fuzz_image_decode)
+    add_executable(${fz} fuzz/${fz}.cc)
+    target_compile_options(${fz} PRIVATE -fsanitize=fuzzer,address,undefined -g)
+    target_link_options(${fz} PRIVATE -fsanitize=fuzzer,address,undefined)
+    target_link_libraries(${fz} PRIVATE cranio_internal cranio_image_io)
+    set_target_properties(${fz} PROPERTIES BUILD_RPATH "${ONNXRUNTIME_ROOT}/lib")
+  endforeach()
+  target_compile_options(cranio_objects PRIVATE -fsanitize=fuzzer-no-link,address,undefined)
+  target_compile_options(cranio_image_io PRIVATE -fsanitize=fuzzer-no-link,address,undefined)
+endif()
+
+# --- install + package config ----------------------------------------------------------------------
+include(CMakePackageConfigHelpers)
+install(TARGETS cranio EXPORT cranioTargets
+  LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR} ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR}
+  RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
+install(DIRECTORY include/cranio DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
+# libcranio needs libonnxruntime.so.1 at run time; ship it beside (RUNPATH $ORIGIN).
+get_filename_component(_ort_real "${ORT_LIBRARY}" REALPATH)
+install(FILES "${_ort_real}" DESTINATION ${CMAKE_INSTALL_LIBDIR} RENAME libonnxruntime.so.1)
+if(CRANIO_BUILD_CLI)
+  install(TARGETS cranio-cli RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
+endif()
+install(EXPORT cranioTargets NAMESPACE cranio:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/cranio)
+configure_package_config_file(cmake/cranioConfig.cmake.in "${CMAKE_CURRENT_BINARY_DIR}/cranioConfig.cmake"
+  INSTALL_DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/cranio)
+write_basic_package_version_file("${CMAKE_CURRENT_BINARY_DIR}/cranioConfigVersion.cmake"
+  VERSION ${PROJECT_VERSION} COMPATIBILITY SameMinorVersion)
+install(FILES "${CMAKE_CURRENT_BINARY_DIR}/cranioConfig.cmake" "${CMAKE_CURRENT_BINARY_DIR}/cranioConfigVersion.cmake"
+  DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/cranio)
+configure_file(cmake/cranio.pc.in "${CMAKE_CURRENT_BINARY_DIR}/cranio.pc" @ONLY)
+install(FILES "${CMAKE_CURRENT_BINARY_DIR}/cranio.pc" DESTINATION ${CMAKE_INSTALL_LIBDIR}/pkgconfig)

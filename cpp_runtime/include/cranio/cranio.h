@@ -1,0 +1,178 @@
+// cranio C++ API: skull prediction from one face photo.
+//
+// Error policy: configuration, bundle and image problems throw cranio::Error (a std::runtime_error)
+// whose code() says which kind and whose what() names the file/field and the problem. A photo with no
+// face is not an error: Predict returns an empty vector. A Predictor is immutable after Create and
+// Predict may be called from several threads at once (ONNX Runtime sessions are thread-safe for Run).
+#pragma once
+
+#include <array>
+#include <cstddef>
+#include <cstdint>
+#include <memory>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+namespace cranio {
+
+const char* Version();             // library version, e.g. "0.1.0"
+const char* OnnxRuntimeVersion();  // version string reported by the linked ONNX Runtime
+
+enum class ErrorCode { kInvalidArgument = 1, kBundle = 2, kImage = 3, kRuntime = 4 };
+
+class Error : public std::runtime_error {
+ public:
+  Error(ErrorCode code, const std::string& message) : std::runtime_error(message), code_(code) {}
+  ErrorCode code() const { return code_; }
+
+ private:
+  ErrorCode code_;
+};
+
+// Pixel layouts an app typically hands over. 16-bit formats hold host-endian uint16 samples.
+enum class PixelFormat { kRGB8, kRGBA8, kBGRA8, kBGR8, kGray8, kGray16, kRGB16, kRGBA16 };
+int BytesPerPixel(PixelFormat format);
+
+// A non-owning view of a caller's decoded image (an Android Bitmap or iOS CGImage buffer).
+// stride_bytes is the distance between row starts; 0 means tightly packed.
+struct ImageView {
+  const void* data = nullptr;
+  int width = 0;
+  int height = 0;
+  std::size_t stride_bytes = 0;
+  PixelFormat format = PixelFormat::kRGB8;
+
+  static ImageView RGB(const void* data, int width, int height, std::size_t stride_bytes = 0);
+  static ImageView RGBA(const void* data, int width, int height, std::size_t stride_bytes = 0);
+  static ImageView BGRA(const void* data, int width, int height, std::size_t stride_bytes = 0);
+  std::size_t RowBytes() const;  // effective stride
+  void Validate() const;         // throws Error(kImage) naming the problem
+};
+
+struct PredictorConfig {
+  std::string bundle_path;          // bundle directory (contains manifest.json)
+  int num_threads = 1;              // ONNX Runtime intra-op threads (inter-op is always 1)
+  float score_threshold = -1.0f;    // detection score threshold; < 0 = the bundle's thresholds.detection_score
+  float presence_threshold = -1.0f; // landmark presence threshold; < 0 = the bundle's thresholds.presence
+  int max_faces = 1;                // keep the first max_faces detections (sorted by score)
+  bool full_range = false;          // use detector_full (small / distant faces)
+  float sex = 0.5f;                 // covariate: 1 male, 0 female, 0.5 unknown
+
+  void Validate() const;            // throws Error(kInvalidArgument) naming the field
+  std::string ToString() const;
+};
+
+// A triangle mesh in the head frame (mm). Topology is shared by every face of one predictor.
+struct Mesh {
+  std::vector<float> vertices;                          // [V*3]
+  std::shared_ptr<const std::vector<uint32_t>> faces;   // [F*3]
+  std::shared_ptr<const std::vector<uint8_t>> parts;    // [V] 0 cranium, 1 mandible, 2 upper, 3 lower teeth
+  std::shared_ptr<const std::vector<std::string>> part_names;  // the bundle's part_names
+  std::size_t num_vertices() const { return vertices.size() / 3; }
+  std::size_t num_faces() const { return faces ? faces->size() / 3 : 0; }
+  // Writes by extension: .obj .ply (binary little-endian) .stl (binary), byte-identical to the Python
+  // runtime's writers; written to PATH.partial and renamed. Throws Error(kInvalidArgument/kRuntime).
+  void Save(const std::string& path) const;
+  std::string ToBytes(const std::string& format) const;  // "obj", "ply" or "stl"
+  // The sub-mesh of one part (triangles whose first vertex has that label), vertices re-indexed in
+  // ascending order, as Python's Mesh.part; SplitParts lists (name, sub-mesh) for parts with triangles.
+  Mesh Part(int label) const;
+  std::vector<std::pair<std::string, Mesh>> SplitParts() const;
+};
+
+struct FaceParams {
+  std::vector<float> shape;        // [K]
+  std::vector<float> expression;   // [E]
+  float jaw = 0;                   // mouth opening, rad
+  std::array<float, 3> rotation{}; // axis-angle, head -> camera
+  std::array<float, 3> translation{};
+  float scale = 0;                 // pixels per mm
+};
+
+struct Face {
+  std::array<float, 4> box{};        // xmin, ymin, xmax, ymax (original image px)
+  float score = 0;
+  std::array<float, 12> keypoints{}; // 6 x (x, y)
+  std::vector<float> landmarks;      // 468 x (x, y, z)
+  float presence = 0;
+  FaceParams face_params;
+  std::vector<float> skull_coeffs;   // [50]
+  Mesh skull;
+};
+
+struct ArrayInfo { std::string name, file, dtype; std::vector<int64_t> shape; };
+struct ModelInfo {
+  std::string name, file;
+  std::vector<std::string> inputs, outputs;
+  std::string sha256;
+  uint64_t bytes = 0;
+  std::string license, version, description;  // the ONNX file's metadata_props (InspectBundle only)
+};
+
+struct BundleInfo {
+  std::string path, name, version, description, units;
+  int schema_version = 0;
+  int num_shape = 0, num_expression = 0, num_skull_coeffs = 0, num_skull_vertices = 0;
+  float detection_score = 0, nms_iou = 0, presence = 0;
+  std::vector<std::string> part_names;
+  std::vector<ModelInfo> models;
+  std::vector<ArrayInfo> arrays;
+  std::string manifest_json;  // the manifest as loaded, key order kept (for `info`)
+  uint64_t total_bytes = 0;   // of all files listed
+  int num_files = 0;
+};
+
+// Loads and validates a bundle and opens every model in it (checking I/O against ONNX Runtime),
+// filling each ModelInfo's metadata. What `cranio-cli info` reports. Throws Error.
+BundleInfo InspectBundle(const std::string& bundle_path);
+
+// Wall-clock milliseconds spent in each stage of one Predict call.
+struct StageTimings {
+  double prepare = 0, detector = 0, landmarker = 0, face_fit = 0, skull_regressor = 0, skull_decoder = 0, total = 0;
+};
+
+class Predictor {
+ public:
+  // Loads and validates the bundle (checksums, schema, model I/O). Throws Error.
+  static std::unique_ptr<Predictor> Create(const PredictorConfig& config);
+  ~Predictor();
+  Predictor(const Predictor&) = delete;
+  Predictor& operator=(const Predictor&) = delete;
+
+  // Thread-safe. Throws Error(kImage) for a bad view; returns {} when no face is found.
+  std::vector<Face> Predict(const ImageView& image, StageTimings* timings = nullptr) const;
+
+  const PredictorConfig& config() const;  // with thresholds resolved from the bundle
+  const BundleInfo& bundle_info() const;
+
+  struct Impl;
+
+ private:
+  explicit Predictor(std::unique_ptr<Impl> impl);
+  std::unique_ptr<Impl> impl_;
+};
+
+// Files written for one face, named in its result entry: "outputs": {"skull": ..., "parts": {...}}.
+struct FaceOutputs {
+  std::string skull;
+  std::vector<std::pair<std::string, std::string>> parts;  // (part name, file name)
+  bool with_parts = false;                                 // emit "parts" (cranio predict --parts)
+};
+
+// The result document of one image (schema cranio.result v1, docs/result_schema.md), written exactly as
+// the Python runtime's json.dumps(doc, indent=indent) (indent < 0: one line), so files compare bytewise.
+std::string ResultJson(const std::string& input, int width, int height, const BundleInfo& bundle,
+                       const std::vector<Face>& faces, const std::vector<FaceOutputs>& outputs, int indent = -1);
+// The record for an input that could not be read.
+std::string ErrorJson(const std::string& input, const std::string& message);
+
+// Image preparation shared with the Python runtime (docs/contract.md "Images", "Huge images").
+struct PreparedImage {
+  std::vector<uint8_t> rgb;  // [height, width, 3]
+  int width = 0, height = 0;
+  int k = 1;                 // integer downscale factor; image-space outputs are multiplied by k
+};
+PreparedImage PrepareImage(const ImageView& image, int max_side = 2048);
+
+}  // namespace cranio

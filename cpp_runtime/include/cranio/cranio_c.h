@@ -1,0 +1,109 @@
+/* cranio C ABI: what JNI, Swift and other bindings wrap.
+ *
+ * Everything is an opaque handle or a plain C type; no C++ type or exception crosses this boundary.
+ * Functions that can fail return a cranio_status; on failure cranio_last_error() returns a message
+ * naming the problem (thread-local, valid until the next failing call on the same thread).
+ * Accessors given a bad handle or index return NULL / 0 and set the error message.
+ * A cranio_predictor may be shared by several threads for cranio_predict.
+ */
+#ifndef CRANIO_C_H_
+#define CRANIO_C_H_
+
+#include <stddef.h>
+#include <stdint.h>
+
+#if defined(_WIN32)
+#define CRANIO_API __declspec(dllexport)
+#else
+#define CRANIO_API __attribute__((visibility("default")))
+#endif
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+typedef enum cranio_status {
+  CRANIO_OK = 0,
+  CRANIO_ERROR_INVALID_ARGUMENT = 1,
+  CRANIO_ERROR_BUNDLE = 2,
+  CRANIO_ERROR_IMAGE = 3,
+  CRANIO_ERROR_RUNTIME = 4,
+  CRANIO_ERROR_OUT_OF_MEMORY = 5
+} cranio_status;
+
+typedef enum cranio_pixel_format {
+  CRANIO_PIXEL_RGB8 = 0,
+  CRANIO_PIXEL_RGBA8 = 1,
+  CRANIO_PIXEL_BGRA8 = 2,
+  CRANIO_PIXEL_BGR8 = 3,
+  CRANIO_PIXEL_GRAY8 = 4,
+  CRANIO_PIXEL_GRAY16 = 5,
+  CRANIO_PIXEL_RGB16 = 6,
+  CRANIO_PIXEL_RGBA16 = 7
+} cranio_pixel_format;
+
+/* A view of a caller-owned decoded image; stride_bytes 0 = tightly packed. */
+typedef struct cranio_image {
+  const void* data;
+  int32_t width;
+  int32_t height;
+  size_t stride_bytes;
+  int32_t format; /* cranio_pixel_format */
+} cranio_image;
+
+typedef struct cranio_options cranio_options;
+typedef struct cranio_predictor cranio_predictor;
+typedef struct cranio_result cranio_result;
+
+CRANIO_API const char* cranio_version(void);
+CRANIO_API const char* cranio_last_error(void);
+
+/* Options (defaults: 1 thread, bundle thresholds, max_faces 1, short range, sex unknown = 0.5). */
+CRANIO_API cranio_options* cranio_options_create(void);
+CRANIO_API void cranio_options_destroy(cranio_options* options);
+CRANIO_API cranio_status cranio_options_set_bundle_path(cranio_options* options, const char* path);
+CRANIO_API cranio_status cranio_options_set_num_threads(cranio_options* options, int32_t num_threads);
+CRANIO_API cranio_status cranio_options_set_score_threshold(cranio_options* options, float threshold);
+CRANIO_API cranio_status cranio_options_set_presence_threshold(cranio_options* options, float threshold);
+CRANIO_API cranio_status cranio_options_set_max_faces(cranio_options* options, int32_t max_faces);
+CRANIO_API cranio_status cranio_options_set_full_range(cranio_options* options, int32_t full_range);
+CRANIO_API cranio_status cranio_options_set_sex(cranio_options* options, float sex);
+
+CRANIO_API cranio_status cranio_predictor_create(const cranio_options* options, cranio_predictor** out);
+CRANIO_API void cranio_predictor_destroy(cranio_predictor* predictor);
+/* Bundle name and version (owned by the predictor). */
+CRANIO_API const char* cranio_predictor_bundle_name(const cranio_predictor* predictor);
+CRANIO_API const char* cranio_predictor_bundle_version(const cranio_predictor* predictor);
+
+/* Runs the pipeline. Zero faces is CRANIO_OK with cranio_result_num_faces() == 0. */
+CRANIO_API cranio_status cranio_predict(const cranio_predictor* predictor, const cranio_image* image,
+                                        cranio_result** out);
+CRANIO_API void cranio_result_destroy(cranio_result* result);
+
+CRANIO_API int32_t cranio_result_num_faces(const cranio_result* result);
+/* Size of the input image (before any integer downscale). */
+CRANIO_API int32_t cranio_result_image_width(const cranio_result* result);
+CRANIO_API int32_t cranio_result_image_height(const cranio_result* result);
+/* Per-face arrays; *count (if not NULL) receives the number of floats/ints. Owned by the result. */
+CRANIO_API const float* cranio_result_box(const cranio_result* result, int32_t face);        /* 4 */
+CRANIO_API float cranio_result_score(const cranio_result* result, int32_t face);
+CRANIO_API const float* cranio_result_keypoints(const cranio_result* result, int32_t face);  /* 6x2 */
+CRANIO_API const float* cranio_result_landmarks(const cranio_result* result, int32_t face, int32_t* count); /* 468x3 */
+CRANIO_API float cranio_result_presence(const cranio_result* result, int32_t face);
+CRANIO_API const float* cranio_result_face_shape(const cranio_result* result, int32_t face, int32_t* count);
+CRANIO_API const float* cranio_result_face_expression(const cranio_result* result, int32_t face, int32_t* count);
+CRANIO_API float cranio_result_face_jaw(const cranio_result* result, int32_t face);
+CRANIO_API const float* cranio_result_face_rotation(const cranio_result* result, int32_t face);    /* 3 */
+CRANIO_API const float* cranio_result_face_translation(const cranio_result* result, int32_t face); /* 3 */
+CRANIO_API float cranio_result_face_scale(const cranio_result* result, int32_t face);
+CRANIO_API const float* cranio_result_skull_coeffs(const cranio_result* result, int32_t face, int32_t* count);
+CRANIO_API const float* cranio_result_skull_vertices(const cranio_result* result, int32_t face, int32_t* num_vertices);
+CRANIO_API const uint32_t* cranio_result_skull_faces(const cranio_result* result, int32_t* num_triangles);
+CRANIO_API const uint8_t* cranio_result_skull_parts(const cranio_result* result, int32_t* num_vertices);
+/* Writes face's skull mesh by extension (.obj .ply .stl). */
+CRANIO_API cranio_status cranio_result_save_skull(const cranio_result* result, int32_t face, const char* path);
+
+#ifdef __cplusplus
+}
+#endif
+#endif /* CRANIO_C_H_ */

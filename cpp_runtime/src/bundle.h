@@ -1,0 +1,59 @@
+// Model bundle: manifest.json plus the files it names, validated before any model runs
+// (docs/contract.md "manifest.json (schema version 1)"; mirrors sdk/cranio/bundle.py).
+#pragma once
+
+#include <cstdint>
+#include <functional>
+#include <map>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "cranio/cranio.h"
+
+namespace cranio {
+
+// Reads one bundle file by its manifest-relative path, refusing anything larger than `limit` bytes.
+// Returns false if the file does not exist; throws Error(kBundle) for other problems.
+class BundleSource {
+ public:
+  virtual ~BundleSource() = default;
+  virtual bool Read(const std::string& rel, uint64_t limit, std::vector<uint8_t>* out) const = 0;
+  virtual std::string Label() const = 0;
+};
+
+std::unique_ptr<BundleSource> DirectorySource(const std::string& dir);
+// An in-memory bundle (Android AssetManager, tests, fuzzing): relative path -> bytes.
+std::unique_ptr<BundleSource> MemorySource(std::string label, std::map<std::string, std::vector<uint8_t>> files);
+
+struct TensorSpec {
+  std::string name, dtype;
+  std::vector<int64_t> dims;  // -1 where the manifest gives a symbolic name
+  std::vector<std::string> dim_names;  // "" for fixed dims
+};
+
+struct ModelSpec {
+  std::string key, file;
+  std::vector<TensorSpec> inputs, outputs;
+};
+
+struct RawArray {
+  std::string key, file, dtype;
+  std::vector<int64_t> shape;
+  std::vector<uint8_t> bytes;  // little-endian, C order
+};
+
+struct Bundle {
+  BundleInfo info;
+  std::map<std::string, ModelSpec> models;
+  std::map<std::string, RawArray> arrays;
+  std::map<std::string, std::vector<uint8_t>> model_bytes;  // verified bytes by model key
+};
+
+constexpr uint64_t kMaxBundleFileBytes = uint64_t(1) << 30;
+
+// path: a bundle directory, or a manifest.json inside one.
+Bundle LoadBundle(const std::string& path);
+Bundle LoadBundle(const BundleSource& source);
+
+}  // namespace cranio

@@ -1,0 +1,227 @@
+// C ABI over the C++ API: every entry point catches everything, so no exception crosses the boundary;
+// failures return a status and leave a message in a thread-local buffer (cranio_last_error).
+#include "cranio/cranio_c.h"
+
+#include <new>
+#include <string>
+
+#include "cranio/cranio.h"
+
+struct cranio_options { cranio::PredictorConfig config; };
+struct cranio_predictor {
+  std::unique_ptr<cranio::Predictor> impl;
+};
+struct cranio_result {
+  std::vector<cranio::Face> faces;
+  int32_t width = 0, height = 0;
+};
+
+namespace {
+thread_local std::string g_error;
+
+cranio_status SetError(cranio_status s, const std::string& m) {
+  g_error = m;
+  return s;
+}
+
+cranio_status FromError(const cranio::Error& e) {
+  switch (e.code()) {
+    case cranio::ErrorCode::kInvalidArgument: return SetError(CRANIO_ERROR_INVALID_ARGUMENT, e.what());
+    case cranio::ErrorCode::kBundle: return SetError(CRANIO_ERROR_BUNDLE, e.what());
+    case cranio::ErrorCode::kImage: return SetError(CRANIO_ERROR_IMAGE, e.what());
+    case cranio::ErrorCode::kRuntime: break;
+  }
+  return SetError(CRANIO_ERROR_RUNTIME, e.what());
+}
+
+template <typename F>
+cranio_status Guard(F&& f) {
+  try {
+    return f();
+  } catch (const cranio::Error& e) {
+    return FromError(e);
+  } catch (const std::bad_alloc&) {
+    return SetError(CRANIO_ERROR_OUT_OF_MEMORY, "out of memory");
+  } catch (const std::exception& e) {
+    return SetError(CRANIO_ERROR_RUNTIME, e.what());
+  } catch (...) {
+    return SetError(CRANIO_ERROR_RUNTIME, "unknown error");
+  }
+}
+
+const cranio::Face* FaceAt(const cranio_result* r, int32_t i, const char* fn) {
+  if (!r) { SetError(CRANIO_ERROR_INVALID_ARGUMENT, std::string(fn) + ": result is NULL"); return nullptr; }
+  if (i < 0 || std::size_t(i) >= r->faces.size()) {
+    SetError(CRANIO_ERROR_INVALID_ARGUMENT, std::string(fn) + ": face index " + std::to_string(i) + " out of range (" +
+                                                std::to_string(r->faces.size()) + " faces)");
+    return nullptr;
+  }
+  return &r->faces[std::size_t(i)];
+}
+
+const float* Arr(const std::vector<float>& v, int32_t* count) {
+  if (count) *count = int32_t(v.size());
+  return v.data();
+}
+
+cranio_status NeedOptions(cranio_options* o, const char* fn) {
+  return o ? CRANIO_OK : SetError(CRANIO_ERROR_INVALID_ARGUMENT, std::string(fn) + ": options is NULL");
+}
+}  // namespace
+
+extern "C" {
+
+const char* cranio_version(void) { return cranio::Version(); }
+const char* cranio_last_error(void) { return g_error.c_str(); }
+
+cranio_options* cranio_options_create(void) { return new (std::nothrow) cranio_options(); }
+void cranio_options_destroy(cranio_options* o) { delete o; }
+
+cranio_status cranio_options_set_bundle_path(cranio_options* o, const char* path) {
+  if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
+  if (!path) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_options_set_bundle_path: path is NULL");
+  return Guard([&] { o->config.bundle_path = path; return CRANIO_OK; });
+}
+
+#define CRANIO_SETTER(fn, type, field, check, what)                                              \
+  cranio_status fn(cranio_options* o, type v) {                                                  \
+    if (NeedOptions(o, #fn)) return CRANIO_ERROR_INVALID_ARGUMENT;                               \
+    if (!(check)) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, std::string(#fn ": ") + what);   \
+    o->config.field = v;                                                                         \
+    return CRANIO_OK;                                                                            \
+  }
+CRANIO_SETTER(cranio_options_set_num_threads, int32_t, num_threads, v >= 1, "num_threads must be >= 1")
+CRANIO_SETTER(cranio_options_set_score_threshold, float, score_threshold, v < 0 || (v >= 0 && v <= 1),
+              "threshold must be in [0, 1] (or < 0 for the bundle's default)")
+CRANIO_SETTER(cranio_options_set_presence_threshold, float, presence_threshold, v < 0 || (v >= 0 && v <= 1),
+              "threshold must be in [0, 1] (or < 0 for the bundle's default)")
+CRANIO_SETTER(cranio_options_set_max_faces, int32_t, max_faces, v >= 0, "max_faces must be >= 1 (or 0 for all)")
+CRANIO_SETTER(cranio_options_set_sex, float, sex, v >= 0 && v <= 1, "sex must be in [0, 1] (1 male, 0 female, 0.5 unknown)")
+#undef CRANIO_SETTER
+
+cranio_status cranio_options_set_full_range(cranio_options* o, int32_t full_range) {
+  if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
+  o->config.full_range = full_range != 0;
+  return CRANIO_OK;
+}
+
+cranio_status cranio_predictor_create(const cranio_options* o, cranio_predictor** out) {
+  if (!out) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predictor_create: out is NULL");
+  *out = nullptr;
+  if (!o) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predictor_create: options is NULL");
+  return Guard([&] {
+    auto p = std::make_unique<cranio_predictor>();
+    p->impl = cranio::Predictor::Create(o->config);
+    *out = p.release();
+    return CRANIO_OK;
+  });
+}
+
+void cranio_predictor_destroy(cranio_predictor* p) { delete p; }
+
+const char* cranio_predictor_bundle_name(const cranio_predictor* p) {
+  return p ? p->impl->bundle_info().name.c_str() : nullptr;
+}
+const char* cranio_predictor_bundle_version(const cranio_predictor* p) {
+  return p ? p->impl->bundle_info().version.c_str() : nullptr;
+}
+
+cranio_status cranio_predict(const cranio_predictor* p, const cranio_image* image, cranio_result** out) {
+  if (!out) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predict: out is NULL");
+  *out = nullptr;
+  if (!p) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predict: predictor is NULL");
+  if (!image) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predict: image is NULL");
+  if (image->format < CRANIO_PIXEL_RGB8 || image->format > CRANIO_PIXEL_RGBA16)
+    return SetError(CRANIO_ERROR_IMAGE, "cranio_predict: unknown pixel format " + std::to_string(image->format));
+  return Guard([&] {
+    cranio::ImageView v{image->data, image->width, image->height, image->stride_bytes,
+                        static_cast<cranio::PixelFormat>(image->format)};
+    auto r = std::make_unique<cranio_result>();
+    r->faces = p->impl->Predict(v);
+    r->width = image->width;
+    r->height = image->height;
+    *out = r.release();
+    return CRANIO_OK;
+  });
+}
+
+void cranio_result_destroy(cranio_result* r) { delete r; }
+
+int32_t cranio_result_num_faces(const cranio_result* r) { return r ? int32_t(r->faces.size()) : 0; }
+int32_t cranio_result_image_width(const cranio_result* r) { return r ? r->width : 0; }
+int32_t cranio_result_image_height(const cranio_result* r) { return r ? r->height : 0; }
+
+const float* cranio_result_box(const cranio_result* r, int32_t i) {
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  return f ? f->box.data() : nullptr;
+}
+float cranio_result_score(const cranio_result* r, int32_t i) {
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  return f ? f->score : 0.0f;
+}
+const float* cranio_result_keypoints(const cranio_result* r, int32_t i) {
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  return f ? f->keypoints.data() : nullptr;
+}
+const float* cranio_result_landmarks(const cranio_result* r, int32_t i, int32_t* count) {
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  return f ? Arr(f->landmarks, count) : nullptr;
+}
+float cranio_result_presence(const cranio_result* r, int32_t i) {
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  return f ? f->presence : 0.0f;
+}
+const float* cranio_result_face_shape(const cranio_result* r, int32_t i, int32_t* count) {
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  return f ? Arr(f->face_params.shape, count) : nullptr;
+}
+const float* cranio_result_face_expression(const cranio_result* r, int32_t i, int32_t* count) {
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  return f ? Arr(f->face_params.expression, count) : nullptr;
+}
+float cranio_result_face_jaw(const cranio_result* r, int32_t i) {
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  return f ? f->face_params.jaw : 0.0f;
+}
+const float* cranio_result_face_rotation(const cranio_result* r, int32_t i) {
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  return f ? f->face_params.rotation.data() : nullptr;
+}
+const float* cranio_result_face_translation(const cranio_result* r, int32_t i) {
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  return f ? f->face_params.translation.data() : nullptr;
+}
+float cranio_result_face_scale(const cranio_result* r, int32_t i) {
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  return f ? f->face_params.scale : 0.0f;
+}
+const float* cranio_result_skull_coeffs(const cranio_result* r, int32_t i, int32_t* count) {
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  return f ? Arr(f->skull_coeffs, count) : nullptr;
+}
+const float* cranio_result_skull_vertices(const cranio_result* r, int32_t i, int32_t* num_vertices) {
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  if (!f) return nullptr;
+  if (num_vertices) *num_vertices = int32_t(f->skull.num_vertices());
+  return f->skull.vertices.data();
+}
+const uint32_t* cranio_result_skull_faces(const cranio_result* r, int32_t* num_triangles) {
+  const cranio::Face* f = FaceAt(r, 0, __func__);
+  if (!f || !f->skull.faces) return nullptr;
+  if (num_triangles) *num_triangles = int32_t(f->skull.num_faces());
+  return f->skull.faces->data();
+}
+const uint8_t* cranio_result_skull_parts(const cranio_result* r, int32_t* num_vertices) {
+  const cranio::Face* f = FaceAt(r, 0, __func__);
+  if (!f || !f->skull.parts) return nullptr;
+  if (num_vertices) *num_vertices = int32_t(f->skull.parts->size());
+  return f->skull.parts->data();
+}
+cranio_status cranio_result_save_skull(const cranio_result* r, int32_t i, const char* path) {
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  if (!f) return CRANIO_ERROR_INVALID_ARGUMENT;
+  if (!path) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_result_save_skull: path is NULL");
+  return Guard([&] { f->skull.Save(path); return CRANIO_OK; });
+}
+
+}  // extern "C"

@@ -1,0 +1,122 @@
+// Image preparation (docs/contract.md "Images", "Huge images"): every pixel format becomes uint8 RGB with
+// exact integer rules (gray -> replicate, alpha dropped, 16-bit -> v >> 8), and images whose longer side
+// exceeds 2048 are downscaled by the integer factor k with rounded block means, reading the caller's buffer
+// once, so memory stays bounded by the output size.
+#include <cstring>
+#include <limits>
+
+#include "cranio/cranio.h"
+
+namespace cranio {
+
+int BytesPerPixel(PixelFormat f) {
+  switch (f) {
+    case PixelFormat::kRGB8: case PixelFormat::kBGR8: return 3;
+    case PixelFormat::kRGBA8: case PixelFormat::kBGRA8: return 4;
+    case PixelFormat::kGray8: return 1;
+    case PixelFormat::kGray16: return 2;
+    case PixelFormat::kRGB16: return 6;
+    case PixelFormat::kRGBA16: return 8;
+  }
+  return 0;
+}
+
+ImageView ImageView::RGB(const void* d, int w, int h, std::size_t s) { return {d, w, h, s, PixelFormat::kRGB8}; }
+ImageView ImageView::RGBA(const void* d, int w, int h, std::size_t s) { return {d, w, h, s, PixelFormat::kRGBA8}; }
+ImageView ImageView::BGRA(const void* d, int w, int h, std::size_t s) { return {d, w, h, s, PixelFormat::kBGRA8}; }
+
+std::size_t ImageView::RowBytes() const {
+  int bpp = BytesPerPixel(format);
+  return stride_bytes ? stride_bytes : std::size_t(width > 0 ? width : 0) * std::size_t(bpp > 0 ? bpp : 0);
+}
+
+void ImageView::Validate() const {
+  int bpp = BytesPerPixel(format);
+  if (bpp == 0) throw Error(ErrorCode::kImage, "image: unknown pixel format " + std::to_string(int(format)));
+  if (width <= 0 || height <= 0)
+    throw Error(ErrorCode::kImage, "image: empty or negative size " + std::to_string(width) + "x" + std::to_string(height));
+  if (!data) throw Error(ErrorCode::kImage, "image: data pointer is null");
+  if (stride_bytes && stride_bytes < std::size_t(width) * std::size_t(bpp))
+    throw Error(ErrorCode::kImage, "image: row stride " + std::to_string(stride_bytes) + " bytes is smaller than width x " +
+                                       std::to_string(bpp) + " = " + std::to_string(std::size_t(width) * bpp));
+  if (RowBytes() > std::numeric_limits<std::size_t>::max() / std::size_t(height))
+    throw Error(ErrorCode::kImage, "image: size overflows the address space");
+  bool is16 = format == PixelFormat::kGray16 || format == PixelFormat::kRGB16 || format == PixelFormat::kRGBA16;
+  if (is16 && (reinterpret_cast<uintptr_t>(data) % 2 != 0 || RowBytes() % 2 != 0))
+    throw Error(ErrorCode::kImage, "image: 16-bit pixel data and stride must be 2-byte aligned");
+}
+
+namespace {
+
+// RGB of pixel x in a row, each channel reduced to 8 bits by the contract's rules.
+inline void Pixel(const uint8_t* row, int x, PixelFormat f, uint32_t rgb[3]) {
+  switch (f) {
+    case PixelFormat::kRGB8: { const uint8_t* p = row + 3 * x; rgb[0] = p[0]; rgb[1] = p[1]; rgb[2] = p[2]; return; }
+    case PixelFormat::kBGR8: { const uint8_t* p = row + 3 * x; rgb[0] = p[2]; rgb[1] = p[1]; rgb[2] = p[0]; return; }
+    case PixelFormat::kRGBA8: { const uint8_t* p = row + 4 * x; rgb[0] = p[0]; rgb[1] = p[1]; rgb[2] = p[2]; return; }
+    case PixelFormat::kBGRA8: { const uint8_t* p = row + 4 * x; rgb[0] = p[2]; rgb[1] = p[1]; rgb[2] = p[0]; return; }
+    case PixelFormat::kGray8: rgb[0] = rgb[1] = rgb[2] = row[x]; return;
+    case PixelFormat::kGray16: {
+      uint16_t v; std::memcpy(&v, row + 2 * x, 2); rgb[0] = rgb[1] = rgb[2] = v >> 8; return;
+    }
+    case PixelFormat::kRGB16: case PixelFormat::kRGBA16: {
+      uint16_t v[3]; std::memcpy(v, row + (f == PixelFormat::kRGB16 ? 6 : 8) * x, 6);
+      rgb[0] = v[0] >> 8; rgb[1] = v[1] >> 8; rgb[2] = v[2] >> 8; return;
+    }
+  }
+}
+
+}  // namespace
+
+PreparedImage PrepareImage(const ImageView& image, int max_side) {
+  image.Validate();
+  if (max_side < 1) throw Error(ErrorCode::kInvalidArgument, "PrepareImage: max_side must be >= 1");
+  const int W = image.width, H = image.height;
+  const int longest = W > H ? W : H;
+  const int k = longest > max_side ? (longest + max_side - 1) / max_side : 1;
+  PreparedImage out;
+  out.k = k;
+  out.width = W / k;
+  out.height = H / k;
+  if (out.width == 0 || out.height == 0)
+    throw Error(ErrorCode::kImage, "image: " + std::to_string(W) + "x" + std::to_string(H) +
+                                       " is too thin to downscale by " + std::to_string(k) + " (a side would be 0)");
+  out.rgb.resize(std::size_t(out.width) * out.height * 3);
+  const uint8_t* base = static_cast<const uint8_t*>(image.data);
+  const std::size_t stride = image.RowBytes();
+  const PixelFormat f = image.format;
+  if (k == 1) {
+    for (int y = 0; y < H; ++y) {
+      const uint8_t* row = base + std::size_t(y) * stride;
+      uint8_t* o = &out.rgb[std::size_t(y) * W * 3];
+      if (f == PixelFormat::kRGB8) { std::memcpy(o, row, std::size_t(W) * 3); continue; }
+      uint32_t rgb[3] = {0, 0, 0};
+      for (int x = 0; x < W; ++x) {
+        Pixel(row, x, f, rgb);
+        o[3 * x] = uint8_t(rgb[0]); o[3 * x + 1] = uint8_t(rgb[1]); o[3 * x + 2] = uint8_t(rgb[2]);
+      }
+    }
+    return out;
+  }
+  const uint64_t kk = uint64_t(k) * k, half = kk / 2;
+  std::vector<uint64_t> acc(std::size_t(out.width) * 3);
+  for (int oy = 0; oy < out.height; ++oy) {
+    std::fill(acc.begin(), acc.end(), 0);
+    for (int dy = 0; dy < k; ++dy) {
+      const uint8_t* row = base + std::size_t(oy * k + dy) * stride;
+      uint32_t rgb[3] = {0, 0, 0};
+      for (int ox = 0; ox < out.width; ++ox) {
+        uint64_t* a = &acc[std::size_t(ox) * 3];
+        for (int dx = 0; dx < k; ++dx) {
+          Pixel(row, ox * k + dx, f, rgb);
+          a[0] += rgb[0]; a[1] += rgb[1]; a[2] += rgb[2];
+        }
+      }
+    }
+    uint8_t* o = &out.rgb[std::size_t(oy) * out.width * 3];
+    for (std::size_t i = 0; i < acc.size(); ++i) o[i] = uint8_t((acc[i] + half) / kk);
+  }
+  return out;
+}
+
+}  // namespace cranio

@@ -1,0 +1,190 @@
+// Mesh writers, byte-identical to sdk/cranio/mesh.py (OBJ with one 'o' group per part and %.9g
+// coordinates, binary little-endian PLY with a per-vertex part, binary STL with float32 facet normals).
+#include <algorithm>
+#include <cctype>
+#include <cerrno>
+#include <cmath>
+#include <cstdio>
+#include <cstring>
+
+#include "cranio/cranio.h"
+
+namespace cranio {
+namespace {
+
+template <typename T>
+void PutLE(std::string& out, T v) {
+  unsigned char b[sizeof(T)];
+  std::memcpy(b, &v, sizeof(T));  // x86/ARM are little-endian; the bundle format is too
+  out.append(reinterpret_cast<const char*>(b), sizeof(T));
+}
+
+std::vector<uint8_t> FaceParts(const Mesh& m) {
+  std::size_t nf = m.num_faces();
+  std::vector<uint8_t> out(nf, 0);
+  if (m.parts)
+    for (std::size_t f = 0; f < nf; ++f) out[f] = (*m.parts)[(*m.faces)[3 * f]];
+  return out;
+}
+
+// (name, triangle indices) per part with triangles, or one "skull" group.
+std::vector<std::pair<std::string, std::vector<std::size_t>>> Groups(const Mesh& m) {
+  std::vector<std::pair<std::string, std::vector<std::size_t>>> out;
+  std::size_t nf = m.num_faces();
+  if (!m.parts || !m.part_names || m.part_names->empty()) {
+    std::vector<std::size_t> all(nf);
+    for (std::size_t i = 0; i < nf; ++i) all[i] = i;
+    out.emplace_back("skull", std::move(all));
+    return out;
+  }
+  std::vector<uint8_t> labels = FaceParts(m);
+  for (std::size_t p = 0; p < m.part_names->size(); ++p) {
+    std::vector<std::size_t> sel;
+    for (std::size_t f = 0; f < nf; ++f)
+      if (labels[f] == p) sel.push_back(f);
+    if (!sel.empty()) out.emplace_back((*m.part_names)[p], std::move(sel));
+  }
+  return out;
+}
+
+std::string ToObj(const Mesh& m) {
+  std::string s = "# cranio skull mesh, millimetres, head frame (+x subject's left, +y up, +z anterior)\n";
+  char buf[96];
+  for (std::size_t i = 0; i < m.num_vertices(); ++i) {
+    int n = std::snprintf(buf, sizeof buf, "v %.9g %.9g %.9g\n", double(m.vertices[3 * i]), double(m.vertices[3 * i + 1]),
+                          double(m.vertices[3 * i + 2]));
+    s.append(buf, std::size_t(n));
+  }
+  for (const auto& g : Groups(m)) {
+    if (g.second.empty()) continue;  // Python drops empty join results
+    s += "o " + g.first + "\n";
+    for (std::size_t f : g.second) {
+      const uint32_t* t = &(*m.faces)[3 * f];
+      int n = std::snprintf(buf, sizeof buf, "f %lld %lld %lld\n", (long long)t[0] + 1, (long long)t[1] + 1, (long long)t[2] + 1);
+      s.append(buf, std::size_t(n));
+    }
+  }
+  return s;
+}
+
+std::string ToPly(const Mesh& m) {
+  const bool has_parts = bool(m.parts);
+  std::string h = "ply\nformat binary_little_endian 1.0\ncomment cranio skull mesh, millimetres, head frame\n";
+  if (has_parts) {
+    h += "comment part labels:";
+    if (m.part_names)
+      for (std::size_t i = 0; i < m.part_names->size(); ++i) h += " " + std::to_string(i) + "=" + (*m.part_names)[i];
+    h += "\n";
+  }
+  h += "element vertex " + std::to_string(m.num_vertices()) + "\nproperty float x\nproperty float y\nproperty float z\n";
+  if (has_parts) h += "property uchar part\n";
+  h += "element face " + std::to_string(m.num_faces()) + "\nproperty list uchar uint vertex_indices\nend_header\n";
+  std::string s = h;
+  s.reserve(h.size() + m.num_vertices() * 13 + m.num_faces() * 13);
+  for (std::size_t i = 0; i < m.num_vertices(); ++i) {
+    for (int c = 0; c < 3; ++c) PutLE(s, m.vertices[3 * i + c]);
+    if (has_parts) s.push_back(char((*m.parts)[i]));
+  }
+  for (std::size_t f = 0; f < m.num_faces(); ++f) {
+    s.push_back(char(3));
+    for (int c = 0; c < 3; ++c) PutLE(s, (*m.faces)[3 * f + c]);
+  }
+  return s;
+}
+
+std::string ToStl(const Mesh& m) {
+  std::string s = "cranio skull mesh, millimetres, head frame";
+  s.resize(80, ' ');
+  PutLE(s, uint32_t(m.num_faces()));
+  const float* v = m.vertices.data();
+  for (std::size_t f = 0; f < m.num_faces(); ++f) {
+    const uint32_t* t = &(*m.faces)[3 * f];
+    const float* a = v + 3 * t[0]; const float* b = v + 3 * t[1]; const float* c = v + 3 * t[2];
+    // float32 step by step in numpy's order (cross, then (x2+y2)+z2, sqrt, divide); the library is built
+    // with -ffp-contract=off so no step is fused into an FMA.
+    const float e1[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]};
+    const float e2[3] = {c[0] - a[0], c[1] - a[1], c[2] - a[2]};
+    const float n[3] = {e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]};
+    const float sq = (n[0] * n[0] + n[1] * n[1]) + n[2] * n[2];
+    float len = std::sqrt(sq);
+    for (int i = 0; i < 3; ++i) PutLE(s, len > 0 ? n[i] / len : 0.0f);
+    for (const float* p : {a, b, c})
+      for (int i = 0; i < 3; ++i) PutLE(s, p[i]);
+    PutLE(s, uint16_t(0));
+  }
+  return s;
+}
+
+}  // namespace
+
+std::string Mesh::ToBytes(const std::string& format) const {
+  if (num_faces() && (faces->size() % 3 || vertices.size() % 3))
+    throw Error(ErrorCode::kInvalidArgument, "mesh: vertices/faces are not multiples of 3");
+  for (std::size_t i = 0; faces && i < faces->size(); ++i)
+    if ((*faces)[i] >= num_vertices()) throw Error(ErrorCode::kInvalidArgument, "mesh: face index out of range");
+  if (parts && parts->size() != num_vertices()) throw Error(ErrorCode::kInvalidArgument, "mesh: parts must be [V]");
+  if (format == "obj") return ToObj(*this);
+  if (format == "ply") return ToPly(*this);
+  if (format == "stl") return ToStl(*this);
+  throw Error(ErrorCode::kInvalidArgument, "unknown mesh format '" + format + "' (use one of obj, ply, stl)");
+}
+
+Mesh Mesh::Part(int label) const {
+  if (!parts) throw Error(ErrorCode::kInvalidArgument, "mesh has no part labels");
+  std::vector<uint8_t> labels = FaceParts(*this);
+  std::vector<int64_t> remap(num_vertices(), -1);
+  std::vector<std::size_t> sel;
+  for (std::size_t f = 0; f < labels.size(); ++f)
+    if (labels[f] == label) {
+      sel.push_back(f);
+      for (int c = 0; c < 3; ++c) remap[(*faces)[3 * f + c]] = 0;
+    }
+  Mesh out;
+  auto new_parts = std::make_shared<std::vector<uint8_t>>();
+  int64_t next = 0;
+  for (std::size_t v = 0; v < remap.size(); ++v)
+    if (remap[v] == 0) {
+      remap[v] = next++;
+      out.vertices.insert(out.vertices.end(), &vertices[3 * v], &vertices[3 * v] + 3);
+      new_parts->push_back((*parts)[v]);
+    }
+  auto new_faces = std::make_shared<std::vector<uint32_t>>();
+  new_faces->reserve(sel.size() * 3);
+  for (std::size_t f : sel)
+    for (int c = 0; c < 3; ++c) new_faces->push_back(uint32_t(remap[(*faces)[3 * f + c]]));
+  out.faces = new_faces;
+  out.parts = new_parts;
+  out.part_names = part_names;  // full names, so labels keep their meaning
+  return out;
+}
+
+std::vector<std::pair<std::string, Mesh>> Mesh::SplitParts() const {
+  std::vector<std::pair<std::string, Mesh>> out;
+  if (!parts || !part_names) return out;
+  std::vector<uint8_t> labels = FaceParts(*this);
+  for (std::size_t p = 0; p < part_names->size(); ++p)
+    if (std::find(labels.begin(), labels.end(), uint8_t(p)) != labels.end())
+      out.emplace_back((*part_names)[p], Part(int(p)));
+  return out;
+}
+
+void Mesh::Save(const std::string& path) const {
+  std::size_t dot = path.find_last_of('.');
+  std::size_t slash = path.find_last_of('/');
+  std::string ext = (dot == std::string::npos || (slash != std::string::npos && dot < slash)) ? "" : path.substr(dot + 1);
+  for (char& c : ext) c = char(std::tolower(static_cast<unsigned char>(c)));
+  if (ext != "obj" && ext != "ply" && ext != "stl")
+    throw Error(ErrorCode::kInvalidArgument, path + ": unknown mesh format '" + ext + "' (use one of obj, ply, stl)");
+  std::string data = ToBytes(ext);
+  std::string tmp = path + ".partial";
+  FILE* f = std::fopen(tmp.c_str(), "wb");
+  if (!f) throw Error(ErrorCode::kRuntime, tmp + ": cannot open for writing (" + std::strerror(errno) + ")");
+  bool ok = std::fwrite(data.data(), 1, data.size(), f) == data.size();
+  ok = (std::fclose(f) == 0) && ok;
+  if (!ok || std::rename(tmp.c_str(), path.c_str()) != 0) {
+    std::remove(tmp.c_str());
+    throw Error(ErrorCode::kRuntime, path + ": write failed (" + std::strerror(errno) + ")");
+  }
+}
+
+}  // namespace cranio

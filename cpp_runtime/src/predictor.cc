@@ -1,0 +1,184 @@
+// The photo -> skull pipeline: prepare image, detect, landmark, fit, regress, decode (same order and
+// batching as sdk/cranio/predictor.py, so the same tensors reach the same graphs).
+#include <chrono>
+#include <cmath>
+#include <cstring>
+#include <sstream>
+
+#include "bundle.h"
+#include "stages.h"
+
+namespace cranio {
+
+const char* Version() { return "0.1.0"; }
+const char* OnnxRuntimeVersion() { return OrtGetApiBase()->GetVersionString(); }
+
+namespace {
+[[noreturn]] void BadConfig(const std::string& m) { throw Error(ErrorCode::kInvalidArgument, "PredictorConfig: " + m); }
+
+bool ThresholdOk(float v) { return v < 0 || (std::isfinite(v) && v <= 1.0f); }
+
+double Ms(std::chrono::steady_clock::time_point a, std::chrono::steady_clock::time_point b) {
+  return std::chrono::duration<double, std::milli>(b - a).count();
+}
+}  // namespace
+
+void PredictorConfig::Validate() const {
+  if (bundle_path.empty()) BadConfig("bundle_path is empty");
+  if (num_threads < 1) BadConfig("num_threads must be an integer >= 1, got " + std::to_string(num_threads));
+  if (std::isnan(score_threshold) || !ThresholdOk(score_threshold))
+    BadConfig("score_threshold must be in [0, 1] (or < 0 for the bundle's default), got " + std::to_string(score_threshold));
+  if (std::isnan(presence_threshold) || !ThresholdOk(presence_threshold))
+    BadConfig("presence_threshold must be in [0, 1] (or < 0 for the bundle's default), got " + std::to_string(presence_threshold));
+  if (max_faces < 0) BadConfig("max_faces must be >= 1 (or 0 for all faces), got " + std::to_string(max_faces));
+  if (!(sex >= 0.0f && sex <= 1.0f)) BadConfig("sex must be in [0, 1] (1 male, 0 female, 0.5 unknown), got " + std::to_string(sex));
+}
+
+std::string PredictorConfig::ToString() const {
+  std::ostringstream s;
+  s << "PredictorConfig(bundle_path=\"" << bundle_path << "\", num_threads=" << num_threads
+    << ", score_threshold=" << score_threshold << ", presence_threshold=" << presence_threshold
+    << ", max_faces=" << max_faces << ", full_range=" << (full_range ? "true" : "false") << ", sex=" << sex << ")";
+  return s.str();
+}
+
+struct Predictor::Impl {
+  PredictorConfig config;
+  BundleInfo info;
+  std::unique_ptr<Detector> detector;
+  std::unique_ptr<Landmarker> landmarker;
+  std::unique_ptr<FaceFitter> face_fit;
+  std::unique_ptr<SkullRegressor> regressor;
+  std::unique_ptr<SkullDecoder> decoder;
+  std::shared_ptr<const std::vector<uint32_t>> skull_faces;
+  std::shared_ptr<const std::vector<uint8_t>> skull_parts;
+  std::shared_ptr<const std::vector<std::string>> part_names;
+};
+
+Predictor::Predictor(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+Predictor::~Predictor() = default;
+const PredictorConfig& Predictor::config() const { return impl_->config; }
+const BundleInfo& Predictor::bundle_info() const { return impl_->info; }
+
+std::unique_ptr<Predictor> Predictor::Create(const PredictorConfig& config) {
+  config.Validate();
+  auto impl = std::make_unique<Impl>();
+  Bundle bundle = LoadBundle(config.bundle_path);
+  impl->config = config;
+  if (config.score_threshold < 0) impl->config.score_threshold = bundle.info.detection_score;
+  if (config.presence_threshold < 0) impl->config.presence_threshold = bundle.info.presence;
+  const std::string det = config.full_range ? "detector_full" : "detector";
+  if (!bundle.models.count(det))
+    throw Error(ErrorCode::kBundle, bundle.info.path + ": bundle has no model '" + det + "' (needed for full_range)");
+  const int t = config.num_threads;
+  impl->detector = std::make_unique<Detector>(bundle, det, t);
+  impl->landmarker = std::make_unique<Landmarker>(bundle, t);
+  impl->face_fit = std::make_unique<FaceFitter>(bundle, t);
+  impl->regressor = std::make_unique<SkullRegressor>(bundle, t);
+  impl->decoder = std::make_unique<SkullDecoder>(bundle, t);
+  const RawArray& f = bundle.arrays.at("skull_faces");
+  auto faces = std::make_shared<std::vector<uint32_t>>(f.bytes.size() / 4);
+  for (std::size_t i = 0; i < faces->size(); ++i) {
+    const uint8_t* p = &f.bytes[4 * i];
+    (*faces)[i] = uint32_t(p[0]) | uint32_t(p[1]) << 8 | uint32_t(p[2]) << 16 | uint32_t(p[3]) << 24;
+  }
+  impl->skull_faces = faces;
+  impl->skull_parts = std::make_shared<std::vector<uint8_t>>(bundle.arrays.at("skull_parts").bytes);
+  impl->part_names = std::make_shared<std::vector<std::string>>(bundle.info.part_names);
+  impl->info = std::move(bundle.info);
+  return std::unique_ptr<Predictor>(new Predictor(std::move(impl)));
+}
+
+BundleInfo InspectBundle(const std::string& bundle_path) {
+  Bundle bundle = LoadBundle(bundle_path);
+  for (ModelInfo& mi : bundle.info.models) {
+    Model model(bundle, mi.name, 1);  // validates I/O names, dtypes and fixed dims against ONNX Runtime
+    mi.license = model.Metadata("license");
+    mi.version = model.Metadata("version");
+    mi.description = model.Metadata("description");
+  }
+  return std::move(bundle.info);
+}
+
+std::vector<Face> Predictor::Predict(const ImageView& image, StageTimings* timings) const {
+  using clock = std::chrono::steady_clock;
+  const Impl& p = *impl_;
+  StageTimings tm;
+  auto t0 = clock::now();
+  PreparedImage img = PrepareImage(image);
+  auto t1 = clock::now();
+  tm.prepare = Ms(t0, t1);
+  Detections det = p.detector->Run(img, p.config.score_threshold);
+  auto t2 = clock::now();
+  tm.detector = Ms(t1, t2);
+  int n = det.n;
+  if (p.config.max_faces > 0 && n > p.config.max_faces) n = p.config.max_faces;
+  std::vector<Face> faces;
+  if (n == 0) {
+    tm.total = Ms(t0, clock::now());
+    if (timings) *timings = tm;
+    return faces;
+  }
+  LandmarkResult lm = p.landmarker->Run(img, det.rois.data(), n);
+  auto t3 = clock::now();
+  tm.landmarker = Ms(t2, t3);
+  // Faces whose landmark presence is below the threshold are dropped before fitting.
+  std::vector<int> keep;
+  for (int i = 0; i < n; ++i)
+    if (lm.presence[i] >= p.config.presence_threshold) keep.push_back(i);
+  const int m = int(keep.size());
+  if (m == 0) {
+    tm.total = Ms(t0, clock::now());
+    if (timings) *timings = tm;
+    return faces;
+  }
+  const std::size_t L = std::size_t(kNumLandmarks) * 3;
+  std::vector<float> kept_lm(std::size_t(m) * L);
+  for (int j = 0; j < m; ++j) std::memcpy(&kept_lm[j * L], &lm.landmarks[keep[j] * L], L * sizeof(float));
+  FitResult fit = p.face_fit->Run(kept_lm.data(), m);
+  auto t4 = clock::now();
+  tm.face_fit = Ms(t3, t4);
+  int nc = 0, nv = 0;
+  std::vector<float> coeffs = p.regressor->Run(fit.shape, m, fit.num_shape, p.config.sex, &nc);
+  auto t5 = clock::now();
+  tm.skull_regressor = Ms(t4, t5);
+  std::vector<float> verts = p.decoder->Run(coeffs, m, nc, fit.jaw, &nv);
+  auto t6 = clock::now();
+  tm.skull_decoder = Ms(t5, t6);
+  if (std::size_t(nv) != p.skull_parts->size())
+    throw Error(ErrorCode::kRuntime, "skull_decoder: produced " + std::to_string(nv) + " vertices but skull_parts has " +
+                                         std::to_string(p.skull_parts->size()));
+
+  // Image-space outputs back to original pixels (contract "Huge images": multiply by k in float32).
+  const float k = float(img.k);
+  faces.resize(std::size_t(m));
+  for (int j = 0; j < m; ++j) {
+    const int i = keep[j];
+    Face& f = faces[j];
+    for (int c = 0; c < 4; ++c) f.box[c] = det.boxes[i * 4 + c] * k;
+    f.score = det.scores[i];
+    for (int c = 0; c < 12; ++c) f.keypoints[c] = det.keypoints[i * 12 + c] * k;
+    f.landmarks.assign(&lm.landmarks[i * L], &lm.landmarks[i * L] + L);
+    if (img.k != 1) for (float& v : f.landmarks) v *= k;
+    f.presence = lm.presence[i];
+    FaceParams& fp = f.face_params;
+    fp.shape.assign(&fit.shape[j * fit.num_shape], &fit.shape[j * fit.num_shape] + fit.num_shape);
+    fp.expression.assign(&fit.expression[j * fit.num_expression], &fit.expression[j * fit.num_expression] + fit.num_expression);
+    fp.jaw = fit.jaw[j];
+    for (int c = 0; c < 3; ++c) {
+      fp.rotation[c] = fit.rotation[j * 3 + c];
+      fp.translation[c] = fit.translation[j * 3 + c] * k;
+    }
+    fp.scale = fit.scale[j] * k;
+    f.skull_coeffs.assign(&coeffs[j * nc], &coeffs[j * nc] + nc);
+    f.skull.vertices.assign(&verts[std::size_t(j) * nv * 3], &verts[std::size_t(j) * nv * 3] + std::size_t(nv) * 3);
+    f.skull.faces = p.skull_faces;
+    f.skull.parts = p.skull_parts;
+    f.skull.part_names = p.part_names;
+  }
+  tm.total = Ms(t0, clock::now());
+  if (timings) *timings = tm;
+  return faces;
+}
+
+}  // namespace cranio

@@ -1,0 +1,131 @@
+// JSON text exactly as Python's json.dumps writes it (float repr, ", "/": " separators, indent=N with
+// "," item separators, ensure_ascii=False escaping), so the C++ CLI's files equal the Python CLI's byte
+// for byte. Header-only so cranio-cli can use it over the shared library.
+#pragma once
+
+#include <charconv>
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <stdexcept>
+#include <string>
+
+#include <nlohmann/json.hpp>
+
+namespace cranio {
+namespace pyjson {
+
+using Json = nlohmann::ordered_json;
+
+// repr(float): shortest round-trip digits; exponent form when the decimal exponent is < -4 or >= 16
+// ("1e-05", "1.5e+16"), otherwise fixed with at least one fractional digit ("3.0").
+inline std::string FloatRepr(double v) {
+  if (std::isnan(v) || std::isinf(v)) throw std::invalid_argument("Out of range float values are not JSON compliant");
+  if (v == 0) return std::signbit(v) ? "-0.0" : "0.0";
+  char buf[64];
+  auto res = std::to_chars(buf, buf + sizeof buf, v, std::chars_format::scientific);
+  std::string s(buf, res.ptr);
+  std::string sign;
+  if (s[0] == '-') { sign = "-"; s.erase(0, 1); }
+  std::size_t e = s.find('e');
+  int exp10 = std::atoi(s.c_str() + e + 1);
+  std::string digits;
+  for (std::size_t i = 0; i < e; ++i)
+    if (s[i] != '.') digits += s[i];
+  const int decpt = exp10 + 1;  // digits d1 d2 ... with the point after decpt digits
+  std::string out;
+  if (decpt <= -4 || decpt > 16) {
+    out = digits.substr(0, 1);
+    if (digits.size() > 1) out += "." + digits.substr(1);
+    char eb[16];
+    std::snprintf(eb, sizeof eb, "e%c%02d", exp10 < 0 ? '-' : '+', std::abs(exp10));
+    out += eb;
+  } else if (decpt <= 0) {
+    out = "0." + std::string(std::size_t(-decpt), '0') + digits;
+  } else if (std::size_t(decpt) >= digits.size()) {
+    out = digits + std::string(std::size_t(decpt) - digits.size(), '0') + ".0";
+  } else {
+    out = digits.substr(0, std::size_t(decpt)) + "." + digits.substr(std::size_t(decpt));
+  }
+  return sign + out;
+}
+
+inline void String(std::string& o, const std::string& s) {
+  o += '"';
+  for (unsigned char c : s) {
+    switch (c) {
+      case '"': o += "\\\""; break;
+      case '\\': o += "\\\\"; break;
+      case '\n': o += "\\n"; break;
+      case '\r': o += "\\r"; break;
+      case '\t': o += "\\t"; break;
+      case '\b': o += "\\b"; break;
+      case '\f': o += "\\f"; break;
+      default:
+        if (c < 0x20) {
+          char b[8];
+          std::snprintf(b, sizeof b, "\\u%04x", c);
+          o += b;
+        } else {
+          o += char(c);
+        }
+    }
+  }
+  o += '"';
+}
+
+inline void Dump(std::string& o, const Json& j, int indent, int level) {
+  auto newline = [&](int lvl) {
+    o += '\n';
+    o.append(std::size_t(indent) * std::size_t(lvl), ' ');
+  };
+  switch (j.type()) {
+    case Json::value_t::null: o += "null"; return;
+    case Json::value_t::boolean: o += j.get<bool>() ? "true" : "false"; return;
+    case Json::value_t::number_integer: o += std::to_string(j.get<int64_t>()); return;
+    case Json::value_t::number_unsigned: o += std::to_string(j.get<uint64_t>()); return;
+    case Json::value_t::number_float: o += FloatRepr(j.get<double>()); return;
+    case Json::value_t::string: String(o, j.get_ref<const std::string&>()); return;
+    case Json::value_t::array: {
+      if (j.empty()) { o += "[]"; return; }
+      o += '[';
+      bool first = true;
+      for (const auto& v : j) {
+        if (!first) o += indent >= 0 ? "," : ", ";
+        if (indent >= 0) newline(level + 1);
+        Dump(o, v, indent, level + 1);
+        first = false;
+      }
+      if (indent >= 0) newline(level);
+      o += ']';
+      return;
+    }
+    case Json::value_t::object: {
+      if (j.empty()) { o += "{}"; return; }
+      o += '{';
+      bool first = true;
+      for (auto it = j.begin(); it != j.end(); ++it) {
+        if (!first) o += indent >= 0 ? "," : ", ";
+        if (indent >= 0) newline(level + 1);
+        String(o, it.key());
+        o += ": ";
+        Dump(o, it.value(), indent, level + 1);
+        first = false;
+      }
+      if (indent >= 0) newline(level);
+      o += '}';
+      return;
+    }
+    default: throw std::invalid_argument("value is not JSON serializable");
+  }
+}
+
+// json.dumps(value, indent=indent) with indent < 0 meaning None.
+inline std::string Dumps(const Json& j, int indent = -1) {
+  std::string o;
+  Dump(o, j, indent, 0);
+  return o;
+}
+
+}  // namespace pyjson
+}  // namespace cranio

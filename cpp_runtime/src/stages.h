@@ -1,0 +1,72 @@
+// The pipeline's stages, one per ONNX model (docs/contract.md "ONNX models in a bundle"). Each feeds
+// and fetches tensors by the contract's names; all numeric work is inside the graphs.
+#pragma once
+
+#include <vector>
+
+#include "model.h"
+
+namespace cranio {
+
+struct Detections {
+  int n = 0;
+  std::vector<float> boxes, keypoints, scores, rois;  // [n,4] [n,6,2] [n] [n,2,3]
+};
+
+class Detector {
+ public:
+  Detector(const Bundle& b, const std::string& key, int threads) : model_(b, key, threads) {}
+  Detections Run(const PreparedImage& image, float score_threshold) const;
+ private:
+  Model model_;
+};
+
+struct LandmarkResult {
+  int n = 0;
+  std::vector<float> landmarks, presence;  // [n,468,3] [n]
+};
+
+class Landmarker {
+ public:
+  Landmarker(const Bundle& b, int threads) : model_(b, "landmarker", threads) {}
+  // rois: the first n detector rois [n,2,3].
+  LandmarkResult Run(const PreparedImage& image, const float* rois, int n) const;
+ private:
+  Model model_;
+};
+
+struct FitResult {
+  int n = 0, num_shape = 0, num_expression = 0;
+  std::vector<float> shape, expression, jaw, rotation, translation, scale;
+};
+
+class FaceFitter {
+ public:
+  FaceFitter(const Bundle& b, int threads) : model_(b, "face_fit", threads) {}
+  FitResult Run(const float* landmarks, int n) const;  // landmarks [n,468,3]
+ private:
+  Model model_;
+};
+
+class SkullRegressor {
+ public:
+  SkullRegressor(const Bundle& b, int threads) : model_(b, "skull_regressor", threads) {}
+  // returns [n, C] coefficients
+  std::vector<float> Run(const std::vector<float>& shape, int n, int num_shape, float sex, int* num_coeffs) const;
+ private:
+  Model model_;
+};
+
+class SkullDecoder {
+ public:
+  SkullDecoder(const Bundle& b, int threads) : model_(b, "skull_decoder", threads) {}
+  // returns [n, V, 3] vertices
+  std::vector<float> Run(const std::vector<float>& coeffs, int n, int num_coeffs, const std::vector<float>& jaw,
+                         int* num_vertices) const;
+ private:
+  Model model_;
+};
+
+constexpr int kNumLandmarks = 468;
+
+}  // namespace cranio

@@ -1,0 +1,264 @@
+// Bundle loader: the fixture bundle loads; every tamper case fails with a message naming file and problem.
+#include <gtest/gtest.h>
+
+#include "bundle.h"
+#include "test_util.h"
+
+using namespace cranio_test;
+using cranio::Error;
+using cranio::ErrorCode;
+
+namespace {
+
+// Runs LoadBundle and returns the error message ("" if it loaded).
+std::string LoadError(const fs::path& p) {
+  try {
+    cranio::LoadBundle(p.string());
+    return "";
+  } catch (const Error& e) {
+    EXPECT_EQ(e.code(), ErrorCode::kBundle) << e.what();
+    return e.what();
+  }
+}
+
+#define EXPECT_HAS(msg, part) EXPECT_NE(std::string(msg).find(part), std::string::npos) << "message: " << (msg)
+
+}  // namespace
+
+TEST(Bundle, FixtureLoads) {
+  BundleCopy b;
+  cranio::Bundle bundle = cranio::LoadBundle(b.path().string());
+  EXPECT_EQ(bundle.info.name, "test-fixture");
+  EXPECT_EQ(bundle.info.schema_version, 1);
+  EXPECT_EQ(bundle.info.part_names.size(), 4u);
+  for (const char* k : {"detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder"})
+    EXPECT_TRUE(bundle.models.count(k)) << k;
+  EXPECT_EQ(bundle.arrays.at("skull_parts").bytes.size(), size_t(bundle.arrays.at("skull_parts").shape[0]));
+  EXPECT_GT(bundle.info.total_bytes, 0u);
+  // Loading through the manifest path works too.
+  EXPECT_EQ(LoadError(b.path() / "manifest.json"), "");
+}
+
+TEST(Bundle, MemorySourceLoads) {
+  BundleCopy b;
+  std::map<std::string, std::vector<uint8_t>> files;
+  for (const auto& e : fs::directory_iterator(b.path())) files[e.path().filename().string()] = ReadBytes(e.path());
+  auto src = cranio::MemorySource("memory", files);
+  EXPECT_EQ(cranio::LoadBundle(*src).info.name, "test-fixture");
+}
+
+TEST(Bundle, MissingPathAndManifest) {
+  EXPECT_HAS(LoadError("/nonexistent/bundle"), "bundle not found");
+  BundleCopy b;
+  fs::remove(b.path() / "manifest.json");
+  EXPECT_HAS(LoadError(b.path()), "manifest.json: missing");
+}
+
+TEST(Bundle, ZipIsRefusedClearly) {
+  BundleCopy b;
+  fs::path z = b.path().parent_path() / "b.zip";
+  WriteBytes(z, {'P', 'K', 3, 4});
+  EXPECT_HAS(LoadError(z), "zip bundles are not supported by the C++ runtime");
+}
+
+TEST(Bundle, InvalidJsonAndSchema) {
+  BundleCopy b;
+  WriteBytes(b.path() / "manifest.json", {'{', '"', 'a'});
+  EXPECT_HAS(LoadError(b.path()), "not valid UTF-8 JSON");
+  WriteBytes(b.path() / "manifest.json", {'[', ']'});
+  EXPECT_HAS(LoadError(b.path()), "must be a JSON object");
+  BundleCopy c;
+  ojson m = c.Manifest();
+  m["schema"] = "other";
+  c.SetManifest(m);
+  EXPECT_HAS(LoadError(c.path()), "expected 'cranio.bundle'");
+  m["schema"] = "cranio.bundle";
+  m["schema_version"] = 2;
+  c.SetManifest(m);
+  EXPECT_HAS(LoadError(c.path()), "schema_version 2 is not supported");
+  m["schema_version"] = 1;
+  m.erase("models");
+  c.SetManifest(m);
+  EXPECT_HAS(LoadError(c.path()), "'models' is missing");
+}
+
+TEST(Bundle, ThresholdsAndUnits) {
+  BundleCopy b;
+  ojson m = b.Manifest();
+  m["thresholds"]["presence"] = 1.5;
+  b.SetManifest(m);
+  EXPECT_HAS(LoadError(b.path()), "thresholds must map names to numbers in [0, 1]");
+  m["thresholds"]["presence"] = 0.5;
+  m["units"] = "cm";
+  b.SetManifest(m);
+  EXPECT_HAS(LoadError(b.path()), "units \"cm\" unsupported");
+}
+
+TEST(Bundle, UnsafePathsAreRefused) {
+  for (const char* bad : {"../evil.onnx", "/etc/passwd", "a/../../b", "C:/x.onnx", "a\\b.onnx", "./x", "dir/"}) {
+    BundleCopy b;
+    ojson m = b.Manifest();
+    m["files"][0]["path"] = bad;
+    b.SetManifest(m);
+    EXPECT_HAS(LoadError(b.path()), "unsafe path") << bad;
+  }
+}
+
+TEST(Bundle, SymlinkOutsideBundleIsRefused) {
+  BundleCopy b;
+  ojson m = b.Manifest();
+  std::string rel = m["files"][0]["path"];
+  fs::path outside = b.path().parent_path() / "outside.bin";
+  fs::copy_file(b.path() / rel, outside);
+  fs::remove(b.path() / rel);
+  fs::create_symlink(outside, b.path() / rel);
+  EXPECT_HAS(LoadError(b.path()), "resolves outside the bundle directory");
+}
+
+TEST(Bundle, ChecksumSizeAndMissingFile) {
+  {
+    BundleCopy b;
+    auto bytes = ReadBytes(b.path() / "skull_faces.u32");
+    bytes[5] ^= 0x40;  // same size, different content
+    WriteBytes(b.path() / "skull_faces.u32", bytes);
+    std::string e = LoadError(b.path());
+    EXPECT_HAS(e, "skull_faces.u32: SHA-256 mismatch");
+    EXPECT_HAS(e, "tampered or corrupt");
+  }
+  {
+    BundleCopy b;
+    auto bytes = ReadBytes(b.path() / "face_fit.onnx");
+    bytes.resize(bytes.size() / 2);
+    WriteBytes(b.path() / "face_fit.onnx", bytes);
+    EXPECT_HAS(LoadError(b.path()), "face_fit.onnx: is " + std::to_string(bytes.size()) + " bytes, manifest says");
+  }
+  {
+    BundleCopy b;
+    fs::remove(b.path() / "landmarker.onnx");
+    EXPECT_HAS(LoadError(b.path()), "landmarker.onnx: listed in the manifest but missing");
+  }
+  {
+    BundleCopy b;
+    auto bytes = ReadBytes(b.path() / "skull_parts.u8");
+    bytes.push_back(0);  // larger than the manifest says: refused before reading it all
+    WriteBytes(b.path() / "skull_parts.u8", bytes);
+    EXPECT_HAS(LoadError(b.path()), "more than expected");
+  }
+  {
+    BundleCopy b;
+    ojson m = b.Manifest();
+    m["files"][0]["sha256"] = "ABC";
+    b.SetManifest(m);
+    EXPECT_HAS(LoadError(b.path()), "must be 64 lowercase hex digits");
+  }
+  {
+    BundleCopy b;
+    ojson m = b.Manifest();
+    m["files"].push_back(m["files"][0]);
+    b.SetManifest(m);
+    EXPECT_HAS(LoadError(b.path()), "duplicate path");
+  }
+}
+
+TEST(Bundle, ModelsAndArraysMustBeListedAndConsistent) {
+  {
+    BundleCopy b;
+    ojson m = b.Manifest();
+    ojson files = ojson::array();
+    for (auto& f : m["files"])
+      if (f["path"] != "skull_decoder.onnx") files.push_back(f);
+    m["files"] = files;
+    b.SetManifest(m);
+    EXPECT_HAS(LoadError(b.path()), "is not listed in 'files' (so it is not checksummed)");
+  }
+  {
+    BundleCopy b;
+    ojson m = b.Manifest();
+    m["models"].erase("face_fit");
+    b.SetManifest(m);
+    EXPECT_HAS(LoadError(b.path()), "model 'face_fit' is required but missing");
+  }
+  {
+    BundleCopy b;
+    ojson m = b.Manifest();
+    m["arrays"]["skull_faces"]["shape"][0] = m["arrays"]["skull_faces"]["shape"][0].get<int>() + 1;
+    b.SetManifest(m);
+    EXPECT_HAS(LoadError(b.path()), "skull_faces.u32: is ");
+  }
+  {
+    BundleCopy b;
+    ojson m = b.Manifest();
+    m["arrays"]["skull_parts"]["dtype"] = "float64";
+    b.SetManifest(m);
+    EXPECT_HAS(LoadError(b.path()), "dtype \"float64\" is not one of");
+  }
+  {
+    BundleCopy b;
+    ojson m = b.Manifest();
+    m["arrays"]["skull_faces"]["shape"] = ojson::array({-1, 3});
+    b.SetManifest(m);
+    EXPECT_HAS(LoadError(b.path()), "shape must be a list of non-negative integers");
+  }
+  {
+    BundleCopy b;
+    ojson m = b.Manifest();
+    m["models"]["detector"]["inputs"][0]["dtype"] = "int64";
+    b.SetManifest(m);
+    EXPECT_HAS(LoadError(b.path()), "is not one of [float32, uint32, uint8]");
+  }
+}
+
+TEST(Bundle, SkullTopologyIsChecked) {
+  BundleCopy b;
+  auto bytes = ReadBytes(b.path() / "skull_faces.u32");
+  bytes[0] = 0xFF; bytes[1] = 0xFF; bytes[2] = 0x00; bytes[3] = 0x00;  // index 65535: out of range
+  WriteBytes(b.path() / "skull_faces.u32", bytes);
+  b.RefreshChecksum("skull_faces.u32");
+  EXPECT_HAS(LoadError(b.path()), "skull_faces: index 65535 out of range");
+  BundleCopy c;
+  auto parts = ReadBytes(c.path() / "skull_parts.u8");
+  parts[0] = 9;
+  WriteBytes(c.path() / "skull_parts.u8", parts);
+  c.RefreshChecksum("skull_parts.u8");
+  EXPECT_HAS(LoadError(c.path()), "skull_parts: label 9 has no entry in part_names");
+}
+
+TEST(Bundle, ModelIoIsCheckedAgainstOnnxRuntime) {
+  {
+    BundleCopy b;
+    ojson m = b.Manifest();
+    m["models"]["face_fit"]["inputs"][0]["name"] = "points";
+    b.SetManifest(m);
+    cranio::PredictorConfig cfg;
+    cfg.bundle_path = b.path().string();
+    try {
+      cranio::Predictor::Create(cfg);
+      FAIL() << "expected an error";
+    } catch (const Error& e) {
+      EXPECT_HAS(e.what(), "face_fit.onnx: inputs are ['landmarks'] in the ONNX model but ['points'] in the manifest");
+    }
+  }
+  {
+    BundleCopy b;
+    ojson m = b.Manifest();
+    m["models"]["landmarker"]["inputs"][1]["dtype"] = "uint8";
+    b.SetManifest(m);
+    cranio::PredictorConfig cfg;
+    cfg.bundle_path = b.path().string();
+    EXPECT_THROW(cranio::Predictor::Create(cfg), Error);
+  }
+  {
+    // A model file that is not ONNX at all (checksum refreshed): ONNX Runtime's refusal is reported.
+    BundleCopy b;
+    WriteBytes(b.path() / "skull_regressor.onnx", {'n', 'o', 't', ' ', 'o', 'n', 'n', 'x'});
+    b.RefreshChecksum("skull_regressor.onnx");
+    cranio::PredictorConfig cfg;
+    cfg.bundle_path = b.path().string();
+    try {
+      cranio::Predictor::Create(cfg);
+      FAIL() << "expected an error";
+    } catch (const Error& e) {
+      EXPECT_HAS(e.what(), "skull_regressor.onnx: ONNX Runtime cannot load model 'skull_regressor'");
+    }
+  }
+}

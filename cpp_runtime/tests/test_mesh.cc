@@ -1,0 +1,108 @@
+// Mesh writers produce the Python runtime's exact bytes (expected strings written from sdk/cranio/mesh.py).
+#include <gtest/gtest.h>
+
+#include <cstring>
+#include <filesystem>
+
+#include "cranio/cranio.h"
+#include "pyjson.h"
+#include "sha256.h"
+
+namespace {
+
+cranio::Mesh Tetra() {
+  cranio::Mesh m;
+  m.vertices = {0.f, 0.f, 0.f, 1.5f, 0.f, 0.f, 0.f, 2.25f, 0.f, 0.1f, 0.2f, 3.f};
+  m.faces = std::make_shared<std::vector<uint32_t>>(std::vector<uint32_t>{0, 2, 1, 0, 1, 3, 2, 3, 1});
+  m.parts = std::make_shared<std::vector<uint8_t>>(std::vector<uint8_t>{0, 0, 1, 1});
+  m.part_names = std::make_shared<std::vector<std::string>>(std::vector<std::string>{"cranium", "mandible"});
+  return m;
+}
+
+}  // namespace
+
+TEST(Mesh, ObjMatchesPythonWriter) {
+  std::string obj = Tetra().ToBytes("obj");
+  EXPECT_EQ(obj,
+            "# cranio skull mesh, millimetres, head frame (+x subject's left, +y up, +z anterior)\n"
+            "v 0 0 0\nv 1.5 0 0\nv 0 2.25 0\nv 0.100000001 0.200000003 3\n"
+            "o cranium\nf 1 3 2\nf 1 2 4\no mandible\nf 3 4 2\n");
+}
+
+TEST(Mesh, PlyAndStlLayout) {
+  cranio::Mesh m = Tetra();
+  std::string ply = m.ToBytes("ply");
+  const std::string head =
+      "ply\nformat binary_little_endian 1.0\ncomment cranio skull mesh, millimetres, head frame\n"
+      "comment part labels: 0=cranium 1=mandible\nelement vertex 4\nproperty float x\nproperty float y\n"
+      "property float z\nproperty uchar part\nelement face 3\nproperty list uchar uint vertex_indices\nend_header\n";
+  ASSERT_EQ(ply.substr(0, head.size()), head);
+  EXPECT_EQ(ply.size(), head.size() + 4 * 13 + 3 * 13);
+  float y2;
+  std::memcpy(&y2, ply.data() + head.size() + 2 * 13 + 4, 4);
+  EXPECT_EQ(y2, 2.25f);
+  EXPECT_EQ(uint8_t(ply[head.size() + 3 * 13 + 12]), 1);  // part of vertex 3
+  // Whole files: SHA-256 of sdk/cranio/mesh.py's output for the same mesh.
+  EXPECT_EQ(cranio::Sha256Hex(ply.data(), ply.size()), "6a26efd7ec532680866f8f21f3b78ae1026c2add1bea4a141d7ddc2cb70b7b61");
+  std::string stl = m.ToBytes("stl");
+  ASSERT_EQ(stl.size(), 84u + 3 * 50);
+  EXPECT_EQ(stl.substr(0, 42), "cranio skull mesh, millimetres, head frame");
+  uint32_t n;
+  std::memcpy(&n, stl.data() + 80, 4);
+  EXPECT_EQ(n, 3u);
+  float normal[3];
+  std::memcpy(normal, stl.data() + 84, 12);  // face (0, 2, 1) lies in z = 0, wound clockwise from +z
+  EXPECT_EQ(normal[0], 0.f);
+  EXPECT_EQ(normal[1], 0.f);
+  EXPECT_EQ(normal[2], -1.f);
+  EXPECT_EQ(cranio::Sha256Hex(stl.data(), stl.size()), "d0ee07300d69b2e8865d8c5dc2b5b42d646c86dde4afd1cf50b5daf2c328b967");
+}
+
+TEST(Mesh, PartsAreReindexedLikePython) {
+  cranio::Mesh m = Tetra();
+  auto parts = m.SplitParts();
+  ASSERT_EQ(parts.size(), 2u);
+  EXPECT_EQ(parts[0].first, "cranium");
+  EXPECT_EQ(parts[0].second.num_vertices(), 4u);  // triangles 0 and 1 (first vertex 0) use all 4 vertices
+  EXPECT_EQ(*parts[0].second.faces, (std::vector<uint32_t>{0, 2, 1, 0, 1, 3}));
+  EXPECT_EQ(parts[1].first, "mandible");
+  const cranio::Mesh& md = parts[1].second;  // triangle (2, 3, 1) -> (1, 2, 0)
+  EXPECT_EQ(*md.faces, (std::vector<uint32_t>{1, 2, 0}));
+  EXPECT_EQ(*md.parts, (std::vector<uint8_t>{0, 1, 1}));
+  EXPECT_EQ(md.vertices[0], 1.5f);
+}
+
+TEST(Mesh, SaveIsAtomicAndChecksFormat) {
+  auto dir = std::filesystem::temp_directory_path() / "cranio_mesh_test";
+  std::filesystem::create_directories(dir);
+  cranio::Mesh m = Tetra();
+  m.Save((dir / "t.obj").string());
+  EXPECT_TRUE(std::filesystem::exists(dir / "t.obj"));
+  EXPECT_FALSE(std::filesystem::exists(dir / "t.obj.partial"));
+  EXPECT_THROW(m.Save((dir / "t.xyz").string()), cranio::Error);
+  EXPECT_THROW(m.Save((dir / "missing_dir" / "t.obj").string()), cranio::Error);
+  std::filesystem::remove_all(dir);
+  cranio::Mesh bad = Tetra();
+  (*std::const_pointer_cast<std::vector<uint32_t>>(bad.faces))[0] = 99;
+  EXPECT_THROW(bad.ToBytes("obj"), cranio::Error);
+}
+
+TEST(PyJson, FloatReprMatchesPython) {
+  using cranio::pyjson::FloatRepr;
+  // Expected values from Python's repr(float(np.float32(x))).
+  EXPECT_EQ(FloatRepr(0.0), "0.0");
+  EXPECT_EQ(FloatRepr(-0.0), "-0.0");
+  EXPECT_EQ(FloatRepr(1.0), "1.0");
+  EXPECT_EQ(FloatRepr(double(0.1f)), "0.10000000149011612");
+  EXPECT_EQ(FloatRepr(1e-5), "1e-05");
+  EXPECT_EQ(FloatRepr(0.0001), "0.0001");
+  EXPECT_EQ(FloatRepr(1e16), "1e+16");
+  EXPECT_EQ(FloatRepr(1234567890123456.0), "1234567890123456.0");
+  EXPECT_EQ(FloatRepr(-2.5e-7), "-2.5e-07");
+  EXPECT_EQ(FloatRepr(123.456), "123.456");
+  EXPECT_EQ(FloatRepr(double(3.4028234663852886e38f)), "3.4028234663852886e+38");
+  EXPECT_THROW(FloatRepr(NAN), std::invalid_argument);
+  cranio::pyjson::Json j = cranio::pyjson::Json::object({{"a", cranio::pyjson::Json::array({1, 2.5})}, {"b", "x\"\n\x01"}});
+  EXPECT_EQ(cranio::pyjson::Dumps(j), "{\"a\": [1, 2.5], \"b\": \"x\\\"\\n\\u0001\"}");
+  EXPECT_EQ(cranio::pyjson::Dumps(j, 1), "{\n \"a\": [\n  1,\n  2.5\n ],\n \"b\": \"x\\\"\\n\\u0001\"\n}");
+}

@@ -1,0 +1,653 @@
+// cranio-cli: predict | info | bench, with the flags, output files, JSON and exit codes of the Python
+// CLI (sdk/cranio/cli.py). Exit codes of predict: 0 every input gave a face; 3 some input had no face;
+// 4 some input could not be read (precedence over 3); 2 usage or configuration error. info/bench: 0 or 2.
+// Not supported here (usage error 2): --overlay, --format glb, and face-scan inputs (.obj/.ply/.stl are
+// reported as unreadable, exit 4).
+#include <sys/resource.h>
+#include <sys/stat.h>
+#include <sys/utsname.h>
+#include <unistd.h>
+#include <dirent.h>
+#include <limits.h>
+
+#include <algorithm>
+#include <cerrno>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <fstream>
+#include <map>
+#include <set>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include "cranio/cranio.h"
+#include "image_io.h"
+#include "pyjson.h"
+
+#ifndef CRANIO_DEFAULT_BUNDLE
+#define CRANIO_DEFAULT_BUNDLE ""
+#endif
+#ifndef CRANIO_SAMPLE_IMAGE
+#define CRANIO_SAMPLE_IMAGE ""
+#endif
+
+namespace {
+
+using cranio::pyjson::Json;
+constexpr int kExitOk = 0, kExitUsage = 2, kExitNoFace = 3, kExitUnreadable = 4;
+const std::set<std::string> kImageExts = {".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff",
+                                          ".jp2", ".pgm", ".ppm", ".pbm", ".pnm"};
+const std::set<std::string> kScanExts = {".obj", ".ply", ".stl"};
+
+struct UsageError : std::runtime_error {
+  using std::runtime_error::runtime_error;
+};
+
+const char* kUsage =
+    "usage: cranio-cli [--version] {predict,info,bench} ...\n"
+    "  predict IMAGE_OR_DIR... -o OUTDIR [--format {obj,ply,stl}] [--parts] [--all-faces | --max-faces N]\n"
+    "          [--bundle PATH] [--threads N] [--full-range] [--sex {male,female}] [--score-threshold S]\n"
+    "          [--presence-threshold P] [--json] [-q]\n"
+    "  info    [--bundle PATH] [--json]\n"
+    "  bench   [--image PATH] [--runs N] [--warmup N] [--full-range] [--bundle PATH] [--threads N] [--json]\n"
+    "The bundle defaults to $CRANIO_BUNDLE, else the one this build was configured with.\n";
+
+// --- small path helpers (Python pathlib semantics where outputs depend on them) ----------------------
+std::string Lower(std::string s) {
+  for (char& c : s) c = char(std::tolower(static_cast<unsigned char>(c)));
+  return s;
+}
+
+// str(Path(s)): collapse '//' and '.' components, drop a trailing '/'.
+std::string PyPath(const std::string& s) {
+  if (s.empty()) return ".";
+  std::vector<std::string> parts;
+  std::stringstream ss(s);
+  std::string part;
+  while (std::getline(ss, part, '/'))
+    if (!part.empty() && part != ".") parts.push_back(part);
+  std::string out = s[0] == '/' ? "/" : "";
+  for (std::size_t i = 0; i < parts.size(); ++i) out += (i ? "/" : "") + parts[i];
+  return out.empty() ? "." : out;
+}
+
+std::string Join(const std::string& dir, const std::string& name) {
+  std::string d = PyPath(dir);
+  if (d == ".") return name;
+  return d == "/" ? "/" + name : d + "/" + name;
+}
+
+std::string BaseName(const std::string& p) {
+  std::size_t s = p.find_last_of('/');
+  return s == std::string::npos ? p : p.substr(s + 1);
+}
+
+std::string Suffix(const std::string& name) {  // Path.suffix (Python 3.11)
+  std::size_t i = name.rfind('.');
+  return (i != std::string::npos && i > 0 && i < name.size() - 1) ? name.substr(i) : "";
+}
+
+std::string Stem(const std::string& name) { return name.substr(0, name.size() - Suffix(name).size()); }
+
+// Path.resolve() (non-strict): the real path of the longest existing prefix plus the rest.
+std::string Resolve(const std::string& p) {
+  std::string abs = p;
+  if (abs.empty() || abs[0] != '/') {
+    char cwd[PATH_MAX];
+    if (getcwd(cwd, sizeof cwd)) abs = std::string(cwd) + "/" + p;
+  }
+  abs = PyPath(abs);
+  std::string head = abs, tail;
+  char buf[PATH_MAX];
+  while (true) {
+    if (realpath(head.c_str(), buf)) {
+      std::string r = buf;
+      return tail.empty() ? r : (r == "/" ? "/" + tail : r + "/" + tail);
+    }
+    std::size_t s = head.find_last_of('/');
+    if (s == std::string::npos || head == "/") return abs;
+    std::string last = head.substr(s + 1);
+    tail = tail.empty() ? last : last + "/" + tail;
+    head = s == 0 ? "/" : head.substr(0, s);
+  }
+}
+
+bool IsDir(const std::string& p) {
+  struct stat st;
+  return stat(p.c_str(), &st) == 0 && S_ISDIR(st.st_mode);
+}
+bool IsFile(const std::string& p) {
+  struct stat st;
+  return stat(p.c_str(), &st) == 0 && S_ISREG(st.st_mode);
+}
+bool Exists(const std::string& p) {
+  struct stat st;
+  return stat(p.c_str(), &st) == 0;
+}
+
+void MakeDirs(const std::string& p) {
+  std::string cur;
+  std::stringstream ss(p);
+  std::string part;
+  if (!p.empty() && p[0] == '/') cur = "/";
+  while (std::getline(ss, part, '/')) {
+    if (part.empty()) continue;
+    cur += (cur.empty() || cur == "/" ? "" : "/") + part;
+    if (!IsDir(cur) && mkdir(cur.c_str(), 0777) != 0 && errno != EEXIST)
+      throw UsageError("-o " + p + ": cannot create directory (" + std::strerror(errno) + ")");
+  }
+}
+
+void WriteAtomic(const std::string& path, const std::string& data) {
+  std::string tmp = path + ".partial";
+  FILE* f = std::fopen(tmp.c_str(), "wb");
+  if (!f) throw std::runtime_error(path + ": cannot write (" + std::strerror(errno) + ")");
+  bool ok = std::fwrite(data.data(), 1, data.size(), f) == data.size();
+  ok = std::fclose(f) == 0 && ok;
+  if (!ok || std::rename(tmp.c_str(), path.c_str()) != 0) {
+    std::remove(tmp.c_str());
+    throw std::runtime_error(path + ": write failed (" + std::strerror(errno) + ")");
+  }
+}
+
+std::string DefaultBundle(const std::string& given) {
+  if (!given.empty()) return given;
+  const char* env = std::getenv("CRANIO_BUNDLE");
+  if (env && *env) return env;
+  if (*CRANIO_DEFAULT_BUNDLE) return CRANIO_DEFAULT_BUNDLE;
+  throw UsageError("no bundle given: pass --bundle PATH or set CRANIO_BUNDLE");
+}
+
+// --- argument parsing (argparse-like: --opt value, --opt=value, flags, positionals anywhere) --------
+struct Args {
+  std::vector<std::string> positional;
+  std::map<std::string, std::string> values;
+  std::set<std::string> flags;
+};
+
+Args Parse(int argc, char** argv, int start, const std::set<std::string>& valued, const std::set<std::string>& flags,
+           const std::map<std::string, std::string>& aliases) {
+  Args a;
+  for (int i = start; i < argc; ++i) {
+    std::string s = argv[i];
+    if (s == "--") {
+      for (++i; i < argc; ++i) a.positional.push_back(argv[i]);
+      break;
+    }
+    if (s.size() > 1 && s[0] == '-' && !(s.size() > 1 && (std::isdigit(static_cast<unsigned char>(s[1])) || s[1] == '.'))) {
+      std::string key = s, val;
+      bool has_val = false;
+      std::size_t eq = s.find('=');
+      if (s.rfind("--", 0) == 0 && eq != std::string::npos) {
+        key = s.substr(0, eq);
+        val = s.substr(eq + 1);
+        has_val = true;
+      }
+      auto al = aliases.find(key);
+      if (al != aliases.end()) key = al->second;
+      if (valued.count(key)) {
+        if (!has_val) {
+          if (i + 1 >= argc) throw UsageError("argument " + key + ": expected one argument");
+          val = argv[++i];
+        }
+        a.values[key] = val;
+      } else if (flags.count(key) && !has_val) {
+        a.flags.insert(key);
+      } else {
+        throw UsageError("unrecognized arguments: " + s);
+      }
+    } else {
+      a.positional.push_back(s);
+    }
+  }
+  return a;
+}
+
+int ToInt(const std::string& opt, const std::string& v) {
+  char* end = nullptr;
+  errno = 0;
+  long x = std::strtol(v.c_str(), &end, 10);
+  if (v.empty() || *end || errno || x < INT_MIN || x > INT_MAX) throw UsageError("argument " + opt + ": invalid int value: '" + v + "'");
+  return int(x);
+}
+
+float ToFloat(const std::string& opt, const std::string& v) {
+  char* end = nullptr;
+  double x = std::strtod(v.c_str(), &end);
+  if (v.empty() || *end) throw UsageError("argument " + opt + ": invalid float value: '" + v + "'");
+  return float(x);
+}
+
+std::string Choice(const std::string& opt, const std::string& v, const std::vector<std::string>& choices) {
+  if (std::find(choices.begin(), choices.end(), v) == choices.end()) {
+    std::string c;
+    for (const auto& x : choices) c += (c.empty() ? "'" : ", '") + x + "'";
+    throw UsageError("argument " + opt + ": invalid choice: '" + v + "' (choose from " + c + ")");
+  }
+  return v;
+}
+
+// --- predict ---------------------------------------------------------------------------------------
+struct Progress {
+  int total;
+  bool quiet, tty;
+  void Item(int i, const std::string& name, const std::string& msg) const {
+    if (quiet) return;
+    if (tty) {
+      const int width = 24;
+      int done = int(width * i / std::max(1, total));
+      std::fprintf(stderr, "\r\x1b[K[%s%s] %d/%d %s: %s", std::string(std::size_t(done), '#').c_str(),
+                   std::string(std::size_t(width - done), '.').c_str(), i, total, name.c_str(), msg.c_str());
+      if (i == total) std::fputc('\n', stderr);
+    } else {
+      std::fprintf(stderr, "[%d/%d] %s: %s\n", i, total, name.c_str(), msg.c_str());
+    }
+    std::fflush(stderr);
+  }
+  void Problem(const std::string& name, const std::string& msg) const {
+    if (tty && !quiet) std::fputs("\r\x1b[K", stderr);
+    std::fprintf(stderr, "cranio predict: %s: %s\n", name.c_str(), msg.c_str());
+    std::fflush(stderr);
+  }
+};
+
+// Output base names: the stem; the full file name when stems collide; then -2, -3, ... (cli.py _output_names).
+std::vector<std::string> OutputNames(const std::vector<std::string>& files) {
+  std::vector<std::string> stems, lower, names, out;
+  for (const auto& f : files) {
+    stems.push_back(Stem(BaseName(f)));
+    lower.push_back(Lower(stems.back()));
+  }
+  for (std::size_t i = 0; i < files.size(); ++i)
+    names.push_back(std::count(lower.begin(), lower.end(), lower[i]) > 1 ? BaseName(files[i]) : stems[i]);
+  std::map<std::string, int> used;
+  for (std::string n : names) {
+    std::string key = Lower(n);
+    if (used.count(key)) {
+      used[key] += 1;
+      std::string n2 = n + "-" + std::to_string(used[key]);
+      while (used.count(Lower(n2))) {
+        used[key] += 1;
+        n2 = n + "-" + std::to_string(used[key]);
+      }
+      n = n2;
+    }
+    used.emplace(Lower(n), 1);
+    out.push_back(n);
+  }
+  return out;
+}
+
+int Predict(int argc, char** argv) {
+  Args a = Parse(argc, argv, 2,
+                 {"-o", "--format", "--overlay-mode", "--max-faces", "--bundle", "--threads", "--sex",
+                  "--score-threshold", "--presence-threshold"},
+                 {"--parts", "--overlay", "--all-faces", "--full-range", "--json", "-q"},
+                 {{"--output", "-o"}, {"--quiet", "-q"}});
+  if (a.positional.empty()) throw UsageError("the following arguments are required: IMAGE_OR_DIR");
+  if (!a.values.count("-o")) throw UsageError("the following arguments are required: -o/--output");
+  std::string ext = a.values.count("--format") ? Choice("--format", a.values["--format"], {"obj", "ply", "stl", "glb"}) : "obj";
+  if (ext == "glb") throw UsageError("--format glb is not supported by cranio-cli (use obj, ply or stl, or the Python CLI)");
+  if (a.flags.count("--overlay")) throw UsageError("--overlay is not supported by cranio-cli (use the Python CLI)");
+  if (a.values.count("--overlay-mode")) Choice("--overlay-mode", a.values["--overlay-mode"], {"fill", "wireframe"});
+  if (a.flags.count("--all-faces") && a.values.count("--max-faces"))
+    throw UsageError("argument --max-faces: not allowed with argument --all-faces");
+  cranio::PredictorConfig cfg;
+  cfg.max_faces = 1;
+  if (a.flags.count("--all-faces")) cfg.max_faces = 0;
+  if (a.values.count("--max-faces")) {
+    cfg.max_faces = ToInt("--max-faces", a.values["--max-faces"]);
+    if (cfg.max_faces < 1) throw UsageError("--max-faces must be >= 1, got " + a.values["--max-faces"]);
+  }
+  cfg.num_threads = a.values.count("--threads") ? ToInt("--threads", a.values["--threads"]) : 1;
+  if (cfg.num_threads < 1) throw UsageError("--threads must be >= 1, got " + a.values["--threads"]);
+  if (a.values.count("--sex")) cfg.sex = Choice("--sex", a.values["--sex"], {"male", "female"}) == "male" ? 1.0f : 0.0f;
+  for (const char* opt : {"--score-threshold", "--presence-threshold"})
+    if (a.values.count(opt)) {
+      float v = ToFloat(opt, a.values[opt]);
+      if (!(v >= 0.0f && v <= 1.0f))
+        throw UsageError(std::string(opt == std::string("--score-threshold") ? "score_threshold" : "presence_threshold") +
+                         " must be a number in [0, 1] or None, got " + a.values[opt]);
+      (opt == std::string("--score-threshold") ? cfg.score_threshold : cfg.presence_threshold) = v;
+    }
+  cfg.full_range = a.flags.count("--full-range") > 0;
+  const bool json_out = a.flags.count("--json") > 0, quiet = a.flags.count("-q") > 0, parts = a.flags.count("--parts") > 0;
+  const std::string outdir = a.values["-o"];
+  if (Exists(outdir) && !IsDir(outdir)) throw UsageError("-o " + PyPath(outdir) + ": exists and is not a directory");
+
+  // Expand inputs: explicit files whatever their extension, directories' images/scans sorted by name.
+  std::vector<std::string> files;
+  std::vector<std::pair<std::string, std::string>> bad;
+  std::set<std::string> seen;
+  for (const std::string& arg : a.positional) {
+    std::vector<std::string> cand;
+    if (IsDir(arg)) {
+      std::vector<std::string> names;
+      if (DIR* d = opendir(arg.c_str())) {
+        while (dirent* e = readdir(d)) {
+          std::string n = e->d_name;
+          if (n == "." || n == "..") continue;
+          std::string full = Join(arg, n);
+          std::string sfx = Lower(Suffix(n));
+          if (IsFile(full) && (kImageExts.count(sfx) || kScanExts.count(sfx))) names.push_back(n);
+        }
+        closedir(d);
+      }
+      std::sort(names.begin(), names.end());
+      if (names.empty()) bad.emplace_back(arg, "directory contains no images or scans");
+      for (const auto& n : names) cand.push_back(Join(arg, n));
+    } else if (Exists(arg)) {
+      cand.push_back(PyPath(arg));
+    } else {
+      bad.emplace_back(arg, "file not found");
+    }
+    for (const auto& q : cand)
+      if (seen.insert(Resolve(q)).second) files.push_back(q);
+  }
+  const std::vector<std::string> names = OutputNames(files);
+  const std::string out_real = Resolve(outdir);
+  auto is_input = [&](const std::string& fname) { return seen.count(Resolve(out_real + "/" + fname)) > 0; };
+  for (std::size_t i = 0; i < files.size(); ++i)
+    for (const std::string& c : {names[i] + ".json", names[i] + ".skull." + ext, names[i] + ".overlay.png"})
+      if (is_input(c)) throw UsageError("refusing to run: output " + out_real + "/" + c + " would overwrite an input file");
+
+  cfg.bundle_path = DefaultBundle(a.values.count("--bundle") ? a.values["--bundle"] : "");
+  auto predictor = cranio::Predictor::Create(cfg);
+  MakeDirs(outdir);
+
+  Progress progress{int(files.size() + bad.size()), quiet, bool(isatty(2))};
+  int n_unreadable = 0, n_noface = 0, count = 0;
+  for (const auto& b : bad) {
+    ++count;
+    ++n_unreadable;
+    progress.Problem(b.first, b.second);
+    progress.Item(count, b.first, "skipped");
+    if (json_out) std::printf("%s\n", cranio::ErrorJson(b.first, b.second).c_str()), std::fflush(stdout);
+  }
+  for (std::size_t fi = 0; fi < files.size(); ++fi) {
+    const std::string& f = files[fi];
+    const std::string& name = names[fi];
+    ++count;
+    auto t0 = std::chrono::steady_clock::now();
+    std::size_t nf = 0;
+    try {
+      if (kScanExts.count(Lower(Suffix(BaseName(f)))))
+        throw std::runtime_error("scan input is not available in cranio-cli (use the Python runtime for .obj/.ply/.stl scans)");
+      cranio_io::DecodedImage img = cranio_io::ReadImageFile(f);
+      std::vector<cranio::Face> faces = predictor->Predict(img.View());
+      auto target = [&](const std::string& fname) {
+        if (is_input(fname)) throw std::runtime_error("refusing to overwrite input file " + Join(outdir, fname));
+        return Join(outdir, fname);
+      };
+      std::vector<cranio::FaceOutputs> outputs;
+      for (std::size_t i = 0; i < faces.size(); ++i) {
+        std::string base = faces.size() == 1 ? name : name + ".face" + std::to_string(i);
+        cranio::FaceOutputs rec;
+        rec.skull = base + ".skull." + ext;
+        WriteAtomic(target(rec.skull), faces[i].skull.ToBytes(ext));
+        if (parts) {
+          rec.with_parts = true;
+          for (const auto& pm : faces[i].skull.SplitParts()) {
+            std::string pn = base + ".skull." + pm.first + "." + ext;
+            WriteAtomic(target(pn), pm.second.ToBytes(ext));
+            rec.parts.emplace_back(pm.first, pn);
+          }
+        }
+        outputs.push_back(rec);
+      }
+      const auto& info = predictor->bundle_info();
+      WriteAtomic(target(name + ".json"), cranio::ResultJson(f, img.width, img.height, info, faces, outputs, 1) + "\n");
+      if (json_out) std::printf("%s\n", cranio::ResultJson(f, img.width, img.height, info, faces, outputs, -1).c_str()), std::fflush(stdout);
+      nf = faces.size();
+    } catch (const std::exception& e) {  // bad file, or a model failing on it: report and keep going
+      ++n_unreadable;
+      progress.Problem(f, e.what());
+      progress.Item(count, BaseName(f), "could not be read");
+      if (json_out) std::printf("%s\n", cranio::ErrorJson(f, e.what()).c_str()), std::fflush(stdout);
+      continue;
+    }
+    if (nf == 0) ++n_noface;
+    double ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+    char msg[96];
+    std::snprintf(msg, sizeof msg, "%zu face%s (%.0f ms)", nf, nf != 1 ? "s" : "", ms);
+    progress.Item(count, BaseName(f), msg);
+  }
+  if (!quiet) {
+    int total = int(files.size() + bad.size());
+    std::fprintf(stderr, "cranio predict: %d/%d inputs with a face, %d without, %d unreadable; outputs in %s\n",
+                 total - n_unreadable - n_noface, total, n_noface, n_unreadable, PyPath(outdir).c_str());
+  }
+  if (n_unreadable) return kExitUnreadable;
+  if (n_noface) return kExitNoFace;
+  return kExitOk;
+}
+
+// --- info ------------------------------------------------------------------------------------------
+std::string Fixed(double v, int prec) {
+  char b[64];
+  std::snprintf(b, sizeof b, "%.*f", prec, v);
+  return b;
+}
+
+int Info(int argc, char** argv) {
+  Args a = Parse(argc, argv, 2, {"--bundle"}, {"--json"}, {});
+  if (!a.positional.empty()) throw UsageError("unrecognized arguments: " + a.positional[0]);
+  std::string path = DefaultBundle(a.values.count("--bundle") ? a.values["--bundle"] : "");
+  cranio::BundleInfo b = cranio::InspectBundle(path);
+  Json m = Json::parse(b.manifest_json);
+  Json models = Json::object();
+  for (const auto& mi : b.models) {
+    Json spec = m["models"][mi.name];
+    Json d = Json::object();
+    d["file"] = mi.file;
+    d["bytes"] = mi.bytes;
+    d["sha256"] = mi.sha256;
+    for (const char* io : {"inputs", "outputs"}) {
+      Json l = Json::array();
+      for (const auto& t : spec[io]) l.push_back(Json::object({{"name", t["name"]}, {"dtype", t["dtype"]}, {"shape", t["shape"]}}));
+      d[io] = l;
+    }
+    d["license"] = mi.license;
+    d["version"] = mi.version;
+    d["description"] = mi.description;
+    models[mi.name] = d;
+  }
+  Json arrays = Json::object();
+  for (const auto& ai : b.arrays) arrays[ai.name] = Json::object({{"file", ai.file}, {"dtype", ai.dtype}, {"shape", ai.shape}});
+  Json s = Json::object();
+  s["name"] = b.name;
+  s["version"] = b.version;
+  s["source"] = PyPath(b.path);
+  s["description"] = m.value("description", Json(""));
+  s["schema_version"] = m["schema_version"];
+  s["total_bytes"] = b.total_bytes;
+  s["files"] = b.num_files;
+  s["checksums"] = "ok";
+  s["io_checked"] = "ok";
+  s["thresholds"] = m.value("thresholds", Json::object());
+  s["part_names"] = m["part_names"];
+  s["models"] = models;
+  s["arrays"] = arrays;
+  s["licenses"] = m.value("licenses", Json::array());
+  if (a.flags.count("--json")) {
+    std::printf("%s\n", cranio::pyjson::Dumps(s, 1).c_str());
+    return kExitOk;
+  }
+  std::printf("bundle %s %s  (%s)\n  %s\n", b.name.c_str(), b.version.c_str(), PyPath(b.path).c_str(),
+              s["description"].is_string() ? s["description"].get<std::string>().c_str() : "");
+  std::printf("  %d files, %s MB; SHA-256 and byte counts: ok; model I/O vs ONNX Runtime: ok\n", b.num_files,
+              Fixed(double(b.total_bytes) / 1e6, 2).c_str());
+  std::printf("  thresholds: %s\n  parts: ", cranio::pyjson::Dumps(s["thresholds"]).c_str());
+  for (std::size_t i = 0; i < b.part_names.size(); ++i) std::printf("%s%s", i ? ", " : "", b.part_names[i].c_str());
+  std::printf("\nmodels:\n");
+  for (const auto& mi : b.models) {
+    std::printf("  %-16s %-22s %8s MB  sha256 %s…  licence: %s\n", mi.name.c_str(), mi.file.c_str(),
+                Fixed(double(mi.bytes) / 1e6, 3).c_str(), mi.sha256.substr(0, 12).c_str(),
+                mi.license.empty() ? "-" : mi.license.c_str());
+    for (const char* io : {"inputs", "outputs"}) {
+      std::string line;
+      for (const auto& t : models[mi.name][io])
+        line += (line.empty() ? "" : ", ") + t["name"].get<std::string>() + " " + t["dtype"].get<std::string>() +
+                cranio::pyjson::Dumps(t["shape"]);
+      std::printf("      %s %s\n", io == std::string("inputs") ? "in: " : "out:", line.c_str());
+    }
+  }
+  std::printf("arrays:\n");
+  for (const auto& ai : b.arrays) std::printf("  %-22s %-8s %s\n", ai.name.c_str(), ai.dtype.c_str(), cranio::pyjson::Dumps(Json(ai.shape)).c_str());
+  std::printf("licences:\n");
+  for (const auto& lic : s["licenses"]) {
+    auto str = [&](const char* k, const char* d) { return lic.contains(k) && lic[k].is_string() ? lic[k].get<std::string>() : std::string(d); };
+    std::printf("  %s: %s — %s%s\n", str("component", "?").c_str(), str("license", "?").c_str(), str("credit", "").c_str(),
+                lic.contains("url") && lic["url"].is_string() ? (" <" + lic["url"].get<std::string>() + ">").c_str() : "");
+  }
+  return kExitOk;
+}
+
+// --- bench -----------------------------------------------------------------------------------------
+double Percentile(std::vector<double> v, double q) {  // numpy's default (linear) interpolation
+  if (v.empty()) return NAN;
+  std::sort(v.begin(), v.end());
+  double pos = q / 100.0 * double(v.size() - 1);
+  std::size_t lo = std::size_t(std::floor(pos)), hi = std::min(lo + 1, v.size() - 1);
+  return v[lo] + (v[hi] - v[lo]) * (pos - double(lo));
+}
+
+Json Machine() {
+  std::string cpu;
+  std::ifstream ci("/proc/cpuinfo");
+  for (std::string line; std::getline(ci, line);)
+    if (line.rfind("model name", 0) == 0) {
+      cpu = line.substr(line.find(':') + 2);
+      break;
+    }
+  struct utsname u;
+  uname(&u);
+  Json m = Json::object();
+  m["cpu"] = cpu;
+  m["logical_cpus"] = long(sysconf(_SC_NPROCESSORS_ONLN));
+  m["machine"] = u.machine;
+  m["system"] = std::string(u.sysname) + " " + u.release;
+#if defined(__clang__)
+  m["compiler"] = std::string("clang ") + __clang_version__;
+#elif defined(__GNUC__)
+  m["compiler"] = std::string("gcc ") + __VERSION__;
+#endif
+  m["onnxruntime"] = cranio::OnnxRuntimeVersion();
+  m["cranio"] = cranio::Version();
+  return m;
+}
+
+int Bench(int argc, char** argv) {
+  Args a = Parse(argc, argv, 2, {"--image", "--runs", "--warmup", "--bundle", "--threads"}, {"--full-range", "--json"}, {});
+  if (!a.positional.empty()) throw UsageError("unrecognized arguments: " + a.positional[0]);
+  int runs = a.values.count("--runs") ? ToInt("--runs", a.values["--runs"]) : 50;
+  int warmup = a.values.count("--warmup") ? ToInt("--warmup", a.values["--warmup"]) : 3;
+  int threads = a.values.count("--threads") ? ToInt("--threads", a.values["--threads"]) : 1;
+  if (runs < 1 || warmup < 0 || threads < 1) throw UsageError("--runs and --threads must be >= 1, --warmup >= 0");
+  std::string image = a.values.count("--image") ? a.values["--image"] : CRANIO_SAMPLE_IMAGE;
+  if (image.empty() || !IsFile(image)) throw UsageError(image.empty() ? "no sample photo configured; pass --image" : image + ": file not found");
+  cranio_io::DecodedImage img = cranio_io::ReadImageFile(image);
+  cranio::PredictorConfig cfg;
+  cfg.bundle_path = DefaultBundle(a.values.count("--bundle") ? a.values["--bundle"] : "");
+  cfg.num_threads = threads;
+  cfg.full_range = a.flags.count("--full-range") > 0;
+  using clock = std::chrono::steady_clock;
+  auto ms = [](clock::time_point x, clock::time_point y) { return std::chrono::duration<double, std::milli>(y - x).count(); };
+  auto t0 = clock::now();
+  auto pred = cranio::Predictor::Create(cfg);
+  auto t1 = clock::now();
+  auto faces = pred->Predict(img.View());
+  auto t2 = clock::now();
+  for (int i = 0; i < warmup; ++i) pred->Predict(img.View());
+  const char* names[] = {"decode", "detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder"};
+  std::vector<double> per[6], totals;
+  for (int r = 0; r < runs; ++r) {
+    cranio::StageTimings tm;
+    auto s = clock::now();
+    pred->Predict(img.View(), &tm);
+    totals.push_back(ms(s, clock::now()));
+    const double vals[6] = {tm.prepare, tm.detector, tm.landmarker, tm.face_fit, tm.skull_regressor, tm.skull_decoder};
+    bool ran[6] = {true, true, !faces.empty(), !faces.empty(), !faces.empty(), !faces.empty()};
+    for (int k = 0; k < 6; ++k)
+      if (ran[k]) per[k].push_back(vals[k]);
+  }
+  struct rusage ru;
+  getrusage(RUSAGE_SELF, &ru);
+  Json r = Json::object();
+  r["bundle"] = Json::object({{"name", pred->bundle_info().name}, {"version", pred->bundle_info().version},
+                              {"source", PyPath(pred->bundle_info().path)}});
+  r["image"] = Json::object({{"source", image}, {"size", Json::array({img.width, img.height})}, {"faces", faces.size()}});
+  r["threads"] = threads;
+  r["runs"] = runs;
+  r["cold_start_ms"] = ms(t0, t2);
+  r["load_ms"] = ms(t0, t1);
+  r["first_predict_ms"] = ms(t1, t2);
+  Json st = Json::object();
+  for (int k = 0; k < 6; ++k)
+    if (!per[k].empty()) st[names[k]] = Json::object({{"p50", Percentile(per[k], 50)}, {"p90", Percentile(per[k], 90)}});
+  r["stages_ms"] = st;
+  r["total_ms"] = Json::object({{"p50", Percentile(totals, 50)}, {"p90", Percentile(totals, 90)}});
+  r["peak_rss_mb"] = double(ru.ru_maxrss) / 1024.0;
+  r["machine"] = Machine();
+  if (a.flags.count("--json")) {
+    std::printf("%s\n", cranio::pyjson::Dumps(r, 1).c_str());
+    return kExitOk;
+  }
+  std::printf("bundle %s %s  image %dx%d (%zu face(s))  threads %d  runs %d\n", pred->bundle_info().name.c_str(),
+              pred->bundle_info().version.c_str(), img.width, img.height, faces.size(), threads, runs);
+  std::printf("%-16s%10s%10s\n", "stage", "p50 ms", "p90 ms");
+  for (auto it = st.begin(); it != st.end(); ++it)
+    std::printf("%-16s%10.3f%10.3f\n", it.key().c_str(), it.value()["p50"].get<double>(), it.value()["p90"].get<double>());
+  std::printf("%-16s%10.3f%10.3f\n", "total", Percentile(totals, 50), Percentile(totals, 90));
+  std::printf("cold start %.1f ms (load %.1f + first predict %.1f)   peak RSS %.1f MB\n", ms(t0, t2), ms(t0, t1), ms(t1, t2),
+              double(ru.ru_maxrss) / 1024.0);
+  Json mach = r["machine"];
+  std::printf("machine: %s (%ld logical CPUs), %s, %s, onnxruntime %s\n", mach["cpu"].get<std::string>().c_str(),
+              mach["logical_cpus"].get<long>(), mach["system"].get<std::string>().c_str(),
+              mach.value("compiler", std::string("?")).c_str(), mach["onnxruntime"].get<std::string>().c_str());
+  return kExitOk;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  if (argc < 2) {
+    std::fputs(kUsage, stderr);
+    std::fputs("cranio-cli: error: the following arguments are required: command\n", stderr);
+    return kExitUsage;
+  }
+  std::string cmd = argv[1];
+  if (cmd == "--version") {
+    std::printf("cranio-cli %s (onnxruntime %s)\n", cranio::Version(), cranio::OnnxRuntimeVersion());
+    return kExitOk;
+  }
+  if (cmd == "-h" || cmd == "--help") {
+    std::fputs(kUsage, stdout);
+    return kExitOk;
+  }
+  for (int i = 2; i < argc; ++i)
+    if (std::string(argv[i]) == "-h" || std::string(argv[i]) == "--help") {
+      std::fputs(kUsage, stdout);
+      return kExitOk;
+    }
+  try {
+    if (cmd == "predict") return Predict(argc, argv);
+    if (cmd == "info") return Info(argc, argv);
+    if (cmd == "bench") return Bench(argc, argv);
+    std::fputs(kUsage, stderr);
+    std::fprintf(stderr, "cranio-cli: error: argument command: invalid choice: '%s' (choose from 'predict', 'info', 'bench')\n",
+                 cmd.c_str());
+    return kExitUsage;
+  } catch (const UsageError& e) {
+    std::fputs(kUsage, stderr);
+    std::fprintf(stderr, "cranio-cli %s: error: %s\n", cmd.c_str(), e.what());
+    return kExitUsage;
+  } catch (const std::exception& e) {  // cranio::Error (bundle, config), image errors in bench, I/O
+    std::fprintf(stderr, "cranio %s: error: %s\n", cmd.c_str(), e.what());
+    return kExitUsage;
+  }
+}

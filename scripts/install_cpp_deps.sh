@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# Debian packages the C++ runtime, its tests, sanitiser/fuzz builds and the Java example need.
+# The library itself only needs a C++17 compiler, CMake and nlohmann-json; libpng/libjpeg are for the CLI and examples.
+set -euo pipefail
+pkgs=(cmake g++ make pkg-config nlohmann-json3-dev libgtest-dev libpng-dev libjpeg-dev
+      clang libclang-rt-dev maven)
+missing=()
+command -v javac >/dev/null || missing+=(default-jdk-headless)
+for p in "${pkgs[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if ((${#missing[@]})); then
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  export DEBIAN_FRONTEND=noninteractive
+  $SUDO apt-get update -qq
+  $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}"
+fi
