@@ -143,7 +143,7 @@ def section_stability(pipe, img, fmap) -> list[list]:
     norm = iod(base)
     centre = base[1, :2]
     cases = [("horizontal flip", None)]
-    cases += [(f"rotate {d:+d} deg", lambda im, d=d: rotate(im, centre, d)) for d in (-20, -10, -5, 5, 10, 20)]
+    cases += [(f"rotate {d:+d} deg", lambda im, d=d: rotate(im, centre, d)) for d in (-45, -30, -20, -10, -5, 5, 10, 20, 30, 45)]
     cases += [(f"scale x{s}", lambda im, s=s: scale(im, s)) for s in (0.5, 0.75, 1.5, 2.0)]
     cases += [(f"JPEG q={q}", lambda im, q=q: jpeg(im, q)) for q in (95, 75, 50, 25)]
     cases += [(f"shift ({dx}, {dy}) px", lambda im, dx=dx, dy=dy: shift(im, dx, dy))
@@ -331,7 +331,9 @@ def main(argv=None) -> int:
     lines += ["## 2. Stability under image changes", "",
               "Landmarks of the changed image mapped back to the original frame (flip: mirrored and "
               "re-indexed with the canonical mesh's left/right map), compared with the unchanged "
-              "prediction. Astronaut photo.", ""]
+              "prediction. Astronaut photo. Rotations are about the nose tip (reflected border); "
+              "±30°/±45° check the ROI de-rotation. The ×1.5/×2 rows also check the pixel convention: "
+              "a half-pixel slip between image and landmark frames would show as ≥ 0.25 px there.", ""]
     for full in (False, True):
         rows, norm = section_stability(pipes[full], astro, fmap)
         t = table(["change", "NME %", "mean px", "max px", "mean |Δz| px"], rows)
