@@ -47,6 +47,7 @@ class ClosedFormFit(nn.Module):
         prec = torch.cat([torch.full((k,), nv), torch.full((e,), nv / cfg.expression_sd ** 2),
                           torch.tensor([nv / cfg.jaw_sd ** 2])])
         self.register_buffer("prior_precision", prec)
+        self.register_buffer("prior_matrix", torch.diag(prec))
         self.register_buffer("prior_mean", torch.cat([torch.zeros(k + e), torch.tensor([cfg.jaw_mean])]))
         self.register_buffer("axis_weights", torch.tensor([1.0, 1.0, cfg.z_weight]))
         # [468*3, K+E] linear part of the face (before the jaw rotation)
@@ -179,7 +180,7 @@ class ClosedFormFit(nn.Module):
         b_perp = b - q @ qtb
         r_perp = r - (q @ qtr[..., None])[..., 0]
         nd = b.shape[-1]
-        a = b_perp.transpose(1, 2) @ b_perp + torch.diag_embed(self.prior_precision.expand(n, nd))
+        a = b_perp.transpose(1, 2) @ b_perp + self.prior_matrix
         g = (b_perp.transpose(1, 2) @ r_perp[..., None])[..., 0] \
             - self.prior_precision * (theta - self.prior_mean)
         dtheta = self._cg(a, g)

@@ -7,8 +7,14 @@ side), the head at 25-150 cm placed anywhere in the central part of the frame, a
 projection into MediaPipe-style image coordinates (x, y px with the pixel-corner convention, z =
 relative depth in the same pixel scale, smaller = closer), then landmarker-like errors: Gaussian
 noise as a fraction of the inter-ocular distance (IOD, outer eye corners), more on self-occluded
-points and in z, gross errors under a random occluder (hand, hair, glasses), and dropped points
-(NaN) that a caller may pass when it knows points are missing.
+points, a smooth per-face systematic offset field, gross errors under a random occluder (hand,
+hair, glasses), and dropped points (NaN) that a caller may pass when it knows points are missing.
+
+The noise levels follow the landmarker's measurement in benchmarks/results/vision_eval.md
+(section 3): jitter sigma 0.47 % IOD per coordinate on a large face (60 px IOD) up to 3.1 % on a
+small one (34 px), z about the same, plus a per-face smooth systematic error of about 2.3 % IOD
+(half the flip disagreement). Each synthetic face draws its jitter log-uniformly in 0.4-3 % IOD
+and its systematic offset uniformly in 0.5-3.5 % IOD (RMS over landmarks).
 
 Ground truth pose is the weak-perspective pose that is exact at the reference point (the centroid
 of the mean face): scale = f / depth of that point, translation such that it projects exactly.
@@ -30,14 +36,16 @@ SENSOR_DIAGONAL_35MM = 43.27  # mm: the 35 mm-equivalent focal length refers to 
 @dataclass(frozen=True)
 class SyntheticConfig:
     yaw_deg: float = 45.0
+    yaw_min_deg: float = 0.0         # |yaw| is uniform in [yaw_min_deg, yaw_deg]
     pitch_deg: float = 30.0
     roll_deg: float = 45.0
     focal_eq_mm: tuple[float, float] = (22.0, 80.0)      # log-uniform
     distance_mm: tuple[float, float] = (250.0, 1500.0)   # log-uniform, to the face centroid
     image_short_px: tuple[float, float] = (480.0, 2000.0)
     offset_frac: float = 0.25        # face centre within +-25% of the frame around the centre
-    noise_iod: float = 0.01          # landmark noise SD per image axis, fraction of IOD
-    noise_z_factor: float = 2.0      # MediaPipe's z is less reliable than x, y
+    noise_iod: tuple[float, float] = (0.004, 0.03)   # jitter SD per coordinate, fraction of IOD (log-uniform)
+    systematic_iod: tuple[float, float] = (0.005, 0.035)  # smooth per-face offset field, RMS, fraction of IOD
+    noise_z_factor: float = 1.0      # z jitter relative to x, y (measured: 0.7-1.3)
     self_occluded_factor: float = 2.0
     p_occluder: float = 0.2
     occluder_radius_iod: tuple[float, float] = (0.2, 0.6)
@@ -54,7 +62,8 @@ class SyntheticConfig:
 
 def clean(cfg: SyntheticConfig) -> SyntheticConfig:
     """The same geometry with no landmark errors (for exactness tests)."""
-    return replace(cfg, noise_iod=0.0, p_occluder=0.0, p_drop=0.0, self_occluded_factor=1.0)
+    return replace(cfg, noise_iod=(0.0, 0.0), systematic_iod=(0.0, 0.0), p_occluder=0.0, p_drop=0.0,
+                   self_occluded_factor=1.0)
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -94,7 +103,8 @@ class SyntheticFaces:
         jaw = torch.where(u(n) < cfg.p_mouth_closed, jaw_closed, jaw_open)[:, None]
 
         rad = math.pi / 180.0
-        yaw = (u(n) * 2 - 1) * cfg.yaw_deg * rad
+        sign = torch.where(u(n) < 0.5, -1.0, 1.0)
+        yaw = sign * (cfg.yaw_min_deg + u(n) * (cfg.yaw_deg - cfg.yaw_min_deg)) * rad
         pitch = (u(n) * 2 - 1) * cfg.pitch_deg * rad
         roll = (u(n) * 2 - 1) * cfg.roll_deg * rad
         rot = euler_camera(yaw, pitch, roll)
@@ -139,12 +149,24 @@ class SyntheticFaces:
         cfg = self.cfg
         n, v = lm.shape[:2]
         u = lambda *s: torch.rand(*s, generator=gen)  # noqa: E731
-        sd = (cfg.noise_iod * iod)[:, None].expand(n, v).clone()
+        lo, hi = cfg.noise_iod
+        level = lo * (hi / lo) ** u(n) if lo > 0 else lo + (hi - lo) * u(n)
+        sd = (level * iod)[:, None].expand(n, v).clone()
         if self.normals is not None and cfg.self_occluded_factor != 1.0:
             nrm = torch.as_tensor(self.normals, dtype=torch.float32) @ rot.transpose(1, 2)
             sd = torch.where(nrm[..., 2] > 0, sd * cfg.self_occluded_factor, sd)  # facing away
         axis_sd = torch.tensor([1.0, 1.0, cfg.noise_z_factor])
         err = torch.randn(n, v, 3, generator=gen) * sd[..., None] * axis_sd
+        lo, hi = cfg.systematic_iod
+        if hi > 0:  # smooth field: 4 Gaussian bumps (radius 0.6 IOD) centred on random landmarks
+            centres = lm[torch.arange(n)[:, None], torch.randint(0, v, (n, 4), generator=gen), :2]
+            d2 = ((lm[:, :, None, :2] - centres[:, None]) ** 2).sum(-1)          # [n,v,4]
+            bumps = torch.exp(-d2 / (2 * (0.6 * iod[:, None, None]) ** 2))
+            field = bumps @ torch.randn(n, 4, 3, generator=gen)                  # [n,v,3]
+            field = field - field.mean(1, keepdim=True)
+            rms = torch.sqrt((field ** 2).sum(-1).mean(1, keepdim=True) / 3).clamp(min=1e-9)
+            amp = (lo + (hi - lo) * u(n)) * iod
+            err = err + field / rms[..., None] * amp[:, None, None]
         if cfg.p_occluder > 0 or cfg.p_drop > 0:
             centre = lm[torch.arange(n), torch.randint(0, v, (n,), generator=gen), :2]
             lo, hi = cfg.occluder_radius_iod
