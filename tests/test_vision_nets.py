@@ -200,3 +200,11 @@ def test_torch_pipeline_matches_litert_pipeline(astronaut):
     np.testing.assert_allclose(kps[0].numpy(), r[0]["keypoints"], atol=1e-3)
     np.testing.assert_allclose(lm[0].numpy(), r[0]["landmarks"], atol=1e-3)
     assert pres[0] > 0.9
+
+
+def test_weighted_nms_degenerate_box_stays_finite():
+    coords = torch.tensor([[10.0, 10.0, 10.0, 30.0] + [0.0] * 12,   # zero width, best score
+                           [0.0, 0.0, 20.0, 20.0] + [1.0] * 12])
+    got, s = weighted_nms(coords[:, :4], coords, torch.tensor([0.9, 0.8]), torch.tensor([0.5]))
+    assert torch.isfinite(got).all() and len(got) == 2
+    torch.testing.assert_close(got[0], coords[0])

@@ -140,6 +140,10 @@ def weighted_nms(boxes: torch.Tensor, coords: torch.Tensor, scores: torch.Tensor
     kept_boxes = boxes.index_select(0, sel)
     cand = (scores > score_threshold).to(torch.float32)
     member = (_iou_matrix(kept_boxes, boxes) > iou).to(torch.float32) * cand[None, :]
+    # a kept detection always belongs to its own cluster (guards degenerate zero-area boxes,
+    # whose IoU is 0, against a 0/0)
+    own = (torch.arange(boxes.shape[0])[None, :] == sel[:, None]).to(torch.float32)
+    member = torch.maximum(member, own)
     claimed_before = torch.cumsum(member, dim=0) - member
     weights = member * (claimed_before == 0).to(torch.float32) * scores[None, :]
     # sums as matmuls: onnxruntime's ReduceSum mis-shapes empty inputs (N = 0)
