@@ -88,13 +88,37 @@ def skull_template():
     return np.concatenate(vs), np.concatenate(fs).astype(np.uint32), np.concatenate(ps)
 
 
+def _face_uv():
+    rng = np.random.default_rng(0)
+    return rng.uniform(-1, 1, 468), rng.uniform(-1, 1, 468)
+
+
 def face_template() -> np.ndarray:
     """468 points on the front of an ellipsoid, mm, head frame (deterministic)."""
-    rng = np.random.default_rng(0)
-    u = rng.uniform(-1, 1, 468); w = rng.uniform(-1, 1, 468)
+    u, w = _face_uv()
     x, y = 70 * u, 20 + 70 * w
     z = 60 + 40 * np.sqrt(np.clip(1 - u ** 2 * 0.7 - w ** 2 * 0.7, 0, 1))
     return np.stack([x, y, z], 1).astype(np.float32)
+
+
+def face_faces() -> np.ndarray:
+    """Delaunay triangulation of the template's (u, w) parameters: a proper surface for scan tests."""
+    from scipy.spatial import Delaunay
+    u, w = _face_uv()
+    t = Delaunay(np.stack([u, w], 1)).simplices.astype(np.uint32)
+    return t
+
+
+def face_basis(n: int, seed: int) -> np.ndarray:
+    """Smooth displacement fields of a few mm, like a real shape basis (no constant/linear terms, which a
+    rigid/similarity placement could absorb)."""
+    rng = np.random.default_rng(seed)
+    u, w = _face_uv()
+    feats = np.stack([u * w, u ** 2, w ** 2, u ** 2 * w, u * w ** 2, u ** 3, w ** 3, np.cos(2 * u) * w], 1)
+    out = np.empty((n, 468, 3), np.float32)
+    for k in range(n):
+        out[k] = feats @ rng.normal(0, 1.5, (feats.shape[1], 3))
+    return out
 
 
 # -- graphs -------------------------------------------------------------------------------------
@@ -315,13 +339,12 @@ def build_fixture_bundle(out_dir, *, as_zip: bool = False, detector_onnx: Option
     arrays = {
         "skull_faces": ("skull_faces.u32", sf.astype("<u4"), "uint32"),
         "skull_parts": ("skull_parts.u8", sp.astype(np.uint8), "uint8"),
-        "face_faces": ("face_faces.u32", rng.integers(0, 468, (898, 3)).astype("<u4"), "uint32"),
+        "face_faces": ("face_faces.u32", face_faces().astype("<u4"), "uint32"),
         "face_flip": ("face_flip.u32", np.arange(468).astype("<u4"), "uint32"),
         "face_mean": ("face_mean.f32", fm.astype("<f4"), "float32"),
-        "face_shape_basis": ("face_shape_basis.f32", rng.standard_normal((K_SHAPE, 468, 3)).astype("<f4"), "float32"),
-        "face_expression_basis": ("face_expression_basis.f32", rng.standard_normal((K_EXPR, 468, 3)).astype("<f4"),
-                                  "float32"),
-        "face_jaw_weights": ("face_jaw_weights.f32", rng.uniform(0, 1, 468).astype("<f4"), "float32"),
+        "face_shape_basis": ("face_shape_basis.f32", face_basis(K_SHAPE, 11).astype("<f4"), "float32"),
+        "face_expression_basis": ("face_expression_basis.f32", face_basis(K_EXPR, 12).astype("<f4"), "float32"),
+        "face_jaw_weights": ("face_jaw_weights.f32", np.clip(-_face_uv()[1], 0, 1).astype("<f4"), "float32"),
         "jaw_hinge": ("jaw_hinge.f32", np.array([[0, -20, -10], [1, 0, 0]], "<f4"), "float32"),
     }
     for key, (fname, arr, _) in arrays.items():

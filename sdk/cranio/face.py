@@ -80,6 +80,7 @@ class Face:
     skull: Mesh
     pose: Optional[Pose]
     skull_frame: str = "head"
+    scan_fit: Optional[Dict[str, float]] = None  # residual_mm, inlier_fraction (scan input only)
 
     def skull_in_image(self) -> np.ndarray:
         """Skull vertices projected into the image through the fitted pose: float32 [V, 3] (u, v, z)."""
@@ -100,4 +101,6 @@ class Face:
         d["skull_coeffs"] = _floats(self.skull_coeffs)
         if self.skull_frame != "head":
             d["skull_frame"] = self.skull_frame
+        if self.scan_fit is not None:
+            d["scan_fit"] = dict(self.scan_fit)
         return d

@@ -243,7 +243,7 @@ SCAN_FORMATS = ("obj", "ply", "stl")
 
 
 def read_mesh(path: Union[str, os.PathLike]) -> Mesh:
-    """Read a triangle mesh from .obj / .ply / .stl (polygons are fan-triangulated)."""
+    """Read a triangle mesh (or a point cloud: no faces) from .obj / .ply / .stl; polygons are fan-triangulated."""
     p = Path(path)
     if not p.exists():
         raise ScanError(f"{p}: file not found")
@@ -266,8 +266,8 @@ def read_mesh(path: Union[str, os.PathLike]) -> Mesh:
         raise ScanError(f"{p}: {e}") from None
     except (ValueError, IndexError, struct.error, UnicodeDecodeError) as e:
         raise ScanError(f"{p}: malformed {ext.upper()} file ({e})") from None
-    if len(v) < 3 or len(f) < 1:
-        raise ScanError(f"{p}: mesh has {len(v)} vertices and {len(f)} triangles; need a surface")
+    if len(v) < 3:
+        raise ScanError(f"{p}: mesh has only {len(v)} vertices")
     if not np.isfinite(v).all():
         raise ScanError(f"{p}: vertex coordinates contain NaN or inf")
     if f.size and (f.min() < 0 or f.max() >= len(v)):

@@ -125,17 +125,76 @@ class Predictor:
         return faces
 
     # -- scan ------------------------------------------------------------------------------------
-    def predict_scan(self, mesh_or_path: Union[str, os.PathLike, Mesh, Any]) -> List[Face]:
-        """Skull for a 3D face scan (OBJ/PLY/STL path or :class:`Mesh`, mm, any placement).
+    def predict_scan(self, mesh_or_path: Union[str, os.PathLike, Mesh, Any], with_scale: bool = False) -> List[Face]:
+        """Skull for a 3D face scan: an .obj/.ply/.stl path, a :class:`Mesh`, or any object with
+        ``vertices`` [M, 3] and ``faces`` [F, 3] (e.g. a trimesh), in millimetres, any rigid placement.
 
-        The skull comes back in the scan's own frame and units so it overlays the scan.
-        Needs :mod:`cranio.scan_fit` (the face-model fit to a mesh) and the bundle's face model arrays.
+        The face model (bundle arrays face_mean, face_shape_basis, ...) is fitted to the surface
+        (:func:`cranio.scan_fit.fit_face_to_scan`), then the same skull regressor and decoder as for
+        photos run. The returned Face has no box/landmarks and ``pose`` None; its skull is in the scan's
+        own frame and units (``skull_frame == "scan"``) so it overlays the scan, and ``face_params``
+        holds rotation (axis-angle, head -> scan), translation (mm) and scale of that placement.
+        ``with_scale`` also fits a global scale for scans not exactly in mm.
         """
+        from . import scan_fit
+        from .mesh import read_mesh
+
+        if isinstance(mesh_or_path, (str, os.PathLike)):
+            mesh = read_mesh(mesh_or_path)
+            name = str(mesh_or_path)
+        else:
+            v = getattr(mesh_or_path, "vertices", None)
+            f = getattr(mesh_or_path, "faces", None)
+            if v is None:
+                raise ScanError(f"scan input of type {type(mesh_or_path).__name__} has no vertices; give a path "
+                                "or a mesh with vertices [M, 3] and faces [F, 3]")
+            try:
+                mesh = Mesh(np.asarray(v), np.asarray(f) if f is not None else np.zeros((0, 3), np.uint32))
+            except ValueError as e:
+                raise ScanError(f"scan mesh: {e}") from None
+            if not np.isfinite(mesh.vertices).all():
+                raise ScanError("scan mesh: vertex coordinates contain NaN or inf")
+            name = "scan mesh"
+        model = self._face_model()
         try:
-            from . import scan_fit  # written by the face-fit side; optional until it exists
-        except ImportError as e:
-            raise ScanError(f"scan input is not available in this build (cranio.scan_fit: {e})") from None
-        return scan_fit.predict_scan(self, mesh_or_path)
+            fit = scan_fit.fit_face_to_scan(mesh.vertices, mesh.faces if len(mesh.faces) else None, model,
+                                            with_scale=with_scale)
+        except (ValueError, RuntimeError, np.linalg.LinAlgError) as e:
+            raise ScanError(f"{name}: face model fit failed: {e}") from None
+        shape = np.asarray(fit["shape"], np.float32).reshape(1, -1)
+        jaw = np.asarray(fit["jaw"], np.float32).reshape(1, 1)
+        coeffs = self.skull_regressor.run(shape, self.options.sex_value)
+        head = self.skull_decoder.run(coeffs, jaw)[0].astype(np.float64)
+        rot = np.asarray(fit["rotation"], np.float64)
+        scale = float(fit["scale"])
+        in_scan = (scale * head @ rot.T + np.asarray(fit["translation"], np.float64)).astype(np.float32)
+        params = {"shape": shape[0], "expression": np.asarray(fit["expression"], np.float32).reshape(-1),
+                  "jaw": jaw[0], "rotation": scan_fit.rotation_vector(rot).astype(np.float32),
+                  "translation": np.asarray(fit["translation"], np.float32).reshape(3),
+                  "scale": np.array([scale], np.float32)}
+        return [Face(box=None, score=None, keypoints=None, landmarks=None, presence=None, face_params=params,
+                     skull_coeffs=np.asarray(coeffs[0], np.float32).copy(),
+                     skull=Mesh(in_scan, self.skull_faces, self.skull_parts, self.part_names), pose=None,
+                     skull_frame="scan",
+                     scan_fit={"residual_mm": float(fit["residual_mm"]),
+                               "inlier_fraction": float(fit["inlier_fraction"])})]
+
+    def _face_model(self) -> Dict[str, np.ndarray]:
+        a = self.bundle.arrays
+        need = ("face_mean", "face_shape_basis", "face_expression_basis", "face_jaw_weights", "jaw_hinge")
+        missing = [k for k in need if k not in a]
+        if missing:
+            raise ScanError(f"{self.bundle.source}: scan input needs the face model arrays {missing} in the bundle")
+        k_reg = self.skull_regressor.spec.inputs[0].shape[-1]
+        if isinstance(k_reg, int) and a["face_shape_basis"].shape[0] != k_reg:
+            raise ScanError(f"{self.bundle.source}: face_shape_basis has {a['face_shape_basis'].shape[0]} components "
+                            f"but skull_regressor takes {k_reg}")
+        model = {"mean": a["face_mean"], "shape_basis": a["face_shape_basis"],
+                 "expression_basis": a["face_expression_basis"], "jaw_weights": a["face_jaw_weights"],
+                 "jaw_hinge": a["jaw_hinge"]}
+        if "face_faces" in a:
+            model["faces"] = a["face_faces"]
+        return model
 
 
 def _lap(tm: Dict[str, float], name: str, t: float) -> float:
