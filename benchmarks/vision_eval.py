@@ -407,8 +407,8 @@ def main(argv=None) -> int:
                   f"- full range: recall {summ[True][0]}/{summ[True][1]}, {summ[True][2]} false positives", ""]
     lines += ["The whole image is letterboxed into the detector input (128 px short range, 192 px full "
               "range), as MediaPipe does, so the smallest detectable face is a fraction of the image's "
-              "long side, not a pixel size: here about 20 % (short range) and roughly 8–10 % (full "
-              "range). Smaller faces in large images would need tiling, which the graphs do not do.", ""]
+              "long side, not a pixel size: here about 15 % (short range, from the tests) and about 7 % "
+              "(full range). Smaller faces in large images would need tiling, which the graphs do not do.", ""]
 
     print("== 5. latency")
     rows = latency(onnx_dir, astro) + latency(onnx_dir, group)
