@@ -200,3 +200,9 @@ def test_zip_member_larger_than_manifest_says(bundle_dir, tmp_path):
 def test_default_bundle_path_is_package_data():
     p = Bundle.default_path()
     assert p.parts[-2:] == ("models", "default")
+
+
+def test_named_embedded_bundles():
+    assert isinstance(Bundle.packaged(), list)
+    with pytest.raises(BundleError, match="bundle not found"):
+        Bundle.load("no-such-embedded-bundle")

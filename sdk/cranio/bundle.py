@@ -211,8 +211,18 @@ class Bundle:
     @classmethod
     def default_path(cls) -> Path:
         """The embedded default bundle (package data under cranio/models/default)."""
-        ref = importlib.resources.files("cranio") / "models" / "default"
-        return Path(str(ref))
+        return cls.packaged_path("default")
+
+    @classmethod
+    def packaged_path(cls, name: str) -> Path:
+        """Where the embedded bundle ``name`` (e.g. "default", "mobile") lives in the package."""
+        return Path(str(importlib.resources.files("cranio") / "models" / name))
+
+    @classmethod
+    def packaged(cls) -> List[str]:
+        """Names of the bundles shipped inside the package."""
+        root = Path(str(importlib.resources.files("cranio") / "models"))
+        return sorted(p.name for p in root.iterdir() if (p / MANIFEST).is_file()) if root.is_dir() else []
 
     @classmethod
     def default(cls) -> "Bundle":
@@ -225,10 +235,14 @@ class Bundle:
 
     @classmethod
     def load(cls, path: Optional[PathLike] = None) -> "Bundle":
-        """Load and validate a bundle directory or .zip. ``None`` = the embedded default bundle."""
+        """Load and validate a bundle directory or .zip. ``None`` = the embedded default bundle; a bare
+        name such as ``"mobile"`` that is not an existing path = that embedded bundle."""
         if path is None:
             return cls.default()
         p = Path(path)
+        if not p.exists() and isinstance(path, str) and re.fullmatch(r"[A-Za-z0-9_.-]+", path) \
+                and (cls.packaged_path(path) / MANIFEST).is_file():
+            p = cls.packaged_path(path)
         if not p.exists():
             raise BundleError(f"{p}: bundle not found (expected a directory or a .zip with {MANIFEST})")
         if p.is_dir():

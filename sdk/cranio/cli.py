@@ -55,7 +55,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output on stderr")
 
     i = sub.add_parser("info", help="summarise and validate a bundle")
-    i.add_argument("--bundle", metavar="PATH", help="bundle directory or .zip (default: the embedded bundle)")
+    i.add_argument("--bundle", metavar="PATH", help="bundle directory, .zip, or the name of an embedded bundle (default: the embedded 'default')")
     i.add_argument("--json", action="store_true", help="print the summary as JSON")
 
     b = sub.add_parser("bench", help="per-stage latency, cold start and peak memory")
@@ -69,7 +69,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--bundle", metavar="PATH", help="bundle directory or .zip (default: the embedded bundle)")
+    p.add_argument("--bundle", metavar="PATH", help="bundle directory, .zip, or the name of an embedded bundle (default: the embedded 'default')")
     p.add_argument("--threads", type=int, default=1, metavar="N", help="ONNX Runtime threads per model (default 1)")
 
 
