@@ -144,13 +144,13 @@ def main() -> int:
              f"onnxruntime {m['onnxruntime']}, OpenCV {m['opencv']}, numpy {m['numpy']}. Load average at the end "
              f"{load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (the machine is shared: timings are noisy upward).", "",
              f"Bundle: {pred.bundle.name} {pred.bundle.version} ({pred.bundle.source}). One ONNX Runtime thread per "
-             "model (`num_threads=1`, inter-op 1). Latency excludes file decode; \"decode\" below is the contract's "
-             "image preparation only.", "",
+             "model (`num_threads=1`, inter-op 1). Latency excludes file decode (images decoded once up front); "
+             "\"prepare\" is the contract's huge-image downscale, a no-op at 640x480.", "",
              "## End to end, 640x480 one-face images, 1 thread", "",
-             "| image | faces | total p50 ms | total p90 ms | " + " | ".join(f"{s} p50" for s in cranio.predictor.STAGES) + " |",
-             "|---|---|---|---|" + "---|" * len(cranio.predictor.STAGES)]
+             "| image | faces | total p50 ms | total p90 ms | " + " | ".join(f"{s} p50" for s in cranio.predictor.STAGES[1:]) + " |",
+             "|---|---|---|---|" + "---|" * len(cranio.predictor.STAGES[1:])]
     for name, r in rows.items():
-        st = " | ".join(f"{r['stages'][s][0]:.2f}" if s in r["stages"] else "-" for s in cranio.predictor.STAGES)
+        st = " | ".join(f"{r['stages'][s][0]:.2f}" if s in r["stages"] else "-" for s in cranio.predictor.STAGES[1:])
         lines.append(f"| {name} | {r['faces']} | {r['total_p50']:.2f} | {r['total_p90']:.2f} | {st} |")
     lines += ["", "Target: <= 30 ms p50 end to end.", "",
               "## Cold start and memory", "",

@@ -2,8 +2,8 @@
 
 cold start = bundle load and validation + session creation + the first prediction (imports excluded;
 benchmarks/bench_python.py also measures a fresh interpreter's import time). Per-stage latencies come
-from the predictor's own stage timers; "decode" there is the contract's image preparation (downscale),
-file decoding is excluded because the image is decoded once before timing.
+from the predictor's own stage timers; "prepare" is the contract's huge-image downscale (a no-op at
+640x480); file decoding is excluded because the image is decoded once before timing.
 """
 from __future__ import annotations
 

@@ -20,7 +20,7 @@ from .mesh import Mesh
 from .options import PredictorOptions
 from .stages import Detector, FaceFit, Landmarker, SkullDecoder, SkullRegressor
 
-STAGES = ("decode", "detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder")
+STAGES = ("decode", "prepare", "detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder")
 
 
 class Predictor:
@@ -67,20 +67,22 @@ class Predictor:
     def predict(self, image: ImageInput, timings: Optional[Dict[str, float]] = None) -> List[Face]:
         """Faces in ``image`` (path, encoded bytes, or HxWx3 uint8 RGB array), best score first.
 
-        ``timings``, if given, is filled with seconds per stage (see ``STAGES``) for benchmarking.
+        ``timings``, if given, is filled with seconds per stage (see ``STAGES``: decode = reading the
+        file/bytes, prepare = the huge-image downscale) for benchmarking.
         """
         t = time.perf_counter()
         rgb = load_image(image)
-        return self.predict_rgb(rgb, timings, _t0=t)
+        if timings is not None:
+            _lap(timings, "decode", t)
+        return self.predict_rgb(rgb, timings)
 
-    def predict_rgb(self, rgb: np.ndarray, timings: Optional[Dict[str, float]] = None,
-                    _t0: Optional[float] = None) -> List[Face]:
+    def predict_rgb(self, rgb: np.ndarray, timings: Optional[Dict[str, float]] = None) -> List[Face]:
         """Like :meth:`predict` for an already converted ``uint8 [H, W, 3]`` RGB array."""
         tm: Dict[str, float] = timings if timings is not None else {}
         clock = time.perf_counter
-        t = _t0 if _t0 is not None else clock()
-        graph_image, k = prepare(rgb)
-        t = _lap(tm, "decode", t)
+        t = clock()
+        graph_image, k = prepare(rgb)  # contract: integer downscale of huge images (identity otherwise)
+        t = _lap(tm, "prepare", t)
 
         det = self.detector.run(graph_image, self.score_threshold)
         if self.options.max_faces is not None:
