@@ -123,6 +123,13 @@ def main() -> int:
                       "stages": {s: (np.percentile(v, 50) * 1e3, np.percentile(v, 90) * 1e3) for s, v in per.items() if v}}
         ours_lm[name] = faces[0].landmarks if faces else None
     rss = peak_rss_mb()
+    jpeg = REPO / "sdk/cranio/samples/astronaut_640x480.jpg"
+    dec = []
+    for _ in range(args.runs):
+        t = time.perf_counter()
+        cranio.load_image(jpeg)
+        dec.append(time.perf_counter() - t)
+    decode_p50 = float(np.percentile(dec, 50) * 1e3)
 
     mp_res, mp_err = None, None
     if Path(args.mediapipe_python).exists():
@@ -152,7 +159,8 @@ def main() -> int:
     for name, r in rows.items():
         st = " | ".join(f"{r['stages'][s][0]:.2f}" if s in r["stages"] else "-" for s in cranio.predictor.STAGES[1:])
         lines.append(f"| {name} | {r['faces']} | {r['total_p50']:.2f} | {r['total_p90']:.2f} | {st} |")
-    lines += ["", "Target: <= 30 ms p50 end to end.", "",
+    lines += ["", f"Target: <= 30 ms p50 end to end. For reference, decoding the 640x480 JPEG sample "
+              f"(`cranio.load_image`, not included above) takes {decode_p50:.2f} ms p50.", "",
               "## Cold start and memory", "",
               f"Fresh interpreter, median of {args.cold_repeats}: import cranio {cold['import_ms']:.0f} ms; bundle load "
               f"+ validation (SHA-256 of every file) + session creation {cold['load_ms']:.0f} ms; first prediction "

@@ -105,8 +105,13 @@ def test_never_overwrites_inputs(bundle_dir, tmp_path, capsys):
     assert scan.read_text().startswith("v 0 0 0")
     scan.unlink()
     # writing next to the inputs is fine when nothing collides
-    assert main(["predict", str(d / "photo.png"), "-o", str(d), "--bundle", bundle_dir, "-q"]) == 0
+    assert main(["predict", str(d / "photo.png"), "-o", str(d), "--bundle", bundle_dir, "-q", "--overlay"]) == 0
     assert (d / "photo.png").exists() and (d / "photo.skull.obj").exists()
+    # a re-run on the directory does not feed our own outputs (skull mesh, overlay) back in as inputs
+    capsys.readouterr()
+    assert main(["predict", str(d), "-o", str(d), "--bundle", bundle_dir, "--json", "-q"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [json.loads(x)["input"] for x in lines] == [str(d / "photo.png")]
 
 
 def test_output_name_collisions_resolved(bundle_dir, tmp_path):

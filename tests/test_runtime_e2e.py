@@ -141,3 +141,23 @@ def test_cli_on_default_bundle(tmp_path, predictor):
     assert (out / "astronaut_640x480.skull.glb").stat().st_size > 1000
     assert (out / "astronaut_640x480.overlay.png").exists()
     assert main(["info"]) == 0
+
+
+def test_scan_to_skull_on_real_face_model(predictor, tmp_path):
+    """A synthetic scan made from the bundle's own face model (random identity, any placement) gives the
+    skull that the true face parameters give, placed in the scan's frame."""
+    from cranio import scan_fit
+    model = predictor._face_model()
+    rng = np.random.default_rng(3)
+    k = model["shape_basis"].shape[0]
+    shape = rng.normal(0, 1, k)
+    verts = scan_fit.decode_face(model, shape, None, 0.05)
+    rot, t = rotation_matrix([0.4, 2.0, -0.3]), np.array([-200.0, 35.0, 900.0])
+    path = cranio.Mesh(verts @ rot.T + t, model["faces"]).save(tmp_path / "scan.ply")
+    f = predictor.predict_scan(path)[0]
+    assert f.skull_frame == "scan" and f.scan_fit["residual_mm"] < 1.5
+    coeffs = predictor.skull_regressor.run(shape[None].astype(np.float32), 0.5)
+    head = predictor.skull_decoder.run(coeffs, np.array([[0.05]], np.float32))[0].astype(np.float64)
+    truth = head @ rot.T + t
+    err = np.linalg.norm(f.skull.vertices - truth, axis=1)
+    assert err.mean() < 3.0, err.mean()

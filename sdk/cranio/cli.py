@@ -100,7 +100,8 @@ def _expand(inputs: Sequence[str]) -> Tuple[List[Path], List[Tuple[str, str]]]:
     for a in inputs:
         p = Path(a)
         if p.is_dir():
-            found = sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_EXTS | SCAN_EXTS)
+            found = sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_EXTS | SCAN_EXTS
+                           and not _is_cranio_output(q))
             if not found:
                 bad.append((a, "directory contains no images or scans"))
             cand = found
@@ -115,6 +116,13 @@ def _expand(inputs: Sequence[str]) -> Tuple[List[Path], List[Tuple[str, str]]]:
                 seen.add(key)
                 files.append(q)
     return files, bad
+
+
+def _is_cranio_output(p: Path) -> bool:
+    """Our own outputs (<name>.skull[.part].<ext>, <name>.overlay.png) are not picked up from directories,
+    so re-running with -o pointing into an input directory does not feed skulls back in as scans."""
+    n = p.name.lower()
+    return ".skull." in n or n.endswith(".overlay.png")
 
 
 def _output_names(files: Sequence[Path]) -> List[str]:
