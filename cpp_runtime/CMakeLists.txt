@@ -59,6 +59,8 @@ set_target_properties(cranio_objects PROPERTIES POSITION_INDEPENDENT_CODE ON)
 target_include_directories(cranio_objects PUBLIC include PRIVATE src)
 target_link_libraries(cranio_objects PUBLIC onnxruntime::onnxruntime nlohmann_json::nlohmann_json)
 target_compile_options(cranio_objects PRIVATE ${CRANIO_FLAGS})
+# The ORT C++ and nlohmann headers dominate compile time; parse them once.
+target_precompile_headers(cranio_objects PRIVATE <onnxruntime_cxx_api.h> <nlohmann/json.hpp>)
 
 add_library(cranio SHARED $<TARGET_OBJECTS:cranio_objects>)
 add_library(cranio::cranio ALIAS cranio)

@@ -7,7 +7,7 @@ Detections Detector::Run(const PreparedImage& image, float score_threshold) cons
   int64_t ishape[3] = {image.height, image.width, 3};
   int64_t tshape[1] = {1};
   std::vector<Ort::Value> in;
-  in.push_back(Ort::Value::CreateTensor<uint8_t>(CpuMemory(), const_cast<uint8_t*>(image.rgb.data()), image.rgb.size(),
+  in.push_back(Ort::Value::CreateTensor<uint8_t>(CpuMemory(), const_cast<uint8_t*>(image.data), image.size(),
                                                  ishape, 3));
   in.push_back(Ort::Value::CreateTensor<float>(CpuMemory(), &score_threshold, 1, tshape, 1));
   auto out = model_.Run({"image", "score_threshold"}, in, {"boxes", "keypoints", "scores", "rois"});

@@ -81,14 +81,18 @@ PreparedImage PrepareImage(const ImageView& image, int max_side) {
   if (out.width == 0 || out.height == 0)
     throw Error(ErrorCode::kImage, "image: " + std::to_string(W) + "x" + std::to_string(H) +
                                        " is too thin to downscale by " + std::to_string(k) + " (a side would be 0)");
-  out.rgb.resize(std::size_t(out.width) * out.height * 3);
   const uint8_t* base = static_cast<const uint8_t*>(image.data);
   const std::size_t stride = image.RowBytes();
   const PixelFormat f = image.format;
+  if (k == 1 && f == PixelFormat::kRGB8 && stride == std::size_t(W) * 3) {
+    out.data = base;  // already the graph's layout: use the caller's buffer as is
+    return out;
+  }
+  out.storage.resize(std::size_t(out.width) * out.height * 3);
   if (k == 1) {
     for (int y = 0; y < H; ++y) {
       const uint8_t* row = base + std::size_t(y) * stride;
-      uint8_t* o = &out.rgb[std::size_t(y) * W * 3];
+      uint8_t* o = &out.storage[std::size_t(y) * W * 3];
       if (f == PixelFormat::kRGB8) { std::memcpy(o, row, std::size_t(W) * 3); continue; }
       uint32_t rgb[3] = {0, 0, 0};
       for (int x = 0; x < W; ++x) {
@@ -96,6 +100,7 @@ PreparedImage PrepareImage(const ImageView& image, int max_side) {
         o[3 * x] = uint8_t(rgb[0]); o[3 * x + 1] = uint8_t(rgb[1]); o[3 * x + 2] = uint8_t(rgb[2]);
       }
     }
+    out.data = out.storage.data();
     return out;
   }
   const uint64_t kk = uint64_t(k) * k, half = kk / 2;
@@ -113,9 +118,10 @@ PreparedImage PrepareImage(const ImageView& image, int max_side) {
         }
       }
     }
-    uint8_t* o = &out.rgb[std::size_t(oy) * out.width * 3];
+    uint8_t* o = &out.storage[std::size_t(oy) * out.width * 3];
     for (std::size_t i = 0; i < acc.size(); ++i) o[i] = uint8_t((acc[i] + half) / kk);
   }
+  out.data = out.storage.data();
   return out;
 }
 

@@ -7,7 +7,7 @@ LandmarkResult Landmarker::Run(const PreparedImage& image, const float* rois, in
   int64_t ishape[3] = {image.height, image.width, 3};
   int64_t rshape[3] = {n, 2, 3};
   std::vector<Ort::Value> in;
-  in.push_back(Ort::Value::CreateTensor<uint8_t>(CpuMemory(), const_cast<uint8_t*>(image.rgb.data()), image.rgb.size(),
+  in.push_back(Ort::Value::CreateTensor<uint8_t>(CpuMemory(), const_cast<uint8_t*>(image.data), image.size(),
                                                  ishape, 3));
   in.push_back(Ort::Value::CreateTensor<float>(CpuMemory(), const_cast<float*>(rois), std::size_t(n) * 6, rshape, 3));
   auto out = model_.Run({"image", "rois"}, in, {"landmarks", "presence"});

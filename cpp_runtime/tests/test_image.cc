@@ -27,29 +27,34 @@ TEST(Image, RgbWithStrideIsCopiedRowByRow) {
   auto buf = Random(stride * H, 1);
   auto p = PrepareImage(ImageView::RGB(buf.data(), W, H, stride));
   ASSERT_EQ(p.k, 1);
-  ASSERT_EQ(p.rgb.size(), std::size_t(W * H * 3));
-  for (int y = 0; y < H; ++y) EXPECT_EQ(0, std::memcmp(&p.rgb[y * W * 3], &buf[y * stride], W * 3));
+  ASSERT_EQ(p.size(), std::size_t(W * H * 3));
+  for (int y = 0; y < H; ++y) EXPECT_EQ(0, std::memcmp(&p.data[y * W * 3], &buf[y * stride], W * 3));
+  EXPECT_NE(p.data, buf.data());
+  // Tightly packed RGB is already the graph's layout: used in place, no copy.
+  auto q = PrepareImage(ImageView::RGB(buf.data(), W, H));
+  EXPECT_EQ(q.data, buf.data());
+  EXPECT_TRUE(q.storage.empty());
 }
 
 TEST(Image, AlphaIsDroppedWithoutBlendingAndBgraSwapped) {
   const uint8_t rgba[8] = {10, 20, 30, 0, 40, 50, 60, 128};
   auto a = PrepareImage(ImageView::RGBA(rgba, 2, 1));
-  EXPECT_EQ(a.rgb, (std::vector<uint8_t>{10, 20, 30, 40, 50, 60}));
+  EXPECT_EQ(a.Bytes(), (std::vector<uint8_t>{10, 20, 30, 40, 50, 60}));
   auto b = PrepareImage(ImageView::BGRA(rgba, 2, 1));
-  EXPECT_EQ(b.rgb, (std::vector<uint8_t>{30, 20, 10, 60, 50, 40}));
+  EXPECT_EQ(b.Bytes(), (std::vector<uint8_t>{30, 20, 10, 60, 50, 40}));
   const uint8_t bgr[3] = {1, 2, 3};
-  EXPECT_EQ(PrepareImage({bgr, 1, 1, 0, PixelFormat::kBGR8}).rgb, (std::vector<uint8_t>{3, 2, 1}));
+  EXPECT_EQ(PrepareImage({bgr, 1, 1, 0, PixelFormat::kBGR8}).Bytes(), (std::vector<uint8_t>{3, 2, 1}));
 }
 
 TEST(Image, GrayIsReplicatedAnd16BitShifted) {
   const uint8_t g[2] = {7, 250};
-  EXPECT_EQ(PrepareImage({g, 2, 1, 0, PixelFormat::kGray8}).rgb, (std::vector<uint8_t>{7, 7, 7, 250, 250, 250}));
+  EXPECT_EQ(PrepareImage({g, 2, 1, 0, PixelFormat::kGray8}).Bytes(), (std::vector<uint8_t>{7, 7, 7, 250, 250, 250}));
   const uint16_t g16[2] = {0x01FF, 0xFF00};
-  EXPECT_EQ(PrepareImage({g16, 2, 1, 0, PixelFormat::kGray16}).rgb, (std::vector<uint8_t>{1, 1, 1, 255, 255, 255}));
+  EXPECT_EQ(PrepareImage({g16, 2, 1, 0, PixelFormat::kGray16}).Bytes(), (std::vector<uint8_t>{1, 1, 1, 255, 255, 255}));
   const uint16_t rgb16[3] = {0x1234, 0xABCD, 0x00FF};
-  EXPECT_EQ(PrepareImage({rgb16, 1, 1, 0, PixelFormat::kRGB16}).rgb, (std::vector<uint8_t>{0x12, 0xAB, 0x00}));
+  EXPECT_EQ(PrepareImage({rgb16, 1, 1, 0, PixelFormat::kRGB16}).Bytes(), (std::vector<uint8_t>{0x12, 0xAB, 0x00}));
   const uint16_t rgba16[4] = {0x1234, 0xABCD, 0x00FF, 0xFFFF};
-  EXPECT_EQ(PrepareImage({rgba16, 1, 1, 0, PixelFormat::kRGBA16}).rgb, (std::vector<uint8_t>{0x12, 0xAB, 0x00}));
+  EXPECT_EQ(PrepareImage({rgba16, 1, 1, 0, PixelFormat::kRGBA16}).Bytes(), (std::vector<uint8_t>{0x12, 0xAB, 0x00}));
 }
 
 TEST(Image, HugeImagesAreBlockDownscaledWithRounding) {
@@ -66,7 +71,7 @@ TEST(Image, HugeImagesAreBlockDownscaledWithRounding) {
         unsigned sum = 0;
         for (int dy = 0; dy < k; ++dy)
           for (int dx = 0; dx < k; ++dx) sum += buf[(std::size_t(oy * k + dy) * W + ox * k + dx) * 4 + c];
-        ASSERT_EQ(p.rgb[(std::size_t(oy) * p.width + ox) * 3 + c], uint8_t((sum + k * k / 2) / (k * k)))
+        ASSERT_EQ(p.data[(std::size_t(oy) * p.width + ox) * 3 + c], uint8_t((sum + k * k / 2) / (k * k)))
             << ox << "," << oy << "," << c;
       }
   // Exactly 2048 is not downscaled; 2049 is (k = 2).

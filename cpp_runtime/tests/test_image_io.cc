@@ -72,7 +72,7 @@ TEST(ImageIo, PngVariants) {
     EXPECT_EQ(s[0], 0x1234);
     EXPECT_EQ(s[1], 0xABCD);
     auto prepared = cranio::PrepareImage(img.View());
-    EXPECT_EQ(prepared.rgb, (std::vector<uint8_t>{0x12, 0x12, 0x12, 0xAB, 0xAB, 0xAB}));
+    EXPECT_EQ(prepared.Bytes(), (std::vector<uint8_t>{0x12, 0x12, 0x12, 0xAB, 0xAB, 0xAB}));
   }
   {
     std::vector<uint8_t> raw = {0xA0};  // 1-bit gray: 1,0,1,0 -> 255,0,255,0

@@ -168,10 +168,15 @@ std::string ResultJson(const std::string& input, int width, int height, const Bu
 std::string ErrorJson(const std::string& input, const std::string& message);
 
 // Image preparation shared with the Python runtime (docs/contract.md "Images", "Huge images").
+// A tightly packed RGB8 view of the caller's buffer is used in place (no copy); anything else is
+// converted into `storage`.
 struct PreparedImage {
-  std::vector<uint8_t> rgb;  // [height, width, 3]
+  const uint8_t* data = nullptr;  // [height, width, 3] RGB
+  std::vector<uint8_t> storage;   // owns the pixels when they had to be converted
   int width = 0, height = 0;
-  int k = 1;                 // integer downscale factor; image-space outputs are multiplied by k
+  int k = 1;                      // integer downscale factor; image-space outputs are multiplied by k
+  std::size_t size() const { return std::size_t(width) * std::size_t(height) * 3; }
+  std::vector<uint8_t> Bytes() const { return std::vector<uint8_t>(data, data + size()); }
 };
 PreparedImage PrepareImage(const ImageView& image, int max_side = 2048);
 

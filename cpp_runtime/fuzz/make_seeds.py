@@ -1,0 +1,41 @@
+"""Seed corpora for the fuzz targets: a valid in-memory manifest (matching fuzz_bundle.cc's files) and
+small PNG/JPEG images (gray, RGB, RGBA, 16-bit, palette, EXIF-rotated JPEG). Usage: make_seeds.py OUT_DIR"""
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+out = Path(sys.argv[1])
+(out / "bundle").mkdir(parents=True, exist_ok=True)
+(out / "image").mkdir(parents=True, exist_ok=True)
+files = {"skull_faces.u32": bytes([0, 0, 0, 0, 1, 0, 0, 0, 2, 0, 0, 0]), "skull_parts.u8": bytes([0, 1, 3]),
+         "m.onnx": bytes([8] * 16)}
+io = lambda n, d, s: {"name": n, "dtype": d, "shape": s}
+model = {"file": "m.onnx", "inputs": [io("x", "float32", ["N", 3])], "outputs": [io("vertices", "float32", ["N", 3, 3])]}
+manifest = {
+    "schema": "cranio.bundle", "schema_version": 1, "name": "fuzz", "version": "0", "units": "mm",
+    "num_skull_vertices": 3, "part_names": ["cranium", "mandible", "upper_teeth", "lower_teeth"],
+    "thresholds": {"detection_score": 0.5, "nms_iou": 0.3, "presence": 0.5},
+    "files": [{"path": k, "sha256": hashlib.sha256(v).hexdigest(), "bytes": len(v)} for k, v in files.items()],
+    "models": {k: model for k in ("detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder")},
+    "arrays": {"skull_faces": {"file": "skull_faces.u32", "dtype": "uint32", "shape": [1, 3]},
+               "skull_parts": {"file": "skull_parts.u8", "dtype": "uint8", "shape": [3]}},
+}
+(out / "bundle" / "valid.json").write_text(json.dumps(manifest))
+(out / "bundle" / "small.json").write_text('{"schema": "cranio.bundle", "schema_version": 1}')
+rng = np.random.default_rng(0)
+img = rng.integers(0, 255, (12, 9, 3), dtype=np.uint8)
+cv2.imwrite(str(out / "image" / "rgb.png"), img)
+cv2.imwrite(str(out / "image" / "gray.png"), img[:, :, 0])
+cv2.imwrite(str(out / "image" / "rgba.png"), np.dstack([img, img[:, :, :1]]))
+cv2.imwrite(str(out / "image" / "rgb16.png"), img.astype(np.uint16) * 257)
+cv2.imwrite(str(out / "image" / "rgb.jpg"), img)
+cv2.imwrite(str(out / "image" / "gray.jpg"), img[:, :, 0])
+ok, jpg = cv2.imencode(".jpg", img)
+# Insert an APP1 EXIF segment with Orientation = 6 after SOI.
+tiff = b"II*\x00\x08\x00\x00\x00\x01\x00\x12\x01\x03\x00\x01\x00\x00\x00\x06\x00\x00\x00\x00\x00\x00\x00"
+app1 = b"\xff\xe1" + (len(tiff) + 8).to_bytes(2, "big") + b"Exif\x00\x00" + tiff
+(out / "image" / "exif6.jpg").write_bytes(jpg.tobytes()[:2] + app1 + jpg.tobytes()[2:])
