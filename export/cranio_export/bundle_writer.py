@@ -171,22 +171,18 @@ def _notice(name, version, description, licenses) -> str:
 
 
 def _runtime_validate(path: Path) -> str | None:
-    """Run the runtime's own loader when it exists; returns its name or None."""
+    """The runtime's own loader (cranio.bundle.Bundle.load + check_session_io) when importable."""
     try:
         from cranio import bundle as rt  # noqa: PLC0415
-    except Exception:  # noqa: BLE001 - runtime package not importable yet
+    except Exception:  # noqa: BLE001 - runtime package not importable in this environment
         return None
-    for fn in ("load_bundle", "load", "open_bundle"):
-        if hasattr(rt, fn):
-            getattr(rt, fn)(path)
-            return f"cranio.bundle.{fn}"
-    if hasattr(rt, "Bundle"):
-        b = rt.Bundle
-        for fn in ("load", "open", "from_path"):
-            if hasattr(b, fn):
-                getattr(b, fn)(path)
-                return f"cranio.bundle.Bundle.{fn}"
-    return None
+    if not hasattr(rt, "Bundle"):
+        return None
+    b = rt.Bundle.load(path)
+    if hasattr(rt, "check_session_io"):
+        for key, spec in b.models.items():
+            rt.check_session_io(spec, _session(Path(path) / spec.file))
+    return "cranio.bundle.Bundle.load + check_session_io"
 
 
 def validate_bundle(path: str | Path, runtime: bool = True) -> dict:
@@ -248,7 +244,7 @@ def validate_bundle(path: str | Path, runtime: bool = True) -> dict:
     if sp and m.get("num_skull_vertices") != sp["shape"][0]:
         raise BundleError(f"{mpath}: num_skull_vertices {m.get('num_skull_vertices')} != skull_parts {sp['shape']}")
     used = None
-    if runtime:
+    if runtime and m.get("complete", True):  # the runtime loader requires the photo pipeline's models
         used = _runtime_validate(root)
     return {"manifest": m, "runtime_loader": used}
 

@@ -41,17 +41,6 @@ def check_pca(mean, components, sd, parts, hinge) -> None:
             raise ValueError(f"skull decoder: {name} contains NaN or inf")
 
 
-def rotation_matrices(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
-    """Rodrigues: R = I + sinθ K + (1 − cosθ) K², axis [3] unit, angle [N,1] -> [N,3,3]."""
-    ax, ay, az = axis[0], axis[1], axis[2]
-    zero = torch.zeros((), dtype=axis.dtype)
-    k = torch.stack([torch.stack([zero, -az, ay]), torch.stack([az, zero, -ax]), torch.stack([-ay, ax, zero])])
-    k2 = k @ k
-    s = torch.sin(angle).unsqueeze(-1)  # [N,1,1]
-    c = torch.cos(angle).unsqueeze(-1)
-    return torch.eye(3, dtype=axis.dtype) + s * k + (1.0 - c) * k2
-
-
 class SkullDecoder(nn.Module):
     def __init__(self, mean, components, sd, parts, hinge):
         super().__init__()
@@ -69,6 +58,11 @@ class SkullDecoder(nn.Module):
         hinge = np.asarray(hinge, np.float32)
         self.register_buffer("hinge_point", torch.from_numpy(hinge[0].copy()))
         self.register_buffer("hinge_axis", torch.from_numpy(hinge[1].copy()))
+        # Rodrigues matrices of the fixed axis, precomputed: R(θ) = I + sinθ K + (1 − cosθ) K².
+        a = hinge[1].astype(np.float64)
+        k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+        self.register_buffer("rod_k", torch.from_numpy(k.astype(np.float32)))
+        self.register_buffer("rod_k2", torch.from_numpy((k @ k).astype(np.float32)))
         self.register_buffer("jaw_weight", torch.from_numpy(jaw_weights_from_parts(parts).reshape(1, v, 1)))
 
     def forward(self, skull_coeffs: torch.Tensor, jaw: torch.Tensor) -> torch.Tensor:
@@ -78,7 +72,8 @@ class SkullDecoder(nn.Module):
         d = torch.float64
         n = skull_coeffs.shape[0]
         v0 = (self.mean.to(d) + skull_coeffs.to(d) @ self.basis.to(d)).reshape(n, self.num_vertices, 3)
-        rot = rotation_matrices(self.hinge_axis.to(d), jaw.to(d))  # [N,3,3]
+        t = jaw.to(d).unsqueeze(-1)  # [N,1,1]
+        rot = torch.eye(3, dtype=d) + torch.sin(t) * self.rod_k.to(d) + (1.0 - torch.cos(t)) * self.rod_k2.to(d)
         hinge = self.hinge_point.to(d)
         posed = (v0 - hinge) @ rot.transpose(1, 2) + hinge
         return (v0 + self.jaw_weight.to(d) * (posed - v0)).to(skull_coeffs.dtype)

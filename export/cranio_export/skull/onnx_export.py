@@ -74,7 +74,8 @@ def export_decoder(decoder: SkullDecoder, path: str | Path, version: str = "0.1.
     with torch.no_grad():
         torch.onnx.export(decoder, args, str(path), input_names=["skull_coeffs", "jaw"], output_names=["vertices"],
                           dynamic_axes={"skull_coeffs": {0: "N"}, "jaw": {0: "N"}, "vertices": {0: "N"}},
-                          opset_version=OPSET, do_constant_folding=True, dynamo=False)
+                          # No folding: it would store the float64 casts of the basis (twice the bytes).
+                          opset_version=OPSET, do_constant_folding=False, dynamo=False)
     h = np.concatenate([decoder.hinge_point.numpy(), decoder.hinge_axis.numpy()])
     meta = {
         "name": "skull_decoder",

@@ -1,0 +1,220 @@
+"""Rebuild the default model bundle from the reference data in ../shared/data — the one command:
+
+    python -m cranio_export.build_bundle --out sdk/cranio/models/default [--mobile sdk/cranio/models/mobile]
+
+Stages (each cached under build/, rerun with --force [STAGE ...]):
+
+1. vision     build/vision/{detector,detector_full,landmarker}.onnx   cranio_export.nets.export_vision
+2. anatomy    build/anatomy/{template,population,skull_pca}.npz       cranio_export.anatomy.build
+3. face_model build/anatomy/face_model.npz + face_decoder.onnx        cranio_export.anatomy.face_model_build
+4. face_fit   build/face_fit/face_fit.onnx                            cranio_export.face_fit.train
+5. skull      build/skull/skull_{regressor,decoder}.onnx              cranio_export.skull.train
+6. bundle     --out: manifest.json, models, raw arrays, NOTICE.txt    cranio_export.bundle_writer
+7. mobile     --mobile: ORT-format reduced bundle                      cranio_export.mobile
+
+``--from-checkpoints`` re-exports the skull ONNX files from the committed safetensors checkpoints in
+export/checkpoints/ instead of retraining (the other stages keep their own caches / checkpoints).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .bundle_writer import CONTRACT_ARRAYS, CONTRACT_MODELS, smoke_run, write_bundle
+
+REPO = Path(__file__).resolve().parents[2]
+STAGES = ("vision", "anatomy", "face_model", "face_fit", "skull")
+VERSION = "0.1.0"
+
+DESCRIPTION = ("cranio default bundle: BlazeFace + MediaPipe Face Mesh (Apache-2.0 weights), a FLAME-style linear "
+               "face model on the MediaPipe topology, a learned face fit, and a skull model. REFERENCE MODEL: the "
+               "skull template is one real adult skull (BodyParts3D) and its variation is synthesised from published "
+               "craniometric and soft-tissue statistics; it is not a clinically validated model and must not be "
+               "used for diagnosis, surgery planning or identification.")
+
+
+def shared_data() -> Path:
+    env = os.environ.get("CRANIO_SHARED_DATA")
+    return Path(env) if env else REPO.parent / "shared" / "data"
+
+
+def _run(cmd: list[str], log) -> None:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO / "sdk"), str(REPO / "export"), env.get("PYTHONPATH", "")])
+    log("$ " + " ".join(cmd))
+    t = time.time()
+    r = subprocess.run(cmd, cwd=REPO, env=env)
+    if r.returncode != 0:
+        raise RuntimeError(f"stage command failed with exit code {r.returncode}: {' '.join(cmd)}")
+    log(f"  done in {time.time() - t:.0f} s")
+
+
+def _fresh(outputs: list[Path], stage: str, force: set[str]) -> bool:
+    return stage not in force and all(p.is_file() for p in outputs)
+
+
+def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, mobile: Path | None,
+          allow_incomplete: bool, skull_epochs: int, log=print) -> dict:
+    py = sys.executable
+    # Only the canonical build refreshes the committed checkpoints; scratch builds leave them alone.
+    canonical = build_dir.resolve() == (REPO / "build").resolve()
+    vision, anatomy, face_fit_dir, skull = (build_dir / n for n in ("vision", "anatomy", "face_fit", "skull"))
+    data = shared_data()
+    if not data.is_dir():
+        raise FileNotFoundError(f"{data}: reference data not found (set CRANIO_SHARED_DATA)")
+
+    vis = {k: vision / f"{k}.onnx" for k in ("detector", "detector_full", "landmarker")}
+    if not _fresh(list(vis.values()), "vision", force):
+        from .nets.export_vision import export_all
+
+        log("[vision] exporting BlazeFace + Face Mesh")
+        vis = {k: Path(p) for k, p in export_all(vision).items()}
+    anat = [anatomy / n for n in ("template.npz", "population.npz", "skull_pca.npz")]
+    if not _fresh(anat, "anatomy", force):
+        log("[anatomy] building template, population, skull PCA")
+        _run([py, "-m", "cranio_export.anatomy.build", "--out", str(anatomy)], log)
+    fm_npz, fdec = anatomy / "face_model.npz", anatomy / "face_decoder.onnx"
+    if not _fresh([fm_npz, fdec], "face_model", force):
+        log("[face_model] building the face model")
+        _run([py, "-m", "cranio_export.anatomy.face_model_build", "--anatomy", str(anatomy), "--out", str(fm_npz)], log)
+        from .anatomy.face_model import FaceModel, export_face_decoder
+
+        export_face_decoder(FaceModel.from_npz(fm_npz), fdec, VERSION)
+    ff = face_fit_dir / "face_fit.onnx"
+    if not _fresh([ff], "face_fit", force):
+        log("[face_fit] training the face fit")
+        try:
+            _run([py, "-m", "cranio_export.face_fit.train", "--face-model", str(fm_npz), "--population",
+                  str(anatomy / "population.npz"), "--out", str(face_fit_dir)]
+                 + (["--from-checkpoints"] if from_checkpoints else []) + ([] if canonical else ["--no-copy"]), log)
+        except RuntimeError as e:
+            if not allow_incomplete:
+                raise
+            log(f"[face_fit] FAILED ({e}); continuing without face_fit (bundle marked incomplete)")
+    sk = {k: skull / f"{k}.onnx" for k in ("skull_regressor", "skull_decoder")}
+    if from_checkpoints:
+        from .skull.train import export_from_checkpoints
+
+        log("[skull] re-exporting from export/checkpoints")
+        export_from_checkpoints(REPO / "export" / "checkpoints", skull, VERSION)
+    elif not _fresh(list(sk.values()), "skull", force):
+        from .skull.train import run as train_skull
+
+        log("[skull] training the skull regressor")
+        train_skull(anatomy, fm_npz, skull, REPO / "export" / "checkpoints" if canonical else None, skull_epochs, 0,
+                    0.0, VERSION)
+
+    models = {**vis, "face_decoder": fdec, **sk}
+    if ff.is_file():
+        models["face_fit"] = ff
+    models = {k: models[k] for k in CONTRACT_MODELS if k in models}
+    arrays, nums = bundle_arrays(anatomy, fm_npz, skull)
+    complete = all(k in models for k in CONTRACT_MODELS) and all(k in arrays for k in CONTRACT_ARRAYS)
+    if not complete and not allow_incomplete:
+        raise RuntimeError(f"bundle incomplete: missing {[k for k in CONTRACT_MODELS if k not in models]}")
+    mpath = write_bundle(out, models=models, arrays=arrays, name="default", version=VERSION,
+                         description=DESCRIPTION, licenses=licenses_for(models, arrays), complete=complete, **nums)
+    shapes = smoke_run(out)
+    size = sum(p.stat().st_size for p in out.iterdir())
+    log(f"[bundle] {mpath} ({size / 2 ** 20:.2f} MiB, {'complete' if complete else 'INCOMPLETE'}); "
+        f"{len(shapes)} model runs at N=1,3 ok")
+    result = {"manifest": str(mpath), "bytes": size, "complete": complete}
+    if mobile is not None:
+        from .mobile import build_mobile_bundle
+
+        result["mobile"] = build_mobile_bundle(out, mobile, build_dir / "mobile_work", log=log)
+    return result
+
+
+def bundle_arrays(anatomy: Path, fm_npz: Path, skull: Path) -> tuple[dict, dict]:
+    from .skull.train import DECODER_CKPT, load_decoder_arrays
+
+    dec = load_decoder_arrays(skull / DECODER_CKPT)
+    with np.load(fm_npz, allow_pickle=False) as z:
+        fm = {k: z[k] for k in ("mean", "shape_basis", "expression_basis", "jaw_weights", "jaw_hinge", "faces", "flip")}
+    if not np.allclose(fm["jaw_hinge"], dec["jaw_hinge"], atol=1e-5):
+        raise RuntimeError(f"jaw hinge differs between face model {fm['jaw_hinge'].tolist()} and skull decoder "
+                           f"{dec['jaw_hinge'].tolist()}: rebuild with --force skull")
+    arrays = {
+        "skull_faces": dec["faces"].astype(np.uint32), "skull_parts": dec["parts"].astype(np.uint8),
+        "face_faces": fm["faces"].astype(np.uint32), "face_flip": fm["flip"].astype(np.uint32),
+        "face_mean": fm["mean"].astype(np.float32), "face_shape_basis": fm["shape_basis"].astype(np.float32),
+        "face_expression_basis": fm["expression_basis"].astype(np.float32),
+        "face_jaw_weights": fm["jaw_weights"].astype(np.float32), "jaw_hinge": fm["jaw_hinge"].astype(np.float32),
+    }
+    nums = {"num_shape": int(fm["shape_basis"].shape[0]), "num_expression": int(fm["expression_basis"].shape[0]),
+            "num_skull_coeffs": int(dec["components"].shape[0])}
+    return arrays, nums
+
+
+def licenses_for(models: dict, arrays: dict) -> list[dict]:
+    """Licence entries from each model's own metadata_props, plus the raw arrays' sources."""
+    import onnx
+
+    by_key: dict[tuple, list] = {}
+    for key, path in models.items():
+        meta = {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
+        lic = meta.get("license")
+        if not lic:
+            raise RuntimeError(f"{path}: model '{key}' has no 'license' in metadata_props")
+        by_key.setdefault((lic, meta.get("credit", "")), []).append(f"{key}{Path(path).suffix}")
+    out = [{"component": "models: " + ", ".join(f.rsplit('.', 1)[0] for f in files), "files": sorted(files),
+            "license": lic, "credit": credit, "url": _url(lic)} for (lic, credit), files in by_key.items()]
+    skull_files = [f"{k}.{'u32' if k == 'skull_faces' else 'u8'}" for k in ("skull_faces", "skull_parts") if k in arrays]
+    out.append({"component": "skull mesh topology and part labels", "files": skull_files,
+                "license": "CC-BY-SA-2.1-JP",
+                "credit": "Derived from BodyParts3D, (c) The Database Center for Life Science, licensed under CC "
+                          "Attribution-Share Alike 2.1 Japan.", "url": _url("CC-BY-SA")})
+    face_files = sorted(f"{k}.{'u32' if k in ('face_faces', 'face_flip') else 'f32'}"
+                        for k in arrays if k.startswith("face_") or k == "jaw_hinge")
+    out.append({"component": "face model arrays (topology, mean, bases, jaw weights, hinge)", "files": face_files,
+                "license": "Apache-2.0 (MediaPipe canonical face mesh topology) and CC-BY-SA-2.1-JP (shape basis and "
+                           "hinge derived from the BodyParts3D-based reference population)",
+                "credit": "MediaPipe canonical face model, Google LLC, Apache-2.0 (via py-feat 2.1.5). BodyParts3D, (c) "
+                          "The Database Center for Life Science, CC Attribution-Share Alike 2.1 Japan.",
+                "url": _url("CC-BY-SA") + " " + _url("Apache")})
+    return out
+
+
+def _url(lic: str) -> str:
+    if "BY-SA" in lic:
+        return "https://creativecommons.org/licenses/by-sa/2.1/jp/deed.en"
+    if "Apache" in lic:
+        return "https://www.apache.org/licenses/LICENSE-2.0"
+    return ""
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=REPO / "sdk" / "cranio" / "models" / "default")
+    ap.add_argument("--build", type=Path, default=REPO / "build", help="stage cache directory")
+    ap.add_argument("--force", nargs="*", default=None, metavar="STAGE",
+                    help=f"rerun stages (all if none named): {', '.join(STAGES)}")
+    ap.add_argument("--from-checkpoints", action="store_true",
+                    help="re-export ONNX from committed checkpoints instead of retraining")
+    ap.add_argument("--mobile", type=Path, default=None, help="also write the mobile bundle here")
+    ap.add_argument("--allow-incomplete", action="store_true",
+                    help="write a bundle marked complete=false if a stage (face_fit) is unavailable")
+    ap.add_argument("--skull-epochs", type=int, default=300)
+    a = ap.parse_args(argv)
+    force = set(STAGES) if a.force is not None and not a.force else set(a.force or [])
+    bad = force - set(STAGES)
+    if bad:
+        ap.error(f"unknown stage(s) {sorted(bad)}; stages are {STAGES}")
+    import torch
+
+    torch.set_num_threads(1)
+    res = build(a.out, a.build, force, a.from_checkpoints, a.mobile, a.allow_incomplete, a.skull_epochs)
+    print(json.dumps(res, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

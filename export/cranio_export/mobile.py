@@ -1,0 +1,234 @@
+"""The mobile bundle: ORT-format models, fp16 weight storage where the accuracy holds, and the
+required_operators.config for a reduced ONNX Runtime build.
+
+    python -m cranio_export.mobile --bundle sdk/cranio/models/default --out sdk/cranio/models/mobile
+
+For every model of the source bundle:
+
+1. an ORT-format copy of the float32 model (``onnxruntime.tools.convert_onnx_models_to_ort``, Fixed style,
+   level "all"), kept under build/mobile/ort_fp32/;
+2. a reduced variant: every float32 initializer with >= 256 elements is stored as float16 and cast back
+   to float32 by a Cast node (weight-only fp16: the arithmetic stays float32, inputs/outputs keep the
+   contract's dtypes). It is converted with the same tool at level "disable", because ORT's constant
+   folding would otherwise fold the Casts and store float32 weights again (the runtime may still fold
+   them in memory when it loads the model).
+
+The reduced variant goes into the bundle if its outputs stay within the tolerance below against the
+float32 model on realistic inputs (photos for detector/landmarker, the landmarker's output for
+face_fit, N(0,1) coefficients for the decoders and the regressor); otherwise the float32 .ort copy does.
+The accuracy report lands in build/mobile/report.json and is printed.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+from .bundle_writer import _session, read_array, validate_bundle, write_bundle
+
+REPO = Path(__file__).resolve().parents[2]
+MIN_FP16_ELEMS = 256
+MAX_BYTES = 8 * 2 ** 20
+# Largest acceptable max-abs change per model output (units: px for image-space outputs, mm for vertices,
+# SD units for coefficients, probability for scores). Discrete outputs (number of boxes) must not change.
+TOLERANCE = {
+    "detector": {"boxes": 0.5, "keypoints": 0.5, "scores": 2e-3, "rois": 0.05},
+    "detector_full": {"boxes": 0.5, "keypoints": 0.5, "scores": 2e-3, "rois": 0.05},
+    "landmarker": {"landmarks": 0.1, "presence": 2e-3},
+    "face_fit": {"shape": 0.02, "expression": 0.02, "jaw": 2e-3, "rotation": 2e-3, "translation": 0.1, "scale": 1e-3},
+    "face_decoder": {"vertices": 0.02},
+    "skull_regressor": {"skull_coeffs": 0.01},
+    "skull_decoder": {"vertices": 0.02},
+}
+
+
+def fp16_weights(model: onnx.ModelProto, min_elems: int = MIN_FP16_ELEMS) -> tuple[onnx.ModelProto, int]:
+    """Store large float32 initializers as float16 + Cast back to float32; returns (model, count)."""
+    m = onnx.ModelProto()
+    m.CopyFrom(model)
+    g = m.graph
+    taken = {n for node in g.node for n in node.output} | {i.name for i in g.initializer}
+    casts, new_inits, count = [], [], 0
+    for init in list(g.initializer):
+        if init.data_type != TensorProto.FLOAT or int(np.prod(init.dims)) < min_elems:
+            continue
+        a = numpy_helper.to_array(init)
+        if np.abs(a).max() > 6.0e4:  # outside float16's range: keep float32
+            continue
+        name16 = init.name + "__fp16"
+        assert name16 not in taken
+        new_inits.append(numpy_helper.from_array(a.astype(np.float16), name16))
+        casts.append(helper.make_node("Cast", [name16], [init.name], to=TensorProto.FLOAT, name=init.name + "__cast"))
+        g.initializer.remove(init)
+        count += 1
+    g.initializer.extend(new_inits)
+    for c in reversed(casts):
+        g.node.insert(0, c)
+    onnx.checker.check_model(m)
+    return m, count
+
+
+def convert_to_ort(src_dir: Path, out_dir: Path, level: str) -> dict[str, Path]:
+    """Official converter on every .onnx in src_dir; returns {stem: .ort path} and writes the config."""
+    env = dict(os.environ, ORT_CONVERT_ONNX_MODELS_TO_ORT_OPTIMIZATION_LEVEL=level)
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    cmd = [sys.executable, "-m", "onnxruntime.tools.convert_onnx_models_to_ort", str(src_dir), "--output_dir",
+           str(out_dir), "--optimization_style", "Fixed", "--target_platform", "arm"]
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"convert_onnx_models_to_ort failed:\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}")
+    suffix = "" if level == "all" else f".{level}"
+    out = {}
+    for p in src_dir.glob("*.onnx"):
+        o = out_dir / f"{p.stem}{suffix}.ort"
+        if not o.is_file():
+            raise RuntimeError(f"{o}: converter did not produce it")
+        out[p.stem] = o
+    return out
+
+
+def _reference_inputs(bundle_dir: Path, manifest: dict, rng: np.random.Generator) -> dict[str, list[dict]]:
+    """Realistic feeds per model, chained through the float32 bundle where a stage needs one."""
+    import cv2
+
+    photos = sorted((REPO / "tests" / "fixtures" / "photos").glob("*.png"))
+    images = [cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in photos]
+    feeds: dict[str, list[dict]] = {}
+    thr = np.array([0.5], np.float32)
+    models = manifest["models"]
+    rois_all = []
+    for key in ("detector", "detector_full"):
+        if key in models:
+            feeds[key] = [{"image": im, "score_threshold": thr} for im in images]
+            if key == "detector":
+                sess = _session(bundle_dir / models[key]["file"])
+                rois_all = [sess.run(["rois"], f)[0] for f in feeds[key]]
+    if "landmarker" in models:
+        feeds["landmarker"] = [{"image": im, "rois": r} for im, r in zip(images, rois_all) if len(r)]
+        lm_sess = _session(bundle_dir / models["landmarker"]["file"])
+        lms = [lm_sess.run(["landmarks"], f)[0] for f in feeds["landmarker"]]
+    else:
+        lms = []
+    if "face_fit" in models and lms:
+        feeds["face_fit"] = [{"landmarks": np.concatenate(lms).astype(np.float32)}]
+    k, e = manifest["num_shape"], manifest["num_expression"]
+    n = 16
+    if "face_decoder" in models:
+        feeds["face_decoder"] = [{"shape": rng.normal(size=(n, k)).astype(np.float32),
+                                  "expression": rng.normal(0, 0.5, size=(n, e)).astype(np.float32),
+                                  "jaw": rng.uniform(0, 0.3, size=(n, 1)).astype(np.float32)}]
+    if "skull_regressor" in models:
+        feeds["skull_regressor"] = [{"shape": rng.normal(size=(n, k)).astype(np.float32),
+                                     "sex": rng.choice([0.0, 0.5, 1.0], size=(n, 1)).astype(np.float32)}]
+    if "skull_decoder" in models:
+        feeds["skull_decoder"] = [{"skull_coeffs": rng.normal(size=(n, manifest["num_skull_coeffs"])).astype(np.float32),
+                                   "jaw": rng.uniform(0, 0.3, size=(n, 1)).astype(np.float32)}]
+    return feeds
+
+
+def compare(ref_path: Path, var_path: Path, feeds: list[dict]) -> dict[str, float]:
+    a, b = _session(ref_path), _session(var_path)
+    names = [o.name for o in a.get_outputs()]
+    worst = {n: 0.0 for n in names}
+    for f in feeds:
+        ra, rb = a.run(None, f), b.run(None, f)
+        for n, x, y in zip(names, ra, rb):
+            if x.shape != y.shape:
+                worst[n] = float("inf")  # e.g. a different number of detections
+                continue
+            if x.size:
+                worst[n] = max(worst[n], float(np.abs(x.astype(np.float64) - y.astype(np.float64)).max()))
+    return worst
+
+
+def build_mobile_bundle(bundle_dir: Path, out: Path, work: Path, log=print) -> dict:
+    bundle_dir, out, work = Path(bundle_dir), Path(out), Path(work)
+    m = validate_bundle(bundle_dir, runtime=False)["manifest"]
+    fp32_src, fp16_src = work / "src_fp32", work / "src_fp16w"
+    for d in (fp32_src, fp16_src):
+        if d.exists():
+            shutil.rmtree(d)
+        d.mkdir(parents=True)
+    n16 = {}
+    for key, md in m["models"].items():
+        src = bundle_dir / md["file"]
+        shutil.copyfile(src, fp32_src / f"{key}.onnx")
+        reduced, n16[key] = fp16_weights(onnx.load(str(src)))
+        onnx.save(reduced, str(fp16_src / f"{key}.onnx"))
+    ort32 = convert_to_ort(fp32_src, work / "ort_fp32", "all")
+    ort16 = convert_to_ort(fp16_src, work / "ort_fp16w", "disable")
+    feeds = _reference_inputs(bundle_dir, m, np.random.default_rng(0))
+    report, chosen = {}, {}
+    for key, md in m["models"].items():
+        ref = bundle_dir / md["file"]
+        fds = feeds.get(key, [])
+        if not fds:
+            raise RuntimeError(f"mobile: no reference inputs for model '{key}'")
+        d32, d16 = compare(ref, ort32[key], fds), compare(ref, ort16[key], fds)
+        tol = TOLERANCE.get(key, {})
+        ok16 = all(d16[n] <= tol.get(n, 0.0) for n in d16)
+        chosen[key] = ort16[key] if ok16 else ort32[key]
+        report[key] = {"onnx_bytes": ref.stat().st_size, "ort_fp32_bytes": ort32[key].stat().st_size,
+                       "ort_fp16w_bytes": ort16[key].stat().st_size, "fp16_initializers": n16[key],
+                       "max_abs_change_ort_fp32": d32, "max_abs_change_fp16w": d16, "tolerance": tol,
+                       "chosen": "fp16w" if ok16 else "fp32", "reference_runs": len(fds)}
+        log(f"[mobile] {key}: onnx {ref.stat().st_size / 1e6:.2f} MB, ort fp32 {ort32[key].stat().st_size / 1e6:.2f} MB, "
+            f"fp16w {ort16[key].stat().st_size / 1e6:.2f} MB, max |Δ| fp16w {d16} -> {report[key]['chosen']}")
+    # The reduced-build operator config must cover exactly the models shipped.
+    cfg_dir = work / "chosen"
+    if cfg_dir.exists():
+        shutil.rmtree(cfg_dir)
+    cfg_dir.mkdir(parents=True)
+    for key, p in chosen.items():
+        shutil.copyfile(p, cfg_dir / f"{key}.ort")
+    cfg = work / "required_operators.config"
+    _write_config(cfg_dir, cfg)
+    arrays = {k: read_array(bundle_dir, m, k) for k in m["arrays"]}
+    licenses = [{**lic, "files": [f.replace(".onnx", ".ort") for f in lic.get("files", [])]} for lic in m["licenses"]]
+    desc = m["description"] + (" MOBILE VARIANT: ORT-format models, float16 weight storage where the accuracy "
+                               "holds (see the mobile section of docs/bundle.md); required_operators.config lists "
+                               "the operators for a reduced ONNX Runtime build.")
+    write_bundle(out, models={k: cfg_dir / f"{k}.ort" for k in m["models"]}, arrays=arrays, name="mobile",
+                 version=m["version"], description=desc, licenses=licenses, num_shape=m["num_shape"],
+                 num_expression=m["num_expression"], num_skull_coeffs=m["num_skull_coeffs"],
+                 thresholds=m["thresholds"], complete=m.get("complete", True), extra_files=[cfg],
+                 extra={"model_format": "ort", "source_bundle": {"name": m["name"], "version": m["version"]}})
+    size = sum(p.stat().st_size for p in out.iterdir())
+    report["_total"] = {"bytes": size, "limit": MAX_BYTES, "source_bytes": sum(p.stat().st_size for p in bundle_dir.iterdir())}
+    (work / "report.json").write_text(json.dumps(report, indent=1))
+    log(f"[mobile] {out}: {size / 2 ** 20:.2f} MiB (limit 8 MiB)")
+    if size > MAX_BYTES:
+        raise RuntimeError(f"{out}: mobile bundle is {size} bytes, over the 8 MiB limit")
+    return report
+
+
+def _write_config(ort_dir: Path, cfg: Path) -> None:
+    from onnxruntime.tools.ort_format_model import create_config_from_models
+
+    create_config_from_models(sorted(ort_dir.glob("*.ort")), cfg, enable_type_reduction=False)
+    # Paths of the temporary build folder are noise in a committed file.
+    lines = [ln for ln in cfg.read_text().splitlines() if not ln.startswith("# - ")]
+    cfg.write_text("\n".join(lines) + "\n")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--bundle", type=Path, default=REPO / "sdk" / "cranio" / "models" / "default")
+    ap.add_argument("--out", type=Path, default=REPO / "sdk" / "cranio" / "models" / "mobile")
+    ap.add_argument("--work", type=Path, default=REPO / "build" / "mobile_work")
+    a = ap.parse_args(argv)
+    build_mobile_bundle(a.bundle, a.out, a.work)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,187 @@
+"""Held-out evaluation of the skull prediction: predicted vs mean vs template vs ridge vs PLS.
+
+Symmetric Chamfer and point-to-surface distances (mm) against each test subject's true synthetic
+skull (not its PCA projection), overall and per region (metrics.py), mean ± SD over subjects.
+The "predicted" rows run the exported ONNX models of the bundle (skull_regressor, skull_decoder), so
+the table measures what ships. Two routes:
+
+* from true face parameters: the subject's identity coefficients (face model projection) → skull;
+* end to end: the subject's face (population face_vertices) projected with a random weak-perspective
+  pose and landmark noise → face_fit.onnx → skull_regressor.onnx → skull_decoder.onnx (with the
+  fitted jaw), i.e. everything after the landmarker.
+
+Also the skin–skull penetration check on the decoded outputs: decoded skull vs face_decoder output
+of the same (true or fitted) parameters.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..bundle_writer import _session
+from .decoder import decode_numpy
+from .metrics import REGION_NAMES, SkullMetrics, region_labels, skin_penetration
+from .train import load_baselines, load_data
+
+COLUMNS = ("overall",) + REGION_NAMES
+
+
+def _axis_angle(rv: np.ndarray) -> np.ndarray:
+    t = np.linalg.norm(rv)
+    if t < 1e-12:
+        return np.eye(3)
+    k = rv / t
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(t) * kx + (1 - np.cos(t)) * kx @ kx
+
+
+def synthetic_landmarks(faces: np.ndarray, rng: np.random.Generator, noise_iod: float = 0.01,
+                        yaw_deg: float = 45, pitch_deg: float = 30, roll_deg: float = 45) -> np.ndarray:
+    """Perspective photos of head-frame faces [S,468,3] mm -> MediaPipe-style landmarks (image px).
+
+    Frontal head→camera rotation diag(1,-1,-1) composed with uniform random yaw/pitch/roll; a phone
+    camera (35 mm-equivalent focal 24–70 mm, 1000×1333 px portrait frame) at 30–100 cm; z = relative
+    depth in the pixel scale (f/depth); Gaussian landmark noise of ``noise_iod`` × inter-ocular
+    distance in x and y, twice that in z. Outer eye corners are MediaPipe landmarks 33 and 263.
+    """
+    out = np.empty(faces.shape, np.float64)
+    front = np.diag([1.0, -1.0, -1.0])
+    w, h = 1000.0, 1333.0
+    for i, f in enumerate(faces):
+        yaw, pitch, roll = np.deg2rad(rng.uniform(-1, 1, 3) * [yaw_deg, pitch_deg, roll_deg])
+        r = front @ _axis_angle(np.array([0, yaw, 0])) @ _axis_angle(np.array([pitch, 0, 0])) @ _axis_angle(
+            np.array([0, 0, roll]))
+        focal = np.exp(rng.uniform(np.log(24), np.log(70))) / 43.27 * np.hypot(w, h)
+        depth = rng.uniform(300, 1000)
+        centre = f.mean(0)
+        cam = (f - centre) @ r.T + np.array([rng.uniform(-0.1, 0.1) * depth, rng.uniform(-0.1, 0.1) * depth, depth])
+        p = np.stack([focal * cam[:, 0] / cam[:, 2] + w / 2, focal * cam[:, 1] / cam[:, 2] + h / 2,
+                      focal / depth * (cam[:, 2] - depth)], 1)
+        iod = np.linalg.norm(p[33, :2] - p[263, :2])
+        out[i] = p + rng.normal(0, noise_iod * iod, size=p.shape) * np.array([1.0, 1.0, 2.0])
+    return out.astype(np.float32)
+
+
+def _summary(per_subject: list[dict]) -> dict:
+    out = {}
+    for col in COLUMNS:
+        for m in ("chamfer", "p2s"):
+            v = np.array([s[col][m] for s in per_subject])
+            out[f"{col}.{m}"] = (float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0)
+    return out
+
+
+def evaluate(anatomy: Path, face_model: Path, skull_dir: Path, bundle: Path, face_fit: Path | None = None,
+             max_subjects: int | None = None, seed: int = 0, log=print) -> dict:
+    data = load_data(anatomy, face_model)
+    tpl = data.template
+    reg = region_labels(tpl["vertices"], tpl["parts"], tpl["landmark_names"], tpl["landmark_ids"])
+    metrics = SkullMetrics(tpl["faces"], reg)
+    test = np.flatnonzero(data.split == 2)
+    if max_subjects:
+        test = test[:max_subjects]
+    shape, sex = data.shape[test].astype(np.float32), data.sex[test].astype(np.float32)
+    true = data.skull_vertices[test].astype(np.float64)
+    pca = data.pca
+    mf = json.loads((bundle / "manifest.json").read_text())["models"]
+    reg_s, dec_s = _session(bundle / mf["skull_regressor"]["file"]), _session(bundle / mf["skull_decoder"]["file"])
+    zeros_jaw = np.zeros((len(test), 1), np.float32)
+
+    def run_chain(shp, sx, jaw):
+        c = reg_s.run(None, {"shape": shp, "sex": sx.reshape(-1, 1)})[0]
+        return dec_s.run(None, {"skull_coeffs": c, "jaw": jaw})[0].astype(np.float64), c
+
+    preds = {}
+    preds["predicted (MLP)"], coeff_mlp = run_chain(shape, sex, zeros_jaw)
+    preds["predicted, sex unknown"], _ = run_chain(shape, np.full_like(sex, 0.5), zeros_jaw)
+    lin = load_baselines(skull_dir / "baselines.npz")
+    for name in ("ridge", "pls"):
+        c = lin[name](shape.astype(np.float64), sex.astype(np.float64))
+        preds[name.upper() if name == "pls" else "ridge"] = decode_numpy(pca["mean"], pca["components"], pca["sd"],
+                                                                         tpl["parts"], data.hinge, c)
+    preds["mean skull"] = np.broadcast_to(pca["mean"].astype(np.float64), true.shape)
+    preds["template skull"] = np.broadcast_to(tpl["vertices"].astype(np.float64), true.shape)
+
+    # Penetration on decoded outputs (true parameters): skull vs face_decoder(shape, 0, 0).
+    fdec = _session(bundle / mf["face_decoder"]["file"]) if "face_decoder" in mf else None
+    e = mf["face_decoder"]["inputs"][1]["shape"][1] if fdec else 0
+    pen = {}
+    ff_faces = None
+    if fdec is not None:
+        with np.load(face_model, allow_pickle=False) as z:
+            ff_faces = z["faces"].astype(np.int64)
+        faces_true = fdec.run(None, {"shape": shape, "expression": np.zeros((len(test), e), np.float32),
+                                     "jaw": zeros_jaw})[0]
+        pen["from true parameters"] = _penetration(preds["predicted (MLP)"], faces_true, ff_faces)
+        with np.load(anatomy / "population.npz", allow_pickle=False) as z:
+            pen["ground truth pair (reference)"] = _penetration(true, z["face_vertices"][test], ff_faces)
+
+    if face_fit is not None and face_fit.is_file():
+        with np.load(anatomy / "population.npz", allow_pickle=False) as z:
+            faces = z["face_vertices"][test].astype(np.float64)
+        lms = synthetic_landmarks(faces, np.random.default_rng(seed))
+        fit = _session(face_fit)
+        names = [o.name for o in fit.get_outputs()]
+        res = dict(zip(names, fit.run(None, {"landmarks": lms})))
+        preds["end to end (landmarks → face_fit → MLP)"], _ = run_chain(res["shape"], sex, res["jaw"])
+        preds["end to end, sex unknown"], _ = run_chain(res["shape"], np.full_like(sex, 0.5), res["jaw"])
+        log(f"face_fit on synthetic landmarks: shape coeff RMS error {np.sqrt(np.mean((res['shape'] - shape) ** 2)):.3f}, "
+            f"jaw mean |.| {np.abs(res['jaw']).mean():.4f} rad")
+        if fdec is not None:
+            faces_fit = fdec.run(None, {"shape": res["shape"], "expression": res["expression"], "jaw": res["jaw"]})[0]
+            pen["end to end"] = _penetration(preds["end to end (landmarks → face_fit → MLP)"], faces_fit, ff_faces)
+
+    rows = {}
+    for name, p in preds.items():
+        per = [metrics.evaluate(p[i], true[i]) for i in range(len(test))]
+        rows[name] = {"summary": _summary(per), "overall_chamfer": [s["overall"]["chamfer"] for s in per]}
+        log(f"{name}: chamfer {rows[name]['summary']['overall.chamfer'][0]:.3f} mm, "
+            f"p2s {rows[name]['summary']['overall.p2s'][0]:.3f} mm")
+    return {"rows": rows, "penetration": pen, "n_test": int(len(test)), "num_vertices": int(true.shape[1]),
+            "region_vertices": {n: int((reg == i).sum()) for i, n in enumerate(REGION_NAMES)},
+            "coeff_rms_mlp": float(np.sqrt(np.mean((coeff_mlp - data.coeffs[test]) ** 2)))}
+
+
+def _penetration(skulls, faces, face_faces) -> dict:
+    per = [skin_penetration(s, f, face_faces) for s, f in zip(skulls, faces)]
+    judged = sum(p["judged"] for p in per)
+    pen = sum(p["penetrating"] for p in per)
+    return {"subjects": len(per), "subjects_with_penetration": int(sum(p["penetrating"] > 0 for p in per)),
+            "vertex_rate": pen / max(judged, 1), "judged_vertices_per_subject": judged / max(len(per), 1),
+            "max_depth_mm": max((p["max_depth"] for p in per), default=0.0)}
+
+
+def to_markdown(result: dict) -> str:
+    rows = result["rows"]
+    lines = []
+    for metric, title in (("chamfer", "Symmetric Chamfer distance (mm)"), ("p2s", "Point-to-surface distance (mm)")):
+        lines += [f"### {title}, mean ± SD over {result['n_test']} held-out subjects", "",
+                  "| method | " + " | ".join(COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
+        for name, r in rows.items():
+            cells = [f"{r['summary'][f'{c}.{metric}'][0]:.3f} ± {r['summary'][f'{c}.{metric}'][1]:.3f}" for c in COLUMNS]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append("")
+    mlp = rows["predicted (MLP)"]["summary"]
+    lines += ["### Margins of the predicted skull (overall, from true face parameters)", "",
+              "| vs | Chamfer Δ mm (%) | point-to-surface Δ mm (%) | subjects where MLP better (Chamfer) |",
+              "|---|---|---|---|"]
+    mlp_ch = np.array(rows["predicted (MLP)"]["overall_chamfer"])
+    for other in ("mean skull", "template skull", "ridge", "PLS"):
+        o = rows[other]["summary"]
+        dc = o["overall.chamfer"][0] - mlp["overall.chamfer"][0]
+        dp = o["overall.p2s"][0] - mlp["overall.p2s"][0]
+        better = float(np.mean(mlp_ch < np.array(rows[other]["overall_chamfer"])))
+        lines.append(f"| {other} | {dc:+.3f} ({100 * dc / o['overall.chamfer'][0]:+.1f}%) | "
+                     f"{dp:+.3f} ({100 * dp / o['overall.p2s'][0]:+.1f}%) | {100 * better:.0f}% |")
+    lines += ["", "Positive Δ = the predicted skull is closer to the truth than the other method.", ""]
+    if result["penetration"]:
+        lines += ["### Skin–skull penetration (skull vertices outside the face surface)", "",
+                  "| skull / face pair | subjects | subjects with penetration | vertex rate | judged vertices per subject | max depth mm |",
+                  "|---|---|---|---|---|---|"]
+        for name, p in result["penetration"].items():
+            lines.append(f"| {name} | {p['subjects']} | {p['subjects_with_penetration']} | {p['vertex_rate']:.2e} | "
+                         f"{p['judged_vertices_per_subject']:.0f} | {p['max_depth_mm']:.2f} |")
+        lines.append("")
+    return "\n".join(lines)
