@@ -22,6 +22,7 @@ REGRESSOR_FILE = "face_fit_regressor.safetensors"
 class FaceFitCheckpoint:
     arrays: FaceModelArrays
     normals: np.ndarray | None
+    test_identities: np.ndarray | None     # test-split shape coefficients (held out from training)
     closed_form: ClosedFormFit
     learned: FaceFitRegressor
 
@@ -48,7 +49,7 @@ def load(folder: str | Path = CHECKPOINT_DIR) -> FaceFitCheckpoint:
         raise KeyError(f"{paths[1]}: metadata lacks 'config'")
     reg = FaceFitRegressor(RegressorConfig(**json.loads(meta["config"])), arrays)
     reg.load_state_dict(state)
-    return FaceFitCheckpoint(arrays, tensors.get("normals"), closed, reg.eval())
+    return FaceFitCheckpoint(arrays, tensors.get("normals"), tensors.get("test_identities"), closed, reg.eval())
 
 
 def as_torch(x) -> torch.Tensor:

@@ -54,6 +54,10 @@ class ClosedFormFit(nn.Module):
         lin = torch.cat([self.decoder.shape_basis, self.decoder.expression_basis], 0)
         self.register_buffer("linear_basis", lin.permute(1, 2, 0).contiguous())  # [468,3,K+E]
         self.register_buffer("preconditioner", self._typical_inverse())
+        # Solved in float64 (cast at the graph boundary): the normal equations and pose updates
+        # accumulate over 468 landmarks of hundreds of px, and in float32 the summation-order
+        # differences between torch and ONNX Runtime reach ~1e-5 in the coefficients.
+        self.double()
 
     def _typical_inverse(self) -> torch.Tensor:
         """Inverse of the normal matrix for all landmarks at unit weight and the prior-mean jaw,
@@ -83,7 +87,7 @@ class ClosedFormFit(nn.Module):
             jac = jac - q @ (q.T @ jac)
             aw = float(self.axis_weights.double().mean())
             a = aw * jac.T @ jac + torch.diag(self.prior_precision.double())
-            return torch.linalg.inv(a).float()
+            return torch.linalg.inv(a)
 
     def config_dict(self) -> dict:
         return asdict(self.cfg)
@@ -203,6 +207,7 @@ class ClosedFormFit(nn.Module):
 
     def forward(self, landmarks: torch.Tensor) -> dict[str, torch.Tensor]:
         cfg = self.cfg
+        landmarks = landmarks.double()
         valid = torch.isfinite(landmarks).all(-1)                             # [N,V]
         p = torch.where(valid[..., None], landmarks, torch.zeros_like(landmarks))
         mask = valid.to(p.dtype)
@@ -220,8 +225,9 @@ class ClosedFormFit(nn.Module):
             r2 = (res * res * self.axis_weights).sum(-1)
             w = mask / (1.0 + r2 / cfg.robust_mm ** 2)
         k = self.decoder.num_shape
+        theta, rot = theta.float(), rot.float()
         return {"shape": theta[:, :k], "expression": theta[:, k:d], "jaw": theta[:, d:],
-                "rotation": matrix_to_axis_angle(rot), "translation": t, "scale": s,
+                "rotation": matrix_to_axis_angle(rot), "translation": t.float(), "scale": s.float(),
                 "rotation_matrix": rot}
 
 

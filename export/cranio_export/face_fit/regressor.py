@@ -25,7 +25,7 @@ from .rotations import matrix_to_axis_angle, six_d_to_matrix
 class RegressorConfig:
     num_shape: int
     num_expression: int
-    hidden: int = 512
+    hidden: int = 384
     layers: int = 3
     align_passes: int = 2
     align_robust_mm: float = 6.0
@@ -55,11 +55,16 @@ class FaceFitRegressor(nn.Module):
         self.register_buffer("mean", torch.from_numpy(arrays.mean.copy()))
 
     def align(self, landmarks: torch.Tensor):
-        """Robust similarity alignment of the landmarks to the mean face."""
+        """Robust similarity alignment of the landmarks to the mean face.
+
+        In float64: landmarks are hundreds of px, and float32 summation-order differences between
+        torch and ONNX Runtime in the centroid and rotation would otherwise reach the network's
+        output at the 1e-5 level (the parity bound)."""
+        landmarks = landmarks.double()
         valid = torch.isfinite(landmarks).all(-1)
         mask = valid.to(landmarks.dtype)
         p = torch.where(valid[..., None], landmarks, torch.zeros_like(landmarks))
-        x = self.mean.expand(p.shape[0], -1, -1)
+        x = self.mean.double().expand(p.shape[0], -1, -1)
         w = mask
         for i in range(self.cfg.align_passes):
             s, rot, t = ClosedFormFit.procrustes(p, x, w, 10)
@@ -67,24 +72,24 @@ class FaceFitRegressor(nn.Module):
                 res = (p - (s[:, :, None] * (x @ rot.transpose(1, 2)) + t[:, None, :])) / s[:, :, None]
                 w = mask / (1.0 + (res * res).sum(-1) / self.cfg.align_robust_mm ** 2)
         head = ((p - t[:, None, :]) @ rot) / s[:, :, None]                 # R^T (p - t) / s, mm
-        dev = (head - self.mean) * mask[..., None]
-        return dev, mask, s, rot, t
+        dev = (head - self.mean.double()) * mask[..., None]
+        return dev.float(), mask.float(), s, rot, t
 
     def forward(self, landmarks: torch.Tensor) -> dict[str, torch.Tensor]:
         dev, mask, s0, rot0, t0 = self.align(landmarks)
         n = landmarks.shape[0]
-        feats = torch.cat([dev.reshape(n, -1) * 0.2, mask, rot0.reshape(n, 9)], 1)
+        feats = torch.cat([dev.reshape(n, -1) * 0.2, mask, rot0.float().reshape(n, 9)], 1)
         out = self.head(self.body(feats))
         k, e = self.cfg.num_shape, self.cfg.num_expression
         i = 0
         shape = out[:, i:i + k]; i += k                                     # noqa: E702
         expression = out[:, i:i + e]; i += e                                # noqa: E702
         jaw = out[:, i:i + 1]; i += 1                                       # noqa: E702
-        rot = rot0 @ six_d_to_matrix(out[:, i:i + 6]); i += 6               # noqa: E702
-        dt = out[:, i:i + 3]; i += 3                                        # noqa: E702
-        log_s = out[:, i:i + 1]
+        rot = rot0 @ six_d_to_matrix(out[:, i:i + 6].double()); i += 6      # noqa: E702
+        dt = out[:, i:i + 3].double(); i += 3                               # noqa: E702
+        log_s = out[:, i:i + 1].double()
         scale = s0 * torch.exp(0.1 * log_s)
         translation = t0 + s0 * dt * 10.0                                   # head-frame mm offset
         return {"shape": shape, "expression": expression, "jaw": jaw,
-                "rotation": matrix_to_axis_angle(rot), "translation": translation, "scale": scale,
-                "rotation_matrix": rot}
+                "rotation": matrix_to_axis_angle(rot.float()), "translation": translation.float(),
+                "scale": scale.float(), "rotation_matrix": rot.float()}

@@ -132,22 +132,64 @@ def choose(learned: dict, closed: dict) -> tuple[str, str]:
                                                     "learned does not beat closed form: ") + why
 
 
+def export_from_checkpoints(folder: Path, face_model: Path, out: Path) -> int:
+    from . import checkpoint
+
+    ck = checkpoint.load(folder)
+    arrays = FaceModelArrays.load(face_model)
+    for k, v in arrays.as_dict().items():
+        ref = ck.arrays.as_dict()[k]
+        if v.shape != ref.shape or not np.allclose(v, ref, atol=1e-6):
+            raise ValueError(f"{face_model}: array {k!r} differs from the one the committed face fit in "
+                             f"{folder} was trained on; retrain (python -m cranio_export.face_fit.train)")
+    ev_path = folder / "face_fit_eval.json"
+    if not ev_path.is_file():
+        raise FileNotFoundError(f"{ev_path}: missing (records which method is the default)")
+    ev = json.loads(ev_path.read_text())
+    method = ev["method"]
+    chosen = ck.learned if method == "learned" else ck.closed_form
+    meta = default_metadata(arrays, method, ev["selection"], ck.closed_form.cfg, ck.learned.cfg)
+    path = export(chosen, out / "face_fit.onnx", meta)
+    (out / "face_fit_eval.json").write_text(json.dumps(ev, indent=2))
+    print(f"wrote {path} ({method}, from {folder})")
+    return 0
+
+
+def default_metadata(arrays, method, why, cf_cfg, reg_cfg) -> dict[str, str]:
+    meta = base_metadata(arrays.num_shape, arrays.num_expression, method,
+                         "Face fit: 468 MediaPipe landmarks (image px) -> face model shape, expression, jaw "
+                         "and weak-perspective pose")
+    meta["selection"] = why
+    meta["closed_form_config"] = json.dumps(asdict(cf_cfg), sort_keys=True)
+    if method == "learned":
+        meta["regressor_config"] = json.dumps(reg_cfg.to_dict(), sort_keys=True)
+    return meta
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--face-model", type=Path, required=True, help="face_model.npz from the anatomy build")
-    ap.add_argument("--population", type=Path, help="population.npz (split: 0 train, 1 val, 2 test)")
+    ap.add_argument("--population", type=Path,
+                    help="population.npz (split: 0 train, 1 val, 2 test); default: next to --face-model")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--samples", type=int, default=200_000, help="synthetic training samples (on the fly)")
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--val", type=int, default=1000)
     ap.add_argument("--test", type=int, default=3000)
-    ap.add_argument("--hidden", type=int, default=512)
+    ap.add_argument("--hidden", type=int, default=384)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-copy", action="store_true", help="do not copy checkpoints to export/checkpoints/")
+    ap.add_argument("--from-checkpoints", nargs="?", const=CHECKPOINTS, type=Path, metavar="DIR",
+                    help="no training: export face_fit.onnx from the committed checkpoints (default "
+                         "export/checkpoints/), checking they belong to --face-model")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.population is None and (args.face_model.parent / "population.npz").is_file():
+        args.population = args.face_model.parent / "population.npz"
+    if args.from_checkpoints is not None:
+        return export_from_checkpoints(args.from_checkpoints, args.face_model, args.out)
     log_f = open(args.out / "train.log", "w")
 
     def log(msg):
@@ -179,18 +221,16 @@ def main(argv=None) -> int:
     reg_meta = {"config": json.dumps(reg.cfg.to_dict())}
     save_file({k: v.contiguous() for k, v in reg.state_dict().items()}, str(args.out / "face_fit_regressor.safetensors"),
               metadata=reg_meta)
-    save_file({k: torch.from_numpy(v) for k, v in arrays.as_dict().items()}
-              | ({"normals": torch.from_numpy(normals.astype(np.float32))} if normals is not None else {}),
+    extra = {}
+    if normals is not None:
+        extra["normals"] = torch.from_numpy(normals.astype(np.float32))
+    if splits.get("test") is not None and len(splits["test"]):
+        extra["test_identities"] = torch.from_numpy(np.ascontiguousarray(splits["test"], dtype=np.float32))
+    save_file({k: torch.from_numpy(v) for k, v in arrays.as_dict().items()} | extra,
               str(args.out / "face_fit_face_model.safetensors"),
               metadata={"closed_form_config": json.dumps(asdict(cf_cfg)), "source": str(args.face_model)})
     chosen = reg if method == "learned" else closed
-    meta = base_metadata(arrays.num_shape, arrays.num_expression, method,
-                         "Face fit: 468 MediaPipe landmarks (image px) -> face model shape, expression, jaw "
-                         "and weak-perspective pose")
-    meta["selection"] = why
-    meta["closed_form_config"] = json.dumps(asdict(cf_cfg), sort_keys=True)
-    if method == "learned":
-        meta["regressor_config"] = json.dumps(reg.cfg.to_dict(), sort_keys=True)
+    meta = default_metadata(arrays, method, why, cf_cfg, reg.cfg)
     onnx_path = export(chosen, args.out / "face_fit.onnx", meta)
     par = parity(chosen, onnx_path, test["landmarks"][:64])
     log(f"torch vs onnx (max abs / max(1, max|out|)): {par}")
