@@ -52,7 +52,9 @@ print(json.dumps({"import_ms": (t1 - t0) * 1e3, "load_ms": (t2 - t1) * 1e3, "fir
 """
 
 MP_CHILD = r"""
-import json, sys, time, resource
+import json, os, sys, time, resource
+if os.environ.get("CRANIO_BENCH_PIN"):  # one CPU core, for a like-for-like comparison with our 1 thread
+    os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 import numpy as np
 t0 = time.perf_counter()
 import mediapipe as mp
@@ -131,16 +133,32 @@ def main() -> int:
         dec.append(time.perf_counter() - t)
     decode_p50 = float(np.percentile(dec, 50) * 1e3)
 
-    mp_res, mp_err = None, None
+    mp_res, mp_err = {}, None
     if Path(args.mediapipe_python).exists():
-        r = subprocess.run([args.mediapipe_python, "-c", MP_CHILD, str(args.runs), *[str(npy[k]) for k in images]],
-                           capture_output=True, text=True, env={**os.environ, "GLOG_minloglevel": "2"})
-        if r.returncode == 0:
-            mp_res = json.loads(r.stdout.strip().splitlines()[-1])
-        else:
-            mp_err = r.stderr.strip().splitlines()[-1] if r.stderr.strip() else f"exit {r.returncode}"
+        for label, pin in (("1 core", "1"), ("all cores", "")):
+            env = {**os.environ, "GLOG_minloglevel": "2", "CRANIO_BENCH_PIN": pin}
+            r = subprocess.run([args.mediapipe_python, "-c", MP_CHILD, str(args.runs), *[str(npy[k]) for k in images]],
+                               capture_output=True, text=True, env=env)
+            if r.returncode == 0:
+                mp_res[label] = json.loads(r.stdout.strip().splitlines()[-1])
+            else:
+                mp_err = r.stderr.strip().splitlines()[-1] if r.stderr.strip() else f"exit {r.returncode}"
     else:
         mp_err = f"{args.mediapipe_python} not found (MediaPipe venv not installed)"
+
+    # ours with as many threads as the machine has, to set beside MediaPipe on all cores
+    ncpu = len(os.sched_getaffinity(0))
+    pred_n = cranio.Predictor.from_bundle(pred.bundle, num_threads=ncpu)
+    ours_n = {}
+    for name, img in images.items():
+        for _ in range(5):
+            pred_n.predict_rgb(img)
+        tot = []
+        for _ in range(args.runs):
+            t = time.perf_counter()
+            pred_n.predict_rgb(img)
+            tot.append(time.perf_counter() - t)
+        ours_n[name] = float(np.percentile(tot, 50) * 1e3)
 
     load = os.getloadavg()
     m = machine_info()
@@ -171,26 +189,36 @@ def main() -> int:
               f"{rss:.0f} MB in the benchmark process after {args.runs} runs per image.", "",
               "## MediaPipe Python Face Mesh on the same images (anchor for the landmark stage)", ""]
     if mp_res:
-        lines += [f"mediapipe {mp_res['version']}, `solutions.face_mesh.FaceMesh(static_image_mode=True, max_num_faces=1, "
-                  "refine_landmarks=False)` (detector + landmarks every call, like ours). MediaPipe picks its own "
-                  "thread count (TFLite/XNNPACK; not settable in this API), so its numbers are not 1-thread-bound.", "",
-                  "| image | MediaPipe p50 ms | p90 ms | ours detector+landmarker p50 ms | ours end-to-end p50 ms | "
-                  "landmark mean diff px | diff / inter-ocular |", "|---|---|---|---|---|---|---|"]
+        v = next(iter(mp_res.values()))
+        lines += [f"mediapipe {v['version']}, `solutions.face_mesh.FaceMesh(static_image_mode=True, max_num_faces=1, "
+                  "refine_landmarks=False)` (detection + landmarks on every call, like ours), run in its own venv. "
+                  "Its thread count is not settable in this API, so it is measured pinned to one CPU core "
+                  "(`sched_setaffinity`, like-for-like with our 1 thread) and on all cores (beside ours with "
+                  f"`num_threads={ncpu}`).", "",
+                  "| image | MediaPipe 1 core p50 / p90 ms | ours 1 thread: detector+landmarker p50 / end-to-end p50 ms | "
+                  f"MediaPipe all cores p50 ms | ours {ncpu} threads end-to-end p50 ms | landmark mean diff px | "
+                  "diff / inter-ocular |", "|---|---|---|---|---|---|---|"]
         for name in images:
-            r = mp_res["images"][str(npy[name])]
+            r1 = mp_res.get("1 core", {}).get("images", {}).get(str(npy[name]))
+            ra = mp_res.get("all cores", {}).get("images", {}).get(str(npy[name]))
             ours = rows[name]
             dl = ours["stages"].get("detector", (0, 0))[0] + ours["stages"].get("landmarker", (0, 0))[0]
             diff, rel = "-", "-"
-            if r["landmarks"] is not None and ours_lm[name] is not None:
-                a, b = np.asarray(r["landmarks"])[:468, :2], ours_lm[name][:, :2]
+            ref = r1 or ra
+            if ref and ref["landmarks"] is not None and ours_lm[name] is not None:
+                a, b = np.asarray(ref["landmarks"])[:468, :2], ours_lm[name][:, :2]
                 d = np.linalg.norm(a - b, axis=1).mean()
                 iod = np.linalg.norm(b[33] - b[263])
                 diff, rel = f"{d:.2f}", f"{d / iod:.4f}"
-            lines.append(f"| {name} | {r['p50_ms']:.2f} | {r['p90_ms']:.2f} | {dl:.2f} | {ours['total_p50']:.2f} | "
+            c1 = f"{r1['p50_ms']:.2f} / {r1['p90_ms']:.2f}" if r1 else "-"
+            ca = f"{ra['p50_ms']:.2f}" if ra else "-"
+            lines.append(f"| {name} | {c1} | {dl:.2f} / {ours['total_p50']:.2f} | {ca} | {ours_n[name]:.2f} | "
                          f"{diff} | {rel} |")
-        lines += ["", f"MediaPipe peak RSS {mp_res['peak_rss_mb']:.0f} MB; import {mp_res['import_ms']:.0f} ms."]
-    else:
-        lines.append(f"MediaPipe not measured: {mp_err}.")
+        lines += ["", f"MediaPipe peak RSS {v['peak_rss_mb']:.0f} MB; import {v['import_ms']:.0f} ms. Landmark "
+                  "differences are over the 468 points' image x, y against MediaPipe's own pipeline (its detector "
+                  "and ROI), so they mix detector/ROI and network differences."]
+    if mp_err:
+        lines.append(f"MediaPipe not measured{' (in part)' if mp_res else ''}: {mp_err}.")
     text = "\n".join(lines) + "\n"
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(text)

@@ -17,6 +17,9 @@ def session_options(num_threads: int) -> ort.SessionOptions:
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.log_severity_level = 3  # errors only; warnings about unused initialisers are noise for users
+    # Worker threads block instead of busy-waiting between ops. Numerics are unchanged; on shared or
+    # oversubscribed CPUs (and phones, for battery) spinning made 2 threads 3x slower than 1 in our runs.
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return so
 
 
