@@ -30,7 +30,7 @@ class ClosedFormConfig:
     cg_steps: int = 8
     polar_steps: int = 10
     noise_mm: float = 1.0          # expected landmark error in mm (sets prior strength)
-    expression_sd: float = 1.0     # prior SD of expression coefficients
+    expression_sd: float = 0.5     # prior SD of expression coefficients (actions in 0..1)
     jaw_mean: float = 0.1          # prior mean / SD of the jaw opening, rad
     jaw_sd: float = 0.2
     robust_mm: float = 4.0         # Cauchy scale of the per-landmark 3D residual, mm

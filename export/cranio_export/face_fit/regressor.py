@@ -25,7 +25,7 @@ from .rotations import matrix_to_axis_angle, six_d_to_matrix
 class RegressorConfig:
     num_shape: int
     num_expression: int
-    hidden: int = 384
+    hidden: int = 512
     layers: int = 3
     align_passes: int = 2
     align_robust_mm: float = 6.0

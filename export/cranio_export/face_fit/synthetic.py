@@ -52,12 +52,13 @@ class SyntheticConfig:
     occluder_noise_iod: float = 0.08
     p_drop: float = 0.05
     drop_fraction: tuple[float, float] = (0.02, 0.2)
-    expression_sd: float = 1.0
+    expression_max: float = 1.0
+    p_expression_active: float = 0.35
     p_neutral: float = 0.3           # fraction of faces with (near) neutral expression
     p_mouth_closed: float = 0.5
     jaw_open_max: float = 0.45       # rad
     p_pool: float = 0.5              # fraction of identities taken from the given pool
-    z_scale: tuple[float, float] = (1.0, 1.0)  # landmarker z / x scale ratio (uniform)
+    z_scale: tuple[float, float] = (0.9, 1.05)  # landmarker z / x scale ratio (uniform; 0.93-1.0 measured on the fixture photos)
 
 
 def clean(cfg: SyntheticConfig) -> SyntheticConfig:
@@ -97,7 +98,11 @@ class SyntheticFaces:
             idx = torch.randint(0, len(pool), (n,), generator=gen)
             take = u(n) < cfg.p_pool
             shape = torch.where(take[:, None], pool[idx], shape)
-        expr = g(n, e) * cfg.expression_sd * torch.where(u(n) < cfg.p_neutral, 0.1, 1.0)[:, None]
+        # the face model's expressions are one-sided actions (1 = the full action): each is
+        # active with some probability at a uniform strength, plus a little jitter
+        active = u(n, e) < cfg.p_expression_active
+        expr = torch.where(active, u(n, e) * cfg.expression_max, torch.zeros(n, e)) + 0.03 * g(n, e)
+        expr = expr * torch.where(u(n) < cfg.p_neutral, 0.1, 1.0)[:, None]
         jaw_closed = g(n).abs() * 0.02
         jaw_open = u(n) * cfg.jaw_open_max
         jaw = torch.where(u(n) < cfg.p_mouth_closed, jaw_closed, jaw_open)[:, None]

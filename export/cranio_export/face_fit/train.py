@@ -43,6 +43,9 @@ def load_inputs(face_model: Path, population: Path | None):
             if "faces" in z.files:
                 normals = vertex_normals(arrays.mean.astype(np.float64), z["faces"].astype(np.int64))
             subject_shape = z["subject_shape"].astype(np.float32) if "subject_shape" in z.files else None
+            own_split = z["split"].astype(np.int64) if "split" in z.files else None
+        if population is None and own_split is not None and subject_shape is not None:
+            splits = {name: subject_shape[own_split == i] for i, name in enumerate(("train", "val", "test"))}
         if population is not None:
             with np.load(population, allow_pickle=False) as p:
                 if "split" not in p.files:
@@ -172,11 +175,11 @@ def main(argv=None) -> int:
     ap.add_argument("--population", type=Path,
                     help="population.npz (split: 0 train, 1 val, 2 test); default: next to --face-model")
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--samples", type=int, default=200_000, help="synthetic training samples (on the fly)")
+    ap.add_argument("--samples", type=int, default=300_000, help="synthetic training samples (on the fly)")
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--val", type=int, default=1000)
     ap.add_argument("--test", type=int, default=3000)
-    ap.add_argument("--hidden", type=int, default=384)
+    ap.add_argument("--hidden", type=int, default=512)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-copy", action="store_true", help="do not copy checkpoints to export/checkpoints/")
