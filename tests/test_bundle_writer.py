@@ -22,7 +22,7 @@ def models(tmp_path_factory):
     mean = rng.normal(size=(v, 3)) * 50
     q, _ = np.linalg.qr(rng.normal(size=(v * 3, 50)))
     parts = (np.arange(v) % 4).astype(np.uint8)
-    dec = SkullDecoder(mean, q.T.reshape(50, v, 3), np.linspace(5, 1, 50), parts, [[0, -10, 5], [1, 0, 0]])
+    dec = SkullDecoder.from_pca(mean, q.T.reshape(50, v, 3), np.linspace(5, 1, 50), parts, [[0, -10, 5], [1, 0, 0]])
     reg = SkullRegressor(RegressorConfig(num_shape=6, hidden=8, blocks=1))
     faces = np.array([[i, (i + 1) % v, (i + 2) % v] for i in range(v)], np.uint32)
     return {"skull_decoder": export_decoder(dec, d / "dec.onnx"),

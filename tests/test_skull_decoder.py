@@ -36,7 +36,7 @@ def _ort(path):
 
 def test_zero_coeffs_closed_jaw_is_mean_and_projection_inverts_decoding():
     mean, comps, sd, parts, hinge = synthetic_pca()
-    dec = SkullDecoder(mean, comps, sd, parts, hinge)
+    dec = SkullDecoder.from_pca(mean, comps, sd, parts, hinge, basis_dtype=np.float32)
     with torch.no_grad():
         out = dec(torch.zeros(2, 50), torch.zeros(2, 1)).numpy()
     np.testing.assert_allclose(out, np.broadcast_to(mean, out.shape), atol=2e-5)
@@ -47,7 +47,7 @@ def test_zero_coeffs_closed_jaw_is_mean_and_projection_inverts_decoding():
 
 def test_jaw_opens_about_hinge_moving_only_mandible_and_lower_teeth():
     mean, comps, sd, parts, hinge = synthetic_pca()
-    dec = SkullDecoder(mean, comps, sd, parts, hinge)
+    dec = SkullDecoder.from_pca(mean, comps, sd, parts, hinge, basis_dtype=np.float32)
     coeffs = torch.tensor(np.random.default_rng(2).normal(size=(1, 50)), dtype=torch.float32)
     with torch.no_grad():
         closed = dec(coeffs, torch.zeros(1, 1)).numpy()[0]
@@ -69,20 +69,37 @@ def test_jaw_opens_about_hinge_moving_only_mandible_and_lower_teeth():
 def test_bad_pca_inputs_raise_clear_errors():
     mean, comps, sd, parts, hinge = synthetic_pca()
     with pytest.raises(ValueError, match="components must be"):
-        SkullDecoder(mean, comps[:, :-1], sd, parts, hinge)
+        SkullDecoder.from_pca(mean, comps[:, :-1], sd, parts, hinge)
     with pytest.raises(ValueError, match="jaw_hinge"):
-        SkullDecoder(mean, comps, sd, parts, np.array([[0, 0, 0], [2.0, 0, 0]]))
+        SkullDecoder.from_pca(mean, comps, sd, parts, np.array([[0, 0, 0], [2.0, 0, 0]]))
     bad = mean.copy()
     bad[0, 0] = np.nan
     with pytest.raises(ValueError, match="NaN"):
-        SkullDecoder(bad, comps, sd, parts, hinge)
+        SkullDecoder.from_pca(bad, comps, sd, parts, hinge)
+    with pytest.raises(ValueError, match="basis dtype"):
+        SkullDecoder(mean, comps.astype(np.float64), parts, hinge)
+
+
+def test_float16_basis_changes_vertices_by_hundredths_of_a_mm(tmp_path):
+    mean, comps, sd, parts, hinge = synthetic_pca()
+    d16 = SkullDecoder.from_pca(mean, comps, sd, parts, hinge)
+    assert d16.basis.dtype == torch.float16
+    c = np.random.default_rng(5).normal(size=(8, 50))
+    with torch.no_grad():
+        got = d16(torch.tensor(c, dtype=torch.float32), torch.zeros(8, 1)).numpy()
+    ref = decode_numpy(mean, comps, sd, parts, hinge, c)
+    assert np.abs(got - ref).max() < 0.02
+    # float16 basis in the file: about half the bytes of float32.
+    p16 = export_decoder(d16, tmp_path / "d16.onnx")
+    p32 = export_decoder(SkullDecoder.from_pca(mean, comps, sd, parts, hinge, basis_dtype=np.float32), tmp_path / "d32.onnx")
+    assert p16.stat().st_size < 0.6 * p32.stat().st_size
 
 
 def test_decoder_onnx_parity_dynamic_batch_and_determinism(tmp_path):
     mean, comps, sd, parts, hinge = synthetic_pca()
-    dec = SkullDecoder(mean, comps, sd, parts, hinge)
+    dec = SkullDecoder.from_pca(mean, comps, sd, parts, hinge)  # float16 basis, as shipped
     p1 = export_decoder(dec, tmp_path / "a.onnx")
-    p2 = export_decoder(SkullDecoder(mean, comps, sd, parts, hinge), tmp_path / "b.onnx")
+    p2 = export_decoder(SkullDecoder.from_pca(mean, comps, sd, parts, hinge), tmp_path / "b.onnx")
     assert p1.read_bytes() == p2.read_bytes()
     sess = _ort(p1)
     rng = np.random.default_rng(3)

@@ -150,7 +150,7 @@ def bundle_arrays(anatomy: Path, fm_npz: Path, skull: Path) -> tuple[dict, dict]
         "face_jaw_weights": fm["jaw_weights"].astype(np.float32), "jaw_hinge": fm["jaw_hinge"].astype(np.float32),
     }
     nums = {"num_shape": int(fm["shape_basis"].shape[0]), "num_expression": int(fm["expression_basis"].shape[0]),
-            "num_skull_coeffs": int(dec["components"].shape[0])}
+            "num_skull_coeffs": int(dec["basis"].shape[0])}
     return arrays, nums
 
 

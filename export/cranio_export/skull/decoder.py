@@ -42,19 +42,26 @@ def check_pca(mean, components, sd, parts, hinge) -> None:
 
 
 class SkullDecoder(nn.Module):
-    def __init__(self, mean, components, sd, parts, hinge):
+    """``basis`` [C,V,3] is the SD-scaled PCA basis (component_k · sd_k), kept in its given dtype.
+
+    The default bundle stores it as float16 (half the bytes; the rounding moves vertices by ~0.01 mm,
+    measured in docs/bundle.md) and the graph casts it to float64, so torch and ONNX use the very same
+    numbers and parity is unaffected.
+    """
+
+    def __init__(self, mean, basis, parts, hinge):
         super().__init__()
-        check_pca(mean, components, sd, parts, hinge)
+        basis = np.asarray(basis)
+        check_pca(mean, basis, np.ones(basis.shape[0]), parts, hinge)
+        if basis.dtype not in (np.float16, np.float32):
+            raise ValueError(f"skull decoder: basis dtype must be float16 or float32, got {basis.dtype}")
         mean = np.asarray(mean, np.float32)
-        comps = np.asarray(components, np.float32)
-        sd = np.asarray(sd, np.float32)
         v = mean.shape[0]
         self.num_vertices = v
-        self.num_coeffs = comps.shape[0]
-        # SD folded into the basis so the graph is one MatMul + Add.
-        basis = (comps * sd[:, None, None]).reshape(self.num_coeffs, v * 3)
+        self.num_coeffs = basis.shape[0]
+        self.parts = np.asarray(parts, np.uint8).copy()  # not a buffer: the graph only needs jaw_weight
         self.register_buffer("mean", torch.from_numpy(mean.reshape(1, v * 3).copy()))
-        self.register_buffer("basis", torch.from_numpy(np.ascontiguousarray(basis)))
+        self.register_buffer("basis", torch.from_numpy(np.ascontiguousarray(basis.reshape(self.num_coeffs, v * 3))))
         hinge = np.asarray(hinge, np.float32)
         self.register_buffer("hinge_point", torch.from_numpy(hinge[0].copy()))
         self.register_buffer("hinge_axis", torch.from_numpy(hinge[1].copy()))
@@ -64,6 +71,15 @@ class SkullDecoder(nn.Module):
         self.register_buffer("rod_k", torch.from_numpy(k.astype(np.float32)))
         self.register_buffer("rod_k2", torch.from_numpy((k @ k).astype(np.float32)))
         self.register_buffer("jaw_weight", torch.from_numpy(jaw_weights_from_parts(parts).reshape(1, v, 1)))
+
+    @classmethod
+    def from_pca(cls, mean, components, sd, parts, hinge, basis_dtype=np.float16) -> "SkullDecoder":
+        check_pca(mean, components, sd, parts, hinge)
+        basis = np.asarray(components, np.float64) * np.asarray(sd, np.float64)[:, None, None]
+        return cls(mean, basis.astype(basis_dtype), parts, hinge)
+
+    def basis_numpy(self) -> np.ndarray:
+        return self.basis.numpy().reshape(self.num_coeffs, self.num_vertices, 3)
 
     def forward(self, skull_coeffs: torch.Tensor, jaw: torch.Tensor) -> torch.Tensor:
         # float64 inside, rounded once at the end: vertices reach ~130 mm where one float32 ulp is

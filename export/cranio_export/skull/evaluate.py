@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 
 from ..bundle_writer import _session
-from .decoder import decode_numpy
 from .metrics import REGION_NAMES, SkullMetrics, region_labels, skin_penetration
 from .train import load_baselines, load_data
 
@@ -84,7 +83,6 @@ def evaluate(anatomy: Path, face_model: Path, skull_dir: Path, bundle: Path, fac
         test = test[:max_subjects]
     shape, sex = data.shape[test].astype(np.float32), data.sex[test].astype(np.float32)
     true = data.skull_vertices[test].astype(np.float64)
-    pca = data.pca
     mf = json.loads((bundle / "manifest.json").read_text())["models"]
     reg_s, dec_s = _session(bundle / mf["skull_regressor"]["file"]), _session(bundle / mf["skull_decoder"]["file"])
     zeros_jaw = np.zeros((len(test), 1), np.float32)
@@ -98,10 +96,12 @@ def evaluate(anatomy: Path, face_model: Path, skull_dir: Path, bundle: Path, fac
     preds["predicted, sex unknown"], _ = run_chain(shape, np.full_like(sex, 0.5), zeros_jaw)
     lin = load_baselines(skull_dir / "baselines.npz")
     for name in ("ridge", "pls"):
-        c = lin[name](shape.astype(np.float64), sex.astype(np.float64))
-        preds[name.upper() if name == "pls" else "ridge"] = decode_numpy(pca["mean"], pca["components"], pca["sd"],
-                                                                         tpl["parts"], data.hinge, c)
-    preds["mean skull"] = np.broadcast_to(pca["mean"].astype(np.float64), true.shape)
+        c = lin[name](shape.astype(np.float64), sex.astype(np.float64)).astype(np.float32)
+        # Decoded by the same shipped decoder, so only the coefficients differ between rows.
+        preds[name.upper() if name == "pls" else "ridge"] = dec_s.run(
+            None, {"skull_coeffs": c, "jaw": zeros_jaw})[0].astype(np.float64)
+    preds["mean skull"] = dec_s.run(None, {"skull_coeffs": np.zeros((len(test), 50), np.float32),
+                                           "jaw": zeros_jaw})[0].astype(np.float64)
     preds["template skull"] = np.broadcast_to(tpl["vertices"].astype(np.float64), true.shape)
 
     # Penetration on decoded outputs (true parameters): skull vs face_decoder(shape, 0, 0).

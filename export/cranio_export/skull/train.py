@@ -33,6 +33,8 @@ from .regressor import RegressorConfig, SkullRegressor
 
 REGRESSOR_CKPT = "skull_regressor.safetensors"
 DECODER_CKPT = "skull_decoder.safetensors"
+HELDOUT_SMALL = "skull_heldout_small.npz"
+HELDOUT_SMALL_N = 40
 
 
 def _load_npz(path: Path, keys: set[str]) -> dict:
@@ -177,11 +179,12 @@ def load_regressor(path: str | Path) -> SkullRegressor:
     return model.eval()
 
 
-def save_decoder(path: Path, mean, components, sd, parts, faces, hinge) -> Path:
-    check_pca(mean, components, sd, parts, hinge)
-    save_np({"mean": np.asarray(mean, np.float32), "components": np.asarray(components, np.float32),
-             "sd": np.asarray(sd, np.float32), "parts": np.asarray(parts, np.uint8),
-             "faces": np.asarray(faces, np.uint32), "jaw_hinge": np.asarray(hinge, np.float32)},
+def save_decoder(path: Path, decoder: SkullDecoder, faces) -> Path:
+    """The decoder's exact weights (float16 basis as exported) + mesh topology, non-pickle."""
+    save_np({"mean": decoder.mean.numpy().reshape(-1, 3), "basis": decoder.basis_numpy(),
+             "parts": decoder.parts,
+             "faces": np.asarray(faces, np.uint32),
+             "jaw_hinge": np.stack([decoder.hinge_point.numpy(), decoder.hinge_axis.numpy()])},
             str(path), metadata={"kind": "skull_decoder"})
     return path
 
@@ -191,14 +194,14 @@ def load_decoder_arrays(path: str | Path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: skull decoder checkpoint not found")
     d = load_np(str(path))
-    missing = {"mean", "components", "sd", "parts", "faces", "jaw_hinge"} - set(d)
+    missing = {"mean", "basis", "parts", "faces", "jaw_hinge"} - set(d)
     if missing:
         raise ValueError(f"{path}: missing tensors {sorted(missing)}")
     return d
 
 
 def decoder_from_arrays(d: dict) -> SkullDecoder:
-    return SkullDecoder(d["mean"], d["components"], d["sd"], d["parts"], d["jaw_hinge"])
+    return SkullDecoder(d["mean"], d["basis"], d["parts"], d["jaw_hinge"])
 
 
 def export_from_checkpoints(ckpt_dir: Path, out: Path, version: str = "0.1.0") -> dict:
@@ -244,17 +247,25 @@ def run(anatomy: Path, face_model: Path, out: Path, checkpoints: Path | None, ep
     }
     print(json.dumps(report["test_vertex_rms_mm"], indent=1))
     save_regressor(model, out / REGRESSOR_CKPT, {"train": report["mlp"]})
-    save_decoder(out / DECODER_CKPT, data.pca["mean"], data.pca["components"], sd, data.template["parts"],
-                 data.template["faces"], data.hinge)
+    decoder = SkullDecoder.from_pca(data.pca["mean"], data.pca["components"], sd, data.template["parts"], data.hinge)
+    save_decoder(out / DECODER_CKPT, decoder, data.template["faces"])
     np.savez(out / "baselines.npz", ridge_coef=ridge.coef, ridge_intercept=ridge.intercept,
              ridge_alpha=ridge.hyper, pls_coef=pls.coef, pls_intercept=pls.intercept, pls_components=pls.hyper,
              shape_mean=mu, shape_std=sigma, target_scale=sd)
     export_regressor(model, out / "skull_regressor.onnx", version)
     export_decoder(decoder_from_arrays(load_decoder_arrays(out / DECODER_CKPT)), out / "skull_decoder.onnx", version)
+    # A small committed held-out set lets tests check "beats the mean skull / ridge" on a clean clone.
+    n_small = min(HELDOUT_SMALL_N, len(y_te))
+    np.savez_compressed(out / HELDOUT_SMALL, shape=s_te[:n_small].astype(np.float32),
+                        sex=x_te[:n_small].astype(np.float32), skull_coeffs=y_te[:n_small].astype(np.float32),
+                        ridge_coeffs=preds["ridge"][:n_small].astype(np.float32), sd=sd.astype(np.float32))
     if checkpoints is not None:
         checkpoints.mkdir(parents=True, exist_ok=True)
         for name in (REGRESSOR_CKPT, DECODER_CKPT):
             shutil.copyfile(out / name, checkpoints / name)
+        tests_data = Path(__file__).resolve().parents[3] / "tests" / "data"
+        tests_data.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(out / HELDOUT_SMALL, tests_data / HELDOUT_SMALL)
     report["seconds"] = round(time.time() - t0, 1)
     report["curves"] = {"ridge": ridge_curve, "pls": pls_curve}
     (out / "train_report.json").write_text(json.dumps(report, indent=1, default=float))
