@@ -157,5 +157,7 @@ write_basic_package_version_file("${CMAKE_CURRENT_BINARY_DIR}/cranioConfigVersio
   VERSION ${PROJECT_VERSION} COMPATIBILITY SameMinorVersion)
 install(FILES "${CMAKE_CURRENT_BINARY_DIR}/cranioConfig.cmake" "${CMAKE_CURRENT_BINARY_DIR}/cranioConfigVersion.cmake"
   DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/cranio)
+# Relocatable: prefix is found from the .pc file's own location (cmake --install --prefix works).
+file(RELATIVE_PATH CRANIO_PC_TO_PREFIX "/p/${CMAKE_INSTALL_LIBDIR}/pkgconfig" "/p")
 configure_file(cmake/cranio.pc.in "${CMAKE_CURRENT_BINARY_DIR}/cranio.pc" @ONLY)
 install(FILES "${CMAKE_CURRENT_BINARY_DIR}/cranio.pc" DESTINATION ${CMAKE_INSTALL_LIBDIR}/pkgconfig)
