@@ -81,3 +81,18 @@ def test_skin_penetration_counts_bone_outside_an_open_face_surface():
     r = skin_penetration(bone, fv, f)
     assert r["penetrating"] == 1 and r["judged"] == 3 and r["max_depth"] == pytest.approx(2.0)
     assert skin_penetration(bone[:2], fv, f)["penetrating"] == 0
+
+
+def test_point_to_surface_on_an_irregular_mesh_with_long_triangles_is_near_exact():
+    # A coarse, unevenly decimated sphere (long thin triangles like the template's flat areas).
+    import fast_simplification
+
+    s = trimesh.creation.icosphere(subdivisions=4, radius=60.0)
+    v, f = fast_simplification.simplify(s.vertices, s.faces, target_reduction=0.9)
+    m = trimesh.Trimesh(v, f, process=False)
+    q = v + np.random.default_rng(2).normal(0, 1.0, v.shape)
+    got = Surface(f, len(v)).point_to_surface(v, q)
+    _, ref, _ = trimesh.proximity.closest_point(m, q)
+    assert np.all(got >= ref - 1e-9)  # never below the exact distance (it is a real surface point)
+    assert abs(got.mean() - ref.mean()) < 0.01 * ref.mean()
+    assert np.mean(np.abs(got - ref) < 1e-6) > 0.97

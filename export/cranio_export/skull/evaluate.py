@@ -73,11 +73,11 @@ def _summary(per_subject: list[dict]) -> dict:
 
 
 def evaluate(anatomy: Path, face_model: Path, skull_dir: Path, bundle: Path, face_fit: Path | None = None,
-             max_subjects: int | None = None, seed: int = 0, log=print) -> dict:
+             max_subjects: int | None = None, seed: int = 0, p2s_stride: int = 3, log=print) -> dict:
     data = load_data(anatomy, face_model)
     tpl = data.template
     reg = region_labels(tpl["vertices"], tpl["parts"], tpl["landmark_names"], tpl["landmark_ids"])
-    metrics = SkullMetrics(tpl["faces"], reg)
+    metrics = SkullMetrics(tpl["faces"], reg, p2s_stride=p2s_stride)
     test = np.flatnonzero(data.split == 2)
     if max_subjects:
         test = test[:max_subjects]
@@ -139,7 +139,7 @@ def evaluate(anatomy: Path, face_model: Path, skull_dir: Path, bundle: Path, fac
         rows[name] = {"summary": _summary(per), "overall_chamfer": [s["overall"]["chamfer"] for s in per]}
         log(f"{name}: chamfer {rows[name]['summary']['overall.chamfer'][0]:.3f} mm, "
             f"p2s {rows[name]['summary']['overall.p2s'][0]:.3f} mm")
-    return {"rows": rows, "penetration": pen, "n_test": int(len(test)), "num_vertices": int(true.shape[1]),
+    return {"rows": rows, "penetration": pen, "n_test": int(len(test)), "p2s_stride": p2s_stride, "num_vertices": int(true.shape[1]),
             "region_vertices": {n: int((reg == i).sum()) for i, n in enumerate(REGION_NAMES)},
             "coeff_rms_mlp": float(np.sqrt(np.mean((coeff_mlp - data.coeffs[test]) ** 2)))}
 

@@ -13,10 +13,12 @@ Regions (``region_labels``), from the template's part labels and landmarks, in t
 Definitions:
 
 * symmetric Chamfer = ½ (mean_a min_b ‖a−b‖ + mean_b min_a ‖a−b‖) over the two vertex sets;
-* point-to-surface = mean over predicted vertices of the distance to the true triangle surface.
+* point-to-surface = mean over predicted vertices of the distance to the true triangle surface
+  (per region: the region's predicted vertices to the whole true surface).
   The closest triangle is searched among the triangles incident to the ``k`` nearest true vertices
-  (exact whenever the closest triangle touches one of them, which holds for the near-uniform
-  decimated template; tests check it against trimesh's exhaustive search).
+  and the ``2k`` triangles with the nearest centroids (exact whenever the closest triangle is among
+  them; tests check it against trimesh's exhaustive search, and on the template with 1 mm vertex
+  noise it is off for a small fraction of points, measured in the test).
 """
 from __future__ import annotations
 
@@ -118,9 +120,9 @@ def closest_point_on_triangles(p, a, b, c):
 
 
 class Surface:
-    """A triangle topology with vertex→incident-face lookup, reused across meshes of one topology."""
+    """A triangle topology with vertex→incident-face lookup (CSR), reused across meshes of one topology."""
 
-    def __init__(self, faces: np.ndarray, num_vertices: int, k: int = 8):
+    def __init__(self, faces: np.ndarray, num_vertices: int, k: int = 4):
         faces = np.asarray(faces, np.int64)
         if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
             raise ValueError(f"Surface: faces must be [F,3] and non-empty, got {faces.shape}")
@@ -128,61 +130,74 @@ class Surface:
             raise ValueError("Surface: face index out of range")
         self.faces = faces
         self.k = k
-        used = np.unique(faces)
-        self.used = used  # vertices that belong to at least one face
+        self.k_centroid = 2 * k
+        self.used = np.unique(faces)  # vertices that belong to at least one face
         order = np.argsort(faces.ravel(), kind="stable")
-        vid = faces.ravel()[order]
-        counts = np.bincount(vid, minlength=num_vertices)
-        width = max(int(counts.max()), 1)
-        inc = np.full((num_vertices, width), -1, np.int64)
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        rank = np.arange(len(vid)) - starts[vid]
-        inc[vid, rank] = order // 3
-        self.incident = inc
+        self.inc_faces = order // 3  # incident faces, grouped by vertex
+        self.inc_count = np.bincount(faces.ravel(), minlength=num_vertices)
+        self.inc_start = np.concatenate([[0], np.cumsum(self.inc_count)[:-1]])
 
     def closest(self, vertices: np.ndarray, points: np.ndarray, tree: cKDTree | None = None):
         """Closest surface point for each query: returns (distance, face index, barycentrics)."""
         verts = np.asarray(vertices, np.float64)
         pts = np.asarray(points, np.float64)
-        used_v = verts[self.used]
-        tree = tree or cKDTree(used_v)
+        tree = tree or cKDTree(verts[self.used])
+        m = len(pts)
         k = min(self.k, len(self.used))
         _, nn = tree.query(pts, k=k)
-        nn = self.used[np.asarray(nn).reshape(len(pts), k)]
-        cand = self.incident[nn].reshape(len(pts), -1)  # [M, k*width], -1 padded
-        valid = cand >= 0
-        cand_safe = np.where(valid, cand, 0)
-        m, c = cand.shape
-        tri = self.faces[cand_safe.ravel()]
-        p_rep = np.repeat(pts, c, axis=0)
-        q, bary = closest_point_on_triangles(p_rep, verts[tri[:, 0]], verts[tri[:, 1]], verts[tri[:, 2]])
-        d = np.linalg.norm(p_rep - q, axis=1).reshape(m, c)
-        d[~valid] = np.inf
-        best = np.argmin(d, axis=1)
-        rows = np.arange(m)
-        return d[rows, best], cand_safe[rows, best], bary.reshape(m, c, 3)[rows, best]
+        nn = self.used[np.asarray(nn).reshape(m, k)].ravel()  # [M*k]
+        cnt = self.inc_count[nn]
+        # Candidates 1: triangles incident to the k nearest vertices (position inside each vertex's list).
+        first = np.repeat(self.inc_start[nn], cnt)
+        offs = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        cand_v = self.inc_faces[first + offs].reshape(-1)
+        row_v = np.repeat(np.repeat(np.arange(m), k), cnt)
+        # Candidates 2: the triangles with the nearest centroids (catches large triangles whose corners
+        # are all far from the query).
+        kc = min(self.k_centroid, len(self.faces))
+        _, nc = cKDTree(verts[self.faces].mean(1)).query(pts, k=kc)
+        cand_c = np.asarray(nc).reshape(m, kc).ravel()
+        row_c = np.repeat(np.arange(m), kc)
+        row = np.concatenate([row_v, row_c])
+        order = np.argsort(row, kind="stable")
+        row, cand = row[order], np.concatenate([cand_v, cand_c])[order]
+        tri = self.faces[cand]
+        q, bary = closest_point_on_triangles(pts[row], verts[tri[:, 0]], verts[tri[:, 1]], verts[tri[:, 2]])
+        d = np.linalg.norm(pts[row] - q, axis=1)
+        # argmin per row over contiguous segments
+        starts = np.concatenate([[0], np.cumsum(np.bincount(row, minlength=len(pts)))[:-1]])
+        dmin = np.minimum.reduceat(d, starts)
+        is_min = d == dmin[row]
+        pick = np.full(len(pts), -1)
+        idx = np.flatnonzero(is_min)
+        pick[row[idx[::-1]]] = idx[::-1]  # first minimum in each row
+        return dmin, cand[pick], bary[pick]
 
     def point_to_surface(self, vertices, points, tree=None) -> np.ndarray:
         return self.closest(vertices, points, tree)[0]
 
 
 class SkullMetrics:
-    """Chamfer and point-to-surface per region for meshes in the template's topology."""
+    """Chamfer and point-to-surface per region for meshes in the template's topology.
 
-    def __init__(self, faces, region: np.ndarray, k: int = 8):
+    Per-region point-to-surface = mean over the region's predicted vertices of their distance to the
+    whole true surface (so a region is not penalised for what lies just across its border).
+    """
+
+    def __init__(self, faces, region: np.ndarray, k: int = 4, p2s_stride: int = 1):
         region = np.asarray(region)
         self.region = region
         v = len(region)
-        faces = np.asarray(faces, np.int64)
+        # Point-to-surface on every ``p2s_stride``-th predicted vertex (an unbiased estimate of the
+        # mean at a fraction of the cost; Chamfer always uses every vertex).
+        self.p2s_sel = np.arange(0, v, max(int(p2s_stride), 1))
         self.masks = {"overall": np.ones(v, bool)}
-        self.surfaces = {"overall": Surface(faces, v, k)}
         for i, name in enumerate(REGION_NAMES):
             mask = region == i
             if not mask.any():
                 raise ValueError(f"SkullMetrics: region '{name}' has no vertices")
             self.masks[name] = mask
-            sel = faces[np.all(mask[faces], axis=1)]
-            self.surfaces[name] = Surface(sel, v, k)
+        self.surface = Surface(np.asarray(faces, np.int64), v, k)
 
     def evaluate(self, pred: np.ndarray, true: np.ndarray) -> dict:
         """{region: {'chamfer': mm, 'p2s': mm}} for one predicted vs true mesh ([V,3] each)."""
@@ -190,14 +205,11 @@ class SkullMetrics:
         true = np.asarray(true, np.float64)
         if pred.shape != true.shape or pred.shape != (len(self.region), 3):
             raise ValueError(f"SkullMetrics: pred and true must be [{len(self.region)},3], got {pred.shape}, {true.shape}")
+        p2s = np.full(len(pred), np.nan)
+        p2s[self.p2s_sel] = self.surface.point_to_surface(true, pred[self.p2s_sel])
         out = {}
         for name, mask in self.masks.items():
-            p, t = pred[mask], true[mask]
-            surf = self.surfaces[name]
-            out[name] = {
-                "chamfer": chamfer(p, t),
-                "p2s": float(surf.point_to_surface(true, p).mean()),
-            }
+            out[name] = {"chamfer": chamfer(pred[mask], true[mask]), "p2s": float(np.nanmean(p2s[mask]))}
         return out
 
 
@@ -232,7 +244,7 @@ def skin_penetration(skull_vertices, face_vertices, face_faces, max_depth_mm: fl
     sk = np.asarray(skull_vertices, np.float64)
     fv = np.asarray(face_vertices, np.float64)
     ff = np.asarray(face_faces, np.int64)
-    surf = Surface(ff, len(fv), k=8)
+    surf = Surface(ff, len(fv), k=6)
     dist, fidx, bary = surf.closest(fv, sk)
     tri = ff[fidx]
     vn = vertex_normals(fv, ff)
