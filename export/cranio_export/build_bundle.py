@@ -61,7 +61,7 @@ def _fresh(outputs: list[Path], stage: str, force: set[str]) -> bool:
 
 
 def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, mobile: Path | None,
-          allow_incomplete: bool, skull_epochs: int, log=print) -> dict:
+          allow_incomplete: bool, skull_epochs: int, fitted_views: int = 2, log=print) -> dict:
     py = sys.executable
     # Only the canonical build refreshes the committed checkpoints; scratch builds leave them alone.
     canonical = build_dir.resolve() == (REPO / "build").resolve()
@@ -109,7 +109,8 @@ def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, m
 
         log("[skull] training the skull regressor")
         train_skull(anatomy, fm_npz, skull, REPO / "export" / "checkpoints" if canonical else None, skull_epochs, 0,
-                    0.0, VERSION)
+                    0.0, VERSION, face_fit=ff if ff.is_file() and fitted_views > 0 else None,
+                    fitted_views=fitted_views)
 
     models = {**vis, "face_decoder": fdec, **sk}
     if ff.is_file():
@@ -203,6 +204,8 @@ def main(argv=None) -> int:
     ap.add_argument("--allow-incomplete", action="store_true",
                     help="write a bundle marked complete=false if a stage (face_fit) is unavailable")
     ap.add_argument("--skull-epochs", type=int, default=300)
+    ap.add_argument("--skull-fitted-views", type=int, default=2,
+                    help="synthetic photos per subject fitted by face_fit and added to the skull training (0: off)")
     a = ap.parse_args(argv)
     force = set(STAGES) if a.force is not None and not a.force else set(a.force or [])
     bad = force - set(STAGES)
@@ -211,7 +214,8 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    res = build(a.out, a.build, force, a.from_checkpoints, a.mobile, a.allow_incomplete, a.skull_epochs)
+    res = build(a.out, a.build, force, a.from_checkpoints, a.mobile, a.allow_incomplete, a.skull_epochs,
+                a.skull_fitted_views)
     print(json.dumps(res, indent=1, default=str))
     return 0
 

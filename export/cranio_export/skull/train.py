@@ -213,7 +213,7 @@ def export_from_checkpoints(ckpt_dir: Path, out: Path, version: str = "0.1.0") -
 
 
 def run(anatomy: Path, face_model: Path, out: Path, checkpoints: Path | None, epochs: int, seed: int,
-        input_noise: float, version: str = "0.1.0") -> dict:
+        input_noise: float, version: str = "0.1.0", face_fit: Path | None = None, fitted_views: int = 2) -> dict:
     torch.set_num_threads(1)
     t0 = time.time()
     out.mkdir(parents=True, exist_ok=True)
@@ -224,6 +224,27 @@ def run(anatomy: Path, face_model: Path, out: Path, checkpoints: Path | None, ep
     s_va, x_va, y_va = data.part(1)
     s_te, x_te, y_te = data.part(2)
     print(f"subjects train/val/test {len(y_tr)}/{len(y_va)}/{len(y_te)}, K={data.shape.shape[1]}, V={nv}")
+    augmented = None
+    if face_fit is not None:
+        # What the regressor sees at run time is face_fit's estimate, not the true coefficients: add
+        # `fitted_views` synthetic photos per train/val subject, fitted by face_fit.onnx, as extra pairs.
+        from .views import fitted_shapes
+
+        with np.load(anatomy / "population.npz", allow_pickle=False) as z:
+            faces = z["face_vertices"]
+        rng = np.random.default_rng(seed + 1)
+        extra = {}
+        for split in (0, 1):
+            idx = np.flatnonzero(data.split == split)
+            rep = np.tile(idx, fitted_views)
+            fs = fitted_shapes(face_fit, faces[rep].astype(np.float64), rng)["shape"].astype(np.float64)
+            extra[split] = (fs, data.sex[rep], data.coeffs[rep])
+        s_tr, x_tr, y_tr = (np.concatenate([a, b]) for a, b in zip((s_tr, x_tr, y_tr), extra[0]))
+        s_va, x_va, y_va = (np.concatenate([a, b]) for a, b in zip((s_va, x_va, y_va), extra[1]))
+        augmented = {"face_fit": str(face_fit), "views_per_subject": fitted_views,
+                     "fitted_shape_rms_error_train": float(np.sqrt(np.mean(
+                         (extra[0][0] - np.tile(data.shape[data.split == 0], (fitted_views, 1))) ** 2)))}
+        print(f"added {len(extra[0][0])}/{len(extra[1][0])} fitted-shape pairs; {augmented}")
     mu, sigma = s_tr.mean(0), s_tr.std(0) + 1e-6
     f = lambda s, x: baselines.features(s, x, mu, sigma)  # noqa: E731
     # Baselines fit in mm-weighted coefficient space (y*sd) so PLS latent directions follow mm error.
@@ -239,7 +260,7 @@ def run(anatomy: Path, face_model: Path, out: Path, checkpoints: Path | None, ep
     report = {
         "subjects": {"train": int(len(y_tr)), "val": int(len(y_va)), "test": int(len(y_te))},
         "num_shape": int(data.shape.shape[1]), "num_vertices": int(nv),
-        "ridge_alpha": ridge.hyper, "pls_components": int(pls.hyper),
+        "ridge_alpha": ridge.hyper, "pls_components": int(pls.hyper), "fitted_shape_augmentation": augmented,
         "mlp": {"best_epoch": hist["best_epoch"], "val_rms_init": hist["init_val"] / np.sqrt(nv),
                 "val_rms_best": hist["best_val"] / np.sqrt(nv), "epochs": epochs, "seed": seed,
                 "input_noise": input_noise},
@@ -293,12 +314,15 @@ def main(argv=None) -> int:
     ap.add_argument("--epochs", type=int, default=300)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--input-noise", type=float, default=0.0)
+    ap.add_argument("--face-fit", type=Path, default=None,
+                    help="face_fit.onnx: also train on its fits of synthetic photos of train/val faces")
+    ap.add_argument("--fitted-views", type=int, default=2)
     a = ap.parse_args(argv)
     if a.from_checkpoints is not None:
         print(export_from_checkpoints(a.from_checkpoints, a.out))
         return 0
     run(a.anatomy, a.face_model or a.anatomy / "face_model.npz", a.out, a.checkpoints, a.epochs, a.seed,
-        a.input_noise)
+        a.input_noise, face_fit=a.face_fit, fitted_views=a.fitted_views)
     return 0
 
 
