@@ -95,7 +95,7 @@ def main(argv=None) -> int:
     ap.add_argument("--vision", type=Path, default=REPO / "build" / "vision")
     ap.add_argument("--photos", type=Path, nargs="*",
                     default=sorted((REPO / "tests" / "fixtures" / "photos").glob("*.png")))
-    ap.add_argument("--n", type=int, default=1000, help="synthetic faces per condition")
+    ap.add_argument("--n", type=int, default=500, help="synthetic faces per condition")
     ap.add_argument("--seed", type=int, default=7000)
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "face_fit.md")
     args = ap.parse_args(argv)
@@ -136,6 +136,35 @@ def main(argv=None) -> int:
                 lines.append(f"| {name} | {method} | {iod:.1f} | {r:.2f} | {100 * frac:.2f} |")
     else:
         lines.append(f"(skipped: no {args.vision / 'landmarker.onnx'} or no photos)")
+    lines += ["", "## How the numbers come about", "",
+              "- **Closed form** (`closed_form.py`): weak-perspective similarity Procrustes to initialise, then "
+              f"{ck.closed_form.cfg.rounds} joint Gauss-Newton rounds on pose + (shape, expression, jaw) with Gaussian "
+              "priors (MAP; pose eliminated by a Schur complement), Cauchy-reweighted landmarks, NaN = dropped; "
+              f"prior strength tuned on val identities: `{json.dumps(ev.get('closed_form_config', {}))}`. "
+              "Fixed iteration counts (CG, Newton polar), so it exports to plain ONNX.",
+              "- **Learned** (`regressor.py`): in-graph robust Procrustes alignment to the mean face (float64), "
+              "then an MLP on the aligned deviation (mm), validity mask, alignment rotation and the ridge "
+              f"projection on the face basis; config `{json.dumps(ev.get('regressor_config', {}))}`, trained on "
+              f"{ev.get('samples', '?')} synthetic samples generated on the fly from train-split identities "
+              "(half) and prior draws (half).",
+              "- **Landmark noise model**: from benchmarks/results/vision_eval.md §3 (jitter 0.47-3.1 % IOD per "
+              "coordinate measured on the fixture photos, z similar, systematic ≈2.3 % IOD); per face the jitter "
+              "is drawn log-uniformly in 0.4-3 % IOD, a smooth systematic field of 0.5-3.5 % IOD RMS is added, "
+              "self-occluded points get 2× jitter, 20 % of faces get an occluder (8 % IOD gross errors in a disc), "
+              "5 % get 2-20 % of points dropped (NaN). z / x scale ratio 0.9-1.05 (0.93-1.0 measured on the "
+              "fixture photos by fitting).",
+              "- **Why the closed form loses**: a weak-perspective model cannot represent the perspective "
+              "foreshortening of a phone camera at 25-150 cm (the face's depth is 10-40 % of the distance), so "
+              "it explains that distortion with shape and expression; the learned fit has seen the camera "
+              "statistics and undoes it. The flip side shows in the landmark residual: the learned fit returns "
+              "the (closer to) true parameters, whose weak-perspective reprojection cannot match a perspective "
+              "image as tightly as the residual-minimising closed form does, so its residual is higher on "
+              "synthetic and real photos alike. The residual measures fit consistency, not accuracy.",
+              "- **What is not observable**: under weak perspective the overall face size and the camera scale "
+              "are confounded; both fits resolve the size component of the shape basis only through the prior "
+              "and (learned) perspective cues.",
+              f"- torch ↔ ONNX parity of the exported default (max |Δ| / max(1, max |output|)): "
+              f"`{json.dumps(ev.get('parity', {}))}`."]
     text = "\n".join(lines) + "\n"
     print(text)
     args.out.parent.mkdir(parents=True, exist_ok=True)

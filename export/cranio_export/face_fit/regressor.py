@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import numpy as np
+
 import torch
 from torch import nn
 
@@ -41,7 +43,8 @@ class FaceFitRegressor(nn.Module):
         k, e = cfg.num_shape, cfg.num_expression
         self.num_out = k + e + 1 + 6 + 3 + 1
         layers: list[nn.Module] = []
-        width = NUM_LANDMARKS * 4 + 9
+        nb = k + e
+        width = NUM_LANDMARKS * 4 + 9 + nb
         for _ in range(cfg.layers):
             layers += [nn.Linear(width, cfg.hidden), nn.SiLU()]
             width = cfg.hidden
@@ -53,6 +56,12 @@ class FaceFitRegressor(nn.Module):
             b[k + e + 1:k + e + 7] = torch.tensor([1.0, 0, 0, 0, 1.0, 0])
             self.head.bias.copy_(b)
         self.register_buffer("mean", torch.from_numpy(arrays.mean.copy()))
+        # ridge projection of the aligned deviation onto the face model's linear basis: the
+        # weak-perspective least-squares answer as a ready-made feature the network corrects
+        basis = torch.from_numpy(np.concatenate([arrays.shape_basis, arrays.expression_basis], 0)
+                                 .reshape(nb, -1).astype(np.float64))
+        proj = torch.linalg.solve(basis @ basis.T + torch.eye(nb, dtype=torch.float64), basis)  # [nb, 3V]
+        self.register_buffer("projection", proj.T.float().contiguous())
 
     def align(self, landmarks: torch.Tensor):
         """Robust similarity alignment of the landmarks to the mean face.
@@ -78,7 +87,8 @@ class FaceFitRegressor(nn.Module):
     def forward(self, landmarks: torch.Tensor) -> dict[str, torch.Tensor]:
         dev, mask, s0, rot0, t0 = self.align(landmarks)
         n = landmarks.shape[0]
-        feats = torch.cat([dev.reshape(n, -1) * 0.2, mask, rot0.float().reshape(n, 9)], 1)
+        flat = dev.reshape(n, -1)
+        feats = torch.cat([flat * 0.2, mask, rot0.float().reshape(n, 9), flat @ self.projection], 1)
         out = self.head(self.body(feats))
         k, e = self.cfg.num_shape, self.cfg.num_expression
         i = 0

@@ -74,7 +74,7 @@ def run_fit(fitter, landmarks, chunk=256):
 
 def tune_closed_form(arrays, dec, val, log) -> ClosedFormConfig:
     best = None
-    for noise_mm in (1.0, 2.0, 4.0, 8.0):
+    for noise_mm in (1.0, 2.0, 4.0, 8.0, 16.0):
         for robust_mm in (3.0,):
             cfg = ClosedFormConfig(noise_mm=noise_mm, robust_mm=robust_mm)
             s = summarise(errors(dec, run_fit(ClosedFormFit(arrays, cfg), val["landmarks"]), val))
