@@ -208,7 +208,7 @@ class ClosedFormFit(nn.Module):
     def forward(self, landmarks: torch.Tensor) -> dict[str, torch.Tensor]:
         cfg = self.cfg
         landmarks = landmarks.double()
-        valid = torch.isfinite(landmarks).all(-1)                             # [N,V]
+        valid = torch.isfinite(landmarks[..., 0] + landmarks[..., 1] + landmarks[..., 2])  # [N,V] (no reduce op: N may be 0)
         p = torch.where(valid[..., None], landmarks, torch.zeros_like(landmarks))
         mask = valid.to(p.dtype)
         n = p.shape[0]

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .face_model_arrays import FaceDecoder, inter_ocular_px
+from .face_model_arrays import FaceDecoder
 from .rotations import rotation_angle_deg
 
 
@@ -28,8 +28,6 @@ def errors(dec: FaceDecoder, out: dict[str, torch.Tensor], truth: dict[str, torc
     scale (relative), translation (fraction of IOD), landmark residual (fraction of IOD)."""
     v_fit = dec(out["shape"], out["expression"], out["jaw"])
     v_true = dec(truth["shape"], truth["expression"], truth["jaw"])
-    iod = inter_ocular_px(torch.nan_to_num(truth["landmarks"]))
-    iod = torch.where(iod > 0, iod, truth["iod_px"])
     return {
         "shape_rmse": (out["shape"] - truth["shape"]).pow(2).mean(1).sqrt().numpy(),
         "vertex_mm": (v_fit - v_true).norm(dim=-1).mean(1).numpy(),

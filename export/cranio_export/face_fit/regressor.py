@@ -70,7 +70,7 @@ class FaceFitRegressor(nn.Module):
         torch and ONNX Runtime in the centroid and rotation would otherwise reach the network's
         output at the 1e-5 level (the parity bound)."""
         landmarks = landmarks.double()
-        valid = torch.isfinite(landmarks).all(-1)
+        valid = torch.isfinite(landmarks[..., 0] + landmarks[..., 1] + landmarks[..., 2])  # [N,V] (no reduce op: N may be 0)
         mask = valid.to(landmarks.dtype)
         p = torch.where(valid[..., None], landmarks, torch.zeros_like(landmarks))
         x = self.mean.double().expand(p.shape[0], -1, -1)
