@@ -1,8 +1,10 @@
 """End to end on the REAL embedded default bundle (sdk/cranio/models/default): photo -> skull.
 
 Skips, loudly, only if the default bundle has not been built/committed in this checkout.
+CRANIO_E2E_BUNDLE=/path/to/bundle runs the same tests on a candidate bundle before it is committed.
 """
 import json
+import os
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -21,7 +23,13 @@ REPO = Path(__file__).resolve().parents[1]
 SAMPLE = sample_image_path() or REPO / "sdk" / "cranio" / "samples" / "astronaut_640x480.jpg"
 
 
+E2E_BUNDLE = os.environ.get("CRANIO_E2E_BUNDLE")
+BUNDLE_ARGS = ["--bundle", E2E_BUNDLE] if E2E_BUNDLE else []
+
+
 def _default_or_skip():
+    if E2E_BUNDLE:
+        return cranio.Bundle.load(E2E_BUNDLE)
     path = cranio.Bundle.default_path()
     if not (path / "manifest.json").is_file():
         msg = (f"REAL DEFAULT BUNDLE ABSENT at {path}: end-to-end tests on the real models are NOT running. "
@@ -133,14 +141,14 @@ def test_threads_identical_on_real_models(predictor, sample_rgb):
 
 def test_cli_on_default_bundle(tmp_path, predictor):
     out = tmp_path / "out"
-    rc = main(["predict", str(SAMPLE), "-o", str(out), "--format", "glb", "--overlay", "--parts", "-q"])
+    rc = main(["predict", str(SAMPLE), "-o", str(out), "--format", "glb", "--overlay", "--parts", "-q", *BUNDLE_ARGS])
     assert rc == 0
     doc = json.loads((out / "astronaut_640x480.json").read_text())
     validate_result(doc)
     assert len(doc["faces"]) == 1 and len(doc["faces"][0]["skull_coeffs"]) == 50
     assert (out / "astronaut_640x480.skull.glb").stat().st_size > 1000
     assert (out / "astronaut_640x480.overlay.png").exists()
-    assert main(["info"]) == 0
+    assert main(["info", *BUNDLE_ARGS]) == 0
 
 
 def test_scan_to_skull_on_real_face_model(predictor, tmp_path):
@@ -155,9 +163,9 @@ def test_scan_to_skull_on_real_face_model(predictor, tmp_path):
     rot, t = rotation_matrix([0.4, 2.0, -0.3]), np.array([-200.0, 35.0, 900.0])
     path = cranio.Mesh(verts @ rot.T + t, model["faces"]).save(tmp_path / "scan.ply")
     f = predictor.predict_scan(path)[0]
-    assert f.skull_frame == "scan" and f.scan_fit["residual_mm"] < 1.5
+    assert f.skull_frame == "scan" and f.scan_fit["residual_mm"] < 1.0
     coeffs = predictor.skull_regressor.run(shape[None].astype(np.float32), 0.5)
     head = predictor.skull_decoder.run(coeffs, np.array([[0.05]], np.float32))[0].astype(np.float64)
     truth = head @ rot.T + t
     err = np.linalg.norm(f.skull.vertices - truth, axis=1)
-    assert err.mean() < 3.0, err.mean()
+    assert err.mean() < 1.0, err.mean()  # measured 0.12 mm on the first real bundle

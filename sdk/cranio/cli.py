@@ -51,6 +51,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--sex", choices=["male", "female"], help="sex covariate of the skull regressor (default unknown)")
     p.add_argument("--score-threshold", type=float, metavar="S", help="detector score threshold (default: bundle's)")
     p.add_argument("--presence-threshold", type=float, metavar="P", help="landmark presence threshold")
+    p.add_argument("--scan-units", default="mm", metavar="U",
+                   help="unit of .obj/.ply/.stl scan inputs: mm (default), cm, m, in, auto, or mm per unit")
     p.add_argument("--json", action="store_true", help="also print each result as one JSON line on stdout")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output on stderr")
 
@@ -257,7 +259,12 @@ def _predict_one(predictor: Any, f: Path, name: str, outdir: Path, args: argpars
     ext = args.format
     is_scan = f.suffix.lower() in SCAN_EXTS
     if is_scan:
-        faces = predictor.predict_scan(f)
+        units = args.scan_units
+        try:
+            units = float(units)
+        except ValueError:
+            pass
+        faces = predictor.predict_scan(f, units=units)
         image_size, rgb = None, None
     else:
         rgb = load_image(f)

@@ -17,7 +17,7 @@ from .face import Face
 from .mesh import PART_COLOURS
 
 
-def render_overlay(image_rgb: np.ndarray, faces: Sequence[Face], mode: str = "fill", alpha: float = 0.55,
+def render_overlay(image_rgb: np.ndarray, faces: Sequence[Face], mode: str = "fill", alpha: float = 0.65,
                    draw_landmarks: bool = True, draw_boxes: bool = True) -> np.ndarray:
     """Return a new uint8 RGB image (same size as ``image_rgb``) with the skulls drawn on it."""
     if mode not in ("fill", "wireframe"):
@@ -42,7 +42,7 @@ def render_overlay(image_rgb: np.ndarray, faces: Sequence[Face], mode: str = "fi
             e1, e2 = pts[:, 1] - pts[:, 0], pts[:, 2] - pts[:, 0]
             n = np.cross(e1, e2)
             shade = np.abs(n[:, 2]) / np.maximum(np.linalg.norm(n, axis=1), 1e-9)
-            shade = 0.35 + 0.65 * shade
+            shade = 0.2 + 0.8 * shade ** 1.5  # headlight; the power darkens grazing faces so the form reads
             xy = np.round(pts[:, :, :2] * 16).astype(np.int32)  # 4 fractional bits for sub-pixel accuracy
             colours = np.array([PART_COLOURS.get(names[l] if l < len(names) else "", (0.9, 0.9, 0.9))
                                 for l in range(max(len(names), int(labels.max(initial=0)) + 1))])
@@ -56,6 +56,12 @@ def render_overlay(image_rgb: np.ndarray, faces: Sequence[Face], mode: str = "fi
             polys = [xy[e] for e in edges]
             cv2.polylines(layer, polys, False, (220, 230, 240), 1, cv2.LINE_AA, shift=4)
         out = cv2.addWeighted(layer, alpha, out, 1.0 - alpha, 0.0)
+        if mode == "fill":
+            # a dark silhouette line keeps the skull legible over skin of a similar colour
+            mask = np.zeros((h, w), np.uint8)
+            cv2.fillPoly(mask, list(xy), 255, lineType=cv2.LINE_8, shift=4)
+            contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            cv2.drawContours(out, contours, -1, (60, 50, 40), thick, cv2.LINE_AA)
         if draw_landmarks and face.landmarks is not None:
             for x, y in np.round(face.landmarks[:, :2] * 4).astype(np.int32):
                 cv2.circle(out, (int(x), int(y)), 4 * thick, (60, 200, 60), -1, cv2.LINE_AA, shift=2)

@@ -127,7 +127,7 @@ class Predictor:
         return faces
 
     # -- scan ------------------------------------------------------------------------------------
-    def predict_scan(self, mesh_or_path: Union[str, os.PathLike, Mesh, Any], with_scale: bool = False) -> List[Face]:
+    def predict_scan(self, mesh_or_path: Union[str, os.PathLike, Mesh, Any], units: Union[str, float] = "mm") -> List[Face]:
         """Skull for a 3D face scan: an .obj/.ply/.stl path, a :class:`Mesh`, or any object with
         ``vertices`` [M, 3] and ``faces`` [F, 3] (e.g. a trimesh), in millimetres, any rigid placement.
 
@@ -135,8 +135,9 @@ class Predictor:
         (:func:`cranio.scan_fit.fit_face_to_scan`), then the same skull regressor and decoder as for
         photos run. The returned Face has no box/landmarks and ``pose`` None; its skull is in the scan's
         own frame and units (``skull_frame == "scan"``) so it overlays the scan, and ``face_params``
-        holds rotation (axis-angle, head -> scan), translation (mm) and scale of that placement.
-        ``with_scale`` also fits a global scale for scans not exactly in mm.
+        holds rotation (axis-angle, head -> scan), translation (scan units) and scale (scan units per
+        mm) of that placement. ``units``: the scan's unit, "mm" (default), "cm", "m", "in", a number of
+        mm per unit, or "auto" (told apart by the scan's size; inches are never guessed).
         """
         from . import scan_fit
         from .mesh import read_mesh
@@ -160,7 +161,7 @@ class Predictor:
         model = self._face_model()
         try:
             fit = scan_fit.fit_face_to_scan(mesh.vertices, mesh.faces if len(mesh.faces) else None, model,
-                                            with_scale=with_scale)
+                                            units=units)
         except (ValueError, RuntimeError, np.linalg.LinAlgError) as e:
             raise ScanError(f"{name}: face model fit failed: {e}") from None
         shape = np.asarray(fit["shape"], np.float32).reshape(1, -1)

@@ -9,7 +9,13 @@ from .bundle import Bundle, check_session_io
 from .errors import BundleError
 
 
-def session_options(num_threads: int) -> ort.SessionOptions:
+#: image models whose large activations benefit from ORT's buffer reuse; the other models move
+#: N x 468 x 3-sized tensors, where reuse saves nothing, and ORT's reuse planner is superlinear in the
+#: node count: the closed-form face_fit graph (8343 nodes) took 22-40 s to open with it, 2.6 s without.
+_REUSE_BUFFERS = {"detector", "detector_full", "landmarker"}
+
+
+def session_options(num_threads: int, reuse_buffers: bool = True) -> ort.SessionOptions:
     # Contract: ORT_ENABLE_ALL, CPU provider, intra-op threads from options, inter-op 1.
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
@@ -20,6 +26,7 @@ def session_options(num_threads: int) -> ort.SessionOptions:
     # Worker threads block instead of busy-waiting between ops. Numerics are unchanged; on shared or
     # oversubscribed CPUs (and phones, for battery) spinning made 2 threads 3x slower than 1 in our runs.
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    so.enable_mem_reuse = reuse_buffers  # allocation only: outputs are bitwise the same either way
     return so
 
 
@@ -29,7 +36,7 @@ def open_session(bundle: Bundle, key: str, num_threads: int = 1) -> Any:
     if spec is None:
         raise BundleError(f"{bundle.source}: bundle has no model {key!r} (has {sorted(bundle.models)})")
     try:
-        sess = ort.InferenceSession(bundle.model_bytes(key), sess_options=session_options(num_threads),
+        sess = ort.InferenceSession(bundle.model_bytes(key), sess_options=session_options(num_threads, key in _REUSE_BUFFERS),
                                     providers=["CPUExecutionProvider"])
     except Exception as e:  # ORT raises its own exception types (InvalidProtobuf, Fail, ...)
         raise BundleError(f"{spec.file}: ONNX Runtime cannot load model {key!r}: {e}") from None
