@@ -105,7 +105,7 @@ def test_cli_builds_from_anatomy_dir(tmp_path):
     tv = np.random.default_rng(0).normal(0, 50, (100, 3)).astype(np.float32)
     tv[7], tv[9] = [50, -5, -10], [-50, -5, -10]
     np.savez(tmp_path / "template.npz", vertices=tv, faces=np.zeros((1, 3), np.int32),
-             landmark_names=np.array(["condylion_l", "condylion_r"]), landmark_ids=np.array([7, 9]))
+             landmark_names=np.array(["condylion_L", "condylion_R"]), landmark_ids=np.array([7, 9]))
     sk = np.repeat(tv[None], 60, 0) + np.random.default_rng(1).normal(0, 1, (60, 100, 3))
     np.savez(tmp_path / "population.npz", face_vertices=faces.astype(np.float32), split=split,
              skull_vertices=sk.astype(np.float32), sex=np.zeros(60, np.float32))

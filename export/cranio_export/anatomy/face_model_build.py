@@ -108,10 +108,11 @@ def build_face_model_arrays(face_vertices: np.ndarray, split: np.ndarray, jaw_hi
 
 
 def _landmark(template: dict, name: str) -> int:
-    names = [str(n) for n in template["landmark_names"]]
-    if name not in names:
-        raise KeyError(f"template.npz: landmark {name!r} missing (have {names})")
-    return int(template["landmark_ids"][names.index(name)])
+    """Vertex id of a named template landmark (names compared case-insensitively: condylion_L)."""
+    names = [str(n).lower() for n in template["landmark_names"]]
+    if name.lower() not in names:
+        raise KeyError(f"template.npz: landmark {name!r} missing (have {sorted(names)})")
+    return int(template["landmark_ids"][names.index(name.lower())])
 
 
 def build_face_model(anatomy_dir: str | Path, out_npz: str | Path, variance: float = 0.98) -> dict:
