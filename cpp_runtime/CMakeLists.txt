@@ -39,6 +39,7 @@ set_target_properties(onnxruntime::onnxruntime PROPERTIES
   INTERFACE_INCLUDE_DIRECTORIES "${ORT_INCLUDE_DIR}")
 
 find_package(nlohmann_json 3.2 REQUIRED)
+find_package(ZLIB REQUIRED)  # zipped bundles (the Android NDK and iOS SDK ship zlib)
 
 # Deterministic float code: no FMA contraction (GCC contracts by default on ARM64), so the few float
 # operations done outside ONNX graphs (STL normals) match numpy bit for bit.
@@ -51,13 +52,13 @@ endif()
 # --- library -------------------------------------------------------------------------------------
 set(CRANIO_SOURCES
   src/bundle.cc src/sha256.cc src/image.cc src/model.cc src/detector.cc src/landmarker.cc
-  src/face_fit.cc src/skull.cc src/predictor.cc src/mesh_io.cc src/result_json.cc src/c_api.cc)
+  src/face_fit.cc src/skull.cc src/predictor.cc src/mesh_io.cc src/result_json.cc src/c_api.cc src/zip_source.cc)
 # Compiled once, linked into the shared library (the product) and a static twin for tests/fuzzers
 # that reach internal headers (bundle loader, SHA-256).
 add_library(cranio_objects OBJECT ${CRANIO_SOURCES})
 set_target_properties(cranio_objects PROPERTIES POSITION_INDEPENDENT_CODE ON)
 target_include_directories(cranio_objects PUBLIC include PRIVATE src)
-target_link_libraries(cranio_objects PUBLIC onnxruntime::onnxruntime nlohmann_json::nlohmann_json)
+target_link_libraries(cranio_objects PUBLIC onnxruntime::onnxruntime nlohmann_json::nlohmann_json ZLIB::ZLIB)
 target_compile_options(cranio_objects PRIVATE ${CRANIO_FLAGS})
 # The ORT C++ and nlohmann headers dominate compile time; parse them once.
 target_precompile_headers(cranio_objects PRIVATE <onnxruntime_cxx_api.h> <nlohmann/json.hpp>)
@@ -66,13 +67,13 @@ add_library(cranio SHARED $<TARGET_OBJECTS:cranio_objects>)
 add_library(cranio::cranio ALIAS cranio)
 target_include_directories(cranio PUBLIC
   $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/include> $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>)
-target_link_libraries(cranio PRIVATE onnxruntime::onnxruntime)
+target_link_libraries(cranio PRIVATE onnxruntime::onnxruntime ZLIB::ZLIB)
 set_target_properties(cranio PROPERTIES VERSION ${PROJECT_VERSION} SOVERSION 0
   BUILD_RPATH "$<TARGET_FILE_DIR:cranio>;${ONNXRUNTIME_ROOT}/lib" INSTALL_RPATH "$ORIGIN")
 
 add_library(cranio_internal STATIC $<TARGET_OBJECTS:cranio_objects>)
 target_include_directories(cranio_internal PUBLIC include src)
-target_link_libraries(cranio_internal PUBLIC onnxruntime::onnxruntime nlohmann_json::nlohmann_json)
+target_link_libraries(cranio_internal PUBLIC onnxruntime::onnxruntime nlohmann_json::nlohmann_json ZLIB::ZLIB)
 
 # --- CLI -----------------------------------------------------------------------------------------
 if(CRANIO_BUILD_CLI OR CRANIO_BUILD_FUZZERS)
@@ -119,7 +120,13 @@ if(CRANIO_BUILD_TESTS)
     DEPENDS tests/make_fixture_bundle.py COMMENT "Building the fixture bundle")
   add_custom_target(fixture_bundle ALL DEPENDS "${CRANIO_FIXTURE_BUNDLE}/manifest.json")
   add_test(NAME cranio_tests COMMAND cranio_tests)
-  set_tests_properties(cranio_tests PROPERTIES ENVIRONMENT "CRANIO_FIXTURE_BUNDLE=${CRANIO_FIXTURE_BUNDLE}")
+  set(_test_env "CRANIO_FIXTURE_BUNDLE=${CRANIO_FIXTURE_BUNDLE}")
+  if(CRANIO_SANITIZE)
+    list(APPEND _test_env "ASAN_OPTIONS=detect_leaks=1:abort_on_error=1:strict_string_checks=1"
+                          "UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1"
+                          "LSAN_OPTIONS=suppressions=${CMAKE_CURRENT_SOURCE_DIR}/tests/lsan.supp")
+  endif()
+  set_tests_properties(cranio_tests PROPERTIES ENVIRONMENT "${_test_env}")
 endif()
 
 # --- fuzzers -------------------------------------------------------------------------------------

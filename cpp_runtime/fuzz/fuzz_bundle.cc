@@ -1,4 +1,4 @@
-// libFuzzer target: the bundle loader (manifest.json parsing and every validation rule) on an in-memory
+// libFuzzer target: the bundle loader (and, for inputs starting with "PK", the zip reader) (manifest.json parsing and every validation rule) on an in-memory
 // bundle whose manifest is the fuzz input. The other files are fixed small arrays, so inputs derived from
 // the seed manifest (which has their correct SHA-256) reach the array and topology checks too.
 #include <cstdint>
@@ -18,6 +18,14 @@ std::map<std::string, std::vector<uint8_t>> Files() {
 }  // namespace
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
+  if (size >= 2 && data[0] == 'P' && data[1] == 'K') {  // a zipped bundle: the zip reader + loader
+    try {
+      cranio::Bundle b = cranio::LoadBundle(*cranio::ZipMemorySource("fuzz.zip", std::vector<uint8_t>(data, data + size)));
+      (void)b;
+    } catch (const cranio::Error&) {
+    }
+    return 0;
+  }
   static const std::map<std::string, std::vector<uint8_t>> base = Files();
   auto files = base;
   files["manifest.json"] = std::vector<uint8_t>(data, data + size);

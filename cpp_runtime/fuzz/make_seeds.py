@@ -25,6 +25,11 @@ manifest = {
                "skull_parts": {"file": "skull_parts.u8", "dtype": "uint8", "shape": [3]}},
 }
 (out / "bundle" / "valid.json").write_text(json.dumps(manifest))
+import zipfile  # noqa: E402
+with zipfile.ZipFile(out / "bundle" / "valid.zip", "w", zipfile.ZIP_DEFLATED) as z:
+    z.writestr("manifest.json", json.dumps(manifest))
+    for k, v in files.items():
+        z.writestr(k, v)
 (out / "bundle" / "small.json").write_text('{"schema": "cranio.bundle", "schema_version": 1}')
 rng = np.random.default_rng(0)
 img = rng.integers(0, 255, (12, 9, 3), dtype=np.uint8)

@@ -201,16 +201,26 @@ Bundle LoadBundle(const std::string& path) {
   struct stat st;
   if (path.empty()) Fail("bundle", "no bundle path given");
   if (stat(path.c_str(), &st) != 0)
-    Fail(path, "bundle not found (expected a directory with manifest.json)");
+    Fail(path, "bundle not found (expected a directory or a .zip with manifest.json)");
   if (S_ISDIR(st.st_mode)) return LoadBundle(*DirectorySource(path));
   std::string base = path.substr(path.find_last_of('/') + 1);
   if (S_ISREG(st.st_mode) && base == kManifest) {
     std::string dir = path.size() > base.size() ? path.substr(0, path.size() - base.size() - 1) : ".";
     return LoadBundle(*DirectorySource(dir.empty() ? "/" : dir));
   }
-  if (S_ISREG(st.st_mode) && base.size() > 4 && (base.substr(base.size() - 4) == ".zip" || base.substr(base.size() - 4) == ".ZIP"))
-    Fail(path, "zip bundles are not supported by the C++ runtime; unzip it and pass the directory");
-  Fail(path, "not a bundle (expected a directory with manifest.json)");
+  if (S_ISREG(st.st_mode)) {
+    std::string lower = base;
+    for (char& c : lower) c = char(std::tolower(static_cast<unsigned char>(c)));
+    bool zip_ext = lower.size() > 4 && lower.compare(lower.size() - 4, 4, ".zip") == 0;
+    unsigned char magic[4] = {0, 0, 0, 0};
+    if (FILE* f = std::fopen(path.c_str(), "rb")) {
+      if (std::fread(magic, 1, 4, f) != 4) magic[0] = 0;
+      std::fclose(f);
+    }
+    bool zip_magic = magic[0] == 'P' && magic[1] == 'K' && ((magic[2] == 3 && magic[3] == 4) || (magic[2] == 5 && magic[3] == 6));
+    if (zip_ext || zip_magic) return LoadBundle(*ZipFileSource(path));
+  }
+  Fail(path, "not a bundle (expected a directory or a .zip with manifest.json)");
 }
 
 Bundle LoadBundle(const BundleSource& src) {

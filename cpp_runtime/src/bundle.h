@@ -23,6 +23,9 @@ class BundleSource {
 };
 
 std::unique_ptr<BundleSource> DirectorySource(const std::string& dir);
+// A .zip of a bundle (manifest.json at the top level or in one top-level folder), from a file or bytes.
+std::unique_ptr<BundleSource> ZipFileSource(const std::string& path);
+std::unique_ptr<BundleSource> ZipMemorySource(std::string label, std::vector<uint8_t> zip);
 // An in-memory bundle (Android AssetManager, tests, fuzzing): relative path -> bytes.
 std::unique_ptr<BundleSource> MemorySource(std::string label, std::map<std::string, std::vector<uint8_t>> files);
 
@@ -52,7 +55,7 @@ struct Bundle {
 
 constexpr uint64_t kMaxBundleFileBytes = uint64_t(1) << 30;
 
-// path: a bundle directory, or a manifest.json inside one.
+// path: a bundle directory, a .zip of one, or a manifest.json inside a directory.
 Bundle LoadBundle(const std::string& path);
 Bundle LoadBundle(const BundleSource& source);
 

@@ -60,10 +60,25 @@ Predictor::~Predictor() = default;
 const PredictorConfig& Predictor::config() const { return impl_->config; }
 const BundleInfo& Predictor::bundle_info() const { return impl_->info; }
 
+namespace {
+std::unique_ptr<Predictor::Impl> MakeImpl(const PredictorConfig& config, Bundle bundle);
+}
+
 std::unique_ptr<Predictor> Predictor::Create(const PredictorConfig& config) {
   config.Validate();
-  auto impl = std::make_unique<Impl>();
-  Bundle bundle = LoadBundle(config.bundle_path);
+  return std::unique_ptr<Predictor>(new Predictor(MakeImpl(config, LoadBundle(config.bundle_path))));
+}
+
+std::unique_ptr<Predictor> Predictor::CreateFromMemory(const PredictorConfig& config,
+                                                       std::map<std::string, std::vector<uint8_t>> files) {
+  config.Validate();
+  auto src = MemorySource(config.bundle_path, std::move(files));
+  return std::unique_ptr<Predictor>(new Predictor(MakeImpl(config, LoadBundle(*src))));
+}
+
+namespace {
+std::unique_ptr<Predictor::Impl> MakeImpl(const PredictorConfig& config, Bundle bundle) {
+  auto impl = std::make_unique<Predictor::Impl>();
   impl->config = config;
   if (config.score_threshold < 0) impl->config.score_threshold = bundle.info.detection_score;
   if (config.presence_threshold < 0) impl->config.presence_threshold = bundle.info.presence;
@@ -86,8 +101,9 @@ std::unique_ptr<Predictor> Predictor::Create(const PredictorConfig& config) {
   impl->skull_parts = std::make_shared<std::vector<uint8_t>>(bundle.arrays.at("skull_parts").bytes);
   impl->part_names = std::make_shared<std::vector<std::string>>(bundle.info.part_names);
   impl->info = std::move(bundle.info);
-  return std::unique_ptr<Predictor>(new Predictor(std::move(impl)));
+  return impl;
 }
+}  // namespace
 
 BundleInfo InspectBundle(const std::string& bundle_path) {
   Bundle bundle = LoadBundle(bundle_path);

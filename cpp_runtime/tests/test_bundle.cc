@@ -54,11 +54,34 @@ TEST(Bundle, MissingPathAndManifest) {
   EXPECT_HAS(LoadError(b.path()), "manifest.json: missing");
 }
 
-TEST(Bundle, ZipIsRefusedClearly) {
-  BundleCopy b;
-  fs::path z = b.path().parent_path() / "b.zip";
-  WriteBytes(z, {'P', 'K', 3, 4});
-  EXPECT_HAS(LoadError(z), "zip bundles are not supported by the C++ runtime");
+TEST(Bundle, ZippedBundlesLoadAndAreChecked) {
+  const fs::path dir = FixtureBundle();
+  const fs::path flat = dir.string() + ".zip", nested = dir.string() + ".nested.zip";
+  EXPECT_EQ(LoadError(flat), "");
+  EXPECT_EQ(LoadError(nested), "");
+  cranio::Bundle a = cranio::LoadBundle(flat.string()), b = cranio::LoadBundle(dir.string());
+  EXPECT_EQ(a.model_bytes.at("detector"), b.model_bytes.at("detector"));
+  EXPECT_EQ(a.arrays.at("skull_faces").bytes, b.arrays.at("skull_faces").bytes);
+
+  BundleCopy tmp;
+  const fs::path t = tmp.path().parent_path();
+  auto zip = ReadBytes(flat);
+  auto cut = std::vector<uint8_t>(zip.begin(), zip.begin() + long(zip.size() / 2));
+  WriteBytes(t / "cut.zip", cut);
+  EXPECT_HAS(LoadError(t / "cut.zip"), "not a readable zip archive");
+  // Flip one byte inside the stored (uncompressed) archive's data: the CRC-32 catches it.
+  auto stored = ReadBytes(nested);
+  stored[200] ^= 0x20;
+  WriteBytes(t / "crc.zip", stored);
+  std::string e = LoadError(t / "crc.zip");
+  EXPECT_TRUE(e.find("CRC-32 mismatch") != std::string::npos || e.find("SHA-256") != std::string::npos ||
+              e.find("JSON") != std::string::npos || e.find("zip") != std::string::npos) << e;
+  WriteBytes(t / "empty.zip", {'P', 'K', 5, 6, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0});
+  EXPECT_HAS(LoadError(t / "empty.zip"), "no manifest.json at the top level or in a single top-level folder");
+  WriteBytes(t / "junk.zip", {'n', 'o', 'p', 'e'});
+  EXPECT_HAS(LoadError(t / "junk.zip"), "not a readable zip archive");
+  // From memory (e.g. an Android asset), the same checks.
+  EXPECT_EQ(cranio::LoadBundle(*cranio::ZipMemorySource("asset.zip", zip)).info.name, "test-fixture");
 }
 
 TEST(Bundle, InvalidJsonAndSchema) {

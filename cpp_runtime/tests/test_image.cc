@@ -75,7 +75,7 @@ TEST(Image, HugeImagesAreBlockDownscaledWithRounding) {
             << ox << "," << oy << "," << c;
       }
   // Exactly 2048 is not downscaled; 2049 is (k = 2).
-  std::vector<uint8_t> row(2049 * 3, 9);
+  std::vector<uint8_t> row(2049 * 2 * 3, 9);  // two rows of the wider image
   EXPECT_EQ(PrepareImage(ImageView::RGB(row.data(), 2048, 1)).k, 1);
   EXPECT_EQ(PrepareImage(ImageView::RGB(row.data(), 2049, 2)).k, 2);
 }

@@ -76,6 +76,26 @@ TEST(Predictor, FindsFacesWithAllFields) {
   EXPECT_EQ(Make(0, 0.85f)->Predict(cranio::ImageView::RGB(img.data(), 640, 480)).size(), 1u);
 }
 
+TEST(Predictor, LoadsFromMemory) {
+  std::map<std::string, std::vector<uint8_t>> files;
+  for (const auto& e : fs::directory_iterator(FixtureBundle())) files[e.path().filename().string()] = ReadBytes(e.path());
+  cranio::PredictorConfig cfg;
+  cfg.bundle_path = "assets/bundle";
+  auto mem = cranio::Predictor::CreateFromMemory(cfg, files);
+  auto img = GreyImage(64, 48);
+  auto a = mem->Predict(cranio::ImageView::RGB(img.data(), 64, 48));
+  auto b = Make()->Predict(cranio::ImageView::RGB(img.data(), 64, 48));
+  ASSERT_EQ(a.size(), 1u);
+  EXPECT_EQ(a[0].skull.vertices, b[0].skull.vertices);
+  files.erase("face_fit.onnx");
+  try {
+    cranio::Predictor::CreateFromMemory(cfg, files);
+    FAIL();
+  } catch (const cranio::Error& e) {
+    EXPECT_NE(std::string(e.what()).find("face_fit.onnx: listed in the manifest but missing"), std::string::npos);
+  }
+}
+
 TEST(Predictor, NoFaceIsAnEmptyResult) {
   auto p = Make();
   std::vector<uint8_t> black(64 * 48 * 3, 0);

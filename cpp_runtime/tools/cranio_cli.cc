@@ -481,7 +481,11 @@ int Info(int argc, char** argv) {
               s["description"].is_string() ? s["description"].get<std::string>().c_str() : "");
   std::printf("  %d files, %s MB; SHA-256 and byte counts: ok; model I/O vs ONNX Runtime: ok\n", b.num_files,
               Fixed(double(b.total_bytes) / 1e6, 2).c_str());
-  std::printf("  thresholds: %s\n  parts: ", cranio::pyjson::Dumps(s["thresholds"]).c_str());
+  std::string th = "{";  // Python's dict repr, as the Python CLI prints it
+  for (auto it = s["thresholds"].begin(); it != s["thresholds"].end(); ++it)
+    th += (th.size() > 1 ? ", '" : "'") + it.key() + "': " + cranio::pyjson::Dumps(it.value());
+  th += "}";
+  std::printf("  thresholds: %s\n  parts: ", th.c_str());
   for (std::size_t i = 0; i < b.part_names.size(); ++i) std::printf("%s%s", i ? ", " : "", b.part_names[i].c_str());
   std::printf("\nmodels:\n");
   for (const auto& mi : b.models) {

@@ -9,6 +9,7 @@
 #include <array>
 #include <cstddef>
 #include <cstdint>
+#include <map>
 #include <memory>
 #include <stdexcept>
 #include <string>
@@ -136,6 +137,10 @@ class Predictor {
  public:
   // Loads and validates the bundle (checksums, schema, model I/O). Throws Error.
   static std::unique_ptr<Predictor> Create(const PredictorConfig& config);
+  // The same from a bundle held in memory (e.g. read from Android assets): manifest-relative path ->
+  // file bytes, including "manifest.json"; config.bundle_path only labels error messages.
+  static std::unique_ptr<Predictor> CreateFromMemory(const PredictorConfig& config,
+                                                     std::map<std::string, std::vector<uint8_t>> files);
   ~Predictor();
   Predictor(const Predictor&) = delete;
   Predictor& operator=(const Predictor&) = delete;
