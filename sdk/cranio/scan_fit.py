@@ -194,8 +194,9 @@ class ScanSurface:
             self.boundary[be // len(v)] = True
             self.boundary[be % len(v)] = True
 
-    def closest(self, points: np.ndarray):
-        """(closest points [P,3], distances [P], on_boundary [P], unit normals [P,3]).
+    def closest(self, points: np.ndarray, with_face: bool = False):
+        """(closest points [P,3], distances [P], on_boundary [P], unit normals [P,3]) and, with
+        `with_face` (meshes only), the index of the triangle holding each closest point.
 
         With faces: exact closest point over the triangles around the k nearest scan vertices, and
         that triangle's normal. Without: the nearest scan point and a local-PCA normal there."""
@@ -219,6 +220,8 @@ class ScanSurface:
         best, dist = q[pick], np.sqrt(dist2[pick])
         # a closest point on the open boundary means the scan does not cover that model part
         on_b = self.boundary[idx[:, 0]] & (dist > 1e-9)
+        if with_face:
+            return best, dist, on_b, self.face_normals[face[pick]], face[pick]
         return best, dist, on_b, self.face_normals[face[pick]]
 
 

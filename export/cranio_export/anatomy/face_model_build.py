@@ -159,7 +159,7 @@ def main(argv=None) -> int:
     ap.add_argument("--variance", type=float, default=0.98, help="explained-variance target for K")
     a = ap.parse_args(argv)
     arr = build_face_model(a.anatomy, a.out, a.variance)
-    print(f"wrote {a.out}: K={int(arr['K'])} E={int(arr['E'])} hinge={arr['jaw_hinge'][0].round(2).tolist()} "
+    print(f"wrote {a.out}: K={int(arr['K'])} E={int(arr['E'])} hinge=({', '.join(f'{x:.2f}' for x in arr['jaw_hinge'][0])}) "
           f"({arr['jaw_hinge_source']})")
     print("K  explained variance (train)")
     for k, r in variance_table(arr["explained_variance"]):
