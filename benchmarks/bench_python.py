@@ -43,12 +43,15 @@ import cranio
 t1 = time.perf_counter()
 import numpy as np
 img = np.load(sys.argv[2])
-p = cranio.Predictor.from_bundle(sys.argv[1] or None)
+b = cranio.Bundle.load(sys.argv[1] or None)
+tb = time.perf_counter()
+p = cranio.Predictor.from_bundle(b)
 t2 = time.perf_counter()
 faces = p.predict(img)
 t3 = time.perf_counter()
 print(json.dumps({"import_ms": (t1 - t0) * 1e3, "load_ms": (t2 - t1) * 1e3, "first_predict_ms": (t3 - t2) * 1e3,
-                  "faces": len(faces), "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+                  "faces": len(faces), "bundle_ms": (tb - t1) * 1e3,
+                  "sessions_ms": {k: v * 1e3 for k, v in p.load_timings.items()}, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
 
 MP_CHILD = r"""
@@ -104,7 +107,9 @@ def main() -> int:
         r = subprocess.run([sys.executable, "-c", COLD_CHILD, args.bundle, str(npy["astronaut_640x480"])],
                            capture_output=True, text=True, check=True)
         colds.append(json.loads(r.stdout))
-    cold = {k: float(np.median([c[k] for c in colds])) for k in ("import_ms", "load_ms", "first_predict_ms", "peak_rss_mb")}
+    cold = {k: float(np.median([c[k] for c in colds]))
+            for k in ("import_ms", "load_ms", "first_predict_ms", "peak_rss_mb", "bundle_ms")}
+    sessions = {k: float(np.median([c["sessions_ms"][k] for c in colds])) for k in colds[0]["sessions_ms"]}
 
     pred = cranio.Predictor.from_bundle(args.bundle or None, num_threads=1)
     rows, ours_lm = {}, {}
@@ -184,7 +189,9 @@ def main() -> int:
               f"+ validation (SHA-256 of every file) + session creation {cold['load_ms']:.0f} ms; first prediction "
               f"{cold['first_predict_ms']:.0f} ms; **cold start (load + first prediction) "
               f"{cold['load_ms'] + cold['first_predict_ms']:.0f} ms** (target <= 300 ms; with import "
-              f"{cold['import_ms'] + cold['load_ms'] + cold['first_predict_ms']:.0f} ms).", "",
+              f"{cold['import_ms'] + cold['load_ms'] + cold['first_predict_ms']:.0f} ms). Of the load: bundle "
+              f"read + SHA-256 + array checks {cold['bundle_ms']:.0f} ms; session creation per model: "
+              + ", ".join(f"{k} {v:.0f} ms" for k, v in sessions.items()) + ".", "",
               f"Peak RSS (ru_maxrss): {cold['peak_rss_mb']:.0f} MB after one prediction in a fresh process; "
               f"{rss:.0f} MB in the benchmark process after {args.runs} runs per image.", "",
               "## MediaPipe Python Face Mesh on the same images (anchor for the landmark stage)", ""]

@@ -40,11 +40,20 @@ class Predictor:
         if det_key not in bundle.models:
             from .errors import BundleError
             raise BundleError(f"{bundle.source}: full_range needs model 'detector_full', which this bundle lacks")
-        self.detector = Detector(bundle, n, key=det_key)
-        self.landmarker = Landmarker(bundle, n)
-        self.face_fit = FaceFit(bundle, n)
-        self.skull_regressor = SkullRegressor(bundle, n)
-        self.skull_decoder = SkullDecoder(bundle, n)
+        #: seconds spent opening each model's session (cold-start accounting for benchmarks)
+        self.load_timings: Dict[str, float] = {}
+
+        def timed(make, key):
+            t = time.perf_counter()
+            stage = make()
+            self.load_timings[key] = time.perf_counter() - t
+            return stage
+
+        self.detector = timed(lambda: Detector(bundle, n, key=det_key), det_key)
+        self.landmarker = timed(lambda: Landmarker(bundle, n), "landmarker")
+        self.face_fit = timed(lambda: FaceFit(bundle, n), "face_fit")
+        self.skull_regressor = timed(lambda: SkullRegressor(bundle, n), "skull_regressor")
+        self.skull_decoder = timed(lambda: SkullDecoder(bundle, n), "skull_decoder")
         self.skull_faces = bundle.arrays["skull_faces"]
         self.skull_parts = bundle.arrays["skull_parts"]
         self.part_names = tuple(bundle.part_names)
