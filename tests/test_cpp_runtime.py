@@ -83,7 +83,7 @@ def _ply_vertices(data: bytes) -> np.ndarray:
 
 
 @pytest.mark.parametrize("bundle", _bundles())
-@pytest.mark.parametrize("fmt", ["obj", "ply"])
+@pytest.mark.parametrize("fmt", ["obj", "ply", "glb"])
 def test_cli_outputs_bitwise_equal(bundle, fmt, images, tmp_path):
     b = _bundle(bundle)
     args = ["predict", images, "--bundle", b, "--format", fmt, "--all-faces", "--json", "-q"]

@@ -1,6 +1,9 @@
 // Mesh writers, byte-identical to sdk/cranio/mesh.py (OBJ with one 'o' group per part and %.9g
-// coordinates, binary little-endian PLY with a per-vertex part, binary STL with float32 facet normals).
+// coordinates, binary little-endian PLY with a per-vertex part, binary STL with float32 facet normals,
+// glTF binary with one node per part).
 #include <algorithm>
+#include <array>
+#include <map>
 #include <cctype>
 #include <cerrno>
 #include <cmath>
@@ -8,6 +11,7 @@
 #include <cstring>
 
 #include "cranio/cranio.h"
+#include "pyjson.h"
 
 namespace cranio {
 namespace {
@@ -115,6 +119,111 @@ std::string ToStl(const Mesh& m) {
   return s;
 }
 
+
+// glTF 2.0 binary as sdk/cranio/mesh.py to_glb: one mesh/node per part, float32 positions (mm) and
+// area-weighted vertex normals (float64 accumulation in face order, as np.add.at), uint32 indices,
+// a root node scaling by 0.001 (glTF's unit is the metre).
+std::string ToGlb(const Mesh& m) {
+  using pyjson::Json;
+  const std::size_t nv = m.num_vertices(), nf = m.num_faces();
+  const float* v = m.vertices.data();
+  const uint32_t* f = m.faces->data();
+  std::vector<double> fn(nf * 3);
+  for (std::size_t t = 0; t < nf; ++t) {
+    double a[3], b[3], c[3];
+    for (int i = 0; i < 3; ++i) {
+      a[i] = v[3 * f[3 * t] + i]; b[i] = v[3 * f[3 * t + 1] + i]; c[i] = v[3 * f[3 * t + 2] + i];
+    }
+    const double e1[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]}, e2[3] = {c[0] - a[0], c[1] - a[1], c[2] - a[2]};
+    fn[3 * t] = e1[1] * e2[2] - e1[2] * e2[1];
+    fn[3 * t + 1] = e1[2] * e2[0] - e1[0] * e2[2];
+    fn[3 * t + 2] = e1[0] * e2[1] - e1[1] * e2[0];
+  }
+  std::vector<double> vn(nv * 3, 0.0);
+  for (int k = 0; k < 3; ++k)
+    for (std::size_t t = 0; t < nf; ++t)
+      for (int i = 0; i < 3; ++i) vn[3 * f[3 * t + k] + i] += fn[3 * t + i];
+  std::vector<float> vnorm(nv * 3);
+  for (std::size_t i = 0; i < nv; ++i) {
+    const double* p = &vn[3 * i];
+    const double len = std::sqrt((p[0] * p[0] + p[1] * p[1]) + p[2] * p[2]);
+    for (int c = 0; c < 3; ++c) vnorm[3 * i + c] = float(len > 0 ? p[c] / len : (c == 2 ? 1.0 : 0.0));
+  }
+  static const std::map<std::string, std::array<double, 3>> colours = {
+      {"cranium", {0.91, 0.87, 0.78}}, {"mandible", {0.84, 0.78, 0.66}},
+      {"upper_teeth", {1.0, 1.0, 0.94}}, {"lower_teeth", {0.97, 0.97, 0.88}}};
+  std::string bin;
+  Json views = Json::array(), accessors = Json::array(), meshes = Json::array(), nodes = Json::array(),
+       materials = Json::array();
+  auto add_view = [&](const std::string& data, int target) {
+    views.push_back(Json::object({{"buffer", 0}, {"byteOffset", bin.size()}, {"byteLength", data.size()}, {"target", target}}));
+    bin += data;
+    bin.resize((bin.size() + 3) / 4 * 4, '\0');
+    return int(views.size()) - 1;
+  };
+  for (const auto& g : Groups(m)) {
+    std::vector<int64_t> remap(nv, -1);
+    for (std::size_t t : g.second)
+      for (int c = 0; c < 3; ++c) remap[f[3 * t + c]] = 0;
+    std::string pos, nrm, idx;
+    int64_t next = 0;
+    float lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
+    for (std::size_t i = 0; i < nv; ++i) {
+      if (remap[i] != 0) continue;
+      remap[i] = next++;
+      for (int c = 0; c < 3; ++c) {
+        PutLE(pos, v[3 * i + c]);
+        PutLE(nrm, vnorm[3 * i + c]);
+        lo[c] = std::min(lo[c], v[3 * i + c]);
+        hi[c] = std::max(hi[c], v[3 * i + c]);
+      }
+    }
+    for (std::size_t t : g.second)
+      for (int c = 0; c < 3; ++c) PutLE(idx, uint32_t(remap[f[3 * t + c]]));
+    const int pv = add_view(pos, 34962), nvw = add_view(nrm, 34962), iv = add_view(idx, 34963);
+    accessors.push_back(Json::object({{"bufferView", pv}, {"componentType", 5126}, {"count", next}, {"type", "VEC3"},
+                                      {"min", Json::array({double(lo[0]), double(lo[1]), double(lo[2])})},
+                                      {"max", Json::array({double(hi[0]), double(hi[1]), double(hi[2])})}}));
+    accessors.push_back(Json::object({{"bufferView", nvw}, {"componentType", 5126}, {"count", next}, {"type", "VEC3"}}));
+    accessors.push_back(Json::object({{"bufferView", iv}, {"componentType", 5125}, {"count", g.second.size() * 3}, {"type", "SCALAR"}}));
+    auto col = colours.count(g.first) ? colours.at(g.first) : std::array<double, 3>{0.9, 0.9, 0.9};
+    materials.push_back(Json::object({{"name", g.first},
+                                      {"pbrMetallicRoughness", Json::object({{"baseColorFactor", Json::array({col[0], col[1], col[2], 1.0})},
+                                                                             {"metallicFactor", 0.0}, {"roughnessFactor", 0.8}})}}));
+    const int na = int(accessors.size());
+    meshes.push_back(Json::object({{"name", g.first},
+                                   {"primitives", Json::array({Json::object({{"attributes", Json::object({{"POSITION", na - 3}, {"NORMAL", na - 2}})},
+                                                                             {"indices", na - 1}, {"mode", 4},
+                                                                             {"material", int(materials.size()) - 1}})})}}));
+    nodes.push_back(Json::object({{"name", g.first}, {"mesh", int(meshes.size()) - 1}}));
+  }
+  Json children = Json::array();
+  for (std::size_t i = 0; i < nodes.size(); ++i) children.push_back(i);
+  nodes.push_back(Json::object({{"name", "skull (mm, head frame)"}, {"scale", Json::array({0.001, 0.001, 0.001})}, {"children", children}}));
+  Json gltf = Json::object();
+  gltf["asset"] = Json::object({{"version", "2.0"}, {"generator", "cranio"}});
+  gltf["scene"] = 0;
+  gltf["scenes"] = Json::array({Json::object({{"nodes", Json::array({int(nodes.size()) - 1})}})});
+  gltf["nodes"] = nodes;
+  gltf["meshes"] = meshes;
+  gltf["materials"] = materials;
+  gltf["accessors"] = accessors;
+  gltf["bufferViews"] = views;
+  gltf["buffers"] = Json::array({Json::object({{"byteLength", bin.size()}})});
+  std::string js = pyjson::Dumps(gltf, -1, true);
+  js.resize((js.size() + 3) / 4 * 4, ' ');
+  std::string out;
+  PutLE(out, uint32_t(0x46546C67));
+  PutLE(out, uint32_t(2));
+  PutLE(out, uint32_t(12 + 8 + js.size() + 8 + bin.size()));
+  PutLE(out, uint32_t(js.size()));
+  PutLE(out, uint32_t(0x4E4F534A));
+  out += js;
+  PutLE(out, uint32_t(bin.size()));
+  PutLE(out, uint32_t(0x004E4942));
+  out += bin;
+  return out;
+}
 }  // namespace
 
 std::string Mesh::ToBytes(const std::string& format) const {
@@ -126,7 +235,8 @@ std::string Mesh::ToBytes(const std::string& format) const {
   if (format == "obj") return ToObj(*this);
   if (format == "ply") return ToPly(*this);
   if (format == "stl") return ToStl(*this);
-  throw Error(ErrorCode::kInvalidArgument, "unknown mesh format '" + format + "' (use one of obj, ply, stl)");
+  if (format == "glb") return ToGlb(*this);
+  throw Error(ErrorCode::kInvalidArgument, "unknown mesh format '" + format + "' (use one of obj, ply, stl, glb)");
 }
 
 Mesh Mesh::Part(int label) const {
@@ -173,8 +283,8 @@ void Mesh::Save(const std::string& path) const {
   std::size_t slash = path.find_last_of('/');
   std::string ext = (dot == std::string::npos || (slash != std::string::npos && dot < slash)) ? "" : path.substr(dot + 1);
   for (char& c : ext) c = char(std::tolower(static_cast<unsigned char>(c)));
-  if (ext != "obj" && ext != "ply" && ext != "stl")
-    throw Error(ErrorCode::kInvalidArgument, path + ": unknown mesh format '" + ext + "' (use one of obj, ply, stl)");
+  if (ext != "obj" && ext != "ply" && ext != "stl" && ext != "glb")
+    throw Error(ErrorCode::kInvalidArgument, path + ": unknown mesh format '" + ext + "' (use one of obj, ply, stl, glb)");
   std::string data = ToBytes(ext);
   std::string tmp = path + ".partial";
   FILE* f = std::fopen(tmp.c_str(), "wb");

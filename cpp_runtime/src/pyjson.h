@@ -74,7 +74,7 @@ inline void String(std::string& o, const std::string& s) {
   o += '"';
 }
 
-inline void Dump(std::string& o, const Json& j, int indent, int level) {
+inline void Dump(std::string& o, const Json& j, int indent, int level, bool compact = false) {
   auto newline = [&](int lvl) {
     o += '\n';
     o.append(std::size_t(indent) * std::size_t(lvl), ' ');
@@ -91,9 +91,9 @@ inline void Dump(std::string& o, const Json& j, int indent, int level) {
       o += '[';
       bool first = true;
       for (const auto& v : j) {
-        if (!first) o += indent >= 0 ? "," : ", ";
+        if (!first) o += indent >= 0 || compact ? "," : ", ";
         if (indent >= 0) newline(level + 1);
-        Dump(o, v, indent, level + 1);
+        Dump(o, v, indent, level + 1, compact);
         first = false;
       }
       if (indent >= 0) newline(level);
@@ -105,11 +105,11 @@ inline void Dump(std::string& o, const Json& j, int indent, int level) {
       o += '{';
       bool first = true;
       for (auto it = j.begin(); it != j.end(); ++it) {
-        if (!first) o += indent >= 0 ? "," : ", ";
+        if (!first) o += indent >= 0 || compact ? "," : ", ";
         if (indent >= 0) newline(level + 1);
         String(o, it.key());
-        o += ": ";
-        Dump(o, it.value(), indent, level + 1);
+        o += compact ? ":" : ": ";
+        Dump(o, it.value(), indent, level + 1, compact);
         first = false;
       }
       if (indent >= 0) newline(level);
@@ -120,10 +120,10 @@ inline void Dump(std::string& o, const Json& j, int indent, int level) {
   }
 }
 
-// json.dumps(value, indent=indent) with indent < 0 meaning None.
-inline std::string Dumps(const Json& j, int indent = -1) {
+// json.dumps(value, indent=indent) with indent < 0 meaning None; compact = separators=(",", ":").
+inline std::string Dumps(const Json& j, int indent = -1, bool compact = false) {
   std::string o;
-  Dump(o, j, indent, 0);
+  Dump(o, j, indent, 0, compact);
   return o;
 }
 

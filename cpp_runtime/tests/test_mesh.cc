@@ -58,6 +58,13 @@ TEST(Mesh, PlyAndStlLayout) {
   EXPECT_EQ(cranio::Sha256Hex(stl.data(), stl.size()), "d0ee07300d69b2e8865d8c5dc2b5b42d646c86dde4afd1cf50b5daf2c328b967");
 }
 
+TEST(Mesh, GlbMatchesPythonWriter) {
+  std::string glb = Tetra().ToBytes("glb");
+  EXPECT_EQ(glb.substr(0, 4), "glTF");
+  // SHA-256 of sdk/cranio/mesh.py's to_glb for the same mesh.
+  EXPECT_EQ(cranio::Sha256Hex(glb.data(), glb.size()), "1e5189676ce45b4b993a8ae90b7e59adb49bdbec11259ec389cf1f80e2a1a021");
+}
+
 TEST(Mesh, PartsAreReindexedLikePython) {
   cranio::Mesh m = Tetra();
   auto parts = m.SplitParts();

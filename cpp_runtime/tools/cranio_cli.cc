@@ -1,8 +1,8 @@
 // cranio-cli: predict | info | bench, with the flags, output files, JSON and exit codes of the Python
 // CLI (sdk/cranio/cli.py). Exit codes of predict: 0 every input gave a face; 3 some input had no face;
 // 4 some input could not be read (precedence over 3); 2 usage or configuration error. info/bench: 0 or 2.
-// Not supported here (usage error 2): --overlay, --format glb, and face-scan inputs (.obj/.ply/.stl are
-// reported as unreadable, exit 4).
+// Not supported here: --overlay (usage error 2) and face-scan inputs (.obj/.ply/.stl are reported as
+// unreadable, exit 4).
 #include <sys/resource.h>
 #include <sys/stat.h>
 #include <sys/utsname.h>
@@ -49,7 +49,7 @@ struct UsageError : std::runtime_error {
 
 const char* kUsage =
     "usage: cranio-cli [--version] {predict,info,bench} ...\n"
-    "  predict IMAGE_OR_DIR... -o OUTDIR [--format {obj,ply,stl}] [--parts] [--all-faces | --max-faces N]\n"
+    "  predict IMAGE_OR_DIR... -o OUTDIR [--format {obj,ply,stl,glb}] [--parts] [--all-faces | --max-faces N]\n"
     "          [--bundle PATH] [--threads N] [--full-range] [--sex {male,female}] [--score-threshold S]\n"
     "          [--presence-threshold P] [--json] [-q]\n"
     "  info    [--bundle PATH] [--json]\n"
@@ -291,7 +291,6 @@ int Predict(int argc, char** argv) {
   if (a.positional.empty()) throw UsageError("the following arguments are required: IMAGE_OR_DIR");
   if (!a.values.count("-o")) throw UsageError("the following arguments are required: -o/--output");
   std::string ext = a.values.count("--format") ? Choice("--format", a.values["--format"], {"obj", "ply", "stl", "glb"}) : "obj";
-  if (ext == "glb") throw UsageError("--format glb is not supported by cranio-cli (use obj, ply or stl, or the Python CLI)");
   if (a.flags.count("--overlay")) throw UsageError("--overlay is not supported by cranio-cli (use the Python CLI)");
   if (a.values.count("--overlay-mode")) Choice("--overlay-mode", a.values["--overlay-mode"], {"fill", "wireframe"});
   if (a.flags.count("--all-faces") && a.values.count("--max-faces"))

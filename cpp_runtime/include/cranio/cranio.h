@@ -72,10 +72,10 @@ struct Mesh {
   std::shared_ptr<const std::vector<std::string>> part_names;  // the bundle's part_names
   std::size_t num_vertices() const { return vertices.size() / 3; }
   std::size_t num_faces() const { return faces ? faces->size() / 3 : 0; }
-  // Writes by extension: .obj .ply (binary little-endian) .stl (binary), byte-identical to the Python
+  // Writes by extension: .obj .ply (binary little-endian) .stl (binary) .glb, byte-identical to the Python
   // runtime's writers; written to PATH.partial and renamed. Throws Error(kInvalidArgument/kRuntime).
   void Save(const std::string& path) const;
-  std::string ToBytes(const std::string& format) const;  // "obj", "ply" or "stl"
+  std::string ToBytes(const std::string& format) const;  // "obj", "ply", "stl" or "glb"
   // The sub-mesh of one part (triangles whose first vertex has that label), vertices re-indexed in
   // ascending order, as Python's Mesh.part; SplitParts lists (name, sub-mesh) for parts with triangles.
   Mesh Part(int label) const;
