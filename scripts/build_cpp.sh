@@ -28,7 +28,10 @@ ort_root="${ONNXRUNTIME_ROOT:-$PWD/cpp_runtime/third_party/onnxruntime}"
 if [ ! -f "$ort_root/include/onnxruntime_cxx_api.h" ]; then
   bash scripts/fetch_onnxruntime.sh "$ort_root"
 fi
-cmake_args=(-S cpp_runtime -B "$build_dir" -DONNXRUNTIME_ROOT="$ort_root" -DCRANIO_SANITIZE="$sanitize")
+# The fixture bundle is written by the Python that has the project's packages (onnx, numpy).
+python="${PYTHON:-$(command -v python3)}"
+cmake_args=(-S cpp_runtime -B "$build_dir" -DONNXRUNTIME_ROOT="$ort_root" -DCRANIO_SANITIZE="$sanitize"
+            -DPython3_EXECUTABLE="$python")
 if [ "$fuzz" = ON ]; then
   cmake_args+=(-DCRANIO_BUILD_FUZZERS=ON -DCRANIO_BUILD_TESTS=OFF -DCRANIO_BUILD_CLI=OFF
                -DCMAKE_C_COMPILER=clang -DCMAKE_CXX_COMPILER=clang++ -DCMAKE_BUILD_TYPE=RelWithDebInfo)

@@ -32,7 +32,8 @@ def build(kind: str = "release") -> Path:
     else:
         d = Path(os.environ.get("CRANIO_CPP_ASAN_BUILD", REPO / "cpp_runtime" / "build-asan"))
         args = ["--sanitize", "--build-dir", str(d)]
-    r = subprocess.run(["bash", str(REPO / "scripts" / "build_cpp.sh"), *args], cwd=REPO, env=_env(),
+    env = dict(_env(), PYTHON=sys.executable)  # the fixture bundle is built by this interpreter (onnx)
+    r = subprocess.run(["bash", str(REPO / "scripts" / "build_cpp.sh"), *args], cwd=REPO, env=env,
                        capture_output=True, text=True)
     if r.returncode != 0:
         raise RuntimeError(f"scripts/build_cpp.sh {' '.join(args)} failed ({r.returncode}):\n"
