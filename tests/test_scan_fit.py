@@ -64,13 +64,16 @@ def test_fit_scan_with_more_than_the_face_and_point_cloud_in_metres(model):
     head = (cv + [0, 10.0, 0]) @ s["rot"].T + s["t"]
     verts = np.concatenate([s["scan"], head])
     faces = np.concatenate([s["faces"], cf_ + len(s["scan"])])
-    # the global search assumes a face-dominated scan; with more than the face a rough hint
-    # (here 12 degrees and 15 mm off) is enough
-    hint_r = rotation_matrix([0.12, -0.15, 0.1]) @ s["rot"]
-    r = fit_face_to_scan(verts, faces, model, init=(hint_r, s["t"] + [15.0, -10.0, 5.0]))
+    # no placement hint: the global search adds normal-aligned anchor starts for big scans
+    r = fit_face_to_scan(verts, faces, model)
     err = np.linalg.norm(r["vertices"] - s["truth"], axis=1)
     assert np.median(err) < 0.3 and np.percentile(err, 95) < 1.0, (np.median(err), np.percentile(err, 95))
     assert abs(r["jaw"][0] - s["jaw"]) < 0.03
+    # a rough hint (12 degrees and 15 mm off) skips the search and lands on the same fit
+    hint_r = rotation_matrix([0.12, -0.15, 0.1]) @ s["rot"]
+    r2 = fit_face_to_scan(verts, faces, model, init=(hint_r, s["t"] + [15.0, -10.0, 5.0]))
+    err2 = np.linalg.norm(r2["vertices"] - s["truth"], axis=1)
+    assert np.median(err2) < 0.3 and np.percentile(err2, 95) < 1.0
     # whole face as a point cloud (no faces) in metres, units detected
     r = fit_face_to_scan(s["scan"] / 1000.0, None, model, units="auto")
     assert r["scale"] == pytest.approx(1e-3)

@@ -226,6 +226,11 @@ class ScanSurface:
 
 
     @property
+    def used_vertices(self) -> np.ndarray:
+        """Vertices that can carry a closest point (for meshes: those some triangle uses)."""
+        return self.vertices if self._ids is None else self.vertices[self._ids]
+
+    @property
     def face_normals(self) -> np.ndarray:
         if not hasattr(self, "_fn"):
             t = self.vertices[self.faces]
@@ -368,18 +373,70 @@ def _principal_frame(points: np.ndarray, faces=None):
     return c, axes
 
 
+def farthest_points(points: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """Indices of n points spread over the set (greedy farthest-point sampling)."""
+    rng = np.random.default_rng(seed)
+    idx = [int(rng.integers(len(points)))]
+    d = ((points - points[idx[0]]) ** 2).sum(1)
+    for _ in range(1, min(n, len(points))):
+        idx.append(int(np.argmax(d)))
+        d = np.minimum(d, ((points - points[idx[-1]]) ** 2).sum(1))
+    return np.array(idx)
+
+
+def anchor_candidates(model_points, model_faces, surface: "ScanSurface", n_anchors: int = 32,
+                      n_roll: int = 12, seed: int = 0) -> list:
+    """Starts for scans that hold much more than the face (a whole head, shoulders): at each of
+    n_anchors spread-out scan points, put the model's mid-face point (its surface point on the
+    centroid's forward ray) there with the model's forward axis along the scan normal (both
+    signs: normals of scans are not reliably oriented) at n_roll roll angles."""
+    v = np.asarray(model_points, np.float64)
+    c, _ = _principal_frame(v, model_faces)
+    if model_faces is not None:
+        tri = v[np.asarray(model_faces)]
+        fwd = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).sum(0)
+    else:
+        fwd = np.array([0.0, 0.0, 1.0])
+    fwd /= np.linalg.norm(fwd)
+    off = v - c
+    ray = np.linalg.norm(off - (off @ fwd)[:, None] * fwd, axis=1) - 0.05 * (off @ fwd)
+    mid = v[np.argmin(ray)]                                     # mid-face point (near the nose)
+    # an orthonormal frame whose third axis is the model's forward direction
+    a = np.cross(fwd, [1.0, 0, 0] if abs(fwd[0]) < 0.9 else [0, 1.0, 0])
+    a /= np.linalg.norm(a)
+    fm = np.stack([a, np.cross(fwd, a), fwd], 1)
+    used = surface.used_vertices
+    anchors = used[farthest_points(used, n_anchors, seed)]
+    _, _, _, normals = surface.closest(anchors)
+    out = []
+    for p, n in zip(anchors, normals):
+        for sgn in (1.0, -1.0):
+            z = sgn * n
+            x = np.cross(z, [1.0, 0, 0] if abs(z[0]) < 0.9 else [0, 1.0, 0])
+            x /= np.linalg.norm(x)
+            for k in range(n_roll):
+                ang = 2 * np.pi * k / n_roll
+                xr = np.cos(ang) * x + np.sin(ang) * np.cross(z, x)
+                fs = np.stack([xr, np.cross(z, xr), z], 1)
+                rot = fs @ fm.T
+                out.append((rot, p - rot @ mid))
+    return out
+
+
 def initial_alignment(model_points, scan_points: np.ndarray, with_scale: bool = False,
                       n_random: int = 40, iters: int = 8, keep: float = 0.7, seed: int = 0,
-                      model_frame=None, scan_frame=None, return_all: bool = False):
+                      model_frame=None, scan_frame=None, return_all: bool = False,
+                      extra_candidates=()):
     """Robust similarity head -> scan without any placement prior.
 
     `model_points` is [V,3] or a list of variants [[V,3], ...] (e.g. the mean face with the jaw at
     several openings). Candidates: the 24 proper signed axis permutations between the model's and the
     scan's PCA frames (one is right when the scan is mostly face) plus `n_random` rotations spread
     over SO(3) (for scans with more than the face); each runs a short trimmed ICP with the first
-    variant, the best 4 a longer one with every variant, and the lowest trimmed mean distance wins.
+    variant, the best 6 a longer one with every variant, and the lowest trimmed mean distance wins.
     model_frame / scan_frame: (centroid, axes) from _principal_frame (area-weighted when the
-    surfaces have faces); default: from the points.
+    surfaces have faces); default: from the points. extra_candidates: more (R, t) starts, e.g.
+    from :func:`anchor_candidates` for scans with much more than the face.
     Returns (scale, R [3,3], t, score mm, variant index)."""
     variants = [np.asarray(model_points, np.float64)] if np.ndim(model_points) == 2 else \
         [np.asarray(v, np.float64) for v in model_points]
@@ -393,8 +450,9 @@ def initial_alignment(model_points, scan_points: np.ndarray, with_scale: bool = 
     if with_scale:
         scale0 = float(np.sqrt(((dst - cd) ** 2).sum(1).mean() / ((src - cs) ** 2).sum(1).mean()))
     results = [_trimmed_icp(src, nn, r, cd - scale0 * r @ cs, scale0, iters, keep, with_scale) for r in cands]
+    results += [_trimmed_icp(src, nn, r, t, scale0, iters, keep, with_scale) for r, t in extra_candidates]
     # refine the best few longer, with each model variant: a near miss can overtake
-    best = sorted(results, key=lambda r: r[3])[:4]
+    best = sorted(results, key=lambda r: r[3])[:6]
     refined = [(*_trimmed_icp(v, nn, r[1], r[2], r[0], 3 * iters, keep, with_scale), i)
                for r in best for i, v in enumerate(variants)]
     refined.sort(key=lambda r: r[3])
@@ -479,7 +537,7 @@ def fit_face_to_scan(scan_vertices, scan_faces, face_model: dict, *, units="mm",
         raise ValueError("scan vertices contain NaN or inf")
     mm = scan_units_to_mm(sv, units)
     surf = ScanSurface(sv * mm, scan_faces)
-    ext = np.linalg.norm(surf.vertices.max(0) - surf.vertices.min(0))
+    ext = np.linalg.norm(np.ptp(surf.used_vertices, axis=0))
     if not (40.0 <= ext <= 3000.0):
         raise ValueError(f"scan bounding-box diagonal is {ext:.4g} mm: does not look like a face scan in "
                          f"millimetres (units={units!r}; pass the right units, e.g. units='m' or 'auto')")
@@ -560,7 +618,7 @@ def fit_face_to_scan(scan_vertices, scan_faces, face_model: dict, *, units="mm",
 
     # 1. global placement, 2. refinement
     rng = np.random.default_rng(seed)
-    pts = surf.vertices
+    pts = surf.used_vertices
     if len(pts) > max_init_points:
         pts = pts[np.sort(rng.choice(len(pts), max_init_points, replace=False))]
     zero = np.zeros(k + e)
@@ -569,9 +627,13 @@ def fit_face_to_scan(scan_vertices, scan_faces, face_model: dict, *, units="mm",
     jaws = [j for j in jaws if jaw_range[0] <= j <= jaw_range[1]] or [0.0]
     variants = [decode_face(m, None, None, j) for j in jaws]
     if init is None:
+        # a scan much larger than the face (head, shoulders) also gets normal-aligned anchor starts
+        model_diag = np.linalg.norm(np.ptp(m["mean"], axis=0))
+        extra = anchor_candidates(variants[0], m.get("faces"), surf, seed=seed) \
+            if ext > 1.4 * model_diag else []
         cands = initial_alignment(
             variants, pts, with_scale, seed=seed, model_frame=_principal_frame(variants[0], m.get("faces")),
-            scan_frame=_principal_frame(surf.vertices, surf.faces), return_all=True)
+            scan_frame=_principal_frame(surf.vertices, surf.faces), return_all=True, extra_candidates=extra)
         # several hypotheses (distinct rotations) get a short refinement; the best one continues
         hyps = []
         for c in cands:

@@ -196,9 +196,11 @@ def face_model_report(anatomy: Path) -> str:
               f"| shape coefficient abs error (SD units) | {a['shape'].mean():.3f} | {a['shape'].max():.3f} |",
               f"| residual to scan (mm) | {a['resid'].mean():.3f} | {a['resid'].max():.3f} |",
               f"| time per fit (s, shared 2-core CPU) | {a['time'].mean():.1f} | {a['time'].max():.1f} |", "",
-              "Known limitation: the global placement search assumes a face-dominated scan. A scan "
-              "with much more than the face (whole head, shoulders) or a scan cropped inside the "
-              "face needs a rough `init=(R, t)` hint (12 deg / 15 mm off is enough in the tests).", ""]
+              "Known limitation: a scan cropped inside the face (e.g. forehead missing) can bias the "
+              "global placement (2 of 3 synthetic point-cloud cases failed during development); a "
+              "rough `init=(R, t)` hint (12 deg / 15 mm off is enough in the tests) avoids it. Scans "
+              "with more than the face (back of the head) are handled by the anchor starts "
+              "(tests/test_scan_fit.py).", ""]
     return "\n".join(lines)
 
 
