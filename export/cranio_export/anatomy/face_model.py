@@ -76,6 +76,7 @@ class FaceModel(nn.Module):
         self.register_buffer("expression_basis", expression_basis)
         self.register_buffer("jaw_weights", jaw_weights)
         self.register_buffer("jaw_hinge", jaw_hinge)
+        self._nv = int(v)                      # a Python int, so tracing keeps N dynamic
 
     @classmethod
     def from_npz(cls, path: str | Path) -> "FaceModel":
@@ -105,11 +106,10 @@ class FaceModel(nn.Module):
         # float32 ulp is 7.6e-6..1.5e-5, so float32 summation-order differences between torch and
         # ONNX Runtime would exceed the contract's 1e-5 parity bound.
         d = torch.float64
-        n = shape.shape[0]
-        v = self.num_vertices
+        v = self._nv
         v0 = (self.mean.to(d).reshape(1, v * 3)
               + shape.to(d) @ self.shape_basis.to(d).reshape(-1, v * 3)
-              + expression.to(d) @ self.expression_basis.to(d).reshape(-1, v * 3)).reshape(n, v, 3)
+              + expression.to(d) @ self.expression_basis.to(d).reshape(-1, v * 3)).reshape(-1, v, 3)
         hinge, axis = self.jaw_hinge[0].to(d), self.jaw_hinge[1].to(d)
         rot = axis_angle_to_matrix(jaw.to(d) * axis)                # [N,3,3]
         opened = (v0 - hinge) @ rot.transpose(1, 2) + hinge
@@ -168,3 +168,37 @@ def export_face_decoder(model: FaceModel, path: str | Path, version: str = "0.1.
     onnx.checker.check_model(m)
     onnx.save(m, str(path))
     return path
+
+
+def main(argv=None) -> int:
+    """python -m cranio_export.anatomy.face_model --model build/anatomy/face_model.npz --out face_decoder.onnx"""
+    import argparse
+
+    import onnxruntime as ort
+
+    ap = argparse.ArgumentParser(description="Export the face decoder to ONNX and check torch/ONNX parity")
+    ap.add_argument("--model", default="build/anatomy/face_model.npz")
+    ap.add_argument("--out", default="build/export/face_decoder.onnx")
+    ap.add_argument("--version", default="0.1.0")
+    a = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    fm = FaceModel.from_npz(a.model)
+    path = export_face_decoder(fm, a.out, a.version)
+    rng = np.random.default_rng(0)
+    n = 16
+    feeds = {"shape": rng.normal(size=(n, fm.num_shape)).astype(np.float32),
+             "expression": rng.uniform(-0.5, 1.0, (n, fm.num_expression)).astype(np.float32),
+             "jaw": rng.uniform(-0.1, 0.5, (n, 1)).astype(np.float32)}
+    so = ort.SessionOptions()
+    so.intra_op_num_threads, so.inter_op_num_threads = 1, 1
+    got = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"]).run(None, feeds)[0]
+    ref = fm(*(torch.from_numpy(feeds[k]) for k in ("shape", "expression", "jaw"))).detach().numpy()
+    diff = float(np.abs(got - ref).max())
+    print(f"wrote {path} (K={fm.num_shape}, E={fm.num_expression}); torch vs ONNX max abs diff {diff:.3g} mm")
+    if diff > 1e-5:
+        raise SystemExit(f"parity failed: {diff} > 1e-5")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
