@@ -1,0 +1,214 @@
+"""Synthetic paired face-skull population built from the template and published statistics.
+
+Per subject (all draws from one numpy Generator seeded by ``seed``; the subject order is fixed, so a
+population is a pure function of (template, S, seed)):
+
+1. sex ~ Bernoulli(0.5); craniometric targets (craniometrics.sample_measurements).
+2. Non-metric variation: a smooth random displacement field n(x) = sum_c g_c(x) a_c, with Gaussian
+   bumps g_c (sigma 35 mm) at 24 farthest-point centres on the template and a_c ~ N(0, 1.2^2 I)
+   mm: low-amplitude shape variation (including mild asymmetry) that the measurements do not fix.
+3. Landmark targets: Q = P + n(P) + D for the template landmarks P, with D minimising
+   sum_k (|Q_a - Q_b| - t_k)^2 + lam * tr(D' B D) + mu |D|^2 over all measurement pairs (B: the
+   thin-plate bending-energy matrix of P): the smoothest landmark motion that meets the targets.
+4. Skull: x' = x + n(x) + TPS(x; P -> D) (3-D biharmonic thin-plate spline, kernel r), so each
+   landmark vertex lands exactly on Q, then a rigid move into the head frame from the skull's own
+   porions and left orbitale (contract.md). Distances are rigid-invariant, so every constrained
+   measurement equals its target up to the optimiser's residual (tolerance MEASUREMENT_TOL_MM).
+5. Skin: skin.place_faces (soft-tissue thickness tables, body-fat factor, own variation of nose tip,
+   lips and eyelids).
+
+Splits: subject i goes to train/val/test by its position in a fixed permutation of range(S) drawn
+from the same seed (70/15/15).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .craniometrics import measurement_set, sample_measurements, template_distances
+from .template import Template, head_frame
+
+MEASUREMENT_TOL_MM = 0.5       # every constrained measurement of every subject is within this
+NONMETRIC_CENTRES = 24
+NONMETRIC_SIGMA_MM = 35.0
+NONMETRIC_AMPLITUDE_MM = 1.2
+SPLIT_FRACTIONS = (0.70, 0.15, 0.15)
+BENDING_WEIGHT = 0.05
+RIDGE_WEIGHT = 1e-4
+
+
+@dataclass
+class Population:
+    skull_vertices: np.ndarray   # float32 [S,V,3] head frame, jaw closed
+    face_vertices: np.ndarray    # float32 [S,468,3] head frame
+    sex: np.ndarray              # uint8 [S] 1 male 0 female
+    split: np.ndarray            # uint8 [S] 0 train 1 val 2 test
+    measurement_names: np.ndarray
+    measurements_drawn: np.ndarray     # float32 [S,M]
+    measurements_achieved: np.ndarray  # float32 [S,M]
+    fat_factor: np.ndarray       # float32 [S] body-fat factor (standard normal)
+    thickness_names: np.ndarray
+    thickness_drawn: np.ndarray  # float32 [S,T] drawn soft-tissue thickness per table landmark
+    seed: int
+
+
+def tps_operator(P: np.ndarray, X: np.ndarray):
+    """Matrices of the 3-D thin-plate spline with kernel U(r) = r through control points P [K,3].
+
+    Returns (M [N,K], B [K,K]): displacements at X [N,3] = M @ D for landmark displacements D [K,3]
+    (exact at the control points), and the bending-energy matrix B (tr(D' B D) >= 0, zero for affine D).
+    """
+    P = np.asarray(P, np.float64)
+    K = len(P)
+    U = np.linalg.norm(P[:, None] - P[None], axis=-1)
+    A = np.concatenate([np.ones((K, 1)), P], 1)
+    L = np.zeros((K + 4, K + 4))
+    L[:K, :K] = U
+    L[:K, K:] = A
+    L[K:, :K] = A.T
+    Linv = np.linalg.inv(L)
+    UX = np.linalg.norm(np.asarray(X, np.float64)[:, None] - P[None], axis=-1)
+    AX = np.concatenate([np.ones((len(X), 1)), X], 1)
+    M = np.concatenate([UX, AX], 1) @ Linv[:, :K]
+    # U(r) = r is conditionally negative definite, so the bending energy is -tr(D' Linv_KK D).
+    B = -Linv[:K, :K]
+    B = 0.5 * (B + B.T)
+    return M, B
+
+
+def _farthest_points(X: np.ndarray, k: int) -> np.ndarray:
+    idx = [int(np.argmax(X[:, 1]))]
+    d = np.linalg.norm(X - X[idx[0]], axis=1)
+    for _ in range(k - 1):
+        idx.append(int(np.argmax(d)))
+        d = np.minimum(d, np.linalg.norm(X - X[idx[-1]], axis=1))
+    return np.asarray(idx)
+
+
+class SkullSampler:
+    """Deforms the template to sampled craniometric targets (steps 2-4 of the module docstring)."""
+
+    def __init__(self, template: Template):
+        self.t = template
+        self.lm = template.lm_index()
+        X = template.vertices.astype(np.float64)
+        # control points: unique landmark vertices
+        self.ctrl = np.unique(np.asarray(list(self.lm.values())))
+        self.ctrl_pos = {v: i for i, v in enumerate(self.ctrl)}
+        self.M, self.B = tps_operator(X[self.ctrl], X)
+        ms = measurement_set()
+        self.ms = ms
+        self.pair_a = np.array([self.ctrl_pos[self.lm[a]] for a, _ in ms.pairs])
+        self.pair_b = np.array([self.ctrl_pos[self.lm[b]] for _, b in ms.pairs])
+        c = _farthest_points(X, NONMETRIC_CENTRES)
+        G = np.exp(-0.5 * (np.linalg.norm(X[:, None] - X[c][None], axis=-1) / NONMETRIC_SIGMA_MM) ** 2)
+        self.G = G                                   # [V,C]
+
+    def solve_landmarks(self, base: np.ndarray, targets: np.ndarray, iters: int = 300) -> np.ndarray:
+        """D [S,K,3] for landmark base positions [S,K,3] and per-pair targets [S,P] (torch L-BFGS)."""
+        import torch
+
+        base_t = torch.as_tensor(base, dtype=torch.float64)
+        tgt = torch.as_tensor(targets, dtype=torch.float64)
+        B = torch.as_tensor(self.B, dtype=torch.float64)
+        ia = torch.as_tensor(self.pair_a)
+        ib = torch.as_tensor(self.pair_b)
+        D = torch.zeros_like(base_t, requires_grad=True)
+        opt = torch.optim.LBFGS([D], lr=1.0, max_iter=iters, tolerance_grad=1e-10, tolerance_change=1e-14,
+                                history_size=20, line_search_fn="strong_wolfe")
+
+        def closure():
+            opt.zero_grad()
+            Q = base_t + D
+            d = torch.linalg.norm(Q[:, ia] - Q[:, ib], dim=-1)
+            bend = torch.einsum("ski,kl,sli->", D, B, D)
+            loss = ((d - tgt) ** 2).sum() + BENDING_WEIGHT * bend + RIDGE_WEIGHT * (D ** 2).sum()
+            loss.backward()
+            return loss
+
+        for _ in range(3):
+            opt.step(closure)
+        return D.detach().numpy()
+
+    def sample(self, rng: np.random.Generator, sex: np.ndarray):
+        """(skulls float32 [S,V,3] head frame, drawn [S,M], achieved [S,M])."""
+        S = len(sex)
+        drawn = sample_measurements(rng, sex, self.t.vertices, self.lm)
+        A = rng.standard_normal((S, self.G.shape[1], 3)) * NONMETRIC_AMPLITUDE_MM
+        X = self.t.vertices.astype(np.float64)
+        nP = np.einsum("kc,scj->skj", self.G[self.ctrl], A)
+        base = X[self.ctrl][None] + nP
+        targets = drawn[:, self.ms.target_index]
+        D = self.solve_landmarks(base, targets)
+        skulls = np.empty((S, len(X), 3), np.float32)
+        for s in range(S):
+            x = X + self.G @ A[s] + self.M @ D[s]
+            skulls[s] = self._to_head_frame(x)
+        achieved = self.measure(skulls)
+        return skulls, drawn, achieved
+
+    def _to_head_frame(self, x: np.ndarray) -> np.ndarray:
+        R, o = head_frame(x[self.lm["porion_R"]], x[self.lm["porion_L"]], x[self.lm["orbitale_L"]])
+        return ((x - o) @ R.T).astype(np.float32)
+
+    def measure(self, skulls: np.ndarray) -> np.ndarray:
+        """Sampled measurements [S,M] read off skulls (first pair of each measurement)."""
+        pairs = [self.ms.pairs[self.ms.target_index.index(i)] for i in range(len(self.ms.names))]
+        return template_distances(skulls.astype(np.float64), self.lm, pairs)
+
+
+def split_assignment(rng: np.random.Generator, n: int) -> np.ndarray:
+    perm = rng.permutation(n)
+    n_train = int(round(SPLIT_FRACTIONS[0] * n))
+    n_val = int(round(SPLIT_FRACTIONS[1] * n))
+    split = np.empty(n, np.uint8)
+    split[perm[:n_train]] = 0
+    split[perm[n_train:n_train + n_val]] = 1
+    split[perm[n_train + n_val:]] = 2
+    return split
+
+
+def generate_population(template: Template, n_subjects: int, seed: int, chunk: int = 250) -> Population:
+    from .skin import SkinModel
+
+    if n_subjects < 1:
+        raise ValueError(f"n_subjects must be >= 1, got {n_subjects}")
+    rng = np.random.default_rng(seed)
+    sex = (rng.random(n_subjects) < 0.5).astype(np.uint8)
+    split = split_assignment(rng, n_subjects)
+    sampler = SkullSampler(template)
+    skin = SkinModel(template)
+    skulls, drawn, achieved, faces, fat, thick = [], [], [], [], [], []
+    for start in range(0, n_subjects, chunk):
+        sx = sex[start:start + chunk]
+        sk, dr, ac = sampler.sample(rng, sx)
+        fc, ff, th = skin.place(rng, sk, sx)
+        skulls.append(sk); drawn.append(dr); achieved.append(ac)       # noqa: E702
+        faces.append(fc); fat.append(ff); thick.append(th)             # noqa: E702
+    return Population(np.concatenate(skulls), np.concatenate(faces).astype(np.float32), sex, split,
+                      np.asarray(sampler.ms.names), np.concatenate(drawn).astype(np.float32),
+                      np.concatenate(achieved).astype(np.float32), np.concatenate(fat).astype(np.float32),
+                      np.asarray(skin.table_names), np.concatenate(thick).astype(np.float32), int(seed))
+
+
+def save_population(path: Path, pop: Population) -> None:
+    from .sources import BODYPARTS3D_CREDIT, BODYPARTS3D_LICENSE
+
+    np.savez(path, skull_vertices=pop.skull_vertices, face_vertices=pop.face_vertices, sex=pop.sex,
+             split=pop.split, measurement_names=pop.measurement_names,
+             measurements_drawn=pop.measurements_drawn, measurements_achieved=pop.measurements_achieved,
+             fat_factor=pop.fat_factor, thickness_names=pop.thickness_names,
+             thickness_drawn=pop.thickness_drawn, seed=np.int64(pop.seed),
+             license=np.asarray(BODYPARTS3D_LICENSE), credit=np.asarray(BODYPARTS3D_CREDIT),
+             note=np.asarray("synthetic reference population from one real skull (BodyParts3D) and "
+                             "published statistics; not clinical data"))
+
+
+def load_population(path: Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: population not built (python -m cranio_export.anatomy.build)")
+    z = np.load(path, allow_pickle=False)
+    return {k: z[k] for k in z.files}
