@@ -56,8 +56,12 @@ def _run(cmd: list[str], log) -> None:
     log(f"  done in {time.time() - t:.0f} s")
 
 
-def _fresh(outputs: list[Path], stage: str, force: set[str]) -> bool:
-    return stage not in force and all(p.is_file() for p in outputs)
+def _fresh(outputs: list[Path], stage: str, force: set[str], inputs: list[Path] = ()) -> bool:
+    """A cached stage is reused when forced not, all outputs exist and none is older than an input."""
+    if stage in force or not all(p.is_file() for p in outputs):
+        return False
+    newest_in = max((p.stat().st_mtime for p in inputs if p.is_file()), default=0.0)
+    return min(p.stat().st_mtime for p in outputs) >= newest_in
 
 
 def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, mobile: Path | None,
@@ -81,14 +85,16 @@ def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, m
         log("[anatomy] building template, population, skull PCA")
         _run([py, "-m", "cranio_export.anatomy.build", "--out", str(anatomy)], log)
     fm_npz, fdec = anatomy / "face_model.npz", anatomy / "face_decoder.onnx"
-    if not _fresh([fm_npz, fdec], "face_model", force):
+    if not _fresh([fm_npz], "face_model", force, [anatomy / "population.npz"]):
         log("[face_model] building the face model")
         _run([py, "-m", "cranio_export.anatomy.face_model_build", "--anatomy", str(anatomy), "--out", str(fm_npz)], log)
+    if not _fresh([fdec], "face_model", force, [fm_npz]):
         from .anatomy.face_model import FaceModel, export_face_decoder
 
+        log("[face_model] exporting face_decoder.onnx")
         export_face_decoder(FaceModel.from_npz(fm_npz), fdec, VERSION)
     ff = face_fit_dir / "face_fit.onnx"
-    if not _fresh([ff], "face_fit", force):
+    if not _fresh([ff], "face_fit", force, [fm_npz]):
         log("[face_fit] training the face fit")
         try:
             _run([py, "-m", "cranio_export.face_fit.train", "--face-model", str(fm_npz), "--population",
@@ -104,7 +110,7 @@ def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, m
 
         log("[skull] re-exporting from export/checkpoints")
         export_from_checkpoints(REPO / "export" / "checkpoints", skull, VERSION)
-    elif not _fresh(list(sk.values()), "skull", force):
+    elif not _fresh(list(sk.values()), "skull", force, anat + [fm_npz, ff]):
         from .skull.train import run as train_skull
 
         log("[skull] training the skull regressor")
