@@ -4,7 +4,7 @@ Runs ``cranio bench --json`` (Python) and ``cranio-cli bench --json`` (C++) alte
 (so both see the same machine load), takes the median over rounds of each stage's p50/p90, and writes
 benchmarks/results/cpp_vs_python.md (+ .json with every raw measurement).
 
-Stage "decode" is the contract's image preparation on an already decoded image (file decoding is
+Stage "prepare" is the contract's image preparation on an already decoded image (file decoding is
 excluded on both sides). Both use ONNX Runtime 1.29.0, ORT_ENABLE_ALL, 1 intra-op thread by default.
 
 Usage: python benchmarks/bench_cpp.py [--bundle DIR] [--image PNG/JPG] [--runs 50] [--rounds 3] [--threads 1]
@@ -24,7 +24,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 from cpp_support import build, default_bundle  # noqa: E402
 
-STAGES = ("decode", "detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder")
+STAGES = ("prepare", "detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder")
 
 
 def _run(cmd, env=None):
@@ -95,9 +95,10 @@ def main() -> None:
         lines.append(f"| {k.replace('_', ' ')} | {pv:.1f} | {cv:.1f} |")
     slower = [s for s, pp50, cp50, *_ in rows if cp50 > pp50 * 1.05 and cp50 - pp50 > 0.02]
     lines += ["", "C++ slower than Python (by > 5 % and > 0.02 ms) at: " + (", ".join(slower) if slower else "no stage") + ".",
-              "", "Notes: \"decode\" is the contract's image preparation of an already decoded RGB image (a no-op "
+              "", "Notes: \"prepare\" is the contract's image preparation of an already decoded RGB image (a no-op "
               "view for images up to 2048 px on both sides); cold start = bundle load and SHA-256 validation + "
-              "session creation + first prediction; peak RSS is the whole process (the Python interpreter, numpy "
+              "session creation + first prediction (C++ load also creates the ONNX Runtime environment, ~20 ms here, which "
+              "Python does inside `import onnxruntime`, outside its load ms); peak RSS is the whole process (the Python interpreter, numpy "
               "and OpenCV included on the Python side)."]
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text("\n".join(lines) + "\n")

@@ -40,6 +40,11 @@ set_target_properties(onnxruntime::onnxruntime PROPERTIES
 
 find_package(nlohmann_json 3.2 REQUIRED)
 find_package(ZLIB REQUIRED)  # zipped bundles (the Android NDK and iOS SDK ship zlib)
+# SHA-256 for bundle checks: OpenSSL's libcrypto where available (fast), else the embedded one (mobile).
+option(CRANIO_USE_OPENSSL "Use OpenSSL's SHA-256 when found" ON)
+if(CRANIO_USE_OPENSSL)
+  find_package(OpenSSL COMPONENTS Crypto)
+endif()
 
 # Deterministic float code: no FMA contraction (GCC contracts by default on ARM64), so the few float
 # operations done outside ONNX graphs (STL normals) match numpy bit for bit.
@@ -60,6 +65,10 @@ set_target_properties(cranio_objects PROPERTIES POSITION_INDEPENDENT_CODE ON)
 target_include_directories(cranio_objects PUBLIC include PRIVATE src)
 target_link_libraries(cranio_objects PUBLIC onnxruntime::onnxruntime nlohmann_json::nlohmann_json ZLIB::ZLIB)
 target_compile_options(cranio_objects PRIVATE ${CRANIO_FLAGS})
+if(OPENSSL_FOUND)
+  target_compile_definitions(cranio_objects PRIVATE CRANIO_HAVE_OPENSSL)
+  target_link_libraries(cranio_objects PUBLIC OpenSSL::Crypto)
+endif()
 # The ORT C++ and nlohmann headers dominate compile time; parse them once.
 target_precompile_headers(cranio_objects PRIVATE <onnxruntime_cxx_api.h> <nlohmann/json.hpp>)
 
@@ -67,13 +76,14 @@ add_library(cranio SHARED $<TARGET_OBJECTS:cranio_objects>)
 add_library(cranio::cranio ALIAS cranio)
 target_include_directories(cranio PUBLIC
   $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/include> $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>)
-target_link_libraries(cranio PRIVATE onnxruntime::onnxruntime ZLIB::ZLIB)
+target_link_libraries(cranio PRIVATE onnxruntime::onnxruntime ZLIB::ZLIB $<$<BOOL:${OPENSSL_FOUND}>:OpenSSL::Crypto>)
 set_target_properties(cranio PROPERTIES VERSION ${PROJECT_VERSION} SOVERSION 0
   BUILD_RPATH "$<TARGET_FILE_DIR:cranio>;${ONNXRUNTIME_ROOT}/lib" INSTALL_RPATH "$ORIGIN")
 
 add_library(cranio_internal STATIC $<TARGET_OBJECTS:cranio_objects>)
 target_include_directories(cranio_internal PUBLIC include src)
-target_link_libraries(cranio_internal PUBLIC onnxruntime::onnxruntime nlohmann_json::nlohmann_json ZLIB::ZLIB)
+target_link_libraries(cranio_internal PUBLIC onnxruntime::onnxruntime nlohmann_json::nlohmann_json ZLIB::ZLIB
+                      $<$<BOOL:${OPENSSL_FOUND}>:OpenSSL::Crypto>)
 
 # --- CLI -----------------------------------------------------------------------------------------
 if(CRANIO_BUILD_CLI OR CRANIO_BUILD_FUZZERS)

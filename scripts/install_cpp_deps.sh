@@ -2,7 +2,7 @@
 # Debian packages the C++ runtime, its tests, sanitiser/fuzz builds and the Java example need.
 # The library itself only needs a C++17 compiler, CMake and nlohmann-json; libpng/libjpeg are for the CLI and examples.
 set -euo pipefail
-pkgs=(cmake g++ make pkg-config nlohmann-json3-dev libgtest-dev libpng-dev libjpeg-dev
+pkgs=(cmake g++ make pkg-config nlohmann-json3-dev zlib1g-dev libssl-dev libgtest-dev libpng-dev libjpeg-dev
       clang libclang-rt-dev maven)
 missing=()
 command -v javac >/dev/null || missing+=(default-jdk-headless)

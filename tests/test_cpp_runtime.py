@@ -203,6 +203,6 @@ def test_bench_reports_every_stage(built, tmp_path):
                 cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
-    assert set(d["stages_ms"]) == {"decode", "detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder"}
+    assert set(d["stages_ms"]) == {"prepare", "detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder"}
     assert d["image"]["faces"] == 1 and d["machine"]["onnxruntime"] == "1.29.0"
     assert all(v["p50"] >= 0 for v in d["stages_ms"].values())

@@ -167,12 +167,12 @@ void CheckSkullTopology(const json& m, const Bundle& b) {
     Fail("skull_faces", "must be uint32 [F, 3]");
   if (parts.dtype != "uint8" || parts.shape.size() != 1) Fail("skull_parts", "must be uint8 [V]");
   uint64_t nv = uint64_t(parts.shape[0]);
-  for (std::size_t i = 0; i + 4 <= faces.bytes.size(); i += 4) {
-    uint32_t idx = ReadLE<uint32_t>(&faces.bytes[i]);
+  for (std::size_t i = 0; i + 4 <= faces.bytes->size(); i += 4) {
+    uint32_t idx = ReadLE<uint32_t>(&(*faces.bytes)[i]);
     if (idx >= nv) Fail("skull_faces", "index " + std::to_string(idx) + " out of range for " + std::to_string(nv) + " skull vertices");
   }
   std::size_t nparts = m["part_names"].size();
-  for (uint8_t p : parts.bytes)
+  for (uint8_t p : *parts.bytes)
     if (p >= nparts) Fail("skull_parts", "label " + std::to_string(p) + " has no entry in part_names");
   auto declared = m.find("num_skull_vertices");
   if (declared != m.end() && declared->is_number_integer() && declared->get<int64_t>() != 0 &&
@@ -288,7 +288,8 @@ Bundle LoadBundle(const BundleSource& src) {
   }
 
   // files: safe paths, unique, byte counts and SHA-256 verified on the bytes we keep.
-  std::map<std::string, std::vector<uint8_t>> data;
+  // Each verified file is read once and shared by the models/arrays that name it (no copies).
+  std::map<std::string, std::shared_ptr<const std::vector<uint8_t>>> data;
   std::map<std::string, std::string> sha_of;
   const json& files = m["files"];
   for (std::size_t i = 0; i < files.size(); ++i) {
@@ -317,7 +318,7 @@ Bundle LoadBundle(const BundleSource& src) {
     info.total_bytes += n;
     info.num_files += 1;
     sha_of[rel] = digest;
-    data.emplace(rel, std::move(blob));
+    data.emplace(rel, std::make_shared<const std::vector<uint8_t>>(std::move(blob)));
   }
 
   // models
@@ -337,7 +338,7 @@ Bundle LoadBundle(const BundleSource& src) {
     mi.name = ms.key;
     mi.file = ms.file;
     mi.sha256 = sha_of[ms.file];
-    mi.bytes = data[ms.file].size();
+    mi.bytes = data[ms.file]->size();
     for (auto& t : ms.inputs) mi.inputs.push_back(t.name);
     for (auto& t : ms.outputs) mi.outputs.push_back(t.name);
     info.models.push_back(mi);
@@ -371,11 +372,11 @@ Bundle LoadBundle(const BundleSource& src) {
       if (v && expect > UINT64_MAX / v) overflow = true; else expect *= v;
       a.shape.push_back(int64_t(v));
     }
-    const auto& bytes = data[a.file];
+    const auto& bytes = *data[a.file];
     if (overflow || bytes.size() != expect)
       Fail(a.file, "is " + std::to_string(bytes.size()) + " bytes but " + a.dtype + " " + Dump(shape) + " needs " +
                        (overflow ? std::string("more than 2^64") : std::to_string(expect)));
-    a.bytes = bytes;
+    a.bytes = data[a.file];
     info.arrays.push_back({a.key, a.file, a.dtype, a.shape});
     b.arrays.emplace(a.key, std::move(a));
   }

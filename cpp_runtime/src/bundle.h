@@ -43,14 +43,14 @@ struct ModelSpec {
 struct RawArray {
   std::string key, file, dtype;
   std::vector<int64_t> shape;
-  std::vector<uint8_t> bytes;  // little-endian, C order
+  std::shared_ptr<const std::vector<uint8_t>> bytes;  // little-endian, C order (shared, not copied)
 };
 
 struct Bundle {
   BundleInfo info;
   std::map<std::string, ModelSpec> models;
   std::map<std::string, RawArray> arrays;
-  std::map<std::string, std::vector<uint8_t>> model_bytes;  // verified bytes by model key
+  std::map<std::string, std::shared_ptr<const std::vector<uint8_t>>> model_bytes;  // verified bytes by model key
 };
 
 constexpr uint64_t kMaxBundleFileBytes = uint64_t(1) << 30;

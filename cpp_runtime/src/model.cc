@@ -86,7 +86,7 @@ Model::Model(const Bundle& bundle, const std::string& key, int num_threads) {
   auto it = bundle.models.find(key);
   if (it == bundle.models.end()) Fail(bundle.info.path, "bundle has no model '" + key + "'");
   spec_ = it->second;
-  const std::vector<uint8_t>& bytes = bundle.model_bytes.at(key);
+  const std::vector<uint8_t>& bytes = *bundle.model_bytes.at(key);
   // Contract: ORT_ENABLE_ALL, CPU provider, intra-op threads from options, inter-op 1, sequential.
   Ort::SessionOptions so;
   so.SetGraphOptimizationLevel(GraphOptimizationLevel::ORT_ENABLE_ALL);

@@ -92,13 +92,13 @@ std::unique_ptr<Predictor::Impl> MakeImpl(const PredictorConfig& config, Bundle 
   impl->regressor = std::make_unique<SkullRegressor>(bundle, t);
   impl->decoder = std::make_unique<SkullDecoder>(bundle, t);
   const RawArray& f = bundle.arrays.at("skull_faces");
-  auto faces = std::make_shared<std::vector<uint32_t>>(f.bytes.size() / 4);
+  auto faces = std::make_shared<std::vector<uint32_t>>(f.bytes->size() / 4);
   for (std::size_t i = 0; i < faces->size(); ++i) {
-    const uint8_t* p = &f.bytes[4 * i];
+    const uint8_t* p = &(*f.bytes)[4 * i];
     (*faces)[i] = uint32_t(p[0]) | uint32_t(p[1]) << 8 | uint32_t(p[2]) << 16 | uint32_t(p[3]) << 24;
   }
   impl->skull_faces = faces;
-  impl->skull_parts = std::make_shared<std::vector<uint8_t>>(bundle.arrays.at("skull_parts").bytes);
+  impl->skull_parts = bundle.arrays.at("skull_parts").bytes;
   impl->part_names = std::make_shared<std::vector<std::string>>(bundle.info.part_names);
   impl->info = std::move(bundle.info);
   return impl;

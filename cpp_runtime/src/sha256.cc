@@ -3,6 +3,10 @@
 #include <algorithm>
 #include <cstring>
 
+#ifdef CRANIO_HAVE_OPENSSL
+#include <openssl/evp.h>
+#endif
+
 namespace cranio {
 namespace {
 constexpr uint32_t kK[64] = {
@@ -67,14 +71,32 @@ std::array<uint8_t, 32> Sha256::Final() {
   return out;
 }
 
-std::string Sha256Hex(const void* data, std::size_t size) {
-  Sha256 s;
-  s.Update(data, size);
-  auto d = s.Final();
+namespace {
+std::string Hex(const uint8_t* d) {
   static const char* hex = "0123456789abcdef";
   std::string out(64, '0');
   for (int i = 0; i < 32; ++i) { out[2 * i] = hex[d[i] >> 4]; out[2 * i + 1] = hex[d[i] & 15]; }
   return out;
 }
+}  // namespace
+
+std::string Sha256HexEmbedded(const void* data, std::size_t size) {
+  Sha256 s;
+  s.Update(data, size);
+  return Hex(s.Final().data());
+}
+
+#ifdef CRANIO_HAVE_OPENSSL
+std::string Sha256Hex(const void* data, std::size_t size) {
+  unsigned char d[EVP_MAX_MD_SIZE];
+  unsigned int n = 0;
+  if (EVP_Digest(data, size, d, &n, EVP_sha256(), nullptr) != 1 || n != 32) return Sha256HexEmbedded(data, size);
+  return Hex(d);
+}
+const char* Sha256Backend() { return "openssl"; }
+#else
+std::string Sha256Hex(const void* data, std::size_t size) { return Sha256HexEmbedded(data, size); }
+const char* Sha256Backend() { return "embedded"; }
+#endif
 
 }  // namespace cranio

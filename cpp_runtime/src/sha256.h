@@ -1,5 +1,7 @@
-// SHA-256 (FIPS 180-4). Embedded rather than OpenSSL so the runtime links the same way on Android and
-// iOS, where the system crypto libraries are not part of the public NDK/SDK; tested against NIST vectors.
+// SHA-256 (FIPS 180-4) for bundle verification. A small embedded implementation is always built (and
+// tested against the NIST vectors): it is what Android and iOS builds use, where OpenSSL is not part of the
+// public NDK/SDK. Where CMake finds OpenSSL (desktop/server), Sha256Hex uses its libcrypto instead,
+// whose SHA-NI / ARMv8 code is ~8x faster (it dominates bundle load time).
 #pragma once
 #include <array>
 #include <cstddef>
@@ -22,6 +24,8 @@ class Sha256 {
   uint64_t total_ = 0;
 };
 
-std::string Sha256Hex(const void* data, std::size_t size);
+std::string Sha256Hex(const void* data, std::size_t size);          // OpenSSL if built with it, else embedded
+std::string Sha256HexEmbedded(const void* data, std::size_t size);  // always the embedded implementation
+const char* Sha256Backend();                                         // "openssl" or "embedded"
 
 }  // namespace cranio

@@ -33,7 +33,7 @@ TEST(Bundle, FixtureLoads) {
   EXPECT_EQ(bundle.info.part_names.size(), 4u);
   for (const char* k : {"detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder"})
     EXPECT_TRUE(bundle.models.count(k)) << k;
-  EXPECT_EQ(bundle.arrays.at("skull_parts").bytes.size(), size_t(bundle.arrays.at("skull_parts").shape[0]));
+  EXPECT_EQ(bundle.arrays.at("skull_parts").bytes->size(), size_t(bundle.arrays.at("skull_parts").shape[0]));
   EXPECT_GT(bundle.info.total_bytes, 0u);
   // Loading through the manifest path works too.
   EXPECT_EQ(LoadError(b.path() / "manifest.json"), "");
@@ -60,8 +60,8 @@ TEST(Bundle, ZippedBundlesLoadAndAreChecked) {
   EXPECT_EQ(LoadError(flat), "");
   EXPECT_EQ(LoadError(nested), "");
   cranio::Bundle a = cranio::LoadBundle(flat.string()), b = cranio::LoadBundle(dir.string());
-  EXPECT_EQ(a.model_bytes.at("detector"), b.model_bytes.at("detector"));
-  EXPECT_EQ(a.arrays.at("skull_faces").bytes, b.arrays.at("skull_faces").bytes);
+  EXPECT_EQ(*a.model_bytes.at("detector"), *b.model_bytes.at("detector"));
+  EXPECT_EQ(*a.arrays.at("skull_faces").bytes, *b.arrays.at("skull_faces").bytes);
 
   BundleCopy tmp;
   const fs::path t = tmp.path().parent_path();

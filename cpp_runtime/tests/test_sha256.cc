@@ -1,5 +1,6 @@
 #include <gtest/gtest.h>
 
+#include <cstdio>
 #include <string>
 
 #include "sha256.h"
@@ -8,6 +9,8 @@ using cranio::Sha256;
 using cranio::Sha256Hex;
 
 TEST(Sha256, NistVectors) {
+  for (auto* f : {&cranio::Sha256HexEmbedded, &cranio::Sha256Hex}) {
+    auto Sha256Hex = *f;
   EXPECT_EQ(Sha256Hex("", 0), "e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855");
   EXPECT_EQ(Sha256Hex("abc", 3), "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad");
   std::string m = "abcdbcdecdefdefgefghfghighijhijkijkljklmklmnlmnomnopnopq";
@@ -15,6 +18,8 @@ TEST(Sha256, NistVectors) {
   std::string million(1000000, 'a');
   EXPECT_EQ(Sha256Hex(million.data(), million.size()),
             "cdc76e5c9914fb9281a1c7e284d73e67f1809a48a497200e046d39ccc7112cd0");
+  }
+  std::printf("Sha256Hex backend: %s\n", cranio::Sha256Backend());
 }
 
 TEST(Sha256, IncrementalUpdatesMatchOneShot) {

@@ -566,7 +566,7 @@ int Bench(int argc, char** argv) {
   auto faces = pred->Predict(img.View());
   auto t2 = clock::now();
   for (int i = 0; i < warmup; ++i) pred->Predict(img.View());
-  const char* names[] = {"decode", "detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder"};
+  const char* names[] = {"prepare", "detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder"};
   std::vector<double> per[6], totals;
   for (int r = 0; r < runs; ++r) {
     cranio::StageTimings tm;
