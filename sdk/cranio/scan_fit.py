@@ -1,16 +1,16 @@
-"""Fit the face model to a 3D face scan (any topology, any rigid placement, millimetres).
+"""Fit the face model to a 3D face scan (any topology, any rigid placement).
 
 Runtime code: numpy and OpenCV only (exact nearest neighbours with cv2.flann's single k-d tree).
 
 Model (docs/contract.md): ``V0 = mean + shape·shape_basis + expression·expression_basis``, then
 ``V_i = lerp(V0_i, Rot(axis, jaw)(V0_i - hinge) + hinge, jaw_weights_i)``; the scan is
-``scan ≈ scale · R · V + t`` (R head → scan). For a fixed jaw angle V is *linear* in (shape,
-expression), which is what makes each step closed form:
+``scan = scale · R · V + t`` (R head -> scan, scale = scan units per mm, fixed by the units). For a
+fixed jaw angle V is *linear* in (shape, expression), which keeps every step cheap:
 
-1. initialise the similarity robustly: centroids, PCA axes of model and scan with all 24 proper
-   signed axis permutations plus a fixed set of uniformly spread rotations; each candidate gets a
-   short trimmed ICP on subsamples and the lowest trimmed distance wins (no assumption on how the
-   scan is placed);
+1. global placement without any assumption on how the scan is placed: area-weighted principal
+   frames with all 24 proper signed axis permutations, spread rotations, and (for scans much larger
+   than the face) normal-aligned starts at spread-out scan points; each gets a short trimmed ICP,
+   the best are refined at several jaw openings, and three distinct hypotheses get a short full fit;
 2. iterate: (a) closest points on the scan surface for the model's vertices and triangle
    centroids (point-to-triangle when faces are given, with that triangle's normal; pairs farther
    than an adaptive threshold or landing on the scan's open boundary are dropped), (b) one
