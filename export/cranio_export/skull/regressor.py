@@ -23,7 +23,7 @@ NUM_SKULL_COEFFS = 50
 class RegressorConfig:
     num_shape: int
     num_out: int = NUM_SKULL_COEFFS
-    hidden: int = 256
+    hidden: int = 128
     blocks: int = 3
     dropout: float = 0.1
 
