@@ -111,6 +111,7 @@ def main(argv=None) -> int:
 
     lines = ["# Face fit: closed form vs learned", "",
              f"Default exported to face_fit.onnx: **{ev.get('method', '?')}** — {ev.get('selection', '')}", "",
+             f"Face model the checkpoint was trained on: {ev.get('face_model', '?')}.", "",
              f"Held-out synthetic set: {args.n} faces per condition, {id_note}; true perspective phone "
              "cameras (22-80 mm equivalent, 25-150 cm), yaw ±45°, pitch ±30°, roll ±45°; landmark errors "
              "from the landmarker's measured jitter (benchmarks/results/vision_eval.md §3). Errors are "
@@ -153,7 +154,8 @@ def main(argv=None) -> int:
               "self-occluded points get 2× jitter, 20 % of faces get an occluder (8 % IOD gross errors in a disc), "
               "5 % get 2-20 % of points dropped (NaN). z / x scale ratio 0.9-1.05 (0.93-1.0 measured on the "
               "fixture photos by fitting).",
-              "- **Why the closed form loses**: a weak-perspective model cannot represent the perspective "
+              ("- **Why the closed form loses**" if ev.get("method") == "learned" else
+               "- **Where the closed form is limited**") + ": a weak-perspective model cannot represent the perspective "
               "foreshortening of a phone camera at 25-150 cm (the face's depth is 10-40 % of the distance), so "
               "it explains that distortion with shape and expression; the learned fit has seen the camera "
               "statistics and undoes it. The flip side shows in the landmark residual: the learned fit returns "
