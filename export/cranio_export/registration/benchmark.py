@@ -149,7 +149,8 @@ def face_model_report(anatomy: Path) -> str:
     lines = ["# Face model (FLAME-style, MediaPipe 468-vertex topology)", "",
              "Built by `python -m cranio_export.anatomy.face_model_build --anatomy build/anatomy "
              "--out build/anatomy/face_model.npz` from the synthetic reference population "
-             f"({len(pop['split'])} subjects; train {int((pop['split'] == 0).sum())}, "
+             f"(this run: `{anatomy}`, {len(pop['split'])} subjects, seed {int(pop['seed']) if 'seed' in pop.files else '?'}; "
+             f"train {int((pop['split'] == 0).sum())}, "
              f"test {int((pop['split'] == 2).sum())}). Reference model, not clinical data. "
              "Regenerate this page with `python -m cranio_export.registration.benchmark`.", "",
              f"Chosen K = {k} (fewest components with >= {100 * float(fm['variance_target']):.0f}% of the "
