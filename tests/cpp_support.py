@@ -50,7 +50,8 @@ def fixture_bundle() -> Path:
 
 
 def default_bundle() -> Optional[Path]:
-    p = REPO / "sdk" / "cranio" / "models" / "default"
+    """The real bundle for parity runs: $CRANIO_TEST_BUNDLE if set, else the embedded default bundle."""
+    p = Path(os.environ.get("CRANIO_TEST_BUNDLE", REPO / "sdk" / "cranio" / "models" / "default"))
     return p if (p / "manifest.json").is_file() else None
 
 

@@ -82,8 +82,11 @@ def _ply_vertices(data: bytes) -> np.ndarray:
     return rec["xyz"]
 
 
-@pytest.mark.parametrize("bundle", _bundles())
-@pytest.mark.parametrize("fmt", ["obj", "ply", "glb"])
+# Mesh writers do not depend on the models: every format on the fixture bundle, OBJ (%.9g round-trips
+# float32 exactly) with --parts on the real bundle, whose Python runs are the slow part.
+@pytest.mark.parametrize("bundle,fmt", [("fixture", "obj"), ("fixture", "ply"), ("fixture", "glb"),
+                                        *[pytest.param("default", "obj", id="default-obj", marks=p.marks)
+                                          for p in _bundles()[1:]]])
 def test_cli_outputs_bitwise_equal(bundle, fmt, images, tmp_path):
     b = _bundle(bundle)
     args = ["predict", images, "--bundle", b, "--format", fmt, "--all-faces", "--json", "-q"]
