@@ -94,6 +94,11 @@ Model::Model(const Bundle& bundle, const std::string& key, int num_threads) {
   so.SetInterOpNumThreads(1);
   so.SetExecutionMode(ExecutionMode::ORT_SEQUENTIAL);
   so.SetLogSeverityLevel(3);
+  // As sdk/cranio/session.py: workers block instead of busy-waiting (numerics unchanged; spinning hurts
+  // on shared CPUs and phones). Python also turns off ORT's buffer-reuse planning for the small-tensor
+  // models (enable_mem_reuse, a load-time cost on the 8k-node face_fit graph); the C/C++ and Java APIs
+  // expose no such setting, so it stays on here -- allocation only, the outputs are bitwise the same.
+  so.AddConfigEntry("session.intra_op.allow_spinning", "0");
   try {
     session_ = std::make_unique<Ort::Session>(OrtEnvironment(), bytes.data(), bytes.size(), so);
   } catch (const Ort::Exception& e) {

@@ -158,6 +158,7 @@ public final class CranioExample {
     so.setInterOpNumThreads(1);
     so.setExecutionMode(OrtSession.SessionOptions.ExecutionMode.SEQUENTIAL);
     so.setSessionLogLevel(OrtLoggingLevel.ORT_LOGGING_LEVEL_ERROR);
+    so.addConfigEntry("session.intra_op.allow_spinning", "0");  // as the Python runtime; numerics unchanged
     return env.createSession(model, so);
   }
 
