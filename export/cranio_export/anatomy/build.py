@@ -95,7 +95,7 @@ def write_landmark_json(tpl, path: Path) -> None:
     path.write_text(json.dumps(doc, indent=1) + "\n")
 
 
-def build_population_step(out: Path, n_subjects: int, seed: int, force: bool = False) -> Path:
+def build_population_step(out: Path, n_subjects: int, seed: int, force: bool = False, workers: int = 1) -> Path:
     from .population import generate_population, save_population
     from .template import load_template
 
@@ -108,17 +108,17 @@ def build_population_step(out: Path, n_subjects: int, seed: int, force: bool = F
         print(f"population: cached {path}")
         return path
     t = time.time()
-    pop = generate_population(load_template(tpath), n_subjects, seed)
+    pop = generate_population(load_template(tpath), n_subjects, seed, progress=True, workers=workers)
     save_population(path, pop)
     _write_meta(path, key, {"subjects": n_subjects, "seconds": round(time.time() - t, 1)})
     print(f"population: {n_subjects} subjects -> {path} ({time.time() - t:.0f} s)")
     return path
 
 
-def build_skull_pca_step(out: Path, n_subjects: int, seed: int, force: bool = False) -> Path:
+def build_skull_pca_step(out: Path, n_subjects: int, seed: int, force: bool = False, workers: int = 1) -> Path:
     from .skull_pca import fit_skull_pca
 
-    ppath = build_population_step(out, n_subjects, seed, force=False)
+    ppath = build_population_step(out, n_subjects, seed, force=False, workers=workers)
     path = out / "skull_pca.npz"
     key = {"version": STEP_VERSION["skull_pca"], "population": _file_digest(ppath),
            "code": _code_digest("skull_pca")}
@@ -135,10 +135,14 @@ def build_skull_pca_step(out: Path, n_subjects: int, seed: int, force: bool = Fa
 
 
 def _file_digest(p: Path) -> str:
+    """Digest of an .npz's array contents (not its zip bytes, which carry timestamps)."""
     h = hashlib.sha256()
-    with open(p, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
+    with np.load(p, allow_pickle=False) as z:
+        for k in sorted(z.files):
+            a = z[k]
+            h.update(k.encode())
+            h.update(str(a.dtype).encode() + str(a.shape).encode())
+            h.update(np.ascontiguousarray(a).tobytes())
     return h.hexdigest()[:16]
 
 
@@ -149,6 +153,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--step", choices=["template", "population", "skull_pca", "all"], default="all")
     ap.add_argument("--force", action="store_true", help="rebuild the chosen step even if cached")
+    ap.add_argument("--workers", type=int, default=1, help="processes for the population (same result)")
     a = ap.parse_args(argv)
     if a.subjects < 10:
         ap.error("--subjects must be at least 10 (train/val/test splits)")
@@ -162,9 +167,9 @@ def main(argv=None) -> int:
     if a.step == "template":
         build_template_step(a.out, a.force)
     elif a.step == "population":
-        build_population_step(a.out, a.subjects, a.seed, a.force)
+        build_population_step(a.out, a.subjects, a.seed, a.force, a.workers)
     else:
-        build_skull_pca_step(a.out, a.subjects, a.seed, a.force)
+        build_skull_pca_step(a.out, a.subjects, a.seed, a.force, a.workers)
     return 0
 
 

@@ -17,8 +17,10 @@ population is a pure function of (template, S, seed)):
 5. Skin: skin.place_faces (soft-tissue thickness tables, body-fat factor, own variation of nose tip,
    lips and eyelids).
 
-Splits: subject i goes to train/val/test by its position in a fixed permutation of range(S) drawn
-from the same seed (70/15/15).
+Randomness: sex and splits come from default_rng(seed); subjects are made in chunks of 250, chunk i
+from its own stream default_rng([seed, i]), so the result does not depend on the number of worker
+processes. Splits: subject i goes to train/val/test by its position in a fixed permutation of
+range(S) drawn from default_rng(seed) (70/15/15).
 """
 from __future__ import annotations
 
@@ -31,11 +33,12 @@ from .craniometrics import measurement_set, sample_measurements, template_distan
 from .template import Template, head_frame
 
 MEASUREMENT_TOL_MM = 0.5       # every constrained measurement of every subject is within this
+REJECT_MM = 0.4                # a draw left further than this from its targets is redrawn
 NONMETRIC_CENTRES = 24
 NONMETRIC_SIGMA_MM = 35.0
 NONMETRIC_AMPLITUDE_MM = 1.2
 SPLIT_FRACTIONS = (0.70, 0.15, 0.15)
-BENDING_WEIGHT = 0.05
+BENDING_WEIGHT = 0.005
 RIDGE_WEIGHT = 1e-4
 
 
@@ -52,6 +55,7 @@ class Population:
     thickness_names: np.ndarray
     thickness_drawn: np.ndarray  # float32 [S,T] drawn soft-tissue thickness per table landmark
     seed: int
+    redrawn: int = 0             # measurement draws rejected as geometrically infeasible
 
 
 def tps_operator(P: np.ndarray, X: np.ndarray):
@@ -105,8 +109,10 @@ class SkullSampler:
         c = _farthest_points(X, NONMETRIC_CENTRES)
         G = np.exp(-0.5 * (np.linalg.norm(X[:, None] - X[c][None], axis=-1) / NONMETRIC_SIGMA_MM) ** 2)
         self.G = G                                   # [V,C]
+        self.redraws = 0
 
-    def solve_landmarks(self, base: np.ndarray, targets: np.ndarray, iters: int = 300) -> np.ndarray:
+    def solve_landmarks(self, base: np.ndarray, targets: np.ndarray, iters: int = 300,
+                        init: np.ndarray | None = None) -> np.ndarray:
         """D [S,K,3] for landmark base positions [S,K,3] and per-pair targets [S,P] (torch L-BFGS)."""
         import torch
 
@@ -115,7 +121,7 @@ class SkullSampler:
         B = torch.as_tensor(self.B, dtype=torch.float64)
         ia = torch.as_tensor(self.pair_a)
         ib = torch.as_tensor(self.pair_b)
-        D = torch.zeros_like(base_t, requires_grad=True)
+        D = (torch.zeros_like(base_t) if init is None else torch.as_tensor(init, dtype=torch.float64)).requires_grad_(True)
         opt = torch.optim.LBFGS([D], lr=1.0, max_iter=iters, tolerance_grad=1e-10, tolerance_change=1e-14,
                                 history_size=20, line_search_fn="strong_wolfe")
 
@@ -142,6 +148,30 @@ class SkullSampler:
         base = X[self.ctrl][None] + nP
         targets = drawn[:, self.ms.target_index]
         D = self.solve_landmarks(base, targets)
+        # L-BFGS on the summed objective can leave a few subjects short of convergence: re-solve
+        # those alone (warm start) until every residual is small
+        for _ in range(4):
+            Q = base + D
+            res = np.abs(np.linalg.norm(Q[:, self.pair_a] - Q[:, self.pair_b], axis=-1) - targets).max(1)
+            slow = np.nonzero(res > 0.2 * MEASUREMENT_TOL_MM)[0]
+            if len(slow) == 0:
+                break
+            D[slow] = self.solve_landmarks(base[slow], targets[slow], init=D[slow])
+        # A few draws are geometrically infeasible for this landmark configuration (e.g. EKB longer
+        # than DKB + 2 OBB allows): redraw those subjects' measurements (rejection sampling; the
+        # number of redraws is returned and reported).
+        redraws = 0
+        for _ in range(5):
+            Q = base + D
+            res = np.abs(np.linalg.norm(Q[:, self.pair_a] - Q[:, self.pair_b], axis=-1) - targets).max(1)
+            bad = np.nonzero(res > REJECT_MM)[0]
+            if len(bad) == 0:
+                break
+            redraws += len(bad)
+            drawn[bad] = sample_measurements(rng, sex[bad], self.t.vertices, self.lm)
+            targets[bad] = drawn[bad][:, self.ms.target_index]
+            D[bad] = self.solve_landmarks(base[bad], targets[bad])
+        self.redraws += redraws
         skulls = np.empty((S, len(X), 3), np.float32)
         for s in range(S):
             x = X + self.G @ A[s] + self.M @ D[s]
@@ -170,27 +200,59 @@ def split_assignment(rng: np.random.Generator, n: int) -> np.ndarray:
     return split
 
 
-def generate_population(template: Template, n_subjects: int, seed: int, chunk: int = 250) -> Population:
-    from .skin import SkinModel
+_WORKER = {}
 
+
+def _chunk_worker(args):
+    """Generate one chunk of subjects with its own random stream (seed, chunk index)."""
+    template, seed, index, sex = args
+    import torch
+
+    torch.set_num_threads(1)
+    if "sampler" not in _WORKER or _WORKER.get("template") is not template:
+        from .skin import SkinModel
+
+        _WORKER.update(template=template, sampler=SkullSampler(template), skin=SkinModel(template))
+    sampler, skin = _WORKER["sampler"], _WORKER["skin"]
+    rng = np.random.default_rng([seed, index])
+    before = sampler.redraws
+    sk, dr, ac = sampler.sample(rng, sex)
+    fc, ff, th = skin.place(rng, sk, sex)
+    return sk, dr, ac, fc.astype(np.float32), ff, th, sampler.redraws - before, sampler.ms.names, skin.table_names
+
+
+def generate_population(template: Template, n_subjects: int, seed: int, chunk: int = 250,
+                        progress: bool = False, workers: int = 1) -> Population:
+    """Population of n_subjects; a pure function of (template, n_subjects, seed, chunk).
+
+    Subjects are made in chunks of `chunk`, chunk i from the random stream (seed, i), so `workers`
+    processes give the same result as one.
+    """
     if n_subjects < 1:
         raise ValueError(f"n_subjects must be >= 1, got {n_subjects}")
     rng = np.random.default_rng(seed)
     sex = (rng.random(n_subjects) < 0.5).astype(np.uint8)
     split = split_assignment(rng, n_subjects)
-    sampler = SkullSampler(template)
-    skin = SkinModel(template)
-    skulls, drawn, achieved, faces, fat, thick = [], [], [], [], [], []
-    for start in range(0, n_subjects, chunk):
-        sx = sex[start:start + chunk]
-        sk, dr, ac = sampler.sample(rng, sx)
-        fc, ff, th = skin.place(rng, sk, sx)
-        skulls.append(sk); drawn.append(dr); achieved.append(ac)       # noqa: E702
-        faces.append(fc); fat.append(ff); thick.append(th)             # noqa: E702
-    return Population(np.concatenate(skulls), np.concatenate(faces).astype(np.float32), sex, split,
-                      np.asarray(sampler.ms.names), np.concatenate(drawn).astype(np.float32),
-                      np.concatenate(achieved).astype(np.float32), np.concatenate(fat).astype(np.float32),
-                      np.asarray(skin.table_names), np.concatenate(thick).astype(np.float32), int(seed))
+    jobs = [(template, seed, i, sex[start:start + chunk]) for i, start in enumerate(range(0, n_subjects, chunk))]
+    results = []
+    if workers > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("fork").Pool(workers) as pool:
+            for r in pool.imap(_chunk_worker, jobs):
+                results.append(r)
+                if progress:
+                    print(f"population: {sum(len(x[0]) for x in results)}/{n_subjects} subjects", flush=True)
+    else:
+        for job in jobs:
+            results.append(_chunk_worker(job))
+            if progress:
+                print(f"population: {sum(len(x[0]) for x in results)}/{n_subjects} subjects", flush=True)
+    cat = lambda k: np.concatenate([r[k] for r in results])  # noqa: E731
+    return Population(cat(0).astype(np.float32), cat(3).astype(np.float32), sex, split,
+                      np.asarray(results[0][7]), cat(1).astype(np.float32), cat(2).astype(np.float32),
+                      cat(4).astype(np.float32), np.asarray(results[0][8]), cat(5).astype(np.float32), int(seed),
+                      int(sum(r[6] for r in results)))
 
 
 def save_population(path: Path, pop: Population) -> None:
@@ -200,7 +262,7 @@ def save_population(path: Path, pop: Population) -> None:
              split=pop.split, measurement_names=pop.measurement_names,
              measurements_drawn=pop.measurements_drawn, measurements_achieved=pop.measurements_achieved,
              fat_factor=pop.fat_factor, thickness_names=pop.thickness_names,
-             thickness_drawn=pop.thickness_drawn, seed=np.int64(pop.seed),
+             thickness_drawn=pop.thickness_drawn, seed=np.int64(pop.seed), redrawn=np.int64(pop.redrawn),
              license=np.asarray(BODYPARTS3D_LICENSE), credit=np.asarray(BODYPARTS3D_CREDIT),
              note=np.asarray("synthetic reference population from one real skull (BodyParts3D) and "
                              "published statistics; not clinical data"))

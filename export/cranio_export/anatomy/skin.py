@@ -40,6 +40,8 @@ from .template import Template
 
 MIN_CLEARANCE_MM = 1.5
 MAX_PUSH_MM = 2.0
+WATCH_MM = 8.0
+TEMPLATE_WATCH_MM = 15.0
 RBF_SIGMA_MM = 12.0
 
 # table code -> (bony landmark base name, MediaPipe soft vertex or None = nearest after alignment)
@@ -118,6 +120,9 @@ def _local_frames(v: np.ndarray, f: np.ndarray, tri: np.ndarray, bary: np.ndarra
     """Orthonormal frames [N,3,3] (rows e1, e2, n) at barycentric points of triangles."""
     t = f[tri]
     n = (bary[:, :, None] * vn[t]).sum(1)
+    ln = np.linalg.norm(n, axis=1, keepdims=True)
+    tn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])      # fallback: triangle normal
+    n = np.where(ln > 1e-3, n, tn)
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     e = v[t[:, 1]] - v[t[:, 0]]
     e1 = e - (e * n).sum(1, keepdims=True) * n
@@ -171,7 +176,15 @@ class SkinModel:
         if len(set(soft.tolist())) != len(soft):
             raise ValueError("two table landmarks map to the same face vertex")
         face2 = _tps_warp(face1[soft], tgt - face1[soft], face1)
-        face2 = clear_of_bone(face2, self.faces, X, self.faces_skull, self.vt, exact_inside=True)
+        face2, _ = clear_of_bone(face2, self.faces, X, self.faces_skull, self.vt, exact_inside=True)
+        # bone that can come near the skin of any subject (the warps move it by a few mm): the
+        # per-subject clearing watches only these skull vertices; validate.py checks all of them
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(face2).query(X, distance_upper_bound=25.0)
+        cand = np.nonzero(np.isfinite(d))[0]
+        _, _, _, _, fsd = SurfaceQuery(face2, self.faces.astype(np.int64), k=6).closest(X[cand])
+        self.watch = cand[fsd > -TEMPLATE_WATCH_MM]
         # anchors
         _, _, tri, bary, sd = q.closest(face2)
         base = (bary[:, :, None] * X[self.faces_skull[tri]]).sum(1)
@@ -277,29 +290,52 @@ class SkinModel:
         face[:, 1] -= 0.8 * own[5] * self.w_lower_lip * self.w_lips
         face[:, 1] += 0.7 * own[6] * self.w_upper_lid
         q = SurfaceQuery(skull, f, vt=self.vt, vn=vn)
-        face = push_out(face, q)
-        cleared = clear_of_bone(face, self.faces, skull, f, self.vt)
-        if not np.array_equal(cleared, face):      # pushing skin out never moves it into bone,
-            face = push_out(cleared, q)            # but check once more
+        watch = None
+        for _ in range(4):                  # alternate until neither step moves anything
+            pushed = push_out(face, q)
+            cleared, watch = clear_of_bone(pushed, self.faces, skull, f, self.vt, watch=watch,
+                                           candidates=self.watch)
+            done = np.array_equal(pushed, face) and np.array_equal(cleared, pushed)
+            face = cleared
+            if done:
+                break
         return face
 
 
 def push_out(face: np.ndarray, q: SurfaceQuery, clearance: float = MIN_CLEARANCE_MM, rounds: int = 3) -> np.ndarray:
-    """Move face vertices closer than `clearance` to the skull (or inside it) out along the normal."""
+    """Move face vertices closer than `clearance` to the skull (or inside it) out along the normal
+    (returns the same array object when nothing had to move)."""
     faces = q.f
+    moved = False
     for _ in range(rounds):
         c, _, tri, bary, sd = q.closest(face)
         bad = sd < clearance
         if not bad.any():
             break
         n = (bary[bad, :, None] * q.vn[faces[tri[bad]]]).sum(1)
-        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        ln = np.linalg.norm(n, axis=1, keepdims=True)
+        # at a thin plate's edge the vertex normals of both sides cancel: go forward instead
+        n = np.where(ln > 1e-3, n / np.maximum(ln, 1e-12), np.array([0.0, 0.0, 1.0]))
+        if not moved:
+            face, moved = face.copy(), True
         face[bad] = c[bad] + clearance * n
+    else:
+        # still too close after `rounds` (e.g. between a tooth root and the maxilla, the normals
+        # disagree): march those vertices forward until they clear
+        _, _, _, _, sd = q.closest(face)
+        bad = np.nonzero(sd < clearance)[0]
+        for _ in range(40):
+            if len(bad) == 0:
+                break
+            face[bad, 2] += 0.5
+            _, _, _, _, sd = q.closest(face[bad])
+            bad = bad[sd < clearance]
     return face
 
 
 def clear_of_bone(face: np.ndarray, ftri: np.ndarray, skull: np.ndarray, sfaces: np.ndarray, vt: np.ndarray,
-                  clearance: float = MIN_CLEARANCE_MM, rounds: int = 8, exact_inside: bool = False) -> np.ndarray:
+                  clearance: float = MIN_CLEARANCE_MM, rounds: int = 8, exact_inside: bool = False,
+                  watch: np.ndarray | None = None, candidates: np.ndarray | None = None):
     """Move skin outward until no bone lies outside it and no skin vertex is inside the bone.
 
     (1) exact_inside: face vertices inside the closed skull shells (ray parity, trimesh) march out
@@ -334,14 +370,21 @@ def clear_of_bone(face: np.ndarray, ftri: np.ndarray, skull: np.ndarray, sfaces:
         face = push_out(face, q, clearance)
     from scipy.spatial import cKDTree
 
+    if watch is None:
+        # only bone within 20 mm of a skin vertex can pierce the skin (face edges are < 15 mm),
+        # and skin only ever moves outward here, so bone more than WATCH_MM behind it stays behind
+        cand = np.arange(len(skull)) if candidates is None else np.asarray(candidates)
+        d, _ = cKDTree(face).query(skull[cand], distance_upper_bound=20.0)
+        cand = cand[np.isfinite(d)]
+        if len(cand):
+            _, _, tri, bary, fsd = SurfaceQuery(face, ftri, k=6, vt=fvt).closest(skull[cand])
+            cand = cand[fsd > -WATCH_MM]
+        watch = cand
     for _ in range(rounds):
-        # only bone within 20 mm of a skin vertex can pierce the skin (face edges are < 15 mm)
-        d, _ = cKDTree(face).query(skull, distance_upper_bound=20.0)
-        cand = np.nonzero(np.isfinite(d))[0]
-        if len(cand) == 0:
+        if len(watch) == 0:
             break
         fq = SurfaceQuery(face, ftri, k=6, vt=fvt)
-        _, _, tri, bary, fsd = fq.closest(skull[cand])
+        _, _, tri, bary, fsd = fq.closest(skull[watch])
         out = (fsd > 0) & covered(bary, fsd, ftri[tri], fb)
         if not out.any():
             break
@@ -355,7 +398,7 @@ def clear_of_bone(face: np.ndarray, ftri: np.ndarray, skull: np.ndarray, sfaces:
         for k in range(3):
             np.maximum.at(push, ftri[tri[out], k], fsd[out] + clearance)
         face += np.minimum(push, MAX_PUSH_MM)[:, None] * fn     # capped: several small rounds
-    return face
+    return face, watch
 
 
 COVER_DEPTH_MM = 15.0

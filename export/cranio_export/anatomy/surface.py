@@ -102,18 +102,21 @@ class SurfaceQuery:
         The sign is positive outside (along the interpolated vertex normal at the closest point).
         """
         p = np.asarray(p, np.float64)
+        n = len(p)
         _, nn = self.tree.query(p, k=self.k)
-        cand = self.vt[nn].reshape(len(p), -1)                      # [N, k*m]
-        valid = cand >= 0
-        cs = np.where(valid, cand, 0)
-        tri = self.f[cs]                                             # [N, C, 3]
-        q, bary = closest_on_triangles(p[:, None], self.v[tri[..., 0]], self.v[tri[..., 1]], self.v[tri[..., 2]])
-        d = np.linalg.norm(q - p[:, None], axis=-1)
-        d = np.where(valid, d, np.inf)
-        j = np.argmin(d, axis=1)
-        r = np.arange(len(p))
-        qb, bb, tb = q[r, j], bary[r, j], cs[r, j]
-        n = (bb[:, :, None] * self.vn[self.f[tb]]).sum(1)
-        sign = np.sign(((p - qb) * n).sum(-1))
-        dist = d[r, j]
+        # flat (query, triangle) candidate pairs, padding dropped (duplicates are harmless)
+        cand = self.vt[nn].reshape(n, -1)
+        qi = np.repeat(np.arange(n), cand.shape[1])
+        ti = cand.ravel()
+        ok = ti >= 0
+        qi, ti = qi[ok], ti[ok]
+        tri = self.f[ti]
+        q, bary = closest_on_triangles(p[qi], self.v[tri[:, 0]], self.v[tri[:, 1]], self.v[tri[:, 2]])
+        d = np.linalg.norm(q - p[qi], axis=1)
+        # per query: the candidate with the smallest distance
+        order = np.lexsort((d, qi))
+        first = order[np.concatenate([[0], np.nonzero(np.diff(qi[order]))[0] + 1])]
+        qb, bb, tb, dist = q[first], bary[first], ti[first], d[first]
+        nrm = (bb[:, :, None] * self.vn[self.f[tb]]).sum(1)
+        sign = np.sign(((p - qb) * nrm).sum(-1))
         return qb, dist, tb, bb, sign * dist

@@ -92,7 +92,14 @@ def self_intersecting_pairs(v: np.ndarray, f: np.ndarray, groups: np.ndarray | N
     tri = v[f]
     cen = tri.mean(1)
     rad = np.linalg.norm(tri - cen[:, None], axis=-1).max(1)
-    pairs = cKDTree(cen).query_pairs(2 * rad.max(), output_type="ndarray")
+    tree = cKDTree(cen)
+    r = float(np.percentile(rad, 99.0))
+    pairs = [tree.query_pairs(2 * r, output_type="ndarray")]
+    for b in np.nonzero(rad > r)[0]:          # the few large triangles: their own radius
+        nb = np.asarray(tree.query_ball_point(cen[b], rad[b] + rad.max()), np.int64)
+        nb = nb[nb != b]
+        pairs.append(np.stack([np.minimum(nb, b), np.maximum(nb, b)], 1))
+    pairs = np.unique(np.concatenate(pairs), axis=0)
     if len(pairs) == 0:
         return 0
     i, j = pairs[:, 0], pairs[:, 1]
@@ -245,7 +252,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/anatomy_validation.md"))
     ap.add_argument("--pca-out", type=Path, default=Path("benchmarks/results/skull_pca.md"))
     ap.add_argument("--renders", type=Path, default=Path("docs/renders"))
-    ap.add_argument("--selfint-subjects", type=int, default=100)
+    ap.add_argument("--selfint-subjects", type=int, default=100, help="faces checked for self-intersection")
+    ap.add_argument("--skull-selfint-subjects", type=int, default=5, help="skulls checked (about a minute each)")
     ap.add_argument("--penetration-subjects", type=int, default=0, help="0 = all")
     a = ap.parse_args(argv)
     tpl = load_template(a.build / "template.npz")
@@ -277,15 +285,19 @@ def main(argv=None) -> int:
     f = tpl.faces.astype(np.int64)
     groups = tpl.parts[f[:, 0]]
     base = self_intersecting_pairs(tpl.vertices, f, groups)
-    sk_new = sum(self_intersecting_pairs(pop["skull_vertices"][s], f, groups) > base for s in sel)
+    sk_sel = sel[:max(0, a.skull_selfint_subjects)]
+    sk_counts = [self_intersecting_pairs(pop["skull_vertices"][s], f, groups) for s in sk_sel]
+    sk_new = sum(c > base for c in sk_counts)
     fc_any = sum(self_intersecting_pairs(pop["face_vertices"][s], ftri.astype(np.int64)) > 0 for s in sel)
     tvn = vertex_normals(tpl.vertices.astype(np.float64), f)
     flips = []
     for s in sel:
         vn = vertex_normals(pop["skull_vertices"][s].astype(np.float64), f)
         flips.append(float(((vn * tvn).sum(1) < 0).mean()))
-    out += [f"- skull self-intersection: template has {base} intersecting triangle pairs within parts; "
-            f"{sk_new} of {len(sel)} checked subjects have more ({100 * sk_new / len(sel):.1f} %)",
+    out += [f"- skull self-intersection: the template itself has {base} intersecting triangle pairs within "
+            f"parts (thin plates - orbital walls, ethmoid, conchae, palate - are thinner than the 5.8 mm "
+            f"remeshing edge, so the two sides' triangles cross); {sk_new} of {len(sk_sel)} checked subjects "
+            f"have more than the template (counts: {sk_counts})",
             f"- face self-intersection: {fc_any} of {len(sel)} checked subjects ({100 * fc_any / len(sel):.1f} %)",
             f"- skull vertex normals flipped against the template (fold check): max share "
             f"{100 * max(flips):.3f} % of vertices"]
