@@ -155,7 +155,7 @@ def main(argv=None) -> int:
               "5 % get 2-20 % of points dropped (NaN). z / x scale ratio 0.9-1.05 (0.93-1.0 measured on the "
               "fixture photos by fitting).",
               ("- **Why the closed form loses**" if ev.get("method") == "learned" else
-               "- **Where the closed form is limited**") + ": a weak-perspective model cannot represent the perspective "
+               "- **Where the closed form is limited**") + ": probable cause, not isolated: a weak-perspective model cannot represent the perspective "
               "foreshortening of a phone camera at 25-150 cm (the face's depth is 10-40 % of the distance), so "
               "it explains that distortion with shape and expression; the learned fit has seen the camera "
               "statistics and undoes it. The flip side shows in the landmark residual: the learned fit returns "
