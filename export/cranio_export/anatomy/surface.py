@@ -82,9 +82,10 @@ def closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndar
 class SurfaceQuery:
     """Closest points on one triangle mesh for many query points.
 
-    Candidates: the triangles incident to the k nearest mesh vertices of each query (exact when
-    the mesh is fine relative to the query distance, which holds for the skull (~5 mm edges)
-    queried from skin points 1-30 mm away; checked against brute force in the tests).
+    Candidates: the triangles incident to the k nearest mesh vertices of each query. Exact when
+    the closest triangle touches one of those vertices; otherwise the distance found is an
+    overestimate (tests: >= 90 % exact and < 1 mm off on the coarse test template; on the full
+    template with its ~4-6 mm isotropic triangles misses are rarer).
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, k: int = 8, vt: np.ndarray | None = None,

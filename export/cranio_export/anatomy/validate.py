@@ -284,8 +284,8 @@ def main(argv=None) -> int:
     sel = rng.choice(S, size=min(S, a.selfint_subjects), replace=False)
     f = tpl.faces.astype(np.int64)
     groups = tpl.parts[f[:, 0]]
-    base = self_intersecting_pairs(tpl.vertices, f, groups)
     sk_sel = sel[:max(0, a.skull_selfint_subjects)]
+    base = self_intersecting_pairs(tpl.vertices, f, groups) if len(sk_sel) else -1
     sk_counts = [self_intersecting_pairs(pop["skull_vertices"][s], f, groups) for s in sk_sel]
     sk_new = sum(c > base for c in sk_counts)
     fc_any = sum(self_intersecting_pairs(pop["face_vertices"][s], ftri.astype(np.int64)) > 0 for s in sel)
