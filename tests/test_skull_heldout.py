@@ -1,0 +1,67 @@
+"""The committed skull regressor must keep beating the mean skull and ridge on held-out subjects.
+
+Uses only committed files: export/checkpoints/skull_*.safetensors, the default bundle's ONNX models,
+and tests/data/skull_heldout_small.npz (the first 40 test-split subjects: face shape coefficients,
+sex, their true skull PCA coefficients and the ridge baseline's prediction, written by
+cranio_export.skull.train).
+"""
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from cranio_export.skull.train import DECODER_CKPT, REGRESSOR_CKPT, decoder_from_arrays, load_decoder_arrays, load_regressor
+
+torch.set_num_threads(1)
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT = REPO / "sdk" / "cranio" / "models" / "default"
+CKPT = REPO / "export" / "checkpoints"
+
+
+@pytest.fixture(scope="module")
+def heldout():
+    with np.load(REPO / "tests" / "data" / "skull_heldout_small.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+def _sess(name):
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    return ort.InferenceSession(str(DEFAULT / f"{name}.onnx"), so, providers=["CPUExecutionProvider"])
+
+
+def _rms_mm(pred_vertices, true_vertices):
+    return float(np.sqrt(((pred_vertices - true_vertices) ** 2).sum(-1).mean()))
+
+
+def test_bundle_regressor_beats_mean_skull_and_ridge_in_mm(heldout):
+    n = len(heldout["shape"])
+    reg, dec = _sess("skull_regressor"), _sess("skull_decoder")
+    jaw = np.zeros((n, 1), np.float32)
+    pred = reg.run(None, {"shape": heldout["shape"], "sex": heldout["sex"].reshape(-1, 1)})[0]
+    decode = lambda c: dec.run(None, {"skull_coeffs": c.astype(np.float32), "jaw": jaw})[0].astype(np.float64)  # noqa: E731
+    true_v = decode(heldout["skull_coeffs"])
+    err = {"mlp": _rms_mm(decode(pred), true_v), "mean": _rms_mm(decode(np.zeros_like(pred)), true_v),
+           "ridge": _rms_mm(decode(heldout["ridge_coeffs"]), true_v)}
+    assert err["mlp"] < 0.8 * err["mean"], err
+    assert err["mlp"] < err["ridge"], err
+    # Unknown sex still beats the mean skull.
+    unk = reg.run(None, {"shape": heldout["shape"], "sex": np.full((n, 1), 0.5, np.float32)})[0]
+    assert _rms_mm(decode(unk), true_v) < err["mean"]
+
+
+def test_committed_checkpoints_match_bundle_models_torch_vs_onnx(heldout):
+    reg = load_regressor(CKPT / REGRESSOR_CKPT)
+    dec = decoder_from_arrays(load_decoder_arrays(CKPT / DECODER_CKPT))
+    s, x = heldout["shape"][:7], heldout["sex"][:7].reshape(-1, 1)
+    with torch.no_grad():
+        c_t = reg(torch.from_numpy(s), torch.from_numpy(x)).numpy()
+    c_o = _sess("skull_regressor").run(None, {"shape": s, "sex": x})[0]
+    assert np.abs(c_t - c_o).max() <= 1e-5
+    jaw = np.linspace(0, 0.4, 7, dtype=np.float32).reshape(-1, 1)
+    with torch.no_grad():
+        v_t = dec(torch.from_numpy(c_o), torch.from_numpy(jaw)).numpy()
+    v_o = _sess("skull_decoder").run(None, {"skull_coeffs": c_o, "jaw": jaw})[0]
+    assert v_o.shape == v_t.shape and np.abs(v_t - v_o).max() <= 1e-5
