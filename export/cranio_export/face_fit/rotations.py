@@ -9,27 +9,8 @@ from __future__ import annotations
 
 import torch
 
-
-def skew(v: torch.Tensor) -> torch.Tensor:
-    """[..., 3] -> [..., 3, 3] cross-product matrix."""
-    x, y, z = v.unbind(-1)
-    o = torch.zeros_like(x)
-    return torch.stack([torch.stack([o, -z, y], -1),
-                        torch.stack([z, o, -x], -1),
-                        torch.stack([-y, x, o], -1)], -2)
-
-
-def axis_angle_to_matrix(aa: torch.Tensor) -> torch.Tensor:
-    """Rodrigues' formula, [..., 3] rad -> [..., 3, 3]; exact limit at angle 0."""
-    theta2 = (aa * aa).sum(-1, keepdim=True)
-    small = theta2 < 1e-12
-    theta2s = torch.where(small, torch.ones_like(theta2), theta2)
-    theta = torch.sqrt(theta2s)
-    a = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(theta) / theta)
-    b = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / theta2s)
-    k = skew(aa)
-    eye = torch.eye(3, dtype=aa.dtype, device=aa.device).expand(k.shape)
-    return eye + a[..., None] * k + b[..., None] * (k @ k)
+# One Rodrigues map for the whole export side: the face model's (contract math, exact near angle 0).
+from ..anatomy.face_model import axis_angle_to_matrix, skew  # noqa: F401  (re-exported)
 
 
 def matrix_to_quaternion(r: torch.Tensor) -> torch.Tensor:
