@@ -72,6 +72,16 @@ def _fail(where: str, problem: str) -> BundleError:
     return BundleError(f"{where}: {problem}")
 
 
+def _entry_file(where: str, spec: Any, fields: str, files: Dict[str, "FileEntry"]) -> str:
+    """A models./arrays. entry's file: the entry is an object and its file is listed (checksummed)."""
+    if not isinstance(spec, dict):
+        raise _fail(where, f"must be an object {fields}")
+    rel = _check_rel_path(where + ".file", spec.get("file"))
+    if rel not in files:
+        raise _fail(where, f"file {rel!r} is not listed in 'files' (so it is not checksummed)")
+    return rel
+
+
 def _check_rel_path(where: str, p: Any) -> str:
     """Manifest paths are relative POSIX paths without '..', absolute parts, drive letters or backslashes."""
     if not isinstance(p, str) or not p:
@@ -318,11 +328,7 @@ class Bundle:
         blobs: Dict[str, bytes] = {}
         for key, spec in m["models"].items():
             w = f"{MANIFEST} models.{key}"
-            if not isinstance(spec, dict):
-                raise _fail(w, "must be an object {file, inputs, outputs}")
-            rel = _check_rel_path(w + ".file", spec.get("file"))
-            if rel not in files:
-                raise _fail(w, f"file {rel!r} is not listed in 'files' (so it is not checksummed)")
+            rel = _entry_file(w, spec, "{file, inputs, outputs}", files)
             models[key] = ModelSpec(key, rel, _tensor_specs(w + ".inputs", spec.get("inputs")),
                                     _tensor_specs(w + ".outputs", spec.get("outputs")))
             blobs[key] = data[rel]
@@ -334,11 +340,7 @@ class Bundle:
         arrays: Dict[str, np.ndarray] = {}
         for key, spec in m["arrays"].items():
             w = f"{MANIFEST} arrays.{key}"
-            if not isinstance(spec, dict):
-                raise _fail(w, "must be an object {file, dtype, shape}")
-            rel = _check_rel_path(w + ".file", spec.get("file"))
-            if rel not in files:
-                raise _fail(w, f"file {rel!r} is not listed in 'files' (so it is not checksummed)")
+            rel = _entry_file(w, spec, "{file, dtype, shape}", files)
             dtype, shape = spec.get("dtype"), spec.get("shape")
             if dtype not in DTYPES:
                 raise _fail(rel, f"dtype {dtype!r} is not one of {sorted(DTYPES)}")

@@ -11,7 +11,8 @@ from .errors import BundleError
 
 #: image models whose large activations benefit from ORT's buffer reuse; the other models move
 #: N x 468 x 3-sized tensors, where reuse saves nothing, and ORT's reuse planner is superlinear in the
-#: node count: the closed-form face_fit graph (8343 nodes) took 22-40 s to open with it, 2.6 s without.
+#: node count: the default bundle's learned face_fit opens in 942 ms with it, 210 ms without (the
+#: closed-form graph, 8343 nodes: 22-40 s vs 2.6 s).
 _REUSE_BUFFERS = {"detector", "detector_full", "landmarker"}
 
 
