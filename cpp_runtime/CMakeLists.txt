@@ -95,6 +95,28 @@ if(CRANIO_BUILD_CLI OR CRANIO_BUILD_FUZZERS)
   target_compile_options(cranio_image_io PRIVATE ${CRANIO_FLAGS})
 endif()
 if(CRANIO_BUILD_CLI)
+  # --overlay draws with OpenCV core + imgproc (as the Python runtime's overlay.py). Linked into the CLI
+  # only: libcranio stays free of OpenCV. Debian: libopencv-imgproc-dev (no CMake package without
+  # libopencv-dev, so the headers and libraries are found directly when OpenCVConfig.cmake is absent).
+  find_package(OpenCV QUIET COMPONENTS core imgproc)
+  if(OpenCV_FOUND)
+    set(CRANIO_OPENCV_LIBS opencv_core opencv_imgproc)
+    set(CRANIO_OPENCV_INCLUDE ${OpenCV_INCLUDE_DIRS})
+  else()
+    find_path(CRANIO_OPENCV_INCLUDE opencv2/imgproc.hpp PATH_SUFFIXES opencv4)
+    find_library(CRANIO_OPENCV_CORE opencv_core)
+    find_library(CRANIO_OPENCV_IMGPROC opencv_imgproc)
+    if(NOT CRANIO_OPENCV_INCLUDE OR NOT CRANIO_OPENCV_CORE OR NOT CRANIO_OPENCV_IMGPROC)
+      message(FATAL_ERROR "cranio-cli needs OpenCV core + imgproc for --overlay (Debian: libopencv-imgproc-dev; "
+                          "scripts/install_cpp_deps.sh), or configure with -DCRANIO_BUILD_CLI=OFF")
+    endif()
+    set(CRANIO_OPENCV_LIBS ${CRANIO_OPENCV_IMGPROC} ${CRANIO_OPENCV_CORE})
+  endif()
+  add_library(cranio_overlay STATIC tools/overlay.cc)
+  target_include_directories(cranio_overlay PUBLIC tools include)
+  target_include_directories(cranio_overlay SYSTEM PRIVATE ${CRANIO_OPENCV_INCLUDE})
+  target_link_libraries(cranio_overlay PUBLIC ${CRANIO_OPENCV_LIBS})
+  target_compile_options(cranio_overlay PRIVATE ${CRANIO_FLAGS})
   add_executable(cranio-cli tools/cranio_cli.cc)
   target_include_directories(cranio-cli PRIVATE src)  # header-only pyjson.h
   # Defaults when neither --bundle nor $CRANIO_BUNDLE is given: the repo's embedded bundle and sample photo.
@@ -103,7 +125,7 @@ if(CRANIO_BUILD_CLI)
   set(CRANIO_SAMPLE_IMAGE "${_repo}/sdk/cranio/samples/astronaut_640x480.jpg" CACHE FILEPATH "cranio-cli bench's default photo")
   target_compile_definitions(cranio-cli PRIVATE CRANIO_DEFAULT_BUNDLE="${CRANIO_DEFAULT_BUNDLE}"
                                                 CRANIO_SAMPLE_IMAGE="${CRANIO_SAMPLE_IMAGE}")
-  target_link_libraries(cranio-cli PRIVATE cranio cranio_image_io nlohmann_json::nlohmann_json)
+  target_link_libraries(cranio-cli PRIVATE cranio cranio_image_io cranio_overlay nlohmann_json::nlohmann_json)
   target_compile_options(cranio-cli PRIVATE ${CRANIO_FLAGS})
   set_target_properties(cranio-cli PROPERTIES BUILD_RPATH "$<TARGET_FILE_DIR:cranio>;${ONNXRUNTIME_ROOT}/lib"
                                               INSTALL_RPATH "$ORIGIN/../${CMAKE_INSTALL_LIBDIR}")

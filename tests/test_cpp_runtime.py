@@ -209,3 +209,61 @@ def test_bench_reports_every_stage(built, tmp_path):
     assert set(d["stages_ms"]) == {"prepare", "detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder"}
     assert d["image"]["faces"] == 1 and d["machine"]["onnxruntime"] == "1.29.0"
     assert all(v["p50"] >= 0 for v in d["stages_ms"].values())
+
+
+def _png_pixels(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    assert img is not None and img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3, path
+    return img
+
+
+@pytest.mark.parametrize("mode", ["fill", "wireframe"])
+@pytest.mark.parametrize("bundle", _bundles())
+def test_cli_overlay_matches_python(bundle, mode, images, tmp_path):
+    """`--overlay --overlay-mode MODE`: cranio-cli draws with Debian's OpenCV 4.6 (core + imgproc, linked into
+    the CLI only) and the Python CLI with its pip OpenCV 5.x; both get the same integer coordinates and
+    colours (projection in double as Pose.project, float32 shading as numpy), and the PNGs decode to the
+    same pixels, bit for bit, on every fixture (RGB, gray, 16-bit, RGBA, the 2100 px image that takes the
+    x2 downscale path). The PNG files themselves are not compared: zlib/libpng settings differ."""
+    b = _bundle(bundle)
+    args = ["predict", images, "--bundle", b, "--overlay", "--overlay-mode", mode, "--all-faces", "--json", "-q"]
+    py = run_py([*args, "-o", tmp_path / "py"], cwd=tmp_path)
+    cpp = run_cpp([*args, "-o", tmp_path / "cpp"], cwd=tmp_path)
+    assert py.returncode == cpp.returncode, (py.stderr, cpp.stderr)
+    assert py.returncode in (0, 3), py.stderr
+    assert files_under(tmp_path / "py") == files_under(tmp_path / "cpp")
+    overlays = [rel for rel in files_under(tmp_path / "py") if rel.endswith(".overlay.png")]
+    assert len(overlays) == len([p for p in images.iterdir() if p.suffix == ".png"])
+    for rel in files_under(tmp_path / "py"):
+        a, c = tmp_path / "py" / rel, tmp_path / "cpp" / rel
+        if rel.endswith(".overlay.png"):
+            pa, pc = _png_pixels(a), _png_pixels(c)
+            assert pa.shape == pc.shape, rel
+            diff = np.abs(pa.astype(int) - pc.astype(int)).max(axis=2)
+            assert (diff > 0).sum() == 0, f"{rel}: {(diff > 0).sum()} pixels differ (max {diff.max()})"
+        else:
+            assert a.read_bytes() == c.read_bytes(), f"{rel} differs between the Python and C++ CLIs"
+    assert py.stdout.splitlines() == cpp.stdout.splitlines()
+    docs = [json.loads(line) for line in cpp.stdout.splitlines()]
+    assert all(d["outputs"]["overlay"] == Path(d["input"]).stem + ".overlay.png" for d in docs)
+    # the overlay really draws: a photo with a face differs from its input where the skull projects
+    with_face = [d for d in docs if d["faces"]]
+    assert with_face
+    src = cv2.imread(with_face[0]["input"], cv2.IMREAD_COLOR)
+    drawn = _png_pixels(tmp_path / "cpp" / with_face[0]["outputs"]["overlay"])
+    assert src.shape == drawn.shape
+    assert (np.abs(drawn.astype(int) - src).max(axis=2) > 0).mean() > 0.002, with_face[0]["input"]
+
+
+def test_cli_overlay_name_collision_and_usage(built, tmp_path):
+    b = fixture_bundle()
+    face = tmp_path / "face.png"
+    cv2.imwrite(str(face), np.full((60, 80, 3), 120, np.uint8))
+    (tmp_path / "face.overlay.png").write_bytes(face.read_bytes())  # an input named like face.png's overlay
+    for runner in (run_py, run_cpp):
+        r = runner(["predict", face, tmp_path / "face.overlay.png", "-o", tmp_path, "--bundle", b, "--overlay", "-q"],
+                   cwd=tmp_path)
+        assert r.returncode == 2 and "would overwrite an input" in r.stderr, r.stderr
+        r = runner(["predict", face, "-o", tmp_path / "o", "--bundle", b, "--overlay-mode", "solid"], cwd=tmp_path)
+        assert r.returncode == 2 and "invalid choice" in r.stderr, r.stderr
+    assert (tmp_path / "face.overlay.png").read_bytes() == face.read_bytes()

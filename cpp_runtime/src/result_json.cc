@@ -44,12 +44,18 @@ Json FaceDict(const Face& f) {
 
 std::string ResultJson(const std::string& input, int width, int height, const BundleInfo& bundle,
                        const std::vector<Face>& faces, const std::vector<FaceOutputs>& outputs, int indent) {
+  return ResultJson(ResultInput{input, "image", width, height, ""}, bundle, faces, outputs, indent);
+}
+
+std::string ResultJson(const ResultInput& in, const BundleInfo& bundle, const std::vector<Face>& faces,
+                       const std::vector<FaceOutputs>& outputs, int indent) {
+  const std::string& input = in.name;
   Json d = Json::object();
   d["schema"] = "cranio.result";
   d["schema_version"] = 1;
   d["input"] = input;
-  d["input_type"] = "image";
-  d["image_size"] = Json::array({width, height});
+  d["input_type"] = in.type;
+  if (in.type == "image") d["image_size"] = Json::array({in.width, in.height});
   d["bundle"] = Json::object({{"name", bundle.name}, {"version", bundle.version}});
   Json fl = Json::array();
   for (std::size_t i = 0; i < faces.size(); ++i) {
@@ -67,6 +73,7 @@ std::string ResultJson(const std::string& input, int width, int height, const Bu
     fl.push_back(fd);
   }
   d["faces"] = fl;
+  if (!in.overlay.empty()) d["outputs"] = Json::object({{"overlay", in.overlay}});
   try {
     return pyjson::Dumps(d, indent);
   } catch (const std::invalid_argument& e) {  // NaN/inf: a bug upstream, never invalid JSON

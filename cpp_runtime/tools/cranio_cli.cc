@@ -1,8 +1,8 @@
 // cranio-cli: predict | info | bench, with the flags, output files, JSON and exit codes of the Python
 // CLI (sdk/cranio/cli.py). Exit codes of predict: 0 every input gave a face; 3 some input had no face;
 // 4 some input could not be read (precedence over 3); 2 usage or configuration error. info/bench: 0 or 2.
-// Not supported here: --overlay (usage error 2) and face-scan inputs (.obj/.ply/.stl are reported as
-// unreadable, exit 4).
+// --overlay writes OUTDIR/<name>.overlay.png for image inputs (tools/overlay.cc, OpenCV, CLI-side only).
+// Not supported here yet: face-scan inputs (.obj/.ply/.stl are reported as unreadable, exit 4).
 #include <sys/resource.h>
 #include <sys/stat.h>
 #include <sys/utsname.h>
@@ -26,6 +26,7 @@
 
 #include "cranio/cranio.h"
 #include "image_io.h"
+#include "overlay.h"
 #include "pyjson.h"
 
 #ifndef CRANIO_DEFAULT_BUNDLE
@@ -50,8 +51,8 @@ struct UsageError : std::runtime_error {
 const char* kUsage =
     "usage: cranio-cli [--version] {predict,info,bench} ...\n"
     "  predict IMAGE_OR_DIR... -o OUTDIR [--format {obj,ply,stl,glb}] [--parts] [--all-faces | --max-faces N]\n"
-    "          [--bundle PATH] [--threads N] [--full-range] [--sex {male,female}] [--score-threshold S]\n"
-    "          [--presence-threshold P] [--json] [-q]\n"
+    "          [--overlay] [--overlay-mode {fill,wireframe}] [--bundle PATH] [--threads N] [--full-range]\n"
+    "          [--sex {male,female}] [--score-threshold S] [--presence-threshold P] [--json] [-q]\n"
     "  info    [--bundle PATH] [--json]\n"
     "  bench   [--image PATH] [--runs N] [--warmup N] [--full-range] [--bundle PATH] [--threads N] [--json]\n"
     "The bundle defaults to $CRANIO_BUNDLE, else the one this build was configured with.\n";
@@ -291,8 +292,11 @@ int Predict(int argc, char** argv) {
   if (a.positional.empty()) throw UsageError("the following arguments are required: IMAGE_OR_DIR");
   if (!a.values.count("-o")) throw UsageError("the following arguments are required: -o/--output");
   std::string ext = a.values.count("--format") ? Choice("--format", a.values["--format"], {"obj", "ply", "stl", "glb"}) : "obj";
-  if (a.flags.count("--overlay")) throw UsageError("--overlay is not supported by cranio-cli (use the Python CLI)");
-  if (a.values.count("--overlay-mode")) Choice("--overlay-mode", a.values["--overlay-mode"], {"fill", "wireframe"});
+  const bool overlay = a.flags.count("--overlay") > 0;
+  const cranio_cli::OverlayMode overlay_mode =
+      (a.values.count("--overlay-mode") ? Choice("--overlay-mode", a.values["--overlay-mode"], {"fill", "wireframe"}) : "fill") == "fill"
+          ? cranio_cli::OverlayMode::kFill
+          : cranio_cli::OverlayMode::kWireframe;
   if (a.flags.count("--all-faces") && a.values.count("--max-faces"))
     throw UsageError("argument --max-faces: not allowed with argument --all-faces");
   cranio::PredictorConfig cfg;
@@ -398,9 +402,16 @@ int Predict(int argc, char** argv) {
         }
         outputs.push_back(rec);
       }
+      cranio::ResultInput doc_in{f, "image", img.width, img.height, ""};
+      if (overlay) {  // the photo as the Python runtime loads it (RGB8, full size), skulls drawn over it
+        cranio::PreparedImage rgb = cranio::PrepareImage(img.View(), INT_MAX);
+        std::vector<uint8_t> drawn = cranio_cli::RenderOverlay(rgb.data, rgb.width, rgb.height, faces, overlay_mode);
+        doc_in.overlay = name + ".overlay.png";
+        WriteAtomic(target(doc_in.overlay), cranio_io::EncodePngRGB8(drawn.data(), rgb.width, rgb.height));
+      }
       const auto& info = predictor->bundle_info();
-      WriteAtomic(target(name + ".json"), cranio::ResultJson(f, img.width, img.height, info, faces, outputs, 1) + "\n");
-      if (json_out) std::printf("%s\n", cranio::ResultJson(f, img.width, img.height, info, faces, outputs, -1).c_str()), std::fflush(stdout);
+      WriteAtomic(target(name + ".json"), cranio::ResultJson(doc_in, info, faces, outputs, 1) + "\n");
+      if (json_out) std::printf("%s\n", cranio::ResultJson(doc_in, info, faces, outputs, -1).c_str()), std::fflush(stdout);
       nf = faces.size();
     } catch (const std::exception& e) {  // bad file, or a model failing on it: report and keep going
       ++n_unreadable;

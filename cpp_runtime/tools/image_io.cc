@@ -244,6 +244,39 @@ DecodedImage DecodeImage(const uint8_t* data, std::size_t size, const std::strin
                    : "not an image file (format not recognised)");
 }
 
+namespace {
+void PngWrite(png_structp png, png_bytep data, png_size_t n) {
+  static_cast<std::string*>(png_get_io_ptr(png))->append(reinterpret_cast<const char*>(data), n);
+}
+void PngFlush(png_structp) {}
+void PngWriteError(png_structp png, png_const_charp) { png_longjmp(png, 1); }
+}  // namespace
+
+std::string EncodePngRGB8(const uint8_t* rgb, int width, int height) {
+  if (width <= 0 || height <= 0) throw std::runtime_error("PNG encoding: image has no pixels");
+  std::string out;
+  png_structp png = png_create_write_struct(PNG_LIBPNG_VER_STRING, nullptr, PngWriteError, PngWarning);
+  if (!png) throw std::runtime_error("PNG encoding failed (out of memory)");
+  png_infop info = png_create_info_struct(png);
+  if (!info) {
+    png_destroy_write_struct(&png, nullptr);
+    throw std::runtime_error("PNG encoding failed (out of memory)");
+  }
+  std::vector<png_bytep> rows(static_cast<std::size_t>(height));
+  if (setjmp(png_jmpbuf(png))) {
+    png_destroy_write_struct(&png, &info);
+    throw std::runtime_error("PNG encoding failed");
+  }
+  png_set_write_fn(png, &out, PngWrite, PngFlush);
+  png_set_IHDR(png, info, png_uint_32(width), png_uint_32(height), 8, PNG_COLOR_TYPE_RGB, PNG_INTERLACE_NONE,
+               PNG_COMPRESSION_TYPE_DEFAULT, PNG_FILTER_TYPE_DEFAULT);
+  for (int y = 0; y < height; ++y) rows[std::size_t(y)] = const_cast<png_bytep>(rgb + std::size_t(y) * std::size_t(width) * 3);
+  png_set_rows(png, info, rows.data());
+  png_write_png(png, info, PNG_TRANSFORM_IDENTITY, nullptr);
+  png_destroy_write_struct(&png, &info);
+  return out;
+}
+
 DecodedImage ReadImageFile(const std::string& path) {
   struct stat st;
   if (stat(path.c_str(), &st) != 0) Fail(path, "file not found");

@@ -1,4 +1,5 @@
-// Image file decoding for cranio-cli and the examples (the library itself takes decoded buffers).
+// Image file decoding (and PNG encoding for --overlay) for cranio-cli and the examples (the library itself
+// takes decoded buffers).
 // PNG (libpng) and JPEG (libjpeg-turbo), decoded the way the Python runtime's OpenCV call
 // (IMREAD_ANYCOLOR | IMREAD_ANYDEPTH) does: gray stays gray, 16-bit stays 16-bit, alpha is stripped
 // without blending, palettes are expanded, EXIF orientation is applied. Bounded memory: the header's
@@ -31,6 +32,10 @@ class ImageReadError : public std::runtime_error {
 // `name` prefixes error messages ("photo.png: truncated PNG ...").
 DecodedImage DecodeImage(const uint8_t* data, std::size_t size, const std::string& name);
 DecodedImage ReadImageFile(const std::string& path);
+
+// PNG file bytes (8-bit RGB, libpng defaults) of a tightly packed [height, width, 3] RGB8 image: the
+// --overlay output. Throws std::runtime_error if libpng fails.
+std::string EncodePngRGB8(const uint8_t* rgb, int width, int height);
 
 // EXIF orientation tag (1..8) from a TIFF-structured EXIF block ("II*\0..." / "MM\0*..."); 1 if absent.
 int ExifOrientation(const uint8_t* tiff, std::size_t size);

@@ -165,8 +165,19 @@ struct FaceOutputs {
   bool with_parts = false;                                 // emit "parts" (cranio predict --parts)
 };
 
-// The result document of one image (schema cranio.result v1, docs/result_schema.md), written exactly as
+// What a result document says about its input and the files written for the input as a whole.
+struct ResultInput {
+  std::string name;            // "input"
+  std::string type = "image";  // "input_type": "image" (photo) or "scan" (face scan: no image_size)
+  int width = 0, height = 0;   // "image_size" [W, H] (images)
+  std::string overlay;         // non-empty: top-level "outputs": {"overlay": overlay} (cranio predict --overlay)
+};
+
+// The result document of one input (schema cranio.result v1, docs/result_schema.md), written exactly as
 // the Python runtime's json.dumps(doc, indent=indent) (indent < 0: one line), so files compare bytewise.
+std::string ResultJson(const ResultInput& input, const BundleInfo& bundle, const std::vector<Face>& faces,
+                       const std::vector<FaceOutputs>& outputs, int indent = -1);
+// The same for an image input without an overlay.
 std::string ResultJson(const std::string& input, int width, int height, const BundleInfo& bundle,
                        const std::vector<Face>& faces, const std::vector<FaceOutputs>& outputs, int indent = -1);
 // The record for an input that could not be read.
