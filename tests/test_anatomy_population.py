@@ -18,7 +18,7 @@ from cranio_export.anatomy.skull_pca import fit_skull_pca, reconstruction_table 
 from cranio_export.anatomy.sources import shared_data_dir  # noqa: E402
 from cranio_export.anatomy.surface import SurfaceQuery, closest_on_triangles  # noqa: E402
 from cranio_export.anatomy.template import PART_ID, build_template  # noqa: E402
-from cranio_export.anatomy.validate import penetration_report  # noqa: E402
+from cranio_export.anatomy.validate import penetration_report, self_intersecting_pairs  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -107,6 +107,33 @@ def test_no_skin_skull_penetration(template, population):
     rep = penetration_report(template, population.skull_vertices, population.face_vertices)
     assert rep["subjects_with_penetration"] == 0, rep
     assert rep["min_clearance_mm"] > 0.5, rep
+
+
+def test_faces_never_fold(template, population):
+    # every placement step is a smooth field, so the skin never self-intersects (it did at the mouth
+    # and eyelids with per-vertex pushes); the canonical mesh itself has no intersecting pair
+    from cranio_export.anatomy import canonical_face as cf
+
+    v0, f = cf.load_canonical()
+    f = f.astype(np.int64)
+    assert self_intersecting_pairs(v0.astype(np.float64), f) == 0
+    counts = [self_intersecting_pairs(face.astype(np.float64), f) for face in population.face_vertices]
+    assert counts == [0] * len(counts), counts
+
+
+def test_table_thickness_is_met(template, population):
+    # bone landmark -> soft vertex distance: the drawn value, thicker only where clearance from bone
+    # forced the skin out (thin lips over the incisors); a push along the smoothed skin normal can
+    # slide a table vertex sideways, so it may end a little thinner (seen: 1.3 mm on this coarse template)
+    from cranio_export.anatomy.skin import SkinModel
+
+    skin = SkinModel(template)
+    d = np.stack([np.linalg.norm(population.face_vertices[:, skin.soft[k]] - population.skull_vertices[:, r[2]], axis=1)
+                  for k, r in enumerate(skin.rows)], 1)
+    err = d - population.thickness_drawn
+    assert np.median(np.abs(err)) < 0.2, np.median(np.abs(err))
+    assert err.min() > -2.0, err.min()
+    assert np.mean(np.abs(err) < 1.0) > 0.8
 
 
 def test_faces_follow_their_skull(template, population):

@@ -9,25 +9,30 @@ Fit once, on the template skull (``SkinModel.__init__``):
 2. Similarity (Umeyama) of the canonical face onto the targets bone + mean thickness * n
    (n: outward skull normal at the bony landmark), then a thin-plate warp of the face that puts
    every table soft vertex exactly on its target.
-3. Anchors: each face vertex i is tied to a skull point b_i (barycentric on a skull triangle),
-   a direction u_i (in that triangle's local frame) and a thickness t0_i so that
-   face_i = b_i + t0_i u_i. Table vertices anchor at their bony landmark along n; all other
-   vertices at their closest skull point (clearance pushed to >= MIN_CLEARANCE_MM).
+3. Clearance: skin closer than MIN_CLEARANCE_MM to bone (or bone in front of the skin) is pushed
+   out along smoothed face normals by a smooth field (:func:`clear_smoothly`), never vertex by
+   vertex: single-vertex pushes fold the mesh (they made every face self-intersect at the mouth).
 
-Per subject (``place``):
+Per subject (``place``), every step a smooth displacement field, so the face cannot fold:
 
+* the template face follows its skull: a 3-D thin-plate spline through 300 bone points near the
+  face, template skull -> subject skull (the same smooth deformation the sampler applied, head-frame
+  realignment included);
 * body-fat factor f ~ N(0,1); per table landmark deviation
   delta_j = sd_j (rho_j f + sqrt(1 - rho_j^2) e_j), e_j standard normal shared 80 % between the
   two sides; rho_j = 0.7 at the thick cheek/jaw sites (supra/infra-M2, mid-ramus, gonion,
   mid-mandibular border), 0.4 elsewhere (assumptions: the tables give no correlations; CT studies
   report BMI effects mostly at those sites). Tables are pooled over sex, so thickness has no sex
-  term; sex acts through the skull.
-* thickness field t_i = t0_i + mean(delta) + RBF_i(delta - mean(delta)) (Gaussian RBF, 12 mm),
-  exact at the table vertices; face_i = b'_i + t_i u'_i on the deformed skull.
-* own variation not fixed by bone: nose tip (projection, length, alar width), lips (protrusion,
-  vermilion height) and eyelids (opening), as smooth local displacement fields.
-* any face vertex closer than MIN_CLEARANCE_MM to the skull, or inside it, is pushed out along the
-  skull normal, so there is no skin-skull penetration (validated in validate.py and the tests).
+  term; sex acts through the skull;
+* thickness: each table soft vertex's target is its bony landmark + drawn thickness along the
+  table direction on this skull; the residuals are spread by a thin-plate spline over the face
+  (biharmonic: a Gaussian RBF through these close, uneven centres overshoots up to 3x);
+* own variation not fixed by bone: nose tip (projection, length, alar width), lip protrusion,
+  vermilion height (outer borders, tapering to 0 at the mouth corners) and upper-lid opening
+  (tapering to 0 at the eye corners), as smooth local displacement fields;
+* clearance as in step 3. Where the drawn thickness would put skin within MIN_CLEARANCE_MM of bone
+  (thin lips over the incisor crowns, thin cheeks over the molars) the skin ends up thicker than
+  drawn; validate.py reports achieved beside drawn thickness.
 """
 from __future__ import annotations
 
@@ -39,10 +44,9 @@ from .surface import SurfaceQuery, vertex_normals
 from .template import Template
 
 MIN_CLEARANCE_MM = 1.5
-MAX_PUSH_MM = 2.0
-WATCH_MM = 8.0
-TEMPLATE_WATCH_MM = 15.0
-RBF_SIGMA_MM = 12.0
+WATCH_MM = 15.0        # bone this far behind the template skin can come through it in some subject
+PUSH_SIGMA_MM = 4.0    # width of the clearance push field
+WARP_POINTS = 300      # bone points that carry the skull's deformation to the skin
 
 # table code -> (bony landmark base name, MediaPipe soft vertex or None = nearest after alignment)
 TABLE_LANDMARKS = {
@@ -116,21 +120,6 @@ def _tps_warp(P: np.ndarray, Dp: np.ndarray, X: np.ndarray) -> np.ndarray:
     return X + M @ Dp
 
 
-def _local_frames(v: np.ndarray, f: np.ndarray, tri: np.ndarray, bary: np.ndarray, vn: np.ndarray):
-    """Orthonormal frames [N,3,3] (rows e1, e2, n) at barycentric points of triangles."""
-    t = f[tri]
-    n = (bary[:, :, None] * vn[t]).sum(1)
-    ln = np.linalg.norm(n, axis=1, keepdims=True)
-    tn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])      # fallback: triangle normal
-    n = np.where(ln > 1e-3, n, tn)
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    e = v[t[:, 1]] - v[t[:, 0]]
-    e1 = e - (e * n).sum(1, keepdims=True) * n
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = np.cross(n, e1)
-    return np.stack([e1, e2, n], 1)
-
-
 class SkinModel:
     def __init__(self, template: Template):
         self.t = template
@@ -176,38 +165,24 @@ class SkinModel:
         if len(set(soft.tolist())) != len(soft):
             raise ValueError("two table landmarks map to the same face vertex")
         face2 = _tps_warp(face1[soft], tgt - face1[soft], face1)
-        face2, _ = clear_of_bone(face2, self.faces, X, self.faces_skull, self.vt, exact_inside=True)
-        # bone that can come near the skin of any subject (the warps move it by a few mm): the
-        # per-subject clearing watches only these skull vertices; validate.py checks all of them
+        ftri = self.faces.astype(np.int64)
         from scipy.spatial import cKDTree
 
-        d, _ = cKDTree(face2).query(X, distance_upper_bound=25.0)
-        cand = np.nonzero(np.isfinite(d))[0]
-        _, _, _, _, fsd = SurfaceQuery(face2, self.faces.astype(np.int64), k=6).closest(X[cand])
-        self.watch = cand[fsd > -TEMPLATE_WATCH_MM]
-        # anchors
-        _, _, tri, bary, sd = q.closest(face2)
-        base = (bary[:, :, None] * X[self.faces_skull[tri]]).sum(1)
-        u = face2 - base
-        t0 = np.linalg.norm(u, axis=1)
-        u = u / np.maximum(t0[:, None], 1e-9)
-        inside = sd < MIN_CLEARANCE_MM
-        n_at = (bary[:, :, None] * vn[self.faces_skull[tri]]).sum(1)
-        n_at /= np.linalg.norm(n_at, axis=1, keepdims=True)
-        u[inside] = n_at[inside]
-        t0[inside] = MIN_CLEARANCE_MM
-        # table vertices: anchored at their bony landmark along the normal, at the table mean
-        for k, (code, side, b, _, mean, _) in enumerate(rows):
-            i = soft[k]
-            j = np.nonzero(self.vt[b] >= 0)[0][0]
-            tri[i] = self.vt[b, j]
-            bary[i] = (self.faces_skull[tri[i]] == b).astype(np.float64)
-            u[i] = self.directions[k]
-            t0[i] = mean
-        frames = _local_frames(X, self.faces_skull, tri, bary, vn)
-        self.anchor_tri, self.anchor_bary = tri, bary
-        self.anchor_dir_local = np.einsum("nij,nj->ni", frames, u)
-        self.t0 = t0
+        self.normals = smoothed_normals(face2, ftri)
+        self.push_kernel = np.exp(-0.5 * (np.linalg.norm(face2[:, None] - face2[None], axis=-1) / PUSH_SIGMA_MM) ** 2)
+        near = np.nonzero(np.isfinite(cKDTree(face2).query(X, distance_upper_bound=25.0)[0]))[0]
+        face2 = clear_smoothly(face2, ftri, q, near, self.normals, self.push_kernel, rounds=40)
+        # bone that can come near the skin of any subject (the warps move it by a few mm): the
+        # per-subject clearing watches only these skull vertices; validate.py checks all of them
+        _, _, _, _, fsd = SurfaceQuery(face2, ftri, k=6).closest(X[near])
+        self.watch = near[fsd > -WATCH_MM]
+        # the skull's deformation carried to the skin: thin-plate spline through bone near the face
+        from .population import _farthest_points, tps_operator
+
+        near40 = np.nonzero(np.isfinite(cKDTree(face2).query(X, distance_upper_bound=40.0)[0]))[0]
+        self.warp_ids = near40[_farthest_points(X[near40], WARP_POINTS)]
+        self.warp, _ = tps_operator(X[self.warp_ids], face2)
+        self.X = X
         self.rows, self.soft = rows, soft
         self.table_names = [f"{r[0]}{('_' + r[1]) if r[1] else ''}" for r in rows]
         self.mean = np.array([r[4] for r in rows])
@@ -218,19 +193,23 @@ class SkinModel:
         self.code_index = np.array([ucodes.index(c) for c in self.codes])
         self.n_codes = len(ucodes)
         self.sides = np.array([r[1] for r in rows])
-        # thickness-deviation RBF on the fitted template face
-        P = face2[soft]
-        K = np.exp(-0.5 * (np.linalg.norm(P[:, None] - P[None], axis=-1) / RBF_SIGMA_MM) ** 2)
-        Kx = np.exp(-0.5 * (np.linalg.norm(face2[:, None] - P[None], axis=-1) / RBF_SIGMA_MM) ** 2)
-        self.rbf = Kx @ np.linalg.inv(K + 1e-8 * np.eye(len(P)))      # [468, T]
+        # thickness residuals spread over the face (exact at the table vertices)
+        self.spread, _ = tps_operator(face2[soft], face2)      # [468, T]
         self.template_face = face2
-        self.vn_template = vn
         self._own_variation_fields(face2)
 
     def _own_variation_fields(self, face: np.ndarray) -> None:
         """Smooth weights of the nose tip, lips and eyelids on the fitted template face."""
         def bump(centre, sigma):
             return np.exp(-0.5 * (np.linalg.norm(face - centre, axis=1) / sigma) ** 2)
+
+        def between(ids, a, b):
+            # 1 mid-way between the two corners, 0 at them: lids and lip borders stay joined there
+            ids = [i for i in ids if i not in (a, b)]
+            w = np.zeros(len(face))
+            p = np.linalg.norm(face[ids] - face[a], axis=1) * np.linalg.norm(face[ids] - face[b], axis=1)
+            w[ids] = p / p.max()
+            return w
 
         self.w_nose = bump(face[cf.PRONASALE], 9.0)
         ala = [i for i in range(cf.NUM_VERTICES) if abs(face[i, 0]) > 8]
@@ -239,12 +218,12 @@ class SkinModel:
         self.w_ala[ala] = bump(nose_centre, 11.0)[ala]
         mouth = 0.5 * (face[cf.STOMION_UPPER] + face[cf.STOMION_LOWER])
         self.w_lips = bump(mouth, 10.0)
-        self.w_upper_lip = np.zeros(len(face))
-        self.w_upper_lip[cf.UPPER_LIP] = 1.0
-        self.w_lower_lip = np.zeros(len(face))
-        self.w_lower_lip[cf.LOWER_LIP] = 1.0
-        self.w_upper_lid = np.zeros(len(face))
-        self.w_upper_lid[cf.RIGHT_UPPER_LID + cf.LEFT_UPPER_LID] = 1.0
+        # vermilion height moves the outer borders only: moving the inner lines closes the mouth slit
+        outer = set(cf.LIPS_OUTER)
+        self.w_upper_lip = between([i for i in cf.UPPER_LIP if i in outer], *cf.MOUTH_CORNERS)
+        self.w_lower_lip = between([i for i in cf.LOWER_LIP if i in outer], *cf.MOUTH_CORNERS)
+        self.w_upper_lid = (between(cf.RIGHT_UPPER_LID, *cf.RIGHT_EYE_CORNERS)
+                            + between(cf.LEFT_UPPER_LID, *cf.LEFT_EYE_CORNERS))
         self.x_face = face[:, 0]
 
     def draw_thickness(self, rng: np.random.Generator, n: int):
@@ -270,16 +249,11 @@ class SkinModel:
 
     def place_one(self, skull: np.ndarray, thick: np.ndarray, own: np.ndarray) -> np.ndarray:
         f = self.faces_skull
+        face = self.template_face + self.warp @ (skull[self.warp_ids] - self.X[self.warp_ids])
         vn = vertex_normals(skull, f)
-        tri, bary = self.anchor_tri, self.anchor_bary
-        base = (bary[:, :, None] * skull[f[tri]]).sum(1)
-        frames = _local_frames(skull, f, tri, bary, vn)
-        u = np.einsum("nij,ni->nj", frames, self.anchor_dir_local)
-        delta = thick - self.mean
-        dm = delta.mean()
-        t = self.t0 + dm + self.rbf @ (delta - dm)
-        t[self.soft] = thick                                  # exact at the table vertices
-        face = base + np.maximum(t, MIN_CLEARANCE_MM)[:, None] * u
+        target = np.array([skull[r[2]] + thick[k] * thickness_direction(r[0], skull, vn, r[2])
+                           for k, r in enumerate(self.rows)])
+        face += self.spread @ (target - face[self.soft])
         # own variation (mm): nose projection, nose length, alar width (relative), lip protrusion,
         # upper / lower vermilion height, upper-lid opening
         face[:, 2] += 2.0 * own[0] * self.w_nose
@@ -290,125 +264,65 @@ class SkinModel:
         face[:, 1] -= 0.8 * own[5] * self.w_lower_lip * self.w_lips
         face[:, 1] += 0.7 * own[6] * self.w_upper_lid
         q = SurfaceQuery(skull, f, vt=self.vt, vn=vn)
-        watch = None
-        for _ in range(4):                  # alternate until neither step moves anything
-            pushed = push_out(face, q)
-            cleared, watch = clear_of_bone(pushed, self.faces, skull, f, self.vt, watch=watch,
-                                           candidates=self.watch)
-            done = np.array_equal(pushed, face) and np.array_equal(cleared, pushed)
-            face = cleared
-            if done:
-                break
-        return face
+        return clear_smoothly(face, self.faces.astype(np.int64), q, self.watch, self.normals, self.push_kernel)
 
 
-def push_out(face: np.ndarray, q: SurfaceQuery, clearance: float = MIN_CLEARANCE_MM, rounds: int = 3) -> np.ndarray:
-    """Move face vertices closer than `clearance` to the skull (or inside it) out along the normal
-    (returns the same array object when nothing had to move)."""
-    faces = q.f
-    moved = False
-    for _ in range(rounds):
-        c, _, tri, bary, sd = q.closest(face)
-        bad = sd < clearance
-        if not bad.any():
-            break
-        n = (bary[bad, :, None] * q.vn[faces[tri[bad]]]).sum(1)
-        ln = np.linalg.norm(n, axis=1, keepdims=True)
-        # at a thin plate's edge the vertex normals of both sides cancel: go forward instead
-        n = np.where(ln > 1e-3, n / np.maximum(ln, 1e-12), np.array([0.0, 0.0, 1.0]))
-        if not moved:
-            face, moved = face.copy(), True
-        face[bad] = c[bad] + clearance * n
-    else:
-        # still too close after `rounds` (e.g. between a tooth root and the maxilla, the normals
-        # disagree): march those vertices forward until they clear
-        _, _, _, _, sd = q.closest(face)
-        bad = np.nonzero(sd < clearance)[0]
-        for _ in range(40):
-            if len(bad) == 0:
-                break
-            face[bad, 2] += 0.5
-            _, _, _, _, sd = q.closest(face[bad])
-            bad = bad[sd < clearance]
-    return face
+def smoothed_normals(face: np.ndarray, ftri: np.ndarray, iters: int = 20) -> np.ndarray:
+    """Vertex normals averaged over neighbours (the closed mouth slit's are erratic: forward there)."""
+    n = vertex_normals(face, ftri)
+    n[cf.LIPS_INNER] = (0.0, 0.0, 1.0)
+    e = cf.edges(ftri)
+    for _ in range(iters):
+        acc = n.copy()
+        np.add.at(acc, e[:, 0], n[e[:, 1]])
+        np.add.at(acc, e[:, 1], n[e[:, 0]])
+        n = acc / np.linalg.norm(acc, axis=1, keepdims=True)
+    return n
 
 
-def clear_of_bone(face: np.ndarray, ftri: np.ndarray, skull: np.ndarray, sfaces: np.ndarray, vt: np.ndarray,
-                  clearance: float = MIN_CLEARANCE_MM, rounds: int = 8, exact_inside: bool = False,
-                  watch: np.ndarray | None = None, candidates: np.ndarray | None = None):
-    """Move skin outward until no bone lies outside it and no skin vertex is inside the bone.
+def clear_smoothly(face: np.ndarray, ftri: np.ndarray, q: SurfaceQuery, watch: np.ndarray, normals: np.ndarray,
+                   kernel: np.ndarray, clearance: float = MIN_CLEARANCE_MM, rounds: int = 20) -> np.ndarray:
+    """Push skin out until every face vertex is >= `clearance` outside the bone and no watched bone
+    vertex lies in front of the skin where the skin covers it (:func:`covered`).
 
-    (1) exact_inside: face vertices inside the closed skull shells (ray parity, trimesh) march out
-        along the face normal in 0.5 mm steps until outside with `clearance` (used for the one-off
-        template fit, where a thin-plate warp may leave skin inside bone);
-    (2) skull vertices in front of the skin (positive signed distance to the face mesh where the
-        skin covers them) push the three vertices of the covering face triangle out along the face
-        normals (forward at the closed mouth slit) by that distance + clearance, at most
-        MAX_PUSH_MM per round.
-    """
-    from .surface import SurfaceQuery, vertex_triangles
+    Each round the needed push per vertex (clearance deficit; for covering triangles, the bone's
+    height above the skin + clearance) is spread as max_j need_j * kernel_ij (Gaussian, so every
+    vertex gets at least its own need and its neighbours a smooth share) along `normals`."""
+    from .surface import vertex_triangles
     from .validate import boundary_vertices
 
-    face = np.asarray(face, np.float64).copy()
-    ftri = np.asarray(ftri, np.int64)
+    face = np.array(face, np.float64)
     fb = boundary_vertices(ftri, len(face))
     fvt = vertex_triangles(ftri, len(face))
-    if exact_inside:
-        import trimesh
-
-        tm = trimesh.Trimesh(skull, sfaces, process=False)
-        q = SurfaceQuery(skull, sfaces, vt=vt)
-        # march forward (+z): skin left inside bone by the warp sits at the closed mouth, in front of
-        # the teeth; a lateral normal there would run along the dental arch
-        fn = np.tile([0.0, 0.0, 1.0], (len(face), 1))
-        todo = np.nonzero(tm.contains(face))[0]
-        for _ in range(40):
-            if len(todo) == 0:
-                break
-            face[todo] += 1.0 * fn[todo]
-            todo = todo[tm.contains(face[todo])]
-        face = push_out(face, q, clearance)
-    from scipy.spatial import cKDTree
-
-    if watch is None:
-        # only bone within 20 mm of a skin vertex can pierce the skin (face edges are < 15 mm),
-        # and skin only ever moves outward here, so bone more than WATCH_MM behind it stays behind
-        cand = np.arange(len(skull)) if candidates is None else np.asarray(candidates)
-        d, _ = cKDTree(face).query(skull[cand], distance_upper_bound=20.0)
-        cand = cand[np.isfinite(d)]
-        if len(cand):
-            _, _, tri, bary, fsd = SurfaceQuery(face, ftri, k=6, vt=fvt).closest(skull[cand])
-            cand = cand[fsd > -WATCH_MM]
-        watch = cand
+    skull = q.v
     for _ in range(rounds):
-        if len(watch) == 0:
+        sd = q.signed_distance(face)
+        need = np.maximum(clearance - sd, 0.0)
+        if len(watch):
+            _, _, tri, bary, fsd = SurfaceQuery(face, ftri, k=6, vt=fvt).closest(skull[watch])
+            out = (fsd > 0) & covered(bary, fsd, ftri[tri], fb)
+            for k in range(3):
+                np.maximum.at(need, ftri[tri[out], k], fsd[out] + clearance)
+        if not need.any():
             break
-        fq = SurfaceQuery(face, ftri, k=6, vt=fvt)
-        _, _, tri, bary, fsd = fq.closest(skull[watch])
-        out = (fsd > 0) & covered(bary, fsd, ftri[tri], fb)
-        if not out.any():
-            break
-        fn = vertex_normals(face, ftri)
-        # the closed mouth slit has erratic normals: push it (and anything facing backwards) forward
-        fwd = np.zeros(len(face), bool)
-        fwd[cf.LIPS_INNER] = True
-        fwd |= fn[:, 2] < 0.3
-        fn[fwd] = (0.0, 0.0, 1.0)
-        push = np.zeros(len(face))
-        for k in range(3):
-            np.maximum.at(push, ftri[tri[out], k], fsd[out] + clearance)
-        face += np.minimum(push, MAX_PUSH_MM)[:, None] * fn     # capped: several small rounds
-    return face, watch
+        need = np.where(need > 0, need + 0.05, 0.0)      # a little beyond, so rounds converge
+        face += (kernel * need[None, :]).max(1)[:, None] * normals
+    return face
 
 
 COVER_DEPTH_MM = 15.0
 
 
 def covered(bary: np.ndarray, signed_dist: np.ndarray, tri_vertices: np.ndarray, boundary: np.ndarray) -> np.ndarray:
-    """Points the skin covers: their closest face point lies strictly inside a face triangle that is
-    not on the mesh border, and they are within COVER_DEPTH_MM in front of it. (Bone beside or
-    behind the face mask - the side and back of the head, which the 468-vertex mesh does not
-    model - projects onto the mask's edge or lies far out along the normals of its side triangles.)"""
-    inside_tri = bary.min(1) > 1e-6
-    not_border = ~boundary[tri_vertices].any(1)
-    return inside_tri & not_border & (signed_dist < COVER_DEPTH_MM)
+    """Points the skin covers: their closest face point is not on the mesh border (an edge or vertex
+    made of border vertices: forehead edge, eye and mouth openings) and they lie less than
+    COVER_DEPTH_MM in front of the skin. Bone beside or behind the face mask (the side and back of
+    the head, which the 468-vertex mesh does not model) projects onto the border or lies far out
+    along the normals of its side triangles. One definition for the population's clearing,
+    validate.py and the skull evaluation (skull.metrics.skin_penetration)."""
+    on_border = np.zeros(len(bary), bool)
+    for j in range(3):
+        a, b = (j + 1) % 3, (j + 2) % 3
+        on_border |= (bary[:, j] < 1e-6) & boundary[tri_vertices[:, a]] & boundary[tri_vertices[:, b]]
+        on_border |= (bary[:, j] > 1 - 1e-6) & boundary[tri_vertices[:, j]]
+    return ~on_border & (signed_dist < COVER_DEPTH_MM)

@@ -121,3 +121,20 @@ class SurfaceQuery:
         nrm = (bb[:, :, None] * self.vn[self.f[tb]]).sum(1)
         sign = np.sign(((p - qb) * nrm).sum(-1))
         return qb, dist, tb, bb, sign * dist
+
+    def inside(self, p: np.ndarray) -> np.ndarray:
+        """Exact inside test [N] bool: generalised winding number > 1/2 (libigl's, via gpytoolbox).
+
+        The interpolated-normal sign of :meth:`closest` errs at rims and holes (nasal aperture, orbit
+        margins, tooth crowns) in both directions, and ray parity is wrong where the closed shells
+        overlap (teeth in their sockets, the template's crossing thin plates); the winding number is
+        right for both."""
+        import gpytoolbox
+
+        return gpytoolbox.winding_number(np.asarray(p, np.float64), self.v, self.f) > 0.5
+
+    def signed_distance(self, p: np.ndarray) -> np.ndarray:
+        """Distance to the surface, negative inside (:meth:`inside`)."""
+        d = self.closest(p)[1]
+        return np.where(self.inside(p), -d, d)
+

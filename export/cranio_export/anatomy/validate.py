@@ -33,7 +33,7 @@ def penetration_report(template, skulls: np.ndarray, faces: np.ndarray) -> dict:
     """Skin-skull penetration over subjects.
 
     A subject penetrates if (a) a face vertex is inside the skull or on it (signed distance <= 0
-    to the skull surface), or (b) a skull vertex lies outside the skin surface (positive signed
+    to the skull surface, inside by the winding number), or (b) a skull vertex lies outside the skin surface (positive signed
     distance to the face mesh, along its outward normals) where the skin covers it (skin.covered:
     closest face point strictly inside a non-border triangle, within 15 mm).
     """
@@ -50,7 +50,7 @@ def penetration_report(template, skulls: np.ndarray, faces: np.ndarray) -> dict:
     for s in range(len(skulls)):
         sk = skulls[s].astype(np.float64)
         fc = faces[s].astype(np.float64)
-        _, _, _, _, sd = SurfaceQuery(sk, sf, vt=vt).closest(fc)
+        sd = SurfaceQuery(sk, sf, vt=vt).signed_distance(fc)
         min_clear = min(min_clear, float(sd.min()))
         bad = (sd <= 0).any()
         # skull vertices near the face: those within 40 mm of a face vertex

@@ -232,39 +232,30 @@ def boundary_vertices(faces: np.ndarray, num_vertices: int) -> np.ndarray:
     return mask
 
 
-def skin_penetration(skull_vertices, face_vertices, face_faces, max_depth_mm: float = 30.0, tol_mm: float = 0.0):
+def skin_penetration(skull_vertices, face_vertices, face_faces, max_depth_mm: float | None = None, tol_mm: float = 0.0):
     """Skull vertices lying outside the skin surface of the (open) 468-vertex face mesh.
 
-    For each skull vertex the closest point on the face surface is found; its signed offset along
-    the interpolated outward skin normal is > ``tol_mm`` if the bone pokes through. Vertices whose
-    closest point lies on the mesh boundary (forehead edge, eye and mouth openings) are outside the
-    skin's footprint and not judged; nor are those farther than ``max_depth_mm`` from the skin.
-    Returns dict(judged=count, penetrating=count, max_depth=mm).
+    The same rule as the anatomy build and its validation (anatomy.skin.covered): for each skull
+    vertex the closest point on the face surface is found; its signed offset along the interpolated
+    outward skin normal is > ``tol_mm`` if the bone pokes through. Vertices whose closest point lies
+    on the mesh border (forehead edge, eye and mouth openings) are outside the skin's footprint and
+    not judged; nor are those farther than ``max_depth_mm`` (default: the anatomy's COVER_DEPTH_MM)
+    from the skin. Returns dict(judged=count, penetrating=count, max_depth=mm).
     """
+    from ..anatomy.skin import COVER_DEPTH_MM, covered
+    from ..anatomy.surface import SurfaceQuery
+
+    depth = COVER_DEPTH_MM if max_depth_mm is None else max_depth_mm
     sk = np.asarray(skull_vertices, np.float64)
     fv = np.asarray(face_vertices, np.float64)
     ff = np.asarray(face_faces, np.int64)
-    surf = Surface(ff, len(fv), k=6)
-    dist, fidx, bary = surf.closest(fv, sk)
-    tri = ff[fidx]
     vn = vertex_normals(fv, ff)
     # Outward = anterior on average (the face looks along +z in the head frame).
-    if (vn[surf.used, 2]).mean() < 0:
-        vn = -vn
-    n = np.einsum("mk,mkd->md", bary, vn[tri])
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    q = np.einsum("mk,mkd->md", bary, fv[tri])
-    signed = np.einsum("md,md->m", sk - q, n)
-    bnd = boundary_vertices(ff, len(fv))
-    eps = 1e-6
-    on_boundary = np.zeros(len(sk), bool)
-    for j in range(3):  # closest feature is an edge/vertex made only of boundary vertices
-        a, b = (j + 1) % 3, (j + 2) % 3
-        on_edge = bary[:, j] < eps
-        on_boundary |= on_edge & bnd[tri[:, a]] & bnd[tri[:, b]]
-        at_vertex = bary[:, j] > 1 - eps
-        on_boundary |= at_vertex & bnd[tri[:, j]]
-    judged = (~on_boundary) & (dist <= max_depth_mm)
+    used = np.unique(ff)
+    sign = -1.0 if vn[used, 2].mean() < 0 else 1.0
+    _, _, tri, bary, signed = SurfaceQuery(fv, ff if sign > 0 else ff[:, ::-1], k=6).closest(sk)
+    judged = covered(bary, signed, (ff if sign > 0 else ff[:, ::-1])[tri], boundary_vertices(ff, len(fv)))
+    judged &= np.abs(signed) <= depth
     pen = judged & (signed > tol_mm)
     return {
         "judged": int(judged.sum()),
