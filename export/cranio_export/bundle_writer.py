@@ -29,6 +29,8 @@ ORT_TYPES = {"tensor(float)": "float32", "tensor(uint8)": "uint8", "tensor(int64
 # Expected models and arrays of a complete bundle (docs/contract.md).
 CONTRACT_MODELS = ("detector", "detector_full", "landmarker", "face_fit", "face_decoder",
                    "skull_regressor", "skull_decoder")
+# The photo pipeline's models (the runtime refuses a bundle without them; sdk/cranio/bundle.py).
+REQUIRED_MODELS = ("detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder")
 CONTRACT_ARRAYS = {"skull_faces": "uint32", "skull_parts": "uint8", "face_faces": "uint32", "face_flip": "uint32",
                    "face_mean": "float32", "face_shape_basis": "float32", "face_expression_basis": "float32",
                    "face_jaw_weights": "float32", "jaw_hinge": "float32"}
@@ -83,18 +85,24 @@ def write_bundle(out_dir: str | Path, *, models: dict[str, str | Path], arrays: 
                  name: str, version: str, description: str, licenses: list[dict],
                  num_shape: int, num_expression: int, num_skull_coeffs: int = 50,
                  thresholds: dict | None = None, extra: dict | None = None, complete: bool = True,
-                 extra_files: list | None = None,
+                 extra_files: list | None = None, omitted: dict | None = None,
                  overwrite: bool = True) -> Path:
     """Write the bundle directory and return the manifest path.
 
     ``models``: manifest key -> source model file (.onnx or .ort), copied as ``<key><suffix>``.
     ``arrays``: manifest key -> array (dtype uint8, uint32 or float32), written raw little-endian as
     ``<key>.<u8|u32|f32>``. ``licenses``: entries with component, files, license, credit, url.
-    ``complete``: with True every model and array of the contract must be present.
+    ``complete``: with True every model and array of the contract must be present, except the optional
+    ones named in ``omitted`` (key -> why), which the manifest records as ``omitted``.
     """
     out = Path(out_dir)
+    omitted = dict(omitted or {})
+    bad = [k for k in omitted if k in REQUIRED_MODELS or k not in CONTRACT_MODELS or k in models]
+    if bad:
+        raise BundleError(f"{out}: only optional models that are not written can be omitted, not {bad}")
     if complete:
-        missing = [k for k in CONTRACT_MODELS if k not in models] + [k for k in CONTRACT_ARRAYS if k not in arrays]
+        missing = [k for k in CONTRACT_MODELS if k not in models and k not in omitted] + \
+                  [k for k in CONTRACT_ARRAYS if k not in arrays]
         if missing:
             raise BundleError(f"{out}: a complete bundle needs {missing}; pass complete=False for a partial one")
     if out.exists():
@@ -153,6 +161,8 @@ def write_bundle(out_dir: str | Path, *, models: dict[str, str | Path], arrays: 
         "files": [{"path": f, "sha256": sha256_file(out / f), "bytes": (out / f).stat().st_size} for f in sorted(files)],
         "models": model_entries, "arrays": array_entries, "licenses": licenses,
     }
+    if omitted:
+        manifest["omitted"] = omitted
     manifest.update(extra or {})
     mpath = out / "manifest.json"
     mpath.write_text(json.dumps(manifest, indent=1, sort_keys=False) + "\n", encoding="utf-8")

@@ -8,7 +8,7 @@ For every model of the source bundle:
 1. an ORT-format copy of the float32 model (``onnxruntime.tools.convert_onnx_models_to_ort``, Fixed style,
    level "all"), kept under build/mobile/ort_fp32/;
 2. reduced variants: every float32 initializer with >= 256 elements that float16 represents to within
-   2e-3 is stored as float16 and cast back
+   FP16_MAX_ROUNDING (5e-3) is stored as float16 and cast back
    to float32 by a Cast node (weight-only fp16: the arithmetic stays float32, inputs/outputs keep the
    contract's dtypes). It is converted with the same tool at level "disable", because ORT's constant
    folding would otherwise fold the Casts and store float32 weights again (the runtime may still fold
@@ -38,7 +38,13 @@ from .bundle_writer import _session, read_array, validate_bundle, write_bundle
 
 REPO = Path(__file__).resolve().parents[2]
 MIN_FP16_ELEMS = 256
-MIN_INT8_ELEMS = 1_000_000
+MIN_INT8_ELEMS = 65_536
+# 5 um on mm-valued bases (the face model's, up to ~10 mm/SD); mean meshes (~100 mm, fp16 step 0.06 mm) stay float32
+FP16_MAX_ROUNDING = 5e-3
+# Optional models the mobile bundle leaves out, with the reason recorded in its manifest.
+MOBILE_OMIT = {"detector_full": "left out of the mobile bundle for size (2.2 MB of the 8 MiB budget): phone apps "
+                                "see near faces (selfie / rear camera at arm's length), which the short-range "
+                                "detector covers; use the default bundle for small or distant faces"}
 MAX_BYTES = 8 * 2 ** 20
 # Largest acceptable max-abs change per model output (units: px for image-space outputs, mm for vertices,
 # SD units for coefficients, probability for scores). Discrete outputs (number of boxes) must not change.
@@ -46,7 +52,8 @@ TOLERANCE = {
     "detector": {"boxes": 0.5, "keypoints": 0.5, "scores": 2e-3, "rois": 0.05},
     "detector_full": {"boxes": 0.5, "keypoints": 0.5, "scores": 2e-3, "rois": 0.05},
     "landmarker": {"landmarks": 0.1, "presence": 2e-3},
-    "face_fit": {"shape": 0.02, "expression": 0.02, "jaw": 2e-3, "rotation": 2e-3, "translation": 0.1, "scale": 1e-3},
+    # face_fit: 0.05 SD is 6 % of the fit's own shape error (RMSE ~0.8 SD, benchmarks/results/face_fit.md)
+    "face_fit": {"shape": 0.05, "expression": 0.05, "jaw": 2e-3, "rotation": 2e-3, "translation": 0.1, "scale": 1e-3},
     "face_decoder": {"vertices": 0.02},
     "skull_regressor": {"skull_coeffs": 0.01},
     "skull_decoder": {"vertices": 0.25},  # int8 basis; the model's own error is ~1-2 mm
@@ -54,25 +61,26 @@ TOLERANCE = {
 
 
 def fp16_weights(model: onnx.ModelProto, min_elems: int = MIN_FP16_ELEMS) -> tuple[onnx.ModelProto, int]:
-    """Store large float32 initializers as float16 + Cast back to float32; returns (model, count)."""
+    """Store large float32 (or float64: the face decoder computes in double) initializers as float16 + a
+    Cast back to their type; returns (model, count)."""
     m = onnx.ModelProto()
     m.CopyFrom(model)
     g = m.graph
     taken = {n for node in g.node for n in node.output} | {i.name for i in g.initializer}
     casts, new_inits, count = [], [], 0
     for init in list(g.initializer):
-        if init.data_type != TensorProto.FLOAT or int(np.prod(init.dims)) < min_elems:
+        if init.data_type not in (TensorProto.FLOAT, TensorProto.DOUBLE) or int(np.prod(init.dims)) < min_elems:
             continue
         a = numpy_helper.to_array(init)
-        # Keep float32 where float16 rounding would move a value by more than 2e-3 (e.g. mean meshes in mm,
+        # Keep float32 where float16 rounding would move a value by more than 5e-3 (e.g. mean meshes in mm,
         # where float16's spacing at 100 mm is 0.06 mm); convolution and MLP weights are far below that.
         with np.errstate(over="ignore"):
-            if not np.all(np.abs(a.astype(np.float16).astype(np.float32) - a) <= 2e-3):
+            if not np.all(np.abs(a.astype(np.float16).astype(a.dtype) - a) <= FP16_MAX_ROUNDING):
                 continue
         name16 = init.name + "__fp16"
         assert name16 not in taken
         new_inits.append(numpy_helper.from_array(a.astype(np.float16), name16))
-        casts.append(helper.make_node("Cast", [name16], [init.name], to=TensorProto.FLOAT, name=init.name + "__cast"))
+        casts.append(helper.make_node("Cast", [name16], [init.name], to=init.data_type, name=init.name + "__cast"))
         g.initializer.remove(init)
         count += 1
     g.initializer.extend(new_inits)
@@ -83,19 +91,20 @@ def fp16_weights(model: onnx.ModelProto, min_elems: int = MIN_FP16_ELEMS) -> tup
 
 
 def int8_weights(model: onnx.ModelProto, min_elems: int = MIN_INT8_ELEMS) -> tuple[onnx.ModelProto, int]:
-    """Weight-only int8 for the largest matrices (per-row symmetric scales, DequantizeLinear back to
-    float32); smaller float initializers are left to fp16_weights. Returns (model, count)."""
+    """Weight-only int8 for the largest matrices and convolution kernels (symmetric scales per row /
+    output channel, DequantizeLinear back to float32); smaller float initializers are left to
+    fp16_weights. Returns (model, count)."""
     m = onnx.ModelProto()
     m.CopyFrom(model)
     g = m.graph
     nodes, count = [], 0
     for init in list(g.initializer):
-        if init.data_type not in (TensorProto.FLOAT, TensorProto.FLOAT16) or len(init.dims) != 2 \
+        if init.data_type not in (TensorProto.FLOAT, TensorProto.FLOAT16) or len(init.dims) < 2 \
                 or int(np.prod(init.dims)) < min_elems:
             continue
         a = numpy_helper.to_array(init).astype(np.float64)
-        scale = np.maximum(np.abs(a).max(1), 1e-30) / 127.0
-        q = np.clip(np.round(a / scale[:, None]), -127, 127).astype(np.int8)
+        scale = np.maximum(np.abs(a).reshape(len(a), -1).max(1), 1e-30) / 127.0
+        q = np.clip(np.round(a / scale.reshape(-1, *[1] * (a.ndim - 1))), -127, 127).astype(np.int8)
         g.initializer.remove(init)
         g.initializer.extend([numpy_helper.from_array(q, init.name + "__q"),
                               numpy_helper.from_array(scale.astype(np.float32), init.name + "__scale"),
@@ -196,7 +205,8 @@ def build_mobile_bundle(bundle_dir: Path, out: Path, work: Path, log=print) -> d
             shutil.rmtree(d)
         d.mkdir(parents=True)
     n16 = {}
-    for key, md in m["models"].items():
+    models = {k: md for k, md in m["models"].items() if k not in MOBILE_OMIT}
+    for key, md in models.items():
         src = bundle_dir / md["file"]
         shutil.copyfile(src, fp32_src / f"{key}.onnx")
         reduced, n16[key] = fp16_weights(onnx.load(str(src)))
@@ -209,7 +219,7 @@ def build_mobile_bundle(bundle_dir: Path, out: Path, work: Path, log=print) -> d
     ort8 = convert_to_ort(int8_src, work / "ort_int8w", "disable") if any(int8_src.glob("*.onnx")) else {}
     feeds = _reference_inputs(bundle_dir, m, np.random.default_rng(0))
     report, chosen = {}, {}
-    for key, md in m["models"].items():
+    for key, md in models.items():
         ref = bundle_dir / md["file"]
         fds = feeds.get(key, [])
         if not fds:
@@ -241,16 +251,22 @@ def build_mobile_bundle(bundle_dir: Path, out: Path, work: Path, log=print) -> d
     cfg = work / "required_operators.config"
     _write_config(cfg_dir, cfg)
     arrays = {k: read_array(bundle_dir, m, k) for k in m["arrays"]}
-    licenses = [{**lic, "files": [f.replace(".onnx", ".ort") for f in lic.get("files", [])]} for lic in m["licenses"]]
+    omitted = {k: MOBILE_OMIT[k] for k in m["models"] if k in MOBILE_OMIT}
+    report["_omitted"] = omitted
+    gone = {f"{k}.onnx" for k in omitted}
+    licenses = [{**lic, "files": [f.replace(".onnx", ".ort") for f in lic.get("files", []) if f not in gone]}
+                for lic in m["licenses"]]
     desc = m["description"] + (" MOBILE VARIANT: ORT-format models, float16 weight storage where the accuracy "
                                "holds (see the mobile section of docs/bundle.md); required_operators.config lists "
                                "the operators for a reduced ONNX Runtime build.")
-    write_bundle(out, models={k: cfg_dir / f"{k}.ort" for k in m["models"]}, arrays=arrays, name="mobile",
+    write_bundle(out, models={k: cfg_dir / f"{k}.ort" for k in models}, arrays=arrays, name="mobile", omitted=omitted,
                  version=m["version"], description=desc, licenses=licenses, num_shape=m["num_shape"],
                  num_expression=m["num_expression"], num_skull_coeffs=m["num_skull_coeffs"],
                  thresholds=m["thresholds"], complete=m.get("complete", True), extra_files=[cfg],
                  extra={"model_format": "ort", "source_bundle": {"name": m["name"], "version": m["version"]}})
     size = sum(p.stat().st_size for p in out.iterdir())
+    report["_end_to_end"] = end_to_end_change(bundle_dir, out)
+    log(f"[mobile] end to end on the photo fixtures: {report['_end_to_end']}")
     report["_total"] = {"bytes": size, "limit": MAX_BYTES, "source_bytes": sum(p.stat().st_size for p in bundle_dir.iterdir())}
     (work / "report.json").write_text(json.dumps(report, indent=1))
     res = REPO / "benchmarks" / "results"
@@ -261,6 +277,27 @@ def build_mobile_bundle(bundle_dir: Path, out: Path, work: Path, log=print) -> d
     if size > MAX_BYTES:
         raise RuntimeError(f"{out}: mobile bundle is {size} bytes, over the 8 MiB limit")
     return report
+
+
+def end_to_end_change(default_dir: Path, mobile_dir: Path) -> dict:
+    """The whole photo pipeline run with both bundles on the committed photo fixtures: the largest
+    landmark (px), skull-coefficient (SD) and skull-vertex (mm) differences of the best face."""
+    import cranio
+
+    photos = sorted((REPO / "tests" / "fixtures" / "photos").glob("*.png")) + [REPO / "sdk" / "cranio" / "samples" / "astronaut_640x480.jpg"]
+    ref, mob = cranio.Predictor.from_bundle(default_dir), cranio.Predictor.from_bundle(mobile_dir)
+    out = {"photos": len(photos), "landmarks_px": 0.0, "skull_coeffs_sd": 0.0, "skull_vertices_mm": 0.0, "faces_differ": 0}
+    for ph in photos:
+        a, b = ref.predict(str(ph)), mob.predict(str(ph))
+        if len(a) != len(b):
+            out["faces_differ"] += 1
+            continue
+        for fa, fb in zip(a, b):
+            out["landmarks_px"] = max(out["landmarks_px"], float(np.abs(fa.landmarks - fb.landmarks).max()))
+            out["skull_coeffs_sd"] = max(out["skull_coeffs_sd"], float(np.abs(fa.skull_coeffs - fb.skull_coeffs).max()))
+            out["skull_vertices_mm"] = max(out["skull_vertices_mm"],
+                                           float(np.linalg.norm(fa.skull.vertices - fb.skull.vertices, axis=1).max()))
+    return out
 
 
 def report_markdown(report: dict) -> str:
@@ -276,6 +313,15 @@ def report_markdown(report: dict) -> str:
         lines.append(f"| {key} | {e['onnx_bytes'] / 1e6:.2f} MB | {cell('fp32')} | {cell('fp16w')} | {cell('int8w')} | "
                      f"{e['chosen']} | " + ", ".join(f"{n} {x:.2g}" for n, x in ch.items()) + " |")
     t = report["_total"]
+    e2e = report.get("_end_to_end")
+    if e2e:
+        lines += ["", f"End to end (default vs mobile bundle, the whole photo pipeline on {e2e['photos']} photo fixtures, "
+                      f"best face): landmarks differ by at most {e2e['landmarks_px']:.3f} px, skull coefficients by "
+                      f"{e2e['skull_coeffs_sd']:.4f} SD, skull vertices by {e2e['skull_vertices_mm']:.3f} mm; "
+                      f"photos with a different number of faces: {e2e['faces_differ']}."]
+    omitted = report.get("_omitted")
+    if omitted:
+        lines += ["", "Left out of the mobile bundle: " + "; ".join(f"`{k}` ({v})" for k, v in omitted.items()) + "."]
     lines += ["", f"Mobile bundle total {t['bytes'] / 2 ** 20:.2f} MiB (limit 8 MiB); default bundle "
                   f"{t['source_bytes'] / 2 ** 20:.2f} MiB. Changes are max |mobile − float32 ONNX| over the reference "
                   "inputs: px for boxes/keypoints/landmarks/translation, mm for vertices, SD units for skull/face "
