@@ -155,23 +155,27 @@ def thickness_table(template, pop: dict) -> list[str]:
     lm = template.lm_index()
     sk = pop["skull_vertices"]
     fc = pop["face_vertices"]
+    dr = pop["thickness_drawn"]
     lines = ["| table landmark | code | side | bone landmark | MediaPipe vertex | table mean ± sd | "
-             "population mean ± sd | drawn mean |", "|---|---|---|---|---|---|---|---|"]
+             "population mean ± sd | drawn mean | achieved − drawn: mean, 95th pct of abs, share within 1 mm |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for k, (code, side, bvid, _, mean, sd) in enumerate(skin.rows):
         d = np.linalg.norm(fc[:, skin.soft[k]] - sk[:, bvid], axis=1)
         name = next(r["landmark"] for r in fstt_rows() if r["landmark_code"] == code)
         bname = next(n for n, i in lm.items() if i == bvid)
         lines.append(f"| {name} | {code} | {side or 'mid'} | {bname} | {skin.soft[k]} | {mean:.1f} ± {sd:.1f} | "
-                     f"{d.mean():.2f} ± {d.std(ddof=1):.2f} | {pop['thickness_drawn'][:, k].mean():.2f} |")
+                     f"{d.mean():.2f} ± {d.std(ddof=1):.2f} | {pop['thickness_drawn'][:, k].mean():.2f} | "
+                     f"{(d - dr[:, k]).mean():+.2f}, {np.percentile(np.abs(d - dr[:, k]), 95):.2f}, "
+                     f"{100 * np.mean(np.abs(d - dr[:, k]) < 1.0):.0f} % |")
     for r in fstt_rows():
         if r["landmark_code"] in NOT_ON_FACE_MESH:
             lines.append(f"| {r['landmark']} | {r['landmark_code']} | mid | – | – | {r['mean_mm']:.1f} ± "
-                         f"{r['sd_mm']:.1f} | not on the 468-vertex face mesh (covers the face only) | – |")
+                         f"{r['sd_mm']:.1f} | not on the 468-vertex face mesh (covers the face only) | – | – |")
     seen = set()
     for r in fstt_rows():
         if r["landmark_code"] in seen:
             lines.append(f"| {r['landmark']} (second source) | {r['landmark_code']} | – | – | – | "
-                         f"{r['mean_mm']:.2f} ± {r['sd_mm']:.2f} | not used (first row of this code used) | – |")
+                         f"{r['mean_mm']:.2f} ± {r['sd_mm']:.2f} | not used (first row of this code used) | – | – |")
         seen.add(r["landmark_code"])
     return lines
 
