@@ -17,17 +17,39 @@ def _size(d):
     return sum(p.stat().st_size for p in d.iterdir())
 
 
-@pytest.mark.parametrize("bundle,limit", [(DEFAULT, 16)])
+@pytest.mark.parametrize("bundle,limit", [(DEFAULT, 16), (MOBILE, 8)])
 def test_bundle_validates_and_fits_its_budget(bundle, limit):
     res = validate_bundle(bundle)  # also the runtime loader (cranio.bundle) when it is importable
     m = res["manifest"]
     assert _size(bundle) <= limit * 2 ** 20
-    assert set(CONTRACT_MODELS) <= set(m["models"]) and set(CONTRACT_ARRAYS) <= set(m["arrays"])
+    omitted = set(m.get("omitted", {}))
+    assert set(CONTRACT_MODELS) - omitted <= set(m["models"]) and set(CONTRACT_ARRAYS) <= set(m["arrays"])
     assert m["complete"] is True and m["num_skull_coeffs"] == 50
     assert all(lic["license"] and lic["credit"] for lic in m["licenses"])
 
 
-@pytest.mark.parametrize("bundle", [DEFAULT])
+def test_mobile_bundle_is_ort_and_says_what_it_left_out():
+    m = json.loads((MOBILE / "manifest.json").read_text())
+    assert all(md["file"].endswith(".ort") for md in m["models"].values())
+    assert set(m["omitted"]) == {"detector_full"} and "detector_full" not in m["models"]
+    assert (MOBILE / "required_operators.config").is_file()
+
+
+def test_mobile_bundle_predicts_like_the_default_one():
+    # the whole photo pipeline with both bundles: fp16/int8 weights move the skull by a fraction of a mm
+    import cranio
+
+    photo = REPO / "tests" / "fixtures" / "photos" / "astronaut.png"
+    a = cranio.Predictor.from_bundle(DEFAULT).predict(str(photo))
+    b = cranio.Predictor.from_bundle(MOBILE).predict(str(photo))
+    assert len(a) == len(b) == 1
+    assert np.abs(a[0].landmarks - b[0].landmarks).max() < 0.1
+    assert np.linalg.norm(a[0].skull.vertices - b[0].skull.vertices, axis=1).max() < 0.5
+    with pytest.raises(Exception, match="detector_full"):
+        cranio.Predictor.from_bundle(MOBILE, full_range=True)
+
+
+@pytest.mark.parametrize("bundle", [DEFAULT, MOBILE])
 def test_every_model_runs_with_batch_1_and_3(bundle):
     shapes = smoke_run(bundle, batches=(1, 3))
     m = json.loads((bundle / "manifest.json").read_text())

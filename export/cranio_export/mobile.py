@@ -42,9 +42,9 @@ MIN_INT8_ELEMS = 65_536
 # 5 um on mm-valued bases (the face model's, up to ~10 mm/SD); mean meshes (~100 mm, fp16 step 0.06 mm) stay float32
 FP16_MAX_ROUNDING = 5e-3
 # Optional models the mobile bundle leaves out, with the reason recorded in its manifest.
-MOBILE_OMIT = {"detector_full": "left out of the mobile bundle for size (2.2 MB of the 8 MiB budget): phone apps "
-                                "see near faces (selfie / rear camera at arm's length), which the short-range "
-                                "detector covers; use the default bundle for small or distant faces"}
+MOBILE_OMIT = {"detector_full": "size: 2.2 MB of the 8 MiB budget, and phone apps see near faces (selfie or rear "
+                                "camera at arm's length), which the short-range detector covers; use the default "
+                                "bundle for small or distant faces"}
 MAX_BYTES = 8 * 2 ** 20
 # Largest acceptable max-abs change per model output (units: px for image-space outputs, mm for vertices,
 # SD units for coefficients, probability for scores). Discrete outputs (number of boxes) must not change.

@@ -175,11 +175,11 @@ def main(argv=None) -> int:
     ap.add_argument("--population", type=Path,
                     help="population.npz (split: 0 train, 1 val, 2 test); default: next to --face-model")
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--samples", type=int, default=300_000, help="synthetic training samples (on the fly)")
+    ap.add_argument("--samples", type=int, default=160_000, help="synthetic training samples (on the fly)")
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--val", type=int, default=1000)
     ap.add_argument("--test", type=int, default=3000)
-    ap.add_argument("--hidden", type=int, default=512)
+    ap.add_argument("--hidden", type=int, default=256, help="width of the MLP (256: the committed default, 2.3 MB fp16 on mobile)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-copy", action="store_true", help="do not copy checkpoints to export/checkpoints/")

@@ -92,6 +92,10 @@ def evaluate(anatomy: Path, face_model: Path, skull_dir: Path, bundle: Path, fac
         res = dict(zip(names, fit.run(None, {"landmarks": lms})))
         preds["end to end (landmarks → face_fit → MLP)"], _ = run_chain(res["shape"], sex, res["jaw"])
         preds["end to end, sex unknown"], _ = run_chain(res["shape"], np.full_like(sex, 0.5), res["jaw"])
+        for name in ("ridge", "pls"):  # the linear baselines on the same fitted shapes
+            c = lin[name](res["shape"].astype(np.float64), sex.astype(np.float64)).astype(np.float32)
+            preds[f"end to end → {name.upper() if name == 'pls' else name}"] = dec_s.run(
+                None, {"skull_coeffs": c, "jaw": res["jaw"]})[0].astype(np.float64)
         log(f"face_fit on synthetic landmarks: shape coeff RMS error {np.sqrt(np.mean((res['shape'] - shape) ** 2)):.3f}, "
             f"jaw mean |.| {np.abs(res['jaw']).mean():.4f} rad")
         if fdec is not None:
@@ -118,6 +122,24 @@ def _penetration(skulls, faces, face_faces) -> dict:
             "max_depth_mm": max((p["max_depth"] for p in per), default=0.0)}
 
 
+def _margins(rows: dict, ref: str, others) -> list[str]:
+    """Table rows: how much closer `ref` is to the truth than each other method (overall)."""
+    lines = ["| vs | Chamfer Δ mm (%) | point-to-surface Δ mm (%) | subjects where MLP better (Chamfer) |",
+             "|---|---|---|---|"]
+    r = rows[ref]["summary"]
+    r_ch = np.array(rows[ref]["overall_chamfer"])
+    for other in others:
+        if other not in rows:
+            continue
+        o = rows[other]["summary"]
+        dc = o["overall.chamfer"][0] - r["overall.chamfer"][0]
+        dp = o["overall.p2s"][0] - r["overall.p2s"][0]
+        better = float(np.mean(r_ch < np.array(rows[other]["overall_chamfer"])))
+        lines.append(f"| {other} | {dc:+.3f} ({100 * dc / o['overall.chamfer'][0]:+.1f}%) | "
+                     f"{dp:+.3f} ({100 * dp / o['overall.p2s'][0]:+.1f}%) | {100 * better:.0f}% |")
+    return lines
+
+
 def to_markdown(result: dict) -> str:
     rows = result["rows"]
     lines = []
@@ -128,18 +150,12 @@ def to_markdown(result: dict) -> str:
             cells = [f"{r['summary'][f'{c}.{metric}'][0]:.3f} ± {r['summary'][f'{c}.{metric}'][1]:.3f}" for c in COLUMNS]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
         lines.append("")
-    mlp = rows["predicted (MLP)"]["summary"]
-    lines += ["### Margins of the predicted skull (overall, from true face parameters)", "",
-              "| vs | Chamfer Δ mm (%) | point-to-surface Δ mm (%) | subjects where MLP better (Chamfer) |",
-              "|---|---|---|---|"]
-    mlp_ch = np.array(rows["predicted (MLP)"]["overall_chamfer"])
-    for other in ("mean skull", "template skull", "ridge", "PLS"):
-        o = rows[other]["summary"]
-        dc = o["overall.chamfer"][0] - mlp["overall.chamfer"][0]
-        dp = o["overall.p2s"][0] - mlp["overall.p2s"][0]
-        better = float(np.mean(mlp_ch < np.array(rows[other]["overall_chamfer"])))
-        lines.append(f"| {other} | {dc:+.3f} ({100 * dc / o['overall.chamfer'][0]:+.1f}%) | "
-                     f"{dp:+.3f} ({100 * dp / o['overall.p2s'][0]:+.1f}%) | {100 * better:.0f}% |")
+    lines += ["### Margins of the predicted skull (overall, from true face parameters)", ""]
+    lines += _margins(rows, "predicted (MLP)", ("mean skull", "template skull", "ridge", "PLS"))
+    e2e = "end to end (landmarks → face_fit → MLP)"
+    if e2e in rows:
+        lines += ["", "### Margins end to end (synthetic landmarks → face_fit → regressor, same fitted shapes)", ""]
+        lines += _margins(rows, e2e, ("end to end → ridge", "end to end → PLS", "mean skull"))
     lines += ["", "Positive Δ = the predicted skull is closer to the truth than the other method.", ""]
     if result["penetration"]:
         lines += ["### Skin–skull penetration (skull vertices outside the face surface)", "",

@@ -103,14 +103,19 @@ def train_regressor(shape_tr, sex_tr, y_tr, shape_va, sex_va, y_va, sd, *, confi
     model = SkullRegressor(config)
     mu, sigma = shape_tr.mean(0), shape_tr.std(0) + 1e-6
     model.set_input_stats(torch.tensor(mu, dtype=torch.float32), torch.tensor(sigma, dtype=torch.float32))
-    # Ridge initialisation of the linear head, fitted on known + unknown-sex copies.
+    # The linear head starts at the best linear baseline on validation (ridge or PLS, both fitted in
+    # mm-weighted coefficient space on known + unknown-sex copies), so the residual MLP starts where
+    # the best linear map is and early stopping keeps only what validation calls an improvement.
     sex_aug = np.concatenate([sex_tr, np.full_like(sex_tr, 0.5)])
     x_aug = baselines.features(np.concatenate([shape_tr, shape_tr]), sex_aug, mu, sigma)
     x_va_feat = baselines.features(shape_va, sex_va, mu, sigma)
-    ridge, _ = baselines.select_ridge(x_aug, np.concatenate([y_tr, y_tr]), x_va_feat, y_va)
+    y_aug = np.concatenate([y_tr, y_tr]) * sd
+    lin = [baselines.select_ridge(x_aug, y_aug, x_va_feat, y_va * sd)[0],
+           baselines.select_pls(x_aug, y_aug, x_va_feat, y_va * sd)[0]]
+    init = min(lin, key=lambda m_: float(np.mean((m_.predict(x_va_feat) - y_va * sd) ** 2)))
     with torch.no_grad():
-        model.linear.weight.copy_(torch.tensor(ridge.coef.T, dtype=torch.float32))
-        model.linear.bias.copy_(torch.tensor(ridge.intercept, dtype=torch.float32))
+        model.linear.weight.copy_(torch.tensor((init.coef / sd).T, dtype=torch.float32))
+        model.linear.bias.copy_(torch.tensor(init.intercept / sd, dtype=torch.float32))
     w = torch.tensor(sd ** 2 / np.mean(sd ** 2), dtype=torch.float32)
     xs, xsex, ys = (torch.tensor(a, dtype=torch.float32) for a in (shape_tr, sex_tr.reshape(-1, 1), y_tr))
     vs, vsex = torch.tensor(shape_va, dtype=torch.float32), torch.tensor(sex_va.reshape(-1, 1), dtype=torch.float32)
@@ -152,7 +157,7 @@ def train_regressor(shape_tr, sex_tr, y_tr, shape_va, sex_va, y_va, sd, *, confi
             log(f"epoch {ep + 1}: val coeff-RMS(mm·√V) {r:.3f}, best {best[0]:.3f} @ {best[2]}")
     model.load_state_dict(best[1])
     model.eval()
-    history.update(best_val=best[0], best_epoch=best[2], ridge_alpha=ridge.hyper)
+    history.update(best_val=best[0], best_epoch=best[2], linear_init=f"{init.name} ({init.hyper:g})")
     del v
     return model, history
 
@@ -261,7 +266,8 @@ def run(anatomy: Path, face_model: Path, out: Path, checkpoints: Path | None, ep
         "subjects": {"train": int(len(y_tr)), "val": int(len(y_va)), "test": int(len(y_te))},
         "num_shape": int(data.shape.shape[1]), "num_vertices": int(nv),
         "ridge_alpha": ridge.hyper, "pls_components": int(pls.hyper), "fitted_shape_augmentation": augmented,
-        "mlp": {"best_epoch": hist["best_epoch"], "val_rms_init": hist["init_val"] / np.sqrt(nv),
+        "mlp": {"best_epoch": hist["best_epoch"], "linear_init": hist["linear_init"],
+                "val_rms_init": hist["init_val"] / np.sqrt(nv),
                 "val_rms_best": hist["best_val"] / np.sqrt(nv), "epochs": epochs, "seed": seed,
                 "input_noise": input_noise},
         "test_vertex_rms_mm": {k: vertex_rms_mm(p, y_te, sd, nv) for k, p in preds.items()},
