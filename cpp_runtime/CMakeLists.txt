@@ -40,6 +40,12 @@ set_target_properties(onnxruntime::onnxruntime PROPERTIES
 
 find_package(nlohmann_json 3.2 REQUIRED)
 find_package(ZLIB REQUIRED)  # zipped bundles (the Android NDK and iOS SDK ship zlib)
+# Scan fit: header-only Eigen (linear algebra) and nanoflann (exact k-d tree k-NN); nothing to link.
+find_package(Eigen3 3.3 REQUIRED NO_MODULE)  # Debian: libeigen3-dev
+find_path(NANOFLANN_INCLUDE_DIR nanoflann.hpp)  # Debian: libnanoflann-dev
+if(NOT NANOFLANN_INCLUDE_DIR)
+  message(FATAL_ERROR "nanoflann.hpp not found (Debian: libnanoflann-dev; scripts/install_cpp_deps.sh)")
+endif()
 # SHA-256 for bundle checks: OpenSSL's libcrypto where available (fast), else the embedded one (mobile).
 option(CRANIO_USE_OPENSSL "Use OpenSSL's SHA-256 when found" ON)
 if(CRANIO_USE_OPENSSL)
@@ -57,13 +63,15 @@ endif()
 # --- library -------------------------------------------------------------------------------------
 set(CRANIO_SOURCES
   src/bundle.cc src/sha256.cc src/image.cc src/model.cc src/detector.cc src/landmarker.cc
-  src/face_fit.cc src/skull.cc src/predictor.cc src/mesh_io.cc src/result_json.cc src/c_api.cc src/zip_source.cc)
+  src/face_fit.cc src/skull.cc src/predictor.cc src/mesh_io.cc src/result_json.cc src/c_api.cc src/zip_source.cc
+  src/scan_fit.cc src/scan_input.cc)
 # Compiled once, linked into the shared library (the product) and a static twin for tests/fuzzers
 # that reach internal headers (bundle loader, SHA-256).
 add_library(cranio_objects OBJECT ${CRANIO_SOURCES})
 set_target_properties(cranio_objects PROPERTIES POSITION_INDEPENDENT_CODE ON)
 target_include_directories(cranio_objects PUBLIC include PRIVATE src)
-target_link_libraries(cranio_objects PUBLIC onnxruntime::onnxruntime nlohmann_json::nlohmann_json ZLIB::ZLIB)
+target_include_directories(cranio_objects SYSTEM PUBLIC ${NANOFLANN_INCLUDE_DIR})
+target_link_libraries(cranio_objects PUBLIC onnxruntime::onnxruntime nlohmann_json::nlohmann_json ZLIB::ZLIB Eigen3::Eigen)
 target_compile_options(cranio_objects PRIVATE ${CRANIO_FLAGS})
 if(OPENSSL_FOUND)
   target_compile_definitions(cranio_objects PRIVATE CRANIO_HAVE_OPENSSL)
@@ -82,15 +90,16 @@ set_target_properties(cranio PROPERTIES VERSION ${PROJECT_VERSION} SOVERSION 0
 
 add_library(cranio_internal STATIC $<TARGET_OBJECTS:cranio_objects>)
 target_include_directories(cranio_internal PUBLIC include src)
-target_link_libraries(cranio_internal PUBLIC onnxruntime::onnxruntime nlohmann_json::nlohmann_json ZLIB::ZLIB
+target_include_directories(cranio_internal SYSTEM PUBLIC ${NANOFLANN_INCLUDE_DIR})
+target_link_libraries(cranio_internal PUBLIC onnxruntime::onnxruntime nlohmann_json::nlohmann_json ZLIB::ZLIB Eigen3::Eigen
                       $<$<BOOL:${OPENSSL_FOUND}>:OpenSSL::Crypto>)
 
 # --- CLI -----------------------------------------------------------------------------------------
 if(CRANIO_BUILD_CLI OR CRANIO_BUILD_FUZZERS)
   find_package(PNG REQUIRED)
   find_package(JPEG REQUIRED)
-  add_library(cranio_image_io STATIC tools/image_io.cc)
-  target_include_directories(cranio_image_io PUBLIC tools include)
+  add_library(cranio_image_io STATIC tools/image_io.cc tools/mesh_read.cc)
+  target_include_directories(cranio_image_io PUBLIC tools include PRIVATE src)  # src: header-only pyfloat.h
   target_link_libraries(cranio_image_io PUBLIC PNG::PNG JPEG::JPEG)
   target_compile_options(cranio_image_io PRIVATE ${CRANIO_FLAGS})
 endif()
@@ -137,10 +146,10 @@ if(CRANIO_BUILD_TESTS)
   find_package(GTest REQUIRED)
   find_package(Python3 COMPONENTS Interpreter REQUIRED)
   add_executable(cranio_tests tests/test_sha256.cc tests/test_bundle.cc tests/test_image.cc tests/test_mesh.cc
-                              tests/test_c_api.cc tests/test_predictor.cc)
+                              tests/test_c_api.cc tests/test_predictor.cc tests/test_scan_fit.cc)
   target_link_libraries(cranio_tests PRIVATE cranio_internal GTest::gtest GTest::gtest_main)
   if(CRANIO_BUILD_CLI)
-    target_sources(cranio_tests PRIVATE tests/test_image_io.cc)
+    target_sources(cranio_tests PRIVATE tests/test_image_io.cc tests/test_mesh_read.cc)
     target_link_libraries(cranio_tests PRIVATE cranio_image_io)
   endif()
   target_compile_options(cranio_tests PRIVATE ${CRANIO_FLAGS})
@@ -166,7 +175,7 @@ if(CRANIO_BUILD_FUZZERS)
   if(NOT CMAKE_CXX_COMPILER_ID MATCHES "Clang")
     message(FATAL_ERROR "CRANIO_BUILD_FUZZERS needs clang (CXX=clang++)")
   endif()
-  foreach(fz fuzz_bundle fuzz_image_decode)
+  foreach(fz fuzz_bundle fuzz_image_decode fuzz_mesh_read)
     add_executable(${fz} fuzz/${fz}.cc)
     target_compile_options(${fz} PRIVATE -fsanitize=fuzzer,address,undefined -g)
     target_link_options(${fz} PRIVATE -fsanitize=fuzzer,address,undefined)

@@ -13,8 +13,9 @@ rm -rf "$work"; mkdir -p "$work"
 python3 cpp_runtime/fuzz/make_seeds.py "$work/seeds"
 export ASAN_OPTIONS="detect_leaks=1:abort_on_error=1" UBSAN_OPTIONS="print_stacktrace=1:halt_on_error=1"
 status=0
-for target in fuzz_bundle fuzz_image_decode; do
+for target in fuzz_bundle fuzz_image_decode fuzz_mesh_read; do
   seeds="$work/seeds/bundle"; [ "$target" = fuzz_image_decode ] && seeds="$work/seeds/image"
+  [ "$target" = fuzz_mesh_read ] && seeds="$work/seeds/mesh"
   mkdir -p "$work/corpus_$target"
   if (cd "$work" && "$build/$target" -max_total_time="$secs" -rss_limit_mb=2048 -max_len=65536 -timeout=10 \
         -print_final_stats=1 "corpus_$target" "$seeds" > "$target.log" 2>&1); then

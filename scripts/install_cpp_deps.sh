@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Debian packages the C++ runtime, its tests, sanitiser/fuzz builds and the Java example need.
-# The library itself only needs a C++17 compiler, CMake and nlohmann-json; libpng/libjpeg are for the CLI and
-# examples, OpenCV core + imgproc for cranio-cli --overlay only.
+# The library itself only needs a C++17 compiler, CMake, nlohmann-json, zlib and the header-only Eigen 3 and
+# nanoflann (scan fit); libpng/libjpeg are for the CLI and examples, OpenCV core + imgproc for cranio-cli
+# --overlay only.
 set -euo pipefail
 pkgs=(cmake g++ make pkg-config nlohmann-json3-dev zlib1g-dev libssl-dev libgtest-dev libpng-dev libjpeg-dev
-      libopencv-imgproc-dev libopencv-core-dev clang libclang-rt-dev maven)
+      libopencv-imgproc-dev libopencv-core-dev libeigen3-dev libnanoflann-dev clang libclang-rt-dev maven)
 missing=()
 command -v javac >/dev/null || missing+=(default-jdk-headless)
 for p in "${pkgs[@]}"; do

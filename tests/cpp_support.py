@@ -68,3 +68,73 @@ def run_py(args: Sequence[str], cwd: Path) -> subprocess.CompletedProcess:
 
 def files_under(d: Path) -> List[str]:
     return sorted(str(p.relative_to(d)) for p in d.rglob("*") if p.is_file())
+
+
+def write_scan_fixtures(bundle: Path, out: Path, kinds: Sequence[str] = ("ply", "obj", "stl", "cloud", "ascii_stl")
+                        ) -> List[Path]:
+    """Synthetic face scans from a bundle's own face model (numpy only), one per reader path and fit path:
+    ply: the model topology, binary PLY; obj: subdivided twice (~7k vertices: the 4000-point subsample),
+    noisy; stl: binary triangle soup (the weld) of the face plus a back-of-head cap (scan much larger than
+    the face: anchor starts); cloud: ASCII PLY point cloud in metres; ascii_stl: ASCII STL."""
+    import numpy as np
+    import cranio
+    from cranio import scan_fit
+    from cranio.face import rotation_matrix
+
+    out.mkdir(parents=True, exist_ok=True)
+    m = cranio.Predictor.from_bundle(str(bundle))._face_model()
+    k, e = m["shape_basis"].shape[0], m["expression_basis"].shape[0]
+    faces = np.asarray(m["faces"], np.int64)
+
+    def subdivide(v, f):
+        edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+        uniq, inv = np.unique(edges, axis=0, return_inverse=True)
+        mid = len(v) + inv.reshape(3, -1).T  # midpoints of edges 01, 12, 20 per triangle
+        v2 = np.concatenate([v, (v[uniq[:, 0]] + v[uniq[:, 1]]) / 2])
+        a, b, c = f.T
+        ab, bc, ca = mid.T
+        return v2, np.concatenate([np.c_[a, ab, ca], np.c_[ab, b, bc], np.c_[ca, bc, c], np.c_[ab, bc, ca]])
+
+    def face(seed):
+        rng = np.random.default_rng(seed)
+        v = scan_fit.decode_face(m, rng.normal(0, 1, k), rng.normal(0, 0.3, e), rng.uniform(0, 0.3))
+        return v, rotation_matrix(rng.normal(size=3) * 2.0), rng.uniform(-300, 300, 3), rng
+
+    paths = []
+    if "ply" in kinds:
+        v, rot, t, _ = face(1)
+        paths.append(cranio.Mesh(v @ rot.T + t, faces).save(out / "face_model_topology.ply"))
+    if "obj" in kinds:
+        v, rot, t, rng = face(2)
+        v2, f2 = subdivide(*subdivide(v, faces))
+        v2 = v2 @ rot.T + t + rng.normal(0, 0.2, v2.shape)
+        lines = ["# subdivided face"] + ["v %.6f %.6f %.6f" % tuple(p) for p in v2] + \
+                ["f %d %d %d" % tuple(q + 1) for q in f2]
+        paths.append(out / "dense_face.obj")
+        paths[-1].write_text("\n".join(lines) + "\n")
+    if "stl" in kinds:
+        v, rot, t, _ = face(3)
+        th, ph = np.linspace(0.3, np.pi - 0.3, 14), np.linspace(np.pi * 0.15, np.pi * 0.85, 18)
+        g = np.stack(np.meshgrid(th, ph, indexing="ij"), -1).reshape(-1, 2)
+        cen = v.mean(0) + np.array([0, 10.0, -95.0])
+        cap = cen + 100.0 * np.c_[np.cos(g[:, 1]) * np.sin(g[:, 0]), np.cos(g[:, 0]), -np.sin(g[:, 1]) * np.sin(g[:, 0])]
+        gi = np.arange(14 * 18).reshape(14, 18)
+        capf = np.concatenate([np.c_[gi[:-1, :-1].ravel(), gi[1:, :-1].ravel(), gi[1:, 1:].ravel()],
+                               np.c_[gi[:-1, :-1].ravel(), gi[1:, 1:].ravel(), gi[:-1, 1:].ravel()]]) + len(v)
+        paths.append(cranio.Mesh(np.concatenate([v, cap]) @ rot.T + t, np.concatenate([faces, capf])).save(out / "head.stl"))
+    if "cloud" in kinds:
+        v, rot, t, _ = face(4)
+        pc = (subdivide(v, faces)[0] @ rot.T + t) / 1000.0
+        hdr = ["ply", "format ascii 1.0", f"element vertex {len(pc)}", "property float x", "property float y",
+               "property float z", "end_header"]
+        paths.append(out / "cloud_m.ply")
+        paths[-1].write_text("\n".join(hdr + ["%.7f %.7f %.7f" % tuple(p) for p in pc]) + "\n")
+    if "ascii_stl" in kinds:
+        v, rot, t, _ = face(5)
+        tri = (v @ rot.T + t)[faces]
+        body = ["solid face"] + ["facet normal 0 0 0\n outer loop\n" +
+                                 "".join(f"  vertex {p[0]:.6e} {p[1]:.6e} {p[2]:.6e}\n" for p in q) + " endloop\nendfacet"
+                                 for q in tri] + ["endsolid face"]
+        paths.append(out / "ascii_face.stl")
+        paths[-1].write_text("\n".join(body) + "\n")
+    return paths

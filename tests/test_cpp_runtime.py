@@ -4,10 +4,13 @@ Parity: on the same PNG fixtures and bundle, both CLIs must write the same files
 per-input JSON with float32 values printed as Python reprs) and print the same --json lines; landmarks,
 face parameters, skull coefficients and vertices are additionally compared as float32 arrays so a
 failure says which quantity drifted. Exit codes must agree on no-face, unreadable and usage cases.
+Overlays decode to the same pixels. Face scans: the readers give the same arrays exactly; the scan fit's
+numbers agree within the tolerances measured and stated in test_cli_scan_outputs_match_python.
 """
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -16,7 +19,8 @@ import cv2
 import numpy as np
 import pytest
 
-from cpp_support import REPO, build, default_bundle, files_under, fixture_bundle, run_cpp, run_py
+from cpp_support import (REPO, build, default_bundle, files_under, fixture_bundle, run_cpp, run_py,
+                         write_scan_fixtures)
 
 PHOTOS = REPO / "tests" / "fixtures" / "photos"
 
@@ -267,3 +271,206 @@ def test_cli_overlay_name_collision_and_usage(built, tmp_path):
         r = runner(["predict", face, "-o", tmp_path / "o", "--bundle", b, "--overlay-mode", "solid"], cwd=tmp_path)
         assert r.returncode == 2 and "invalid choice" in r.stderr, r.stderr
     assert (tmp_path / "face.overlay.png").read_bytes() == face.read_bytes()
+
+
+# -- face scans ------------------------------------------------------------------------------------
+
+# Scan-fit parity is numerical, not bitwise (docs/runtime_cpp.md, docs/contract.md): numpy's BLAS and
+# Eigen sum in different orders, and a closest point on an edge shared by two triangles takes either
+# triangle's normal depending on the last bits, so the Gauss-Newton path drifts apart by ~1e-3. Largest
+# C++-vs-Python differences measured on these five scans (two successive default bundles, 57- and
+# 53-component face models; x86-64 AVX-512, numpy 2.4 + OpenBLAS vs g++ 12 + Eigen 3.4): shape 9.2e-3,
+# expression 4.1e-3, jaw 9.4e-5 rad, rotation 2.7e-4 rad, translation 1.0e-2 mm, skull coefficients
+# 5.9e-3, residual 1.4e-4 mm, inlier fraction 0, skull vertices 0.020 mm. Python against itself with
+# OpenBLAS's Haswell kernels (OPENBLAS_CORETYPE=Haswell) differs by as much (shape 1.4e-2 and 5.3e-2,
+# skull coefficients 1.5e-2, inlier fraction 7e-4), so the tolerances below (about 10x the C++
+# differences) are not looser than numpy's own machine-to-machine spread.
+SCAN_TOL = {"shape": 0.1, "expression": 0.05, "jaw": 1e-3, "rotation": 3e-3, "translation_mm": 0.1,
+            "skull_coeffs": 0.06, "residual_mm": 2e-3, "inlier_fraction": 0.01, "skull_vertices_mm": 0.2}
+
+
+@pytest.fixture(scope="module")
+def scans(tmp_path_factory, built) -> Path:
+    b = default_bundle()
+    if b is None:
+        pytest.skip("sdk/cranio/models/default not built yet")
+    d = tmp_path_factory.mktemp("scans")
+    write_scan_fixtures(b, d)
+    return d
+
+
+def _ply_vertices_faces(data: bytes):
+    head, body = data.split(b"end_header\n", 1)
+    nv = int(head.split(b"element vertex ")[1].split(b"\n")[0])
+    nf = int(head.split(b"element face ")[1].split(b"\n")[0])
+    rec = np.frombuffer(body, dtype=[("xyz", "<f4", (3,)), ("part", "u1")], count=nv)
+    faces = np.frombuffer(body, dtype=[("n", "u1"), ("i", "<u4", (3,))], count=nf, offset=rec.nbytes)
+    return rec["xyz"], rec["part"], faces
+
+
+def _structure(d):
+    """The document with every number replaced by its type: what must be identical between the CLIs."""
+    if isinstance(d, dict):
+        return {k: _structure(v) for k, v in d.items()}
+    if isinstance(d, list):
+        return [_structure(v) for v in d]
+    return type(d).__name__ if isinstance(d, (int, float)) and not isinstance(d, bool) else d
+
+
+def test_cli_scan_outputs_match_python(scans, tmp_path):
+    """Both CLIs on five synthetic scans (binary PLY in the model topology; dense noisy OBJ past the 4000-point
+    subsample; binary STL of face + back of head, which takes the anchor starts; ASCII PLY point cloud in
+    metres; ASCII STL) with --scan-units auto: same exit code, files, JSON layout and strings, --json lines;
+    face parameters, skull coefficients, fit quality and skull vertices within SCAN_TOL (see above)."""
+    b = default_bundle()
+    args = ["predict", scans, "--bundle", b, "--scan-units", "auto", "--format", "ply", "--json", "-q"]
+    py = run_py([*args, "-o", tmp_path / "py"], cwd=tmp_path)
+    cpp = run_cpp([*args, "-o", tmp_path / "cpp"], cwd=tmp_path)
+    assert py.returncode == cpp.returncode == 0, (py.stderr, cpp.stderr)
+    assert files_under(tmp_path / "py") == files_under(tmp_path / "cpp")
+    assert len([f for f in files_under(tmp_path / "cpp") if f.endswith(".json")]) == 5
+    worst = {k: 0.0 for k in SCAN_TOL}
+    for rel in files_under(tmp_path / "py"):
+        a, c = (tmp_path / "py" / rel).read_bytes(), (tmp_path / "cpp" / rel).read_bytes()
+        if rel.endswith(".json"):
+            da, dc = json.loads(a), json.loads(c)
+            assert _structure(da) == _structure(dc), rel
+            assert dc["input_type"] == "scan" and "image_size" not in dc
+            fa, fc = da["faces"][0], dc["faces"][0]
+            assert fc["skull_frame"] == "scan" and "landmarks" not in fc and "box" not in fc
+            scale = fa["face_params"]["scale"][0]  # scan units per mm
+            assert fc["face_params"]["scale"] == fa["face_params"]["scale"]
+            diffs = {k: np.abs(np.subtract(fa["face_params"][k], fc["face_params"][k])).max()
+                     for k in ("shape", "expression", "jaw", "rotation")}
+            diffs["translation_mm"] = np.abs(np.subtract(fa["face_params"]["translation"],
+                                                         fc["face_params"]["translation"])).max() / scale
+            diffs["skull_coeffs"] = np.abs(np.subtract(fa["skull_coeffs"], fc["skull_coeffs"])).max()
+            for k in ("residual_mm", "inlier_fraction"):
+                diffs[k] = abs(fa["scan_fit"][k] - fc["scan_fit"][k])
+            for k, v in diffs.items():
+                worst[k] = max(worst[k], float(v))
+                assert v <= SCAN_TOL[k], f"{rel}: {k} differs by {v:.3g} (tolerance {SCAN_TOL[k]})"
+        else:
+            va, pa, ta = _ply_vertices_faces(a)
+            vc, pc, tc = _ply_vertices_faces(c)
+            assert np.array_equal(pa, pc) and np.array_equal(ta, tc), rel  # same topology and parts
+            scale = json.loads((tmp_path / "cpp" / rel.replace(".skull.ply", ".json")).read_text()
+                               )["faces"][0]["face_params"]["scale"][0]
+            v = np.abs(va.astype(np.float64) - vc).max() / scale
+            worst["skull_vertices_mm"] = max(worst["skull_vertices_mm"], float(v))
+            assert v <= SCAN_TOL["skull_vertices_mm"], f"{rel}: skull vertices differ by {v:.3g} mm"
+    print("largest C++ vs Python scan differences:", {k: f"{v:.2g}" for k, v in worst.items()})
+    lines_py = [json.loads(x) for x in py.stdout.splitlines()]
+    lines_cpp = [json.loads(x) for x in cpp.stdout.splitlines()]
+    assert [_structure(x) for x in lines_py] == [_structure(x) for x in lines_cpp]
+
+
+def test_cli_bad_scans_match_python(built, tmp_path):
+    """Unreadable scans and failed fits: exit code 4 from both CLIs, each file reported, the others processed."""
+    d = tmp_path / "in"
+    d.mkdir()
+    (d / "empty.stl").write_bytes(b"")
+    (d / "tiny.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 3 4\n")
+    (d / "nan.obj").write_text("v 0 0 nan\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    (d / "oob.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n")
+    (d / "trunc.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 100\nproperty float x\n"
+                                  b"property float y\nproperty float z\nend_header\nabc")
+    (d / "junk.stl").write_bytes(b"hello world")
+    b = fixture_bundle()
+    want = {"empty.stl": "file is empty", "tiny.obj": "scan has only 4 vertices", "nan.obj": "NaN or inf",
+            "oob.obj": "face index out of range", "trunc.ply": "malformed PLY file", "junk.stl": "not an STL file"}
+    for units, extra in (("mm", {}), ("furlong", {"tiny.obj": "units must be one of"})):
+        for runner, tag in ((run_py, "py"), (run_cpp, "cpp")):
+            r = runner(["predict", d, "-o", tmp_path / f"out_{tag}_{units}", "--bundle", b, "--scan-units", units,
+                        "--json"], cwd=tmp_path)
+            assert r.returncode == 4, (tag, r.stderr)
+            for name, msg in {**want, **extra}.items():
+                line = [x for x in r.stderr.splitlines() if f"{name}:" in x]
+                assert line and msg in line[0], (tag, name, r.stderr)
+            errors = [json.loads(x) for x in r.stdout.splitlines()]
+            assert len(errors) == 6 and all(e["faces"] == [] and e["error"] for e in errors), tag
+
+
+def test_scan_reader_matches_python(built, tmp_path):
+    """tools/mesh_read.cc against sdk/cranio/mesh.py read_mesh, exactly: the float32 vertex and uint32 face
+    arrays Python's Mesh holds (what the fit receives), on files covering every reader path, including STL
+    welding (numpy.unique's sorted order), OBJ fans and relative indices, PLY ascii/binary LE/BE with extra
+    properties and quads; unreadable files are unreadable for both."""
+    from cranio.errors import ScanError
+    from cranio.mesh import Mesh, read_mesh
+    import struct
+    d = tmp_path / "parity"
+    d.mkdir()
+    rng = np.random.default_rng(4)
+    v = rng.normal(0, 50, (60, 3))
+    f = rng.integers(0, 60, (80, 3))
+    m = Mesh(v, f)
+    for fmt in ("ply", "stl", "obj"):
+        m.save(d / f"written.{fmt}")
+    quads = "\n".join(["v %r %r %r" % tuple(p) for p in v[:8].tolist()] +
+                       ["f 1/1 2/2 3/3 4/4", "f -1 -2 -3 -4 -5", "f 5//1 6//1 7//1"]) + "\n"
+    (d / "quads.obj").write_text(quads)
+    (d / "cloud.obj").write_text("".join("v %.17g %.17g %.17g\n" % tuple(p) for p in v))
+    for order in ("<", ">"):
+        hdr = (f"ply\nformat binary_{'little' if order == '<' else 'big'}_endian 1.0\nelement vertex 60\n"
+               "property double x\nproperty uchar red\nproperty float y\nproperty float z\n"
+               "element face 80\nproperty list uchar int vertex_indices\nend_header\n").encode()
+        body = b"".join(struct.pack(order + "dBff", *p[:1], 7, *p[1:]) for p in v.tolist())
+        body += b"".join(struct.pack(order + "Biii", 3, *q) for q in f.tolist())
+        (d / f"binary_{'le' if order == '<' else 'be'}.ply").write_bytes(hdr + body)
+    asc = ["ply", "format ascii 1.0", "element vertex 60", "property float x", "property float y", "property float z",
+           "element face 2", "property list uchar int vertex_indices", "end_header"]
+    asc += ["%r %r %r" % tuple(p) for p in v.tolist()] + ["4 0 1 2 3", "3 4 5 6"]
+    (d / "ascii.ply").write_text("\n".join(asc) + "\n")
+    soup = np.round(v[f], 1)  # coinciding corners to weld, and -0.0 vs 0.0
+    soup[0, 0] = [0.0, 1.0, 2.0]
+    soup[1, 1] = [-0.0, 1.0, 2.0]
+    stl = ["solid s"] + [" facet normal 0 0 0\n  outer loop\n" + "".join("   vertex %r %r %r\n" % tuple(p) for p in t)
+                         + "  endloop\n endfacet" for t in soup.tolist()] + ["endsolid s"]
+    (d / "soup_ascii.stl").write_text("\n".join(stl) + "\n")
+    Mesh(soup.reshape(-1, 3), np.arange(len(soup) * 3).reshape(-1, 3)).save(d / "soup_binary.stl")
+    (d / "bad.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 9\nproperty float x\n"
+                                b"end_header\n\x00")
+    (d / "bad.obj").write_text("v 0 0 0\nv 1 1 1\nf 1 2 3\n")
+    n_files = 0
+    for p in sorted(d.iterdir()):
+        try:
+            mesh = read_mesh(p)
+        except ScanError as e:
+            (d / (p.name + ".error")).write_text(str(e))
+        else:
+            (d / (p.name + ".verts.f32")).write_bytes(mesh.vertices.astype("<f4").tobytes())
+            (d / (p.name + ".faces.u32")).write_bytes(mesh.faces.astype("<u4").tobytes())
+        n_files += 1
+    env = dict(os.environ, CRANIO_MESH_PARITY_DIR=str(d), CRANIO_FIXTURE_BUNDLE=str(fixture_bundle()))
+    r = subprocess.run([str(built / "cranio_tests"), "--gtest_filter=MeshRead.MatchesPythonReadMesh"],
+                       capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stdout[-3000:]
+    assert f"MeshRead parity: {n_files} files equal to Python's read_mesh" in r.stdout, r.stdout[-2000:]
+    assert "SKIPPED" not in r.stdout
+
+
+def test_scan_fit_tables_are_current():
+    """cpp_runtime/src/scan_fit_tables.h holds cranio.scan_fit._uniform_rotations(40, 0); regenerate it with
+    cpp_runtime/tools/gen_scan_fit_tables.py if scan_fit.py changes how the spread rotations are made. (The
+    repulsion runs through BLAS, so a different machine may differ in the last bits; allow 1e-12.)"""
+    import re
+    from cranio.scan_fit import _uniform_rotations
+    text = (REPO / "cpp_runtime" / "src" / "scan_fit_tables.h").read_text()
+    vals = [float.fromhex(x) for x in re.findall(r"-?0x[0-9a-f.]+p[-+]?\d+", text)]
+    np.testing.assert_allclose(np.array(vals).reshape(-1, 3, 3), _uniform_rotations(40, 0), rtol=0, atol=1e-12)
+
+
+def test_cli_directory_skips_own_outputs(built, tmp_path):
+    """Re-running with -o inside the input directory: both CLIs skip their own outputs (<name>.skull.*,
+    <name>.overlay.png) when expanding the directory, so skull meshes are not fed back in as scans."""
+    b = fixture_bundle()
+    for tag, runner in (("py", run_py), ("cpp", run_cpp)):
+        d = tmp_path / tag
+        d.mkdir()
+        cv2.imwrite(str(d / "face.png"), np.full((60, 80, 3), 120, np.uint8))
+        for _ in range(2):
+            r = runner(["predict", d, "-o", d, "--bundle", b, "--overlay", "--json", "-q"], cwd=tmp_path)
+            assert r.returncode == 0, (tag, r.stderr)
+            assert [json.loads(x)["input"] for x in r.stdout.splitlines()] == [str(d / "face.png")], (tag, r.stdout)
+    assert files_under(tmp_path / "py") == files_under(tmp_path / "cpp")

@@ -2,12 +2,13 @@
 
 - ctest of the ASan/UBSan build (bundle tamper cases, image conversions, C ABI misuse, threads) passes
   with leak detection on (only ONNX Runtime's own one-time allocations are suppressed: tests/lsan.supp);
-- the sanitised cranio-cli survives the bad-input cases (truncated/corrupt/odd images, tampered bundle)
-  with the right exit codes and no sanitizer report;
-- scripts/fuzz_cpp.sh runs both fuzz targets (bundle loader, image decoding) for a bounded time.
+- the sanitised cranio-cli survives the bad-input cases (truncated/corrupt/odd images and scans, tampered
+  bundle) with the right exit codes and no sanitizer report, while fitting good scans and drawing overlays;
+- scripts/fuzz_cpp.sh runs the fuzz targets (bundle loader, image decoding, scan reader) for a bounded time.
 """
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -16,7 +17,7 @@ import cv2
 import numpy as np
 import pytest
 
-from cpp_support import REPO, build, fixture_bundle, run_cpp
+from cpp_support import REPO, build, fixture_bundle, run_cpp, write_scan_fixtures
 
 SANITIZER_MARKS = ("AddressSanitizer", "LeakSanitizer", "runtime error:", "UndefinedBehaviorSanitizer")
 
@@ -60,13 +61,30 @@ def test_cli_bad_inputs_are_clean_under_sanitizers(asan_build, tmp_path):
     cv2.imwrite(str(d / "g16.png"), (np.arange(40 * 30, dtype=np.uint16).reshape(30, 40) * 50))
     cv2.imwrite(str(d / "tall.png"), np.full((4500, 2, 3), 120, np.uint8))  # downscale leaves width 0
     cv2.imwrite(str(d / "huge.png"), np.full((2500, 3000, 3), 120, np.uint8))
-    r = run_cpp(["predict", d, "-o", tmp_path / "out", "--bundle", fixture_bundle(), "--all-faces", "--parts"],
-                cwd=tmp_path, kind="asan", env=_env())
+    # face scans: a good one of each reader path (fitted under the sanitizers) and broken ones
+    write_scan_fixtures(fixture_bundle(), d, kinds=("ply", "stl", "cloud"))
+    (d / "empty.stl").write_bytes(b"")
+    (d / "nan.obj").write_text("v 0 0 nan\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    (d / "oob.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 -9\n")
+    (d / "tiny.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3 4\n")
+    ply = (d / "face_model_topology.ply").read_bytes()
+    (d / "trunc.ply").write_bytes(ply[: len(ply) // 2])
+    (d / "junk.ply").write_bytes(b"ply\nformat binary_big_endian 1.0\nelement vertex 4000000000\nproperty double x\n"
+                                 b"end_header\n" + os.urandom(300))
+    (d / "junkface.ply").write_bytes(ply.split(b"end_header\n")[0] + b"end_header\n" + os.urandom(len(ply) // 2))
+    stl = (d / "head.stl").read_bytes()
+    (d / "trunc.stl").write_bytes(stl[:-7])
+    r = run_cpp(["predict", d, "-o", tmp_path / "out", "--bundle", fixture_bundle(), "--all-faces", "--parts",
+                 "--overlay", "--scan-units", "auto"], cwd=tmp_path, kind="asan", env=_env())
     assert r.returncode == 4, r.stderr  # some inputs unreadable
     assert not any(m in r.stderr for m in SANITIZER_MARKS), r.stderr[-4000:]
-    for name in ("trunc.png", "crc.png", "trunc.jpg", "junk.png", "empty.png", "tall.png"):
+    for name in ("trunc.png", "crc.png", "trunc.jpg", "junk.png", "empty.png", "tall.png", "empty.stl", "nan.obj",
+                 "oob.obj", "tiny.obj", "trunc.ply", "junk.ply", "junkface.ply", "trunc.stl"):
         assert f"{name}:" in r.stderr, name
     assert (tmp_path / "out" / "ok.json").is_file() and (tmp_path / "out" / "huge.json").is_file()
+    assert (tmp_path / "out" / "ok.overlay.png").is_file()
+    for name in ("face_model_topology", "head", "cloud_m"):
+        assert json.loads((tmp_path / "out" / f"{name}.json").read_text())["input_type"] == "scan", name
 
     tampered = tmp_path / "bundle"
     shutil.copytree(fixture_bundle(), tampered)
@@ -83,4 +101,4 @@ def test_fuzz_targets_run_clean():
     r = subprocess.run(["bash", str(REPO / "scripts" / "fuzz_cpp.sh"), secs], cwd=REPO, capture_output=True,
                        text=True, timeout=1800)
     assert r.returncode == 0, r.stdout[-5000:] + r.stderr[-3000:]
-    assert "fuzz_bundle: ok" in r.stdout and "fuzz_image_decode: ok" in r.stdout
+    assert "fuzz_bundle: ok" in r.stdout and "fuzz_image_decode: ok" in r.stdout and "fuzz_mesh_read: ok" in r.stdout

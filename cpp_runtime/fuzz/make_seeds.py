@@ -1,5 +1,6 @@
-"""Seed corpora for the fuzz targets: a valid in-memory manifest (matching fuzz_bundle.cc's files) and
-small PNG/JPEG images (gray, RGB, RGBA, 16-bit, palette, EXIF-rotated JPEG). Usage: make_seeds.py OUT_DIR"""
+"""Seed corpora for the fuzz targets: a valid in-memory manifest (matching fuzz_bundle.cc's files),
+small PNG/JPEG images (gray, RGB, RGBA, 16-bit, palette, EXIF-rotated JPEG) and small scan files (OBJ,
+PLY ascii/binary, STL ascii/binary; first byte = format for fuzz_mesh_read). Usage: make_seeds.py OUT_DIR"""
 import hashlib
 import json
 import sys
@@ -44,3 +45,19 @@ ok, jpg = cv2.imencode(".jpg", img)
 tiff = b"II*\x00\x08\x00\x00\x00\x01\x00\x12\x01\x03\x00\x01\x00\x00\x00\x06\x00\x00\x00\x00\x00\x00\x00"
 app1 = b"\xff\xe1" + (len(tiff) + 8).to_bytes(2, "big") + b"Exif\x00\x00" + tiff
 (out / "image" / "exif6.jpg").write_bytes(jpg.tobytes()[:2] + app1 + jpg.tobytes()[2:])
+
+# scan files for fuzz_mesh_read: byte 0 selects obj (0), ply (1), stl (2)
+import struct  # noqa: E402
+(out / "mesh").mkdir(parents=True, exist_ok=True)
+(out / "mesh" / "quad.obj").write_bytes(b"\x00v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1/1 2/2 3/3 4/4\nf -1 -2 -3\n")
+(out / "mesh" / "ascii.ply").write_bytes(
+    b"\x01ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+    b"element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+body = struct.pack("<9f", 0, 0, 0, 1, 0, 0, 0, 1, 0) + struct.pack("<B3i", 3, 0, 1, 2)
+(out / "mesh" / "binary.ply").write_bytes(
+    b"\x01ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+    b"property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n" + body)
+(out / "mesh" / "binary.stl").write_bytes(b"\x02" + b" " * 80 + struct.pack("<I", 1) + struct.pack("<12fH", *([0.0] * 3),
+                                          0, 0, 0, 1, 0, 0, 0, 1, 0, 0))
+(out / "mesh" / "ascii.stl").write_bytes(b"\x02solid t\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 0\n"
+                                         b"vertex 0 1 0\nendloop\nendfacet\nendsolid t\n")

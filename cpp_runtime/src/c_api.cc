@@ -14,6 +14,7 @@ struct cranio_predictor {
 struct cranio_result {
   std::vector<cranio::Face> faces;
   int32_t width = 0, height = 0;
+  bool scan = false;
 };
 
 namespace {
@@ -29,6 +30,7 @@ cranio_status FromError(const cranio::Error& e) {
     case cranio::ErrorCode::kInvalidArgument: return SetError(CRANIO_ERROR_INVALID_ARGUMENT, e.what());
     case cranio::ErrorCode::kBundle: return SetError(CRANIO_ERROR_BUNDLE, e.what());
     case cranio::ErrorCode::kImage: return SetError(CRANIO_ERROR_IMAGE, e.what());
+    case cranio::ErrorCode::kScan: return SetError(CRANIO_ERROR_SCAN, e.what());
     case cranio::ErrorCode::kRuntime: break;
   }
   return SetError(CRANIO_ERROR_RUNTIME, e.what());
@@ -57,6 +59,17 @@ const cranio::Face* FaceAt(const cranio_result* r, int32_t i, const char* fn) {
     return nullptr;
   }
   return &r->faces[std::size_t(i)];
+}
+
+// Photo-only fields (box, keypoints, landmarks) do not exist for a scan face.
+const cranio::Face* PhotoFaceAt(const cranio_result* r, int32_t i, const char* fn) {
+  const cranio::Face* f = FaceAt(r, i, fn);
+  if (f && f->from_scan) {
+    SetError(CRANIO_ERROR_INVALID_ARGUMENT, std::string(fn) + ": face " + std::to_string(i) +
+                                                " comes from a scan and has no image detection");
+    return nullptr;
+  }
+  return f;
 }
 
 const float* Arr(const std::vector<float>& v, int32_t* count) {
@@ -145,14 +158,54 @@ cranio_status cranio_predict(const cranio_predictor* p, const cranio_image* imag
   });
 }
 
+cranio_status cranio_predict_scan(const cranio_predictor* p, const cranio_mesh* mesh, const char* units,
+                                  cranio_result** out) {
+  if (!out) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predict_scan: out is NULL");
+  *out = nullptr;
+  if (!p) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predict_scan: predictor is NULL");
+  if (!mesh) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predict_scan: mesh is NULL");
+  if (mesh->vertex_type != CRANIO_VERTEX_FLOAT32 && mesh->vertex_type != CRANIO_VERTEX_FLOAT64)
+    return SetError(CRANIO_ERROR_SCAN, "cranio_predict_scan: unknown vertex type " + std::to_string(mesh->vertex_type));
+  if (mesh->index_type != CRANIO_INDEX_UINT32 && mesh->index_type != CRANIO_INDEX_INT32)
+    return SetError(CRANIO_ERROR_SCAN, "cranio_predict_scan: unknown index type " + std::to_string(mesh->index_type));
+  return Guard([&] {
+    cranio::MeshView v;
+    v.vertices = mesh->vertices;
+    v.num_vertices = mesh->num_vertices;
+    v.vertex_type = mesh->vertex_type == CRANIO_VERTEX_FLOAT64 ? cranio::MeshView::VertexType::kFloat64
+                                                               : cranio::MeshView::VertexType::kFloat32;
+    v.faces = mesh->faces;
+    v.num_faces = mesh->num_faces;
+    v.index_type = mesh->index_type == CRANIO_INDEX_INT32 ? cranio::MeshView::IndexType::kInt32
+                                                          : cranio::MeshView::IndexType::kUInt32;
+    auto r = std::make_unique<cranio_result>();
+    r->faces = p->impl->PredictScan(v, cranio::ScanUnits::Parse(units ? units : "mm"));
+    r->scan = true;
+    *out = r.release();
+    return CRANIO_OK;
+  });
+}
+
 void cranio_result_destroy(cranio_result* r) { delete r; }
+
+int32_t cranio_result_is_scan(const cranio_result* r) { return r && r->scan ? 1 : 0; }
+
+cranio_status cranio_result_scan_fit(const cranio_result* r, int32_t i, double* residual_mm, double* inlier_fraction) {
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  if (!f) return CRANIO_ERROR_INVALID_ARGUMENT;
+  if (!f->from_scan)
+    return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_result_scan_fit: face " + std::to_string(i) + " comes from a photo");
+  if (residual_mm) *residual_mm = f->scan_fit.residual_mm;
+  if (inlier_fraction) *inlier_fraction = f->scan_fit.inlier_fraction;
+  return CRANIO_OK;
+}
 
 int32_t cranio_result_num_faces(const cranio_result* r) { return r ? int32_t(r->faces.size()) : 0; }
 int32_t cranio_result_image_width(const cranio_result* r) { return r ? r->width : 0; }
 int32_t cranio_result_image_height(const cranio_result* r) { return r ? r->height : 0; }
 
 const float* cranio_result_box(const cranio_result* r, int32_t i) {
-  const cranio::Face* f = FaceAt(r, i, __func__);
+  const cranio::Face* f = PhotoFaceAt(r, i, __func__);
   return f ? f->box.data() : nullptr;
 }
 float cranio_result_score(const cranio_result* r, int32_t i) {
@@ -160,11 +213,12 @@ float cranio_result_score(const cranio_result* r, int32_t i) {
   return f ? f->score : 0.0f;
 }
 const float* cranio_result_keypoints(const cranio_result* r, int32_t i) {
-  const cranio::Face* f = FaceAt(r, i, __func__);
+  const cranio::Face* f = PhotoFaceAt(r, i, __func__);
   return f ? f->keypoints.data() : nullptr;
 }
 const float* cranio_result_landmarks(const cranio_result* r, int32_t i, int32_t* count) {
-  const cranio::Face* f = FaceAt(r, i, __func__);
+  if (count) *count = 0;
+  const cranio::Face* f = PhotoFaceAt(r, i, __func__);
   return f ? Arr(f->landmarks, count) : nullptr;
 }
 float cranio_result_presence(const cranio_result* r, int32_t i) {

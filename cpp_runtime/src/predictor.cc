@@ -6,6 +6,7 @@
 #include <sstream>
 
 #include "bundle.h"
+#include "scan_fit.h"
 #include "stages.h"
 
 namespace cranio {
@@ -53,6 +54,9 @@ struct Predictor::Impl {
   std::shared_ptr<const std::vector<uint32_t>> skull_faces;
   std::shared_ptr<const std::vector<uint8_t>> skull_parts;
   std::shared_ptr<const std::vector<std::string>> part_names;
+  // The face model for scan input (arrays as loaded and verified; absent ones are reported by PredictScan).
+  std::map<std::string, RawArray> face_model;
+  int64_t regressor_shape_dim = -1;  // skull_regressor's fixed K (input "shape" [N, K]), -1 if symbolic
 };
 
 Predictor::Predictor(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
@@ -100,6 +104,11 @@ std::unique_ptr<Predictor::Impl> MakeImpl(const PredictorConfig& config, Bundle 
   impl->skull_faces = faces;
   impl->skull_parts = bundle.arrays.at("skull_parts").bytes;
   impl->part_names = std::make_shared<std::vector<std::string>>(bundle.info.part_names);
+  for (const char* key : {"face_mean", "face_shape_basis", "face_expression_basis", "face_jaw_weights", "jaw_hinge",
+                          "face_faces"})
+    if (bundle.arrays.count(key)) impl->face_model[key] = bundle.arrays.at(key);
+  const ModelSpec& reg = bundle.models.at("skull_regressor");
+  if (!reg.inputs.empty() && !reg.inputs[0].dims.empty()) impl->regressor_shape_dim = reg.inputs[0].dims.back();
   impl->info = std::move(bundle.info);
   return impl;
 }
@@ -149,7 +158,7 @@ std::vector<Face> Predictor::Predict(const ImageView& image, StageTimings* timin
     return faces;
   }
   const std::size_t L = std::size_t(kNumLandmarks) * 3;
-  std::vector<float> kept_lm(std::size_t(m) * L);
+  std::vector<float> kept_lm(static_cast<std::size_t>(m) * L);
   for (int j = 0; j < m; ++j) std::memcpy(&kept_lm[j * L], &lm.landmarks[keep[j] * L], L * sizeof(float));
   FitResult fit = p.face_fit->Run(kept_lm.data(), m);
   auto t4 = clock::now();
@@ -195,6 +204,122 @@ std::vector<Face> Predictor::Predict(const ImageView& image, StageTimings* timin
   tm.total = Ms(t0, clock::now());
   if (timings) *timings = tm;
   return faces;
+}
+
+namespace {
+std::vector<float> Float32s(const RawArray& a) {  // little-endian float32 bytes, as the bundle stores them
+  std::vector<float> out(a.bytes->size() / 4);
+  for (std::size_t i = 0; i < out.size(); ++i) {
+    const uint8_t* p = &(*a.bytes)[4 * i];
+    const uint32_t u = uint32_t(p[0]) | uint32_t(p[1]) << 8 | uint32_t(p[2]) << 16 | uint32_t(p[3]) << 24;
+    std::memcpy(&out[i], &u, 4);
+  }
+  return out;
+}
+std::vector<uint32_t> UInt32s(const RawArray& a) {
+  std::vector<uint32_t> out(a.bytes->size() / 4);
+  for (std::size_t i = 0; i < out.size(); ++i) {
+    const uint8_t* p = &(*a.bytes)[4 * i];
+    out[i] = uint32_t(p[0]) | uint32_t(p[1]) << 8 | uint32_t(p[2]) << 16 | uint32_t(p[3]) << 24;
+  }
+  return out;
+}
+}  // namespace
+
+std::vector<Face> Predictor::PredictScan(const MeshView& scan, const ScanUnits& units) const {
+  const Impl& p = *impl_;
+  scan.Validate();
+  const std::size_t nv = scan.num_vertices, nf = scan.faces ? scan.num_faces : 0;
+  // The Python runtime holds scans in a Mesh: float32 vertices, uint32 faces (none = a point cloud).
+  scan_fit::Points verts(Eigen::Index(nv), 3);
+  for (std::size_t i = 0; i < nv * 3; ++i)
+    verts.data()[i] = scan.vertex_type == MeshView::VertexType::kFloat32
+                          ? double(static_cast<const float*>(scan.vertices)[i])
+                          : double(float(static_cast<const double*>(scan.vertices)[i]));
+  scan_fit::Triangles tris(Eigen::Index(nf), 3);
+  for (std::size_t i = 0; i < nf * 3; ++i)
+    tris.data()[i] = scan.index_type == MeshView::IndexType::kUInt32 ? int64_t(static_cast<const uint32_t*>(scan.faces)[i])
+                                                                      : int64_t(static_cast<const int32_t*>(scan.faces)[i]);
+  // the face model (sdk/cranio/predictor.py _face_model)
+  std::string missing;
+  for (const char* key : {"face_mean", "face_shape_basis", "face_expression_basis", "face_jaw_weights", "jaw_hinge"})
+    if (!p.face_model.count(key)) missing += std::string(missing.empty() ? "'" : ", '") + key + "'";
+  if (!missing.empty())
+    throw Error(ErrorCode::kBundle, p.info.path + ": scan input needs the face model arrays [" + missing + "] in the bundle");
+  const RawArray &mean = p.face_model.at("face_mean"), &sb = p.face_model.at("face_shape_basis"),
+                 &eb = p.face_model.at("face_expression_basis"), &jw = p.face_model.at("face_jaw_weights"),
+                 &jh = p.face_model.at("jaw_hinge");
+  const int64_t k = sb.shape.empty() ? 0 : sb.shape[0];
+  if (p.regressor_shape_dim >= 0 && k != p.regressor_shape_dim)
+    throw Error(ErrorCode::kBundle, p.info.path + ": face_shape_basis has " + std::to_string(k) +
+                                        " components but skull_regressor takes " + std::to_string(p.regressor_shape_dim));
+  const int64_t v = mean.shape.empty() ? 0 : mean.shape[0];
+  const int64_t e = eb.shape.empty() ? 0 : eb.shape[0];
+  const bool shapes_ok = mean.shape == std::vector<int64_t>{v, 3} && sb.shape == std::vector<int64_t>{k, v, 3} &&
+                         eb.shape == std::vector<int64_t>{e, v, 3} && jw.shape == std::vector<int64_t>{v} &&
+                         jh.shape == std::vector<int64_t>{2, 3} && mean.dtype == "float32" && sb.dtype == "float32" &&
+                         eb.dtype == "float32" && jw.dtype == "float32" && jh.dtype == "float32";
+  const std::string& name = scan.name;
+  scan_fit::FitResult fit;
+  try {
+    if (!shapes_ok)
+      throw scan_fit::FitError("face model arrays have inconsistent shapes: mean [V,3], shape_basis [K,V,3], "
+                               "expression_basis [E,V,3], jaw_weights [V], jaw_hinge [2,3]");
+    const std::vector<float> mf = Float32s(mean), sf = Float32s(sb), ef = Float32s(eb), wf = Float32s(jw), hf = Float32s(jh);
+    std::vector<uint32_t> ff;
+    int n_ff = 0;
+    auto fit_faces = p.face_model.find("face_faces");
+    if (fit_faces != p.face_model.end() && fit_faces->second.dtype == "uint32" && fit_faces->second.shape.size() == 2 &&
+        fit_faces->second.shape[1] == 3) {
+      ff = UInt32s(fit_faces->second);
+      n_ff = int(fit_faces->second.shape[0]);
+    }
+    const scan_fit::FaceModel model = scan_fit::MakeFaceModel(mf.data(), int(v), sf.data(), int(k), ef.data(), int(e),
+                                                              wf.data(), hf.data(), ff.empty() ? nullptr : ff.data(), n_ff);
+    scan_fit::Units u;
+    u.name = units.name;
+    u.is_number = units.is_number;
+    u.factor = units.mm_per_unit;
+    fit = scan_fit::FitFaceToScan(verts, nf ? &tris : nullptr, model, u);
+  } catch (const scan_fit::FitError& ex) {
+    throw Error(ErrorCode::kScan, name + ": face model fit failed: " + ex.what());
+  }
+  std::vector<float> shape(static_cast<std::size_t>(fit.shape.size())), jaw{float(fit.jaw)};
+  for (std::size_t i = 0; i < shape.size(); ++i) shape[i] = float(fit.shape[Eigen::Index(i)]);
+  int nc = 0, nsv = 0;
+  std::vector<float> coeffs = p.regressor->Run(shape, 1, int(shape.size()), p.config.sex, &nc);
+  std::vector<float> head = p.decoder->Run(coeffs, 1, nc, jaw, &nsv);
+  if (std::size_t(nsv) != p.skull_parts->size())
+    throw Error(ErrorCode::kRuntime, "skull_decoder: produced " + std::to_string(nsv) + " vertices but skull_parts has " +
+                                         std::to_string(p.skull_parts->size()));
+  Face f;
+  f.from_scan = true;
+  // the skull in the scan's frame and units: scale * R @ head + t, in double, rounded to float32
+  const Eigen::Matrix3d& R = fit.rotation;
+  f.skull.vertices.resize(head.size());
+  for (std::size_t i = 0; i + 2 < head.size(); i += 3) {
+    const double x = double(head[i]) * fit.scale, y = double(head[i + 1]) * fit.scale, z = double(head[i + 2]) * fit.scale;
+    for (int r = 0; r < 3; ++r)
+      f.skull.vertices[i + std::size_t(r)] = float((R(r, 0) * x + R(r, 1) * y + R(r, 2) * z) + fit.translation[r]);
+  }
+  f.skull.faces = p.skull_faces;
+  f.skull.parts = p.skull_parts;
+  f.skull.part_names = p.part_names;
+  FaceParams& fp = f.face_params;
+  fp.shape = shape;
+  fp.expression.resize(std::size_t(fit.expression.size()));
+  for (std::size_t i = 0; i < fp.expression.size(); ++i) fp.expression[i] = float(fit.expression[Eigen::Index(i)]);
+  fp.jaw = jaw[0];
+  const Eigen::Vector3d rv = scan_fit::RotationVector(R);
+  for (int c = 0; c < 3; ++c) {
+    fp.rotation[std::size_t(c)] = float(rv[c]);
+    fp.translation[std::size_t(c)] = float(fit.translation[c]);
+  }
+  fp.scale = float(fit.scale);
+  f.skull_coeffs = coeffs;
+  f.scan_fit.residual_mm = fit.residual_mm;
+  f.scan_fit.inlier_fraction = fit.inlier_fraction;
+  return {f};
 }
 
 }  // namespace cranio

@@ -22,11 +22,13 @@ Json Rows(const float* p, std::size_t rows, std::size_t cols) {
 
 Json FaceDict(const Face& f) {
   Json d = Json::object();
-  d["box"] = Floats(f.box.data(), 4);
-  d["score"] = double(f.score);
-  d["keypoints"] = Rows(f.keypoints.data(), 6, 2);
-  d["landmarks"] = Rows(f.landmarks.data(), f.landmarks.size() / 3, 3);
-  d["presence"] = double(f.presence);
+  if (!f.from_scan) {  // scans have no image-space detection
+    d["box"] = Floats(f.box.data(), 4);
+    d["score"] = double(f.score);
+    d["keypoints"] = Rows(f.keypoints.data(), 6, 2);
+    d["landmarks"] = Rows(f.landmarks.data(), f.landmarks.size() / 3, 3);
+    d["presence"] = double(f.presence);
+  }
   const FaceParams& p = f.face_params;
   Json fp = Json::object();
   fp["shape"] = Floats(p.shape.data(), p.shape.size());
@@ -37,6 +39,10 @@ Json FaceDict(const Face& f) {
   fp["scale"] = Floats(&p.scale, 1);
   d["face_params"] = fp;
   d["skull_coeffs"] = Floats(f.skull_coeffs.data(), f.skull_coeffs.size());
+  if (f.from_scan) {
+    d["skull_frame"] = "scan";
+    d["scan_fit"] = Json::object({{"residual_mm", f.scan_fit.residual_mm}, {"inlier_fraction", f.scan_fit.inlier_fraction}});
+  }
   return d;
 }
 

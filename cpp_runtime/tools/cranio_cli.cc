@@ -2,7 +2,8 @@
 // CLI (sdk/cranio/cli.py). Exit codes of predict: 0 every input gave a face; 3 some input had no face;
 // 4 some input could not be read (precedence over 3); 2 usage or configuration error. info/bench: 0 or 2.
 // --overlay writes OUTDIR/<name>.overlay.png for image inputs (tools/overlay.cc, OpenCV, CLI-side only).
-// Not supported here yet: face-scan inputs (.obj/.ply/.stl are reported as unreadable, exit 4).
+// Face scans (.obj/.ply/.stl, read by tools/mesh_read.cc) go through Predictor::PredictScan, with
+// --scan-units as the Python CLI's; their JSON has input_type "scan" and the skull in the scan's frame.
 #include <sys/resource.h>
 #include <sys/stat.h>
 #include <sys/utsname.h>
@@ -26,6 +27,7 @@
 
 #include "cranio/cranio.h"
 #include "image_io.h"
+#include "mesh_read.h"
 #include "overlay.h"
 #include "pyjson.h"
 
@@ -52,7 +54,7 @@ const char* kUsage =
     "usage: cranio-cli [--version] {predict,info,bench} ...\n"
     "  predict IMAGE_OR_DIR... -o OUTDIR [--format {obj,ply,stl,glb}] [--parts] [--all-faces | --max-faces N]\n"
     "          [--overlay] [--overlay-mode {fill,wireframe}] [--bundle PATH] [--threads N] [--full-range]\n"
-    "          [--sex {male,female}] [--score-threshold S] [--presence-threshold P] [--json] [-q]\n"
+    "          [--sex {male,female}] [--score-threshold S] [--presence-threshold P] [--scan-units U] [--json] [-q]\n"
     "  info    [--bundle PATH] [--json]\n"
     "  bench   [--image PATH] [--runs N] [--warmup N] [--full-range] [--bundle PATH] [--threads N] [--json]\n"
     "The bundle defaults to $CRANIO_BUNDLE, else the one this build was configured with.\n";
@@ -251,7 +253,9 @@ struct Progress {
   }
   void Problem(const std::string& name, const std::string& msg) const {
     if (tty && !quiet) std::fputs("\r\x1b[K", stderr);
-    std::fprintf(stderr, "cranio predict: %s: %s\n", name.c_str(), msg.c_str());
+    // as the Python CLI: messages that already start with the input's name are not prefixed again
+    if (msg.rfind(name, 0) == 0) std::fprintf(stderr, "cranio predict: %s\n", msg.c_str());
+    else std::fprintf(stderr, "cranio predict: %s: %s\n", name.c_str(), msg.c_str());
     std::fflush(stderr);
   }
 };
@@ -286,7 +290,7 @@ std::vector<std::string> OutputNames(const std::vector<std::string>& files) {
 int Predict(int argc, char** argv) {
   Args a = Parse(argc, argv, 2,
                  {"-o", "--format", "--overlay-mode", "--max-faces", "--bundle", "--threads", "--sex",
-                  "--score-threshold", "--presence-threshold"},
+                  "--score-threshold", "--presence-threshold", "--scan-units"},
                  {"--parts", "--overlay", "--all-faces", "--full-range", "--json", "-q"},
                  {{"--output", "-o"}, {"--quiet", "-q"}});
   if (a.positional.empty()) throw UsageError("the following arguments are required: IMAGE_OR_DIR");
@@ -318,6 +322,8 @@ int Predict(int argc, char** argv) {
       (opt == std::string("--score-threshold") ? cfg.score_threshold : cfg.presence_threshold) = v;
     }
   cfg.full_range = a.flags.count("--full-range") > 0;
+  // mm (default), cm, m, in, auto, or mm per unit; checked per scan when it is fitted, as in Python
+  const cranio::ScanUnits scan_units = cranio::ScanUnits::Parse(a.values.count("--scan-units") ? a.values["--scan-units"] : "mm");
   const bool json_out = a.flags.count("--json") > 0, quiet = a.flags.count("-q") > 0, parts = a.flags.count("--parts") > 0;
   const std::string outdir = a.values["-o"];
   if (Exists(outdir) && !IsDir(outdir)) throw UsageError("-o " + PyPath(outdir) + ": exists and is not a directory");
@@ -336,7 +342,12 @@ int Predict(int argc, char** argv) {
           if (n == "." || n == "..") continue;
           std::string full = Join(arg, n);
           std::string sfx = Lower(Suffix(n));
-          if (IsFile(full) && (kImageExts.count(sfx) || kScanExts.count(sfx))) names.push_back(n);
+          // our own outputs (<name>.skull[.part].<ext>, <name>.overlay.png) are not picked up from directories,
+          // so re-running with -o pointing into an input directory does not feed skulls back in as scans
+          const std::string low = Lower(n);
+          const bool own_output = low.find(".skull.") != std::string::npos ||
+                                  (low.size() >= 12 && low.compare(low.size() - 12, 12, ".overlay.png") == 0);
+          if (IsFile(full) && (kImageExts.count(sfx) || kScanExts.count(sfx)) && !own_output) names.push_back(n);
         }
         closedir(d);
       }
@@ -378,10 +389,19 @@ int Predict(int argc, char** argv) {
     auto t0 = std::chrono::steady_clock::now();
     std::size_t nf = 0;
     try {
-      if (kScanExts.count(Lower(Suffix(BaseName(f)))))
-        throw std::runtime_error("scan input is not available in cranio-cli (use the Python runtime for .obj/.ply/.stl scans)");
-      cranio_io::DecodedImage img = cranio_io::ReadImageFile(f);
-      std::vector<cranio::Face> faces = predictor->Predict(img.View());
+      const bool is_scan = kScanExts.count(Lower(Suffix(BaseName(f)))) > 0;
+      cranio_io::DecodedImage img;
+      std::vector<cranio::Face> faces;
+      if (is_scan) {
+        const cranio_io::ScanMesh mesh = cranio_io::ReadMeshFile(f);
+        cranio::MeshView view = cranio::MeshView::Double(mesh.vertices.data(), mesh.num_vertices(),
+                                                         mesh.faces.empty() ? nullptr : mesh.faces.data(), mesh.num_faces());
+        view.name = f;
+        faces = predictor->PredictScan(view, scan_units);
+      } else {
+        img = cranio_io::ReadImageFile(f);
+        faces = predictor->Predict(img.View());
+      }
       auto target = [&](const std::string& fname) {
         if (is_input(fname)) throw std::runtime_error("refusing to overwrite input file " + Join(outdir, fname));
         return Join(outdir, fname);
@@ -402,8 +422,8 @@ int Predict(int argc, char** argv) {
         }
         outputs.push_back(rec);
       }
-      cranio::ResultInput doc_in{f, "image", img.width, img.height, ""};
-      if (overlay) {  // the photo as the Python runtime loads it (RGB8, full size), skulls drawn over it
+      cranio::ResultInput doc_in{f, is_scan ? "scan" : "image", img.width, img.height, ""};
+      if (overlay && !is_scan) {  // the photo as the Python runtime loads it (RGB8, full size), skulls drawn over it
         cranio::PreparedImage rgb = cranio::PrepareImage(img.View(), INT_MAX);
         std::vector<uint8_t> drawn = cranio_cli::RenderOverlay(rgb.data, rgb.width, rgb.height, faces, overlay_mode);
         doc_in.overlay = name + ".overlay.png";

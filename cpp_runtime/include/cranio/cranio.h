@@ -1,9 +1,10 @@
-// cranio C++ API: skull prediction from one face photo.
+// cranio C++ API: skull prediction from one face photo (or a 3D face scan).
 //
-// Error policy: configuration, bundle and image problems throw cranio::Error (a std::runtime_error)
+// Error policy: configuration, bundle, image and scan problems throw cranio::Error (a std::runtime_error)
 // whose code() says which kind and whose what() names the file/field and the problem. A photo with no
 // face is not an error: Predict returns an empty vector. A Predictor is immutable after Create and
-// Predict may be called from several threads at once (ONNX Runtime sessions are thread-safe for Run).
+// Predict / PredictScan may be called from several threads at once (ONNX Runtime sessions are
+// thread-safe for Run; the scan fit keeps no state).
 #pragma once
 
 #include <array>
@@ -20,7 +21,7 @@ namespace cranio {
 const char* Version();             // library version, e.g. "0.1.0"
 const char* OnnxRuntimeVersion();  // version string reported by the linked ONNX Runtime
 
-enum class ErrorCode { kInvalidArgument = 1, kBundle = 2, kImage = 3, kRuntime = 4 };
+enum class ErrorCode { kInvalidArgument = 1, kBundle = 2, kImage = 3, kRuntime = 4, kScan = 5 };
 
 class Error : public std::runtime_error {
  public:
@@ -49,6 +50,40 @@ struct ImageView {
   static ImageView BGRA(const void* data, int width, int height, std::size_t stride_bytes = 0);
   std::size_t RowBytes() const;  // effective stride
   void Validate() const;         // throws Error(kImage) naming the problem
+};
+
+// A non-owning view of a caller's decoded 3D face scan (any topology, any rigid placement): vertices
+// [num_vertices, 3] float32 or float64 in C order, optional triangles [num_faces, 3] int32 or uint32
+// (no triangles = a point cloud). Vertices are rounded to float32 first, as the Python runtime's Mesh.
+struct MeshView {
+  enum class VertexType { kFloat32, kFloat64 };
+  enum class IndexType { kInt32, kUInt32 };
+  const void* vertices = nullptr;
+  std::size_t num_vertices = 0;
+  VertexType vertex_type = VertexType::kFloat32;
+  const void* faces = nullptr;
+  std::size_t num_faces = 0;
+  IndexType index_type = IndexType::kUInt32;
+  std::string name = "scan mesh";  // how error messages name the scan (e.g. its file path)
+
+  static MeshView Float(const float* vertices, std::size_t num_vertices, const uint32_t* faces = nullptr,
+                        std::size_t num_faces = 0);
+  static MeshView Double(const double* vertices, std::size_t num_vertices, const uint32_t* faces = nullptr,
+                         std::size_t num_faces = 0);
+  void Validate() const;  // throws Error(kScan): null buffers, no vertices, NaN/inf, face index out of range
+};
+
+// The unit of a scan's coordinates: "mm", "cm", "m", "in", "auto" (told apart by the scan's size; inches
+// are never guessed), or a number of millimetres per scan unit.
+struct ScanUnits {
+  std::string name = "mm";
+  bool is_number = false;
+  double mm_per_unit = 0;  // when is_number
+  static ScanUnits Named(const std::string& name);
+  static ScanUnits Number(double mm_per_unit);
+  // As `cranio predict --scan-units U`: a number where Python's float(U) accepts it, else a name (checked
+  // when a scan is fitted, as the Python runtime does).
+  static ScanUnits Parse(const std::string& text);
 };
 
 struct PredictorConfig {
@@ -92,6 +127,10 @@ struct FaceParams {
 };
 
 struct Face {
+  // Photos: box, score, keypoints, landmarks, presence are set, face_params holds the weak-perspective
+  // pose (head -> camera). Scans (from_scan): those five are unset (zeros / empty), face_params' rotation
+  // (axis-angle), translation (scan units) and scale (scan units per mm) place the head frame in the scan,
+  // the skull is in the scan's frame and units, and scan_fit says how well the face model fits.
   std::array<float, 4> box{};        // xmin, ymin, xmax, ymax (original image px)
   float score = 0;
   std::array<float, 12> keypoints{}; // 6 x (x, y)
@@ -100,6 +139,11 @@ struct Face {
   FaceParams face_params;
   std::vector<float> skull_coeffs;   // [50]
   Mesh skull;
+  bool from_scan = false;
+  struct ScanFit {
+    double residual_mm = 0;          // mean model-to-scan distance over the inlier samples
+    double inlier_fraction = 0;      // of the model's samples
+  } scan_fit;
 };
 
 struct ArrayInfo { std::string name, file, dtype; std::vector<int64_t> shape; };
@@ -147,6 +191,13 @@ class Predictor {
 
   // Thread-safe. Throws Error(kImage) for a bad view; returns {} when no face is found.
   std::vector<Face> Predict(const ImageView& image, StageTimings* timings = nullptr) const;
+
+  // Skull for a 3D face scan (Python's Predictor.predict_scan): the bundle's face model (face_mean,
+  // face_shape_basis, ...) is fitted to the surface (a port of sdk/cranio/scan_fit.py), then the skull
+  // regressor and decoder run as for photos. Returns one Face with from_scan set. Thread-safe. Throws
+  // Error(kScan) for a bad scan or a failed fit ("<name>: face model fit failed: ..."), Error(kBundle) if
+  // the bundle lacks the face model arrays.
+  std::vector<Face> PredictScan(const MeshView& scan, const ScanUnits& units = ScanUnits()) const;
 
   const PredictorConfig& config() const;  // with thresholds resolved from the bundle
   const BundleInfo& bundle_info() const;

@@ -28,7 +28,8 @@ typedef enum cranio_status {
   CRANIO_ERROR_BUNDLE = 2,
   CRANIO_ERROR_IMAGE = 3,
   CRANIO_ERROR_RUNTIME = 4,
-  CRANIO_ERROR_OUT_OF_MEMORY = 5
+  CRANIO_ERROR_OUT_OF_MEMORY = 5,
+  CRANIO_ERROR_SCAN = 6 /* bad scan mesh, or the face model could not be fitted to it */
 } cranio_status;
 
 typedef enum cranio_pixel_format {
@@ -50,6 +51,20 @@ typedef struct cranio_image {
   size_t stride_bytes;
   int32_t format; /* cranio_pixel_format */
 } cranio_image;
+
+typedef enum cranio_vertex_type { CRANIO_VERTEX_FLOAT32 = 0, CRANIO_VERTEX_FLOAT64 = 1 } cranio_vertex_type;
+typedef enum cranio_index_type { CRANIO_INDEX_UINT32 = 0, CRANIO_INDEX_INT32 = 1 } cranio_index_type;
+
+/* A view of a caller-owned decoded 3D face scan: vertices [num_vertices, 3] (C order), optional triangles
+ * [num_faces, 3] (faces NULL / num_faces 0 = a point cloud). */
+typedef struct cranio_mesh {
+  const void* vertices;
+  size_t num_vertices;
+  int32_t vertex_type; /* cranio_vertex_type */
+  const void* faces;
+  size_t num_faces;
+  int32_t index_type; /* cranio_index_type */
+} cranio_mesh;
 
 typedef struct cranio_options cranio_options;
 typedef struct cranio_predictor cranio_predictor;
@@ -78,6 +93,13 @@ CRANIO_API const char* cranio_predictor_bundle_version(const cranio_predictor* p
 /* Runs the pipeline. Zero faces is CRANIO_OK with cranio_result_num_faces() == 0. */
 CRANIO_API cranio_status cranio_predict(const cranio_predictor* predictor, const cranio_image* image,
                                         cranio_result** out);
+/* Skull for a 3D face scan (any topology, any rigid placement): the bundle's face model is fitted to the
+ * surface, then the skull regressor and decoder run. units: "mm" (also for NULL), "cm", "m", "in", "auto"
+ * (told from the scan's size) or a number of millimetres per scan unit as text ("25.4"). The result has one
+ * face whose skull is in the scan's frame and units; the image-only accessors (box, keypoints, landmarks)
+ * return NULL for it. A bad mesh or a failed fit is CRANIO_ERROR_SCAN. */
+CRANIO_API cranio_status cranio_predict_scan(const cranio_predictor* predictor, const cranio_mesh* mesh,
+                                             const char* units, cranio_result** out);
 CRANIO_API void cranio_result_destroy(cranio_result* result);
 
 CRANIO_API int32_t cranio_result_num_faces(const cranio_result* result);
@@ -100,6 +122,11 @@ CRANIO_API const float* cranio_result_skull_coeffs(const cranio_result* result, 
 CRANIO_API const float* cranio_result_skull_vertices(const cranio_result* result, int32_t face, int32_t* num_vertices);
 CRANIO_API const uint32_t* cranio_result_skull_faces(const cranio_result* result, int32_t* num_triangles);
 CRANIO_API const uint8_t* cranio_result_skull_parts(const cranio_result* result, int32_t* num_vertices);
+/* 1 if the result comes from cranio_predict_scan, 0 otherwise (or for NULL). */
+CRANIO_API int32_t cranio_result_is_scan(const cranio_result* result);
+/* Scan results: the face-model fit's mean residual (mm, inlier samples) and inlier fraction. */
+CRANIO_API cranio_status cranio_result_scan_fit(const cranio_result* result, int32_t face, double* residual_mm,
+                                                double* inlier_fraction);
 /* Writes face's skull mesh by extension (.obj .ply .stl). */
 CRANIO_API cranio_status cranio_result_save_skull(const cranio_result* result, int32_t face, const char* path);
 
