@@ -137,3 +137,21 @@ def test_scan_reader_quads_and_errors(tmp_path):
     (tmp_path / "x.off").write_text("OFF\n")
     with pytest.raises(ScanError, match="unsupported"):
         read_mesh(tmp_path / "x.off")
+
+
+def test_scan_reader_refuses_malformed_ply_headers_quickly(tmp_path):
+    head = b"ply\nformat ascii 1.0\n"
+    xyz = b"element vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+    body = b"end_header\n0 0 0\n1 0 0\n0 1 0\n"
+    # an element without properties takes no bytes, however large its count (this used to spin forever)
+    (tmp_path / "empty_element.ply").write_bytes(head + b"element junk 999999999999\n" + xyz + body)
+    m = read_mesh(tmp_path / "empty_element.ply")
+    assert m.vertices.shape == (3, 3) and len(m.faces) == 0
+    for name, header, match in [
+        ("type.ply", b"element vertex 3\nproperty float128 x\n", "unsupported PLY property 'float128 x'"),
+        ("noxyz.ply", b"element vertex 3\nproperty float x\nproperty float y\n", "lacks an x, y or z"),
+        ("nolist.ply", xyz + b"element face 1\nproperty int a\n", "no list property"),
+    ]:
+        (tmp_path / name).write_bytes(head + header + body)
+        with pytest.raises(ScanError, match=match):
+            read_mesh(tmp_path / name)

@@ -1,6 +1,6 @@
-// Port of sdk/cranio/mesh.py read_mesh (_read_obj, _read_ply, _read_stl, _weld). Where the Python reader
-// would crash on a malformed file (an unknown PLY type, a face element without a list, a negative list
-// length) this one reports the file as malformed instead. Line and token splitting follow Python's
+// Port of sdk/cranio/mesh.py read_mesh (_read_obj, _read_ply, _read_stl, _weld). Malformed files (an
+// unknown PLY type, a face element without a list, a negative list length) are reported as malformed,
+// as the Python reader does. Line and token splitting follow Python's
 // str.splitlines()/str.split() for ASCII text (non-ASCII whitespace is not treated as a separator).
 #include "mesh_read.h"
 

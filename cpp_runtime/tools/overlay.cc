@@ -141,7 +141,8 @@ std::vector<uint8_t> RenderOverlay(const uint8_t* rgb, int width, int height, co
     if (mode == OverlayMode::kFill) {
       // a dark silhouette line keeps the skull legible over skin of a similar colour
       cv::Mat mask = cv::Mat::zeros(h, w, CV_8UC1);
-      cv::fillPoly(mask, tri_xy, cv::Scalar(255), cv::LINE_8, 4);
+      // triangle by triangle: one fillPoly over all of them fills even-odd (holes where triangles overlap)
+      for (const auto& t : tri_xy) cv::fillConvexPoly(mask, t, cv::Scalar(255), cv::LINE_8, 4);
       std::vector<std::vector<cv::Point>> contours;
       cv::findContours(mask, contours, cv::RETR_EXTERNAL, cv::CHAIN_APPROX_NONE);
       cv::drawContours(out, contours, -1, cv::Scalar(60, 50, 40), thick, cv::LINE_AA);

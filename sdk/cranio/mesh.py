@@ -317,9 +317,22 @@ def _read_ply(data: bytes):
         elif t[0] == "element":
             elements.append([t[1], int(t[2]), []])
         elif t[0] == "property" and elements:
-            elements[-1][2].append(t[1:])
+            pr = t[1:]
+            types = pr[1:3] if pr[:1] == ["list"] else pr[:1]
+            if len(pr) < (4 if pr[:1] == ["list"] else 2) or any(x not in _PLY_TYPES for x in types):
+                raise ScanError(f"unsupported PLY property {' '.join(pr)!r} of element {elements[-1][0]!r}")
+            elements[-1][2].append(pr)
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise ScanError(f"unsupported PLY format {fmt!r}")
+    for name, count, props in elements:
+        if count < 0:
+            raise ScanError(f"PLY element {name!r} has a negative count")
+        if name == "vertex" and not all(c in [pr[-1] for pr in props] for c in "xyz"):
+            raise ScanError("PLY vertex element lacks an x, y or z property")
+        if name == "face" and not any(pr[0] == "list" for pr in props):
+            raise ScanError("PLY face element has no list property (vertex indices)")
+    # an element without properties occupies no bytes: skip it (a huge count must not spin)
+    elements = [e for e in elements if e[2]]
     verts, polys = None, []
     if fmt == "ascii":
         tokens = body.split()
@@ -338,7 +351,7 @@ def _read_ply(data: bytes):
                     names = [pr[-1] for pr in props]
                     verts.append([row[names.index(c)] for c in "xyz"])
                 elif name == "face":
-                    polys.append(row[0])
+                    polys.append(next(x for x in row if isinstance(x, list)))
         return np.asarray(verts or [], np.float64).reshape(-1, 3), _fan(polys)
     end_c = "<" if fmt == "binary_little_endian" else ">"
     pos = 0
@@ -370,7 +383,7 @@ def _read_ply(data: bytes):
                 else:
                     pos += np.dtype(_PLY_TYPES[pr[0]]).itemsize
             if name == "face":
-                polys.append(row[0])
+                polys.append(row[0])      # row holds only the list properties here
     if verts is None:
         raise ScanError("PLY has no vertex element")
     return verts, _fan(polys)

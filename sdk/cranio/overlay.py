@@ -59,7 +59,10 @@ def render_overlay(image_rgb: np.ndarray, faces: Sequence[Face], mode: str = "fi
         if mode == "fill":
             # a dark silhouette line keeps the skull legible over skin of a similar colour
             mask = np.zeros((h, w), np.uint8)
-            cv2.fillPoly(mask, list(xy), 255, lineType=cv2.LINE_8, shift=4)
+            # triangle by triangle: one fillPoly over all of them fills even-odd, so overlapping
+            # triangles cancel and the silhouette gets holes (and outlines inside the skull)
+            for t in xy:
+                cv2.fillConvexPoly(mask, t, 255, lineType=cv2.LINE_8, shift=4)
             contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
             cv2.drawContours(out, contours, -1, (60, 50, 40), thick, cv2.LINE_AA)
         if draw_landmarks and face.landmarks is not None:
