@@ -256,9 +256,10 @@ def build_mobile_bundle(bundle_dir: Path, out: Path, work: Path, log=print) -> d
     gone = {f"{k}.onnx" for k in omitted}
     licenses = [{**lic, "files": [f.replace(".onnx", ".ort") for f in lic.get("files", []) if f not in gone]}
                 for lic in m["licenses"]]
-    desc = m["description"] + (" MOBILE VARIANT: ORT-format models, float16 weight storage where the accuracy "
-                               "holds (see the mobile section of docs/bundle.md); required_operators.config lists "
-                               "the operators for a reduced ONNX Runtime build.")
+    desc = m["description"] + (" MOBILE VARIANT: ORT-format models, float16 or int8 weight storage where the "
+                               "accuracy holds (see the mobile section of docs/bundle.md); "
+                               + "".join(f"no {k} (see 'omitted'); " for k in omitted)
+                               + "required_operators.config lists the operators for a reduced ONNX Runtime build.")
     write_bundle(out, models={k: cfg_dir / f"{k}.ort" for k in models}, arrays=arrays, name="mobile", omitted=omitted,
                  version=m["version"], description=desc, licenses=licenses, num_shape=m["num_shape"],
                  num_expression=m["num_expression"], num_skull_coeffs=m["num_skull_coeffs"],
