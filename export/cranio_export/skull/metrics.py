@@ -251,10 +251,10 @@ def skin_penetration(skull_vertices, face_vertices, face_faces, max_depth_mm: fl
     ff = np.asarray(face_faces, np.int64)
     vn = vertex_normals(fv, ff)
     # Outward = anterior on average (the face looks along +z in the head frame).
-    used = np.unique(ff)
-    sign = -1.0 if vn[used, 2].mean() < 0 else 1.0
-    _, _, tri, bary, signed = SurfaceQuery(fv, ff if sign > 0 else ff[:, ::-1], k=6).closest(sk)
-    judged = covered(bary, signed, (ff if sign > 0 else ff[:, ::-1])[tri], boundary_vertices(ff, len(fv)))
+    if vn[np.unique(ff), 2].mean() < 0:
+        ff = ff[:, ::-1]          # wound inward: flip so the normals point out
+    _, _, tri, bary, signed = SurfaceQuery(fv, ff, k=6).closest(sk)
+    judged = covered(bary, signed, ff[tri], boundary_vertices(ff, len(fv)))
     judged &= np.abs(signed) <= depth
     pen = judged & (signed > tol_mm)
     return {
