@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cranio_export.bundle_writer import CONTRACT_ARRAYS, CONTRACT_MODELS, read_array, smoke_run, validate_bundle
+from cranio_export.bundle_writer import CONTRACT_ARRAYS, CONTRACT_MODELS, smoke_run, validate_bundle
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT = REPO / "sdk" / "cranio" / "models" / "default"
