@@ -96,3 +96,21 @@ def test_point_to_surface_on_an_irregular_mesh_with_long_triangles_is_near_exact
     assert np.all(got >= ref - 1e-9)  # never below the exact distance (it is a real surface point)
     assert abs(got.mean() - ref.mean()) < 0.01 * ref.mean()
     assert np.mean(np.abs(got - ref) < 1e-6) > 0.97
+
+
+def test_surface_inside_is_exact_for_overlapping_closed_shells():
+    # two overlapping spheres (a tooth in its socket): the overlap is inside, as is each sphere alone;
+    # the interpolated-normal sign of closest() is not used for this
+    pytest.importorskip("gpytoolbox")
+    from cranio_export.anatomy.surface import SurfaceQuery
+
+    a = trimesh.creation.icosphere(subdivisions=3, radius=20.0)
+    b = trimesh.creation.icosphere(subdivisions=3, radius=20.0)
+    b.apply_translation([25.0, 0, 0])
+    v = np.concatenate([a.vertices, b.vertices])
+    f = np.concatenate([a.faces, b.faces + len(a.vertices)])
+    q = SurfaceQuery(v, f)
+    pts = np.array([[12.5, 0, 0], [0, 0, 0], [40.0, 0, 0], [12.5, 0, 25.0], [-25.0, 0, 0]])
+    np.testing.assert_array_equal(q.inside(pts), [True, True, True, False, False])
+    sd = q.signed_distance(pts)
+    assert (sd[:3] < 0).all() and (sd[3:] > 0).all()

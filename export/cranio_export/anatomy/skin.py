@@ -10,7 +10,7 @@ Fit once, on the template skull (``SkinModel.__init__``):
    (n: outward skull normal at the bony landmark), then a thin-plate warp of the face that puts
    every table soft vertex exactly on its target.
 3. Clearance: skin closer than MIN_CLEARANCE_MM to bone (or bone in front of the skin) is pushed
-   out along smoothed face normals by a smooth field (:func:`clear_smoothly`), never vertex by
+   out along smoothed face normals by a smooth field (:meth:`SkinModel.clear_smoothly`), never vertex by
    vertex: single-vertex pushes fold the mesh (they made every face self-intersect at the mouth).
 
 Per subject (``place``), every step a smooth displacement field, so the face cannot fold:
@@ -40,7 +40,7 @@ import numpy as np
 
 from . import canonical_face as cf
 from .sources import fstt_rows
-from .surface import SurfaceQuery, vertex_normals
+from .surface import SurfaceQuery, boundary_vertices, vertex_normals, vertex_triangles
 from .template import Template
 
 MIN_CLEARANCE_MM = 1.5
@@ -113,13 +113,6 @@ def _umeyama(src: np.ndarray, dst: np.ndarray):
     return s, R, mu_d - s * R @ mu_s
 
 
-def _tps_warp(P: np.ndarray, Dp: np.ndarray, X: np.ndarray) -> np.ndarray:
-    from .population import tps_operator
-
-    M, _ = tps_operator(P, X)
-    return X + M @ Dp
-
-
 class SkinModel:
     def __init__(self, template: Template):
         self.t = template
@@ -164,21 +157,24 @@ class SkinModel:
         soft = np.asarray(soft)
         if len(set(soft.tolist())) != len(soft):
             raise ValueError("two table landmarks map to the same face vertex")
-        face2 = _tps_warp(face1[soft], tgt - face1[soft], face1)
-        ftri = self.faces.astype(np.int64)
         from scipy.spatial import cKDTree
 
+        from .population import _farthest_points, tps_operator
+
+        face2 = face1 + tps_operator(face1[soft], face1)[0] @ (tgt - face1[soft])
+        # face topology, fixed for every subject
+        self.ftri = ftri = self.faces.astype(np.int64)
+        self.face_border = boundary_vertices(ftri, len(face2))
+        self.face_vt = vertex_triangles(ftri, len(face2))
         self.normals = smoothed_normals(face2, ftri)
         self.push_kernel = np.exp(-0.5 * (np.linalg.norm(face2[:, None] - face2[None], axis=-1) / PUSH_SIGMA_MM) ** 2)
         near = np.nonzero(np.isfinite(cKDTree(face2).query(X, distance_upper_bound=25.0)[0]))[0]
-        face2 = clear_smoothly(face2, ftri, q, near, self.normals, self.push_kernel, rounds=40)
+        face2 = self.clear_smoothly(face2, q, near, rounds=40)
         # bone that can come near the skin of any subject (the warps move it by a few mm): the
         # per-subject clearing watches only these skull vertices; validate.py checks all of them
-        _, _, _, _, fsd = SurfaceQuery(face2, ftri, k=6).closest(X[near])
+        _, _, _, _, fsd = SurfaceQuery(face2, ftri, k=6, vt=self.face_vt).closest(X[near])
         self.watch = near[fsd > -WATCH_MM]
         # the skull's deformation carried to the skin: thin-plate spline through bone near the face
-        from .population import _farthest_points, tps_operator
-
         near40 = np.nonzero(np.isfinite(cKDTree(face2).query(X, distance_upper_bound=40.0)[0]))[0]
         self.warp_ids = near40[_farthest_points(X[near40], WARP_POINTS)]
         self.warp, _ = tps_operator(X[self.warp_ids], face2)
@@ -263,8 +259,32 @@ class SkinModel:
         face[:, 1] += 0.8 * own[4] * self.w_upper_lip * self.w_lips
         face[:, 1] -= 0.8 * own[5] * self.w_lower_lip * self.w_lips
         face[:, 1] += 0.7 * own[6] * self.w_upper_lid
-        q = SurfaceQuery(skull, f, vt=self.vt, vn=vn)
-        return clear_smoothly(face, self.faces.astype(np.int64), q, self.watch, self.normals, self.push_kernel)
+        return self.clear_smoothly(face, SurfaceQuery(skull, f, vt=self.vt, vn=vn), self.watch)
+
+    def clear_smoothly(self, face: np.ndarray, q: SurfaceQuery, watch: np.ndarray,
+                       clearance: float = MIN_CLEARANCE_MM, rounds: int = 20) -> np.ndarray:
+        """Push skin out until every face vertex is >= `clearance` outside the bone (q) and no watched
+        bone vertex lies in front of the skin where the skin covers it (:func:`covered`).
+
+        Each round the needed push per vertex (clearance deficit; for covering triangles, the bone's
+        height above the skin + clearance) is spread as max_j need_j * kernel_ij (Gaussian, so every
+        vertex gets at least its own need and its neighbours a smooth share) along the smoothed
+        template normals."""
+        ftri = self.ftri
+        face = np.array(face, np.float64)
+        skull = q.v
+        for _ in range(rounds):
+            need = np.maximum(clearance - q.signed_distance(face), 0.0)
+            if len(watch):
+                _, _, tri, bary, fsd = SurfaceQuery(face, ftri, k=6, vt=self.face_vt).closest(skull[watch])
+                out = (fsd > 0) & covered(bary, fsd, ftri[tri], self.face_border)
+                for k in range(3):
+                    np.maximum.at(need, ftri[tri[out], k], fsd[out] + clearance)
+            if not need.any():
+                break
+            need = np.where(need > 0, need + 0.05, 0.0)      # a little beyond, so rounds converge
+            face += (self.push_kernel * need[None, :]).max(1)[:, None] * self.normals
+        return face
 
 
 def smoothed_normals(face: np.ndarray, ftri: np.ndarray, iters: int = 20) -> np.ndarray:
@@ -278,36 +298,6 @@ def smoothed_normals(face: np.ndarray, ftri: np.ndarray, iters: int = 20) -> np.
         np.add.at(acc, e[:, 1], n[e[:, 0]])
         n = acc / np.linalg.norm(acc, axis=1, keepdims=True)
     return n
-
-
-def clear_smoothly(face: np.ndarray, ftri: np.ndarray, q: SurfaceQuery, watch: np.ndarray, normals: np.ndarray,
-                   kernel: np.ndarray, clearance: float = MIN_CLEARANCE_MM, rounds: int = 20) -> np.ndarray:
-    """Push skin out until every face vertex is >= `clearance` outside the bone and no watched bone
-    vertex lies in front of the skin where the skin covers it (:func:`covered`).
-
-    Each round the needed push per vertex (clearance deficit; for covering triangles, the bone's
-    height above the skin + clearance) is spread as max_j need_j * kernel_ij (Gaussian, so every
-    vertex gets at least its own need and its neighbours a smooth share) along `normals`."""
-    from .surface import vertex_triangles
-    from .validate import boundary_vertices
-
-    face = np.array(face, np.float64)
-    fb = boundary_vertices(ftri, len(face))
-    fvt = vertex_triangles(ftri, len(face))
-    skull = q.v
-    for _ in range(rounds):
-        sd = q.signed_distance(face)
-        need = np.maximum(clearance - sd, 0.0)
-        if len(watch):
-            _, _, tri, bary, fsd = SurfaceQuery(face, ftri, k=6, vt=fvt).closest(skull[watch])
-            out = (fsd > 0) & covered(bary, fsd, ftri[tri], fb)
-            for k in range(3):
-                np.maximum.at(need, ftri[tri[out], k], fsd[out] + clearance)
-        if not need.any():
-            break
-        need = np.where(need > 0, need + 0.05, 0.0)      # a little beyond, so rounds converge
-        face += (kernel * need[None, :]).max(1)[:, None] * normals
-    return face
 
 
 COVER_DEPTH_MM = 15.0

@@ -21,6 +21,15 @@ def vertex_triangles(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     return out
 
 
+def boundary_vertices(faces: np.ndarray, n: int) -> np.ndarray:
+    """[n] bool: vertices on an open border (an edge used by one triangle only)."""
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    u, c = np.unique(e, axis=0, return_counts=True)
+    b = np.zeros(n, bool)
+    b[u[c == 1].ravel()] = True
+    return b
+
+
 def face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)

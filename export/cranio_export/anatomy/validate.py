@@ -18,24 +18,16 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .surface import SurfaceQuery, vertex_normals, vertex_triangles
-
-
-def boundary_vertices(faces: np.ndarray, n: int) -> np.ndarray:
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    u, c = np.unique(e, axis=0, return_counts=True)
-    b = np.zeros(n, bool)
-    b[u[c == 1].ravel()] = True
-    return b
+from .surface import SurfaceQuery, boundary_vertices, vertex_normals, vertex_triangles
 
 
 def penetration_report(template, skulls: np.ndarray, faces: np.ndarray) -> dict:
     """Skin-skull penetration over subjects.
 
     A subject penetrates if (a) a face vertex is inside the skull or on it (signed distance <= 0
-    to the skull surface, inside by the winding number), or (b) a skull vertex lies outside the skin surface (positive signed
-    distance to the face mesh, along its outward normals) where the skin covers it (skin.covered:
-    closest face point strictly inside a non-border triangle, within 15 mm).
+    to the skull surface, inside by the winding number), or (b) a skull vertex lies outside the skin
+    surface (positive signed distance to the face mesh, along its outward normals) where the skin
+    covers it (skin.covered: closest face point not on the mesh border, within 15 mm).
     """
     from . import canonical_face as cf
     from .skin import covered

@@ -213,25 +213,6 @@ class SkullMetrics:
         return out
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    v = np.asarray(vertices, np.float64)
-    f = np.asarray(faces, np.int64)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # area-weighted
-    vn = np.zeros_like(v)
-    for j in range(3):
-        np.add.at(vn, f[:, j], fn)
-    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
-
-
-def boundary_vertices(faces: np.ndarray, num_vertices: int) -> np.ndarray:
-    f = np.asarray(faces, np.int64)
-    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(edges, axis=0, return_counts=True)
-    mask = np.zeros(num_vertices, bool)
-    mask[uniq[counts == 1].ravel()] = True
-    return mask
-
-
 def skin_penetration(skull_vertices, face_vertices, face_faces, max_depth_mm: float | None = None, tol_mm: float = 0.0):
     """Skull vertices lying outside the skin surface of the (open) 468-vertex face mesh.
 
@@ -243,7 +224,7 @@ def skin_penetration(skull_vertices, face_vertices, face_faces, max_depth_mm: fl
     from the skin. Returns dict(judged=count, penetrating=count, max_depth=mm).
     """
     from ..anatomy.skin import COVER_DEPTH_MM, covered
-    from ..anatomy.surface import SurfaceQuery
+    from ..anatomy.surface import SurfaceQuery, boundary_vertices, vertex_normals
 
     depth = COVER_DEPTH_MM if max_depth_mm is None else max_depth_mm
     sk = np.asarray(skull_vertices, np.float64)
