@@ -29,8 +29,6 @@ ORT_TYPES = {"tensor(float)": "float32", "tensor(uint8)": "uint8", "tensor(int64
 # Expected models and arrays of a complete bundle (docs/contract.md).
 CONTRACT_MODELS = ("detector", "detector_full", "landmarker", "face_fit", "face_decoder",
                    "skull_regressor", "skull_decoder")
-# The photo pipeline's models (the runtime refuses a bundle without them; sdk/cranio/bundle.py).
-REQUIRED_MODELS = ("detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder")
 CONTRACT_ARRAYS = {"skull_faces": "uint32", "skull_parts": "uint8", "face_faces": "uint32", "face_flip": "uint32",
                    "face_mean": "float32", "face_shape_basis": "float32", "face_expression_basis": "float32",
                    "face_jaw_weights": "float32", "jaw_hinge": "float32"}
@@ -96,6 +94,8 @@ def write_bundle(out_dir: str | Path, *, models: dict[str, str | Path], arrays: 
     ones named in ``omitted`` (key -> why), which the manifest records as ``omitted``.
     """
     out = Path(out_dir)
+    from cranio.bundle import REQUIRED_MODELS  # the photo pipeline's models: never optional
+
     omitted = dict(omitted or {})
     bad = [k for k in omitted if k in REQUIRED_MODELS or k not in CONTRACT_MODELS or k in models]
     if bad:
