@@ -81,12 +81,14 @@ std::vector<uint8_t> RenderOverlay(const uint8_t* rgb, int width, int height, co
     const std::vector<uint8_t>& parts = *face.skull.parts;
     const std::vector<std::string> names = face.skull.part_names ? *face.skull.part_names : std::vector<std::string>{};
     cv::Mat layer = out.clone();
-    std::vector<std::vector<cv::Point>> tri_xy;  // fill mode: per triangle, kept for the silhouette mask
+    std::vector<std::vector<cv::Point>> tri_xy;  // fill mode: per triangle
+    cv::Mat mask;                                  // fill mode: the skull's silhouette
     if (mode == OverlayMode::kFill) {
       std::vector<float> key(F), shade(F);
       std::vector<int> labels(F);
       int max_label = 0;
       tri_xy.assign(F, std::vector<cv::Point>(3));
+      mask = cv::Mat::zeros(h, w, CV_8UC1);
       for (std::size_t f = 0; f < F; ++f) {
         const float* a = &p[std::size_t(tri[3 * f]) * 3];
         const float* b = &p[std::size_t(tri[3 * f + 1]) * 3];
@@ -117,6 +119,8 @@ std::vector<uint8_t> RenderOverlay(const uint8_t* rgb, int width, int height, co
         const double sh = shade[i];
         const double c0 = col[0] * sh * 255.0, c1 = col[1] * sh * 255.0, c2 = col[2] * sh * 255.0;
         cv::fillConvexPoly(layer, tri_xy[i], cv::Scalar(c2, c1, c0), cv::LINE_AA, 4);
+        // triangle by triangle: one fillPoly over all of them fills even-odd (holes where triangles overlap)
+        cv::fillConvexPoly(mask, tri_xy[i], cv::Scalar(255), cv::LINE_8, 4);
       }
     } else {
       std::vector<cv::Point> xy(p.size() / 3);
@@ -140,9 +144,6 @@ std::vector<uint8_t> RenderOverlay(const uint8_t* rgb, int width, int height, co
     out = blended;
     if (mode == OverlayMode::kFill) {
       // a dark silhouette line keeps the skull legible over skin of a similar colour
-      cv::Mat mask = cv::Mat::zeros(h, w, CV_8UC1);
-      // triangle by triangle: one fillPoly over all of them fills even-odd (holes where triangles overlap)
-      for (const auto& t : tri_xy) cv::fillConvexPoly(mask, t, cv::Scalar(255), cv::LINE_8, 4);
       std::vector<std::vector<cv::Point>> contours;
       cv::findContours(mask, contours, cv::RETR_EXTERNAL, cv::CHAIN_APPROX_NONE);
       cv::drawContours(out, contours, -1, cv::Scalar(60, 50, 40), thick, cv::LINE_AA);

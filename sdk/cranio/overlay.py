@@ -37,6 +37,7 @@ def render_overlay(image_rgb: np.ndarray, faces: Sequence[Face], mode: str = "fi
         names = face.skull.part_names
         layer = out.copy()
         if mode == "fill":
+            mask = np.zeros((h, w), np.uint8)   # the skull's silhouette
             pts = p[tri]  # [F, 3, 3]
             order = np.argsort(-pts[:, :, 2].mean(axis=1), kind="stable")  # far first
             e1, e2 = pts[:, 1] - pts[:, 0], pts[:, 2] - pts[:, 0]
@@ -49,6 +50,9 @@ def render_overlay(image_rgb: np.ndarray, faces: Sequence[Face], mode: str = "fi
             for i in order:
                 c = colours[labels[i]] * shade[i] * 255.0
                 cv2.fillConvexPoly(layer, xy[i], (float(c[2]), float(c[1]), float(c[0])), lineType=cv2.LINE_AA, shift=4)
+                # triangle by triangle: one fillPoly over all of them fills even-odd, so overlapping
+                # triangles would cancel and the silhouette get holes (and outlines inside the skull)
+                cv2.fillConvexPoly(mask, xy[i], 255, lineType=cv2.LINE_8, shift=4)
         else:
             xy = np.round(p[:, :2] * 16).astype(np.int32)
             edges = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
@@ -58,11 +62,6 @@ def render_overlay(image_rgb: np.ndarray, faces: Sequence[Face], mode: str = "fi
         out = cv2.addWeighted(layer, alpha, out, 1.0 - alpha, 0.0)
         if mode == "fill":
             # a dark silhouette line keeps the skull legible over skin of a similar colour
-            mask = np.zeros((h, w), np.uint8)
-            # triangle by triangle: one fillPoly over all of them fills even-odd, so overlapping
-            # triangles cancel and the silhouette gets holes (and outlines inside the skull)
-            for t in xy:
-                cv2.fillConvexPoly(mask, t, 255, lineType=cv2.LINE_8, shift=4)
             contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
             cv2.drawContours(out, contours, -1, (60, 50, 40), thick, cv2.LINE_AA)
         if draw_landmarks and face.landmarks is not None:
