@@ -165,7 +165,8 @@ def test_scan_to_skull_on_real_face_model(predictor, tmp_path):
     f = predictor.predict_scan(path)[0]
     assert f.skull_frame == "scan" and f.scan_fit["residual_mm"] < 1.0
     coeffs = predictor.skull_regressor.run(shape[None].astype(np.float32), 0.5)
-    head = predictor.skull_decoder.run(coeffs, np.array([[0.05]], np.float32))[0].astype(np.float64)
+    head = predictor.skull_decoder.run(coeffs, np.array([[0.05]], np.float32),
+                                       shape[None].astype(np.float32))[0].astype(np.float64)
     truth = head @ rot.T + t
     err = np.linalg.norm(f.skull.vertices - truth, axis=1)
     assert err.mean() < 1.0, err.mean()  # measured 0.12 mm on the first real bundle

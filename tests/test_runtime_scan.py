@@ -44,7 +44,7 @@ def test_scan_gives_skull_in_scan_frame(setup):
     p = f.face_params
     coeffs = pred.skull_regressor.run(p["shape"][None], 0.5)
     assert np.array_equal(coeffs[0], f.skull_coeffs)
-    head = pred.skull_decoder.run(coeffs, p["jaw"][None])[0].astype(np.float64)
+    head = pred.skull_decoder.run(coeffs, p["jaw"][None], p["shape"][None])[0].astype(np.float64)
     placed = p["scale"][0] * head @ rotation_matrix(p["rotation"]).T + p["translation"]
     assert np.abs(placed - f.skull.vertices).max() < 1e-2
     # the fitted placement is near the one the scan was made with (the fixture's face is a smooth

@@ -135,3 +135,66 @@ def test_regressor_onnx_parity_and_determinism(tmp_path):
             ref = m(torch.from_numpy(s), torch.from_numpy(x)).numpy()
         assert got.shape == (n, 50)
         assert np.abs(got - ref).max() <= 1e-5
+
+
+def _cap_face(radius=97.0, centre=(0.0, 20.0, 10.0), n=18, max_polar_deg=55.0):
+    """A spherical-cap 'face' in front of the synthetic skull: grid vertices and triangles."""
+    th = np.radians(np.linspace(-max_polar_deg, max_polar_deg, n))
+    a, b = np.meshgrid(th, th, indexing="ij")
+    d = np.stack([np.sin(a), np.sin(b), np.sqrt(np.clip(1 - np.sin(a) ** 2 - np.sin(b) ** 2, 0, 1))], -1).reshape(-1, 3)
+    verts = radius * d + np.asarray(centre)
+    i = np.arange(n * n).reshape(n, n)
+    q = np.stack([i[:-1, :-1], i[1:, :-1], i[1:, 1:], i[:-1, 1:]], -1).reshape(-1, 4)
+    faces = np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+    return verts, faces
+
+
+def _clearing_decoder(seed=0):
+    """The synthetic PCA skull plus a cap face 7 mm outside it, with clearance tables from 30 random pairs."""
+    from cranio_export.skull.clearance import build_tables
+
+    mean, comps, sd, parts, hinge = synthetic_pca()
+    fmean, ffaces = _cap_face()
+    rng = np.random.default_rng(seed)
+    k = 6
+    fbasis = np.linalg.qr(rng.normal(size=(fmean.size, k)))[0].T.reshape(k, -1, 3) * 20.0
+    c = rng.normal(size=(30, 50))
+    skulls = decode_numpy(mean, comps, sd, parts, hinge, c)
+    shapes = rng.normal(size=(30, k))
+    faces = fmean[None] + np.einsum("nk,kvc->nvc", shapes, fbasis)
+    tables = build_tables(mean, skulls, faces, fmean, fbasis, np.zeros(len(fmean)), ffaces)
+    dec = SkullDecoder.from_pca(mean, comps, sd, parts, hinge, basis_dtype=np.float32, clearance=tables)
+    return dec, tables, (mean, comps, sd, parts, hinge), (fmean, fbasis, ffaces)
+
+
+def test_skin_clearance_pushes_bone_inside_the_face_and_exports_with_parity(tmp_path):
+    from cranio_export.skull.metrics import skin_penetration
+
+    dec, tables, pca, (fmean, fbasis, ffaces) = _clearing_decoder()
+    p1 = export_decoder(dec, tmp_path / "a.onnx")
+    assert p1.read_bytes() == export_decoder(_clearing_decoder()[0], tmp_path / "b.onnx").read_bytes()
+    sess = _ort(p1)
+    assert [i.name for i in sess.get_inputs()] == ["skull_coeffs", "jaw", "shape"]
+    assert sess.get_modelmeta().custom_metadata_map["skin_clearance_mm"] == "1"
+    rng = np.random.default_rng(7)
+    for n in (0, 1, 5):
+        c = rng.normal(size=(n, 50)).astype(np.float32)
+        s = rng.normal(size=(n, fbasis.shape[0])).astype(np.float32)
+        j = np.zeros((n, 1), np.float32)
+        got = sess.run(None, {"skull_coeffs": c, "jaw": j, "shape": s})[0]
+        assert got.shape == (n, len(pca[0]), 3)
+        if not n:
+            continue
+        with torch.no_grad():
+            ref = dec(torch.from_numpy(c), torch.from_numpy(j), torch.from_numpy(s)).numpy()
+        assert np.abs(got - ref).max() <= 1e-5
+        raw = decode_numpy(*pca, c)
+        faces = fmean[None] + np.einsum("nk,kvc->nvc", s.astype(np.float64), fbasis.astype(np.float16).astype(np.float64))
+        before = [skin_penetration(raw[i], faces[i], ffaces)["penetrating"] for i in range(n)]
+        after = [skin_penetration(got[i], faces[i], ffaces)["penetrating"] for i in range(n)]
+        assert sum(before) > 0 and after == [0] * n, (before, after)
+        # Only the risk vertices move, and only inward by about what they lacked.
+        moved = np.linalg.norm(got - raw, axis=-1)
+        risk = np.zeros(len(pca[0]), bool)
+        risk[tables["clear_risk_ids"].astype(np.int64)] = True
+        assert moved[:, ~risk].max() < 1e-3 and moved.max() < 15.0

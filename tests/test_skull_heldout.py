@@ -1,4 +1,5 @@
-"""The committed skull regressor must keep beating the mean skull, and tie ridge or better, on held-out subjects.
+"""The committed skull regressor must keep beating the mean skull, and tie ridge or better, on held-out
+subjects; the decoder's skin clearance keeps every predicted skull inside its face.
 
 Uses only committed files: export/checkpoints/skull_*.safetensors, the default bundle's ONNX models,
 and tests/data/skull_heldout_small.npz (the first 40 test-split subjects: face shape coefficients,
@@ -41,7 +42,9 @@ def test_bundle_regressor_beats_mean_skull_and_ridge_in_mm(heldout):
     reg, dec = _sess("skull_regressor"), _sess("skull_decoder")
     jaw = np.zeros((n, 1), np.float32)
     pred = reg.run(None, {"shape": heldout["shape"], "sex": heldout["sex"].reshape(-1, 1)})[0]
-    decode = lambda c: dec.run(None, {"skull_coeffs": c.astype(np.float32), "jaw": jaw})[0].astype(np.float64)  # noqa: E731
+    # Every row through the shipped decoder, skin clearance included, with the subjects' face shapes.
+    decode = lambda c: dec.run(None, {"skull_coeffs": c.astype(np.float32), "jaw": jaw,  # noqa: E731
+                                      "shape": heldout["shape"]})[0].astype(np.float64)
     true_v = decode(heldout["skull_coeffs"])
     err = {"mlp": _rms_mm(decode(pred), true_v), "mean": _rms_mm(decode(np.zeros_like(pred)), true_v),
            "ridge": _rms_mm(decode(heldout["ridge_coeffs"]), true_v)}
@@ -65,6 +68,34 @@ def test_committed_checkpoints_match_bundle_models_torch_vs_onnx(heldout):
     assert np.abs(c_t - c_o).max() <= 1e-5
     jaw = np.linspace(0, 0.4, 7, dtype=np.float32).reshape(-1, 1)
     with torch.no_grad():
-        v_t = dec(torch.from_numpy(c_o), torch.from_numpy(jaw)).numpy()
-    v_o = _sess("skull_decoder").run(None, {"skull_coeffs": c_o, "jaw": jaw})[0]
+        v_t = dec(torch.from_numpy(c_o), torch.from_numpy(jaw), torch.from_numpy(s)).numpy()
+    v_o = _sess("skull_decoder").run(None, {"skull_coeffs": c_o, "jaw": jaw, "shape": s})[0]
     assert v_o.shape == v_t.shape and np.abs(v_t - v_o).max() <= 1e-5
+
+
+def test_skin_clearance_leaves_no_bone_outside_the_face(heldout):
+    """Held-out subjects from their true face shapes: before the clearance some skulls poke through the
+    skin (mandible angle and lower border), after it none does, judged by the same rule as the anatomy
+    build (cranio_export.skull.metrics.skin_penetration); bone away from the skin does not move."""
+    from cranio.bundle import Bundle
+    from cranio_export.skull.decoder import decode_numpy
+    from cranio_export.skull.metrics import skin_penetration
+
+    n = len(heldout["shape"])
+    s, jaw = heldout["shape"], np.zeros((n, 1), np.float32)
+    c = _sess("skull_regressor").run(None, {"shape": s, "sex": heldout["sex"].reshape(-1, 1)})[0]
+    cleared = _sess("skull_decoder").run(None, {"skull_coeffs": c, "jaw": jaw, "shape": s})[0].astype(np.float64)
+    d = load_decoder_arrays(CKPT / DECODER_CKPT)
+    raw = decode_numpy(d["mean"], d["basis"], np.ones(len(d["basis"])), d["parts"], d["jaw_hinge"], c)
+    a = Bundle.load(DEFAULT).arrays
+    faces = a["face_mean"][None].astype(np.float64) + np.einsum(
+        "nk,kvc->nvc", s.astype(np.float64), a["face_shape_basis"].astype(np.float64))
+    before = [skin_penetration(raw[i], faces[i], a["face_faces"]) for i in range(n)]
+    after = [skin_penetration(cleared[i], faces[i], a["face_faces"]) for i in range(n)]
+    assert sum(p["penetrating"] > 0 for p in before) > 0  # the check has something to catch
+    assert [p["penetrating"] for p in after] == [0] * n, [p["max_depth"] for p in after]
+    moved = np.linalg.norm(cleared - raw, axis=-1)
+    risk = np.zeros(raw.shape[1], bool)
+    risk[d["clear_risk_ids"].astype(np.int64)] = True
+    assert moved[:, ~risk].max() < 1e-3  # float32 rounding only: bone away from the skin stays put
+    assert 0.1 < moved.max() < 5.0

@@ -167,7 +167,7 @@ std::vector<Face> Predictor::Predict(const ImageView& image, StageTimings* timin
   std::vector<float> coeffs = p.regressor->Run(fit.shape, m, fit.num_shape, p.config.sex, &nc);
   auto t5 = clock::now();
   tm.skull_regressor = Ms(t4, t5);
-  std::vector<float> verts = p.decoder->Run(coeffs, m, nc, fit.jaw, &nv);
+  std::vector<float> verts = p.decoder->Run(coeffs, m, nc, fit.jaw, fit.shape, fit.num_shape, &nv);
   auto t6 = clock::now();
   tm.skull_decoder = Ms(t5, t6);
   if (std::size_t(nv) != p.skull_parts->size())
@@ -288,7 +288,7 @@ std::vector<Face> Predictor::PredictScan(const MeshView& scan, const ScanUnits& 
   for (std::size_t i = 0; i < shape.size(); ++i) shape[i] = float(fit.shape[Eigen::Index(i)]);
   int nc = 0, nsv = 0;
   std::vector<float> coeffs = p.regressor->Run(shape, 1, int(shape.size()), p.config.sex, &nc);
-  std::vector<float> head = p.decoder->Run(coeffs, 1, nc, jaw, &nsv);
+  std::vector<float> head = p.decoder->Run(coeffs, 1, nc, jaw, shape, int(shape.size()), &nsv);
   if (std::size_t(nsv) != p.skull_parts->size())
     throw Error(ErrorCode::kRuntime, "skull_decoder: produced " + std::to_string(nsv) + " vertices but skull_parts has " +
                                          std::to_string(p.skull_parts->size()));

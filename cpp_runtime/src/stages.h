@@ -59,12 +59,13 @@ class SkullRegressor {
 
 class SkullDecoder {
  public:
-  SkullDecoder(const Bundle& b, int threads) : model_(b, "skull_decoder", threads) {}
-  // returns [n, V, 3] vertices
+  SkullDecoder(const Bundle& b, int threads);
+  // returns [n, V, 3] vertices; shape [n, num_shape] is fed when the model takes it (skin clearance)
   std::vector<float> Run(const std::vector<float>& coeffs, int n, int num_coeffs, const std::vector<float>& jaw,
-                         int* num_vertices) const;
+                         const std::vector<float>& shape, int num_shape, int* num_vertices) const;
  private:
   Model model_;
+  bool takes_shape_ = false;
 };
 
 constexpr int kNumLandmarks = 468;

@@ -176,8 +176,18 @@ def _reference_inputs(bundle_dir: Path, manifest: dict, rng: np.random.Generator
         feeds["skull_regressor"] = [{"shape": rng.normal(size=(n, k)).astype(np.float32),
                                      "sex": rng.choice([0.0, 0.5, 1.0], size=(n, 1)).astype(np.float32)}]
     if "skull_decoder" in models:
-        feeds["skull_decoder"] = [{"skull_coeffs": rng.normal(size=(n, manifest["num_skull_coeffs"])).astype(np.float32),
-                                   "jaw": rng.uniform(0, 0.3, size=(n, 1)).astype(np.float32)}]
+        dec = {"skull_coeffs": rng.normal(size=(n, manifest["num_skull_coeffs"])).astype(np.float32),
+               "jaw": rng.uniform(0, 0.3, size=(n, 1)).astype(np.float32)}
+        if any(t["name"] == "shape" for t in models["skull_decoder"]["inputs"]):
+            # Skin clearance: a face shape and the skull the regressor gives for it (plus its typical
+            # error), so the clearing works on the pairs it meets at run time, not on unrelated ones.
+            shape = rng.normal(size=(n, k)).astype(np.float32)
+            if "skull_regressor" in models:
+                reg = _session(bundle_dir / models["skull_regressor"]["file"])
+                c = reg.run(None, {"shape": shape, "sex": np.full((n, 1), 0.5, np.float32)})[0]
+                dec["skull_coeffs"] = (c + rng.normal(0, 0.3, size=c.shape)).astype(np.float32)
+            dec["shape"] = shape
+        feeds["skull_decoder"] = [dec]
     return feeds
 
 

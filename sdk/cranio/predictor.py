@@ -112,7 +112,7 @@ class Predictor:
         t = _lap(tm, "face_fit", t)
         coeffs = self.skull_regressor.run(fit["shape"], self.options.sex_value)
         t = _lap(tm, "skull_regressor", t)
-        vertices = self.skull_decoder.run(coeffs, fit["jaw"])
+        vertices = self.skull_decoder.run(coeffs, fit["jaw"], fit["shape"])
         t = _lap(tm, "skull_decoder", t)
 
         kf = np.float32(k)
@@ -176,7 +176,7 @@ class Predictor:
         shape = np.asarray(fit["shape"], np.float32).reshape(1, -1)
         jaw = np.asarray(fit["jaw"], np.float32).reshape(1, 1)
         coeffs = self.skull_regressor.run(shape, self.options.sex_value)
-        head = self.skull_decoder.run(coeffs, jaw)[0].astype(np.float64)
+        head = self.skull_decoder.run(coeffs, jaw, shape)[0].astype(np.float64)
         rot = np.asarray(fit["rotation"], np.float64)
         scale = float(fit["scale"])
         in_scan = (scale * head @ rot.T + np.asarray(fit["translation"], np.float64)).astype(np.float32)

@@ -4,13 +4,16 @@
 SD, docs/contract.md), then every mandible and lower-teeth vertex is moved to
 ``Rot(axis, jaw) · (V0 − hinge) + hinge`` (Rodrigues rotation about the condylar hinge, the same
 hinge and sign as the face decoder: positive jaw opens the mouth, chin moving down); the cranium and
-the upper teeth stay put.
+the upper teeth stay put. With skin-clearance tables (clearance.py) the decoder also takes the face
+identity ``shape`` and finally keeps the bone inside that face (jaw-posed the same way).
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
 from torch import nn
+
+from .clearance import SkinClearance
 
 PART_NAMES = ("cranium", "mandible", "upper_teeth", "lower_teeth")
 MOVING_PARTS = (1, 3)  # mandible, lower teeth follow the jaw
@@ -49,7 +52,7 @@ class SkullDecoder(nn.Module):
     numbers and parity is unaffected.
     """
 
-    def __init__(self, mean, basis, parts, hinge):
+    def __init__(self, mean, basis, parts, hinge, clearance: dict | None = None):
         super().__init__()
         basis = np.asarray(basis)
         check_pca(mean, basis, np.ones(basis.shape[0]), parts, hinge)
@@ -59,7 +62,7 @@ class SkullDecoder(nn.Module):
         v = mean.shape[0]
         self.num_vertices = v
         self.num_coeffs = basis.shape[0]
-        self.parts = np.asarray(parts, np.uint8).copy()  # not a buffer: the graph only needs jaw_weight
+        self.parts = np.asarray(parts, np.uint8).copy()  # not a buffer: the graph only needs the jaw rows
         self.register_buffer("mean", torch.from_numpy(mean.reshape(1, v * 3).copy()))
         self.register_buffer("basis", torch.from_numpy(np.ascontiguousarray(basis.reshape(self.num_coeffs, v * 3))))
         hinge = np.asarray(hinge, np.float32)
@@ -70,18 +73,52 @@ class SkullDecoder(nn.Module):
         k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
         self.register_buffer("rod_k", torch.from_numpy(k.astype(np.float32)))
         self.register_buffer("rod_k2", torch.from_numpy((k @ k).astype(np.float32)))
-        self.register_buffer("jaw_weight", torch.from_numpy(jaw_weights_from_parts(parts).reshape(1, v, 1)))
+        # The jaw moves only the mandible and lower teeth: those rows are rotated and scattered back
+        # by a gather through jaw_slot (0 = not moving, i + 1 = jaw_ids[i]) instead of blending all V.
+        jaw_ids = np.flatnonzero(jaw_weights_from_parts(parts))
+        jaw_slot = np.zeros(v, np.int32)
+        jaw_slot[jaw_ids] = np.arange(1, len(jaw_ids) + 1)
+        self.register_buffer("jaw_ids", torch.from_numpy(jaw_ids.astype(np.int32)))
+        self.register_buffer("jaw_slot", torch.from_numpy(jaw_slot))
+        self.clearance_tables = clearance
+        self.clearance = None
+        if clearance is not None:
+            fmean = np.asarray(clearance["face_mean"], np.float32)
+            fb = np.asarray(clearance["face_shape_basis"], np.float32)
+            if fb.ndim != 3 or fb.shape[1:] != fmean.shape:
+                raise ValueError(f"skull decoder: face_shape_basis {fb.shape} does not match face_mean {fmean.shape}")
+            self.num_shape = fb.shape[0]
+            self.num_face_vertices = fmean.shape[0]
+            self.register_buffer("face_mean", torch.from_numpy(fmean.reshape(1, -1).copy()))
+            # float16 like the skull basis (bundle size); ~0.005 mm against the 1 mm clearance.
+            self.register_buffer("face_basis", torch.from_numpy(fb.reshape(fb.shape[0], -1).astype(np.float16)))
+            self.register_buffer("face_jaw_weight", torch.from_numpy(
+                np.asarray(clearance["face_jaw_weights"], np.float32).reshape(1, -1, 1).copy()))
+            self.clearance = SkinClearance(clearance)
+            # Both moves reach the vertices in one gather: the union of jaw and risk rows, each with
+            # its row in [0 | jaw deltas] and in [0 | clearance pushes].
+            risk = np.asarray(clearance["clear_risk_ids"], np.int64)
+            risk_slot = np.zeros(v, np.int32)
+            risk_slot[risk] = np.arange(1, len(risk) + 1)
+            union = np.union1d(jaw_ids, risk)
+            union_slot = np.zeros(v, np.int32)
+            union_slot[union] = np.arange(1, len(union) + 1)
+            for name, a in (("union_ids", union), ("union_jaw_slot", jaw_slot[union]),
+                            ("union_risk_slot", risk_slot[union]), ("union_slot", union_slot),
+                            ("risk_jaw_slot", jaw_slot[risk])):
+                self.register_buffer(name, torch.from_numpy(np.asarray(a, np.int32)))
 
     @classmethod
-    def from_pca(cls, mean, components, sd, parts, hinge, basis_dtype=np.float16) -> "SkullDecoder":
+    def from_pca(cls, mean, components, sd, parts, hinge, basis_dtype=np.float16,
+                 clearance: dict | None = None) -> "SkullDecoder":
         check_pca(mean, components, sd, parts, hinge)
         basis = np.asarray(components, np.float64) * np.asarray(sd, np.float64)[:, None, None]
-        return cls(mean, basis.astype(basis_dtype), parts, hinge)
+        return cls(mean, basis.astype(basis_dtype), parts, hinge, clearance=clearance)
 
     def basis_numpy(self) -> np.ndarray:
         return self.basis.numpy().reshape(self.num_coeffs, self.num_vertices, 3)
 
-    def forward(self, skull_coeffs: torch.Tensor, jaw: torch.Tensor) -> torch.Tensor:
+    def forward(self, skull_coeffs: torch.Tensor, jaw: torch.Tensor, shape: torch.Tensor | None = None) -> torch.Tensor:
         # float64 inside, rounded once at the end: vertices reach ~130 mm where one float32 ulp is
         # ~1e-5, so float32 summation-order differences between torch and ONNX Runtime would break
         # the 1e-5 parity bound. Weights stay float32 in the file (Cast in the graph).
@@ -91,8 +128,28 @@ class SkullDecoder(nn.Module):
         t = jaw.to(d).unsqueeze(-1)  # [N,1,1]
         rot = torch.eye(3, dtype=d) + torch.sin(t) * self.rod_k.to(d) + (1.0 - torch.cos(t)) * self.rod_k2.to(d)
         hinge = self.hinge_point.to(d)
-        posed = (v0 - hinge) @ rot.transpose(1, 2) + hinge
-        return (v0 + self.jaw_weight.to(d) * (posed - v0)).to(skull_coeffs.dtype)
+        moving = v0[:, self.jaw_ids.long()]  # [N,J,3]
+        delta = (moving - hinge) @ rot.transpose(1, 2) + hinge - moving
+        if self.clearance is None:
+            out = v0 + torch.cat([delta[:, :1] * 0.0, delta], 1)[:, self.jaw_slot.long()]
+            return out.to(skull_coeffs.dtype)
+        f0 = (self.face_mean.to(d) + shape.to(d) @ self.face_basis.to(d)).reshape(n, self.num_face_vertices, 3)
+        face = f0 + self.face_jaw_weight.to(d) * ((f0 - hinge) @ rot.transpose(1, 2) + hinge - f0)
+        rest = self.mean.to(d).reshape(self.num_vertices, 3)
+        # The clearance sees the jaw-posed risk rows only. ONNX Runtime cannot broadcast its tables
+        # against an empty batch, so it runs on max(N, 1) rows (the mean pair fills in for N = 0).
+        risk = self.clearance.clear_risk_ids.long()
+        jaw_delta = torch.cat([delta[:, :1] * 0.0, delta], 1)  # row 0: no jaw move
+        p = v0[:, risk] + jaw_delta[:, self.risk_jaw_slot.long()]
+        n_t = torch._shape_as_tensor(v0)[0]
+        rows = torch.arange(torch.clamp(n_t, min=1))
+        face_mean = self.face_mean.to(d).reshape(1, self.num_face_vertices, 3)
+        push = self.clearance(torch.cat([p, rest[risk].unsqueeze(0)], 0).index_select(0, rows),
+                              torch.cat([face, face_mean], 0).index_select(0, rows), rest)
+        push = torch.cat([delta[:, :1] * 0.0, push.index_select(0, torch.arange(n_t))], 1)  # row 0: no push
+        moved = jaw_delta[:, self.union_jaw_slot.long()] - push[:, self.union_risk_slot.long()]
+        out = v0 + torch.cat([delta[:, :1] * 0.0, moved], 1)[:, self.union_slot.long()]
+        return out.to(skull_coeffs.dtype)
 
 
 def decode_numpy(mean, components, sd, parts, hinge, coeffs, jaw=None) -> np.ndarray:

@@ -11,7 +11,8 @@ the table measures what ships. Two routes:
   fitted jaw), i.e. everything after the landmarker.
 
 Also the skin–skull penetration check on the decoded outputs: decoded skull vs face_decoder output
-of the same (true or fitted) parameters.
+of the same (true or fitted) parameters, after the decoder's skin clearance and, for reference,
+before it (the same coefficients decoded without it).
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..bundle_writer import _session
+from .decoder import decode_numpy
 from .metrics import REGION_NAMES, SkullMetrics, region_labels, skin_penetration
 from .train import load_baselines, load_data
 from .views import synthetic_landmarks
@@ -51,10 +53,19 @@ def evaluate(anatomy: Path, face_model: Path, skull_dir: Path, bundle: Path, fac
     mf = json.loads((bundle / "manifest.json").read_text())["models"]
     reg_s, dec_s = _session(bundle / mf["skull_regressor"]["file"]), _session(bundle / mf["skull_decoder"]["file"])
     zeros_jaw = np.zeros((len(test), 1), np.float32)
+    takes_shape = "shape" in [i.name for i in dec_s.get_inputs()]
+
+    def decode(c, jaw, shp):
+        feeds = {"skull_coeffs": c, "jaw": jaw, **({"shape": shp} if takes_shape else {})}
+        return dec_s.run(None, feeds)[0].astype(np.float64)
+
+    def unclear(c, jaw):  # the same coefficients without the skin clearance (float64 reference)
+        p = data.pca
+        return decode_numpy(p["mean"], p["components"], p["sd"], tpl["parts"], data.hinge, c, jaw)
 
     def run_chain(shp, sx, jaw):
         c = reg_s.run(None, {"shape": shp, "sex": sx.reshape(-1, 1)})[0]
-        return dec_s.run(None, {"skull_coeffs": c, "jaw": jaw})[0].astype(np.float64), c
+        return decode(c, jaw, shp), c
 
     preds = {}
     preds["predicted (MLP)"], coeff_mlp = run_chain(shape, sex, zeros_jaw)
@@ -63,10 +74,9 @@ def evaluate(anatomy: Path, face_model: Path, skull_dir: Path, bundle: Path, fac
     for name in ("ridge", "pls"):
         c = lin[name](shape.astype(np.float64), sex.astype(np.float64)).astype(np.float32)
         # Decoded by the same shipped decoder, so only the coefficients differ between rows.
-        preds[name.upper() if name == "pls" else "ridge"] = dec_s.run(
-            None, {"skull_coeffs": c, "jaw": zeros_jaw})[0].astype(np.float64)
-    preds["mean skull"] = dec_s.run(None, {"skull_coeffs": np.zeros((len(test), 50), np.float32),
-                                           "jaw": zeros_jaw})[0].astype(np.float64)
+        preds[name.upper() if name == "pls" else "ridge"] = decode(c, zeros_jaw, shape)
+    # The mean skull as it is, not cleared against each subject's face (it uses no face information).
+    preds["mean skull"] = np.broadcast_to(data.pca["mean"].astype(np.float64), true.shape)
     preds["template skull"] = np.broadcast_to(tpl["vertices"].astype(np.float64), true.shape)
 
     # Penetration on decoded outputs (true parameters): skull vs face_decoder(shape, 0, 0).
@@ -80,6 +90,8 @@ def evaluate(anatomy: Path, face_model: Path, skull_dir: Path, bundle: Path, fac
         faces_true = fdec.run(None, {"shape": shape, "expression": np.zeros((len(test), e), np.float32),
                                      "jaw": zeros_jaw})[0]
         pen["from true parameters"] = _penetration(preds["predicted (MLP)"], faces_true, ff_faces)
+        pen["from true parameters, before skin clearance"] = _penetration(unclear(coeff_mlp, zeros_jaw), faces_true,
+                                                                          ff_faces)
         with np.load(anatomy / "population.npz", allow_pickle=False) as z:
             pen["ground truth pair (reference)"] = _penetration(true, z["face_vertices"][test], ff_faces)
 
@@ -90,17 +102,23 @@ def evaluate(anatomy: Path, face_model: Path, skull_dir: Path, bundle: Path, fac
         fit = _session(face_fit)
         names = [o.name for o in fit.get_outputs()]
         res = dict(zip(names, fit.run(None, {"landmarks": lms})))
-        preds["end to end (landmarks → face_fit → MLP)"], _ = run_chain(res["shape"], sex, res["jaw"])
+        preds["end to end (landmarks → face_fit → MLP)"], coeff_e2e = run_chain(res["shape"], sex, res["jaw"])
         preds["end to end, sex unknown"], _ = run_chain(res["shape"], np.full_like(sex, 0.5), res["jaw"])
         for name in ("ridge", "pls"):  # the linear baselines on the same fitted shapes
             c = lin[name](res["shape"].astype(np.float64), sex.astype(np.float64)).astype(np.float32)
-            preds[f"end to end → {name.upper() if name == 'pls' else name}"] = dec_s.run(
-                None, {"skull_coeffs": c, "jaw": res["jaw"]})[0].astype(np.float64)
+            preds[f"end to end → {name.upper() if name == 'pls' else name}"] = decode(c, res["jaw"], res["shape"])
         log(f"face_fit on synthetic landmarks: shape coeff RMS error {np.sqrt(np.mean((res['shape'] - shape) ** 2)):.3f}, "
             f"jaw mean |.| {np.abs(res['jaw']).mean():.4f} rad")
         if fdec is not None:
+            e2e = preds["end to end (landmarks → face_fit → MLP)"]
+            # The decoder clears against the fitted identity face (neutral expression, fitted jaw);
+            # the fitted expression moves lips and cheeks too, so that face is checked as well.
+            neutral = fdec.run(None, {"shape": res["shape"], "expression": np.zeros_like(res["expression"]),
+                                      "jaw": res["jaw"]})[0]
             faces_fit = fdec.run(None, {"shape": res["shape"], "expression": res["expression"], "jaw": res["jaw"]})[0]
-            pen["end to end"] = _penetration(preds["end to end (landmarks → face_fit → MLP)"], faces_fit, ff_faces)
+            pen["end to end"] = _penetration(e2e, neutral, ff_faces)
+            pen["end to end, before skin clearance"] = _penetration(unclear(coeff_e2e, res["jaw"]), neutral, ff_faces)
+            pen["end to end, face with the fitted expression"] = _penetration(e2e, faces_fit, ff_faces)
 
     rows = {}
     for name, p in preds.items():

@@ -11,6 +11,7 @@ import numpy as np
 import onnx
 import torch
 
+from .clearance import CLEARANCE_MM
 from .decoder import SkullDecoder
 from .regressor import SkullRegressor
 
@@ -71,9 +72,13 @@ def export_decoder(decoder: SkullDecoder, path: str | Path, version: str = "0.1.
     path.parent.mkdir(parents=True, exist_ok=True)
     decoder = decoder.eval()
     args = (torch.zeros(2, decoder.num_coeffs), torch.zeros(2, 1))
+    names = ["skull_coeffs", "jaw"]
+    if decoder.clearance is not None:
+        args += (torch.zeros(2, decoder.num_shape),)
+        names.append("shape")
     with torch.no_grad():
-        torch.onnx.export(decoder, args, str(path), input_names=["skull_coeffs", "jaw"], output_names=["vertices"],
-                          dynamic_axes={"skull_coeffs": {0: "N"}, "jaw": {0: "N"}, "vertices": {0: "N"}},
+        torch.onnx.export(decoder, args, str(path), input_names=names, output_names=["vertices"],
+                          dynamic_axes={**{k: {0: "N"} for k in names}, "vertices": {0: "N"}},
                           # No folding: it would store the float64 casts of the basis (twice the bytes).
                           opset_version=OPSET, do_constant_folding=False, dynamo=False)
     h = np.concatenate([decoder.hinge_point.numpy(), decoder.hinge_axis.numpy()])
@@ -82,8 +87,10 @@ def export_decoder(decoder: SkullDecoder, path: str | Path, version: str = "0.1.
         "version": version,
         "description": "Linear skull PCA decoder (mean + basis * sd * coeffs) on the BodyParts3D-derived template "
                        "topology; mandible and lower teeth rotated by the jaw angle about the condylar hinge.",
-        "inputs": "skull_coeffs float32 [N,50] (SD units); jaw float32 [N,1] (rad, positive = mouth open). "
-                  "Output vertices float32 [N,V,3] mm, head frame (+x subject's left, +y superior, +z anterior, "
+        "inputs": "skull_coeffs float32 [N,50] (SD units); jaw float32 [N,1] (rad, positive = mouth open)"
+                  + ("; shape float32 [N,K] face identity coefficients (the skull is kept "
+                     f"{CLEARANCE_MM:g} mm inside that face)" if decoder.clearance is not None else "")
+                  + ". Output vertices float32 [N,V,3] mm, head frame (+x subject's left, +y superior, +z anterior, "
                   "origin midpoint of porions).",
         "license": SKULL_LICENSE,
         "credit": SKULL_CREDIT,
@@ -91,5 +98,7 @@ def export_decoder(decoder: SkullDecoder, path: str | Path, version: str = "0.1.
         "num_vertices": str(decoder.num_vertices),
         "jaw_hinge": ",".join(f"{x:.6f}" for x in h.tolist()),
     }
+    if decoder.clearance is not None:
+        meta["skin_clearance_mm"] = f"{CLEARANCE_MM:g}"
     meta.update(extra_meta or {})
     return _finish(path, meta)

@@ -27,6 +27,7 @@ from safetensors.torch import load_file as load_torch
 from safetensors.torch import save_file as save_torch
 
 from . import baselines
+from .clearance import TABLE_KEYS, TABLE_SUBJECTS, build_tables
 from .decoder import SkullDecoder, check_pca, project_numpy
 from .onnx_export import export_decoder, export_regressor
 from .regressor import RegressorConfig, SkullRegressor
@@ -185,11 +186,12 @@ def load_regressor(path: str | Path) -> SkullRegressor:
 
 
 def save_decoder(path: Path, decoder: SkullDecoder, faces) -> Path:
-    """The decoder's exact weights (float16 basis as exported) + mesh topology, non-pickle."""
+    """The decoder's exact weights (float16 basis as exported, skin-clearance tables) + mesh topology, non-pickle."""
     save_np({"mean": decoder.mean.numpy().reshape(-1, 3), "basis": decoder.basis_numpy(),
              "parts": decoder.parts,
              "faces": np.asarray(faces, np.uint32),
-             "jaw_hinge": np.stack([decoder.hinge_point.numpy(), decoder.hinge_axis.numpy()])},
+             "jaw_hinge": np.stack([decoder.hinge_point.numpy(), decoder.hinge_axis.numpy()]),
+             **{k: np.ascontiguousarray(v) for k, v in (decoder.clearance_tables or {}).items()}},
             str(path), metadata={"kind": "skull_decoder"})
     return path
 
@@ -206,7 +208,19 @@ def load_decoder_arrays(path: str | Path) -> dict:
 
 
 def decoder_from_arrays(d: dict) -> SkullDecoder:
-    return SkullDecoder(d["mean"], d["basis"], d["parts"], d["jaw_hinge"])
+    tables = {k: d[k] for k in TABLE_KEYS} if all(k in d for k in TABLE_KEYS) else None
+    return SkullDecoder(d["mean"], d["basis"], d["parts"], d["jaw_hinge"], clearance=tables)
+
+
+def clearance_tables(data: SkullData, face_model: Path) -> dict:
+    """Skin-clearance tables from the first TABLE_SUBJECTS training pairs: true skull and the face
+    model's reconstruction of that subject's face (what the decoder clears against at run time)."""
+    fm = _load_npz(face_model, {"mean", "shape_basis", "jaw_weights", "faces"})
+    tr = np.flatnonzero(data.split == 0)[:TABLE_SUBJECTS]
+    faces = fm["mean"][None].astype(np.float64) + np.einsum(
+        "nk,kvc->nvc", data.shape[tr], fm["shape_basis"].astype(np.float64))
+    return build_tables(data.pca["mean"], data.skull_vertices[tr], faces, fm["mean"], fm["shape_basis"],
+                        fm["jaw_weights"], fm["faces"])
 
 
 def export_from_checkpoints(ckpt_dir: Path, out: Path, version: str = "0.1.0") -> dict:
@@ -274,7 +288,8 @@ def run(anatomy: Path, face_model: Path, out: Path, checkpoints: Path | None, ep
     }
     print(json.dumps(report["test_vertex_rms_mm"], indent=1))
     save_regressor(model, out / REGRESSOR_CKPT, {"train": report["mlp"]})
-    decoder = SkullDecoder.from_pca(data.pca["mean"], data.pca["components"], sd, data.template["parts"], data.hinge)
+    decoder = SkullDecoder.from_pca(data.pca["mean"], data.pca["components"], sd, data.template["parts"], data.hinge,
+                                    clearance=clearance_tables(data, face_model))
     save_decoder(out / DECODER_CKPT, decoder, data.template["faces"])
     np.savez(out / "baselines.npz", ridge_coef=ridge.coef, ridge_intercept=ridge.intercept,
              ridge_alpha=ridge.hyper, pls_coef=pls.coef, pls_intercept=pls.intercept, pls_components=pls.hyper,

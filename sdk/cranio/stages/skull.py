@@ -1,4 +1,5 @@
-"""Skull regressor (face shape + sex -> 50 PCA coefficients) and skull decoder (coefficients + jaw -> vertices)."""
+"""Skull regressor (face shape + sex -> 50 PCA coefficients) and skull decoder (coefficients + jaw
+[+ face shape, whose face the skull is kept inside] -> vertices)."""
 from __future__ import annotations
 
 import numpy as np
@@ -21,6 +22,14 @@ class SkullDecoder(Stage):
     inputs = ("skull_coeffs", "jaw")
     outputs = ("vertices",)
 
-    def run(self, coeffs: np.ndarray, jaw: np.ndarray) -> np.ndarray:
-        return self._run({"skull_coeffs": np.ascontiguousarray(coeffs, np.float32),
-                          "jaw": np.ascontiguousarray(jaw, np.float32).reshape(-1, 1)})["vertices"]
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        # Optional input: decoders with skin clearance also take the face identity shape.
+        self.takes_shape = any(t.name == "shape" for t in self.spec.inputs)
+
+    def run(self, coeffs: np.ndarray, jaw: np.ndarray, shape: np.ndarray) -> np.ndarray:
+        feeds = {"skull_coeffs": np.ascontiguousarray(coeffs, np.float32),
+                 "jaw": np.ascontiguousarray(jaw, np.float32).reshape(-1, 1)}
+        if self.takes_shape:
+            feeds["shape"] = np.ascontiguousarray(shape, np.float32)
+        return self._run(feeds)["vertices"]

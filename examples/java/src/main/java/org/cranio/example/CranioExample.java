@@ -228,8 +228,13 @@ public final class CranioExample {
       }
       float[] vertices;
       try (OnnxTensor c = tensor(env, coeffs, 1, coeffs.length); OnnxTensor j = tensor(env, jaw, 1, 1);
-           OrtSession.Result r = dec.run(Map.of("skull_coeffs", c, "jaw", j))) {
-        vertices = floats(r, "vertices");
+           OnnxTensor s = tensor(env, shape, 1, shape.length)) {
+        // Decoders with skin clearance also take the face shape (the skull is kept inside that face).
+        Map<String, OnnxTensor> feeds = dec.getInputNames().contains("shape")
+            ? Map.of("skull_coeffs", c, "jaw", j, "shape", s) : Map.of("skull_coeffs", c, "jaw", j);
+        try (OrtSession.Result r = dec.run(feeds)) {
+          vertices = floats(r, "vertices");
+        }
       }
       float k = (float) img.k;  // image-space outputs back to original pixels
       if (img.k != 1) {

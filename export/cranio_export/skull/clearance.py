@@ -1,0 +1,238 @@
+"""Skin clearance: the decoded skull is kept inside the face it was predicted from.
+
+The regressor's ~1-2 mm errors can put bone through thin skin (mandible angle and lower border,
+where soft tissue is a few mm): 53 of 300 held-out skulls did before this step. The decoder
+therefore ends with a geometric clearing against the identity face ``face_mean + shape·basis``
+(neutral expression, posed by the same jaw angle; bone does not follow expressions):
+
+* *risk* skull vertices are those that came within RISK_DEPTH_MM of the skin in a training subject
+  (every vertex that came within 1 mm of the skin in the held-out predictions came within 2.4 mm
+  of it in some training subject);
+* the SEARCH risk vertices nearest the skin (by the distance to the tangent plane at a fixed anchor
+  point) find their closest point on the face among fixed candidate triangles (those closest in
+  training subjects, then the anchor triangle's neighbours), with the same signed distance and the
+  same "covered" rule as the anatomy build and the evaluation (anatomy.skin.covered);
+* where bone is less than CLEARANCE_MM inside the skin, the deficit is spread as
+  ``max_j need_j · kernel_ij`` (compact Wendland kernel over NEIGHBOURS risk vertices, 1 on
+  itself, so a vertex gets at least its own need and its neighbours a smooth share) and each
+  vertex moves inward along the face normal at its anchor point;
+* one round (a graph has no data-dependent loop); away from the skin nothing moves.
+
+Everything is gathers and elementwise ops, so it exports to ONNX and both runtimes get it for free.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+from torch import nn
+
+from ..anatomy.skin import COVER_DEPTH_MM, covered
+from ..anatomy.surface import SurfaceQuery, boundary_vertices, vertex_normals, vertex_triangles
+
+CLEARANCE_MM = 1.0
+RISK_DEPTH_MM = 4.0
+NEIGHBOURS = 8
+CANDIDATES = 6
+SEARCH = 256  # risk vertices nearest the skin that get the exact closest-point search
+TABLE_SUBJECTS = 400  # training subjects the candidate triangles are collected from
+
+TABLE_KEYS = ("clear_faces", "clear_vertex_tris", "clear_boundary", "clear_risk_ids", "clear_candidates",
+              "clear_anchor_tris", "clear_anchor_bary", "clear_neighbours", "clear_radius",
+              "face_mean", "face_shape_basis", "face_jaw_weights")
+
+
+def outward_faces(face_mean: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Face triangles wound so that vertex normals point out of the head (anterior on average)."""
+    ff = np.asarray(faces, np.int64)
+    if vertex_normals(np.asarray(face_mean, np.float64), ff)[np.unique(ff), 2].mean() < 0:
+        ff = ff[:, ::-1]
+    return np.ascontiguousarray(ff)
+
+
+def closest_in_training(skulls: np.ndarray, faces: np.ndarray, ff: np.ndarray, border: np.ndarray):
+    """Per skull vertex: the largest signed skin distance over the training pairs where the skin
+    covers it (-inf if never), and per pair the closest face triangle where it lay within
+    RISK_DEPTH_MM of the skin (-1 elsewhere)."""
+    max_signed = np.full(skulls.shape[1], -np.inf)
+    closest_tri = np.full(skulls.shape[:2], -1, np.int64)
+    for i, (s, fv) in enumerate(zip(np.asarray(skulls, np.float64), np.asarray(faces, np.float64))):
+        _, _, tri, bary, signed = SurfaceQuery(fv, ff, k=6).closest(s)
+        ok = covered(bary, signed, ff[tri], border) & (np.abs(signed) <= COVER_DEPTH_MM)
+        max_signed[ok] = np.maximum(max_signed[ok], signed[ok])
+        near = ok & (signed > -RISK_DEPTH_MM)
+        closest_tri[i, near] = tri[near]
+    return max_signed, closest_tri
+
+
+def build_tables(mean_skull: np.ndarray, train_skulls: np.ndarray, train_faces: np.ndarray,
+                 face_mean: np.ndarray, face_shape_basis: np.ndarray, face_jaw_weights: np.ndarray,
+                 faces: np.ndarray) -> dict[str, np.ndarray]:
+    """The fixed index tables of :class:`SkinClearance` from training pairs (skull [S,V,3] and the
+    face model's reconstruction of the same subjects' faces [S,468,3], both at jaw 0).
+
+    Indices are int16 where they fit (the bundle size budget; the graph casts them), weights come
+    from distances on the mean skull computed in the graph, so nothing float is stored but the anchors."""
+    ff = outward_faces(face_mean, faces)
+    fm = np.asarray(face_mean, np.float64)
+    nf = len(fm)
+    border = boundary_vertices(ff, nf)
+    sk = np.asarray(train_skulls, np.float64)
+    max_signed, closest_tri = closest_in_training(sk, train_faces, ff, border)
+    near_any = max_signed > -RISK_DEPTH_MM
+    risk = np.flatnonzero(near_any)
+    if len(risk) <= NEIGHBOURS:
+        raise ValueError(f"skin clearance: only {len(risk)} skull vertices come within {RISK_DEPTH_MM} mm of the "
+                         "skin in the training pairs")
+    # Anchors on the mean face: where each vertex's inward direction is read.
+    ms = np.asarray(mean_skull, np.float64)
+    _, _, a_tri, a_bary, _ = SurfaceQuery(fm, ff, k=6).closest(ms[risk])
+    vt = vertex_triangles(ff, nf)
+    cand = np.zeros((len(risk), CANDIDATES), np.int64)
+    for i, v in enumerate(risk):
+        t_v, n_v = np.unique(closest_tri[:, v][closest_tri[:, v] >= 0], return_counts=True)
+        order = [int(t) for t in t_v[np.lexsort((t_v, -n_v))]]  # most often closest first
+        ring = [int(t) for c in ff[a_tri[i]] for t in vt[c] if t >= 0]
+        lst = list(dict.fromkeys(order + ring))[:CANDIDATES]
+        cand[i] = lst + [lst[0]] * (CANDIDATES - len(lst))  # repeats are harmless (same distance)
+    # Smoothing neighbours within the risk set (self first); each vertex's kernel radius is the
+    # distance to its first neighbour left out, so the compact kernel is never cut off.
+    dist, nbr = cKDTree(ms[risk]).query(ms[risk], NEIGHBOURS + 1)
+    vt_pad = np.where(vt >= 0, vt, len(ff))  # the padding points at an extra zero-normal triangle
+    idx = np.int16 if max(sk.shape[1], len(ff) + 1) <= np.iinfo(np.int16).max else np.int32
+    return {
+        "clear_faces": ff.astype(idx), "clear_vertex_tris": vt_pad.astype(idx),
+        "clear_boundary": border.astype(np.uint8), "clear_risk_ids": risk.astype(idx),
+        "clear_candidates": cand.astype(idx), "clear_anchor_tris": a_tri.astype(idx),
+        "clear_anchor_bary": a_bary.astype(np.float16), "clear_neighbours": nbr[:, :NEIGHBOURS].astype(idx),
+        "clear_radius": dist[:, NEIGHBOURS].astype(np.float16),
+        "face_mean": fm.astype(np.float32), "face_shape_basis": np.asarray(face_shape_basis, np.float32),
+        "face_jaw_weights": np.asarray(face_jaw_weights, np.float32),
+    }
+
+
+def _cross(u, v):
+    return torch.stack([u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1], u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2],
+                        u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]], -1)
+
+
+def _norm(x):
+    return torch.sqrt((x * x).sum(-1))
+
+
+def _batch_gather(x, idx):
+    """x [N,F,C], idx [N,...] (per-batch row ids) -> [N,...,C]: one Gather on the flattened rows
+    (cheaper in ONNX Runtime than GatherElements with an expanded index)."""
+    n, f = x.shape[0], x.shape[1]
+    offset = (torch.arange(n) * f).reshape((n,) + (1,) * (idx.dim() - 1))
+    return x.reshape(n * f, x.shape[-1])[idx + offset]
+
+
+def _closest_weights(d1, d2, aa, bc, cc):
+    """Barycentric weights (v, w) of b and c of the closest point on triangles (a, b, c), the region
+    tests of anatomy.surface.closest_on_triangles (Ericson 5.1.5) in the same precedence, written
+    with d1 = ab·ap, d2 = ac·ap and the triangle's own aa = ab·ab, bc = ab·ac, cc = ac·ac so that
+    only two dot products per (point, triangle) pair are needed."""
+    d3, d4, d5, d6 = d1 - aa, d2 - bc, d1 - bc, d2 - cc
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+
+    def safe(x):
+        return torch.where(torch.abs(x) < 1e-18, torch.full((), 1e-18, dtype=x.dtype), x)
+
+    denom = safe(va + vb + vc)
+    v, w = vb / denom, vc / denom
+    # Scalars, not zeros_like: Shape ops on empty batches (N = 0) trip ORT's buffer reuse.
+    zero, one = torch.zeros((), dtype=d1.dtype), torch.ones((), dtype=d1.dtype)
+    t = (d4 - d3) / safe((d4 - d3) + (d5 - d6))
+    regions = [((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), 1 - t, t)]  # edge bc
+    t = d2 / safe(d2 - d6)
+    regions.append(((vb <= 0) & (d2 >= 0) & (d6 <= 0), zero, t))  # edge ac
+    t = d1 / safe(d1 - d3)
+    regions.append(((vc <= 0) & (d1 >= 0) & (d3 <= 0), t, zero))  # edge ab
+    regions.append(((d6 >= 0) & (d5 <= d6), zero, one))  # vertex c
+    regions.append(((d3 >= 0) & (d4 <= d3), one, zero))  # vertex b
+    regions.append(((d1 <= 0) & (d2 <= 0), zero, zero))  # vertex a
+    for mask, rv, rw in regions:  # later regions take precedence, as in the numpy version
+        v, w = torch.where(mask, rv, v), torch.where(mask, rw, w)
+    return v, w
+
+
+class SkinClearance(nn.Module):
+    """(risk vertices [N,R,3], face vertices [N,468,3], mean skull [V,3]) float64 -> inward
+    displacement of the risk vertices [N,R,3].
+
+    The mean skull gives the smoothing weights: a Wendland kernel (1 − d/r)⁴(4d/r + 1) over each
+    risk vertex's NEIGHBOURS, r = the distance to the first neighbour left out."""
+
+    def __init__(self, tables: dict[str, np.ndarray]):
+        super().__init__()
+        for k in TABLE_KEYS[:9]:
+            self.register_buffer(k, torch.from_numpy(np.ascontiguousarray(tables[k])))
+        self.search = min(SEARCH, len(tables["clear_risk_ids"]))
+
+    def weights(self, rest: torch.Tensor) -> torch.Tensor:
+        # A fixed function of constants, not a stored table (R*K floats less in the bundle); ONNX
+        # Runtime folds it once at load.
+        x = rest[self.clear_risk_ids.long()]
+        nb = x[self.clear_neighbours.long()]
+        d = _norm(nb - x.unsqueeze(1)) / self.clear_radius.to(rest.dtype).unsqueeze(1)
+        u = torch.clamp(1 - d, min=0.0)
+        return u ** 4 * (4 * d + 1)
+
+    def normals(self, ab: torch.Tensor, ac: torch.Tensor) -> torch.Tensor:
+        """Area-weighted vertex normals (unnormalised) from the triangles' edge vectors [N,F,3]."""
+        tn = _cross(ab, ac)
+        tn = torch.cat([tn, tn[:, :1] * 0.0], 1)  # the padding triangle
+        vt = self.clear_vertex_tris.long()  # [468,m]
+        # Sum over each vertex's m triangles as one small MatMul (a ReduceSum over the middle axis
+        # is several times slower in ONNX Runtime).
+        summed = torch.eye(3, dtype=tn.dtype).repeat(vt.shape[1], 1)  # [3m,3]
+        return tn[:, vt].reshape(tn.shape[0], vt.shape[0], -1) @ summed
+
+    def forward(self, p: torch.Tensor, face: torch.Tensor, rest: torch.Tensor) -> torch.Tensor:
+        """N >= 1: ONNX Runtime cannot broadcast the tables against an empty batch (the decoder pads)."""
+        f = self.clear_faces.long()
+        ta = face[:, f[:, 0]]
+        ab, ac = face[:, f[:, 1]] - ta, face[:, f[:, 2]] - ta  # [N,F,3] per face triangle
+        vn = self.normals(ab, ac)
+        ab_w, anchor = self.clear_anchor_bary.to(face.dtype), f[self.clear_anchor_tris.long()]
+        dirs = sum(ab_w[:, k:k + 1] * vn[:, anchor[:, k]] for k in range(3))  # [N,R,3]
+        dirs = dirs / torch.clamp(_norm(dirs), min=1e-12).unsqueeze(-1)
+        # One round: the closest of each risk vertex's candidate triangles, its signed distance, the
+        # push. The push moves along the anchor normal, within a few degrees of the normal at the
+        # closest point, so one round lands within the clearance (a second one would be a search
+        # that torch and ORT could break differently at exact ties between adjacent triangles).
+        # The exact search runs on the SEARCH vertices nearest the skin by the anchor-plane distance
+        # (typically ~10 need a push; the plane distance is within ~0.6 mm of the exact one there).
+        a_pt = sum(ab_w[:, k:k + 1] * face[:, anchor[:, k]] for k in range(3))  # [N,R,3]
+        plane = ((p - a_pt) * dirs).sum(-1)  # [N,R], positive outside
+        sel = torch.topk(plane, self.search, dim=1).indices  # [N,S]
+        ps = _batch_gather(p, sel)  # [N,S,3]
+        ct = self.clear_candidates.long()[sel]  # [N,S,T] triangle ids
+        ap = ps.unsqueeze(2) - _batch_gather(ta, ct)  # [N,S,T,3]
+        e_ab, e_ac = _batch_gather(ab, ct), _batch_gather(ac, ct)
+        d1, d2 = (e_ab * ap).sum(-1), (e_ac * ap).sum(-1)
+        aa, bc, cc = (e_ab * e_ab).sum(-1), (e_ab * e_ac).sum(-1), (e_ac * e_ac).sum(-1)
+        bv, bw = _closest_weights(d1, d2, aa, bc, cc)
+        dist2 = (ap * ap).sum(-1) - 2 * (bv * d1 + bw * d2) + bv * bv * aa + 2 * bv * bw * bc + bw * bw * cc
+        # The nearest candidate picked by a one-hot product (exact: one 1, the rest 0).
+        pick = (torch.argmin(dist2, dim=-1).unsqueeze(-1) == torch.arange(ct.shape[-1])).to(dist2.dtype)
+        tri = (ct.to(dist2.dtype) * pick).sum(-1).long()  # [N,S] triangle ids (exact below 2**53)
+        bv, bw = (bv * pick).sum(-1), (bw * pick).sum(-1)
+        p = ps
+        corners = [f[:, k][tri] for k in range(3)]  # 3 x [N,S]
+        q = _batch_gather(ta, tri) + bv.unsqueeze(-1) * _batch_gather(ab, tri) + bw.unsqueeze(-1) * _batch_gather(ac, tri)
+        bary = (1 - bv - bw, bv, bw)
+        nrm = sum(bary[k].unsqueeze(-1) * _batch_gather(vn, corners[k]) for k in range(3))
+        signed = torch.sign(((p - q) * nrm).sum(-1)) * _norm(p - q)
+        # anatomy.skin.covered: the closest point is not on the mesh border, and not too deep.
+        border = self.clear_boundary.to(torch.bool)
+        cb = [border[c] for c in corners]
+        on_b = [((bary[j] < 1e-6) & cb[(j + 1) % 3] & cb[(j + 2) % 3]) | ((bary[j] > 1 - 1e-6) & cb[j])
+                for j in range(3)]
+        on_b = on_b[0] | on_b[1] | on_b[2]
+        judged = (~on_b) & (torch.abs(signed) <= COVER_DEPTH_MM)
+        need = torch.where(judged, torch.clamp(signed + CLEARANCE_MM, min=0.0), torch.zeros((), dtype=signed.dtype))
+        need = torch.scatter(plane * 0.0, 1, sel, need)  # back to all risk vertices [N,R]
+        push = (self.weights(rest) * need[:, self.clear_neighbours.long()]).amax(-1)  # [N,R]
+        return push.unsqueeze(-1) * dirs
