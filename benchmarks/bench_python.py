@@ -25,6 +25,14 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 
 
+def _repo_relative(path) -> str:
+    """Recorded pages name repository files by their path in the repository, not this machine's."""
+    try:
+        return str(Path(path).resolve().relative_to(REPO))
+    except ValueError:
+        return str(path)
+
+
 def bench_images() -> dict:
     """640x480 one-face test images: the packaged astronaut sample and the cameraman photo (public domain)."""
     import cv2
@@ -173,7 +181,7 @@ def main() -> int:
              f"Machine: {m['cpu']}, {m['logical_cpus']} logical CPUs, {m['system']}, Python {m['python']}, "
              f"onnxruntime {m['onnxruntime']}, OpenCV {m['opencv']}, numpy {m['numpy']}. Load average at the end "
              f"{load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (the machine is shared: timings are noisy upward).", "",
-             f"Bundle: {pred.bundle.name} {pred.bundle.version} ({pred.bundle.source}). One ONNX Runtime thread per "
+             f"Bundle: {pred.bundle.name} {pred.bundle.version} ({_repo_relative(pred.bundle.source)}). One ONNX Runtime thread per "
              "model (`num_threads=1`, inter-op 1). Latency excludes file decode (images decoded once up front); "
              "\"prepare\" is the contract's huge-image downscale, a no-op at 640x480.", "",
              "## End to end, 640x480 one-face images, 1 thread", "",
