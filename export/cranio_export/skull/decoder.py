@@ -103,7 +103,7 @@ class SkullDecoder(nn.Module):
             union = np.union1d(jaw_ids, risk)
             union_slot = np.zeros(v, np.int32)
             union_slot[union] = np.arange(1, len(union) + 1)
-            for name, a in (("union_ids", union), ("union_jaw_slot", jaw_slot[union]),
+            for name, a in (("union_jaw_slot", jaw_slot[union]),
                             ("union_risk_slot", risk_slot[union]), ("union_slot", union_slot),
                             ("risk_jaw_slot", jaw_slot[risk])):
                 self.register_buffer(name, torch.from_numpy(np.asarray(a, np.int32)))
