@@ -30,6 +30,15 @@ def boundary_vertices(faces: np.ndarray, n: int) -> np.ndarray:
     return b
 
 
+def wound_anterior(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Triangles of a face mask [F,3] int64, wound so that its vertex normals point anterior (+z in
+    the head frame) on average, i.e. out of the head."""
+    f = np.asarray(faces, np.int64)
+    if vertex_normals(np.asarray(vertices, np.float64), f)[np.unique(f), 2].mean() < 0:
+        f = f[:, ::-1]
+    return np.ascontiguousarray(f)
+
+
 def face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)

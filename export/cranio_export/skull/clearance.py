@@ -1,13 +1,12 @@
 """Skin clearance: the decoded skull is kept inside the face it was predicted from.
 
-The regressor's ~1-2 mm errors can put bone through thin skin (mandible angle and lower border,
-where soft tissue is a few mm): 53 of 300 held-out skulls did before this step. The decoder
+The regressor's ~1-2 mm errors can put bone through thin skin: 53 of 300 held-out skulls did
+before this step (benchmarks/results/skull_eval.md, "before skin clearance"). The decoder
 therefore ends with a geometric clearing against the identity face ``face_mean + shape·basis``
 (neutral expression, posed by the same jaw angle; bone does not follow expressions):
 
 * *risk* skull vertices are those that came within RISK_DEPTH_MM of the skin in a training subject
-  (every vertex that came within 1 mm of the skin in the held-out predictions came within 2.4 mm
-  of it in some training subject);
+  (true skulls; predictions are off by 1-2 mm, so bone that stays deeper does not reach the skin);
 * the SEARCH risk vertices nearest the skin (by the distance to the tangent plane at a fixed anchor
   point) find their closest point on the face among fixed candidate triangles (those closest in
   training subjects, then the anchor triangle's neighbours), with the same signed distance and the
@@ -28,7 +27,7 @@ from scipy.spatial import cKDTree
 from torch import nn
 
 from ..anatomy.skin import COVER_DEPTH_MM, covered
-from ..anatomy.surface import SurfaceQuery, boundary_vertices, vertex_normals, vertex_triangles
+from ..anatomy.surface import SurfaceQuery, boundary_vertices, vertex_triangles, wound_anterior
 
 CLEARANCE_MM = 1.0
 RISK_DEPTH_MM = 4.0
@@ -40,14 +39,6 @@ TABLE_SUBJECTS = 400  # training subjects the candidate triangles are collected 
 TABLE_KEYS = ("clear_faces", "clear_vertex_tris", "clear_boundary", "clear_risk_ids", "clear_candidates",
               "clear_anchor_tris", "clear_anchor_bary", "clear_neighbours", "clear_radius",
               "face_mean", "face_shape_basis", "face_jaw_weights")
-
-
-def outward_faces(face_mean: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Face triangles wound so that vertex normals point out of the head (anterior on average)."""
-    ff = np.asarray(faces, np.int64)
-    if vertex_normals(np.asarray(face_mean, np.float64), ff)[np.unique(ff), 2].mean() < 0:
-        ff = ff[:, ::-1]
-    return np.ascontiguousarray(ff)
 
 
 def closest_in_training(skulls: np.ndarray, faces: np.ndarray, ff: np.ndarray, border: np.ndarray):
@@ -73,7 +64,7 @@ def build_tables(mean_skull: np.ndarray, train_skulls: np.ndarray, train_faces: 
 
     Indices are int16 where they fit (the bundle size budget; the graph casts them), weights come
     from distances on the mean skull computed in the graph, so nothing float is stored but the anchors."""
-    ff = outward_faces(face_mean, faces)
+    ff = wound_anterior(face_mean, faces)
     fm = np.asarray(face_mean, np.float64)
     nf = len(fm)
     border = boundary_vertices(ff, nf)
@@ -199,11 +190,10 @@ class SkinClearance(nn.Module):
         dirs = sum(ab_w[:, k:k + 1] * vn[:, anchor[:, k]] for k in range(3))  # [N,R,3]
         dirs = dirs / torch.clamp(_norm(dirs), min=1e-12).unsqueeze(-1)
         # One round: the closest of each risk vertex's candidate triangles, its signed distance, the
-        # push. The push moves along the anchor normal, within a few degrees of the normal at the
-        # closest point, so one round lands within the clearance (a second one would be a search
-        # that torch and ORT could break differently at exact ties between adjacent triangles).
-        # The exact search runs on the SEARCH vertices nearest the skin by the anchor-plane distance
-        # (typically ~10 need a push; the plane distance is within ~0.6 mm of the exact one there).
+        # push along the anchor normal. One round leaves no held-out skull through the skin
+        # (skull_eval.md); a second would be a search that torch and ORT can break differently at
+        # exact ties between adjacent triangles. The exact search runs on the SEARCH vertices
+        # nearest the skin by the anchor-plane distance (the held-out results are measured with it).
         a_pt = sum(ab_w[:, k:k + 1] * face[:, anchor[:, k]] for k in range(3))  # [N,R,3]
         plane = ((p - a_pt) * dirs).sum(-1)  # [N,R], positive outside
         sel = torch.topk(plane, self.search, dim=1).indices  # [N,S]

@@ -224,16 +224,12 @@ def skin_penetration(skull_vertices, face_vertices, face_faces, max_depth_mm: fl
     from the skin. Returns dict(judged=count, penetrating=count, max_depth=mm).
     """
     from ..anatomy.skin import COVER_DEPTH_MM, covered
-    from ..anatomy.surface import SurfaceQuery, boundary_vertices, vertex_normals
+    from ..anatomy.surface import SurfaceQuery, boundary_vertices, wound_anterior
 
     depth = COVER_DEPTH_MM if max_depth_mm is None else max_depth_mm
     sk = np.asarray(skull_vertices, np.float64)
     fv = np.asarray(face_vertices, np.float64)
-    ff = np.asarray(face_faces, np.int64)
-    vn = vertex_normals(fv, ff)
-    # Outward = anterior on average (the face looks along +z in the head frame).
-    if vn[np.unique(ff), 2].mean() < 0:
-        ff = ff[:, ::-1]          # wound inward: flip so the normals point out
+    ff = wound_anterior(fv, face_faces)
     _, _, tri, bary, signed = SurfaceQuery(fv, ff, k=6).closest(sk)
     judged = covered(bary, signed, ff[tri], boundary_vertices(ff, len(fv)))
     judged &= np.abs(signed) <= depth
