@@ -129,27 +129,30 @@ class SkullDecoder(nn.Module):
         rot = torch.eye(3, dtype=d) + torch.sin(t) * self.rod_k.to(d) + (1.0 - torch.cos(t)) * self.rod_k2.to(d)
         hinge = self.hinge_point.to(d)
         moving = v0[:, self.jaw_ids.long()]  # [N,J,3]
-        delta = (moving - hinge) @ rot.transpose(1, 2) + hinge - moving
+        jaw_delta = _zero_row_first((moving - hinge) @ rot.transpose(1, 2) + hinge - moving)
         if self.clearance is None:
-            out = v0 + torch.cat([delta[:, :1] * 0.0, delta], 1)[:, self.jaw_slot.long()]
-            return out.to(skull_coeffs.dtype)
+            return (v0 + jaw_delta[:, self.jaw_slot.long()]).to(skull_coeffs.dtype)
         f0 = (self.face_mean.to(d) + shape.to(d) @ self.face_basis.to(d)).reshape(n, self.num_face_vertices, 3)
         face = f0 + self.face_jaw_weight.to(d) * ((f0 - hinge) @ rot.transpose(1, 2) + hinge - f0)
         rest = self.mean.to(d).reshape(self.num_vertices, 3)
         # The clearance sees the jaw-posed risk rows only. ONNX Runtime cannot broadcast its tables
         # against an empty batch, so it runs on max(N, 1) rows (the mean pair fills in for N = 0).
         risk = self.clearance.clear_risk_ids.long()
-        jaw_delta = torch.cat([delta[:, :1] * 0.0, delta], 1)  # row 0: no jaw move
         p = v0[:, risk] + jaw_delta[:, self.risk_jaw_slot.long()]
         n_t = torch._shape_as_tensor(v0)[0]
         rows = torch.arange(torch.clamp(n_t, min=1))
         face_mean = self.face_mean.to(d).reshape(1, self.num_face_vertices, 3)
         push = self.clearance(torch.cat([p, rest[risk].unsqueeze(0)], 0).index_select(0, rows),
                               torch.cat([face, face_mean], 0).index_select(0, rows), rest)
-        push = torch.cat([delta[:, :1] * 0.0, push.index_select(0, torch.arange(n_t))], 1)  # row 0: no push
+        push = _zero_row_first(push.index_select(0, torch.arange(n_t)))
         moved = jaw_delta[:, self.union_jaw_slot.long()] - push[:, self.union_risk_slot.long()]
-        out = v0 + torch.cat([delta[:, :1] * 0.0, moved], 1)[:, self.union_slot.long()]
+        out = v0 + _zero_row_first(moved)[:, self.union_slot.long()]
         return out.to(skull_coeffs.dtype)
+
+
+def _zero_row_first(x: torch.Tensor) -> torch.Tensor:
+    """[N,M,3] -> [N,M+1,3] with a zero row 0: what the vertices a slot table maps to 0 read."""
+    return torch.cat([x[:, :1] * 0.0, x], 1)
 
 
 def decode_numpy(mean, components, sd, parts, hinge, coeffs, jaw=None) -> np.ndarray:
