@@ -252,8 +252,7 @@ TEST(Bundle, ModelIoIsCheckedAgainstOnnxRuntime) {
     ojson m = b.Manifest();
     m["models"]["face_fit"]["inputs"][0]["name"] = "points";
     b.SetManifest(m);
-    cranio::PredictorConfig cfg;
-    cfg.bundle_path = b.path().string();
+    cranio::PredictorConfig cfg = b.Config();
     try {
       cranio::Predictor::Create(cfg);
       FAIL() << "expected an error";
@@ -266,8 +265,7 @@ TEST(Bundle, ModelIoIsCheckedAgainstOnnxRuntime) {
     ojson m = b.Manifest();
     m["models"]["landmarker"]["inputs"][1]["dtype"] = "uint8";
     b.SetManifest(m);
-    cranio::PredictorConfig cfg;
-    cfg.bundle_path = b.path().string();
+    cranio::PredictorConfig cfg = b.Config();
     EXPECT_THROW(cranio::Predictor::Create(cfg), Error);
   }
   {
@@ -275,8 +273,7 @@ TEST(Bundle, ModelIoIsCheckedAgainstOnnxRuntime) {
     BundleCopy b;
     WriteBytes(b.path() / "skull_regressor.onnx", {'n', 'o', 't', ' ', 'o', 'n', 'n', 'x'});
     b.RefreshChecksum("skull_regressor.onnx");
-    cranio::PredictorConfig cfg;
-    cfg.bundle_path = b.path().string();
+    cranio::PredictorConfig cfg = b.Config();
     try {
       cranio::Predictor::Create(cfg);
       FAIL() << "expected an error";

@@ -151,8 +151,7 @@ TEST(Predictor, FullRangeNeedsItsModel) {
   ojson m = b.Manifest();
   m["models"].erase("detector_full");
   b.SetManifest(m);
-  cranio::PredictorConfig cfg;
-  cfg.bundle_path = b.path().string();
+  cranio::PredictorConfig cfg = b.Config();
   cfg.full_range = true;
   try {
     cranio::Predictor::Create(cfg);

@@ -252,8 +252,7 @@ TEST(PredictScan, MissingFaceModelIsABundleError) {
   ojson m = b.Manifest();
   m["arrays"].erase("face_mean");
   b.SetManifest(m);
-  cranio::PredictorConfig cfg;
-  cfg.bundle_path = b.path().string();
+  cranio::PredictorConfig cfg = b.Config();
   auto p = cranio::Predictor::Create(cfg);
   const SyntheticScan s = MakeScan();
   try {

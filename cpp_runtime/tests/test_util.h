@@ -12,6 +12,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include "cranio/cranio.h"
 #include "sha256.h"
 
 namespace cranio_test {
@@ -46,6 +47,12 @@ class BundleCopy {
   }
   ~BundleCopy() { std::error_code ec; fs::remove_all(dir_, ec); }
   fs::path path() const { return dir_ / "b"; }
+  // A predictor config that loads this copy (defaults otherwise).
+  cranio::PredictorConfig Config() const {
+    cranio::PredictorConfig c;
+    c.bundle_path = path().string();
+    return c;
+  }
   ojson Manifest() const {
     std::ifstream f(path() / "manifest.json");
     return ojson::parse(f);
