@@ -75,7 +75,7 @@ def test_committed_checkpoints_match_bundle_models_torch_vs_onnx(heldout):
 
 def test_skin_clearance_leaves_no_bone_outside_the_face(heldout):
     """Held-out subjects from their true face shapes: before the clearance some skulls poke through the
-    skin (mandible angle and lower border), after it none does, judged by the same rule as the anatomy
+    skin, after it none does, judged by the same rule as the anatomy
     build (cranio_export.skull.metrics.skin_penetration); bone away from the skin does not move."""
     from cranio.bundle import Bundle
     from cranio_export.skull.decoder import decode_numpy
