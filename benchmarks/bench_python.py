@@ -22,15 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _repo_relative(path) -> str:
-    """Recorded pages name repository files by their path in the repository, not this machine's."""
-    try:
-        return str(Path(path).resolve().relative_to(REPO))
-    except ValueError:
-        return str(path)
+from recorded import REPO, repo_relative  # benchmarks/recorded.py (the script's own folder)
 
 
 def bench_images() -> dict:
@@ -181,7 +173,7 @@ def main() -> int:
              f"Machine: {m['cpu']}, {m['logical_cpus']} logical CPUs, {m['system']}, Python {m['python']}, "
              f"onnxruntime {m['onnxruntime']}, OpenCV {m['opencv']}, numpy {m['numpy']}. Load average at the end "
              f"{load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (the machine is shared: timings are noisy upward).", "",
-             f"Bundle: {pred.bundle.name} {pred.bundle.version} ({_repo_relative(pred.bundle.source)}). One ONNX Runtime thread per "
+             f"Bundle: {pred.bundle.name} {pred.bundle.version} ({repo_relative(pred.bundle.source)}). One ONNX Runtime thread per "
              "model (`num_threads=1`, inter-op 1). Latency excludes file decode (images decoded once up front); "
              "\"prepare\" is the contract's huge-image downscale, a no-op at 640x480.", "",
              "## End to end, 640x480 one-face images, 1 thread", "",

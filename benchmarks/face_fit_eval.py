@@ -18,7 +18,8 @@ from pathlib import Path
 
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
+from recorded import REPO, repo_relative  # benchmarks/recorded.py (the script's own folder)
+
 sys.path[:0] = [str(REPO / "export"), str(REPO / "sdk")]
 
 from cranio_export.face_fit import checkpoint  # noqa: E402
@@ -48,14 +49,6 @@ COLUMNS = [("shape_rmse", "shape coef RMSE (SD)", 1.0, "{:.3f}"), ("vertex_mm", 
            ("rotation_deg", "rotation deg", 1.0, "{:.2f}"), ("scale_rel", "scale err %", 100.0, "{:.2f}"),
            ("residual_iod", "landmark residual % IOD", 100.0, "{:.2f}")]
 
-
-
-def _repo_relative(path: str) -> str:
-    """Paths inside the checkout as repo-relative (the recorded page must not name this machine's folders)."""
-    try:
-        return str(Path(path).resolve().relative_to(REPO))
-    except (ValueError, OSError):
-        return path
 
 def synthetic_tables(ck, identities, n, seed):
     dec = FaceDecoder(ck.arrays)
@@ -118,10 +111,10 @@ def main(argv=None) -> int:
 
     lines = ["# Face fit: closed form vs learned", "",
              f"Default exported to face_fit.onnx: **{ev.get('method', '?')}** — {ev.get('selection', '')}", "",
-             f"Face model the checkpoint was trained on: {_repo_relative(ev.get('face_model', '?'))} "
+             f"Face model the checkpoint was trained on: {repo_relative(ev.get('face_model', '?'))} "
              f"(K={ev.get('regressor_config', {}).get('num_shape', '?')}, "
              f"E={ev.get('regressor_config', {}).get('num_expression', '?')}; population "
-             f"{_repo_relative(ev.get('population', '?'))}).", "",
+             f"{repo_relative(ev.get('population', '?'))}).", "",
              f"Held-out synthetic set: {args.n} faces per condition, {id_note}; true perspective phone "
              "cameras (22-80 mm equivalent, 25-150 cm), yaw ±45°, pitch ±30°, roll ±45°; landmark errors "
              "from the landmarker's measured jitter (benchmarks/results/vision_eval.md §3). Errors are "
