@@ -160,6 +160,25 @@ T ReadLE(const uint8_t* p) {
   return v;
 }
 
+}  // namespace
+
+std::vector<uint32_t> UInt32s(const RawArray& a) {
+  std::vector<uint32_t> out(a.bytes->size() / 4);
+  for (std::size_t i = 0; i < out.size(); ++i) out[i] = ReadLE<uint32_t>(&(*a.bytes)[4 * i]);
+  return out;
+}
+
+std::vector<float> Float32s(const RawArray& a) {
+  std::vector<float> out(a.bytes->size() / 4);
+  for (std::size_t i = 0; i < out.size(); ++i) {
+    const uint32_t u = ReadLE<uint32_t>(&(*a.bytes)[4 * i]);
+    std::memcpy(&out[i], &u, 4);
+  }
+  return out;
+}
+
+namespace {
+
 void CheckSkullTopology(const json& m, const Bundle& b) {
   const RawArray& faces = b.arrays.at("skull_faces");
   const RawArray& parts = b.arrays.at("skull_parts");

@@ -46,6 +46,10 @@ struct RawArray {
   std::shared_ptr<const std::vector<uint8_t>> bytes;  // little-endian, C order (shared, not copied)
 };
 
+// An array's values decoded from its little-endian bytes (any host byte order).
+std::vector<uint32_t> UInt32s(const RawArray& a);
+std::vector<float> Float32s(const RawArray& a);
+
 struct Bundle {
   BundleInfo info;
   std::map<std::string, ModelSpec> models;

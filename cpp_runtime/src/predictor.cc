@@ -95,13 +95,7 @@ std::unique_ptr<Predictor::Impl> MakeImpl(const PredictorConfig& config, Bundle 
   impl->face_fit = std::make_unique<FaceFitter>(bundle, t);
   impl->regressor = std::make_unique<SkullRegressor>(bundle, t);
   impl->decoder = std::make_unique<SkullDecoder>(bundle, t);
-  const RawArray& f = bundle.arrays.at("skull_faces");
-  auto faces = std::make_shared<std::vector<uint32_t>>(f.bytes->size() / 4);
-  for (std::size_t i = 0; i < faces->size(); ++i) {
-    const uint8_t* p = &(*f.bytes)[4 * i];
-    (*faces)[i] = uint32_t(p[0]) | uint32_t(p[1]) << 8 | uint32_t(p[2]) << 16 | uint32_t(p[3]) << 24;
-  }
-  impl->skull_faces = faces;
+  impl->skull_faces = std::make_shared<const std::vector<uint32_t>>(UInt32s(bundle.arrays.at("skull_faces")));
   impl->skull_parts = bundle.arrays.at("skull_parts").bytes;
   impl->part_names = std::make_shared<std::vector<std::string>>(bundle.info.part_names);
   for (const char* key : {"face_mean", "face_shape_basis", "face_expression_basis", "face_jaw_weights", "jaw_hinge",
@@ -205,26 +199,6 @@ std::vector<Face> Predictor::Predict(const ImageView& image, StageTimings* timin
   if (timings) *timings = tm;
   return faces;
 }
-
-namespace {
-std::vector<float> Float32s(const RawArray& a) {  // little-endian float32 bytes, as the bundle stores them
-  std::vector<float> out(a.bytes->size() / 4);
-  for (std::size_t i = 0; i < out.size(); ++i) {
-    const uint8_t* p = &(*a.bytes)[4 * i];
-    const uint32_t u = uint32_t(p[0]) | uint32_t(p[1]) << 8 | uint32_t(p[2]) << 16 | uint32_t(p[3]) << 24;
-    std::memcpy(&out[i], &u, 4);
-  }
-  return out;
-}
-std::vector<uint32_t> UInt32s(const RawArray& a) {
-  std::vector<uint32_t> out(a.bytes->size() / 4);
-  for (std::size_t i = 0; i < out.size(); ++i) {
-    const uint8_t* p = &(*a.bytes)[4 * i];
-    out[i] = uint32_t(p[0]) | uint32_t(p[1]) << 8 | uint32_t(p[2]) << 16 | uint32_t(p[3]) << 24;
-  }
-  return out;
-}
-}  // namespace
 
 std::vector<Face> Predictor::PredictScan(const MeshView& scan, const ScanUnits& units) const {
   const Impl& p = *impl_;
