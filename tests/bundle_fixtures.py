@@ -323,7 +323,6 @@ def build_fixture_bundle(out_dir, *, as_zip: bool = False, detector_onnx: Option
     sv, sf, sp = skull_template()
     nv = len(sv)
     fm = face_template()
-    rng = np.random.default_rng(3)
     det = detector_model()
     blobs = {
         "detector.onnx": Path(detector_onnx).read_bytes() if detector_onnx else det,

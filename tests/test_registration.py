@@ -10,7 +10,7 @@ fast_simplification = pytest.importorskip("fast_simplification")
 
 from cranio.scan_fit import rotation_matrix  # noqa: E402
 from cranio_export.anatomy import canonical_face as cf  # noqa: E402
-from cranio_export.registration import nicp, register, rigid_icp  # noqa: E402
+from cranio_export.registration import register, rigid_icp  # noqa: E402
 from cranio_export.registration.skull_model import build_skull_model_from_meshes, pca_model  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from . import __version__
-from .errors import BundleError, CranioError, ImageError, ScanError
+from .errors import BundleError, CranioError
 
 EXIT_OK, EXIT_USAGE, EXIT_NO_FACE, EXIT_UNREADABLE = 0, 2, 3, 4
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".jp2", ".pgm", ".ppm", ".pbm", ".pnm"}
