@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Debian packages the C++ runtime, its tests, sanitiser/fuzz builds and the Java example need.
+# Debian packages the C++ runtime, its tests, sanitiser/fuzz builds and the Java example need,
+# plus npm for scripts/fetch_onnxruntime.sh.
 # The library itself only needs a C++17 compiler, CMake, nlohmann-json, zlib and the header-only Eigen 3 and
 # nanoflann (scan fit); libpng/libjpeg are for the CLI and examples, OpenCV core + imgproc for cranio-cli
 # --overlay only.
@@ -8,6 +9,7 @@ pkgs=(cmake g++ make pkg-config nlohmann-json3-dev zlib1g-dev libssl-dev libgtes
       libopencv-imgproc-dev libopencv-core-dev libeigen3-dev libnanoflann-dev clang libclang-rt-dev maven)
 missing=()
 command -v javac >/dev/null || missing+=(default-jdk-headless)
+command -v npm >/dev/null || missing+=(npm)   # fetch_onnxruntime.sh takes the ORT headers from an npm package
 for p in "${pkgs[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
 done

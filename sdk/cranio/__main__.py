@@ -1,0 +1,4 @@
+"""python -m cranio: the same CLI as the `cranio` console script."""
+from .cli import main
+
+raise SystemExit(main())
