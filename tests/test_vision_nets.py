@@ -72,11 +72,33 @@ def _assert_parity(net, model, x, rel=0.0):
 def test_reader_parses_all_models():
     for key in MODEL_FILES:
         g = read_tflite(model_path(key))
-        assert g.operators and all(op.op != "DEQUANTIZE" for op in g.operators)
+        assert g.operators and all(op.op not in ("DEQUANTIZE", "DENSIFY") for op in g.operators)
         for op in g.operators:
             if op.op in ("CONV_2D", "DEPTHWISE_CONV_2D"):
                 w = g.const(op.inputs[1])
                 assert w.dtype == np.float32 and np.isfinite(w).all()
+
+
+def test_sparse_full_range_weights_are_densified():
+    # the sparse model stores its 1x1 convolutions as CSR constants behind DENSIFY; after the
+    # reader folds them they are dense float32 with the zeros back in place (values checked
+    # end to end by the LiteRT parity tests)
+    g = read_tflite(model_path("detector_full"))
+    ws = [g.const(op.inputs[1]) for op in g.operators if op.op == "CONV_2D"]
+    assert any((w == 0).mean() > 0.3 for w in ws)
+    assert any(op.op == "DEPTH_TO_SPACE" for op in g.operators)
+
+
+def test_weights_are_checked_against_their_sha256(tmp_path, monkeypatch):
+    import zipfile
+    from cranio_export.nets import tflite_weights as tw
+    monkeypatch.setenv(tw.WHEEL_DIR_ENV, str(tmp_path))
+    with pytest.raises(FileNotFoundError, match="wheel with the tflite weights is missing"):
+        tw.model_path("detector")
+    with zipfile.ZipFile(tmp_path / tw.MEDIAPIPE_WHEEL, "w") as z:
+        z.writestr(tw.MODEL_FILES["detector"], b"TFL3 not the pinned weights")
+    with pytest.raises(ValueError, match="SHA-256"):
+        tw.model_path("detector")
 
 
 def test_reader_rejects_non_tflite(tmp_path):

@@ -130,6 +130,10 @@ class TfliteGraphNet(nn.Module):
                 for nm, arr in (("ylo", ylo), ("yhi", yhi), ("wy", wy), ("xlo", xlo), ("xhi", xhi), ("wx", wx)):
                     self.register_buffer(f"{key}_{nm}", torch.from_numpy(arr), persistent=False)
                 self.steps.append(("resize", key, ins[0], out))
+            elif op.op == "DEPTH_TO_SPACE":
+                _, h, wd, ch = shapes[ins[0]]
+                bs = int(o["block_size"])
+                self.steps.append(("d2s", (bs, ch // (bs * bs), h, wd), ins[0], out))
             elif op.op == "RESHAPE":
                 shape = tuple(shapes[out])
                 if shape and shape[0] == 1:
@@ -182,6 +186,11 @@ class TfliteGraphNet(nn.Module):
                 bl, br = bot.index_select(3, xlo), bot.index_select(3, xhi)
                 env[o] = (tl * (1 - wy_) * (1 - wx_) + bl * wy_ * (1 - wx_)
                           + tr * (1 - wy_) * wx_ + br * wy_ * wx_)
+            elif kind == "d2s":
+                # TFLite DepthToSpace is DCR: input channel (i * bs + j) * C + c -> out (c, h*bs+i, w*bs+j)
+                (bs, c, h, w), i, o = s[1], s[2], s[3]
+                v = env[i].reshape(-1, bs, bs, c, h, w).permute(0, 3, 4, 1, 5, 2)
+                env[o] = v.reshape(-1, c, h * bs, w * bs)
             elif kind == "reshape":
                 _, shape, nd_in, i, o = s
                 v = env[i]
