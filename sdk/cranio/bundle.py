@@ -16,12 +16,14 @@ import math
 import os
 import re
 import zipfile
+import zlib
 from pathlib import Path, PurePosixPath
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
 from .errors import BundleError
+from .fsio import read_regular_file
 
 SCHEMA = "cranio.bundle"
 SCHEMA_VERSION = 1
@@ -37,6 +39,12 @@ REQUIRED_ARRAYS = ("skull_faces", "skull_parts")
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 #: no single bundle file may be larger than this (guards zip bombs and runaway manifests).
 MAX_FILE_BYTES = 1 << 30
+#: nor all of them together (a zip of a few MB could otherwise inflate to many GB)
+MAX_BUNDLE_BYTES = 1 << 30
+#: JSON nesting limit of the manifest (as cranio-cli; the real manifest nests 5 deep)
+MAX_JSON_DEPTH = 64
+#: array and tensor dimensions must stay below this (a [2^70] shape is refused, not overflowed)
+MAX_DIM = (1 << 31) - 1
 
 PathLike = Union[str, os.PathLike]
 
@@ -114,7 +122,7 @@ class _DirSource:
         size = real.stat().st_size
         if size > limit:
             raise _fail(rel, f"is {size} bytes, more than expected ({limit})")
-        return real.read_bytes()
+        return read_regular_file(real, limit, BundleError)  # bounded even if the file grows meanwhile
 
 
 class _ZipSource:
@@ -134,6 +142,10 @@ class _ZipSource:
                 raise _fail(str(path), f"no {MANIFEST} at the top level or in a single top-level folder")
             self.prefix = cands[0][: -len(MANIFEST)]
         self.names = set(names)
+        total = sum(i.file_size for i in self.zf.infolist())
+        if total > MAX_BUNDLE_BYTES:  # the sizes the zip declares; reads below never go past them
+            raise _fail(str(path), f"the zip's entries add up to {total} bytes uncompressed, more than the "
+                                   f"total limit of {MAX_BUNDLE_BYTES}")
 
     def read(self, rel: str, limit: int) -> Optional[bytes]:
         name = self.prefix + rel
@@ -142,8 +154,11 @@ class _ZipSource:
         info = self.zf.getinfo(name)
         if info.file_size > limit:
             raise _fail(rel, f"is {info.file_size} bytes in the zip, more than expected ({limit})")
-        with self.zf.open(info) as f:
-            data = f.read(limit + 1)
+        try:
+            with self.zf.open(info) as f:
+                data = f.read(limit + 1)
+        except (zipfile.BadZipFile, zlib.error, EOFError, OSError, RuntimeError, NotImplementedError) as e:
+            raise _fail(rel, f"cannot be read from the zip ({e})") from None
         if len(data) > limit:
             raise _fail(rel, f"decompresses to more than {limit} bytes")
         return data
@@ -163,9 +178,11 @@ def _tensor_specs(where: str, items: Any) -> Tuple[TensorSpec, ...]:
         if dtype not in DTYPES:
             raise _fail(w, f"dtype {dtype!r} of {name!r} is not one of {sorted(DTYPES)}")
         if not isinstance(shape, list) or not all(
-            (isinstance(d, int) and not isinstance(d, bool) and d >= 0) or (isinstance(d, str) and d) for d in shape
+            (isinstance(d, int) and not isinstance(d, bool) and 0 <= d <= MAX_DIM) or (isinstance(d, str) and d)
+            for d in shape
         ):
-            raise _fail(w, f"shape of {name!r} must be a list of non-negative ints or symbolic names, got {shape!r}")
+            raise _fail(w, f"shape of {name!r} must be a list of ints in [0, {MAX_DIM}] or symbolic names, "
+                           f"got {_short(shape)}")
         out.append(TensorSpec(name, dtype, tuple(shape)))
     names = [t.name for t in out]
     if len(set(names)) != len(names):
@@ -271,8 +288,15 @@ class Bundle:
         if raw is None:
             raise _fail(os.path.join(src.label, MANIFEST), "missing")
         try:
-            m = json.loads(raw.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            text = raw.decode("utf-8-sig")  # a byte-order mark is accepted, as nlohmann::json does
+        except UnicodeDecodeError as e:
+            raise _fail(MANIFEST, f"not valid UTF-8 JSON ({e})") from None
+        depth = json_depth(text)
+        if depth > MAX_JSON_DEPTH:
+            raise _fail(MANIFEST, f"nested {depth} levels deep, more than the limit of {MAX_JSON_DEPTH}")
+        try:
+            m = json.loads(text)
+        except (json.JSONDecodeError, RecursionError) as e:
             raise _fail(MANIFEST, f"not valid UTF-8 JSON ({e})") from None
         if not isinstance(m, dict):
             raise _fail(MANIFEST, "must be a JSON object")
@@ -298,6 +322,10 @@ class Bundle:
         # files: safe paths, unique, byte counts and SHA-256 verified on the bytes we keep.
         files: Dict[str, FileEntry] = {}
         data: Dict[str, bytes] = {}
+        declared = sum(f["bytes"] for f in m["files"] if isinstance(f, dict) and isinstance(f.get("bytes"), int)
+                       and not isinstance(f.get("bytes"), bool) and f["bytes"] > 0)
+        if declared > MAX_BUNDLE_BYTES:  # before reading anything
+            raise _fail(MANIFEST, f"files add up to {declared} bytes, more than the total limit of {MAX_BUNDLE_BYTES}")
         for i, f in enumerate(m["files"]):
             w = f"{MANIFEST} files[{i}]"
             if not isinstance(f, dict):
@@ -329,6 +357,7 @@ class Bundle:
         for key, spec in m["models"].items():
             w = f"{MANIFEST} models.{key}"
             rel = _entry_file(w, spec, "{file, inputs, outputs}", files)
+            check_no_external_data(f"{rel}: model {key!r}", data[rel])
             models[key] = ModelSpec(key, rel, _tensor_specs(w + ".inputs", spec.get("inputs")),
                                     _tensor_specs(w + ".outputs", spec.get("outputs")))
             blobs[key] = data[rel]
@@ -344,11 +373,11 @@ class Bundle:
             dtype, shape = spec.get("dtype"), spec.get("shape")
             if dtype not in DTYPES:
                 raise _fail(rel, f"dtype {dtype!r} is not one of {sorted(DTYPES)}")
-            if not isinstance(shape, list) or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0
-                                                      for d in shape):
-                raise _fail(rel, f"shape must be a list of non-negative integers, got {shape!r}")
+            if not isinstance(shape, list) or len(shape) > 32 or not all(
+                    isinstance(d, int) and not isinstance(d, bool) and 0 <= d <= MAX_DIM for d in shape):
+                raise _fail(rel, f"shape must be a list of at most 32 integers in [0, {MAX_DIM}], got {_short(shape)}")
             dt = np.dtype(DTYPES[dtype]).newbyteorder("<")
-            expect = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+            expect = math.prod(shape) * dt.itemsize  # Python ints: no overflow
             if len(data[rel]) != expect:
                 raise _fail(rel, f"is {len(data[rel])} bytes but {dtype} {shape} needs {expect}")
             arrays[key] = np.frombuffer(data[rel], dtype=dt).reshape(shape).astype(DTYPES[dtype])  # native copy
@@ -357,6 +386,116 @@ class Bundle:
             raise _fail(MANIFEST, f"arrays {missing} are required but missing (has {sorted(arrays)})")
         _check_skull_topology(m, arrays, models)
         return cls(src.label, m, files, models, arrays, blobs)
+
+
+def _short(v: Any, n: int = 120) -> str:
+    r = repr(v)
+    return r if len(r) <= n else r[:n] + "..."
+
+
+def json_depth(text: str) -> int:
+    """Deepest [ / { nesting of a JSON text, without recursion (strings are skipped)."""
+    stripped = re.sub(r'"(?:[^"\\]|\\.)*"', '""', text)
+    b = np.frombuffer(stripped.encode("utf-8", "surrogatepass"), np.uint8)
+    step = (b == 0x5B).astype(np.int64) + (b == 0x7B) - (b == 0x5D) - (b == 0x7D)
+    return int(np.cumsum(step).max(initial=0))
+
+
+# -- ONNX external data ---------------------------------------------------------------------------
+# A model may keep tensors in an external file (TensorProto.data_location = EXTERNAL, external_data
+# entries). ONNX Runtime would open that location relative to the current directory, outside the
+# bundle and its checksums, so such a model is refused. A small protobuf walk (no onnx dependency)
+# over the messages that can hold tensors: ModelProto.graph (7) and .functions (25); GraphProto.node
+# (1), .initializer (5), .sparse_initializer (15); NodeProto.attribute (5); AttributeProto.t (5), .g (6),
+# .tensors (10), .graphs (11), .sparse_tensor (22), .sparse_tensors (23); FunctionProto.node (7);
+# SparseTensorProto.values (1), .indices (2); TensorProto.external_data (13), .data_location (14).
+
+def _fields(buf: memoryview):
+    """(field number, wire type, value) of one protobuf message; value is an int or a memoryview."""
+    i, n = 0, len(buf)
+    while i < n:
+        key, i = _varint(buf, i)
+        field, wt = key >> 3, key & 7
+        if wt == 0:
+            v, i = _varint(buf, i)
+        elif wt == 1:
+            v, i = None, i + 8
+        elif wt == 5:
+            v, i = None, i + 4
+        elif wt == 2:
+            ln, i = _varint(buf, i)
+            if i + ln > n:
+                raise ValueError("length runs past the end")
+            v, i = buf[i:i + ln], i + ln
+        else:
+            raise ValueError(f"unsupported wire type {wt}")
+        if i > n:
+            raise ValueError("field runs past the end")
+        yield field, wt, v
+
+
+def _varint(buf: memoryview, i: int):
+    shift = result = 0
+    while True:
+        if i >= len(buf) or shift > 63:
+            raise ValueError("bad varint")
+        b = buf[i]
+        i += 1
+        result |= (b & 0x7F) << shift
+        if not b & 0x80:
+            return result, i
+        shift += 7
+
+
+# message kind -> {field: kind of the embedded message}; "tensor" is checked itself
+_SUBMESSAGES = {
+    "model": {7: "graph", 25: "function"},
+    "graph": {1: "node", 5: "tensor", 15: "sparse"},
+    "function": {7: "node"},
+    "node": {5: "attribute"},
+    "attribute": {5: "tensor", 6: "graph", 10: "tensor", 11: "graph", 22: "sparse", 23: "sparse"},
+    "sparse": {1: "tensor", 2: "tensor"},
+}
+
+
+def _external_location(buf: memoryview, kind: str, depth: int = 0) -> Optional[str]:
+    if depth > 64:
+        raise ValueError("graphs nested too deep")
+    if kind == "tensor":
+        location = None
+        for field, wt, v in _fields(buf):
+            if field == 14 and wt == 0 and v == 1:  # data_location = EXTERNAL
+                location = location or "?"
+            elif field == 13 and wt == 2:  # StringStringEntryProto {key 1, value 2}
+                kv = {f: bytes(x).decode("utf-8", "replace") for f, w, x in _fields(v) if w == 2}
+                if kv.get(1) == "location":
+                    location = kv.get(2, "?")
+                location = location or "?"
+        return location
+    sub = _SUBMESSAGES[kind]
+    for field, wt, v in _fields(buf):
+        if wt == 2 and field in sub:
+            loc = _external_location(v, sub[field], depth + 1)
+            if loc is not None:
+                return loc
+    return None
+
+
+def check_no_external_data(where: str, model: bytes) -> None:
+    """Refuse an ONNX model that references external data (ORT-format models cannot)."""
+    if model[4:8] == b"ORTM":  # ORT format (flatbuffers): tensors are always inline
+        return
+    # ONNX requires the "location" key in every external_data entry (ORT refuses a model without it),
+    # so a model whose bytes never spell it has no external tensor: skip the walk (90 ms for face_fit).
+    if b"location" not in model:
+        return
+    try:
+        loc = _external_location(memoryview(model), "model")
+    except ValueError as e:
+        raise _fail(where, f"is not a valid ONNX model ({e})") from None
+    if loc is not None:
+        raise _fail(where, f"references external data ({loc!r}); bundle models must keep their weights "
+                           "inside the checksummed model file")
 
 
 def _check_skull_topology(m: Dict[str, Any], arrays: Dict[str, np.ndarray], models: Dict[str, ModelSpec]) -> None:

@@ -1,23 +1,30 @@
 """The ``cranio`` command line: ``predict``, ``info``, ``bench``.
 
 Exit codes of ``cranio predict``: 0 every input gave at least one face; 3 some input had no face;
-4 some input could not be read (takes precedence over 3); 2 usage or configuration error (bad
-arguments, invalid bundle, an output that would overwrite an input). ``info``/``bench``: 0 or 2.
+4 some input could not be read (takes precedence over 3); 5 an output could not be written (the
+output folder cannot be created or written, a full disk; takes precedence over 4 and 3); 2 usage or
+configuration error (bad arguments, invalid bundle, an output that would overwrite an input).
+``info``/``bench``: 0 or 2. A reader that goes away (``cranio info | head``) is not an error.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import re
 import sys
 import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from . import __version__
-from .errors import BundleError, CranioError
+from .errors import BundleError, CranioError, OutputError
+from .fsio import display, input_problem
 
-EXIT_OK, EXIT_USAGE, EXIT_NO_FACE, EXIT_UNREADABLE = 0, 2, 3, 4
+EXIT_OK, EXIT_USAGE, EXIT_NO_FACE, EXIT_UNREADABLE, EXIT_OUTPUT = 0, 2, 3, 4, 5
+#: --threads above this is a usage error (ONNX Runtime would try to start them all)
+MAX_THREADS = 256
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".jp2", ".pgm", ".ppm", ".pbm", ".pnm"}
 SCAN_EXTS = {".obj", ".ply", ".stl"}
 
@@ -75,75 +82,166 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=1, metavar="N", help="ONNX Runtime threads per model (default 1)")
 
 
+def _safe_streams() -> None:
+    # File names that are not UTF-8 reach us as surrogates; printing one must not abort the batch.
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.reconfigure(errors="backslashreplace")
+        except (AttributeError, ValueError, OSError):
+            pass
+
+
+def _stdout_gone() -> None:
+    """The reader of stdout went away (``| head``): send the rest to /dev/null, quietly."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
+def _emit(text: str) -> None:
+    """One line on stdout; a closed pipe stops the printing, not the run."""
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        _stdout_gone()
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    _safe_streams()
     ap = _parser()
     args = ap.parse_args(argv)  # argparse exits with 2 on usage errors
     try:
         if args.command == "predict":
-            return _predict(args)
-        if args.command == "info":
-            return _info(args)
-        return _bench(args)
+            rc = _predict(args)
+        elif args.command == "info":
+            rc = _info(args)
+        else:
+            rc = _bench(args)
+        sys.stdout.flush()  # here, so a closed pipe is met inside the handler below, not at exit
+        return rc
+    except BrokenPipeError:
+        _stdout_gone()
+        return EXIT_OK
+    except OutputError as e:
+        print(f"cranio {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_OUTPUT
     except (_UsageError, BundleError, CranioError, ValueError) as e:
         print(f"cranio {args.command}: error: {e}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("cranio: interrupted", file=sys.stderr)
         return 130
+    except MemoryError:
+        print(f"cranio {args.command}: error: out of memory", file=sys.stderr)
+        return 1
+    except Exception as e:  # a bug: say so in one line, never a traceback
+        print(f"cranio {args.command}: internal error ({type(e).__name__}: {e}); please report it", file=sys.stderr)
+        return 1
 
 
 # -- predict -------------------------------------------------------------------------------------
 
-def _expand(inputs: Sequence[str]) -> Tuple[List[Path], List[Tuple[str, str]]]:
-    """Files to process (explicit files kept whatever their extension), and (input, problem) for bad args."""
-    files: List[Path] = []
-    bad: List[Tuple[str, str]] = []
+def _expand(inputs: Sequence[str]) -> List[Tuple[str, Any, str]]:
+    """The inputs in the order given (a directory's files sorted): ("file", path, "") to process, or
+    ("bad", name, problem) to report in its place. Explicit files are kept whatever their extension."""
+    items: List[Tuple[str, Any, str]] = []
     seen = set()
+
+    def add(q: Path) -> None:
+        key = os.path.normcase(str(q.resolve()))
+        if key not in seen:  # the same file named twice is processed once
+            seen.add(key)
+            items.append(("file", q, ""))
+
     for a in inputs:
         p = Path(a)
         if p.is_dir():
-            found = sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_EXTS | SCAN_EXTS
-                           and not _is_cranio_output(q))
+            found = 0
+            try:
+                entries = sorted(p.iterdir())
+            except OSError as e:
+                items.append(("bad", display(a), f"cannot list directory ({e.strerror or e})"))
+                continue
+            for q in entries:
+                if q.suffix.lower() not in IMAGE_EXTS | SCAN_EXTS:
+                    continue
+                why = input_problem(q)
+                if why is not None and why.startswith("is a directory"):
+                    continue  # not recursive
+                found += 1
+                if why is not None:  # a dangling link, a link loop, a FIFO: said, not skipped silently
+                    items.append(("bad", display(q), why))
+                elif not _is_cranio_output(q):
+                    add(q)
+                else:
+                    found -= 1
             if not found:
-                bad.append((a, "directory contains no images or scans"))
-            cand = found
-        elif p.exists():
-            cand = [p]
+                items.append(("bad", display(a), "directory contains no images or scans"))
+            continue
+        why = input_problem(p)
+        if why is not None:
+            items.append(("bad", display(a), why))
         else:
-            bad.append((a, "file not found"))
-            cand = []
-        for q in cand:
-            key = os.path.normcase(str(q.resolve()))
-            if key not in seen:  # the same file named twice is processed once
-                seen.add(key)
-                files.append(q)
-    return files, bad
+            add(p)
+    return items
 
 
 def _is_cranio_output(p: Path) -> bool:
     """Our own outputs (<name>.skull[.part].<ext>, <name>.overlay.png) are not picked up from directories,
-    so re-running with -o pointing into an input directory does not feed skulls back in as scans."""
+    so re-running with -o pointing into an input directory does not feed skulls back in as scans. A mesh
+    is ours only if its header says so: a user's scan that happens to be named x.skull.obj is an input
+    (and is then never overwritten)."""
     n = p.name.lower()
-    return ".skull." in n or n.endswith(".overlay.png")
+    if n.endswith(".overlay.png"):
+        return True
+    if ".skull." not in n:
+        return False
+    try:
+        with open(p, "rb") as f:  # a regular file (checked by the caller)
+            head = f.read(512)
+    except OSError:
+        return False
+    return b"cranio skull mesh" in head or b'"generator":"cranio"' in head
+
+
+_FACE_SUFFIX = re.compile(r"(.+)\.face\d+", re.IGNORECASE)
 
 
 def _output_names(files: Sequence[Path]) -> List[str]:
-    """Output base names: the stem; the full file name when stems collide; then -2, -3, ..."""
-    stems = [f.stem for f in files]
+    """Output base names, all reserved before anything is written: the stem; the full file name when stems
+    collide or a stem is another input's per-face name (x.face0 beside x, whose faces are written as
+    x.face<i>.skull.<ext>); then -2, -3, ... Names are valid UTF-8 (undecodable bytes become U+FFFD)."""
+    stems = [display(f.stem) for f in files]
     lower = [s.lower() for s in stems]
-    names = [f.name if lower.count(s.lower()) > 1 else s for f, s in zip(files, stems)]
+    stemset = set(lower)
+
+    def per_face_of_other(s: str) -> bool:
+        m = _FACE_SUFFIX.fullmatch(s)
+        return m is not None and m.group(1).lower() in stemset
+
+    names = [display(f.name) if lower.count(s.lower()) > 1 or per_face_of_other(s) else s
+             for f, s in zip(files, stems)]
     used: Dict[str, int] = {}
+    face_prefixes = set()  # x for every used x.face<i>
+
+    def taken(n: str) -> bool:
+        k = n.lower()
+        m = _FACE_SUFFIX.fullmatch(k)
+        return k in used or k in face_prefixes or (m is not None and m.group(1) in used)
+
     out = []
     for n in names:
-        key = n.lower()  # case-insensitive file systems
-        if key in used:
-            used[key] += 1
-            n2 = f"{n}-{used[key]}"
-            while n2.lower() in used:
-                used[key] += 1
-                n2 = f"{n}-{used[key]}"
-            n = n2
-        used.setdefault(n.lower(), 1)
+        base, i = n, 1
+        while taken(n):  # case-insensitive file systems
+            i += 1
+            n = f"{base}-{i}"
+        used[n.lower()] = 1
+        m = _FACE_SUFFIX.fullmatch(n.lower())
+        if m:
+            face_prefixes.add(m.group(1))
         out.append(n)
     return out
 
@@ -176,25 +274,37 @@ class _Progress:
         sys.stderr.flush()
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+def _scan_units(value: str) -> Any:
+    """--scan-units: a unit name, 'auto', or a positive finite number of mm per scan unit."""
+    from .scan_fit import UNITS_MM
+    try:
+        f = float(value)
+    except ValueError:
+        if value in UNITS_MM or value == "auto":
+            return value
+        raise _UsageError(f"--scan-units must be one of {', '.join(sorted(UNITS_MM))}, auto, or a positive "
+                          f"number of mm per scan unit; got {value!r}") from None
+    if not math.isfinite(f) or f <= 0:
+        raise _UsageError(f"--scan-units must be a positive finite number of mm per scan unit, got {value!r}")
+    return f
 
 
 def _predict(args: argparse.Namespace) -> int:
+    from .fsio import OutputDir
     from .options import PredictorOptions
     from .predictor import Predictor
 
     if args.max_faces is not None and args.max_faces < 1:
         raise _UsageError(f"--max-faces must be >= 1, got {args.max_faces}")
-    if args.threads < 1:
-        raise _UsageError(f"--threads must be >= 1, got {args.threads}")
+    if not 1 <= args.threads <= MAX_THREADS:
+        raise _UsageError(f"--threads must be between 1 and {MAX_THREADS}, got {args.threads}")
+    units = _scan_units(args.scan_units)
     outdir = Path(args.output)
     if outdir.exists() and not outdir.is_dir():
-        raise _UsageError(f"-o {outdir}: exists and is not a directory")
-    files, bad = _expand(args.inputs)
-    names = _output_names(files)
+        raise _UsageError(f"-o {display(outdir)}: exists and is not a directory")
+    items = _expand(args.inputs)
+    files = [it[1] for it in items if it[0] == "file"]
+    names = dict(zip(files, _output_names(files)))
     ext = args.format
     input_keys = {os.path.normcase(str(f.resolve())) for f in files}
     out_real = outdir.resolve()
@@ -203,48 +313,66 @@ def _predict(args: argparse.Namespace) -> int:
         return os.path.normcase(str(p.resolve())) in input_keys
 
     # Refuse up front if a fixed output name would land on an input (e.g. -o . with photo.json as input).
-    for f, n in zip(files, names):
+    for f in files:
+        n = names[f]
         for cand in (f"{n}.json", f"{n}.skull.{ext}", f"{n}.overlay.png"):
             if is_input(out_real / cand):
-                raise _UsageError(f"refusing to run: output {out_real / cand} would overwrite an input file")
+                raise _UsageError(f"refusing to run: output {display(out_real / cand)} would overwrite an input file")
 
     max_faces = None if args.all_faces else (args.max_faces or 1)
     opts = PredictorOptions(score_threshold=args.score_threshold, presence_threshold=args.presence_threshold,
                             max_faces=max_faces, full_range=args.full_range, num_threads=args.threads, sex=args.sex)
     predictor = Predictor.from_bundle(args.bundle, options=opts)
-    outdir.mkdir(parents=True, exist_ok=True)
+    out = OutputDir(outdir)  # created and probed for writing before any input is read
 
-    progress = _Progress(len(files) + len(bad), args.quiet)
-    n_unreadable, n_noface, count = 0, 0, 0
-    for a, why in bad:
-        count += 1
-        n_unreadable += 1
-        progress.problem(a, why)
-        progress.item(count, a, "skipped")
-        if args.json:
-            from .result_json import dumps, error_dict
-            print(dumps(error_dict(a, why)), flush=True)
-    for f, n in zip(files, names):
-        count += 1
-        t = time.perf_counter()
-        try:
-            nf = _predict_one(predictor, f, n, outdir, args, is_input)
-        except (CranioError, OSError) as e:  # bad file, or a model failing on it: report and keep going
-            n_unreadable += 1
-            msg = str(e) if isinstance(e, CranioError) else f"{f}: {e.strerror or e}"
-            progress.problem(str(f), msg)
-            progress.item(count, f.name, "could not be read")
-            if args.json:
-                from .result_json import dumps, error_dict
-                print(dumps(error_dict(str(f), msg)), flush=True)
-            continue
-        if nf == 0:
-            n_noface += 1
-        progress.item(count, f.name, f"{nf} face{'s' if nf != 1 else ''} ({(time.perf_counter() - t) * 1000:.0f} ms)")
+    progress = _Progress(len(items), args.quiet)
+    n_unreadable, n_noface, n_output = 0, 0, 0
+    claimed: Dict[str, Path] = {}  # output name (lower case) -> the input it belongs to, for the batch
+    try:
+        for count, (kind, f, why) in enumerate(items, 1):
+            if kind == "bad":
+                n_unreadable += 1
+                progress.problem(f, why)
+                progress.item(count, f, "skipped")
+                if args.json:
+                    from .result_json import dumps, error_dict
+                    _emit(dumps(error_dict(f, why)))
+                continue
+            t = time.perf_counter()
+            label = display(f)
+            try:
+                nf = _predict_one(predictor, f, names[f], out, args, is_input, claimed, units)
+            except OutputError as e:  # our side: the input was fine
+                n_output += 1
+                progress.problem(label, str(e))
+                progress.item(count, display(f.name), "output not written")
+                if args.json:
+                    from .result_json import dumps, error_dict
+                    _emit(dumps(error_dict(label, str(e))))
+                continue
+            except (CranioError, OSError) as e:  # bad file, or a model failing on it: report and keep going
+                n_unreadable += 1
+                msg = str(e) if isinstance(e, CranioError) else f"{label}: {e.strerror or e}"
+                progress.problem(label, msg)
+                progress.item(count, display(f.name), "could not be read")
+                if args.json:
+                    from .result_json import dumps, error_dict
+                    _emit(dumps(error_dict(label, msg)))
+                continue
+            if nf == 0:
+                n_noface += 1
+            progress.item(count, display(f.name),
+                          f"{nf} face{'s' if nf != 1 else ''} ({(time.perf_counter() - t) * 1000:.0f} ms)")
+    finally:
+        out.close()
     if not args.quiet:
-        total = len(files) + len(bad)
-        sys.stderr.write(f"cranio predict: {total - n_unreadable - n_noface}/{total} inputs with a face, "
-                         f"{n_noface} without, {n_unreadable} unreadable; outputs in {outdir}\n")
+        total = len(items)
+        sys.stderr.write(f"cranio predict: {total - n_unreadable - n_noface - n_output}/{total} inputs with a face, "
+                         f"{n_noface} without, {n_unreadable} unreadable"
+                         + (f", {n_output} with outputs not written" if n_output else "")
+                         + f"; outputs in {display(outdir)}\n")
+    if n_output:
+        return EXIT_OUTPUT
     if n_unreadable:
         return EXIT_UNREADABLE
     if n_noface:
@@ -252,18 +380,14 @@ def _predict(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _predict_one(predictor: Any, f: Path, name: str, outdir: Path, args: argparse.Namespace, is_input) -> int:
+def _predict_one(predictor: Any, f: Path, name: str, out: Any, args: argparse.Namespace, is_input,
+                 claimed: Dict[str, Path], units: Any) -> int:
     from .image import load_image
     from .result_json import dumps, result_dict
 
     ext = args.format
     is_scan = f.suffix.lower() in SCAN_EXTS
     if is_scan:
-        units = args.scan_units
-        try:
-            units = float(units)
-        except ValueError:
-            pass
         faces = predictor.predict_scan(f, units=units)
         image_size, rgb = None, None
     else:
@@ -271,25 +395,30 @@ def _predict_one(predictor: Any, f: Path, name: str, outdir: Path, args: argpars
         image_size = (rgb.shape[1], rgb.shape[0])
         faces = predictor.predict_rgb(rgb)
 
-    def target(fname: str) -> Path:
-        p = outdir / fname
+    files: Dict[str, bytes] = {}  # written all or nothing, the JSON last
+
+    def target(fname: str) -> str:
+        p = out.path / fname
         if is_input(p):
-            raise OSError(f"refusing to overwrite input file {p}")
-        return p
+            raise OutputError(f"refusing to overwrite input file {display(p)}")
+        owner = claimed.get(fname.lower())
+        if owner is not None and owner != f:
+            raise OutputError(f"output {display(p)} is already written for {display(owner)}")
+        return fname
 
     outputs: List[Dict[str, Any]] = []
     for i, face in enumerate(faces):
         base = name if len(faces) == 1 else f"{name}.face{i}"
         rec: Dict[str, Any] = {}
         p = target(f"{base}.skull.{ext}")
-        _write_atomic(p, face.skull.to_bytes(ext))
-        rec["skull"] = p.name
+        files[p] = face.skull.to_bytes(ext)
+        rec["skull"] = p
         if args.parts:
             parts = {}
             for part, mesh in face.skull.split_parts().items():
                 pp = target(f"{base}.skull.{part}.{ext}")
-                _write_atomic(pp, mesh.to_bytes(ext))
-                parts[part] = pp.name
+                files[pp] = mesh.to_bytes(ext)
+                parts[part] = pp
             rec["parts"] = parts
         outputs.append(rec)
     extra: Dict[str, Any] = {}
@@ -299,16 +428,18 @@ def _predict_one(predictor: Any, f: Path, name: str, outdir: Path, args: argpars
         img = render_overlay(rgb, faces, mode=args.overlay_mode)
         ok, buf = cv2.imencode(".png", img[:, :, ::-1])
         if not ok:
-            raise OSError("PNG encoding failed")
+            raise OutputError(f"{display(f)}: PNG encoding of the overlay failed")
         po = target(f"{name}.overlay.png")
-        _write_atomic(po, buf.tobytes())
-        extra["outputs"] = {"overlay": po.name}
-    doc = result_dict(str(f), image_size, predictor.bundle, faces, outputs,
+        files[po] = buf.tobytes()
+        extra["outputs"] = {"overlay": po}
+    doc = result_dict(display(f), image_size, predictor.bundle, faces, outputs,
                       input_type="scan" if is_scan else "image", extra=extra)
-    text = dumps(doc)
-    _write_atomic(target(f"{name}.json"), (dumps(doc, indent=1) + "\n").encode("utf-8"))
+    files[target(f"{name}.json")] = (dumps(doc, indent=1) + "\n").encode("utf-8")
+    for fname in files:
+        claimed[fname.lower()] = f
+    out.write_all(files)
     if args.json:
-        print(text, flush=True)
+        _emit(dumps(doc))
     return len(faces)
 
 

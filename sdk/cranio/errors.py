@@ -23,3 +23,7 @@ class ScanError(CranioError, ValueError):
 
 class OptionsError(CranioError, ValueError):
     """A predictor option is out of range or of the wrong type."""
+
+
+class OutputError(CranioError):
+    """An output file could not be written (folder not creatable or writable, disk full, name clash)."""

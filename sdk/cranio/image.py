@@ -10,18 +10,24 @@ from __future__ import annotations
 
 import math
 import os
+import struct
 from pathlib import Path
-from typing import Tuple, Union
+from typing import Optional, Tuple, Union
 
-import cv2
 import numpy as np
 
 from .errors import ImageError
+from .fsio import MAX_INPUT_BYTES, read_regular_file
 
 #: above this longest side the integer block downscale of the contract applies
 MAX_SIDE = 2048
 #: refuse to decode more pixels than this (a decompression bomb would otherwise exhaust memory)
 MAX_PIXELS = 1 << 28  # 268 Mpx, e.g. 16384 x 16384
+
+# OpenCV's own header-time limit, as a second line behind header_size() for formats it does not parse.
+# Read once, when the first image is decoded, so it is set before cv2 is imported here.
+os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(MAX_PIXELS))
+import cv2  # noqa: E402
 
 ImageInput = Union[str, os.PathLike, bytes, bytearray, memoryview, np.ndarray]
 
@@ -47,16 +53,106 @@ def load_image(src: ImageInput, name: str = "") -> np.ndarray:
 
 
 def read_file(path: Union[str, os.PathLike]) -> np.ndarray:
-    p = Path(path)
-    if not p.exists():
-        raise ImageError(f"{p}: file not found")
-    if p.is_dir():
-        raise ImageError(f"{p}: is a directory, not an image file")
+    # Regular files only, at most MAX_INPUT_BYTES (a FIFO or /dev/zero is refused before any read);
+    # decoding from memory also copes with non-ASCII paths, unlike cv2.imread on Windows.
+    from .fsio import display
+    data = read_regular_file(path, MAX_INPUT_BYTES, ImageError)
+    return decode_bytes(data, display(path))
+
+
+def header_size(data: bytes) -> Optional[Tuple[int, int]]:
+    """(width, height) from the header of a PNG, JPEG, BMP, WebP, TIFF, PNM or JPEG 2000 file, without
+    decoding; None when the format is not one of these or the header cannot be parsed (OpenCV then
+    decides, under OPENCV_IO_MAX_IMAGE_PIXELS)."""
     try:
-        data = p.read_bytes()  # np.fromfile/imdecode also copes with non-ASCII paths, unlike cv2.imread on Windows
-    except OSError as e:
-        raise ImageError(f"{p}: cannot read file ({e.strerror or e})") from None
-    return decode_bytes(data, str(p))
+        if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR":
+            return struct.unpack(">II", data[16:24])
+        if data[:2] == b"\xff\xd8":
+            return _jpeg_size(data)
+        if data[:2] == b"BM" and len(data) >= 26:
+            w, h = struct.unpack("<ii", data[18:26]) if struct.unpack("<I", data[14:18])[0] >= 40 \
+                else struct.unpack("<HH", data[18:22])
+            return abs(w), abs(h)
+        if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+            kind = data[12:16]
+            if kind == b"VP8X":
+                return 1 + int.from_bytes(data[24:27], "little"), 1 + int.from_bytes(data[27:30], "little")
+            if kind == b"VP8L":
+                b = int.from_bytes(data[21:25], "little")
+                return 1 + (b & 0x3FFF), 1 + ((b >> 14) & 0x3FFF)
+            if kind == b"VP8 ":
+                w, h = struct.unpack("<HH", data[26:30])
+                return w & 0x3FFF, h & 0x3FFF
+            return None
+        if data[:4] in (b"II*\x00", b"MM\x00*"):
+            return _tiff_size(data)
+        if data[:1] == b"P" and data[1:2] in b"123456" and len(data) > 2:
+            return _pnm_size(data)
+        if data[4:8] == b"jP  " or data[:4] == b"\xff\x4f\xff\x51":
+            i = data.find(b"ihdr")
+            if i >= 0:
+                h, w = struct.unpack(">II", data[i + 4:i + 12])
+                return w, h
+            if data[:4] == b"\xff\x4f\xff\x51":  # raw codestream: SIZ marker segment
+                xs, ys, xo, yo = struct.unpack(">IIII", data[8:24])
+                return xs - xo, ys - yo
+    except struct.error:
+        return None
+    return None
+
+
+def _jpeg_size(data: bytes) -> Optional[Tuple[int, int]]:
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            return None
+        m = data[i + 1]
+        if m == 0xFF:  # fill byte
+            i += 1
+            continue
+        if m in (0x01, 0xD8) or 0xD0 <= m <= 0xD7:
+            i += 2
+            continue
+        seg = struct.unpack(">H", data[i + 2:i + 4])[0]
+        if 0xC0 <= m <= 0xCF and m not in (0xC4, 0xC8, 0xCC):  # start of frame
+            h, w = struct.unpack(">HH", data[i + 5:i + 9])
+            return w, h
+        if m == 0xDA or seg < 2:
+            return None
+        i += 2 + seg
+    return None
+
+
+def _tiff_size(data: bytes) -> Optional[Tuple[int, int]]:
+    e = "<" if data[:2] == b"II" else ">"
+    off = struct.unpack(e + "I", data[4:8])[0]
+    count = struct.unpack(e + "H", data[off:off + 2])[0]
+    dims = {}
+    for k in range(min(count, 4096)):
+        tag, typ, _, val = struct.unpack(e + "HHI4s", data[off + 2 + 12 * k:off + 14 + 12 * k])
+        if tag in (256, 257):
+            dims[tag] = struct.unpack(e + "H", val[:2])[0] if typ == 3 else struct.unpack(e + "I", val)[0]
+    return (dims[256], dims[257]) if len(dims) == 2 else None
+
+
+def _pnm_size(data: bytes) -> Optional[Tuple[int, int]]:
+    tokens, i, head = [], 2, data[:1024]
+    while len(tokens) < 2 and i < len(head):
+        c = head[i:i + 1]
+        if c == b"#":
+            j = head.find(b"\n", i)
+            i = len(head) if j < 0 else j + 1
+        elif c.isspace():
+            i += 1
+        else:
+            j = i
+            while j < len(head) and head[j:j + 1].isdigit():
+                j += 1
+            if j == i:
+                return None
+            tokens.append(int(head[i:j]))
+            i = j
+    return (tokens[0], tokens[1]) if len(tokens) == 2 else None
 
 
 def _jpeg_truncated(data: bytes) -> bool:
@@ -73,6 +169,9 @@ def decode_bytes(data: bytes, name: str = "<bytes>") -> np.ndarray:
     is_jpeg = data[:3] == b"\xff\xd8\xff"
     if is_jpeg and _jpeg_truncated(data):
         raise ImageError(f"{name}: truncated JPEG (no end-of-image marker after the last scan)")
+    size = header_size(data)
+    if size is not None and size[0] * size[1] > MAX_PIXELS:  # refuse before a single pixel is decoded
+        raise ImageError(f"{name}: {size[0]}x{size[1]} is more than {MAX_PIXELS} pixels")
     buf = np.frombuffer(data, dtype=np.uint8)
     try:
         img = cv2.imdecode(buf, _DECODE_FLAGS)

@@ -244,12 +244,10 @@ SCAN_FORMATS = ("obj", "ply", "stl")
 
 def read_mesh(path: Union[str, os.PathLike]) -> Mesh:
     """Read a triangle mesh (or a point cloud: no faces) from .obj / .ply / .stl; polygons are fan-triangulated."""
-    p = Path(path)
-    if not p.exists():
-        raise ScanError(f"{p}: file not found")
-    if not p.is_file():
-        raise ScanError(f"{p}: not a regular file")
-    data = p.read_bytes()
+    from .fsio import MAX_INPUT_BYTES, display, read_regular_file
+    p = Path(display(path))
+    # regular files only, bounded (a FIFO or /dev/zero is refused before any read)
+    data = read_regular_file(path, MAX_INPUT_BYTES, ScanError)
     if not data:
         raise ScanError(f"{p}: file is empty (0 bytes)")
     ext = p.suffix.lower().lstrip(".")
@@ -273,6 +271,24 @@ def read_mesh(path: Union[str, os.PathLike]) -> Mesh:
     if f.size and (f.min() < 0 or f.max() >= len(v)):
         raise ScanError(f"{p}: face index out of range for {len(v)} vertices")
     return Mesh(v, f)
+
+
+def _list_length(n: int, element: str, available: int) -> int:
+    """A PLY list length, bounded: never negative, never past the data, and a face needs 3 indices."""
+    if n < 0:
+        raise ScanError(f"PLY {element} list has a negative length ({n})")
+    if n > available:
+        raise ScanError(f"PLY {element} list of {n} entries runs past the end of the data")
+    if element == "face" and n < 3:
+        raise ScanError(f"PLY face with {n} vertex indices (a face needs at least 3)")
+    return n
+
+
+def _fan_uniform(idx: np.ndarray) -> np.ndarray:
+    """Fan-triangulate [F, n] polygons (n >= 3) in one step, in the order _fan gives."""
+    n = idx.shape[1]
+    tris = np.stack([np.repeat(idx[:, :1], n - 2, axis=1), idx[:, 1:-1], idx[:, 2:]], axis=2)
+    return tris.reshape(-1, 3)
 
 
 def _fan(polys: List[List[int]]) -> np.ndarray:
@@ -342,7 +358,7 @@ def _read_ply(data: bytes):
                 row = []
                 for pr in props:
                     if pr[0] == "list":
-                        n = int(tokens[pos]); pos += 1
+                        n = _list_length(int(tokens[pos]), name, len(tokens) - pos - 1); pos += 1
                         row.append([int(x) for x in tokens[pos:pos + n]]); pos += n
                     else:
                         row.append(float(tokens[pos])); pos += 1
@@ -364,21 +380,29 @@ def _read_ply(data: bytes):
                 verts = np.stack([arr[c].astype(np.float64) for c in "xyz"], axis=1)
             continue
         # list properties (faces): fast path for all-triangle meshes, general loop otherwise
-        if name == "face" and len(props) == 1:
+        if name == "face" and len(props) == 1 and count:
+            # fast path: every face has as many indices as the first (triangles, quads, or a hostile
+            # 20 M empty faces), checked in one vectorised pass instead of a Python loop per face
             ct, it = np.dtype(end_c + _PLY_TYPES[props[0][1]]), np.dtype(end_c + _PLY_TYPES[props[0][2]])
-            tri = np.dtype([("n", ct), ("i", it, (3,))])
-            if count and pos + tri.itemsize * count <= len(body):
-                arr = np.frombuffer(body, dtype=tri, count=count, offset=pos)
-                if np.all(arr["n"] == 3):
-                    polys_arr = arr["i"].astype(np.int64)
-                    pos += tri.itemsize * count
-                    return verts, polys_arr
+            if pos + ct.itemsize > len(body):
+                raise ScanError("PLY face data is truncated")
+            n0 = _list_length(int(np.frombuffer(body, ct, 1, pos)[0]), name, (len(body) - pos) // it.itemsize)
+            rec = np.dtype([("n", ct), ("i", it, (n0,))])
+            if pos + rec.itemsize * count <= len(body):
+                arr = np.frombuffer(body, dtype=rec, count=count, offset=pos)
+                if np.all(arr["n"] == n0):
+                    pos += rec.itemsize * count
+                    idx = arr["i"].astype(np.int64).reshape(count, n0)
+                    if n0 == 3:
+                        return verts, idx
+                    return verts, _fan_uniform(idx)
         for _ in range(count):
             row = []
             for pr in props:
                 if pr[0] == "list":
                     ct, it = np.dtype(end_c + _PLY_TYPES[pr[1]]), np.dtype(end_c + _PLY_TYPES[pr[2]])
                     n = int(np.frombuffer(body, ct, 1, pos)[0]); pos += ct.itemsize
+                    n = _list_length(n, name, (len(body) - pos) // it.itemsize)
                     row.append(np.frombuffer(body, it, n, pos).astype(np.int64).tolist()); pos += it.itemsize * n
                 else:
                     pos += np.dtype(_PLY_TYPES[pr[0]]).itemsize

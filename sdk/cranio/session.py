@@ -1,12 +1,16 @@
 """ONNX Runtime sessions with the contract's settings, checked against the bundle manifest."""
 from __future__ import annotations
 
+import numbers
 from typing import Any
 
 import onnxruntime as ort
 
 from .bundle import Bundle, check_session_io
-from .errors import BundleError
+from .errors import BundleError, OptionsError
+
+#: more intra-op threads than this is refused (ONNX Runtime would try to start every one of them)
+MAX_THREADS = 256
 
 
 #: image models whose large activations benefit from ORT's buffer reuse; the other models move
@@ -18,6 +22,8 @@ _REUSE_BUFFERS = {"detector", "detector_full", "landmarker"}
 
 def session_options(num_threads: int, reuse_buffers: bool = True) -> ort.SessionOptions:
     # Contract: ORT_ENABLE_ALL, CPU provider, intra-op threads from options, inter-op 1.
+    if isinstance(num_threads, bool) or not isinstance(num_threads, numbers.Integral) or not 1 <= num_threads <= MAX_THREADS:
+        raise OptionsError(f"num_threads must be an integer between 1 and {MAX_THREADS}, got {num_threads!r}")
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.intra_op_num_threads = int(num_threads)
