@@ -17,7 +17,16 @@ bundle, an output that would overwrite an input).
 Shared limits (C++ is the reference): input files are read only if they are regular files (a FIFO,
 /dev/zero or a socket is refused before any read), at most 1 GiB; images at most 2^28 pixels, checked on
 the header before decoding; bundle files at most 1 GiB each and 1 GiB in all; JSON nesting at most 64
-levels; a bundle model that references ONNX external data is refused with an error naming the model.
+levels; a bundle model that references ONNX external data is refused with an error naming the model;
+--threads at most 256; a PLY list length must not be negative or run past the data, and a PLY face
+needs at least 3 vertex indices (so 20 M empty faces are refused at once).
+
+Output names (both CLIs, reserved for the whole batch before anything is written): an input's base name
+is its stem; its full file name when stems collide (case-insensitively) or when its stem is another
+input's stem + ".face<digits>" (x.face0.png beside x.png, whose faces are x.face<i>.skull.<ext>); then
+"-2", "-3", ... until the name is neither used nor a used name + ".face<digits>" nor the prefix of one.
+A file in an input folder named like an output (x.skull.obj) is skipped as cranio's own output only if
+its header says "cranio skull mesh"; otherwise it is an input like any other.
 
 The ``cpp`` rows skip when ``cranio-cli`` is not built ($CRANIO_CPP_BUILD, default cpp_runtime/build;
 ``bash scripts/build_cpp.sh`` builds it).
@@ -213,7 +222,7 @@ def row_ply_negative_list_ascii(tmp: Path, bundle: Path) -> Case:
     p.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
                   b"property float z\nelement face 2\nproperty list uchar int vertex_indices\nend_header\n"
                   b"0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n-1 0 1 2\n")
-    return Case(["predict", p, "-o", tmp / "out", "--bundle", bundle, "-q"], 4, r"neg\.ply.*negative", [p])
+    return Case(["predict", p, "-o", tmp / "out", "--bundle", bundle, "-q"], 4, r"neg\.ply.*(negative|list length)", [p])
 
 
 def row_ply_negative_list(tmp: Path, bundle: Path) -> Case:
@@ -222,7 +231,7 @@ def row_ply_negative_list(tmp: Path, bundle: Path) -> Case:
     p = tmp / "neg.ply"
     p.write_bytes(_ply_header(3, 2, "char") + v + struct.pack("<b3i", 3, 0, 1, 2) + struct.pack("<b", -1)
                   + struct.pack("<3i", 0, 1, 2))
-    return Case(["predict", p, "-o", tmp / "out", "--bundle", bundle, "-q"], 4, r"neg\.ply.*negative", [p])
+    return Case(["predict", p, "-o", tmp / "out", "--bundle", bundle, "-q"], 4, r"neg\.ply.*(negative|list length)", [p])
 
 
 def row_ply_empty_faces(tmp: Path, bundle: Path) -> Case:
@@ -470,3 +479,93 @@ def test_hostile(row, cli, bundle, tmp_path):
         assert _sha(p) == h, f"user file {p} was changed"
     if case.check:
         case.check(r)
+
+
+# -- Python runtime, in process: what a subprocess table cannot set up --------------------------
+
+def test_python_full_disk_leaves_nothing_half_written(bundle, tmp_path, monkeypatch, capsys):
+    """A full disk: exit 5 naming the output, and no skull without its JSON, no temporary file left."""
+    import errno
+    from cranio import fsio
+    from cranio.cli import main
+
+    photo = _png(tmp_path / "a.png")
+    out = tmp_path / "out"
+    real_write = os.write
+    calls = {"n": 0}
+
+    def write(fd, data):
+        calls["n"] += 1
+        if calls["n"] >= 2:  # the skull's temporary file is written, the JSON's is not
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_write(fd, data)
+    monkeypatch.setattr(fsio.os, "write", write)
+    assert main(["predict", str(photo), "-o", str(out), "--bundle", str(bundle), "-q"]) == 5
+    err = capsys.readouterr().err
+    assert "No space left on device" in err and str(out) in err and "could not be read" not in err
+    assert list(out.iterdir()) == []
+
+
+@pytest.mark.parametrize("ext", [".png", ".jpg", ".bmp", ".webp", ".tiff", ".ppm", ".pgm", ".jp2"])
+def test_python_image_header_size(ext):
+    from cranio.image import header_size
+    img = np.zeros((37, 53, 3), np.uint8)
+    ok, buf = cv2.imencode(ext, img[:, :, 0] if ext == ".pgm" else img)
+    assert ok and header_size(buf.tobytes()) == (53, 37)
+
+
+def test_python_ply_uniform_quads_match_general_path(tmp_path):
+    """The vectorised path for faces of one size gives the triangles the per-face loop gives."""
+    from cranio.mesh import _fan, read_mesh
+    v = np.random.default_rng(1).normal(0, 50, (8, 3)).astype("<f4")
+    quads = np.array([[0, 1, 2, 3], [4, 5, 6, 7], [0, 2, 4, 6]])
+    body = b"".join(struct.pack("<B4i", 4, *q) for q in quads)
+    p = tmp_path / "quads.ply"
+    p.write_bytes(_ply_header(8, 3, "uchar") + v.tobytes() + body)
+    m = read_mesh(p)
+    np.testing.assert_array_equal(m.faces, _fan(quads.tolist()))
+    mixed = tmp_path / "mixed.ply"  # a triangle then quads: the per-face loop, same answer per face
+    mixed.write_bytes(_ply_header(8, 2, "uchar") + v.tobytes() + struct.pack("<B3i", 3, 0, 1, 2)
+                      + struct.pack("<B4i", 4, 4, 5, 6, 7))
+    np.testing.assert_array_equal(read_mesh(mixed).faces, _fan([[0, 1, 2], [4, 5, 6, 7]]))
+
+
+def test_python_api_refuses_external_data_and_deep_manifest(bundle, tmp_path):
+    from cranio import Bundle, BundleError
+    with pytest.raises(BundleError, match=r"skull_decoder.*external data \('weights.bin'\)"):
+        Bundle.load(_external_data_bundle(bundle, tmp_path))
+    b = _copy_bundle(bundle, tmp_path / "deep")
+    (b / "manifest.json").write_text('{"a": ' + "[" * 65 + "]" * 65 + "}")
+    with pytest.raises(BundleError, match="nested 66 levels deep"):
+        Bundle.load(b)
+
+
+@pytest.mark.parametrize("target", ["mesh", "image", "bundle"])
+def test_python_fuzz_targets_on_seeds_and_mutations(target, tmp_path):
+    """The atheris targets (tests/fuzz/fuzz_python.py) on their seeds and 300 random mutations each: only
+    the documented error may come out. The long runs are scripts/fuzz_python.sh (benchmarks/results/fuzz.md)."""
+    sys.path.insert(0, str(REPO / "tests" / "fuzz"))
+    try:
+        import fuzz_python as fz
+    finally:
+        sys.path.pop(0)
+    fz.set_work(tmp_path)
+    fn = fz.TARGETS[target]
+    rng = np.random.default_rng(14)
+    seeds = fz.seeds(target)
+    for s in seeds:
+        fn(s)
+    for _ in range(300):
+        b = bytearray(seeds[rng.integers(len(seeds))])
+        for _ in range(int(rng.integers(1, 9))):
+            op = rng.integers(4)
+            i = int(rng.integers(1, max(2, len(b))))
+            if op == 0 and len(b) > 1:
+                b[i % len(b)] = int(rng.integers(256))
+            elif op == 1:
+                b[i:i + int(rng.integers(1, 64))] = b""
+            elif op == 2:
+                b[i:i] = bytes(rng.integers(0, 256, int(rng.integers(1, 16)), dtype=np.uint8))
+            else:
+                b = b[:i]
+        fn(bytes(b))

@@ -104,17 +104,19 @@ def read_regular_file(path: PathLike, limit: int = MAX_INPUT_BYTES,
 class OutputDir:
     """An output folder, created if needed, that files are written into safely (see the module doc)."""
 
-    def __init__(self, path: PathLike):
+    def __init__(self, path: PathLike, create: bool = True):
         self.path = Path(path)
         self.label = display(self.path)
         try:
-            self.path.mkdir(parents=True, exist_ok=True)
+            if create:
+                self.path.mkdir(parents=True, exist_ok=True)
         except FileExistsError:
             raise OutputError(f"output folder {self.label}: exists and is not a directory") from None
         except OSError as e:
             raise OutputError(f"output folder {self.label}: cannot be created ({e.strerror or e})") from None
         if not self.path.is_dir():
-            raise OutputError(f"output folder {self.label}: exists and is not a directory")
+            why = "exists and is not a directory" if self.path.exists() else "does not exist"
+            raise OutputError(f"output folder {self.label}: {why}")
         try:
             self._fd = os.open(self.path, os.O_RDONLY | _O_DIRECTORY | _O_CLOEXEC) if _O_DIRECTORY else None
         except OSError as e:
@@ -209,3 +211,10 @@ class OutputDir:
                 os.fsync(self._fd)  # the renames themselves survive a crash
             except OSError:
                 pass
+
+
+def write_file(path: PathLike, data: bytes) -> None:
+    """Write one file safely (as :class:`OutputDir` does) into its existing folder."""
+    p = Path(path)
+    with OutputDir(p.parent if str(p.parent) else ".", create=False) as d:
+        d.write_all({p.name: data})

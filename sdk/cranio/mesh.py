@@ -92,9 +92,9 @@ class Mesh:
         if fmt not in FORMATS:
             raise ValueError(f"{p}: unknown mesh format {fmt!r} (use one of {', '.join(FORMATS)})")
         data = {"obj": to_obj, "ply": to_ply, "stl": to_stl, "glb": to_glb}[fmt](self)
-        tmp = p.with_name(p.name + ".partial")
-        tmp.write_bytes(data)
-        os.replace(tmp, p)  # never leave a half-written mesh under the final name
+        from .fsio import write_file
+        # a fresh O_EXCL|O_NOFOLLOW temporary, then a rename: never half-written, never through a symlink
+        write_file(p, data)
         return p
 
     def save_parts(self, stem: Union[str, os.PathLike], fmt: str) -> Dict[str, Path]:
@@ -392,6 +392,8 @@ def _read_ply(data: bytes):
                 arr = np.frombuffer(body, dtype=rec, count=count, offset=pos)
                 if np.all(arr["n"] == n0):
                     pos += rec.itemsize * count
+                    if verts is None:  # found by fuzzing: faces before (or without) the vertex element
+                        raise ScanError("PLY has no vertex element before its faces")
                     idx = arr["i"].astype(np.int64).reshape(count, n0)
                     if n0 == 3:
                         return verts, idx
