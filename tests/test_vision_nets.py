@@ -215,7 +215,7 @@ def test_torch_pipeline_matches_litert_pipeline(astronaut):
     lmk = FaceLandmarker().eval()
     with torch.no_grad():
         boxes, kps, scores, rois = det(torch.from_numpy(astronaut), torch.tensor([0.5]))
-        lm, pres = lmk(torch.from_numpy(astronaut), rois)
+        lm, pres = lmk(torch.from_numpy(astronaut), rois)[:2]
     r = ref.ReferencePipeline("detector")(astronaut)
     assert len(r) == len(boxes) == 1
     np.testing.assert_allclose(boxes[0].numpy(), r[0]["box"], atol=1e-3)

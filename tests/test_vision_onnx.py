@@ -7,6 +7,8 @@ import json
 from pathlib import Path
 
 import cv2
+import math
+
 import numpy as np
 import onnx
 import pytest
@@ -74,7 +76,9 @@ def test_contract_inputs_outputs_and_metadata(onnx_dir):
                "scores": ("FLOAT", ["N"]), "rois": ("FLOAT", ["N", 2, 3])})
     expect = {"detector.onnx": det_io, "detector_full.onnx": det_io,
               "landmarker.onnx": ({"image": ("UINT8", ["H", "W", 3]), "rois": ("FLOAT", ["N", 2, 3])},
-                                  {"landmarks": ("FLOAT", ["N", 468, 3]), "presence": ("FLOAT", ["N"])})}
+                                  {"landmarks": ("FLOAT", ["N", 468, 3]), "presence": ("FLOAT", ["N"]),
+                                   "landmark_rois": ("FLOAT", ["N", 2, 3]), "roll_offset": ("FLOAT", ["N"]),
+                                   "in_image": ("FLOAT", ["N"])})}
     for fname, (ins, outs) in expect.items():
         m = onnx.load(str(onnx_dir / fname))
         assert _io(m.graph.input) == ins, fname
@@ -114,10 +118,39 @@ def test_landmarker_torch_vs_onnx(pipes, astronaut):
     rot = ref.rect_to_affine(ref.Rect(0.45, 0.3, 0.4, 0.4, 0.7), 512, 512)[None]
     rois = np.concatenate([rois, rot])
     with torch.no_grad():
-        lm, pres = lmk(torch.from_numpy(astronaut), torch.from_numpy(rois))
-    olm, opres = pipes[False].landmarks(astronaut, rois)
+        lm, pres, lroi, roll, inside = lmk(torch.from_numpy(astronaut), torch.from_numpy(rois))
+    olm, opres, olroi, oroll, oinside = pipes[False].landmarks_all(astronaut, rois)
     assert np.abs(olm - lm.numpy()).max() <= LM_TOL
     assert np.abs(opres - pres.numpy()).max() <= 1e-5
+    np.testing.assert_allclose(olroi, lroi.numpy(), atol=1e-3, rtol=1e-5)
+    np.testing.assert_allclose(oroll, roll.numpy(), atol=1e-3)
+    np.testing.assert_array_equal(oinside, inside.numpy())
+
+
+def test_landmark_roi_outputs_follow_mediapipe_rules(pipes, astronaut):
+    """landmark_rois is MediaPipe's landmarks-to-ROI (box of all landmarks x1.5, square, eye corners
+    33 -> 263 for the rotation); roll_offset is the eye line's angle in the given crop; in_image the
+    fraction of landmarks inside the image."""
+    d = pipes[False].detect(astronaut)
+    lm, pres, lroi, roll, inside = pipes[False].landmarks_all(astronaut, d["rois"])
+    xy = lm[0, :, :2].astype(np.float64)
+    lo, hi = xy.min(0), xy.max(0)
+    c, side = (lo + hi) / 2, 1.5 * (hi - lo).max()
+    eye = xy[263] - xy[33]
+    ang = math.atan2(eye[1], eye[0])
+    rect = ref.Rect(c[0] / 512, c[1] / 512, side / 512, side / 512, ang)
+    np.testing.assert_allclose(lroi[0], ref.rect_to_affine(rect, 512, 512), atol=2e-3, rtol=1e-4)
+    a = d["rois"][0]
+    crop_eye = eye @ a[:, :2].T.astype(np.float64)
+    assert abs(roll[0] - math.degrees(math.atan2(crop_eye[1], crop_eye[0]))) < 1e-3
+    assert inside[0] == 1.0
+    # the same face shifted half out of the frame: in_image drops, roll is unchanged by a shift
+    half = np.ascontiguousarray(astronaut[:, 200:])
+    shifted = d["rois"].copy()
+    shifted[:, :, 2] += d["rois"][:, :, :2] @ np.array([200.0, 0.0], np.float32)
+    _, _, _, roll2, inside2 = pipes[False].landmarks_all(half, shifted)
+    assert 0.3 < inside2[0] < 1.0
+    assert abs(roll2[0] - roll[0]) < 0.5
 
 
 # ---------------------------------------------------------------- ONNX vs original pipeline

@@ -39,7 +39,9 @@ std::string PredictorConfig::ToString() const {
   std::ostringstream s;
   s << "PredictorConfig(bundle_path=\"" << bundle_path << "\", num_threads=" << num_threads
     << ", score_threshold=" << score_threshold << ", presence_threshold=" << presence_threshold
-    << ", max_faces=" << max_faces << ", full_range=" << (full_range ? "true" : "false") << ", sex=" << sex << ")";
+    << ", max_faces=" << max_faces << ", full_range=" << (full_range ? "true" : "false")
+    << ", fallback=" << (fallback ? "true" : "false") << ", recrop=" << (recrop ? "true" : "false") << ", sex=" << sex
+    << ")";
   return s.str();
 }
 
@@ -47,6 +49,7 @@ struct Predictor::Impl {
   PredictorConfig config;
   BundleInfo info;
   std::unique_ptr<Detector> detector;
+  std::unique_ptr<Detector> fallback_detector;  // detector_full behind the short-range one (config.fallback)
   std::unique_ptr<Landmarker> landmarker;
   std::unique_ptr<FaceFitter> face_fit;
   std::unique_ptr<SkullRegressor> regressor;
@@ -91,6 +94,8 @@ std::unique_ptr<Predictor::Impl> MakeImpl(const PredictorConfig& config, Bundle 
     throw Error(ErrorCode::kBundle, bundle.info.path + ": bundle has no model '" + det + "' (needed for full_range)");
   const int t = config.num_threads;
   impl->detector = std::make_unique<Detector>(bundle, det, t);
+  if (!config.full_range && config.fallback && bundle.models.count("detector_full"))
+    impl->fallback_detector = std::make_unique<Detector>(bundle, "detector_full", t);
   impl->landmarker = std::make_unique<Landmarker>(bundle, t);
   impl->face_fit = std::make_unique<FaceFitter>(bundle, t);
   impl->regressor = std::make_unique<SkullRegressor>(bundle, t);
@@ -119,6 +124,56 @@ BundleInfo InspectBundle(const std::string& bundle_path) {
   return std::move(bundle.info);
 }
 
+namespace {
+// Re-crop when the landmarks' eye line is further than this from the crop's rotation (degrees); at most
+// kMaxRecrops rounds (sdk/cranio/predictor.py RECROP_ROLL_DEGREES, MAX_RECROPS).
+constexpr float kRecropRollDegrees = 10.0f;
+constexpr int kMaxRecrops = 2;
+
+struct RefinedLandmarks {
+  LandmarkResult lm;
+  std::vector<char> recropped;
+};
+
+// Landmarks for the n ROIs, re-cropped from the landmarks where presence < threshold or |roll_offset| > the
+// tolerance; the better of the two results is kept (Predictor.landmarks in sdk/cranio/predictor.py: the
+// same comparisons on the same graph outputs, in the same batches).
+RefinedLandmarks RefineLandmarks(const Landmarker& landmarker, const PreparedImage& img, const float* rois, int n,
+                                 float thr, bool recrop) {
+  RefinedLandmarks r{landmarker.Run(img, rois, n), std::vector<char>(std::size_t(n), 0)};
+  if (!recrop || !landmarker.has_recrop()) return r;
+  LandmarkResult& lm = r.lm;
+  const std::size_t L = std::size_t(kNumLandmarks) * 3;
+  std::vector<int> active(static_cast<std::size_t>(n));
+  for (int i = 0; i < n; ++i) active[std::size_t(i)] = i;
+  for (int round = 0; round < kMaxRecrops; ++round) {
+    std::vector<int> redo;
+    for (int i : active)
+      if (lm.presence[i] < thr || std::fabs(lm.roll_offset[i]) > kRecropRollDegrees) redo.push_back(i);
+    if (redo.empty()) break;
+    std::vector<float> rois2;
+    for (int i : redo) rois2.insert(rois2.end(), &lm.landmark_rois[std::size_t(i) * 6], &lm.landmark_rois[std::size_t(i) * 6] + 6);
+    const LandmarkResult r2 = landmarker.Run(img, rois2.data(), int(redo.size()));
+    active.clear();
+    for (std::size_t j = 0; j < redo.size(); ++j) {
+      const int i = redo[j];
+      const bool better = lm.presence[i] < thr
+                              ? r2.presence[j] > lm.presence[i]
+                              : (r2.presence[j] >= thr && std::fabs(r2.roll_offset[j]) < std::fabs(lm.roll_offset[i]));
+      if (!better) continue;
+      std::copy(&r2.landmarks[j * L], &r2.landmarks[j * L] + L, &lm.landmarks[std::size_t(i) * L]);
+      lm.presence[i] = r2.presence[j];
+      std::copy(&r2.landmark_rois[j * 6], &r2.landmark_rois[j * 6] + 6, &lm.landmark_rois[std::size_t(i) * 6]);
+      lm.roll_offset[i] = r2.roll_offset[j];
+      lm.in_image[i] = r2.in_image[j];
+      r.recropped[std::size_t(i)] = 1;
+      active.push_back(i);
+    }
+  }
+  return r;
+}
+}  // namespace
+
 std::vector<Face> Predictor::Predict(const ImageView& image, StageTimings* timings) const {
   using clock = std::chrono::steady_clock;
   const Impl& p = *impl_;
@@ -128,17 +183,22 @@ std::vector<Face> Predictor::Predict(const ImageView& image, StageTimings* timin
   auto t1 = clock::now();
   tm.prepare = Ms(t0, t1);
   Detections det = p.detector->Run(img, p.config.score_threshold);
+  const int mf = p.config.max_faces;  // 0 = all faces
+  if (p.fallback_detector && (mf == 0 || det.n < mf))
+    det = MergeDetections(det, p.fallback_detector->Run(img, p.config.score_threshold));
+  if (mf > 0) det.Truncate(mf);
   auto t2 = clock::now();
   tm.detector = Ms(t1, t2);
-  int n = det.n;
-  if (p.config.max_faces > 0 && n > p.config.max_faces) n = p.config.max_faces;
+  const int n = det.n;
   std::vector<Face> faces;
   if (n == 0) {
     tm.total = Ms(t0, clock::now());
     if (timings) *timings = tm;
     return faces;
   }
-  LandmarkResult lm = p.landmarker->Run(img, det.rois.data(), n);
+  RefinedLandmarks refined = RefineLandmarks(*p.landmarker, img, det.rois.data(), n, p.config.presence_threshold,
+                                             p.config.recrop);
+  const LandmarkResult& lm = refined.lm;
   auto t3 = clock::now();
   tm.landmarker = Ms(t2, t3);
   // Faces whose landmark presence is below the threshold are dropped before fitting.
@@ -180,6 +240,9 @@ std::vector<Face> Predictor::Predict(const ImageView& image, StageTimings* timin
     f.landmarks.assign(&lm.landmarks[i * L], &lm.landmarks[i * L] + L);
     if (img.k != 1) for (float& v : f.landmarks) v *= k;
     f.presence = lm.presence[i];
+    f.detector = det.sources[std::size_t(i)];
+    f.recropped = refined.recropped[std::size_t(i)] != 0;
+    if (!lm.in_image.empty()) f.in_image = lm.in_image[std::size_t(i)];
     FaceParams& fp = f.face_params;
     fp.shape.assign(&fit.shape[j * fit.num_shape], &fit.shape[j * fit.num_shape] + fit.num_shape);
     fp.expression.assign(&fit.expression[j * fit.num_expression], &fit.expression[j * fit.num_expression] + fit.num_expression);

@@ -28,6 +28,12 @@ Json FaceDict(const Face& f) {
     d["keypoints"] = Rows(f.keypoints.data(), 6, 2);
     d["landmarks"] = Rows(f.landmarks.data(), f.landmarks.size() / 3, 3);
     d["presence"] = double(f.presence);
+    if (!f.detector.empty()) d["detector"] = f.detector;
+    d["recropped"] = f.recropped;
+    if (f.in_image >= 0) {
+      d["in_image"] = double(f.in_image);
+      d["truncated"] = f.truncated();
+    }
   }
   const FaceParams& p = f.face_params;
   Json fp = Json::object();

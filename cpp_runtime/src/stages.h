@@ -11,6 +11,8 @@ namespace cranio {
 struct Detections {
   int n = 0;
   std::vector<float> boxes, keypoints, scores, rois;  // [n,4] [n,6,2] [n] [n,2,3]
+  std::vector<std::string> sources;                   // [n] model key of the detector of each face
+  void Truncate(int m);                               // keep the first m
 };
 
 class Detector {
@@ -21,18 +23,30 @@ class Detector {
   Model model_;
 };
 
+// A full-range detection overlapping a short-range one by more than this IoU is the same face.
+constexpr double kMergeIou = 0.3;
+// IoU of two boxes (xmin, ymin, xmax, ymax) in double, as sdk/cranio/stages/detector.py box_iou.
+double BoxIoU(const float* a, const float* b);
+// All of primary plus the faces of extra overlapping none of them, stably sorted by descending score
+// (sdk/cranio/stages/detector.py merge_detections).
+Detections MergeDetections(const Detections& primary, const Detections& extra, double iou = kMergeIou);
+
 struct LandmarkResult {
   int n = 0;
   std::vector<float> landmarks, presence;  // [n,468,3] [n]
+  // re-crop outputs (landmarkers exported with them; empty otherwise): [n,2,3] [n] [n]
+  std::vector<float> landmark_rois, roll_offset, in_image;
 };
 
 class Landmarker {
  public:
-  Landmarker(const Bundle& b, int threads) : model_(b, "landmarker", threads) {}
+  Landmarker(const Bundle& b, int threads);
   // rois: the first n detector rois [n,2,3].
   LandmarkResult Run(const PreparedImage& image, const float* rois, int n) const;
+  bool has_recrop() const { return recrop_; }
  private:
   Model model_;
+  bool recrop_ = false;
 };
 
 struct FitResult {

@@ -51,7 +51,9 @@ MAX_BYTES = 8 * 2 ** 20
 TOLERANCE = {
     "detector": {"boxes": 0.5, "keypoints": 0.5, "scores": 2e-3, "rois": 0.05},
     "detector_full": {"boxes": 0.5, "keypoints": 0.5, "scores": 2e-3, "rois": 0.05},
-    "landmarker": {"landmarks": 0.1, "presence": 2e-3},
+    # landmark_rois / roll_offset / in_image follow the landmarks (re-crop decision inputs; deg, fraction)
+    "landmarker": {"landmarks": 0.1, "presence": 2e-3, "landmark_rois": 0.05, "roll_offset": 0.5,
+                   "in_image": 0.01},
     # face_fit: 0.05 SD is 6 % of the fit's own shape error (RMSE ~0.8 SD, benchmarks/results/face_fit.md)
     "face_fit": {"shape": 0.05, "expression": 0.05, "jaw": 2e-3, "rotation": 2e-3, "translation": 0.1, "scale": 1e-3},
     "face_decoder": {"vertices": 0.02},

@@ -66,6 +66,10 @@ class Face:
     landmarks: float32 [468, 3] (x, y px, z MediaPipe depth); presence: landmarker probability;
     face_params: {shape [K], expression [E], jaw [1], rotation [3], translation [3], scale [1]} float32;
     skull_coeffs: float32 [50]; skull: :class:`Mesh` in mm, head frame; pose: :class:`Pose`.
+    detector: model key of the detector that found the face ("detector" short range, "detector_full");
+    recropped: the landmarks come from a second crop around the first landmarks (the detector's crop
+    was off); in_image: fraction of the 468 landmarks inside the image (< 1: the face is cut by the
+    border, see ``truncated``; None for bundles whose landmarker predates it).
     For scan input (``Predictor.predict_scan``) box/keypoints/landmarks are None and the skull is in the
     scan's frame (see ``skull_frame``).
     """
@@ -81,6 +85,14 @@ class Face:
     pose: Optional[Pose]
     skull_frame: str = "head"
     scan_fit: Optional[Dict[str, float]] = None  # residual_mm, inlier_fraction (scan input only)
+    detector: Optional[str] = None
+    recropped: bool = False
+    in_image: Optional[float] = None
+
+    @property
+    def truncated(self) -> bool:
+        """True when some landmarks lie outside the image (the face is cut by the image border)."""
+        return self.in_image is not None and self.in_image < 1.0
 
     def skull_in_image(self) -> np.ndarray:
         """Skull vertices projected into the image through the fitted pose: float32 [V, 3] (u, v, z)."""
@@ -97,6 +109,12 @@ class Face:
             d["keypoints"] = _floats(self.keypoints)
             d["landmarks"] = _floats(self.landmarks)
             d["presence"] = float(self.presence)
+            if self.detector is not None:
+                d["detector"] = self.detector
+            d["recropped"] = bool(self.recropped)
+            if self.in_image is not None:
+                d["in_image"] = float(self.in_image)
+                d["truncated"] = self.truncated
         d["face_params"] = {k: _floats(self.face_params[k]) for k in FACE_PARAM_KEYS if k in self.face_params}
         d["skull_coeffs"] = _floats(self.skull_coeffs)
         if self.skull_frame != "head":

@@ -18,7 +18,13 @@ class PredictorOptions:
     score_threshold: minimum detector score; None = the bundle manifest's ``thresholds.detection_score``.
     max_faces: keep at most this many detections (highest scores first); None = all detections.
     presence_threshold: drop faces whose landmark presence is below it; None = manifest ``thresholds.presence``.
-    full_range: use the full-range detector (small/distant faces) instead of the short-range one.
+    full_range: use only the full-range detector (small/distant faces) instead of the short-range one.
+    fallback: with the short-range detector, also run the full-range one (when the bundle has it) whenever
+        the short-range one finds fewer faces than ``max_faces`` (always when ``max_faces`` is None), and
+        add the faces it finds that overlap none found already (each Face says which detector found it).
+    recrop: when a face's landmark presence is below the threshold or its landmarks' eye line is more
+        than ``RECROP_ROLL_DEGREES`` off the crop's rotation, crop again from the landmarks (as MediaPipe
+        does between video frames) and keep the better result (needs a landmarker with the re-crop outputs).
     num_threads: ONNX Runtime intra-op threads per session (1 gives the parity-tested, most predictable timing).
     sex: None / "unknown" (0.5), "male" (1.0) or "female" (0.0), the skull regressor's covariate.
     """
@@ -28,6 +34,8 @@ class PredictorOptions:
     presence_threshold: Optional[float] = None
     full_range: bool = False
     num_threads: int = 1
+    fallback: bool = True
+    recrop: bool = True
     sex: Optional[str] = None
 
     def __post_init__(self) -> None:
@@ -46,8 +54,9 @@ class PredictorOptions:
             raise OptionsError(f"max_faces must be an integer >= 1 or None (all faces), got {self.max_faces!r}")
         if isinstance(self.num_threads, bool) or not isinstance(self.num_threads, int) or self.num_threads < 1:
             raise OptionsError(f"num_threads must be an integer >= 1, got {self.num_threads!r}")
-        if not isinstance(self.full_range, bool):
-            raise OptionsError(f"full_range must be True or False, got {self.full_range!r}")
+        for name in ("full_range", "fallback", "recrop"):
+            if not isinstance(getattr(self, name), bool):
+                raise OptionsError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.sex not in SEX_VALUES:
             raise OptionsError(f"sex must be None, 'unknown', 'male' or 'female', got {self.sex!r}")
         return self

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import os
 import time
-from typing import Any, Dict, List, Optional, Union
+from typing import Any, Dict, List, NamedTuple, Optional, Union
 
 import numpy as np
 
@@ -18,6 +18,12 @@ from .image import ImageInput, load_image, prepare
 from .mesh import Mesh
 from .options import PredictorOptions
 from .stages import Detector, FaceFit, Landmarker, SkullDecoder, SkullRegressor
+from .stages.detector import Detections, merge_detections
+
+#: re-crop when the landmarks' eye line is further than this from the crop's rotation (degrees)
+RECROP_ROLL_DEGREES = 10.0
+#: at most this many re-crops per face (each from the previous landmarks, as video frames would)
+MAX_RECROPS = 2
 
 STAGES = ("decode", "prepare", "detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder")
 
@@ -49,6 +55,10 @@ class Predictor:
             return stage
 
         self.detector = timed(lambda: Detector(bundle, n, key=det_key), det_key)
+        # the fallback detector: full range behind short range, when the bundle has it (the mobile one does not)
+        self.fallback_detector = None
+        if not o.full_range and o.fallback and "detector_full" in bundle.models:
+            self.fallback_detector = timed(lambda: Detector(bundle, n, key="detector_full"), "detector_full")
         self.landmarker = timed(lambda: Landmarker(bundle, n), "landmarker")
         self.face_fit = timed(lambda: FaceFit(bundle, n), "face_fit")
         self.skull_regressor = timed(lambda: SkullRegressor(bundle, n), "skull_regressor")
@@ -92,19 +102,18 @@ class Predictor:
         graph_image, k = prepare(rgb)  # contract: integer downscale of huge images (identity otherwise)
         t = _lap(tm, "prepare", t)
 
-        det = self.detector.run(graph_image, self.score_threshold)
-        if self.options.max_faces is not None:
-            det = det.first(self.options.max_faces)
+        det = self.detect(graph_image)
         t = _lap(tm, "detector", t)
         if len(det) == 0:
             return []
 
-        landmarks, presence = self.landmarker.run(graph_image, det.rois)
+        lm = self.landmarks(graph_image, det.rois)
         t = _lap(tm, "landmarker", t)
-        keep = np.nonzero(presence >= self.presence_threshold)[0]
+        keep = np.nonzero(lm.presence >= self.presence_threshold)[0]
         if len(keep) == 0:
             return []
-        landmarks = landmarks[keep]
+        landmarks = lm.landmarks[keep]
+        presence = lm.presence
 
         # face_fit runs on the graph image's pixels; translation and scale are mapped back with k below.
         fit = self.face_fit.run(landmarks)
@@ -127,12 +136,55 @@ class Predictor:
                 keypoints=det.keypoints[i] * kf if k != 1 else det.keypoints[i].copy(),
                 landmarks=landmarks[j] * kf if k != 1 else landmarks[j].copy(),
                 presence=float(presence[i]),
+                detector=det.sources[i],
+                recropped=bool(lm.recropped[i]),
+                in_image=None if lm.in_image is None else float(lm.in_image[i]),
                 face_params=params,
                 skull_coeffs=np.asarray(coeffs[j], np.float32).copy(),
                 skull=Mesh(vertices[j], self.skull_faces, self.skull_parts, self.part_names),
                 pose=Pose(params["rotation"].copy(), params["translation"].copy(), float(params["scale"][0])),
             ))
         return faces
+
+    def detect(self, graph_image: np.ndarray) -> Detections:
+        """Detections on the (prepared) graph image, best first, at most ``max_faces``: the configured
+        detector, then the full-range fallback when it found fewer faces than asked (options.fallback)."""
+        mf = self.options.max_faces
+        det = self.detector.run(graph_image, self.score_threshold)
+        if self.fallback_detector is not None and (mf is None or len(det) < mf):
+            det = merge_detections(det, self.fallback_detector.run(graph_image, self.score_threshold))
+        return det.first(mf) if mf is not None else det
+
+    def landmarks(self, graph_image: np.ndarray, rois: np.ndarray) -> "_Landmarks":
+        """Landmarks for each ROI, re-cropped from the landmarks themselves where the presence is below
+        the threshold or the landmarks' eye line is more than RECROP_ROLL_DEGREES off the crop's rotation
+        (a detector keypoint error); of the two results the better one is kept: the higher presence when
+        the first was below the threshold, else the smaller roll error at a presence still above it.
+        Up to MAX_RECROPS rounds, each only for faces the previous round improved. The C++ runtime
+        (predictor.cc RefineLandmarks) makes the same comparisons on the same graph outputs."""
+        r = self.landmarker.run(graph_image, rois)
+        lm, pres = r.landmarks.copy(), r.presence.copy()
+        recropped = np.zeros(len(pres), bool)
+        if not (self.options.recrop and self.landmarker.recrop):
+            return _Landmarks(lm, pres, recropped, r.in_image)
+        lroi, roll, inside = r.landmark_rois.copy(), r.roll_offset.copy(), r.in_image.copy()
+        thr = np.float32(self.presence_threshold)
+        tol = np.float32(RECROP_ROLL_DEGREES)
+        active = np.arange(len(pres))
+        for _ in range(MAX_RECROPS):
+            active = active[(pres[active] < thr) | (np.abs(roll[active]) > tol)]
+            if len(active) == 0:
+                break
+            r2 = self.landmarker.run(graph_image, lroi[active])
+            low = pres[active] < thr
+            better = np.where(low, r2.presence > pres[active],
+                              (r2.presence >= thr) & (np.abs(r2.roll_offset) < np.abs(roll[active])))
+            idx = active[better]
+            lm[idx], pres[idx], lroi[idx] = r2.landmarks[better], r2.presence[better], r2.landmark_rois[better]
+            roll[idx], inside[idx] = r2.roll_offset[better], r2.in_image[better]
+            recropped[idx] = True
+            active = idx
+        return _Landmarks(lm, pres, recropped, inside)
 
     # -- scan ------------------------------------------------------------------------------------
     def predict_scan(self, mesh_or_path: Union[str, os.PathLike, Mesh, Any], units: Union[str, float] = "mm") -> List[Face]:
@@ -206,6 +258,13 @@ class Predictor:
         if "face_faces" in a:
             model["faces"] = a["face_faces"]
         return model
+
+
+class _Landmarks(NamedTuple):
+    landmarks: np.ndarray           # [N, 468, 3]
+    presence: np.ndarray            # [N]
+    recropped: np.ndarray           # [N] bool: the landmarks come from a crop around earlier landmarks
+    in_image: Optional[np.ndarray]  # [N] fraction of landmarks inside the image (None: older landmarker)
 
 
 def _lap(tm: Dict[str, float], name: str, t: float) -> float:

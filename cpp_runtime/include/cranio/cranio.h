@@ -92,7 +92,9 @@ struct PredictorConfig {
   float score_threshold = -1.0f;    // detection score threshold; < 0 = the bundle's thresholds.detection_score
   float presence_threshold = -1.0f; // landmark presence threshold; < 0 = the bundle's thresholds.presence
   int max_faces = 1;                // keep the first max_faces detections (sorted by score)
-  bool full_range = false;          // use detector_full (small / distant faces)
+  bool full_range = false;          // use only detector_full (small / distant faces)
+  bool fallback = true;             // short range, then detector_full (if bundled) when it finds < max_faces
+  bool recrop = true;               // re-crop from the landmarks when presence is low or the roll is off
   float sex = 0.5f;                 // covariate: 1 male, 0 female, 0.5 unknown
 
   void Validate() const;            // throws Error(kInvalidArgument) naming the field
@@ -136,6 +138,10 @@ struct Face {
   std::array<float, 12> keypoints{}; // 6 x (x, y)
   std::vector<float> landmarks;      // 468 x (x, y, z)
   float presence = 0;
+  std::string detector;              // model key of the detector that found the face
+  bool recropped = false;            // landmarks from a second crop around the first landmarks
+  float in_image = -1;               // fraction of landmarks inside the image; < 0: landmarker predates it
+  bool truncated() const { return in_image >= 0 && in_image < 1.0f; }  // cut by the image border
   FaceParams face_params;
   std::vector<float> skull_coeffs;   // [50]
   Mesh skull;

@@ -24,7 +24,7 @@ from .tflite_weights import MEDIAPIPE_VERSION, MODEL_FILES, MODEL_SHA256
 VERSION = "0.1.0"
 OPSET = 17
 LICENSE = "Apache-2.0"
-CREDIT = "MediaPipe BlazeFace / Face Mesh, Copyright Google LLC (Apache-2.0)"
+CREDIT = f"MediaPipe BlazeFace / Face Mesh (model files of mediapipe {MEDIAPIPE_VERSION}), Google LLC, Apache-2.0"
 SOURCE = (f"tflite weights from the PyPI mediapipe=={MEDIAPIPE_VERSION} wheel "
           "(mediapipe/modules/face_detection, mediapipe/modules/face_landmark)")
 MODEL_CARDS = {
@@ -66,7 +66,11 @@ def _landmarker_meta() -> dict:
         "inputs": (IMAGE_CONVENTION + "; rois: float32 [N,2,3] affine image px -> 192x192 crop px, "
                    "N >= 1 (as produced by the detector)"),
         "outputs": ("landmarks [N,468,3] image px (z: MediaPipe relative depth in the same pixel scale, "
-                    "smaller = closer); presence [N] face probability 0..1"),
+                    "smaller = closer); presence [N] face probability 0..1; landmark_rois [N,2,3] the ROI "
+                    "the landmarks imply (MediaPipe's landmarks-to-ROI: box of all landmarks x1.5, square, "
+                    "rotated by the eye corners 33->263), for a re-crop; roll_offset [N] degrees between "
+                    "the given ROI's rotation and the landmarks' eye line; in_image [N] fraction of the "
+                    "landmarks inside the image"),
         "num_landmarks": "468",
         "input_size": "192",
         "source_file": MODEL_FILES["landmarker"],
@@ -132,10 +136,11 @@ def export_landmarker(path: Path) -> Path:
     lmk = FaceLandmarker().eval()
     rois = torch.tensor([[[1.2, 0.1, -100.0], [-0.1, 1.2, -40.0]],
                          [[0.9, 0.0, -20.0], [0.0, 0.9, -10.0]]])
-    model = _export(lmk, (_sample_image(), rois), ["image", "rois"], ["landmarks", "presence"],
-                    {"image": {0: "H", 1: "W"}, "rois": {0: "N"}, "landmarks": {0: "N"},
-                     "presence": {0: "N"}})
-    _fix_output_dims(model, {"landmarks": ["N", 468, 3], "presence": ["N"]})
+    outs = ["landmarks", "presence", "landmark_rois", "roll_offset", "in_image"]
+    model = _export(lmk, (_sample_image(), rois), ["image", "rois"], outs,
+                    {"image": {0: "H", 1: "W"}, "rois": {0: "N"}, **{o: {0: "N"} for o in outs}})
+    _fix_output_dims(model, {"landmarks": ["N", 468, 3], "presence": ["N"], "landmark_rois": ["N", 2, 3],
+                             "roll_offset": ["N"], "in_image": ["N"]})
     _add_metadata(model, "landmarker", _landmarker_meta())
     onnx.checker.check_model(model)
     onnx.save(model, str(path))
@@ -163,8 +168,8 @@ def verify(paths: dict[str, Path]) -> None:
             raise RuntimeError(f"{paths[key]}: expected zero detections above threshold 2, got {out[0].shape}")
     s = ort_session(paths["landmarker"])
     rois = np.array([[[1.0, 0, 0], [0, 1.0, 0]]], np.float32)
-    lm, pr = s.run(None, {"image": img, "rois": rois})
-    if lm.shape != (1, 468, 3) or pr.shape != (1,):
+    lm, pr, lr, ro, ii = s.run(None, {"image": img, "rois": rois})
+    if lm.shape != (1, 468, 3) or pr.shape != (1,) or lr.shape != (1, 2, 3) or ro.shape != (1,) or ii.shape != (1,):
         raise RuntimeError(f"{paths['landmarker']}: unexpected output shapes {lm.shape} {pr.shape}")
 
 

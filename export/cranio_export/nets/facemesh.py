@@ -17,6 +17,9 @@ from .tflite_weights import model_path, read_tflite
 
 NUM_LANDMARKS = 468
 INPUT_SIZE = roi.LANDMARK_INPUT
+# MediaPipe face_landmark_landmarks_to_roi: eye outer corners 33 (subject's right) -> 263 (left)
+# give the rotation, the landmarks' bounding box the centre and size (x1.5, square on the long side).
+ROI_EYE_START, ROI_EYE_END = 33, 263
 
 
 class FaceMesh(nn.Module):
@@ -49,11 +52,43 @@ def unwarp_landmarks(lm_crop: torch.Tensor, rois: torch.Tensor) -> torch.Tensor:
     return torch.cat([xy, z.unsqueeze(-1)], dim=-1)
 
 
+def landmark_rois(lm_image: torch.Tensor) -> torch.Tensor:
+    """The next ROI from landmarks in image px [N, 468, 3], as MediaPipe tracks a face between video
+    frames: bounding box of all landmarks, rotation from the eye corners (roi.face_roi_affine rules)."""
+    xy = lm_image[..., :2]
+    lo = torch.amin(xy, dim=1)
+    hi = torch.amax(xy, dim=1)
+    boxes = torch.cat([lo, hi], dim=-1)
+    eyes = torch.stack([xy[:, ROI_EYE_START], xy[:, ROI_EYE_END]], dim=1)
+    return roi.face_roi_affine(boxes, eyes)
+
+
+def roll_offset_degrees(lm_crop: torch.Tensor) -> torch.Tensor:
+    """Signed angle (degrees) of the landmarks' eye line in the crop, i.e. how far the ROI's rotation
+    is from the face's roll. Half-angle form 2 atan(dy / (|d| + dx)): exact, no Atan2 in ONNX;
+    +-180 only for an eye line pointing straight back, where it degrades to a large finite value."""
+    d = lm_crop[:, ROI_EYE_END, :2] - lm_crop[:, ROI_EYE_START, :2]
+    norm = torch.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+    den = norm + d[:, 0]
+    den = den + (den <= 0).to(torch.float32) * 1e-12
+    return torch.atan(d[:, 1] / den) * (360.0 / torch.pi)
+
+
+def in_image_fraction(lm_image: torch.Tensor, h: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Fraction [N] of the landmarks whose (x, y) lie inside the image [0, W] x [0, H]."""
+    x, y = lm_image[..., 0], lm_image[..., 1]
+    inside = ((x >= 0) & (x <= w) & (y >= 0) & (y <= h)).to(torch.float32)
+    # a matmul, not ReduceSum (see blazeface.weighted_nms)
+    return (inside @ torch.ones(NUM_LANDMARKS, 1))[:, 0] / float(NUM_LANDMARKS)
+
+
 class FaceLandmarker(nn.Module):
     """Exported landmarker graph.
 
     forward(image uint8 [H, W, 3] RGB, rois float32 [N, 2, 3]) ->
-      landmarks [N, 468, 3] image px, presence [N] (probability)."""
+      landmarks [N, 468, 3] image px, presence [N] (probability), landmark_rois [N, 2, 3] (the ROI
+      the landmarks imply, for a re-crop), roll_offset [N] (degrees between the ROI's rotation and
+      the landmarks' eye line), in_image [N] (fraction of landmarks inside the image)."""
 
     def __init__(self, tflite_path=None):
         super().__init__()
@@ -67,4 +102,7 @@ class FaceLandmarker(nn.Module):
 
     def forward(self, image: torch.Tensor, rois: torch.Tensor):
         lm, logit = self.facemesh(self.crops(image, rois))
-        return unwarp_landmarks(lm, rois), torch.sigmoid(logit)
+        lm_image = unwarp_landmarks(lm, rois)
+        h, w = roi.image_hw(image)
+        return (lm_image, torch.sigmoid(logit), landmark_rois(lm_image), roll_offset_degrees(lm),
+                in_image_fraction(lm_image, h, w))

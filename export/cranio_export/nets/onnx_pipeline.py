@@ -22,11 +22,15 @@ class OnnxFacePipeline:
         return dict(zip(("boxes", "keypoints", "scores", "rois"), out))
 
     def landmarks(self, image: np.ndarray, rois: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.landmarks_all(image, rois)[:2]
+
+    def landmarks_all(self, image: np.ndarray, rois: np.ndarray) -> tuple[np.ndarray, ...]:
+        """landmarks, presence, landmark_rois, roll_offset, in_image."""
         if len(rois) == 0:  # runtimes skip the landmarker when there are no faces
-            return np.zeros((0, 468, 3), np.float32), np.zeros((0,), np.float32)
-        lm, pres = self.landmarker.run(None, {"image": np.ascontiguousarray(image, np.uint8),
-                                              "rois": np.ascontiguousarray(rois, np.float32)})
-        return lm, pres
+            return (np.zeros((0, 468, 3), np.float32), np.zeros((0,), np.float32),
+                    np.zeros((0, 2, 3), np.float32), np.zeros((0,), np.float32), np.zeros((0,), np.float32))
+        return tuple(self.landmarker.run(None, {"image": np.ascontiguousarray(image, np.uint8),
+                                                "rois": np.ascontiguousarray(rois, np.float32)}))
 
     def __call__(self, image: np.ndarray, score_threshold: float = 0.5) -> dict[str, np.ndarray]:
         d = self.detect(image, score_threshold)

@@ -1,11 +1,24 @@
-"""Face Mesh landmarker: image + ROIs -> 468 landmarks (image px) and presence per face."""
+"""Face Mesh landmarker: image + ROIs -> 468 landmarks (image px) and presence per face, plus (bundles
+exported since the re-crop, docs/contract.md) the ROI the landmarks imply, the ROI's roll error and
+the fraction of landmarks inside the image."""
 from __future__ import annotations
 
-from typing import Tuple
+from typing import NamedTuple, Optional
 
 import numpy as np
 
 from ._base import Stage
+
+#: outputs a landmarker may add to the contract's two; all three or none
+RECROP_OUTPUTS = ("landmark_rois", "roll_offset", "in_image")
+
+
+class LandmarkResult(NamedTuple):
+    landmarks: np.ndarray                # [N, 468, 3] image px
+    presence: np.ndarray                 # [N]
+    landmark_rois: Optional[np.ndarray]  # [N, 2, 3] or None (older landmarker)
+    roll_offset: Optional[np.ndarray]    # [N] degrees or None
+    in_image: Optional[np.ndarray]       # [N] fraction or None
 
 
 class Landmarker(Stage):
@@ -13,8 +26,22 @@ class Landmarker(Stage):
     inputs = ("image", "rois")
     outputs = ("landmarks", "presence")
 
-    def run(self, image: np.ndarray, rois: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        if len(rois) == 0:  # nothing to do; do not run the graph on an empty batch
-            return np.zeros((0, 468, 3), np.float32), np.zeros((0,), np.float32)
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        have = {t.name for t in self.spec.outputs}
+        self.recrop = all(n in have for n in RECROP_OUTPUTS)
+        if self.recrop:
+            self.outputs = self.outputs + RECROP_OUTPUTS
+
+    def run(self, image: np.ndarray, rois: np.ndarray) -> LandmarkResult:
+        n = len(rois)
+        if n == 0:  # nothing to do; do not run the graph on an empty batch
+            z = np.zeros((0,), np.float32)
+            return LandmarkResult(np.zeros((0, 468, 3), np.float32), z,
+                                  np.zeros((0, 2, 3), np.float32) if self.recrop else None,
+                                  z if self.recrop else None, z if self.recrop else None)
         out = self._run({"image": image, "rois": np.ascontiguousarray(rois, np.float32)})
-        return out["landmarks"], out["presence"].reshape(-1)
+        if not self.recrop:
+            return LandmarkResult(out["landmarks"], out["presence"].reshape(-1), None, None, None)
+        return LandmarkResult(out["landmarks"], out["presence"].reshape(-1), out["landmark_rois"].reshape(-1, 2, 3),
+                              out["roll_offset"].reshape(-1), out["in_image"].reshape(-1))

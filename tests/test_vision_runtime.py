@@ -1,0 +1,204 @@
+"""Detection that does not miss and an ROI that survives a bad roll (issue #11), in both runtimes.
+
+- the full-range fallback: when the short-range detector finds fewer faces than asked, the full-range one
+  runs and its non-overlapping faces are added; each face says which detector found it;
+- the re-crop: a crop whose rotation is off (as a bad detector eye line gives) is redone from the
+  landmarks and the better result kept; faces cut by the image border report in_image < 1;
+- the C++ runtime makes the same decisions on the same graph outputs (bitwise equal JSON).
+
+The bundle: the default bundle when its landmarker has the re-crop outputs, else a scratch copy of it
+with freshly exported vision graphs (cranio_export.nets.export_vision).
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import cranio
+from cranio.stages.detector import Detections, box_iou, merge_detections
+
+REPO = Path(__file__).resolve().parents[1]
+PHOTOS = REPO / "tests" / "fixtures" / "photos"
+DEFAULT = REPO / "sdk" / "cranio" / "models" / "default"
+MOBILE = REPO / "sdk" / "cranio" / "models" / "mobile"
+
+
+def _astronaut() -> np.ndarray:
+    return np.ascontiguousarray(cv2.imread(str(PHOTOS / "astronaut.png"), cv2.IMREAD_COLOR)[:, :, ::-1])
+
+
+def _has_recrop(bundle_dir: Path) -> bool:
+    m = json.loads((bundle_dir / "manifest.json").read_text())
+    return "roll_offset" in {o["name"] for o in m["models"]["landmarker"]["outputs"]}
+
+
+@pytest.fixture(scope="module")
+def bundle_dir(tmp_path_factory) -> Path:
+    if _has_recrop(DEFAULT):
+        return DEFAULT
+    from cranio_export.build_bundle import licenses_for
+    from cranio_export.bundle_writer import write_bundle
+    from cranio_export.nets.export_vision import export_all
+
+    vision = export_all(tmp_path_factory.mktemp("vision"))
+    m = json.loads((DEFAULT / "manifest.json").read_text())
+    models = {k: vision.get(k, DEFAULT / v["file"]) for k, v in m["models"].items()}
+    dt = {"float32": "<f4", "uint32": "<u4", "uint8": "u1"}
+    arrays = {k: np.fromfile(DEFAULT / v["file"], dtype=dt[v["dtype"]]).reshape(v["shape"]).astype(v["dtype"])
+              for k, v in m["arrays"].items()}
+    out = tmp_path_factory.mktemp("bundle") / "default"
+    write_bundle(out, models=models, arrays=arrays, name="default", version=m["version"],
+                 description=m["description"], licenses=licenses_for(models, arrays), num_shape=m["num_shape"],
+                 num_expression=m["num_expression"], num_skull_coeffs=m["num_skull_coeffs"],
+                 thresholds=m["thresholds"])
+    return out
+
+
+@pytest.fixture(scope="module")
+def bundle(bundle_dir):
+    return cranio.Bundle.load(bundle_dir)
+
+
+def _tiled() -> np.ndarray:
+    return np.ascontiguousarray(np.tile(_astronaut(), (2, 2, 1)))  # 4 faces of ~1/11 of the side
+
+
+def _rolled(deg: float) -> np.ndarray:
+    m = cv2.getRotationMatrix2D((240, 180), deg, 1.0)
+    return np.ascontiguousarray(cv2.warpAffine(_astronaut(), m, (512, 512)))
+
+
+def _cut() -> np.ndarray:
+    return np.ascontiguousarray(_astronaut()[:, 200:])  # the image border cuts the face's right third
+
+
+# ---------------------------------------------------------------- merge rules (no models)
+
+def _dets(boxes, scores, key):
+    b = np.asarray(boxes, np.float32).reshape(-1, 4)
+    n = len(b)
+    rois = np.arange(n * 6, dtype=np.float32).reshape(n, 2, 3)
+    return Detections(b, np.zeros((n, 6, 2), np.float32), np.asarray(scores, np.float32), rois, (key,) * n)
+
+
+def test_box_iou():
+    assert box_iou(np.array([0, 0, 10, 10]), np.array([0, 0, 10, 10])) == 1.0
+    assert box_iou(np.array([0, 0, 10, 10]), np.array([5, 0, 15, 10])) == pytest.approx(1 / 3)
+    assert box_iou(np.array([0, 0, 10, 10]), np.array([10, 0, 20, 10])) == 0.0
+    assert box_iou(np.array([0, 0, 0, 10]), np.array([0, 0, 0, 10])) == 0.0  # empty boxes
+
+
+def test_merge_keeps_primary_adds_new_faces_sorted_by_score():
+    short = _dets([[0, 0, 10, 10], [50, 50, 60, 60]], [0.9, 0.6], "detector")
+    full = _dets([[1, 1, 11, 11], [100, 0, 110, 10], [200, 0, 210, 10]], [0.95, 0.7, 0.6], "detector_full")
+    m = merge_detections(short, full)
+    # the full-range twin of the first face is dropped; the 0.6 tie keeps the short-range face first
+    assert m.sources == ("detector", "detector_full", "detector", "detector_full")
+    np.testing.assert_array_equal(m.scores, np.float32([0.9, 0.7, 0.6, 0.6]))
+    np.testing.assert_array_equal(m.boxes[1], full.boxes[1])
+    np.testing.assert_array_equal(m.rois[1], full.rois[1])
+    assert len(merge_detections(_dets([], [], "detector"), full)) == 3
+    assert len(merge_detections(short, _dets([], [], "detector_full"))) == 2
+
+
+# ---------------------------------------------------------------- fallback
+
+def test_tiled_faces_are_found_without_flags(bundle):
+    img = _tiled()
+    faces = cranio.Predictor.from_bundle(bundle, max_faces=None).predict_rgb(img)
+    assert len(faces) == 4 and {f.detector for f in faces} == {"detector_full"}
+    centres = sorted((int(f.box[1] // 512), int(f.box[0] // 512)) for f in faces)
+    assert centres == [(0, 0), (0, 1), (1, 0), (1, 1)]  # one per tile
+    assert cranio.Predictor.from_bundle(bundle, max_faces=None, fallback=False).predict_rgb(img) == []
+    # the default max_faces=1: the fallback runs because the short-range detector found 0 < 1
+    one = cranio.Predictor.from_bundle(bundle).predict_rgb(img)
+    assert len(one) == 1 and one[0].detector == "detector_full"
+    assert one[0].to_dict()["detector"] == "detector_full"
+
+
+def test_fallback_does_not_duplicate_a_face_found_by_short_range(bundle):
+    faces = cranio.Predictor.from_bundle(bundle, max_faces=None).predict_rgb(_astronaut())
+    assert len(faces) == 1 and faces[0].detector == "detector"
+    full = cranio.Predictor.from_bundle(bundle, full_range=True).predict_rgb(_astronaut())
+    assert full[0].detector == "detector_full"
+
+
+def test_mobile_bundle_has_no_fallback():
+    p = cranio.Predictor.from_bundle(MOBILE, max_faces=None)
+    assert p.fallback_detector is None
+    assert p.predict_rgb(_tiled()) == []  # what the fallback would have found; see docs/contract.md
+
+
+# ---------------------------------------------------------------- re-crop
+
+def _turn_roi(a: np.ndarray, deg: float) -> np.ndarray:
+    """The ROI affine turned by deg about the crop centre (a detector eye line off by deg)."""
+    t = math.radians(deg)
+    r = np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
+    c = np.array([96.0, 96.0])
+    lin = r @ a[:, :2].astype(np.float64)
+    return np.concatenate([lin, (r @ (a[:, 2] - c) + c)[:, None]], 1).astype(np.float32)
+
+
+def test_crop_with_a_bad_roll_is_recropped_from_the_landmarks(bundle):
+    img = _astronaut()
+    p = cranio.Predictor.from_bundle(bundle)
+    off = cranio.Predictor.from_bundle(bundle, recrop=False)
+    roi = p.detect(img).rois[0]
+    good = p.landmarks(img, roi[None])
+    assert not good.recropped[0]
+    iod = float(np.linalg.norm(good.landmarks[0, 33, :2] - good.landmarks[0, 263, :2]))
+    bad = _turn_roi(roi, 36.0)[None]  # the issue's press photo: the crop 36 degrees off
+    fixed, kept = p.landmarks(img, bad), off.landmarks(img, bad)
+    err = lambda r: float(np.linalg.norm(r.landmarks[0, :, :2] - good.landmarks[0, :, :2], axis=1).mean()) / iod
+    assert fixed.recropped[0] and not kept.recropped[0]
+    assert err(fixed) < 0.03 < 0.06 < err(kept), (err(fixed), err(kept))
+    # the end-to-end path on a rolled photo whose detector crop is ~10 degrees off
+    faces = p.predict_rgb(_rolled(40))
+    assert len(faces) == 1 and faces[0].recropped and faces[0].to_dict()["recropped"] is True
+
+
+def test_face_cut_by_the_border_is_flagged(bundle):
+    p = cranio.Predictor.from_bundle(bundle)
+    whole = p.predict_rgb(_astronaut())[0]
+    assert whole.in_image == 1.0 and not whole.truncated
+    cut = p.predict_rgb(_cut())
+    assert len(cut) == 1 and 0.5 < cut[0].in_image < 0.95 and cut[0].truncated
+    d = cut[0].to_dict()
+    assert d["truncated"] is True and d["in_image"] == cut[0].in_image
+
+
+# ---------------------------------------------------------------- C++ parity
+
+@pytest.mark.slow
+def test_cpp_makes_the_same_fallback_and_recrop_decisions(bundle_dir, tmp_path):
+    from cpp_support import build, run_cpp, run_py
+
+    build()
+    imgs = tmp_path / "in"
+    imgs.mkdir()
+    for name, im in (("tiled", _tiled()), ("rolled", _rolled(40)), ("cut", _cut())):
+        cv2.imwrite(str(imgs / f"{name}.png"), im[:, :, ::-1])
+    docs = {}
+    for who, run in (("py", run_py), ("cpp", run_cpp)):
+        r = run(["predict", imgs, "--bundle", bundle_dir, "--all-faces", "--json", "-q", "-o", tmp_path / who],
+                cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+        docs[who] = {d["input"].rsplit("/", 1)[-1]: d for d in map(json.loads, r.stdout.splitlines())}
+    assert sorted(docs["py"]) == sorted(docs["cpp"]) == ["cut.png", "rolled.png", "tiled.png"]
+    seen = set()
+    for name, a in docs["py"].items():
+        b = docs["cpp"][name]
+        assert len(a["faces"]) == len(b["faces"]), name
+        for fa, fb in zip(a["faces"], b["faces"]):
+            for key in ("detector", "recropped", "in_image", "truncated", "presence", "box", "landmarks",
+                        "skull_coeffs"):
+                assert fa[key] == fb[key], (name, key)
+            seen |= {fa["detector"], ("recropped", fa["recropped"]), ("truncated", fa["truncated"])}
+    # the images exercised every path
+    assert {"detector", "detector_full", ("recropped", True), ("truncated", True)} <= seen
