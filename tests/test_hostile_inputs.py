@@ -569,3 +569,18 @@ def test_python_fuzz_targets_on_seeds_and_mutations(target, tmp_path):
             else:
                 b = b[:i]
         fn(bytes(b))
+
+
+@pytest.mark.parametrize("name,data,why", [
+    ("faces_first.ply", b"ply\nformat binary_little_endian 1.0\nelement face 1\nproperty list uchar int vertex_indices\n"
+     b"element vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+     + struct.pack("<B3i", 3, 0, 1, 2) + bytes(36), "no vertex element"),
+    ("huge_index.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 " + b"6" * 40 + b"\n", "malformed OBJ"),
+])
+def test_python_fuzz_findings_are_scan_errors(tmp_path, name, data, why):
+    """Inputs atheris found (a TypeError and an OverflowError before): now ScanErrors naming the file."""
+    from cranio import ScanError, read_mesh
+    p = tmp_path / name
+    p.write_bytes(data)
+    with pytest.raises(ScanError, match=re.escape(name) + ".*" + why):
+        read_mesh(p)

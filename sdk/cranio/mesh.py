@@ -262,7 +262,7 @@ def read_mesh(path: Union[str, os.PathLike]) -> Mesh:
             raise ScanError(f"{p}: unsupported mesh format {ext!r} (use .obj, .ply or .stl)")
     except ScanError as e:
         raise ScanError(f"{p}: {e}") from None
-    except (ValueError, IndexError, struct.error, UnicodeDecodeError) as e:
+    except (ValueError, IndexError, OverflowError, struct.error, UnicodeDecodeError) as e:  # OverflowError: fuzzing
         raise ScanError(f"{p}: malformed {ext.upper()} file ({e})") from None
     if len(v) < 3:
         raise ScanError(f"{p}: mesh has only {len(v)} vertices")
