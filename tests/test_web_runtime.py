@@ -203,3 +203,16 @@ def test_bad_bundle_and_bad_image_get_clear_errors(page):
         assert got["state"] == "error" and want in got["error"], (got, want)
     (bad,) = page["bad_images"]
     assert bad["state"] == "error" and "cannot decode this file as an image" in bad["error"], bad
+
+
+def test_api_errors_name_the_problem(page):
+    e = page["api_errors"]
+    assert e["null_image"].startswith("ImageError: image: no image given")
+    assert e["number_image"].startswith("ImageError: image: unsupported image input")
+    assert e["short_pixels"].startswith("ImageError: image: 5 bytes do not make a 2x2 image")
+    assert e["float_pixels"].startswith("ImageError: image: raw pixels must be a Uint8Array")
+    assert e["empty_canvas"].startswith("ImageError: image: image has no pixels (0x0)")
+    assert e["empty_blob"].startswith("ImageError: image: file is empty")
+    assert e["bad_option"].startswith("OptionsError: maxFaces must be an integer >= 1")
+    assert e["unknown_option"].startswith("OptionsError: unknown option 'max_faces'")
+    assert e["blank_faces"] == 0

@@ -16,7 +16,7 @@ const $ = (id) => document.getElementById(id);
 const status = (text) => { $('status').textContent = text; };
 
 const demo = {
-  state: 'loading', error: null, bundle: null, predictor: null, faces: [], rgb: null, result: null, name: null,
+  state: 'loading', error: null, bundle: null, bundleMs: null, predictor: null, faces: [], rgb: null, result: null, name: null,
   /** Run on a Blob/File (what the file picker, drop and camera hand over). */
   run: (blob, name) => runOn(blob, name),
   /** The JSON download's text. */
@@ -62,6 +62,7 @@ async function keepOffline() {
 async function start() {
   const t0 = performance.now();
   demo.bundle = await Bundle.load(BUNDLE_URL);
+  demo.bundleMs = performance.now() - t0; // fetch + SHA-256 + checks
   await makePredictor();
   const p = demo.predictor;
   demo.state = 'ready';

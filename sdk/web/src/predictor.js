@@ -153,9 +153,10 @@ export class Predictor {
     const o = validateOptions(options);
     const t0 = performance.now();
     const b = bundle instanceof Bundle ? bundle : await Bundle.load(bundle, { fetch: o.fetch });
+    const tBundle = performance.now() - t0;
     const ortInfo = await loadOrt(o.backend, o.numThreads);
     const p = new Predictor(b, o, ortInfo);
-    p.loadTimings.bundle = performance.now() - t0;
+    if (!(bundle instanceof Bundle)) p.loadTimings.bundle = tBundle; // fetch + SHA-256 + checks
     await p._openStages();
     return p;
   }

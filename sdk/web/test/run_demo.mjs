@@ -43,7 +43,7 @@ try {
     return {
       width: d.rgb.width, height: d.rgb.height,
       rgb_sha256: hex(await crypto.subtle.digest('SHA-256', d.rgb.data)),
-      backend: d.predictor.backend, timings: d.predictor.timings, load_timings: d.predictor.loadTimings,
+      backend: d.predictor.backend, timings: d.predictor.timings, load_timings: { bundle: d.bundleMs, ...d.predictor.loadTimings },
       result_json: d.resultJSON(), // the JSON download's text
       faces: d.faces.map((f) => ({
         landmarks: b64(f.landmarks), vertices: b64(f.skull.vertices), vertex_count: f.skull.vertexCount,
@@ -58,6 +58,18 @@ try {
     const st = await waitState(['done', 'error']);
     if (st.state === 'error') return { photo, error: st.error };
     const r = { photo, ...(await collect()) };
+    if (cfg.repeat) { // benchmark: predict again on the same pixels, per-stage milliseconds of each run
+      r.repeat_timings = await page.evaluate(async (n) => {
+        const d = window.cranioDemo;
+        const out = [];
+        for (let i = 0; i < n; i++) {
+          const t = performance.now();
+          await d.predictor.predictRGB(d.rgb);
+          out.push({ ...d.predictor.timings, total: performance.now() - t });
+        }
+        return out;
+      }, cfg.repeat);
+    }
     if (shots) {
       const stem = photo.split('/').pop().replace(/\.[^.]*$/, '');
       r.overlay_png = join(cfg.out, `${stem}_overlay.png`);
@@ -82,6 +94,28 @@ try {
   if (ready.state === 'ready') {
     for (const photo of cfg.photos) out.runs.push(await runPhoto(photo, true));
     await page.screenshot({ path: join(cfg.out, 'demo_page.png') });
+    // the library's API on wrong input: each call must fail with its own error class and a message
+    out.api_errors = await page.evaluate(async () => {
+      const { Predictor } = await import('cranio-web');
+      const p = window.cranioDemo.predictor;
+      const cases = {
+        null_image: () => p.predict(null),
+        number_image: () => p.predict(42),
+        short_pixels: () => p.predict({ data: new Uint8Array(5), width: 2, height: 2 }),
+        float_pixels: () => p.predict({ data: new Float32Array(12), width: 2, height: 2 }),
+        empty_canvas: () => p.predict(new OffscreenCanvas(0, 0)),
+        empty_blob: () => p.predict(new Blob([])),
+        bad_option: () => Predictor.fromBundle(window.cranioDemo.bundle, { maxFaces: 0 }),
+        unknown_option: () => Predictor.fromBundle(window.cranioDemo.bundle, { max_faces: 2 }),
+      };
+      const res = {};
+      for (const [k, f] of Object.entries(cases)) {
+        try { await f(); res[k] = 'no error'; } catch (e) { res[k] = `${e.name}: ${e.message}`; }
+      }
+      // a blank image is no error: no face, an empty list
+      res.blank_faces = (await p.predict({ data: new Uint8Array(64 * 64 * 3).fill(128), width: 64, height: 64 })).length;
+      return res;
+    });
     // a file that is no image: a clear error on the page, and the page keeps working
     out.bad_images = [];
     for (const bad of cfg.bad_images || []) {
