@@ -74,6 +74,23 @@ def test_template_landmarks_symmetric_and_plausible(template):
     assert 85 < d("condylion_lateral_L", "condylion_lateral_R") < 130
 
 
+def test_template_parts_are_clean_closed_manifolds(template):
+    """Every part of the (coarse) template: no degenerate faces, closed, consistently and outward
+    wound, no edge beyond MAX_EDGE_RATIO x its target, one shell for cranium and mandible and one
+    per tooth (the build itself raises on the first four; this keeps the shell counts honest)."""
+    from cranio_export.anatomy.template import EDGE_LENGTH, MAX_EDGE_RATIO, PART_NAMES, mesh_report
+
+    f = template.faces.astype(np.int64)
+    for i, name in enumerate(PART_NAMES):
+        sel = f[template.parts[f[:, 0]] == i]
+        r = mesh_report(template.vertices, sel)
+        assert r["degenerate"] == 0 and r["boundary_edges"] == 0 and r["nonmanifold_edges"] == 0, (name, r)
+        assert r["winding_consistent"] and r["volume_mm3"] > 0, (name, r)
+        assert r["edge_max_mm"] <= MAX_EDGE_RATIO * 1.6 * EDGE_LENGTH[name], (name, r)
+        assert r["components"] == {"cranium": 1, "mandible": 1}.get(name, 14), (name, r)
+        assert (template.parts[np.unique(sel)] == i).all()
+
+
 def test_sampler_deterministic(template):
     a = popmod.generate_population(template, 3, seed=11, chunk=3)
     b = popmod.generate_population(template, 3, seed=11, chunk=3)

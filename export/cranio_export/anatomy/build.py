@@ -18,7 +18,7 @@ import numpy as np
 
 from .sources import shared_data_dir
 
-STEP_VERSION = {"template": 3, "population": 1, "skull_pca": 1}
+STEP_VERSION = {"template": 4, "population": 1, "skull_pca": 1}
 
 
 def _source_digest(*rel: str) -> str:

@@ -1,4 +1,4 @@
-"""Skull template: the BodyParts3D skull merged into one labelled, decimated mesh in the head frame.
+"""Skull template: the BodyParts3D skull merged into one labelled, remeshed mesh in the head frame.
 
 Steps (each deterministic):
 
@@ -6,14 +6,20 @@ Steps (each deterministic):
    out: they are not skull). Move them from the BodyParts3D body frame (+x left, +y posterior,
    +z up) into a provisional head-like frame (+x left, +y up, +z anterior, x = 0 on the model's
    midsagittal plane x_body = -0.7 mm).
-2. Union the cranial bones with manifold3d (they overlap at the sutures) and keep the outer shell
-   (the largest component; the rest are tiny voids where bones overlap). The mandible is one shell;
-   the teeth of each arch are unioned (they stay separate shells).
+2. Union the bones of each part with manifold3d (the cranial bones overlap at the sutures).
 3. Locate landmarks (landmarks.py) on the source bones and fix the head frame from porion L/R
    and left orbitale (contract.md); move everything into it.
-4. Insert each landmark as a vertex of its part, then remesh the part isotropically (Botsch-Kobbelt,
-   gpytoolbox) to a target edge length with the landmark vertices held fixed, so every landmark
-   is exactly a template vertex and the head frame holds exactly on the template.
+4. Clean the topology of each part (:func:`solid_surface`): the cranium's union is one closed
+   shell of genus ~1100 (sub-millimetre tunnels where bones overlap at the sutures) plus ~1270
+   inward-facing void shells; remeshed at a 5 mm edge those collapse into degenerate triangles and
+   skull-spanning slivers. So the union is voxelised (exact ray parity), enclosed voids are
+   filled, gaps below one voxel are closed morphologically, debris is dropped, and marching
+   cubes gives a closed, outward-wound 2-manifold within ~half a voxel of the bone.
+5. Insert each landmark as a vertex of its part, then remesh the part isotropically (Botsch-Kobbelt,
+   gpytoolbox, which keeps the topology of its input) to a target edge length with the landmark
+   vertices held fixed, so every landmark is exactly a template vertex and the head frame holds
+   exactly on the template. :func:`mesh_report` checks every part: no degenerate faces, consistent
+   outward winding, closed, no edge longer than 3x the target.
 
 The template is derived from BodyParts3D and carries its CC BY-SA 2.1 JP licence.
 """
@@ -29,10 +35,16 @@ from .sources import BODYPARTS3D_CREDIT, BODYPARTS3D_LICENSE, bodyparts3d_mesh, 
 PART_NAMES = ("cranium", "mandible", "upper_teeth", "lower_teeth")
 PART_ID = {n: i for i, n in enumerate(PART_NAMES)}
 EXCLUDED_GROUPS = ("hyoid", "nasal_cartilage")
-# Vertex budget per part (total ~13.9k: 50 PCA components x V x 3 float32 stay ~8 MB).
-# Target edge length (mm) of the isotropic remeshing, per part: ~13.5k vertices in all, so 50 PCA
-# components x V x 3 float32 stay near 8 MB.
-EDGE_LENGTH = {"cranium": 5.8, "mandible": 3.0, "upper_teeth": 2.8, "lower_teeth": 2.8}
+# Target edge length (mm) of the isotropic remeshing, per part: ~13k vertices in all, so the skull
+# decoder's 50 components x V x 3 keep the mobile bundle under 8 MiB. Teeth are finer than bone so
+# each tooth keeps its crown and root shape.
+EDGE_LENGTH = {"cranium": 4.7, "mandible": 3.1, "upper_teeth": 2.6, "lower_teeth": 2.6}
+# Voxel pitch (mm) and morphological closing (voxels) of the topology clean-up, per part.
+VOXEL_PITCH = {"cranium": 0.6, "mandible": 0.5, "upper_teeth": 0.3, "lower_teeth": 0.3}
+CLOSE_VOXELS = {"cranium": 1, "mandible": 1, "upper_teeth": 0, "lower_teeth": 0}
+SEPARATE_SHELLS = ("upper_teeth", "lower_teeth")   # parts kept as one closed shell per source bone
+MIN_SHELL_MM3 = 5.0      # closed pieces smaller than this are debris of the union, not bone
+MAX_EDGE_RATIO = 3.0     # no template edge longer than this times its part's target
 MIDSAGITTAL_X_BODY = -0.7   # mm, from the BodyParts3D README (left/right parts mirror about it)
 _BODY_CENTRE = np.array([0.0, -100.0, 1540.0])  # rough head centre in the body frame (mm)
 
@@ -198,20 +210,150 @@ def _union_cached(part: str, shells, keep_largest: bool):
     return v, f
 
 
+def _voxel_solid(v: np.ndarray, f: np.ndarray, pitch: float):
+    """Occupancy of voxel centres inside a closed mesh, by ray parity along z (exact for a closed,
+    consistently wound mesh; void shells inside come out empty). Returns (occupancy [I,J,K] bool,
+    centre of voxel (0,0,0))."""
+    lo = v.min(0) - 3 * pitch
+    shape = np.ceil((v.max(0) + 3 * pitch - lo) / pitch).astype(int) + 1
+    # the irrational x/y offset keeps ray columns off the mesh's vertices and edges (no double hits)
+    off = lo + pitch * np.array([0.5 + 1e-3 * np.sqrt(2), 0.5 + 1e-3 * np.sqrt(3), 0.5])
+    tri = v[f]
+    i0 = np.ceil((tri[:, :, 0].min(1) - off[0]) / pitch).astype(np.int64)
+    i1 = np.floor((tri[:, :, 0].max(1) - off[0]) / pitch).astype(np.int64)
+    j0 = np.ceil((tri[:, :, 1].min(1) - off[1]) / pitch).astype(np.int64)
+    j1 = np.floor((tri[:, :, 1].max(1) - off[1]) / pitch).astype(np.int64)
+    ni, nj = np.maximum(i1 - i0 + 1, 0), np.maximum(j1 - j0 + 1, 0)
+    cnt = ni * nj
+    t = np.repeat(np.arange(len(f)), cnt)                  # (triangle, column) candidate pairs
+    k = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    ii, jj = i0[t] + k % ni[t], j0[t] + k // ni[t]
+    px, py = off[0] + ii * pitch, off[1] + jj * pitch
+    a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
+    d = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+    ds = np.where(d == 0, 1.0, d)
+    w1 = ((px - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (py - a[:, 1])) / ds
+    w2 = ((b[:, 0] - a[:, 0]) * (py - a[:, 1]) - (px - a[:, 0]) * (b[:, 1] - a[:, 1])) / ds
+    hit = (d != 0) & (w1 >= 0) & (w2 >= 0) & (w1 + w2 <= 1)
+    z = a[:, 2] + w1 * (b[:, 2] - a[:, 2]) + w2 * (c[:, 2] - a[:, 2])
+    kz = np.ceil((z[hit] - off[2]) / pitch).astype(np.int64)   # first voxel centre above the hit
+    toggle = np.zeros(shape, np.int8)
+    np.add.at(toggle, (ii[hit], jj[hit], kz), 1)
+    return (np.cumsum(toggle, axis=2, dtype=np.int32) % 2).astype(bool), off
+
+
+def solid_surface(v: np.ndarray, f: np.ndarray, pitch: float, close_voxels: int,
+                  min_volume: float = MIN_SHELL_MM3):
+    """A closed, outward-wound 2-manifold of the solid bounded by a closed mesh (cached).
+
+    Voxelise (ray parity), fill enclosed voids, close gaps of up to 2*close_voxels voxels (the
+    sub-millimetre tunnels where bones overlap), drop pieces under min_volume mm^3, then marching
+    cubes on the lightly smoothed occupancy and manifold3d's simplify (which keeps the mesh
+    manifold) to thin out the marching-cubes triangles before remeshing."""
+    import hashlib
+
+    import manifold3d as m3
+    from scipy import ndimage
+    from skimage import measure
+
+    path = None
+    if UNION_CACHE_DIR is not None:
+        h = hashlib.sha256(np.ascontiguousarray(v, np.float64).tobytes())
+        h.update(np.ascontiguousarray(f, np.int64).tobytes())
+        h.update(repr((float(pitch), int(close_voxels), float(min_volume), 1)).encode())
+        path = Path(UNION_CACHE_DIR) / f"solid_{h.hexdigest()[:16]}.npz"
+        if path.is_file():
+            z = np.load(path)
+            return z["v"], z["f"]
+    v = np.asarray(v, np.float64)
+    occ, off = _voxel_solid(v, np.asarray(f, np.int64), pitch)
+    occ = ndimage.binary_fill_holes(occ)
+    if close_voxels:
+        r = close_voxels + 1
+        occ = ndimage.binary_closing(np.pad(occ, r), ndimage.generate_binary_structure(3, 1),
+                                     iterations=close_voxels)[r:-r, r:-r, r:-r]
+        occ = ndimage.binary_fill_holes(occ)
+    lab, n = ndimage.label(occ)
+    sizes = np.bincount(lab.ravel())[1:] * pitch ** 3
+    occ = np.isin(lab, np.nonzero(sizes >= min_volume)[0] + 1)
+    field = ndimage.gaussian_filter(occ.astype(np.float32), 0.6)
+    V, F, _, _ = measure.marching_cubes(np.pad(field, 2), 0.5)
+    V = (V - 2) * pitch + off
+    F = np.ascontiguousarray(F[:, ::-1])          # skimage winds towards the inside
+    m = m3.Manifold(m3.Mesh(vert_properties=np.ascontiguousarray(V, np.float32),
+                            tri_verts=np.ascontiguousarray(F, np.uint32)))
+    if m.status() != m3.Error.NoError:
+        raise ValueError(f"marching cubes gave a mesh manifold3d rejects: {m.status()}")
+    me = m.simplify(pitch / 6).to_mesh()
+    V, F = np.asarray(me.vert_properties[:, :3], np.float64), np.asarray(me.tri_verts, np.int64)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path, v=V, f=F)
+    return V, F
+
+
+def mesh_report(v: np.ndarray, f: np.ndarray) -> dict:
+    """Topology and quality of one triangle mesh (numpy only, so tests and the runtime's outputs
+    can be checked the same way): degenerate faces (a repeated vertex or zero area), edges used by
+    other than two faces, winding consistency (every interior edge traversed once each way),
+    connected components, Euler characteristic, edge lengths and the smallest angle."""
+    v = np.asarray(v, np.float64)
+    f = np.asarray(f, np.int64)
+    rep = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
+    tri = v[f]
+    cr = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area2 = np.linalg.norm(cr, axis=1)
+    he = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])       # directed half-edges
+    und, cnt = np.unique(np.sort(he, axis=1), axis=0, return_counts=True)
+    dir_u, dir_c = np.unique(he, axis=0, return_counts=True)
+    used = np.unique(f)
+    n_v = len(used)
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    g = coo_matrix((np.ones(len(he)), (he[:, 0], he[:, 1])), shape=(len(v), len(v)))
+    _, lab = connected_components(g, directed=False)
+    n_comp = len(np.unique(lab[used]))
+    e = np.linalg.norm(v[und[:, 0]] - v[und[:, 1]], axis=1)
+    ab, bc, ca = (np.linalg.norm(tri[:, i] - tri[:, j], axis=1) for i, j in ((1, 0), (2, 1), (0, 2)))
+
+    def angle(x, y, opp):
+        return np.degrees(np.arccos(np.clip((x ** 2 + y ** 2 - opp ** 2) / np.maximum(2 * x * y, 1e-30), -1, 1)))
+
+    ang = np.minimum(np.minimum(angle(ab, ca, bc), angle(ab, bc, ca)), angle(bc, ca, ab))
+    vol = float((tri[:, 0] * cr).sum() / 6.0)
+    return {"vertices": int(n_v), "faces": int(len(f)), "degenerate": int((rep | (area2 <= 1e-12)).sum()),
+            "boundary_edges": int((cnt == 1).sum()), "nonmanifold_edges": int((cnt > 2).sum()),
+            "winding_consistent": bool((dir_c == 1).all()), "components": int(n_comp),
+            "euler": int(n_v - len(und) + len(f)), "volume_mm3": vol,
+            "edge_median_mm": float(np.median(e)), "edge_max_mm": float(e.max()),
+            "min_angle_deg": float(ang.min()), "angles_below_10deg": int((ang < 10).sum())}
+
+
 def merge_parts(bones: dict[str, Bone], landmarks: dict[str, np.ndarray], to_frame, edge_scale: float = 1.0):
-    """Union, landmark insertion and remeshing of each part.
+    """Union, topology clean-up, landmark insertion and remeshing of each part.
 
     Returns (vertices [V,3], faces [F,3], parts [V], landmark ids {name: vertex}, insertion error
-    {name: mm}); vertices are in the frame given by to_frame (a function of [n,3] points).
+    {name: mm}, per-part :func:`mesh_report`); vertices are in the frame given by to_frame (a
+    function of [n,3] points). Raises if a part comes out with degenerate faces, open or
+    non-manifold edges, inconsistent winding, inward orientation or over-long edges.
     """
     from .landmarks import LANDMARK_PART
 
-    verts, faces, parts, ids, err = [], [], [], {}, {}
+    verts, faces, parts, ids, err, reports = [], [], [], {}, {}, {}
     offset = 0
     for part in PART_NAMES:
         shells = [(b.vertices, b.faces) for b in bones.values() if b.group == part]
-        v, f = _union_cached(part, shells, keep_largest=(part == "cranium"))
-        v = to_frame(v)
+        if part in SEPARATE_SHELLS:
+            # each tooth its own closed shell: a union would weld neighbours at their contacts
+            # into one blob with handles
+            pieces = [solid_surface(to_frame(sv), sf, VOXEL_PITCH[part], CLOSE_VOXELS[part]) for sv, sf in shells]
+            starts = np.cumsum([0] + [len(pv) for pv, _ in pieces])
+            v = np.concatenate([pv for pv, _ in pieces])
+            f = np.concatenate([pf + s0 for (_, pf), s0 in zip(pieces, starts)])
+        else:
+            v, f = _union_cached(part, shells, keep_largest=(part == "cranium"))
+            v, f = solid_surface(to_frame(v), f, VOXEL_PITCH[part], CLOSE_VOXELS[part])
         names = sorted(n for n in landmarks if LANDMARK_PART[n] == part)
         keep = np.zeros(0, np.int64)
         if names:
@@ -219,7 +361,19 @@ def merge_parts(bones: dict[str, Bone], landmarks: dict[str, np.ndarray], to_fra
             err.update(dict(zip(names, d)))
         uniq, first = np.unique(keep, return_index=True)
         order = uniq[np.argsort(first)]                 # unique, in first-seen order
-        v, f = remesh(v, f, EDGE_LENGTH[part] * edge_scale, order)
+        edge = EDGE_LENGTH[part] * edge_scale
+        v, f = remesh(v, f, edge, order)
+        rep = mesh_report(v, f)
+        bad = [k for k, ok in (("degenerate faces", rep["degenerate"] == 0),
+                               ("open edges", rep["boundary_edges"] == 0),
+                               ("non-manifold edges", rep["nonmanifold_edges"] == 0),
+                               ("inconsistent winding", rep["winding_consistent"]),
+                               ("inward orientation", rep["volume_mm3"] > 0),
+                               (f"edges > {MAX_EDGE_RATIO:g}x target", rep["edge_max_mm"] <= MAX_EDGE_RATIO * edge))
+               if not ok]
+        if bad:
+            raise ValueError(f"template part {part}: {', '.join(bad)} after remeshing ({rep})")
+        reports[part] = rep
         pos = {int(k): i for i, k in enumerate(order)}  # feature vertex k -> output index
         for n, k in zip(names, keep):
             ids[n] = offset + pos[int(k)]
@@ -227,7 +381,7 @@ def merge_parts(bones: dict[str, Bone], landmarks: dict[str, np.ndarray], to_fra
         faces.append(f + offset)
         parts.append(np.full(len(v), PART_ID[part], np.uint8))
         offset += len(v)
-    return np.concatenate(verts), np.concatenate(faces), np.concatenate(parts), ids, err
+    return np.concatenate(verts), np.concatenate(faces), np.concatenate(parts), ids, err, reports
 
 
 def head_frame(porion_r: np.ndarray, porion_l: np.ndarray, orbitale_l: np.ndarray):
@@ -303,7 +457,11 @@ def build_template(edge_scale: float = 1.0) -> Template:
     # vertex: highest point of the vault in the head frame.
     cr = to_head(np.concatenate([b.samples() for b in bones.values() if b.group == "cranium"]))
     points["vertex"] = cr[np.argmax(cr[:, 1])]
-    v, f, parts, ids, err = merge_parts(bones, points, to_head, edge_scale)
+    v, f, parts, ids, err, reports = merge_parts(bones, points, to_head, edge_scale)
+    for part, r in reports.items():
+        print(f"template {part}: {r['vertices']} vertices, {r['faces']} faces, euler {r['euler']}, "
+              f"edges median {r['edge_median_mm']:.2f} max {r['edge_max_mm']:.2f} mm, "
+              f"min angle {r['min_angle_deg']:.1f} deg ({r['angles_below_10deg']} faces < 10 deg)")
     # The inserted porion / orbitale vertices sit up to ~2 mm from the rule points (closest outer
     # surface point), so fix the frame again on the template's own vertices: the contract then holds
     # exactly on the template, and every warped skull is put in the frame the same way.
