@@ -584,3 +584,13 @@ def test_python_fuzz_findings_are_scan_errors(tmp_path, name, data, why):
     p.write_bytes(data)
     with pytest.raises(ScanError, match=re.escape(name) + ".*" + why):
         read_mesh(p)
+
+
+def test_python_corrupt_tiff_gives_one_message(bundle, tmp_path):
+    """OpenCV's own log lines for a corrupt file do not stand beside cranio's message."""
+    p = tmp_path / "bad.tiff"
+    p.write_bytes(b"II*\x00\x08\x00\x00\x00\xff\xff")
+    r = subprocess.run([sys.executable, "-m", "cranio", "predict", str(p), "-o", str(tmp_path / "o"), "--bundle",
+                        str(bundle), "-q"], env=_env(), capture_output=True, text=True, timeout=TIMEOUT)
+    assert r.returncode == 4
+    assert r.stderr.splitlines() == [f"cranio predict: {p}: truncated or corrupt image data"], r.stderr

@@ -91,6 +91,16 @@ def _safe_streams() -> None:
             pass
 
 
+def _quiet_opencv() -> None:
+    # OpenCV's own log lines ("[ERROR:0@..] global grfmt_tiff.cpp ...") for a corrupt file would stand
+    # beside our one message naming the file and the problem.
+    try:
+        import cv2
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    except (ImportError, AttributeError):
+        pass
+
+
 def _stdout_gone() -> None:
     """The reader of stdout went away (``| head``): send the rest to /dev/null, quietly."""
     try:
@@ -111,6 +121,7 @@ def _emit(text: str) -> None:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     _safe_streams()
+    _quiet_opencv()
     ap = _parser()
     args = ap.parse_args(argv)  # argparse exits with 2 on usage errors
     try:
