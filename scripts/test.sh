@@ -1,5 +1,11 @@
 #!/usr/bin/env bash
-# The whole test suite (README command 2).
+# The whole test suite (README command 2, run by .ci/run inside its virtual environment).
+# Prints the 25 slowest tests and the wall time: benchmarks/results/test_suite.md records a run.
+# Long fuzzing runs are not part of it: scripts/fuzz_cpp.sh (libFuzzer) and the Python fuzz script.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-python3 -m pytest -q tests "$@"
+start=$(date +%s)
+status=0
+python3 -m pytest -q --durations=25 tests "$@" || status=$?
+echo "test suite: $(( $(date +%s) - start )) s wall (exit $status)"
+exit $status
