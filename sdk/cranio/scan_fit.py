@@ -88,10 +88,6 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1.0, 1.0))))
 
 
-def _sq_norms(x):
-    return np.einsum("ij,ij->i", x, x)
-
-
 class NearestNeighbours:
     """Exact k-nearest-neighbour search over a fixed point set (OpenCV FLANN single k-d tree with
     unlimited checks, which is exact and deterministic); distances recomputed in float64."""

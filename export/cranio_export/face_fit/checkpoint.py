@@ -7,7 +7,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from .closed_form import ClosedFormConfig, ClosedFormFit
 from .face_model_arrays import REQUIRED_KEYS, FaceModelArrays
@@ -50,7 +49,3 @@ def load(folder: str | Path = CHECKPOINT_DIR) -> FaceFitCheckpoint:
     reg = FaceFitRegressor(RegressorConfig(**json.loads(meta["config"])), arrays)
     reg.load_state_dict(state)
     return FaceFitCheckpoint(arrays, tensors.get("normals"), tensors.get("test_identities"), closed, reg.eval())
-
-
-def as_torch(x) -> torch.Tensor:
-    return torch.as_tensor(np.asarray(x, dtype=np.float32))

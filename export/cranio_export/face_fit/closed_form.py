@@ -13,7 +13,7 @@ Everything is tensor algebra with a fixed iteration count, so the module exports
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -88,9 +88,6 @@ class ClosedFormFit(nn.Module):
             aw = float(self.axis_weights.double().mean())
             a = aw * jac.T @ jac + torch.diag(self.prior_precision.double())
             return torch.linalg.inv(a)
-
-    def config_dict(self) -> dict:
-        return asdict(self.cfg)
 
     # --- steps ---
     @staticmethod
@@ -183,7 +180,6 @@ class ClosedFormFit(nn.Module):
         qtr = (q.transpose(1, 2) @ r[..., None])[..., 0]                      # [N,7]
         b_perp = b - q @ qtb
         r_perp = r - (q @ qtr[..., None])[..., 0]
-        nd = b.shape[-1]
         a = b_perp.transpose(1, 2) @ b_perp + self.prior_matrix
         g = (b_perp.transpose(1, 2) @ r_perp[..., None])[..., 0] \
             - self.prior_precision * (theta - self.prior_mean)
