@@ -215,4 +215,5 @@ def test_api_errors_name_the_problem(page):
     assert e["empty_blob"].startswith("ImageError: image: file is empty")
     assert e["bad_option"].startswith("OptionsError: maxFaces must be an integer >= 1")
     assert e["unknown_option"].startswith("OptionsError: unknown option 'max_faces'")
+    assert e["webgpu"].startswith("CranioError: backend 'webgpu' asked for, but this browser offers no WebGPU adapter")
     assert e["blank_faces"] == 0

@@ -107,6 +107,8 @@ try {
         empty_blob: () => p.predict(new Blob([])),
         bad_option: () => Predictor.fromBundle(window.cranioDemo.bundle, { maxFaces: 0 }),
         unknown_option: () => Predictor.fromBundle(window.cranioDemo.bundle, { max_faces: 2 }),
+        // headless Chromium runs with --disable-gpu: no adapter, so 'webgpu' must say so ('auto' falls back)
+        webgpu: () => Predictor.fromBundle(window.cranioDemo.bundle, { backend: 'webgpu' }),
       };
       const res = {};
       for (const [k, f] of Object.entries(cases)) {
