@@ -81,7 +81,7 @@ def _assert_same_numbers(py_doc, cpp_doc, where):
 def _ply_vertices(data: bytes) -> np.ndarray:
     head, body = data.split(b"end_header\n", 1)
     nv = int(head.split(b"element vertex ")[1].split(b"\n")[0])
-    rec = np.frombuffer(body, dtype=[("xyz", "<f4", (3,)), ("part", "u1")], count=nv)
+    rec = np.frombuffer(body, dtype=[("xyz", "<f4", (3,)), ("normal", "<f4", (3,)), ("part", "u1")], count=nv)
     assert np.isfinite(rec["xyz"]).all() and np.ptp(rec["xyz"]) > 1.0
     return rec["xyz"]
 
@@ -303,7 +303,7 @@ def _ply_vertices_faces(data: bytes):
     head, body = data.split(b"end_header\n", 1)
     nv = int(head.split(b"element vertex ")[1].split(b"\n")[0])
     nf = int(head.split(b"element face ")[1].split(b"\n")[0])
-    rec = np.frombuffer(body, dtype=[("xyz", "<f4", (3,)), ("part", "u1")], count=nv)
+    rec = np.frombuffer(body, dtype=[("xyz", "<f4", (3,)), ("normal", "<f4", (3,)), ("part", "u1")], count=nv)
     faces = np.frombuffer(body, dtype=[("n", "u1"), ("i", "<u4", (3,))], count=nf, offset=rec.nbytes)
     return rec["xyz"], rec["part"], faces
 

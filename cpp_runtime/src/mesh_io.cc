@@ -1,6 +1,6 @@
-// Mesh writers, byte-identical to sdk/cranio/mesh.py (OBJ with one 'o' group per part and %.9g
-// coordinates, binary little-endian PLY with a per-vertex part, binary STL with float32 facet normals,
-// glTF binary with one node per part).
+// Mesh writers, byte-identical to sdk/cranio/mesh.py (OBJ with one 'o' group per part, %.9g
+// coordinates and vertex normals, binary little-endian PLY with per-vertex normals and part, binary STL
+// with float32 facet normals, glTF binary with one node per part and vertex normals).
 #include <algorithm>
 #include <array>
 #include <map>
@@ -51,6 +51,37 @@ std::vector<std::pair<std::string, std::vector<std::size_t>>> Groups(const Mesh&
   return out;
 }
 
+// Area-weighted vertex normals as sdk/cranio/mesh.py _vertex_normals: float64 face normals, summed in
+// numpy's np.add.at order (corner 0 of every face, then 1, then 2), normalised, rounded to float32;
+// a vertex in no triangle gets +z.
+std::vector<float> VertexNormals(const Mesh& m) {
+  const std::size_t nv = m.num_vertices(), nf = m.num_faces();
+  const float* v = m.vertices.data();
+  const uint32_t* f = m.faces ? m.faces->data() : nullptr;
+  std::vector<double> fn(nf * 3);
+  for (std::size_t t = 0; t < nf; ++t) {
+    double a[3], b[3], c[3];
+    for (int i = 0; i < 3; ++i) {
+      a[i] = v[3 * f[3 * t] + i]; b[i] = v[3 * f[3 * t + 1] + i]; c[i] = v[3 * f[3 * t + 2] + i];
+    }
+    const double e1[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]}, e2[3] = {c[0] - a[0], c[1] - a[1], c[2] - a[2]};
+    fn[3 * t] = e1[1] * e2[2] - e1[2] * e2[1];
+    fn[3 * t + 1] = e1[2] * e2[0] - e1[0] * e2[2];
+    fn[3 * t + 2] = e1[0] * e2[1] - e1[1] * e2[0];
+  }
+  std::vector<double> vn(nv * 3, 0.0);
+  for (int k = 0; k < 3; ++k)
+    for (std::size_t t = 0; t < nf; ++t)
+      for (int i = 0; i < 3; ++i) vn[3 * f[3 * t + k] + i] += fn[3 * t + i];
+  std::vector<float> vnorm(nv * 3);
+  for (std::size_t i = 0; i < nv; ++i) {
+    const double* p = &vn[3 * i];
+    const double len = std::sqrt((p[0] * p[0] + p[1] * p[1]) + p[2] * p[2]);
+    for (int c = 0; c < 3; ++c) vnorm[3 * i + c] = float(len > 0 ? p[c] / len : (c == 2 ? 1.0 : 0.0));
+  }
+  return vnorm;
+}
+
 std::string ToObj(const Mesh& m) {
   std::string s = "# cranio skull mesh, millimetres, head frame (+x subject's left, +y up, +z anterior)\n";
   char buf[96];
@@ -59,12 +90,18 @@ std::string ToObj(const Mesh& m) {
                           double(m.vertices[3 * i + 2]));
     s.append(buf, std::size_t(n));
   }
+  const std::vector<float> vn = VertexNormals(m);
+  for (std::size_t i = 0; i < m.num_vertices(); ++i) {
+    int n = std::snprintf(buf, sizeof buf, "vn %.9g %.9g %.9g\n", double(vn[3 * i]), double(vn[3 * i + 1]), double(vn[3 * i + 2]));
+    s.append(buf, std::size_t(n));
+  }
   for (const auto& g : Groups(m)) {
     if (g.second.empty()) continue;  // Python drops empty join results
     s += "o " + g.first + "\n";
     for (std::size_t f : g.second) {
       const uint32_t* t = &(*m.faces)[3 * f];
-      int n = std::snprintf(buf, sizeof buf, "f %lld %lld %lld\n", (long long)t[0] + 1, (long long)t[1] + 1, (long long)t[2] + 1);
+      const long long a = (long long)t[0] + 1, b = (long long)t[1] + 1, c = (long long)t[2] + 1;
+      int n = std::snprintf(buf, sizeof buf, "f %lld//%lld %lld//%lld %lld//%lld\n", a, a, b, b, c, c);
       s.append(buf, std::size_t(n));
     }
   }
@@ -80,13 +117,16 @@ std::string ToPly(const Mesh& m) {
       for (std::size_t i = 0; i < m.part_names->size(); ++i) h += " " + std::to_string(i) + "=" + (*m.part_names)[i];
     h += "\n";
   }
-  h += "element vertex " + std::to_string(m.num_vertices()) + "\nproperty float x\nproperty float y\nproperty float z\n";
+  h += "element vertex " + std::to_string(m.num_vertices()) +
+       "\nproperty float x\nproperty float y\nproperty float z\nproperty float nx\nproperty float ny\nproperty float nz\n";
   if (has_parts) h += "property uchar part\n";
   h += "element face " + std::to_string(m.num_faces()) + "\nproperty list uchar uint vertex_indices\nend_header\n";
   std::string s = h;
-  s.reserve(h.size() + m.num_vertices() * 13 + m.num_faces() * 13);
+  s.reserve(h.size() + m.num_vertices() * 25 + m.num_faces() * 13);
+  const std::vector<float> vn = VertexNormals(m);
   for (std::size_t i = 0; i < m.num_vertices(); ++i) {
     for (int c = 0; c < 3; ++c) PutLE(s, m.vertices[3 * i + c]);
+    for (int c = 0; c < 3; ++c) PutLE(s, vn[3 * i + c]);
     if (has_parts) s.push_back(char((*m.parts)[i]));
   }
   for (std::size_t f = 0; f < m.num_faces(); ++f) {
@@ -125,30 +165,10 @@ std::string ToStl(const Mesh& m) {
 // a root node scaling by 0.001 (glTF's unit is the metre).
 std::string ToGlb(const Mesh& m) {
   using pyjson::Json;
-  const std::size_t nv = m.num_vertices(), nf = m.num_faces();
+  const std::size_t nv = m.num_vertices();
   const float* v = m.vertices.data();
   const uint32_t* f = m.faces->data();
-  std::vector<double> fn(nf * 3);
-  for (std::size_t t = 0; t < nf; ++t) {
-    double a[3], b[3], c[3];
-    for (int i = 0; i < 3; ++i) {
-      a[i] = v[3 * f[3 * t] + i]; b[i] = v[3 * f[3 * t + 1] + i]; c[i] = v[3 * f[3 * t + 2] + i];
-    }
-    const double e1[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]}, e2[3] = {c[0] - a[0], c[1] - a[1], c[2] - a[2]};
-    fn[3 * t] = e1[1] * e2[2] - e1[2] * e2[1];
-    fn[3 * t + 1] = e1[2] * e2[0] - e1[0] * e2[2];
-    fn[3 * t + 2] = e1[0] * e2[1] - e1[1] * e2[0];
-  }
-  std::vector<double> vn(nv * 3, 0.0);
-  for (int k = 0; k < 3; ++k)
-    for (std::size_t t = 0; t < nf; ++t)
-      for (int i = 0; i < 3; ++i) vn[3 * f[3 * t + k] + i] += fn[3 * t + i];
-  std::vector<float> vnorm(nv * 3);
-  for (std::size_t i = 0; i < nv; ++i) {
-    const double* p = &vn[3 * i];
-    const double len = std::sqrt((p[0] * p[0] + p[1] * p[1]) + p[2] * p[2]);
-    for (int c = 0; c < 3; ++c) vnorm[3 * i + c] = float(len > 0 ? p[c] / len : (c == 2 ? 1.0 : 0.0));
-  }
+  const std::vector<float> vnorm = VertexNormals(m);
   static const std::map<std::string, std::array<double, 3>> colours = {
       {"cranium", {0.91, 0.87, 0.78}}, {"mandible", {0.84, 0.78, 0.66}},
       {"upper_teeth", {1.0, 1.0, 0.94}}, {"lower_teeth", {0.97, 0.97, 0.88}}};

@@ -26,7 +26,9 @@ TEST(Mesh, ObjMatchesPythonWriter) {
   EXPECT_EQ(obj,
             "# cranio skull mesh, millimetres, head frame (+x subject's left, +y up, +z anterior)\n"
             "v 0 0 0\nv 1.5 0 0\nv 0 2.25 0\nv 0.100000001 0.200000003 3\n"
-            "o cranium\nf 1 3 2\nf 1 2 4\no mandible\nf 3 4 2\n");
+            "vn 0 -0.825644612 -0.564190507\nvn 0.999444902 0 -0.0333148316\nvn 0.830313444 0.553542256 -0.0645799339\n"
+            "vn 0.906183124 0 0.422885478\n"
+            "o cranium\nf 1//1 3//3 2//2\nf 1//1 2//2 4//4\no mandible\nf 3//3 4//4 2//2\n");
 }
 
 TEST(Mesh, PlyAndStlLayout) {
@@ -35,15 +37,16 @@ TEST(Mesh, PlyAndStlLayout) {
   const std::string head =
       "ply\nformat binary_little_endian 1.0\ncomment cranio skull mesh, millimetres, head frame\n"
       "comment part labels: 0=cranium 1=mandible\nelement vertex 4\nproperty float x\nproperty float y\n"
-      "property float z\nproperty uchar part\nelement face 3\nproperty list uchar uint vertex_indices\nend_header\n";
+      "property float z\nproperty float nx\nproperty float ny\nproperty float nz\nproperty uchar part\n"
+      "element face 3\nproperty list uchar uint vertex_indices\nend_header\n";
   ASSERT_EQ(ply.substr(0, head.size()), head);
-  EXPECT_EQ(ply.size(), head.size() + 4 * 13 + 3 * 13);
+  EXPECT_EQ(ply.size(), head.size() + 4 * 25 + 3 * 13);  // x y z nx ny nz part; n i0 i1 i2
   float y2;
-  std::memcpy(&y2, ply.data() + head.size() + 2 * 13 + 4, 4);
+  std::memcpy(&y2, ply.data() + head.size() + 2 * 25 + 4, 4);
   EXPECT_EQ(y2, 2.25f);
-  EXPECT_EQ(uint8_t(ply[head.size() + 3 * 13 + 12]), 1);  // part of vertex 3
+  EXPECT_EQ(uint8_t(ply[head.size() + 3 * 25 + 24]), 1);  // part of vertex 3
   // Whole files: SHA-256 of sdk/cranio/mesh.py's output for the same mesh.
-  EXPECT_EQ(cranio::Sha256Hex(ply.data(), ply.size()), "6a26efd7ec532680866f8f21f3b78ae1026c2add1bea4a141d7ddc2cb70b7b61");
+  EXPECT_EQ(cranio::Sha256Hex(ply.data(), ply.size()), "eb4b93c9184c4396047084ec3080ba2e5b54bca47da5b67c7c14db2d8cdc1624");
   std::string stl = m.ToBytes("stl");
   ASSERT_EQ(stl.size(), 84u + 3 * 50);
   EXPECT_EQ(stl.substr(0, 42), "cranio skull mesh, millimetres, head frame");

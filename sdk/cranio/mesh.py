@@ -1,8 +1,10 @@
 """Triangle meshes: the predicted skull (with part labels) and scan input.
 
-Writers: Wavefront .obj (one ``o`` group per part), binary little-endian .ply (with a per-vertex
-``part`` property), binary .stl, and glTF 2.0 binary .glb (one node per part; positions stay in mm in
-the buffer, the root node scales by 0.001 because glTF's unit is the metre). Readers: .obj, .ply
+Writers: Wavefront .obj (one ``o`` group per part, ``vn`` vertex normals), binary little-endian .ply
+(per-vertex normals ``nx ny nz`` and ``part``), binary .stl, and glTF 2.0 binary .glb (one node per
+part, vertex normals; positions stay in mm in the buffer, the root node scales by 0.001 because glTF's
+unit is the metre). Each part of the skull is a closed, outward-wound surface, so every format's
+normals point out of the bone and ``save_parts`` writes closed meshes. Readers: .obj, .ply
 (ascii / binary) and .stl (ascii / binary) for face scans. numpy only.
 """
 from __future__ import annotations
@@ -129,10 +131,13 @@ def to_obj(mesh: Mesh) -> bytes:
     lines = ["# cranio skull mesh, millimetres, head frame (+x subject's left, +y up, +z anterior)"]
     # %.9g round-trips float32 exactly
     lines.append("\n".join("v %.9g %.9g %.9g" % tuple(v) for v in mesh.vertices.tolist()))
+    # one outward vertex normal per vertex, same index as its vertex (viewers shade smoothly)
+    lines.append("\n".join("vn %.9g %.9g %.9g" % tuple(n)
+                           for n in _vertex_normals(mesh.vertices, mesh.faces).tolist()))
     f1 = mesh.faces.astype(np.int64) + 1
     for name, sel in _groups(mesh):
         lines.append(f"o {name}")
-        lines.append("\n".join("f %d %d %d" % tuple(f) for f in f1[sel].tolist()))
+        lines.append("\n".join("f %d//%d %d//%d %d//%d" % (a, a, b, b, c, c) for a, b, c in f1[sel].tolist()))
     return ("\n".join(x for x in lines if x) + "\n").encode("ascii")
 
 
@@ -141,13 +146,15 @@ def to_ply(mesh: Mesh) -> bytes:
     head = ["ply", "format binary_little_endian 1.0", "comment cranio skull mesh, millimetres, head frame"]
     if has_parts:
         head.append("comment part labels: " + " ".join(f"{i}={n}" for i, n in enumerate(mesh.part_names)))
-    head += [f"element vertex {len(mesh.vertices)}", "property float x", "property float y", "property float z"]
+    head += [f"element vertex {len(mesh.vertices)}", "property float x", "property float y", "property float z",
+             "property float nx", "property float ny", "property float nz"]
     if has_parts:
         head.append("property uchar part")
     head += [f"element face {len(mesh.faces)}", "property list uchar uint vertex_indices", "end_header"]
-    vdt = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")] + ([("part", "u1")] if has_parts else [])
+    vdt = [(c, "<f4") for c in ("x", "y", "z", "nx", "ny", "nz")] + ([("part", "u1")] if has_parts else [])
     v = np.empty(len(mesh.vertices), dtype=vdt)
     v["x"], v["y"], v["z"] = mesh.vertices.T
+    v["nx"], v["ny"], v["nz"] = _vertex_normals(mesh.vertices, mesh.faces).T
     if has_parts:
         v["part"] = mesh.parts
     f = np.empty(len(mesh.faces), dtype=[("n", "u1"), ("i", "<u4", (3,))])
@@ -227,6 +234,8 @@ def to_glb(mesh: Mesh) -> bytes:
 
 
 def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals (float64 sums in face order, then float32); the skull's faces are
+    wound outward, so these point out of the bone. A vertex in no triangle gets +z."""
     tri = v[f.astype(np.int64)].astype(np.float64)
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # area-weighted
     vn = np.zeros((len(v), 3))
