@@ -4,8 +4,9 @@ times beside Python's, in Debian's headless Chromium (the harness of tests/test_
 
     python benchmarks/bench_web.py [--runs 20] [--out benchmarks/results/web_runtime.md] [--pictures docs/renders]
 
---pictures writes the demo's overlay and 3D view of the first fixture photo (web_overlay.png,
-web_viewer.png) for the README.
+--pictures writes, for the first fixture photo, the demo's overlay and 3D view (web_overlay.png,
+web_viewer.png) and the Python runtime's overlay and standard views (overlay.png, skull_front.png,
+skull_side.png; the C++ CLI draws the same pixels) for the README.
 
 Needs what the test needs: /usr/bin/chromium and sdk/web/node_modules (scripts/install_web_deps.sh).
 """
@@ -60,6 +61,16 @@ def main() -> None:
     t = time.perf_counter()
     predictor = cranio.Predictor.from_bundle()
     py_load_ms = (time.perf_counter() - t) * 1e3
+    if args.pictures:
+        import cv2
+        from cranio.overlay import render_overlay, render_view
+        rgb = load_image(photos[0])
+        faces = predictor.predict(rgb)
+        pics = {"overlay.png": render_overlay(rgb, faces)}
+        if faces:
+            pics.update({f"skull_{v}.png": render_view(faces[0].skull, v, 512) for v in ("front", "side")})
+        for fname, img in pics.items():
+            cv2.imwrite(str(Path(args.pictures) / fname), img[:, :, ::-1])
     rows, timing_rows = [], []
     for run in res["runs"]:
         name = Path(run["photo"]).name

@@ -1,10 +1,13 @@
-// Port of sdk/cranio/overlay.py render_overlay. Every number that reaches an OpenCV call is computed in
-// numpy's dtype and order (float32 where numpy works in float32, double where it widens), so the two
-// runtimes hand OpenCV the same integer coordinates and colours.
+// Port of sdk/cranio/overlay.py render_overlay and render_view. Every number that reaches an OpenCV call is
+// computed in numpy's dtype and order (float32 where numpy works in float32, double where it widens), so the
+// two runtimes hand OpenCV the same integer coordinates and colours; the z-buffer, shading and blending of
+// the filled skull are the same float64 operations in the same order and the same integer arithmetic as
+// overlay.py (compiled with -ffp-contract=off: no fused multiply-adds), so the pixels are equal.
 #include "overlay.h"
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <map>
 #include <numeric>
 #include <stdexcept>
@@ -49,7 +52,169 @@ const std::map<std::string, std::array<double, 3>>& PartColours() {
   return c;
 }
 
+// overlay.py _LIGHT (towards the light, camera frame), _AMBIENT, _DIFFUSE, _OUTLINE (RGB)
+constexpr double kLight[3] = {-0.3, -0.45, -1.0};
+constexpr double kAmbient = 0.3, kDiffuse = 0.7;
+constexpr uint8_t kOutline[3] = {40, 50, 60};
+
+// overlay.py _shaded_colours: RGB per triangle, its part's colour times ambient + diffuse * |cos| to the light.
+std::vector<std::array<uint8_t, 3>> ShadedColours(const std::vector<float>& p, const std::vector<uint32_t>& tri,
+                                                  const std::vector<uint8_t>& parts,
+                                                  const std::vector<std::string>& names) {
+  const std::size_t F = tri.size() / 3;
+  int max_label = 0;
+  for (std::size_t f = 0; f < F; ++f) max_label = std::max(max_label, int(parts[tri[3 * f]]));
+  std::vector<std::array<double, 3>> table(std::max<std::size_t>(names.size(), std::size_t(max_label) + 1));
+  for (std::size_t l = 0; l < table.size(); ++l) {
+    auto it = PartColours().find(l < names.size() ? names[l] : "");
+    table[l] = it != PartColours().end() ? it->second : std::array<double, 3>{0.9, 0.9, 0.9};
+  }
+  const double ln = std::sqrt((kLight[0] * kLight[0] + kLight[1] * kLight[1]) + kLight[2] * kLight[2]);
+  const double l0 = kLight[0] / ln, l1 = kLight[1] / ln, l2 = kLight[2] / ln;
+  std::vector<std::array<uint8_t, 3>> out(F);
+  for (std::size_t f = 0; f < F; ++f) {
+    const float* a = &p[std::size_t(tri[3 * f]) * 3];
+    const float* b = &p[std::size_t(tri[3 * f + 1]) * 3];
+    const float* c = &p[std::size_t(tri[3 * f + 2]) * 3];
+    const double e1[3] = {double(b[0]) - double(a[0]), double(b[1]) - double(a[1]), double(b[2]) - double(a[2])};
+    const double e2[3] = {double(c[0]) - double(a[0]), double(c[1]) - double(a[1]), double(c[2]) - double(a[2])};
+    const double n0 = e1[1] * e2[2] - e1[2] * e2[1], n1 = e1[2] * e2[0] - e1[0] * e2[2],
+                 n2 = e1[0] * e2[1] - e1[1] * e2[0];
+    const double nl = (n0 * l0 + n1 * l1) + n2 * l2;
+    const double nn = std::sqrt((n0 * n0 + n1 * n1) + n2 * n2);
+    const double cosine = nn > 0.0 ? std::fabs(nl) / nn : 0.0;  // both sides lit: independent of the winding
+    const double shade = kAmbient + kDiffuse * cosine;
+    const auto& col = table[parts[tri[3 * f]]];
+    for (int k = 0; k < 3; ++k) {
+      const double v = std::floor(col[k] * shade * 255.0 + 0.5);
+      out[f][k] = uint8_t(std::min(255.0, std::max(0.0, v)));
+    }
+  }
+  return out;
+}
+
+// overlay.py _draw_skull on a BGR image: z-buffer, shaded colours blended at alpha, silhouette line.
+void DrawSkull(cv::Mat& bgr, const std::vector<float>& p, const cranio::Mesh& mesh, double alpha, int thick) {
+  const int h = bgr.rows, w = bgr.cols;
+  const std::vector<int32_t> ids = Rasterize(p, *mesh.faces, h, w);
+  std::vector<uint8_t> mask(ids.size());
+  bool any = false;
+  for (std::size_t i = 0; i < ids.size(); ++i) any |= (mask[i] = ids[i] >= 0) != 0;
+  if (!any) return;
+  const std::vector<std::string> names = mesh.part_names ? *mesh.part_names : std::vector<std::string>{};
+  const auto colours = ShadedColours(p, *mesh.faces, *mesh.parts, names);
+  const int a = int(std::nearbyint(alpha * 255));  // Python round(): half to even
+  for (int y = 0; y < h; ++y) {
+    uint8_t* row = bgr.ptr<uint8_t>(y);
+    for (int x = 0; x < w; ++x) {
+      const int32_t id = ids[std::size_t(y) * w + x];
+      if (id < 0) continue;
+      const auto& c = colours[std::size_t(id)];
+      for (int k = 0; k < 3; ++k) {  // BGR pixel, RGB colour
+        const int photo = row[3 * x + 2 - k];
+        row[3 * x + 2 - k] = uint8_t((a * int(c[k]) + (255 - a) * photo + 127) / 255);
+      }
+    }
+  }
+  // overlay.py _outline: mask pixels within `thick` 4-neighbour steps of the outside (the border is outside)
+  std::vector<uint8_t> inner = mask, next(mask.size());
+  for (int it = 0; it < thick; ++it) {
+    for (int y = 0; y < h; ++y)
+      for (int x = 0; x < w; ++x) {
+        const std::size_t i = std::size_t(y) * w + x;
+        next[i] = inner[i] && y > 0 && inner[i - w] && y + 1 < h && inner[i + w] && x > 0 && inner[i - 1] &&
+                  x + 1 < w && inner[i + 1];
+      }
+    inner.swap(next);
+  }
+  for (int y = 0; y < h; ++y) {
+    uint8_t* row = bgr.ptr<uint8_t>(y);
+    for (int x = 0; x < w; ++x) {
+      const std::size_t i = std::size_t(y) * w + x;
+      if (mask[i] && !inner[i])
+        for (int k = 0; k < 3; ++k) row[3 * x + 2 - k] = kOutline[k];
+    }
+  }
+}
+
 }  // namespace
+
+std::vector<int32_t> Rasterize(const std::vector<float>& points, const std::vector<uint32_t>& tri, int height,
+                               int width) {
+  std::vector<int32_t> ids(std::size_t(height) * std::size_t(width), -1);
+  std::vector<double> zbuf(ids.size(), std::numeric_limits<double>::infinity());
+  const std::size_t F = tri.size() / 3;
+  for (std::size_t f = 0; f < F; ++f) {
+    double v[3][3];
+    bool finite = true;
+    for (int k = 0; k < 3; ++k)
+      for (int d = 0; d < 3; ++d) {
+        v[k][d] = double(points[std::size_t(tri[3 * f + k]) * 3 + d]);
+        finite &= std::isfinite(v[k][d]);
+      }
+    const double ax = v[0][0], ay = v[0][1], az = v[0][2], bx = v[1][0], by = v[1][1], bz = v[1][2];
+    const double cx = v[2][0], cy = v[2][1], cz = v[2][2];
+    const double area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax);
+    if (!finite || area == 0.0) continue;
+    const double x0 = std::max(std::ceil(std::min(std::min(ax, bx), cx) - 0.5), 0.0);
+    const double x1 = std::min(std::floor(std::max(std::max(ax, bx), cx) - 0.5), double(width - 1));
+    const double y0 = std::max(std::ceil(std::min(std::min(ay, by), cy) - 0.5), 0.0);
+    const double y1 = std::min(std::floor(std::max(std::max(ay, by), cy) - 0.5), double(height - 1));
+    if (!(x0 <= x1 && y0 <= y1)) continue;
+    for (int y = int(y0); y <= int(y1); ++y) {
+      const double py = double(y) + 0.5;
+      for (int x = int(x0); x <= int(x1); ++x) {
+        const double px = double(x) + 0.5;
+        const double w0 = ((cx - bx) * (py - by) - (cy - by) * (px - bx)) / area;
+        const double w1 = ((ax - cx) * (py - cy) - (ay - cy) * (px - cx)) / area;
+        const double w2 = ((bx - ax) * (py - ay) - (by - ay) * (px - ax)) / area;
+        if (!(w0 >= 0.0 && w1 >= 0.0 && w2 >= 0.0)) continue;
+        const double z = (w0 * az + w1 * bz) + w2 * cz;
+        const std::size_t i = std::size_t(y) * std::size_t(width) + std::size_t(x);
+        if (z < zbuf[i]) {  // strict: on equal depth the lower triangle index stays (overlay.py's lexsort)
+          zbuf[i] = z;
+          ids[i] = int32_t(f);
+        }
+      }
+    }
+  }
+  return ids;
+}
+
+std::vector<uint8_t> RenderView(const cranio::Mesh& mesh, const std::string& view, int size) {
+  if (view != "front" && view != "side") throw std::invalid_argument("view must be front or side, got " + view);
+  if (size < 16 || size > 8192) throw std::invalid_argument("view size must be in [16, 8192]");
+  cv::Mat img(size, size, CV_8UC3, cv::Scalar(255, 255, 255));
+  const std::vector<float>& v = mesh.vertices;
+  const std::size_t V = v.size() / 3;
+  if (V > 0 && mesh.faces && mesh.parts) {
+    std::vector<double> u(V), vv(V), z(V);
+    for (std::size_t i = 0; i < V; ++i) {  // head frame -> image u right, v down, depth away from the viewer
+      const double x = v[3 * i], y = v[3 * i + 1], zz = v[3 * i + 2];
+      if (view == "front") {
+        u[i] = x, vv[i] = -y, z[i] = -zz;
+      } else {
+        u[i] = -zz, vv[i] = -y, z[i] = -x;
+      }
+    }
+    const auto [umin, umax] = std::minmax_element(u.begin(), u.end());
+    const auto [vmin, vmax] = std::minmax_element(vv.begin(), vv.end());
+    const double extent = std::max(*umax - *umin, *vmax - *vmin);
+    const double scale = extent > 0 ? (0.9 * size) / extent : 1.0;
+    const double half = 0.5 * size, uc = 0.5 * (*umin + *umax), vc = 0.5 * (*vmin + *vmax);
+    std::vector<float> pts(3 * V);
+    for (std::size_t i = 0; i < V; ++i) {
+      pts[3 * i] = float((u[i] - uc) * scale + half);
+      pts[3 * i + 1] = float((vv[i] - vc) * scale + half);
+      pts[3 * i + 2] = float(z[i] * scale);
+    }
+    const int thick = std::max(1, int(std::nearbyint(double(size) / 800.0)));
+    DrawSkull(img, pts, mesh, 1.0, thick);
+  }
+  cv::Mat rgb;
+  cv::cvtColor(img, rgb, cv::COLOR_BGR2RGB);
+  return std::vector<uint8_t>(rgb.data, rgb.data + std::size_t(size) * std::size_t(size) * 3);
+}
 
 std::vector<float> SkullInImage(const cranio::Face& face) {
   double R[3][3];
@@ -78,51 +243,10 @@ std::vector<uint8_t> RenderOverlay(const uint8_t* rgb, int width, int height, co
     const std::vector<float> p = SkullInImage(face);
     const std::vector<uint32_t>& tri = *face.skull.faces;
     const std::size_t F = tri.size() / 3;
-    const std::vector<uint8_t>& parts = *face.skull.parts;
-    const std::vector<std::string> names = face.skull.part_names ? *face.skull.part_names : std::vector<std::string>{};
-    cv::Mat layer = out.clone();
-    std::vector<std::vector<cv::Point>> tri_xy;  // fill mode: per triangle
-    cv::Mat mask;                                  // fill mode: the skull's silhouette
     if (mode == OverlayMode::kFill) {
-      std::vector<float> key(F), shade(F);
-      std::vector<int> labels(F);
-      int max_label = 0;
-      tri_xy.assign(F, std::vector<cv::Point>(3));
-      mask = cv::Mat::zeros(h, w, CV_8UC1);
-      for (std::size_t f = 0; f < F; ++f) {
-        const float* a = &p[std::size_t(tri[3 * f]) * 3];
-        const float* b = &p[std::size_t(tri[3 * f + 1]) * 3];
-        const float* c = &p[std::size_t(tri[3 * f + 2]) * 3];
-        key[f] = -(((a[2] + b[2]) + c[2]) / 3.0f);  // -pts[:, :, 2].mean(axis=1), float32
-        const float e1[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]};
-        const float e2[3] = {c[0] - a[0], c[1] - a[1], c[2] - a[2]};
-        const float n0 = e1[1] * e2[2] - e1[2] * e2[1], n1 = e1[2] * e2[0] - e1[0] * e2[2],
-                    n2 = e1[0] * e2[1] - e1[1] * e2[0];  // np.cross, float32
-        const float norm = std::sqrt((n0 * n0 + n1 * n1) + n2 * n2);
-        float s = std::fabs(n2) / std::max(norm, 1e-9f);
-        shade[f] = 0.2f + 0.8f * std::pow(s, 1.5f);  // headlight; the power darkens grazing faces
-        const float* v3[3] = {a, b, c};
-        for (int k = 0; k < 3; ++k) tri_xy[f][k] = cv::Point(RoundToInt32(v3[k][0] * 16.0f), RoundToInt32(v3[k][1] * 16.0f));
-        labels[f] = parts[tri[3 * f]];
-        max_label = std::max(max_label, labels[f]);
-      }
-      std::vector<std::array<double, 3>> colours(std::max<std::size_t>(names.size(), std::size_t(max_label) + 1));
-      for (std::size_t l = 0; l < colours.size(); ++l) {
-        auto it = PartColours().find(l < names.size() ? names[l] : "");
-        colours[l] = it != PartColours().end() ? it->second : std::array<double, 3>{0.9, 0.9, 0.9};
-      }
-      std::vector<std::size_t> order(F);
-      std::iota(order.begin(), order.end(), 0);
-      std::stable_sort(order.begin(), order.end(), [&](std::size_t x, std::size_t y) { return key[x] < key[y]; });  // far first
-      for (std::size_t i : order) {
-        const auto& col = colours[std::size_t(labels[i])];
-        const double sh = shade[i];
-        const double c0 = col[0] * sh * 255.0, c1 = col[1] * sh * 255.0, c2 = col[2] * sh * 255.0;
-        cv::fillConvexPoly(layer, tri_xy[i], cv::Scalar(c2, c1, c0), cv::LINE_AA, 4);
-        // triangle by triangle: one fillPoly over all of them fills even-odd (holes where triangles overlap)
-        cv::fillConvexPoly(mask, tri_xy[i], cv::Scalar(255), cv::LINE_8, 4);
-      }
+      DrawSkull(out, p, face.skull, alpha, thick);
     } else {
+      cv::Mat layer = out.clone();
       std::vector<cv::Point> xy(p.size() / 3);
       for (std::size_t v = 0; v < xy.size(); ++v) xy[v] = cv::Point(RoundToInt32(p[3 * v] * 16.0f), RoundToInt32(p[3 * v + 1] * 16.0f));
       std::vector<std::pair<uint32_t, uint32_t>> edges;  // np.unique(np.sort(edges, axis=1), axis=0)
@@ -138,15 +262,9 @@ std::vector<uint8_t> RenderOverlay(const uint8_t* rgb, int width, int height, co
       polys.reserve(edges.size());
       for (const auto& e : edges) polys.push_back({xy[e.first], xy[e.second]});
       cv::polylines(layer, polys, false, cv::Scalar(220, 230, 240), 1, cv::LINE_AA, 4);
-    }
-    cv::Mat blended;
-    cv::addWeighted(layer, alpha, out, 1.0 - alpha, 0.0, blended);
-    out = blended;
-    if (mode == OverlayMode::kFill) {
-      // a dark silhouette line keeps the skull legible over skin of a similar colour
-      std::vector<std::vector<cv::Point>> contours;
-      cv::findContours(mask, contours, cv::RETR_EXTERNAL, cv::CHAIN_APPROX_NONE);
-      cv::drawContours(out, contours, -1, cv::Scalar(60, 50, 40), thick, cv::LINE_AA);
+      cv::Mat blended;
+      cv::addWeighted(layer, alpha, out, 1.0 - alpha, 0.0, blended);
+      out = blended;
     }
     if (draw_landmarks && !face.landmarks.empty()) {
       for (std::size_t i = 0; i + 2 < face.landmarks.size(); i += 3)

@@ -1,5 +1,6 @@
 // cranio-cli --overlay: the photo with each predicted skull projected through its fitted weak-perspective
-// pose, drawn with OpenCV (core + imgproc) exactly as sdk/cranio/overlay.py render_overlay does.
+// pose, drawn exactly as sdk/cranio/overlay.py render_overlay does (the skull by our own z-buffer, landmarks
+// and boxes with OpenCV core + imgproc).
 // CLI-side only: libcranio does not link OpenCV.
 #pragma once
 
@@ -17,11 +18,21 @@ enum class OverlayMode { kFill, kWireframe };
 // computed in double as Pose.project does (p = scale * R(rotation) @ X + translation), then rounded to float32.
 std::vector<float> SkullInImage(const cranio::Face& face);
 
+// overlay.py rasterize: index of the nearest triangle at each pixel centre, [height*width] (-1: none). points:
+// float32 [V*3] (u, v px, depth; smaller = nearer); a sequential z-buffer with a strict < test.
+std::vector<int32_t> Rasterize(const std::vector<float>& points, const std::vector<uint32_t>& tri, int height,
+                               int width);
+
 // rgb: tightly packed [height, width, 3] RGB8. Returns a new image of the same size with the skulls drawn
-// (fill: painter's-order shaded triangles blended at `alpha` plus a dark silhouette line; wireframe: edges),
-// landmark dots and detection boxes, as render_overlay(image, faces, mode, alpha, draw_landmarks, draw_boxes).
+// (fill: z-buffered, flat Lambert-shaded, part-tinted skull blended at `alpha`, with a dark silhouette line;
+// wireframe: edges), landmark dots and detection boxes, as render_overlay(image, faces, mode, alpha,
+// draw_landmarks, draw_boxes).
 std::vector<uint8_t> RenderOverlay(const uint8_t* rgb, int width, int height, const std::vector<cranio::Face>& faces,
                                    OverlayMode mode, double alpha = 0.65, bool draw_landmarks = true,
                                    bool draw_boxes = true);
+
+// overlay.py render_view: the skull alone, orthographic, view "front" or "side" (the subject's left), filling
+// 90 % of a size x size RGB8 image (white background), shaded and outlined as the overlay, opaque.
+std::vector<uint8_t> RenderView(const cranio::Mesh& mesh, const std::string& view, int size = 512);
 
 }  // namespace cranio_cli

@@ -1,8 +1,13 @@
 """Overlay: the photo with each predicted skull projected through its fitted weak-perspective pose.
 
-Filled mode paints triangles far-to-near (painter's algorithm on the projected depth; MediaPipe z is
-smaller nearer the camera) with Lambert-like shading from the projected normal, then blends the skull
-layer over the photo. Wireframe mode draws the triangle edges. Landmarks can be drawn as dots.
+Filled mode (the default) is a z-buffer at the pixel centres (the nearest triangle wins; MediaPipe z is
+smaller nearer the camera; on equal depth the lower triangle index), each triangle Lambert-shaded flat
+by a light from above-left of the camera and tinted by its part, blended semi-transparently over the
+photo, with a dark silhouette line. Wireframe mode draws the triangle edges. Landmarks can be drawn as
+dots. :func:`render_view` draws the skull alone from a standard view (front, side).
+
+The C++ CLI (cpp_runtime/tools/overlay.cc) makes the same float64 operations in the same order and the
+same integer blending, so the two runtimes' pictures are equal pixel for pixel.
 """
 from __future__ import annotations
 
@@ -14,7 +19,149 @@ import cv2
 import numpy as np
 
 from .face import Face
-from .mesh import PART_COLOURS
+from .mesh import PART_COLOURS, Mesh
+
+#: light direction (towards the light) in the camera frame: above-left of the camera (u right, v down, z away)
+_LIGHT = (-0.3, -0.45, -1.0)
+_AMBIENT, _DIFFUSE = 0.3, 0.7
+#: silhouette line colour (RGB)
+_OUTLINE = (40, 50, 60)
+VIEWS = ("front", "side")
+
+
+def rasterize(points: np.ndarray, tri: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Index of the nearest triangle at each pixel centre, int32 [height, width] (-1: none).
+
+    ``points``: float32 [V, 3] (u, v px, z depth, smaller = nearer); ``tri``: [F, 3] vertex indices.
+    A pixel (x, y) is covered when its centre (x + 0.5, y + 0.5) has all three barycentric weights
+    >= 0; of the covering triangles the one with the smallest interpolated depth wins, the lower index
+    on a tie -- what a sequential z-buffer with a strict ``<`` test gives (overlay.cc does that).
+    """
+    p = np.asarray(points, np.float32).astype(np.float64)
+    t = np.asarray(tri, np.int64).reshape(-1, 3)
+    ids = np.full(height * width, -1, np.int32)
+    if len(t) == 0 or height == 0 or width == 0:
+        return ids.reshape(height, width)
+    a, b, c = p[t[:, 0]], p[t[:, 1]], p[t[:, 2]]
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    lo = np.minimum(np.minimum(a, b), c)
+    hi = np.maximum(np.maximum(a, b), c)
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(a).all(1) & np.isfinite(b).all(1) & np.isfinite(c).all(1) & (area != 0.0)
+        x0 = np.maximum(np.ceil(lo[:, 0] - 0.5), 0.0)
+        x1 = np.minimum(np.floor(hi[:, 0] - 0.5), float(width - 1))
+        y0 = np.maximum(np.ceil(lo[:, 1] - 0.5), 0.0)
+        y1 = np.minimum(np.floor(hi[:, 1] - 0.5), float(height - 1))
+        ok &= (x0 <= x1) & (y0 <= y1)
+    sel = np.nonzero(ok)[0]
+    if len(sel) == 0:
+        return ids.reshape(height, width)
+    x0i, y0i = x0[sel].astype(np.int64), y0[sel].astype(np.int64)
+    bw, bh = x1[sel].astype(np.int64) - x0i + 1, y1[sel].astype(np.int64) - y0i + 1
+    pix_l, z_l, f_l = [], [], []
+    # triangles grouped by bounding-box size, so each group's pixels are one [n, bh, bw] array
+    keys = bh * (width + 1) + bw
+    order = np.argsort(keys, kind="stable")
+    bounds = np.flatnonzero(np.diff(keys[order])) + 1
+    for grp in np.split(order, bounds):
+        gh, gw = int(bh[grp[0]]), int(bw[grp[0]])
+        f = sel[grp]
+        X = x0i[grp][:, None, None] + np.arange(gw)[None, None, :]
+        Y = y0i[grp][:, None, None] + np.arange(gh)[None, :, None]
+        px, py = X + 0.5, Y + 0.5
+        A, B, C = (v[f][:, :, None, None] for v in (a, b, c))  # [n, 3, 1, 1]
+        ar = area[f][:, None, None]
+        w0 = ((C[:, 0] - B[:, 0]) * (py - B[:, 1]) - (C[:, 1] - B[:, 1]) * (px - B[:, 0])) / ar
+        w1 = ((A[:, 0] - C[:, 0]) * (py - C[:, 1]) - (A[:, 1] - C[:, 1]) * (px - C[:, 0])) / ar
+        w2 = ((B[:, 0] - A[:, 0]) * (py - A[:, 1]) - (B[:, 1] - A[:, 1]) * (px - A[:, 0])) / ar
+        inside = (w0 >= 0.0) & (w1 >= 0.0) & (w2 >= 0.0)
+        z = w0 * A[:, 2] + w1 * B[:, 2] + w2 * C[:, 2]
+        n, yy, xx = np.nonzero(inside)
+        pix_l.append((Y[n, yy, 0] * width + X[n, 0, xx]))
+        z_l.append(z[n, yy, xx])
+        f_l.append(f[n])
+    pix, z, f = np.concatenate(pix_l), np.concatenate(z_l), np.concatenate(f_l)
+    if len(pix) == 0:
+        return ids.reshape(height, width)
+    o = np.lexsort((f, z, pix))  # by pixel, then depth, then triangle index
+    first = np.ones(len(o), bool)
+    first[1:] = pix[o][1:] != pix[o][:-1]
+    ids[pix[o][first]] = f[o][first].astype(np.int32)
+    return ids.reshape(height, width)
+
+
+def _shaded_colours(points: np.ndarray, tri: np.ndarray, labels: np.ndarray, names: Sequence[str]) -> np.ndarray:
+    """uint8 [F, 3] RGB per triangle: its part's colour times ambient + diffuse * |cos| to the light."""
+    p = np.asarray(points, np.float32).astype(np.float64)
+    t = np.asarray(tri, np.int64).reshape(-1, 3)
+    a, b, c = p[t[:, 0]], p[t[:, 1]], p[t[:, 2]]
+    e1, e2 = b - a, c - a
+    n0 = e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]
+    n1 = e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]
+    n2 = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    ln = np.sqrt((_LIGHT[0] * _LIGHT[0] + _LIGHT[1] * _LIGHT[1]) + _LIGHT[2] * _LIGHT[2])
+    l0, l1, l2 = _LIGHT[0] / ln, _LIGHT[1] / ln, _LIGHT[2] / ln
+    nl = (n0 * l0 + n1 * l1) + n2 * l2
+    nn = np.sqrt((n0 * n0 + n1 * n1) + n2 * n2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos = np.where(nn > 0.0, np.abs(nl) / np.where(nn > 0.0, nn, 1.0), 0.0)  # both sides lit: winding-free
+    shade = _AMBIENT + _DIFFUSE * cos
+    table = np.array([PART_COLOURS.get(names[l] if l < len(names) else "", (0.9, 0.9, 0.9))
+                      for l in range(max(len(names), int(labels.max(initial=0)) + 1))], np.float64)
+    col = np.floor(table[labels] * shade[:, None] * 255.0 + 0.5)
+    return np.clip(col, 0, 255).astype(np.uint8)
+
+
+def _outline(mask: np.ndarray, thick: int) -> np.ndarray:
+    """Pixels of ``mask`` within ``thick`` 4-neighbour steps of its outside (the image border counts as outside)."""
+    inner = mask.copy()
+    for _ in range(thick):
+        pad = np.pad(inner, 1, constant_values=False)
+        inner = inner & pad[:-2, 1:-1] & pad[2:, 1:-1] & pad[1:-1, :-2] & pad[1:-1, 2:]
+    return mask & ~inner
+
+
+def _draw_skull(rgb: np.ndarray, points: np.ndarray, mesh: Mesh, alpha: float, thick: int) -> np.ndarray:
+    """The z-buffered, shaded skull blended at ``alpha`` over ``rgb`` (uint8 [H, W, 3], RGB), outlined."""
+    h, w = rgb.shape[:2]
+    ids = rasterize(points, mesh.faces, h, w)
+    mask = ids >= 0
+    if not mask.any():
+        return rgb
+    colours = _shaded_colours(points, mesh.faces, mesh.face_parts().astype(np.int64), mesh.part_names)
+    out = rgb.copy()
+    a = int(round(alpha * 255))
+    layer = colours[ids[mask]].astype(np.int32)
+    out[mask] = ((a * layer + (255 - a) * rgb[mask].astype(np.int32) + 127) // 255).astype(np.uint8)
+    out[_outline(mask, thick)] = _OUTLINE
+    return out
+
+
+def render_view(mesh: Mesh, view: str = "front", size: int = 512, background=(255, 255, 255)) -> np.ndarray:
+    """The skull alone, orthographic, from the front (facing it) or the side (the subject's left), filling
+    90 % of a ``size`` x ``size`` uint8 RGB image; shaded and outlined as in the overlay, opaque."""
+    if view not in VIEWS:
+        raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
+    if isinstance(size, bool) or not isinstance(size, int) or not 16 <= size <= 8192:
+        raise ValueError(f"view size must be an integer in [16, 8192], got {size!r}")
+    v = np.asarray(mesh.vertices, np.float32).astype(np.float64)
+    # head frame: +x subject's left, +y up, +z anterior -> image u right, v down, depth away from the viewer
+    if view == "front":
+        u, vv, z = v[:, 0], -v[:, 1], -v[:, 2]
+    else:
+        u, vv, z = -v[:, 2], -v[:, 1], -v[:, 0]
+    img = np.empty((size, size, 3), np.uint8)
+    img[:] = background
+    if len(v) == 0:
+        return img
+    umin, umax, vmin, vmax = u.min(), u.max(), vv.min(), vv.max()
+    extent = max(umax - umin, vmax - vmin)
+    scale = (0.9 * size) / extent if extent > 0 else 1.0
+    half = 0.5 * size
+    pts = np.stack([(u - 0.5 * (umin + umax)) * scale + half, (vv - 0.5 * (vmin + vmax)) * scale + half,
+                    z * scale], axis=1).astype(np.float32)
+    thick = max(1, int(round(size / 800)))
+    return _draw_skull(img, pts, mesh, 1.0, thick)
 
 
 def render_overlay(image_rgb: np.ndarray, faces: Sequence[Face], mode: str = "fill", alpha: float = 0.65,
@@ -33,37 +180,17 @@ def render_overlay(image_rgb: np.ndarray, faces: Sequence[Face], mode: str = "fi
             continue
         p = face.skull_in_image()
         tri = face.skull.faces.astype(np.int64)
-        labels = face.skull.face_parts()
-        names = face.skull.part_names
-        layer = out.copy()
         if mode == "fill":
-            mask = np.zeros((h, w), np.uint8)   # the skull's silhouette
-            pts = p[tri]  # [F, 3, 3]
-            order = np.argsort(-pts[:, :, 2].mean(axis=1), kind="stable")  # far first
-            e1, e2 = pts[:, 1] - pts[:, 0], pts[:, 2] - pts[:, 0]
-            n = np.cross(e1, e2)
-            shade = np.abs(n[:, 2]) / np.maximum(np.linalg.norm(n, axis=1), 1e-9)
-            shade = 0.2 + 0.8 * shade ** 1.5  # headlight; the power darkens grazing faces so the form reads
-            xy = np.round(pts[:, :, :2] * 16).astype(np.int32)  # 4 fractional bits for sub-pixel accuracy
-            colours = np.array([PART_COLOURS.get(names[l] if l < len(names) else "", (0.9, 0.9, 0.9))
-                                for l in range(max(len(names), int(labels.max(initial=0)) + 1))])
-            for i in order:
-                c = colours[labels[i]] * shade[i] * 255.0
-                cv2.fillConvexPoly(layer, xy[i], (float(c[2]), float(c[1]), float(c[0])), lineType=cv2.LINE_AA, shift=4)
-                # triangle by triangle: one fillPoly over all of them fills even-odd, so overlapping
-                # triangles would cancel and the silhouette get holes (and outlines inside the skull)
-                cv2.fillConvexPoly(mask, xy[i], 255, lineType=cv2.LINE_8, shift=4)
+            # in RGB (the rasteriser's order), back to BGR for OpenCV's landmark and box drawing
+            out = np.ascontiguousarray(_draw_skull(out[:, :, ::-1], p, face.skull, alpha, thick)[:, :, ::-1])
         else:
+            layer = out.copy()
             xy = np.round(p[:, :2] * 16).astype(np.int32)
             edges = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
             edges = np.unique(np.sort(edges, axis=1), axis=0)
             polys = [xy[e] for e in edges]
             cv2.polylines(layer, polys, False, (220, 230, 240), 1, cv2.LINE_AA, shift=4)
-        out = cv2.addWeighted(layer, alpha, out, 1.0 - alpha, 0.0)
-        if mode == "fill":
-            # a dark silhouette line keeps the skull legible over skin of a similar colour
-            contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-            cv2.drawContours(out, contours, -1, (60, 50, 40), thick, cv2.LINE_AA)
+            out = cv2.addWeighted(layer, alpha, out, 1.0 - alpha, 0.0)
         if draw_landmarks and face.landmarks is not None:
             for x, y in np.round(face.landmarks[:, :2] * 4).astype(np.int32):
                 cv2.circle(out, (int(x), int(y)), 4 * thick, (60, 200, 60), -1, cv2.LINE_AA, shift=2)
