@@ -123,7 +123,8 @@ def test_detector_port_matches_litert_on_photos(nets, litert, astronaut, key):
     p.cfg = (SHORT_RANGE if key == "detector" else FULL_RANGE)
     camera = _photo("camera.png")
     x = np.concatenate([p.letterbox_input(im)[0] for im in (astronaut, camera, astronaut[::-1, ::-1])])
-    _assert_parity(nets[key], litert[key], x)
+    # raw short-range outputs reach ~3e3 here: one float32 ulp of accumulation order is 2.4e-4
+    _assert_parity(nets[key], litert[key], x, rel=3e-6)
 
 
 @pytest.mark.parametrize("key", ["detector", "detector_full"])

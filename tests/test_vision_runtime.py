@@ -158,8 +158,8 @@ def test_crop_with_a_bad_roll_is_recropped_from_the_landmarks(bundle):
     err = lambda r: float(np.linalg.norm(r.landmarks[0, :, :2] - good.landmarks[0, :, :2], axis=1).mean()) / iod
     assert fixed.recropped[0] and not kept.recropped[0]
     assert err(fixed) < 0.03 < 0.06 < err(kept), (err(fixed), err(kept))
-    # the end-to-end path on a rolled photo whose detector crop is ~10 degrees off
-    faces = p.predict_rgb(_rolled(40))
+    # the end-to-end path on a rolled photo whose detector crop is > 10 degrees off (35: the detector lags)
+    faces = p.predict_rgb(_rolled(35))
     assert len(faces) == 1 and faces[0].recropped and faces[0].to_dict()["recropped"] is True
 
 
@@ -182,7 +182,7 @@ def test_cpp_makes_the_same_fallback_and_recrop_decisions(bundle_dir, tmp_path):
     build()
     imgs = tmp_path / "in"
     imgs.mkdir()
-    for name, im in (("tiled", _tiled()), ("rolled", _rolled(40)), ("cut", _cut())):
+    for name, im in (("tiled", _tiled()), ("rolled", _rolled(35)), ("cut", _cut())):
         cv2.imwrite(str(imgs / f"{name}.png"), im[:, :, ::-1])
     docs = {}
     for who, run in (("py", run_py), ("cpp", run_cpp)):
@@ -202,3 +202,35 @@ def test_cpp_makes_the_same_fallback_and_recrop_decisions(bundle_dir, tmp_path):
             seen |= {fa["detector"], ("recropped", fa["recropped"]), ("truncated", fa["truncated"])}
     # the images exercised every path
     assert {"detector", "detector_full", ("recropped", True), ("truncated", True)} <= seen
+
+
+# ---------------------------------------------------------------- skull stability
+
+def _perturbed(img: np.ndarray) -> dict:
+    h, w = img.shape[:2]
+    ok, buf = cv2.imencode(".jpg", img[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 50])
+    m = cv2.getRotationMatrix2D((w / 2, h / 2), 15, 1.0)
+    lut = (255.0 * (np.arange(256) / 255.0) ** 0.7).round().astype(np.uint8)
+    dy, dx = h // 20, w // 20
+    return {"jpeg q=50": cv2.imdecode(buf, cv2.IMREAD_COLOR)[:, :, ::-1],
+            "10 % crop": img[dy:h - dy, dx:w - dx],
+            "half size": cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA),
+            "roll 15": cv2.warpAffine(img, m, (w, h), borderMode=cv2.BORDER_REFLECT),
+            "gamma 0.7": lut[img]}
+
+
+def test_skull_hardly_moves_when_the_photo_hardly_changes(bundle):
+    """Issue #11 item 6: JPEG q=50, a 10 % crop, half size, 15 degree roll and gamma 0.7 move the
+    predicted skull by a median <= 0.5 mm vertex RMS (head frame), on both fixture photos."""
+    p = cranio.Predictor.from_bundle(bundle)
+    rms = {}
+    for name in ("astronaut.png", "camera.png"):
+        img = np.ascontiguousarray(cv2.imread(str(PHOTOS / name), cv2.IMREAD_COLOR)[:, :, ::-1])
+        base = p.predict_rgb(img)[0].skull.vertices.astype(np.float64)
+        for what, im in _perturbed(img).items():
+            faces = p.predict_rgb(np.ascontiguousarray(im))
+            assert faces, f"{name} {what}: face lost"
+            d = faces[0].skull.vertices.astype(np.float64) - base
+            rms[f"{name} {what}"] = float(np.sqrt((d * d).sum(1).mean()))
+    assert np.median(list(rms.values())) <= 0.5, rms
+    assert max(rms.values()) <= 2.0, rms

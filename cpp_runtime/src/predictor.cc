@@ -136,7 +136,8 @@ struct RefinedLandmarks {
 };
 
 // Landmarks for the n ROIs, re-cropped from the landmarks where presence < threshold or |roll_offset| > the
-// tolerance; the better of the two results is kept (Predictor.landmarks in sdk/cranio/predictor.py: the
+// tolerance; the re-crop replaces the first result when it is better (higher presence if that was below the
+// threshold, else a presence still at or above it) (Predictor.landmarks in sdk/cranio/predictor.py: the
 // same comparisons on the same graph outputs, in the same batches).
 RefinedLandmarks RefineLandmarks(const Landmarker& landmarker, const PreparedImage& img, const float* rois, int n,
                                  float thr, bool recrop) {
@@ -157,9 +158,7 @@ RefinedLandmarks RefineLandmarks(const Landmarker& landmarker, const PreparedIma
     active.clear();
     for (std::size_t j = 0; j < redo.size(); ++j) {
       const int i = redo[j];
-      const bool better = lm.presence[i] < thr
-                              ? r2.presence[j] > lm.presence[i]
-                              : (r2.presence[j] >= thr && std::fabs(r2.roll_offset[j]) < std::fabs(lm.roll_offset[i]));
+      const bool better = lm.presence[i] < thr ? r2.presence[j] > lm.presence[i] : r2.presence[j] >= thr;
       if (!better) continue;
       std::copy(&r2.landmarks[j * L], &r2.landmarks[j * L] + L, &lm.landmarks[std::size_t(i) * L]);
       lm.presence[i] = r2.presence[j];

@@ -158,9 +158,11 @@ class Predictor:
     def landmarks(self, graph_image: np.ndarray, rois: np.ndarray) -> "_Landmarks":
         """Landmarks for each ROI, re-cropped from the landmarks themselves where the presence is below
         the threshold or the landmarks' eye line is more than RECROP_ROLL_DEGREES off the crop's rotation
-        (a detector keypoint error); of the two results the better one is kept: the higher presence when
-        the first was below the threshold, else the smaller roll error at a presence still above it.
-        Up to MAX_RECROPS rounds, each only for faces the previous round improved. The C++ runtime
+        (a detector keypoint error); the re-crop replaces the first result when it is better: a higher
+        presence when the first was below the threshold, else a presence still above it (the crop from
+        the landmarks is trusted over the detector's, as MediaPipe's tracking does: the landmarker's own
+        roll estimate is not monotone in the true error, 36 deg off reads 12.5, the first re-crop 15.8,
+        the second 4.9). Up to MAX_RECROPS rounds, each only for faces the previous round improved. The C++ runtime
         (predictor.cc RefineLandmarks) makes the same comparisons on the same graph outputs."""
         r = self.landmarker.run(graph_image, rois)
         lm, pres = r.landmarks.copy(), r.presence.copy()
@@ -177,8 +179,7 @@ class Predictor:
                 break
             r2 = self.landmarker.run(graph_image, lroi[active])
             low = pres[active] < thr
-            better = np.where(low, r2.presence > pres[active],
-                              (r2.presence >= thr) & (np.abs(r2.roll_offset) < np.abs(roll[active])))
+            better = np.where(low, r2.presence > pres[active], r2.presence >= thr)
             idx = active[better]
             lm[idx], pres[idx], lroi[idx] = r2.landmarks[better], r2.presence[better], r2.landmark_rois[better]
             roll[idx], inside[idx] = r2.roll_offset[better], r2.in_image[better]

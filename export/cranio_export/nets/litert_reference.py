@@ -5,8 +5,9 @@ calculators, written independently of the torch code (normalised rects, not affi
 ImageToTensor letterbox, TensorsToDetections decoding, WeightedNonMaxSuppression (the loop
 form), DetectionLetterboxRemoval, DetectionsToRects + RectTransformation (ROI), ImageToTensor
 on the rotated rect and LandmarkProjection. Crops are sampled with float bilinear
-interpolation in the contract's pixel-corner convention, so they are the same crops the ONNX
-graphs take (MediaPipe's OpenCV path differs by a half-pixel and 1/32-px fixed-point weights).
+interpolation where MediaPipe's OpenCV path samples (destination pixel index -> source pixel
+index through the rect's matrix, roi.warp_crops), so they are the same crops the ONNX graphs
+take (MediaPipe's cv::warpAffine also rounds the weights to 1/32 px).
 
 Deviation kept on purpose, to match the ONNX NonMaxSuppression semantics: candidates need
 score > threshold (MediaPipe: >=); irrelevant except at exact equality.
@@ -136,7 +137,7 @@ class ReferencePipeline:
         h, w = image.shape[:2]
         s = self.cfg.input_size
         side = max(h, w)
-        pts = _centres(s) / s * side + np.array([(w - side) / 2, (h - side) / 2])
+        pts = (_centres(s) - 0.5) / s * side + np.array([(w - side) / 2, (h - side) / 2]) + 0.5
         x = bilinear_sample(image, pts, "zeros") / np.float32(127.5) - np.float32(1.0)
         pad_x = (side - w) / 2 / side  # MediaPipe letterbox padding (normalised, per side)
         pad_y = (side - h) / 2 / side
@@ -190,7 +191,7 @@ class ReferencePipeline:
 
     def landmark_input(self, image: np.ndarray, rect: Rect) -> np.ndarray:
         h, w = image.shape[:2]
-        pts = self.rect_points(rect, h, w, _centres(LANDMARK_SIZE) / LANDMARK_SIZE)
+        pts = self.rect_points(rect, h, w, (_centres(LANDMARK_SIZE) - 0.5) / LANDMARK_SIZE) + 0.5
         return (bilinear_sample(image, pts, "replicate") / np.float32(255.0))[None].astype(np.float32)
 
     def landmarks(self, image: np.ndarray, rect: Rect) -> tuple[np.ndarray, float]:

@@ -2,9 +2,13 @@
 
 Convention (docs/contract.md): image pixels with the origin at the top-left *corner* of the
 top-left pixel, pixel centres at half-integers. An affine `A` [2,3] maps image px to crop px in
-that convention; sampling a crop evaluates the image at A^-1(u + 0.5, v + 0.5) for crop pixel
-(u, v), which is exactly `grid_sample(..., align_corners=False)` on coordinates normalised by
-the image size. All functions take float32 tensors and avoid ops without an ONNX equivalent
+that convention. Crops are sampled as MediaPipe's ImageToTensor does (cv::warpAffine on pixel
+indices): crop pixel (u, v) evaluates the image at A^-1(u, v) + 0.5, bilinearly, through
+`grid_sample(..., align_corners=False)` on coordinates normalised by the image size. That is a
+shift of 0.5 - A^-1's scale x 0.5 px from the pixel-centre mapping A^-1(u + 0.5, v + 0.5)
+(1.5 px when a 512 px image is letterboxed to 128), and it is what the MediaPipe models saw:
+with it cranio's landmarks agree with mediapipe's own to ~0.2 % of the inter-ocular distance
+(benchmarks/results/vision_real_photos.md), without it by up to ~20 % on small faces. All functions take float32 tensors and avoid ops without an ONNX equivalent
 (no matrix inverse, no atan2).
 """
 from __future__ import annotations
@@ -66,8 +70,10 @@ def warp_crops(img: torch.Tensor, inv_affine: torch.Tensor, size: int, h: torch.
     All N crops are sampled in one GridSample call on the single image (grid [1, N*size, size]),
     so memory does not grow with N x image size (an Expand of the image would copy it N times)."""
     n = inv_affine.shape[0]
-    grid = pixel_centres(size).reshape(1, size * size, 2)
-    p = apply_affine(inv_affine, grid)  # [N, size*size, 2]
+    # MediaPipe's ImageToTensor (cv::warpAffine on pixel indices): crop pixel index (u, v) samples the
+    # image at pixel index A^-1(u, v), i.e. at A^-1(u, v) + 0.5 in the contract's corner convention
+    grid = (pixel_centres(size) - 0.5).reshape(1, size * size, 2)
+    p = apply_affine(inv_affine, grid) + 0.5  # [N, size*size, 2]
     scale = torch.stack([2.0 / w, 2.0 / h])
     g = (p * scale - 1.0).reshape(1, n * size, size, 2)
     out = F.grid_sample(img, g, mode="bilinear", padding_mode=padding_mode, align_corners=False)
