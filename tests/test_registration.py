@@ -88,6 +88,35 @@ def test_nicp_mandible_to_warped_remeshed_mandible():
     assert res.distance.mean() < 0.4 and np.percentile(res.distance, 95) < 1.5
 
 
+def test_register_cleans_a_soup_target_with_random_winding_and_logs_converged_stages():
+    """A CT-like target: STL triangle soup (every corner its own vertex), half the triangles wound the
+    other way, some degenerate slivers. register welds and cleans it, the normal test compares lines
+    (|cos|) so the random winding rejects nothing, and every stage's log says why it stopped."""
+    from cranio_export.registration import clean_target
+
+    m = trimesh.load(MANDIBLE)
+    tv, tf = fast_simplification.simplify(m.vertices.astype(np.float32), m.faces.astype(np.int32),
+                                          target_reduction=0.9)
+    tv = tv.astype(np.float64)
+    target, tfaces, truth, _, _ = make_target(tv, m.vertices, m.faces, amp=2.0, sigma=25.0, seed=5, reduction=0.6)
+    rng = np.random.default_rng(0)
+    flip = rng.random(len(tfaces)) < 0.5
+    tfaces = np.where(flip[:, None], tfaces[:, ::-1], tfaces)
+    tfaces = np.concatenate([tfaces, tfaces[:20, [0, 0, 1]]])            # degenerate triangles
+    soup_v = target[tfaces.reshape(-1)]
+    soup_f = np.arange(len(soup_v)).reshape(-1, 3)
+    cv, cf_ = clean_target(soup_v, soup_f)
+    assert len(cv) == len(np.unique(tfaces)) and len(cf_) == len(tfaces) - 20
+    rig, res = register(tv, tf, soup_v, soup_f)
+    err = np.linalg.norm(res.vertices - truth, axis=1)
+    assert err.mean() < 2.0 and res.distance.mean() < 0.4, (err.mean(), res.distance.mean())
+    assert len(res.iterations) == 8 and all({"alpha", "iterations", "converged", "rms_residual", "fill_nnz"}
+                                            <= set(s) for s in res.iterations)
+    assert sum(s["converged"] for s in res.iterations) >= 6, res.iterations
+    # a signed normal test rejects the flipped triangles' pairs and fails this; far pairs and borders cost ~0.2
+    assert res.iterations[-1]["kept"] > 0.7
+
+
 def test_skull_model_from_meshes_round_trip(tmp_path):
     # small: a decimated canonical face stands in for a skull template (same code path)
     v, f = cf.load_canonical()

@@ -47,7 +47,7 @@ def _check_mesh(v, f, what):
 
 def rigid_icp(source_vertices, target_vertices, target_faces=None, *, source_faces=None,
               init: tuple[np.ndarray, np.ndarray] | None = None, with_scale: bool = False,
-              iterations: int = 60, keep: float = 0.9, tol: float = 1e-6, seed: int = 0,
+              iterations: int = 100, keep: float = 0.9, tol: float = 1e-5, seed: int = 0,
               target_surface: ScanSurface | None = None) -> RigidResult:
     """Align source onto target: minimise trimmed sum |s R x + t - closest_target(x)|^2."""
     src, source_faces = _check_mesh(source_vertices, source_faces, "source")
@@ -65,17 +65,20 @@ def rigid_icp(source_vertices, target_vertices, target_faces=None, *, source_fac
     else:
         rot, t = np.asarray(init[0], np.float64), np.asarray(init[1], np.float64)
         scale = float(init[2]) if len(init) > 2 else 1.0
-    prev = np.inf
+    # Stop when the pose stops moving (largest source point displacement below tol x the source's
+    # RMS radius), not when the error merely changes little: trimmed ICP can creep along a shallow
+    # valley for many steps with a near-constant error, and an error-plateau test stops it there.
+    radius = float(np.sqrt(((src - src.mean(0)) ** 2).sum(1).mean()))
     it = 0
     for it in range(1, iterations + 1):
-        q, d, on_b, _ = surf.closest(scale * src @ rot.T + t)
+        moved = scale * src @ rot.T + t
+        q, d, on_b, _ = surf.closest(moved)
         ok = ~on_b if (~on_b).sum() >= 3 else np.ones(len(d), bool)
         thr = np.quantile(d[ok], keep)
         w = (ok & (d <= thr)).astype(np.float64)
         scale, rot, t = similarity_procrustes(src, q, w, with_scale)
         err = float(np.sqrt((w * d ** 2).sum() / w.sum()))
-        if abs(prev - err) < tol * max(err, 1e-12):
+        if np.abs(scale * src @ rot.T + t - moved).max() < tol * radius:
             break
-        prev = err
     q, d, on_b, _ = surf.closest(scale * src @ rot.T + t)
     return RigidResult(rot, t, float(scale), err, float(d.mean()), it)
