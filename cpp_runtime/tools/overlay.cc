@@ -93,10 +93,33 @@ std::vector<std::array<uint8_t, 3>> ShadedColours(const std::vector<float>& p, c
   return out;
 }
 
-// overlay.py _draw_skull on a BGR image: z-buffer, shaded colours blended at alpha, silhouette line.
+// overlay.py _window: inclusive pixel bounds of the pixel centres inside the finite points' box, clipped to
+// the image; false when empty.
+bool Window(const std::vector<float>& p, int h, int w, int win[4]) {
+  double lo[2] = {std::numeric_limits<double>::infinity(), std::numeric_limits<double>::infinity()};
+  double hi[2] = {-lo[0], -lo[1]};
+  bool any = false;
+  for (std::size_t i = 0; i + 2 < p.size(); i += 3) {
+    const double x = p[i], y = p[i + 1], z = p[i + 2];
+    if (!(std::isfinite(x) && std::isfinite(y) && std::isfinite(z))) continue;
+    any = true;
+    lo[0] = std::min(lo[0], x), hi[0] = std::max(hi[0], x), lo[1] = std::min(lo[1], y), hi[1] = std::max(hi[1], y);
+  }
+  if (!any) return false;
+  const double x0 = std::max(std::ceil(lo[0] - 0.5), 0.0), x1 = std::min(std::floor(hi[0] - 0.5), double(w - 1));
+  const double y0 = std::max(std::ceil(lo[1] - 0.5), 0.0), y1 = std::min(std::floor(hi[1] - 0.5), double(h - 1));
+  if (!(x0 <= x1 && y0 <= y1)) return false;
+  win[0] = int(x0), win[1] = int(y0), win[2] = int(x1), win[3] = int(y1);
+  return true;
+}
+
+// overlay.py _draw_skull on a BGR image: z-buffer, shaded colours blended at alpha, silhouette line. The
+// buffers cover the skull's window only, not the whole photo.
 void DrawSkull(cv::Mat& bgr, const std::vector<float>& p, const cranio::Mesh& mesh, double alpha, int thick) {
-  const int h = bgr.rows, w = bgr.cols;
-  const std::vector<int32_t> ids = Rasterize(p, *mesh.faces, h, w);
+  int win[4];
+  if (!Window(p, bgr.rows, bgr.cols, win)) return;
+  const int h = win[3] - win[1] + 1, w = win[2] - win[0] + 1;
+  const std::vector<int32_t> ids = Rasterize(p, *mesh.faces, bgr.rows, bgr.cols, win);
   std::vector<uint8_t> mask(ids.size());
   bool any = false;
   for (std::size_t i = 0; i < ids.size(); ++i) any |= (mask[i] = ids[i] >= 0) != 0;
@@ -105,7 +128,7 @@ void DrawSkull(cv::Mat& bgr, const std::vector<float>& p, const cranio::Mesh& me
   const auto colours = ShadedColours(p, *mesh.faces, *mesh.parts, names);
   const int a = int(std::nearbyint(alpha * 255));  // Python round(): half to even
   for (int y = 0; y < h; ++y) {
-    uint8_t* row = bgr.ptr<uint8_t>(y);
+    uint8_t* row = bgr.ptr<uint8_t>(y + win[1]) + 3 * win[0];
     for (int x = 0; x < w; ++x) {
       const int32_t id = ids[std::size_t(y) * w + x];
       if (id < 0) continue;
@@ -116,7 +139,8 @@ void DrawSkull(cv::Mat& bgr, const std::vector<float>& p, const cranio::Mesh& me
       }
     }
   }
-  // overlay.py _outline: mask pixels within `thick` 4-neighbour steps of the outside (the border is outside)
+  // overlay.py _outline: mask pixels within `thick` 4-neighbour steps of the outside (the window's border is
+  // outside: the skull covers nothing beyond it)
   std::vector<uint8_t> inner = mask, next(mask.size());
   for (int it = 0; it < thick; ++it) {
     for (int y = 0; y < h; ++y)
@@ -128,7 +152,7 @@ void DrawSkull(cv::Mat& bgr, const std::vector<float>& p, const cranio::Mesh& me
     inner.swap(next);
   }
   for (int y = 0; y < h; ++y) {
-    uint8_t* row = bgr.ptr<uint8_t>(y);
+    uint8_t* row = bgr.ptr<uint8_t>(y + win[1]) + 3 * win[0];
     for (int x = 0; x < w; ++x) {
       const std::size_t i = std::size_t(y) * w + x;
       if (mask[i] && !inner[i])
@@ -140,7 +164,10 @@ void DrawSkull(cv::Mat& bgr, const std::vector<float>& p, const cranio::Mesh& me
 }  // namespace
 
 std::vector<int32_t> Rasterize(const std::vector<float>& points, const std::vector<uint32_t>& tri, int height,
-                               int width) {
+                               int width, const int* window) {
+  const int wx0 = window ? window[0] : 0, wy0 = window ? window[1] : 0;
+  const int wx1 = window ? window[2] : width - 1, wy1 = window ? window[3] : height - 1;
+  width = std::max(0, wx1 - wx0 + 1), height = std::max(0, wy1 - wy0 + 1);  // from here on: the window's size
   std::vector<int32_t> ids(std::size_t(height) * std::size_t(width), -1);
   std::vector<double> zbuf(ids.size(), std::numeric_limits<double>::infinity());
   const std::size_t F = tri.size() / 3;
@@ -156,10 +183,10 @@ std::vector<int32_t> Rasterize(const std::vector<float>& points, const std::vect
     const double cx = v[2][0], cy = v[2][1], cz = v[2][2];
     const double area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax);
     if (!finite || area == 0.0) continue;
-    const double x0 = std::max(std::ceil(std::min(std::min(ax, bx), cx) - 0.5), 0.0);
-    const double x1 = std::min(std::floor(std::max(std::max(ax, bx), cx) - 0.5), double(width - 1));
-    const double y0 = std::max(std::ceil(std::min(std::min(ay, by), cy) - 0.5), 0.0);
-    const double y1 = std::min(std::floor(std::max(std::max(ay, by), cy) - 0.5), double(height - 1));
+    const double x0 = std::max(std::ceil(std::min(std::min(ax, bx), cx) - 0.5), double(wx0));
+    const double x1 = std::min(std::floor(std::max(std::max(ax, bx), cx) - 0.5), double(wx1));
+    const double y0 = std::max(std::ceil(std::min(std::min(ay, by), cy) - 0.5), double(wy0));
+    const double y1 = std::min(std::floor(std::max(std::max(ay, by), cy) - 0.5), double(wy1));
     if (!(x0 <= x1 && y0 <= y1)) continue;
     for (int y = int(y0); y <= int(y1); ++y) {
       const double py = double(y) + 0.5;
@@ -170,7 +197,7 @@ std::vector<int32_t> Rasterize(const std::vector<float>& points, const std::vect
         const double w2 = ((bx - ax) * (py - ay) - (by - ay) * (px - ax)) / area;
         if (!(w0 >= 0.0 && w1 >= 0.0 && w2 >= 0.0)) continue;
         const double z = (w0 * az + w1 * bz) + w2 * cz;
-        const std::size_t i = std::size_t(y) * std::size_t(width) + std::size_t(x);
+        const std::size_t i = std::size_t(y - wy0) * std::size_t(width) + std::size_t(x - wx0);
         if (z < zbuf[i]) {  // strict: on equal depth the lower triangle index stays (overlay.py's lexsort)
           zbuf[i] = z;
           ids[i] = int32_t(f);

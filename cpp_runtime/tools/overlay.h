@@ -18,10 +18,11 @@ enum class OverlayMode { kFill, kWireframe };
 // computed in double as Pose.project does (p = scale * R(rotation) @ X + translation), then rounded to float32.
 std::vector<float> SkullInImage(const cranio::Face& face);
 
-// overlay.py rasterize: index of the nearest triangle at each pixel centre, [height*width] (-1: none). points:
-// float32 [V*3] (u, v px, depth; smaller = nearer); a sequential z-buffer with a strict < test.
+// overlay.py rasterize: index of the nearest triangle at each pixel centre, [height*width] (-1: none), or of
+// the window {x0, y0, x1, y1} (inclusive) only. points: float32 [V*3] (u, v px, depth; smaller = nearer); a
+// sequential z-buffer with a strict < test.
 std::vector<int32_t> Rasterize(const std::vector<float>& points, const std::vector<uint32_t>& tri, int height,
-                               int width);
+                               int width, const int* window = nullptr);
 
 // rgb: tightly packed [height, width, 3] RGB8. Returns a new image of the same size with the skulls drawn
 // (fill: z-buffered, flat Lambert-shaded, part-tinted skull blended at `alpha`, with a dark silhouette line;

@@ -29,8 +29,9 @@ _OUTLINE = (40, 50, 60)
 VIEWS = ("front", "side")
 
 
-def rasterize(points: np.ndarray, tri: np.ndarray, height: int, width: int) -> np.ndarray:
-    """Index of the nearest triangle at each pixel centre, int32 [height, width] (-1: none).
+def rasterize(points: np.ndarray, tri: np.ndarray, height: int, width: int, window=None) -> np.ndarray:
+    """Index of the nearest triangle at each pixel centre, int32 [height, width] (-1: none); with ``window``
+    = (x0, y0, x1, y1) (inclusive pixel bounds inside the image) only that part, [y1 - y0 + 1, x1 - x0 + 1].
 
     ``points``: float32 [V, 3] (u, v px, z depth, smaller = nearer); ``tri``: [F, 3] vertex indices.
     A pixel (x, y) is covered when its centre (x + 0.5, y + 0.5) has all three barycentric weights
@@ -39,6 +40,8 @@ def rasterize(points: np.ndarray, tri: np.ndarray, height: int, width: int) -> n
     """
     p = np.asarray(points, np.float32).astype(np.float64)
     t = np.asarray(tri, np.int64).reshape(-1, 3)
+    wx0, wy0, wx1, wy1 = window if window is not None else (0, 0, width - 1, height - 1)
+    height, width = max(0, wy1 - wy0 + 1), max(0, wx1 - wx0 + 1)  # from here on: the window's size
     ids = np.full(height * width, -1, np.int32)
     if len(t) == 0 or height == 0 or width == 0:
         return ids.reshape(height, width)
@@ -48,10 +51,10 @@ def rasterize(points: np.ndarray, tri: np.ndarray, height: int, width: int) -> n
     hi = np.maximum(np.maximum(a, b), c)
     with np.errstate(invalid="ignore"):
         ok = np.isfinite(a).all(1) & np.isfinite(b).all(1) & np.isfinite(c).all(1) & (area != 0.0)
-        x0 = np.maximum(np.ceil(lo[:, 0] - 0.5), 0.0)
-        x1 = np.minimum(np.floor(hi[:, 0] - 0.5), float(width - 1))
-        y0 = np.maximum(np.ceil(lo[:, 1] - 0.5), 0.0)
-        y1 = np.minimum(np.floor(hi[:, 1] - 0.5), float(height - 1))
+        x0 = np.maximum(np.ceil(lo[:, 0] - 0.5), float(wx0))
+        x1 = np.minimum(np.floor(hi[:, 0] - 0.5), float(wx1))
+        y0 = np.maximum(np.ceil(lo[:, 1] - 0.5), float(wy0))
+        y1 = np.minimum(np.floor(hi[:, 1] - 0.5), float(wy1))
         ok &= (x0 <= x1) & (y0 <= y1)
     sel = np.nonzero(ok)[0]
     if len(sel) == 0:
@@ -77,7 +80,7 @@ def rasterize(points: np.ndarray, tri: np.ndarray, height: int, width: int) -> n
         inside = (w0 >= 0.0) & (w1 >= 0.0) & (w2 >= 0.0)
         z = w0 * A[:, 2] + w1 * B[:, 2] + w2 * C[:, 2]
         n, yy, xx = np.nonzero(inside)
-        pix_l.append((Y[n, yy, 0] * width + X[n, 0, xx]))
+        pix_l.append((Y[n, yy, 0] - wy0) * width + (X[n, 0, xx] - wx0))
         z_l.append(z[n, yy, xx])
         f_l.append(f[n])
     pix, z, f = np.concatenate(pix_l), np.concatenate(z_l), np.concatenate(f_l)
@@ -124,17 +127,39 @@ def _outline(mask: np.ndarray, thick: int) -> np.ndarray:
 def _draw_skull(rgb: np.ndarray, points: np.ndarray, mesh: Mesh, alpha: float, thick: int) -> np.ndarray:
     """The z-buffered, shaded skull blended at ``alpha`` over ``rgb`` (uint8 [H, W, 3], RGB), outlined."""
     h, w = rgb.shape[:2]
-    ids = rasterize(points, mesh.faces, h, w)
+    window = _window(points, h, w)
+    if window is None:
+        return rgb
+    x0, y0, x1, y1 = window
+    ids = rasterize(points, mesh.faces, h, w, window)
     mask = ids >= 0
     if not mask.any():
         return rgb
     colours = _shaded_colours(points, mesh.faces, mesh.face_parts().astype(np.int64), mesh.part_names)
     out = rgb.copy()
+    sub = out[y0:y1 + 1, x0:x1 + 1]  # a view: buffers stay the size of the skull, not of the photo
     a = int(round(alpha * 255))
     layer = colours[ids[mask]].astype(np.int32)
-    out[mask] = ((a * layer + (255 - a) * rgb[mask].astype(np.int32) + 127) // 255).astype(np.uint8)
-    out[_outline(mask, thick)] = _OUTLINE
+    sub[mask] = ((a * layer + (255 - a) * sub[mask].astype(np.int32) + 127) // 255).astype(np.uint8)
+    # the window holds every pixel the skull can cover, so its border is outside the skull like the image's
+    sub[_outline(mask, thick)] = _OUTLINE
     return out
+
+
+def _window(points: np.ndarray, h: int, w: int):
+    """Inclusive pixel bounds (x0, y0, x1, y1) of the pixel centres inside the finite points' box, clipped
+    to the image, or None when empty."""
+    p = np.asarray(points, np.float32).astype(np.float64)
+    p = p[np.isfinite(p).all(axis=1)]
+    if len(p) == 0:
+        return None
+    x0 = max(np.ceil(p[:, 0].min() - 0.5), 0.0)
+    x1 = min(np.floor(p[:, 0].max() - 0.5), float(w - 1))
+    y0 = max(np.ceil(p[:, 1].min() - 0.5), 0.0)
+    y1 = min(np.floor(p[:, 1].max() - 0.5), float(h - 1))
+    if not (x0 <= x1 and y0 <= y1):
+        return None
+    return int(x0), int(y0), int(x1), int(y1)
 
 
 def render_view(mesh: Mesh, view: str = "front", size: int = 512, background=(255, 255, 255)) -> np.ndarray:
