@@ -47,10 +47,13 @@ def test_scan_gives_skull_in_scan_frame(setup):
     head = pred.skull_decoder.run(coeffs, p["jaw"][None], p["shape"][None])[0].astype(np.float64)
     placed = p["scale"][0] * head @ rotation_matrix(p["rotation"]).T + p["translation"]
     assert np.abs(placed - f.skull.vertices).max() < 1e-2
-    # the fitted placement is near the one the scan was made with (the fixture's face is a smooth
-    # ellipsoid patch, so the rotation is only loosely determined; the real-model test is tighter)
-    assert np.degrees(np.arccos(np.clip((np.trace(rotation_matrix(p["rotation"]).T @ R_TRUE) - 1) / 2, -1, 1))) < 15
-    assert np.linalg.norm(p["translation"] - T_TRUE) < 25
+    # the fitted placement is near the one the scan was made with: the fixture's face is a smooth
+    # ellipsoid cap, so only its forward axis and its apex are determined (roll about the forward
+    # axis is not; the default model's fits are tested to a few degrees in test_scan_fit.py)
+    r_fit = rotation_matrix(p["rotation"])
+    assert np.degrees(np.arccos(np.clip(r_fit[:, 2] @ R_TRUE[:, 2], -1, 1))) < 15
+    apex = np.array([0.0, 20.0, 100.0])
+    assert np.linalg.norm((r_fit @ apex + p["translation"]) - (R_TRUE @ apex + T_TRUE)) < 25
     d = f.to_dict()
     assert d["skull_frame"] == "scan" and "landmarks" not in d and len(d["skull_coeffs"]) == 50
 
@@ -84,3 +87,29 @@ def test_bad_scans(setup, tmp_path):
         pred.predict_scan(object())
     rc = main(["predict", str(tmp_path / "empty.stl"), "-o", str(tmp_path / "o"), "--bundle", str(bundle), "-q"])
     assert rc == 4
+
+
+def test_cli_refuses_scan_without_face(setup, tmp_path, capsys):
+    """A scan with no face in it (a sphere, random points) is exit 3 with the reason, and no skull. On the
+    default bundle: the fixture bundle's face is itself a smooth ellipsoid cap, which a sphere fits."""
+    from pathlib import Path
+    bundle = Path(cranio.__file__).parent / "models" / "default"
+    if not (bundle / "manifest.json").exists():
+        pytest.skip("default bundle not built in this checkout")
+    trimesh = pytest.importorskip("trimesh")
+    s = trimesh.creation.icosphere(3, radius=95.0)
+    path = cranio.Mesh(np.asarray(s.vertices), np.asarray(s.faces)).save(tmp_path / "ball.ply")
+    rng = np.random.default_rng(0)
+    cloud = tmp_path / "cloud.ply"
+    cloud.write_text("ply\nformat ascii 1.0\nelement vertex 3000\nproperty float x\nproperty float y\n"
+                     "property float z\nend_header\n" + "\n".join(" ".join(f"{x:.3f}" for x in p)
+                                                            for p in rng.uniform(-150, 150, (3000, 3))) + "\n")
+    for p in (path, cloud):
+        out = tmp_path / ("out_" + p.stem)
+        capsys.readouterr()
+        assert main(["predict", str(p), "-o", str(out), "--bundle", str(bundle), "-q"]) == 3
+        err = capsys.readouterr().err
+        assert "no face found in scan: " in err, err
+        assert not list(out.glob("*.skull.*"))
+    with pytest.raises(cranio.NoFaceInScan, match="no face found in scan"):
+        cranio.Predictor.from_bundle(str(bundle)).predict_scan(path)

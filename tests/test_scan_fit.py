@@ -1,86 +1,84 @@
-"""Face-model fit to 3D scans (runtime, numpy + OpenCV): remeshed, rigidly placed, noisy scans."""
+"""Face-model fit to 3D scans (runtime, numpy + OpenCV): whole heads and face-only scans built from the
+default bundle's face model (benchmarks/scan_fit_scans.py), remeshed, holed, rigidly placed; non-faces."""
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from cranio.scan_fit import (NearestNeighbours, ScanSurface, closest_point_on_triangles, decode_face,
-                             fit_face_to_scan, rotation_matrix, scan_units_to_mm, rotation_vector, similarity_procrustes)
+from cranio.scan_fit import (NearestNeighbours, NoFaceFound, ScanSurface, closest_point_on_triangles,
+                             fit_face_to_scan, rotation_matrix, scan_units_to_mm, rotation_vector, shape_plausibility,
+                             similarity_procrustes)
 
 trimesh = pytest.importorskip("trimesh")
 fast_simplification = pytest.importorskip("fast_simplification")
 
 
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+
 @pytest.fixture(scope="module")
 def model():
-    from cranio_export.anatomy.face_model_build import build_face_model_arrays
-    from test_face_model_build import HINGE, smooth_faces
-    faces = smooth_faces(300) + np.array([0, -20.0, 60.0])
-    split = np.r_[np.zeros(240), np.ones(30), 2 * np.ones(30)].astype(int)
-    return build_face_model_arrays(faces, split, HINGE)
+    """The default bundle's face model (468 vertices, 53 shape + 8 expression components)."""
+    import cranio
+    bundle = REPO / "sdk" / "cranio" / "models" / "default"
+    if not (bundle / "manifest.json").exists():
+        pytest.skip("default bundle not built in this checkout")
+    return cranio.Predictor.from_bundle(str(bundle))._face_model()
 
 
-def make_scan(model, seed, noise=0.2, reduction=0.7):
-    """Ground-truth face -> subdivided and decimated (another topology) -> random rigid placement."""
-    rng = np.random.default_rng(seed)
-    k, e = int(model["K"]), int(model["E"])
-    shape = rng.normal(size=k)
-    expr = np.zeros(e)
-    expr[rng.choice(e, 2, replace=False)] = rng.uniform(0.2, 0.8, 2)
-    jaw = rng.uniform(0.0, 0.3)
-    v = decode_face(model, shape, expr, jaw)
-    v2, f2 = trimesh.remesh.subdivide_to_size(v, model["faces"], max_edge=2.0)
-    v3, f3 = fast_simplification.simplify(v2.astype(np.float32), f2.astype(np.int32),
-                                          target_reduction=reduction)
-    rot = rotation_matrix(rng.normal(size=3) * 2.0)
-    t = rng.uniform(-300, 300, 3)
-    scan = v3.astype(np.float64) @ rot.T + t + rng.normal(0, noise, v3.shape)
-    return dict(scan=scan, faces=f3, shape=shape, expr=expr, jaw=jaw, rot=rot, t=t, truth=v @ rot.T + t)
+@pytest.fixture(scope="module")
+def scans():
+    import scan_fit_scans
+    return scan_fit_scans
 
 
 def _rot_err_deg(a, b):
     return np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1)))
 
 
-def test_fit_recovers_parameters_from_remeshed_scan(model):
-    for seed in (11, 12):
-        s = make_scan(model, seed)
-        assert len(s["scan"]) > 2000 and len(s["faces"]) != 898        # truly another topology
-        r = fit_face_to_scan(s["scan"], s["faces"], model)
-        err = np.linalg.norm(r["vertices"] - s["truth"], axis=1)
-        assert err.mean() < 0.5 and np.percentile(err, 95) < 1.0, (err.mean(), np.percentile(err, 95))
-        assert _rot_err_deg(r["rotation"], s["rot"]) < 0.5
-        assert abs(r["jaw"][0] - s["jaw"]) < 0.03
-        assert np.abs(r["shape"] - s["shape"]).max() < 0.2
-        assert r["residual_mm"] < 0.4 and r["inlier_fraction"] > 0.9
-        assert r["scale"] == 1.0
-
-
-def test_fit_scan_with_more_than_the_face_and_point_cloud_in_metres(model):
-    s = make_scan(model, 21, noise=0.3)
-    # superset scan (as a CT skin surface is): the face plus the back of a head, as one mesh
-    cap = trimesh.creation.icosphere(3, radius=95.0)
-    cv, cf_ = cap.vertices, cap.faces
-    back = cv[:, 2] < -45                       # well behind the face oval
-    cf_ = cf_[back[cf_].all(1)]
-    head = (cv + [0, 10.0, 0]) @ s["rot"].T + s["t"]
-    verts = np.concatenate([s["scan"], head])
-    faces = np.concatenate([s["faces"], cf_ + len(s["scan"])])
-    # no placement hint: the global search adds normal-aligned anchor starts for big scans
-    r = fit_face_to_scan(verts, faces, model)
+def test_whole_head_low_poly_any_placement(model, scans):
+    """A full head (scalp, neck cut, holes), 2k vertices, random rigid placement: the pose search finds
+    the face (not the face-down pose of issue #12), the MAP fit stays in the prior."""
+    s = scans.make_scan(model, 1, "head", 2000)
+    r = fit_face_to_scan(s["scan"], s["faces"], model)
     err = np.linalg.norm(r["vertices"] - s["truth"], axis=1)
-    assert np.median(err) < 0.3 and np.percentile(err, 95) < 1.0, (np.median(err), np.percentile(err, 95))
-    assert abs(r["jaw"][0] - s["jaw"]) < 0.03
+    assert _rot_err_deg(r["rotation"], s["rot"]) < 4.0
+    assert np.median(err) < 1.5 and np.percentile(err, 95) < 3.0, (np.median(err), np.percentile(err, 95))
+    assert r["plausible"] and r["mahalanobis"] < r["mahalanobis_limit"]
+    assert (np.abs(r["shape"]) < 3.9).all()                       # nothing on the +-4 SD bounds
+    assert r["residual_mm"] < 1.0 and r["inlier_fraction"] > 0.9
+    # deterministic: the same scan gives the same fit
+    r2 = fit_face_to_scan(s["scan"], s["faces"], model)
+    assert np.array_equal(r2["shape"], r["shape"]) and np.array_equal(r2["rotation"], r["rotation"])
     # a rough hint (12 degrees and 15 mm off) skips the search and lands on the same fit
-    hint_r = rotation_matrix([0.12, -0.15, 0.1]) @ s["rot"]
-    r2 = fit_face_to_scan(verts, faces, model, init=(hint_r, s["t"] + [15.0, -10.0, 5.0]))
-    err2 = np.linalg.norm(r2["vertices"] - s["truth"], axis=1)
-    assert np.median(err2) < 0.3 and np.percentile(err2, 95) < 1.0
-    # whole face as a point cloud (no faces) in metres, units detected
-    r = fit_face_to_scan(s["scan"] / 1000.0, None, model, units="auto")
+    r3 = fit_face_to_scan(s["scan"], s["faces"], model,
+                          init=(rotation_matrix([0.12, -0.15, 0.1]) @ s["rot"], s["t"] + [15.0, -10.0, 5.0]))
+    assert np.median(np.linalg.norm(r3["vertices"] - s["truth"], axis=1)) < 1.5
+
+
+def test_face_only_point_cloud_in_metres(model, scans):
+    s = scans.make_scan(model, 3, "face", 8000, units="m")
+    r = fit_face_to_scan(s["scan"], None, model, units="auto")
     assert r["scale"] == pytest.approx(1e-3)
-    err = np.linalg.norm(r["vertices"] * 1000.0 - s["truth"], axis=1)
-    assert np.median(err) < 0.5 and np.percentile(err, 95) < 1.5, (np.median(err), np.percentile(err, 95))
-    assert _rot_err_deg(r["rotation"], s["rot"]) < 1.0
-    assert abs(r["jaw"][0] - s["jaw"]) < 0.05
+    err = np.linalg.norm(r["vertices"] - s["truth"], axis=1) * 1000.0
+    assert np.median(err) < 1.0 and np.percentile(err, 95) < 2.5, (np.median(err), np.percentile(err, 95))
+    assert _rot_err_deg(r["rotation"], s["rot"]) < 3.0
+
+
+def test_non_faces_are_refused(model, scans):
+    for name, (v, f) in scans.non_faces().items():
+        with pytest.raises(NoFaceFound, match="no face found in scan: ") as e:
+            fit_face_to_scan(v, f, model)
+        assert e.value.reason, name
+
+
+def test_implausible_shape_is_flagged():
+    d, lim = shape_plausibility(np.zeros(53))
+    assert d == 0 and 9.0 < lim < 10.0                             # chi(53) 99.9 %: about 9.5
+    d, lim = shape_plausibility(np.full(53, 2.0))
+    assert d == pytest.approx(2 * np.sqrt(53)) and d > lim
 
 
 def test_units():
@@ -93,8 +91,8 @@ def test_units():
         scan_units_to_mm(v, "furlong")
 
 
-def test_bad_scans_are_rejected(model):
-    s = make_scan(model, 31)
+def test_bad_scans_are_rejected(model, scans):
+    s = scans.make_scan(model, 31, "face", 3000)
     with pytest.raises(ValueError, match="millimetres"):
         fit_face_to_scan(s["scan"] / 1000.0, s["faces"], model)     # metres
     bad = s["scan"].copy()

@@ -9,7 +9,7 @@ The default bundle is a reference model built from one real skull and published 
 clinically validated model. See docs/runtime_python.md.
 """
 from .bundle import Bundle
-from .errors import BundleError, CranioError, ImageError, OptionsError, ScanError
+from .errors import BundleError, CranioError, ImageError, NoFaceInScan, OptionsError, ScanError
 from .face import Face, Pose
 from .image import load_image
 from .mesh import Mesh, read_mesh
@@ -19,4 +19,4 @@ from .predictor import Predictor
 __version__ = "0.1.0"
 
 __all__ = ["Bundle", "BundleError", "CranioError", "Face", "ImageError", "Mesh", "OptionsError", "Pose",
-           "Predictor", "PredictorOptions", "ScanError", "load_image", "read_mesh", "__version__"]
+           "Predictor", "PredictorOptions", "ScanError", "NoFaceInScan", "load_image", "read_mesh", "__version__"]

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from . import __version__
-from .errors import BundleError, CranioError, OutputError
+from .errors import BundleError, CranioError, NoFaceInScan, OutputError
 from .fsio import display, input_problem
 
 EXIT_OK, EXIT_USAGE, EXIT_NO_FACE, EXIT_UNREADABLE, EXIT_OUTPUT = 0, 2, 3, 4, 5
@@ -361,6 +361,14 @@ def _predict(args: argparse.Namespace) -> int:
                     from .result_json import dumps, error_dict
                     _emit(dumps(error_dict(label, str(e))))
                 continue
+            except NoFaceInScan as e:  # a scan read fine but with no face in it: exit 3, with the reason
+                n_noface += 1
+                progress.problem(label, str(e))
+                progress.item(count, display(f.name), "no face")
+                if args.json:
+                    from .result_json import dumps, error_dict
+                    _emit(dumps(error_dict(label, str(e))))
+                continue
             except (CranioError, OSError) as e:  # bad file, or a model failing on it: report and keep going
                 n_unreadable += 1
                 msg = str(e) if isinstance(e, CranioError) else f"{label}: {e.strerror or e}"
@@ -400,6 +408,11 @@ def _predict_one(predictor: Any, f: Path, name: str, out: Any, args: argparse.Na
     is_scan = f.suffix.lower() in SCAN_EXTS
     if is_scan:
         faces = predictor.predict_scan(f, units=units)
+        for face in faces:  # a face far outside the model's prior: the skull is a guess, say so
+            if face.scan_fit and not face.scan_fit.get("plausible", True):
+                sys.stderr.write(f"cranio predict: warning: {display(f)}: the fitted face is implausible (shape "
+                                 f"Mahalanobis distance {face.scan_fit['mahalanobis']:.1f} > "
+                                 f"{face.scan_fit['mahalanobis_limit']:.1f}); the skull may be wrong\n")
         image_size, rgb = None, None
     else:
         rgb = load_image(f)

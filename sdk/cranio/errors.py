@@ -21,6 +21,10 @@ class ScanError(CranioError, ValueError):
     """A 3D face scan (OBJ/PLY/STL) could not be read or is unusable."""
 
 
+class NoFaceInScan(ScanError):
+    """A scan was read but holds no face ("no face found in scan: <reason>"); the CLI exits with 3."""
+
+
 class OptionsError(CranioError, ValueError):
     """A predictor option is out of range or of the wrong type."""
 

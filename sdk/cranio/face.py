@@ -84,7 +84,7 @@ class Face:
     skull: Mesh
     pose: Optional[Pose]
     skull_frame: str = "head"
-    scan_fit: Optional[Dict[str, float]] = None  # residual_mm, inlier_fraction (scan input only)
+    scan_fit: Optional[Dict[str, Any]] = None  # residual_mm, inlier_fraction, plausible, mahalanobis(_limit) (scans)
     detector: Optional[str] = None
     recropped: bool = False
     in_image: Optional[float] = None

@@ -12,7 +12,7 @@ from typing import Any, Dict, List, NamedTuple, Optional, Union
 import numpy as np
 
 from .bundle import Bundle
-from .errors import ScanError
+from .errors import NoFaceInScan, ScanError
 from .face import Face, Pose
 from .image import ImageInput, load_image, prepare
 from .mesh import Mesh
@@ -223,6 +223,8 @@ class Predictor:
         try:
             fit = scan_fit.fit_face_to_scan(mesh.vertices, mesh.faces if len(mesh.faces) else None, model,
                                             units=units)
+        except scan_fit.NoFaceFound as e:
+            raise NoFaceInScan(f"{name}: {e}") from None
         except (ValueError, RuntimeError, np.linalg.LinAlgError) as e:
             raise ScanError(f"{name}: face model fit failed: {e}") from None
         shape = np.asarray(fit["shape"], np.float32).reshape(1, -1)
@@ -241,7 +243,9 @@ class Predictor:
                      skull=Mesh(in_scan, self.skull_faces, self.skull_parts, self.part_names), pose=None,
                      skull_frame="scan",
                      scan_fit={"residual_mm": float(fit["residual_mm"]),
-                               "inlier_fraction": float(fit["inlier_fraction"])})]
+                               "inlier_fraction": float(fit["inlier_fraction"]),
+                               "plausible": bool(fit["plausible"]), "mahalanobis": float(fit["mahalanobis"]),
+                               "mahalanobis_limit": float(fit["mahalanobis_limit"])})]
 
     def _face_model(self) -> Dict[str, np.ndarray]:
         a = self.bundle.arrays

@@ -1,24 +1,26 @@
-"""Fit the face model to a 3D face scan (any topology, any rigid placement).
+"""Fit the face model to a 3D face or head scan (any topology, any rigid placement, mm/cm/m).
 
 Runtime code: numpy and OpenCV only (exact nearest neighbours with cv2.flann's single k-d tree).
 
 Model (docs/contract.md): ``V0 = mean + shape·shape_basis + expression·expression_basis``, then
 ``V_i = lerp(V0_i, Rot(axis, jaw)(V0_i - hinge) + hinge, jaw_weights_i)``; the scan is
-``scan = scale · R · V + t`` (R head -> scan, scale = scan units per mm, fixed by the units). For a
-fixed jaw angle V is *linear* in (shape, expression), which keeps every step cheap:
+``scan = R · V / mm_per_unit + t``. For a fixed jaw angle V is *linear* in (shape, expression).
 
-1. global placement without any assumption on how the scan is placed: area-weighted principal
-   frames with all 24 proper signed axis permutations, spread rotations, and (for scans much larger
-   than the face) normal-aligned starts at spread-out scan points; each gets a short trimmed ICP,
-   the best are refined at several jaw openings, and three distinct hypotheses get a short full fit;
-2. iterate: (a) closest points on the scan surface for the model's vertices and triangle
-   centroids (point-to-triangle when faces are given, with that triangle's normal; pairs farther
-   than an adaptive threshold or landing on the scan's open boundary are dropped), (b) one
-   Gauss-Newton step of regularised least squares on point-to-plane residuals (plus a small
-   point-to-point term) jointly over rotation, translation, jaw angle and the linear
-   shape/expression coefficients (Gaussian prior, coefficients ~N(0,1)). Point-to-plane converges
-   in tens of iterations where alternating point-to-point fits slide along the surface for
-   hundreds.
+The fit (fit_face_to_scan) runs in steps, each a function here and in cpp_runtime/src/scan_fit.cc:
+
+1. check_scan_spread: collinear / planar point sets are no face (NoFaceFound);
+2. pose_search: the *mean* face (no shape freedom, so a wrong pose cannot fit well) placed rigidly
+   over a fixed, deterministic candidate table: 64 Fibonacci forward directions plus the scan's six
+   principal directions, 12 rolls each, the nose tip on the scan's most extreme point along the
+   forward direction; scored by a robust residual with the nose/eye region weighted up; the best 24
+   get a rigid ICP. A best residual over NO_FACE_POSE_MM: no face;
+3. MapFit: Gauss-Newton on the posterior (point-to-plane data term + Gaussian prior on the
+   coefficients) over pose, jaw, shape and expression, model-to-scan pairs only (scalp and neck do
+   not pull the mask);
+4. score_fit: a fit still far from the scan (overall or around nose and eyes) is no face; the
+   shape's Mahalanobis distance against its chi-square 99.9 % limit gives ``plausible``.
+
+No random draws anywhere: the same scan gives the same fit.
 """
 from __future__ import annotations
 
@@ -305,6 +307,10 @@ def _sample_matrix(n_vertices: int, faces) -> np.ndarray:
     return np.concatenate(rows, 0)
 
 
+
+# ----------------------------------------------------------------------------- registration helpers
+# (used by the export side, cranio_export.registration; the scan fit does not use them)
+
 def _uniform_rotations(n: int, seed: int = 0) -> np.ndarray:
     """n rotations spread over SO(3): quaternions from a fixed-seed uniform draw, repelled apart."""
     rng = np.random.default_rng(seed)
@@ -369,55 +375,6 @@ def _principal_frame(points: np.ndarray, faces=None):
     return c, axes
 
 
-def farthest_points(points: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
-    """Indices of n points spread over the set (greedy farthest-point sampling)."""
-    rng = np.random.default_rng(seed)
-    idx = [int(rng.integers(len(points)))]
-    d = ((points - points[idx[0]]) ** 2).sum(1)
-    for _ in range(1, min(n, len(points))):
-        idx.append(int(np.argmax(d)))
-        d = np.minimum(d, ((points - points[idx[-1]]) ** 2).sum(1))
-    return np.array(idx)
-
-
-def anchor_candidates(model_points, model_faces, surface: "ScanSurface", n_anchors: int = 32,
-                      n_roll: int = 12, seed: int = 0) -> list:
-    """Starts for scans that hold much more than the face (a whole head, shoulders): at each of
-    n_anchors spread-out scan points, put the model's mid-face point (its surface point on the
-    centroid's forward ray) there with the model's forward axis along the scan normal (both
-    signs: normals of scans are not reliably oriented) at n_roll roll angles."""
-    v = np.asarray(model_points, np.float64)
-    c, _ = _principal_frame(v, model_faces)
-    if model_faces is not None:
-        tri = v[np.asarray(model_faces)]
-        fwd = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).sum(0)
-    else:
-        fwd = np.array([0.0, 0.0, 1.0])
-    fwd /= np.linalg.norm(fwd)
-    off = v - c
-    ray = np.linalg.norm(off - (off @ fwd)[:, None] * fwd, axis=1) - 0.05 * (off @ fwd)
-    mid = v[np.argmin(ray)]                                     # mid-face point (near the nose)
-    # an orthonormal frame whose third axis is the model's forward direction
-    a = np.cross(fwd, [1.0, 0, 0] if abs(fwd[0]) < 0.9 else [0, 1.0, 0])
-    a /= np.linalg.norm(a)
-    fm = np.stack([a, np.cross(fwd, a), fwd], 1)
-    used = surface.used_vertices
-    anchors = used[farthest_points(used, n_anchors, seed)]
-    _, _, _, normals = surface.closest(anchors)
-    out = []
-    for p, n in zip(anchors, normals):
-        for sgn in (1.0, -1.0):
-            z = sgn * n
-            x = np.cross(z, [1.0, 0, 0] if abs(z[0]) < 0.9 else [0, 1.0, 0])
-            x /= np.linalg.norm(x)
-            for k in range(n_roll):
-                ang = 2 * np.pi * k / n_roll
-                xr = np.cos(ang) * x + np.sin(ang) * np.cross(z, x)
-                fs = np.stack([xr, np.cross(z, xr), z], 1)
-                rot = fs @ fm.T
-                out.append((rot, p - rot @ mid))
-    return out
-
 
 def initial_alignment(model_points, scan_points: np.ndarray, with_scale: bool = False,
                       n_random: int = 40, iters: int = 8, keep: float = 0.7, seed: int = 0,
@@ -455,20 +412,28 @@ def initial_alignment(model_points, scan_points: np.ndarray, with_scale: bool = 
     return refined if return_all else refined[0]
 
 
+
 class _LinearFace:
-    """Face samples as an affine function of (shape, expression) for a given jaw angle.
+    """Face samples (vertices, then triangle centroids) as an affine function of (shape, expression)
+    for a given jaw angle.
 
     With W = diag(jaw_weights), samples S = B V and V = V0 + W (V0 - h)(Rj - I)^T, so
     S(c) = B V0 + (B W) V0 (Rj - I)^T - (B W 1) h^T (Rj - I)^T, and V0 is affine in c; the four
-    products B·basis, BW·basis, B·mean, BW·mean are precomputed and each jaw angle costs 3x3 work."""
+    products B·basis, BW·basis, B·mean, BW·mean are precomputed (B by indexing: centroids are the
+    mean of three vertices) and each jaw angle costs 3x3 work."""
 
-    def __init__(self, m: dict, bsamp: np.ndarray, basis: np.ndarray):
-        bw = bsamp * m["jaw_weights"][None, :]
-        self.b_basis = np.matmul(bsamp[None], basis)            # [B,P,3]
-        self.bw_basis = np.matmul(bw[None], basis)               # [B,P,3]
-        self.b_mean = bsamp @ m["mean"]                           # [P,3]
-        self.bw_mean = bw @ m["mean"]
-        self.bw_one = bw.sum(1)                                   # [P]
+    def __init__(self, m: dict, basis: np.ndarray):
+        w = m["jaw_weights"]
+        f = m.get("faces")
+
+        def samp(x):                                              # [..., V, 3] -> [..., P, 3]
+            return x if f is None else np.concatenate([x, x[..., f, :].mean(-2)], -2)
+
+        self.b_basis = samp(basis)                                # [B,P,3]
+        self.bw_basis = samp(basis * w[None, :, None])
+        self.b_mean = samp(m["mean"])                             # [P,3]
+        self.bw_mean = samp(m["mean"] * w[:, None])
+        self.bw_one = samp(np.repeat(w[:, None], 3, 1))[:, 0]    # [P]
         self.hinge, self.axis = m["jaw_hinge"][0], m["jaw_hinge"][1]
 
     def design(self, jaw: float):
@@ -505,26 +470,263 @@ def scan_units_to_mm(scan_vertices, units="mm") -> float:
     raise ValueError(f"cannot tell the scan's units from its bounding-box diagonal {diag:.4g}")
 
 
-def fit_face_to_scan(scan_vertices, scan_faces, face_model: dict, *, units="mm",
-                     iterations: int = 40, shape_prior: float = 1.0, expression_prior: float = 1.0,
-                     noise_mm: float = 1.0, fit_expression: bool = True, fit_jaw: bool = True,
-                     jaw_range=(-0.1, 0.6), init=None, max_init_points: int = 4000,
-                     point_weight: float = 0.1, tol: float = 1e-3, shape_limit: float = 4.0,
-                     expression_range=(-1.0, 1.5), hypotheses: int = 3, seed: int = 0) -> dict:
-    """Fit shape, expression, jaw and a similarity (head -> scan) to a face scan in mm.
 
-    scan_vertices [M,3] mm, scan_faces [F,3] or None (point cloud); face_model: dict with mean,
-    shape_basis, expression_basis, jaw_weights, jaw_hinge (optionally faces, used for extra
-    samples at triangle centroids). ``units`` of the scan (see scan_units_to_mm); the fit runs in mm
-    and ``scale`` = scan units per mm is fixed by them, not fitted: a free global scale is
-    confounded with identity size (the shape basis carries size), and fitted freely it shrinks the
-    face onto a patch of the scan. ``init`` = optional (rotation [3,3], translation [3] in scan
-    units) head -> scan to skip the global search. Priors: shape ~ N(0, shape_prior^2), expression ~
-    N(0, expression_prior^2); ``noise_mm`` is the assumed scan noise (weights data vs prior).
+# ----------------------------------------------------------------------------- the fit, in steps
+# (cpp_runtime/src/scan_fit.cc implements the same steps with the same constants; both are written
+# plainly for their language: the agreement is numerical, see docs/runtime_cpp.md "Scan fit")
 
-    Returns dict(shape [K], expression [E], jaw [1], rotation [3,3] head->scan, translation [3]
-    (scan units), scale float (scan units per mm: scan = scale R X_head + t), residual_mm (mean model-to-scan distance over inlier samples), inlier_fraction,
-    vertices [V,3] the fitted face in the scan frame and units, init_score_mm)."""
+NO_FACE = "no face found in scan"
+
+
+class NoFaceFound(ValueError):
+    """The scan holds no face: degenerate point set, or no placement of the face model fits it."""
+
+    def __init__(self, reason: str):
+        super().__init__(f"{NO_FACE}: {reason}")
+        self.reason = reason
+
+
+# pose search: forward directions (Fibonacci sphere + the scan's principal axes, both signs) x rolls
+POSE_DIRECTIONS = 64
+POSE_ROLLS = 12
+POSE_MODEL_POINTS = 160          # mean-face vertices scored per candidate (a fixed stride)
+POSE_KEEP = 24                   # candidates that get a rigid ICP
+POSE_ICP_ITERS = 8
+FEATURE_RADIUS_MM = 45.0         # around the nose tip: nose, eye sockets, mouth (weight 3 in the score)
+FEATURE_WEIGHT = 3.0
+SCORE_CAP_MM = 10.0              # robust residual: distances truncated here (scalp, neck, clutter)
+# refusal: a face fitted by the model (MAP) sits within a millimetre or two of a face scan; random points,
+# spheres, boxes, hands leave several millimetres around the nose and eyes (benchmarks/results/scan_fit.md)
+NO_FACE_POSE_MM = 3.5            # robust residual of the best rigid mean-face placement
+NO_FACE_FIT_MM = 2.5             # robust residual of the final fit
+NO_FACE_FEATURE_MM = 2.5         # median distance of the nose/eye samples after the fit
+MIN_SPREAD_MM = (20.0, 8.0)      # second / third principal standard deviation of a face scan
+PLAUSIBLE_Z = 3.090232306167813  # 99.9 % one-sided normal quantile
+
+
+def fibonacci_directions(n: int) -> np.ndarray:
+    """n unit vectors spread evenly over the sphere (golden-angle spiral): a fixed table."""
+    i = np.arange(n, dtype=np.float64) + 0.5
+    z = 1.0 - 2.0 * i / n
+    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    phi = np.pi * (3.0 - np.sqrt(5.0)) * i
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
+
+
+def shape_plausibility(shape, z: float = PLAUSIBLE_Z):
+    """(Mahalanobis distance of the shape coefficients, its limit): coefficients are in prior standard
+    deviations, so the squared distance is chi-square with K degrees of freedom; the limit is its
+    99.9 % quantile (Wilson-Hilferty), about 9.5 for K = 53."""
+    s = np.asarray(shape, np.float64).ravel()
+    k = float(len(s))
+    q = k * (1.0 - 2.0 / (9.0 * k) + z * np.sqrt(2.0 / (9.0 * k))) ** 3
+    return float(np.sqrt(s @ s)), float(np.sqrt(q))
+
+
+def check_scan_spread(points: np.ndarray) -> None:
+    """Refuse point sets no face scan can be: nearly collinear or nearly planar (principal spreads)."""
+    c = points - points.mean(0)
+    sd = np.sqrt(np.maximum(np.linalg.eigvalsh(c.T @ c / len(c)), 0.0))[::-1]
+    if sd[1] < MIN_SPREAD_MM[0]:
+        raise NoFaceFound(f"the points are nearly collinear (spread {sd[0]:.3g} x {sd[1]:.3g} x {sd[2]:.3g} mm, "
+                          f"a face needs >= {MIN_SPREAD_MM[0]:g} mm across its second axis)")
+    if sd[2] < MIN_SPREAD_MM[1]:
+        raise NoFaceFound(f"the points are nearly planar (spread {sd[0]:.3g} x {sd[1]:.3g} x {sd[2]:.3g} mm, "
+                          f"a face is >= {MIN_SPREAD_MM[1]:g} mm deep)")
+
+
+def robust_score(dist: np.ndarray, weights: np.ndarray) -> float:
+    """Weighted mean of distances truncated at SCORE_CAP_MM (a model sample off the scan costs the cap)."""
+    return float((weights * np.minimum(dist, SCORE_CAP_MM)).sum() / weights.sum())
+
+
+class PoseModel:
+    """What the pose search needs of the face model: a fixed stride of mean-face vertices, their
+    weights (nose/eye region heavier), the nose tip, the model's forward (+z) and up (+y) axes."""
+
+    def __init__(self, m: dict):
+        mean = m["mean"]
+        step = max(1, len(mean) // POSE_MODEL_POINTS)
+        self.points = mean[::step]
+        self.nose = mean[int(np.argmax(mean[:, 2]))]           # head frame: +z forward, +y up
+        near = np.linalg.norm(self.points - self.nose, axis=1) <= FEATURE_RADIUS_MM
+        self.weights = np.where(near, FEATURE_WEIGHT, 1.0)
+
+
+def pose_candidates(points: np.ndarray, pm: PoseModel) -> list:
+    """Deterministic (R, t) head -> scan starts: for each forward direction f (Fibonacci table plus the
+    scan's principal axes, both signs) and each of POSE_ROLLS up directions around it, the model's
+    nose tip on the scan's most extreme point along f (a nose tip is the most anterior point of a face)."""
+    c = points - points.mean(0)
+    axes = np.linalg.eigh(c.T @ c)[1]
+    dirs = np.concatenate([fibonacci_directions(POSE_DIRECTIONS), axes.T, -axes.T], 0)
+    support = points[np.argmax(points @ dirs.T, axis=0)]          # [D,3]
+    out = []
+    for f, p in zip(dirs, support):
+        a = axes[:, int(np.argmin(np.abs(f @ axes)))]              # the principal axis most across f
+        u0 = a - (a @ f) * f
+        u0 /= np.linalg.norm(u0)
+        w0 = np.cross(f, u0)
+        for k in range(POSE_ROLLS):
+            ang = 2.0 * np.pi * k / POSE_ROLLS
+            up = np.cos(ang) * u0 + np.sin(ang) * w0
+            rot = np.stack([np.cross(up, f), up, f], 1)            # columns: head x, y, z in the scan
+            out.append((rot, p - rot @ pm.nose))
+    return out
+
+
+def rigid_icp(pm: PoseModel, nn: NearestNeighbours, rot, t, iters: int):
+    """Weighted point-to-point ICP of the mean face onto the scan points; pairs beyond
+    max(2.5 x median, 3 mm) are dropped each iteration. Returns (R, t)."""
+    src = pm.points
+    for _ in range(iters):
+        idx, d2 = nn.query(src @ rot.T + t)
+        d = np.sqrt(d2[:, 0])
+        w = pm.weights * (d <= max(2.5 * np.median(d), 3.0))
+        if (w > 0).sum() < 3:
+            break
+        _, rot, t = similarity_procrustes(src, nn.points[idx[:, 0]], w, with_scale=False)
+    return rot, t
+
+
+def pose_search(surf: ScanSurface, pm: PoseModel):
+    """Global rigid placement of the mean face, not fooled by shape freedom (there is none here):
+    every candidate scored by the robust residual against the scan's points, the POSE_KEEP best get a
+    rigid ICP and are re-scored against the surface. Returns (R, t, score mm), lowest score first
+    (ties: the earlier candidate)."""
+    nn = surf.nn
+    cands = pose_candidates(surf.used_vertices, pm)
+    rots = np.stack([c[0] for c in cands])                               # [C,3,3]
+    ts = np.stack([c[1] for c in cands])
+    moved = np.einsum("cij,pj->cpi", rots, pm.points) + ts[:, None, :]   # one k-d tree query for all
+    d = np.sqrt(nn.query(moved.reshape(-1, 3))[1][:, 0]).reshape(len(cands), -1)
+    coarse = (np.minimum(d, SCORE_CAP_MM) * pm.weights).sum(1) / pm.weights.sum()
+    best = []
+    for i in np.argsort(coarse, kind="stable")[:POSE_KEEP]:
+        rot, t = rigid_icp(pm, nn, *cands[i], POSE_ICP_ITERS)
+        d = surf.closest(pm.points @ rot.T + t)[1]
+        best.append((robust_score(d, pm.weights), int(i), rot, t))
+    best.sort(key=lambda x: (x[0], x[1]))
+    return best[0][2], best[0][3], best[0][0]
+
+
+class MapFit:
+    """Shape, expression, jaw and pose by Gauss-Newton on the posterior: point-to-plane residuals (plus
+    a small point-to-point term) of the model's samples against the scan, and the Gaussian prior of the
+    coefficients (their squared Mahalanobis distance). Only model-to-scan pairs count, so scalp, ears
+    and neck of a head scan never pull the mask; pairs farther than an adaptive threshold or landing
+    on the scan's open boundary are dropped. The data term is normalised to `effective_samples`
+    independent observations (neighbouring samples of one surface are not independent), so the prior
+    keeps its weight whatever the model's sampling density."""
+
+    def __init__(self, m: dict, surf: ScanSurface, *, shape_prior=1.0, expression_prior=1.0, noise_mm=1.0,
+                 fit_expression=True, fit_jaw=True, jaw_range=(-0.1, 0.6), point_weight=0.1, tol=1e-3,
+                 shape_limit=4.0, expression_range=(-1.0, 1.5), effective_samples=400.0):
+        self.m, self.surf = m, surf
+        self.k, self.e = m["shape_basis"].shape[0], m["expression_basis"].shape[0]
+        basis = np.concatenate([m["shape_basis"], m["expression_basis"]], 0)
+        self.nb = len(basis)
+        self.lin = _LinearFace(m, basis)
+        active = np.r_[np.ones(self.k, bool), np.full(self.e, bool(fit_expression))]
+        self.ia = np.nonzero(active)[0]
+        prior = np.r_[np.full(self.k, shape_prior), np.full(self.e, expression_prior)]
+        self.prior_a = prior[self.ia]
+        self.lo = np.r_[np.full(self.k, -shape_limit), np.full(self.e, expression_range[0])][self.ia]
+        self.hi = np.r_[np.full(self.k, shape_limit), np.full(self.e, expression_range[1])][self.ia]
+        self.fit_jaw, self.jaw_range = fit_jaw, jaw_range
+        self.noise_mm, self.point_weight, self.tol = noise_mm, point_weight, tol
+        self.effective_samples = effective_samples
+        self.n_pose = 6 + int(fit_jaw)
+
+    def samples(self, jaw, coef):
+        a, b = self.lin.design(jaw)
+        return (a @ coef + b).reshape(-1, 3)
+
+    def step(self, rot, t, jaw, coef, it):
+        """One Gauss-Newton step; returns the new state and the largest parameter change."""
+        a, b = self.lin.design(jaw)
+        samp = (a @ coef + b).reshape(-1, 3)                                # head frame
+        moved = samp @ rot.T + t
+        q, dist, on_b, nrm = self.surf.closest(moved)
+        thr = max(3.0 * np.median(dist), 2.0 * self.noise_mm if it > 3 else 10.0)
+        use = (dist <= thr) & ~on_b
+        if use.sum() < 10:
+            raise NoFaceFound("the face model lost the scan (fewer than 10 model samples near it)")
+        w = use * (min(1.0, self.effective_samples / use.sum()) / self.noise_mm ** 2)
+        # Jacobian of the moved points [P,3,n] wrt (omega, dt, [djaw], dc); moved = R (x + omega x x) + t
+        a3 = a.reshape(-1, 3, self.nb)
+        cols = [-np.tensordot(_skew_batch(samp), rot, axes=([1], [1])).transpose(0, 2, 1), np.broadcast_to(np.eye(3), (len(samp), 3, 3))]
+        if self.fit_jaw:
+            eps = 1e-3
+            dsj = (self.samples(jaw + eps, coef) - self.samples(jaw - eps, coef)) / (2 * eps)
+            cols.append((dsj @ rot.T)[:, :, None])
+        cols.append(np.tensordot(a3[:, :, self.ia], rot, axes=([1], [1])).transpose(0, 2, 1))
+        jac = np.concatenate(cols, axis=2)                                  # [P,3,n]
+        res = moved - q
+        jp = (nrm[:, :, None] * jac).sum(1)                              # point-to-plane rows
+        rp = (nrm * res).sum(1)
+        j2 = jac.reshape(-1, jac.shape[2])
+        jw = j2 * np.repeat(w, 3)[:, None]
+        h = (jp * w[:, None]).T @ jp + self.point_weight * (jw.T @ j2)
+        g = (jp * w[:, None]).T @ rp + self.point_weight * (jw.T @ res.reshape(-1))
+        # coarse to fine: a stiff prior for the first iterations lets pose and jaw settle first
+        pa = self.prior_a * min(1.0, 0.1 + it / 10.0)
+        n = self.n_pose
+        h[n:, n:] += np.diag(1.0 / pa ** 2)
+        g[n:] += coef[self.ia] / pa ** 2
+        h += 1e-6 * np.diag(np.diag(h)) + 1e-9 * np.eye(len(h))
+        st = -np.linalg.solve(h, g)
+        rot = rot @ rotation_matrix(st[:3])
+        t = t + st[3:6]
+        if self.fit_jaw:
+            jaw = float(np.clip(jaw + st[6], *self.jaw_range))
+        coef = coef.copy()
+        # the range the model was built for: identity within +-4 SD, expressions -1 .. 1.5
+        coef[self.ia] = np.clip(coef[self.ia] + st[n:], self.lo, self.hi)
+        return rot, t, jaw, coef, float(np.abs(st).max())
+
+    def run(self, rot, t, jaw, coef, iterations):
+        for it in range(iterations):
+            rot, t, jaw, coef, change = self.step(rot, t, jaw, coef, it)
+            if change < self.tol:
+                break
+        return rot, t, jaw, coef
+
+
+def score_fit(fit: MapFit, pm_weights_full: np.ndarray, rot, t, jaw, coef) -> dict:
+    """Final residuals of the fitted face: robust score (as the pose search's), inliers, feature
+    (nose/eyes) median distance, mean inlier distance."""
+    samp = fit.samples(jaw, coef) @ rot.T + t
+    _, dist, on_b, _ = fit.surf.closest(samp)
+    inl = (dist <= max(3.0 * np.median(dist), 2.0 * fit.noise_mm)) & ~on_b
+    feat = pm_weights_full > 1.0
+    return {"score_mm": robust_score(dist, pm_weights_full), "inliers": inl,
+            "residual_mm": float(dist[inl].mean()) if inl.any() else float("nan"),
+            "feature_mm": float(np.median(dist[feat])), "inlier_fraction": float(inl.mean())}
+
+
+def _sample_weights(m: dict, nose: np.ndarray) -> np.ndarray:
+    """Score weights of the fit's samples (vertices, then triangle centroids) on the mean face."""
+    s = _LinearFace(m, m["shape_basis"][:0]).b_mean
+    return np.where(np.linalg.norm(s - nose, axis=1) <= FEATURE_RADIUS_MM, FEATURE_WEIGHT, 1.0)
+
+
+def fit_face_to_scan(scan_vertices, scan_faces, face_model: dict, *, units="mm", iterations: int = 40,
+                     init=None, **options) -> dict:
+    """Fit shape, expression, jaw and a rigid placement (head -> scan) to a face or head scan.
+
+    scan_vertices [M,3] in `units` (see scan_units_to_mm), scan_faces [F,3] or None (point cloud);
+    face_model: dict with mean, shape_basis, expression_basis, jaw_weights, jaw_hinge (optionally
+    faces: extra samples at triangle centroids). Steps: (1) refuse degenerate point sets;
+    (2) pose_search: the mean face placed rigidly over a fixed candidate table; (3) MapFit from that
+    pose; (4) score_fit: refuse when no face fits, judge the shape's plausibility. The scale is fixed
+    by the units (a free scale is confounded with face size). ``init`` = (rotation [3,3], translation
+    [3] scan units) head -> scan skips the pose search. `options` go to MapFit.
+
+    Raises NoFaceFound (a ValueError) with the reason when the scan holds no face. Returns dict(shape
+    [K], expression [E], jaw [1], rotation [3,3], translation [3] scan units, scale (scan units per
+    mm), residual_mm, inlier_fraction, vertices [V,3] in the scan frame and units, pose_score_mm,
+    score_mm, feature_mm, mahalanobis, mahalanobis_limit, plausible)."""
     m = check_face_model(face_model)
     sv = np.asarray(scan_vertices, np.float64)
     if sv.ndim != 2 or sv.shape[1] != 3:
@@ -537,123 +739,27 @@ def fit_face_to_scan(scan_vertices, scan_faces, face_model: dict, *, units="mm",
     if not (40.0 <= ext <= 3000.0):
         raise ValueError(f"scan bounding-box diagonal is {ext:.4g} mm: does not look like a face scan in "
                          f"millimetres (units={units!r}; pass the right units, e.g. units='m' or 'auto')")
-    with_scale = False
-    nv = m["mean"].shape[0]
-    k, e = m["shape_basis"].shape[0], m["expression_basis"].shape[0]
-    bsamp = _sample_matrix(nv, m.get("faces"))                              # [P, V]
-    basis = np.concatenate([m["shape_basis"], m["expression_basis"]], 0)    # [K+E, V, 3]
-    lin = _LinearFace(m, bsamp, basis)
-    prior = np.r_[np.full(k, shape_prior), np.full(e, expression_prior)]
-    active = np.r_[np.ones(k, bool), np.full(e, bool(fit_expression))]
-
-    ia = np.nonzero(active)[0]
-    lo_c = np.r_[np.full(k, -shape_limit), np.full(e, expression_range[0])]
-    hi_c = np.r_[np.full(k, shape_limit), np.full(e, expression_range[1])]
-    n_pose = 6 + int(fit_jaw)
-    prior_a = prior[ia]
-    eps_jaw = 1e-3
-    scale = 1.0
-
-    def refine(rot, t, jaw, coef, first, last):
-        """Gauss-Newton on point-to-plane residuals (plus a small point-to-point term that keeps
-        flat regions from sliding) over pose, jaw and the linear coefficients, correspondences
-        recomputed every iteration, Gaussian prior on the coefficients."""
-        coef = coef.copy()
-        for it in range(first, last):
-            a, b = lin.design(jaw)
-            a3 = a.reshape(-1, 3, len(basis))                               # [P,3,B]
-            samp = (a @ coef + b).reshape(-1, 3)                            # head frame
-            moved = scale * samp @ rot.T + t
-            q, dist, on_b, nrm = surf.closest(moved)
-            thr = max(3.0 * np.median(dist), 2.0 * noise_mm if it > 3 else 10.0)
-            w = ((dist <= thr) & ~on_b).astype(np.float64) / noise_mm ** 2
-            if (w > 0).sum() < 10:
-                raise RuntimeError("scan fit lost the face: fewer than 10 model samples near the scan")
-            # Jacobian of the moved points [P,3,n] wrt (omega, dt, [djaw], dc), rotation updated
-            # on the right: moved = s R (x + omega x x) + t
-            cols = [-scale * np.einsum("ij,pjk->pik", rot, _skew_batch(samp)),
-                    np.broadcast_to(np.eye(3), (len(samp), 3, 3))]
-            if fit_jaw:
-                ap, bp = lin.design(jaw + eps_jaw)
-                am, bm = lin.design(jaw - eps_jaw)
-                dsj = ((ap @ coef + bp) - (am @ coef + bm)).reshape(-1, 3) / (2 * eps_jaw)
-                cols.append(scale * (dsj @ rot.T)[:, :, None])
-            cols.append(scale * np.einsum("ij,pjb->pib", rot, a3[:, :, ia]))
-            jac = np.concatenate(cols, axis=2)                              # [P,3,n]
-            res = moved - q                                                  # [P,3]
-            jp = np.einsum("pi,pin->pn", nrm, jac)                           # point-to-plane rows
-            rp = (nrm * res).sum(1)
-            jw = jac * w[:, None, None]
-            h = (jp * w[:, None]).T @ jp + point_weight * np.einsum("pin,pim->nm", jw, jac)
-            g = (jp * w[:, None]).T @ rp + point_weight * np.einsum("pin,pi->n", jw, res)
-            # coarse to fine: a stiff prior for the first iterations lets pose and jaw settle
-            # before the coefficients can bend the face into a wrong local fit
-            pa = prior_a * min(1.0, 0.1 + it / 10.0)
-            h[n_pose:, n_pose:] += np.diag(1.0 / pa ** 2)
-            g[n_pose:] += coef[ia] / pa ** 2
-            h += 1e-6 * np.diag(np.diag(h)) + 1e-9 * np.eye(len(h))
-            step = -np.linalg.solve(h, g)
-            rot = rot @ rotation_matrix(step[:3])
-            t = t + step[3:6]
-            o = 6
-            if fit_jaw:
-                jaw, o = float(np.clip(jaw + step[o], *jaw_range)), o + 1
-            # keep coefficients in the range the model was built for (identity within +-4 SD,
-            # designed expressions between -1 and 1.5 of their full action)
-            coef[ia] = np.clip(coef[ia] + step[o:], lo_c[ia], hi_c[ia])
-            if np.abs(step).max() < tol:
-                break
-        return rot, t, jaw, coef
-
-    def score(rot, t, jaw, coef):
-        """Trimmed mean distance (best 80%) of the model samples that land inside the scan."""
-        a, b = lin.design(jaw)
-        _, dist, on_b, _ = surf.closest(scale * (a @ coef + b).reshape(-1, 3) @ rot.T + t)
-        d = np.sort(dist[~on_b]) if (~on_b).sum() >= 10 else np.sort(dist)
-        return float(d[: max(1, int(0.8 * len(d)))].mean())
-
-    # 1. global placement, 2. refinement
-    rng = np.random.default_rng(seed)
-    pts = surf.used_vertices
-    if len(pts) > max_init_points:
-        pts = pts[np.sort(rng.choice(len(pts), max_init_points, replace=False))]
-    zero = np.zeros(k + e)
-    # the jaw angle has its own local minima, so every hypothesis starts from several openings
-    jaws = [0.0] + ([0.15, 0.3, 0.45] if fit_jaw else [])
-    jaws = [j for j in jaws if jaw_range[0] <= j <= jaw_range[1]] or [0.0]
-    variants = [decode_face(m, None, None, j) for j in jaws]
+    check_scan_spread(surf.used_vertices)
+    pm = PoseModel(m)
     if init is None:
-        # a scan much larger than the face (head, shoulders) also gets normal-aligned anchor starts
-        model_diag = np.linalg.norm(np.ptp(m["mean"], axis=0))
-        extra = anchor_candidates(variants[0], m.get("faces"), surf, seed=seed) \
-            if ext > 1.4 * model_diag else []
-        cands = initial_alignment(
-            variants, pts, with_scale, seed=seed, model_frame=_principal_frame(variants[0], m.get("faces")),
-            scan_frame=_principal_frame(surf.vertices, surf.faces), return_all=True, extra_candidates=extra)
-        # several hypotheses (distinct rotations) get a short refinement; the best one continues
-        hyps = []
-        for c in cands:
-            if all(_angle_deg(c[1], h[1]) > 10.0 for h in hyps):
-                hyps.append(c)
-            if len(hyps) == hypotheses:
-                break
+        rot, t, pose_score = pose_search(surf, pm)
+        if pose_score > NO_FACE_POSE_MM:
+            raise NoFaceFound(f"the best placement of the mean face leaves a robust residual of {pose_score:.3g} mm "
+                              f"(a face scan leaves < {NO_FACE_POSE_MM:g} mm)")
     else:
-        rot, t = np.asarray(init[0], np.float64), np.asarray(init[1], np.float64)
+        rot, t = np.asarray(init[0], np.float64), np.asarray(init[1], np.float64) * mm
         if rot.shape != (3, 3) or t.shape != (3,) or abs(np.linalg.det(rot) - 1) > 1e-3:
             raise ValueError("init must be (rotation [3,3], translation [3]) head -> scan")
-        nn = NearestNeighbours(pts)
-        hyps = [(*_trimmed_icp(v, nn, rot, t * mm, 1.0, 10, 0.8, with_scale), i) for i, v in enumerate(variants)]
-    short = min(12, iterations)
-    tried = [refine(h[1], h[2], jaws[h[4]], zero, 0, short) for h in hyps]
-    scores = [score(*x) for x in tried]
-    best = int(np.argmin(scores))
-    init_score = hyps[best][3]
-    rot, t, jaw, coef = refine(*tried[best], short, iterations)
-
-    a, b = lin.design(jaw)
-    samp = (a @ coef + b).reshape(-1, 3)
-    _, dist, on_b, _ = surf.closest(scale * samp @ rot.T + t)
-    inl = (dist <= max(3.0 * np.median(dist), 2.0 * noise_mm)) & ~on_b
+        rot, t = rigid_icp(pm, surf.nn, rot, t, POSE_ICP_ITERS)
+        pose_score = robust_score(surf.closest(pm.points @ rot.T + t)[1], pm.weights)
+    fit = MapFit(m, surf, **options)
+    rot, t, jaw, coef = fit.run(rot, t, 0.0, np.zeros(fit.nb), iterations)
+    sc = score_fit(fit, _sample_weights(m, pm.nose), rot, t, jaw, coef)
+    if sc["score_mm"] > NO_FACE_FIT_MM or sc["feature_mm"] > NO_FACE_FEATURE_MM:
+        raise NoFaceFound(f"the fitted face model stays {sc['score_mm']:.3g} mm from the scan ({sc['feature_mm']:.3g} mm "
+                          f"around the nose and eyes; a face scan: < {NO_FACE_FIT_MM:g} and < {NO_FACE_FEATURE_MM:g} mm)")
+    k = fit.k
+    dist, limit = shape_plausibility(coef[:k])
     verts = decode_face(m, coef[:k], coef[k:], jaw)
     return {
         "shape": coef[:k].astype(np.float32),
@@ -661,9 +767,14 @@ def fit_face_to_scan(scan_vertices, scan_faces, face_model: dict, *, units="mm",
         "jaw": np.array([jaw], np.float32),
         "rotation": rot,
         "translation": t / mm,
-        "scale": float(scale / mm),
-        "residual_mm": float(dist[inl].mean()) if inl.any() else float("nan"),
-        "inlier_fraction": float(inl.mean()),
-        "vertices": (scale * verts @ rot.T + t) / mm,
-        "init_score_mm": float(init_score),
+        "scale": float(1.0 / mm),
+        "residual_mm": sc["residual_mm"],
+        "inlier_fraction": sc["inlier_fraction"],
+        "vertices": (verts @ rot.T + t) / mm,
+        "pose_score_mm": float(pose_score),
+        "score_mm": sc["score_mm"],
+        "feature_mm": sc["feature_mm"],
+        "mahalanobis": dist,
+        "mahalanobis_limit": limit,
+        "plausible": bool(dist <= limit),
     }
