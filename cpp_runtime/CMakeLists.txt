@@ -64,7 +64,7 @@ endif()
 set(CRANIO_SOURCES
   src/bundle.cc src/sha256.cc src/image.cc src/model.cc src/detector.cc src/landmarker.cc
   src/face_fit.cc src/skull.cc src/predictor.cc src/mesh_io.cc src/result_json.cc src/c_api.cc src/zip_source.cc
-  src/scan_fit.cc src/scan_input.cc)
+  src/scan_fit.cc src/scan_input.cc src/onnx_external.cc)
 # Compiled once, linked into the shared library (the product) and a static twin for tests/fuzzers
 # that reach internal headers (bundle loader, SHA-256).
 add_library(cranio_objects OBJECT ${CRANIO_SOURCES})
@@ -98,7 +98,7 @@ target_link_libraries(cranio_internal PUBLIC onnxruntime::onnxruntime nlohmann_j
 if(CRANIO_BUILD_CLI OR CRANIO_BUILD_FUZZERS)
   find_package(PNG REQUIRED)
   find_package(JPEG REQUIRED)
-  add_library(cranio_image_io STATIC tools/image_io.cc tools/mesh_read.cc)
+  add_library(cranio_image_io STATIC tools/image_io.cc tools/mesh_read.cc tools/input_file.cc)
   target_include_directories(cranio_image_io PUBLIC tools include PRIVATE src)  # src: header-only pyfloat.h
   target_link_libraries(cranio_image_io PUBLIC PNG::PNG JPEG::JPEG)
   target_compile_options(cranio_image_io PRIVATE ${CRANIO_FLAGS})

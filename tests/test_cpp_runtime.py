@@ -379,7 +379,7 @@ def test_cli_bad_scans_match_python(built, tmp_path):
     b = fixture_bundle()
     want = {"empty.stl": "file is empty", "tiny.obj": "scan has only 4 vertices", "nan.obj": "NaN or inf",
             "oob.obj": "face index out of range", "trunc.ply": "malformed PLY file", "junk.stl": "not an STL file"}
-    for units, extra in (("mm", {}), ("furlong", {"tiny.obj": "units must be one of"})):
+    for units, extra in (("mm", {}),):
         for runner, tag in ((run_py, "py"), (run_cpp, "cpp")):
             r = runner(["predict", d, "-o", tmp_path / f"out_{tag}_{units}", "--bundle", b, "--scan-units", units,
                         "--json"], cwd=tmp_path)
@@ -389,6 +389,10 @@ def test_cli_bad_scans_match_python(built, tmp_path):
                 assert line and msg in line[0], (tag, name, r.stderr)
             errors = [json.loads(x) for x in r.stdout.splitlines()]
             assert len(errors) == 6 and all(e["faces"] == [] and e["error"] for e in errors), tag
+    for runner, tag in ((run_py, "py"), (run_cpp, "cpp")):  # an unknown unit is a usage error (issue #14)
+        r = runner(["predict", d, "-o", tmp_path / f"out_{tag}_furlong", "--bundle", b, "--scan-units", "furlong"],
+                   cwd=tmp_path)
+        assert r.returncode == 2 and "--scan-units must be one of" in r.stderr, (tag, r.stderr)
 
 
 def test_scan_reader_matches_python(built, tmp_path):

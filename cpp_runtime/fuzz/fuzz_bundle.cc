@@ -1,5 +1,6 @@
 // libFuzzer target: the bundle loader (and, for inputs starting with "PK", the zip reader) (manifest.json parsing and every validation rule) on an in-memory
-// bundle whose manifest is the fuzz input. The other files are fixed small arrays, so inputs derived from
+// bundle whose manifest is the fuzz input; every input also goes through the ONNX external-data walk
+// (cranio::OnnxExternalData, protobuf wire format). The other files are fixed small arrays, so inputs derived from
 // the seed manifest (which has their correct SHA-256) reach the array and topology checks too.
 #include <cstdint>
 #include <map>
@@ -18,6 +19,8 @@ std::map<std::string, std::vector<uint8_t>> Files() {
 }  // namespace
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
+  volatile std::size_t sink = cranio::OnnxExternalData(data, size).size();
+  (void)sink;
   if (size >= 2 && data[0] == 'P' && data[1] == 'K') {  // a zipped bundle: the zip reader + loader
     try {
       cranio::Bundle b = cranio::LoadBundle(*cranio::ZipMemorySource("fuzz.zip", std::vector<uint8_t>(data, data + size)));

@@ -61,3 +61,13 @@ body = struct.pack("<9f", 0, 0, 0, 1, 0, 0, 0, 1, 0) + struct.pack("<B3i", 3, 0,
                                           0, 0, 0, 1, 0, 0, 0, 1, 0, 0))
 (out / "mesh" / "ascii.stl").write_bytes(b"\x02solid t\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 0\n"
                                          b"vertex 0 1 0\nendloop\nendfacet\nendsolid t\n")
+
+# ONNX ModelProto bytes for fuzz_bundle's external-data walk (cranio::OnnxExternalData): an initializer kept
+# in external data, and one inside an If node's subgraph attribute (protobuf written by hand: no onnx needed).
+def field(num, payload):  # length-delimited field
+    return bytes([num << 3 | 2, len(payload)]) + payload
+tensor = (b"\x08\x01\x10\x01" + field(8, b"w") + field(13, field(1, b"location") + field(2, b"weights.bin"))
+          + b"\x70\x01")
+(out / "bundle" / "ext.onnx").write_bytes(b"\x08\x08" + field(7, field(5, tensor)))
+node = field(5, field(1, b"then_branch") + b"\x20\x05" + field(6, field(5, tensor)))  # AttributeProto.g
+(out / "bundle" / "nested.onnx").write_bytes(b"\x08\x08" + field(7, field(1, node)))

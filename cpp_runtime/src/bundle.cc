@@ -246,8 +246,18 @@ Bundle LoadBundle(const BundleSource& src) {
   std::vector<uint8_t> raw;
   if (!src.Read(kManifest, 16u << 20, &raw)) Fail(src.Label() + "/" + kManifest, "missing");
   json m;
+  // Nesting is bounded while parsing (the callback sees each container's depth before it is built), so
+  // a manifest of 200k '[' is a clear error, not a stack overflow later in dump() or the checks.
+  struct TooDeep {};
+  const auto depth_limit = [](int depth, json::parse_event_t event, json&) {
+    if ((event == json::parse_event_t::object_start || event == json::parse_event_t::array_start) && depth >= kMaxJsonDepth)
+      throw TooDeep{};
+    return true;
+  };
   try {
-    m = json::parse(raw.begin(), raw.end());
+    m = json::parse(raw.begin(), raw.end(), depth_limit);
+  } catch (const TooDeep&) {
+    Fail(kManifest, "nested more than " + std::to_string(kMaxJsonDepth) + " levels deep (arrays and objects)");
   } catch (const json::exception& e) {
     Fail(kManifest, std::string("not valid UTF-8 JSON (") + e.what() + ")");
   }
@@ -311,6 +321,13 @@ Bundle LoadBundle(const BundleSource& src) {
   std::map<std::string, std::shared_ptr<const std::vector<uint8_t>>> data;
   std::map<std::string, std::string> sha_of;
   const json& files = m["files"];
+  uint64_t declared_total = 0;  // checked before any file is read
+  for (const json& f : files)
+    if (f.is_object() && f.contains("bytes") && IsUInt(f["bytes"]) && f["bytes"].get<uint64_t>() <= kMaxBundleFileBytes)
+      declared_total += f["bytes"].get<uint64_t>();
+  if (declared_total > kMaxBundleTotalBytes)
+    Fail(kManifest, "files add up to " + std::to_string(declared_total) + " bytes, more than the total limit of " +
+                        std::to_string(kMaxBundleTotalBytes) + " bytes");
   for (std::size_t i = 0; i < files.size(); ++i) {
     const json& f = files[i];
     std::string w = std::string(kManifest) + " files[" + std::to_string(i) + "]";
@@ -352,6 +369,9 @@ Bundle LoadBundle(const BundleSource& src) {
     if (!data.count(ms.file)) Fail(w, "file '" + ms.file + "' is not listed in 'files' (so it is not checksummed)");
     ms.inputs = TensorSpecs(w + ".inputs", spec.contains("inputs") ? spec["inputs"] : json());
     ms.outputs = TensorSpecs(w + ".outputs", spec.contains("outputs") ? spec["outputs"] : json());
+    const auto& model = *data[ms.file];
+    const std::string external = OnnxExternalData(model.data(), model.size());
+    if (!external.empty()) Fail(ms.file, "model '" + ms.key + "' " + external);
     b.model_bytes[ms.key] = data[ms.file];
     ModelInfo mi;
     mi.name = ms.key;

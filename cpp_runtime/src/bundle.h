@@ -58,6 +58,18 @@ struct Bundle {
 };
 
 constexpr uint64_t kMaxBundleFileBytes = uint64_t(1) << 30;
+// All of a bundle's files together (a zip's central directory, the manifest's byte counts): no zip bomb
+// of many entries each under the per-file limit.
+constexpr uint64_t kMaxBundleTotalBytes = uint64_t(1) << 30;
+// JSON nesting (arrays and objects) allowed in manifest.json; a real manifest needs 5.
+constexpr int kMaxJsonDepth = 64;
+
+// If the ONNX model (ModelProto bytes) keeps any tensor in external data (data_location EXTERNAL or
+// external_data entries, in the graph, subgraphs, attributes or functions), why it is refused ("keeps
+// tensor 'w' in ONNX external data ('weights.bin'), ..."); "" otherwise. ONNX Runtime would read those bytes from a
+// path relative to the working directory, outside the bundle and its checksums. Malformed protobuf is
+// left for ONNX Runtime to reject.
+std::string OnnxExternalData(const uint8_t* data, std::size_t size);
 
 // path: a bundle directory, a .zip of one, or a manifest.json inside a directory.
 Bundle LoadBundle(const std::string& path);

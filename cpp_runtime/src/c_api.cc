@@ -103,7 +103,8 @@ cranio_status cranio_options_set_bundle_path(cranio_options* o, const char* path
     o->config.field = v;                                                                         \
     return CRANIO_OK;                                                                            \
   }
-CRANIO_SETTER(cranio_options_set_num_threads, int32_t, num_threads, v >= 1, "num_threads must be >= 1")
+CRANIO_SETTER(cranio_options_set_num_threads, int32_t, num_threads, v >= 1 && v <= 256,
+              "num_threads must be an integer in [1, 256], got " + std::to_string(v))
 CRANIO_SETTER(cranio_options_set_score_threshold, float, score_threshold, v < 0 || (v >= 0 && v <= 1),
               "threshold must be in [0, 1] (or < 0 for the bundle's default)")
 CRANIO_SETTER(cranio_options_set_presence_threshold, float, presence_threshold, v < 0 || (v >= 0 && v <= 1),

@@ -26,7 +26,9 @@ double Ms(std::chrono::steady_clock::time_point a, std::chrono::steady_clock::ti
 
 void PredictorConfig::Validate() const {
   if (bundle_path.empty()) BadConfig("bundle_path is empty");
-  if (num_threads < 1) BadConfig("num_threads must be an integer >= 1, got " + std::to_string(num_threads));
+  // bounded: ONNX Runtime would try to start that many threads per session (1e9: std::bad_alloc)
+  if (num_threads < 1 || num_threads > 256)
+    BadConfig("num_threads must be an integer in [1, 256], got " + std::to_string(num_threads));
   if (std::isnan(score_threshold) || !ThresholdOk(score_threshold))
     BadConfig("score_threshold must be in [0, 1] (or < 0 for the bundle's default), got " + std::to_string(score_threshold));
   if (std::isnan(presence_threshold) || !ThresholdOk(presence_threshold))

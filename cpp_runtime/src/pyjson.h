@@ -50,9 +50,39 @@ inline std::string FloatRepr(double v) {
   return sign + out;
 }
 
+// Length of the valid UTF-8 sequence starting at s[i] (Python's strict decoder: no overlongs, no
+// surrogates, at most U+10FFFF), or 0 if the byte there does not start one.
+inline std::size_t Utf8Length(const std::string& s, std::size_t i) {
+  const auto b = [&](std::size_t k) { return static_cast<unsigned char>(s[k]); };
+  const unsigned char c = b(i);
+  std::size_t n = c >= 0xF0 ? 4 : c >= 0xE0 ? 3 : 2;
+  if (c < 0xC2 || c > 0xF4 || i + n > s.size()) return 0;
+  for (std::size_t k = 1; k < n; ++k)
+    if ((b(i + k) & 0xC0) != 0x80) return 0;
+  if ((c == 0xE0 && b(i + 1) < 0xA0) || (c == 0xED && b(i + 1) > 0x9F) || (c == 0xF0 && b(i + 1) < 0x90) ||
+      (c == 0xF4 && b(i + 1) > 0x8F))
+    return 0;
+  return n;
+}
+
+// Bytes that are not UTF-8 (a file name like caf\xe9.png) are written as \udcXX, the escapes of Python's
+// surrogateescape (os.fsdecode), so the document stays valid UTF-8 and json.loads gives back the name.
 inline void String(std::string& o, const std::string& s) {
   o += '"';
-  for (unsigned char c : s) {
+  for (std::size_t i = 0; i < s.size(); ++i) {
+    const unsigned char c = static_cast<unsigned char>(s[i]);
+    if (c >= 0x80) {
+      const std::size_t n = Utf8Length(s, i);
+      if (n == 0) {
+        char b[8];
+        std::snprintf(b, sizeof b, "\\udc%02x", c);
+        o += b;
+      } else {
+        o.append(s, i, n);
+        i += n - 1;
+      }
+      continue;
+    }
     switch (c) {
       case '"': o += "\\\""; break;
       case '\\': o += "\\\\"; break;

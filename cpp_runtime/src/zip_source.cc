@@ -56,6 +56,13 @@ class ZipSource : public BundleSource {
       p += 46 + name_len + extra + comment;
       if (!name.empty() && name.back() != '/') entries_[name] = e;
     }
+    // The entries' declared sizes bound what can ever be inflated (Read checks each stream against its
+    // size), so their sum is checked once, before anything is inflated.
+    uint64_t total = 0;
+    for (const auto& kv : entries_) total += kv.second.size;
+    if (total > kMaxBundleTotalBytes)
+      Fail(label_, "zip entries add up to " + std::to_string(total) + " bytes uncompressed, more than the total limit of " +
+                       std::to_string(kMaxBundleTotalBytes) + " bytes");
     if (entries_.count("manifest.json")) return;
     std::string found;
     int candidates = 0;

@@ -282,3 +282,94 @@ TEST(Bundle, ModelIoIsCheckedAgainstOnnxRuntime) {
     }
   }
 }
+
+// Issue #14: limits that keep a hostile bundle from exhausting memory or the stack.
+TEST(Bundle, ZipEntriesHaveATotalSizeLimit) {
+  auto zip = ReadBytes(FixtureBundle() + ".zip");
+  // Declare two central-directory entries as ~1 GiB each (each within the per-file limit): refused from
+  // the directory alone, before anything is inflated.
+  int patched = 0;
+  for (std::size_t i = 0; i + 46 <= zip.size() && patched < 2; ++i)
+    if (zip[i] == 'P' && zip[i + 1] == 'K' && zip[i + 2] == 1 && zip[i + 3] == 2) {
+      for (int k = 0; k < 4; ++k) zip[i + 24 + std::size_t(k)] = k == 3 ? 0x3f : 0xff;  // 0x3fffffff bytes
+      ++patched;
+    }
+  ASSERT_EQ(patched, 2);
+  try {
+    cranio::LoadBundle(*cranio::ZipMemorySource("bomb.zip", zip));
+    ADD_FAILURE() << "loaded";
+  } catch (const Error& e) {
+    EXPECT_EQ(e.code(), ErrorCode::kBundle);
+    EXPECT_HAS(e.what(), "more than the total limit of 1073741824 bytes");
+  }
+}
+
+TEST(Bundle, ManifestByteCountsHaveATotalLimit) {
+  BundleCopy b;
+  ojson m = b.Manifest();
+  for (int i = 0; i < 2; ++i) m["files"].push_back({{"path", "pad" + std::to_string(i)}, {"sha256", std::string(64, '0')}, {"bytes", 1 << 30}});
+  b.SetManifest(m);
+  EXPECT_HAS(LoadError(b.path()), "more than the total limit");
+}
+
+TEST(Bundle, DeeplyNestedManifestIsAnErrorNotAStackOverflow) {
+  BundleCopy b;
+  std::string deep = "{\"schema\": \"cranio.bundle\", \"x\": " + std::string(200000, '[') + std::string(200000, ']') + "}";
+  WriteBytes(b.path() / "manifest.json", std::vector<uint8_t>(deep.begin(), deep.end()));
+  EXPECT_HAS(LoadError(b.path()), "manifest.json: nested more than 64 levels deep");
+  // 64 levels still parse (and then fail on content, not nesting)
+  std::string ok = std::string(63, '[') + "{}" + std::string(63, ']');
+  WriteBytes(b.path() / "manifest.json", std::vector<uint8_t>(ok.begin(), ok.end()));
+  EXPECT_HAS(LoadError(b.path()), "must be a JSON object");
+}
+
+TEST(Bundle, ManifestWithUtf8BomLoads) {  // as the Python runtime (utf-8-sig)
+  BundleCopy b;
+  auto raw = ReadBytes(b.path() / "manifest.json");
+  raw.insert(raw.begin(), {0xEF, 0xBB, 0xBF});
+  WriteBytes(b.path() / "manifest.json", raw);
+  EXPECT_EQ(LoadError(b.path()), "");
+}
+
+namespace {
+// The ModelProto field `graph` (7) holding one initializer (5) whose weights live in external data:
+// appended to a model's bytes, protobuf merges it into the model's graph.
+std::vector<uint8_t> ExternalInitializer(bool via_location_enum_only) {
+  std::vector<uint8_t> tensor = {0x08, 0x01, 0x10, 0x01, 0x42, 0x01, 'w'};  // dims [1], FLOAT, name "w"
+  if (!via_location_enum_only) {
+    std::vector<uint8_t> entry = {0x0a, 8, 'l', 'o', 'c', 'a', 't', 'i', 'o', 'n', 0x12, 11};
+    for (char c : std::string("weights.bin")) entry.push_back(uint8_t(c));
+    tensor.push_back(0x6a);  // external_data (13)
+    tensor.push_back(uint8_t(entry.size()));
+    tensor.insert(tensor.end(), entry.begin(), entry.end());
+  }
+  tensor.insert(tensor.end(), {0x70, 0x01});  // data_location (14) = EXTERNAL
+  std::vector<uint8_t> graph = {0x2a, uint8_t(tensor.size())};
+  graph.insert(graph.end(), tensor.begin(), tensor.end());
+  std::vector<uint8_t> model = {0x3a, uint8_t(graph.size())};
+  model.insert(model.end(), graph.begin(), graph.end());
+  return model;
+}
+}  // namespace
+
+TEST(Bundle, OnnxExternalDataIsRefused) {
+  BundleCopy b;
+  auto model = ReadBytes(b.path() / "skull_decoder.onnx");
+  EXPECT_EQ(cranio::OnnxExternalData(model.data(), model.size()), "");
+  for (bool enum_only : {false, true}) {
+    auto tampered = model;
+    auto extra = ExternalInitializer(enum_only);
+    tampered.insert(tampered.end(), extra.begin(), extra.end());
+    const std::string why = cranio::OnnxExternalData(tampered.data(), tampered.size());
+    EXPECT_HAS(why, "keeps tensor 'w' in ONNX external data");
+    if (!enum_only) {
+      EXPECT_HAS(why, "('weights.bin')");
+    }
+    WriteBytes(b.path() / "skull_decoder.onnx", tampered);
+    b.RefreshChecksum("skull_decoder.onnx");  // checksummed: the refusal is about the external bytes
+    EXPECT_HAS(LoadError(b.path()), "skull_decoder.onnx: model 'skull_decoder' keeps tensor 'w' in ONNX external data");
+  }
+  // Malformed protobuf is left to ONNX Runtime (its own message), never read past the end.
+  std::vector<uint8_t> junk = {0x3a, 0x7f, 0x2a};
+  EXPECT_EQ(cranio::OnnxExternalData(junk.data(), junk.size()), "");
+}

@@ -112,3 +112,32 @@ TEST(CApi, PredictAndAccessors) {
   cranio_result_destroy(r);
   cranio_predictor_destroy(p);
 }
+
+// Issue #14: hostile bundles and options come back as a status and a message, never a signal.
+TEST(CApi, HostileBundleAndOptionsReturnStatuses) {
+  cranio_options* o = cranio_options_create();
+  EXPECT_EQ(cranio_options_set_num_threads(o, 1000000000), CRANIO_ERROR_INVALID_ARGUMENT);
+  EXPECT_NE(std::string(cranio_last_error()).find("num_threads must be an integer in [1, 256]"), std::string::npos);
+  EXPECT_EQ(cranio_options_set_num_threads(o, 256), CRANIO_OK);
+  BundleCopy nested;
+  std::string deep = "{\"a\": " + std::string(200000, '[') + std::string(200000, ']') + "}";
+  WriteBytes(nested.path() / "manifest.json", std::vector<uint8_t>(deep.begin(), deep.end()));
+  cranio_options_set_bundle_path(o, nested.path().c_str());
+  cranio_predictor* p = nullptr;
+  EXPECT_EQ(cranio_predictor_create(o, &p), CRANIO_ERROR_BUNDLE);
+  EXPECT_EQ(p, nullptr);
+  EXPECT_NE(std::string(cranio_last_error()).find("nested more than 64 levels deep"), std::string::npos) << cranio_last_error();
+
+  BundleCopy external;  // skull_decoder.onnx with an initializer in external data, checksum refreshed
+  auto model = ReadBytes(external.path() / "skull_decoder.onnx");
+  const std::vector<uint8_t> extra = {0x3a, 0x13, 0x2a, 0x11, 0x08, 0x01, 0x10, 0x01, 0x42, 0x01, 'w', 0x6a, 0x06,
+                                      0x0a, 0x01, 'x', 0x12, 0x01, 'y', 0x70, 0x01};
+  model.insert(model.end(), extra.begin(), extra.end());
+  WriteBytes(external.path() / "skull_decoder.onnx", model);
+  external.RefreshChecksum("skull_decoder.onnx");
+  cranio_options_set_bundle_path(o, external.path().c_str());
+  EXPECT_EQ(cranio_predictor_create(o, &p), CRANIO_ERROR_BUNDLE);
+  EXPECT_NE(std::string(cranio_last_error()).find("model 'skull_decoder' keeps tensor 'w' in ONNX external data"),
+            std::string::npos) << cranio_last_error();
+  cranio_options_destroy(o);
+}

@@ -44,6 +44,7 @@ TEST(PredictorConfig, ValidateNamesTheField) {
   };
   cranio::PredictorConfig d = c;
   d.num_threads = 0; bad(d, "num_threads");
+  d = c; d.num_threads = 1000000000; bad(d, "num_threads must be an integer in [1, 256]");  // not std::bad_alloc
   d = c; d.score_threshold = 1.5f; bad(d, "score_threshold");
   d = c; d.presence_threshold = NAN; bad(d, "presence_threshold");
   d = c; d.max_faces = -1; bad(d, "max_faces");

@@ -1,12 +1,14 @@
 // cranio-cli: predict | info | bench, with the flags, output files, JSON and exit codes of the Python
 // CLI (sdk/cranio/cli.py). Exit codes of predict: 0 every input gave a face; 3 some input had no face;
-// 4 some input could not be read (precedence over 3); 2 usage or configuration error. info/bench: 0 or 2.
+// 4 some input could not be read (precedence over 3); 5 some output could not be written (precedence over 4);
+// 2 usage or configuration error. info/bench: 0 or 2.
 // --overlay writes OUTDIR/<name>.overlay.png for image inputs (tools/overlay.cc, OpenCV, CLI-side only).
 // Face scans (.obj/.ply/.stl, read by tools/mesh_read.cc) go through Predictor::PredictScan, with
 // --scan-units as the Python CLI's; their JSON has input_type "scan" and the skull in the scan's frame.
 #include <sys/resource.h>
 #include <sys/stat.h>
 #include <sys/utsname.h>
+#include <fcntl.h>
 #include <unistd.h>
 #include <dirent.h>
 #include <limits.h>
@@ -15,6 +17,7 @@
 #include <cerrno>
 #include <chrono>
 #include <cmath>
+#include <csignal>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
@@ -27,6 +30,7 @@
 
 #include "cranio/cranio.h"
 #include "image_io.h"
+#include "input_file.h"
 #include "mesh_read.h"
 #include "overlay.h"
 #include "pyjson.h"
@@ -41,12 +45,17 @@
 namespace {
 
 using cranio::pyjson::Json;
-constexpr int kExitOk = 0, kExitUsage = 2, kExitNoFace = 3, kExitUnreadable = 4;
+constexpr int kExitOk = 0, kExitUsage = 2, kExitNoFace = 3, kExitUnreadable = 4, kExitOutput = 5;
 const std::set<std::string> kImageExts = {".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff",
                                           ".jp2", ".pgm", ".ppm", ".pbm", ".pnm"};
 const std::set<std::string> kScanExts = {".obj", ".ply", ".stl"};
 
 struct UsageError : std::runtime_error {
+  using std::runtime_error::runtime_error;
+};
+
+// A problem writing an output (not a problem with the input): exit code kExitOutput.
+struct OutputError : std::runtime_error {
   using std::runtime_error::runtime_error;
 };
 
@@ -141,19 +150,47 @@ void MakeDirs(const std::string& p) {
     if (part.empty()) continue;
     cur += (cur.empty() || cur == "/" ? "" : "/") + part;
     if (!IsDir(cur) && mkdir(cur.c_str(), 0777) != 0 && errno != EEXIST)
-      throw UsageError("-o " + p + ": cannot create directory (" + std::strerror(errno) + ")");
+      throw OutputError("cannot create output directory " + PyPath(p) + " (" + std::strerror(errno) + ")");
   }
 }
 
+// Permissions of a new output as fopen would give it (0666 less the umask; mkstemp creates 0600).
+mode_t FileMode() {
+  static const mode_t mode = [] {
+    const mode_t m = umask(0);
+    umask(m);
+    return mode_t(0666 & ~m);
+  }();
+  return mode;
+}
+
+// Writes `data` to `path` without following or truncating anything already there (issue #14): a fresh
+// temporary created exclusively (mkostemps: O_CREAT|O_EXCL, which never follows a symlink) in the
+// target's directory, written, fsync'ed, then renamed over `path` (rename replaces a link at `path`
+// itself, never its target). On any failure the temporary is removed and `path` is untouched.
 void WriteAtomic(const std::string& path, const std::string& data) {
-  std::string tmp = path + ".partial";
-  FILE* f = std::fopen(tmp.c_str(), "wb");
-  if (!f) throw std::runtime_error(path + ": cannot write (" + std::strerror(errno) + ")");
-  bool ok = std::fwrite(data.data(), 1, data.size(), f) == data.size();
-  ok = std::fclose(f) == 0 && ok;
-  if (!ok || std::rename(tmp.c_str(), path.c_str()) != 0) {
-    std::remove(tmp.c_str());
-    throw std::runtime_error(path + ": write failed (" + std::strerror(errno) + ")");
+  const std::size_t slash = path.find_last_of('/');
+  const std::string dir = slash == std::string::npos ? "." : path.substr(0, slash + 1);
+  std::string tmpl = dir + "." + BaseName(path) + ".XXXXXX.partial";
+  if (BaseName(path).size() > 200) tmpl = dir + ".cranio.XXXXXX.partial";  // stay under NAME_MAX
+  std::vector<char> name(tmpl.begin(), tmpl.end());
+  name.push_back('\0');
+  const int fd = mkostemps(name.data(), 8, O_CLOEXEC);
+  if (fd < 0) throw OutputError("cannot write output " + path + " (" + std::strerror(errno) + ")");
+  const std::string tmp = name.data();
+  int err = 0;
+  for (std::size_t off = 0; off < data.size() && !err;) {
+    const ssize_t n = write(fd, data.data() + off, data.size() - off);
+    if (n < 0 && errno != EINTR) err = errno;
+    if (n > 0) off += std::size_t(n);
+  }
+  if (!err && fchmod(fd, FileMode()) != 0) err = errno;
+  if (!err && fsync(fd) != 0) err = errno;
+  if (close(fd) != 0 && !err) err = errno;
+  if (!err && std::rename(tmp.c_str(), path.c_str()) != 0) err = errno;
+  if (err) {
+    unlink(tmp.c_str());
+    throw OutputError("cannot write output " + path + " (" + std::strerror(err) + ")");
   }
 }
 
@@ -267,8 +304,17 @@ std::vector<std::string> OutputNames(const std::vector<std::string>& files) {
     stems.push_back(Stem(BaseName(f)));
     lower.push_back(Lower(stems.back()));
   }
+  // A stem that is another stem plus ".face<digits>" would take that input's per-face names (x.face0.png
+  // and x.png's first face): it uses its full file name too.
+  auto face_of_other = [&](std::size_t i) {
+    const std::size_t f = lower[i].rfind(".face");
+    if (f == std::string::npos || f == 0 || f + 5 >= lower[i].size() ||
+        lower[i].find_first_not_of("0123456789", f + 5) != std::string::npos)
+      return false;
+    return std::find(lower.begin(), lower.end(), lower[i].substr(0, f)) != lower.end();
+  };
   for (std::size_t i = 0; i < files.size(); ++i)
-    names.push_back(std::count(lower.begin(), lower.end(), lower[i]) > 1 ? BaseName(files[i]) : stems[i]);
+    names.push_back(std::count(lower.begin(), lower.end(), lower[i]) > 1 || face_of_other(i) ? BaseName(files[i]) : stems[i]);
   std::map<std::string, int> used;
   for (std::string n : names) {
     std::string key = Lower(n);
@@ -311,7 +357,7 @@ int Predict(int argc, char** argv) {
     if (cfg.max_faces < 1) throw UsageError("--max-faces must be >= 1, got " + a.values["--max-faces"]);
   }
   cfg.num_threads = a.values.count("--threads") ? ToInt("--threads", a.values["--threads"]) : 1;
-  if (cfg.num_threads < 1) throw UsageError("--threads must be >= 1, got " + a.values["--threads"]);
+  if (cfg.num_threads < 1 || cfg.num_threads > 256) throw UsageError("--threads must be in [1, 256], got " + a.values["--threads"]);
   if (a.values.count("--sex")) cfg.sex = Choice("--sex", a.values["--sex"], {"male", "female"}) == "male" ? 1.0f : 0.0f;
   for (const char* opt : {"--score-threshold", "--presence-threshold"})
     if (a.values.count(opt)) {
@@ -322,45 +368,86 @@ int Predict(int argc, char** argv) {
       (opt == std::string("--score-threshold") ? cfg.score_threshold : cfg.presence_threshold) = v;
     }
   cfg.full_range = a.flags.count("--full-range") > 0;
-  // mm (default), cm, m, in, auto, or mm per unit; checked per scan when it is fitted, as in Python
-  const cranio::ScanUnits scan_units = cranio::ScanUnits::Parse(a.values.count("--scan-units") ? a.values["--scan-units"] : "mm");
+  // mm (default), cm, m, in, auto, or a positive finite number of mm per unit
+  const std::string units_arg = a.values.count("--scan-units") ? a.values["--scan-units"] : "mm";
+  const cranio::ScanUnits scan_units = cranio::ScanUnits::Parse(units_arg);
+  // usage errors, as cli.py _scan_units: an unknown name, or a number that is not positive and finite (nan)
+  if (!scan_units.is_number && !std::set<std::string>{"mm", "cm", "m", "in", "auto"}.count(scan_units.name))
+    throw UsageError("--scan-units must be one of cm, in, m, mm, auto, or a positive number of mm per scan unit; got '" +
+                     units_arg + "'");
+  if (scan_units.is_number && !(std::isfinite(scan_units.mm_per_unit) && scan_units.mm_per_unit > 0))
+    throw UsageError("--scan-units must be a positive finite number of mm per scan unit, got '" + units_arg + "'");
   const bool json_out = a.flags.count("--json") > 0, quiet = a.flags.count("-q") > 0, parts = a.flags.count("--parts") > 0;
   const std::string outdir = a.values["-o"];
   if (Exists(outdir) && !IsDir(outdir)) throw UsageError("-o " + PyPath(outdir) + ": exists and is not a directory");
 
-  // Expand inputs: explicit files whatever their extension, directories' images/scans sorted by name.
+  // Expand inputs in the order given (a problem with the second argument is reported second): explicit
+  // files whatever their extension, directories' images/scans sorted by name. Directory entries with an
+  // image/scan name that cannot be read as a file (dangling or looping symlinks, FIFOs, devices) are
+  // reported, not skipped without a word.
+  struct Item {
+    std::string path, problem;  // problem empty: a file to predict
+  };
+  std::vector<Item> items;
   std::vector<std::string> files;
-  std::vector<std::pair<std::string, std::string>> bad;
-  std::set<std::string> seen;
+  std::set<std::string> seen;  // resolved paths of the inputs: never overwritten
   for (const std::string& arg : a.positional) {
-    std::vector<std::string> cand;
-    if (IsDir(arg)) {
-      std::vector<std::string> names;
-      if (DIR* d = opendir(arg.c_str())) {
-        while (dirent* e = readdir(d)) {
-          std::string n = e->d_name;
-          if (n == "." || n == "..") continue;
-          std::string full = Join(arg, n);
-          std::string sfx = Lower(Suffix(n));
-          // our own outputs (<name>.skull[.part].<ext>, <name>.overlay.png) are not picked up from directories,
-          // so re-running with -o pointing into an input directory does not feed skulls back in as scans
-          const std::string low = Lower(n);
-          const bool own_output = low.find(".skull.") != std::string::npos ||
-                                  (low.size() >= 12 && low.compare(low.size() - 12, 12, ".overlay.png") == 0);
-          if (IsFile(full) && (kImageExts.count(sfx) || kScanExts.count(sfx)) && !own_output) names.push_back(n);
-        }
-        closedir(d);
-      }
-      std::sort(names.begin(), names.end());
-      if (names.empty()) bad.emplace_back(arg, "directory contains no images or scans");
-      for (const auto& n : names) cand.push_back(Join(arg, n));
-    } else if (Exists(arg)) {
-      cand.push_back(PyPath(arg));
-    } else {
-      bad.emplace_back(arg, "file not found");
+    if (!IsDir(arg)) {
+      const std::string problem = cranio_io::InputProblem(arg);
+      if (problem.empty() && !seen.insert(Resolve(arg)).second) continue;
+      items.push_back({problem.empty() ? PyPath(arg) : arg, problem});
+      if (problem.empty()) files.push_back(PyPath(arg));
+      continue;
     }
-    for (const auto& q : cand)
-      if (seen.insert(Resolve(q)).second) files.push_back(q);
+    std::vector<std::string> all;
+    DIR* d = opendir(arg.c_str());
+    if (!d) {
+      items.push_back({arg, std::string("cannot list directory (") + std::strerror(errno) + ")"});
+      continue;
+    }
+    while (dirent* e = readdir(d)) {
+      std::string n = e->d_name;
+      if (n != "." && n != "..") all.push_back(n);
+    }
+    closedir(d);
+    std::sort(all.begin(), all.end());
+    // Our own outputs are not picked up again, so re-running with -o pointing into an input directory does
+    // not feed skulls back in as scans (cli.py _own_output): <name>.overlay.png, and <name>...skull.* meshes
+    // whose first 512 bytes carry our writers' mark. A user's scan that happens to be named x.skull.obj is
+    // an input, and so is never overwritten.
+    auto own_output = [&](const std::string& full, const std::string& n) {
+      const std::string low = Lower(n);
+      if (low.size() >= 12 && low.compare(low.size() - 12, 12, ".overlay.png") == 0) return true;
+      if (low.find(".skull.") == std::string::npos) return false;
+      std::string head(512, '\0');
+      const int fd = open(full.c_str(), O_RDONLY | O_NONBLOCK | O_CLOEXEC);
+      if (fd < 0) return false;
+      const ssize_t got = read(fd, &head[0], head.size());
+      close(fd);
+      head.resize(got > 0 ? std::size_t(got) : 0);
+      return head.find("cranio skull mesh") != std::string::npos || head.find("\"generator\":\"cranio\"") != std::string::npos;
+    };
+    std::size_t taken = 0;
+    for (const auto& n : all) {
+      const std::string sfx = Lower(Suffix(n));
+      if (!kImageExts.count(sfx) && !kScanExts.count(sfx)) continue;
+      const std::string full = Join(arg, n);
+      const std::string problem = cranio_io::InputProblem(full);
+      if (problem.rfind("is a directory", 0) == 0) continue;  // a folder named like an image
+      ++taken;
+      if (!problem.empty()) {
+        items.push_back({full, problem});
+        continue;
+      }
+      if (own_output(full, n)) {
+        --taken;
+        continue;
+      }
+      if (!seen.insert(Resolve(full)).second) continue;
+      items.push_back({full, ""});
+      files.push_back(full);
+    }
+    if (taken == 0) items.push_back({arg, "directory contains no images or scans"});
   }
   const std::vector<std::string> names = OutputNames(files);
   const std::string out_real = Resolve(outdir);
@@ -368,24 +455,34 @@ int Predict(int argc, char** argv) {
   for (std::size_t i = 0; i < files.size(); ++i)
     for (const std::string& c : {names[i] + ".json", names[i] + ".skull." + ext, names[i] + ".overlay.png"})
       if (is_input(c)) throw UsageError("refusing to run: output " + out_real + "/" + c + " would overwrite an input file");
+  // Every output name of the batch is reserved before anything is written (case-insensitively, for
+  // case-insensitive file systems): an input's files may not take a name another input's files have, e.g.
+  // x.png's second face (x.face0.skull.obj) and the input x.face0.jpg. The input that would collide gets
+  // an error naming both, and writes nothing.
+  std::map<std::string, std::size_t> claimed;
+  for (std::size_t i = 0; i < files.size(); ++i)
+    for (const std::string& c : {names[i] + ".json", names[i] + ".skull." + ext, names[i] + ".overlay.png"})
+      claimed.emplace(Lower(c), i);
 
   cfg.bundle_path = DefaultBundle(a.values.count("--bundle") ? a.values["--bundle"] : "");
   auto predictor = cranio::Predictor::Create(cfg);
   MakeDirs(outdir);
 
-  Progress progress{int(files.size() + bad.size()), quiet, bool(isatty(2))};
-  int n_unreadable = 0, n_noface = 0, count = 0;
-  for (const auto& b : bad) {
+  Progress progress{int(items.size()), quiet, bool(isatty(2))};
+  int n_unreadable = 0, n_noface = 0, n_output = 0, count = 0;
+  std::size_t fi = 0;
+  for (const Item& item : items) {
     ++count;
-    ++n_unreadable;
-    progress.Problem(b.first, b.second);
-    progress.Item(count, b.first, "skipped");
-    if (json_out) std::printf("%s\n", cranio::ErrorJson(b.first, b.second).c_str()), std::fflush(stdout);
-  }
-  for (std::size_t fi = 0; fi < files.size(); ++fi) {
+    if (!item.problem.empty()) {
+      ++n_unreadable;
+      progress.Problem(item.path, item.problem);
+      progress.Item(count, item.path, "skipped");
+      if (json_out) std::printf("%s\n", cranio::ErrorJson(item.path, item.problem).c_str()), std::fflush(stdout);
+      continue;
+    }
     const std::string& f = files[fi];
     const std::string& name = names[fi];
-    ++count;
+    const std::size_t self = fi++;
     auto t0 = std::chrono::steady_clock::now();
     std::size_t nf = 0;
     try {
@@ -402,21 +499,19 @@ int Predict(int argc, char** argv) {
         img = cranio_io::ReadImageFile(f);
         faces = predictor->Predict(img.View());
       }
-      auto target = [&](const std::string& fname) {
-        if (is_input(fname)) throw std::runtime_error("refusing to overwrite input file " + Join(outdir, fname));
-        return Join(outdir, fname);
-      };
+      // All of this input's files, named and checked before the first is written.
+      std::vector<std::pair<std::string, std::string>> writes;  // (file name, bytes)
       std::vector<cranio::FaceOutputs> outputs;
       for (std::size_t i = 0; i < faces.size(); ++i) {
         std::string base = faces.size() == 1 ? name : name + ".face" + std::to_string(i);
         cranio::FaceOutputs rec;
         rec.skull = base + ".skull." + ext;
-        WriteAtomic(target(rec.skull), faces[i].skull.ToBytes(ext));
+        writes.emplace_back(rec.skull, faces[i].skull.ToBytes(ext));
         if (parts) {
           rec.with_parts = true;
           for (const auto& pm : faces[i].skull.SplitParts()) {
             std::string pn = base + ".skull." + pm.first + "." + ext;
-            WriteAtomic(target(pn), pm.second.ToBytes(ext));
+            writes.emplace_back(pn, pm.second.ToBytes(ext));
             rec.parts.emplace_back(pm.first, pn);
           }
         }
@@ -427,12 +522,27 @@ int Predict(int argc, char** argv) {
         cranio::PreparedImage rgb = cranio::PrepareImage(img.View(), INT_MAX);
         std::vector<uint8_t> drawn = cranio_cli::RenderOverlay(rgb.data, rgb.width, rgb.height, faces, overlay_mode);
         doc_in.overlay = name + ".overlay.png";
-        WriteAtomic(target(doc_in.overlay), cranio_io::EncodePngRGB8(drawn.data(), rgb.width, rgb.height));
+        writes.emplace_back(doc_in.overlay, cranio_io::EncodePngRGB8(drawn.data(), rgb.width, rgb.height));
       }
       const auto& info = predictor->bundle_info();
-      WriteAtomic(target(name + ".json"), cranio::ResultJson(doc_in, info, faces, outputs, 1) + "\n");
+      writes.emplace_back(name + ".json", cranio::ResultJson(doc_in, info, faces, outputs, 1) + "\n");  // last: it names the others
+      for (const auto& w : writes) {
+        if (is_input(w.first)) throw OutputError("refusing to overwrite input file " + Join(outdir, w.first));
+        auto c = claimed.find(Lower(w.first));
+        if (c != claimed.end() && c->second != self)
+          throw OutputError("output " + Join(outdir, w.first) + " is also an output of " + files[c->second] +
+                            " (rename one of the two inputs); nothing written for this input");
+      }
+      for (const auto& w : writes) claimed.emplace(Lower(w.first), self);
+      for (const auto& w : writes) WriteAtomic(Join(outdir, w.first), w.second);
       if (json_out) std::printf("%s\n", cranio::ResultJson(doc_in, info, faces, outputs, -1).c_str()), std::fflush(stdout);
       nf = faces.size();
+    } catch (const OutputError& e) {  // the input was fine; its outputs could not be written
+      ++n_output;
+      progress.Problem(f, e.what());
+      progress.Item(count, BaseName(f), "outputs not written");
+      if (json_out) std::printf("%s\n", cranio::ErrorJson(f, e.what()).c_str()), std::fflush(stdout);
+      continue;
     } catch (const std::exception& e) {  // bad file, or a model failing on it: report and keep going
       ++n_unreadable;
       progress.Problem(f, e.what());
@@ -447,10 +557,12 @@ int Predict(int argc, char** argv) {
     progress.Item(count, BaseName(f), msg);
   }
   if (!quiet) {
-    int total = int(files.size() + bad.size());
-    std::fprintf(stderr, "cranio predict: %d/%d inputs with a face, %d without, %d unreadable; outputs in %s\n",
-                 total - n_unreadable - n_noface, total, n_noface, n_unreadable, PyPath(outdir).c_str());
+    int total = int(items.size());
+    std::fprintf(stderr, "cranio predict: %d/%d inputs with a face, %d without, %d unreadable%s; outputs in %s\n",
+                 total - n_unreadable - n_noface - n_output, total, n_noface, n_unreadable,
+                 n_output ? (", " + std::to_string(n_output) + " with outputs not written").c_str() : "", PyPath(outdir).c_str());
   }
+  if (n_output) return kExitOutput;
   if (n_unreadable) return kExitUnreadable;
   if (n_noface) return kExitNoFace;
   return kExitOk;
@@ -581,7 +693,8 @@ int Bench(int argc, char** argv) {
   int runs = a.values.count("--runs") ? ToInt("--runs", a.values["--runs"]) : 50;
   int warmup = a.values.count("--warmup") ? ToInt("--warmup", a.values["--warmup"]) : 3;
   int threads = a.values.count("--threads") ? ToInt("--threads", a.values["--threads"]) : 1;
-  if (runs < 1 || warmup < 0 || threads < 1) throw UsageError("--runs and --threads must be >= 1, --warmup >= 0");
+  if (runs < 1 || warmup < 0 || threads < 1 || threads > 256)
+    throw UsageError("--runs must be >= 1, --threads in [1, 256], --warmup >= 0");
   std::string image = a.values.count("--image") ? a.values["--image"] : CRANIO_SAMPLE_IMAGE;
   if (image.empty() || !IsFile(image)) throw UsageError(image.empty() ? "no sample photo configured; pass --image" : image + ": file not found");
   cranio_io::DecodedImage img = cranio_io::ReadImageFile(image);
@@ -649,6 +762,8 @@ int Bench(int argc, char** argv) {
 }  // namespace
 
 int main(int argc, char** argv) {
+  // `cranio-cli info | head`: a reader that goes away makes writes fail (EPIPE) instead of killing us.
+  std::signal(SIGPIPE, SIG_IGN);
   if (argc < 2) {
     std::fputs(kUsage, stderr);
     std::fputs("cranio-cli: error: the following arguments are required: command\n", stderr);
@@ -680,6 +795,9 @@ int main(int argc, char** argv) {
     std::fputs(kUsage, stderr);
     std::fprintf(stderr, "cranio-cli %s: error: %s\n", cmd.c_str(), e.what());
     return kExitUsage;
+  } catch (const OutputError& e) {  // e.g. an output directory that cannot be created
+    std::fprintf(stderr, "cranio %s: error: %s\n", cmd.c_str(), e.what());
+    return kExitOutput;
   } catch (const std::exception& e) {  // cranio::Error (bundle, config), image errors in bench, I/O
     std::fprintf(stderr, "cranio %s: error: %s\n", cmd.c_str(), e.what());
     return kExitUsage;

@@ -1,8 +1,8 @@
 #include "image_io.h"
+#include "input_file.h"
 
 #include <png.h>
 #include <setjmp.h>
-#include <sys/stat.h>
 
 #include <cerrno>
 #include <cstdio>
@@ -278,18 +278,12 @@ std::string EncodePngRGB8(const uint8_t* rgb, int width, int height) {
 }
 
 DecodedImage ReadImageFile(const std::string& path) {
-  struct stat st;
-  if (stat(path.c_str(), &st) != 0) Fail(path, "file not found");
-  if (S_ISDIR(st.st_mode)) Fail(path, "is a directory, not an image file");
-  FILE* f = std::fopen(path.c_str(), "rb");
-  if (!f) Fail(path, std::string("cannot read file (") + std::strerror(errno) + ")");
   std::vector<uint8_t> data;
-  uint8_t buf[1 << 16];
-  std::size_t n;
-  while ((n = std::fread(buf, 1, sizeof buf, f)) > 0) data.insert(data.end(), buf, buf + n);
-  bool bad = std::ferror(f);
-  std::fclose(f);
-  if (bad) Fail(path, "cannot read file (I/O error)");
+  try {
+    data = ReadInputFile(path);
+  } catch (const InputFileError& e) {
+    throw ImageReadError(e.what());
+  }
   return DecodeImage(data.data(), data.size(), path);
 }
 

@@ -3,8 +3,8 @@
 // as the Python reader does. Line and token splitting follow Python's
 // str.splitlines()/str.split() for ASCII text (non-ASCII whitespace is not treated as a separator).
 #include "mesh_read.h"
+#include "input_file.h"
 
-#include <sys/stat.h>
 
 #include <algorithm>
 #include <cerrno>
@@ -220,6 +220,8 @@ Raw ReadPly(const std::string& data) {
       }
       std::vector<std::string> names;
       for (const auto& pr : el.props) names.push_back(pr.empty() ? "" : pr.back());
+      // every row takes at least one token: a count beyond what is left fails now, not after a long loop
+      if (uint64_t(el.count) > tokens.size() - pos) throw Malformed("list index out of range");
       for (int64_t row_i = 0; row_i < el.count; ++row_i) {
         std::vector<double> scalars;
         std::vector<bool> is_list;
@@ -251,6 +253,7 @@ Raw ReadPly(const std::string& data) {
           }
         } else if (el.name == "face") {
           if (is_list.empty() || !is_list[0]) throw Malformed("face element's first property is not a list");
+          if (lists[0].size() < 3) throw Malformed("face " + std::to_string(row_i) + " has fewer than 3 vertices");
           polys.push_back(lists[0]);
         }
       }
@@ -314,6 +317,7 @@ Raw ReadPly(const std::string& data) {
           need(pos, std::size_t(ct.size));
           const double nd = ReadValue(b + pos, ct, big);
           pos += std::size_t(ct.size);
+          if (nd < 0) throw Malformed("negative list length");
           if (!(nd >= 0) || nd > 1e9) throw Malformed("bad list length");
           const std::size_t n = std::size_t(int64_t(nd));
           need(pos, n * std::size_t(it.size));
@@ -330,6 +334,7 @@ Raw ReadPly(const std::string& data) {
       }
       if (el.name == "face") {
         // the Python reader's fast path returns right after an all-triangle face element
+        if (first.size() < 3) throw Malformed("face " + std::to_string(i) + " has fewer than 3 vertices");
         polys.push_back(first);
       }
     }
@@ -442,18 +447,12 @@ ScanMesh DecodeMesh(const uint8_t* data, std::size_t size, const std::string& ex
 }
 
 ScanMesh ReadMeshFile(const std::string& path) {
-  struct stat st;
-  if (stat(path.c_str(), &st) != 0) throw ScanReadError(path + ": file not found");
-  if (!S_ISREG(st.st_mode)) throw ScanReadError(path + ": not a regular file");
-  FILE* f = std::fopen(path.c_str(), "rb");
-  if (!f) throw ScanReadError(path + ": cannot read file (" + std::strerror(errno) + ")");
   std::vector<uint8_t> data;
-  uint8_t buf[1 << 16];
-  std::size_t n;
-  while ((n = std::fread(buf, 1, sizeof buf, f)) > 0) data.insert(data.end(), buf, buf + n);
-  const bool bad = std::ferror(f);
-  std::fclose(f);
-  if (bad) throw ScanReadError(path + ": cannot read file (I/O error)");
+  try {
+    data = ReadInputFile(path);
+  } catch (const InputFileError& e) {
+    throw ScanReadError(e.what());
+  }
   std::string name = path.substr(path.find_last_of('/') == std::string::npos ? 0 : path.find_last_of('/') + 1);
   std::size_t dot = name.rfind('.');
   std::string ext = (dot != std::string::npos && dot > 0 && dot < name.size() - 1) ? name.substr(dot + 1) : "";
