@@ -52,6 +52,13 @@ def main() -> None:
         t = time.perf_counter()
         res = web_support.run_demo(url, photos, Path(tmp), offline=False, repeat=args.runs, timeout=600)
         wall = time.perf_counter() - t
+        # the mobile bundle (ORT-format models) in the browser too, differences only
+        mobile_dir = cranio.Bundle.packaged_path("mobile")
+        mobile = None
+        if (mobile_dir / "manifest.json").is_file():
+            rel = mobile_dir.resolve().relative_to(REPO).as_posix()
+            mobile = web_support.run_demo(url, photos, Path(tmp) / "mobile", offline=False, timeout=600,
+                                          query=f"sw=0&bundle={url}{rel}/")
         if args.pictures:
             import shutil
             Path(args.pictures).mkdir(parents=True, exist_ok=True)
@@ -72,11 +79,15 @@ def main() -> None:
         for fname, img in pics.items():
             cv2.imwrite(str(Path(args.pictures) / fname), img[:, :, ::-1])
     rows, timing_rows = [], []
-    for run in res["runs"]:
+    runs = [("default", predictor, r) for r in res["runs"]]
+    if mobile is not None:
+        mp = cranio.Predictor.from_bundle("mobile")
+        runs += [("mobile", mp, r) for r in mobile["runs"]]
+    for bname, pred, run in runs:
         name = Path(run["photo"]).name
         rgb = load_image(run["photo"])
         same = run["rgb_sha256"] == __import__("hashlib").sha256(rgb.tobytes()).hexdigest()
-        faces = predictor.predict(rgb)
+        faces = pred.predict(rgb)
         doc = json.loads(run["result_json"])
         for i, (py, web) in enumerate(zip(faces, run["faces"])):
             d = doc["faces"][i]
@@ -85,8 +96,10 @@ def main() -> None:
             c = np.abs(_f32(web["skull_coeffs"]) - py.skull_coeffs).max()
             box = np.abs(_f32(web["box"]) - py.box).max()
             fp = max(float(np.abs(np.array(d["face_params"][k]) - py.face_params[k]).max()) for k in py.face_params)
-            rows.append(f"| {name} | {i} | {'yes' if same else 'NO'} | {box:.2e} | {abs(d['score'] - py.score):.2e} | "
+            rows.append(f"| {bname} | {name} | {i} | {'yes' if same else 'NO'} | {box:.2e} | {abs(d['score'] - py.score):.2e} | "
                         f"{lm:.2e} | {fp:.2e} | {c:.2e} | {v:.2e} |")
+        if bname != "default":
+            continue
         py_t = {}
         for _ in range(args.runs):
             tm: dict = {}
@@ -118,12 +131,12 @@ Recorded {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} by `python benchma
 
 Machine: {cpu}, {os.cpu_count()} logical CPUs, Linux {platform.release()}; {chromium} headless (`--disable-gpu`), driven by playwright-core {ver('playwright-core')} from node {node}; onnxruntime-web {ver('onnxruntime-web')} WASM build, 1 thread (the page is not cross-origin isolated), all graph optimisations, as the Python runtime. Python {platform.python_version()}, onnxruntime 1.29.0. Load average at the end {la[0]:.2f} / {la[1]:.2f} / {la[2]:.2f} (the machine is shared: timings are noisy upward).
 
-Bundle: {predictor.bundle.name} {predictor.bundle.version} ({repo_relative(predictor.bundle.source)}), {len(predictor.skull_parts)} skull vertices. Photos: {', '.join(p.name for p in photos)} (tests/fixtures/photos), decoded by the browser (`createImageBitmap`, no colour conversion) and by OpenCV; "same pixels" compares the SHA-256 of the two RGB buffers.
+Bundles: {predictor.bundle.name} {predictor.bundle.version} ({repo_relative(predictor.bundle.source)}), {len(predictor.skull_parts)} skull vertices, for everything; and the mobile bundle (ORT-format models, sdk/cranio/models/mobile) for the differences. Photos: {', '.join(p.name for p in photos)} (tests/fixtures/photos), decoded by the browser (`createImageBitmap`, no colour conversion) and by OpenCV; "same pixels" compares the SHA-256 of the two RGB buffers.
 
 ## Largest absolute difference, browser - Python, same pixels
 
-| photo | face | same pixels | box px | score | landmarks px | face params | skull coeffs | skull vertices mm |
-|---|---|---|---|---|---|---|---|---|
+| bundle | photo | face | same pixels | box px | score | landmarks px | face params | skull coeffs | skull vertices mm |
+|---|---|---|---|---|---|---|---|---|---|
 {chr(10).join(rows)}
 
 Tolerances tested by tests/test_web_runtime.py: landmarks and box <= 1e-3 px, vertices <= 1e-3 mm, coefficients <= 1e-4, face parameters <= 1e-3. The WASM kernels (SIMD, other summation orders) differ from the native x86 ones in the last bits; everything downstream of a given tensor is the same code, so the differences stay at float32 rounding level. Mesh files written by the page (GLB binary chunk, PLY) are byte-identical to cranio.mesh's for the same vertices (tested).

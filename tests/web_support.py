@@ -74,10 +74,11 @@ def serve(extra_dir: Optional[Path] = None) -> Iterator[str]:
 
 def run_demo(base_url: str, photos: Sequence[Path], out: Path, offline: bool = True,
              bad_bundles: Sequence[str] = (), bad_images: Sequence[Path] = (), repeat: int = 0,
-             timeout: float = 240) -> Dict[str, Any]:
-    """Run the demo page on ``photos`` (and the error cases); returns run_demo.mjs's results.json."""
+             timeout: float = 240, query: str = "") -> Dict[str, Any]:
+    """Run the demo page on ``photos`` (and the error cases); returns run_demo.mjs's results.json.
+    ``query``: URL parameters for the page, e.g. "bundle=<url>&sw=0"."""
     out.mkdir(parents=True, exist_ok=True)
-    cfg = {"url": base_url + "sdk/web/demo/", "photos": [str(p) for p in photos], "out": str(out),
+    cfg = {"url": base_url + "sdk/web/demo/" + (f"?{query}" if query else ""), "photos": [str(p) for p in photos], "out": str(out),
            "chromium": chromium(), "offline": offline, "bad_bundles": list(bad_bundles),
            "bad_images": [str(p) for p in bad_images], "repeat": repeat, "timeout_ms": int(timeout * 1000)}
     try:

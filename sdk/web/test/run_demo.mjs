@@ -138,7 +138,7 @@ try {
   out.bad_bundles = [];
   for (const b of cfg.bad_bundles || []) {
     await context.setOffline(false);
-    await page.goto(`${cfg.url}?sw=0&bundle=${encodeURIComponent(b)}`);
+    await page.goto(`${cfg.url.split('?')[0]}?sw=0&bundle=${encodeURIComponent(b)}`);
     out.bad_bundles.push({ bundle: b, ...(await waitState(['ready', 'error'])) });
   }
   out.console = log;
