@@ -33,13 +33,6 @@ def to_nchw_float(image: torch.Tensor) -> torch.Tensor:
     return image.permute(2, 0, 1).unsqueeze(0).to(torch.float32)
 
 
-def pixel_centres(size: int) -> torch.Tensor:
-    """Crop pixel centres (u + 0.5, v + 0.5) as a [size, size, 2] (x, y) grid."""
-    c = torch.arange(size, dtype=torch.float32) + 0.5
-    yy, xx = torch.meshgrid(c, c, indexing="ij")
-    return torch.stack([xx, yy], dim=-1)
-
-
 def invert_affine(a: torch.Tensor) -> torch.Tensor:
     """Closed-form inverse of affines [..., 2, 3]."""
     p, q, tx = a[..., 0, 0], a[..., 0, 1], a[..., 0, 2]
@@ -71,9 +64,15 @@ def warp_crops(img: torch.Tensor, inv_affine: torch.Tensor, size: int, h: torch.
     so memory does not grow with N x image size (an Expand of the image would copy it N times)."""
     n = inv_affine.shape[0]
     # MediaPipe's ImageToTensor (cv::warpAffine on pixel indices): crop pixel index (u, v) samples the
-    # image at pixel index A^-1(u, v), i.e. at A^-1(u, v) + 0.5 in the contract's corner convention
-    grid = (pixel_centres(size) - 0.5).reshape(1, size * size, 2)
-    p = apply_affine(inv_affine, grid) + 0.5  # [N, size*size, 2]
+    # image at pixel index A^-1(u, v), i.e. at A^-1(u, v) + 0.5 in the contract's corner convention.
+    # The grid is built by broadcasting a row and a column of indices (apply_affine's arithmetic, same
+    # values): a folded size x size grid would add 4 x 147 kB of constants to each graph.
+    c = torch.arange(size, dtype=torch.float32)
+    xs, ys = c.reshape(1, 1, size), c.reshape(1, size, 1)
+    a = inv_affine.unsqueeze(-1).unsqueeze(-1)  # [N, 2, 3, 1, 1]
+    u = a[:, 0, 0] * xs + a[:, 0, 1] * ys + a[:, 0, 2] + 0.5
+    v = a[:, 1, 0] * xs + a[:, 1, 1] * ys + a[:, 1, 2] + 0.5
+    p = torch.stack([u, v], dim=-1)  # [N, size, size, 2]
     scale = torch.stack([2.0 / w, 2.0 / h])
     g = (p * scale - 1.0).reshape(1, n * size, size, 2)
     out = F.grid_sample(img, g, mode="bilinear", padding_mode=padding_mode, align_corners=False)
