@@ -3,9 +3,9 @@
 Each scenario runs ``python -m cranio`` in a fresh process under ``/usr/bin/time`` on the test-fixture
 bundle; a plain ``cranio info`` gives the floor (interpreter, imports, bundle load). The 7 MB PNG is the
 issue's: 30000x30000 RGBA16 with all its (zero) pixel data, built in well under a second from one
-full-flushed deflate block per row repeated. Results: benchmarks/results/fuzz.md ("Python").
+full-flushed deflate block per row repeated. Results: benchmarks/results/fuzz.md ("Python") and hostile_python.json.
 
-    python benchmarks/hostile_python.py [--out OUT.json]
+    python benchmarks/hostile_python.py [--out benchmarks/results/hostile_python.json]
 """
 from __future__ import annotations
 
@@ -70,8 +70,11 @@ def main() -> None:
         d.mkdir()
         case = th.ROWS[row](d, bundle)
         rows[label] = timed(case.args, d)
-    info = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared), "
-                       f"Python {platform.python_version()}", "rows": rows}
+    for r in rows.values():
+        r["message"] = r["message"].replace(str(tmp), "<tmp>")
+    cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                if ln.startswith("model name")), platform.machine()) if Path("/proc/cpuinfo").exists() else platform.machine()
+    info = {"machine": f"{cpu}, {os.cpu_count()} cores (shared), Python {platform.python_version()}", "rows": rows}
     text = json.dumps(info, indent=1)
     print(text)
     if a.out:

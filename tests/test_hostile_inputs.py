@@ -449,10 +449,17 @@ def _sha(p: Path) -> str:
     return hashlib.sha256(p.read_bytes()).hexdigest()
 
 
+#: rows the C++ CLI still fails, with why (the C++ side of issue #14 is in progress); strict=False, so
+#: a row that starts passing is reported as XPASS and can be taken off this list
+CPP_XFAIL: Dict[str, str] = {}
+
+
 @pytest.mark.parametrize("cli", ["python", "cpp"])
 @pytest.mark.parametrize("row", sorted(ROWS))
-def test_hostile(row, cli, bundle, tmp_path):
+def test_hostile(row, cli, bundle, tmp_path, request):
     cmd = _command(cli)
+    if cli == "cpp" and row in CPP_XFAIL:
+        request.applymarker(pytest.mark.xfail(strict=False, reason=f"C++ side: {CPP_XFAIL[row]}"))
     case = ROWS[row](tmp_path, bundle)
     before = {p: _sha(p) for p in case.protect}
     argv = cmd + [str(a) for a in case.args]
