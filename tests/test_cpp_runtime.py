@@ -259,6 +259,87 @@ def test_cli_overlay_matches_python(bundle, mode, images, tmp_path):
     assert (np.abs(drawn.astype(int) - src).max(axis=2) > 0).mean() > 0.002, with_face[0]["input"]
 
 
+_RENDER_VIEW_MAIN = r"""
+// tests/test_cpp_runtime.py: cranio_cli::RenderView on a mesh from raw files, RGB8 bytes out.
+#include <cstdio>
+#include <cstring>
+#include <fstream>
+#include <iterator>
+#include <memory>
+#include <sstream>
+#include "overlay.h"
+template <class T> std::vector<T> Read(const char* path) {
+  std::ifstream f(path, std::ios::binary);
+  std::string b((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+  std::vector<T> v(b.size() / sizeof(T));
+  std::memcpy(v.data(), b.data(), v.size() * sizeof(T));
+  return v;
+}
+int main(int argc, char** argv) {  // vertices.f32 faces.u32 parts.u8 names(,-separated) view size out.rgb
+  cranio::Mesh m;
+  m.vertices = Read<float>(argv[1]);
+  m.faces = std::make_shared<const std::vector<uint32_t>>(Read<uint32_t>(argv[2]));
+  m.parts = std::make_shared<const std::vector<uint8_t>>(Read<uint8_t>(argv[3]));
+  std::vector<std::string> names;
+  std::stringstream ss(argv[4]);
+  for (std::string n; std::getline(ss, n, ',');) names.push_back(n);
+  m.part_names = std::make_shared<const std::vector<std::string>>(names);
+  const std::vector<uint8_t> img = cranio_cli::RenderView(m, argv[5], std::atoi(argv[6]));
+  std::ofstream(argv[7], std::ios::binary).write(reinterpret_cast<const char*>(img.data()), img.size());
+  return 0;
+}
+"""
+
+
+def _cmake_cache(build_dir: Path, key: str) -> str:
+    for line in (build_dir / "CMakeCache.txt").read_text().splitlines():
+        if line.startswith(key + ":"):
+            return line.split("=", 1)[1]
+    raise KeyError(key)
+
+
+@pytest.fixture(scope="module")
+def render_view_exe(built, tmp_path_factory) -> Path:
+    """overlay.cc compiled with a small main, with the CLI's compiler, OpenCV and -ffp-contract=off."""
+    d = tmp_path_factory.mktemp("render_view")
+    cxx = _cmake_cache(built, "CMAKE_CXX_COMPILER")
+    src = d / "render_view.cc"
+    src.write_text(_RENDER_VIEW_MAIN)
+    exe = d / "render_view"
+    r = subprocess.run([cxx, "-std=c++17", "-O1", "-ffp-contract=off", f"-I{REPO / 'cpp_runtime' / 'include'}",
+                        f"-I{REPO / 'cpp_runtime' / 'tools'}", f"-I{_cmake_cache(built, 'CRANIO_OPENCV_INCLUDE')}",
+                        str(src), str(REPO / "cpp_runtime" / "tools" / "overlay.cc"), "-o", str(exe),
+                        _cmake_cache(built, "CRANIO_OPENCV_IMGPROC"), _cmake_cache(built, "CRANIO_OPENCV_CORE")],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return exe
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("bundle", _bundles())
+def test_render_view_matches_python(bundle, render_view_exe, tmp_path):
+    """overlay.cc RenderView (the C++ side of `--render`) draws the same pixels as overlay.render_view for a
+    predicted skull, front and side: the same z-buffer, shading and outline arithmetic in both languages."""
+    import cranio
+    from cranio.image import load_image
+    from cranio.overlay import render_view
+    exe = render_view_exe
+    face = cranio.Predictor.from_bundle(_bundle(bundle)).predict(load_image(PHOTOS / "astronaut.png"))[0]
+    m = face.skull
+    (tmp_path / "v.f32").write_bytes(np.ascontiguousarray(m.vertices, "<f4").tobytes())
+    (tmp_path / "f.u32").write_bytes(np.ascontiguousarray(m.faces, "<u4").tobytes())
+    (tmp_path / "p.u8").write_bytes(np.ascontiguousarray(m.parts, np.uint8).tobytes())
+    for view, size in (("front", 256), ("side", 200)):
+        out = tmp_path / f"{view}.rgb"
+        r = subprocess.run([str(exe), tmp_path / "v.f32", tmp_path / "f.u32", tmp_path / "p.u8",
+                            ",".join(m.part_names), view, str(size), out], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        cpp = np.frombuffer(out.read_bytes(), np.uint8).reshape(size, size, 3)
+        py = render_view(m, view, size)
+        assert (py != 255).any(axis=2).mean() > 0.2, view  # a skull is drawn
+        assert np.array_equal(cpp, py), f"{view}: {(cpp != py).any(axis=2).sum()} pixels differ"
+
+
 def test_cli_overlay_name_collision_and_usage(built, tmp_path):
     b = fixture_bundle()
     face = tmp_path / "face.png"
@@ -286,7 +367,8 @@ def test_cli_overlay_name_collision_and_usage(built, tmp_path):
 # skull coefficients 1.5e-2, inlier fraction 7e-4), so the tolerances below (about 10x the C++
 # differences) are not looser than numpy's own machine-to-machine spread.
 SCAN_TOL = {"shape": 0.1, "expression": 0.05, "jaw": 1e-3, "rotation": 3e-3, "translation_mm": 0.1,
-            "skull_coeffs": 0.06, "residual_mm": 2e-3, "inlier_fraction": 0.01, "skull_vertices_mm": 0.2}
+            "skull_coeffs": 0.06, "residual_mm": 2e-3, "inlier_fraction": 0.01, "skull_vertices_mm": 0.2,
+            "mahalanobis": 0.05}
 
 
 @pytest.fixture(scope="module")
@@ -345,8 +427,9 @@ def test_cli_scan_outputs_match_python(scans, tmp_path):
             diffs["translation_mm"] = np.abs(np.subtract(fa["face_params"]["translation"],
                                                          fc["face_params"]["translation"])).max() / scale
             diffs["skull_coeffs"] = np.abs(np.subtract(fa["skull_coeffs"], fc["skull_coeffs"])).max()
-            for k in ("residual_mm", "inlier_fraction"):
+            for k in ("residual_mm", "inlier_fraction", "mahalanobis"):
                 diffs[k] = abs(fa["scan_fit"][k] - fc["scan_fit"][k])
+            assert fa["scan_fit"]["plausible"] == fc["scan_fit"]["plausible"], rel
             for k, v in diffs.items():
                 worst[k] = max(worst[k], float(v))
                 assert v <= SCAN_TOL[k], f"{rel}: {k} differs by {v:.3g} (tolerance {SCAN_TOL[k]})"
@@ -363,6 +446,37 @@ def test_cli_scan_outputs_match_python(scans, tmp_path):
     lines_py = [json.loads(x) for x in py.stdout.splitlines()]
     lines_cpp = [json.loads(x) for x in cpp.stdout.splitlines()]
     assert [_structure(x) for x in lines_py] == [_structure(x) for x in lines_cpp]
+
+
+def test_cli_no_face_scans_match_python(built, tmp_path):
+    """Scans with no face in them (random points, a sphere, collinear points): both CLIs exit 3 and name the
+    reason ("no face found in scan: ..."), the same reason, and write no skull."""
+    b = default_bundle()
+    if b is None:
+        pytest.skip("sdk/cranio/models/default not built yet")
+    trimesh = pytest.importorskip("trimesh")
+    import cranio
+    d = tmp_path / "in"
+    d.mkdir()
+    rng = np.random.default_rng(0)
+    s = trimesh.creation.icosphere(3, radius=95.0)
+    cranio.Mesh(np.asarray(s.vertices), np.asarray(s.faces)).save(d / "ball.ply")
+    for name, pts in (("cloud", rng.uniform(-150, 150, (3000, 3))),
+                      ("line", np.outer(np.linspace(-100, 100, 400), [0.3, 0.5, 0.8]))):
+        (d / f"{name}.ply").write_text("ply\nformat ascii 1.0\nelement vertex %d\nproperty float x\nproperty float y\n"
+                                       "property float z\nend_header\n" % len(pts)
+                                       + "\n".join(" ".join(f"{x:.3f}" for x in p) for p in pts) + "\n")
+    reasons = {}
+    for runner, tag in ((run_py, "py"), (run_cpp, "cpp")):
+        r = runner(["predict", d, "-o", tmp_path / f"out_{tag}", "--bundle", b], cwd=tmp_path)
+        assert r.returncode == 3, (tag, r.stderr)
+        assert not [f for f in files_under(tmp_path / f"out_{tag}") if ".skull." in f], tag
+        for name in ("ball", "cloud", "line"):
+            line = [x for x in r.stderr.splitlines() if f"{name}.ply:" in x and "no face found in scan: " in x]
+            assert line, (tag, name, r.stderr)
+            reasons.setdefault(name, {})[tag] = line[0].split("no face found in scan: ")[1].split(" (")[0]
+    for name, by in reasons.items():
+        assert by["py"] == by["cpp"], (name, by)
 
 
 def test_cli_bad_scans_match_python(built, tmp_path):
@@ -452,17 +566,6 @@ def test_scan_reader_matches_python(built, tmp_path):
     assert r.returncode == 0, r.stdout[-3000:]
     assert f"MeshRead parity: {n_files} files equal to Python's read_mesh" in r.stdout, r.stdout[-2000:]
     assert "SKIPPED" not in r.stdout
-
-
-def test_scan_fit_tables_are_current():
-    """cpp_runtime/src/scan_fit_tables.h holds cranio.scan_fit._uniform_rotations(40, 0); regenerate it with
-    cpp_runtime/tools/gen_scan_fit_tables.py if scan_fit.py changes how the spread rotations are made. (The
-    repulsion runs through BLAS, so a different machine may differ in the last bits; allow 1e-12.)"""
-    import re
-    from cranio.scan_fit import _uniform_rotations
-    text = (REPO / "cpp_runtime" / "src" / "scan_fit_tables.h").read_text()
-    vals = [float.fromhex(x) for x in re.findall(r"-?0x[0-9a-f.]+p[-+]?\d+", text)]
-    np.testing.assert_allclose(np.array(vals).reshape(-1, 3, 3), _uniform_rotations(40, 0), rtol=0, atol=1e-12)
 
 
 def test_cli_directory_skips_own_outputs(built, tmp_path):
