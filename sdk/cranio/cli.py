@@ -182,13 +182,12 @@ def _expand(inputs: Sequence[str]) -> List[Tuple[str, Any, str]]:
                 why = input_problem(q)
                 if why is not None and why.startswith("is a directory"):
                     continue  # not recursive
-                found += 1
                 if why is not None:  # a dangling link, a link loop, a FIFO: said, not skipped silently
                     items.append(("bad", display(q), why))
+                    found += 1
                 elif not _is_cranio_output(q):
                     add(q)
-                else:
-                    found -= 1
+                    found += 1
             if not found:
                 items.append(("bad", display(a), "directory contains no images or scans"))
             continue
