@@ -323,7 +323,9 @@ export class Predictor {
     return r;
   }
 
-  /** Landmarks for each ROI with the re-crop rounds of predictor.py landmarks(). */
+  /** Landmarks for each ROI with the re-crop rounds of predictor.py landmarks(): re-crop where the presence
+   * is below the threshold or the roll is off by more than RECROP_ROLL_DEGREES; the re-crop replaces the
+   * first result when its presence is higher (first below the threshold) or still above the threshold. */
   async landmarks(img, rois) {
     const r = await this._runLandmarker(img, rois);
     const n = rois.length;
@@ -340,8 +342,8 @@ export class Predictor {
       const next = [];
       active.forEach((i, a) => {
         const low = res.presence[i] < thr;
-        const better = low ? r2.presence[a] > res.presence[i]
-          : r2.presence[a] >= thr && Math.abs(r2.roll[a]) < Math.abs(roll[i]);
+        // the crop from the landmarks is trusted over the detector's while its presence holds
+        const better = low ? r2.presence[a] > res.presence[i] : r2.presence[a] >= thr;
         if (!better) return;
         res.landmarks[i] = r2.landmarks[a];
         res.presence[i] = r2.presence[a];
