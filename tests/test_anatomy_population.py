@@ -91,9 +91,11 @@ def test_template_parts_are_clean_closed_manifolds(template):
         assert (template.parts[np.unique(sel)] == i).all()
 
 
-def test_sampler_deterministic(template):
-    a = popmod.generate_population(template, 3, seed=11, chunk=3)
-    b = popmod.generate_population(template, 3, seed=11, chunk=3)
+def test_sampler_deterministic(template, tmp_path):
+    a = popmod.generate_population(template, 3, seed=11, chunk=2, chunk_cache=tmp_path, cache_key="t")
+    assert len(list(tmp_path.glob("population_t_*.npz"))) == 2
+    (tmp_path / "population_t_0000.npz").unlink()          # an interrupted build: one chunk kept
+    b = popmod.generate_population(template, 3, seed=11, chunk=2, chunk_cache=tmp_path, cache_key="t")
     c = popmod.generate_population(template, 3, seed=12, chunk=3)
     np.testing.assert_array_equal(a.skull_vertices, b.skull_vertices)
     np.testing.assert_array_equal(a.face_vertices, b.face_vertices)

@@ -108,7 +108,10 @@ def build_population_step(out: Path, n_subjects: int, seed: int, force: bool = F
         print(f"population: cached {path}")
         return path
     t = time.time()
-    pop = generate_population(load_template(tpath), n_subjects, seed, progress=True, workers=workers)
+    # finished chunks are kept under cache/ by this step's key: an interrupted build resumes
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    pop = generate_population(load_template(tpath), n_subjects, seed, progress=True, workers=workers,
+                              chunk_cache=out / "cache", cache_key=digest)
     save_population(path, pop)
     _write_meta(path, key, {"subjects": n_subjects, "seconds": round(time.time() - t, 1)})
     print(f"population: {n_subjects} subjects -> {path} ({time.time() - t:.0f} s)")

@@ -24,6 +24,7 @@ range(S) drawn from default_rng(seed) (70/15/15).
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -221,12 +222,32 @@ def _chunk_worker(args):
     return sk, dr, ac, fc.astype(np.float32), ff, th, sampler.redraws - before, sampler.ms.names, skin.table_names
 
 
+def _save_chunk(path: Path, r: tuple) -> None:
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **{f"r{k}": np.asarray(v) for k, v in enumerate(r)})
+    os.replace(tmp, path)          # a killed build leaves no half-written chunk behind
+
+
+def _load_chunk(path: Path) -> tuple:
+    with np.load(path, allow_pickle=False) as z:
+        r = [z[f"r{k}"] for k in range(9)]
+    r[6] = int(r[6])
+    return tuple(r)
+
+
+def _indexed_chunk_worker(args):
+    return args[2], _chunk_worker(args)
+
+
 def generate_population(template: Template, n_subjects: int, seed: int, chunk: int = 250,
-                        progress: bool = False, workers: int = 1) -> Population:
+                        progress: bool = False, workers: int = 1, chunk_cache: Path | None = None,
+                        cache_key: str = "") -> Population:
     """Population of n_subjects; a pure function of (template, n_subjects, seed, chunk).
 
     Subjects are made in chunks of `chunk`, chunk i from the random stream (seed, i), so `workers`
-    processes give the same result as one.
+    processes give the same result as one. With `chunk_cache`, each finished chunk is kept there
+    (named by `cache_key`, which must identify the template, sources and code), so an interrupted
+    build resumes where it stopped: the 2,000-subject population takes hours on 2 cores.
     """
     if n_subjects < 1:
         raise ValueError(f"n_subjects must be >= 1, got {n_subjects}")
@@ -234,20 +255,30 @@ def generate_population(template: Template, n_subjects: int, seed: int, chunk: i
     sex = (rng.random(n_subjects) < 0.5).astype(np.uint8)
     split = split_assignment(rng, n_subjects)
     jobs = [(template, seed, i, sex[start:start + chunk]) for i, start in enumerate(range(0, n_subjects, chunk))]
-    results = []
-    if workers > 1:
+    paths = [None if chunk_cache is None else Path(chunk_cache) / f"population_{cache_key}_{i:04d}.npz"
+             for i in range(len(jobs))]
+    done = {i: _load_chunk(p) for i, p in enumerate(paths) if p is not None and p.is_file()}
+    todo = [j for i, j in enumerate(jobs) if i not in done]
+
+    def finished(r):
+        i = r[0]
+        done[i] = r[1]
+        if paths[i] is not None:
+            paths[i].parent.mkdir(parents=True, exist_ok=True)
+            _save_chunk(paths[i], r[1])
+        if progress:
+            print(f"population: {sum(len(x[0]) for x in done.values())}/{n_subjects} subjects", flush=True)
+
+    if workers > 1 and len(todo) > 1:
         import multiprocessing as mp
 
         with mp.get_context("fork").Pool(workers) as pool:
-            for r in pool.imap(_chunk_worker, jobs):
-                results.append(r)
-                if progress:
-                    print(f"population: {sum(len(x[0]) for x in results)}/{n_subjects} subjects", flush=True)
+            for r in pool.imap_unordered(_indexed_chunk_worker, todo):
+                finished(r)
     else:
-        for job in jobs:
-            results.append(_chunk_worker(job))
-            if progress:
-                print(f"population: {sum(len(x[0]) for x in results)}/{n_subjects} subjects", flush=True)
+        for job in todo:
+            finished(_indexed_chunk_worker(job))
+    results = [done[i] for i in range(len(jobs))]
     cat = lambda k: np.concatenate([r[k] for r in results])  # noqa: E731
     return Population(cat(0).astype(np.float32), cat(3).astype(np.float32), sex, split,
                       np.asarray(results[0][7]), cat(1).astype(np.float32), cat(2).astype(np.float32),
