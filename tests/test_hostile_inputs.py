@@ -298,6 +298,22 @@ def row_zip_bundle_ok(tmp: Path, bundle: Path) -> Case:
     return Case(["info", "--bundle", z], 0, None, [z])
 
 
+def row_zip_bad_utf8_name(tmp: Path, bundle: Path) -> Case:
+    """6. A zip entry flagged UTF-8 whose name is not UTF-8 is a bundle error, not a UnicodeDecodeError."""
+    import io
+    import zipfile
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        zf.writestr("manifest.json", "{}")
+    b = bytearray(buf.getvalue())
+    i = b.find(b"PK\x01\x02")
+    b[i + 9] |= 0x08  # general purpose flag bit 11: the name is UTF-8
+    b[b.find(b"manifest.json", i)] = 0xFF
+    z = tmp / "bad.zip"
+    z.write_bytes(bytes(b))
+    return Case(["info", "--bundle", z], 2, r"bad\.zip", [z])
+
+
 def row_nested_manifest(tmp: Path, bundle: Path) -> Case:
     """7. A manifest nested 200,000 deep is refused with a message, not a stack overflow/RecursionError."""
     b = _copy_bundle(bundle, tmp / "b")

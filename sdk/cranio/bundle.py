@@ -130,7 +130,8 @@ class _ZipSource:
         self.label = str(path)
         try:
             self.zf = zipfile.ZipFile(path)
-        except (zipfile.BadZipFile, OSError) as e:
+        except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, ValueError, NotImplementedError) as e:
+            # ValueError: e.g. a UTF-8-flagged entry name that is not UTF-8
             raise _fail(str(path), f"not a readable zip archive ({e})") from None
         names = [n for n in self.zf.namelist() if not n.endswith("/")]
         if MANIFEST in names:
