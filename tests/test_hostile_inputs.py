@@ -617,3 +617,20 @@ def test_python_corrupt_tiff_gives_one_message(bundle, tmp_path):
                         str(bundle), "-q"], env=_env(), capture_output=True, text=True, timeout=TIMEOUT)
     assert r.returncode == 4
     assert r.stderr.splitlines() == [f"cranio predict: {p}: truncated or corrupt image data"], r.stderr
+
+
+def test_python_huge_image_of_a_format_without_our_header_parser():
+    """Radiance HDR (not parsed by header_size) declaring 30000x30000: OpenCV's own header limit, set to
+    the same 2^28 pixels when cranio is imported first (a fresh process, as the CLI), refuses it before
+    allocating (10.8 GB of float32 otherwise)."""
+    code = ("import cranio\ntry:\n    cranio.load_image(b'#?RADIANCE\\nFORMAT=32-bit_rle_rgbe\\n\\n-Y 30000 +X 30000\\n'"
+            " + bytes(1000))\nexcept cranio.ImageError as e:\n    print(e)\n")
+    r = subprocess.run([sys.executable, "-c", code], env=_env(), capture_output=True, text=True, timeout=TIMEOUT)
+    assert "more than 268435456 pixels" in r.stdout, r.stdout + r.stderr
+
+
+@pytest.mark.parametrize("head,size", [(b"GIF89a" + struct.pack("<HH", 30000, 30000), (30000, 30000)),
+                                       (b"\x59\xa6\x6a\x95" + struct.pack(">II", 640, 480), (640, 480))])
+def test_python_header_size_gif_sun(head, size):
+    from cranio.image import header_size
+    assert header_size(head + bytes(32)) == size

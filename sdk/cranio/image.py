@@ -24,8 +24,9 @@ MAX_SIDE = 2048
 #: refuse to decode more pixels than this (a decompression bomb would otherwise exhaust memory)
 MAX_PIXELS = 1 << 28  # 268 Mpx, e.g. 16384 x 16384
 
-# OpenCV's own header-time limit, as a second line behind header_size() for formats it does not parse.
-# Read once, when the first image is decoded, so it is set before cv2 is imported here.
+# OpenCV's own header-time limit, as a second line behind header_size() for formats it does not parse
+# (Radiance HDR, PAM, ...). OpenCV reads it once; it takes effect when cranio is imported before cv2
+# (as in the CLI), otherwise OpenCV's default of 2^30 pixels applies to those formats.
 os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(MAX_PIXELS))
 import cv2  # noqa: E402
 
@@ -61,9 +62,9 @@ def read_file(path: Union[str, os.PathLike]) -> np.ndarray:
 
 
 def header_size(data: bytes) -> Optional[Tuple[int, int]]:
-    """(width, height) from the header of a PNG, JPEG, BMP, WebP, TIFF, PNM or JPEG 2000 file, without
-    decoding; None when the format is not one of these or the header cannot be parsed (OpenCV then
-    decides, under OPENCV_IO_MAX_IMAGE_PIXELS)."""
+    """(width, height) from the header of a PNG, JPEG, BMP, WebP, TIFF, PNM, JPEG 2000, GIF or Sun raster
+    file, without decoding; None when the format is not one of these or the header cannot be parsed
+    (OpenCV then decides, under OPENCV_IO_MAX_IMAGE_PIXELS when cranio was imported before cv2)."""
     try:
         if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR":
             return struct.unpack(">II", data[16:24])
@@ -88,6 +89,10 @@ def header_size(data: bytes) -> Optional[Tuple[int, int]]:
             return _tiff_size(data)
         if data[:1] == b"P" and data[1:2] in b"123456" and len(data) > 2:
             return _pnm_size(data)
+        if data[:6] in (b"GIF87a", b"GIF89a"):
+            return struct.unpack("<HH", data[6:10])
+        if data[:4] == b"\x59\xa6\x6a\x95":  # Sun raster
+            return struct.unpack(">II", data[4:12])
         if data[4:8] == b"jP  " or data[:4] == b"\xff\x4f\xff\x51":
             i = data.find(b"ihdr")
             if i >= 0:
@@ -176,6 +181,8 @@ def decode_bytes(data: bytes, name: str = "<bytes>") -> np.ndarray:
     try:
         img = cv2.imdecode(buf, _DECODE_FLAGS)
     except cv2.error as e:
+        if "CV_IO_MAX_IMAGE_PIXELS" in str(e):  # OpenCV's own header check (formats header_size does not read)
+            raise ImageError(f"{name}: image is more than {MAX_PIXELS} pixels (refused from its header)") from None
         raise ImageError(f"{name}: cannot decode image ({str(e).strip().splitlines()[-1]})") from None
     if img is None or img.size == 0:
         head = data[:8]
