@@ -47,8 +47,18 @@ def main() -> None:
     import cranio
     from cranio.image import load_image
 
-    photos = sorted((REPO / "tests" / "fixtures" / "photos").glob("*.png"))
-    with tempfile.TemporaryDirectory() as tmp, web_support.serve() as url:
+    import cv2
+    fixtures = sorted((REPO / "tests" / "fixtures" / "photos").glob("*.png"))
+    keep = tempfile.TemporaryDirectory()  # the rotated copies are read again below, after the browser run
+    tmp = keep.name
+    with web_support.serve() as url:
+        # plus rotated copies, whose detector crops are off, so that landmarkers with the re-crop outputs re-crop
+        photos = list(fixtures)
+        for src, ang in (("astronaut", 135), ("camera", 105)):
+            im = cv2.imread(str(REPO / "tests" / "fixtures" / "photos" / f"{src}.png"))
+            m = cv2.getRotationMatrix2D((im.shape[1] / 2, im.shape[0] / 2), ang, 1.0)
+            photos.append(Path(tmp) / f"{src}_rot{ang}.png")
+            cv2.imwrite(str(photos[-1]), cv2.warpAffine(im, m, im.shape[1::-1], borderMode=cv2.BORDER_REFLECT))
         t = time.perf_counter()
         res = web_support.run_demo(url, photos, Path(tmp), offline=False, repeat=args.runs, timeout=600)
         wall = time.perf_counter() - t
@@ -59,7 +69,7 @@ def main() -> None:
             rel = mobile_dir.resolve().relative_to(REPO).as_posix()
             mobile = web_support.run_demo(url, photos, Path(tmp) / "mobile", offline=False, timeout=600,
                                           query=f"sw=0&bundle={url}{rel}/")
-        if args.pictures:
+    if args.pictures:
             import shutil
             Path(args.pictures).mkdir(parents=True, exist_ok=True)
             for key, name in (("overlay_png", "web_overlay.png"), ("viewer_png", "web_viewer.png")):
@@ -69,9 +79,8 @@ def main() -> None:
     predictor = cranio.Predictor.from_bundle()
     py_load_ms = (time.perf_counter() - t) * 1e3
     if args.pictures:
-        import cv2
         from cranio.overlay import render_overlay, render_view
-        rgb = load_image(photos[0])
+        rgb = load_image(fixtures[0])
         faces = predictor.predict(rgb)
         pics = {"overlay.png": render_overlay(rgb, faces)}
         if faces:
@@ -96,9 +105,10 @@ def main() -> None:
             c = np.abs(_f32(web["skull_coeffs"]) - py.skull_coeffs).max()
             box = np.abs(_f32(web["box"]) - py.box).max()
             fp = max(float(np.abs(np.array(d["face_params"][k]) - py.face_params[k]).max()) for k in py.face_params)
-            rows.append(f"| {bname} | {name} | {i} | {'yes' if same else 'NO'} | {box:.2e} | {abs(d['score'] - py.score):.2e} | "
+            rows.append(f"| {bname} | {name} | {i} | {'yes' if same else 'NO'} | "
+                        f"{'yes' if d['recropped'] else 'no'}{'' if d['recropped'] == py.recropped else ' (Python differs)'} | {box:.2e} | {abs(d['score'] - py.score):.2e} | "
                         f"{lm:.2e} | {fp:.2e} | {c:.2e} | {v:.2e} |")
-        if bname != "default":
+        if bname != "default" or Path(run["photo"]) not in fixtures:  # timings: the fixture photos
             continue
         py_t = {}
         for _ in range(args.runs):
@@ -131,12 +141,12 @@ Recorded {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} by `python benchma
 
 Machine: {cpu}, {os.cpu_count()} logical CPUs, Linux {platform.release()}; {chromium} headless (`--disable-gpu`), driven by playwright-core {ver('playwright-core')} from node {node}; onnxruntime-web {ver('onnxruntime-web')} WASM build, 1 thread (the page is not cross-origin isolated), all graph optimisations, as the Python runtime. Python {platform.python_version()}, onnxruntime 1.29.0. Load average at the end {la[0]:.2f} / {la[1]:.2f} / {la[2]:.2f} (the machine is shared: timings are noisy upward).
 
-Bundles: {predictor.bundle.name} {predictor.bundle.version} ({repo_relative(predictor.bundle.source)}), {len(predictor.skull_parts)} skull vertices, for everything; and the mobile bundle (ORT-format models, sdk/cranio/models/mobile) for the differences. Photos: {', '.join(p.name for p in photos)} (tests/fixtures/photos), decoded by the browser (`createImageBitmap`, no colour conversion) and by OpenCV; "same pixels" compares the SHA-256 of the two RGB buffers.
+Bundles: {predictor.bundle.name} {predictor.bundle.version} ({repo_relative(predictor.bundle.source)}), {len(predictor.skull_parts)} skull vertices, for everything; and the mobile bundle (ORT-format models, sdk/cranio/models/mobile) for the differences. Photos: {', '.join(p.name for p in fixtures)} (tests/fixtures/photos) and two rotated copies (`*_rot<deg>.png`, written as PNG, so that a landmarker with the re-crop outputs re-crops; the committed bundles' landmarkers have none yet, and a photo in which neither runtime finds a face has no row), decoded by the browser (`createImageBitmap`, no colour conversion) and by OpenCV; "same pixels" compares the SHA-256 of the two RGB buffers.
 
 ## Largest absolute difference, browser - Python, same pixels
 
-| bundle | photo | face | same pixels | box px | score | landmarks px | face params | skull coeffs | skull vertices mm |
-|---|---|---|---|---|---|---|---|---|---|
+| bundle | photo | face | same pixels | re-cropped | box px | score | landmarks px | face params | skull coeffs | skull vertices mm |
+|---|---|---|---|---|---|---|---|---|---|---|
 {chr(10).join(rows)}
 
 Tolerances tested by tests/test_web_runtime.py: landmarks and box <= 1e-3 px, vertices <= 1e-3 mm, coefficients <= 1e-4, face parameters <= 1e-3. The WASM kernels (SIMD, other summation orders) differ from the native x86 ones in the last bits; everything downstream of a given tensor is the same code, so the differences stay at float32 rounding level. Mesh files written by the page (GLB binary chunk, PLY) are byte-identical to cranio.mesh's for the same vertices (tested).
