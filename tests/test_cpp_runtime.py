@@ -356,18 +356,18 @@ def test_cli_overlay_name_collision_and_usage(built, tmp_path):
 
 # -- face scans ------------------------------------------------------------------------------------
 
-# Scan-fit parity is numerical, not bitwise (docs/runtime_cpp.md, docs/contract.md): numpy's BLAS and
-# Eigen sum in different orders, and a closest point on an edge shared by two triangles takes either
-# triangle's normal depending on the last bits, so the Gauss-Newton path drifts apart by ~1e-3. Largest
-# C++-vs-Python differences measured on these five scans (two successive default bundles, 57- and
-# 53-component face models; x86-64 AVX-512, numpy 2.4 + OpenBLAS vs g++ 12 + Eigen 3.4): shape 9.2e-3,
-# expression 4.1e-3, jaw 9.4e-5 rad, rotation 2.7e-4 rad, translation 1.0e-2 mm, skull coefficients
-# 5.9e-3, residual 1.4e-4 mm, inlier fraction 0, skull vertices 0.020 mm. Python against itself with
-# OpenBLAS's Haswell kernels (OPENBLAS_CORETYPE=Haswell) differs by as much (shape 1.4e-2 and 5.3e-2,
-# skull coefficients 1.5e-2, inlier fraction 7e-4), so the tolerances below (about 10x the C++
-# differences) are not looser than numpy's own machine-to-machine spread.
+# Scan-fit parity is numerical, not bitwise (docs/runtime_cpp.md "Parity"): the fit is written once per
+# runtime (no numpy emulation in C++), numpy's BLAS and Eigen sum in different orders, and a closest point on
+# an edge shared by two triangles takes either triangle's normal depending on the last bits, so the
+# Gauss-Newton path drifts apart by ~1e-3. Largest C++-vs-Python differences measured on these five scans
+# (default bundle, 53-component face model; x86-64, numpy 2.4 + OpenBLAS vs g++ 12 + Eigen 3.4): shape
+# 3.5e-2, expression 1.1e-2, jaw 1.8e-4 rad, rotation 1.9e-4 rad, translation 1.7e-2 mm, skull coefficients
+# 1.8e-2, residual 1.6e-4 mm, inlier fraction 0, Mahalanobis 4.9e-3, skull vertices 0.47 mm at one vertex
+# (median 0.011, 99th percentile 0.032 mm: the skull decoder amplifies the shape difference there). The
+# point cloud comes out identical. Tolerances: about 3-10x those.
 SCAN_TOL = {"shape": 0.1, "expression": 0.05, "jaw": 1e-3, "rotation": 3e-3, "translation_mm": 0.1,
-            "skull_coeffs": 0.06, "residual_mm": 2e-3, "inlier_fraction": 0.01, "skull_vertices_mm": 0.2}
+            "skull_coeffs": 0.06, "residual_mm": 2e-3, "inlier_fraction": 0.01, "skull_vertices_mm": 1.5,
+            "mahalanobis": 0.05}
 
 
 @pytest.fixture(scope="module")
@@ -426,8 +426,9 @@ def test_cli_scan_outputs_match_python(scans, tmp_path):
             diffs["translation_mm"] = np.abs(np.subtract(fa["face_params"]["translation"],
                                                          fc["face_params"]["translation"])).max() / scale
             diffs["skull_coeffs"] = np.abs(np.subtract(fa["skull_coeffs"], fc["skull_coeffs"])).max()
-            for k in ("residual_mm", "inlier_fraction"):
+            for k in ("residual_mm", "inlier_fraction", "mahalanobis"):
                 diffs[k] = abs(fa["scan_fit"][k] - fc["scan_fit"][k])
+            assert fa["scan_fit"]["plausible"] == fc["scan_fit"]["plausible"], rel
             for k, v in diffs.items():
                 worst[k] = max(worst[k], float(v))
                 assert v <= SCAN_TOL[k], f"{rel}: {k} differs by {v:.3g} (tolerance {SCAN_TOL[k]})"
@@ -444,6 +445,37 @@ def test_cli_scan_outputs_match_python(scans, tmp_path):
     lines_py = [json.loads(x) for x in py.stdout.splitlines()]
     lines_cpp = [json.loads(x) for x in cpp.stdout.splitlines()]
     assert [_structure(x) for x in lines_py] == [_structure(x) for x in lines_cpp]
+
+
+def test_cli_no_face_scans_match_python(built, tmp_path):
+    """Scans with no face in them (random points, a sphere, collinear points): both CLIs exit 3 and name the
+    reason ("no face found in scan: ..."), the same reason, and write no skull."""
+    b = default_bundle()
+    if b is None:
+        pytest.skip("sdk/cranio/models/default not built yet")
+    trimesh = pytest.importorskip("trimesh")
+    import cranio
+    d = tmp_path / "in"
+    d.mkdir()
+    rng = np.random.default_rng(0)
+    s = trimesh.creation.icosphere(3, radius=95.0)
+    cranio.Mesh(np.asarray(s.vertices), np.asarray(s.faces)).save(d / "ball.ply")
+    for name, pts in (("cloud", rng.uniform(-150, 150, (3000, 3))),
+                      ("line", np.outer(np.linspace(-100, 100, 400), [0.3, 0.5, 0.8]))):
+        (d / f"{name}.ply").write_text("ply\nformat ascii 1.0\nelement vertex %d\nproperty float x\nproperty float y\n"
+                                       "property float z\nend_header\n" % len(pts)
+                                       + "\n".join(" ".join(f"{x:.3f}" for x in p) for p in pts) + "\n")
+    reasons = {}
+    for runner, tag in ((run_py, "py"), (run_cpp, "cpp")):
+        r = runner(["predict", d, "-o", tmp_path / f"out_{tag}", "--bundle", b], cwd=tmp_path)
+        assert r.returncode == 3, (tag, r.stderr)
+        assert not [f for f in files_under(tmp_path / f"out_{tag}") if ".skull." in f], tag
+        for name in ("ball", "cloud", "line"):
+            line = [x for x in r.stderr.splitlines() if f"{name}.ply:" in x and "no face found in scan: " in x]
+            assert line, (tag, name, r.stderr)
+            reasons.setdefault(name, {})[tag] = line[0].split("no face found in scan: ")[1].split(" (")[0]
+    for name, by in reasons.items():
+        assert by["py"] == by["cpp"], (name, by)
 
 
 def test_cli_bad_scans_match_python(built, tmp_path):
@@ -533,17 +565,6 @@ def test_scan_reader_matches_python(built, tmp_path):
     assert r.returncode == 0, r.stdout[-3000:]
     assert f"MeshRead parity: {n_files} files equal to Python's read_mesh" in r.stdout, r.stdout[-2000:]
     assert "SKIPPED" not in r.stdout
-
-
-def test_scan_fit_tables_are_current():
-    """cpp_runtime/src/scan_fit_tables.h holds cranio.scan_fit._uniform_rotations(40, 0); regenerate it with
-    cpp_runtime/tools/gen_scan_fit_tables.py if scan_fit.py changes how the spread rotations are made. (The
-    repulsion runs through BLAS, so a different machine may differ in the last bits; allow 1e-12.)"""
-    import re
-    from cranio.scan_fit import _uniform_rotations
-    text = (REPO / "cpp_runtime" / "src" / "scan_fit_tables.h").read_text()
-    vals = [float.fromhex(x) for x in re.findall(r"-?0x[0-9a-f.]+p[-+]?\d+", text)]
-    np.testing.assert_allclose(np.array(vals).reshape(-1, 3, 3), _uniform_rotations(40, 0), rtol=0, atol=1e-12)
 
 
 def test_cli_directory_skips_own_outputs(built, tmp_path):

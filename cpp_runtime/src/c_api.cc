@@ -31,6 +31,7 @@ cranio_status FromError(const cranio::Error& e) {
     case cranio::ErrorCode::kBundle: return SetError(CRANIO_ERROR_BUNDLE, e.what());
     case cranio::ErrorCode::kImage: return SetError(CRANIO_ERROR_IMAGE, e.what());
     case cranio::ErrorCode::kScan: return SetError(CRANIO_ERROR_SCAN, e.what());
+    case cranio::ErrorCode::kNoFace: return SetError(CRANIO_ERROR_SCAN, e.what());  // "...: no face found in scan: ..."
     case cranio::ErrorCode::kRuntime: break;
   }
   return SetError(CRANIO_ERROR_RUNTIME, e.what());

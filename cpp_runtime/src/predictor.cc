@@ -319,6 +319,8 @@ std::vector<Face> Predictor::PredictScan(const MeshView& scan, const ScanUnits& 
     u.is_number = units.is_number;
     u.factor = units.mm_per_unit;
     fit = scan_fit::FitFaceToScan(verts, nf ? &tris : nullptr, model, u);
+  } catch (const scan_fit::NoFaceFound& ex) {
+    throw Error(ErrorCode::kNoFace, name + ": " + ex.what());
   } catch (const scan_fit::FitError& ex) {
     throw Error(ErrorCode::kScan, name + ": face model fit failed: " + ex.what());
   }
@@ -357,6 +359,9 @@ std::vector<Face> Predictor::PredictScan(const MeshView& scan, const ScanUnits& 
   f.skull_coeffs = coeffs;
   f.scan_fit.residual_mm = fit.residual_mm;
   f.scan_fit.inlier_fraction = fit.inlier_fraction;
+  f.scan_fit.plausible = fit.plausible;
+  f.scan_fit.mahalanobis = fit.mahalanobis;
+  f.scan_fit.mahalanobis_limit = fit.mahalanobis_limit;
   return {f};
 }
 

@@ -47,7 +47,9 @@ Json FaceDict(const Face& f) {
   d["skull_coeffs"] = Floats(f.skull_coeffs.data(), f.skull_coeffs.size());
   if (f.from_scan) {
     d["skull_frame"] = "scan";
-    d["scan_fit"] = Json::object({{"residual_mm", f.scan_fit.residual_mm}, {"inlier_fraction", f.scan_fit.inlier_fraction}});
+    d["scan_fit"] = Json::object({{"residual_mm", f.scan_fit.residual_mm}, {"inlier_fraction", f.scan_fit.inlier_fraction},
+                                  {"plausible", f.scan_fit.plausible}, {"mahalanobis", f.scan_fit.mahalanobis},
+                                  {"mahalanobis_limit", f.scan_fit.mahalanobis_limit}});
   }
   return d;
 }

@@ -1,7 +1,7 @@
-// Port of sdk/cranio/scan_fit.py. Function names and comments follow the Python file so the two can be read
-// side by side; numbers computed outside BLAS-sized products (sums of a few terms, medians, quantiles,
-// means of 1-D arrays) use numpy's order (sequential for short rows, numpy's pairwise summation for 1-D
-// reductions) so the discrete decisions (inlier thresholds, trimmed sets, candidate ranking) agree.
+// The scan fit of sdk/cranio/scan_fit.py, written for C++ (Eigen, nanoflann): the same steps (spread check,
+// pose search over a fixed candidate table, MAP fit, scoring/refusal), constants and candidate order, with
+// no attempt to reproduce numpy's summation order or random generator (there are no random draws). The
+// two agree numerically, within the tolerances in docs/runtime_cpp.md "Scan fit".
 #include "scan_fit.h"
 
 #include <algorithm>
@@ -13,9 +13,7 @@
 #define NANOFLANN_FIRST_MATCH  // equal distances: the lower index first (deterministic)
 #include <nanoflann.hpp>
 
-#include "numpy_rng.h"
 #include "pyjson.h"
-#include "scan_fit_tables.h"
 
 namespace cranio {
 namespace scan_fit {
@@ -33,59 +31,14 @@ std::string G4(double v) {  // Python's f"{v:.4g}"
   return b;
 }
 
-// numpy's pairwise summation of a contiguous float64 array (add.reduce, used by sum/mean of 1-D arrays).
-double PairwiseSum(const double* a, std::size_t n) {
-  if (n < 8) {
-    double r = -0.0;
-    for (std::size_t i = 0; i < n; ++i) r += a[i];
-    return r;
-  }
-  if (n <= 128) {
-    double r[8];
-    for (int j = 0; j < 8; ++j) r[j] = a[j];
-    std::size_t i = 8;
-    for (; i < n - (n % 8); i += 8)
-      for (int j = 0; j < 8; ++j) r[j] += a[i + std::size_t(j)];
-    double res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
-    for (; i < n; ++i) res += a[i];
-    return res;
-  }
-  std::size_t n2 = n / 2;
-  n2 -= n2 % 8;
-  return PairwiseSum(a, n2) + PairwiseSum(a + n2, n - n2);
-}
-double Sum(const std::vector<double>& v) { return 0.0 + PairwiseSum(v.data(), v.size()); }
+double Sum(const std::vector<double>& v) { return std::accumulate(v.begin(), v.end(), 0.0); }
 double Mean(const std::vector<double>& v) { return Sum(v) / double(v.size()); }
 
-double Median(std::vector<double> v) {  // np.median of a 1-D array
+double Median(std::vector<double> v) {  // as np.median: the mean of the two middle values for even sizes
   std::sort(v.begin(), v.end());
   const std::size_t n = v.size();
   if (n % 2) return v[n / 2];
   return (v[n / 2 - 1] + v[n / 2]) / 2.0;
-}
-
-double Quantile(std::vector<double> v, double q) {  // np.quantile(v, q), method "linear"
-  std::sort(v.begin(), v.end());
-  const std::size_t n = v.size();
-  const double virt = double(n - 1) * q;
-  std::size_t lo, hi;
-  if (virt >= double(n - 1)) {
-    lo = hi = n - 1;
-  } else {
-    lo = std::size_t(std::floor(virt));
-    hi = lo + 1;
-  }
-  const double gamma = virt - double(lo);
-  const double a = v[lo], b = v[hi], diff = b - a;
-  return gamma >= 0.5 ? b - diff * (1 - gamma) : a + diff * gamma;
-}
-
-// Mean of the smallest max(1, int(keep * n)) values (np.sort(d)[:m].mean()).
-double TrimmedMean(std::vector<double> d, double keep) {
-  std::sort(d.begin(), d.end());
-  std::size_t m = std::max<std::size_t>(1, std::size_t(keep * double(d.size())));
-  d.resize(m);
-  return Mean(d);
 }
 
 double Norm3(const Vec3& v) { return std::sqrt((v[0] * v[0] + v[1] * v[1]) + v[2] * v[2]); }
@@ -104,12 +57,6 @@ Points Transform(const Points& src, double scale, const Mat3& rot, const Vec3& t
     for (int r = 0; r < 3; ++r) out(i, r) = (rot(r, 0) * x[0] + rot(r, 1) * x[1] + rot(r, 2) * x[2]) + t[r];
   }
   return out;
-}
-
-double AngleDeg(const Mat3& a, const Mat3& b) {
-  const Mat3 m = a.transpose() * b;
-  const double c = std::clamp((((m(0, 0) + m(1, 1)) + m(2, 2)) - 1) / 2, -1.0, 1.0);
-  return std::acos(c) * 180.0 / kPi;
 }
 
 struct Similarity {
@@ -146,74 +93,6 @@ Similarity SimilarityProcrustes(const Points& src, const Points& dst, const std:
   s.scale = with_scale ? ((sv[0] * d[0] + sv[1] * d[1]) + sv[2] * d[2]) / var_s : 1.0;
   s.t = md - s.scale * (s.rot * ms);
   return s;
-}
-
-// (centroid, proper principal axes as columns) of a surface: area-weighted over triangles when given.
-struct Frame {
-  Vec3 c;
-  Mat3 axes;
-};
-
-Frame PrincipalFrame(const Points& points, const Triangles* faces) {
-  Mat3 cov;
-  Frame f;
-  if (!faces) {
-    const Eigen::Index n = points.rows();
-    Vec3 c = Vec3::Zero();
-    for (Eigen::Index i = 0; i < n; ++i) c += Row(points, i);
-    c /= double(n);
-    Points x = points.rowwise() - c.transpose();
-    const Vec3 avg = x.colwise().mean().transpose();  // np.cov centres again
-    x = x.rowwise() - avg.transpose();
-    cov = x.transpose() * x / double(n - 1);
-    f.c = c;
-  } else {
-    const Eigen::Index nf = faces->rows();
-    Points cen(nf, 3);
-    std::vector<double> area(static_cast<std::size_t>(nf));
-    for (Eigen::Index i = 0; i < nf; ++i) {
-      const Vec3 a = Row(points, (*faces)(i, 0)), b = Row(points, (*faces)(i, 1)), c = Row(points, (*faces)(i, 2));
-      for (int r = 0; r < 3; ++r) cen(i, r) = ((a[r] + b[r]) + c[r]) / 3.0;
-      area[std::size_t(i)] = 0.5 * Norm3(Cross(b - a, c - a));
-    }
-    const double total = std::max(Sum(area), 1e-30);
-    Eigen::VectorXd wgt(nf);
-    for (Eigen::Index i = 0; i < nf; ++i) wgt[i] = area[std::size_t(i)] / total;
-    f.c = (wgt.transpose() * cen).transpose();
-    Points d = cen.rowwise() - f.c.transpose();
-    cov = (d.array().colwise() * wgt.array()).matrix().transpose() * d;
-  }
-  Eigen::SelfAdjointEigenSolver<Mat3> es(cov);
-  f.axes = es.eigenvectors();
-  const double s = f.axes.determinant();
-  f.axes.col(0) *= s > 0 ? 1.0 : (s < 0 ? -1.0 : 0.0);  // np.sign: proper, so candidates are rotations
-  return f;
-}
-
-std::vector<Mat3> SignedPermutations() {
-  static const int perms[6][3] = {{0, 1, 2}, {0, 2, 1}, {1, 0, 2}, {1, 2, 0}, {2, 0, 1}, {2, 1, 0}};
-  std::vector<Mat3> out;
-  for (const auto& perm : perms)
-    for (double sx : {1.0, -1.0})
-      for (double sy : {1.0, -1.0})
-        for (double sz : {1.0, -1.0}) {
-          Mat3 p = Mat3::Zero();
-          p(0, perm[0]) = sx;
-          p(1, perm[1]) = sy;
-          p(2, perm[2]) = sz;
-          if (p.determinant() > 0) out.push_back(p);
-        }
-  return out;
-}
-
-std::vector<Mat3> UniformRotations(int n, uint64_t seed) {
-  if (n != scan_fit_tables::kNumUniformRotations || seed != uint64_t(scan_fit_tables::kUniformRotationsSeed))
-    Fail("only the precomputed spread rotations (n_random=40, seed=0) are available");
-  std::vector<Mat3> out(static_cast<std::size_t>(n));
-  for (int i = 0; i < n; ++i)
-    for (int r = 0; r < 3; ++r)
-      for (int c = 0; c < 3; ++c) out[std::size_t(i)](r, c) = scan_fit_tables::kUniformRotations[i][3 * r + c];
-  return out;
 }
 
 // ------------------------------------------------------------------------------- scan surface
@@ -379,152 +258,6 @@ class ScanSurface {
 
   int k_;
 };
-
-// ------------------------------------------------------------------------------- alignment
-
-struct IcpResult {
-  Similarity s;
-  double score = 0;
-  int variant = 0;
-};
-
-// Point-to-point trimmed ICP of src onto nn's points; returns (scale, R, t, trimmed mean mm).
-IcpResult TrimmedIcp(const Points& src, const NearestNeighbours& nn, Mat3 rot, Vec3 t, double scale, int iters,
-                     double keep, bool with_scale) {
-  std::vector<int64_t> idx;
-  std::vector<double> d2;
-  Similarity s;
-  s.rot = rot;
-  s.t = t;
-  s.scale = scale;
-  const Eigen::Index n = src.rows();
-  Points dst(n, 3);
-  std::vector<double> d(static_cast<std::size_t>(n)), w(static_cast<std::size_t>(n));
-  for (int it = 0; it < iters; ++it) {
-    nn.Query(Transform(src, s.scale, s.rot, s.t), 1, &idx, &d2);
-    for (Eigen::Index i = 0; i < n; ++i) d[std::size_t(i)] = std::sqrt(d2[std::size_t(i)]);
-    const double q = Quantile(d, keep);
-    for (Eigen::Index i = 0; i < n; ++i) {
-      w[std::size_t(i)] = d[std::size_t(i)] <= q ? 1.0 : 0.0;
-      dst.row(i) = nn.points().row(idx[std::size_t(i)]);
-    }
-    s = SimilarityProcrustes(src, dst, w, with_scale);
-  }
-  nn.Query(Transform(src, s.scale, s.rot, s.t), 1, &idx, &d2);
-  for (Eigen::Index i = 0; i < n; ++i) d[std::size_t(i)] = std::sqrt(d2[std::size_t(i)]);
-  IcpResult r;
-  r.s = s;
-  r.score = TrimmedMean(d, keep);
-  return r;
-}
-
-// Indices of n points spread over the set (greedy farthest-point sampling).
-std::vector<int64_t> FarthestPoints(const Points& points, int n, uint64_t seed) {
-  numpy_rng::Generator rng(seed);
-  const Eigen::Index np = points.rows();
-  std::vector<int64_t> idx{rng.Integers(np)};
-  auto sq = [&](Eigen::Index i, int64_t j) {
-    const double dx = points(i, 0) - points(j, 0), dy = points(i, 1) - points(j, 1), dz = points(i, 2) - points(j, 2);
-    return (dx * dx + dy * dy) + dz * dz;
-  };
-  std::vector<double> d(static_cast<std::size_t>(np));
-  for (Eigen::Index i = 0; i < np; ++i) d[std::size_t(i)] = sq(i, idx[0]);
-  for (int k = 1; k < std::min<int64_t>(n, np); ++k) {
-    const int64_t j = int64_t(std::max_element(d.begin(), d.end()) - d.begin());
-    idx.push_back(j);
-    for (Eigen::Index i = 0; i < np; ++i) d[std::size_t(i)] = std::min(d[std::size_t(i)], sq(i, j));
-  }
-  return idx;
-}
-
-// Starts for scans that hold much more than the face: at each of n_anchors spread-out scan points, the
-// model's mid-face point there with its forward axis along the scan normal (both signs), n_roll rolls.
-std::vector<Similarity> AnchorCandidates(const Points& v, const Triangles* model_faces, const ScanSurface& surface,
-                                         int n_anchors = 32, int n_roll = 12, uint64_t seed = 0) {
-  const Frame fr = PrincipalFrame(v, model_faces);
-  Vec3 fwd(0, 0, 1);
-  if (model_faces) {
-    fwd = Vec3::Zero();
-    for (Eigen::Index f = 0; f < model_faces->rows(); ++f) {
-      const Vec3 a = Row(v, (*model_faces)(f, 0)), b = Row(v, (*model_faces)(f, 1)), c = Row(v, (*model_faces)(f, 2));
-      fwd += Cross(b - a, c - a);
-    }
-  }
-  fwd /= Norm3(fwd);
-  Eigen::Index mid_i = 0;
-  double best = std::numeric_limits<double>::infinity();
-  for (Eigen::Index i = 0; i < v.rows(); ++i) {
-    const Vec3 off = Row(v, i) - fr.c;
-    const double along = (off[0] * fwd[0] + off[1] * fwd[1]) + off[2] * fwd[2];
-    const double ray = Norm3(off - along * fwd) - 0.05 * along;
-    if (ray < best) {
-      best = ray;
-      mid_i = i;
-    }
-  }
-  const Vec3 mid = Row(v, mid_i);  // mid-face point (near the nose)
-  Vec3 a = Cross(fwd, std::abs(fwd[0]) < 0.9 ? Vec3(1, 0, 0) : Vec3(0, 1, 0));
-  a /= Norm3(a);
-  Mat3 fm;
-  fm.col(0) = a;
-  fm.col(1) = Cross(fwd, a);
-  fm.col(2) = fwd;
-  const std::vector<int64_t> pick = FarthestPoints(surface.used, n_anchors, seed);
-  Points anchors(Eigen::Index(pick.size()), 3);
-  for (std::size_t i = 0; i < pick.size(); ++i) anchors.row(Eigen::Index(i)) = surface.used.row(pick[i]);
-  const ScanSurface::Closest cl = surface.Query(anchors);
-  std::vector<Similarity> out;
-  for (Eigen::Index i = 0; i < anchors.rows(); ++i) {
-    const Vec3 p = Row(anchors, i), n = Row(cl.normal, i);
-    for (double sgn : {1.0, -1.0}) {
-      const Vec3 z = sgn * n;
-      Vec3 x = Cross(z, std::abs(z[0]) < 0.9 ? Vec3(1, 0, 0) : Vec3(0, 1, 0));
-      x /= Norm3(x);
-      for (int k = 0; k < n_roll; ++k) {
-        const double ang = 2 * kPi * k / n_roll;
-        const Vec3 xr = std::cos(ang) * x + std::sin(ang) * Cross(z, x);
-        Mat3 fs;
-        fs.col(0) = xr;
-        fs.col(1) = Cross(z, xr);
-        fs.col(2) = z;
-        Similarity s;
-        s.rot = fs * fm.transpose();
-        s.t = p - s.rot * mid;
-        out.push_back(s);
-      }
-    }
-  }
-  return out;
-}
-
-// Robust similarity head -> scan without any placement prior; every refined candidate, best first.
-std::vector<IcpResult> InitialAlignment(const std::vector<Points>& variants, const Points& scan_points, bool with_scale,
-                                        int n_random, int iters, double keep, uint64_t seed, const Frame& model_frame,
-                                        const Frame& scan_frame, const std::vector<Similarity>& extra) {
-  const Points& src = variants[0];
-  NearestNeighbours nn(scan_points);
-  const Vec3 cs = model_frame.c, cd = scan_frame.c;
-  const Mat3 es = model_frame.axes, ed = scan_frame.axes;
-  std::vector<Mat3> cands;
-  for (const Mat3& p : SignedPermutations()) cands.push_back((ed * p) * es.transpose());
-  for (const Mat3& r : UniformRotations(n_random, seed)) cands.push_back(r);
-  const double scale0 = 1.0;  // with_scale is never used by the fit
-  std::vector<IcpResult> results;
-  for (const Mat3& r : cands) results.push_back(TrimmedIcp(src, nn, r, cd - scale0 * (r * cs), scale0, iters, keep, with_scale));
-  for (const Similarity& e : extra) results.push_back(TrimmedIcp(src, nn, e.rot, e.t, scale0, iters, keep, with_scale));
-  // refine the best few longer, with each model variant: a near miss can overtake
-  std::stable_sort(results.begin(), results.end(), [](const IcpResult& x, const IcpResult& y) { return x.score < y.score; });
-  results.resize(std::min<std::size_t>(6, results.size()));
-  std::vector<IcpResult> refined;
-  for (const IcpResult& r : results)
-    for (std::size_t i = 0; i < variants.size(); ++i) {
-      IcpResult x = TrimmedIcp(variants[i], nn, r.s.rot, r.s.t, r.s.scale, 3 * iters, keep, with_scale);
-      x.variant = int(i);
-      refined.push_back(x);
-    }
-  std::stable_sort(refined.begin(), refined.end(), [](const IcpResult& x, const IcpResult& y) { return x.score < y.score; });
-  return refined;
-}
 
 // Face samples (vertices, then triangle centroids) as an affine function of the coefficients for a given
 // jaw angle: S(c) = B V0 + (B W) V0 (Rj - I)^T - (B W 1) h^T (Rj - I)^T with V0 affine in c.
@@ -805,7 +538,311 @@ void NearestNeighbours::Query(const Points& q, int k, std::vector<int64_t>* indi
   }
 }
 
-// ------------------------------------------------------------------------------- the fit
+// ------------------------------------------------------------------------------- the fit, in steps
+
+namespace {
+
+// scan_fit.py's constants (see there for why each has its value)
+constexpr int kPoseDirections = 64, kPoseRolls = 12, kPoseModelPoints = 160, kPoseKeep = 24, kPoseIcpIters = 8;
+constexpr double kFeatureRadiusMm = 45.0, kFeatureWeight = 3.0, kScoreCapMm = 10.0;
+constexpr double kNoFacePoseMm = 3.5, kNoFaceFitMm = 2.5, kNoFaceFeatureMm = 2.5;
+constexpr double kMinSpreadMm[2] = {20.0, 8.0};
+constexpr double kPlausibleZ = 3.090232306167813;
+
+std::string G3(double v) {  // Python's f"{v:.3g}"
+  char b[64];
+  std::snprintf(b, sizeof b, "%.3g", v);
+  return b;
+}
+
+[[noreturn]] void NoFace(const std::string& reason) { throw NoFaceFound(reason); }
+
+// n unit vectors spread evenly over the sphere (golden-angle spiral): a fixed table.
+Points FibonacciDirections(int n) {
+  Points out(n, 3);
+  for (int k = 0; k < n; ++k) {
+    const double i = k + 0.5, z = 1.0 - 2.0 * i / n, r = std::sqrt(std::max(0.0, 1.0 - z * z));
+    const double phi = kPi * (3.0 - std::sqrt(5.0)) * i;
+    out(k, 0) = r * std::cos(phi);
+    out(k, 1) = r * std::sin(phi);
+    out(k, 2) = z;
+  }
+  return out;
+}
+
+// Centred scatter matrix c^T c of the points (divided by n when `normalise`).
+Mat3 Scatter(const Points& p, Vec3* mean, bool normalise) {
+  const Vec3 mu = p.colwise().mean().transpose();
+  const Points c = p.rowwise() - mu.transpose();
+  if (mean) *mean = mu;
+  Mat3 s = c.transpose() * c;
+  return normalise ? Mat3(s / double(p.rows())) : s;
+}
+
+// Refuse point sets no face scan can be: nearly collinear or nearly planar (principal spreads).
+void CheckScanSpread(const Points& points) {
+  Eigen::SelfAdjointEigenSolver<Mat3> es(Scatter(points, nullptr, true), Eigen::EigenvaluesOnly);
+  const Vec3 ev = es.eigenvalues();
+  const double sd[3] = {std::sqrt(std::max(ev[2], 0.0)), std::sqrt(std::max(ev[1], 0.0)), std::sqrt(std::max(ev[0], 0.0))};
+  const std::string spread = "(spread " + G3(sd[0]) + " x " + G3(sd[1]) + " x " + G3(sd[2]) + " mm, ";
+  if (sd[1] < kMinSpreadMm[0])
+    NoFace("the points are nearly collinear " + spread + "a face needs >= " + G4(kMinSpreadMm[0]) +
+           " mm across its second axis)");
+  if (sd[2] < kMinSpreadMm[1])
+    NoFace("the points are nearly planar " + spread + "a face is >= " + G4(kMinSpreadMm[1]) + " mm deep)");
+}
+
+// Weighted mean of distances truncated at kScoreCapMm.
+double RobustScore(const std::vector<double>& d, const std::vector<double>& w) {
+  double num = 0, den = 0;
+  for (std::size_t i = 0; i < d.size(); ++i) {
+    num += w[i] * std::min(d[i], kScoreCapMm);
+    den += w[i];
+  }
+  return num / den;
+}
+
+// What the pose search needs of the face model: a fixed stride of mean-face vertices, their weights, the
+// nose tip (head frame: +z forward, +y up).
+struct PoseModel {
+  Points points;
+  std::vector<double> weights;
+  Vec3 nose;
+  explicit PoseModel(const FaceModel& m) {
+    const Eigen::Index nv = m.mean.rows(), step = std::max<Eigen::Index>(1, nv / kPoseModelPoints);
+    Eigen::Index top = 0;
+    m.mean.col(2).maxCoeff(&top);
+    nose = Row(m.mean, top);
+    points.resize((nv + step - 1) / step, 3);
+    for (Eigen::Index i = 0; i < points.rows(); ++i) {
+      points.row(i) = m.mean.row(i * step);
+      weights.push_back(Norm3(Row(points, i) - nose) <= kFeatureRadiusMm ? kFeatureWeight : 1.0);
+    }
+  }
+};
+
+struct Pose {
+  Mat3 rot;
+  Vec3 t;
+};
+
+// Deterministic starts: forward directions (Fibonacci table, then the scan's principal axes, then their
+// negatives) x kPoseRolls up directions; the nose tip on the scan's most extreme point along the forward.
+std::vector<Pose> PoseCandidates(const Points& points, const PoseModel& pm) {
+  Eigen::SelfAdjointEigenSolver<Mat3> es(Scatter(points, nullptr, false));
+  const Mat3 axes = es.eigenvectors();
+  Points dirs(kPoseDirections + 6, 3);
+  dirs.topRows(kPoseDirections) = FibonacciDirections(kPoseDirections);
+  for (int j = 0; j < 3; ++j) {
+    dirs.row(kPoseDirections + j) = axes.col(j).transpose();
+    dirs.row(kPoseDirections + 3 + j) = -axes.col(j).transpose();
+  }
+  std::vector<Pose> out;
+  for (Eigen::Index d = 0; d < dirs.rows(); ++d) {
+    const Vec3 f = Row(dirs, d);
+    Eigen::Index best = 0;
+    (points * f).maxCoeff(&best);
+    const Vec3 p = Row(points, best);
+    int across = 0;
+    for (int j = 1; j < 3; ++j)
+      if (std::abs(f.dot(axes.col(j))) < std::abs(f.dot(axes.col(across)))) across = j;
+    Vec3 u0 = axes.col(across) - axes.col(across).dot(f) * f;
+    u0 /= Norm3(u0);
+    const Vec3 w0 = Cross(f, u0);
+    for (int k = 0; k < kPoseRolls; ++k) {
+      const double ang = 2.0 * kPi * k / kPoseRolls;
+      const Vec3 up = std::cos(ang) * u0 + std::sin(ang) * w0;
+      Pose c;
+      c.rot.col(0) = Cross(up, f);
+      c.rot.col(1) = up;
+      c.rot.col(2) = f;
+      c.t = p - c.rot * pm.nose;
+      out.push_back(c);
+    }
+  }
+  return out;
+}
+
+// Weighted point-to-point ICP of the mean face onto the scan points; pairs beyond max(2.5 x median, 3 mm)
+// dropped each iteration.
+Pose RigidIcp(const PoseModel& pm, const NearestNeighbours& nn, Pose pose, int iters) {
+  std::vector<int64_t> idx;
+  std::vector<double> d2;
+  const Eigen::Index n = pm.points.rows();
+  Points dst(n, 3);
+  std::vector<double> d(static_cast<std::size_t>(n)), w(static_cast<std::size_t>(n));
+  for (int it = 0; it < iters; ++it) {
+    nn.Query(Transform(pm.points, 1.0, pose.rot, pose.t), 1, &idx, &d2);
+    for (Eigen::Index i = 0; i < n; ++i) d[std::size_t(i)] = std::sqrt(d2[std::size_t(i)]);
+    const double thr = std::max(2.5 * Median(d), 3.0);
+    int npos = 0;
+    for (Eigen::Index i = 0; i < n; ++i) {
+      w[std::size_t(i)] = d[std::size_t(i)] <= thr ? pm.weights[std::size_t(i)] : 0.0;
+      npos += w[std::size_t(i)] > 0;
+      dst.row(i) = nn.points().row(idx[std::size_t(i)]);
+    }
+    if (npos < 3) break;
+    const Similarity s = SimilarityProcrustes(pm.points, dst, w, false);
+    pose.rot = s.rot;
+    pose.t = s.t;
+  }
+  return pose;
+}
+
+// Global rigid placement of the mean face: every candidate scored against the scan's points, the
+// kPoseKeep best get a rigid ICP and are re-scored against the surface; lowest (score, index) wins.
+Pose PoseSearch(const ScanSurface& surf, const PoseModel& pm, double* score) {
+  const std::vector<Pose> cands = PoseCandidates(surf.used, pm);
+  std::vector<double> coarse(cands.size());
+  std::vector<int64_t> idx;
+  std::vector<double> d2, d(static_cast<std::size_t>(pm.points.rows()));
+  for (std::size_t c = 0; c < cands.size(); ++c) {
+    surf.nn->Query(Transform(pm.points, 1.0, cands[c].rot, cands[c].t), 1, &idx, &d2);
+    for (std::size_t i = 0; i < d.size(); ++i) d[i] = std::sqrt(d2[i]);
+    coarse[c] = RobustScore(d, pm.weights);
+  }
+  std::vector<std::size_t> order(cands.size());
+  std::iota(order.begin(), order.end(), std::size_t(0));
+  std::stable_sort(order.begin(), order.end(), [&](std::size_t a, std::size_t b) { return coarse[a] < coarse[b]; });
+  struct Scored {
+    double score;
+    std::size_t index;
+    Pose pose;
+  };
+  std::vector<Scored> best;
+  for (std::size_t j = 0; j < std::min<std::size_t>(kPoseKeep, order.size()); ++j) {
+    const Pose p = RigidIcp(pm, *surf.nn, cands[order[j]], kPoseIcpIters);
+    best.push_back({RobustScore(surf.Query(Transform(pm.points, 1.0, p.rot, p.t)).dist, pm.weights), order[j], p});
+  }
+  std::sort(best.begin(), best.end(), [](const Scored& a, const Scored& b) {
+    return a.score < b.score || (a.score == b.score && a.index < b.index);
+  });
+  *score = best[0].score;
+  return best[0].pose;
+}
+
+struct State {
+  Mat3 rot;
+  Vec3 t;
+  double jaw;
+  Eigen::VectorXd coef;
+};
+
+// Shape, expression, jaw and pose by Gauss-Newton on the posterior (scan_fit.py MapFit).
+class MapFit {
+ public:
+  MapFit(const FaceModel& m, const ScanSurface& surf, const FitOptions& o) : lin(m), surf_(surf), o_(o) {
+    k = m.num_shape;
+    e = m.num_expression;
+    for (int i = 0; i < k; ++i) ia_.push_back(i);
+    if (o.fit_expression)
+      for (int i = 0; i < e; ++i) ia_.push_back(k + i);
+    n_pose_ = 6 + (o.fit_jaw ? 1 : 0);
+  }
+
+  // One Gauss-Newton step; returns the largest parameter change.
+  double Step(State* s, int it) const {
+    const int na = int(ia_.size()), n = n_pose_ + na;
+    Eigen::MatrixXd a, ap, am;
+    Eigen::VectorXd b, bp, bm;
+    lin.Design(s->jaw, &a, &b);
+    const Points samp = Samples(a, b, s->coef);  // head frame
+    const Points moved = Transform(samp, 1.0, s->rot, s->t);
+    const ScanSurface::Closest cl = surf_.Query(moved);
+    const double thr = std::max(3.0 * Median(cl.dist), it > 3 ? 2.0 * o_.noise_mm : 10.0);
+    const Eigen::Index P = samp.rows();
+    std::vector<char> use(static_cast<std::size_t>(P));
+    int nuse = 0;
+    for (Eigen::Index p = 0; p < P; ++p) {
+      use[std::size_t(p)] = cl.dist[std::size_t(p)] <= thr && !cl.on_b[std::size_t(p)];
+      nuse += use[std::size_t(p)];
+    }
+    if (nuse < 10) NoFace("the face model lost the scan (fewer than 10 model samples near it)");
+    const double wv = std::min(1.0, o_.effective_samples / nuse) / (o_.noise_mm * o_.noise_mm);
+    Points dsj;
+    if (o_.fit_jaw) {
+      const double eps = 1e-3;
+      lin.Design(s->jaw + eps, &ap, &bp);
+      lin.Design(s->jaw - eps, &am, &bm);
+      dsj = (Samples(ap, bp, s->coef) - Samples(am, bm, s->coef)) / (2 * eps);
+    }
+    // normal equations accumulated per sample: point-to-plane row plus the point-to-point rows
+    Eigen::MatrixXd h = Eigen::MatrixXd::Zero(n, n), jac(3, n);
+    Eigen::VectorXd g = Eigen::VectorXd::Zero(n);
+    for (Eigen::Index p = 0; p < P; ++p) {
+      if (!use[std::size_t(p)]) continue;
+      const Vec3 x = Row(samp, p);
+      Mat3 sk;
+      sk << 0, -x[2], x[1], x[2], 0, -x[0], -x[1], x[0], 0;
+      jac.block(0, 0, 3, 3) = -(s->rot * sk);
+      jac.block(0, 3, 3, 3) = Mat3::Identity();
+      int col = 6;
+      if (o_.fit_jaw) jac.col(col++) = s->rot * Row(dsj, p);
+      for (int j = 0; j < na; ++j) {
+        const int c = ia_[std::size_t(j)];
+        jac.col(col + j) = s->rot * Vec3(a(3 * p, c), a(3 * p + 1, c), a(3 * p + 2, c));
+      }
+      const Vec3 nrm = Row(cl.normal, p), res = Row(moved, p) - Row(cl.q, p);
+      const Eigen::RowVectorXd jp = nrm.transpose() * jac;
+      h.noalias() += wv * (jp.transpose() * jp) + (wv * o_.point_weight) * (jac.transpose() * jac);
+      g.noalias() += (wv * nrm.dot(res)) * jp.transpose() + (wv * o_.point_weight) * (jac.transpose() * res);
+    }
+    // coarse to fine: a stiff prior for the first iterations lets pose and jaw settle first
+    const double ramp = std::min(1.0, 0.1 + it / 10.0);
+    for (int j = 0; j < na; ++j) {
+      const bool is_shape = ia_[std::size_t(j)] < k;
+      const double pa = (is_shape ? o_.shape_prior : o_.expression_prior) * ramp;
+      h(n_pose_ + j, n_pose_ + j) += 1.0 / (pa * pa);
+      g[n_pose_ + j] += s->coef[ia_[std::size_t(j)]] / (pa * pa);
+    }
+    const Eigen::VectorXd hd = h.diagonal();
+    for (int j = 0; j < n; ++j) h(j, j) += 1e-6 * hd[j] + 1e-9;
+    const Eigen::VectorXd st = -h.ldlt().solve(g);
+    if (!st.allFinite()) Fail("scan fit diverged: the normal equations have no finite solution");
+    s->rot = s->rot * RotationMatrix(st.head<3>());
+    s->t += st.segment<3>(3);
+    if (o_.fit_jaw) s->jaw = std::clamp(s->jaw + st[6], o_.jaw_lo, o_.jaw_hi);
+    // the range the model was built for: identity within +-4 SD, expressions -1 .. 1.5
+    for (int j = 0; j < na; ++j) {
+      const int c = ia_[std::size_t(j)];
+      const bool is_shape = c < k;
+      s->coef[c] = std::clamp(s->coef[c] + st[n_pose_ + j], is_shape ? -o_.shape_limit : o_.expression_lo,
+                              is_shape ? o_.shape_limit : o_.expression_hi);
+    }
+    return st.cwiseAbs().maxCoeff();
+  }
+
+  State Run(State s, int iterations) const {
+    for (int it = 0; it < iterations; ++it)
+      if (Step(&s, it) < o_.tol) break;
+    return s;
+  }
+
+  Points Sampled(const State& s) const {
+    Eigen::MatrixXd a;
+    Eigen::VectorXd b;
+    lin.Design(s.jaw, &a, &b);
+    return Transform(Samples(a, b, s.coef), 1.0, s.rot, s.t);
+  }
+
+  LinearFace lin;
+  int k = 0, e = 0;
+
+ private:
+  const ScanSurface& surf_;
+  const FitOptions& o_;
+  std::vector<int> ia_;
+  int n_pose_ = 6;
+};
+
+}  // namespace
+
+void ShapePlausibility(const Eigen::VectorXd& shape, double* distance, double* limit) {
+  const double k = double(shape.size());
+  const double q = k * std::pow(1.0 - 2.0 / (9.0 * k) + kPlausibleZ * std::sqrt(2.0 / (9.0 * k)), 3);
+  *distance = shape.norm();
+  *limit = std::sqrt(q);
+}
 
 FitResult FitFaceToScan(const Points& sv, const Triangles* scan_faces, const FaceModel& m, const Units& units,
                         const FitOptions& o) {
@@ -818,192 +855,49 @@ FitResult FitFaceToScan(const Points& sv, const Triangles* scan_faces, const Fac
   if (!(40.0 <= ext && ext <= 3000.0))
     Fail("scan bounding-box diagonal is " + G4(ext) + " mm: does not look like a face scan in millimetres (units=" +
          units.Repr() + "; pass the right units, e.g. units='m' or 'auto')");
-  const bool with_scale = false;
-  const int k = m.num_shape, e = m.num_expression, nb = k + e;
-  const Triangles* model_faces = m.faces.rows() ? &m.faces : nullptr;
-  const LinearFace lin(m);
-  std::vector<int> ia;
-  for (int i = 0; i < k; ++i) ia.push_back(i);
-  if (o.fit_expression)
-    for (int i = 0; i < e; ++i) ia.push_back(k + i);
-  const int na = int(ia.size());
-  Eigen::VectorXd prior_a(na), lo_c(na), hi_c(na);
-  for (int j = 0; j < na; ++j) {
-    const bool is_shape = ia[std::size_t(j)] < k;
-    prior_a[j] = is_shape ? o.shape_prior : o.expression_prior;
-    lo_c[j] = is_shape ? -o.shape_limit : o.expression_lo;
-    hi_c[j] = is_shape ? o.shape_limit : o.expression_hi;
-  }
-  const int n_pose = 6 + (o.fit_jaw ? 1 : 0);
-  const int n = n_pose + na;
-  const double eps_jaw = 1e-3;
-  const double scale = 1.0;
+  CheckScanSpread(surf.used);
+  const PoseModel pm(m);
+  double pose_score = 0;
+  const Pose pose = PoseSearch(surf, pm, &pose_score);
+  if (pose_score > kNoFacePoseMm)
+    NoFace("the best placement of the mean face leaves a robust residual of " + G3(pose_score) +
+           " mm (a face scan leaves < " + G4(kNoFacePoseMm) + " mm)");
+  const MapFit fit(m, surf, o);
+  const State fin = fit.Run(State{pose.rot, pose.t, 0.0, Eigen::VectorXd::Zero(fit.k + fit.e)}, o.iterations);
 
-  struct State {
-    Mat3 rot;
-    Vec3 t;
-    double jaw;
-    Eigen::VectorXd coef;
-  };
-
-  // Gauss-Newton on point-to-plane residuals (plus a small point-to-point term that keeps flat regions from
-  // sliding) over pose, jaw and the linear coefficients, correspondences recomputed every iteration.
-  auto refine = [&](State s, int first, int last) {
-    Eigen::MatrixXd a, ap, am;
-    Eigen::VectorXd b, bp, bm;
-    for (int it = first; it < last; ++it) {
-      lin.Design(s.jaw, &a, &b);
-      const Points samp = Samples(a, b, s.coef);  // head frame
-      const Points moved = Transform(samp, scale, s.rot, s.t);
-      const ScanSurface::Closest cl = surf.Query(moved);
-      const double thr = std::max(3.0 * Median(cl.dist), it > 3 ? 2.0 * o.noise_mm : 10.0);
-      const Eigen::Index P = samp.rows();
-      Eigen::VectorXd w(P);
-      int nw = 0;
-      for (Eigen::Index p = 0; p < P; ++p) {
-        w[p] = (cl.dist[std::size_t(p)] <= thr && !cl.on_b[std::size_t(p)]) ? 1.0 / (o.noise_mm * o.noise_mm) : 0.0;
-        nw += w[p] > 0;
-      }
-      if (nw < 10) Fail("scan fit lost the face: fewer than 10 model samples near the scan");
-      Points dsj;
-      if (o.fit_jaw) {
-        lin.Design(s.jaw + eps_jaw, &ap, &bp);
-        lin.Design(s.jaw - eps_jaw, &am, &bm);
-        const Eigen::VectorXd sp = ap * s.coef + bp, sm = am * s.coef + bm;
-        dsj.resize(P, 3);
-        for (Eigen::Index p = 0; p < P; ++p)
-          for (int r = 0; r < 3; ++r) dsj(p, r) = (sp[3 * p + r] - sm[3 * p + r]) / (2 * eps_jaw);
-      }
-      // Jacobian of the moved points [P*3, n] wrt (omega, dt, [djaw], dc); rotation updated on the right:
-      // moved = s R (x + omega x x) + t
-      Eigen::MatrixXd jac(3 * P, n), jp(P, n);
-      Eigen::VectorXd res(3 * P), rp(P);
-      for (Eigen::Index p = 0; p < P; ++p) {
-        const Vec3 x = Row(samp, p);
-        Mat3 sk;
-        sk << 0, -x[2], x[1], x[2], 0, -x[0], -x[1], x[0], 0;
-        jac.block(3 * p, 0, 3, 3) = -scale * (s.rot * sk);
-        jac.block(3 * p, 3, 3, 3) = Mat3::Identity();
-        int col = 6;
-        if (o.fit_jaw) jac.block(3 * p, col++, 3, 1) = scale * (s.rot * Row(dsj, p));
-        for (int j = 0; j < na; ++j) {
-          const int c = ia[std::size_t(j)];
-          const Vec3 ac(a(3 * p, c), a(3 * p + 1, c), a(3 * p + 2, c));
-          jac.block(3 * p, col + j, 3, 1) = scale * (s.rot * ac);
-        }
-        const Vec3 nrm = Row(cl.normal, p);
-        for (int r = 0; r < 3; ++r) res[3 * p + r] = moved(p, r) - cl.q(p, r);
-        jp.row(p) = nrm.transpose() * jac.block(3 * p, 0, 3, n);
-        rp[p] = (nrm[0] * res[3 * p] + nrm[1] * res[3 * p + 1]) + nrm[2] * res[3 * p + 2];
-      }
-      Eigen::VectorXd w3(3 * P);
-      for (Eigen::Index p = 0; p < P; ++p) w3.segment(3 * p, 3).setConstant(w[p]);
-      const Eigen::MatrixXd jpw = jp.array().colwise() * w.array();
-      const Eigen::MatrixXd jw = jac.array().colwise() * w3.array();
-      Eigen::MatrixXd h = jpw.transpose() * jp + o.point_weight * (jw.transpose() * jac);
-      Eigen::VectorXd g = jpw.transpose() * rp + o.point_weight * (jw.transpose() * res);
-      // coarse to fine: a stiff prior for the first iterations lets pose and jaw settle before the
-      // coefficients can bend the face into a wrong local fit
-      const double ramp = std::min(1.0, 0.1 + it / 10.0);
-      for (int j = 0; j < na; ++j) {
-        const double pa = prior_a[j] * ramp;
-        h(n_pose + j, n_pose + j) += 1.0 / (pa * pa);
-        g[n_pose + j] += s.coef[ia[std::size_t(j)]] / (pa * pa);
-      }
-      const Eigen::VectorXd hd = h.diagonal();
-      for (int j = 0; j < n; ++j) h(j, j) += 1e-6 * hd[j] + 1e-9;
-      const Eigen::VectorXd step = -h.partialPivLu().solve(g);
-      if (!step.allFinite()) Fail("scan fit diverged: the normal equations have no finite solution");
-      s.rot = s.rot * RotationMatrix(step.head<3>());
-      s.t = s.t + step.segment<3>(3);
-      int off = 6;
-      if (o.fit_jaw) s.jaw = std::clamp(s.jaw + step[off++], o.jaw_lo, o.jaw_hi);
-      // keep coefficients in the range the model was built for (identity within +-4 SD, designed
-      // expressions between -1 and 1.5 of their full action)
-      for (int j = 0; j < na; ++j) {
-        const int c = ia[std::size_t(j)];
-        s.coef[c] = std::clamp(s.coef[c] + step[off + j], lo_c[j], hi_c[j]);
-      }
-      if (step.cwiseAbs().maxCoeff() < o.tol) break;
-    }
-    return s;
-  };
-
-  // Trimmed mean distance (best 80%) of the model samples that land inside the scan.
-  auto score = [&](const State& s) {
-    Eigen::MatrixXd a;
-    Eigen::VectorXd b;
-    lin.Design(s.jaw, &a, &b);
-    const ScanSurface::Closest cl = surf.Query(Transform(Samples(a, b, s.coef), scale, s.rot, s.t));
-    std::vector<double> inside;
-    for (std::size_t i = 0; i < cl.dist.size(); ++i)
-      if (!cl.on_b[i]) inside.push_back(cl.dist[i]);
-    return TrimmedMean(inside.size() >= 10 ? inside : cl.dist, 0.8);
-  };
-
-  // 1. global placement, 2. refinement
-  numpy_rng::Generator rng(o.seed);
-  Points pts = surf.used;
-  if (pts.rows() > o.max_init_points) {
-    std::vector<int64_t> pick = rng.ChoiceWithoutReplacement(pts.rows(), o.max_init_points);
-    std::sort(pick.begin(), pick.end());
-    Points sub(Eigen::Index(pick.size()), 3);
-    for (std::size_t i = 0; i < pick.size(); ++i) sub.row(Eigen::Index(i)) = pts.row(pick[i]);
-    pts = sub;
-  }
-  const Eigen::VectorXd zero = Eigen::VectorXd::Zero(nb);
-  // the jaw angle has its own local minima, so every hypothesis starts from several openings
-  std::vector<double> jaws;
-  for (double j : o.fit_jaw ? std::vector<double>{0.0, 0.15, 0.3, 0.45} : std::vector<double>{0.0})
-    if (o.jaw_lo <= j && j <= o.jaw_hi) jaws.push_back(j);
-  if (jaws.empty()) jaws.push_back(0.0);
-  std::vector<Points> variants;
-  for (double j : jaws) variants.push_back(DecodeFace(m, Eigen::VectorXd::Zero(k), Eigen::VectorXd::Zero(e), j));
-  // a scan much larger than the face (head, shoulders) also gets normal-aligned anchor starts
-  const Vec3 mext = (m.mean.colwise().maxCoeff() - m.mean.colwise().minCoeff()).transpose();
-  std::vector<Similarity> extra;
-  if (ext > 1.4 * Norm3(mext)) extra = AnchorCandidates(variants[0], model_faces, surf, 32, 12, o.seed);
-  const std::vector<IcpResult> cands =
-      InitialAlignment(variants, pts, with_scale, 40, 8, 0.7, o.seed, PrincipalFrame(variants[0], model_faces),
-                       PrincipalFrame(surf.vertices, surf.has_faces ? &surf.tri : nullptr), extra);
-  // several hypotheses (distinct rotations) get a short refinement; the best one continues
-  std::vector<IcpResult> hyps;
-  for (const IcpResult& c : cands) {
-    bool distinct = true;
-    for (const IcpResult& h : hyps) distinct = distinct && AngleDeg(c.s.rot, h.s.rot) > 10.0;
-    if (distinct) hyps.push_back(c);
-    if (int(hyps.size()) == o.hypotheses) break;
-  }
-  const int short_it = std::min(12, o.iterations);
-  std::vector<State> tried;
-  std::vector<double> scores;
-  for (const IcpResult& h : hyps) {
-    tried.push_back(refine(State{h.s.rot, h.s.t, jaws[std::size_t(h.variant)], zero}, 0, short_it));
-    scores.push_back(score(tried.back()));
-  }
-  const std::size_t best = std::size_t(std::min_element(scores.begin(), scores.end()) - scores.begin());
-  const double init_score = hyps[best].score;
-  const State fin = refine(tried[best], short_it, o.iterations);
-
-  Eigen::MatrixXd a;
-  Eigen::VectorXd b;
-  lin.Design(fin.jaw, &a, &b);
-  const ScanSurface::Closest cl = surf.Query(Transform(Samples(a, b, fin.coef), scale, fin.rot, fin.t));
+  // score_fit: robust score, inliers, nose/eye median
+  Eigen::MatrixXd a0;
+  Eigen::VectorXd b0;
+  fit.lin.Design(0.0, &a0, &b0);
+  const Points mean_samples = Samples(a0, b0, Eigen::VectorXd::Zero(fit.k + fit.e));
+  std::vector<double> sw(static_cast<std::size_t>(mean_samples.rows()));
+  for (Eigen::Index i = 0; i < mean_samples.rows(); ++i)
+    sw[std::size_t(i)] = Norm3(Row(mean_samples, i) - pm.nose) <= kFeatureRadiusMm ? kFeatureWeight : 1.0;
+  const ScanSurface::Closest cl = surf.Query(fit.Sampled(fin));
   const double thr = std::max(3.0 * Median(cl.dist), 2.0 * o.noise_mm);
-  std::vector<double> inl;
-  for (std::size_t i = 0; i < cl.dist.size(); ++i)
+  std::vector<double> inl, feat;
+  for (std::size_t i = 0; i < cl.dist.size(); ++i) {
     if (cl.dist[i] <= thr && !cl.on_b[i]) inl.push_back(cl.dist[i]);
+    if (sw[i] > 1.0) feat.push_back(cl.dist[i]);
+  }
   FitResult r;
-  r.shape = fin.coef.head(k);
-  r.expression = fin.coef.tail(e);
+  r.score_mm = RobustScore(cl.dist, sw);
+  r.feature_mm = Median(feat);
+  if (r.score_mm > kNoFaceFitMm || r.feature_mm > kNoFaceFeatureMm)
+    NoFace("the fitted face model stays " + G3(r.score_mm) + " mm from the scan (" + G3(r.feature_mm) +
+           " mm around the nose and eyes; a face scan: < " + G4(kNoFaceFitMm) + " and < " + G4(kNoFaceFeatureMm) + " mm)");
+  r.shape = fin.coef.head(fit.k);
+  r.expression = fin.coef.tail(fit.e);
   r.jaw = fin.jaw;
   r.rotation = fin.rot;
   r.translation = fin.t / mm;
-  r.scale = scale / mm;
+  r.scale = 1.0 / mm;
   r.residual_mm = inl.empty() ? std::nan("") : Mean(inl);
   r.inlier_fraction = double(inl.size()) / double(cl.dist.size());
-  r.init_score_mm = init_score;
-  r.vertices = Transform(DecodeFace(m, r.shape, r.expression, fin.jaw), scale, fin.rot, fin.t) / mm;
+  r.pose_score_mm = pose_score;
+  ShapePlausibility(r.shape, &r.mahalanobis, &r.mahalanobis_limit);
+  r.plausible = r.mahalanobis <= r.mahalanobis_limit;
+  r.vertices = Transform(DecodeFace(m, r.shape, r.expression, fin.jaw), 1.0, fin.rot, fin.t) / mm;
   return r;
 }
 

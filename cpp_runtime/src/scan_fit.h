@@ -1,11 +1,9 @@
-// Fit the face model to a 3D face scan (any topology, any rigid placement): a port of
-// sdk/cranio/scan_fit.py (fit_face_to_scan) with the same algorithm, constants, candidate order and random
-// draws: global placement (24 signed principal-axis permutations, 40 spread rotations, normal-aligned
-// anchor starts for scans much larger than the face) with trimmed ICP, several hypotheses refined at
-// several jaw openings, then Gauss-Newton on point-to-plane residuals jointly over pose, jaw and the linear
-// shape/expression coefficients. Eigen for the linear algebra, nanoflann for exact k-nearest neighbours
-// (both header-only). Parity with Python is numerical, not bitwise: numpy's BLAS/LAPACK and Eigen sum
-// in different orders (docs/runtime_cpp.md gives the measured differences).
+// Fit the face model to a 3D face or head scan (any topology, any rigid placement): sdk/cranio/scan_fit.py's
+// algorithm written for C++, in the same steps (spread check, deterministic pose search of the mean face over
+// a fixed candidate table, MAP fit of pose, jaw, shape and expression, scoring and refusal) with the same
+// constants. Eigen for the linear algebra, nanoflann for exact k-nearest neighbours (both header-only). No
+// random draws, and no emulation of numpy: the two runtimes agree numerically, not bitwise
+// (docs/runtime_cpp.md "Scan fit" gives the tolerances).
 #pragma once
 
 #include <cstdint>
@@ -26,6 +24,12 @@ using Triangles = Eigen::Matrix<int64_t, Eigen::Dynamic, 3, Eigen::RowMajor>;
 // "<scan>: face model fit failed: <message>".
 struct FitError : std::runtime_error {
   using std::runtime_error::runtime_error;
+};
+
+// Python's NoFaceFound: the scan holds no face; what() is "no face found in scan: <reason>".
+struct NoFaceFound : FitError {
+  explicit NoFaceFound(const std::string& why) : FitError("no face found in scan: " + why), reason(why) {}
+  std::string reason;
 };
 
 // The linear face model (docs/contract.md "The face decoder's math"), in double.
@@ -53,15 +57,13 @@ struct Units {
 };
 double ScanUnitsToMm(const Points& scan_vertices, const Units& units);
 
-struct FitOptions {
+struct FitOptions {  // MapFit's options in scan_fit.py
   int iterations = 40;
   double shape_prior = 1.0, expression_prior = 1.0, noise_mm = 1.0;
   bool fit_expression = true, fit_jaw = true;
   double jaw_lo = -0.1, jaw_hi = 0.6;
-  int max_init_points = 4000;
   double point_weight = 0.1, tol = 1e-3, shape_limit = 4.0, expression_lo = -1.0, expression_hi = 1.5;
-  int hypotheses = 3;
-  uint64_t seed = 0;  // only 0 has the precomputed spread rotations (scan_fit_tables.h)
+  double effective_samples = 400.0;
 };
 
 struct FitResult {
@@ -70,11 +72,18 @@ struct FitResult {
   Eigen::Matrix3d rotation;           // head -> scan
   Eigen::Vector3d translation;        // scan units
   double scale = 1;                   // scan units per mm
-  double residual_mm = 0, inlier_fraction = 0, init_score_mm = 0;
+  double residual_mm = 0, inlier_fraction = 0;
+  double pose_score_mm = 0, score_mm = 0, feature_mm = 0;  // robust residuals: pose search, final, nose/eyes
+  double mahalanobis = 0, mahalanobis_limit = 0;          // of the shape; limit: chi(K) 99.9 %
+  bool plausible = true;                                  // mahalanobis <= mahalanobis_limit
   Points vertices;                    // fitted face in the scan frame and units
 };
 
+// Mahalanobis distance of shape coefficients (in prior SDs) and its chi(K) 99.9 % limit (Wilson-Hilferty).
+void ShapePlausibility(const Eigen::VectorXd& shape, double* distance, double* limit);
+
 // fit_face_to_scan(scan_vertices, scan_faces or None, model, units=...). `faces` may be null (point cloud).
+// Throws NoFaceFound when the scan holds no face, FitError for other problems.
 FitResult FitFaceToScan(const Points& scan_vertices, const Triangles* faces, const FaceModel& model,
                         const Units& units, const FitOptions& options = {});
 

@@ -1,4 +1,4 @@
-// Scan input in the library: numpy's random draws reproduced, Python-float parsing, geometry helpers, a
+// Scan input in the library: Python-float parsing, geometry helpers, a
 // fit on the fixture bundle's face model, and every bad-input path of PredictScan / cranio_predict_scan
 // (clear error naming the problem, no crash).
 #include <gtest/gtest.h>
@@ -13,7 +13,6 @@
 #include "bundle.h"
 #include "cranio/cranio.h"
 #include "cranio/cranio_c.h"
-#include "numpy_rng.h"
 #include "pyfloat.h"
 #include "scan_fit.h"
 #include "test_util.h"
@@ -22,39 +21,6 @@ using namespace cranio_test;
 namespace sf = cranio::scan_fit;
 
 namespace {
-
-// Values printed by numpy 2.x: np.random.default_rng(seed).bit_generator.random_raw(), .integers(n),
-// np.sort(rng.choice(pop, size, replace=False)).
-TEST(NumpyRng, MatchesNumpyDefaultRng) {
-  cranio::numpy_rng::Generator g0(0);
-  EXPECT_EQ(g0.Next64(), 11749869230777074271ull);
-  EXPECT_EQ(g0.Next64(), 4976686463289251617ull);
-  EXPECT_EQ(g0.Next64(), 755828109848996024ull);
-  cranio::numpy_rng::Generator g1(12345);
-  EXPECT_EQ(g1.Next64(), 4193609425186963869ull);
-  EXPECT_EQ(g1.Next64(), 5843160025838961886ull);
-  EXPECT_EQ(cranio::numpy_rng::Generator(0).Integers(468), 398);
-  EXPECT_EQ(cranio::numpy_rng::Generator(0).Integers(50000), 42531);
-  cranio::numpy_rng::Generator g3(3);  // 32-bit halves are buffered across calls
-  std::vector<int64_t> ints;
-  for (int i = 0; i < 6; ++i) ints.push_back(g3.Integers(10));
-  EXPECT_EQ(ints, (std::vector<int64_t>{8, 0, 1, 2, 1, 8}));
-  auto sorted_choice = [](uint64_t seed, int64_t pop, int64_t size) {
-    auto v = cranio::numpy_rng::Generator(seed).ChoiceWithoutReplacement(pop, size);
-    std::sort(v.begin(), v.end());
-    return v;
-  };
-  auto floyd = sorted_choice(0, 5000, 4000);  // Floyd's hash-set sampling
-  EXPECT_EQ(std::vector<int64_t>(floyd.begin(), floyd.begin() + 5), (std::vector<int64_t>{0, 1, 2, 5, 6}));
-  EXPECT_EQ(std::accumulate(floyd.begin(), floyd.end(), int64_t(0)), 9986712);
-  auto tail = sorted_choice(0, 20000, 4000);  // tail shuffle (pop > 10000, size > pop / 50)
-  EXPECT_EQ(std::vector<int64_t>(tail.begin(), tail.begin() + 5), (std::vector<int64_t>{3, 4, 5, 12, 21}));
-  EXPECT_EQ(std::accumulate(tail.begin(), tail.end(), int64_t(0)), 40274872);
-  auto small = sorted_choice(7, 12000, 300);
-  EXPECT_EQ(std::vector<int64_t>(small.begin(), small.begin() + 5), (std::vector<int64_t>{44, 60, 63, 90, 140}));
-  EXPECT_EQ(std::accumulate(small.begin(), small.end(), int64_t(0)), 1875812);
-  EXPECT_EQ(std::set<int64_t>(tail.begin(), tail.end()).size(), tail.size());
-}
 
 TEST(PyFloat, AcceptsWhatPythonFloatAccepts) {
   using cranio::pyfloat::ParseFloat;
@@ -173,12 +139,16 @@ TEST(PredictScan, FitsAFaceScanAndPlacesTheSkullInItsFrame) {
   EXPECT_GT(f.scan_fit.inlier_fraction, 0.5);
   EXPECT_EQ(f.skull_coeffs.size(), 50u);
   EXPECT_FLOAT_EQ(f.face_params.scale, 1.0f);
-  // the fixture face is a smooth patch, so the rotation is only loosely determined (as in Python's test)
+  // the fixture face is a smooth ellipsoid cap: only its forward axis and apex are determined, not the roll
+  // about the forward axis (as in Python's test)
   const Eigen::Matrix3d r = sf::RotationMatrix({f.face_params.rotation[0], f.face_params.rotation[1], f.face_params.rotation[2]});
-  const double ang = std::acos(std::clamp(((r.transpose() * s.rot).trace() - 1) / 2, -1.0, 1.0)) * 180 / M_PI;
+  const double ang = std::acos(std::clamp(r.col(2).dot(s.rot.col(2)), -1.0, 1.0)) * 180 / M_PI;
   EXPECT_LT(ang, 15.0);
   const Eigen::Vector3d t(f.face_params.translation[0], f.face_params.translation[1], f.face_params.translation[2]);
-  EXPECT_LT((t - s.t).norm(), 25.0);
+  const Eigen::Vector3d apex(0.0, 20.0, 100.0);
+  EXPECT_LT(((r * apex + t) - (s.rot * apex + s.t)).norm(), 25.0);
+  EXPECT_TRUE(f.scan_fit.plausible);
+  EXPECT_GT(f.scan_fit.mahalanobis_limit, 0.0);
   // the skull is in the scan's frame: near the scan, not at the head-frame origin
   Eigen::Vector3d c = Eigen::Vector3d::Zero();
   for (std::size_t i = 0; i < f.skull.vertices.size(); i += 3)
@@ -197,6 +167,32 @@ TEST(PredictScan, FitsAFaceScanAndPlacesTheSkullInItsFrame) {
   EXPECT_NE(json.find("\"skull_frame\": \"scan\""), std::string::npos);
   EXPECT_EQ(json.find("image_size"), std::string::npos);
   EXPECT_EQ(json.find("landmarks"), std::string::npos);
+}
+
+TEST(PredictScan, ScansWithoutAFaceAreRefused) {
+  auto p = MakePredictor();
+  std::mt19937 g(3);
+  std::uniform_real_distribution<float> u(-150.f, 150.f);
+  std::vector<float> cloud(3000 * 3), line;
+  for (float& x : cloud) x = u(g);
+  for (int i = 0; i < 400; ++i)
+    for (float c : {0.3f, 0.5f, 0.8f}) line.push_back(c * (-100.f + 0.5f * float(i)));
+  const std::pair<std::vector<float>*, const char*> cases[] = {{&cloud, "robust residual"}, {&line, "collinear"}};
+  for (const auto& c : cases) {
+    try {
+      p->PredictScan(cranio::MeshView::Float(c.first->data(), c.first->size() / 3));
+      ADD_FAILURE() << "no error for " << c.second;
+    } catch (const cranio::Error& e) {
+      EXPECT_EQ(e.code(), cranio::ErrorCode::kNoFace) << e.what();
+      EXPECT_NE(std::string(e.what()).find("no face found in scan: "), std::string::npos) << e.what();
+      EXPECT_NE(std::string(e.what()).find(c.second), std::string::npos) << e.what();
+    }
+  }
+  double d = 0, lim = 0;
+  sf::ShapePlausibility(Eigen::VectorXd::Constant(53, 2.0), &d, &lim);
+  EXPECT_NEAR(d, 2 * std::sqrt(53.0), 1e-12);
+  EXPECT_GT(lim, 9.0);
+  EXPECT_LT(lim, 10.0);
 }
 
 void ExpectScanError(const cranio::Predictor& p, const cranio::MeshView& v, const std::string& what,

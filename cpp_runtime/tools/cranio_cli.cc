@@ -495,6 +495,11 @@ int Predict(int argc, char** argv) {
                                                          mesh.faces.empty() ? nullptr : mesh.faces.data(), mesh.num_faces());
         view.name = f;
         faces = predictor->PredictScan(view, scan_units);
+        for (const auto& face : faces)  // a face far outside the model's prior: the skull is a guess, say so
+          if (!face.scan_fit.plausible)
+            std::fprintf(stderr, "cranio predict: warning: %s: the fitted face is implausible (shape Mahalanobis distance "
+                         "%.1f > %.1f); the skull may be wrong\n", f.c_str(), face.scan_fit.mahalanobis,
+                         face.scan_fit.mahalanobis_limit);
       } else {
         img = cranio_io::ReadImageFile(f);
         faces = predictor->Predict(img.View());
@@ -541,6 +546,18 @@ int Predict(int argc, char** argv) {
       ++n_output;
       progress.Problem(f, e.what());
       progress.Item(count, BaseName(f), "outputs not written");
+      if (json_out) std::printf("%s\n", cranio::ErrorJson(f, e.what()).c_str()), std::fflush(stdout);
+      continue;
+    } catch (const cranio::Error& e) {  // a scan with no face in it: exit 3 with the reason; others as below
+      if (e.code() != cranio::ErrorCode::kNoFace) {
+        ++n_unreadable;
+        progress.Problem(f, e.what());
+        progress.Item(count, BaseName(f), "could not be read");
+      } else {
+        ++n_noface;
+        progress.Problem(f, e.what());
+        progress.Item(count, BaseName(f), "no face");
+      }
       if (json_out) std::printf("%s\n", cranio::ErrorJson(f, e.what()).c_str()), std::fflush(stdout);
       continue;
     } catch (const std::exception& e) {  // bad file, or a model failing on it: report and keep going

@@ -21,7 +21,8 @@ namespace cranio {
 const char* Version();             // library version, e.g. "0.1.0"
 const char* OnnxRuntimeVersion();  // version string reported by the linked ONNX Runtime
 
-enum class ErrorCode { kInvalidArgument = 1, kBundle = 2, kImage = 3, kRuntime = 4, kScan = 5 };
+enum class ErrorCode { kInvalidArgument = 1, kBundle = 2, kImage = 3, kRuntime = 4, kScan = 5, kNoFace = 6 };
+// kNoFace: a scan that was read but holds no face ("<name>: no face found in scan: <reason>"); the CLI exits 3.
 
 class Error : public std::runtime_error {
  public:
@@ -149,6 +150,8 @@ struct Face {
   struct ScanFit {
     double residual_mm = 0;          // mean model-to-scan distance over the inlier samples
     double inlier_fraction = 0;      // of the model's samples
+    bool plausible = true;           // shape within the prior (mahalanobis <= mahalanobis_limit)
+    double mahalanobis = 0, mahalanobis_limit = 0;  // of the shape coefficients; limit: chi(K) 99.9 %
   } scan_fit;
 };
 
@@ -201,8 +204,9 @@ class Predictor {
   // Skull for a 3D face scan (Python's Predictor.predict_scan): the bundle's face model (face_mean,
   // face_shape_basis, ...) is fitted to the surface (a port of sdk/cranio/scan_fit.py), then the skull
   // regressor and decoder run as for photos. Returns one Face with from_scan set. Thread-safe. Throws
-  // Error(kScan) for a bad scan or a failed fit ("<name>: face model fit failed: ..."), Error(kBundle) if
-  // the bundle lacks the face model arrays.
+  // Error(kScan) for a bad scan or a failed fit ("<name>: face model fit failed: ..."), Error(kNoFace) for
+  // a scan with no face in it ("<name>: no face found in scan: <reason>"), Error(kBundle) if the bundle
+  // lacks the face model arrays.
   std::vector<Face> PredictScan(const MeshView& scan, const ScanUnits& units = ScanUnits()) const;
 
   const PredictorConfig& config() const;  // with thresholds resolved from the bundle
