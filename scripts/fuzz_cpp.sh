@@ -16,7 +16,8 @@ build="${CRANIO_FUZZ_BUILD:-cpp_runtime/build-fuzz}"
 bash scripts/build_cpp.sh --fuzz --build-dir "$build" >/dev/null
 build="$(cd "$build" && pwd)"
 work="$build/fuzz-work"
-rm -rf "$work"; mkdir -p "$work"
+rm -rf "$work/seeds"; mkdir -p "$work"
+for target in "${targets[@]}"; do rm -rf "$work/corpus_$target" "$work/$target.log"; done
 # the seeds need numpy + OpenCV: the project's venv when there is one
 python="${PYTHON:-$( [ -x .venv/bin/python ] && echo .venv/bin/python || command -v python3 )}"
 "$python" cpp_runtime/fuzz/make_seeds.py "$work/seeds"

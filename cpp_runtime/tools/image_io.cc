@@ -10,6 +10,7 @@
 
 // jpeglib.h needs FILE and size_t declared first.
 #include <jpeglib.h>
+#include <jerror.h>
 
 namespace cranio_io {
 namespace {
@@ -124,6 +125,7 @@ struct JpegError {
   jpeg_error_mgr mgr;
   jmp_buf jump;
   char message[JMSG_LENGTH_MAX];
+  bool truncated = false;
 };
 
 void JpegErrorExit(j_common_ptr cinfo) {
@@ -132,6 +134,18 @@ void JpegErrorExit(j_common_ptr cinfo) {
   longjmp(e->jump, 1);
 }
 void JpegOutput(j_common_ptr) {}
+
+// Warnings that the compressed data ran out (or hit a marker) mid-image are errors here: libjpeg would
+// fill the rest with grey, so a 200-byte file declaring 39457x2304 decodes 90 Mpx of nothing (found by
+// fuzz_image_decode; benchmarks/results/fuzz.md). Other warnings stay silent, as in OpenCV.
+void JpegEmit(j_common_ptr cinfo, int level) {
+  if (level == -1 && (cinfo->err->msg_code == JWRN_JPEG_EOF || cinfo->err->msg_code == JWRN_HIT_MARKER)) {
+    auto* e = reinterpret_cast<JpegError*>(cinfo->err);
+    std::snprintf(e->message, sizeof e->message, "truncated JPEG (the compressed data ends before the image does)");
+    e->truncated = true;
+    longjmp(e->jump, 1);
+  }
+}
 
 // A complete JPEG has an EOI marker after its last start-of-scan (sdk/cranio/image.py _jpeg_truncated).
 bool JpegTruncated(const uint8_t* d, std::size_t n) {
@@ -159,12 +173,13 @@ DecodedImage DecodeJpeg(const uint8_t* data, std::size_t size, const std::string
   cinfo.err = jpeg_std_error(&err.mgr);
   err.mgr.error_exit = JpegErrorExit;
   err.mgr.output_message = JpegOutput;
+  err.mgr.emit_message = JpegEmit;
   err.message[0] = 0;
   DecodedImage img;
   std::vector<uint8_t> cmyk;
   if (setjmp(err.jump)) {
     jpeg_destroy_decompress(&cinfo);
-    Fail(name, std::string("corrupt JPEG (") + err.message + ")");
+    Fail(name, err.truncated ? std::string(err.message) : std::string("corrupt JPEG (") + err.message + ")");
   }
   jpeg_create_decompress(&cinfo);
   jpeg_mem_src(&cinfo, data, static_cast<unsigned long>(size));
