@@ -65,7 +65,8 @@ def _fresh(outputs: list[Path], stage: str, force: set[str], inputs: list[Path] 
 
 
 def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, mobile: Path | None,
-          allow_incomplete: bool, skull_epochs: int, fitted_views: int = 2, log=print) -> dict:
+          allow_incomplete: bool, skull_epochs: int, fitted_views: int = 2, log=print,
+          base: Path | None = None) -> dict:
     py = sys.executable
     # Only the canonical build refreshes the committed checkpoints; scratch builds leave them alone.
     canonical = build_dir.resolve() == (REPO / "build").resolve()
@@ -80,6 +81,8 @@ def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, m
 
         log("[vision] exporting BlazeFace + Face Mesh")
         vis = {k: Path(p) for k, p in export_all(vision).items()}
+    if base is not None:
+        return _write(out, mobile, build_dir, log, *_from_base(base, vis, log))
     anat = [anatomy / n for n in ("template.npz", "population.npz", "skull_pca.npz")]
     if not _fresh(anat, "anatomy", force):
         log("[anatomy] building template, population, skull PCA")
@@ -126,6 +129,32 @@ def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, m
     complete = all(k in models for k in CONTRACT_MODELS) and all(k in arrays for k in CONTRACT_ARRAYS)
     if not complete and not allow_incomplete:
         raise RuntimeError(f"bundle incomplete: missing {[k for k in CONTRACT_MODELS if k not in models]}")
+    return _write(out, mobile, build_dir, log, models, arrays, nums, complete)
+
+
+def _from_base(base: Path, vision: dict, log) -> tuple[dict, dict, dict, bool]:
+    """Every model and array of an existing bundle, with the vision models replaced by `vision`.
+
+    For refreshing the vision stage while the anatomy stages are not built here (the population takes
+    hours on a small machine): the base bundle is validated (checksums, shapes) and its other files are
+    copied unchanged.
+    """
+    from cranio.bundle import Bundle
+
+    Bundle.load(base)                              # refuses a tampered or incomplete base
+    man = json.loads((Path(base) / "manifest.json").read_text())
+    models = {k: Path(base) / e["file"] for k, e in man["models"].items()}
+    models.update(vision)
+    models = {k: models[k] for k in CONTRACT_MODELS if k in models}
+    arrays = {k: np.fromfile(Path(base) / e["file"], dtype=np.dtype(e["dtype"]).newbyteorder("<"))
+              .reshape(e["shape"]).astype(e["dtype"]) for k, e in man["arrays"].items()}
+    nums = {k: int(man[k]) for k in ("num_shape", "num_expression", "num_skull_coeffs")}
+    log(f"[base] {base}: {sorted(set(models) - set(vision))} and all arrays taken unchanged; vision models rebuilt")
+    return models, arrays, nums, bool(man.get("complete", True))
+
+
+def _write(out: Path, mobile: Path | None, build_dir: Path, log, models: dict, arrays: dict, nums: dict,
+           complete: bool) -> dict:
     mpath = write_bundle(out, models=models, arrays=arrays, name="default", version=VERSION,
                          description=DESCRIPTION, licenses=licenses_for(models, arrays), complete=complete, **nums)
     shapes = smoke_run(out)
@@ -209,6 +238,9 @@ def main(argv=None) -> int:
     ap.add_argument("--mobile", type=Path, default=None, help="also write the mobile bundle here")
     ap.add_argument("--allow-incomplete", action="store_true",
                     help="write a bundle marked complete=false if a stage (face_fit) is unavailable")
+    ap.add_argument("--base", type=Path, default=None,
+                    help="take every stage but vision from this existing bundle (e.g. the committed one) "
+                         "instead of building it; the written bundle replaces only the vision models")
     ap.add_argument("--skull-epochs", type=int, default=300)
     ap.add_argument("--skull-fitted-views", type=int, default=2,
                     help="synthetic photos per subject fitted by face_fit and added to the skull training (0: off)")
@@ -220,8 +252,10 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(1)
+    if a.base is not None and a.base.resolve() == a.out.resolve():
+        ap.error("--base must differ from --out (copy the bundle first: --out overwrites its folder)")
     res = build(a.out, a.build, force, a.from_checkpoints, a.mobile, a.allow_incomplete, a.skull_epochs,
-                a.skull_fitted_views)
+                a.skull_fitted_views, base=a.base)
     print(json.dumps(res, indent=1, default=str))
     return 0
 
