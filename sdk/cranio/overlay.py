@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from .face import Face
+from .fsio import write_file
 from .mesh import PART_COLOURS, Mesh
 
 #: light direction (towards the light) in the camera frame: above-left of the camera (u right, v down, z away)
@@ -233,5 +234,5 @@ def save_overlay(path: Union[str, os.PathLike], image_rgb: np.ndarray, faces: Se
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")
     p = Path(path)
-    p.write_bytes(buf.tobytes())
+    write_file(p, buf.tobytes())      # exclusive no-follow temporary + rename, as every cranio output
     return p
