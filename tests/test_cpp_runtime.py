@@ -362,7 +362,7 @@ def test_cli_overlay_name_collision_and_usage(built, tmp_path):
 # Gauss-Newton path drifts apart by ~1e-3. Largest C++-vs-Python differences measured on these five scans
 # (default bundle, 53-component face model; x86-64, numpy 2.4 + OpenBLAS vs g++ 12 + Eigen 3.4): shape
 # 3.5e-2, expression 1.1e-2, jaw 1.8e-4 rad, rotation 1.9e-4 rad, translation 1.7e-2 mm, skull coefficients
-# 1.8e-2, residual 1.6e-4 mm, inlier fraction 0, Mahalanobis 4.9e-3, skull vertices 0.47 mm at one vertex
+# 1.8e-2, residual 2.7e-4 mm, inlier fraction 0, Mahalanobis 7.0e-3, skull vertices 0.47 mm at one vertex
 # (median 0.011, 99th percentile 0.032 mm: the skull decoder amplifies the shape difference there). The
 # point cloud comes out identical. Tolerances: about 3-10x those.
 SCAN_TOL = {"shape": 0.1, "expression": 0.05, "jaw": 1e-3, "rotation": 3e-3, "translation_mm": 0.1,

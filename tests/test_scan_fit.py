@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cranio.scan_fit import (NearestNeighbours, NoFaceFound, ScanSurface, closest_point_on_triangles,
+from cranio.scan_fit import (NearestNeighbours, NoFaceFound, ScanSurface, closest_point_on_triangles, decode_face,
                              fit_face_to_scan, rotation_matrix, scan_units_to_mm, rotation_vector, shape_plausibility,
                              similarity_procrustes)
 
@@ -139,3 +139,15 @@ def test_geometry_helpers():
     c, d, on_b, n = surf.closest(np.array([[0, 0, 80.0], [0, 10, 0.0]]))
     assert abs(d[0] - 30) < 0.3 and abs(d[1] - 40) < 0.5 and not on_b.any()
     np.testing.assert_allclose(np.abs(n[0]), [0, 0, 1], atol=0.1)
+
+
+def test_face_far_outside_the_prior_is_flagged_implausible(model):
+    """A face whose shape sits 2.5 SD out on every component (Mahalanobis 18, limit 9.5) is still fitted, but
+    the result says it is implausible."""
+    k = model["shape_basis"].shape[0]
+    shape = 2.5 * np.where(np.arange(k) % 2, 1.0, -1.0)
+    v = decode_face(model, shape, None, 0.05)
+    rot = rotation_matrix([0.4, 2.0, -0.3])
+    r = fit_face_to_scan(v @ rot.T + [50.0, -20.0, 300.0], model["faces"], model)
+    assert not r["plausible"] and r["mahalanobis"] > r["mahalanobis_limit"], r["mahalanobis"]
+    assert _rot_err_deg(r["rotation"], rot) < 5.0

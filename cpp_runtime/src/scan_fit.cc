@@ -766,9 +766,12 @@ class MapFit {
       lin.Design(s->jaw - eps, &am, &bm);
       dsj = (Samples(ap, bp, s->coef) - Samples(am, bm, s->coef)) / (2 * eps);
     }
-    // normal equations accumulated per sample: point-to-plane row plus the point-to-point rows
-    Eigen::MatrixXd h = Eigen::MatrixXd::Zero(n, n), jac(3, n);
-    Eigen::VectorXd g = Eigen::VectorXd::Zero(n);
+    // stacked weighted rows per used sample (point-to-plane row, then the three point-to-point rows), so the
+    // normal equations are one matrix product
+    Eigen::MatrixXd rows(4 * nuse, n), jac(3, n);
+    Eigen::VectorXd rr(4 * nuse);
+    const double sw = std::sqrt(wv), sp = std::sqrt(wv * o_.point_weight);
+    Eigen::Index row = 0;
     for (Eigen::Index p = 0; p < P; ++p) {
       if (!use[std::size_t(p)]) continue;
       const Vec3 x = Row(samp, p);
@@ -783,10 +786,14 @@ class MapFit {
         jac.col(col + j) = s->rot * Vec3(a(3 * p, c), a(3 * p + 1, c), a(3 * p + 2, c));
       }
       const Vec3 nrm = Row(cl.normal, p), res = Row(moved, p) - Row(cl.q, p);
-      const Eigen::RowVectorXd jp = nrm.transpose() * jac;
-      h.noalias() += wv * (jp.transpose() * jp) + (wv * o_.point_weight) * (jac.transpose() * jac);
-      g.noalias() += (wv * nrm.dot(res)) * jp.transpose() + (wv * o_.point_weight) * (jac.transpose() * res);
+      rows.row(row) = sw * (nrm.transpose() * jac);
+      rr[row] = sw * nrm.dot(res);
+      rows.block(row + 1, 0, 3, n) = sp * jac;
+      rr.segment<3>(row + 1) = sp * res;
+      row += 4;
     }
+    Eigen::MatrixXd h = rows.transpose() * rows;
+    Eigen::VectorXd g = rows.transpose() * rr;
     // coarse to fine: a stiff prior for the first iterations lets pose and jaw settle first
     const double ramp = std::min(1.0, 0.1 + it / 10.0);
     for (int j = 0; j < na; ++j) {
