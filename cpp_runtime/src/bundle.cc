@@ -20,6 +20,7 @@ namespace {
 
 using json = nlohmann::ordered_json;
 const char* const kManifest = "manifest.json";
+constexpr uint64_t kMaxDim = (uint64_t(1) << 31) - 1;  // array and tensor dims, as sdk/cranio/bundle.py MAX_DIM
 const char* const kRequiredModels[] = {"detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder"};
 const char* const kRequiredArrays[] = {"skull_faces", "skull_parts"};
 
@@ -79,17 +80,18 @@ std::vector<TensorSpec> TensorSpecs(const std::string& where, const json& items)
       Fail(w, "dtype of '" + spec.name + "' is not one of [float32, uint32, uint8]");
     spec.dtype = dtype->get<std::string>();
     auto shape = t.find("shape");
-    if (shape == t.end() || !shape->is_array())
-      Fail(w, "shape of '" + spec.name + "' must be a list of non-negative ints or symbolic names");
+    const std::string shape_rule = "shape of '" + spec.name + "' must be a list of ints in [0, " + std::to_string(kMaxDim) +
+                                   "] or symbolic names";
+    if (shape == t.end() || !shape->is_array()) Fail(w, shape_rule);
     for (const json& d : *shape) {
-      if (IsUInt(d) && d.get<uint64_t>() <= uint64_t(INT64_MAX)) {
+      if (IsUInt(d) && d.get<uint64_t>() <= kMaxDim) {
         spec.dims.push_back(d.get<int64_t>());
         spec.dim_names.emplace_back();
       } else if (d.is_string() && !d.get_ref<const std::string&>().empty()) {
         spec.dims.push_back(-1);
         spec.dim_names.push_back(d.get<std::string>());
       } else {
-        Fail(w, "shape of '" + spec.name + "' must be a list of non-negative ints or symbolic names, got " + Dump(*shape));
+        Fail(w, shape_rule + ", got " + Dump(*shape));
       }
     }
     if (!names.insert(spec.name).second) Fail(where, "duplicate tensor name '" + spec.name + "'");
@@ -401,12 +403,12 @@ Bundle LoadBundle(const BundleSource& src) {
       Fail(a.file, "dtype " + Dump(dtype) + " is not one of [float32, uint32, uint8]");
     a.dtype = dtype.get<std::string>();
     json shape = spec.contains("shape") ? spec["shape"] : json();
-    if (!shape.is_array()) Fail(a.file, "shape must be a list of non-negative integers, got " + Dump(shape));
+    const std::string shape_rule = "shape must be a list of at most 32 integers in [0, " + std::to_string(kMaxDim) + "], got ";
+    if (!shape.is_array() || shape.size() > 32) Fail(a.file, shape_rule + Dump(shape));
     uint64_t expect = uint64_t(ItemSize(a.dtype));
     bool overflow = false;
     for (const json& d : shape) {
-      if (!IsUInt(d) || d.get<uint64_t>() > uint64_t(INT64_MAX))
-        Fail(a.file, "shape must be a list of non-negative integers, got " + Dump(shape));
+      if (!IsUInt(d) || d.get<uint64_t>() > kMaxDim) Fail(a.file, shape_rule + Dump(shape));
       uint64_t v = d.get<uint64_t>();
       if (v && expect > UINT64_MAX / v) overflow = true; else expect *= v;
       a.shape.push_back(int64_t(v));

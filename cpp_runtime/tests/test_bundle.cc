@@ -220,7 +220,14 @@ TEST(Bundle, ModelsAndArraysMustBeListedAndConsistent) {
     ojson m = b.Manifest();
     m["arrays"]["skull_faces"]["shape"] = ojson::array({-1, 3});
     b.SetManifest(m);
-    EXPECT_HAS(LoadError(b.path()), "shape must be a list of non-negative integers");
+    EXPECT_HAS(LoadError(b.path()), "shape must be a list of at most 32 integers in [0, 2147483647]");
+    m["arrays"]["skull_faces"]["shape"] = ojson::array({uint64_t(1) << 31, 3});  // as Python's MAX_DIM
+    b.SetManifest(m);
+    EXPECT_HAS(LoadError(b.path()), "shape must be a list of at most 32 integers in [0, 2147483647]");
+    m["arrays"]["skull_faces"]["shape"] = ojson::array({1, 3});
+    m["models"]["skull_decoder"]["inputs"][0]["shape"] = ojson::array({uint64_t(1) << 40});
+    b.SetManifest(m);
+    EXPECT_HAS(LoadError(b.path()), "must be a list of ints in [0, 2147483647] or symbolic names");
   }
   {
     BundleCopy b;
