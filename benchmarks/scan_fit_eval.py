@@ -153,9 +153,10 @@ def write(rows, refusals, times):
               "- Not measured here: the skull against the same subject's photo path (that needs rendered photos of "
               "these synthetic subjects) and real scans from outside the project (none in /work/shared/data); the "
               "subjects are the face model's own, so the shape error is the fit's, not the model's.",
-              "- Speed: the issue's target is <= 1 s per 100k-vertex scan on one core; measured on a shared, loaded "
-              "machine the fit takes 1-2 s in C++ and 2-4 s in Python: not met. Most of the time is the 40 "
-              "Gauss-Newton steps of the MAP fit and the pose search's 832 candidates.",
+              "- Speed: the issue's target is <= 1 s per 100k-vertex scan on one core. Measured on a shared, loaded "
+              "machine (timings vary by about 30 % from run to run), C++ is near it and Python is 2-3x over it. "
+              "In C++ most of the time is k-d tree search (the pose search's 832 candidates, then the 40 "
+              "Gauss-Newton steps of the MAP fit); in Python, the MAP fit's steps.",
               "- The hand is refused as nearly planar (its depth is 25 mm of palm); a thicker hand would reach the "
               "pose search, whose residual threshold (3.5 mm; faces 1.2-2.5 mm, sphere 4.6, box 4.7) then decides.",
               ""]

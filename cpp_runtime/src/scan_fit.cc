@@ -543,7 +543,8 @@ void NearestNeighbours::Query(const Points& q, int k, std::vector<int64_t>* indi
 namespace {
 
 // scan_fit.py's constants (see there for why each has its value)
-constexpr int kPoseDirections = 64, kPoseRolls = 12, kPoseModelPoints = 160, kPoseKeep = 24, kPoseIcpIters = 8;
+constexpr int kPoseDirections = 64, kPoseRolls = 12, kPoseModelPoints = 160, kPoseCoarseStride = 3, kPoseKeep = 24,
+              kPoseIcpIters = 8;
 constexpr double kFeatureRadiusMm = 45.0, kFeatureWeight = 3.0, kScoreCapMm = 10.0;
 constexpr double kNoFacePoseMm = 3.5, kNoFaceFitMm = 2.5, kNoFaceFeatureMm = 2.5;
 constexpr double kMinSpreadMm[2] = {20.0, 8.0};
@@ -693,13 +694,20 @@ Pose RigidIcp(const PoseModel& pm, const NearestNeighbours& nn, Pose pose, int i
 // kPoseKeep best get a rigid ICP and are re-scored against the surface; lowest (score, index) wins.
 Pose PoseSearch(const ScanSurface& surf, const PoseModel& pm, double* score) {
   const std::vector<Pose> cands = PoseCandidates(surf.used, pm);
+  // coarse scores on every kPoseCoarseStride-th pose point: most candidates are far off and cheap to rank
+  Points pts((pm.points.rows() + kPoseCoarseStride - 1) / kPoseCoarseStride, 3);
+  std::vector<double> wts;
+  for (Eigen::Index i = 0; i < pts.rows(); ++i) {
+    pts.row(i) = pm.points.row(i * kPoseCoarseStride);
+    wts.push_back(pm.weights[std::size_t(i * kPoseCoarseStride)]);
+  }
   std::vector<double> coarse(cands.size());
   std::vector<int64_t> idx;
-  std::vector<double> d2, d(static_cast<std::size_t>(pm.points.rows()));
+  std::vector<double> d2, d(static_cast<std::size_t>(pts.rows()));
   for (std::size_t c = 0; c < cands.size(); ++c) {
-    surf.nn->Query(Transform(pm.points, 1.0, cands[c].rot, cands[c].t), 1, &idx, &d2);
+    surf.nn->Query(Transform(pts, 1.0, cands[c].rot, cands[c].t), 1, &idx, &d2);
     for (std::size_t i = 0; i < d.size(); ++i) d[i] = std::sqrt(d2[i]);
-    coarse[c] = RobustScore(d, pm.weights);
+    coarse[c] = RobustScore(d, wts);
   }
   std::vector<std::size_t> order(cands.size());
   std::iota(order.begin(), order.end(), std::size_t(0));

@@ -12,8 +12,8 @@ The fit (fit_face_to_scan) runs in steps, each a function here and in cpp_runtim
 2. pose_search: the *mean* face (no shape freedom, so a wrong pose cannot fit well) placed rigidly
    over a fixed, deterministic candidate table: 64 Fibonacci forward directions plus the scan's six
    principal directions, 12 rolls each, the nose tip on the scan's most extreme point along the
-   forward direction; scored by a robust residual with the nose/eye region weighted up; the best 24
-   get a rigid ICP. A best residual over NO_FACE_POSE_MM: no face;
+   forward direction; ranked by a robust residual (every 3rd pose point, nose/eye region weighted
+   up); the best 24 get a rigid ICP and are re-scored against the surface. A best residual over NO_FACE_POSE_MM: no face;
 3. MapFit: Gauss-Newton on the posterior (point-to-plane data term + Gaussian prior on the
    coefficients) over pose, jaw, shape and expression, model-to-scan pairs only (scalp and neck do
    not pull the mask);
@@ -490,6 +490,7 @@ class NoFaceFound(ValueError):
 POSE_DIRECTIONS = 64
 POSE_ROLLS = 12
 POSE_MODEL_POINTS = 160          # mean-face vertices scored per candidate (a fixed stride)
+POSE_COARSE_STRIDE = 3          # of those, every 3rd ranks the candidates before ICP
 POSE_KEEP = 24                   # candidates that get a rigid ICP
 POSE_ICP_ITERS = 8
 FEATURE_RADIUS_MM = 45.0         # around the nose tip: nose, eye sockets, mouth (weight 3 in the score)
@@ -598,9 +599,11 @@ def pose_search(surf: ScanSurface, pm: PoseModel):
     cands = pose_candidates(surf.used_vertices, pm)
     rots = np.stack([c[0] for c in cands])                               # [C,3,3]
     ts = np.stack([c[1] for c in cands])
-    moved = np.einsum("cij,pj->cpi", rots, pm.points) + ts[:, None, :]   # one k-d tree query for all
+    # coarse scores on every POSE_COARSE_STRIDE-th pose point: most candidates are far off and cheap to rank
+    pts, wts = pm.points[::POSE_COARSE_STRIDE], pm.weights[::POSE_COARSE_STRIDE]
+    moved = np.einsum("cij,pj->cpi", rots, pts) + ts[:, None, :]          # one k-d tree query for all
     d = np.sqrt(nn.query(moved.reshape(-1, 3))[1][:, 0]).reshape(len(cands), -1)
-    coarse = (np.minimum(d, SCORE_CAP_MM) * pm.weights).sum(1) / pm.weights.sum()
+    coarse = (np.minimum(d, SCORE_CAP_MM) * wts).sum(1) / wts.sum()
     best = []
     for i in np.argsort(coarse, kind="stable")[:POSE_KEEP]:
         rot, t = rigid_icp(pm, nn, *cands[i], POSE_ICP_ITERS)
