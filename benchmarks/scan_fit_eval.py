@@ -158,7 +158,7 @@ def write(rows, refusals, times):
               "In C++ most of the time is k-d tree search (the pose search's 832 candidates, then the 40 "
               "Gauss-Newton steps of the MAP fit); in Python, the MAP fit's steps.",
               "- The hand is refused as nearly planar (its depth is 25 mm of palm); a thicker hand would reach the "
-              "pose search, whose residual threshold (3.5 mm; faces 1.2-2.5 mm, sphere 4.6, box 4.7) then decides.",
+              "pose search, whose residual threshold then decides: 3.5 mm, against 1.0-2.5 mm for the faces above, 3.0 mm for the sparse metre point cloud of the C++ parity fixtures, 3.6 mm for the box, 4.6 mm for the sphere, 7.8 mm for random points. The margin to box-like surfaces is thin (the mean face placed rigidly on a box corner fits to 3.6 mm); a feature test (nose tip and eye sockets found as such) would widen it.",
               ""]
     (REPO / "benchmarks" / "results" / "scan_fit.md").write_text("\n".join(lines))
 
