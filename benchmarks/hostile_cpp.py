@@ -23,19 +23,14 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(REPO / "sdk"), str(REPO / "tests"), str(REPO / "benchmarks")]
 
 import bundle_fixtures as bf  # noqa: E402
-import hostile_python as hp  # noqa: E402  (full_png)
+import hostile_python as hp  # noqa: E402  (full_png, run_timed)
 import test_hostile_inputs as th  # noqa: E402  (the scenario builders of the test table)
 
 CLI = Path(os.environ.get("CRANIO_CPP_BUILD", REPO / "cpp_runtime" / "build")) / "cranio-cli"
 
 
 def timed(args, cwd: Path) -> dict:
-    r = subprocess.run(["/usr/bin/time", "-f", "%e %M", str(CLI), *map(str, args)], cwd=cwd, capture_output=True,
-                       text=True, timeout=600)
-    wall, rss_kb = r.stderr.strip().splitlines()[-1].split()
-    msg = [ln for ln in r.stderr.splitlines()[:-1] if ln.strip() and not ln.startswith("Command exited")]
-    return {"exit": r.returncode, "wall_s": float(wall), "peak_rss_mb": round(int(rss_kb) / 1024, 1),
-            "message": msg[-1] if msg else ""}
+    return hp.run_timed([CLI, *args], cwd)
 
 
 def main() -> None:

@@ -42,8 +42,13 @@ def full_png(path: Path, w: int = 30000, h: int = 30000) -> Path:
 
 
 def timed(args, cwd: Path) -> dict:
-    cmd = ["/usr/bin/time", "-f", "%e %M", sys.executable, "-m", "cranio", *map(str, args)]
-    r = subprocess.run(cmd, cwd=cwd, env=th._env(), capture_output=True, text=True, timeout=600)
+    return run_timed([sys.executable, "-m", "cranio", *map(str, args)], cwd, th._env())
+
+
+def run_timed(cmd: list, cwd: Path, env: dict | None = None) -> dict:
+    """Exit code, wall time, peak RSS and the last message line of one CLI run (GNU time)."""
+    r = subprocess.run(["/usr/bin/time", "-f", "%e %M", *map(str, cmd)], cwd=cwd, env=env, capture_output=True,
+                       text=True, timeout=600)
     wall, rss_kb = r.stderr.strip().splitlines()[-1].split()
     msg = [ln for ln in r.stderr.splitlines()[:-1] if ln.strip() and not ln.startswith("Command exited")]
     return {"exit": r.returncode, "wall_s": float(wall), "peak_rss_mb": round(int(rss_kb) / 1024, 1),
