@@ -27,7 +27,8 @@ try:
     HAVE_DATA = True
 except FileNotFoundError:
     HAVE_DATA = False
-pytestmark = pytest.mark.skipif(not HAVE_DATA, reason="../shared/data not available")
+pytestmark = [pytest.mark.skipif(not HAVE_DATA, reason="../shared/data not available"),
+              pytest.mark.slow]   # builds the template from the BodyParts3D bones (~1.5 min)
 
 
 @pytest.fixture(scope="module")

@@ -21,6 +21,8 @@ from cpp_support import REPO, build, default_bundle, fixture_bundle
 sys.path.insert(0, str(REPO / "sdk"))
 import cranio  # noqa: E402
 
+pytestmark = [pytest.mark.cpp, pytest.mark.slow]
+
 PHOTO = REPO / "tests" / "fixtures" / "photos" / "astronaut.png"
 
 

@@ -22,6 +22,8 @@ import pytest
 from cpp_support import (REPO, build, default_bundle, files_under, fixture_bundle, run_cpp, run_py,
                          write_scan_fixtures)
 
+pytestmark = [pytest.mark.cpp]
+
 PHOTOS = REPO / "tests" / "fixtures" / "photos"
 
 

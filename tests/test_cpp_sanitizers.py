@@ -19,6 +19,8 @@ import pytest
 
 from cpp_support import REPO, build, fixture_bundle, run_cpp, write_scan_fixtures
 
+pytestmark = [pytest.mark.cpp, pytest.mark.sanitizer, pytest.mark.slow]
+
 SANITIZER_MARKS = ("AddressSanitizer", "LeakSanitizer", "runtime error:", "UndefinedBehaviorSanitizer")
 
 
