@@ -7,8 +7,9 @@ Reads only committed files (the default and mobile bundles, a sample photo); the
 characteristics and self-intersection counts are those of the template that
 cranio_export.anatomy.template builds (docs/anatomy.md). The writer tests also run on a small
 labelled mesh of closed shells, so they hold whatever bundle is committed. A bundle whose
-``skull_faces`` still has degenerate triangles was built before the clean template (issue #19): its
-tests are reported as xfail with that reason until the bundle is rebuilt, then they are enforced.
+``skull_faces`` belong to the previous template (other vertex counts per part) was built before the
+clean template (issue #19): its tests are reported as xfail with that reason until the bundle is
+rebuilt, then they are enforced.
 """
 from __future__ import annotations
 
@@ -43,6 +44,9 @@ EXPECTED = {"cranium": {"euler": -154, "components": 1}, "mandible": {"euler": 2
 # have a few more: the limit is this count plus SELF_INTERSECTION_MARGIN.
 SELF_INTERSECTIONS = {"cranium": 142, "mandible": 0, "upper_teeth": 25, "lower_teeth": 28}
 SELF_INTERSECTION_MARGIN = 40
+# Vertices per part (cranium, mandible, upper teeth, lower teeth) of the clean template: a bundle with
+# other counts was built on the previous template, whose topology these checks do not describe.
+TEMPLATE_VERTICES = [9438, 1618, 1098, 904]
 
 
 def _bundle(name):
@@ -50,11 +54,11 @@ def _bundle(name):
     if not (path / "manifest.json").is_file():
         pytest.skip(f"{path}: bundle not committed in this checkout")
     b = cranio.Bundle.load(path)
-    f = b.arrays["skull_faces"].astype(np.int64)
-    if ((f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])).any():
-        pytest.xfail(f"{path}: skull_faces predate the clean template (degenerate triangles); rebuild with "
-                     "python -m cranio_export.build_bundle --out sdk/cranio/models/default --mobile "
-                     "sdk/cranio/models/mobile")
+    counts = np.bincount(b.arrays["skull_parts"], minlength=len(EXPECTED)).tolist()
+    if counts != TEMPLATE_VERTICES:
+        pytest.xfail(f"{path}: built on the previous template (part vertex counts {counts}, the clean "
+                     f"template has {TEMPLATE_VERTICES}); rebuild with python -m cranio_export.build_bundle "
+                     "--out sdk/cranio/models/default --mobile sdk/cranio/models/mobile")
     return b
 
 
@@ -205,3 +209,36 @@ def test_ply_obj_glb_carry_outward_vertex_normals(written, tmp_path):
     for g in scene.geometry.values():
         g.merge_vertices()
         assert g.is_watertight and g.is_winding_consistent
+
+
+@pytest.mark.parametrize("name", sorted(BUNDLES))
+def test_shipped_faces_are_stored_in_row_order(name):
+    """Regression (issue #19): the template's faces came out of the remesher Fortran-ordered and
+    safetensors wrote that memory as it lay, so every shipped triangle took its indices from three
+    different rows (10,293 repeated indices, 177 mm slivers). Checked on what users get, whatever the
+    template: no triangle repeats a vertex, no edge of the predicted skull spans the head, and the
+    skull decoder checkpoint holds the same faces as the bundle."""
+    from safetensors.numpy import load_file
+
+    f = cranio.Bundle.load(BUNDLES[name]).arrays["skull_faces"].astype(np.int64)
+    assert not ((f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])).any()
+    v = cranio.Predictor.from_bundle(BUNDLES[name]).predict(str(SAMPLE))[0].skull.vertices.astype(np.float64)
+    edges = np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=2)
+    assert edges.max() < 20.0, edges.max()
+    ckpt = load_file(str(REPO / "export" / "checkpoints" / "skull_decoder.safetensors"))["faces"]
+    np.testing.assert_array_equal(ckpt.astype(np.int64), f)
+
+
+def test_decoder_checkpoint_keeps_fortran_ordered_faces(tmp_path):
+    from cranio_export.skull.train import load_decoder_arrays, save_decoder
+    from cranio_export.skull.decoder import SkullDecoder
+
+    rng = np.random.default_rng(0)
+    n = 12
+    parts = np.zeros(n, np.uint8)
+    dec = SkullDecoder(rng.normal(size=(n, 3)).astype(np.float32), rng.normal(size=(2, n, 3)).astype(np.float32),
+                       parts, np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], np.float32))
+    faces = np.asfortranarray(np.arange(3 * 5).reshape(5, 3) % n)
+    assert not faces.flags["C_CONTIGUOUS"]
+    path = save_decoder(tmp_path / "d.safetensors", dec, faces)
+    np.testing.assert_array_equal(load_decoder_arrays(path)["faces"], faces)

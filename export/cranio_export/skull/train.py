@@ -187,12 +187,15 @@ def load_regressor(path: str | Path) -> SkullRegressor:
 
 def save_decoder(path: Path, decoder: SkullDecoder, faces) -> Path:
     """The decoder's exact weights (float16 basis as exported, skin-clearance tables) + mesh topology, non-pickle."""
-    save_np({"mean": decoder.mean.numpy().reshape(-1, 3), "basis": decoder.basis_numpy(),
-             "parts": decoder.parts,
-             "faces": np.asarray(faces, np.uint32),
-             "jaw_hinge": np.stack([decoder.hinge_point.numpy(), decoder.hinge_axis.numpy()]),
-             **{k: np.ascontiguousarray(v) for k, v in (decoder.clearance_tables or {}).items()}},
-            str(path), metadata={"kind": "skull_decoder"})
+    arrays = {"mean": decoder.mean.numpy().reshape(-1, 3), "basis": decoder.basis_numpy(),
+              "parts": decoder.parts,
+              "faces": np.asarray(faces, np.uint32),
+              "jaw_hinge": np.stack([decoder.hinge_point.numpy(), decoder.hinge_axis.numpy()]),
+              **(decoder.clearance_tables or {})}
+    # safetensors.numpy writes an array's memory as it lies: a Fortran-ordered array (the template's
+    # faces come out of the remesher that way) is stored transposed and read back scrambled. That is
+    # what broke every shipped skull mesh (issue #19): C order for everything.
+    save_np({k: np.ascontiguousarray(v) for k, v in arrays.items()}, str(path), metadata={"kind": "skull_decoder"})
     return path
 
 
