@@ -338,15 +338,19 @@ def _predict(args: argparse.Namespace) -> int:
     progress = _Progress(len(items), args.quiet)
     n_unreadable, n_noface, n_output = 0, 0, 0
     claimed: Dict[str, Path] = {}  # output name (lower case) -> the input it belongs to, for the batch
+    def report(count: int, label: str, name: str, msg: str, status: str) -> None:
+        """One input that gave no skull: the problem line, its progress line, its JSON error record."""
+        progress.problem(label, msg)
+        progress.item(count, name, status)
+        if args.json:
+            from .result_json import dumps, error_dict
+            _emit(dumps(error_dict(label, msg)))
+
     try:
         for count, (kind, f, why) in enumerate(items, 1):
             if kind == "bad":
                 n_unreadable += 1
-                progress.problem(f, why)
-                progress.item(count, f, "skipped")
-                if args.json:
-                    from .result_json import dumps, error_dict
-                    _emit(dumps(error_dict(f, why)))
+                report(count, f, f, why, "skipped")
                 continue
             t = time.perf_counter()
             label = display(f)
@@ -354,28 +358,16 @@ def _predict(args: argparse.Namespace) -> int:
                 nf = _predict_one(predictor, f, names[f], out, args, is_input, claimed, units)
             except OutputError as e:  # our side: the input was fine
                 n_output += 1
-                progress.problem(label, str(e))
-                progress.item(count, display(f.name), "output not written")
-                if args.json:
-                    from .result_json import dumps, error_dict
-                    _emit(dumps(error_dict(label, str(e))))
+                report(count, label, display(f.name), str(e), "output not written")
                 continue
             except NoFaceInScan as e:  # a scan read fine but with no face in it: exit 3, with the reason
                 n_noface += 1
-                progress.problem(label, str(e))
-                progress.item(count, display(f.name), "no face")
-                if args.json:
-                    from .result_json import dumps, error_dict
-                    _emit(dumps(error_dict(label, str(e))))
+                report(count, label, display(f.name), str(e), "no face")
                 continue
             except (CranioError, OSError) as e:  # bad file, or a model failing on it: report and keep going
                 n_unreadable += 1
                 msg = str(e) if isinstance(e, CranioError) else f"{label}: {e.strerror or e}"
-                progress.problem(label, msg)
-                progress.item(count, display(f.name), "could not be read")
-                if args.json:
-                    from .result_json import dumps, error_dict
-                    _emit(dumps(error_dict(label, msg)))
+                report(count, label, display(f.name), msg, "could not be read")
                 continue
             if nf == 0:
                 n_noface += 1
