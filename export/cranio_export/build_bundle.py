@@ -141,13 +141,12 @@ def _from_base(base: Path, vision: dict, log) -> tuple[dict, dict, dict, bool]:
     """
     from cranio.bundle import Bundle
 
-    Bundle.load(base)                              # refuses a tampered or incomplete base
-    man = json.loads((Path(base) / "manifest.json").read_text())
+    b = Bundle.load(base)                          # refuses a tampered or incomplete base
+    man = b.manifest
     models = {k: Path(base) / e["file"] for k, e in man["models"].items()}
     models.update(vision)
     models = {k: models[k] for k in CONTRACT_MODELS if k in models}
-    arrays = {k: np.fromfile(Path(base) / e["file"], dtype=np.dtype(e["dtype"]).newbyteorder("<"))
-              .reshape(e["shape"]).astype(e["dtype"]) for k, e in man["arrays"].items()}
+    arrays = {k: np.asarray(v) for k, v in b.arrays.items()}
     nums = {k: int(man[k]) for k in ("num_shape", "num_expression", "num_skull_coeffs")}
     log(f"[base] {base}: {sorted(set(models) - set(vision))} and all arrays taken unchanged; vision models rebuilt")
     return models, arrays, nums, bool(man.get("complete", True))
