@@ -39,6 +39,9 @@ from .bundle_writer import _session, read_array, validate_bundle, write_bundle
 REPO = Path(__file__).resolve().parents[2]
 MIN_FP16_ELEMS = 256
 MIN_INT8_ELEMS = 65_536
+# Share of an int8 matrix's rows (largest scales first) kept in float16 by the int8w_fp16head variant
+# (0.3 on the skull basis: 0.03 mm instead of 0.36 mm for all-int8, 1.4 MB smaller than fp16).
+FP16_HEAD = 0.3
 # 5 um on mm-valued bases (the face model's, up to ~10 mm/SD); mean meshes (~100 mm, fp16 step 0.06 mm) stay float32
 FP16_MAX_ROUNDING = 5e-3
 # Optional models the mobile bundle leaves out, with the reason recorded in its manifest.
@@ -92,10 +95,15 @@ def fp16_weights(model: onnx.ModelProto, min_elems: int = MIN_FP16_ELEMS) -> tup
     return m, count
 
 
-def int8_weights(model: onnx.ModelProto, min_elems: int = MIN_INT8_ELEMS) -> tuple[onnx.ModelProto, int]:
+def int8_weights(model: onnx.ModelProto, min_elems: int = MIN_INT8_ELEMS,
+                 fp16_head: float = 0.0) -> tuple[onnx.ModelProto, int]:
     """Weight-only int8 for the largest matrices and convolution kernels (symmetric scales per row /
     output channel, DequantizeLinear back to float32); smaller float initializers are left to
-    fp16_weights. Returns (model, count)."""
+    fp16_weights. Returns (model, count).
+
+    ``fp16_head`` > 0 keeps that share of each matrix's rows, those with the largest scales, in their
+    float16/float32 storage: in a PCA basis the leading components have the largest SDs, hence the
+    largest int8 steps, and they carry most of the rounding error of the decoded vertices."""
     m = onnx.ModelProto()
     m.CopyFrom(model)
     g = m.graph
@@ -104,19 +112,35 @@ def int8_weights(model: onnx.ModelProto, min_elems: int = MIN_INT8_ELEMS) -> tup
         if init.data_type not in (TensorProto.FLOAT, TensorProto.FLOAT16) or len(init.dims) < 2 \
                 or int(np.prod(init.dims)) < min_elems:
             continue
-        a = numpy_helper.to_array(init).astype(np.float64)
-        scale = np.maximum(np.abs(a).reshape(len(a), -1).max(1), 1e-30) / 127.0
-        q = np.clip(np.round(a / scale.reshape(-1, *[1] * (a.ndim - 1))), -127, 127).astype(np.int8)
+        src = numpy_helper.to_array(init)
+        a = src.astype(np.float64)
+        row_max = np.abs(a).reshape(len(a), -1).max(1)
+        head = np.sort(np.argsort(-row_max, kind="stable")[:int(np.ceil(fp16_head * len(a)))])
+        tail = np.setdiff1d(np.arange(len(a)), head)
+        name = init.name
+        scale = np.maximum(row_max[tail], 1e-30) / 127.0
+        q = np.clip(np.round(a[tail] / scale.reshape(-1, *[1] * (a.ndim - 1))), -127, 127).astype(np.int8)
         g.initializer.remove(init)
-        g.initializer.extend([numpy_helper.from_array(q, init.name + "__q"),
-                              numpy_helper.from_array(scale.astype(np.float32), init.name + "__scale"),
-                              numpy_helper.from_array(np.zeros(len(scale), np.int8), init.name + "__zp")])
-        dq_out = init.name if init.data_type == TensorProto.FLOAT else init.name + "__f32"
-        nodes.append(helper.make_node("DequantizeLinear", [init.name + "__q", init.name + "__scale", init.name + "__zp"],
-                                      [dq_out], axis=0, name=init.name + "__dq"))
-        if dq_out != init.name:  # keep the consumers' float16 input type
-            nodes.append(helper.make_node("Cast", [dq_out], [init.name], to=TensorProto.FLOAT16,
-                                          name=init.name + "__tofp16"))
+        g.initializer.extend([numpy_helper.from_array(q, name + "__q"),
+                              numpy_helper.from_array(scale.astype(np.float32), name + "__scale"),
+                              numpy_helper.from_array(np.zeros(len(scale), np.int8), name + "__zp")])
+        tail_out = name if not len(head) else name + "__tail"
+        dq_out = tail_out if init.data_type == TensorProto.FLOAT else name + "__f32"
+        nodes.append(helper.make_node("DequantizeLinear", [name + "__q", name + "__scale", name + "__zp"],
+                                      [dq_out], axis=0, name=name + "__dq"))
+        if dq_out != tail_out:  # keep the consumers' float16 input type
+            nodes.append(helper.make_node("Cast", [dq_out], [tail_out], to=TensorProto.FLOAT16,
+                                          name=name + "__tofp16"))
+        if len(head):
+            g.initializer.append(numpy_helper.from_array(src[head], name + "__head"))
+            order = np.argsort(np.concatenate([head, tail]))  # rows of [head; tail] back in place
+            stacked = name + "__stacked" if np.any(order != np.arange(len(a))) else name
+            nodes.append(helper.make_node("Concat", [name + "__head", tail_out], [stacked], axis=0,
+                                          name=name + "__concat"))
+            if stacked != name:
+                g.initializer.append(numpy_helper.from_array(order.astype(np.int64), name + "__order"))
+                nodes.append(helper.make_node("Gather", [stacked, name + "__order"], [name], axis=0,
+                                              name=name + "__reorder"))
         count += 1
     for n in reversed(nodes):
         g.node.insert(0, n)
@@ -211,8 +235,8 @@ def compare(ref_path: Path, var_path: Path, feeds: list[dict]) -> dict[str, floa
 def build_mobile_bundle(bundle_dir: Path, out: Path, work: Path, log=print) -> dict:
     bundle_dir, out, work = Path(bundle_dir), Path(out), Path(work)
     m = validate_bundle(bundle_dir, runtime=False)["manifest"]
-    fp32_src, fp16_src, int8_src = work / "src_fp32", work / "src_fp16w", work / "src_int8w"
-    for d in (fp32_src, fp16_src, int8_src):
+    fp32_src, fp16_src, int8_src, mixed_src = (work / f"src_{v}" for v in ("fp32", "fp16w", "int8w", "int8w_fp16head"))
+    for d in (fp32_src, fp16_src, int8_src, mixed_src):
         if d.exists():
             shutil.rmtree(d)
         d.mkdir(parents=True)
@@ -226,9 +250,11 @@ def build_mobile_bundle(bundle_dir: Path, out: Path, work: Path, log=print) -> d
         q, n8 = int8_weights(reduced)
         if n8:
             onnx.save(q, str(int8_src / f"{key}.onnx"))
+            onnx.save(int8_weights(reduced, fp16_head=FP16_HEAD)[0], str(mixed_src / f"{key}.onnx"))
     ort32 = convert_to_ort(fp32_src, work / "ort_fp32", "all")
     ort16 = convert_to_ort(fp16_src, work / "ort_fp16w", "disable")
     ort8 = convert_to_ort(int8_src, work / "ort_int8w", "disable") if any(int8_src.glob("*.onnx")) else {}
+    ort8h = convert_to_ort(mixed_src, work / "ort_int8w_fp16head", "disable") if ort8 else {}
     feeds = _reference_inputs(bundle_dir, m, np.random.default_rng(0))
     report, chosen = {}, {}
     for key, md in models.items():
@@ -237,7 +263,8 @@ def build_mobile_bundle(bundle_dir: Path, out: Path, work: Path, log=print) -> d
         if not fds:
             raise RuntimeError(f"mobile: no reference inputs for model '{key}'")
         tol = TOLERANCE.get(key, {})
-        variants = {"fp32": ort32[key], "fp16w": ort16[key], **({"int8w": ort8[key]} if key in ort8 else {})}
+        variants = {"fp32": ort32[key], "fp16w": ort16[key],
+                    **({"int8w": ort8[key], "int8w_fp16head": ort8h[key]} if key in ort8 else {})}
         entry = {"onnx_bytes": ref.stat().st_size, "fp16_initializers": n16[key], "tolerance": tol,
                  "reference_runs": len(fds), "variants": {}}
         best = None
@@ -314,8 +341,9 @@ def end_to_end_change(default_dir: Path, mobile_dir: Path) -> dict:
 
 
 def report_markdown(report: dict) -> str:
-    lines = ["| model | float32 ONNX | ORT fp32 | ORT fp16w | ORT int8w | shipped | max abs change of the shipped variant |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| model | float32 ONNX | ORT fp32 | ORT fp16w | ORT int8w | ORT int8w, 30 % rows fp16 | shipped | "
+             "max abs change of the shipped variant |",
+             "|---|---|---|---|---|---|---|---|"]
     for key, e in report.items():
         if key.startswith("_"):
             continue
@@ -324,7 +352,7 @@ def report_markdown(report: dict) -> str:
             if n in v else "–"  # noqa: E731
         ch = v[e["chosen"]]["max_abs_change"]
         lines.append(f"| {key} | {e['onnx_bytes'] / 1e6:.2f} MB | {cell('fp32')} | {cell('fp16w')} | {cell('int8w')} | "
-                     f"{e['chosen']} | " + ", ".join(f"{n} {x:.2g}" for n, x in ch.items()) + " |")
+                     f"{cell('int8w_fp16head')} | {e['chosen']} | " + ", ".join(f"{n} {x:.2g}" for n, x in ch.items()) + " |")
     t = report["_total"]
     e2e = report.get("_end_to_end")
     if e2e:
