@@ -125,3 +125,72 @@ def test_render_view_front_and_side(scene):
         render_view(skull, "top")
     with pytest.raises(ValueError):
         render_view(skull, "front", size=4)
+
+
+def test_skull_in_head_frame_undoes_a_scan_placement(scene):
+    """A scan's skull lies in the scan's frame; skull_in_head_frame takes it back to the head frame (what the
+    standard views need), so a skull placed upside down and turned in a scan renders as the photo's does."""
+    import dataclasses
+    from cranio.face import rotation_matrix
+    from cranio.mesh import Mesh
+    from cranio.overlay import render_view, skull_in_head_frame
+    _, faces = scene
+    face = faces[0]
+    assert skull_in_head_frame(face) is face.skull  # photos: already in the head frame
+    rv = np.array([2.1, -0.7, 0.4], np.float32)
+    t, s = np.array([120.0, -35.5, 410.0], np.float32), np.float32(0.1)  # a scan in cm
+    placed = (s * face.skull.vertices.astype(np.float64) @ rotation_matrix(rv).T + t).astype(np.float32)
+    scan_face = dataclasses.replace(face, skull=Mesh(placed, face.skull.faces, face.skull.parts, face.skull.part_names),
+                                    skull_frame="scan", pose=None,
+                                    face_params={**face.face_params, "rotation": rv, "translation": t,
+                                                 "scale": np.array([s], np.float32)})
+    head = skull_in_head_frame(scan_face)
+    assert head.vertices.dtype == np.float32 and np.array_equal(head.faces, face.skull.faces)
+    assert np.abs(head.vertices - face.skull.vertices).max() < 1e-3  # mm
+    for view in ("front", "side"):
+        a, b = render_view(face.skull, view, 128), render_view(head, view, 128)
+        assert (a != b).any(axis=2).mean() < 0.01, view
+        assert (render_view(scan_face.skull, view, 128) != a).any(axis=2).mean() > 0.05  # the raw scan frame is not
+
+
+def test_cli_render_writes_views_per_face(tmp_path, capsys):
+    """`cranio predict --render`: the standard views per face (face index suffixes with several faces), named in
+    the face's JSON outputs, never taken back as inputs from a folder, never over an input; a bad view is a
+    usage error."""
+    import json
+    from cranio.cli import main
+    from cranio.result_json import validate_result
+    b = str(bf.build_fixture_bundle(tmp_path / "bundle"))
+    d = tmp_path / "in"
+    d.mkdir()
+    cv2.imwrite(str(d / "alice.png"), bf.face_image()[:, :, ::-1])
+    out = tmp_path / "out"
+    assert main(["predict", str(d / "alice.png"), "-o", str(out), "--bundle", b, "--render", "both", "-q"]) == 0
+    doc = json.loads((out / "alice.json").read_text())
+    validate_result(doc)
+    assert doc["faces"][0]["outputs"]["render"] == {"front": "alice.skull_front.png", "side": "alice.skull_side.png"}
+    for view in ("front", "side"):
+        img = cv2.imread(str(out / f"alice.skull_{view}.png"))
+        assert img.shape == (512, 512, 3) and (img != 255).any(axis=2).mean() > 0.2
+    assert main(["predict", str(d / "alice.png"), "-o", str(out), "--bundle", b, "--render", "side", "--all-faces",
+                 "-q"]) == 0
+    doc = json.loads((out / "alice.json").read_text())
+    assert len(doc["faces"]) == 3
+    assert [f["outputs"]["render"] for f in doc["faces"]] == [{"side": f"alice.face{i}.skull_side.png"} for i in range(3)]
+    assert all((out / f"alice.face{i}.skull_side.png").is_file() for i in range(3))
+    assert not (out / "alice.face0.skull_front.png").exists()
+    # written next to the inputs, then the folder again: our views are not inputs
+    assert main(["predict", str(d), "-o", str(d), "--bundle", b, "--render", "both", "-q"]) == 0
+    capsys.readouterr()
+    assert main(["predict", str(d), "-o", str(d), "--bundle", b, "--render", "both", "--json", "-q"]) == 0
+    assert [json.loads(x)["input"] for x in capsys.readouterr().out.splitlines()] == [str(d / "alice.png")]
+    # an input named like a view that would be written: refused before anything is written
+    view_input = d / "alice.skull_front.png"
+    before = view_input.read_bytes()
+    assert main(["predict", str(d / "alice.png"), str(view_input), "-o", str(d), "--bundle", b, "--render", "front",
+                 "-q"]) == 2
+    assert "would overwrite an input" in capsys.readouterr().err
+    assert view_input.read_bytes() == before
+    with pytest.raises(SystemExit) as e:
+        main(["predict", str(d / "alice.png"), "-o", str(out), "--bundle", b, "--render", "top"])
+    assert e.value.code == 2 and "invalid choice: 'top'" in capsys.readouterr().err

@@ -50,6 +50,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--parts", action="store_true", help="also write one mesh per part (cranium, mandible, teeth)")
     p.add_argument("--overlay", action="store_true", help="write OUTDIR/<name>.overlay.png (skull over the photo)")
     p.add_argument("--overlay-mode", default="fill", choices=["fill", "wireframe"])
+    p.add_argument("--render", choices=["front", "side", "both"],
+                   help="also write the skull alone, 512x512 PNG: OUTDIR/<name>.skull_front.png (facing it) and/or "
+                        "<name>.skull_side.png (the subject's left); photos and scans")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--all-faces", action="store_true", help="every detected face, not only the best one")
     g.add_argument("--max-faces", type=int, metavar="N", help="at most N faces per image (default 1)")
@@ -200,12 +203,13 @@ def _expand(inputs: Sequence[str]) -> List[Tuple[str, Any, str]]:
 
 
 def _is_cranio_output(p: Path) -> bool:
-    """Our own outputs (<name>.skull[.part].<ext>, <name>.overlay.png) are not picked up from directories,
+    """Our own outputs (<name>.skull[.part].<ext>, <name>.overlay.png, <name>.skull_front.png,
+    <name>.skull_side.png) are not picked up from directories,
     so re-running with -o pointing into an input directory does not feed skulls back in as scans. A mesh
     is ours only if its header says so: a user's scan that happens to be named x.skull.obj is an input
     (and is then never overwritten)."""
     n = p.name.lower()
-    if n.endswith(".overlay.png"):
+    if n.endswith(_OWN_PNGS):
         return True
     if ".skull." not in n:
         return False
@@ -217,6 +221,7 @@ def _is_cranio_output(p: Path) -> bool:
     return b"cranio skull mesh" in head or b'"generator":"cranio"' in head
 
 
+_OWN_PNGS = (".overlay.png", ".skull_front.png", ".skull_side.png")
 _FACE_SUFFIX = re.compile(r"(.+)\.face\d+", re.IGNORECASE)
 
 
@@ -299,6 +304,19 @@ def _scan_units(value: str) -> Any:
     return f
 
 
+def _render_views(value: Optional[str]) -> Tuple[str, ...]:
+    """--render: the standard views to write (none without the option)."""
+    return () if value is None else ("front", "side") if value == "both" else (value,)
+
+
+def _png(img, what: str) -> bytes:
+    import cv2
+    ok, buf = cv2.imencode(".png", img[:, :, ::-1])
+    if not ok:
+        raise OutputError(f"{what}: PNG encoding failed")
+    return buf.tobytes()
+
+
 def _predict(args: argparse.Namespace) -> int:
     from .fsio import OutputDir
     from .options import PredictorOptions
@@ -309,6 +327,7 @@ def _predict(args: argparse.Namespace) -> int:
     if not 1 <= args.threads <= MAX_THREADS:
         raise _UsageError(f"--threads must be between 1 and {MAX_THREADS}, got {args.threads}")
     units = _scan_units(args.scan_units)
+    views = _render_views(args.render)
     outdir = Path(args.output)
     if outdir.exists() and not outdir.is_dir():
         raise _UsageError(f"-o {display(outdir)}: exists and is not a directory")
@@ -325,7 +344,7 @@ def _predict(args: argparse.Namespace) -> int:
     # Refuse up front if a fixed output name would land on an input (e.g. -o . with photo.json as input).
     for f in files:
         n = names[f]
-        for cand in (f"{n}.json", f"{n}.skull.{ext}", f"{n}.overlay.png"):
+        for cand in (f"{n}.json", f"{n}.skull.{ext}", f"{n}.overlay.png", *(f"{n}.skull_{v}.png" for v in views)):
             if is_input(out_real / cand):
                 raise _UsageError(f"refusing to run: output {display(out_real / cand)} would overwrite an input file")
 
@@ -435,17 +454,21 @@ def _predict_one(predictor: Any, f: Path, name: str, out: Any, args: argparse.Na
                 files[pp] = mesh.to_bytes(ext)
                 parts[part] = pp
             rec["parts"] = parts
+        views = _render_views(args.render)
+        if views:  # the skull alone from standard views, in the head frame (scans too)
+            from .overlay import render_view, skull_in_head_frame
+            head = skull_in_head_frame(face)
+            rec["render"] = {}
+            for view in views:
+                pv = target(f"{base}.skull_{view}.png")
+                files[pv] = _png(render_view(head, view), f"{display(f)}: the {view} view")
+                rec["render"][view] = pv
         outputs.append(rec)
     extra: Dict[str, Any] = {}
     if args.overlay and rgb is not None:
         from .overlay import render_overlay
-        import cv2
-        img = render_overlay(rgb, faces, mode=args.overlay_mode)
-        ok, buf = cv2.imencode(".png", img[:, :, ::-1])
-        if not ok:
-            raise OutputError(f"{display(f)}: PNG encoding of the overlay failed")
         po = target(f"{name}.overlay.png")
-        files[po] = buf.tobytes()
+        files[po] = _png(render_overlay(rgb, faces, mode=args.overlay_mode), f"{display(f)}: the overlay")
         extra["outputs"] = {"overlay": po}
     doc = result_dict(display(f), image_size, predictor.bundle, faces, outputs,
                       input_type="scan" if is_scan else "image", extra=extra)

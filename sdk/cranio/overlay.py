@@ -18,7 +18,7 @@ from typing import Sequence, Union
 import cv2
 import numpy as np
 
-from .face import Face
+from .face import Face, rotation_matrix
 from .fsio import write_file
 from .mesh import PART_COLOURS, Mesh
 
@@ -188,6 +188,22 @@ def render_view(mesh: Mesh, view: str = "front", size: int = 512, background=(25
                     z * scale], axis=1).astype(np.float32)
     thick = max(1, int(round(size / 800)))
     return _draw_skull(img, pts, mesh, 1.0, thick)
+
+
+def skull_in_head_frame(face: Face) -> Mesh:
+    """The face's skull in the head frame (mm): ``face.skull`` for photos; for scans, whose skull lies in the
+    scan's frame (``p = scale * R @ X + translation``), ``X = R^T (p - translation) / scale``, so the standard
+    views of :func:`render_view` face the skull whatever the scan's axes. Column by column in float64 (no
+    matrix product, whose summation order depends on the BLAS), as overlay.cc SkullInHeadFrame."""
+    if face.skull_frame == "head":
+        return face.skull
+    fp = face.face_params
+    r = rotation_matrix(np.asarray(fp["rotation"], np.float32))
+    t = np.asarray(fp["translation"], np.float32).astype(np.float64).reshape(3)
+    s = float(np.asarray(fp["scale"], np.float32).reshape(-1)[0])
+    d = np.asarray(face.skull.vertices, np.float32).astype(np.float64) - t
+    head = np.stack([((d[:, 0] * r[0, j] + d[:, 1] * r[1, j]) + d[:, 2] * r[2, j]) / s for j in range(3)], axis=1)
+    return Mesh(head.astype(np.float32), face.skull.faces, face.skull.parts, face.skull.part_names)
 
 
 def render_overlay(image_rgb: np.ndarray, faces: Sequence[Face], mode: str = "fill", alpha: float = 0.65,
