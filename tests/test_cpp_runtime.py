@@ -230,9 +230,12 @@ def test_cli_overlay_matches_python(bundle, mode, images, tmp_path):
     the CLI only) and the Python CLI with its pip OpenCV 5.x; both get the same integer coordinates and
     colours (projection in double as Pose.project, float32 shading as numpy), and the PNGs decode to the
     same pixels, bit for bit, on every fixture (RGB, gray, 16-bit, RGBA, the 2100 px image that takes the
-    x2 downscale path). The PNG files themselves are not compared: zlib/libpng settings differ."""
+    x2 downscale path). The PNG files themselves are not compared: zlib/libpng settings differ. With fill,
+    also `--render both`: every face's front and side views (face index suffixes with several faces)."""
     b = _bundle(bundle)
     args = ["predict", images, "--bundle", b, "--overlay", "--overlay-mode", mode, "--all-faces", "--json", "-q"]
+    if mode == "fill":
+        args += ["--render", "both"]
     py = run_py([*args, "-o", tmp_path / "py"], cwd=tmp_path)
     cpp = run_cpp([*args, "-o", tmp_path / "cpp"], cwd=tmp_path)
     assert py.returncode == cpp.returncode, (py.stderr, cpp.stderr)
@@ -242,7 +245,7 @@ def test_cli_overlay_matches_python(bundle, mode, images, tmp_path):
     assert len(overlays) == len([p for p in images.iterdir() if p.suffix == ".png"])
     for rel in files_under(tmp_path / "py"):
         a, c = tmp_path / "py" / rel, tmp_path / "cpp" / rel
-        if rel.endswith(".overlay.png"):
+        if rel.endswith(".png"):
             pa, pc = _png_pixels(a), _png_pixels(c)
             assert pa.shape == pc.shape, rel
             diff = np.abs(pa.astype(int) - pc.astype(int)).max(axis=2)
@@ -252,6 +255,16 @@ def test_cli_overlay_matches_python(bundle, mode, images, tmp_path):
     assert py.stdout.splitlines() == cpp.stdout.splitlines()
     docs = [json.loads(line) for line in cpp.stdout.splitlines()]
     assert all(d["outputs"]["overlay"] == Path(d["input"]).stem + ".overlay.png" for d in docs)
+    if mode == "fill":  # a view per face and view, named in its outputs, drawing a skull
+        faces = [(d, i, f) for d in docs for i, f in enumerate(d["faces"])]
+        views = [rel for rel in files_under(tmp_path / "cpp") if ".skull_" in rel]
+        assert faces and len(views) == 2 * len(faces)
+        for d, i, f in faces:
+            base = Path(d["input"]).stem + ("" if len(d["faces"]) == 1 else f".face{i}")
+            assert f["outputs"]["render"] == {"front": f"{base}.skull_front.png", "side": f"{base}.skull_side.png"}
+            for rel in f["outputs"]["render"].values():
+                px = _png_pixels(tmp_path / "cpp" / rel)
+                assert px.shape == (512, 512, 3) and (px != 255).any(axis=2).mean() > 0.2, rel
     # the overlay really draws: a photo with a face differs from its input where the skull projects
     with_face = [d for d in docs if d["faces"]]
     assert with_face
@@ -353,6 +366,26 @@ def test_cli_overlay_name_collision_and_usage(built, tmp_path):
         assert r.returncode == 2 and "would overwrite an input" in r.stderr, r.stderr
         r = runner(["predict", face, "-o", tmp_path / "o", "--bundle", b, "--overlay-mode", "solid"], cwd=tmp_path)
         assert r.returncode == 2 and "invalid choice" in r.stderr, r.stderr
+        r = runner(["predict", face, "-o", tmp_path / "o", "--bundle", b, "--render", "top"], cwd=tmp_path)
+        assert r.returncode == 2 and "--render: invalid choice: 'top'" in r.stderr, r.stderr
+        assert not (tmp_path / "o").exists()
+        # a view that would land on an input is refused before anything is written
+        (tmp_path / "face.skull_side.png").write_bytes(face.read_bytes())
+        r = runner(["predict", face, tmp_path / "face.skull_side.png", "-o", tmp_path, "--bundle", b, "--render",
+                    "both", "-q"], cwd=tmp_path)
+        assert r.returncode == 2 and "face.skull_side.png would overwrite an input" in r.stderr, r.stderr
+        assert (tmp_path / "face.skull_side.png").read_bytes() == face.read_bytes()
+        (tmp_path / "face.skull_side.png").unlink()
+        # views written into the input folder are not taken back as inputs
+        d = tmp_path / f"in_{runner.__name__}"
+        d.mkdir()
+        shutil.copy(face, d / "face.png")
+        for _ in range(2):
+            r = runner(["predict", d, "-o", d, "--bundle", b, "--render", "both", "--overlay", "--json", "-q"],
+                       cwd=tmp_path)
+            assert r.returncode == 0, r.stderr
+            assert [json.loads(x)["input"] for x in r.stdout.splitlines()] == [str(d / "face.png")]
+        assert {p.name for p in d.iterdir()} >= {"face.skull_front.png", "face.skull_side.png", "face.overlay.png"}
     assert (tmp_path / "face.overlay.png").read_bytes() == face.read_bytes()
 
 
@@ -447,6 +480,47 @@ def test_cli_scan_outputs_match_python(scans, tmp_path):
     lines_py = [json.loads(x) for x in py.stdout.splitlines()]
     lines_cpp = [json.loads(x) for x in cpp.stdout.splitlines()]
     assert [_structure(x) for x in lines_py] == [_structure(x) for x in lines_cpp]
+
+
+@pytest.mark.slow
+def test_cli_render_scan_matches_python(built, tmp_path):
+    """`--render both` on a face scan (turned and moved in its own frame): each CLI's views show its skull
+    taken back to the head frame, and are pixel for pixel what overlay.skull_in_head_frame + render_view draw
+    from that CLI's own mesh and face parameters. The two CLIs' skulls differ by the scan fit's drift (SCAN_TOL;
+    not bitwise), so their pictures are compared for drawing the same skull: the same silhouette but for a few
+    pixels along it."""
+    import cranio
+    from cranio.face import Face
+    from cranio.overlay import render_view, skull_in_head_frame
+    b = default_bundle()
+    if b is None:
+        pytest.skip("sdk/cranio/models/default not built yet")
+    d = tmp_path / "in"
+    write_scan_fixtures(b, d, kinds=("ply",))
+    names = cranio.Predictor.from_bundle(str(b)).part_names
+    pics = {}
+    for runner, tag in ((run_py, "py"), (run_cpp, "cpp")):
+        out = tmp_path / tag
+        r = runner(["predict", d, "-o", out, "--bundle", b, "--format", "ply", "--render", "both", "-q"], cwd=tmp_path)
+        assert r.returncode == 0, (tag, r.stderr)
+        doc = json.loads((out / "face_model_topology.json").read_text())
+        f = doc["faces"][0]
+        assert f["outputs"]["render"] == {"front": "face_model_topology.skull_front.png",
+                                          "side": "face_model_topology.skull_side.png"}, tag
+        v, parts, tri = _ply_vertices_faces((out / f["outputs"]["skull"]).read_bytes())
+        fp = {k: np.asarray(x, np.float32) for k, x in f["face_params"].items()}
+        face = Face(None, None, None, None, None, fp, np.asarray(f["skull_coeffs"], np.float32),
+                    cranio.Mesh(v, tri["i"], parts, names), None, skull_frame="scan")
+        for view, rel in f["outputs"]["render"].items():
+            px = cv2.cvtColor(_png_pixels(out / rel), cv2.COLOR_BGR2RGB)
+            want = render_view(skull_in_head_frame(face), view)
+            assert np.array_equal(px, want), f"{tag} {view}: {(px != want).any(axis=2).sum()} pixels differ"
+            pics[tag, view] = (px != 255).any(axis=2)
+    for view in ("front", "side"):
+        a, c = pics["py", view], pics["cpp", view]
+        assert a.mean() > 0.2, view
+        print(f"--render {view} of a scan, C++ vs Python skull: silhouettes differ at {(a != c).sum()} of {a.size} px")
+        assert (a != c).mean() < 0.01, f"{view}: silhouettes differ at {(a != c).sum()} pixels"
 
 
 def test_cli_no_face_scans_match_python(built, tmp_path):

@@ -82,6 +82,11 @@ std::string ResultJson(const ResultInput& in, const BundleInfo& bundle, const st
         for (const auto& kv : outputs[i].parts) parts[kv.first] = kv.second;
         out["parts"] = parts;
       }
+      if (!outputs[i].render.empty()) {
+        Json views = Json::object();
+        for (const auto& kv : outputs[i].render) views[kv.first] = kv.second;
+        out["render"] = views;
+      }
     }
     fd["outputs"] = out;
     fl.push_back(fd);

@@ -2,7 +2,8 @@
 // CLI (sdk/cranio/cli.py). Exit codes of predict: 0 every input gave a face; 3 some input had no face;
 // 4 some input could not be read (precedence over 3); 5 some output could not be written (precedence over 4);
 // 2 usage or configuration error. info/bench: 0 or 2.
-// --overlay writes OUTDIR/<name>.overlay.png for image inputs (tools/overlay.cc, OpenCV, CLI-side only).
+// --overlay writes OUTDIR/<name>.overlay.png for image inputs (tools/overlay.cc, OpenCV, CLI-side only);
+// --render front|side|both writes each face's skull alone, <name>[.face<i>].skull_front.png / .skull_side.png.
 // Face scans (.obj/.ply/.stl, read by tools/mesh_read.cc) go through Predictor::PredictScan, with
 // --scan-units as the Python CLI's; their JSON has input_type "scan" and the skull in the scan's frame.
 #include <sys/resource.h>
@@ -62,8 +63,11 @@ struct OutputError : std::runtime_error {
 const char* kUsage =
     "usage: cranio-cli [--version] {predict,info,bench} ...\n"
     "  predict IMAGE_OR_DIR... -o OUTDIR [--format {obj,ply,stl,glb}] [--parts] [--all-faces | --max-faces N]\n"
-    "          [--overlay] [--overlay-mode {fill,wireframe}] [--bundle PATH] [--threads N] [--full-range]\n"
-    "          [--sex {male,female}] [--score-threshold S] [--presence-threshold P] [--scan-units U] [--json] [-q]\n"
+    "          [--overlay] [--overlay-mode {fill,wireframe}] [--render {front,side,both}] [--bundle PATH]\n"
+    "          [--threads N] [--full-range] [--sex {male,female}] [--score-threshold S] [--presence-threshold P]\n"
+    "          [--scan-units U] [--json] [-q]\n"
+    "          --overlay: OUTDIR/<name>.overlay.png, the skull over the photo; --render: the skull alone (512x512\n"
+    "          PNG, photos and scans), OUTDIR/<name>.skull_front.png (facing it) and/or .skull_side.png (its left)\n"
     "  info    [--bundle PATH] [--json]\n"
     "  bench   [--image PATH] [--runs N] [--warmup N] [--full-range] [--bundle PATH] [--threads N] [--json]\n"
     "The bundle defaults to $CRANIO_BUNDLE, else the one this build was configured with.\n";
@@ -335,7 +339,7 @@ std::vector<std::string> OutputNames(const std::vector<std::string>& files) {
 
 int Predict(int argc, char** argv) {
   Args a = Parse(argc, argv, 2,
-                 {"-o", "--format", "--overlay-mode", "--max-faces", "--bundle", "--threads", "--sex",
+                 {"-o", "--format", "--overlay-mode", "--render", "--max-faces", "--bundle", "--threads", "--sex",
                   "--score-threshold", "--presence-threshold", "--scan-units"},
                  {"--parts", "--overlay", "--all-faces", "--full-range", "--json", "-q"},
                  {{"--output", "-o"}, {"--quiet", "-q"}});
@@ -347,6 +351,11 @@ int Predict(int argc, char** argv) {
       (a.values.count("--overlay-mode") ? Choice("--overlay-mode", a.values["--overlay-mode"], {"fill", "wireframe"}) : "fill") == "fill"
           ? cranio_cli::OverlayMode::kFill
           : cranio_cli::OverlayMode::kWireframe;
+  std::vector<std::string> views;  // --render: the standard views to write per face
+  if (a.values.count("--render")) {
+    const std::string r = Choice("--render", a.values["--render"], {"front", "side", "both"});
+    views = r == "both" ? std::vector<std::string>{"front", "side"} : std::vector<std::string>{r};
+  }
   if (a.flags.count("--all-faces") && a.values.count("--max-faces"))
     throw UsageError("argument --max-faces: not allowed with argument --all-faces");
   cranio::PredictorConfig cfg;
@@ -417,7 +426,8 @@ int Predict(int argc, char** argv) {
     // an input, and so is never overwritten.
     auto own_output = [&](const std::string& full, const std::string& n) {
       const std::string low = Lower(n);
-      if (low.size() >= 12 && low.compare(low.size() - 12, 12, ".overlay.png") == 0) return true;
+      for (const std::string own : {".overlay.png", ".skull_front.png", ".skull_side.png"})
+        if (low.size() >= own.size() && low.compare(low.size() - own.size(), own.size(), own) == 0) return true;
       if (low.find(".skull.") == std::string::npos) return false;
       std::string head(512, '\0');
       const int fd = open(full.c_str(), O_RDONLY | O_NONBLOCK | O_CLOEXEC);
@@ -452,8 +462,14 @@ int Predict(int argc, char** argv) {
   const std::vector<std::string> names = OutputNames(files);
   const std::string out_real = Resolve(outdir);
   auto is_input = [&](const std::string& fname) { return seen.count(Resolve(out_real + "/" + fname)) > 0; };
+  // the names each input's files take when it has one face (more faces: .face<i> names, checked when written)
+  auto fixed_names = [&](std::size_t i) {
+    std::vector<std::string> c = {names[i] + ".json", names[i] + ".skull." + ext, names[i] + ".overlay.png"};
+    for (const auto& v : views) c.push_back(names[i] + ".skull_" + v + ".png");
+    return c;
+  };
   for (std::size_t i = 0; i < files.size(); ++i)
-    for (const std::string& c : {names[i] + ".json", names[i] + ".skull." + ext, names[i] + ".overlay.png"})
+    for (const std::string& c : fixed_names(i))
       if (is_input(c)) throw UsageError("refusing to run: output " + out_real + "/" + c + " would overwrite an input file");
   // Every output name of the batch is reserved before anything is written (case-insensitively, for
   // case-insensitive file systems): an input's files may not take a name another input's files have, e.g.
@@ -461,8 +477,7 @@ int Predict(int argc, char** argv) {
   // an error naming both, and writes nothing.
   std::map<std::string, std::size_t> claimed;
   for (std::size_t i = 0; i < files.size(); ++i)
-    for (const std::string& c : {names[i] + ".json", names[i] + ".skull." + ext, names[i] + ".overlay.png"})
-      claimed.emplace(Lower(c), i);
+    for (const std::string& c : fixed_names(i)) claimed.emplace(Lower(c), i);
 
   cfg.bundle_path = DefaultBundle(a.values.count("--bundle") ? a.values["--bundle"] : "");
   auto predictor = cranio::Predictor::Create(cfg);
@@ -518,6 +533,15 @@ int Predict(int argc, char** argv) {
             std::string pn = base + ".skull." + pm.first + "." + ext;
             writes.emplace_back(pn, pm.second.ToBytes(ext));
             rec.parts.emplace_back(pm.first, pn);
+          }
+        }
+        if (!views.empty()) {  // the skull alone from standard views, in the head frame (scans too)
+          const cranio::Mesh head = cranio_cli::SkullInHeadFrame(faces[i]);
+          for (const auto& v : views) {
+            std::string vn = base + ".skull_" + v + ".png";
+            std::vector<uint8_t> px = cranio_cli::RenderView(head, v, 512);
+            writes.emplace_back(vn, cranio_io::EncodePngRGB8(px.data(), 512, 512));
+            rec.render.emplace_back(v, vn);
           }
         }
         outputs.push_back(rec);

@@ -257,6 +257,22 @@ std::vector<float> SkullInImage(const cranio::Face& face) {
   return p;
 }
 
+cranio::Mesh SkullInHeadFrame(const cranio::Face& face) {
+  if (!face.from_scan) return face.skull;
+  double R[3][3];
+  RotationMatrix(face.face_params.rotation, R);
+  const double s = face.face_params.scale;
+  const auto& t = face.face_params.translation;
+  cranio::Mesh head = face.skull;  // topology shared, vertices replaced
+  std::vector<float>& v = head.vertices;
+  for (std::size_t i = 0; i + 2 < v.size(); i += 3) {
+    const double d0 = double(v[i]) - double(t[0]), d1 = double(v[i + 1]) - double(t[1]),
+                 d2 = double(v[i + 2]) - double(t[2]);
+    for (int j = 0; j < 3; ++j) v[i + j] = float(((d0 * R[0][j] + d1 * R[1][j]) + d2 * R[2][j]) / s);
+  }
+  return head;
+}
+
 std::vector<uint8_t> RenderOverlay(const uint8_t* rgb, int width, int height, const std::vector<cranio::Face>& faces,
                                    OverlayMode mode, double alpha, bool draw_landmarks, bool draw_boxes) {
   if (!(alpha >= 0.0 && alpha <= 1.0)) throw std::invalid_argument("overlay alpha must be in [0, 1]");

@@ -18,6 +18,10 @@ enum class OverlayMode { kFill, kWireframe };
 // computed in double as Pose.project does (p = scale * R(rotation) @ X + translation), then rounded to float32.
 std::vector<float> SkullInImage(const cranio::Face& face);
 
+// overlay.py skull_in_head_frame: the face's skull in the head frame (mm). Photos: face.skull; scans (skull in
+// the scan's frame, p = scale * R @ X + translation): X = R^T (p - translation) / scale, per coordinate in double.
+cranio::Mesh SkullInHeadFrame(const cranio::Face& face);
+
 // overlay.py rasterize: index of the nearest triangle at each pixel centre, [height*width] (-1: none), or of
 // the window {x0, y0, x1, y1} (inclusive) only. points: float32 [V*3] (u, v px, depth; smaller = nearer); a
 // sequential z-buffer with a strict < test.

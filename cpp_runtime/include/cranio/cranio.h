@@ -224,6 +224,7 @@ struct FaceOutputs {
   std::string skull;
   std::vector<std::pair<std::string, std::string>> parts;  // (part name, file name)
   bool with_parts = false;                                 // emit "parts" (cranio predict --parts)
+  std::vector<std::pair<std::string, std::string>> render;  // (view, file name): "render" when non-empty (--render)
 };
 
 // What a result document says about its input and the files written for the input as a whole.
