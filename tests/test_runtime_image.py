@@ -95,6 +95,22 @@ def test_downscale_matches_contract_rule():
     assert k == 1 and img is small
 
 
+def test_downscale_every_factor_bit_exact():
+    """downscale() takes OpenCV's area resize for k = 2 and odd k and numpy for even k >= 4: every k gives
+    the contract's round-half-up block mean, on noise and on images made of exact ties (block sums of
+    kk/2 mod kk, where round-half-to-even would differ), odd sizes with remainders included."""
+    rng = np.random.default_rng(7)
+    for k in range(2, 10):
+        for h, w in ((k * 37 + k - 1, k * 23 + 1), (k, k * 3), (k * 5, k)):
+            noise = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+            ties = np.zeros((h, w, 3), np.uint8)  # one pixel per block kk/2 + m*kk (mod 256): means at .5
+            ties[::k, ::k] = ((k * k) // 2 + (k * k) * rng.integers(0, 3, ties[::k, ::k].shape)) % 256
+            for a in (noise, ties):
+                hh, ww = h // k, w // k
+                blocks = a[:hh * k, :ww * k].reshape(hh, k, ww, k, 3).astype(np.int64).sum(axis=(1, 3))
+                ref = ((blocks + (k * k) // 2) // (k * k)).astype(np.uint8)
+                assert np.array_equal(downscale(a, k), ref), (k, h, w)
+
 def test_missing_empty_directory(tmp_path):
     with pytest.raises(ImageError, match="file not found"):
         load_image(tmp_path / "missing.jpg")

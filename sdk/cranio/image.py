@@ -248,6 +248,17 @@ def downscale(img: np.ndarray, k: int) -> np.ndarray:
     h, w = img.shape[0] // k, img.shape[1] // k
     if h == 0 or w == 0:
         raise ImageError(f"image {img.shape[1]}x{img.shape[0]} too thin to downscale by {k}")
+    if k == 2 or k % 2 == 1:
+        # OpenCV's integer-factor area resize is the same block mean: for k = 2 it rounds (sum + 2) >> 2,
+        # for odd k the mean is never a tie, so its round-to-nearest equals round-half-up (bit-exact, tested
+        # against the block-sum rule in tests/test_runtime_image.py). 15x faster at 4000x3000. Even
+        # k >= 4 has ties that OpenCV rounds to even, so those stay on the numpy path.
+        return cv2.resize(img[:h * k, :w * k], (w, h), interpolation=cv2.INTER_AREA)
+    return _downscale_numpy(img, k)
+
+
+def _downscale_numpy(img: np.ndarray, k: int) -> np.ndarray:
+    h, w = img.shape[0] // k, img.shape[1] // k
     out = np.empty((h, w, 3), np.uint8)
     kk = k * k
     acc_t = np.uint16 if kk * 255 <= 0xFFFF else np.uint32
