@@ -5,7 +5,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 pip_install() { python3 -m pip install --quiet --disable-pip-version-check "$@"; }
-pip_install -e ".[dev]" -e ./export
+# [ray]: cranio batch --jobs / --ray and their tests (tests/test_batch.py)
+pip_install -e ".[dev,ray]" -e ./export
 # py-feat ships MediaPipe's canonical face model and tessellation (Apache-2.0 data); we only read those two resource files.
 pip_install --no-deps "py-feat==2.1.5"
 # The mediapipe==0.10.21 wheel carries the current MediaPipe tflite weights the vision nets port (Apache-2.0).

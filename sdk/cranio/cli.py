@@ -1,9 +1,10 @@
-"""The ``cranio`` command line: ``predict``, ``info``, ``bench``.
+"""The ``cranio`` command line: ``predict``, ``batch`` (sdk/cranio/batch.py), ``info``, ``bench``.
 
 Exit codes of ``cranio predict``: 0 every input gave at least one face; 3 some input had no face;
 4 some input could not be read (takes precedence over 3); 5 an output could not be written (the
 output folder cannot be created or written, a full disk; takes precedence over 4 and 3); 2 usage or
 configuration error (bad arguments, invalid bundle, an output that would overwrite an input).
+``cranio batch``: the same codes over the results table (5 also for an input whose worker failed).
 ``info``/``bench``: 0 or 2. A reader that goes away (``cranio info | head``) is not an error.
 """
 from __future__ import annotations
@@ -15,6 +16,7 @@ import os
 import re
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -37,7 +39,7 @@ def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="cranio", description="Skull mesh from a face photo (reference model, "
                                                             "not for clinical use).")
     ap.add_argument("--version", action="version", version=f"cranio {__version__}")
-    sub = ap.add_subparsers(dest="command", metavar="{predict,info,bench}")
+    sub = ap.add_subparsers(dest="command", metavar="{predict,batch,info,bench}")
     sub.required = True
 
     p = sub.add_parser("predict", help="photos (or face scans) -> skull meshes + JSON",
@@ -66,6 +68,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="also print each result as one JSON line on stdout")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output on stderr")
 
+    _batch_parser(sub)
+
     i = sub.add_parser("info", help="summarise and validate a bundle")
     i.add_argument("--bundle", metavar="PATH", help="bundle directory, .zip, or the name of an embedded bundle (default: the embedded 'default')")
     i.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -78,6 +82,39 @@ def _parser() -> argparse.ArgumentParser:
     _common(b)
     b.add_argument("--json", action="store_true", help="print the measurements as JSON")
     return ap
+
+
+def _batch_parser(sub: Any) -> None:
+    p = sub.add_parser("batch", help="many photos: parallel, resumable, with a results table (cranio[batch], cranio[ray])",
+                       description="Like predict, on worker processes (--jobs) or a Ray cluster (--ray), writing "
+                                   "OUTDIR/results.parquet and results.jsonl (one row per input). A rerun skips the "
+                                   "inputs whose outputs are complete and redoes the rest.")
+    p.add_argument("inputs", nargs="+", metavar="INPUT", help="image files, .obj/.ply/.stl scans, directories of them "
+                   "(not recursive), glob patterns ('photos/**/*.jpg'), or .txt/.csv/.parquet lists of paths")
+    p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output directory (created if needed)")
+    w = p.add_mutually_exclusive_group()
+    w.add_argument("--jobs", type=int, metavar="N", help="local worker processes (default: one per core)")
+    w.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",
+                   help="run on Ray Data: the cluster at ADDRESS (e.g. auto, ray://head:10001), or a local Ray")
+    p.add_argument("--workers", type=int, metavar="N", help="with --ray: actors (default: cluster CPUs / threads)")
+    p.add_argument("--threads", type=int, metavar="N",
+                   help="ONNX Runtime threads per worker (default: cores / workers, at least 1)")
+    p.add_argument("--redo", action="store_true", help="predict every input again, even those already done")
+    p.add_argument("--format", default="obj", choices=["obj", "ply", "stl", "glb"], help="mesh format (default obj)")
+    p.add_argument("--parts", action="store_true", help="also write one mesh per part (cranium, mandible, teeth)")
+    p.add_argument("--overlay", action="store_true", help="write OUTDIR/<name>.overlay.png (skull over the photo)")
+    p.add_argument("--overlay-mode", default="fill", choices=["fill", "wireframe"])
+    p.add_argument("--render", choices=["front", "side", "both"], help="also write the skull alone (as predict)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--all-faces", action="store_true", help="every detected face, not only the best one")
+    g.add_argument("--max-faces", type=int, metavar="N", help="at most N faces per image (default 1)")
+    p.add_argument("--bundle", metavar="PATH", help="bundle directory, .zip, or the name of an embedded bundle")
+    p.add_argument("--full-range", action="store_true", help="full-range detector (small or distant faces)")
+    p.add_argument("--sex", choices=["male", "female"], help="sex covariate of the skull regressor (default unknown)")
+    p.add_argument("--score-threshold", type=float, metavar="S", help="detector score threshold (default: bundle's)")
+    p.add_argument("--presence-threshold", type=float, metavar="P", help="landmark presence threshold")
+    p.add_argument("--scan-units", default="mm", metavar="U", help="unit of scan inputs (as predict)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary (problems are still said)")
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -130,6 +167,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         if args.command == "predict":
             rc = _predict(args)
+        elif args.command == "batch":
+            from .batch import run_batch
+            rc = run_batch(args)
         elif args.command == "info":
             rc = _info(args)
         else:
@@ -232,12 +272,13 @@ def _output_names(files: Sequence[Path]) -> List[str]:
     stems = [display(f.stem) for f in files]
     lower = [s.lower() for s in stems]
     stemset = set(lower)
+    count = Counter(lower)  # not list.count: cranio batch names 100k inputs at once
 
     def per_face_of_other(s: str) -> bool:
         m = _FACE_SUFFIX.fullmatch(s)
         return m is not None and m.group(1).lower() in stemset
 
-    names = [display(f.name) if lower.count(s.lower()) > 1 or per_face_of_other(s) else s
+    names = [display(f.name) if count[s.lower()] > 1 or per_face_of_other(s) else s
              for f, s in zip(files, stems)]
     used: Dict[str, int] = {}
     face_prefixes = set()  # x for every used x.face<i>
@@ -410,7 +451,9 @@ def _predict(args: argparse.Namespace) -> int:
 
 
 def _predict_one(predictor: Any, f: Path, name: str, out: Any, args: argparse.Namespace, is_input,
-                 claimed: Dict[str, Path], units: Any) -> int:
+                 claimed: Dict[str, Path], units: Any, docs: Optional[List[Dict[str, Any]]] = None) -> int:
+    """Predicts one input and writes its files; returns the number of faces. ``docs`` (``cranio batch``)
+    receives the result document that was written."""
     from .image import load_image
     from .result_json import dumps, result_dict
 
@@ -476,6 +519,8 @@ def _predict_one(predictor: Any, f: Path, name: str, out: Any, args: argparse.Na
     for fname in files:
         claimed[fname.lower()] = f
     out.write_all(files)
+    if docs is not None:
+        docs.append(doc)
     if args.json:
         _emit(dumps(doc))
     return len(faces)
