@@ -56,6 +56,8 @@ const std::map<std::string, std::array<double, 3>>& PartColours() {
 constexpr double kLight[3] = {-0.3, -0.45, -1.0};
 constexpr double kAmbient = 0.3, kDiffuse = 0.7;
 constexpr uint8_t kOutline[3] = {40, 50, 60};
+// overlay.py _LANDMARK_RADIUS (quarter pixels per line thickness), _LANDMARK_ALPHA (of 255)
+constexpr int kLandmarkRadius = 3, kLandmarkAlpha = 128;
 
 // overlay.py _shaded_colours: RGB per triangle, its part's colour times ambient + diffuse * |cos| to the light.
 std::vector<std::array<uint8_t, 3>> ShadedColours(const std::vector<float>& p, const std::vector<uint32_t>& tri,
@@ -309,10 +311,19 @@ std::vector<uint8_t> RenderOverlay(const uint8_t* rgb, int width, int height, co
       cv::addWeighted(layer, alpha, out, 1.0 - alpha, 0.0, blended);
       out = blended;
     }
-    if (draw_landmarks && !face.landmarks.empty()) {
+    if (draw_landmarks && !face.landmarks.empty()) {  // small half-transparent dots, the bone visible under them
+      cv::Mat layer = out.clone();
       for (std::size_t i = 0; i + 2 < face.landmarks.size(); i += 3)
-        cv::circle(out, cv::Point(RoundToInt32(face.landmarks[i] * 4.0f), RoundToInt32(face.landmarks[i + 1] * 4.0f)),
-                   4 * thick, cv::Scalar(60, 200, 60), -1, cv::LINE_AA, 2);
+        cv::circle(layer, cv::Point(RoundToInt32(face.landmarks[i] * 4.0f), RoundToInt32(face.landmarks[i + 1] * 4.0f)),
+                   kLandmarkRadius * thick, cv::Scalar(60, 200, 60), -1, cv::LINE_AA, 2);
+      for (int y = 0; y < out.rows; ++y) {  // overlay.py's integer blend where the dots changed a pixel
+        uint8_t* o = out.ptr<uint8_t>(y);
+        const uint8_t* l = layer.ptr<uint8_t>(y);
+        for (int x = 0; x < out.cols; ++x, o += 3, l += 3)
+          if (o[0] != l[0] || o[1] != l[1] || o[2] != l[2])
+            for (int k = 0; k < 3; ++k)
+              o[k] = uint8_t((kLandmarkAlpha * int(l[k]) + (255 - kLandmarkAlpha) * int(o[k]) + 127) / 255);
+      }
     }
     if (draw_boxes) {
       const auto& b = face.box;

@@ -27,6 +27,9 @@ _LIGHT = (-0.3, -0.45, -1.0)
 _AMBIENT, _DIFFUSE = 0.3, 0.7
 #: silhouette line colour (RGB)
 _OUTLINE = (40, 50, 60)
+#: landmark dots: radius in quarter pixels per line thickness, and opacity out of 255 -- small and
+#: half-transparent, so the bone stays visible under the 468 dots of a face
+_LANDMARK_RADIUS, _LANDMARK_ALPHA = 3, 128
 VIEWS = ("front", "side")
 
 
@@ -234,8 +237,12 @@ def render_overlay(image_rgb: np.ndarray, faces: Sequence[Face], mode: str = "fi
             cv2.polylines(layer, polys, False, (220, 230, 240), 1, cv2.LINE_AA, shift=4)
             out = cv2.addWeighted(layer, alpha, out, 1.0 - alpha, 0.0)
         if draw_landmarks and face.landmarks is not None:
+            layer = out.copy()
             for x, y in np.round(face.landmarks[:, :2] * 4).astype(np.int32):
-                cv2.circle(out, (int(x), int(y)), 4 * thick, (60, 200, 60), -1, cv2.LINE_AA, shift=2)
+                cv2.circle(layer, (int(x), int(y)), _LANDMARK_RADIUS * thick, (60, 200, 60), -1, cv2.LINE_AA, shift=2)
+            m = (layer != out).any(axis=2)  # integer blend (as the skull's), elsewhere it is the identity
+            out[m] = ((_LANDMARK_ALPHA * layer[m].astype(np.int32) + (255 - _LANDMARK_ALPHA) * out[m].astype(np.int32)
+                       + 127) // 255).astype(np.uint8)
         if draw_boxes and face.box is not None:
             b = np.round(face.box * 4).astype(np.int32)
             cv2.rectangle(out, (int(b[0]), int(b[1])), (int(b[2]), int(b[3])), (40, 160, 255), thick, cv2.LINE_AA,
