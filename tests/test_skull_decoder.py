@@ -111,7 +111,10 @@ def test_decoder_onnx_parity_dynamic_batch_and_determinism(tmp_path):
             ref = dec(torch.from_numpy(c), torch.from_numpy(j)).numpy()
         assert got.shape == (n, len(mean), 3)
         if n:
-            assert np.abs(got - ref).max() <= 1e-5
+            # The linear part is float32 (issue #13): torch and ONNX Runtime sum the 50 products in a
+            # different order, up to 2 float32 ulps of the largest coordinate (measured 1.5e-5 mm at
+            # ~100 mm, one ulp 7.6e-6; the float64 decoder held 1e-5).
+            assert np.abs(got - ref).max() <= 2 * np.spacing(np.float32(np.abs(ref).max()))
 
 
 def test_regressor_onnx_parity_and_determinism(tmp_path):
@@ -187,7 +190,7 @@ def test_skin_clearance_pushes_bone_inside_the_face_and_exports_with_parity(tmp_
             continue
         with torch.no_grad():
             ref = dec(torch.from_numpy(c), torch.from_numpy(j), torch.from_numpy(s)).numpy()
-        assert np.abs(got - ref).max() <= 1e-5
+        assert np.abs(got - ref).max() <= 2 * np.spacing(np.float32(np.abs(ref).max()))  # see the test above
         raw = decode_numpy(*pca, c)
         faces = fmean[None] + np.einsum("nk,kvc->nvc", s.astype(np.float64), fbasis.astype(np.float16).astype(np.float64))
         before = [skin_penetration(raw[i], faces[i], ffaces)["penetrating"] for i in range(n)]
@@ -198,3 +201,23 @@ def test_skin_clearance_pushes_bone_inside_the_face_and_exports_with_parity(tmp_
         risk = np.zeros(len(pca[0]), bool)
         risk[tables["clear_risk_ids"].astype(np.int64)] = True
         assert moved[:, ~risk].max() < 1e-3 and moved.max() < 15.0
+
+
+def test_float32_decoder_agrees_with_float64_to_hundredths_of_a_mm(tmp_path):
+    """Issue #13: the float32 linear part moves no vertex by more than 0.01 mm against the all-float64
+    decoder, with the jaw open and the skin clearance on (the same ONNX graphs the bundle ships; on
+    the committed checkpoint benchmarks/skull_decoder_precision.py measures 1.7e-5 mm over 1000 samples)."""
+    _, tables, pca, (fmean, fbasis, ffaces) = _clearing_decoder()
+    dec32, dec64 = (SkullDecoder.from_pca(*pca, basis_dtype=np.float32, clearance=tables, precision=p)
+                    for p in ("float32", "float64"))
+    s32, s64 = _ort(export_decoder(dec32, tmp_path / "f32.onnx")), _ort(export_decoder(dec64, tmp_path / "f64.onnx"))
+    rng = np.random.default_rng(11)
+    n = 40
+    feeds = {"skull_coeffs": (1.5 * rng.normal(size=(n, 50))).astype(np.float32),
+             "jaw": rng.uniform(0, 0.5, size=(n, 1)).astype(np.float32),
+             "shape": (1.5 * rng.normal(size=(n, fbasis.shape[0]))).astype(np.float32)}
+    v32, v64 = s32.run(None, feeds)[0], s64.run(None, feeds)[0]
+    dist = np.linalg.norm(v32.astype(np.float64) - v64, axis=-1)
+    assert 0 < dist.max() <= 0.01, dist.max()  # > 0: the two graphs really compute differently
+    with pytest.raises(ValueError, match="precision"):
+        SkullDecoder.from_pca(*pca, precision="float16")

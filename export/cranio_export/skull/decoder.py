@@ -48,12 +48,20 @@ class SkullDecoder(nn.Module):
     """``basis`` [C,V,3] is the SD-scaled PCA basis (component_k · sd_k), kept in its given dtype.
 
     The default bundle stores it as float16 (half the bytes; the rounding moves vertices by ~0.01 mm,
-    measured in docs/bundle.md) and the graph casts it to float64, so torch and ONNX use the very same
+    measured in docs/bundle.md) and the graph casts it up, so torch and ONNX use the very same
     numbers and parity is unaffected.
+
+    ``precision``: "float32" computes the linear part ``mean + coeffs @ basis`` over all
+    vertices in float32 and only the jaw rows and the skin clearance (a few thousand rows) in
+    float64; "float64" (default) computes everything in float64 (the reference: the float32 decoder agrees
+    with it to 2e-5 mm on the committed checkpoint: benchmarks/skull_decoder_precision.py).
     """
 
-    def __init__(self, mean, basis, parts, hinge, clearance: dict | None = None):
+    def __init__(self, mean, basis, parts, hinge, clearance: dict | None = None, precision: str = "float64"):
         super().__init__()
+        if precision not in ("float32", "float64"):
+            raise ValueError(f"skull decoder: precision must be 'float32' or 'float64', got {precision!r}")
+        self.precision = precision
         basis = np.asarray(basis)
         check_pca(mean, basis, np.ones(basis.shape[0]), parts, hinge)
         if basis.dtype not in (np.float16, np.float32):
@@ -110,35 +118,39 @@ class SkullDecoder(nn.Module):
 
     @classmethod
     def from_pca(cls, mean, components, sd, parts, hinge, basis_dtype=np.float16,
-                 clearance: dict | None = None) -> "SkullDecoder":
+                 clearance: dict | None = None, precision: str = "float64") -> "SkullDecoder":
         check_pca(mean, components, sd, parts, hinge)
         basis = np.asarray(components, np.float64) * np.asarray(sd, np.float64)[:, None, None]
-        return cls(mean, basis.astype(basis_dtype), parts, hinge, clearance=clearance)
+        return cls(mean, basis.astype(basis_dtype), parts, hinge, clearance=clearance, precision=precision)
 
     def basis_numpy(self) -> np.ndarray:
         return self.basis.numpy().reshape(self.num_coeffs, self.num_vertices, 3)
 
     def forward(self, skull_coeffs: torch.Tensor, jaw: torch.Tensor, shape: torch.Tensor | None = None) -> torch.Tensor:
-        # float64 inside, rounded once at the end: vertices reach ~130 mm where one float32 ulp is
-        # ~1e-5, so float32 summation-order differences between torch and ONNX Runtime would break
-        # the 1e-5 parity bound. Weights stay float32 in the file (Cast in the graph).
+        # The jaw rotation and the skin clearance run in float64 (their thresholds and nearest-triangle
+        # choices should not flip on float32 rounding); the linear part over all V vertices -- a
+        # [N,50] x [50,3V] product, 48 % of the decoder's time in float64 -- runs in `lin` (float32:
+        # ~1e-5 mm at 130 mm, well under the float16 basis' own ~0.01 mm). The basis stays
+        # float16/float32 in the file (Cast in the graph, folded by ONNX Runtime at load).
         d = torch.float64
+        lin = torch.float32 if self.precision == "float32" else d
         n = skull_coeffs.shape[0]
-        v0 = (self.mean.to(d) + skull_coeffs.to(d) @ self.basis.to(d)).reshape(n, self.num_vertices, 3)
+        v0 = (self.mean.to(lin) + skull_coeffs.to(lin) @ self.basis.to(lin)).reshape(n, self.num_vertices, 3)
+        out_dtype = skull_coeffs.dtype
         t = jaw.to(d).unsqueeze(-1)  # [N,1,1]
         rot = torch.eye(3, dtype=d) + torch.sin(t) * self.rod_k.to(d) + (1.0 - torch.cos(t)) * self.rod_k2.to(d)
         hinge = self.hinge_point.to(d)
-        moving = v0[:, self.jaw_ids.long()]  # [N,J,3]
+        moving = v0[:, self.jaw_ids.long()].to(d)  # [N,J,3]
         jaw_delta = _zero_row_first((moving - hinge) @ rot.transpose(1, 2) + hinge - moving)
         if self.clearance is None:
-            return (v0 + jaw_delta[:, self.jaw_slot.long()]).to(skull_coeffs.dtype)
+            return (v0 + jaw_delta.to(lin)[:, self.jaw_slot.long()]).to(out_dtype)
         f0 = (self.face_mean.to(d) + shape.to(d) @ self.face_basis.to(d)).reshape(n, self.num_face_vertices, 3)
         face = f0 + self.face_jaw_weight.to(d) * ((f0 - hinge) @ rot.transpose(1, 2) + hinge - f0)
         rest = self.mean.to(d).reshape(self.num_vertices, 3)
         # The clearance sees the jaw-posed risk rows only. ONNX Runtime cannot broadcast its tables
         # against an empty batch, so it runs on max(N, 1) rows (the mean pair fills in for N = 0).
         risk = self.clearance.clear_risk_ids.long()
-        p = v0[:, risk] + jaw_delta[:, self.risk_jaw_slot.long()]
+        p = v0[:, risk].to(d) + jaw_delta[:, self.risk_jaw_slot.long()]
         n_t = torch._shape_as_tensor(v0)[0]
         rows = torch.arange(torch.clamp(n_t, min=1))
         face_mean = self.face_mean.to(d).reshape(1, self.num_face_vertices, 3)
@@ -146,8 +158,8 @@ class SkullDecoder(nn.Module):
                               torch.cat([face, face_mean], 0).index_select(0, rows), rest)
         push = _zero_row_first(push.index_select(0, torch.arange(n_t)))
         moved = jaw_delta[:, self.union_jaw_slot.long()] - push[:, self.union_risk_slot.long()]
-        out = v0 + _zero_row_first(moved)[:, self.union_slot.long()]
-        return out.to(skull_coeffs.dtype)
+        out = v0 + _zero_row_first(moved).to(lin)[:, self.union_slot.long()]
+        return out.to(out_dtype)
 
 
 def _zero_row_first(x: torch.Tensor) -> torch.Tensor:
