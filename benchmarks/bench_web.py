@@ -5,8 +5,8 @@ times beside Python's, in Debian's headless Chromium (the harness of tests/test_
     python benchmarks/bench_web.py [--runs 20] [--out benchmarks/results/web_runtime.md] [--pictures docs/renders]
 
 --pictures writes, for the first fixture photo, the demo's overlay and 3D view (web_overlay.png,
-web_viewer.png) and the Python runtime's overlay and standard views (overlay.png, skull_front.png,
-skull_side.png; the C++ CLI draws the same pixels) for the README.
+web_viewer.png) for the README; the CLIs' overlay and standard views come from
+benchmarks/readme_pictures.py.
 
 Needs what the test needs: /usr/bin/chromium and sdk/web/node_modules (scripts/install_web_deps.sh).
 """
@@ -78,15 +78,6 @@ def main() -> None:
     t = time.perf_counter()
     predictor = cranio.Predictor.from_bundle()
     py_load_ms = (time.perf_counter() - t) * 1e3
-    if args.pictures:
-        from cranio.overlay import render_overlay, render_view
-        rgb = load_image(fixtures[0])
-        faces = predictor.predict(rgb)
-        pics = {"overlay.png": render_overlay(rgb, faces)}
-        if faces:
-            pics.update({f"skull_{v}.png": render_view(faces[0].skull, v, 512) for v in ("front", "side")})
-        for fname, img in pics.items():
-            cv2.imwrite(str(Path(args.pictures) / fname), img[:, :, ::-1])
     rows, timing_rows = [], []
     runs = [("default", predictor, r) for r in res["runs"]]
     if mobile is not None:
