@@ -376,6 +376,12 @@ def test_cli_overlay_name_collision_and_usage(built, tmp_path):
         assert r.returncode == 2 and "face.skull_side.png would overwrite an input" in r.stderr, r.stderr
         assert (tmp_path / "face.skull_side.png").read_bytes() == face.read_bytes()
         (tmp_path / "face.skull_side.png").unlink()
+        # a view that cannot be written (a folder sits at its name): exit 5, the file named, no JSON
+        o5 = tmp_path / f"o5_{runner.__name__}"
+        (o5 / "face.skull_front.png").mkdir(parents=True)
+        r = runner(["predict", face, "-o", o5, "--bundle", b, "--render", "both", "-q"], cwd=tmp_path)
+        assert r.returncode == 5 and "face.skull_front.png" in r.stderr, r.stderr
+        assert not (o5 / "face.json").exists()
         # views written into the input folder are not taken back as inputs
         d = tmp_path / f"in_{runner.__name__}"
         d.mkdir()
