@@ -155,3 +155,42 @@ def test_scan_reader_refuses_malformed_ply_headers_quickly(tmp_path):
         (tmp_path / name).write_bytes(head + header + body)
         with pytest.raises(ScanError, match=match):
             read_mesh(tmp_path / name)
+
+
+def test_obj_block_formatting_and_normals_match_the_per_line_writer(skull):
+    """to_obj formats whole blocks at once and caches the topology's face block; _vertex_normals sums
+    with bincount: the bytes and the float64 sums must stay those of the per-line writer with np.add.at
+    (which the C++ writer's parity tests were written against), also for a second mesh on the same
+    topology (cache hit) and one whose vertex 0 is in no triangle."""
+    from cranio.mesh import _vertex_normals, to_obj
+
+    def normals_ref(v, f):
+        tri = v[f.astype(np.int64)].astype(np.float64)
+        fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        vn = np.zeros((len(v), 3))
+        for k in range(3):
+            np.add.at(vn, f[:, k].astype(np.int64), fn)
+        ln = np.linalg.norm(vn, axis=1, keepdims=True)
+        return np.where(ln > 0, vn / np.where(ln > 0, ln, 1), [0.0, 0.0, 1.0]).astype(np.float32)
+
+    def obj_ref(m):
+        lines = ["# cranio skull mesh, millimetres, head frame (+x subject's left, +y up, +z anterior)"]
+        lines.append("\n".join("v %.9g %.9g %.9g" % tuple(v) for v in m.vertices.tolist()))
+        lines.append("\n".join("vn %.9g %.9g %.9g" % tuple(n) for n in normals_ref(m.vertices, m.faces).tolist()))
+        f1 = m.faces.astype(np.int64) + 1
+        labels = m.face_parts()
+        for i, name in enumerate(m.part_names):
+            sel = np.nonzero(labels == i)[0]
+            if len(sel):
+                lines.append(f"o {name}")
+                lines.append("\n".join("f %d//%d %d//%d %d//%d" % (a, a, b, b, c, c) for a, b, c in f1[sel].tolist()))
+        return ("\n".join(x for x in lines if x) + "\n").encode("ascii")
+
+    rng = np.random.default_rng(3)
+    moved = Mesh(skull.vertices * np.float32(1.01) + rng.normal(0, 1, skull.vertices.shape).astype(np.float32),
+                 skull.faces, skull.parts, skull.part_names)
+    for m in (skull, moved):
+        assert np.array_equal(_vertex_normals(m.vertices, m.faces), normals_ref(m.vertices, m.faces))
+        assert to_obj(m) == obj_ref(m)
+    lone = Mesh(rng.normal(0, 50, (6, 3)), np.array([[1, 2, 3], [3, 2, 4], [5, 4, 2]]), np.zeros(6), ["cranium"])
+    assert to_obj(lone) == obj_ref(lone) and b"vn 0 0 1\n" in to_obj(lone)

@@ -128,17 +128,43 @@ def _groups(mesh: Mesh):
 
 
 def to_obj(mesh: Mesh) -> bytes:
-    lines = ["# cranio skull mesh, millimetres, head frame (+x subject's left, +y up, +z anterior)"]
-    # %.9g round-trips float32 exactly
-    lines.append("\n".join("v %.9g %.9g %.9g" % tuple(v) for v in mesh.vertices.tolist()))
-    # one outward vertex normal per vertex, same index as its vertex (viewers shade smoothly)
-    lines.append("\n".join("vn %.9g %.9g %.9g" % tuple(n)
-                           for n in _vertex_normals(mesh.vertices, mesh.faces).tolist()))
-    f1 = mesh.faces.astype(np.int64) + 1
-    for name, sel in _groups(mesh):
-        lines.append(f"o {name}")
-        lines.append("\n".join("f %d//%d %d//%d %d//%d" % (a, a, b, b, c, c) for a, b, c in f1[sel].tolist()))
-    return ("\n".join(x for x in lines if x) + "\n").encode("ascii")
+    # One %-format call per block instead of one per line (3x faster; the same bytes: %.9g round-trips
+    # float32 exactly and is correctly rounded, like the C++ writer's printf).
+    out = ["# cranio skull mesh, millimetres, head frame (+x subject's left, +y up, +z anterior)\n"]
+    v = mesh.vertices
+    if len(v):
+        out.append(("v %.9g %.9g %.9g\n" * len(v)) % tuple(v.ravel().tolist()))
+        # one outward vertex normal per vertex, same index as its vertex (viewers shade smoothly)
+        vn = _vertex_normals(v, mesh.faces)
+        out.append(("vn %.9g %.9g %.9g\n" * len(vn)) % tuple(vn.ravel().tolist()))
+    out.append(_obj_faces(mesh))
+    return "".join(out).encode("ascii")
+
+
+#: the OBJ face block depends only on the topology, which is the bundle's for every predicted skull:
+#: formatted once per (faces, part labels, names) -- 20 ms of the 13k-vertex skull's OBJ otherwise
+_OBJ_FACES: Dict[bytes, str] = {}
+
+
+def _obj_faces(mesh: Mesh) -> str:
+    import hashlib
+
+    labels = mesh.face_parts()
+    key = hashlib.blake2b(mesh.faces.tobytes() + labels.tobytes() + "\0".join(mesh.part_names).encode(),
+                          digest_size=16).digest()
+    text = _OBJ_FACES.get(key)
+    if text is None:
+        f1 = mesh.faces.astype(np.int64) + 1
+        blocks = []
+        for name, sel in _groups(mesh):
+            blocks.append(f"o {name}\n")
+            if len(sel):
+                blocks.append(("f %d//%d %d//%d %d//%d\n" * len(sel)) % tuple(np.repeat(f1[sel], 2, axis=1).ravel().tolist()))
+        text = "".join(blocks)
+        if len(_OBJ_FACES) >= 8:  # a few topologies at most (default and mobile bundle, tests)
+            _OBJ_FACES.clear()
+        _OBJ_FACES[key] = text
+    return text
 
 
 def to_ply(mesh: Mesh) -> bytes:
@@ -238,9 +264,11 @@ def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     wound outward, so these point out of the bone. A vertex in no triangle gets +z."""
     tri = v[f.astype(np.int64)].astype(np.float64)
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # area-weighted
-    vn = np.zeros((len(v), 3))
-    for k in range(3):
-        np.add.at(vn, f[:, k].astype(np.int64), fn)
+    # bincount adds in array order, i.e. corner 0 of every face, then corner 1, then corner 2: the same
+    # float64 sums as the np.add.at per corner this replaces (bitwise), 5x faster
+    idx = f.T.astype(np.int64).ravel()
+    w = np.tile(fn, (3, 1))
+    vn = np.stack([np.bincount(idx, weights=w[:, c], minlength=len(v)) for c in range(3)], axis=1)
     ln = np.linalg.norm(vn, axis=1, keepdims=True)
     vn = np.where(ln > 0, vn / np.where(ln > 0, ln, 1), [0.0, 0.0, 1.0])
     return vn.astype(np.float32)
