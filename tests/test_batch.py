@@ -121,6 +121,8 @@ def test_jobs_table_rerun_and_truncated_output(small, tmp_path, capsys):
     with open(mesh, "r+b") as fh:
         fh.truncate(size // 2)
     (out / f"{by_name['camera_01.png']['name']}.json").unlink()
+    with open(out / JOURNAL, "a") as fh:  # a row cut short by a killed driver
+        fh.write('{"path": "' + by_name["grey.png"]["path"] + '", "status": "o')
     before = {r["path"]: r["finished_at"] for r in again}
     assert cli.main(["batch", str(small), "-o", str(out), "--jobs", "1", "-q"]) == cli.EXIT_UNREADABLE
     third = table(out)

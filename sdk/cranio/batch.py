@@ -504,7 +504,17 @@ def run_local(job: Job, tasks: List[Tuple[int, str, str]], jobs: int, on_row: Ca
     def start() -> None:
         a, b = ctx.Pipe()
         p = ctx.Process(target=_process_main, args=(b, job), daemon=True, name="cranio-batch-worker")
-        p.start()
+        # Born ignoring SIGINT (kept across exec), so a Ctrl-C to the terminal's process group reaches
+        # only the driver, even while a worker is still importing.
+        try:
+            old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        except ValueError:  # not the main thread
+            old = None
+        try:
+            p.start()
+        finally:
+            if old is not None:
+                signal.signal(signal.SIGINT, old)
         b.close()
         procs.append(_Proc(p, a))
 
