@@ -3,10 +3,11 @@ largest differences of every output on the same decoded pixels, and the browser'
 times beside Python's, in Debian's headless Chromium (the harness of tests/test_web_runtime.py).
 
     python benchmarks/bench_web.py [--runs 20] [--out benchmarks/results/web_runtime.md] [--pictures docs/renders]
+                                   [--pictures-only]
 
 --pictures writes, for the first fixture photo, the demo's overlay and 3D view (web_overlay.png,
 web_viewer.png) for the README; the CLIs' overlay and standard views come from
-benchmarks/readme_pictures.py.
+benchmarks/readme_pictures.py. --pictures-only: the demo on that photo and the pictures, nothing measured.
 
 Needs what the test needs: /usr/bin/chromium and sdk/web/node_modules (scripts/install_web_deps.sh).
 """
@@ -40,7 +41,10 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=20, help="predictions per photo for the timings (after the first)")
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "web_runtime.md"))
     ap.add_argument("--pictures", help="folder for the demo's overlay and 3D-view screenshots of the first photo")
+    ap.add_argument("--pictures-only", action="store_true", help="only the pictures (needs --pictures)")
     args = ap.parse_args()
+    if args.pictures_only and not args.pictures:
+        ap.error("--pictures-only needs --pictures DIR")
     why = web_support.missing()
     if why:
         sys.exit(f"bench_web: {why}")
@@ -52,6 +56,14 @@ def main() -> None:
     keep = tempfile.TemporaryDirectory()  # the rotated copies are read again below, after the browser run
     tmp = keep.name
     with web_support.serve() as url:
+        if args.pictures_only:
+            import shutil
+            res = web_support.run_demo(url, fixtures[:1], Path(tmp), offline=False, timeout=600)
+            Path(args.pictures).mkdir(parents=True, exist_ok=True)
+            for key, name in (("overlay_png", "web_overlay.png"), ("viewer_png", "web_viewer.png")):
+                shutil.copyfile(res["runs"][0][key], Path(args.pictures) / name)
+            print(f"bench_web: {fixtures[0].name}: web_overlay.png, web_viewer.png in {args.pictures}")
+            return
         # plus rotated copies, whose detector crops are off, so that landmarkers with the re-crop outputs re-crop
         photos = list(fixtures)
         for src, ang in (("astronaut", 135), ("camera", 105)):
