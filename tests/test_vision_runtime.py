@@ -128,6 +128,24 @@ def test_fallback_does_not_duplicate_a_face_found_by_short_range(bundle):
     assert full[0].detector == "detector_full"
 
 
+def test_fallback_session_opens_on_first_use_once_across_threads(bundle):
+    """The full-range session is not opened by from_bundle (cold start) but by the first photo that
+    needs it, once even when several threads need it together; the faces are those of above."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    p = cranio.Predictor.from_bundle(bundle, max_faces=None)
+    assert "detector_full" not in p.load_timings and p._fallback is None
+    assert len(p.predict_rgb(_astronaut())) == 1 and p._fallback is not None  # short range found 1 of "all"
+    q = cranio.Predictor.from_bundle(bundle, max_faces=None)
+    opened = []
+    real = q._timed
+    q._timed = lambda make, key: opened.append(key) or real(make, key)
+    with ThreadPoolExecutor(4) as ex:
+        results = list(ex.map(lambda _: q.predict_rgb(_tiled()), range(4)))
+    assert opened == ["detector_full"] and all(len(r) == 4 for r in results)
+    assert "detector_full" in q.load_timings
+
+
 def test_mobile_bundle_has_no_fallback():
     p = cranio.Predictor.from_bundle(MOBILE, max_faces=None)
     assert p.fallback_detector is None

@@ -1,11 +1,13 @@
 """Predictor: photo -> faces -> skull meshes, on one model bundle.
 
-Thread safety: a Predictor holds one ONNX Runtime session per model and no other mutable state;
-ORT sessions are safe to ``run()`` from several threads, so one Predictor can be shared.
+Thread safety: a Predictor holds one ONNX Runtime session per model and no other mutable state
+(the fallback detector's session is opened once, under a lock, on first use); ORT sessions are safe
+to ``run()`` from several threads, so one Predictor can be shared.
 """
 from __future__ import annotations
 
 import os
+import threading
 import time
 from typing import Any, Dict, List, NamedTuple, Optional, Union
 
@@ -55,10 +57,13 @@ class Predictor:
             return stage
 
         self.detector = timed(lambda: Detector(bundle, n, key=det_key), det_key)
-        # the fallback detector: full range behind short range, when the bundle has it (the mobile one does not)
-        self.fallback_detector = None
-        if not o.full_range and o.fallback and "detector_full" in bundle.models:
-            self.fallback_detector = timed(lambda: Detector(bundle, n, key="detector_full"), "detector_full")
+        # The fallback detector (full range behind short range, when the bundle has it; the mobile one
+        # does not) opens on its first use: a photo whose faces short range finds never needs it, and
+        # its session is 15 % of the cold start (issue #13). Its bytes were verified with the bundle.
+        self._timed = timed
+        self._fallback = None
+        self._fallback_wanted = not o.full_range and o.fallback and "detector_full" in bundle.models
+        self._fallback_lock = threading.Lock()
         self.landmarker = timed(lambda: Landmarker(bundle, n), "landmarker")
         self.face_fit = timed(lambda: FaceFit(bundle, n), "face_fit")
         self.skull_regressor = timed(lambda: SkullRegressor(bundle, n), "skull_regressor")
@@ -146,12 +151,22 @@ class Predictor:
             ))
         return faces
 
+    @property
+    def fallback_detector(self) -> Optional[Detector]:
+        """The full-range fallback detector (opened on first access), or None when not configured."""
+        if self._fallback is None and self._fallback_wanted:
+            with self._fallback_lock:  # one session even when several threads need it at once
+                if self._fallback is None:
+                    self._fallback = self._timed(lambda: Detector(self.bundle, self.options.num_threads,
+                                                                  key="detector_full"), "detector_full")
+        return self._fallback
+
     def detect(self, graph_image: np.ndarray) -> Detections:
         """Detections on the (prepared) graph image, best first, at most ``max_faces``: the configured
         detector, then the full-range fallback when it found fewer faces than asked (options.fallback)."""
         mf = self.options.max_faces
         det = self.detector.run(graph_image, self.score_threshold)
-        if self.fallback_detector is not None and (mf is None or len(det) < mf):
+        if self._fallback_wanted and (mf is None or len(det) < mf):
             det = merge_detections(det, self.fallback_detector.run(graph_image, self.score_threshold))
         return det.first(mf) if mf is not None else det
 
