@@ -235,3 +235,10 @@ def test_predict_and_import_do_not_load_the_extras(tmp_path):
             "assert rc == 0 and not bad, (rc, bad)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+    # --jobs works where ray cannot be imported at all
+    code = ("import sys; sys.modules['ray'] = None; from cranio.cli import main; "
+            f"rc = main(['batch', {str(PHOTOS[1])!r}, '-o', {str(tmp_path / 'b')!r}, '--jobs', '1', '-q']); "
+            "assert rc == 0, rc")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "b" / "camera.skull.obj").is_file() and (tmp_path / "b" / TABLE_PARQUET).is_file()

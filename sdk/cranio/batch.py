@@ -703,7 +703,9 @@ def run_batch(args: argparse.Namespace) -> int:
                 r["status"], r["message"] = "unreadable", f"{name}: {why}"
                 bad_rows.append(r)
 
-        job = Job(out=str(out.path), bundle=args.bundle, options=opts,
+        # absolute paths: Ray workers do not share the driver's working directory
+        bundle_arg = str(Path(args.bundle).resolve()) if args.bundle and os.path.exists(args.bundle) else args.bundle
+        job = Job(out=str(out.path.resolve()), bundle=bundle_arg, options=opts,
                   outputs={"format": args.format, "parts": args.parts, "overlay": args.overlay,
                            "overlay_mode": args.overlay_mode, "render": args.render},
                   units=units, protected=protected, fingerprint=fingerprint)
