@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 import onnx
+import onnxruntime as ort
 import pytest
 import torch
 
@@ -90,7 +91,9 @@ def test_contract_inputs_outputs_and_metadata(onnx_dir):
         assert meta["name"] == fname[:-5]
         assert "mediapipe" in json.loads(meta["model_cards"])["detector"]
         ops = {n.op_type for n in m.graph.node}
-        assert "GridSample" in ops
+        # crops sampled inside the graph from the uint8 image by roi.sample_crops (Gather of the taps;
+        # no GridSample, no whole-image Cast), PRelu written as Relu/Min/Mul/Add (issue #13)
+        assert "Gather" in ops and not {"GridSample", "PRelu"} & ops
         if fname.startswith("detector"):
             assert "NonMaxSuppression" in ops
 
@@ -262,3 +265,46 @@ def test_landmarker_batch_equals_single_calls(pipes, astronaut):
         one, p1 = pipes[False].landmarks(astronaut, rois[i:i + 1])
         np.testing.assert_allclose(lm[i], one[0], atol=1e-4)
         np.testing.assert_allclose(pres[i], p1[0], atol=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["border", "zeros"])
+def test_sample_crops_match_grid_sample(astronaut, mode):
+    """roi.sample_crops (the graphs' crop: gathers of the 4 taps, no whole-image cast) gives
+    warp_crops' GridSample crops up to float rounding, for rotated and scaled ROIs partly outside
+    the image (border replicate / zeros outside) and crops reaching past every edge."""
+    from cranio_export.nets import roi
+
+    t = torch.from_numpy(np.ascontiguousarray(astronaut))
+    h, w = roi.image_hw(t)
+    a = torch.tensor([[[0.9, 0.3, -150], [-0.3, 0.9, -40]], [[0.2, 0, 10], [0, 0.2, 5]],
+                      [[1.2, 0.1, 80], [-0.1, 1.2, 90]], [[0.37, -0.05, 0], [0.05, 0.37, 0]]], dtype=torch.float32)
+    ref = roi.warp_crops(roi.to_nchw_float(t), roi.invert_affine(a), 192, h, w, mode)
+    got = roi.sample_crops(t, roi.invert_affine(a), 192, mode)
+    assert got.shape == ref.shape == (4, 3, 192, 192)
+    assert (got - ref).abs().max().item() < 0.01  # of 0..255
+    if mode == "zeros":
+        assert (got[1] == 0).float().mean() > 0.5  # most of that crop lies outside the image
+
+
+def test_prelu_rewrite_is_bitwise_prelu():
+    """export_vision.prelu_as_relu_min: the same float32 values as ONNX Runtime's PRelu, for slopes
+    below 0, in [0, 1] and above 1 (the landmarker has all three) and inputs of both signs and zero."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    from cranio_export.nets.export_vision import prelu_as_relu_min
+
+    slope = np.array([-1.6, -0.25, 0.0, 0.3, 1.0, 1.37], np.float32).reshape(6, 1, 1)
+    g = helper.make_graph([helper.make_node("PRelu", ["x", "s"], ["y"])], "p",
+                          [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 6, 7, 9])],
+                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 6, 7, 9])],
+                          [numpy_helper.from_array(slope, "s")])
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    x = (np.random.default_rng(0).normal(size=(1, 6, 7, 9)) * 100).astype(np.float32)
+    x[0, :, 0, :3] = 0.0
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    ref = ort.InferenceSession(m.SerializeToString(), opts, providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
+    m2 = prelu_as_relu_min(m)
+    assert "PRelu" not in {n.op_type for n in m2.graph.node}
+    got = ort.InferenceSession(m2.SerializeToString(), opts, providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
+    assert np.array_equal(got, ref)

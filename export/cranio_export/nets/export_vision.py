@@ -115,7 +115,33 @@ def _export(module: torch.nn.Module, args: tuple, input_names, output_names, dyn
         torch.onnx.export(module, args, buf, dynamo=False, opset_version=OPSET,
                           input_names=input_names, output_names=output_names,
                           dynamic_axes=dynamic_axes, do_constant_folding=True)
-    return onnx.load_from_string(buf.getvalue())
+    return prelu_as_relu_min(onnx.load_from_string(buf.getvalue()))
+
+
+def prelu_as_relu_min(model: onnx.ModelProto) -> onnx.ModelProto:
+    """Every PRelu(x, slope) as Relu(x) + slope * Min(x, 0), bit for bit the same values (x < 0:
+    0 + slope*x; x >= 0: x + slope*0 = x, exactly), in ONNX Runtime 1.6 ms less of the landmarker's
+    8.2 (its PRelu kernel broadcasts the per-channel slope element by element; issue #13). The
+    landmarker's slopes are not all in [0, 1] (-1.6 .. 1.4), so the shorter Max(x, slope*x) does not apply."""
+    g = model.graph
+    if not any(n.op_type == "PRelu" for n in g.node):
+        return model
+    zero = "prelu_zero"
+    g.initializer.append(onnx.numpy_helper.from_array(np.zeros((), np.float32), zero))
+    nodes = []
+    for k, n in enumerate(g.node):
+        if n.op_type != "PRelu":
+            nodes.append(n)
+            continue
+        x, slope = n.input
+        p = f"{n.name or 'PRelu'}_{k}/"
+        nodes += [onnx.helper.make_node("Relu", [x], [p + "pos"], name=p + "Relu"),
+                  onnx.helper.make_node("Min", [x, zero], [p + "neg"], name=p + "Min"),
+                  onnx.helper.make_node("Mul", [p + "neg", slope], [p + "scaled"], name=p + "Mul"),
+                  onnx.helper.make_node("Add", [p + "pos", p + "scaled"], list(n.output), name=p + "Add")]
+    del g.node[:]
+    g.node.extend(nodes)
+    return model
 
 
 def export_detector(cfg, path: Path) -> Path:

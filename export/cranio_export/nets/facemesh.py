@@ -96,9 +96,8 @@ class FaceLandmarker(nn.Module):
 
     def crops(self, image: torch.Tensor, rois: torch.Tensor) -> torch.Tensor:
         """Network input [N, 192, 192, 3] in [0, 1]."""
-        h, w = roi.image_hw(image)
-        c = roi.warp_crops(roi.to_nchw_float(image), roi.invert_affine(rois), INPUT_SIZE, h, w, "border")
-        return (c / 255.0).permute(0, 2, 3, 1)
+        # NCHW -> NHWC here and back to NCHW at the network's input: ONNX Runtime cancels the pair
+        return (roi.sample_crops(image, roi.invert_affine(rois), INPUT_SIZE, "border") / 255.0).permute(0, 2, 3, 1)
 
     def forward(self, image: torch.Tensor, rois: torch.Tensor):
         lm, logit = self.facemesh(self.crops(image, rois))

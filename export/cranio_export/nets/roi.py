@@ -79,6 +79,51 @@ def warp_crops(img: torch.Tensor, inv_affine: torch.Tensor, size: int, h: torch.
     return out.reshape(3, n, size, size).permute(1, 0, 2, 3)
 
 
+def sample_crops(image: torch.Tensor, inv_affine: torch.Tensor, size: int, padding_mode: str) -> torch.Tensor:
+    """Bilinear crops [N, 3, size, size] float32 (0..255) of the uint8 image [H, W, 3]; inv_affine maps crop px -> image px. The same sampling as :func:`warp_crops`
+    (crop pixel index (u, v) reads image pixel index A^-1(u, v); "border" clamps to the edge pixels,
+    "zeros" reads 0 outside), but only the crop's 4 x size^2 taps are read and cast: no transpose or
+    cast of the whole image, and no GridSample (ONNX Runtime's runs at ~20 ns per sample). Cost is
+    independent of the image size (issue #13). The coordinates skip GridSample's normalise /
+    unnormalise round trip, so the crops differ from warp_crops' by float rounding only."""
+    n = inv_affine.shape[0]
+    shp = torch._shape_as_tensor(image)
+    hi, wi = shp[0], shp[1]  # int64
+    hf, wf = hi.to(torch.float32), wi.to(torch.float32)
+    c = torch.arange(size, dtype=torch.float32)
+    xs, ys = c.reshape(1, 1, size), c.reshape(1, size, 1)
+    a = inv_affine.unsqueeze(-1).unsqueeze(-1)  # [N, 2, 3, 1, 1]
+    x = a[:, 0, 0] * xs + a[:, 0, 1] * ys + a[:, 0, 2]  # [N, size, size] image pixel index
+    y = a[:, 1, 0] * xs + a[:, 1, 1] * ys + a[:, 1, 2]
+    if padding_mode == "border":
+        x = torch.minimum(torch.clamp(x, min=0.0), wf - 1.0)
+        y = torch.minimum(torch.clamp(y, min=0.0), hf - 1.0)
+    elif padding_mode != "zeros":
+        raise ValueError(f"padding_mode {padding_mode!r}")
+    x0, y0 = torch.floor(x), torch.floor(y)
+    fx, fy = x - x0, y - y0
+    flat = image.reshape(-1, 3)
+    rows, weights = [], []
+    for dy, wy in ((0.0, 1.0 - fy), (1.0, fy)):
+        for dx, wx in ((0.0, 1.0 - fx), (1.0, fx)):
+            xi, yi = x0 + dx, y0 + dy
+            wgt = wx * wy
+            if padding_mode == "zeros":  # taps outside the image read 0
+                inside = (xi >= 0) & (xi <= wf - 1.0) & (yi >= 0) & (yi <= hf - 1.0)
+                wgt = wgt * inside.to(torch.float32)
+            xi = torch.minimum(torch.clamp(xi, min=0.0), wf - 1.0).to(torch.int64)
+            yi = torch.minimum(torch.clamp(yi, min=0.0), hf - 1.0).to(torch.int64)
+            rows.append(yi * wi + xi)
+            weights.append(wgt.unsqueeze(1))  # [N, 1, size, size]
+    # One gather of the 4 taps' 3-byte rows, channels to the front while still uint8 (one small
+    # transpose); the weights then broadcast over the channel axis (ONNX Runtime's broadcasting is
+    # slow when the broadcast axis is the innermost one) and the taps are summed by Adds (a
+    # ReduceSum over the leading axis is slower).
+    t = flat[torch.stack(rows)].permute(0, 1, 4, 2, 3).to(torch.float32)  # [4, N, 3, size, size]
+    t0, t1, t2, t3 = t.unbind(0)
+    return t0 * weights[0] + t1 * weights[1] + t2 * weights[2] + t3 * weights[3]  # [N, 3, size, size]
+
+
 def letterbox_affine(h: torch.Tensor, w: torch.Tensor, size: int) -> torch.Tensor:
     """[1, 2, 3] affine image px -> size x size detector input: the image centred in a square of
     side max(H, W) (zero padding), scaled to `size` (MediaPipe keep_aspect_ratio letterbox)."""
