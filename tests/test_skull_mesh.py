@@ -6,10 +6,8 @@ GLB, ``--parts`` meshes each closed on its own).
 Reads only committed files (the default and mobile bundles, a sample photo); the expected Euler
 characteristics and self-intersection counts are those of the template that
 cranio_export.anatomy.template builds (docs/anatomy.md). The writer tests also run on a small
-labelled mesh of closed shells, so they hold whatever bundle is committed. A bundle whose
-``skull_faces`` belong to the previous template (other vertex counts per part) was built before the
-clean template (issue #19): its tests are reported as xfail with that reason until the bundle is
-rebuilt, then they are enforced.
+labelled mesh of closed shells, so they hold whatever bundle is committed. Both bundles are built on
+the clean template (issue #19); one with other vertex counts per part fails at once, naming the rebuild.
 """
 from __future__ import annotations
 
@@ -45,7 +43,7 @@ EXPECTED = {"cranium": {"euler": -154, "components": 1}, "mandible": {"euler": 2
 SELF_INTERSECTIONS = {"cranium": 142, "mandible": 0, "upper_teeth": 25, "lower_teeth": 28}
 SELF_INTERSECTION_MARGIN = 40
 # Vertices per part (cranium, mandible, upper teeth, lower teeth) of the clean template: a bundle with
-# other counts was built on the previous template, whose topology these checks do not describe.
+# other counts was built on another template, whose topology these checks do not describe.
 TEMPLATE_VERTICES = [9438, 1618, 1098, 904]
 
 
@@ -55,10 +53,10 @@ def _bundle(name):
         pytest.skip(f"{path}: bundle not committed in this checkout")
     b = cranio.Bundle.load(path)
     counts = np.bincount(b.arrays["skull_parts"], minlength=len(EXPECTED)).tolist()
-    if counts != TEMPLATE_VERTICES:
-        pytest.xfail(f"{path}: built on the previous template (part vertex counts {counts}, the clean "
-                     f"template has {TEMPLATE_VERTICES}); rebuild with python -m cranio_export.build_bundle "
-                     "--out sdk/cranio/models/default --mobile sdk/cranio/models/mobile")
+    assert counts == TEMPLATE_VERTICES, (
+        f"{path}: built on another template (part vertex counts {counts}, the clean template has "
+        f"{TEMPLATE_VERTICES}); rebuild with python -m cranio_export.build_bundle --out sdk/cranio/models/default "
+        "--mobile sdk/cranio/models/mobile")
     return b
 
 
