@@ -242,3 +242,12 @@ def test_predict_and_import_do_not_load_the_extras(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "b" / "camera.skull.obj").is_file() and (tmp_path / "b" / TABLE_PARQUET).is_file()
+
+
+def test_ray_address_that_does_not_answer(small, tmp_path, capsys):
+    pytest.importorskip("ray", reason="the Ray tests need ray: pip install 'cranio[ray]'")
+    t = time.monotonic()
+    assert cli.main(["batch", str(small / "grey.png"), "-o", str(tmp_path), "--ray", "127.0.0.1:1"]) == cli.EXIT_USAGE
+    assert "--ray 127.0.0.1:1: cannot connect" in capsys.readouterr().err
+    assert time.monotonic() - t < 30  # ray.init alone retries for minutes
+    assert not (tmp_path / JOURNAL).exists()

@@ -709,6 +709,9 @@ def run_batch(args: argparse.Namespace) -> int:
                   outputs={"format": args.format, "parts": args.parts, "overlay": args.overlay,
                            "overlay_mode": args.overlay_mode, "render": args.render},
                   units=units, protected=protected, fingerprint=fingerprint)
+        if todo and args.ray is not None:
+            from .batch_ray import connect
+            connect(args.ray)  # a cluster that cannot be reached fails here, before the bar and the journal
         journal = Journal(out)
         progress = Progress(len(files) + len(bad_rows), n_skipped, args.quiet)
         for r in bad_rows:

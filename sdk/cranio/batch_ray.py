@@ -17,11 +17,14 @@ import json
 import logging
 import math
 import os
+import re
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
 from .batch import BatchUsage, Job, Worker, cores
 from .errors import CranioError
 
+#: how long a cluster address may take to accept a connection
+CONNECT_TIMEOUT_S = 10.0
 #: inputs per map_batches call: small, so a retried batch redoes little and progress moves smoothly
 BATCH_SIZE = 2
 
@@ -39,11 +42,27 @@ class PredictorActor:
         return {"row": np.array(rows, dtype=object)}
 
 
-def _init(address: str) -> bool:
-    """Connects (or starts a local Ray); True when this call started it (and so shuts it down)."""
+def _reachable(address: str) -> None:
+    """ray.init retries an address that does not answer for minutes: say so in seconds instead."""
+    import socket
+    m = re.fullmatch(r"(?:ray://)?\[?([^\]/]+?)\]?:(\d+)", address)
+    if m is None:  # "auto" and other forms: ray.init itself fails fast
+        return
+    try:
+        socket.create_connection((m.group(1), int(m.group(2))), timeout=CONNECT_TIMEOUT_S).close()
+    except OSError as e:
+        raise BatchUsage(f"--ray {address}: cannot connect ({e.strerror or e})") from None
+
+
+_started = False  # this module called ray.init (and so shuts Ray down after the run)
+
+
+def connect(address: str) -> None:
+    """Connects to the cluster at ``address`` (or starts a local Ray), before the progress bar shows."""
+    global _started
     import ray
     if ray.is_initialized():  # a caller's own ray.init (the API, a notebook): use it as it is
-        return False
+        return
     kwargs: Dict[str, Any] = {"logging_level": logging.WARNING, "log_to_driver": False, "include_dashboard": False}
     try:
         if address == "local":
@@ -51,10 +70,11 @@ def _init(address: str) -> bool:
         else:
             # a cluster: the workers need cranio installed (pip install "cranio[ray]" on every node)
             kwargs.pop("include_dashboard")
+            _reachable(address)
             ray.init(address=address, **kwargs)
     except (ConnectionError, RuntimeError, ValueError) as e:
         raise BatchUsage(f"--ray {address}: cannot start or reach Ray ({str(e).splitlines()[0] if str(e) else e})") from None
-    return True
+    _started = True
 
 
 def run_ray(address: str, job: Job, tasks: List[Tuple[int, str, str]], workers: Optional[int], threads: int,
@@ -63,7 +83,8 @@ def run_ray(address: str, job: Job, tasks: List[Tuple[int, str, str]], workers: 
     import ray
     import ray.data
 
-    started = _init(address)
+    global _started
+    connect(address)
     try:
         for name in ("ray", "ray.data", "ray.data._internal.progress"):  # its notices would break our bar
             logging.getLogger(name).setLevel(logging.ERROR)
@@ -94,5 +115,6 @@ def run_ray(address: str, job: Job, tasks: List[Tuple[int, str, str]], workers: 
             raise CranioError(f"the Ray run failed ({type(e).__name__}: {msg[-1] if msg else ''}); "
                               f"a rerun resumes where it stopped") from None
     finally:
-        if started:
+        if _started:
             ray.shutdown()
+            _started = False
