@@ -94,6 +94,12 @@ def test_contract_inputs_outputs_and_metadata(onnx_dir):
         # crops sampled inside the graph from the uint8 image by roi.sample_crops (Gather of the taps;
         # no GridSample, no whole-image Cast), PRelu written as Relu/Min/Mul/Add (issue #13)
         assert "Gather" in ops and not {"GridSample", "PRelu"} & ops
+        # SAME padding lives in the Convs (export_vision.fold_pads_into_convs): no Pad feeds only a Conv
+        readers = {}
+        for n in m.graph.node:
+            for i in n.input:
+                readers.setdefault(i, []).append(n.op_type)
+        assert not any(n.op_type == "Pad" and readers[n.output[0]] == ["Conv"] for n in m.graph.node)
         if fname.startswith("detector"):
             assert "NonMaxSuppression" in ops
 
@@ -308,3 +314,36 @@ def test_prelu_rewrite_is_bitwise_prelu():
     assert "PRelu" not in {n.op_type for n in m2.graph.node}
     got = ort.InferenceSession(m2.SerializeToString(), opts, providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
     assert np.array_equal(got, ref)
+
+
+def test_pad_folding_is_bitwise_the_padded_conv():
+    """export_vision.fold_pads_into_convs: an asymmetric zero Pad (TFLite SAME, stride 2) with a
+    computed pads tensor folded into the Conv gives ONNX Runtime's outputs bit for bit; a Pad with a
+    second consumer stays."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    from cranio_export.nets.export_vision import fold_pads_into_convs
+
+    rng = np.random.default_rng(1)
+    w = numpy_helper.from_array(rng.normal(size=(8, 3, 3, 3)).astype(np.float32), "w")
+    nodes = [helper.make_node("Constant", [], ["p0"], value=numpy_helper.from_array(np.array([0, 0, 0, 0, 0, 0, 1, 1], np.int64))),
+             helper.make_node("Identity", ["p0"], ["pads"]),  # computed, as the torch export's Slice/Concat chain
+             helper.make_node("Pad", ["x", "pads"], ["xp"], name="pad", mode="constant"),
+             helper.make_node("Conv", ["xp", "w"], ["y"], name="conv", strides=[2, 2]),
+             helper.make_node("Pad", ["x", "pads"], ["xq"], name="pad2", mode="constant"),
+             helper.make_node("Conv", ["xq", "w"], ["z"], name="conv2", strides=[2, 2]),
+             helper.make_node("Relu", ["xq"], ["r"], name="relu")]
+    g = helper.make_graph(nodes, "p", [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, 9, 11])],
+                          [helper.make_tensor_value_info(o, TensorProto.FLOAT, None) for o in ("y", "z", "r")], [w])
+    g.node[2].input[0] = g.node[4].input[0] = "image"
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    x = rng.normal(size=(1, 3, 9, 11)).astype(np.float32)
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    run = lambda mm: ort.InferenceSession(mm.SerializeToString(), opts, providers=["CPUExecutionProvider"]).run(None, {"image": x})  # noqa: E731
+    ref = run(m)
+    m2 = fold_pads_into_convs(m)
+    assert [n.name for n in m2.graph.node if n.op_type == "Pad"] == ["pad2"]
+    conv = next(n for n in m2.graph.node if n.name == "conv")
+    assert conv.input[0] == "image" and list(next(a for a in conv.attribute if a.name == "pads").ints) == [0, 0, 1, 1]
+    assert all(np.array_equal(a, b) for a, b in zip(run(m2), ref))

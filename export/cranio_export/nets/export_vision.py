@@ -115,7 +115,74 @@ def _export(module: torch.nn.Module, args: tuple, input_names, output_names, dyn
         torch.onnx.export(module, args, buf, dynamo=False, opset_version=OPSET,
                           input_names=input_names, output_names=output_names,
                           dynamic_axes=dynamic_axes, do_constant_folding=True)
-    return prelu_as_relu_min(onnx.load_from_string(buf.getvalue()))
+    return fold_pads_into_convs(prelu_as_relu_min(onnx.load_from_string(buf.getvalue())))
+
+
+def fold_pads_into_convs(model: onnx.ModelProto) -> onnx.ModelProto:
+    """Each zero Pad (spatial axes only) whose one consumer is a Conv becomes that Conv's own ``pads``
+    (TFLite's SAME padding arrives as an explicit Pad; the padded values are zeros either way, and
+    ONNX Runtime's outputs stay bitwise the same, tests/test_vision_onnx.py): 17-43 Pad nodes and their
+    constant pads subgraphs less per graph, ~10 % of the landmarker and detectors' time (issue #13).
+    The pads are computed by constant subgraphs in the torch export; they are evaluated once here."""
+    import collections
+
+    import onnxruntime as ort
+
+    g = model.graph
+    readers = collections.defaultdict(list)
+    for n in g.node:
+        for i in n.input:
+            readers[i].append(n)
+
+    def zero_constant_pad(n) -> bool:
+        mode = next((a.s for a in n.attribute if a.name == "mode"), b"constant")
+        return mode == b"constant" and (len(n.input) < 3 or not n.input[2])
+
+    cands = [n for n in g.node if n.op_type == "Pad" and zero_constant_pad(n) and len(readers[n.output[0]]) == 1
+             and readers[n.output[0]][0].op_type == "Conv"]
+    if not cands:
+        return model
+    probe = onnx.ModelProto()
+    probe.CopyFrom(model)
+    names = sorted({n.input[1] for n in cands})
+    for name in names:
+        probe.graph.output.append(onnx.helper.make_tensor_value_info(name, onnx.TensorProto.INT64, None))
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    sess = ort.InferenceSession(probe.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    feeds = {"image": _sample_image(100, 130).numpy(), "rois": np.array([[[1.0, 0, 0], [0, 1.0, 0]]], np.float32),
+             "score_threshold": np.array([0.5], np.float32)}
+    for i in g.input:  # other inputs (tests): zeros of the static shape
+        if i.name not in feeds or feeds[i.name].dtype != onnx.helper.tensor_dtype_to_np_dtype(i.type.tensor_type.elem_type):
+            dims = [d.dim_value or 1 for d in i.type.tensor_type.shape.dim]
+            feeds[i.name] = np.zeros(dims, onnx.helper.tensor_dtype_to_np_dtype(i.type.tensor_type.elem_type))
+    pads = dict(zip(names, sess.run(names, {i.name: feeds[i.name] for i in sess.get_inputs()})))
+    dropped = set()
+    for n in cands:
+        p = [int(v) for v in pads[n.input[1]].reshape(-1)]
+        conv = readers[n.output[0]][0]
+        attrs = {a.name: a for a in conv.attribute}
+        if len(p) != 8 or any(p[i] for i in (0, 1, 4, 5)) or min(p) < 0 or \
+                attrs.get("auto_pad") is not None and attrs["auto_pad"].s not in (b"", b"NOTSET"):
+            continue
+        old = list(attrs["pads"].ints) if "pads" in attrs else [0, 0, 0, 0]
+        if "pads" in attrs:
+            conv.attribute.remove(attrs["pads"])
+        conv.attribute.append(onnx.helper.make_attribute("pads", [old[0] + p[2], old[1] + p[3], old[2] + p[6],
+                                                                  old[3] + p[7]]))
+        conv.input[0] = n.input[0]
+        dropped.add(n.name)
+    keep = [n for n in g.node if n.name not in dropped]
+    outputs = {o.name for o in g.output}
+    while True:  # drop what only fed the folded Pads (their constant pads subgraphs)
+        used = {i for n in keep for i in n.input} | outputs
+        live = [n for n in keep if any(o in used for o in n.output)]
+        if len(live) == len(keep):
+            break
+        keep = live
+    del g.node[:]
+    g.node.extend(keep)
+    return model
 
 
 def prelu_as_relu_min(model: onnx.ModelProto) -> onnx.ModelProto:
