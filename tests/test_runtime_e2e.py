@@ -169,7 +169,7 @@ def test_scan_to_skull_on_real_face_model(predictor, tmp_path):
                                        shape[None].astype(np.float32))[0].astype(np.float64)
     truth = head @ rot.T + t
     err = np.linalg.norm(f.skull.vertices - truth, axis=1)
-    # measured 1.02 mm on the clean-template bundle (0.12 mm before the MAP fit): the surface fits to
+    # measured 1.02 mm on the clean-template bundle (0.12 mm on the first real bundle): the surface fits to
     # 0.1 mm, but the prior (noise_mm=1) shrinks face components the surface barely observes (shape RMS
     # error 0.41-0.54 SD on seeds 3-5), and the regressor carries that into the skull
     assert err.mean() < 1.5, err.mean()
