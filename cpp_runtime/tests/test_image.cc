@@ -80,6 +80,31 @@ TEST(Image, HugeImagesAreBlockDownscaledWithRounding) {
   EXPECT_EQ(PrepareImage(ImageView::RGB(row.data(), 2049, 2)).k, 2);
 }
 
+TEST(Image, Rgb8DownscaleFastPathMatchesTheBlockRule) {
+  // The RGB8 path (32-bit sums, k = 2 by shift) for k = 2..5 and 8, with a row stride and remainders,
+  // on noise and on blocks whose mean ends in exactly .5 (round half up).
+  for (int k : {2, 3, 4, 5, 8}) {
+    const int W = 2048 * (k - 1) + 2 * k + 1, H = 2 * k + 1;
+    const std::size_t stride = std::size_t(W) * 3 + 5;
+    for (int tie = 0; tie < 2; ++tie) {
+      auto buf = Random(stride * H, 10 + k);
+      if (tie)
+        for (std::size_t i = 0; i < buf.size(); ++i) buf[i] = (i / 3) % (std::size_t(k) * k) == 0 ? uint8_t(k * k / 2 % 256) : 0;
+      auto p = PrepareImage(ImageView::RGB(buf.data(), W, H, stride));
+      ASSERT_EQ(p.k, k);
+      for (int oy = 0; oy < p.height; ++oy)
+        for (int ox = 0; ox < p.width; ++ox)
+          for (int c = 0; c < 3; ++c) {
+            unsigned sum = 0;
+            for (int dy = 0; dy < k; ++dy)
+              for (int dx = 0; dx < k; ++dx) sum += buf[std::size_t(oy * k + dy) * stride + (ox * k + dx) * 3 + c];
+            ASSERT_EQ(p.data[(std::size_t(oy) * p.width + ox) * 3 + c], uint8_t((sum + k * k / 2) / (k * k)))
+                << "k=" << k << " " << ox << "," << oy << "," << c;
+          }
+    }
+  }
+}
+
 TEST(Image, BadViewsAreRefusedWithReasons) {
   uint8_t px[16] = {};
   auto msg = [](const ImageView& v) {
