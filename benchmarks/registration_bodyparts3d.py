@@ -136,9 +136,8 @@ def main(argv=None) -> int:
              "Correspondence: distance of each registered template vertex to its own position in the bones' frame "
              "(the template was built from these bones, so any motion away from it is error). Warped rows: the same "
              "smooth 3 mm Gaussian-bump warp applied to bones and truth. The table above this section comes from "
-             "`cranio_export.registration.benchmark` on the previous template and NICP (COLAMD ordering, "
-             "coefficient-change stop, rigid error-plateau stop); its population cases need "
-             "build/anatomy/population.npz, which has not been rebuilt on the new template yet.", "",
+             "`cranio_export.registration.benchmark` on the clean template and its rebuilt population, "
+             "with the same NICP as here.", "",
              "| part | template V | target V / F | rigid iterations | rigid RMS (mm) | rigid corr. mean | NICP corr. mean | "
              "NICP corr. p95 | surface mean | surface p95 | time (s) |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
