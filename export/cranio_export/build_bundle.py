@@ -126,10 +126,19 @@ def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, m
         models["face_fit"] = ff
     models = {k: models[k] for k in CONTRACT_MODELS if k in models}
     arrays, nums = bundle_arrays(anatomy, fm_npz, skull)
+    extra = {}
+    if "face_fit" in models:  # per-vertex skull SD (skull/uncertainty.py), fitted on the validation split
+        from .skull.uncertainty import Chain
+        from .skull.uncertainty import build as build_uncertainty
+
+        unc = build_uncertainty(Chain(anatomy, fm_npz, models["skull_regressor"], models["skull_decoder"],
+                                      models["face_fit"]), log=log)
+        arrays.update(unc.arrays())
+        extra["skull_uncertainty"] = unc.manifest()
     complete = all(k in models for k in CONTRACT_MODELS) and all(k in arrays for k in CONTRACT_ARRAYS)
     if not complete and not allow_incomplete:
         raise RuntimeError(f"bundle incomplete: missing {[k for k in CONTRACT_MODELS if k not in models]}")
-    return _write(out, mobile, build_dir, log, models, arrays, nums, complete)
+    return _write(out, mobile, build_dir, log, models, arrays, nums, complete, extra)
 
 
 def _from_base(base: Path, vision: dict, log) -> tuple[dict, dict, dict, bool]:
@@ -153,8 +162,8 @@ def _from_base(base: Path, vision: dict, log) -> tuple[dict, dict, dict, bool]:
 
 
 def _write(out: Path, mobile: Path | None, build_dir: Path, log, models: dict, arrays: dict, nums: dict,
-           complete: bool) -> dict:
-    mpath = write_bundle(out, models=models, arrays=arrays, name="default", version=VERSION,
+           complete: bool, extra: dict | None = None) -> dict:
+    mpath = write_bundle(out, models=models, arrays=arrays, name="default", version=VERSION, extra=extra,
                          description=DESCRIPTION, licenses=licenses_for(models, arrays), complete=complete, **nums)
     shapes = smoke_run(out)
     size = sum(p.stat().st_size for p in out.iterdir())
@@ -203,7 +212,9 @@ def licenses_for(models: dict, arrays: dict) -> list[dict]:
     out = [{"component": "models: " + ", ".join(f.rsplit('.', 1)[0] for f in files), "files": sorted(files),
             "license": lic, "credit": credit, "url": _url(lic)} for (lic, credit), files in by_key.items()]
     skull_files = [f"{k}.{'u32' if k == 'skull_faces' else 'u8'}" for k in ("skull_faces", "skull_parts") if k in arrays]
-    out.append({"component": "skull mesh topology and part labels", "files": skull_files,
+    skull_files += [f"{k}.f32" for k in ("skull_sd_reg_mm", "skull_sd_fit_mm") if k in arrays]
+    out.append({"component": "skull mesh topology and part labels" + (", per-vertex SD" if len(skull_files) > 2 else ""),
+                "files": skull_files,
                 "license": "CC-BY-SA-2.1-JP",
                 "credit": "Derived from BodyParts3D, (c) The Database Center for Life Science, licensed under CC "
                           "Attribution-Share Alike 2.1 Japan.", "url": _url("CC-BY-SA")})

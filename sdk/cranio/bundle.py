@@ -36,6 +36,8 @@ _ORT_TYPES = {"tensor(uint8)": "uint8", "tensor(uint32)": "uint32", "tensor(floa
 #: models and arrays the photo pipeline needs; other keys (detector_full, face_decoder, face arrays) are optional.
 REQUIRED_MODELS = ("detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder")
 REQUIRED_ARRAYS = ("skull_faces", "skull_parts")
+#: optional per-vertex SD of the predicted skull (mm, per axis), both or neither (docs/bundle.md)
+SKULL_SD_ARRAYS = ("skull_sd_reg_mm", "skull_sd_fit_mm")
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 #: no single bundle file may be larger than this (guards zip bombs and runaway manifests).
 MAX_FILE_BYTES = 1 << 30
@@ -386,6 +388,7 @@ class Bundle:
         if missing:
             raise _fail(MANIFEST, f"arrays {missing} are required but missing (has {sorted(arrays)})")
         _check_skull_topology(m, arrays, models)
+        _check_skull_sd(arrays)
         return cls(src.label, m, files, models, arrays, blobs)
 
 
@@ -517,6 +520,33 @@ def _check_skull_topology(m: Dict[str, Any], arrays: Dict[str, np.ndarray], mode
     v = out.get("vertices")
     if v is not None and len(v.shape) == 3 and isinstance(v.shape[1], int) and v.shape[1] != nv:
         raise _fail("skull_decoder", f"declares {v.shape[1]} output vertices but skull_parts has {nv}")
+
+
+def _check_skull_sd(arrays: Dict[str, np.ndarray]) -> None:
+    have = [k for k in SKULL_SD_ARRAYS if k in arrays]
+    if not have:
+        return  # a bundle without uncertainty: faces report none
+    if len(have) != len(SKULL_SD_ARRAYS):
+        missing = [k for k in SKULL_SD_ARRAYS if k not in arrays]
+        raise _fail(MANIFEST, f"arrays {missing} missing: the skull uncertainty needs both {list(SKULL_SD_ARRAYS)}")
+    nv = arrays["skull_parts"].shape[0]
+    for k in SKULL_SD_ARRAYS:
+        a = arrays[k]
+        if a.dtype != np.float32 or a.shape != (nv,):
+            raise _fail(k, f"must be float32 [{nv}] (one SD per skull vertex), got {a.dtype} {list(a.shape)}")
+        if not np.all(np.isfinite(a)) or np.any(a < 0):
+            raise _fail(k, "must hold finite SDs >= 0 (mm)")
+
+
+def skull_sd_photo(arrays: Dict[str, np.ndarray]) -> Optional[np.ndarray]:
+    """Per-vertex SD (mm, per axis) of a skull predicted from a photo: sqrt(reg² + fit²) in float32,
+    element by element (the C++ runtime computes the same bits); None when the bundle has no SD."""
+    if not all(k in arrays for k in SKULL_SD_ARRAYS):
+        return None
+    reg, fit = arrays["skull_sd_reg_mm"], arrays["skull_sd_fit_mm"]
+    out = np.sqrt(reg * reg + fit * fit)
+    out.flags.writeable = False  # shared by every face of every prediction
+    return out
 
 
 def check_session_io(spec: ModelSpec, session: Any) -> None:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Dict, List, Optional
 
 import numpy as np
@@ -90,6 +91,24 @@ class Face:
     in_image: Optional[float] = None
 
     @property
+    def skull_sd(self) -> Optional[np.ndarray]:
+        """float32 [V]: per-vertex SD (mm, per axis) of the predicted skull, or None (bundle without it,
+        scan input). The spread of the model on its synthetic population, not a clinical error bar: a
+        true vertex lies within 2.5003 * sd of the predicted one with 90 % probability (isotropic 3D
+        Gaussian; calibration in benchmarks/results/uncertainty.md)."""
+        return self.skull.sd_mm
+
+    @property
+    def skull_sd_summary(self) -> Optional[float]:
+        """RMS over vertices of :attr:`skull_sd` (mm), or None: JSON ``skull_sd_mm``."""
+        sd = self.skull.sd_mm
+        if sd is None or len(sd) == 0:
+            return None
+        s = sd.astype(np.float64)
+        # a left-to-right float64 sum (cumsum) of exact squares: the C++ runtime gets the same bits
+        return math.sqrt(float(np.cumsum(s * s)[-1]) / len(s))
+
+    @property
     def truncated(self) -> bool:
         """True when some landmarks lie outside the image (the face is cut by the image border)."""
         return self.in_image is not None and self.in_image < 1.0
@@ -117,6 +136,8 @@ class Face:
                 d["truncated"] = self.truncated
         d["face_params"] = {k: _floats(self.face_params[k]) for k in FACE_PARAM_KEYS if k in self.face_params}
         d["skull_coeffs"] = _floats(self.skull_coeffs)
+        if self.skull_sd_summary is not None:
+            d["skull_sd_mm"] = self.skull_sd_summary
         if self.skull_frame != "head":
             d["skull_frame"] = self.skull_frame
         if self.scan_fit is not None:

@@ -28,12 +28,14 @@ PART_COLOURS = {"cranium": (0.91, 0.87, 0.78), "mandible": (0.84, 0.78, 0.66),
 
 @dataclasses.dataclass
 class Mesh:
-    """vertices float32 [V, 3] (mm, head frame unless stated), faces uint32 [F, 3], parts uint8 [V]."""
+    """vertices float32 [V, 3] (mm, head frame unless stated), faces uint32 [F, 3], parts uint8 [V];
+    sd_mm: optional float32 [V] per-vertex SD (mm, per axis) of a predicted skull, written by .ply/.glb."""
 
     vertices: np.ndarray
     faces: np.ndarray
     parts: Optional[np.ndarray] = None
     part_names: Sequence[str] = ()
+    sd_mm: Optional[np.ndarray] = None
 
     def __post_init__(self) -> None:
         self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float32)
@@ -49,6 +51,10 @@ class Mesh:
             if self.parts.shape != (len(self.vertices),):
                 raise ValueError(f"mesh parts must be [V], got {list(self.parts.shape)}")
         self.part_names = tuple(self.part_names)
+        if self.sd_mm is not None:
+            self.sd_mm = np.ascontiguousarray(self.sd_mm, dtype=np.float32)
+            if self.sd_mm.shape != (len(self.vertices),):
+                raise ValueError(f"mesh sd_mm must be [V], got {list(self.sd_mm.shape)}")
 
     def __repr__(self) -> str:
         return f"Mesh({len(self.vertices)} vertices, {len(self.faces)} faces, parts={list(self.part_names)})"
@@ -72,7 +78,8 @@ class Mesh:
         remap = np.full(len(self.vertices), -1, np.int64)
         remap[used] = np.arange(len(used))
         # keep the full part_names so the sub-mesh's labels still mean the same parts
-        return Mesh(self.vertices[used], remap[faces].astype(np.uint32), self.parts[used], self.part_names)
+        return Mesh(self.vertices[used], remap[faces].astype(np.uint32), self.parts[used], self.part_names,
+                    None if self.sd_mm is None else self.sd_mm[used])
 
     def split_parts(self) -> Dict[str, "Mesh"]:
         """{part name: sub-mesh} for every part that has triangles."""
@@ -84,7 +91,7 @@ class Mesh:
         return out
 
     def transformed(self, vertices: np.ndarray) -> "Mesh":
-        return Mesh(vertices, self.faces, self.parts, self.part_names)
+        return Mesh(vertices, self.faces, self.parts, self.part_names, self.sd_mm)
 
     # -- output ----------------------------------------------------------------------------------
     def save(self, path: Union[str, os.PathLike], fmt: Optional[str] = None) -> Path:
@@ -176,13 +183,19 @@ def to_ply(mesh: Mesh) -> bytes:
              "property float nx", "property float ny", "property float nz"]
     if has_parts:
         head.append("property uchar part")
+    has_sd = mesh.sd_mm is not None
+    if has_sd:  # per-vertex SD of the prediction, mm per axis (docs/result_schema.md)
+        head.append("property float sd_mm")
     head += [f"element face {len(mesh.faces)}", "property list uchar uint vertex_indices", "end_header"]
     vdt = [(c, "<f4") for c in ("x", "y", "z", "nx", "ny", "nz")] + ([("part", "u1")] if has_parts else [])
+    vdt += [("sd_mm", "<f4")] if has_sd else []
     v = np.empty(len(mesh.vertices), dtype=vdt)
     v["x"], v["y"], v["z"] = mesh.vertices.T
     v["nx"], v["ny"], v["nz"] = _vertex_normals(mesh.vertices, mesh.faces).T
     if has_parts:
         v["part"] = mesh.parts
+    if has_sd:
+        v["sd_mm"] = mesh.sd_mm
     f = np.empty(len(mesh.faces), dtype=[("n", "u1"), ("i", "<u4", (3,))])
     f["n"] = 3
     f["i"] = mesh.faces
@@ -234,16 +247,20 @@ def to_glb(mesh: Mesh) -> bytes:
         pv = add_view(pos.tobytes(), 34962)
         nv = add_view(nrm.tobytes(), 34962)
         iv = add_view(idx.tobytes(), 34963)
+        first = len(accessors)
         accessors.append({"bufferView": pv, "componentType": 5126, "count": len(pos), "type": "VEC3",
                           "min": pos.min(axis=0).tolist(), "max": pos.max(axis=0).tolist()})
         accessors.append({"bufferView": nv, "componentType": 5126, "count": len(nrm), "type": "VEC3"})
         accessors.append({"bufferView": iv, "componentType": 5125, "count": len(idx), "type": "SCALAR"})
+        attributes = {"POSITION": first, "NORMAL": first + 1}
+        if mesh.sd_mm is not None:  # per-vertex SD (mm), a custom attribute (glTF: names start with "_")
+            sv = add_view(np.ascontiguousarray(mesh.sd_mm[used], dtype="<f4").tobytes(), 34962)
+            accessors.append({"bufferView": sv, "componentType": 5126, "count": len(pos), "type": "SCALAR"})
+            attributes["_SD_MM"] = first + 3
         colour = PART_COLOURS.get(name, (0.9, 0.9, 0.9))
         materials.append({"name": name, "pbrMetallicRoughness": {"baseColorFactor": [*colour, 1.0],
                                                                  "metallicFactor": 0.0, "roughnessFactor": 0.8}})
-        meshes.append({"name": name, "primitives": [{"attributes": {"POSITION": len(accessors) - 3,
-                                                                    "NORMAL": len(accessors) - 2},
-                                                     "indices": len(accessors) - 1, "mode": 4,
+        meshes.append({"name": name, "primitives": [{"attributes": attributes, "indices": first + 2, "mode": 4,
                                                      "material": len(materials) - 1}]})
         nodes.append({"name": name, "mesh": len(meshes) - 1})
     root = {"name": "skull (mm, head frame)", "scale": [0.001, 0.001, 0.001],

@@ -13,7 +13,7 @@ from typing import Any, Dict, List, NamedTuple, Optional, Union
 
 import numpy as np
 
-from .bundle import Bundle
+from .bundle import Bundle, skull_sd_photo
 from .errors import NoFaceInScan, ScanError
 from .face import Face, Pose
 from .image import ImageInput, load_image, prepare
@@ -71,6 +71,8 @@ class Predictor:
         self.skull_faces = bundle.arrays["skull_faces"]
         self.skull_parts = bundle.arrays["skull_parts"]
         self.part_names = tuple(bundle.part_names)
+        #: per-vertex SD (mm) of a skull predicted from a photo, or None (bundle without it); read-only
+        self.skull_sd = skull_sd_photo(bundle.arrays)
 
     @classmethod
     def from_bundle(cls, path: Union[None, str, os.PathLike, Bundle] = None,
@@ -146,7 +148,7 @@ class Predictor:
                 in_image=None if lm.in_image is None else float(lm.in_image[i]),
                 face_params=params,
                 skull_coeffs=np.asarray(coeffs[j], np.float32).copy(),
-                skull=Mesh(vertices[j], self.skull_faces, self.skull_parts, self.part_names),
+                skull=Mesh(vertices[j], self.skull_faces, self.skull_parts, self.part_names, self.skull_sd),
                 pose=Pose(params["rotation"].copy(), params["translation"].copy(), float(params["scale"][0])),
             ))
         return faces
