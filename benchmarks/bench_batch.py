@@ -98,7 +98,8 @@ def batch_run(src: Path, out: Path, extra: list) -> dict:
     ts = sorted(datetime.datetime.fromisoformat(r["finished_at"]).timestamp() for r in rows)
     steady = (len(ts) - 1) / (ts[-1] - ts[0]) if len(ts) > 1 and ts[-1] > ts[0] else float("nan")
     return {"wall_s": wall, "photos_per_s": len(rows) / wall, "steady_photos_per_s": steady,
-            "mean_row_seconds": statistics.mean(r["seconds"] for r in rows), "rows": len(rows)}
+            "mean_row_seconds": statistics.mean(r["seconds"] for r in rows),
+            "mean_row_cpu_seconds": statistics.mean(r["cpu_seconds"] for r in rows), "rows": len(rows)}
 
 
 def main() -> None:
@@ -136,7 +137,7 @@ def main() -> None:
             res["runs"][label] = med
             print(f"{label}: {med['photos_per_s']:.2f} photos/s end to end ({med['wall_s']:.1f} s), steady "
                   f"{med['steady_photos_per_s']:.2f} photos/s, {med['mean_row_seconds'] * 1000:.0f} ms per photo in "
-                  f"the worker; rerun with all done {rerun:.1f} s", flush=True)
+                  f"the worker ({med['mean_row_cpu_seconds'] * 1000:.0f} ms CPU); rerun with all done {rerun:.1f} s", flush=True)
     for kind in ("jobs", "ray"):
         if f"{kind} 1" in res["runs"]:
             one, two = res["runs"][f"{kind} 1"], res["runs"][f"{kind} 2"]

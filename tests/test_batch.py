@@ -94,7 +94,7 @@ def test_jobs_table_rerun_and_truncated_output(small, tmp_path, capsys):
     assert by_name["grey.png"]["status"] == "no-face" and by_name["grey.png"]["faces"] == 0
     assert "broken.jpg" in capsys.readouterr().err  # problems are said even with -q
     ok = [r for r in rows if r["status"] == "ok"]
-    assert len(ok) == 6 and {r["worker"] for r in ok} and all(r["seconds"] > 0 for r in ok)
+    assert len(ok) == 6 and {r["worker"] for r in ok} and all(r["seconds"] > 0 and r["cpu_seconds"] > 0 for r in ok)
     from cranio.result_json import validate_result
     for r in ok:
         assert r["faces"] == 1 and len(r["skull_coeffs"][0]) == 50 and len(r["face_params"][0]["rotation"]) == 3

@@ -122,7 +122,7 @@ class Worker:
         label = display(f)
         row = new_row(path, name, self.job.fingerprint)
         row["worker"] = self.id
-        t = time.perf_counter()
+        t, cpu = time.perf_counter(), time.process_time()
         try:
             st = os.stat(f)
             row["input_bytes"], row["input_mtime_ns"] = st.st_size, st.st_mtime_ns
@@ -147,13 +147,14 @@ class Worker:
         if docs:
             fill_from_doc(row, docs[0], name, self.out.path)
         row["seconds"] = round(time.perf_counter() - t, 6)
+        row["cpu_seconds"] = round(time.process_time() - cpu, 6)  # this worker's CPU: wall minus waiting
         row["finished_at"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="milliseconds")
         return row
 
 
 def new_row(path: str, name: str, fingerprint: str) -> Dict[str, Any]:
     return {"path": path, "name": name, "status": "error", "message": None, "faces": 0, "score": [], "box": [],
-            "skull_coeffs": [], "face_params": [], "outputs": [], "seconds": None, "worker": None,
+            "skull_coeffs": [], "face_params": [], "outputs": [], "seconds": None, "cpu_seconds": None, "worker": None,
             "input_bytes": None, "input_mtime_ns": None, "finished_at": None, "bundle": None,
             "options": fingerprint}
 
@@ -338,7 +339,7 @@ def _arrow_schema():
         ("faces", pa.int32()), ("score", f32), ("box", pa.list_(f32)), ("skull_coeffs", pa.list_(f32)),
         ("face_params", pa.list_(params)),
         ("outputs", pa.list_(pa.struct([("file", pa.string()), ("bytes", pa.int64()), ("sha256", pa.string())]))),
-        ("seconds", pa.float64()), ("worker", pa.string()), ("input_bytes", pa.int64()),
+        ("seconds", pa.float64()), ("cpu_seconds", pa.float64()), ("worker", pa.string()), ("input_bytes", pa.int64()),
         ("input_mtime_ns", pa.int64()), ("finished_at", pa.string()), ("bundle", pa.string()), ("options", pa.string()),
     ], metadata={TABLE_SCHEMA: str(TABLE_VERSION)})
 
