@@ -77,7 +77,7 @@ def test_cli_bad_inputs_are_clean_under_sanitizers(asan_build, tmp_path):
     stl = (d / "head.stl").read_bytes()
     (d / "trunc.stl").write_bytes(stl[:-7])
     r = run_cpp(["predict", d, "-o", tmp_path / "out", "--bundle", fixture_bundle(), "--all-faces", "--parts",
-                 "--overlay", "--scan-units", "auto"], cwd=tmp_path, kind="asan", env=_env())
+                 "--overlay", "--render", "both", "--scan-units", "auto"], cwd=tmp_path, kind="asan", env=_env())
     assert r.returncode == 4, r.stderr  # some inputs unreadable
     assert not any(m in r.stderr for m in SANITIZER_MARKS), r.stderr[-4000:]
     for name in ("trunc.png", "crc.png", "trunc.jpg", "junk.png", "empty.png", "tall.png", "empty.stl", "nan.obj",
@@ -85,6 +85,10 @@ def test_cli_bad_inputs_are_clean_under_sanitizers(asan_build, tmp_path):
         assert f"{name}:" in r.stderr, name
     assert (tmp_path / "out" / "ok.json").is_file() and (tmp_path / "out" / "huge.json").is_file()
     assert (tmp_path / "out" / "ok.overlay.png").is_file()
+    for name in ("ok", "head"):  # --render on a photo and on a scan (SkullInHeadFrame, RenderView)
+        doc = json.loads((tmp_path / "out" / f"{name}.json").read_text())
+        for face in doc["faces"]:
+            assert all((tmp_path / "out" / v).is_file() for v in face["outputs"]["render"].values()), name
     for name in ("face_model_topology", "head", "cloud_m"):
         assert json.loads((tmp_path / "out" / f"{name}.json").read_text())["input_type"] == "scan", name
 
