@@ -168,3 +168,88 @@ def test_committed_bundle_uncertainty_when_present():
     sd = np.sqrt(b.arrays["skull_sd_reg_mm"] ** 2 + b.arrays["skull_sd_fit_mm"] ** 2)
     assert man["sd_rms_mm"] == pytest.approx(float(np.sqrt(np.mean(sd.astype(np.float64) ** 2))), rel=1e-6)
     assert 0.5 < man["sd_rms_mm"] < 5  # mm per axis: a spread of millimetres, not metres or microns
+
+
+# -- C++ runtime: the same SD, JSON value and mesh bytes (C++ API via cranio-cli, C ABI via ctypes) ------
+
+@pytest.mark.cpp
+@pytest.mark.parametrize("fmt", ["ply", "glb"])
+def test_cpp_cli_writes_the_same_sd(sd_bundle, fmt, tmp_path):
+    from cpp_support import files_under, run_cpp, run_py
+
+    path, reg, fit = sd_bundle
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "face.png"), face_image()[:, :, ::-1])
+    args = ["predict", tmp_path / "face.png", "--bundle", path, "--format", fmt, "--parts", "--all-faces", "--json", "-q"]
+    py = run_py([*args, "-o", tmp_path / "py"], cwd=tmp_path)
+    cpp = run_cpp([*args, "-o", tmp_path / "cpp"], cwd=tmp_path)
+    assert py.returncode == cpp.returncode == 0, (py.stderr, cpp.stderr)
+    assert files_under(tmp_path / "py") == files_under(tmp_path / "cpp")
+    for rel in files_under(tmp_path / "py"):
+        a, c = (tmp_path / "py" / rel).read_bytes(), (tmp_path / "cpp" / rel).read_bytes()
+        assert a == c, f"{rel} differs between the Python and C++ CLIs"
+    docs = [json.loads(line) for line in cpp.stdout.splitlines()]
+    want = np.sqrt(reg * reg + fit * fit)
+    rms = math.sqrt(sum(float(x) * float(x) for x in want) / len(want))
+    assert [f["skull_sd_mm"] for d in docs for f in d["faces"]] == [rms] * sum(len(d["faces"]) for d in docs)
+    assert py.stdout.splitlines() == cpp.stdout.splitlines()
+    meshes = [r for r in files_under(tmp_path / "cpp") if r.endswith(f".{fmt}")]
+    assert any(b"sd_mm" in (tmp_path / "cpp" / r).read_bytes()[:4000] or b"_SD_MM" in (tmp_path / "cpp" / r).read_bytes()
+               for r in meshes)
+
+
+@pytest.mark.cpp
+def test_c_abi_skull_sd(sd_bundle, tmp_path):
+    import ctypes
+
+    from cpp_support import build
+
+    path, reg, fit = sd_bundle
+    lib = ctypes.CDLL(str(build() / "libcranio.so"))
+    lib.cranio_options_create.restype = ctypes.c_void_p
+    lib.cranio_options_set_bundle_path.argtypes = [ctypes.c_void_p, ctypes.c_char_p]
+    lib.cranio_options_set_max_faces.argtypes = [ctypes.c_void_p, ctypes.c_int32]
+    lib.cranio_predictor_create.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_void_p)]
+    lib.cranio_last_error.restype = ctypes.c_char_p
+
+    class Image(ctypes.Structure):
+        _fields_ = [("data", ctypes.c_void_p), ("width", ctypes.c_int32), ("height", ctypes.c_int32),
+                    ("stride_bytes", ctypes.c_size_t), ("format", ctypes.c_int32)]
+
+    lib.cranio_predict.argtypes = [ctypes.c_void_p, ctypes.POINTER(Image), ctypes.POINTER(ctypes.c_void_p)]
+    lib.cranio_result_num_faces.argtypes = [ctypes.c_void_p]
+    lib.cranio_result_skull_sd.argtypes = [ctypes.c_void_p, ctypes.c_int32, ctypes.POINTER(ctypes.c_int32),
+                                           ctypes.POINTER(ctypes.c_double)]
+    lib.cranio_result_skull_sd.restype = ctypes.POINTER(ctypes.c_float)
+    for fn in ("cranio_result_destroy", "cranio_predictor_destroy", "cranio_options_destroy"):
+        getattr(lib, fn).argtypes = [ctypes.c_void_p]
+
+    def run(bundle: Path):
+        opts = lib.cranio_options_create()
+        assert lib.cranio_options_set_bundle_path(opts, str(bundle).encode()) == 0
+        assert lib.cranio_options_set_max_faces(opts, 3) == 0
+        pred = ctypes.c_void_p()
+        assert lib.cranio_predictor_create(opts, ctypes.byref(pred)) == 0, lib.cranio_last_error()
+        img = np.ascontiguousarray(face_image())
+        im = Image(img.ctypes.data, img.shape[1], img.shape[0], 0, 0)
+        res = ctypes.c_void_p()
+        assert lib.cranio_predict(pred, ctypes.byref(im), ctypes.byref(res)) == 0, lib.cranio_last_error()
+        out = []
+        for i in range(lib.cranio_result_num_faces(res)):
+            n, rms = ctypes.c_int32(-5), ctypes.c_double(0)
+            p = lib.cranio_result_skull_sd(res, i, ctypes.byref(n), ctypes.byref(rms))
+            out.append((None if not p else np.ctypeslib.as_array(p, (n.value,)).copy(), n.value, rms.value))
+        lib.cranio_result_destroy(res)
+        lib.cranio_predictor_destroy(pred)
+        lib.cranio_options_destroy(opts)
+        return out
+
+    py = cranio.Predictor.from_bundle(path, cranio.PredictorOptions(max_faces=3)).predict(face_image())
+    got = run(path)
+    assert len(got) == len(py) > 0
+    for (sd, n, rms), f in zip(got, py):
+        np.testing.assert_array_equal(sd, f.skull_sd)  # bitwise: both sqrt(reg*reg + fit*fit) in float32
+        assert n == len(f.skull_sd) and rms == f.skull_sd_summary
+    plain = run(build_fixture_bundle(tmp_path / "plain"))  # no SD arrays: NULL, 0, -1 and no error
+    assert plain and all(sd is None and n == 0 and rms == -1 for sd, n, rms in plain)

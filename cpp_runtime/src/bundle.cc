@@ -205,6 +205,24 @@ void CheckSkullTopology(const json& m, const Bundle& b) {
       Fail("skull_decoder", "declares " + std::to_string(t.dims[1]) + " output vertices but skull_parts has " + std::to_string(nv));
 }
 
+// Optional per-vertex SD of the predicted skull: both arrays or neither, float32 [V], finite and >= 0.
+void CheckSkullSd(const Bundle& b) {
+  static const char* const keys[] = {"skull_sd_reg_mm", "skull_sd_fit_mm"};
+  const bool has0 = b.arrays.count(keys[0]) != 0, has1 = b.arrays.count(keys[1]) != 0;
+  if (!has0 && !has1) return;
+  if (has0 != has1)
+    Fail(kManifest, std::string("arrays ['") + keys[has0 ? 1 : 0] +
+                        "'] missing: the skull uncertainty needs both ['skull_sd_reg_mm', 'skull_sd_fit_mm']");
+  const int64_t nv = b.arrays.at("skull_parts").shape[0];
+  for (const char* k : keys) {
+    const RawArray& a = b.arrays.at(k);
+    if (a.dtype != "float32" || a.shape.size() != 1 || a.shape[0] != nv)
+      Fail(k, "must be float32 [" + std::to_string(nv) + "] (one SD per skull vertex)");
+    for (float v : Float32s(a))
+      if (!std::isfinite(v) || v < 0) Fail(k, "must hold finite SDs >= 0 (mm)");
+  }
+}
+
 int IntOr(const json& m, const char* key, int dflt) {
   auto it = m.find(key);
   return (it != m.end() && it->is_number_integer() && it->get<int64_t>() >= 0 && it->get<int64_t>() <= INT_MAX)
@@ -424,6 +442,7 @@ Bundle LoadBundle(const BundleSource& src) {
   for (const char* k : kRequiredArrays)
     if (!b.arrays.count(k)) Fail(kManifest, std::string("array '") + k + "' is required but missing");
   CheckSkullTopology(m, b);
+  CheckSkullSd(b);
   info.manifest_json = m.dump(2);
   return b;
 }

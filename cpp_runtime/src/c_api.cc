@@ -273,6 +273,15 @@ const uint8_t* cranio_result_skull_parts(const cranio_result* r, int32_t* num_ve
   if (num_vertices) *num_vertices = int32_t(f->skull.parts->size());
   return f->skull.parts->data();
 }
+const float* cranio_result_skull_sd(const cranio_result* r, int32_t i, int32_t* num_vertices, double* rms_mm) {
+  if (num_vertices) *num_vertices = 0;
+  if (rms_mm) *rms_mm = -1;
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  if (!f || !f->has_skull_sd()) return nullptr;
+  if (num_vertices) *num_vertices = int32_t(f->skull.sd_mm->size());
+  if (rms_mm) *rms_mm = f->skull_sd_mm;
+  return f->skull.sd_mm->data();
+}
 cranio_status cranio_result_save_skull(const cranio_result* r, int32_t i, const char* path) {
   const cranio::Face* f = FaceAt(r, i, __func__);
   if (!f) return CRANIO_ERROR_INVALID_ARGUMENT;

@@ -120,6 +120,8 @@ std::string ToPly(const Mesh& m) {
   h += "element vertex " + std::to_string(m.num_vertices()) +
        "\nproperty float x\nproperty float y\nproperty float z\nproperty float nx\nproperty float ny\nproperty float nz\n";
   if (has_parts) h += "property uchar part\n";
+  const bool has_sd = bool(m.sd_mm);
+  if (has_sd) h += "property float sd_mm\n";
   h += "element face " + std::to_string(m.num_faces()) + "\nproperty list uchar uint vertex_indices\nend_header\n";
   std::string s = h;
   s.reserve(h.size() + m.num_vertices() * 25 + m.num_faces() * 13);
@@ -128,6 +130,7 @@ std::string ToPly(const Mesh& m) {
     for (int c = 0; c < 3; ++c) PutLE(s, m.vertices[3 * i + c]);
     for (int c = 0; c < 3; ++c) PutLE(s, vn[3 * i + c]);
     if (has_parts) s.push_back(char((*m.parts)[i]));
+    if (has_sd) PutLE(s, (*m.sd_mm)[i]);
   }
   for (std::size_t f = 0; f < m.num_faces(); ++f) {
     s.push_back(char(3));
@@ -185,7 +188,7 @@ std::string ToGlb(const Mesh& m) {
     std::vector<int64_t> remap(nv, -1);
     for (std::size_t t : g.second)
       for (int c = 0; c < 3; ++c) remap[f[3 * t + c]] = 0;
-    std::string pos, nrm, idx;
+    std::string pos, nrm, idx, sd;
     int64_t next = 0;
     float lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
     for (std::size_t i = 0; i < nv; ++i) {
@@ -197,6 +200,7 @@ std::string ToGlb(const Mesh& m) {
         lo[c] = std::min(lo[c], v[3 * i + c]);
         hi[c] = std::max(hi[c], v[3 * i + c]);
       }
+      if (m.sd_mm) PutLE(sd, (*m.sd_mm)[i]);
     }
     for (std::size_t t : g.second)
       for (int c = 0; c < 3; ++c) PutLE(idx, uint32_t(remap[f[3 * t + c]]));
@@ -206,14 +210,20 @@ std::string ToGlb(const Mesh& m) {
                                       {"max", Json::array({double(hi[0]), double(hi[1]), double(hi[2])})}}));
     accessors.push_back(Json::object({{"bufferView", nvw}, {"componentType", 5126}, {"count", next}, {"type", "VEC3"}}));
     accessors.push_back(Json::object({{"bufferView", iv}, {"componentType", 5125}, {"count", g.second.size() * 3}, {"type", "SCALAR"}}));
+    const int first = int(accessors.size()) - 3;
+    Json attributes = Json::object({{"POSITION", first}, {"NORMAL", first + 1}});
+    if (m.sd_mm) {  // per-vertex SD (mm), a custom attribute (glTF: application names start with "_")
+      const int sv = add_view(sd, 34962);
+      accessors.push_back(Json::object({{"bufferView", sv}, {"componentType", 5126}, {"count", next}, {"type", "SCALAR"}}));
+      attributes["_SD_MM"] = first + 3;
+    }
     auto col = colours.count(g.first) ? colours.at(g.first) : std::array<double, 3>{0.9, 0.9, 0.9};
     materials.push_back(Json::object({{"name", g.first},
                                       {"pbrMetallicRoughness", Json::object({{"baseColorFactor", Json::array({col[0], col[1], col[2], 1.0})},
                                                                              {"metallicFactor", 0.0}, {"roughnessFactor", 0.8}})}}));
-    const int na = int(accessors.size());
     meshes.push_back(Json::object({{"name", g.first},
-                                   {"primitives", Json::array({Json::object({{"attributes", Json::object({{"POSITION", na - 3}, {"NORMAL", na - 2}})},
-                                                                             {"indices", na - 1}, {"mode", 4},
+                                   {"primitives", Json::array({Json::object({{"attributes", attributes},
+                                                                             {"indices", first + 2}, {"mode", 4},
                                                                              {"material", int(materials.size()) - 1}})})}}));
     nodes.push_back(Json::object({{"name", g.first}, {"mesh", int(meshes.size()) - 1}}));
   }
@@ -252,6 +262,7 @@ std::string Mesh::ToBytes(const std::string& format) const {
   for (std::size_t i = 0; faces && i < faces->size(); ++i)
     if ((*faces)[i] >= num_vertices()) throw Error(ErrorCode::kInvalidArgument, "mesh: face index out of range");
   if (parts && parts->size() != num_vertices()) throw Error(ErrorCode::kInvalidArgument, "mesh: parts must be [V]");
+  if (sd_mm && sd_mm->size() != num_vertices()) throw Error(ErrorCode::kInvalidArgument, "mesh: sd_mm must be [V]");
   if (format == "obj") return ToObj(*this);
   if (format == "ply") return ToPly(*this);
   if (format == "stl") return ToStl(*this);
@@ -271,13 +282,16 @@ Mesh Mesh::Part(int label) const {
     }
   Mesh out;
   auto new_parts = std::make_shared<std::vector<uint8_t>>();
+  auto new_sd = sd_mm ? std::make_shared<std::vector<float>>() : nullptr;
   int64_t next = 0;
   for (std::size_t v = 0; v < remap.size(); ++v)
     if (remap[v] == 0) {
       remap[v] = next++;
       out.vertices.insert(out.vertices.end(), &vertices[3 * v], &vertices[3 * v] + 3);
       new_parts->push_back((*parts)[v]);
+      if (new_sd) new_sd->push_back((*sd_mm)[v]);
     }
+  out.sd_mm = new_sd;
   auto new_faces = std::make_shared<std::vector<uint32_t>>();
   new_faces->reserve(sel.size() * 3);
   for (std::size_t f : sel)

@@ -58,6 +58,8 @@ struct Predictor::Impl {
   std::unique_ptr<SkullDecoder> decoder;
   std::shared_ptr<const std::vector<uint32_t>> skull_faces;
   std::shared_ptr<const std::vector<uint8_t>> skull_parts;
+  std::shared_ptr<const std::vector<float>> skull_sd;  // photo input: sqrt(reg² + fit²), null without it
+  double skull_sd_rms = -1;                            // its RMS over vertices (JSON skull_sd_mm)
   std::shared_ptr<const std::vector<std::string>> part_names;
   // The face model for scan input (arrays as loaded and verified; absent ones are reported by PredictScan).
   std::map<std::string, RawArray> face_model;
@@ -105,6 +107,19 @@ std::unique_ptr<Predictor::Impl> MakeImpl(const PredictorConfig& config, Bundle 
   impl->skull_faces = std::make_shared<const std::vector<uint32_t>>(UInt32s(bundle.arrays.at("skull_faces")));
   impl->skull_parts = bundle.arrays.at("skull_parts").bytes;
   impl->part_names = std::make_shared<std::vector<std::string>>(bundle.info.part_names);
+  if (bundle.arrays.count("skull_sd_reg_mm") && bundle.arrays.count("skull_sd_fit_mm")) {  // both checked at load
+    const std::vector<float> reg = Float32s(bundle.arrays.at("skull_sd_reg_mm"));
+    const std::vector<float> fit = Float32s(bundle.arrays.at("skull_sd_fit_mm"));
+    auto sd = std::make_shared<std::vector<float>>(reg.size());
+    double acc = 0;  // float32 steps as numpy's sqrt(reg * reg + fit * fit), then a left-to-right float64 sum
+    for (std::size_t i = 0; i < reg.size(); ++i) {
+      const float r2 = reg[i] * reg[i], f2 = fit[i] * fit[i];
+      (*sd)[i] = std::sqrt(r2 + f2);
+      acc += double((*sd)[i]) * double((*sd)[i]);
+    }
+    if (!sd->empty()) impl->skull_sd_rms = std::sqrt(acc / double(sd->size()));
+    impl->skull_sd = sd;
+  }
   for (const char* key : {"face_mean", "face_shape_basis", "face_expression_basis", "face_jaw_weights", "jaw_hinge",
                           "face_faces"})
     if (bundle.arrays.count(key)) impl->face_model[key] = bundle.arrays.at(key);
@@ -258,6 +273,8 @@ std::vector<Face> Predictor::Predict(const ImageView& image, StageTimings* timin
     f.skull.faces = p.skull_faces;
     f.skull.parts = p.skull_parts;
     f.skull.part_names = p.part_names;
+    f.skull.sd_mm = p.skull_sd;
+    if (p.skull_sd) f.skull_sd_mm = p.skull_sd_rms;
   }
   tm.total = Ms(t0, clock::now());
   if (timings) *timings = tm;

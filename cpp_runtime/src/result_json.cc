@@ -45,6 +45,7 @@ Json FaceDict(const Face& f) {
   fp["scale"] = Floats(&p.scale, 1);
   d["face_params"] = fp;
   d["skull_coeffs"] = Floats(f.skull_coeffs.data(), f.skull_coeffs.size());
+  if (f.has_skull_sd() && f.skull_sd_mm >= 0) d["skull_sd_mm"] = f.skull_sd_mm;
   if (f.from_scan) {
     d["skull_frame"] = "scan";
     d["scan_fit"] = Json::object({{"residual_mm", f.scan_fit.residual_mm}, {"inlier_fraction", f.scan_fit.inlier_fraction},

@@ -108,6 +108,9 @@ struct Mesh {
   std::shared_ptr<const std::vector<uint32_t>> faces;   // [F*3]
   std::shared_ptr<const std::vector<uint8_t>> parts;    // [V] 0 cranium, 1 mandible, 2 upper, 3 lower teeth
   std::shared_ptr<const std::vector<std::string>> part_names;  // the bundle's part_names
+  // [V] per-vertex SD of a predicted skull (mm, per axis), or null (bundle without it, scan input);
+  // written by .ply (property float sd_mm) and .glb (attribute _SD_MM), as the Python runtime does.
+  std::shared_ptr<const std::vector<float>> sd_mm;
   std::size_t num_vertices() const { return vertices.size() / 3; }
   std::size_t num_faces() const { return faces ? faces->size() / 3 : 0; }
   // Writes by extension: .obj .ply (binary little-endian) .stl (binary) .glb, byte-identical to the Python
@@ -146,6 +149,11 @@ struct Face {
   FaceParams face_params;
   std::vector<float> skull_coeffs;   // [50]
   Mesh skull;
+  // Uncertainty (bundles with skull_sd_*_mm arrays, photo input): skull.sd_mm holds the per-vertex SD
+  // (mm, per axis; a true vertex lies within 2.5003 * sd with 90 % probability on the synthetic
+  // population: not a clinical error bar) and skull_sd_mm its RMS over vertices; < 0 when there is none.
+  double skull_sd_mm = -1;
+  bool has_skull_sd() const { return skull.sd_mm != nullptr; }
   bool from_scan = false;
   struct ScanFit {
     double residual_mm = 0;          // mean model-to-scan distance over the inlier samples

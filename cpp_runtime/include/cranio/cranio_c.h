@@ -122,6 +122,12 @@ CRANIO_API const float* cranio_result_skull_coeffs(const cranio_result* result, 
 CRANIO_API const float* cranio_result_skull_vertices(const cranio_result* result, int32_t face, int32_t* num_vertices);
 CRANIO_API const uint32_t* cranio_result_skull_faces(const cranio_result* result, int32_t* num_triangles);
 CRANIO_API const uint8_t* cranio_result_skull_parts(const cranio_result* result, int32_t* num_vertices);
+/* Per-vertex SD (mm, per axis) of face's skull ([num_vertices]; a true vertex lies within 2.5003 * sd with
+ * 90 % probability on the model's synthetic population, not a clinical error bar) and, in *rms_mm (if not
+ * NULL), its RMS over vertices (JSON skull_sd_mm). NULL with *num_vertices = 0 and *rms_mm = -1 when there is
+ * none (bundle without the skull_sd arrays, scan input): not an error. */
+CRANIO_API const float* cranio_result_skull_sd(const cranio_result* result, int32_t face, int32_t* num_vertices,
+                                               double* rms_mm);
 /* 1 if the result comes from cranio_predict_scan, 0 otherwise (or for NULL). */
 CRANIO_API int32_t cranio_result_is_scan(const cranio_result* result);
 /* Scan results: the face-model fit's mean residual (mm, inlier samples) and inlier fraction. */
