@@ -62,6 +62,14 @@ def test_face_skull_sd_json_and_meshes(sd_bundle, tmp_path):
         rms = math.sqrt(sum(float(x) * float(x) for x in want) / len(want))  # sequential float64
         assert f.skull_sd_summary == rms
         assert f.to_dict()["skull_sd_mm"] == rms
+    from cranio.result_json import result_dict, validate_result
+
+    bundle = Bundle.load(path)
+    doc = result_dict("x.png", [640, 480], bundle, faces)
+    validate_result(doc)
+    doc["faces"][0]["skull_sd_mm"] = -1.0
+    with pytest.raises(ValueError, match="skull_sd_mm"):
+        validate_result(doc)
     f = faces[0]
     # PLY: a float property sd_mm after the part label, read back exactly
     ply = f.skull.to_bytes("ply")

@@ -67,4 +67,6 @@ def validate_result(d: Dict[str, Any]) -> None:
             need(len(fp.get(k, [])) == n, f"{w}.face_params.{k} must have {n} numbers")
         need(isinstance(fp.get("shape"), list) and isinstance(fp.get("expression"), list), f"{w}.face_params shape/expression")
         need(len(f.get("skull_coeffs", [])) == 50, f"{w}.skull_coeffs must have 50 numbers")
+        if "skull_sd_mm" in f:
+            need(isinstance(f["skull_sd_mm"], float) and f["skull_sd_mm"] >= 0, f"{w}.skull_sd_mm must be a number >= 0")
         need(isinstance(f.get("outputs"), dict), f"{w}.outputs must be an object")
