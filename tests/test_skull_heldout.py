@@ -70,7 +70,9 @@ def test_committed_checkpoints_match_bundle_models_torch_vs_onnx(heldout):
     with torch.no_grad():
         v_t = dec(torch.from_numpy(c_o), torch.from_numpy(jaw), torch.from_numpy(s)).numpy()
     v_o = _sess("skull_decoder").run(None, {"skull_coeffs": c_o, "jaw": jaw, "shape": s})[0]
-    assert v_o.shape == v_t.shape and np.abs(v_t - v_o).max() <= 1e-5
+    # float32 linear part (issue #13): torch and ONNX Runtime may differ by 2 float32 ulps of the
+    # largest coordinate (tests/test_skull_decoder.py)
+    assert v_o.shape == v_t.shape and np.abs(v_t - v_o).max() <= 2 * np.spacing(np.float32(np.abs(v_t).max()))
 
 
 def test_skin_clearance_leaves_no_bone_outside_the_face(heldout):

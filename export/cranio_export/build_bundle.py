@@ -82,7 +82,10 @@ def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, m
         log("[vision] exporting BlazeFace + Face Mesh")
         vis = {k: Path(p) for k, p in export_all(vision).items()}
     if base is not None:
-        return _write(out, mobile, build_dir, log, *_from_base(base, vis, log))
+        models, arrays, nums, complete = _from_base(base, vis, log)
+        if from_checkpoints:  # and the skull decoder re-exported from its checkpoint (a decoder graph change)
+            models["skull_decoder"] = _decoder_from_checkpoint(arrays, skull, log)
+        return _write(out, mobile, build_dir, log, models, arrays, nums, complete)
     anat = [anatomy / n for n in ("template.npz", "population.npz", "skull_pca.npz")]
     if not _fresh(anat, "anatomy", force):
         log("[anatomy] building template, population, skull PCA")
@@ -159,6 +162,20 @@ def _from_base(base: Path, vision: dict, log) -> tuple[dict, dict, dict, bool]:
     nums = {k: int(man[k]) for k in ("num_shape", "num_expression", "num_skull_coeffs")}
     log(f"[base] {base}: {sorted(set(models) - set(vision))} and all arrays taken unchanged; vision models rebuilt")
     return models, arrays, nums, bool(man.get("complete", True))
+
+
+def _decoder_from_checkpoint(arrays: dict, skull: Path, log) -> Path:
+    """skull_decoder.onnx exported from export/checkpoints, refused unless it decodes the base bundle's
+    skull topology (the same parts per vertex and faces)."""
+    from .skull.onnx_export import export_decoder
+    from .skull.train import DECODER_CKPT, decoder_from_arrays, load_decoder_arrays
+
+    d = load_decoder_arrays(REPO / "export" / "checkpoints" / DECODER_CKPT)
+    if not (np.array_equal(np.asarray(d["parts"], np.uint8), arrays["skull_parts"])
+            and np.array_equal(np.asarray(d["faces"], np.uint32), arrays["skull_faces"])):
+        raise RuntimeError(f"export/checkpoints/{DECODER_CKPT}: its skull topology differs from the base bundle's")
+    log("[skull] re-exporting skull_decoder from export/checkpoints (the rest from the base)")
+    return export_decoder(decoder_from_arrays(d), skull / "skull_decoder.onnx", VERSION)
 
 
 def _write(out: Path, mobile: Path | None, build_dir: Path, log, models: dict, arrays: dict, nums: dict,
@@ -250,7 +267,8 @@ def main(argv=None) -> int:
                     help="write a bundle marked complete=false if a stage (face_fit) is unavailable")
     ap.add_argument("--base", type=Path, default=None,
                     help="take every stage but vision from this existing bundle (e.g. the committed one) "
-                         "instead of building it; the written bundle replaces only the vision models")
+                         "instead of building it; the written bundle replaces only the vision models "
+                         "(and, with --from-checkpoints, the skull decoder re-exported from its checkpoint)")
     ap.add_argument("--skull-epochs", type=int, default=300)
     ap.add_argument("--skull-fitted-views", type=int, default=2,
                     help="synthetic photos per subject fitted by face_fit and added to the skull training (0: off)")

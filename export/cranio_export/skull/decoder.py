@@ -51,13 +51,13 @@ class SkullDecoder(nn.Module):
     measured in docs/bundle.md) and the graph casts it up, so torch and ONNX use the very same
     numbers and parity is unaffected.
 
-    ``precision``: "float32" computes the linear part ``mean + coeffs @ basis`` over all
+    ``precision``: "float32" (default) computes the linear part ``mean + coeffs @ basis`` over all
     vertices in float32 and only the jaw rows and the skin clearance (a few thousand rows) in
-    float64; "float64" (default) computes everything in float64 (the reference: the float32 decoder agrees
+    float64; "float64" computes everything in float64 (the reference: the float32 decoder agrees
     with it to 2e-5 mm on the committed checkpoint: benchmarks/skull_decoder_precision.py).
     """
 
-    def __init__(self, mean, basis, parts, hinge, clearance: dict | None = None, precision: str = "float64"):
+    def __init__(self, mean, basis, parts, hinge, clearance: dict | None = None, precision: str = "float32"):
         super().__init__()
         if precision not in ("float32", "float64"):
             raise ValueError(f"skull decoder: precision must be 'float32' or 'float64', got {precision!r}")
@@ -118,7 +118,7 @@ class SkullDecoder(nn.Module):
 
     @classmethod
     def from_pca(cls, mean, components, sd, parts, hinge, basis_dtype=np.float16,
-                 clearance: dict | None = None, precision: str = "float64") -> "SkullDecoder":
+                 clearance: dict | None = None, precision: str = "float32") -> "SkullDecoder":
         check_pca(mean, components, sd, parts, hinge)
         basis = np.asarray(components, np.float64) * np.asarray(sd, np.float64)[:, None, None]
         return cls(mean, basis.astype(basis_dtype), parts, hinge, clearance=clearance, precision=precision)
