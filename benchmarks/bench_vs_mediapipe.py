@@ -12,7 +12,8 @@ stdin, so the parent alternates blocks of cranio calls and MediaPipe calls on th
 calls of all rounds. Images are decoded once up front (decode excluded on both sides).
 
 Per-stage CPU for cranio comes from the predictor's own stage timers, with its clock switched to the
-process CPU clock for this benchmark. Cold start: fresh interpreters, CPU time of `import cranio` +
+process CPU clock for this benchmark. The C++ runtime (cranio-cli bench, --cpp) is measured by its CPU
+time per photo (children's rusage, see cpp_cpu_per_photo), once per round after round 0. Cold start: fresh interpreters, CPU time of `import cranio` +
 `Predictor.from_bundle()` and of the first photo, beside `import mediapipe` + `FaceMesh()` and its first
 photo (median of --cold-repeats).
 """
@@ -96,7 +97,7 @@ print(json.dumps({"import_s": t1 - t0, "ready_s": t2 - t0, "ready_wall_s": w2 - 
 def bench_images() -> dict:
     """Decoded RGB test images: the 512x512 astronaut (the issue's photo), the packaged 640x480 sample,
     the same face at 1920x1080 and 4000x3000 (upscaled: what matters is the pixel count), and 1 vs 4 faces
-    on one 1024x1024 canvas (the per-extra-face cost)."""
+    on one 512x512 canvas (the per-extra-face cost)."""
     import cv2
     ast = cv2.imread(str(REPO / "tests/fixtures/photos/astronaut.png"))[:, :, ::-1]
     s640 = cv2.imread(str(REPO / "sdk/cranio/samples/astronaut_640x480.jpg"))[:, :, ::-1]
@@ -108,16 +109,18 @@ def bench_images() -> dict:
         x0 = (w - side) // 2
         canvas[:, x0:x0 + side] = big
         out[f"astronaut_{w}x{h}"] = canvas
-    one = np.full((1024, 1024, 3), 128, np.uint8)
-    one[:512, :512] = ast
-    four = np.concatenate([np.concatenate([ast, ast[:, ::-1]], 1), np.concatenate([ast[:, ::-1], ast], 1)], 0)
-    out["canvas1024_1face"] = one
-    out["canvas1024_4faces"] = four
+    # 1 vs 4 faces on one 512x512 canvas: 256 px tiles around the astronaut's face (box from 512 px),
+    # faces large enough for both short-range detectors (tiling the whole photo makes them too small)
+    face = cv2.resize(ast[82:82 + 152, 149:149 + 152], (256, 256), interpolation=cv2.INTER_AREA)
+    grey = np.full_like(face, 128)
+    out["tiles512_1face"] = np.concatenate([np.concatenate([face, grey], 1), np.concatenate([grey, grey], 1)], 0)
+    out["tiles512_4faces"] = np.concatenate([np.concatenate([face, face[:, ::-1]], 1),
+                                             np.concatenate([face[:, ::-1], face], 1)], 0)
     return {k: np.ascontiguousarray(v) for k, v in out.items()}
 
 
 #: image -> max_faces for both sides (None = cranio finds all; MediaPipe needs a number)
-MAX_FACES = {"canvas1024_1face": 4, "canvas1024_4faces": 4}
+MAX_FACES = {"tiles512_1face": 4, "tiles512_4faces": 4}
 
 
 class MediaPipe:
@@ -146,6 +149,22 @@ class MediaPipe:
         self.p.wait(timeout=30)
 
 
+def cpp_cpu_per_photo(cli: str, bundle: str, png: Path, runs: int) -> float:
+    """CPU ms per photo of the C++ runtime: `cranio-cli bench` with 5 and 5 + runs timed runs, the
+    difference of the children's CPU time over runs (bundle load, decode and warm-up cancel out; the
+    CLI's own stage timers are wall clock, which a loaded machine inflates)."""
+    import resource
+
+    def cpu(n: int) -> float:
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        subprocess.run([cli, "bench", "--image", str(png), "--runs", str(n), "--threads", "1", "--json"]
+                       + (["--bundle", bundle] if bundle else []), check=True, capture_output=True)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+    return (cpu(5 + runs) - cpu(5)) / runs * 1e3
+
+
 def p50(v) -> float:
     return float(np.percentile(np.asarray(v) * 1e3, 50)) if len(v) else float("nan")
 
@@ -158,6 +177,9 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=20, help="calls per block")
     ap.add_argument("--cold-repeats", type=int, default=5)
     ap.add_argument("--images", default="", help="comma-separated subset of the image names")
+    ap.add_argument("--cpp", default=str(REPO / "cpp_runtime/build/cranio-cli"),
+                    help="cranio-cli of the C++ runtime (skipped when missing)")
+    ap.add_argument("--cpp-images", default="astronaut_512,astronaut_4000x3000")
     ap.add_argument("--label", default="", help="what this run measures (recorded with it)")
     ap.add_argument("--out", default="", help="append the run's JSON here")
     args = ap.parse_args()
@@ -178,13 +200,24 @@ def main() -> int:
     preds = {}
     mp = MediaPipe(args.mediapipe_python) if Path(args.mediapipe_python).exists() else None
     ours = {k: {"total": [], "stages": {}} for k in images}
+    cpp_pngs = {}
+    if Path(args.cpp).is_file():
+        import cv2
+        for k in args.cpp_images.split(","):
+            if k in images:
+                cpp_pngs[k] = tmp / f"{k}.png"
+                cv2.imwrite(str(cpp_pngs[k]), images[k][:, :, ::-1])
+    cpp = {k: [] for k in cpp_pngs}
     theirs = {k: [] for k in images}
     faces = {}
     for r in range(args.rounds):
         for name, img in images.items():
             mf = MAX_FACES.get(name, 1)
             if mf not in preds:
-                preds[mf] = cranio.Predictor.from_bundle(args.bundle or None, num_threads=1, max_faces=mf)
+                # max_faces > 1 (the tiles): without the full-range fallback, which would run on the 1-face
+                # canvas only (1 < 4) and hide the per-face cost; MediaPipe has no fallback either
+                preds[mf] = cranio.Predictor.from_bundle(args.bundle or None, num_threads=1, max_faces=mf,
+                                                         fallback=mf == 1)
             pred = preds[mf]
             if r == 0:
                 for _ in range(3):
@@ -203,6 +236,9 @@ def main() -> int:
                 res = mp.run(npy[name], args.runs, mf)
                 theirs[name] += res["times"]
                 faces[name]["mediapipe"] = res["faces"]
+            if r == 0 or name not in cpp_pngs:
+                continue
+            cpp[name].append(cpp_cpu_per_photo(args.cpp, args.bundle, cpp_pngs[name], args.runs))
     mp_version = mp.version if mp else None
     if mp:
         mp.close()
@@ -230,6 +266,8 @@ def main() -> int:
         res["images"][name] = {"size": list(images[name].shape[1::-1]), "faces": faces[name],
                                "cranio_ms": p50(ours[name]["total"]), "mediapipe_ms": p50(theirs[name]),
                                "stages_ms": st}
+        if cpp.get(name):
+            res["images"][name]["cpp_ms"] = float(np.median(cpp[name]))
     print(format_run(res))
     if args.out:
         with open(args.out, "a") as f:
@@ -246,7 +284,8 @@ def format_run(res: dict) -> str:
         fc = f"{r['faces'].get('cranio')}/{r['faces'].get('mediapipe', '-')}"
         ratio = r["cranio_ms"] / r["mediapipe_ms"] if r["mediapipe_ms"] == r["mediapipe_ms"] else float("nan")
         lines.append(f"{name:<22}{fc:>11}{r['cranio_ms']:>9.2f}{r['mediapipe_ms']:>8.2f}{ratio:>7.2f}{dl:>7.2f}   "
-                     + " ".join(f"{s}={v:.2f}" for s, v in st.items()))
+                     + " ".join(f"{s}={v:.2f}" for s, v in st.items())
+                     + (f"  C++={r['cpp_ms']:.2f}" if "cpp_ms" in r else ""))
     for side, c in res["cold_ms"].items():
         lines.append(f"cold {side}: " + ", ".join(f"{k}={v:.0f}" for k, v in c.items()) + " (CPU ms, median)")
     return "\n".join(lines)
