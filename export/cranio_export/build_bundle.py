@@ -85,7 +85,12 @@ def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, m
         models, arrays, nums, complete = _from_base(base, vis, log)
         if from_checkpoints:  # and the skull decoder re-exported from its checkpoint (a decoder graph change)
             models["skull_decoder"] = _decoder_from_checkpoint(arrays, skull, log)
-        return _write(out, mobile, build_dir, log, models, arrays, nums, complete)
+        extra = {}
+        if (anatomy / "population.npz").is_file() and (anatomy / "face_model.npz").is_file():
+            extra = _add_uncertainty(anatomy, anatomy / "face_model.npz", models, arrays, log)
+        else:
+            log(f"[uncertainty] {anatomy}: no anatomy build, the base's skull SD arrays (if any) are kept")
+        return _write(out, mobile, build_dir, log, models, arrays, nums, complete, extra)
     anat = [anatomy / n for n in ("template.npz", "population.npz", "skull_pca.npz")]
     if not _fresh(anat, "anatomy", force):
         log("[anatomy] building template, population, skull PCA")
@@ -129,19 +134,25 @@ def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, m
         models["face_fit"] = ff
     models = {k: models[k] for k in CONTRACT_MODELS if k in models}
     arrays, nums = bundle_arrays(anatomy, fm_npz, skull)
-    extra = {}
-    if "face_fit" in models:  # per-vertex skull SD (skull/uncertainty.py), fitted on the validation split
-        from .skull.uncertainty import Chain
-        from .skull.uncertainty import build as build_uncertainty
-
-        unc = build_uncertainty(Chain(anatomy, fm_npz, models["skull_regressor"], models["skull_decoder"],
-                                      models["face_fit"]), log=log)
-        arrays.update(unc.arrays())
-        extra["skull_uncertainty"] = unc.manifest()
+    extra = _add_uncertainty(anatomy, fm_npz, models, arrays, log)
     complete = all(k in models for k in CONTRACT_MODELS) and all(k in arrays for k in CONTRACT_ARRAYS)
     if not complete and not allow_incomplete:
         raise RuntimeError(f"bundle incomplete: missing {[k for k in CONTRACT_MODELS if k not in models]}")
     return _write(out, mobile, build_dir, log, models, arrays, nums, complete, extra)
+
+
+def _add_uncertainty(anatomy: Path, fm_npz: Path, models: dict, arrays: dict, log) -> dict:
+    """Per-vertex skull SD (skull/uncertainty.py) of these models, fitted on the validation split, added to
+    ``arrays``; returns the manifest's extra entry (none without a face_fit, which it needs)."""
+    if "face_fit" not in models:
+        return {}
+    from .skull.uncertainty import Chain
+    from .skull.uncertainty import build as build_uncertainty
+
+    unc = build_uncertainty(Chain(anatomy, fm_npz, models["skull_regressor"], models["skull_decoder"],
+                                  models["face_fit"]), log=log)
+    arrays.update(unc.arrays())
+    return {"skull_uncertainty": unc.manifest()}
 
 
 def _from_base(base: Path, vision: dict, log) -> tuple[dict, dict, dict, bool]:

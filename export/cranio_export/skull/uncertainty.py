@@ -115,13 +115,16 @@ def _euler(rotation: np.ndarray) -> np.ndarray:
     return np.abs(np.array(out))
 
 
-def run_split(ch: Chain, split: int, seed: int, max_subjects: int | None = None) -> dict:
-    """Per-subject vertex errors of one split: from true parameters and end to end (float32 [S,V,3])."""
+def run_split(ch: Chain, split: int, seed: int, max_subjects: int | None = None, sex_known: bool = False) -> dict:
+    """Per-subject vertex errors of one split: from true parameters and end to end (float32 [S,V,3]).
+
+    ``sex_known`` False feeds sex = 0.5 (unknown), the runtimes' default (PredictorOptions.sex None)."""
     d = ch.data
     idx = np.flatnonzero(d.split == split)
     if max_subjects:
         idx = idx[:max_subjects]
-    shape, sex = d.shape[idx].astype(np.float32), d.sex[idx].astype(np.float32)
+    shape = d.shape[idx].astype(np.float32)
+    sex = d.sex[idx].astype(np.float32) if sex_known else np.full(len(idx), 0.5, np.float32)
     true = d.skull_vertices[idx].astype(np.float32)
     zeros = np.zeros((len(idx), 1), np.float32)
     c_true = ch.coeffs(shape, sex)
@@ -212,7 +215,9 @@ def combine(sd_reg, sd_fit=None) -> np.ndarray:
 
 
 def build(ch: Chain, seed: int = 1, max_subjects: int | None = None, log=print) -> UncertaintyModel:
-    """Fit the model on the validation split (split 1) of the population with the chain's models."""
+    """Fit the model on the validation split (split 1) of the population with the chain's models, sex
+    unknown (the runtimes' default; a known sex gives a slightly smaller error, so the SD is then a little
+    conservative: benchmarks/results/uncertainty.md)."""
     if ch.fit is None:
         raise RuntimeError("skull uncertainty: no face_fit model, the end-to-end part cannot be measured")
     val = run_split(ch, 1, seed, max_subjects)
