@@ -103,6 +103,8 @@ def profile_models(bundle, image, runs: int) -> dict:
         per_call_us = [sum(n[1] for n in c) for c in calls]
         last = calls[-1]
         macs = sum(node_macs(op, i, o) for op, _, i, o, _ in last)
+        # MACs in float64 run at half the float32 rate (4 lanes per AVX2 FMA instead of 8)
+        macs_f32_equiv = sum(node_macs(op, i, o) * (2 if d == "double" else 1) for op, _, i, o, d in last)
         dtypes = collections.Counter(d for op, _, i, o, d in last if op in MAC_OPS)
         by_op = collections.defaultdict(list)
         for c in calls:
@@ -113,7 +115,7 @@ def profile_models(bundle, image, runs: int) -> dict:
                 by_op[op].append(v)
         med = float(np.median(per_call_us)) / 1e3
         ops = sorted(((op, float(np.median(v)) / 1e3) for op, v in by_op.items()), key=lambda t: -t[1])
-        out[key] = {"macs": macs, "nodes": len(last), "calls_per_photo": len(calls) / max(1, runs - runs // 3),
+        out[key] = {"macs": macs, "macs_f32_equiv": macs_f32_equiv, "nodes": len(last), "calls_per_photo": len(calls) / max(1, runs - runs // 3),
                     "measured_ms": med, "mac_dtype": dtypes.most_common(1)[0][0] if dtypes else "",
                     "top_ops": [(op, ms, ms / med if med else 0) for op, ms in ops[:6]],
                     "file": st.spec.file}
@@ -145,10 +147,9 @@ def main() -> int:
     args = ap.parse_args()
     r = profile_models(args.bundle, args.image, args.runs)
     total_macs = 0
-    print(f"{'model':<16}{'MACs M':>9}{'dtype':>8}{'nodes':>7}{'runs':>6}{'ms':>8}{'bound ms':>10}{'x bound':>9}  top ops")
+    print(f"{'model':<16}{'MACs M':>9}{'mostly':>8}{'nodes':>7}{'runs':>6}{'ms':>8}{'bound ms':>10}{'x bound':>9}  top ops")
     for k, m in r["models"].items():
-        lanes = 4 if m["mac_dtype"] == "double" else 8
-        bound = m["macs"] / (lanes * 2 * args.ghz * 1e9 * 0.5) * 1e3 * m["calls_per_photo"]
+        bound = m["macs_f32_equiv"] / (8 * 2 * args.ghz * 1e9 * 0.5) * 1e3 * m["calls_per_photo"]
         m["bound_ms"] = bound
         total_macs += m["macs"] * m["calls_per_photo"]
         top = ", ".join(f"{op} {100 * f:.0f}%" for op, _, f in m["top_ops"][:5])
