@@ -261,3 +261,34 @@ def test_c_abi_skull_sd(sd_bundle, tmp_path):
         assert n == len(f.skull_sd) and rms == f.skull_sd_summary
     plain = run(build_fixture_bundle(tmp_path / "plain"))  # no SD arrays: NULL, 0, -1 and no error
     assert plain and all(sd is None and n == 0 and rms == -1 for sd, n, rms in plain)
+
+
+def test_overlay_uncertainty_mode(sd_bundle, tmp_path):
+    from cranio.overlay import render_overlay
+
+    path, _, _ = sd_bundle
+    img = face_image()
+    faces = cranio.Predictor.from_bundle(path).predict(img)
+    fill = render_overlay(img, faces, mode="fill")
+    unc = render_overlay(img, faces, mode="uncertainty")
+    assert (fill != unc).any(axis=2).sum() > 100  # the skull is coloured by its SD, not by part
+    plain = cranio.Predictor.from_bundle(build_fixture_bundle(tmp_path / "plain")).predict(img)
+    np.testing.assert_array_equal(render_overlay(img, plain, mode="uncertainty"), render_overlay(img, plain))
+
+
+@pytest.mark.cpp
+def test_cpp_overlay_uncertainty_pixels_equal(sd_bundle, tmp_path):
+    import cv2
+
+    from cpp_support import run_cpp, run_py
+
+    path, _, _ = sd_bundle
+    cv2.imwrite(str(tmp_path / "face.png"), face_image()[:, :, ::-1])
+    args = ["predict", tmp_path / "face.png", "--bundle", path, "--overlay", "--overlay-mode", "uncertainty",
+            "--all-faces", "-q"]
+    py = run_py([*args, "-o", tmp_path / "py"], cwd=tmp_path)
+    cpp = run_cpp([*args, "-o", tmp_path / "cpp"], cwd=tmp_path)
+    assert py.returncode == cpp.returncode == 0, (py.stderr, cpp.stderr)
+    a, c = (cv2.imread(str(tmp_path / d / "face.overlay.png")) for d in ("py", "cpp"))
+    assert a is not None and a.shape == c.shape
+    assert int((a != c).any(axis=2).sum()) == 0

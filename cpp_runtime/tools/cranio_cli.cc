@@ -63,7 +63,7 @@ struct OutputError : std::runtime_error {
 const char* kUsage =
     "usage: cranio-cli [--version] {predict,info,bench} ...\n"
     "  predict IMAGE_OR_DIR... -o OUTDIR [--format {obj,ply,stl,glb}] [--parts] [--all-faces | --max-faces N]\n"
-    "          [--overlay] [--overlay-mode {fill,wireframe}] [--render {front,side,both}] [--bundle PATH]\n"
+    "          [--overlay] [--overlay-mode {fill,wireframe,uncertainty}] [--render {front,side,both}] [--bundle PATH]\n"
     "          [--threads N] [--full-range] [--sex {male,female}] [--score-threshold S] [--presence-threshold P]\n"
     "          [--scan-units U] [--json] [-q]\n"
     "          --overlay: OUTDIR/<name>.overlay.png, the skull over the photo; --render: the skull alone (512x512\n"
@@ -347,10 +347,11 @@ int Predict(int argc, char** argv) {
   if (!a.values.count("-o")) throw UsageError("the following arguments are required: -o/--output");
   std::string ext = a.values.count("--format") ? Choice("--format", a.values["--format"], {"obj", "ply", "stl", "glb"}) : "obj";
   const bool overlay = a.flags.count("--overlay") > 0;
-  const cranio_cli::OverlayMode overlay_mode =
-      (a.values.count("--overlay-mode") ? Choice("--overlay-mode", a.values["--overlay-mode"], {"fill", "wireframe"}) : "fill") == "fill"
-          ? cranio_cli::OverlayMode::kFill
-          : cranio_cli::OverlayMode::kWireframe;
+  const std::string mode_name =
+      a.values.count("--overlay-mode") ? Choice("--overlay-mode", a.values["--overlay-mode"], {"fill", "wireframe", "uncertainty"}) : "fill";
+  const cranio_cli::OverlayMode overlay_mode = mode_name == "fill"        ? cranio_cli::OverlayMode::kFill
+                                               : mode_name == "wireframe" ? cranio_cli::OverlayMode::kWireframe
+                                                                          : cranio_cli::OverlayMode::kUncertainty;
   std::vector<std::string> views;  // --render: the standard views to write per face
   if (a.values.count("--render")) {
     const std::string r = Choice("--render", a.values["--render"], {"front", "side", "both"});

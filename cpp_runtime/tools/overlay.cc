@@ -58,11 +58,15 @@ constexpr double kAmbient = 0.3, kDiffuse = 0.7;
 constexpr uint8_t kOutline[3] = {40, 50, 60};
 // overlay.py _LANDMARK_RADIUS (quarter pixels per line thickness), _LANDMARK_ALPHA (of 255)
 constexpr int kLandmarkRadius = 3, kLandmarkAlpha = 128;
+// overlay.py _SD_RAMP_MM, _SD_COLOURS (uncertainty mode: blue -> yellow -> red)
+constexpr double kSdRamp[2] = {1.0, 3.0};
+constexpr double kSdColours[3][3] = {{0.23, 0.42, 0.85}, {0.98, 0.85, 0.30}, {0.86, 0.18, 0.15}};
 
 // overlay.py _shaded_colours: RGB per triangle, its part's colour times ambient + diffuse * |cos| to the light.
 std::vector<std::array<uint8_t, 3>> ShadedColours(const std::vector<float>& p, const std::vector<uint32_t>& tri,
                                                   const std::vector<uint8_t>& parts,
-                                                  const std::vector<std::string>& names) {
+                                                  const std::vector<std::string>& names,
+                                                  const std::vector<float>* sd = nullptr) {
   const std::size_t F = tri.size() / 3;
   int max_label = 0;
   for (std::size_t f = 0; f < F; ++f) max_label = std::max(max_label, int(parts[tri[3 * f]]));
@@ -86,7 +90,14 @@ std::vector<std::array<uint8_t, 3>> ShadedColours(const std::vector<float>& p, c
     const double nn = std::sqrt((n0 * n0 + n1 * n1) + n2 * n2);
     const double cosine = nn > 0.0 ? std::fabs(nl) / nn : 0.0;  // both sides lit: independent of the winding
     const double shade = kAmbient + kDiffuse * cosine;
-    const auto& col = table[parts[tri[3 * f]]];
+    std::array<double, 3> col = table[parts[tri[3 * f]]];
+    if (sd) {  // overlay.py _sd_colours: the ramp colour of the triangle's mean SD
+      const double m = ((double((*sd)[tri[3 * f]]) + double((*sd)[tri[3 * f + 1]])) + double((*sd)[tri[3 * f + 2]])) / 3.0;
+      const double u = std::min(std::max((m - kSdRamp[0]) / (kSdRamp[1] - kSdRamp[0]), 0.0), 1.0) * 2.0;
+      for (int k = 0; k < 3; ++k)
+        col[k] = u <= 1.0 ? kSdColours[0][k] + u * (kSdColours[1][k] - kSdColours[0][k])
+                          : kSdColours[1][k] + (u - 1.0) * (kSdColours[2][k] - kSdColours[1][k]);
+    }
     for (int k = 0; k < 3; ++k) {
       const double v = std::floor(col[k] * shade * 255.0 + 0.5);
       out[f][k] = uint8_t(std::min(255.0, std::max(0.0, v)));
@@ -117,7 +128,8 @@ bool Window(const std::vector<float>& p, int h, int w, int win[4]) {
 
 // overlay.py _draw_skull on a BGR image: z-buffer, shaded colours blended at alpha, silhouette line. The
 // buffers cover the skull's window only, not the whole photo.
-void DrawSkull(cv::Mat& bgr, const std::vector<float>& p, const cranio::Mesh& mesh, double alpha, int thick) {
+void DrawSkull(cv::Mat& bgr, const std::vector<float>& p, const cranio::Mesh& mesh, double alpha, int thick,
+               bool by_sd = false) {
   int win[4];
   if (!Window(p, bgr.rows, bgr.cols, win)) return;
   const int h = win[3] - win[1] + 1, w = win[2] - win[0] + 1;
@@ -127,7 +139,7 @@ void DrawSkull(cv::Mat& bgr, const std::vector<float>& p, const cranio::Mesh& me
   for (std::size_t i = 0; i < ids.size(); ++i) any |= (mask[i] = ids[i] >= 0) != 0;
   if (!any) return;
   const std::vector<std::string> names = mesh.part_names ? *mesh.part_names : std::vector<std::string>{};
-  const auto colours = ShadedColours(p, *mesh.faces, *mesh.parts, names);
+  const auto colours = ShadedColours(p, *mesh.faces, *mesh.parts, names, by_sd ? mesh.sd_mm.get() : nullptr);
   const int a = int(std::nearbyint(alpha * 255));  // Python round(): half to even
   for (int y = 0; y < h; ++y) {
     uint8_t* row = bgr.ptr<uint8_t>(y + win[1]) + 3 * win[0];
@@ -288,8 +300,8 @@ std::vector<uint8_t> RenderOverlay(const uint8_t* rgb, int width, int height, co
     const std::vector<float> p = SkullInImage(face);
     const std::vector<uint32_t>& tri = *face.skull.faces;
     const std::size_t F = tri.size() / 3;
-    if (mode == OverlayMode::kFill) {
-      DrawSkull(out, p, face.skull, alpha, thick);
+    if (mode != OverlayMode::kWireframe) {  // uncertainty: filled, coloured by the SD (part colours without one)
+      DrawSkull(out, p, face.skull, alpha, thick, mode == OverlayMode::kUncertainty);
     } else {
       cv::Mat layer = out.clone();
       std::vector<cv::Point> xy(p.size() / 3);

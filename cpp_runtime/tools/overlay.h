@@ -12,7 +12,7 @@
 
 namespace cranio_cli {
 
-enum class OverlayMode { kFill, kWireframe };
+enum class OverlayMode { kFill, kWireframe, kUncertainty };  // uncertainty: filled, coloured by skull.sd_mm
 
 // Skull vertices of a photo face projected into the image, float32 [V*3] (u, v, z): Face.skull_in_image(),
 // computed in double as Pose.project does (p = scale * R(rotation) @ X + translation), then rounded to float32.

@@ -51,7 +51,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--format", default="obj", choices=["obj", "ply", "stl", "glb"], help="mesh format (default obj)")
     p.add_argument("--parts", action="store_true", help="also write one mesh per part (cranium, mandible, teeth)")
     p.add_argument("--overlay", action="store_true", help="write OUTDIR/<name>.overlay.png (skull over the photo)")
-    p.add_argument("--overlay-mode", default="fill", choices=["fill", "wireframe"])
+    p.add_argument("--overlay-mode", default="fill", choices=["fill", "wireframe", "uncertainty"])
     p.add_argument("--render", choices=["front", "side", "both"],
                    help="also write the skull alone, 512x512 PNG: OUTDIR/<name>.skull_front.png (facing it) and/or "
                         "<name>.skull_side.png (the subject's left); photos and scans")
@@ -103,7 +103,7 @@ def _batch_parser(sub: Any) -> None:
     p.add_argument("--format", default="obj", choices=["obj", "ply", "stl", "glb"], help="mesh format (default obj)")
     p.add_argument("--parts", action="store_true", help="also write one mesh per part (cranium, mandible, teeth)")
     p.add_argument("--overlay", action="store_true", help="write OUTDIR/<name>.overlay.png (skull over the photo)")
-    p.add_argument("--overlay-mode", default="fill", choices=["fill", "wireframe"])
+    p.add_argument("--overlay-mode", default="fill", choices=["fill", "wireframe", "uncertainty"])
     p.add_argument("--render", choices=["front", "side", "both"], help="also write the skull alone (as predict)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--all-faces", action="store_true", help="every detected face, not only the best one")

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Sequence, Union
+from typing import Optional, Sequence, Union
 
 import cv2
 import numpy as np
@@ -30,6 +30,9 @@ _OUTLINE = (40, 50, 60)
 #: landmark dots: radius in quarter pixels per line thickness, and opacity out of 255 -- small and
 #: half-transparent, so the bone stays visible under the 468 dots of a face
 _LANDMARK_RADIUS, _LANDMARK_ALPHA = 3, 128
+#: uncertainty mode: a triangle's mean per-vertex SD (mm) from _SD_RAMP_MM[0] (blue) via yellow to [1] (red)
+_SD_RAMP_MM = (1.0, 3.0)
+_SD_COLOURS = ((0.23, 0.42, 0.85), (0.98, 0.85, 0.30), (0.86, 0.18, 0.15))
 VIEWS = ("front", "side")
 
 
@@ -97,8 +100,21 @@ def rasterize(points: np.ndarray, tri: np.ndarray, height: int, width: int, wind
     return ids.reshape(height, width)
 
 
-def _shaded_colours(points: np.ndarray, tri: np.ndarray, labels: np.ndarray, names: Sequence[str]) -> np.ndarray:
-    """uint8 [F, 3] RGB per triangle: its part's colour times ambient + diffuse * |cos| to the light."""
+def _sd_colours(sd: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """float64 [F, 3] base colour per triangle from the mean SD of its vertices (uncertainty mode)."""
+    s = np.asarray(sd, np.float32).astype(np.float64)
+    m = ((s[t[:, 0]] + s[t[:, 1]]) + s[t[:, 2]]) / 3.0
+    u = np.minimum(np.maximum((m - _SD_RAMP_MM[0]) / (_SD_RAMP_MM[1] - _SD_RAMP_MM[0]), 0.0), 1.0) * 2.0
+    c0, c1, c2 = (np.array(c, np.float64) for c in _SD_COLOURS)
+    low = c0[None] + u[:, None] * (c1 - c0)[None]
+    high = c1[None] + (u[:, None] - 1.0) * (c2 - c1)[None]
+    return np.where(u[:, None] <= 1.0, low, high)
+
+
+def _shaded_colours(points: np.ndarray, tri: np.ndarray, labels: np.ndarray, names: Sequence[str],
+                    sd: Optional[np.ndarray] = None) -> np.ndarray:
+    """uint8 [F, 3] RGB per triangle: its part's colour (or, with ``sd``, its SD's ramp colour) times
+    ambient + diffuse * |cos| to the light."""
     p = np.asarray(points, np.float32).astype(np.float64)
     t = np.asarray(tri, np.int64).reshape(-1, 3)
     a, b, c = p[t[:, 0]], p[t[:, 1]], p[t[:, 2]]
@@ -115,7 +131,8 @@ def _shaded_colours(points: np.ndarray, tri: np.ndarray, labels: np.ndarray, nam
     shade = _AMBIENT + _DIFFUSE * cos
     table = np.array([PART_COLOURS.get(names[l] if l < len(names) else "", (0.9, 0.9, 0.9))
                       for l in range(max(len(names), int(labels.max(initial=0)) + 1))], np.float64)
-    col = np.floor(table[labels] * shade[:, None] * 255.0 + 0.5)
+    base = table[labels] if sd is None else _sd_colours(sd, t)
+    col = np.floor(base * shade[:, None] * 255.0 + 0.5)
     return np.clip(col, 0, 255).astype(np.uint8)
 
 
@@ -128,7 +145,8 @@ def _outline(mask: np.ndarray, thick: int) -> np.ndarray:
     return mask & ~inner
 
 
-def _draw_skull(rgb: np.ndarray, points: np.ndarray, mesh: Mesh, alpha: float, thick: int) -> np.ndarray:
+def _draw_skull(rgb: np.ndarray, points: np.ndarray, mesh: Mesh, alpha: float, thick: int,
+                by_sd: bool = False) -> np.ndarray:
     """The z-buffered, shaded skull blended at ``alpha`` over ``rgb`` (uint8 [H, W, 3], RGB), outlined."""
     h, w = rgb.shape[:2]
     window = _window(points, h, w)
@@ -139,7 +157,8 @@ def _draw_skull(rgb: np.ndarray, points: np.ndarray, mesh: Mesh, alpha: float, t
     mask = ids >= 0
     if not mask.any():
         return rgb
-    colours = _shaded_colours(points, mesh.faces, mesh.face_parts().astype(np.int64), mesh.part_names)
+    colours = _shaded_colours(points, mesh.faces, mesh.face_parts().astype(np.int64), mesh.part_names,
+                              mesh.sd_mm if by_sd else None)
     out = rgb.copy()
     sub = out[y0:y1 + 1, x0:x1 + 1]  # a view: buffers stay the size of the skull, not of the photo
     a = int(round(alpha * 255))
@@ -212,8 +231,8 @@ def skull_in_head_frame(face: Face) -> Mesh:
 def render_overlay(image_rgb: np.ndarray, faces: Sequence[Face], mode: str = "fill", alpha: float = 0.65,
                    draw_landmarks: bool = True, draw_boxes: bool = True) -> np.ndarray:
     """Return a new uint8 RGB image (same size as ``image_rgb``) with the skulls drawn on it."""
-    if mode not in ("fill", "wireframe"):
-        raise ValueError(f"overlay mode must be 'fill' or 'wireframe', got {mode!r}")
+    if mode not in ("fill", "wireframe", "uncertainty"):
+        raise ValueError(f"overlay mode must be 'fill', 'wireframe' or 'uncertainty', got {mode!r}")
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"overlay alpha must be in [0, 1], got {alpha!r}")
     base = np.ascontiguousarray(image_rgb[:, :, ::-1])  # work in BGR for OpenCV drawing
@@ -225,9 +244,10 @@ def render_overlay(image_rgb: np.ndarray, faces: Sequence[Face], mode: str = "fi
             continue
         p = face.skull_in_image()
         tri = face.skull.faces.astype(np.int64)
-        if mode == "fill":
+        if mode != "wireframe":  # uncertainty: filled, coloured by the SD (part colours where a skull has none)
             # in RGB (the rasteriser's order), back to BGR for OpenCV's landmark and box drawing
-            out = np.ascontiguousarray(_draw_skull(out[:, :, ::-1], p, face.skull, alpha, thick)[:, :, ::-1])
+            out = np.ascontiguousarray(_draw_skull(out[:, :, ::-1], p, face.skull, alpha, thick,
+                                                   mode == "uncertainty")[:, :, ::-1])
         else:
             layer = out.copy()
             xy = np.round(p[:, :2] * 16).astype(np.int32)
