@@ -1,6 +1,6 @@
 """Skin clearance: the decoded skull is kept inside the face it was predicted from.
 
-The regressor's ~1-2 mm errors can put bone through thin skin: 53 of 300 held-out skulls did
+The regressor's ~1-2 mm errors can put bone through thin skin: 68 of 300 held-out skulls did on the clean template
 before this step (benchmarks/results/skull_eval.md, "before skin clearance"). The decoder
 therefore ends with a geometric clearing against the identity face ``face_mean + shape·basis``
 (neutral expression, posed by the same jaw angle; bone does not follow expressions):
