@@ -13,7 +13,8 @@ calls of all rounds. Images are decoded once up front (decode excluded on both s
 
 Per-stage CPU for cranio comes from the predictor's own stage timers, with its clock switched to the
 process CPU clock for this benchmark. The C++ runtime (cranio-cli bench, --cpp) is measured by its CPU
-time per photo (children's rusage, see cpp_cpu_per_photo), once per round after round 0. Cold start: fresh interpreters, CPU time of `import cranio` +
+time per photo (children's rusage, see cpp_cpu_per_photo), once per round after round 0. `cranio predict DIR` (Python and C++, OBJ and GLB) per photo beside
+`Predictor.predict(path)` on the same PNG: see cli_cpu_per_photo. Cold start: fresh interpreters, CPU time of `import cranio` +
 `Predictor.from_bundle()` and of the first photo, beside `import mediapipe` + `FaceMesh()` and its first
 photo (median of --cold-repeats).
 """
@@ -165,6 +166,27 @@ def cpp_cpu_per_photo(cli: str, bundle: str, png: Path, runs: int) -> float:
     return (cpu(5 + runs) - cpu(5)) / runs * 1e3
 
 
+def cli_cpu_per_photo(cmd: list, photo: Path, tmp: Path, n: int = 20) -> float:
+    """CPU ms per photo of `cmd DIR -o OUT` (a predict CLI): runs on 1 and on 1 + n copies of the photo,
+    the difference of the children's CPU time over n (start-up, bundle load and sessions cancel out)."""
+    import resource
+    import shutil
+
+    def cpu(k: int) -> float:
+        d = tmp / f"cli_in_{k}_{len(cmd)}"
+        d.mkdir(exist_ok=True)
+        for i in range(k):
+            shutil.copy(photo, d / f"p{i:03d}{photo.suffix}")
+        out = tmp / f"cli_out_{k}_{len(cmd)}_{Path(cmd[0]).name}"
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        subprocess.run(cmd + [str(d), "-o", str(out), "-q"], check=True, capture_output=True)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        shutil.rmtree(out)
+        return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+    return (cpu(1 + n) - cpu(1)) / n * 1e3
+
+
 def p50(v) -> float:
     return float(np.percentile(np.asarray(v) * 1e3, 50)) if len(v) else float("nan")
 
@@ -256,8 +278,26 @@ def main() -> int:
     cold_med = {side: {k: float(np.median([c[k] for c in v])) * 1e3 for k in v[0] if k != "faces"}
                 for side, v in cold.items() if v}
 
+    # `predict DIR` per photo beside the API on the same PNG file (decode included on both sides)
+    photo = REPO / "tests/fixtures/photos/astronaut.png"
+    api_pred = cranio.Predictor.from_bundle(args.bundle or None, num_threads=1)
+    for _ in range(3):
+        api_pred.predict(photo)
+    api = []
+    for _ in range(args.runs):
+        t = time.process_time()
+        api_pred.predict(photo)
+        api.append(time.process_time() - t)
+    cli = {"api_predict_path_ms": p50(api)}
+    bundle_arg = ["--bundle", args.bundle] if args.bundle else []
+    for fmt in ("obj", "glb"):
+        cli[f"python_cli_{fmt}_ms"] = cli_cpu_per_photo(
+            [sys.executable, "-m", "cranio", "predict", "--format", fmt] + bundle_arg, photo, tmp)
+        if Path(args.cpp).is_file():
+            cli[f"cpp_cli_{fmt}_ms"] = cli_cpu_per_photo([args.cpp, "predict", "--format", fmt] + bundle_arg, photo, tmp)
+
     import onnxruntime as ort
-    res = {"label": args.label, "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    res = {"cli_ms": cli, "label": args.label, "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
            "loadavg": os.getloadavg(), "rounds": args.rounds, "runs": args.runs,
            "bundle": repo_relative(preds[1].bundle.source) if 1 in preds else args.bundle,
            "onnxruntime": ort.__version__, "mediapipe": mp_version, "images": {}, "cold_ms": cold_med}
@@ -286,6 +326,7 @@ def format_run(res: dict) -> str:
         lines.append(f"{name:<22}{fc:>11}{r['cranio_ms']:>9.2f}{r['mediapipe_ms']:>8.2f}{ratio:>7.2f}{dl:>7.2f}   "
                      + " ".join(f"{s}={v:.2f}" for s, v in st.items())
                      + (f"  C++={r['cpp_ms']:.2f}" if "cpp_ms" in r else ""))
+    lines.append("predict DIR per photo (CPU ms): " + ", ".join(f"{k[:-3]}={v:.1f}" for k, v in res["cli_ms"].items()))
     for side, c in res["cold_ms"].items():
         lines.append(f"cold {side}: " + ", ".join(f"{k}={v:.0f}" for k, v in c.items()) + " (CPU ms, median)")
     return "\n".join(lines)
