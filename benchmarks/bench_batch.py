@@ -69,22 +69,25 @@ def api(photos: list, repeats: int) -> dict:
     pred = cranio.Predictor.from_bundle(num_threads=1)
     for p in photos[:3]:
         pred.predict(p)
-    only, full = [], []
+    only, full, only_cpu, full_cpu = [], [], [], []
     ns = argparse.Namespace(format="obj", parts=False, overlay=False, overlay_mode="fill", render=None, json=False)
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for p in photos:
             pred.predict(p)
         only.append((time.perf_counter() - t) / len(photos))
+        only_cpu.append((time.process_time() - c) / len(photos))
         with tempfile.TemporaryDirectory() as tmp:
             out = OutputDir(tmp)
             claimed: dict = {}
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             for p in photos:
                 cli._predict_one(pred, p, p.stem, out, ns, lambda _: False, claimed, "mm")
             full.append((time.perf_counter() - t) / len(photos))
+            full_cpu.append((time.process_time() - c) / len(photos))
             out.close()
-    return {"predict_s": statistics.median(only), "predict_and_write_s": statistics.median(full)}
+    return {"predict_s": statistics.median(only), "predict_and_write_s": statistics.median(full),
+            "predict_cpu_s": statistics.median(only_cpu), "predict_and_write_cpu_s": statistics.median(full_cpu)}
 
 
 def batch_run(src: Path, out: Path, extra: list) -> dict:
@@ -115,8 +118,10 @@ def main() -> None:
         tmp = Path(tmp)
         photos = make_photos(tmp / "photos", a.photos)
         res["api"] = api(photos, a.repeats)
-        print(f"API: predict {res['api']['predict_s'] * 1000:.1f} ms/photo, predict + write "
-              f"{res['api']['predict_and_write_s'] * 1000:.1f} ms/photo", flush=True)
+        r = res["api"]
+        print(f"API: predict {r['predict_s'] * 1000:.1f} ms/photo ({r['predict_cpu_s'] * 1000:.1f} ms CPU), predict + "
+              f"write {r['predict_and_write_s'] * 1000:.1f} ms/photo ({r['predict_and_write_cpu_s'] * 1000:.1f} ms CPU)",
+              flush=True)
         configs = [("jobs 1", ["--jobs", "1"]), ("jobs 2", ["--jobs", "2"])]
         if a.ray:
             configs += [("ray 1", ["--ray", "--workers", "1"]), ("ray 2", ["--ray", "--workers", "2"])]

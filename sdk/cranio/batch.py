@@ -56,6 +56,8 @@ _TMP_RE = re.compile(r"\.cranio-[0-9a-f]{16}\.tmp")
 #: leftover temporaries of killed workers older than this are removed when a batch starts
 STALE_TMP_SECONDS = 600
 _ROW_KEYS = ("path", "status", "options")
+#: thread pools a worker process sizes to its --threads
+_POOL_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 class BatchUsage(CranioError):
@@ -104,6 +106,11 @@ class Worker:
         from .predictor import Predictor
         from .cli import _quiet_opencv
         _quiet_opencv()
+        try:  # OpenCV's own pool would start one thread per core in every worker
+            import cv2
+            cv2.setNumThreads(int(job.options.get("num_threads") or 1))
+        except (ImportError, AttributeError):
+            pass
         self.job = job
         self.predictor = Predictor.from_bundle(job.bundle, options=PredictorOptions(**job.options))
         self.out = OutputDir(job.out, create=False)
@@ -511,11 +518,19 @@ def run_local(job: Job, tasks: List[Tuple[int, str, str]], jobs: int, on_row: Ca
             old = signal.signal(signal.SIGINT, signal.SIG_IGN)
         except ValueError:  # not the main thread
             old = None
+        # numpy's BLAS starts one thread per core at import unless told otherwise: with N workers on N
+        # cores they would fight (Ray sets the same variables for its actors). A user's setting wins.
+        saved = {k: os.environ.get(k) for k in _POOL_VARS}
+        for k in _POOL_VARS:
+            os.environ.setdefault(k, str(job.options.get("num_threads") or 1))
         try:
             p.start()
         finally:
             if old is not None:
                 signal.signal(signal.SIGINT, old)
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
         b.close()
         procs.append(_Proc(p, a))
 
