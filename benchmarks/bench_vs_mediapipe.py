@@ -260,7 +260,8 @@ def main() -> int:
                 faces[name]["mediapipe"] = res["faces"]
             if r == 0 or name not in cpp_pngs:
                 continue
-            cpp[name].append(cpp_cpu_per_photo(args.cpp, args.bundle, cpp_pngs[name], args.runs))
+            # many runs per call: the difference must dwarf the variance of the CLI's bundle load
+            cpp[name].append(cpp_cpu_per_photo(args.cpp, args.bundle, cpp_pngs[name], max(100, 5 * args.runs)))
     mp_version = mp.version if mp else None
     if mp:
         mp.close()
