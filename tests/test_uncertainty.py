@@ -292,3 +292,25 @@ def test_cpp_overlay_uncertainty_pixels_equal(sd_bundle, tmp_path):
     a, c = (cv2.imread(str(tmp_path / d / "face.overlay.png")) for d in ("py", "cpp"))
     assert a is not None and a.shape == c.shape
     assert int((a != c).any(axis=2).sum()) == 0
+
+
+@pytest.mark.cpp
+@pytest.mark.parametrize("case", ["only_reg", "wrong_length", "negative"])
+def test_cpp_refuses_bad_sd_arrays_as_python(case, tmp_path):
+    from cpp_support import run_cpp, run_py
+
+    path = build_fixture_bundle(tmp_path / "b")
+    nv = json.loads((path / "manifest.json").read_text())["num_skull_vertices"]
+    reg, fit = sd_arrays(nv)
+    if case == "only_reg":
+        add_sd_arrays(path, reg, None)
+    elif case == "wrong_length":
+        add_sd_arrays(path, reg, fit[:-1])
+    else:
+        fit[5] = -1
+        add_sd_arrays(path, reg, fit)
+    py = run_py(["info", "--bundle", path], cwd=tmp_path)
+    cpp = run_cpp(["info", "--bundle", path], cwd=tmp_path)
+    assert py.returncode == cpp.returncode != 0
+    assert "skull_sd" in cpp.stderr and "Traceback" not in py.stderr
+    assert py.stderr.strip().split("error: ", 1)[-1] == cpp.stderr.strip().split("error: ", 1)[-1]

@@ -216,8 +216,11 @@ void CheckSkullSd(const Bundle& b) {
   const int64_t nv = b.arrays.at("skull_parts").shape[0];
   for (const char* k : keys) {
     const RawArray& a = b.arrays.at(k);
-    if (a.dtype != "float32" || a.shape.size() != 1 || a.shape[0] != nv)
-      Fail(k, "must be float32 [" + std::to_string(nv) + "] (one SD per skull vertex)");
+    if (a.dtype != "float32" || a.shape.size() != 1 || a.shape[0] != nv) {
+      std::string shape;  // as Python's list(a.shape)
+      for (std::size_t i = 0; i < a.shape.size(); ++i) shape += (i ? ", " : "") + std::to_string(a.shape[i]);
+      Fail(k, "must be float32 [" + std::to_string(nv) + "] (one SD per skull vertex), got " + a.dtype + " [" + shape + "]");
+    }
     for (float v : Float32s(a))
       if (!std::isfinite(v) || v < 0) Fail(k, "must hold finite SDs >= 0 (mm)");
   }
