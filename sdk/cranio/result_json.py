@@ -68,5 +68,6 @@ def validate_result(d: Dict[str, Any]) -> None:
         need(isinstance(fp.get("shape"), list) and isinstance(fp.get("expression"), list), f"{w}.face_params shape/expression")
         need(len(f.get("skull_coeffs", [])) == 50, f"{w}.skull_coeffs must have 50 numbers")
         if "skull_sd_mm" in f:
-            need(isinstance(f["skull_sd_mm"], float) and f["skull_sd_mm"] >= 0, f"{w}.skull_sd_mm must be a number >= 0")
+            v = f["skull_sd_mm"]  # JavaScript writes a whole number without ".0"
+            need(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0, f"{w}.skull_sd_mm must be a number >= 0")
         need(isinstance(f.get("outputs"), dict), f"{w}.outputs must be an object")

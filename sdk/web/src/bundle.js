@@ -268,6 +268,7 @@ export class Bundle {
     const missingArrays = REQUIRED_ARRAYS.filter((k) => !(k in arrays));
     if (missingArrays.length) throw fail(MANIFEST, `arrays ${JSON.stringify(missingArrays)} are required but missing (has ${JSON.stringify(Object.keys(arrays).sort())})`);
     checkSkullTopology(m, arrays, models);
+    checkSkullSd(arrays);
     return new Bundle(src.label, m, files, models, arrays, blobs);
   }
 }
@@ -289,6 +290,25 @@ function checkSkullTopology(m, arrays, models) {
   const v = models.skull_decoder.outputs.find((t) => t.name === 'vertices');
   if (v && v.shape.length === 3 && isInt(v.shape[1]) && v.shape[1] !== nv) {
     throw fail('skull_decoder', `declares ${v.shape[1]} output vertices but skull_parts has ${nv}`);
+  }
+}
+
+/** Optional per-vertex skull SD (bundle.py _check_skull_sd): both arrays or neither, float32 [V], finite, >= 0. */
+export const SKULL_SD_ARRAYS = ['skull_sd_reg_mm', 'skull_sd_fit_mm'];
+function checkSkullSd(arrays) {
+  const have = SKULL_SD_ARRAYS.filter((k) => k in arrays);
+  if (!have.length) return;
+  if (have.length !== SKULL_SD_ARRAYS.length) {
+    const missing = SKULL_SD_ARRAYS.filter((k) => !(k in arrays));
+    throw fail(MANIFEST, `arrays ${JSON.stringify(missing)} missing: the skull uncertainty needs both ${JSON.stringify(SKULL_SD_ARRAYS)}`);
+  }
+  const nv = arrays.skull_parts.shape[0];
+  for (const k of SKULL_SD_ARRAYS) {
+    const a = arrays[k];
+    if (a.dtype !== 'float32' || a.shape.length !== 1 || a.shape[0] !== nv) {
+      throw fail(k, `must be float32 [${nv}] (one SD per skull vertex), got ${a.dtype} ${JSON.stringify(a.shape)}`);
+    }
+    for (const v of a.data) if (!Number.isFinite(v) || v < 0) throw fail(k, 'must hold finite SDs >= 0 (mm)');
   }
 }
 

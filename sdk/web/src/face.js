@@ -96,6 +96,10 @@ export class Face {
     this.skull = f.skull;
     /** @type {Pose} */
     this.pose = f.pose;
+    /** Float32Array [V] per-vertex SD of the skull (mm, per axis; shared), or null (bundle without it) */
+    this.skullSd = f.skullSd ?? null;
+    /** RMS of skullSd (mm): JSON skull_sd_mm, or null */
+    this.skullSdSummary = f.skullSdSummary ?? null;
   }
 
   get truncated() { return this.inImage !== null && this.inImage < 1.0; }
@@ -118,6 +122,7 @@ export class Face {
     d.face_params = {};
     for (const k of FACE_PARAM_KEYS) if (k in this.faceParams) d.face_params[k] = plain(this.faceParams[k]);
     d.skull_coeffs = plain(this.skullCoeffs);
+    if (this.skullSdSummary !== null) d.skull_sd_mm = this.skullSdSummary;
     return d;
   }
 

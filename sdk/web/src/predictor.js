@@ -190,6 +190,21 @@ export class Predictor {
     this.skullFaces = b.arrays.skull_faces.data;
     this.skullParts = b.arrays.skull_parts.data;
     this.partNames = b.partNames;
+    // per-vertex SD of a photo's skull (bundle.py skull_sd_photo): sqrt(reg * reg + fit * fit) in float32
+    // steps (fround after each double op is exact float32 arithmetic), and its RMS (face.py skull_sd_summary)
+    this.skullSd = null;
+    this.skullSdSummary = null;
+    if (b.arrays.skull_sd_reg_mm && b.arrays.skull_sd_fit_mm) {
+      const reg = b.arrays.skull_sd_reg_mm.data, fit = b.arrays.skull_sd_fit_mm.data;
+      const sd = new Float32Array(reg.length);
+      let acc = 0;
+      for (let i = 0; i < reg.length; i++) {
+        sd[i] = Math.sqrt(Math.fround(Math.fround(reg[i] * reg[i]) + Math.fround(fit[i] * fit[i])));
+        acc += sd[i] * sd[i];
+      }
+      this.skullSd = sd;
+      if (sd.length) this.skullSdSummary = Math.sqrt(acc / sd.length);
+    }
   }
 
   /**
@@ -276,6 +291,8 @@ export class Predictor {
         skullCoeffs: coeffRows[j],
         skull: new Mesh(vertRows[j], this.skullFaces, this.skullParts, this.partNames),
         pose: new Pose(fp.rotation.slice(), fp.translation.slice(), fp.scale[0]),
+        skullSd: this.skullSd,
+        skullSdSummary: this.skullSdSummary,
       });
     });
   }
