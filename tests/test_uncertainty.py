@@ -169,13 +169,19 @@ def test_reg_variance_matches_the_decoded_errors():
 def test_committed_bundle_uncertainty_when_present():
     b = Bundle.default()
     if "skull_sd_reg_mm" not in b.arrays:
-        pytest.skip("the committed default bundle predates the uncertainty arrays (the lead's rebuild adds them: "
-                    "python -m cranio_export.build_bundle --from-checkpoints)")
+        pytest.skip("the committed default bundle predates the uncertainty arrays (the rebuild adds them: "
+                    "python -m cranio_export.build_bundle --out sdk/cranio/models/default --mobile "
+                    "sdk/cranio/models/mobile --from-checkpoints, or the same with --base)")
     man = b.manifest["skull_uncertainty"]
     assert man["k90"] == pytest.approx(2.5002777108)
     sd = np.sqrt(b.arrays["skull_sd_reg_mm"] ** 2 + b.arrays["skull_sd_fit_mm"] ** 2)
     assert man["sd_rms_mm"] == pytest.approx(float(np.sqrt(np.mean(sd.astype(np.float64) ** 2))), rel=1e-6)
     assert 0.5 < man["sd_rms_mm"] < 5  # mm per axis: a spread of millimetres, not metres or microns
+    f = cranio.Predictor.from_bundle().predict(REPO / "tests" / "fixtures" / "photos" / "astronaut.png")[0]
+    assert f.skull_sd.shape == (len(f.skull.vertices),) and f.to_dict()["skull_sd_mm"] == f.skull_sd_summary
+    mobile = Bundle.load(REPO / "sdk" / "cranio" / "models" / "mobile")
+    for k in ("skull_sd_reg_mm", "skull_sd_fit_mm"):  # the mobile bundle copies every array
+        np.testing.assert_array_equal(mobile.arrays[k], b.arrays[k])
 
 
 # -- C++ runtime: the same SD, JSON value and mesh bytes (C++ API via cranio-cli, C ABI via ctypes) ------
