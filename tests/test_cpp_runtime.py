@@ -401,14 +401,15 @@ def test_cli_overlay_name_collision_and_usage(built, tmp_path):
 # runtime (no numpy emulation in C++), numpy's BLAS and Eigen sum in different orders, and a closest point on
 # an edge shared by two triangles takes either triangle's normal depending on the last bits, so the
 # Gauss-Newton path drifts apart by ~1e-3. Largest C++-vs-Python differences measured on these five scans
-# (default bundle, 53-component face model; x86-64, numpy 2.4 + OpenBLAS vs g++ 12 + Eigen 3.4): shape
-# 3.5e-2, expression 1.1e-2, jaw 1.8e-4 rad, rotation 1.9e-4 rad, translation 1.7e-2 mm, skull coefficients
-# 1.8e-2, residual 2.7e-4 mm, inlier fraction 0, Mahalanobis 7.0e-3, skull vertices 0.47 mm at one vertex
-# (median 0.011, 99th percentile 0.032 mm: the skull decoder amplifies the shape difference there). The
-# point cloud comes out identical. Tolerances: about 3-10x those.
-SCAN_TOL = {"shape": 0.1, "expression": 0.05, "jaw": 1e-3, "rotation": 3e-3, "translation_mm": 0.1,
-            "skull_coeffs": 0.06, "residual_mm": 2e-3, "inlier_fraction": 0.01, "skull_vertices_mm": 1.5,
-            "mahalanobis": 0.05}
+# (default bundle on the clean template, 52-component face model; x86-64, numpy 2.4 + OpenBLAS vs g++ 12 +
+# Eigen 3.4), nearly all from the ASCII STL face (the others agree to ~1e-3 or better): shape 7.2e-2,
+# expression 1.7e-2, jaw 1.4e-3 rad, rotation 5.4e-4 rad, translation 4.8e-2 mm, skull coefficients 3.6e-2,
+# residual 4.8e-3 mm, inlier fraction 2.2e-3, Mahalanobis 3.0e-2, skull vertices 0.18 mm (the previous
+# bundle: jaw 1.8e-4, residual 2.7e-4, skull vertices 0.47). The point cloud comes out identical.
+# Tolerances: about 3x those.
+SCAN_TOL = {"shape": 0.2, "expression": 0.05, "jaw": 4e-3, "rotation": 3e-3, "translation_mm": 0.15,
+            "skull_coeffs": 0.1, "residual_mm": 0.015, "inlier_fraction": 0.01, "skull_vertices_mm": 1.5,
+            "mahalanobis": 0.1}
 
 
 @pytest.fixture(scope="module")
