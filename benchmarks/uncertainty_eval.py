@@ -97,6 +97,17 @@ def main(argv=None) -> int:
     lines += [f"| {k} | {v:+.3f} |" for k, v in i["predictors"].items()]
     lines += ["", f"The per-subject error itself varies (coefficient of variation {i['fit_error_cv']:.2f}), but not with "
               "anything the runtime sees."]
+    lines += ["", "### Notes", "",
+              "* The two parts are added as independent variances; end to end the interval is slightly "
+              "conservative (≈ 91.5 % inside instead of 90 %): the sum of the two variances slightly over-states "
+              "the end-to-end spread. The isotropic SD (trace/3 of each vertex's 3x3 block) ignores that an error "
+              "can be larger along some directions than others; the coverage stays in range anyway.",
+              "* Tried for a per-face factor (sd_fit scaled by a + b·q): the quantities in the table above; "
+              "none predicts the error, so the shipped model has none. The true error of the fitted shape "
+              "(r = +0.35) would, but the runtime cannot know it: a calibrated per-face spread needs a face fit "
+              "that reports its own uncertainty (e.g. several views, issue #15 item 3).",
+              "* Scans (`predict_scan`) get no SD: this model is calibrated for photos only.",
+              "* Rebuild the numbers: `python benchmarks/uncertainty_eval.py` (about 15 s; needs build/anatomy)."]
     lines += ["", "The synthetic population is built from one real skull (BodyParts3D) and published statistics: "
               "this is the spread of the model on its synthetic population, not a clinical error bar.", ""]
     a.out.parent.mkdir(parents=True, exist_ok=True)
