@@ -166,12 +166,11 @@ def test_reg_variance_matches_the_decoded_errors():
     assert info["model_rms_mm"] == pytest.approx(info["direct_rms_mm"], rel=0.05)
 
 
-def test_committed_bundle_uncertainty_when_present():
+def test_committed_bundle_uncertainty():
     b = Bundle.default()
-    if "skull_sd_reg_mm" not in b.arrays:
-        pytest.skip("the committed default bundle predates the uncertainty arrays (the rebuild adds them: "
-                    "python -m cranio_export.build_bundle --out sdk/cranio/models/default --mobile "
-                    "sdk/cranio/models/mobile --from-checkpoints, or the same with --base)")
+    assert "skull_sd_reg_mm" in b.arrays, (
+        "the committed default bundle lacks the uncertainty arrays: rebuild with python -m "
+        "cranio_export.build_bundle --out sdk/cranio/models/default --mobile sdk/cranio/models/mobile --from-checkpoints")
     man = b.manifest["skull_uncertainty"]
     assert man["k90"] == pytest.approx(2.5002777108)
     sd = np.sqrt(b.arrays["skull_sd_reg_mm"] ** 2 + b.arrays["skull_sd_fit_mm"] ** 2)
