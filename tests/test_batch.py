@@ -251,3 +251,18 @@ def test_ray_address_that_does_not_answer(small, tmp_path, capsys):
     assert "--ray 127.0.0.1:1: cannot connect" in capsys.readouterr().err
     assert time.monotonic() - t < 30  # ray.init alone retries for minutes
     assert not (tmp_path / JOURNAL).exists()
+
+
+@pytest.mark.skipif(sys.platform in ("darwin", "win32"), reason="needs a file system that takes any bytes as a name")
+def test_file_name_that_is_not_utf8(tmp_path):
+    d = tmp_path / "photos"
+    d.mkdir()
+    raw = os.path.join(os.fsencode(d), b"caf\xe9.png")
+    shutil.copyfile(PHOTOS[1], raw)
+    out = tmp_path / "out"
+    assert cli.main(["batch", str(d), "-o", str(out), "--jobs", "1", "-q"]) == cli.EXIT_OK
+    (row,) = table(out)
+    assert row["status"] == "ok" and row["path"].endswith("caf\ufffd.png") and row["name"] == "caf\ufffd"
+    assert (out / "caf\ufffd.skull.obj").is_file()
+    assert cli.main(["batch", str(d), "-o", str(out), "--jobs", "1", "-q"]) == cli.EXIT_OK
+    assert table(out)[0]["finished_at"] == row["finished_at"]  # found done again

@@ -56,6 +56,8 @@ _TMP_RE = re.compile(r"\.cranio-[0-9a-f]{16}\.tmp")
 #: leftover temporaries of killed workers older than this are removed when a batch starts
 STALE_TMP_SECONDS = 600
 _ROW_KEYS = ("path", "status", "options")
+#: one input to do: (index, table path (valid UTF-8), output base name, the path as the OS spells it)
+Task = Tuple[int, str, str, str]
 #: thread pools a worker process sizes to its --threads
 _POOL_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -122,12 +124,13 @@ class Worker:
     def is_input(self, p: Path) -> bool:
         return bool(self.protected) and os.path.normcase(str(p.resolve())) in self.protected
 
-    def run(self, path: str, name: str) -> Dict[str, Any]:
-        """The table row of one input; every failure is a row, never an exception."""
+    def run(self, path: str, name: str, key: Optional[str] = None) -> Dict[str, Any]:
+        """The table row of one input (``path`` as the file system spells it, ``key`` its table path);
+        every failure is a row, never an exception."""
         from .cli import _predict_one
         f = Path(path)
         label = display(f)
-        row = new_row(path, name, self.job.fingerprint)
+        row = new_row(key or display(path), name, self.job.fingerprint)
         row["worker"] = self.id
         t, cpu = time.perf_counter(), time.process_time()
         try:
@@ -489,8 +492,8 @@ def _process_main(conn: Any, job: Job) -> None:
             return
         if task is None:
             return
-        idx, path, name = task
-        conn.send(("row", idx, worker.run(path, name)))
+        idx, key, name, real = task
+        conn.send(("row", idx, worker.run(real, name, key)))
 
 
 @dataclasses.dataclass
@@ -498,11 +501,11 @@ class _Proc:
     proc: Any
     conn: Any
     ready: bool = False
-    task: Optional[Tuple[int, str, str]] = None
+    task: Optional[Task] = None
 
 
-def run_local(job: Job, tasks: List[Tuple[int, str, str]], jobs: int, on_row: Callable[[Dict[str, Any]], None]) -> None:
-    """Runs ``tasks`` (index, path, name) on ``jobs`` worker processes, one input in flight per worker."""
+def run_local(job: Job, tasks: List[Task], jobs: int, on_row: Callable[[Dict[str, Any]], None]) -> None:
+    """Runs ``tasks`` on ``jobs`` worker processes, one input in flight per worker."""
     ctx = multiprocessing.get_context("spawn")  # no fork of a driver that may hold threads (tqdm, ORT)
     queue = deque(tasks)
     tries: Dict[int, int] = {}
@@ -572,13 +575,13 @@ def run_local(job: Job, tasks: List[Tuple[int, str, str]], jobs: int, on_row: Ca
                         if deaths_unready > 2 * jobs:
                             raise CranioError(f"worker processes die while starting ({how})")
                     if w.task is not None:
-                        idx, path, name = w.task
+                        idx, key, name, _ = w.task
                         tries[idx] = tries.get(idx, 0) + 1
                         if tries[idx] < MAX_TRIES:
                             queue.appendleft(w.task)
                         else:
-                            row = new_row(path, name, job.fingerprint)
-                            row["message"] = (f"{display(path)}: the worker process died while predicting it "
+                            row = new_row(key, name, job.fingerprint)
+                            row["message"] = (f"{key}: the worker process died while predicting it "
                                               f"({how}), {tries[idx]} times")
                             on_row(row)
                     if queue:
@@ -707,10 +710,10 @@ def run_batch(args: argparse.Namespace) -> int:
                 if os.path.normcase(str(out_real / cand)) in protected:
                     raise BatchUsage(f"refusing to run: output {display(out_real / cand)} would overwrite an input file")
 
-        todo: List[Tuple[int, str, str]] = []
+        todo: List[Task] = []
         for i, (f, k) in enumerate(zip(files, keys)):
             if args.redo or not _is_done(rows.get(k), f, fingerprint, out.path):
-                todo.append((i, k, names[k]))
+                todo.append((i, k, names[k], str(f.resolve())))
         n_skipped = len(files) - len(todo)
         bad_rows = []
         for kind, name, why in items:

@@ -18,9 +18,9 @@ import logging
 import math
 import os
 import re
-from typing import Any, Callable, Dict, List, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional
 
-from .batch import BatchUsage, Job, Worker, cores
+from .batch import BatchUsage, Job, Task, Worker, cores
 from .errors import CranioError
 
 #: how long a cluster address may take to accept a connection
@@ -37,8 +37,8 @@ class PredictorActor:
 
     def __call__(self, batch: Dict[str, Any]) -> Dict[str, Any]:
         import numpy as np
-        rows = [json.dumps(self.worker.run(str(p), str(n)), ensure_ascii=False)
-                for p, n in zip(batch["path"], batch["name"])]
+        rows = [json.dumps(self.worker.run(os.fsdecode(bytes(p)), str(n), str(k)), ensure_ascii=False)
+                for p, n, k in zip(batch["path"], batch["name"], batch["key"])]
         return {"row": np.array(rows, dtype=object)}
 
 
@@ -77,9 +77,9 @@ def connect(address: str) -> None:
     _started = True
 
 
-def run_ray(address: str, job: Job, tasks: List[Tuple[int, str, str]], workers: Optional[int], threads: int,
+def run_ray(address: str, job: Job, tasks: List[Task], workers: Optional[int], threads: int,
             on_row: Callable[[Dict[str, Any]], None]) -> None:
-    """Runs ``tasks`` (index, path, name) on a Ray Data actor pool; ``on_row`` gets each row as it arrives."""
+    """Runs ``tasks`` (see cranio.batch.Task) on a Ray Data actor pool; ``on_row`` gets each row as it arrives."""
     import ray
     import ray.data
 
@@ -96,7 +96,8 @@ def run_ray(address: str, job: Job, tasks: List[Tuple[int, str, str]], workers: 
             raise BatchUsage(f"--threads {threads}: the Ray cluster has only {cpus} CPUs")
         n = workers or max(1, cpus // threads)
         n = min(n, math.ceil(len(tasks) / BATCH_SIZE))
-        ds = ray.data.from_items([{"path": p, "name": nm} for _, p, nm in tasks],
+        # paths as bytes: a file name that is not UTF-8 cannot be an Arrow string
+        ds = ray.data.from_items([{"path": os.fsencode(real), "name": nm, "key": k} for _, k, nm, real in tasks],
                                  override_num_blocks=max(1, min(len(tasks), 4 * n)))
         ds = ds.map_batches(PredictorActor, fn_constructor_kwargs={"job": dataclasses.asdict(job)},
                             batch_size=BATCH_SIZE, batch_format="numpy", num_cpus=threads,
