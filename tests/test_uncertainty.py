@@ -104,10 +104,9 @@ def test_bundle_without_sd_reports_none(tmp_path):
     assert b"_SD_MM" not in f.skull.to_bytes("glb")
 
 
-@pytest.mark.parametrize("case, message", [
-    ("only_reg", "skull_sd_fit_mm"), ("wrong_length", "float32 ["), ("negative", "finite SDs >= 0"),
-])
-def test_bad_sd_arrays_are_refused(tmp_path, case, message):
+def _bad_sd_bundle(tmp_path, case):
+    """The fixture bundle with SD arrays broken as `case` says: only one of the two, a wrong length, a
+    negative SD."""
     path = build_fixture_bundle(tmp_path / "b")
     nv = json.loads((path / "manifest.json").read_text())["num_skull_vertices"]
     reg, fit = sd_arrays(nv)
@@ -118,6 +117,14 @@ def test_bad_sd_arrays_are_refused(tmp_path, case, message):
     else:
         fit[5] = -1
         add_sd_arrays(path, reg, fit)
+    return path
+
+
+@pytest.mark.parametrize("case, message", [
+    ("only_reg", "skull_sd_fit_mm"), ("wrong_length", "float32 ["), ("negative", "finite SDs >= 0"),
+])
+def test_bad_sd_arrays_are_refused(tmp_path, case, message):
+    path = _bad_sd_bundle(tmp_path, case)
     with pytest.raises(BundleError, match=message.replace("[", r"\[")):
         Bundle.load(path)
 
@@ -304,16 +311,7 @@ def test_cpp_overlay_uncertainty_pixels_equal(sd_bundle, tmp_path):
 def test_cpp_refuses_bad_sd_arrays_as_python(case, tmp_path):
     from cpp_support import run_cpp, run_py
 
-    path = build_fixture_bundle(tmp_path / "b")
-    nv = json.loads((path / "manifest.json").read_text())["num_skull_vertices"]
-    reg, fit = sd_arrays(nv)
-    if case == "only_reg":
-        add_sd_arrays(path, reg, None)
-    elif case == "wrong_length":
-        add_sd_arrays(path, reg, fit[:-1])
-    else:
-        fit[5] = -1
-        add_sd_arrays(path, reg, fit)
+    path = _bad_sd_bundle(tmp_path, case)
     py = run_py(["info", "--bundle", path], cwd=tmp_path)
     cpp = run_cpp(["info", "--bundle", path], cwd=tmp_path)
     assert py.returncode == cpp.returncode != 0
