@@ -231,9 +231,6 @@ class Bundle:
             raise BundleError(f"{self.source}: bundle has no model {key!r} (has {sorted(self._blobs)})")
         return self._blobs[key]
 
-    def has_model(self, key: str) -> bool:
-        return key in self._blobs
-
     def __repr__(self) -> str:
         return f"Bundle({self.name!r} {self.version}, {len(self.models)} models, from {self.source})"
 
@@ -574,13 +571,6 @@ def check_session_io(spec: ModelSpec, session: Any) -> None:
                 if isinstance(d_man, str) and model_fixed:
                     raise _fail(spec.file, f"{kind} {name!r} dim {i} is fixed to {d_model} in the ONNX model, "
                                            f"manifest says it is dynamic ({d_man!r})")
-
-
-def tensor_spec(spec: ModelSpec, name: str, outputs: bool = False) -> TensorSpec:
-    for t in (spec.outputs if outputs else spec.inputs):
-        if t.name == name:
-            return t
-    raise _fail(spec.file, f"has no {'output' if outputs else 'input'} named {name!r}")
 
 
 def require_io(spec: ModelSpec, inputs: Sequence[str], outputs: Sequence[str]) -> None:

@@ -86,10 +86,6 @@ def _skew_batch(x: np.ndarray) -> np.ndarray:
     return np.stack([o, -x[:, 2], x[:, 1], x[:, 2], o, -x[:, 0], -x[:, 1], x[:, 0], o], 1).reshape(-1, 3, 3)
 
 
-def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1.0, 1.0))))
-
-
 class NearestNeighbours:
     """Exact k-nearest-neighbour search over a fixed point set (OpenCV FLANN single k-d tree with
     unlimited checks, which is exact and deterministic); distances recomputed in float64."""
@@ -295,17 +291,6 @@ def decode_face(model: dict, shape=None, expression=None, jaw: float = 0.0) -> n
     v0 = m["mean"] + np.tensordot(s, m["shape_basis"], 1) + np.tensordot(x, m["expression_basis"], 1)
     mats, offs = _jaw_affine(m, float(np.asarray(jaw).reshape(-1)[0]))
     return np.einsum("vij,vj->vi", mats, v0) + offs
-
-
-def _sample_matrix(n_vertices: int, faces) -> np.ndarray:
-    """Linear map vertices -> samples (vertices, then triangle centroids): [P, V]."""
-    rows = [np.eye(n_vertices)]
-    if faces is not None:
-        b = np.zeros((len(faces), n_vertices))
-        np.add.at(b, (np.repeat(np.arange(len(faces)), 3), np.asarray(faces).ravel()), 1.0 / 3.0)
-        rows.append(b)
-    return np.concatenate(rows, 0)
-
 
 
 # ----------------------------------------------------------------------------- registration helpers

@@ -134,7 +134,7 @@ def locate_landmarks(bones) -> dict[str, np.ndarray]:
     lm["opisthocranion"] = _argmax(c, np.linalg.norm(c - lm["glabella"], axis=1), "opisthocranion")
 
     # basion / opisthion: foramen magnum = largest hole in the occipital seen from below (x,z).
-    lo, hi = occ.min(0), occ.max(0)
+    lo = occ.min(0)
     iu = ((occ[:, 0] - lo[0]) / RES).astype(int)
     iv = ((occ[:, 2] - lo[2]) / RES).astype(int)
     img = np.zeros((iv.max() + 1, iu.max() + 1), bool)
@@ -330,20 +330,6 @@ def locate_landmarks(bones) -> dict[str, np.ndarray]:
         a = a[np.abs(a[:, 2] - zmid) < 1.5]
         lm[f"mid_ramus_{side}"] = _argmax(a, sgn * a[:, 0], f"mid_ramus_{side}")
     return lm
-
-
-def _crest(profile: np.ndarray, start: int, step: int, drop: float = 0.5) -> int:
-    """Index of the first crest met walking from `start` by `step`: the running maximum, once the
-    profile has fallen `drop` mm below it."""
-    best_i, best = start, profile[start]
-    i = start
-    while 0 <= i + step < len(profile):
-        i += step
-        if profile[i] > best:
-            best_i, best = i, profile[i]
-        elif profile[i] < best - drop:
-            break
-    return best_i
 
 
 def _contour_deepest(P: np.ndarray, y_lo: float, y_hi: float, what: str) -> np.ndarray:

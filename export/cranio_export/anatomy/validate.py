@@ -109,10 +109,6 @@ def self_intersecting_pairs(v: np.ndarray, f: np.ndarray, groups: np.ndarray | N
     return int(hit.sum())
 
 
-def _fmt(x, nd=1):
-    return f"{x:.{nd}f}"
-
-
 def craniometric_table(pop: dict) -> list[str]:
     from .craniometrics import CRANIAL, MANDIBULAR, dcp_stats, howells_stats
 

@@ -266,19 +266,6 @@ def verify(paths: dict[str, Path]) -> None:
         raise RuntimeError(f"{paths['landmarker']}: unexpected output shapes {lm.shape} {pr.shape}")
 
 
-def license_entries() -> list[dict]:
-    """Entries for the bundle manifest's "licenses" list (docs/contract.md)."""
-    return [{"component": "MediaPipe BlazeFace short range face detector",
-             "files": ["detector.onnx"], "license": LICENSE, "credit": CREDIT,
-             "url": MODEL_CARDS["detector"], "source": SOURCE},
-            {"component": "MediaPipe BlazeFace full range face detector (sparse)",
-             "files": ["detector_full.onnx"], "license": LICENSE, "credit": CREDIT,
-             "url": MODEL_CARDS["detector_full"], "source": SOURCE},
-            {"component": "MediaPipe Face Mesh (468 landmarks)",
-             "files": ["landmarker.onnx"], "license": LICENSE, "credit": CREDIT,
-             "url": MODEL_CARDS["landmarker"], "source": SOURCE}]
-
-
 def export_all(out_dir) -> dict[str, Path]:
     """Export detector.onnx, detector_full.onnx and landmarker.onnx into out_dir."""
     out = Path(out_dir)

@@ -119,7 +119,7 @@ def scan_fit_rows(anatomy: Path, n=8, seed=1):
     fm = dict(np.load(anatomy / "face_model.npz"))
     pop = np.load(anatomy / "population.npz")
     test = np.nonzero(pop["split"] == TEST)[0][:n]
-    k, e = int(fm["K"]), int(fm["E"])
+    e = int(fm["E"])
     out = []
     for i in test:
         face = pop["face_vertices"][i].astype(np.float64)
