@@ -5,6 +5,7 @@
 #include <array>
 #include <map>
 #include <cctype>
+#include <charconv>
 #include <cerrno>
 #include <cmath>
 #include <cstdio>
@@ -82,27 +83,54 @@ std::vector<float> VertexNormals(const Mesh& m) {
   return vnorm;
 }
 
+namespace {
+// std::to_chars with a precision is specified to give printf's bytes ("%.9g" here), without printf's
+// per-call locale and format parsing: the OBJ text costs a fraction of the snprintf version.
+inline char* PutG9(char* p, char* end, double x) { return std::to_chars(p, end, x, std::chars_format::general, 9).ptr; }
+inline char* PutU(char* p, char* end, long long x) { return std::to_chars(p, end, x).ptr; }
+void PutTriples(std::string& s, const char* tag, const float* xyz, std::size_t n) {
+  const std::size_t tag_len = std::strlen(tag);
+  char buf[96];
+  char* const end = buf + sizeof buf;
+  for (std::size_t i = 0; i < n; ++i) {
+    char* p = buf;
+    std::memcpy(p, tag, tag_len);
+    p += tag_len;
+    for (int c = 0; c < 3; ++c) {
+      *p++ = ' ';
+      p = PutG9(p, end, double(xyz[3 * i + c]));
+    }
+    *p++ = '\n';
+    s.append(buf, std::size_t(p - buf));
+  }
+}
+}  // namespace
+
 std::string ToObj(const Mesh& m) {
   std::string s = "# cranio skull mesh, millimetres, head frame (+x subject's left, +y up, +z anterior)\n";
-  char buf[96];
-  for (std::size_t i = 0; i < m.num_vertices(); ++i) {
-    int n = std::snprintf(buf, sizeof buf, "v %.9g %.9g %.9g\n", double(m.vertices[3 * i]), double(m.vertices[3 * i + 1]),
-                          double(m.vertices[3 * i + 2]));
-    s.append(buf, std::size_t(n));
-  }
+  s.reserve(s.size() + m.num_vertices() * 80 + m.num_faces() * 40);
+  PutTriples(s, "v", m.vertices.data(), m.num_vertices());
   const std::vector<float> vn = VertexNormals(m);
-  for (std::size_t i = 0; i < m.num_vertices(); ++i) {
-    int n = std::snprintf(buf, sizeof buf, "vn %.9g %.9g %.9g\n", double(vn[3 * i]), double(vn[3 * i + 1]), double(vn[3 * i + 2]));
-    s.append(buf, std::size_t(n));
-  }
+  PutTriples(s, "vn", vn.data(), m.num_vertices());
+  char buf[96];
+  char* const end = buf + sizeof buf;
   for (const auto& g : Groups(m)) {
     if (g.second.empty()) continue;  // Python drops empty join results
     s += "o " + g.first + "\n";
     for (std::size_t f : g.second) {
       const uint32_t* t = &(*m.faces)[3 * f];
-      const long long a = (long long)t[0] + 1, b = (long long)t[1] + 1, c = (long long)t[2] + 1;
-      int n = std::snprintf(buf, sizeof buf, "f %lld//%lld %lld//%lld %lld//%lld\n", a, a, b, b, c, c);
-      s.append(buf, std::size_t(n));
+      char* p = buf;
+      *p++ = 'f';
+      for (int k = 0; k < 3; ++k) {
+        const long long a = (long long)t[k] + 1;
+        *p++ = ' ';
+        p = PutU(p, end, a);
+        *p++ = '/';
+        *p++ = '/';
+        p = PutU(p, end, a);
+      }
+      *p++ = '\n';
+      s.append(buf, std::size_t(p - buf));
     }
   }
   return s;

@@ -1,6 +1,8 @@
 // Mesh writers produce the Python runtime's exact bytes (expected strings written from sdk/cranio/mesh.py).
 #include <gtest/gtest.h>
 
+#include <cmath>
+#include <cstdio>
 #include <cstring>
 #include <filesystem>
 
@@ -29,6 +31,33 @@ TEST(Mesh, ObjMatchesPythonWriter) {
             "vn 0 -0.825644612 -0.564190507\nvn 0.999444902 0 -0.0333148316\nvn 0.830313444 0.553542256 -0.0645799339\n"
             "vn 0.906183124 0 0.422885478\n"
             "o cranium\nf 1//1 3//3 2//2\nf 1//1 2//2 4//4\no mandible\nf 3//3 4//4 2//2\n");
+}
+
+// The OBJ writer formats with std::to_chars(general, 9); it must give printf("%.9g")'s bytes (what Python's
+// writer emits) on every kind of float32: random bit patterns over the whole exponent range, subnormals,
+// signed zeros, powers of ten and values at the fixed/exponent switch.
+TEST(Mesh, ObjNumbersMatchPrintf) {
+  std::vector<float> vals = {0.f, -0.f, 1e-5f, 9.99999975e-5f, 1e-4f, 123456789.f, 999999999.f, 1e9f, 1e16f, 3.4028235e38f,
+                             -3.4028235e38f, 1.17549435e-38f, 1.4e-45f, 5e-40f, 0.5f, -2.5f, 100000000.f, 1e-45f};
+  uint32_t state = 12345u;
+  for (int i = 0; i < 30000; ++i) {  // xorshift32 bit patterns, NaN/inf skipped (meshes are finite)
+    state ^= state << 13; state ^= state >> 17; state ^= state << 5;
+    float f;
+    std::memcpy(&f, &state, sizeof f);
+    if (std::isfinite(f)) vals.push_back(f);
+  }
+  while (vals.size() % 3) vals.push_back(1.f);
+  cranio::Mesh m;
+  m.vertices = vals;
+  const std::string obj = m.ToBytes("obj");
+  std::string want = "# cranio skull mesh, millimetres, head frame (+x subject's left, +y up, +z anterior)\n";
+  char buf[128];
+  for (std::size_t i = 0; i < vals.size(); i += 3) {
+    std::snprintf(buf, sizeof buf, "v %.9g %.9g %.9g\n", double(vals[i]), double(vals[i + 1]), double(vals[i + 2]));
+    want += buf;
+  }
+  ASSERT_GE(obj.size(), want.size());
+  EXPECT_EQ(obj.substr(0, want.size()), want);
 }
 
 TEST(Mesh, PlyAndStlLayout) {
