@@ -194,3 +194,26 @@ def test_obj_block_formatting_and_normals_match_the_per_line_writer(skull):
         assert to_obj(m) == obj_ref(m)
     lone = Mesh(rng.normal(0, 50, (6, 3)), np.array([[1, 2, 3], [3, 2, 4], [5, 4, 2]]), np.zeros(6), ["cranium"])
     assert to_obj(lone) == obj_ref(lone) and b"vn 0 0 1\n" in to_obj(lone)
+
+
+def test_writer_topology_cache_keys_on_faces_labels_and_size(skull):
+    """The OBJ/GLB writers cache what depends on the topology alone (_TOPOLOGIES): a mesh that differs
+    only in its part labels, or in its vertex count, must get its own entry and the bytes a cold cache
+    gives; a mesh on the same topology (other vertices) reuses it and still writes its own vertices."""
+    from cranio import mesh as cm
+
+    parts = skull.parts.copy()
+    parts[skull.faces[:5, 0]] = 1 - parts[skull.faces[:5, 0]]  # five triangles change part
+    relabeled = Mesh(skull.vertices, skull.faces, parts, skull.part_names)
+    bigger = Mesh(np.concatenate([skull.vertices, skull.vertices[:1] + 1]), skull.faces,
+                  np.concatenate([skull.parts, skull.parts[:1]]), skull.part_names)
+    moved = Mesh(skull.vertices + np.float32(2.5), skull.faces, skull.parts, skull.part_names)
+    cold = {}
+    for name, m in (("skull", skull), ("relabeled", relabeled), ("bigger", bigger), ("moved", moved)):
+        cm._TOPOLOGIES.clear()
+        cold[name] = (cm.to_obj(m), cm.to_glb(m))
+    cm._TOPOLOGIES.clear()
+    for name, m in (("skull", skull), ("relabeled", relabeled), ("bigger", bigger), ("moved", moved)):
+        assert (cm.to_obj(m), cm.to_glb(m)) == cold[name], name
+    assert len(cm._TOPOLOGIES) == 3
+    assert cold["relabeled"][0] != cold["skull"][0] and cold["moved"][1] != cold["skull"][1]

@@ -139,39 +139,72 @@ def to_obj(mesh: Mesh) -> bytes:
     # float32 exactly and is correctly rounded, like the C++ writer's printf).
     out = ["# cranio skull mesh, millimetres, head frame (+x subject's left, +y up, +z anterior)\n"]
     v = mesh.vertices
+    topo = _topology(mesh)
     if len(v):
         out.append(("v %.9g %.9g %.9g\n" * len(v)) % tuple(v.ravel().tolist()))
         # one outward vertex normal per vertex, same index as its vertex (viewers shade smoothly)
-        vn = _vertex_normals(v, mesh.faces)
+        vn = _vertex_normals(v, mesh.faces, topo)
         out.append(("vn %.9g %.9g %.9g\n" * len(vn)) % tuple(vn.ravel().tolist()))
-    out.append(_obj_faces(mesh))
+    out.append(topo.obj_faces(mesh))
     return "".join(out).encode("ascii")
 
 
-#: the OBJ face block depends only on the topology, which is the bundle's for every predicted skull:
-#: formatted once per (faces, part labels, names) -- 20 ms of the 13k-vertex skull's OBJ otherwise
-_OBJ_FACES: Dict[bytes, str] = {}
+class _Topology:
+    """What the writers derive from the faces and part labels alone -- the bundle's for every predicted
+    skull -- computed once per topology: the OBJ face block (20 ms of the 13k-vertex skull's OBJ), the
+    GLB's per-part vertex sets and re-indexed triangles (np.unique: 2 ms), the normals' corner indices."""
+
+    def __init__(self, mesh: Mesh):
+        self.groups = _groups(mesh)
+        fi = mesh.faces.astype(np.int64)
+        self.faces64 = fi
+        # corner-major (corner 0 of every face, then 1, then 2) x 3 components: the bincount order below
+        self.corner_bins = (fi.T.reshape(-1, 1) * 3 + np.arange(3)).ravel()
+        self._obj: Optional[str] = None
+        self._glb: Optional[list] = None
+
+    def obj_faces(self, mesh: Mesh) -> str:
+        if self._obj is None:
+            f1 = self.faces64 + 1
+            blocks = []
+            for name, sel in self.groups:
+                blocks.append(f"o {name}\n")
+                if len(sel):
+                    blocks.append(("f %d//%d %d//%d %d//%d\n" * len(sel)) % tuple(np.repeat(f1[sel], 2, axis=1).ravel().tolist()))
+            self._obj = "".join(blocks)
+        return self._obj
+
+    def glb_groups(self, mesh: Mesh) -> list:
+        """(name, vertices used, their triangles re-indexed as little-endian uint32 bytes) per part."""
+        if self._glb is None:
+            out = []
+            for name, sel in self.groups:
+                faces = mesh.faces[sel]
+                used = np.unique(faces)
+                remap = np.full(len(mesh.vertices), 0, np.uint32)
+                remap[used] = np.arange(len(used), dtype=np.uint32)
+                out.append((name, used, np.ascontiguousarray(remap[faces].reshape(-1), dtype="<u4").tobytes()))
+            self._glb = out
+        return self._glb
 
 
-def _obj_faces(mesh: Mesh) -> str:
+_TOPOLOGIES: Dict[bytes, _Topology] = {}
+
+
+def _topology(mesh: Mesh) -> _Topology:
     import hashlib
 
     labels = mesh.face_parts()
-    key = hashlib.blake2b(mesh.faces.tobytes() + labels.tobytes() + "\0".join(mesh.part_names).encode(),
+    key = hashlib.blake2b(mesh.faces.tobytes() + labels.tobytes() + "\0".join(mesh.part_names or ()).encode()
+                          + b"\0%d %d %d" % (len(mesh.vertices), mesh.parts is None, mesh.faces.dtype.itemsize),
                           digest_size=16).digest()
-    text = _OBJ_FACES.get(key)
-    if text is None:
-        f1 = mesh.faces.astype(np.int64) + 1
-        blocks = []
-        for name, sel in _groups(mesh):
-            blocks.append(f"o {name}\n")
-            if len(sel):
-                blocks.append(("f %d//%d %d//%d %d//%d\n" * len(sel)) % tuple(np.repeat(f1[sel], 2, axis=1).ravel().tolist()))
-        text = "".join(blocks)
-        if len(_OBJ_FACES) >= 8:  # a few topologies at most (default and mobile bundle, tests)
-            _OBJ_FACES.clear()
-        _OBJ_FACES[key] = text
-    return text
+    topo = _TOPOLOGIES.get(key)
+    if topo is None:
+        topo = _Topology(mesh)
+        if len(_TOPOLOGIES) >= 8:  # a few topologies at most (default and mobile bundle, tests)
+            _TOPOLOGIES.clear()
+        _TOPOLOGIES[key] = topo
+    return topo
 
 
 def to_ply(mesh: Mesh) -> bytes:
@@ -235,23 +268,19 @@ def to_glb(mesh: Mesh) -> bytes:
         offset += len(padded)
         return len(buffer_views) - 1
 
-    vnorm = _vertex_normals(mesh.vertices, mesh.faces)
-    for name, sel in _groups(mesh):
-        faces = mesh.faces[sel]
-        used = np.unique(faces)
-        remap = np.full(len(mesh.vertices), 0, np.uint32)
-        remap[used] = np.arange(len(used), dtype=np.uint32)
+    topo = _topology(mesh)
+    vnorm = _vertex_normals(mesh.vertices, mesh.faces, topo)
+    for name, used, idx_bytes in topo.glb_groups(mesh):
         pos = np.ascontiguousarray(mesh.vertices[used], dtype="<f4")
         nrm = np.ascontiguousarray(vnorm[used], dtype="<f4")
-        idx = np.ascontiguousarray(remap[faces].reshape(-1), dtype="<u4")
         pv = add_view(pos.tobytes(), 34962)
         nv = add_view(nrm.tobytes(), 34962)
-        iv = add_view(idx.tobytes(), 34963)
+        iv = add_view(idx_bytes, 34963)
         first = len(accessors)
         accessors.append({"bufferView": pv, "componentType": 5126, "count": len(pos), "type": "VEC3",
                           "min": pos.min(axis=0).tolist(), "max": pos.max(axis=0).tolist()})
         accessors.append({"bufferView": nv, "componentType": 5126, "count": len(nrm), "type": "VEC3"})
-        accessors.append({"bufferView": iv, "componentType": 5125, "count": len(idx), "type": "SCALAR"})
+        accessors.append({"bufferView": iv, "componentType": 5125, "count": len(idx_bytes) // 4, "type": "SCALAR"})
         attributes = {"POSITION": first, "NORMAL": first + 1}
         if mesh.sd_mm is not None:  # per-vertex SD (mm), a custom attribute (glTF: names start with "_")
             sv = add_view(np.ascontiguousarray(mesh.sd_mm[used], dtype="<f4").tobytes(), 34962)
@@ -276,9 +305,10 @@ def to_glb(mesh: Mesh) -> bytes:
             + struct.pack("<II", len(binary), 0x004E4942) + binary)
 
 
-def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals (float64 sums in face order, then float32); the skull's faces are
-    wound outward, so these point out of the bone. A vertex in no triangle gets +z."""
+def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals [V,3] float64 (float64 sums in face order); the skull's faces
+    are wound outward, so these point out of the bone. A vertex in no triangle gets +z. The one copy:
+    the export side (registration, anatomy, face-fit training) uses it too."""
     tri = v[f.astype(np.int64)].astype(np.float64)
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # area-weighted
     # bincount adds in array order, i.e. corner 0 of every face, then corner 1, then corner 2: the same
@@ -287,6 +317,26 @@ def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     w = np.tile(fn, (3, 1))
     vn = np.stack([np.bincount(idx, weights=w[:, c], minlength=len(v)) for c in range(3)], axis=1)
     ln = np.linalg.norm(vn, axis=1, keepdims=True)
+    return np.where(ln > 0, vn / np.where(ln > 0, ln, 1), [0.0, 0.0, 1.0])
+
+
+def _vertex_normals(v: np.ndarray, f: np.ndarray, topo: Optional[_Topology] = None) -> np.ndarray:
+    """Area-weighted vertex normals (float64 sums in face order, then float32); the skull's faces are
+    wound outward, so these point out of the bone. A vertex in no triangle gets +z. ``topo``: f's cached
+    topology (its index arrays), or None."""
+    fi = topo.faces64 if topo is not None else f.astype(np.int64)
+    vd = v.astype(np.float64)
+    a, b, c = vd[fi[:, 0]], vd[fi[:, 1]], vd[fi[:, 2]]
+    e1, e2 = b - a, c - a
+    fn = np.empty((len(fi), 3))  # area-weighted face normals, e1 x e2 (np.cross's arithmetic, without its overhead)
+    fn[:, 0] = e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]
+    fn[:, 1] = e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]
+    fn[:, 2] = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    # one bincount over (vertex, component) bins, adding in array order, i.e. corner 0 of every face, then
+    # corner 1, then corner 2: the same float64 sums as the np.add.at per corner this replaces (bitwise)
+    bins = topo.corner_bins if topo is not None else (fi.T.reshape(-1, 1) * 3 + np.arange(3)).ravel()
+    vn = np.bincount(bins, weights=np.tile(fn, (3, 1)).ravel(), minlength=3 * len(v)).reshape(-1, 3)
+    ln = np.sqrt((vn[:, 0] * vn[:, 0] + vn[:, 1] * vn[:, 1]) + vn[:, 2] * vn[:, 2])[:, None]  # np.linalg.norm's order
     vn = np.where(ln > 0, vn / np.where(ln > 0, ln, 1), [0.0, 0.0, 1.0])
     return vn.astype(np.float32)
 
