@@ -58,6 +58,9 @@ def _parser() -> argparse.ArgumentParser:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--all-faces", action="store_true", help="every detected face, not only the best one")
     g.add_argument("--max-faces", type=int, metavar="N", help="at most N faces per image (default 1)")
+    g.add_argument("--same-person", action="store_true",
+                   help="the photos show ONE person: write one skull OUTDIR/person.skull.<ext> and OUTDIR/person.json "
+                        "(every input with its pose and whether it was used; docs/result_schema.md)")
     _common(p)
     p.add_argument("--full-range", action="store_true", help="full-range detector (small or distant faces)")
     p.add_argument("--sex", choices=["male", "female"], help="sex covariate of the skull regressor (default unknown)")
@@ -393,6 +396,8 @@ def _predict(args: argparse.Namespace) -> int:
     opts = PredictorOptions(score_threshold=args.score_threshold, presence_threshold=args.presence_threshold,
                             max_faces=max_faces, full_range=args.full_range, num_threads=args.threads, sex=args.sex)
     predictor = Predictor.from_bundle(args.bundle, options=opts)
+    if getattr(args, "same_person", False):
+        return _predict_person(predictor, items, outdir, args, is_input)
     out = OutputDir(outdir)  # created and probed for writing before any input is read
 
     progress = _Progress(len(items), args.quiet)
@@ -524,6 +529,57 @@ def _predict_one(predictor: Any, f: Path, name: str, out: Any, args: argparse.Na
     if args.json:
         _emit(dumps(doc))
     return len(faces)
+
+
+def _predict_person(predictor: Any, items: List[Tuple[str, Any, Any]], outdir: Path, args: argparse.Namespace,
+                    is_input) -> int:
+    """``predict --same-person``: one skull from all the photos (sdk/cranio/person.py). Any unreadable
+    input or scan is an error (nothing written); images without a face are listed as unused."""
+    from .fsio import OutputDir
+    from .image import load_image
+    from .person import NoUsableView
+    from .result_json import dumps
+
+    rgbs, labels = [], []
+    for kind, f, why in items:
+        if kind == "bad":
+            sys.stderr.write(f"cranio predict: {f}: {why}\n")
+            return EXIT_UNREADABLE
+        if f.suffix.lower() in SCAN_EXTS:
+            raise _UsageError(f"--same-person takes photos only, {display(f)} is a scan")
+        try:
+            rgbs.append(load_image(f))
+        except (CranioError, OSError) as e:
+            sys.stderr.write(f"cranio predict: {e if isinstance(e, CranioError) else f'{display(f)}: {e.strerror or e}'}\n")
+            return EXIT_UNREADABLE
+        labels.append(display(f))
+    try:
+        res = predictor.predict_person(rgbs)
+    except NoUsableView as e:
+        sys.stderr.write(f"cranio predict: {e}\n")
+        return EXIT_NO_FACE
+    skull = f"person.skull.{args.format}"
+    doc: Dict[str, Any] = {"schema": "cranio.person", "schema_version": 1,
+                           "bundle": {"name": predictor.bundle.name, "version": predictor.bundle.version}}
+    doc.update(res.to_dict())
+    for v, label, rgb in zip(doc["views"], labels, rgbs):
+        v["input"] = label
+        v["image_size"] = [int(rgb.shape[1]), int(rgb.shape[0])]
+    doc["outputs"] = {"skull": skull}
+    for name in (skull, "person.json"):
+        if is_input(outdir.resolve() / name):
+            raise _UsageError(f"refusing to run: output {display(outdir / name)} would overwrite an input file")
+    with OutputDir(outdir) as out:
+        out.write_all({skull: res.skull.to_bytes(args.format), "person.json": (dumps(doc, indent=1) + "\n").encode()})
+    if not args.quiet:
+        for v in doc["views"]:
+            if not v["used"]:
+                sys.stderr.write(f"cranio predict: {v['input']}: not used: {v['reason']}\n")
+        sys.stderr.write(f"cranio predict: one skull from {res.num_used}/{len(labels)} photos; outputs in "
+                         f"{display(outdir)}\n")
+    if args.json:
+        _emit(dumps(doc))
+    return EXIT_OK
 
 
 # -- info ----------------------------------------------------------------------------------------

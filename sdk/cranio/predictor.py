@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 import threading
 import time
-from typing import Any, Dict, List, NamedTuple, Optional, Union
+from typing import TYPE_CHECKING, Any, Dict, List, NamedTuple, Optional, Sequence, Union
 
 import numpy as np
 
@@ -21,6 +21,9 @@ from .mesh import Mesh
 from .options import PredictorOptions
 from .stages import Detector, FaceFit, Landmarker, SkullDecoder, SkullRegressor
 from .stages.detector import Detections, merge_detections
+
+if TYPE_CHECKING:
+    from .person import PersonResult
 
 #: re-crop when the landmarks' eye line is further than this from the crop's rotation (degrees)
 RECROP_ROLL_DEGREES = 10.0
@@ -152,6 +155,26 @@ class Predictor:
                 pose=Pose(params["rotation"].copy(), params["translation"].copy(), float(params["scale"][0])),
             ))
         return faces
+
+    def predict_person(self, images: "Sequence[ImageInput]") -> "PersonResult":
+        """One skull from several photos of ONE person (issue #15 item 3; sdk/cranio/person.py).
+
+        The best face of each image is fitted on its own; views whose identity shape is far from the
+        others' are rejected, the rest are combined into one shape -> one skull, whose SD (sd_mm) has
+        its face-fit part scaled for the number of used views. Every input is listed in
+        ``PersonResult.views`` with its pose and whether it was used (and why not). Raises
+        :class:`cranio.person.NoUsableView` when no image has a face, ImageError for unreadable input.
+        """
+        from .person import predict_person
+
+        if isinstance(images, (str, bytes, os.PathLike, np.ndarray)) or len(images) == 0:
+            raise TypeError("predict_person takes a non-empty sequence of images (paths, bytes or RGB arrays)")
+        faces, reasons = [], []
+        for image in images:
+            found = self.predict(image)
+            faces.append(found[0] if found else None)
+            reasons.append("" if found else "no face found")
+        return predict_person(self, faces, reasons)
 
     @property
     def fallback_detector(self) -> Optional[Detector]:

@@ -1,0 +1,216 @@
+"""One skull from several photos of one person (issue #15 item 3): the joint identity estimate.
+
+Each view goes through the single-photo chain up to face_fit (best face per image); the per-view
+identity shapes are then combined into ONE shape:
+
+* per-view error model: the shape error of face_fit on one synthetic photo (fitted minus true shape
+  coefficients) splits into a part SHARED by all photos of one subject (``cov_sys``: the cross-view
+  covariance) and an independent per-view part (``cov_ind``, by |yaw| bin). On the synthetic
+  population about 99 % of the error is shared (benchmarks/results/multiview.md): face_fit's shape error
+  is mostly a per-subject bias, so averaging views removes little of it.
+  Both are measured on the validation split by ``benchmarks/multiview_eval.py --write-model`` and
+  shipped in ``cranio/person_data/<face_fit sha256[:16]>.npz``, keyed by the bundle's face_fit bytes;
+* consistency: a view is rejected when its shape is far from the mean of the other kept views:
+  squared Mahalanobis distance under ``cov_ind_i + mean(cov_ind_others) / (n-1)`` (the shared part
+  cancels in the difference) above ``d2_threshold`` (the 99.5th percentile of that distance for genuine
+  views of validation subjects, stored with the model); the worst
+  view goes first, then the test is repeated. With two views that disagree, the first image is kept;
+* combination: precision-weighted mean of the kept shapes (weights cov_ind⁻¹);
+* uncertainty: the face-fit part of the skull SD is scaled by the measured ratio ``fit_sd_ratio[n]``
+  (RMS skull displacement from n views / from one view, validation split); the regressor part stays.
+"""
+from __future__ import annotations
+
+import dataclasses
+import io
+import math
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+import numpy as np
+
+from .bundle import Bundle
+from .errors import CranioError
+from .face import Face, Pose
+from .mesh import Mesh
+
+DATA_DIR = Path(__file__).resolve().parent / "person_data"
+MODEL_VERSION = 1
+
+
+class NoUsableView(CranioError, ValueError):
+    """predict_person found no face in any of its images (the CLI exits as for no face)."""
+
+
+@dataclasses.dataclass
+class PersonModel:
+    cov_ind: np.ndarray  # float64 [B, K, K]: independent per-view shape error covariance, by |yaw| bin
+    yaw_edges: np.ndarray  # float64 [B-1]: |yaw| bin edges (deg)
+    cov_sys: np.ndarray  # float64 [K, K]: the part shared by all views of one subject
+    d2_threshold: float  # squared Mahalanobis distance above which a view is rejected
+    d2_quantile: float  # the share of genuine validation views whose distance is below d2_threshold
+    fit_sd_ratio: np.ndarray  # float64 [N+1]: sd_fit scale with n views (index n; [0] unused)
+
+    @classmethod
+    def for_bundle(cls, bundle: Bundle) -> "PersonModel":
+        entry = bundle.manifest.get("models", {}).get("face_fit")
+        if entry is None:
+            raise CranioError(f"{bundle.source}: predict_person needs a face_fit model, the bundle has none")
+        sha = bundle.files[entry["file"]].sha256
+        path = DATA_DIR / f"{sha[:16]}.npz"
+        if not path.is_file():
+            raise CranioError(f"{bundle.source}: no multi-view error model for this bundle's face_fit "
+                              f"(sha256 {sha[:16]}…); build one with benchmarks/multiview_eval.py --write-model")
+        with np.load(io.BytesIO(path.read_bytes()), allow_pickle=False) as z:
+            if int(z["version"]) != MODEL_VERSION:
+                raise CranioError(f"{path}: multi-view model version {int(z['version'])}, expected {MODEL_VERSION}")
+            return cls(z["cov_ind"].astype(np.float64), z["yaw_edges"].astype(np.float64),
+                       z["cov_sys"].astype(np.float64), float(z["d2_threshold"]), float(z["d2_quantile"]),
+                       z["fit_sd_ratio"].astype(np.float64))
+
+    def view_cov(self, abs_yaw: float) -> np.ndarray:
+        return self.cov_ind[int(np.searchsorted(self.yaw_edges, abs_yaw))]
+
+    def sd_ratio(self, n: int) -> float:
+        """Measured for n <= len-1; beyond, the shared part alone (the last ratio, conservatively)."""
+        return float(self.fit_sd_ratio[min(n, len(self.fit_sd_ratio) - 1)])
+
+
+def combine_shapes(shapes: np.ndarray, covs: np.ndarray, d2_threshold: float):
+    """shapes [n, K], covs [n, K, K] -> (combined shape float64 [K], used bool [n], d2 [n]).
+
+    d2[i]: squared Mahalanobis distance of view i from the precision-weighted mean of the other kept
+    views (nan for a single view). Rejects the worst view while it exceeds the threshold and >= 2 stay;
+    with two views left that disagree, the later one (index order) is rejected."""
+    s = np.asarray(shapes, np.float64)
+    c = np.asarray(covs, np.float64)
+    n = len(s)
+    prec = np.linalg.inv(c)
+    used = np.ones(n, bool)
+    d2 = np.full(n, np.nan)
+
+    def wmean(mask):
+        p = prec[mask].sum(0)
+        return np.linalg.solve(p, np.einsum("nij,nj->i", prec[mask], s[mask])), np.linalg.inv(p)
+
+    rejected_d2 = np.full(n, np.nan)  # a rejected view keeps its distance at the time it was rejected
+    while used.sum() >= 2:
+        idx = np.flatnonzero(used)
+        d2[:] = np.nan
+        for i in idx:
+            others = used.copy()
+            others[i] = False
+            m, cm = wmean(others)
+            d = s[i] - m
+            d2[i] = float(d @ np.linalg.solve(c[i] + cm, d))
+        worst = idx[np.argmax(d2[idx])]
+        if d2[worst] <= d2_threshold:
+            break
+        if len(idx) == 2:
+            worst = idx[1]  # two disagreeing views: nothing says which is right; keep the first image
+        used[worst] = False
+        rejected_d2[worst] = d2[worst]
+    if used.sum() == 1:
+        d2[:] = np.nan  # a lone kept view has no others to be compared with
+    d2 = np.where(used, d2, rejected_d2)
+    return wmean(used)[0], used, d2
+
+
+@dataclasses.dataclass
+class PersonView:
+    """One input of :meth:`Predictor.predict_person`: its best face (None when none) and its verdict."""
+    index: int
+    face: Optional[Face]
+    used: bool
+    reason: Optional[str]  # why it is not used (None when used)
+    mahalanobis2: Optional[float]  # squared distance of its shape from the other views (None: n/a)
+
+    def to_dict(self) -> Dict[str, Any]:
+        d: Dict[str, Any] = {"index": self.index, "used": self.used}
+        if self.reason is not None:
+            d["reason"] = self.reason
+        if self.face is not None:
+            d["pose"] = {"rotation": np.asarray(self.face.pose.rotation, np.float32).tolist(),
+                         "translation": np.asarray(self.face.pose.translation, np.float32).tolist(),
+                         "scale": float(self.face.pose.scale), **self.face.pose.euler_degrees()}
+            d["score"] = float(self.face.score)
+            d["face_params"] = {k: np.asarray(self.face.face_params[k], np.float32).tolist()
+                                for k in ("expression", "jaw")}
+        if self.mahalanobis2 is not None:
+            d["mahalanobis2"] = self.mahalanobis2
+        return d
+
+
+@dataclasses.dataclass
+class PersonResult:
+    """The joint result: one identity ``shape`` [K], one ``skull`` (Mesh, head frame, with sd_mm scaled for
+    the number of used views), and every input as a :class:`PersonView`."""
+    shape: np.ndarray
+    jaw: np.ndarray
+    skull_coeffs: np.ndarray
+    skull: Mesh
+    views: List[PersonView]
+    d2_threshold: float
+
+    @property
+    def num_used(self) -> int:
+        return sum(v.used for v in self.views)
+
+    @property
+    def skull_sd_summary(self) -> Optional[float]:
+        sd = self.skull.sd_mm
+        if sd is None or len(sd) == 0:
+            return None
+        s = sd.astype(np.float64)
+        return math.sqrt(float(np.cumsum(s * s)[-1]) / len(s))
+
+    def to_dict(self) -> Dict[str, Any]:
+        d: Dict[str, Any] = {"num_views": len(self.views), "num_used": self.num_used,
+                             "mahalanobis2_threshold": self.d2_threshold,
+                             "shape": np.asarray(self.shape, np.float32).tolist(),
+                             "jaw": np.asarray(self.jaw, np.float32).tolist(),
+                             "skull_coeffs": np.asarray(self.skull_coeffs, np.float32).tolist()}
+        if self.skull_sd_summary is not None:
+            d["skull_sd_mm"] = self.skull_sd_summary
+        d["views"] = [v.to_dict() for v in self.views]
+        return d
+
+
+def predict_person(predictor: Any, faces: Sequence[Optional[Face]], no_face_reasons: Sequence[str]) -> PersonResult:
+    """Combine the best face of each view (None where a view has none; ``no_face_reasons`` says why)."""
+    model = PersonModel.for_bundle(predictor.bundle)
+    have = [i for i, f in enumerate(faces) if f is not None]
+    if not have:
+        raise NoUsableView("no face found in any of the %d images: %s" % (
+            len(faces), "; ".join(f"image {i}: {r}" for i, r in enumerate(no_face_reasons))))
+    shapes = np.stack([np.asarray(faces[i].face_params["shape"], np.float64) for i in have])
+    covs = np.stack([model.view_cov(abs(faces[i].pose.euler_degrees()["yaw"])) for i in have])
+    shape, used_sub, d2 = combine_shapes(shapes, covs, model.d2_threshold)
+    views = []
+    for i, f in enumerate(faces):
+        if f is None:
+            views.append(PersonView(i, None, False, no_face_reasons[i], None))
+            continue
+        j = have.index(i)
+        m2 = None if math.isnan(d2[j]) else float(d2[j])
+        reason = None if used_sub[j] else (
+            f"face does not match the other views (Mahalanobis² {m2:.1f} > {model.d2_threshold:.1f})")
+        views.append(PersonView(i, f, bool(used_sub[j]), reason, m2))
+    used = [faces[have[j]] for j in np.flatnonzero(used_sub)]
+    # the skull's jaw: the mean over the used views (the mandible of a closed-mouth view if all are closed)
+    jaw = np.mean([np.asarray(f.face_params["jaw"], np.float64) for f in used], 0)
+    s32 = shape.astype(np.float32)[None]
+    j32 = jaw.astype(np.float32)[None]
+    coeffs = predictor.skull_regressor.run(s32, predictor.options.sex_value)
+    verts = predictor.skull_decoder.run(coeffs, j32, s32)[0]
+    sd = None
+    arrays = predictor.bundle.arrays
+    if predictor.skull_sd is not None:
+        reg, fit = arrays["skull_sd_reg_mm"], arrays["skull_sd_fit_mm"] * np.float32(model.sd_ratio(len(used)))
+        sd = np.sqrt(reg * reg + fit * fit).astype(np.float32)
+    skull = Mesh(verts, predictor.skull_faces, predictor.skull_parts, predictor.part_names, sd)
+    return PersonResult(shape.astype(np.float32), jaw.astype(np.float32), np.asarray(coeffs[0], np.float32),
+                        skull, views, model.d2_threshold)
+
+
+__all__ = ["PersonModel", "PersonResult", "PersonView", "NoUsableView", "combine_shapes", "predict_person", "Pose"]

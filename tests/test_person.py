@@ -1,0 +1,132 @@
+"""One skull from several photos of one person (sdk/cranio/person.py, Predictor.predict_person, --same-person).
+
+Synthetic views of held-out subjects (tests/data/skull_heldout_small.npz true shapes, faces from the default
+bundle's face model, photos from cranio_export.skull.views) go through the bundle's own face_fit."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from cranio import Predictor
+from cranio.cli import EXIT_NO_FACE, EXIT_OK, main
+from cranio.face import Face, Pose
+from cranio.mesh import Mesh
+from cranio.person import NoUsableView, PersonModel, combine_shapes, predict_person
+
+DATA = Path(__file__).parent / "data" / "skull_heldout_small.npz"
+SAMPLE = Path(__file__).resolve().parents[1] / "sdk" / "cranio" / "samples" / "astronaut_640x480.jpg"
+NV = 5
+
+
+@pytest.fixture(scope="module")
+def predictor():
+    return Predictor.from_bundle(None)
+
+
+@pytest.fixture(scope="module")
+def views(predictor):
+    """face_fit outputs [S, NV] for NV synthetic photos of each held-out subject, plus the true shapes."""
+    from cranio_export.skull.views import synthetic_landmarks
+
+    with np.load(DATA) as z:
+        shape = z["shape"].astype(np.float64)[:12]
+    a = predictor.bundle.arrays
+    faces = a["face_mean"][None] + np.einsum("sk,kvd->svd", shape, a["face_shape_basis"])
+    rng = np.random.default_rng(7)
+    fits = [predictor.face_fit.run(synthetic_landmarks(faces, rng)) for _ in range(NV)]
+    return shape, {k: np.stack([f[k] for f in fits], 1) for k in fits[0]}
+
+
+def _face(fit, i, v):
+    params = {k: np.asarray(fit[k][i, v], np.float32).reshape(-1) for k in fit}
+    pose = Pose(params["rotation"], params["translation"], float(params["scale"][0]))
+    return Face(None, 0.9, None, None, None, params, np.zeros(50, np.float32),
+                Mesh(np.zeros((3, 3), np.float32), np.zeros((1, 3), np.uint32)), pose)
+
+
+def test_joint_shape_beats_single_views(predictor, views):
+    """The combined identity's skull coefficients are closer to those from the true shape than a single
+    view's, on average over subjects (the shared part of the error stays, so the gain is small)."""
+    shape, fit = views
+    sex = 0.5
+    ref = predictor.skull_regressor.run(shape.astype(np.float32), sex)
+    single, joint = [], []
+    for i in range(len(shape)):
+        res = predict_person(predictor, [_face(fit, i, v) for v in range(NV)], [""] * NV)
+        assert res.num_used >= NV - 1
+        joint.append(np.sum((res.skull_coeffs - ref[i]) ** 2))
+        c1 = predictor.skull_regressor.run(fit["shape"][i], sex)
+        single.append(np.mean(np.sum((c1 - ref[i]) ** 2, 1)))
+    assert np.mean(joint) < np.mean(single)
+    # the face-fit part of the SD shrinks with views, the regressor part stays
+    one = predict_person(predictor, [_face(fit, 0, 0)], [""])
+    assert res.skull.sd_mm is not None and np.all(res.skull.sd_mm <= one.skull.sd_mm)
+    assert np.all(res.skull.sd_mm >= predictor.bundle.arrays["skull_sd_reg_mm"] - 1e-6)
+    assert res.skull_sd_summary < one.skull_sd_summary
+
+
+def test_rejects_another_persons_view(predictor, views):
+    shape, fit = views
+    caught = 0
+    for i in range(6):
+        other = (i + 6) % len(shape)
+        faces = [_face(fit, i, v) for v in range(3)] + [_face(fit, other, 3)]
+        res = predict_person(predictor, faces, [""] * 4)
+        caught += not res.views[3].used
+        assert sum(v.used for v in res.views[:3]) >= 2
+        if not res.views[3].used:
+            assert "does not match" in res.views[3].reason and res.views[3].mahalanobis2 > res.d2_threshold
+    assert caught >= 5  # 92 % of such sets on the 300 test subjects (benchmarks/results/multiview.md)
+
+
+def test_combine_shapes_rules():
+    k = 4
+    cov = np.stack([np.eye(k) * 0.01] * 3)
+    s = np.array([[0.0] * k, [0.05] * k, [3.0] * k])
+    shape, used, d2 = combine_shapes(s, cov, 20.0)
+    assert used.tolist() == [True, True, False] and d2[2] > 20 and np.allclose(shape, 0.025)
+    # two disagreeing views: the first is kept
+    _, used, _ = combine_shapes(s[[2, 0]], cov[:2], 20.0)
+    assert used.tolist() == [True, False]
+
+
+def test_predict_person_photos_and_no_face(predictor, tmp_path):
+    gray = np.full((200, 200, 3), 128, np.uint8)
+    res = predictor.predict_person([str(SAMPLE), gray])
+    assert [v.used for v in res.views] == [True, False] and res.views[1].reason == "no face found"
+    assert res.skull.vertices.shape[0] == predictor.skull_faces.max() + 1
+    with pytest.raises(NoUsableView, match="no face found in any of the 2 images"):
+        predictor.predict_person([gray, gray])
+    with pytest.raises(TypeError):
+        predictor.predict_person(str(SAMPLE))
+
+
+def test_cli_same_person(tmp_path, capsys):
+    img = cv2.imread(str(SAMPLE))
+    cv2.imwrite(str(tmp_path / "flip.jpg"), img[:, ::-1])
+    cv2.imwrite(str(tmp_path / "gray.png"), np.full((200, 200, 3), 128, np.uint8))
+    out = tmp_path / "out"
+    rc = main(["predict", "--same-person", str(SAMPLE), str(tmp_path / "flip.jpg"), str(tmp_path / "gray.png"),
+               "-o", str(out), "--format", "ply"])
+    assert rc == EXIT_OK
+    doc = json.loads((out / "person.json").read_text())
+    assert doc["schema"] == "cranio.person" and doc["num_views"] == 3 and doc["num_used"] == 2
+    assert [v["used"] for v in doc["views"]] == [True, True, False]
+    assert doc["views"][2]["reason"] == "no face found" and "pose" not in doc["views"][2]
+    assert set(doc["views"][0]["pose"]) >= {"rotation", "translation", "scale", "yaw", "pitch", "roll"}
+    assert doc["views"][1]["input"].endswith("flip.jpg") and (out / doc["outputs"]["skull"]).stat().st_size > 0
+    assert "gray.png: not used: no face found" in capsys.readouterr().err
+    rc = main(["predict", "--same-person", str(tmp_path / "gray.png"), str(tmp_path / "gray.png"), "-o",
+               str(tmp_path / "o2")])
+    assert rc == EXIT_NO_FACE
+    assert "no face found in any" in capsys.readouterr().err and not (tmp_path / "o2" / "person.json").exists()
+
+
+def test_missing_error_model_is_a_clear_error(predictor, monkeypatch, tmp_path):
+    monkeypatch.setattr("cranio.person.DATA_DIR", tmp_path)
+    with pytest.raises(Exception, match="no multi-view error model"):
+        PersonModel.for_bundle(predictor.bundle)
