@@ -188,3 +188,28 @@ def test_console_script_subprocess(bundle_dir, photos, tmp_path):
     assert r.returncode == 0, r.stderr
     assert "[1/1] alice.png: 1 face" in r.stderr
     assert (out / "alice.skull.obj").exists()
+
+
+def test_result_json_indented_text_is_json_dumps_text(bundle_dir, photos, tmp_path):
+    """result_json.dumps(doc, indent) formats the plain types itself (json.dumps' pure-Python indent
+    encoder is 2.5 ms a result): the text must be json.dumps' byte for byte (the C++ CLI's pyjson writes
+    the same), and what it does not handle -- NaN, numpy scalars, non-string keys -- must end in
+    json.dumps' own result or error."""
+    from cranio.result_json import dumps
+
+    out = tmp_path / "out"
+    assert main(["predict", str(photos), "-o", str(out), "--bundle", str(bundle_dir), "-q"]) in (0, 3)
+    docs = [json.loads(p.read_text("utf-8")) for p in sorted(out.glob("*.json"))]
+    assert docs and any(d["faces"] for d in docs)
+    odd = {"s": "é \"q\" \\ \n\t\x01 \u2028 \U0001F600", "ints": [0, -1, 2 ** 70], "b": [True, False, None],
+           "f": [0.0, -0.0, 1e-300, 1e16, 5e-324, 1.5, -2.25], "nested": [[], {}, [[1.0, 2], [3.0]], [[0.5, 1.5]]],
+           "t": (1.0, "x"), "e": {}, "l": [], "mix": [1.0, 1], "rows": [[1.0, 2.0], [], [3.0]], "": "empty key"}
+    for d in [*docs, odd]:
+        for indent in (1, 2, 0):
+            assert dumps(d, indent) == json.dumps(d, indent=indent, allow_nan=False, ensure_ascii=False)
+    for bad in ({"x": [1.0, float("nan")]}, {"x": [[float("inf")]]}, {"x": float("-inf")}):
+        with pytest.raises(ValueError, match="Out of range float"):
+            dumps(bad, 1)
+    assert dumps({1: [np.float64(2.5)]}, 1) == json.dumps({1: [2.5]}, indent=1)  # np.float64 is a float subclass
+    with pytest.raises(TypeError, match="float32"):
+        dumps({"x": np.float32(1)}, 1)

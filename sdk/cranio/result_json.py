@@ -37,7 +37,67 @@ def error_dict(input_name: str, message: str) -> Dict[str, Any]:
 
 def dumps(d: Dict[str, Any], indent: Optional[int] = None) -> str:
     # allow_nan=False: a NaN in a result is a bug upstream and must not produce invalid JSON silently
+    if indent is not None:
+        # json.dumps with an indent runs its pure-Python encoder (2.5 ms for a one-face result); this
+        # gives its exact text for the plain types a result holds, anything else goes to json.dumps
+        try:
+            return _indented(d, 0, " " * indent)
+        except (_Unusual, RecursionError):
+            pass
     return json.dumps(d, indent=indent, allow_nan=False, ensure_ascii=False)
+
+
+class _Unusual(Exception):
+    """A value _indented does not format itself (json.dumps then formats it or raises its own error)."""
+
+
+_encode_str = json.encoder.encode_basestring  # json.dumps' own string encoder for ensure_ascii=False
+_CONST = {True: "true", False: "false", None: "null"}
+_FLOAT, _LIST = {float}, {list}
+
+
+def _indented(o: Any, level: int, unit: str) -> str:
+    t = type(o)
+    if t is float:
+        r = float.__repr__(o)
+        if "n" in r:  # inf or nan: json.dumps raises ValueError for them
+            raise _Unusual
+        return r
+    if t is str:
+        return _encode_str(o)
+    if t is int:
+        return int.__repr__(o)
+    if t is bool or o is None:
+        return _CONST[o]
+    inner = "\n" + unit * (level + 1)
+    if t is list or t is tuple:
+        if not o:
+            return "[]"
+        types = set(map(type, o))
+        if types == _FLOAT:  # vectors of numbers, most of a result: one join
+            body = ("," + inner).join(map(float.__repr__, o))
+            if "n" in body:
+                raise _Unusual
+        elif types == _LIST and all(set(map(type, x)) == _FLOAT for x in o):  # landmarks: rows of numbers
+            inner2 = inner + unit
+            close = "\n" + unit * (level + 1) + "]"
+            sep = "," + inner2
+            body = ("," + inner).join(["[" + inner2 + sep.join(map(float.__repr__, x)) + close for x in o])
+            if "n" in body:
+                raise _Unusual
+        else:
+            body = ("," + inner).join([_indented(x, level + 1, unit) for x in o])
+        return "[" + inner + body + "\n" + unit * level + "]"
+    if t is dict:
+        if not o:
+            return "{}"
+        items = []
+        for k, v in o.items():
+            if type(k) is not str:
+                raise _Unusual
+            items.append(_encode_str(k) + ": " + _indented(v, level + 1, unit))
+        return "{" + inner + ("," + inner).join(items) + "\n" + unit * level + "}"
+    raise _Unusual
 
 
 def validate_result(d: Dict[str, Any]) -> None:
