@@ -16,7 +16,8 @@ from cranio_export.anatomy import population as popmod  # noqa: E402
 from cranio_export.anatomy.craniometrics import measurement_set, template_distances  # noqa: E402
 from cranio_export.anatomy.skull_pca import fit_skull_pca, reconstruction_table  # noqa: E402
 from cranio_export.anatomy.sources import shared_data_dir  # noqa: E402
-from cranio_export.anatomy.surface import SurfaceQuery, closest_on_triangles  # noqa: E402
+from cranio.scan_fit import closest_point_on_triangles  # noqa: E402
+from cranio_export.anatomy.surface import SurfaceQuery  # noqa: E402
 from cranio_export.anatomy.template import PART_ID, build_template  # noqa: E402
 from cranio_export.anatomy.validate import penetration_report, self_intersecting_pairs  # noqa: E402
 
@@ -175,7 +176,7 @@ def test_closest_point_matches_brute_force(template):
     p = v[rng.choice(len(v), 50)] + rng.normal(0, 6, (50, 3))
     q = SurfaceQuery(v, f, k=8)
     _, d, _, _, _ = q.closest(p)
-    qb, _ = closest_on_triangles(p[:, None], v[f[:, 0]][None], v[f[:, 1]][None], v[f[:, 2]][None])
+    qb = closest_point_on_triangles(p[:, None], v[f[:, 0]][None], v[f[:, 1]][None], v[f[:, 2]][None])
     brute = np.linalg.norm(qb - p[:, None], axis=-1).min(1)
     # candidates come from the k nearest vertices: never closer than the truth, and exact unless
     # the closest triangle touches none of them (long triangles of this coarse test mesh)

@@ -153,3 +153,28 @@ def test_pca_model_round_trip():
     b = m["basis"].reshape(c, -1)
     np.testing.assert_allclose(b @ b.T, np.diag(m["sd"] ** 2), atol=1e-9)
     np.testing.assert_allclose(m["coeffs"].std(0, ddof=1), 1.0, atol=1e-9)
+
+
+def test_vertex_normals_are_the_runtime_copy_with_the_add_at_sums():
+    """One vertex-normal helper (cranio.mesh.vertex_normals) for the runtime's writers and the export
+    side: float64 area-weighted sums bitwise those of the per-corner np.add.at the export copies used,
+    unit length, and +z for a vertex in no triangle."""
+    import cranio.mesh
+    from cranio_export.anatomy import surface
+    from cranio_export.registration import vertex_normals
+
+    assert vertex_normals is cranio.mesh.vertex_normals is surface.vertex_normals
+    s = trimesh.creation.icosphere(3)
+    rng = np.random.default_rng(5)
+    v = np.concatenate([s.vertices * 40 + rng.normal(0, 0.5, s.vertices.shape), [[0.0, 0.0, 0.0]]])
+    f = s.faces.astype(np.int64)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    ref = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(ref, f[:, k], fn)
+    ref[:-1] /= np.linalg.norm(ref[:-1], axis=1, keepdims=True)
+    got = vertex_normals(v, f)
+    assert got.dtype == np.float64
+    np.testing.assert_array_equal(got[:-1], ref[:-1])
+    np.testing.assert_array_equal(got[-1], [0.0, 0.0, 1.0])
+    assert ((got[:-1] * v[:-1]).sum(1) > 0).all()                 # outward on the sphere

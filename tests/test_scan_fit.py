@@ -127,6 +127,11 @@ def test_geometry_helpers():
         best = np.sqrt(((samples - p[i]) ** 2).sum(1).min())
         assert np.linalg.norm(got[i] - p[i]) <= best + 1e-9
         assert np.linalg.norm(got[i] - p[i]) >= best - 0.1      # sampling spacing bound
+    # barycentric mode (the export side's): the same points bitwise, coordinates that rebuild them
+    got_b, w = closest_point_on_triangles(p, tri[:, 0], tri[:, 1], tri[:, 2], barycentric=True)
+    np.testing.assert_array_equal(got_b, got)
+    assert (w >= -1e-12).all() and np.allclose(w.sum(1), 1)
+    np.testing.assert_allclose(np.einsum("pk,pkc->pc", w, tri), got, atol=1e-9)
     for r in (np.zeros(3), np.array([1e-9, 0, 0]), rng.normal(size=3), np.array([0, np.pi - 1e-6, 0])):
         np.testing.assert_allclose(rotation_matrix(rotation_vector(rotation_matrix(r))), rotation_matrix(r),
                                    atol=1e-6)

@@ -305,25 +305,11 @@ def to_glb(mesh: Mesh) -> bytes:
             + struct.pack("<II", len(binary), 0x004E4942) + binary)
 
 
-def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+def vertex_normals(v: np.ndarray, f: np.ndarray, topo: Optional[_Topology] = None) -> np.ndarray:
     """Area-weighted unit vertex normals [V,3] float64 (float64 sums in face order); the skull's faces
-    are wound outward, so these point out of the bone. A vertex in no triangle gets +z. The one copy:
-    the export side (registration, anatomy, face-fit training) uses it too."""
-    tri = v[f.astype(np.int64)].astype(np.float64)
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # area-weighted
-    # bincount adds in array order, i.e. corner 0 of every face, then corner 1, then corner 2: the same
-    # float64 sums as the np.add.at per corner this replaces (bitwise), 5x faster
-    idx = f.T.astype(np.int64).ravel()
-    w = np.tile(fn, (3, 1))
-    vn = np.stack([np.bincount(idx, weights=w[:, c], minlength=len(v)) for c in range(3)], axis=1)
-    ln = np.linalg.norm(vn, axis=1, keepdims=True)
-    return np.where(ln > 0, vn / np.where(ln > 0, ln, 1), [0.0, 0.0, 1.0])
-
-
-def _vertex_normals(v: np.ndarray, f: np.ndarray, topo: Optional[_Topology] = None) -> np.ndarray:
-    """Area-weighted vertex normals (float64 sums in face order, then float32); the skull's faces are
-    wound outward, so these point out of the bone. A vertex in no triangle gets +z. ``topo``: f's cached
-    topology (its index arrays), or None."""
+    are wound outward, so these point out of the bone. A vertex in no triangle gets +z. ``topo``: f's
+    cached topology (its index arrays), or None. The one copy: the export side (registration, anatomy,
+    face-fit training) uses it too."""
     fi = topo.faces64 if topo is not None else f.astype(np.int64)
     vd = v.astype(np.float64)
     a, b, c = vd[fi[:, 0]], vd[fi[:, 1]], vd[fi[:, 2]]
@@ -337,8 +323,12 @@ def _vertex_normals(v: np.ndarray, f: np.ndarray, topo: Optional[_Topology] = No
     bins = topo.corner_bins if topo is not None else (fi.T.reshape(-1, 1) * 3 + np.arange(3)).ravel()
     vn = np.bincount(bins, weights=np.tile(fn, (3, 1)).ravel(), minlength=3 * len(v)).reshape(-1, 3)
     ln = np.sqrt((vn[:, 0] * vn[:, 0] + vn[:, 1] * vn[:, 1]) + vn[:, 2] * vn[:, 2])[:, None]  # np.linalg.norm's order
-    vn = np.where(ln > 0, vn / np.where(ln > 0, ln, 1), [0.0, 0.0, 1.0])
-    return vn.astype(np.float32)
+    return np.where(ln > 0, vn / np.where(ln > 0, ln, 1), [0.0, 0.0, 1.0])
+
+
+def _vertex_normals(v: np.ndarray, f: np.ndarray, topo: Optional[_Topology] = None) -> np.ndarray:
+    """vertex_normals as the mesh writers store them (float32)."""
+    return vertex_normals(v, f, topo).astype(np.float32)
 
 
 # -- readers (scan input) ------------------------------------------------------------------------

@@ -106,8 +106,11 @@ class NearestNeighbours:
         return np.take_along_axis(idx, o, 1), np.take_along_axis(d2, o, 1)
 
 
-def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Closest points on triangles (a, b, c) to points p (all [..., 3]); Ericson's region tests."""
+def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray,
+                               barycentric: bool = False):
+    """Closest points on triangles (a, b, c) to points p (all [..., 3], broadcast); Ericson's region
+    tests. With `barycentric`, also their barycentric coordinates [..., 3] (the export side interpolates
+    with them); the points are the same either way (the C++ scan fit mirrors this arithmetic)."""
     ab, ac, ap = b - a, c - a, p - a
     d1, d2 = (ab * ap).sum(-1), (ac * ap).sum(-1)
     bp = p - b
@@ -121,24 +124,29 @@ def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: n
     denom = np.where(np.abs(denom) < 1e-30, 1e-30, denom)
     v, w = vb / denom, vc / denom
     out = a + ab * v[..., None] + ac * w[..., None]                        # interior
+    bary = np.stack([1 - v - w, v, w], -1) if barycentric else None
     eps = 1e-30
 
-    def put(mask, val):
-        nonlocal out
+    def put(mask, val, bval):                  # bval: a thunk, so the scan fit pays nothing for it
+        nonlocal out, bary
         out = np.where(mask[..., None], val, out)
+        if barycentric:
+            bary = np.where(mask[..., None], bval(), bary)
 
     # edges (assigned before vertices so vertex regions win)
     m_bc = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
     t_bc = (d4 - d3) / np.maximum((d4 - d3) + (d5 - d6), eps)
-    put(m_bc, b + (c - b) * t_bc[..., None])
+    put(m_bc, b + (c - b) * t_bc[..., None], lambda: np.stack([np.zeros_like(t_bc), 1 - t_bc, t_bc], -1))
     m_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
-    put(m_ac, a + ac * (d2 / np.maximum(d2 - d6, eps))[..., None])
+    t_ac = d2 / np.maximum(d2 - d6, eps)
+    put(m_ac, a + ac * t_ac[..., None], lambda: np.stack([1 - t_ac, np.zeros_like(t_ac), t_ac], -1))
     m_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
-    put(m_ab, a + ab * (d1 / np.maximum(d1 - d3, eps))[..., None])
-    put((d6 >= 0) & (d5 <= d6), c)
-    put((d3 >= 0) & (d4 <= d3), b)
-    put((d1 <= 0) & (d2 <= 0), a)
-    return out
+    t_ab = d1 / np.maximum(d1 - d3, eps)
+    put(m_ab, a + ab * t_ab[..., None], lambda: np.stack([1 - t_ab, t_ab, np.zeros_like(t_ab)], -1))
+    put((d6 >= 0) & (d5 <= d6), c, lambda: np.array([0.0, 0.0, 1.0]))
+    put((d3 >= 0) & (d4 <= d3), b, lambda: np.array([0.0, 1.0, 0.0]))
+    put((d1 <= 0) & (d2 <= 0), a, lambda: np.array([1.0, 0.0, 0.0]))
+    return (out, bary) if barycentric else out
 
 
 class ScanSurface:

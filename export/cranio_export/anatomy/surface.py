@@ -4,6 +4,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from cranio.mesh import vertex_normals
+from cranio.scan_fit import closest_point_on_triangles
+
 
 def vertex_triangles(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     """[V, m] triangle ids incident to each vertex, padded with -1."""
@@ -39,64 +42,6 @@ def wound_anterior(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(f)
 
 
-def face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-
-
-def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals [V,3]."""
-    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    out = np.zeros_like(v, dtype=np.float64)
-    for k in range(3):
-        np.add.at(out, f[:, k], n)
-    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
-
-
-def closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray):
-    """Closest points on triangles (a,b,c) to points p (all [..,3]); returns (points, barycentric [..,3]).
-
-    Ericson, Real-Time Collision Detection, 5.1.5 (region tests), vectorised.
-    """
-    ab, ac, ap = b - a, c - a, p - a
-    d1 = (ab * ap).sum(-1)
-    d2 = (ac * ap).sum(-1)
-    bp = p - b
-    d3 = (ab * bp).sum(-1)
-    d4 = (ac * bp).sum(-1)
-    cp = p - c
-    d5 = (ab * cp).sum(-1)
-    d6 = (ac * cp).sum(-1)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-    denom = va + vb + vc
-    denom = np.where(np.abs(denom) < 1e-18, 1e-18, denom)
-    v = vb / denom
-    w = vc / denom
-    bary = np.stack([1 - v - w, v, w], -1)
-    # edge and vertex regions (later assignments take precedence in this order)
-    def setb(mask, val):
-        bary[mask] = val[mask] if val.ndim == bary.ndim else val
-
-    t_bc = (d4 - d3) / np.where(np.abs((d4 - d3) + (d5 - d6)) < 1e-18, 1e-18, (d4 - d3) + (d5 - d6))
-    m = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
-    setb(m, np.stack([np.zeros_like(t_bc), 1 - t_bc, t_bc], -1))
-    t_ac = d2 / np.where(np.abs(d2 - d6) < 1e-18, 1e-18, d2 - d6)
-    m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
-    setb(m, np.stack([1 - t_ac, np.zeros_like(t_ac), t_ac], -1))
-    t_ab = d1 / np.where(np.abs(d1 - d3) < 1e-18, 1e-18, d1 - d3)
-    m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
-    setb(m, np.stack([1 - t_ab, t_ab, np.zeros_like(t_ab)], -1))
-    one = np.ones_like(d1)
-    zero = np.zeros_like(d1)
-    setb((d6 >= 0) & (d5 <= d6), np.stack([zero, zero, one], -1))
-    setb((d3 >= 0) & (d4 <= d3), np.stack([zero, one, zero], -1))
-    setb((d1 <= 0) & (d2 <= 0), np.stack([one, zero, zero], -1))
-    q = bary[..., :1] * a + bary[..., 1:2] * b + bary[..., 2:] * c
-    return q, bary
-
-
 class SurfaceQuery:
     """Closest points on one triangle mesh for many query points.
 
@@ -130,7 +75,8 @@ class SurfaceQuery:
         ok = ti >= 0
         qi, ti = qi[ok], ti[ok]
         tri = self.f[ti]
-        q, bary = closest_on_triangles(p[qi], self.v[tri[:, 0]], self.v[tri[:, 1]], self.v[tri[:, 2]])
+        q, bary = closest_point_on_triangles(p[qi], self.v[tri[:, 0]], self.v[tri[:, 1]], self.v[tri[:, 2]],
+                                             barycentric=True)
         d = np.linalg.norm(q - p[qi], axis=1)
         # per query: the candidate with the smallest distance
         order = np.lexsort((d, qi))

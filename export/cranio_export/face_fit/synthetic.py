@@ -67,15 +67,6 @@ def clean(cfg: SyntheticConfig) -> SyntheticConfig:
                    self_occluded_factor=1.0)
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    tri = vertices[faces]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    vn = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(vn, faces[:, k], n)
-    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
-
-
 @dataclass
 class SyntheticFaces:
     decoder: FaceDecoder

@@ -23,12 +23,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cranio.mesh import vertex_normals
+
 from .closed_form import ClosedFormConfig, ClosedFormFit
 from .evaluate import errors, summarise
 from .export import base_metadata, export, parity
 from .face_model_arrays import FaceDecoder, FaceModelArrays
 from .regressor import FaceFitRegressor, RegressorConfig
-from .synthetic import SyntheticConfig, SyntheticFaces, vertex_normals
+from .synthetic import SyntheticConfig, SyntheticFaces
 
 REPO = Path(__file__).resolve().parents[3]
 CHECKPOINTS = REPO / "export" / "checkpoints"

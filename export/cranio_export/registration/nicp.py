@@ -29,6 +29,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
+from cranio.mesh import vertex_normals
 from cranio.scan_fit import ScanSurface
 
 DEFAULT_STIFFNESS = (50.0, 20.0, 10.0, 5.0, 2.0, 1.0, 0.5, 0.25)
@@ -40,14 +41,6 @@ class NICPResult:
     distance: np.ndarray                 # [N] final distance of each vertex to the target surface
     weight: np.ndarray                   # [N] final correspondence weight (0 = rejected)
     iterations: list = field(default_factory=list)   # one dict per stage (see the module docstring)
-
-
-def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])      # area weighted
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
 
 
 def _edges(f: np.ndarray) -> np.ndarray:

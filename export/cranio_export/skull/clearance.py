@@ -121,7 +121,7 @@ def _batch_gather(x, idx):
 
 def _closest_weights(d1, d2, aa, bc, cc):
     """Barycentric weights (v, w) of b and c of the closest point on triangles (a, b, c), the region
-    tests of anatomy.surface.closest_on_triangles (Ericson 5.1.5) in the same precedence, written
+    tests of cranio.scan_fit.closest_point_on_triangles (Ericson 5.1.5) in its precedence, written
     with d1 = ab·ap, d2 = ac·ap and the triangle's own aa = ab·ab, bc = ab·ac, cc = ac·ac so that
     only two dot products per (point, triangle) pair are needed."""
     d3, d4, d5, d6 = d1 - aa, d2 - bc, d1 - bc, d2 - cc

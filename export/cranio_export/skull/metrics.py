@@ -25,6 +25,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from cranio.scan_fit import closest_point_on_triangles
+
 REGION_NAMES = ("cranial_vault", "face", "mandible", "teeth")
 
 
@@ -74,51 +76,6 @@ def chamfer(a: np.ndarray, b: np.ndarray, tree_a: cKDTree | None = None, tree_b:
     return 0.5 * (float(d_ab.mean()) + float(d_ba.mean()))
 
 
-def closest_point_on_triangles(p, a, b, c):
-    """Closest points q on triangles (a,b,c) to p, all [M,3]; returns q and barycentrics [M,3].
-
-    Ericson, Real-Time Collision Detection §5.1.5, vectorised over M.
-    """
-    ab, ac, ap = b - a, c - a, p - a
-    d1 = np.einsum("ij,ij->i", ab, ap)
-    d2 = np.einsum("ij,ij->i", ac, ap)
-    bp = p - b
-    d3 = np.einsum("ij,ij->i", ab, bp)
-    d4 = np.einsum("ij,ij->i", ac, bp)
-    cp = p - c
-    d5 = np.einsum("ij,ij->i", ab, cp)
-    d6 = np.einsum("ij,ij->i", ac, cp)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-    m = len(p)
-    bary = np.zeros((m, 3))
-    done = np.zeros(m, bool)
-
-    def assign(mask, u, v, w):
-        mask = mask & ~done
-        bary[mask, 0], bary[mask, 1], bary[mask, 2] = u[mask], v[mask], w[mask]
-        done[mask] = True
-
-    one, zero = np.ones(m), np.zeros(m)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        assign((d1 <= 0) & (d2 <= 0), one, zero, zero)  # vertex a
-        assign((d3 >= 0) & (d4 <= d3), zero, one, zero)  # vertex b
-        t = d1 / (d1 - d3)
-        assign((vc <= 0) & (d1 >= 0) & (d3 <= 0), 1 - t, t, zero)  # edge ab
-        assign((d6 >= 0) & (d5 <= d6), zero, zero, one)  # vertex c
-        t = d2 / (d2 - d6)
-        assign((vb <= 0) & (d2 >= 0) & (d6 <= 0), 1 - t, zero, t)  # edge ac
-        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        assign((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0), zero, 1 - t, t)  # edge bc
-        denom = va + vb + vc
-        v_, w_ = vb / denom, vc / denom
-        assign(np.ones(m, bool), 1 - v_ - w_, v_, w_)  # interior
-    bary = np.nan_to_num(bary)
-    q = bary[:, :1] * a + bary[:, 1:2] * b + bary[:, 2:] * c
-    return q, bary
-
-
 class Surface:
     """A triangle topology with vertex→incident-face lookup (CSR), reused across meshes of one topology."""
 
@@ -162,7 +119,8 @@ class Surface:
         order = np.argsort(row, kind="stable")
         row, cand = row[order], np.concatenate([cand_v, cand_c])[order]
         tri = self.faces[cand]
-        q, bary = closest_point_on_triangles(pts[row], verts[tri[:, 0]], verts[tri[:, 1]], verts[tri[:, 2]])
+        q, bary = closest_point_on_triangles(pts[row], verts[tri[:, 0]], verts[tri[:, 1]], verts[tri[:, 2]],
+                                             barycentric=True)
         d = np.linalg.norm(pts[row] - q, axis=1)
         # argmin per row over contiguous segments
         starts = np.concatenate([[0], np.cumsum(np.bincount(row, minlength=len(pts)))[:-1]])
