@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cranio.scan_fit import rotation_matrix
+
 from ..bundle_writer import _session
 from .decoder import decode_numpy
 from .train import SkullData, load_data
@@ -76,7 +78,7 @@ class Chain:
         x = mean[None] + np.einsum("sk,kvd->svd", res["shape"], sb) + np.einsum("sk,kvd->svd", res["expression"], eb)
         rep = []
         for i in range(len(idx)):
-            r = _rodrigues(res["rotation"][i])
+            r = rotation_matrix(res["rotation"][i])
             p = res["scale"][i, 0] * x[i] @ r.T + res["translation"][i]
             rep.append(np.sqrt(np.mean(np.sum((p[:, :2] - lms[i, :, :2]) ** 2, 1))) / res["scale"][i, 0])
         res["reprojection_mm"] = np.array(rep)
@@ -92,14 +94,6 @@ def open_chain(anatomy: Path, face_model: Path, bundle: Path, face_fit: Path | N
                  Path(bundle) / mf["skull_decoder"]["file"], face_fit)
 
 
-def _rodrigues(rv) -> np.ndarray:
-    rv = np.asarray(rv, np.float64)
-    t = np.linalg.norm(rv)
-    k = rv / max(t, 1e-12)
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(t) * kx + (1 - np.cos(t)) * kx @ kx
-
-
 def shape_norm2(shape: np.ndarray) -> np.ndarray:
     """Squared Mahalanobis distance of shape coefficients (the face model's are in SD units)."""
     s = np.asarray(shape, np.float64)
@@ -110,7 +104,7 @@ def _euler(rotation: np.ndarray) -> np.ndarray:
     """|yaw|, |pitch| (deg) of axis-angle head->camera rotations relative to a frontal face (as Pose)."""
     out = []
     for rv in np.asarray(rotation, np.float64):
-        r = np.diag([1.0, -1.0, -1.0]).T @ _rodrigues(rv)
+        r = np.diag([1.0, -1.0, -1.0]).T @ rotation_matrix(rv)
         out.append([np.degrees(np.arctan2(r[0, 2], r[2, 2])), np.degrees(np.arcsin(np.clip(-r[1, 2], -1, 1)))])
     return np.abs(np.array(out))
 
