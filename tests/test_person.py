@@ -124,6 +124,11 @@ def test_cli_same_person(tmp_path, capsys):
                str(tmp_path / "o2")])
     assert rc == EXIT_NO_FACE
     assert "no face found in any" in capsys.readouterr().err and not (tmp_path / "o2" / "person.json").exists()
+    rc = main(["predict", "--same-person", str(SAMPLE), "--overlay", "-o", str(tmp_path / "o3")])
+    assert rc == 2 and "--overlay not supported" in capsys.readouterr().err
+    (tmp_path / "bad.jpg").write_bytes(b"not an image")
+    rc = main(["predict", "--same-person", str(SAMPLE), str(tmp_path / "bad.jpg"), "-o", str(tmp_path / "o4")])
+    assert rc == 4 and "bad.jpg" in capsys.readouterr().err and not (tmp_path / "o4" / "person.json").exists()
 
 
 def test_missing_error_model_is_a_clear_error(predictor, monkeypatch, tmp_path):

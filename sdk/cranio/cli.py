@@ -540,6 +540,9 @@ def _predict_person(predictor: Any, items: List[Tuple[str, Any, Any]], outdir: P
     from .person import NoUsableView
     from .result_json import dumps
 
+    unsupported = [o for o, on in (("--parts", args.parts), ("--overlay", args.overlay), ("--render", args.render)) if on]
+    if unsupported:
+        raise _UsageError(f"--same-person writes one skull and its JSON; {', '.join(unsupported)} not supported with it")
     rgbs, labels = [], []
     for kind, f, why in items:
         if kind == "bad":
