@@ -144,7 +144,7 @@ Recorded {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} by `python benchma
 
 Machine: {cpu}, {os.cpu_count()} logical CPUs, Linux {platform.release()}; {chromium} headless (`--disable-gpu`), driven by playwright-core {ver('playwright-core')} from node {node}; onnxruntime-web {ver('onnxruntime-web')} WASM build, 1 thread (the page is not cross-origin isolated), all graph optimisations, as the Python runtime. Python {platform.python_version()}, onnxruntime 1.29.0. Load average at the end {la[0]:.2f} / {la[1]:.2f} / {la[2]:.2f} (the machine is shared: timings are noisy upward).
 
-Bundles: {predictor.bundle.name} {predictor.bundle.version} ({repo_relative(predictor.bundle.source)}), {len(predictor.skull_parts)} skull vertices, for everything; and the mobile bundle (ORT-format models, sdk/cranio/models/mobile) for the differences. Photos: {', '.join(p.name for p in fixtures)} (tests/fixtures/photos) and two rotated copies (`*_rot<deg>.png`, written as PNG, so that a landmarker with the re-crop outputs re-crops; the committed bundles' landmarkers have none yet, and a photo in which neither runtime finds a face has no row), decoded by the browser (`createImageBitmap`, no colour conversion) and by OpenCV; "same pixels" compares the SHA-256 of the two RGB buffers.
+Bundles: {predictor.bundle.name} {predictor.bundle.version} ({repo_relative(predictor.bundle.source)}), {len(predictor.skull_parts)} skull vertices, for everything; and the mobile bundle (ORT-format models, sdk/cranio/models/mobile) for the differences. Photos: {', '.join(p.name for p in fixtures)} (tests/fixtures/photos) and two rotated copies (`*_rot<deg>.png`, written as PNG, so that the landmarker re-crops; a photo in which neither runtime finds a face has no row), decoded by the browser (`createImageBitmap`, no colour conversion) and by OpenCV; "same pixels" compares the SHA-256 of the two RGB buffers.
 
 ## Largest absolute difference, browser - Python, same pixels
 
@@ -152,7 +152,7 @@ Bundles: {predictor.bundle.name} {predictor.bundle.version} ({repo_relative(pred
 |---|---|---|---|---|---|---|---|---|---|---|
 {chr(10).join(rows)}
 
-Tolerances tested by tests/test_web_runtime.py: landmarks and box <= 1e-3 px, vertices <= 1e-3 mm, coefficients <= 1e-4, face parameters <= 1e-3. The WASM kernels (SIMD, other summation orders) differ from the native x86 ones in the last bits; everything downstream of a given tensor is the same code, so the differences stay at float32 rounding level. Mesh files written by the page (GLB binary chunk, PLY) are byte-identical to cranio.mesh's for the same vertices (tested).
+Tolerances tested by tests/test_web_runtime.py: landmarks and box <= 1e-3 px, vertices <= 1e-3 mm, coefficients <= 1e-4, face parameters <= 1e-3. The WASM kernels (SIMD, other summation orders) differ from the native x86 ones in the last bits; everything downstream of a given tensor is the same code, so the differences stay at float32 rounding level, except on re-cropped faces: the second crop is placed from the first pass's landmarks, so their last-bit differences move the crop window and the landmarks differ by up to ~1.5e-3 px there (above the 1e-3 px the test asserts on the unrotated fixtures; skull vertices still within 1e-3 mm). Mesh files written by the page (GLB binary chunk, PLY) are byte-identical to cranio.mesh's for the same vertices (tested).
 
 ## Time per stage, median of {args.runs} predictions after the first (ms)
 
