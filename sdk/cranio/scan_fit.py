@@ -149,6 +149,19 @@ def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: n
     return (out, bary) if barycentric else out
 
 
+def boundary_vertices(faces: np.ndarray, n: int) -> np.ndarray:
+    """[n] bool: open-boundary vertices, on an edge used by exactly one triangle."""
+    f = np.asarray(faces, np.int64)
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    key = e[:, 0] * n + e[:, 1]
+    uniq, cnt = np.unique(key, return_counts=True)
+    be = uniq[cnt == 1]
+    b = np.zeros(n, bool)
+    b[be // n] = True
+    b[be % n] = True
+    return b
+
+
 class ScanSurface:
     """A scan as a closest-point oracle: triangles when given (point-to-surface), else points."""
 
@@ -188,13 +201,7 @@ class ScanSurface:
             start = np.r_[0, np.cumsum(counts)[:-1]]
             slot = np.arange(len(vert)) - start[vert]
             self.vf[vert, slot] = face
-            # open-boundary vertices: on an edge used by exactly one triangle
-            e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-            key = e[:, 0] * len(v) + e[:, 1]
-            uniq, cnt = np.unique(key, return_counts=True)
-            be = uniq[cnt == 1]
-            self.boundary[be // len(v)] = True
-            self.boundary[be % len(v)] = True
+            self.boundary = boundary_vertices(f, len(v))
 
     def closest(self, points: np.ndarray, with_face: bool = False):
         """(closest points [P,3], distances [P], on_boundary [P], unit normals [P,3]) and, with

@@ -5,7 +5,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from cranio.mesh import vertex_normals
-from cranio.scan_fit import closest_point_on_triangles
+# boundary_vertices is re-exported: skin, validate and clearance import it from here
+from cranio.scan_fit import boundary_vertices, closest_point_on_triangles  # noqa: F401
 
 
 def vertex_triangles(faces: np.ndarray, n_vertices: int) -> np.ndarray:
@@ -22,15 +23,6 @@ def vertex_triangles(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     col = np.arange(len(vt)) - starts[vt]
     out[vt, col] = tid
     return out
-
-
-def boundary_vertices(faces: np.ndarray, n: int) -> np.ndarray:
-    """[n] bool: vertices on an open border (an edge used by one triangle only)."""
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    u, c = np.unique(e, axis=0, return_counts=True)
-    b = np.zeros(n, bool)
-    b[u[c == 1].ravel()] = True
-    return b
 
 
 def wound_anterior(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
