@@ -149,6 +149,25 @@ def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: n
     return (out, bary) if barycentric else out
 
 
+def closest_on_candidates(p: np.ndarray, vertices: np.ndarray, faces: np.ndarray, owner: np.ndarray,
+                          face: np.ndarray, barycentric: bool = False):
+    """Closest surface point per query over candidate (query, triangle) pairs: owner [C] the query row
+    of each pair, sorted ascending and covering every row of p; face [C] its triangle. Returns (pick [P]
+    the winning pair of each row, points [P,3], distances [P]) and, with `barycentric`, the points'
+    barycentrics [P,3]. Ties go to the earlier pair. The one candidate search of ScanSurface and the
+    export side's surface queries (anatomy.surface.SurfaceQuery, skull.metrics.Surface)."""
+    tri = vertices[faces[face]]                                         # [C, 3, 3]
+    r = closest_point_on_triangles(p[owner], tri[:, 0], tri[:, 1], tri[:, 2], barycentric)
+    q, bary = r if barycentric else (r, None)
+    dist2 = ((q - p[owner]) ** 2).sum(-1)
+    # per point, the candidate with the smallest distance (owner is sorted ascending)
+    order = np.lexsort((dist2, owner))
+    first = np.r_[0, np.nonzero(np.diff(owner[order]))[0] + 1]
+    pick = order[first]
+    out = pick, q[pick], np.sqrt(dist2[pick])
+    return out + (bary[pick],) if barycentric else out
+
+
 def boundary_vertices(faces: np.ndarray, n: int) -> np.ndarray:
     """[n] bool: open-boundary vertices, on an edge used by exactly one triangle."""
     f = np.asarray(faces, np.int64)
@@ -219,14 +238,7 @@ class ScanSurface:
         cand = self.vf[idx].reshape(len(p), -1)                            # [P, k*deg], -1 padded
         owner, slot = np.nonzero(cand >= 0)                                 # flat, no padding work
         face = cand[owner, slot]
-        tri = self.vertices[self.faces[face]]                               # [C, 3, 3]
-        q = closest_point_on_triangles(p[owner], tri[:, 0], tri[:, 1], tri[:, 2])
-        dist2 = ((q - p[owner]) ** 2).sum(-1)
-        # per point, the candidate with the smallest distance (owner is sorted ascending)
-        order = np.lexsort((dist2, owner))
-        first = np.r_[0, np.nonzero(np.diff(owner[order]))[0] + 1]
-        pick = order[first]
-        best, dist = q[pick], np.sqrt(dist2[pick])
+        pick, best, dist = closest_on_candidates(p, self.vertices, self.faces, owner, face)
         # a closest point on the open boundary means the scan does not cover that model part
         on_b = self.boundary[idx[:, 0]] & (dist > 1e-9)
         if with_face:

@@ -6,7 +6,7 @@ from scipy.spatial import cKDTree
 
 from cranio.mesh import vertex_normals
 # boundary_vertices is re-exported: skin, validate and clearance import it from here
-from cranio.scan_fit import boundary_vertices, closest_point_on_triangles  # noqa: F401
+from cranio.scan_fit import boundary_vertices, closest_on_candidates  # noqa: F401
 
 
 def vertex_triangles(faces: np.ndarray, n_vertices: int) -> np.ndarray:
@@ -66,14 +66,8 @@ class SurfaceQuery:
         ti = cand.ravel()
         ok = ti >= 0
         qi, ti = qi[ok], ti[ok]
-        tri = self.f[ti]
-        q, bary = closest_point_on_triangles(p[qi], self.v[tri[:, 0]], self.v[tri[:, 1]], self.v[tri[:, 2]],
-                                             barycentric=True)
-        d = np.linalg.norm(q - p[qi], axis=1)
-        # per query: the candidate with the smallest distance
-        order = np.lexsort((d, qi))
-        first = order[np.concatenate([[0], np.nonzero(np.diff(qi[order]))[0] + 1])]
-        qb, bb, tb, dist = q[first], bary[first], ti[first], d[first]
+        pick, qb, dist, bb = closest_on_candidates(p, self.v, self.f, qi, ti, barycentric=True)
+        tb = ti[pick]
         nrm = (bb[:, :, None] * self.vn[self.f[tb]]).sum(1)
         sign = np.sign(((p - qb) * nrm).sum(-1))
         return qb, dist, tb, bb, sign * dist

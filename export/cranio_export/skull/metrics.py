@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from cranio.scan_fit import closest_point_on_triangles
+from cranio.scan_fit import closest_on_candidates
 
 REGION_NAMES = ("cranial_vault", "face", "mandible", "teeth")
 
@@ -118,18 +118,8 @@ class Surface:
         row = np.concatenate([row_v, row_c])
         order = np.argsort(row, kind="stable")
         row, cand = row[order], np.concatenate([cand_v, cand_c])[order]
-        tri = self.faces[cand]
-        q, bary = closest_point_on_triangles(pts[row], verts[tri[:, 0]], verts[tri[:, 1]], verts[tri[:, 2]],
-                                             barycentric=True)
-        d = np.linalg.norm(pts[row] - q, axis=1)
-        # argmin per row over contiguous segments
-        starts = np.concatenate([[0], np.cumsum(np.bincount(row, minlength=len(pts)))[:-1]])
-        dmin = np.minimum.reduceat(d, starts)
-        is_min = d == dmin[row]
-        pick = np.full(len(pts), -1)
-        idx = np.flatnonzero(is_min)
-        pick[row[idx[::-1]]] = idx[::-1]  # first minimum in each row
-        return dmin, cand[pick], bary[pick]
+        pick, _, dmin, bary = closest_on_candidates(pts, verts, self.faces, row, cand, barycentric=True)
+        return dmin, cand[pick], bary
 
     def point_to_surface(self, vertices, points, tree=None) -> np.ndarray:
         return self.closest(vertices, points, tree)[0]
