@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
 from .errors import CranioError, NoFaceInScan, OutputError
-from .fsio import OutputDir, display, input_problem, read_regular_file
+from .fsio import OutputDir, display, read_regular_file
 
 TABLE_PARQUET = "results.parquet"
 TABLE_JSONL = "results.jsonl"

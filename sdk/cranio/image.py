@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import os
 import struct
-from pathlib import Path
 from typing import Optional, Tuple, Union
 
 import numpy as np
