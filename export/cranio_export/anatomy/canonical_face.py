@@ -50,24 +50,12 @@ JAWLINE = [132, 58, 172, 136, 150, 149, 176, 148, 152, 377, 400, 378, 379, 365, 
 NOSE_TIP = 1                          # MediaPipe's nose-tip landmark (BlazeFace keypoint 2)
 PRONASALE = 4                         # most anterior point of the nose (largest z), just above 1
 SUBNASALE = 2
-NASION_SOFT = 168                     # soft-tissue nasion (between the eyes)
 FOREHEAD = 10                         # top of the face oval
 CHIN = 152                            # soft-tissue menton (lowest chin point)
-POGONION_SOFT = 199                   # most anterior chin point (approximately)
 UPPER_LIP_MID = 0
 LOWER_LIP_MID = 17
 STOMION_UPPER = 13
 STOMION_LOWER = 14
-
-LANDMARK_SETS = {
-    "lips_outer": LIPS_OUTER, "lips_inner": LIPS_INNER, "upper_lip": UPPER_LIP,
-    "lower_lip": LOWER_LIP, "mouth_corners": MOUTH_CORNERS,
-    "right_eye": RIGHT_EYE, "left_eye": LEFT_EYE,
-    "right_upper_lid": RIGHT_UPPER_LID, "right_lower_lid": RIGHT_LOWER_LID,
-    "left_upper_lid": LEFT_UPPER_LID, "left_lower_lid": LEFT_LOWER_LID,
-    "right_eyebrow": RIGHT_EYEBROW, "left_eyebrow": LEFT_EYEBROW,
-    "face_oval": FACE_OVAL, "jawline": JAWLINE,
-}
 
 
 def resource_dir() -> Path:

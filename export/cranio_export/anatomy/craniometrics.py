@@ -61,7 +61,6 @@ MANDIBULAR = {
     "CHIN HT": ("infradentale", "gnathion", "NPH", 0.4),
 }
 MANDIBULAR_MIRRORED = {"XRHT_R": ("XRHT", ("gonion_R", "condylion_R"))}
-REPORTED_ONLY = {"BICOND BR": ("condylion_lateral_L", "condylion_lateral_R")}
 TRUNCATE_Z = 3.0
 
 

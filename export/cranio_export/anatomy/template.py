@@ -305,7 +305,7 @@ def mesh_report(v: np.ndarray, f: np.ndarray) -> dict:
     area2 = np.linalg.norm(cr, axis=1)
     he = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])       # directed half-edges
     und, cnt = np.unique(np.sort(he, axis=1), axis=0, return_counts=True)
-    dir_u, dir_c = np.unique(he, axis=0, return_counts=True)
+    dir_c = np.unique(he, axis=0, return_counts=True)[1]
     used = np.unique(f)
     n_v = len(used)
     from scipy.sparse import coo_matrix
