@@ -134,7 +134,10 @@ def test_jobs_table_rerun_and_truncated_output(small, tmp_path, capsys):
 
 
 def test_killed_worker_then_interrupted_run_then_resume(tmp_path):
-    photos = make_folder(tmp_path / "photos", 8)  # 26 inputs
+    # enough inputs that the Ctrl-C after 6 rows lands mid-run on an idle machine too (~30 photos/s)
+    copies = 60
+    total = 3 * copies + 2
+    photos = make_folder(tmp_path / "photos", copies)
     out = tmp_path / "out"
     proc = run_cli(str(photos), "-o", str(out), "--jobs", "2", "-q")
     first = wait_rows(out, 2, proc)
@@ -146,17 +149,17 @@ def test_killed_worker_then_interrupted_run_then_resume(tmp_path):
     assert proc.returncode == 130, err
     assert "interrupted" in err and "Traceback" not in err
     part = table(out)
-    assert 6 <= len(part) < 26, "the run should have been cut short"
+    assert 6 <= len(part) < total, "the run should have been cut short"
     assert all(r["status"] in ("ok", "no-face", "unreadable") for r in part)  # the killed worker's input retried
     done_before = {r["path"]: r["finished_at"] for r in part if r["status"] in ("ok", "no-face")}
 
     proc = run_cli(str(photos), "-o", str(out), "--jobs", "2")
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == cli.EXIT_UNREADABLE, err
-    assert f"{len(done_before)} of 26 inputs already done" in err
+    assert f"{len(done_before)} of {total} inputs already done" in err
     full = table(out)
-    assert len(full) == 26 and len(journal_rows(out)) == 26
-    assert sum(r["status"] == "ok" for r in full) == 24
+    assert len(full) == total and len(journal_rows(out)) == total
+    assert sum(r["status"] == "ok" for r in full) == total - 2
     for r in full:  # what was done is kept, not redone
         if r["path"] in done_before:
             assert r["finished_at"] == done_before[r["path"]]
