@@ -61,10 +61,16 @@ def journal_rows(out: Path):
     return rows
 
 
+def _default_sigint() -> None:
+    # A suite started in the background (`nohup bash .ci/run &`) inherits SIGINT ignored, and Python then
+    # installs no KeyboardInterrupt handler: the child gets the disposition a terminal's Ctrl-C meets.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def run_cli(*args: str, env=None, **kw) -> subprocess.Popen:
     e = dict(os.environ, **(env or {}))
     return subprocess.Popen([sys.executable, "-m", "cranio", "batch", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=e, **kw)
+                            stderr=subprocess.PIPE, text=True, env=e, preexec_fn=_default_sigint, **kw)
 
 
 def wait_rows(out: Path, n: int, proc: subprocess.Popen, timeout: float = 120) -> list:
