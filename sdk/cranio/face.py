@@ -23,6 +23,15 @@ def rotation_matrix(axis_angle: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * kx + (1 - np.cos(theta)) * (kx @ kx)
 
 
+def sd_summary(sd: Optional[np.ndarray]) -> Optional[float]:
+    """RMS over vertices of a per-vertex SD array (mm), or None without one."""
+    if sd is None or len(sd) == 0:
+        return None
+    s = sd.astype(np.float64)
+    # a left-to-right float64 sum (cumsum) of exact squares: the C++ runtime gets the same bits
+    return math.sqrt(float(np.cumsum(s * s)[-1]) / len(s))
+
+
 @dataclasses.dataclass
 class Pose:
     """Weak-perspective pose, head frame (mm) -> image (contract): ``p = scale * R(rotation) @ X + translation``.
@@ -101,12 +110,7 @@ class Face:
     @property
     def skull_sd_summary(self) -> Optional[float]:
         """RMS over vertices of :attr:`skull_sd` (mm), or None: JSON ``skull_sd_mm``."""
-        sd = self.skull.sd_mm
-        if sd is None or len(sd) == 0:
-            return None
-        s = sd.astype(np.float64)
-        # a left-to-right float64 sum (cumsum) of exact squares: the C++ runtime gets the same bits
-        return math.sqrt(float(np.cumsum(s * s)[-1]) / len(s))
+        return sd_summary(self.skull.sd_mm)
 
     @property
     def truncated(self) -> bool:

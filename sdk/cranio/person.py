@@ -31,7 +31,7 @@ import numpy as np
 
 from .bundle import Bundle
 from .errors import CranioError
-from .face import Face, Pose
+from .face import Face, Pose, sd_summary
 from .mesh import Mesh
 
 DATA_DIR = Path(__file__).resolve().parent / "person_data"
@@ -158,11 +158,7 @@ class PersonResult:
 
     @property
     def skull_sd_summary(self) -> Optional[float]:
-        sd = self.skull.sd_mm
-        if sd is None or len(sd) == 0:
-            return None
-        s = sd.astype(np.float64)
-        return math.sqrt(float(np.cumsum(s * s)[-1]) / len(s))
+        return sd_summary(self.skull.sd_mm)
 
     def to_dict(self) -> Dict[str, Any]:
         d: Dict[str, Any] = {"num_views": len(self.views), "num_used": self.num_used,
