@@ -652,24 +652,18 @@ def _assign_names(files: List[Path], keys: List[str], rows: Dict[str, Dict[str, 
 
 def run_batch(args: argparse.Namespace) -> int:
     from .bundle import Bundle
-    from .cli import EXIT_NO_FACE, EXIT_OK, EXIT_OUTPUT, EXIT_UNREADABLE, MAX_THREADS, _render_views, _scan_units
+    from .cli import EXIT_NO_FACE, EXIT_OK, EXIT_OUTPUT, EXIT_UNREADABLE, MAX_THREADS, _predict_settings
 
     need_extra(["pyarrow", "tqdm"], "batch", "cranio batch")  # fail before any work, not at the table
     if args.ray is not None:
         need_extra(["ray", "ray.data"], "ray", "cranio batch --ray")
-    if args.max_faces is not None and args.max_faces < 1:
-        raise BatchUsage(f"--max-faces must be >= 1, got {args.max_faces}")
+    units, views, outdir = _predict_settings(args, BatchUsage)
     for opt in ("jobs", "workers", "threads"):
         v = getattr(args, opt)
         if v is not None and not 1 <= v <= MAX_THREADS:
             raise BatchUsage(f"--{opt} must be between 1 and {MAX_THREADS}, got {v}")
     if args.workers is not None and args.ray is None:
         raise BatchUsage("--workers is for --ray (local runs: --jobs)")
-    units = _scan_units(args.scan_units)
-    views = _render_views(args.render)
-    outdir = Path(args.output)
-    if outdir.exists() and not outdir.is_dir():
-        raise BatchUsage(f"-o {display(outdir)}: exists and is not a directory")
 
     items = expand_inputs(args.inputs)
     files = [it[1] for it in items if it[0] == "file"]

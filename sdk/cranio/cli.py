@@ -361,20 +361,27 @@ def _png(img, what: str) -> bytes:
     return buf.tobytes()
 
 
+def _predict_settings(args: argparse.Namespace, usage: type) -> Tuple[Any, Any, Path]:
+    """The checks ``predict`` and ``batch`` share: (scan units, render views, output folder); bad values
+    raise ``usage`` (each command's usage error)."""
+    if args.max_faces is not None and args.max_faces < 1:
+        raise usage(f"--max-faces must be >= 1, got {args.max_faces}")
+    units = _scan_units(args.scan_units)
+    views = _render_views(args.render)
+    outdir = Path(args.output)
+    if outdir.exists() and not outdir.is_dir():
+        raise usage(f"-o {display(outdir)}: exists and is not a directory")
+    return units, views, outdir
+
+
 def _predict(args: argparse.Namespace) -> int:
     from .fsio import OutputDir
     from .options import PredictorOptions
     from .predictor import Predictor
 
-    if args.max_faces is not None and args.max_faces < 1:
-        raise _UsageError(f"--max-faces must be >= 1, got {args.max_faces}")
     if not 1 <= args.threads <= MAX_THREADS:
         raise _UsageError(f"--threads must be between 1 and {MAX_THREADS}, got {args.threads}")
-    units = _scan_units(args.scan_units)
-    views = _render_views(args.render)
-    outdir = Path(args.output)
-    if outdir.exists() and not outdir.is_dir():
-        raise _UsageError(f"-o {display(outdir)}: exists and is not a directory")
+    units, views, outdir = _predict_settings(args, _UsageError)
     items = _expand(args.inputs)
     files = [it[1] for it in items if it[0] == "file"]
     names = dict(zip(files, _output_names(files)))
