@@ -6,7 +6,7 @@ Stages (each cached under build/, rerun with --force [STAGE ...]):
 
 1. vision     build/vision/{detector,detector_full,landmarker}.onnx   cranio_export.nets.export_vision
 2. anatomy    build/anatomy/{template,population,skull_pca}.npz       cranio_export.anatomy.build
-3. face_model build/anatomy/face_model.npz + face_decoder.onnx        cranio_export.anatomy.face_model_build
+3. face_model build/anatomy/face_model.npz                          cranio_export.anatomy.face_model_build
 4. face_fit   build/face_fit/face_fit.onnx                            cranio_export.face_fit.train
 5. skull      build/skull/skull_{regressor,decoder}.onnx              cranio_export.skull.train
 6. bundle     --out: manifest.json, models, raw arrays, NOTICE.txt    cranio_export.bundle_writer
@@ -95,15 +95,10 @@ def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, m
     if not _fresh(anat, "anatomy", force):
         log("[anatomy] building template, population, skull PCA")
         _run([py, "-m", "cranio_export.anatomy.build", "--out", str(anatomy)], log)
-    fm_npz, fdec = anatomy / "face_model.npz", anatomy / "face_decoder.onnx"
+    fm_npz = anatomy / "face_model.npz"
     if not _fresh([fm_npz], "face_model", force, [anatomy / "population.npz"]):
         log("[face_model] building the face model")
         _run([py, "-m", "cranio_export.anatomy.face_model_build", "--anatomy", str(anatomy), "--out", str(fm_npz)], log)
-    if not _fresh([fdec], "face_model", force, [fm_npz]):
-        from .anatomy.face_model import FaceModel, export_face_decoder
-
-        log("[face_model] exporting face_decoder.onnx")
-        export_face_decoder(FaceModel.from_npz(fm_npz), fdec, VERSION)
     ff = face_fit_dir / "face_fit.onnx"
     if not _fresh([ff], "face_fit", force, [fm_npz]):
         log("[face_fit] training the face fit")
@@ -129,7 +124,7 @@ def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, m
                     0.0, VERSION, face_fit=ff if ff.is_file() and fitted_views > 0 else None,
                     fitted_views=fitted_views)
 
-    models = {**vis, "face_decoder": fdec, **sk}
+    models = {**vis, **sk}
     if ff.is_file():
         models["face_fit"] = ff
     models = {k: models[k] for k in CONTRACT_MODELS if k in models}
@@ -169,7 +164,7 @@ def _from_base(base: Path, vision: dict, log) -> tuple[dict, dict, dict, bool]:
     models = {k: Path(base) / e["file"] for k, e in man["models"].items()}
     models.update(vision)
     models = {k: models[k] for k in CONTRACT_MODELS if k in models}
-    arrays = {k: np.asarray(v) for k, v in b.arrays.items()}
+    arrays = {k: np.asarray(v) for k, v in b.arrays.items() if k != "face_flip"}  # no longer shipped
     nums = {k: int(man[k]) for k in ("num_shape", "num_expression", "num_skull_coeffs")}
     log(f"[base] {base}: {sorted(set(models) - set(vision))} and all arrays taken unchanged; vision models rebuilt")
     return models, arrays, nums, bool(man.get("complete", True))
@@ -191,6 +186,9 @@ def _decoder_from_checkpoint(arrays: dict, skull: Path, log) -> Path:
 
 def _write(out: Path, mobile: Path | None, build_dir: Path, log, models: dict, arrays: dict, nums: dict,
            complete: bool, extra: dict | None = None) -> dict:
+    from .person_model import with_person_model
+
+    arrays, extra = with_person_model(arrays, extra, models.get("face_fit"), log)
     mpath = write_bundle(out, models=models, arrays=arrays, name="default", version=VERSION, extra=extra,
                          description=DESCRIPTION, licenses=licenses_for(models, arrays), complete=complete, **nums)
     shapes = smoke_run(out)
@@ -210,13 +208,13 @@ def bundle_arrays(anatomy: Path, fm_npz: Path, skull: Path) -> tuple[dict, dict]
 
     dec = load_decoder_arrays(skull / DECODER_CKPT)
     with np.load(fm_npz, allow_pickle=False) as z:
-        fm = {k: z[k] for k in ("mean", "shape_basis", "expression_basis", "jaw_weights", "jaw_hinge", "faces", "flip")}
+        fm = {k: z[k] for k in ("mean", "shape_basis", "expression_basis", "jaw_weights", "jaw_hinge", "faces")}
     if not np.allclose(fm["jaw_hinge"], dec["jaw_hinge"], atol=1e-5):
         raise RuntimeError(f"jaw hinge differs between face model {fm['jaw_hinge'].tolist()} and skull decoder "
                            f"{dec['jaw_hinge'].tolist()}: rebuild with --force skull")
     arrays = {
         "skull_faces": dec["faces"].astype(np.uint32), "skull_parts": dec["parts"].astype(np.uint8),
-        "face_faces": fm["faces"].astype(np.uint32), "face_flip": fm["flip"].astype(np.uint32),
+        "face_faces": fm["faces"].astype(np.uint32),
         "face_mean": fm["mean"].astype(np.float32), "face_shape_basis": fm["shape_basis"].astype(np.float32),
         "face_expression_basis": fm["expression_basis"].astype(np.float32),
         "face_jaw_weights": fm["jaw_weights"].astype(np.float32), "jaw_hinge": fm["jaw_hinge"].astype(np.float32),
@@ -246,7 +244,13 @@ def licenses_for(models: dict, arrays: dict) -> list[dict]:
                 "license": "CC-BY-SA-2.1-JP",
                 "credit": "Derived from BodyParts3D, (c) The Database Center for Life Science, licensed under CC "
                           "Attribution-Share Alike 2.1 Japan.", "url": _url("CC-BY-SA")})
-    face_files = sorted(f"{k}.{'u32' if k in ('face_faces', 'face_flip') else 'f32'}"
+    person_files = sorted(f"{k}.f32" for k in arrays if k.startswith("person_"))
+    if person_files:
+        out.append({"component": "multi-view error model (face_fit shape error covariances, SD ratios)",
+                    "files": person_files, "license": "CC-BY-SA-2.1-JP",
+                    "credit": "Measured on the cranio synthetic population derived from BodyParts3D, (c) The Database "
+                              "Center for Life Science, CC Attribution-Share Alike 2.1 Japan.", "url": _url("CC-BY-SA")})
+    face_files = sorted(f"{k}.{'u32' if k == 'face_faces' else 'f32'}"
                         for k in arrays if k.startswith("face_") or k == "jaw_hinge")
     out.append({"component": "face model arrays (topology, mean, bases, jaw weights, hinge)", "files": face_files,
                 "license": "Apache-2.0 (MediaPipe canonical face mesh topology) and CC-BY-SA-2.1-JP (shape basis and "

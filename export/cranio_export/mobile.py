@@ -59,7 +59,6 @@ TOLERANCE = {
                    "in_image": 0.01},
     # face_fit: 0.05 SD is 6 % of the fit's own shape error (RMSE ~0.8 SD, benchmarks/results/face_fit.md)
     "face_fit": {"shape": 0.05, "expression": 0.05, "jaw": 2e-3, "rotation": 2e-3, "translation": 0.1, "scale": 1e-3},
-    "face_decoder": {"vertices": 0.02},
     "skull_regressor": {"skull_coeffs": 0.01},
     "skull_decoder": {"vertices": 0.25},  # int8 basis; the model's own error is ~1-2 mm
 }
@@ -192,12 +191,8 @@ def _reference_inputs(bundle_dir: Path, manifest: dict, rng: np.random.Generator
         lms = []
     if "face_fit" in models and lms:
         feeds["face_fit"] = [{"landmarks": np.concatenate(lms).astype(np.float32)}]
-    k, e = manifest["num_shape"], manifest["num_expression"]
+    k = manifest["num_shape"]
     n = 16
-    if "face_decoder" in models:
-        feeds["face_decoder"] = [{"shape": rng.normal(size=(n, k)).astype(np.float32),
-                                  "expression": rng.normal(0, 0.5, size=(n, e)).astype(np.float32),
-                                  "jaw": rng.uniform(0, 0.3, size=(n, 1)).astype(np.float32)}]
     if "skull_regressor" in models:
         feeds["skull_regressor"] = [{"shape": rng.normal(size=(n, k)).astype(np.float32),
                                      "sex": rng.choice([0.0, 0.5, 1.0], size=(n, 1)).astype(np.float32)}]
@@ -290,6 +285,9 @@ def build_mobile_bundle(bundle_dir: Path, out: Path, work: Path, log=print) -> d
     cfg = work / "required_operators.config"
     _write_config(cfg_dir, cfg)
     arrays = {k: read_array(bundle_dir, m, k) for k in m["arrays"]}
+    from .person_model import with_person_model  # the mobile face_fit's own multi-view error model
+
+    arrays, person_extra = with_person_model(arrays, {}, cfg_dir / "face_fit.ort" if "face_fit" in models else None, log)
     omitted = {k: MOBILE_OMIT[k] for k in m["models"] if k in MOBILE_OMIT}
     report["_omitted"] = omitted
     gone = {f"{k}.onnx" for k in omitted}
@@ -303,7 +301,8 @@ def build_mobile_bundle(bundle_dir: Path, out: Path, work: Path, log=print) -> d
                  version=m["version"], description=desc, licenses=licenses, num_shape=m["num_shape"],
                  num_expression=m["num_expression"], num_skull_coeffs=m["num_skull_coeffs"],
                  thresholds=m["thresholds"], complete=m.get("complete", True), extra_files=[cfg],
-                 extra={"model_format": "ort", "source_bundle": {"name": m["name"], "version": m["version"]}})
+                 extra={"model_format": "ort", "source_bundle": {"name": m["name"], "version": m["version"]},
+                        **person_extra})
     size = sum(p.stat().st_size for p in out.iterdir())
     report["_end_to_end"] = end_to_end_change(bundle_dir, out)
     log(f"[mobile] end to end on the photo fixtures: {report['_end_to_end']}")

@@ -10,8 +10,8 @@ the table measures what ships. Two routes:
   pose and landmark noise → face_fit.onnx → skull_regressor.onnx → skull_decoder.onnx (with the
   fitted jaw), i.e. everything after the landmarker.
 
-Also the skin–skull penetration check on the decoded outputs: decoded skull vs face_decoder output
-of the same (true or fitted) parameters, after the decoder's skin clearance and, for reference,
+Also the skin–skull penetration check on the decoded outputs: decoded skull vs the face model's face
+(cranio_export.anatomy.face_model) of the same (true or fitted) parameters, after the decoder's skin clearance and, for reference,
 before it (the same coefficients decoded without it).
 """
 from __future__ import annotations
@@ -20,7 +20,9 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
 
+from ..anatomy.face_model import FaceModel
 from ..bundle_writer import _session
 from .decoder import decode_numpy
 from .metrics import REGION_NAMES, SkullMetrics, region_labels, skin_penetration
@@ -79,21 +81,22 @@ def evaluate(anatomy: Path, face_model: Path, skull_dir: Path, bundle: Path, fac
     preds["mean skull"] = np.broadcast_to(data.pca["mean"].astype(np.float64), true.shape)
     preds["template skull"] = np.broadcast_to(tpl["vertices"].astype(np.float64), true.shape)
 
-    # Penetration on decoded outputs (true parameters): skull vs face_decoder(shape, 0, 0).
-    fdec = _session(bundle / mf["face_decoder"]["file"]) if "face_decoder" in mf else None
-    e = mf["face_decoder"]["inputs"][1]["shape"][1] if fdec else 0
+    # Penetration on decoded outputs (true parameters): skull vs the face model's face (shape, 0, 0).
     pen = {}
-    ff_faces = None
-    if fdec is not None:
-        with np.load(face_model, allow_pickle=False) as z:
-            ff_faces = z["faces"].astype(np.int64)
-        faces_true = fdec.run(None, {"shape": shape, "expression": np.zeros((len(test), e), np.float32),
-                                     "jaw": zeros_jaw})[0]
-        pen["from true parameters"] = _penetration(preds["predicted (MLP)"], faces_true, ff_faces)
-        pen["from true parameters, before skin clearance"] = _penetration(unclear(coeff_mlp, zeros_jaw), faces_true,
-                                                                          ff_faces)
-        with np.load(anatomy / "population.npz", allow_pickle=False) as z:
-            pen["ground truth pair (reference)"] = _penetration(true, z["face_vertices"][test], ff_faces)
+    fm = FaceModel.from_npz(face_model).eval()
+
+    def fdec(sh, ex, jaw):
+        with torch.no_grad():
+            return fm(*(torch.from_numpy(np.asarray(a, np.float32)) for a in (sh, ex, jaw))).numpy()
+
+    faces_true = fdec(shape, np.zeros((len(test), fm.num_expression)), zeros_jaw)
+    with np.load(face_model, allow_pickle=False) as z:
+        ff_faces = z["faces"].astype(np.int64)
+    pen["from true parameters"] = _penetration(preds["predicted (MLP)"], faces_true, ff_faces)
+    pen["from true parameters, before skin clearance"] = _penetration(unclear(coeff_mlp, zeros_jaw), faces_true,
+                                                                      ff_faces)
+    with np.load(anatomy / "population.npz", allow_pickle=False) as z:
+        pen["ground truth pair (reference)"] = _penetration(true, z["face_vertices"][test], ff_faces)
 
     if face_fit is not None and face_fit.is_file():
         with np.load(anatomy / "population.npz", allow_pickle=False) as z:
@@ -109,16 +112,14 @@ def evaluate(anatomy: Path, face_model: Path, skull_dir: Path, bundle: Path, fac
             preds[f"end to end → {name.upper() if name == 'pls' else name}"] = decode(c, res["jaw"], res["shape"])
         log(f"face_fit on synthetic landmarks: shape coeff RMS error {np.sqrt(np.mean((res['shape'] - shape) ** 2)):.3f}, "
             f"jaw mean |.| {np.abs(res['jaw']).mean():.4f} rad")
-        if fdec is not None:
-            e2e = preds["end to end (landmarks → face_fit → MLP)"]
-            # The decoder clears against the fitted identity face (neutral expression, fitted jaw);
-            # the fitted expression moves lips and cheeks too, so that face is checked as well.
-            neutral = fdec.run(None, {"shape": res["shape"], "expression": np.zeros_like(res["expression"]),
-                                      "jaw": res["jaw"]})[0]
-            faces_fit = fdec.run(None, {"shape": res["shape"], "expression": res["expression"], "jaw": res["jaw"]})[0]
-            pen["end to end"] = _penetration(e2e, neutral, ff_faces)
-            pen["end to end, before skin clearance"] = _penetration(unclear(coeff_e2e, res["jaw"]), neutral, ff_faces)
-            pen["end to end, face with the fitted expression"] = _penetration(e2e, faces_fit, ff_faces)
+        e2e = preds["end to end (landmarks → face_fit → MLP)"]
+        # The decoder clears against the fitted identity face (neutral expression, fitted jaw);
+        # the fitted expression moves lips and cheeks too, so that face is checked as well.
+        neutral = fdec(res["shape"], np.zeros_like(res["expression"]), res["jaw"])
+        faces_fit = fdec(res["shape"], res["expression"], res["jaw"])
+        pen["end to end"] = _penetration(e2e, neutral, ff_faces)
+        pen["end to end, before skin clearance"] = _penetration(unclear(coeff_e2e, res["jaw"]), neutral, ff_faces)
+        pen["end to end, face with the fitted expression"] = _penetration(e2e, faces_fit, ff_faces)
 
     rows = {}
     for name, p in preds.items():
