@@ -4,11 +4,12 @@ Runs in a separate environment with mediapipe==0.10.21 and its own dependencies 
 project's), driven by benchmarks/vision_real_photos.py through a subprocess:
 
     python3.11 -m venv /work/mpvenv && /work/mpvenv/bin/pip install mediapipe==0.10.21
-    /work/mpvenv/bin/python benchmarks/vision_mediapipe_side.py IN_DIR OUT.json
+    /work/mpvenv/bin/python benchmarks/vision_mediapipe_side.py IN_DIR OUT.json [--refine]
 
 For each image: mp.solutions.face_mesh.FaceMesh(static_image_mode=True, max_num_faces=20,
 refine_landmarks=False, min_detection_confidence=0.5) -> 468 landmarks per face in image pixels
-(MediaPipe's normalised x * W, y * H; z * W, as MediaPipe scales z like x).
+(MediaPipe's normalised x * W, y * H; z * W, as MediaPipe scales z like x). --refine:
+refine_landmarks=True, the attention mesh's 478 landmarks (refined eyes and lips, 10 iris points).
 """
 from __future__ import annotations
 
@@ -21,9 +22,11 @@ def main(argv) -> int:
     import cv2
     import mediapipe as mp
 
+    refine = "--refine" in argv
+    argv = [a for a in argv if a != "--refine"]
     src, out = Path(argv[0]), Path(argv[1])
-    res = {"mediapipe": mp.__version__, "images": {}}
-    with mp.solutions.face_mesh.FaceMesh(static_image_mode=True, max_num_faces=20, refine_landmarks=False,
+    res = {"mediapipe": mp.__version__, "refine_landmarks": refine, "images": {}}
+    with mp.solutions.face_mesh.FaceMesh(static_image_mode=True, max_num_faces=20, refine_landmarks=refine,
                                          min_detection_confidence=0.5) as fm:
         for p in sorted(src.glob("*.png")):
             bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)

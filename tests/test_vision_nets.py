@@ -2,6 +2,7 @@
 the detector graph (anchors, weighted NMS, ROI affine) vs MediaPipe-style references."""
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -41,7 +42,7 @@ def nets():
 
 @pytest.fixture(scope="module")
 def litert():
-    return {k: ref.LiteRTModel(k) for k in MODEL_FILES}
+    return {k: ref.LiteRTModel(k) for k in ("detector", "detector_full", "landmarker")}
 
 
 def _torch_outputs(net, x):
@@ -231,3 +232,79 @@ def test_weighted_nms_degenerate_box_stays_finite():
     got, s = weighted_nms(coords[:, :4], coords, torch.tensor([0.9, 0.8]), torch.tensor([0.5]))
     assert torch.isfinite(got).all() and len(got) == 2
     torch.testing.assert_close(got[0], coords[0])
+
+
+# --- the attention mesh (478 points) ---------------------------------------------------------------
+
+REFINED_REF = Path(__file__).parent / "fixtures" / "mediapipe_refined_478.json"
+
+
+def _refined_variants(img_bgr: np.ndarray) -> dict[str, np.ndarray]:
+    """The photos of tests/fixtures/mediapipe_refined_478.json (its "images" recipe), BGR."""
+    import cv2
+    h, w = img_bgr.shape[:2]
+    m = cv2.getRotationMatrix2D((w / 2, h / 2), 20.0, 1.0)
+    return {"astronaut": img_bgr,
+            "astronaut_roll20": cv2.warpAffine(img_bgr, m, (w, h), flags=cv2.INTER_LINEAR,
+                                               borderMode=cv2.BORDER_REPLICATE),
+            "astronaut_half": cv2.resize(img_bgr, (w // 2, h // 2), interpolation=cv2.INTER_AREA)}
+
+
+@pytest.fixture(scope="module")
+def attention():
+    from cranio_export.nets.facemesh import AttentionFaceMesh
+    return AttentionFaceMesh().eval()
+
+
+def test_attention_builtin_parts_match_litert(attention, astronaut, tmp_path):
+    # LiteRT cannot run the MediaPipe custom ops; the backbone and the refinement heads (every
+    # builtin op of the file) run there as sub-models, fed the same tensors as the torch graph
+    from cranio_export.nets.tflite_weights import read_tflite as rt
+    pipe = ref.ReferencePipeline("detector")
+    rect = pipe.roi(pipe.detect(astronaut)[0], 512, 512)
+    x = np.concatenate([pipe.landmark_input(astronaut, ref.Rect(rect.x_center, rect.y_center, rect.width * s,
+                                                                rect.height * s, rect.rotation + r))
+                        for r, s in ((0.0, 1.0), (0.6, 1.0), (-0.8, 1.3))])
+    index = {t.name: t.index for t in rt(model_path("landmarker_attention")).tensors}
+    parts = ref.attention_litert_parts(tmp_path)
+    with torch.no_grad():
+        env = attention.net.tensors(torch.from_numpy(x))
+
+    def nhwc(name, b):
+        v = env[index[name]][b:b + 1]
+        return (v.permute(0, 2, 3, 1) if v.ndim == 4 else v).numpy()
+
+    for b in range(len(x)):
+        got = parts["backbone"].run({"input_1": x[b:b + 1]})
+        heads_in = {k: nhwc(k, b) for k in ref.ATTENTION_SPLITS["heads"][0]}
+        got.update(parts["heads"].run(heads_in))
+        assert set(got) == {n for _, outs in ref.ATTENTION_SPLITS.values() for n in outs}
+        for name, v in got.items():
+            err = np.abs(nhwc(name, b) - v).max()
+            assert err <= TOL, f"crop {b} {name}: max abs diff {err:.2e}"
+
+
+def test_attention_mesh_matches_mediapipe_refined_landmarks():
+    # MediaPipe's own 478 points (custom ops, refinement calculator, z handling) recorded in
+    # tests/fixtures; measured 0.01 px mean / 0.03 px max on these photos (the 468-point model gives
+    # ~1 px, so a wrong index map or custom op fails by far)
+    import cv2
+    from cranio_export.nets.facemesh import IRIS_RANGES, NUM_REFINED
+    ref478 = json.loads(REFINED_REF.read_text())["landmarks"]
+    det = FaceDetector(SHORT_RANGE).eval()
+    lmk = FaceLandmarker(attention=True).eval()
+    imgs = _refined_variants(cv2.imread(str(PHOTOS / "astronaut.png"), cv2.IMREAD_COLOR))
+    assert set(imgs) == set(ref478)
+    for name, bgr in imgs.items():
+        rgb = torch.from_numpy(np.ascontiguousarray(bgr[:, :, ::-1]))
+        with torch.no_grad():
+            rois = det(rgb, torch.tensor([0.5]))[3]
+            lm = lmk(rgb, rois)[0].numpy()
+        want = np.asarray(ref478[name], np.float64)
+        assert lm.shape == want.shape == (1, NUM_REFINED, 3), name
+        e = np.linalg.norm(lm[0, :, :2] - want[0, :, :2], axis=1)
+        iris = e[IRIS_RANGES[0][0]:IRIS_RANGES[1][1]]
+        assert e.max() <= 0.1 and e.mean() <= 0.03, f"{name}: {e.mean():.3f} px mean, {e.max():.3f} max"
+        assert iris.max() <= 0.1, name
+        # z: MediaPipe's relative depth in px, the iris z the eye contour's mean
+        assert np.abs(lm[0, :, 2] - want[0, :, 2]).max() <= 0.2, name

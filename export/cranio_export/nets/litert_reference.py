@@ -29,13 +29,21 @@ ROI_SCALE = 1.5
 class LiteRTModel:
     """A tflite model in the LiteRT interpreter (1 thread); outputs in file order."""
 
-    def __init__(self, key: str, num_threads: int = 1):
+    def __init__(self, key: str, num_threads: int = 1, path=None):
         from ai_edge_litert.interpreter import Interpreter
         self.key = key
-        self.interp = Interpreter(model_path=str(model_path(key)), num_threads=num_threads)
+        self.interp = Interpreter(model_path=str(path or model_path(key)), num_threads=num_threads)
         self.interp.allocate_tensors()
         self.inp = self.interp.get_input_details()[0]
+        self.ins = self.interp.get_input_details()
         self.outs = self.interp.get_output_details()
+
+    def run(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """One call with named inputs (batch 1) -> named outputs."""
+        for d in self.ins:
+            self.interp.set_tensor(d["index"], np.asarray(feeds[d["name"]], np.float32))
+        self.interp.invoke()
+        return {d["name"]: self.interp.get_tensor(d["index"]).copy() for d in self.outs}
 
     @property
     def input_size(self) -> int:
@@ -51,6 +59,56 @@ class LiteRTModel:
             for k, od in enumerate(self.outs):
                 res[k].append(self.interp.get_tensor(od["index"]).copy())
         return [np.concatenate(r, 0) for r in res]
+
+
+# LiteRT cannot run the attention mesh's MediaPipe custom ops; its builtin-op parts run as two
+# sub-models cut out of the same file: the backbone (input -> mesh, face flag and the feature map the
+# custom ops crop) and the refinement heads (the three cropped feature maps -> lips, eyes, irises).
+ATTENTION_SPLITS = {
+    "backbone": (["input_1"], ["output_mesh", "conv_faceflag", "p_re_lu_3"]),
+    "heads": (["transform_tensor_bilinear_v2", "transform_tensor_bilinear_v2_1", "transform_tensor_bilinear_v2_2"],
+              ["conv_lips", "conv_left_eye", "conv_right_eye", "conv_left_iris", "conv_right_iris"]),
+}
+
+
+def tflite_submodel(src, inputs: list[str], outputs: list[str], dst) -> None:
+    """Write the part of a tflite model that computes `outputs` from `inputs` (tensor names):
+    the operators they need, nothing else changed (weights, tensors and op options as in src)."""
+    import flatbuffers
+    from ai_edge_litert import schema_py_generated as S
+    buf = open(src, "rb").read()
+    model = S.ModelT.InitFromPackedBuf(buf, 0)
+    g = model.subgraphs[0]
+    names = {t.name.decode(): i for i, t in enumerate(g.tensors)}
+    producer = {int(o): k for k, op in enumerate(g.operators) for o in op.outputs}
+    stop = {names[n] for n in inputs}
+    need, seen, stack = set(), set(), [names[n] for n in outputs]
+    while stack:
+        t = stack.pop()
+        if t in seen or t in stop or t not in producer:
+            continue
+        seen.add(t)
+        need.add(producer[t])
+        stack.extend(int(i) for i in g.operators[producer[t]].inputs if i >= 0)
+    g.operators = [g.operators[k] for k in sorted(need)]
+    g.inputs = np.array([names[n] for n in inputs], np.int32)
+    g.outputs = np.array([names[n] for n in outputs], np.int32)
+    b = flatbuffers.Builder(0)
+    b.Finish(model.Pack(b), file_identifier=b"TFL3")
+    with open(dst, "wb") as f:
+        f.write(b.Output())
+
+
+def attention_litert_parts(folder) -> dict[str, "LiteRTModel"]:
+    """The attention mesh's backbone and heads sub-models (ATTENTION_SPLITS) in LiteRT."""
+    from pathlib import Path
+    src = model_path("landmarker_attention")
+    out = {}
+    for name, (ins, outs) in ATTENTION_SPLITS.items():
+        dst = Path(folder) / f"attention_{name}.tflite"
+        tflite_submodel(src, ins, outs, dst)
+        out[name] = LiteRTModel("landmarker_attention", path=dst)
+    return out
 
 
 def bilinear_sample(image: np.ndarray, pts: np.ndarray, border: str) -> np.ndarray:

@@ -2,7 +2,8 @@
 
 MediaPipe's BlazeFace and Face Mesh are plain CNNs built from a handful of TFLite ops
 (CONV_2D, DEPTHWISE_CONV_2D, PRELU/RELU, ADD, MAX_POOL_2D, PAD for channel padding,
-RESIZE_BILINEAR, RESHAPE, CONCATENATION). Each op becomes an ordinary torch layer
+RESIZE_BILINEAR, RESHAPE, CONCATENATION; the attention mesh adds MUL, STRIDED_SLICE and
+three MediaPipe custom ops, see `mediapipe_ops`). Each op becomes an ordinary torch layer
 (nn.Conv2d with the tflite weights, F.prelu, ...) wired in the file's order, so the
 architecture is exactly the one Google shipped and no layer list is re-typed by hand.
 Activations are kept NCHW inside; TFLite's NHWC semantics are honoured where they
@@ -18,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from . import mediapipe_ops
 from .tflite_weights import TfliteGraph
 
 _NHWC_TO_NCHW_AXIS = {0: 0, 1: 2, 2: 3, 3: 1, -1: 1, -2: 3, -3: 2, -4: 0}
@@ -145,11 +147,42 @@ class TfliteGraphNet(nn.Module):
                 if nd == 4:
                     axis = _NHWC_TO_NCHW_AXIS[axis]
                 self.steps.append(("concat", axis, o["activation"], list(ins), out))
+            elif op.op == "MUL":
+                # activation x constant (the attention mesh scales landmarks and transform matrices)
+                a, b = ins
+                if graph.tensors[a].data is not None:
+                    a, b = b, a
+                c = graph.const(b).astype(np.float32)
+                if len(shapes[a]) == 4 and c.size != 1:
+                    raise NotImplementedError("MUL of a 4-D activation by a non-scalar constant")
+                self.register_buffer(f"{key}_c", torch.from_numpy(c.copy()), persistent=False)
+                self.steps.append(("mul", key, o["activation"], a, out))
+            elif op.op == "STRIDED_SLICE":
+                # only the identity slice occurs (output_mesh_identity); anything else is refused
+                begin, end, strides = (graph.const(j).astype(np.int64) for j in ins[1:4])
+                if any(o["masks"]) or o["offset"] or begin.any() or (strides != 1).any() or \
+                        tuple(end) != tuple(shapes[ins[0]]):
+                    raise NotImplementedError(f"{graph.path.name}: STRIDED_SLICE other than the identity")
+                self.steps.append(("alias", ins[0], out))
+            elif op.op.startswith("CUSTOM:"):
+                step = mediapipe_ops.make_step(graph, op, shapes)
+                self.layers[key] = step
+                self.steps.append(("custom", key, list(ins), out))
             else:
                 raise NotImplementedError(f"{graph.path.name}: TFLite op {op.op} not supported")
         self.output_ndims = [len(shapes[i]) for i in self.output_indices]
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        env = self.tensors(x)
+        outs = []
+        for i, nd in zip(self.output_indices, self.output_ndims):
+            v = env[i]
+            outs.append(v.permute(0, 2, 3, 1) if nd == 4 else v)
+        return outs
+
+    def tensors(self, x: torch.Tensor) -> dict[int, torch.Tensor]:
+        """Every tensor the graph computes, by tflite tensor index (4-D ones NCHW); the parity tests
+        compare intermediate tensors with LiteRT through it."""
         env = {self.input_index: x.permute(0, 3, 1, 2)}
         for s in self.steps:
             kind = s[0]
@@ -200,11 +233,15 @@ class TfliteGraphNet(nn.Module):
                 if len(shape) == 4:
                     v = v.permute(0, 3, 1, 2)
                 env[o] = v
+            elif kind == "mul":
+                _, key, act, i, o = s
+                env[o] = _act(env[i] * getattr(self, f"{key}_c"), act)
+            elif kind == "alias":
+                env[s[2]] = env[s[1]]
+            elif kind == "custom":
+                _, key, ins, o = s
+                env[o] = self.layers[key](*[env[j] for j in ins])
             elif kind == "concat":
                 _, axis, act, ins, o = s
                 env[o] = _act(torch.cat([env[j] for j in ins], dim=axis), act)
-        outs = []
-        for i, nd in zip(self.output_indices, self.output_ndims):
-            v = env[i]
-            outs.append(v.permute(0, 2, 3, 1) if nd == 4 else v)
-        return outs
+        return env

@@ -33,11 +33,15 @@ MODEL_FILES = {
     "detector": "mediapipe/modules/face_detection/face_detection_short_range.tflite",
     "detector_full": "mediapipe/modules/face_detection/face_detection_full_range_sparse.tflite",
     "landmarker": "mediapipe/modules/face_landmark/face_landmark.tflite",
+    # the attention mesh: 468 points + refined lips/eyes + 10 iris points (478, MediaPipe's
+    # refine_landmarks); its MediaPipe custom ops are torch ops in tflite_graph.py
+    "landmarker_attention": "mediapipe/modules/face_landmark/face_landmark_with_attention.tflite",
 }
 MODEL_SHA256 = {
     "detector": "bbff11cebd1eb27a1e004cae0b0e63ec8c551cbf34a4451148b4908b8db3eca8",
     "detector_full": "2c3728e6da56f21e21a320433396fb06d40d9088f2247c05e5635a688d45dfe1",
     "landmarker": "1055cb9d4a9ca8b8c688902a3a5194311138ba256bcc94e336d8373a5f30c814",
+    "landmarker_attention": "e06a804e0144f9929eda782122916b35d60c697c3c9344013ca2bbe76a6ce2b4",
 }
 WHEEL_DIR_ENV = "CRANIO_MEDIAPIPE_DIR"
 
@@ -144,10 +148,28 @@ def _options(op, name: str) -> dict:
     if name == "DEPTH_TO_SPACE":
         o = make(S.DepthToSpaceOptions)
         return dict(block_size=o.BlockSize())
+    if name == "STRIDED_SLICE":
+        o = make(S.StridedSliceOptions)
+        return dict(masks=(o.BeginMask(), o.EndMask(), o.EllipsisMask(), o.NewAxisMask(), o.ShrinkAxisMask()),
+                    offset=bool(o.Offset()))
+    if name == "MUL":
+        o = make(S.MulOptions)
+        return dict(activation=_ACT[o.FusedActivationFunction()])
     if name == "RESIZE_BILINEAR":
         o = make(S.ResizeBilinearOptions)
         return dict(align_corners=bool(o.AlignCorners()), half_pixel_centers=bool(o.HalfPixelCenters()))
     return {}
+
+
+def _custom_options(op) -> dict:
+    """A custom op's attributes: the flexbuffer map in custom_options ({} when absent)."""
+    if not op.CustomOptionsLength():
+        return {}
+    from flatbuffers import flexbuffers
+    d = flexbuffers.Loads(op.CustomOptionsAsNumpy().tobytes())
+    if not isinstance(d, dict):
+        raise ValueError(f"custom_options is a {type(d).__name__}, expected a flexbuffer map")
+    return d
 
 
 def _index_vector(dm, which: str) -> np.ndarray:
@@ -226,6 +248,10 @@ def read_tflite(path: str | Path) -> TfliteGraph:
         op = g.Operators(i)
         code = model.OperatorCodes(op.OpcodeIndex())
         name = _OPNAMES[max(code.BuiltinCode(), code.DeprecatedBuiltinCode())]
+        if name == "CUSTOM":
+            # MediaPipe custom op: name and version from the op code, attributes from the
+            # op's flexbuffer custom_options
+            name = f"CUSTOM:{code.CustomCode().decode()}:v{code.Version()}"
         ins = [int(j) for j in op.InputsAsNumpy()]
         outs = [int(j) for j in op.OutputsAsNumpy()]
         if name == "DENSIFY":
@@ -243,6 +269,7 @@ def read_tflite(path: str | Path) -> TfliteGraph:
                 raise ValueError(f"{path}: DEQUANTIZE of a non-constant tensor {src.name}")
             tensors[outs[0]].data = src.data.astype(np.float32)
             continue
-        ops.append(Operator(name, ins, outs, _options(op, name)))
+        opts = _custom_options(op) if name.startswith("CUSTOM:") else _options(op, name)
+        ops.append(Operator(name, ins, outs, opts))
     return TfliteGraph(path, tensors, ops, [int(j) for j in g.InputsAsNumpy()],
                        [int(j) for j in g.OutputsAsNumpy()])
