@@ -90,9 +90,6 @@ class Mesh:
                 out[name] = self.part(i)
         return out
 
-    def transformed(self, vertices: np.ndarray) -> "Mesh":
-        return Mesh(vertices, self.faces, self.parts, self.part_names, self.sd_mm)
-
     # -- output ----------------------------------------------------------------------------------
     def save(self, path: Union[str, os.PathLike], fmt: Optional[str] = None) -> Path:
         """Write by extension (.obj, .ply, .stl, .glb) or explicit ``fmt``. Returns the path."""
@@ -332,9 +329,6 @@ def _vertex_normals(v: np.ndarray, f: np.ndarray, topo: Optional[_Topology] = No
 
 
 # -- readers (scan input) ------------------------------------------------------------------------
-
-SCAN_FORMATS = ("obj", "ply", "stl")
-
 
 def read_mesh(path: Union[str, os.PathLike]) -> Mesh:
     """Read a triangle mesh (or a point cloud: no faces) from .obj / .ply / .stl; polygons are fan-triangulated."""
