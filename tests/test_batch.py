@@ -106,6 +106,7 @@ def test_jobs_table_rerun_and_truncated_output(small, tmp_path, capsys):
         assert r["faces"] == 1 and len(r["skull_coeffs"][0]) == 50 and len(r["face_params"][0]["rotation"]) == 3
         doc = json.loads((out / f"{r['name']}.json").read_text())
         validate_result(doc)
+        assert r["skull_sd_mm"] == [doc["faces"][0]["skull_sd_mm"]] and r["skull_sd_mm"][0] > 0
         np.testing.assert_array_equal(np.float32(r["skull_coeffs"][0]), np.float32(doc["faces"][0]["skull_coeffs"]))
         assert {o["file"] for o in r["outputs"]} == {f"{r['name']}.json", f"{r['name']}.skull.obj"}
     # the same numbers as the API on the same photo

@@ -164,7 +164,7 @@ class Worker:
 
 def new_row(path: str, name: str, fingerprint: str) -> Dict[str, Any]:
     return {"path": path, "name": name, "status": "error", "message": None, "faces": 0, "score": [], "box": [],
-            "skull_coeffs": [], "face_params": [], "outputs": [], "seconds": None, "cpu_seconds": None, "worker": None,
+            "skull_coeffs": [], "skull_sd_mm": [], "face_params": [], "outputs": [], "seconds": None, "cpu_seconds": None, "worker": None,
             "input_bytes": None, "input_mtime_ns": None, "finished_at": None, "bundle": None,
             "options": fingerprint}
 
@@ -184,6 +184,7 @@ def fill_from_doc(row: Dict[str, Any], doc: Dict[str, Any], name: str, outdir: P
     row["score"] = [f.get("score") for f in faces]
     row["box"] = [f.get("box") for f in faces]
     row["skull_coeffs"] = [f["skull_coeffs"] for f in faces]
+    row["skull_sd_mm"] = [f.get("skull_sd_mm") for f in faces]  # null for bundles without the SD arrays
     row["face_params"] = [f["face_params"] for f in faces]
     row["bundle"] = f"{doc['bundle']['name']} {doc['bundle']['version']}"
     files = [x for f in faces for x in _leaves(f.get("outputs", {}))] + list(_leaves(doc.get("outputs", {})))
@@ -347,7 +348,7 @@ def _arrow_schema():
     return pa.schema([
         ("path", pa.string()), ("name", pa.string()), ("status", pa.string()), ("message", pa.string()),
         ("faces", pa.int32()), ("score", f32), ("box", pa.list_(f32)), ("skull_coeffs", pa.list_(f32)),
-        ("face_params", pa.list_(params)),
+        ("skull_sd_mm", pa.list_(pa.float64())), ("face_params", pa.list_(params)),
         ("outputs", pa.list_(pa.struct([("file", pa.string()), ("bytes", pa.int64()), ("sha256", pa.string())]))),
         ("seconds", pa.float64()), ("cpu_seconds", pa.float64()), ("worker", pa.string()), ("input_bytes", pa.int64()),
         ("input_mtime_ns", pa.int64()), ("finished_at", pa.string()), ("bundle", pa.string()), ("options", pa.string()),
@@ -652,7 +653,7 @@ def _assign_names(files: List[Path], keys: List[str], rows: Dict[str, Dict[str, 
 
 def run_batch(args: argparse.Namespace) -> int:
     from .bundle import Bundle
-    from .cli import EXIT_NO_FACE, EXIT_OK, EXIT_OUTPUT, EXIT_UNREADABLE, MAX_THREADS, _predict_settings
+    from .cli import EXIT_NO_FACE, EXIT_OK, EXIT_OUTPUT, EXIT_UNREADABLE, MAX_THREADS, _predict_settings, detector_options
 
     need_extra(["pyarrow", "tqdm"], "batch", "cranio batch")  # fail before any work, not at the table
     if args.ray is not None:
@@ -681,7 +682,8 @@ def run_batch(args: argparse.Namespace) -> int:
         threads = max(1, cores() // jobs) if args.ray is None else 1
     max_faces = None if args.all_faces else (args.max_faces or 1)
     opts = {"score_threshold": args.score_threshold, "presence_threshold": args.presence_threshold,
-            "max_faces": max_faces, "full_range": args.full_range, "num_threads": threads, "sex": args.sex}
+            "max_faces": max_faces, "full_range": args.full_range, "num_threads": threads, "sex": args.sex,
+            **detector_options(args)}
     from .options import PredictorOptions
     PredictorOptions(**opts)  # bad values are a usage error here, not in every worker
     bundle = Bundle.load(args.bundle)  # validated once here; each worker loads it again, once
