@@ -63,6 +63,7 @@ def _parser() -> argparse.ArgumentParser:
                         "(every input with its pose and whether it was used; docs/result_schema.md)")
     _common(p)
     p.add_argument("--full-range", action="store_true", help="full-range detector (small or distant faces)")
+    _detector_flags(p)
     p.add_argument("--sex", choices=["male", "female"], help="sex covariate of the skull regressor (default unknown)")
     p.add_argument("--score-threshold", type=float, metavar="S", help="detector score threshold (default: bundle's)")
     p.add_argument("--presence-threshold", type=float, metavar="P", help="landmark presence threshold")
@@ -113,11 +114,25 @@ def _batch_parser(sub: Any) -> None:
     g.add_argument("--max-faces", type=int, metavar="N", help="at most N faces per image (default 1)")
     p.add_argument("--bundle", metavar="PATH", help="bundle directory, .zip, or the name of an embedded bundle")
     p.add_argument("--full-range", action="store_true", help="full-range detector (small or distant faces)")
+    _detector_flags(p)
     p.add_argument("--sex", choices=["male", "female"], help="sex covariate of the skull regressor (default unknown)")
     p.add_argument("--score-threshold", type=float, metavar="S", help="detector score threshold (default: bundle's)")
     p.add_argument("--presence-threshold", type=float, metavar="P", help="landmark presence threshold")
     p.add_argument("--scan-units", default="mm", metavar="U", help="unit of scan inputs (as predict)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary (problems are still said)")
+
+
+def _detector_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-fallback", action="store_true",
+                   help="short-range detector only: no full-range pass when it finds fewer faces than asked")
+    p.add_argument("--no-recrop", action="store_true",
+                   help="no second crop from the landmarks when presence is low or the roll is off")
+
+
+def detector_options(args: argparse.Namespace) -> Dict[str, bool]:
+    """PredictorOptions' fallback / recrop from --no-fallback / --no-recrop (checked by _predict_settings).
+    Only the flags given: batch's resume fingerprint of a default run stays what it was before them."""
+    return {k: False for k, off in (("fallback", args.no_fallback), ("recrop", args.no_recrop)) if off}
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -366,6 +381,8 @@ def _predict_settings(args: argparse.Namespace, usage: type) -> Tuple[Any, Any, 
     raise ``usage`` (each command's usage error)."""
     if args.max_faces is not None and args.max_faces < 1:
         raise usage(f"--max-faces must be >= 1, got {args.max_faces}")
+    if args.full_range and args.no_fallback:  # the fallback is the full-range pass behind the short-range one
+        raise usage("--no-fallback is for the short-range detector; --full-range runs the full-range one alone")
     units = _scan_units(args.scan_units)
     views = _render_views(args.render)
     outdir = Path(args.output)
@@ -401,7 +418,8 @@ def _predict(args: argparse.Namespace) -> int:
 
     max_faces = None if args.all_faces else (args.max_faces or 1)
     opts = PredictorOptions(score_threshold=args.score_threshold, presence_threshold=args.presence_threshold,
-                            max_faces=max_faces, full_range=args.full_range, num_threads=args.threads, sex=args.sex)
+                            max_faces=max_faces, full_range=args.full_range, num_threads=args.threads, sex=args.sex,
+                            **detector_options(args))
     predictor = Predictor.from_bundle(args.bundle, options=opts)
     if getattr(args, "same_person", False):
         return _predict_person(predictor, items, outdir, args, is_input)

@@ -1,0 +1,136 @@
+"""--no-fallback / --no-recrop (issue #11 leftover): PredictorOptions.fallback / .recrop on the Python CLI
+(predict and batch), the C++ CLI and the C ABI, on real inputs (the 2x2 tiled portrait: four faces the
+short-range detector alone misses; the portrait rolled 35 degrees: the detector's crop needs a re-crop)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+PHOTO = REPO / "tests" / "fixtures" / "photos" / "astronaut.png"
+
+
+def _astronaut() -> np.ndarray:
+    return np.ascontiguousarray(cv2.imread(str(PHOTO), cv2.IMREAD_COLOR)[:, :, ::-1])
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("flags_in")
+    img = _astronaut()
+    cv2.imwrite(str(d / "tiled.png"), np.tile(img, (2, 2, 1))[:, :, ::-1])
+    m = cv2.getRotationMatrix2D((240, 180), 35, 1.0)
+    cv2.imwrite(str(d / "rolled.png"), cv2.warpAffine(img, m, (512, 512))[:, :, ::-1])
+    return d
+
+
+def _cranio(args, cwd) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "cranio.cli", *map(str, args)], cwd=cwd, capture_output=True,
+                          text=True, env={**__import__("os").environ, "PYTHONPATH": str(REPO / "sdk")})
+
+
+def _docs(stdout: str) -> dict:
+    return {d["input"].rsplit("/", 1)[-1]: d for d in map(json.loads, stdout.splitlines())}
+
+
+def test_python_cli_flags_change_detection_and_recrop(inputs, tmp_path):
+    runs = {}
+    for name, flags in (("default", []), ("nofb", ["--no-fallback"]), ("norc", ["--no-recrop"])):
+        r = _cranio(["predict", inputs, "--all-faces", "--json", "-q", "-o", tmp_path / name, *flags], tmp_path)
+        assert r.returncode in (0, 3), r.stderr
+        runs[name] = _docs(r.stdout)
+    tiled = {k: v["tiled.png"]["faces"] for k, v in runs.items()}
+    assert len(tiled["default"]) == 4 and {f["detector"] for f in tiled["default"]} == {"detector_full"}
+    assert tiled["nofb"] == []  # the short-range detector alone finds none of the four small faces
+    rolled = {k: v["rolled.png"]["faces"] for k, v in runs.items()}
+    assert rolled["default"][0]["recropped"] is True
+    assert rolled["norc"][0]["recropped"] is False and rolled["nofb"][0]["recropped"] is True
+
+
+def test_batch_takes_the_flags(inputs, tmp_path):
+    pytest.importorskip("pyarrow")
+    pytest.importorskip("tqdm")
+    r = _cranio(["batch", inputs / "tiled.png", "--all-faces", "--no-fallback", "--jobs", "1", "-q",
+                 "-o", tmp_path / "b"], tmp_path)
+    assert r.returncode == 3, r.stderr  # no face: the fallback would have found four
+    rows = [json.loads(x) for x in (tmp_path / "b" / "results.jsonl").read_text().splitlines()]
+    assert [row["status"] for row in rows] == ["no-face"], rows
+
+
+@pytest.mark.parametrize("command", ["predict", "batch"])
+def test_full_range_with_no_fallback_is_a_usage_error(inputs, tmp_path, command):
+    r = _cranio([command, inputs / "tiled.png", "--full-range", "--no-fallback", "-o", tmp_path / "o"], tmp_path)
+    assert r.returncode == 2 and "--no-fallback is for the short-range detector" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "o").exists()
+
+
+@pytest.mark.cpp
+def test_cpp_cli_agrees_with_python(inputs, tmp_path):
+    from cpp_support import build, run_cpp, run_py
+
+    build()
+    for flags in (["--no-fallback"], ["--no-recrop"], ["--no-fallback", "--no-recrop"]):
+        docs = {}
+        for who, run in (("py", run_py), ("cpp", run_cpp)):
+            r = run(["predict", inputs, "--all-faces", "--json", "-q", "-o", tmp_path / f"{who}{len(flags)}{flags[0]}",
+                     *flags], cwd=tmp_path)
+            assert r.returncode in (0, 3), r.stderr
+            docs[who] = _docs(r.stdout)
+        for name, a in docs["py"].items():
+            b = docs["cpp"][name]
+            assert len(a["faces"]) == len(b["faces"]), (flags, name)
+            for fa, fb in zip(a["faces"], b["faces"]):
+                for key in ("detector", "recropped", "presence", "box", "landmarks", "skull_coeffs"):
+                    assert fa[key] == fb[key], (flags, name, key)
+    r = run_cpp(["predict", inputs / "tiled.png", "--full-range", "--no-fallback", "-o", tmp_path / "x"], cwd=tmp_path)
+    assert r.returncode == 2 and "--no-fallback is for the short-range detector" in r.stderr, r.stderr
+
+
+@pytest.mark.cpp
+def test_c_abi_setters(inputs):
+    import ctypes
+
+    from cpp_support import build, default_bundle
+
+    lib = ctypes.CDLL(str(build() / "libcranio.so"))
+    lib.cranio_options_create.restype = ctypes.c_void_p
+    for fn in ("cranio_options_set_fallback", "cranio_options_set_recrop", "cranio_options_set_max_faces"):
+        getattr(lib, fn).argtypes = [ctypes.c_void_p, ctypes.c_int32]
+    lib.cranio_options_set_bundle_path.argtypes = [ctypes.c_void_p, ctypes.c_char_p]
+    lib.cranio_predictor_create.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_void_p)]
+    lib.cranio_last_error.restype = ctypes.c_char_p
+
+    class Image(ctypes.Structure):
+        _fields_ = [("data", ctypes.c_void_p), ("width", ctypes.c_int32), ("height", ctypes.c_int32),
+                    ("stride_bytes", ctypes.c_size_t), ("format", ctypes.c_int32)]
+
+    lib.cranio_predict.argtypes = [ctypes.c_void_p, ctypes.POINTER(Image), ctypes.POINTER(ctypes.c_void_p)]
+    lib.cranio_result_num_faces.argtypes = [ctypes.c_void_p]
+    for fn in ("cranio_result_destroy", "cranio_predictor_destroy", "cranio_options_destroy"):
+        getattr(lib, fn).argtypes = [ctypes.c_void_p]
+    assert lib.cranio_options_set_fallback(None, 0) != 0 and b"options" in lib.cranio_last_error()
+    assert lib.cranio_options_set_recrop(None, 0) != 0
+    img = np.ascontiguousarray(np.tile(_astronaut(), (2, 2, 1)))
+    counts = {}
+    for fallback in (1, 0):
+        opts = lib.cranio_options_create()
+        assert lib.cranio_options_set_bundle_path(opts, str(default_bundle()).encode()) == 0
+        assert lib.cranio_options_set_max_faces(opts, 0) == 0
+        assert lib.cranio_options_set_fallback(opts, fallback) == 0
+        assert lib.cranio_options_set_recrop(opts, 1) == 0
+        pred = ctypes.c_void_p()
+        assert lib.cranio_predictor_create(opts, ctypes.byref(pred)) == 0, lib.cranio_last_error()
+        im = Image(img.ctypes.data, img.shape[1], img.shape[0], 0, 0)
+        res = ctypes.c_void_p()
+        assert lib.cranio_predict(pred, ctypes.byref(im), ctypes.byref(res)) == 0, lib.cranio_last_error()
+        counts[fallback] = lib.cranio_result_num_faces(res)
+        lib.cranio_result_destroy(res)
+        lib.cranio_predictor_destroy(pred)
+        lib.cranio_options_destroy(opts)
+    assert counts == {1: 4, 0: 0}
