@@ -60,3 +60,39 @@ def test_export_is_deterministic(setup, method):
     arrays, _, fitters, exported = setup
     meta = base_metadata(arrays.num_shape, arrays.num_expression, method, "test")
     assert onnx_bytes(fitters[method], meta) == exported[method]
+
+
+def _polar_reference(x: torch.Tensor, iterations: int) -> torch.Tensor:
+    """The Newton steps written out component-wise (the pre-#13 unrolled form of nearest_rotation)."""
+    def cross(a, b):
+        ax, ay, az = a.unbind(-1)
+        bx, by, bz = b.unbind(-1)
+        return torch.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], -1)
+    for _ in range(iterations):
+        a, b, c = x[..., 0, :], x[..., 1, :], x[..., 2, :]
+        cof = torch.stack([cross(b, c), cross(c, a), cross(a, b)], -2)
+        det = (a * cof[..., 0, :]).sum(-1)[..., None, None]
+        det = torch.where(det.abs() < 1e-30, torch.full_like(det, 1e-30), det)
+        inv_t = cof / det
+        g = torch.sqrt(torch.sqrt((inv_t * inv_t).sum((-1, -2), keepdim=True) /
+                                  torch.clamp((x * x).sum((-1, -2), keepdim=True), min=1e-30)))
+        x = 0.5 * (g * x + inv_t / g)
+    return x
+
+
+def test_polar_loop_is_the_unrolled_iteration_bitwise():
+    from cranio_export.face_fit.rotations import _polar_newton
+
+    h = torch.randn(200, 3, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    h[:3] = h[:3, :1].transpose(1, 2) * h[:3, 1:2]  # rank 1: the tiny-determinant guard
+    h[3] = 0.0
+    assert np.array_equal(_polar_newton(h, 10).numpy(), _polar_reference(h, 10).numpy(), equal_nan=True)
+
+
+def test_graph_is_lean(setup):
+    """#13: the Newton polar steps export as ONNX Loop nodes and the cross products as Gathers, not
+    2,000+ unrolled elementwise nodes (session-open time grows with the node count)."""
+    _, _, _, exported = setup
+    nodes = onnx.load_from_string(exported["learned"]).graph.node
+    ops = [n.op_type for n in nodes if n.op_type != "Constant"]
+    assert ops.count("Loop") == 2 and len(ops) < 450, (len(ops), ops.count("Loop"))

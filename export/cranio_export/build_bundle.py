@@ -100,8 +100,10 @@ def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, m
         log("[face_model] building the face model")
         _run([py, "-m", "cranio_export.anatomy.face_model_build", "--anatomy", str(anatomy), "--out", str(fm_npz)], log)
     ff = face_fit_dir / "face_fit.onnx"
-    if not _fresh([ff], "face_fit", force, [fm_npz]):
-        log("[face_fit] training the face fit")
+    # --from-checkpoints always re-exports (seconds): a cached face_fit.onnx may be an older graph of
+    # the same checkpoint (the lean export of #13), and the bundle must hold what the code exports.
+    if from_checkpoints or not _fresh([ff], "face_fit", force, [fm_npz]):
+        log("[face_fit] re-exporting from export/checkpoints" if from_checkpoints else "[face_fit] training the face fit")
         try:
             _run([py, "-m", "cranio_export.face_fit.train", "--face-model", str(fm_npz), "--population",
                   str(anatomy / "population.npz"), "--out", str(face_fit_dir)]

@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from .face_model_arrays import FaceDecoder, FaceModelArrays
-from .rotations import axis_angle_to_matrix, matrix_to_axis_angle, nearest_rotation
+from .rotations import _cross, axis_angle_to_matrix, matrix_to_axis_angle, nearest_rotation
 
 OUTPUT_NAMES = ("shape", "expression", "jaw", "rotation", "translation", "scale")
 
@@ -226,8 +226,3 @@ class ClosedFormFit(nn.Module):
                 "rotation": matrix_to_axis_angle(rot), "translation": t.float(), "scale": s.float(),
                 "rotation_matrix": rot}
 
-
-def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    ax, ay, az = a.unbind(-1)
-    bx, by, bz = b.unbind(-1)
-    return torch.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], -1)

@@ -57,18 +57,43 @@ def matrix_to_axis_angle(r: torch.Tensor) -> torch.Tensor:
     return v * factor
 
 
+# Index permutations for the gather-based cross product / cofactor: one Gather per operand instead
+# of unbind + stack, which traced to ~21 ONNX nodes per cross product (issue #13: face_fit's graph
+# was 2,812 nodes, most of them these). Same products and subtractions in the same order, so the
+# results are bitwise those of the component-wise formulas.
+_NEXT, _PREV = [1, 2, 0], [2, 0, 1]
+
+
 def _cofactor(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Cofactor matrix (rows: cross products of the rows) and determinant of [..., 3, 3]."""
-    a, b, c = m[..., 0, :], m[..., 1, :], m[..., 2, :]
-    cof = torch.stack([_cross(b, c), _cross(c, a), _cross(a, b)], -2)
-    det = (a * cof[..., 0, :]).sum(-1)
+    """Cofactor matrix (rows: cross products of the rows) and determinant [..., 1, 1] of [..., 3, 3]."""
+    cof = _cross(m[..., _NEXT, :], m[..., _PREV, :])       # rows (b x c, c x a, a x b)
+    det = (m[..., 0:1, :] * cof[..., 0:1, :]).sum(-1, keepdim=True)
     return cof, det
 
 
 def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    ax, ay, az = a.unbind(-1)
-    bx, by, bz = b.unbind(-1)
-    return torch.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], -1)
+    """a x b along the last axis: (ay bz - az by, az bx - ax bz, ax by - ay bx)."""
+    return a[..., _NEXT] * b[..., _PREV] - a[..., _PREV] * b[..., _NEXT]
+
+
+@torch.jit.script
+def _polar_newton(x: torch.Tensor, iterations: int) -> torch.Tensor:
+    """The scaled Newton steps of nearest_rotation. Scripted so that the ONNX export writes one Loop
+    node with a ~25-node body instead of `iterations` unrolled copies (issue #13: session-open time
+    grows with the node count). Same arithmetic as _cofactor / _cross, step for step."""
+    nxt = torch.tensor([1, 2, 0])
+    prv = torch.tensor([2, 0, 1])
+    for _ in range(iterations):
+        a = x.index_select(-2, nxt)                           # rows (b, c, a)
+        b = x.index_select(-2, prv)                           # rows (c, a, b)
+        cof = a.index_select(-1, nxt) * b.index_select(-1, prv) - a.index_select(-1, prv) * b.index_select(-1, nxt)
+        det = (x[..., 0:1, :] * cof[..., 0:1, :]).sum(-1, keepdim=True)
+        det = torch.where(det.abs() < 1e-30, torch.full_like(det, 1e-30), det)
+        inv_t = cof / det                                     # X^{-T}
+        g = torch.sqrt(torch.sqrt((inv_t * inv_t).sum((-1, -2), keepdim=True) /
+                                  torch.clamp((x * x).sum((-1, -2), keepdim=True), min=1e-30)))
+        x = 0.5 * (g * x + inv_t / g)
+    return x
 
 
 def nearest_rotation(h: torch.Tensor, iterations: int = 10) -> torch.Tensor:
@@ -82,15 +107,7 @@ def nearest_rotation(h: torch.Tensor, iterations: int = 10) -> torch.Tensor:
     rows.
     """
     fro = torch.sqrt((h * h).sum((-1, -2), keepdim=True))
-    x = h / torch.clamp(fro, min=1e-30)
-    for _ in range(iterations):
-        cof, det = _cofactor(x)
-        det = det[..., None, None]
-        det = torch.where(det.abs() < 1e-30, torch.full_like(det, 1e-30), det)
-        inv_t = cof / det  # X^{-T}
-        g = torch.sqrt(torch.sqrt((inv_t * inv_t).sum((-1, -2), keepdim=True) /
-                                  torch.clamp((x * x).sum((-1, -2), keepdim=True), min=1e-30)))
-        x = 0.5 * (g * x + inv_t / g)
+    x = _polar_newton(h / torch.clamp(fro, min=1e-30), iterations)
     r0, r1 = x[..., 0, :], x[..., 1, :]
     r0 = r0 / torch.sqrt((r0 * r0).sum(-1, keepdim=True))
     r1 = r1 - (r0 * r1).sum(-1, keepdim=True) * r0
