@@ -120,6 +120,18 @@ cranio_status cranio_options_set_full_range(cranio_options* o, int32_t full_rang
   return CRANIO_OK;
 }
 
+cranio_status cranio_options_set_fallback(cranio_options* o, int32_t fallback) {
+  if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
+  o->config.fallback = fallback != 0;
+  return CRANIO_OK;
+}
+
+cranio_status cranio_options_set_recrop(cranio_options* o, int32_t recrop) {
+  if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
+  o->config.recrop = recrop != 0;
+  return CRANIO_OK;
+}
+
 cranio_status cranio_predictor_create(const cranio_options* o, cranio_predictor** out) {
   if (!out) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predictor_create: out is NULL");
   *out = nullptr;

@@ -64,7 +64,8 @@ const char* kUsage =
     "usage: cranio-cli [--version] {predict,info,bench} ...\n"
     "  predict IMAGE_OR_DIR... -o OUTDIR [--format {obj,ply,stl,glb}] [--parts] [--all-faces | --max-faces N]\n"
     "          [--overlay] [--overlay-mode {fill,wireframe,uncertainty}] [--render {front,side,both}] [--bundle PATH]\n"
-    "          [--threads N] [--full-range] [--sex {male,female}] [--score-threshold S] [--presence-threshold P]\n"
+    "          [--threads N] [--full-range] [--no-fallback] [--no-recrop] [--sex {male,female}]\n"
+    "          [--score-threshold S] [--presence-threshold P]\n"
     "          [--scan-units U] [--json] [-q]\n"
     "          --overlay: OUTDIR/<name>.overlay.png, the skull over the photo; --render: the skull alone (512x512\n"
     "          PNG, photos and scans), OUTDIR/<name>.skull_front.png (facing it) and/or .skull_side.png (its left)\n"
@@ -341,7 +342,7 @@ int Predict(int argc, char** argv) {
   Args a = Parse(argc, argv, 2,
                  {"-o", "--format", "--overlay-mode", "--render", "--max-faces", "--bundle", "--threads", "--sex",
                   "--score-threshold", "--presence-threshold", "--scan-units"},
-                 {"--parts", "--overlay", "--all-faces", "--full-range", "--json", "-q"},
+                 {"--parts", "--overlay", "--all-faces", "--full-range", "--no-fallback", "--no-recrop", "--json", "-q"},
                  {{"--output", "-o"}, {"--quiet", "-q"}});
   if (a.positional.empty()) throw UsageError("the following arguments are required: IMAGE_OR_DIR");
   if (!a.values.count("-o")) throw UsageError("the following arguments are required: -o/--output");
@@ -378,6 +379,10 @@ int Predict(int argc, char** argv) {
       (opt == std::string("--score-threshold") ? cfg.score_threshold : cfg.presence_threshold) = v;
     }
   cfg.full_range = a.flags.count("--full-range") > 0;
+  cfg.fallback = a.flags.count("--no-fallback") == 0;
+  cfg.recrop = a.flags.count("--no-recrop") == 0;
+  if (cfg.full_range && !cfg.fallback)  // as cli.py _predict_settings: the fallback is the full-range pass
+    throw UsageError("--no-fallback is for the short-range detector; --full-range runs the full-range one alone");
   // mm (default), cm, m, in, auto, or a positive finite number of mm per unit
   const std::string units_arg = a.values.count("--scan-units") ? a.values["--scan-units"] : "mm";
   const cranio::ScanUnits scan_units = cranio::ScanUnits::Parse(units_arg);

@@ -82,6 +82,11 @@ CRANIO_API cranio_status cranio_options_set_score_threshold(cranio_options* opti
 CRANIO_API cranio_status cranio_options_set_presence_threshold(cranio_options* options, float threshold);
 CRANIO_API cranio_status cranio_options_set_max_faces(cranio_options* options, int32_t max_faces);
 CRANIO_API cranio_status cranio_options_set_full_range(cranio_options* options, int32_t full_range);
+/* fallback (default 1): with the short-range detector, also run the bundle's full-range one when it finds
+ * fewer faces than max_faces. recrop (default 1): crop again from the landmarks when presence is low or
+ * their roll is off (PredictorConfig::fallback / recrop; Python's PredictorOptions). */
+CRANIO_API cranio_status cranio_options_set_fallback(cranio_options* options, int32_t fallback);
+CRANIO_API cranio_status cranio_options_set_recrop(cranio_options* options, int32_t recrop);
 CRANIO_API cranio_status cranio_options_set_sex(cranio_options* options, float sex);
 
 CRANIO_API cranio_status cranio_predictor_create(const cranio_options* options, cranio_predictor** out);
