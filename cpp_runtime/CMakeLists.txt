@@ -15,6 +15,7 @@ option(CRANIO_BUILD_CLI "Build cranio-cli (needs libpng and libjpeg)" ON)
 option(CRANIO_BUILD_TESTS "Build the gtest unit tests" ON)
 option(CRANIO_BUILD_FUZZERS "Build libFuzzer targets (needs clang)" OFF)
 option(CRANIO_SANITIZE "Build with AddressSanitizer + UndefinedBehaviorSanitizer" OFF)
+option(CRANIO_BUILD_JNI "Build libcranio_jni, the Java binding's JNI shim (bindings/java; needs the CLI's decoder and jni.h)" ON)
 set(ONNXRUNTIME_ROOT "${CMAKE_CURRENT_SOURCE_DIR}/third_party/onnxruntime" CACHE PATH
     "ONNX Runtime 1.29.0 with include/onnxruntime_cxx_api.h and lib/libonnxruntime.so")
 
@@ -102,6 +103,7 @@ if(CRANIO_BUILD_CLI OR CRANIO_BUILD_FUZZERS)
   target_include_directories(cranio_image_io PUBLIC tools include PRIVATE src)  # src: header-only pyfloat.h
   target_link_libraries(cranio_image_io PUBLIC PNG::PNG JPEG::JPEG)
   target_compile_options(cranio_image_io PRIVATE ${CRANIO_FLAGS})
+  set_target_properties(cranio_image_io PROPERTIES POSITION_INDEPENDENT_CODE ON)  # linked into libcranio_jni.so
 endif()
 if(CRANIO_BUILD_CLI)
   # --overlay draws with OpenCV core + imgproc (as the Python runtime's overlay.py). Linked into the CLI
@@ -138,6 +140,12 @@ if(CRANIO_BUILD_CLI)
   target_compile_options(cranio-cli PRIVATE ${CRANIO_FLAGS})
   set_target_properties(cranio-cli PROPERTIES BUILD_RPATH "$<TARGET_FILE_DIR:cranio>;${ONNXRUNTIME_ROOT}/lib"
                                               INSTALL_RPATH "$ORIGIN/../${CMAKE_INSTALL_LIBDIR}")
+endif()
+
+# --- Java binding (JNI shim) ---------------------------------------------------------------------
+# Not in sanitizer builds: an ASan library cannot be loaded into a JVM that was not started with ASan.
+if(CRANIO_BUILD_JNI AND CRANIO_BUILD_CLI AND NOT CRANIO_SANITIZE)
+  add_subdirectory("${CMAKE_CURRENT_SOURCE_DIR}/../bindings/java" "${CMAKE_CURRENT_BINARY_DIR}/java")
 endif()
 
 # --- tests ---------------------------------------------------------------------------------------

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Debian packages the C++ runtime, its tests, sanitiser/fuzz builds and the Java example need,
+# Debian packages the C++ runtime, its tests, sanitiser/fuzz builds and the Java binding (JDK for jni.h, Maven) need,
 # plus npm for scripts/fetch_onnxruntime.sh.
 # The library itself only needs a C++17 compiler, CMake, nlohmann-json, zlib and the header-only Eigen 3 and
 # nanoflann (scan fit); libpng/libjpeg are for the CLI and examples, OpenCV core + imgproc for cranio-cli

@@ -1,14 +1,13 @@
-"""Embedding examples (examples/c, examples/cpp, examples/java) are built and run, and print the same
-skull coefficients, bit for bit, as the Python runtime on the same PNG and bundle.
+"""Embedding examples (examples/c, examples/cpp) are built and run, and print the same skull
+coefficients, bit for bit, as the Python runtime on the same PNG and bundle.
 
 C and C++ build against an install of the runtime (cmake --install) through pkg-config and
-find_package(cranio); Java builds with Maven (com.microsoft.onnxruntime:onnxruntime:1.29.0).
+find_package(cranio). Java is a binding over the C ABI, tested in tests/test_java_binding.py.
 """
 from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -98,30 +97,3 @@ def test_native_examples_report_errors(c_example, cpp_example, tmp_path):
         assert r.returncode == 4 and r.stderr
         r = subprocess.run([str(exe), str(tmp_path / "no_bundle"), str(PHOTO)], capture_output=True, text=True)
         assert r.returncode == 2 and "bundle not found" in r.stderr
-
-
-@pytest.fixture(scope="module")
-def java_example() -> Path:
-    if shutil.which("mvn") is None or shutil.which("java") is None:
-        pytest.fail("Maven and a JDK are needed for examples/java (scripts/install_cpp_deps.sh installs them)")
-    d = REPO / "examples" / "java"
-    r = subprocess.run(["mvn", "-q", "-B", "package"], cwd=d, capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    return d
-
-
-@pytest.mark.parametrize("bundle", _bundles())
-def test_java_example_matches_python(bundle, java_example):
-    b = _bundle(bundle)
-    cp = os.pathsep.join([str(java_example / "target" / "classes"), str(java_example / "target" / "lib" / "*")])
-    r = subprocess.run(["java", "-cp", cp, "org.cranio.example.CranioExample", str(b), str(PHOTO)],
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    face = json.loads(r.stdout)["faces"][0]
-    want = _python_coeffs(b)
-    got = np.array([int(h, 16) for h in face["skull_coeffs_bits"]], np.uint32).view(np.float32)
-    np.testing.assert_array_equal(got, want)
-    py = cranio.Predictor.from_bundle(b).predict(str(PHOTO))[0]
-    import hashlib
-    assert face["landmarks_sha256"] == hashlib.sha256(np.asarray(py.landmarks, "<f4").tobytes()).hexdigest()
-    assert face["skull_vertices_sha256"] == hashlib.sha256(np.asarray(py.skull.vertices, "<f4").tobytes()).hexdigest()

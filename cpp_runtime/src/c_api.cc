@@ -144,6 +144,24 @@ cranio_status cranio_predictor_create(const cranio_options* o, cranio_predictor*
   });
 }
 
+cranio_status cranio_predictor_create_from_memory(const cranio_options* o, const void* zip_data, size_t zip_size,
+                                                  cranio_predictor** out) {
+  if (!out) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predictor_create_from_memory: out is NULL");
+  *out = nullptr;
+  if (!o) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predictor_create_from_memory: options is NULL");
+  if (!zip_data && zip_size)
+    return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predictor_create_from_memory: zip_data is NULL");
+  return Guard([&] {
+    cranio::PredictorConfig config = o->config;
+    if (config.bundle_path.empty()) config.bundle_path = "bundle.zip (in memory)";
+    const auto* bytes = static_cast<const uint8_t*>(zip_data);
+    auto p = std::make_unique<cranio_predictor>();
+    p->impl = cranio::Predictor::CreateFromZip(config, std::vector<uint8_t>(bytes, bytes + zip_size));
+    *out = p.release();
+    return CRANIO_OK;
+  });
+}
+
 void cranio_predictor_destroy(cranio_predictor* p) { delete p; }
 
 const char* cranio_predictor_bundle_name(const cranio_predictor* p) {

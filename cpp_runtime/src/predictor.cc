@@ -87,6 +87,12 @@ std::unique_ptr<Predictor> Predictor::CreateFromMemory(const PredictorConfig& co
   return std::unique_ptr<Predictor>(new Predictor(MakeImpl(config, LoadBundle(*src))));
 }
 
+std::unique_ptr<Predictor> Predictor::CreateFromZip(const PredictorConfig& config, std::vector<uint8_t> zip) {
+  config.Validate();
+  auto src = ZipMemorySource(config.bundle_path, std::move(zip));
+  return std::unique_ptr<Predictor>(new Predictor(MakeImpl(config, LoadBundle(*src))));
+}
+
 namespace {
 std::unique_ptr<Predictor::Impl> MakeImpl(const PredictorConfig& config, Bundle bundle) {
   auto impl = std::make_unique<Predictor::Impl>();

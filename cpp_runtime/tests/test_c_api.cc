@@ -52,6 +52,19 @@ TEST(CApi, BadBundleGivesBundleError) {
   cranio_options_destroy(o);
 }
 
+TEST(CApi, CreateFromMemoryChecksTheZip) {
+  cranio_options* o = cranio_options_create();
+  cranio_predictor* p = reinterpret_cast<cranio_predictor*>(0x1);
+  const char junk[] = "not a zip";
+  EXPECT_EQ(cranio_predictor_create_from_memory(o, junk, sizeof junk, &p), CRANIO_ERROR_BUNDLE);
+  EXPECT_EQ(p, nullptr);
+  EXPECT_NE(std::string(cranio_last_error()).find("bundle.zip (in memory): not a readable zip archive"),
+            std::string::npos) << cranio_last_error();
+  EXPECT_EQ(cranio_predictor_create_from_memory(o, nullptr, 5, &p), CRANIO_ERROR_INVALID_ARGUMENT);
+  EXPECT_EQ(cranio_predictor_create_from_memory(nullptr, junk, sizeof junk, &p), CRANIO_ERROR_INVALID_ARGUMENT);
+  cranio_options_destroy(o);
+}
+
 TEST(CApi, PredictAndAccessors) {
   cranio_options* o = cranio_options_create();
   cranio_options_set_bundle_path(o, FixtureBundle().c_str());

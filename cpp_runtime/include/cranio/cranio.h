@@ -202,6 +202,8 @@ class Predictor {
   // file bytes, including "manifest.json"; config.bundle_path only labels error messages.
   static std::unique_ptr<Predictor> CreateFromMemory(const PredictorConfig& config,
                                                      std::map<std::string, std::vector<uint8_t>> files);
+  // The same from the bytes of a zipped bundle (an Android asset, a download): as Create on a .zip file.
+  static std::unique_ptr<Predictor> CreateFromZip(const PredictorConfig& config, std::vector<uint8_t> zip);
   ~Predictor();
   Predictor(const Predictor&) = delete;
   Predictor& operator=(const Predictor&) = delete;

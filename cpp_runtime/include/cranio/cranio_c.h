@@ -90,6 +90,11 @@ CRANIO_API cranio_status cranio_options_set_recrop(cranio_options* options, int3
 CRANIO_API cranio_status cranio_options_set_sex(cranio_options* options, float sex);
 
 CRANIO_API cranio_status cranio_predictor_create(const cranio_options* options, cranio_predictor** out);
+/* The same from the bytes of a zipped bundle held in memory (Android assets, a download); the bytes are
+ * copied, the caller may free them on return. The options' bundle path, if set, only labels error messages
+ * (default "bundle.zip (in memory)"). */
+CRANIO_API cranio_status cranio_predictor_create_from_memory(const cranio_options* options, const void* zip_data,
+                                                             size_t zip_size, cranio_predictor** out);
 CRANIO_API void cranio_predictor_destroy(cranio_predictor* predictor);
 /* Bundle name and version (owned by the predictor). */
 CRANIO_API const char* cranio_predictor_bundle_name(const cranio_predictor* predictor);

@@ -1,0 +1,85 @@
+package org.cranio;
+
+/**
+ * What a {@link Predictor} is created with: the C ABI's {@code cranio_options}. Unset fields keep the C
+ * ABI's defaults (1 thread, the bundle's thresholds, max 1 face, short range, sex unknown = 0.5).
+ * Values are checked by the C ABI when the predictor is created; a bad one is a {@link CranioException}
+ * ({@link Status#INVALID_ARGUMENT}) naming the field.
+ */
+public final class PredictorOptions {
+  public static final float SEX_FEMALE = 0.0f;
+  public static final float SEX_UNKNOWN = 0.5f;
+  public static final float SEX_MALE = 1.0f;
+
+  private String bundlePath;
+  private Integer numThreads;
+  private Float scoreThreshold;
+  private Float presenceThreshold;
+  private Integer maxFaces;
+  private Boolean fullRange;
+  private Float sex;
+
+  /** Bundle directory or .zip; with {@link Predictor#createFromMemory} it only labels error messages. */
+  public PredictorOptions bundlePath(String path) {
+    this.bundlePath = path;
+    return this;
+  }
+
+  /** ONNX Runtime intra-op threads, 1..256. */
+  public PredictorOptions numThreads(int n) {
+    this.numThreads = n;
+    return this;
+  }
+
+  /** Detection score threshold in [0, 1]; below 0 = the bundle's default. */
+  public PredictorOptions scoreThreshold(float t) {
+    this.scoreThreshold = t;
+    return this;
+  }
+
+  /** Landmark presence threshold in [0, 1]; below 0 = the bundle's default. */
+  public PredictorOptions presenceThreshold(float t) {
+    this.presenceThreshold = t;
+    return this;
+  }
+
+  /** Keep the first n detections by score; 0 = all faces. */
+  public PredictorOptions maxFaces(int n) {
+    this.maxFaces = n;
+    return this;
+  }
+
+  /** Use only the full-range detector (small or distant faces). */
+  public PredictorOptions fullRange(boolean on) {
+    this.fullRange = on;
+    return this;
+  }
+
+  /** Sex covariate: {@link #SEX_MALE} 1, {@link #SEX_FEMALE} 0, {@link #SEX_UNKNOWN} 0.5. */
+  public PredictorOptions sex(float sex) {
+    this.sex = sex;
+    return this;
+  }
+
+  public String bundlePath() {
+    return bundlePath;
+  }
+
+  // A cranio_options handle with every set field applied (the C ABI checks each); the caller destroys it.
+  long toNative() {
+    long o = CranioNative.optionsCreate();
+    try {
+      if (bundlePath != null) CranioNative.optionsSetBundlePath(o, bundlePath);
+      if (numThreads != null) CranioNative.optionsSetNumThreads(o, numThreads);
+      if (scoreThreshold != null) CranioNative.optionsSetScoreThreshold(o, scoreThreshold);
+      if (presenceThreshold != null) CranioNative.optionsSetPresenceThreshold(o, presenceThreshold);
+      if (maxFaces != null) CranioNative.optionsSetMaxFaces(o, maxFaces);
+      if (fullRange != null) CranioNative.optionsSetFullRange(o, fullRange);
+      if (sex != null) CranioNative.optionsSetSex(o, sex);
+      return o;
+    } catch (RuntimeException e) {
+      CranioNative.optionsDestroy(o);
+      throw e;
+    }
+  }
+}

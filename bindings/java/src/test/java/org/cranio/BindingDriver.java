@@ -1,0 +1,169 @@
+package org.cranio;
+
+import java.io.IOException;
+import java.io.PrintStream;
+import java.nio.ByteBuffer;
+import java.nio.ByteOrder;
+import java.nio.charset.StandardCharsets;
+import java.nio.file.Files;
+import java.nio.file.Path;
+import java.util.Arrays;
+import java.util.List;
+
+/**
+ * Driver for tests/test_java_binding.py (not a unit test: the numbers are compared with the Python
+ * runtime's there).
+ *
+ * <pre>
+ * predict BUNDLE OUT_DIR MAX_FACES SPEC...   SPEC = tag=file:PATH | tag=bytes:PATH
+ *                                            | tag=pixels:RAW:W:H:STRIDE:FORMAT | tag=direct:RAW:W:H:STRIDE:FORMAT
+ *   BUNDLE "memory:ZIP" loads the zip's bytes with Predictor.createFromMemory. Writes OUT_DIR/tag/: info.txt
+ *   (faces width height), per face i: i_NAME.f32 arrays (little-endian) and i_scalars.f64, i_skull.obj.
+ * errors BUNDLE MISSING_BUNDLE JUNK_FILE MISSING_FILE
+ *   One line per misuse: name TAB status TAB message (or name TAB OK / name TAB JavaExceptionClass TAB message).
+ * </pre>
+ */
+public final class BindingDriver {
+  private BindingDriver() {}
+
+  public static void main(String[] args) throws IOException {
+    if (args.length > 0 && args[0].equals("predict")) {
+      predict(args);
+    } else if (args.length > 0 && args[0].equals("errors")) {
+      errors(args[1], args[2], Path.of(args[3]), args[4]);
+    } else {
+      System.err.println("usage: BindingDriver predict|errors ...");
+      System.exit(2);
+    }
+  }
+
+  private static Predictor open(String bundle, int maxFaces) throws IOException {
+    PredictorOptions o = new PredictorOptions().maxFaces(maxFaces).numThreads(1);
+    if (bundle.startsWith("memory:")) {
+      Path zip = Path.of(bundle.substring(7));
+      return Predictor.createFromMemory(o.bundlePath(zip.getFileName().toString()), Files.readAllBytes(zip));
+    }
+    return Predictor.create(o.bundlePath(bundle));
+  }
+
+  private static void predict(String[] args) throws IOException {
+    Path out = Path.of(args[2]);
+    try (Predictor p = open(args[1], Integer.parseInt(args[3]))) {
+      System.out.println("bundle " + p.bundleName() + " " + p.bundleVersion() + " native " + Cranio.version());
+      for (String spec : Arrays.asList(args).subList(4, args.length)) {
+        String tag = spec.substring(0, spec.indexOf('='));
+        String[] f = spec.substring(tag.length() + 1).split(":");
+        try (Result r = run(p, f)) {
+          write(r, Files.createDirectories(out.resolve(tag)));
+        }
+      }
+    }
+  }
+
+  private static Result run(Predictor p, String[] f) throws IOException {
+    switch (f[0]) {
+      case "file":
+        return p.predictFile(Path.of(f[1]));
+      case "bytes":
+        return p.predictEncoded(Files.readAllBytes(Path.of(f[1])));
+      case "pixels":
+      case "direct": {
+        byte[] raw = Files.readAllBytes(Path.of(f[1]));
+        int w = Integer.parseInt(f[2]), h = Integer.parseInt(f[3]), stride = Integer.parseInt(f[4]);
+        PixelFormat fmt = PixelFormat.valueOf(f[5]);
+        if (f[0].equals("pixels")) return p.predictPixels(raw, w, h, stride, fmt);
+        ByteBuffer b = ByteBuffer.allocateDirect(raw.length + 7);
+        b.position(7);  // a buffer whose position is not 0: the bytes start there
+        b.put(raw).position(7);
+        return p.predictPixels(b, w, h, stride, fmt);
+      }
+      default:
+        throw new IllegalArgumentException("unknown input kind " + f[0]);
+    }
+  }
+
+  private static void write(Result r, Path dir) throws IOException {
+    List<Face> faces = r.faces();
+    Files.write(dir.resolve("info.txt"), (faces.size() + " " + r.imageWidth() + " " + r.imageHeight() + " "
+        + r.skullTriangles().length + " " + r.skullParts().length + "\n").getBytes(StandardCharsets.UTF_8));
+    if (!faces.isEmpty()) {
+      ByteBuffer t = ByteBuffer.allocate(r.skullTriangles().length * 4).order(ByteOrder.LITTLE_ENDIAN);
+      t.asIntBuffer().put(r.skullTriangles());
+      Files.write(dir.resolve("skull_triangles.i32"), t.array());
+      Files.write(dir.resolve("skull_parts.u8"), r.skullParts());
+    }
+    for (int i = 0; i < faces.size(); i++) {
+      Face x = faces.get(i);
+      f32(dir, i, "box", x.box());
+      f32(dir, i, "keypoints", x.keypoints());
+      f32(dir, i, "landmarks", x.landmarks());
+      f32(dir, i, "face_shape", x.faceShape());
+      f32(dir, i, "face_expression", x.faceExpression());
+      f32(dir, i, "face_rotation", x.faceRotation());
+      f32(dir, i, "face_translation", x.faceTranslation());
+      f32(dir, i, "skull_coeffs", x.skullCoeffs());
+      f32(dir, i, "skull_vertices", x.skullVertices());
+      if (x.hasSkullSd()) f32(dir, i, "skull_sd", x.skullSd());
+      double[] s = {x.score(), x.presence(), x.faceJaw(), x.faceScale(), x.skullSdMm()};
+      ByteBuffer b = ByteBuffer.allocate(s.length * 8).order(ByteOrder.LITTLE_ENDIAN);
+      b.asDoubleBuffer().put(s);
+      Files.write(dir.resolve(i + "_scalars.f64"), b.array());
+      r.saveSkull(i, dir.resolve(i + "_skull.obj"));
+    }
+  }
+
+  private static void f32(Path dir, int i, String name, float[] v) throws IOException {
+    ByteBuffer b = ByteBuffer.allocate(v.length * 4).order(ByteOrder.LITTLE_ENDIAN);
+    b.asFloatBuffer().put(v);
+    Files.write(dir.resolve(i + "_" + name + ".f32"), b.array());
+  }
+
+  interface Call {
+    void run() throws Exception;
+  }
+
+  private static void report(PrintStream o, String name, Call c) {
+    try {
+      c.run();
+      o.println(name + "\tOK");
+    } catch (CranioException e) {
+      o.println(name + "\t" + e.status() + "\t" + e.getMessage().replace('\n', ' '));
+    } catch (Exception e) {
+      o.println(name + "\t" + e.getClass().getSimpleName() + "\t" + e.getMessage());
+    }
+  }
+
+  private static void errors(String bundle, String missingBundle, Path junk, String missingFile) {
+    PrintStream o = System.out;
+    report(o, "missing_bundle", () -> Predictor.create(missingBundle).close());
+    report(o, "junk_zip", () -> Predictor.createFromMemory(new PredictorOptions(), Files.readAllBytes(junk)).close());
+    report(o, "junk_zip_direct", () -> {
+      byte[] j = Files.readAllBytes(junk);
+      ByteBuffer b = ByteBuffer.allocateDirect(j.length);
+      b.put(j).flip();
+      Predictor.createFromMemory(new PredictorOptions().bundlePath("asset.zip"), b).close();
+    });
+    report(o, "bad_threads", () -> Predictor.create(new PredictorOptions().bundlePath(bundle).numThreads(0)).close());
+    report(o, "bad_sex", () -> Predictor.create(new PredictorOptions().bundlePath(bundle).sex(2f)).close());
+    report(o, "bad_max_faces", () -> Predictor.create(new PredictorOptions().bundlePath(bundle).maxFaces(-1)).close());
+    Predictor p = Predictor.create(bundle);
+    report(o, "junk_image_file", () -> p.predictFile(junk).close());
+    report(o, "missing_image_file", () -> p.predictFile(Path.of(missingFile)).close());
+    report(o, "junk_image_bytes", () -> p.predictEncoded(Files.readAllBytes(junk)).close());
+    report(o, "short_pixels", () -> p.predictPixels(new byte[100], 10, 10, 0, PixelFormat.RGB8).close());
+    report(o, "short_stride", () -> p.predictPixels(new byte[1000], 10, 10, 20, PixelFormat.RGB8).close());
+    report(o, "zero_size", () -> p.predictPixels(new byte[10], 0, 10, 0, PixelFormat.RGB8).close());
+    report(o, "bad_scan", () -> p.predictScan(new float[] {0, 0, 0, 1, 1, 1}, null, "mm").close());
+    report(o, "bad_scan_units", () -> p.predictScan(new float[300], null, "furlong").close());
+    // A blank image has no face: not an error, an empty result.
+    report(o, "blank_image", () -> {
+      try (Result r = p.predictPixels(new byte[64 * 48 * 4], 64, 48, 0, PixelFormat.RGBA8)) {
+        if (!r.faces().isEmpty() || r.imageWidth() != 64 || r.imageHeight() != 48)
+          throw new IllegalStateException("blank image gave " + r.faces().size() + " faces");
+      }
+    });
+    p.close();
+    p.close();  // idempotent
+    report(o, "closed_predictor", () -> p.predictFile(junk).close());
+  }
+}

@@ -1,0 +1,174 @@
+"""The Java binding (bindings/java: org.cranio over the C ABI through libcranio_jni) predicts the fixture
+photos with the Python runtime's numbers, bit for bit (docs/contract.md: photos are bitwise-equal across
+runtimes), through every input path (file, encoded bytes, pixel arrays with stride, direct buffers, a
+zipped bundle loaded from memory), and reports bad input as CranioException naming the problem.
+
+Maven builds the Java classes (no dependencies); cpp_runtime's CMake builds libcranio_jni.
+"""
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cpp_support import REPO, build, default_bundle, fixture_bundle
+
+sys.path.insert(0, str(REPO / "sdk"))
+import cranio  # noqa: E402
+from cranio.image import load_image  # noqa: E402
+
+pytestmark = [pytest.mark.cpp, pytest.mark.slow]
+
+JAVA = REPO / "bindings" / "java"
+PHOTOS = REPO / "tests" / "fixtures" / "photos"
+JPEG = REPO / "sdk" / "cranio" / "samples" / "astronaut_640x480.jpg"
+
+
+@pytest.fixture(scope="module")
+def java_binding():
+    """(command prefix to run the driver, path of libcranio_jni.so)."""
+    if shutil.which("mvn") is None or shutil.which("java") is None:
+        pytest.fail("Maven and a JDK are needed for bindings/java (scripts/install_cpp_deps.sh installs them)")
+    lib = build() / "java" / "libcranio_jni.so"
+    assert lib.is_file(), f"{lib} was not built (cpp_runtime CMake option CRANIO_BUILD_JNI)"
+    r = subprocess.run(["mvn", "-q", "-B", "package"], cwd=JAVA, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    cp = f"{JAVA / 'target' / 'classes'}:{JAVA / 'target' / 'test-classes'}"
+    return ["java", f"-Dcranio.jni.library={lib}", "-cp", cp, "org.cranio.BindingDriver"]
+
+
+def _driver(cmd, *args):
+    r = subprocess.run([*cmd, *map(str, args)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return r.stdout
+
+
+def _two_faces(tmp: Path) -> Path:
+    """Both fixture photos side by side in one PNG: a two-face image for max_faces 0 (all)."""
+    import cv2
+    a, b = (load_image(PHOTOS / n) for n in ("astronaut.png", "camera.png"))
+    h = max(a.shape[0], b.shape[0])
+    pad = [np.pad(x, ((0, h - x.shape[0]), (0, 0), (0, 0))) for x in (a, b)]
+    p = tmp / "two_faces.png"
+    cv2.imwrite(str(p), cv2.cvtColor(np.hstack(pad), cv2.COLOR_RGB2BGR))
+    return p
+
+
+def _raw(tmp: Path, img: np.ndarray, fmt: str, pad: int) -> str:
+    """img as raw pixels in fmt with `pad` extra bytes per row; returns the driver's spec tail."""
+    h, w, _ = img.shape
+    px = {"RGB8": img, "RGBA8": np.dstack([img, np.full((h, w, 1), 7, np.uint8)]),
+          "BGR8": img[..., ::-1]}[fmt]
+    rows = px.reshape(h, -1)
+    rows = np.hstack([rows, np.full((h, pad), 0xAB, np.uint8)])
+    p = tmp / f"{fmt}_{pad}.raw"
+    p.write_bytes(np.ascontiguousarray(rows).tobytes())
+    return f"{p}:{w}:{h}:{rows.shape[1] if pad else 0}:{fmt}"
+
+
+def _check(out: Path, tag: str, faces) -> None:
+    d = out / tag
+    n, width, height, ntri, nparts = map(int, (d / "info.txt").read_text().split())
+    assert n == len(faces), f"{tag}: Java found {n} faces, Python {len(faces)}"
+    for i, f in enumerate(faces):
+        def got(name):
+            return np.fromfile(d / f"{i}_{name}.f32", "<f4")
+        want = {"box": f.box, "keypoints": f.keypoints, "landmarks": f.landmarks,
+                "face_shape": f.face_params["shape"], "face_expression": f.face_params["expression"],
+                "face_rotation": f.face_params["rotation"], "face_translation": f.face_params["translation"],
+                "skull_coeffs": f.skull_coeffs, "skull_vertices": f.skull.vertices}
+        for name, w in want.items():
+            np.testing.assert_array_equal(got(name), np.asarray(w, np.float32).ravel(), err_msg=f"{tag} face {i} {name}")
+        if f.skull_sd is not None:
+            np.testing.assert_array_equal(got("skull_sd"), f.skull_sd, err_msg=f"{tag} face {i} skull_sd")
+        else:
+            assert not (d / f"{i}_skull_sd.f32").exists()
+        score, presence, jaw, scale, sd_mm = np.fromfile(d / f"{i}_scalars.f64", "<f8")
+        assert np.float32(score) == np.float32(f.score) and np.float32(presence) == np.float32(f.presence)
+        assert np.float32(jaw) == np.float32(f.face_params["jaw"][0])
+        assert np.float32(scale) == np.float32(f.face_params["scale"][0])
+        if f.skull_sd is not None:
+            assert sd_mm == pytest.approx(f.skull_sd_summary, rel=1e-12)
+        else:
+            assert np.isnan(sd_mm)
+        assert (d / f"{i}_skull.obj").read_bytes() == f.skull.to_bytes("obj")
+    if faces:
+        np.testing.assert_array_equal(np.fromfile(d / "skull_triangles.i32", "<i4"),
+                                      faces[0].skull.faces.astype(np.int64).ravel())
+        np.testing.assert_array_equal(np.fromfile(d / "skull_parts.u8", np.uint8), faces[0].skull.parts)
+
+
+def _bundles():
+    return [pytest.param("fixture", id="fixture-bundle"),
+            pytest.param("default", id="default-bundle",
+                         marks=pytest.mark.skipif(default_bundle() is None, reason="default bundle not built yet"))]
+
+
+@pytest.mark.parametrize("which", _bundles())
+def test_java_matches_python(which, java_binding, tmp_path):
+    bundle = fixture_bundle() if which == "fixture" else default_bundle()
+    two = _two_faces(tmp_path)
+    astro = load_image(PHOTOS / "astronaut.png")
+    specs = {"astronaut_file": f"file:{PHOTOS / 'astronaut.png'}",
+             "camera_bytes": f"bytes:{PHOTOS / 'camera.png'}",
+             "jpeg_file": f"file:{JPEG}",
+             "two_file": f"file:{two}",
+             "astronaut_rgb": "pixels:" + _raw(tmp_path, astro, "RGB8", 0),
+             "astronaut_rgba_stride": "pixels:" + _raw(tmp_path, astro, "RGBA8", 12),
+             "astronaut_bgr_direct": "direct:" + _raw(tmp_path, astro, "BGR8", 5)}
+    out = tmp_path / "java"
+    printed = _driver(java_binding, "predict", bundle, out, 0, *(f"{k}={v}" for k, v in specs.items()))
+    py = cranio.Predictor.from_bundle(bundle, max_faces=None, num_threads=1)
+    assert f"bundle {py.bundle.manifest['name']} {py.bundle.manifest['version']} native " in printed
+    source = {"astronaut_file": PHOTOS / "astronaut.png", "camera_bytes": PHOTOS / "camera.png",
+              "jpeg_file": JPEG, "two_file": two}
+    for tag in specs:
+        faces = py.predict(str(source.get(tag, PHOTOS / "astronaut.png")))
+        _check(out, tag, faces)
+    if which == "default":  # the real models find every face of the two-face image
+        assert (out / "two_file" / "info.txt").read_text().split()[0] == "2"
+
+    # A zipped bundle from memory (Android assets): the same numbers as the directory.
+    zpath = tmp_path / "bundle.zip"
+    with zipfile.ZipFile(zpath, "w", zipfile.ZIP_DEFLATED) as z:
+        for f in sorted(bundle.rglob("*")):
+            if f.is_file():
+                z.write(f, Path("bundle") / f.relative_to(bundle))
+    out_mem = tmp_path / "java_mem"
+    _driver(java_binding, "predict", f"memory:{zpath}", out_mem, 1, f"astronaut_file=file:{PHOTOS / 'astronaut.png'}")
+    _check(out_mem, "astronaut_file", cranio.Predictor.from_bundle(bundle, num_threads=1).predict(
+        str(PHOTOS / "astronaut.png")))
+
+
+def test_java_errors_name_the_problem(java_binding, tmp_path):
+    junk = tmp_path / "junk.png"
+    junk.write_bytes(b"nope, not an image")
+    lines = _driver(java_binding, "errors", fixture_bundle(), tmp_path / "no_bundle", junk,
+                    tmp_path / "missing.png").splitlines()
+    got = {ln.split("\t")[0]: ln.split("\t")[1:] for ln in lines}
+    want = {
+        "missing_bundle": ("BUNDLE", "no_bundle: bundle not found"),
+        "junk_zip": ("BUNDLE", "bundle.zip (in memory): not a readable zip archive"),
+        "junk_zip_direct": ("BUNDLE", "asset.zip: not a readable zip archive"),
+        "bad_threads": ("INVALID_ARGUMENT", "num_threads must be an integer in [1, 256], got 0"),
+        "bad_sex": ("INVALID_ARGUMENT", "sex must be in [0, 1]"),
+        "bad_max_faces": ("INVALID_ARGUMENT", "max_faces must be >= 1 (or 0 for all)"),
+        "junk_image_file": ("IMAGE", "junk.png: "),
+        "missing_image_file": ("IMAGE", "missing.png: file not found"),
+        "junk_image_bytes": ("IMAGE", "image bytes: "),
+        "short_pixels": ("IMAGE", "pixel buffer holds 100 bytes; a 10x10 RGB8 image with stride 30 needs 300"),
+        "short_stride": ("IMAGE", "stride 20 bytes is shorter than a row of 10 RGB8 pixels (30 bytes)"),
+        "zero_size": ("IMAGE", "image size must be positive, got 0x10"),
+        "bad_scan": ("SCAN", "scan"),
+        "bad_scan_units": ("SCAN", "furlong"),
+        "closed_predictor": ("IllegalStateException", "Predictor is closed"),
+    }
+    assert got.get("blank_image") == ["OK"], got.get("blank_image")
+    for name, (status, text) in want.items():
+        assert name in got, f"{name}: no line in {lines}"
+        assert got[name][0] == status and text in got[name][1], f"{name}: {got[name]}"
