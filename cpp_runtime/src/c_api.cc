@@ -11,6 +11,11 @@ struct cranio_options { cranio::PredictorConfig config; };
 struct cranio_predictor {
   std::unique_ptr<cranio::Predictor> impl;
 };
+struct cranio_person_result {
+  cranio::PersonResult person;
+  cranio::BundleInfo bundle;  // name and version, for the JSON
+  std::string json;           // the last cranio_person_result_json
+};
 struct cranio_result {
   std::vector<cranio::Face> faces;
   int32_t width = 0, height = 0;
@@ -317,6 +322,79 @@ cranio_status cranio_result_save_skull(const cranio_result* r, int32_t i, const 
   if (!f) return CRANIO_ERROR_INVALID_ARGUMENT;
   if (!path) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_result_save_skull: path is NULL");
   return Guard([&] { f->skull.Save(path); return CRANIO_OK; });
+}
+
+cranio_status cranio_predict_person(const cranio_predictor* p, const cranio_image* images, int32_t num_images,
+                                    cranio_person_result** out) {
+  if (!out) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predict_person: out is NULL");
+  *out = nullptr;
+  if (!p) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predict_person: predictor is NULL");
+  if (!images || num_images < 1)
+    return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predict_person: needs images and num_images >= 1");
+  std::vector<cranio::ImageView> views;
+  for (int32_t i = 0; i < num_images; ++i) {
+    const cranio_image& im = images[i];
+    if (im.format < CRANIO_PIXEL_RGB8 || im.format > CRANIO_PIXEL_RGBA16)
+      return SetError(CRANIO_ERROR_IMAGE, "cranio_predict_person: image " + std::to_string(i) + ": unknown pixel format " +
+                                              std::to_string(im.format));
+    views.push_back({im.data, im.width, im.height, im.stride_bytes, static_cast<cranio::PixelFormat>(im.format)});
+  }
+  return Guard([&] {
+    auto r = std::make_unique<cranio_person_result>();
+    try {
+      r->person = p->impl->PredictPerson(views);
+      r->bundle.name = p->impl->bundle_info().name;
+      r->bundle.version = p->impl->bundle_info().version;
+    } catch (const cranio::Error& e) {
+      if (e.code() != cranio::ErrorCode::kNoFace) throw;
+      return SetError(CRANIO_ERROR_NO_FACE, e.what());
+    }
+    *out = r.release();
+    return CRANIO_OK;
+  });
+}
+
+void cranio_person_result_destroy(cranio_person_result* r) { delete r; }
+int32_t cranio_person_result_num_views(const cranio_person_result* r) { return r ? int32_t(r->person.views.size()) : 0; }
+int32_t cranio_person_result_num_used(const cranio_person_result* r) { return r ? r->person.num_used() : 0; }
+
+int32_t cranio_person_result_view_used(const cranio_person_result* r, int32_t i) {
+  if (!r || i < 0 || std::size_t(i) >= r->person.views.size()) return -1;
+  return r->person.views[std::size_t(i)].used ? 1 : 0;
+}
+
+double cranio_person_result_view_mahalanobis2(const cranio_person_result* r, int32_t i) {
+  if (!r || i < 0 || std::size_t(i) >= r->person.views.size()) return -1;
+  return r->person.views[std::size_t(i)].mahalanobis2;
+}
+
+const float* cranio_person_result_shape(const cranio_person_result* r, int32_t* count) {
+  if (!r) return nullptr;
+  return Arr(r->person.shape, count);
+}
+
+const float* cranio_person_result_skull_vertices(const cranio_person_result* r, int32_t* num_vertices) {
+  if (!r) return nullptr;
+  if (num_vertices) *num_vertices = int32_t(r->person.skull.num_vertices());
+  return r->person.skull.vertices.data();
+}
+
+const float* cranio_person_result_skull_sd(const cranio_person_result* r, int32_t* num_vertices, double* rms_mm) {
+  if (num_vertices) *num_vertices = 0;
+  if (rms_mm) *rms_mm = -1;
+  if (!r || !r->person.skull.sd_mm) return nullptr;
+  if (num_vertices) *num_vertices = int32_t(r->person.skull.sd_mm->size());
+  if (rms_mm) *rms_mm = r->person.skull_sd_mm;
+  return r->person.skull.sd_mm->data();
+}
+
+const char* cranio_person_result_json(cranio_person_result* r, const char* skull_file) {
+  if (!r) { SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_person_result_json: result is NULL"); return nullptr; }
+  cranio_status s = Guard([&] {
+    r->json = cranio::PersonJson({}, r->bundle, r->person, skull_file ? skull_file : "", -1);
+    return CRANIO_OK;
+  });
+  return s == CRANIO_OK ? r->json.c_str() : nullptr;
 }
 
 }  // extern "C"

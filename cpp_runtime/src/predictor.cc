@@ -6,6 +6,7 @@
 #include <sstream>
 
 #include "bundle.h"
+#include "predictor_impl.h"
 #include "scan_fit.h"
 #include "stages.h"
 
@@ -46,25 +47,6 @@ std::string PredictorConfig::ToString() const {
     << ")";
   return s.str();
 }
-
-struct Predictor::Impl {
-  PredictorConfig config;
-  BundleInfo info;
-  std::unique_ptr<Detector> detector;
-  std::unique_ptr<Detector> fallback_detector;  // detector_full behind the short-range one (config.fallback)
-  std::unique_ptr<Landmarker> landmarker;
-  std::unique_ptr<FaceFitter> face_fit;
-  std::unique_ptr<SkullRegressor> regressor;
-  std::unique_ptr<SkullDecoder> decoder;
-  std::shared_ptr<const std::vector<uint32_t>> skull_faces;
-  std::shared_ptr<const std::vector<uint8_t>> skull_parts;
-  std::shared_ptr<const std::vector<float>> skull_sd;  // photo input: sqrt(reg² + fit²), null without it
-  double skull_sd_rms = -1;                            // its RMS over vertices (JSON skull_sd_mm)
-  std::shared_ptr<const std::vector<std::string>> part_names;
-  // The face model for scan input (arrays as loaded and verified; absent ones are reported by PredictScan).
-  std::map<std::string, RawArray> face_model;
-  int64_t regressor_shape_dim = -1;  // skull_regressor's fixed K (input "shape" [N, K]), -1 if symbolic
-};
 
 Predictor::Predictor(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
 Predictor::~Predictor() = default;
@@ -125,10 +107,13 @@ std::unique_ptr<Predictor::Impl> MakeImpl(const PredictorConfig& config, Bundle 
     }
     if (!sd->empty()) impl->skull_sd_rms = std::sqrt(acc / double(sd->size()));
     impl->skull_sd = sd;
+    impl->skull_sd_reg = reg;
+    impl->skull_sd_fit = fit;
   }
   for (const char* key : {"face_mean", "face_shape_basis", "face_expression_basis", "face_jaw_weights", "jaw_hinge",
                           "face_faces"})
     if (bundle.arrays.count(key)) impl->face_model[key] = bundle.arrays.at(key);
+  impl->person = LoadPersonModel(bundle);
   const ModelSpec& reg = bundle.models.at("skull_regressor");
   if (!reg.inputs.empty() && !reg.inputs[0].dims.empty()) impl->regressor_shape_dim = reg.inputs[0].dims.back();
   impl->info = std::move(bundle.info);

@@ -66,7 +66,8 @@ const char* kUsage =
     "          [--overlay] [--overlay-mode {fill,wireframe,uncertainty}] [--render {front,side,both}] [--bundle PATH]\n"
     "          [--threads N] [--full-range] [--no-fallback] [--no-recrop] [--sex {male,female}]\n"
     "          [--score-threshold S] [--presence-threshold P]\n"
-    "          [--scan-units U] [--json] [-q]\n"
+    "          [--scan-units U] [--json] [-q] [--same-person]\n"
+    "          --same-person: the photos show ONE person: one skull OUTDIR/person.skull.<ext> + OUTDIR/person.json\n"
     "          --overlay: OUTDIR/<name>.overlay.png, the skull over the photo; --render: the skull alone (512x512\n"
     "          PNG, photos and scans), OUTDIR/<name>.skull_front.png (facing it) and/or .skull_side.png (its left)\n"
     "  info    [--bundle PATH] [--json]\n"
@@ -342,7 +343,8 @@ int Predict(int argc, char** argv) {
   Args a = Parse(argc, argv, 2,
                  {"-o", "--format", "--overlay-mode", "--render", "--max-faces", "--bundle", "--threads", "--sex",
                   "--score-threshold", "--presence-threshold", "--scan-units"},
-                 {"--parts", "--overlay", "--all-faces", "--full-range", "--no-fallback", "--no-recrop", "--json", "-q"},
+                 {"--parts", "--overlay", "--all-faces", "--full-range", "--no-fallback", "--no-recrop", "--same-person",
+                  "--json", "-q"},
                  {{"--output", "-o"}, {"--quiet", "-q"}});
   if (a.positional.empty()) throw UsageError("the following arguments are required: IMAGE_OR_DIR");
   if (!a.values.count("-o")) throw UsageError("the following arguments are required: -o/--output");
@@ -360,6 +362,10 @@ int Predict(int argc, char** argv) {
   }
   if (a.flags.count("--all-faces") && a.values.count("--max-faces"))
     throw UsageError("argument --max-faces: not allowed with argument --all-faces");
+  const bool same_person = a.flags.count("--same-person") > 0;
+  for (const char* other : {"--all-faces", "--max-faces"})
+    if (same_person && (a.flags.count(other) || a.values.count(other)))
+      throw UsageError(std::string("argument --same-person: not allowed with argument ") + other);
   cranio::PredictorConfig cfg;
   cfg.max_faces = 1;
   if (a.flags.count("--all-faces")) cfg.max_faces = 0;
@@ -487,6 +493,60 @@ int Predict(int argc, char** argv) {
 
   cfg.bundle_path = DefaultBundle(a.values.count("--bundle") ? a.values["--bundle"] : "");
   auto predictor = cranio::Predictor::Create(cfg);
+  if (same_person) {  // one skull from all the photos (cli.py _predict_person): any unreadable input is an error
+    std::string unsupported;
+    for (const auto& o : {std::make_pair("--parts", parts), std::make_pair("--overlay", overlay),
+                          std::make_pair("--render", !views.empty())})
+      if (o.second) unsupported += (unsupported.empty() ? "" : ", ") + std::string(o.first);
+    if (!unsupported.empty())
+      throw UsageError("--same-person writes one skull and its JSON; " + unsupported + " not supported with it");
+    std::vector<cranio_io::DecodedImage> imgs;
+    std::vector<cranio::PersonInput> inputs;
+    std::size_t k = 0;
+    for (const Item& item : items) {
+      if (!item.problem.empty()) {
+        std::fprintf(stderr, "cranio predict: %s: %s\n", item.path.c_str(), item.problem.c_str());
+        return kExitUnreadable;
+      }
+      const std::string& f = files[k++];
+      if (kScanExts.count(Lower(Suffix(BaseName(f)))))
+        throw UsageError("--same-person takes photos only, " + f + " is a scan");
+      try {
+        imgs.push_back(cranio_io::ReadImageFile(f));
+      } catch (const std::exception& e) {
+        std::fprintf(stderr, "cranio predict: %s\n", e.what());
+        return kExitUnreadable;
+      }
+      inputs.push_back({f, imgs.back().width, imgs.back().height});
+    }
+    std::vector<cranio::ImageView> image_views;
+    for (const auto& im : imgs) image_views.push_back(im.View());
+    cranio::PersonResult res;
+    try {
+      res = predictor->PredictPerson(image_views);
+    } catch (const cranio::Error& e) {
+      if (e.code() != cranio::ErrorCode::kNoFace) throw;
+      std::fprintf(stderr, "cranio predict: %s\n", e.what());
+      return kExitNoFace;
+    }
+    const std::string skull = "person.skull." + ext;
+    for (const std::string& n : {skull, std::string("person.json")})
+      if (is_input(n)) throw UsageError("refusing to run: output " + Join(outdir, n) + " would overwrite an input file");
+    const std::string doc = cranio::PersonJson(inputs, predictor->bundle_info(), res, skull, 1) + "\n";
+    MakeDirs(outdir);
+    WriteAtomic(Join(outdir, skull), res.skull.ToBytes(ext));
+    WriteAtomic(Join(outdir, "person.json"), doc);  // last: it names the skull
+    if (!quiet) {
+      for (std::size_t i = 0; i < res.views.size(); ++i)
+        if (!res.views[i].used)
+          std::fprintf(stderr, "cranio predict: %s: not used: %s\n", inputs[i].name.c_str(), res.views[i].reason.c_str());
+      std::fprintf(stderr, "cranio predict: one skull from %d/%zu photos; outputs in %s\n", res.num_used(),
+                   inputs.size(), PyPath(outdir).c_str());
+    }
+    if (json_out)
+      std::printf("%s\n", cranio::PersonJson(inputs, predictor->bundle_info(), res, skull, -1).c_str()), std::fflush(stdout);
+    return kExitOk;
+  }
   MakeDirs(outdir);
 
   Progress progress{int(items.size()), quiet, bool(isatty(2))};

@@ -8,8 +8,10 @@ identity shapes are then combined into ONE shape:
   covariance) and an independent per-view part (``cov_ind``, by |yaw| bin). On the synthetic
   population about 99 % of the error is shared (benchmarks/results/multiview.md): face_fit's shape error
   is mostly a per-subject bias, so averaging views removes little of it.
-  Both are measured on the validation split by ``benchmarks/multiview_eval.py --write-model`` and
-  shipped in ``cranio/person_data/<face_fit sha256[:16]>.npz``, keyed by the bundle's face_fit bytes;
+  Both are measured on the validation split by ``benchmarks/multiview_eval.py --write-model`` into
+  ``cranio/person_data/<face_fit sha256[:16]>.npz``; build_bundle copies the one of the bundle's face_fit
+  into the bundle (``person_*`` arrays, manifest ``person_model``), which is what both runtimes read;
+  for older bundles without them Python falls back to the npz keyed by the bundle's face_fit bytes;
 * consistency: a view is rejected when its shape is far from the mean of the other kept views:
   squared Mahalanobis distance under ``cov_ind_i + mean(cov_ind_others) / (n-1)`` (the shared part
   cancels in the difference) above ``d2_threshold`` (the 99.5th percentile of that distance for genuine
@@ -36,6 +38,8 @@ from .mesh import Mesh
 
 DATA_DIR = Path(__file__).resolve().parent / "person_data"
 MODEL_VERSION = 1
+#: the bundle arrays of the model (float32; manifest ``person_model`` holds version and threshold)
+PERSON_ARRAYS = ("person_cov_ind", "person_yaw_edges", "person_cov_sys", "person_fit_sd_ratio")
 
 
 class NoUsableView(CranioError, ValueError):
@@ -56,6 +60,9 @@ class PersonModel:
         entry = bundle.manifest.get("models", {}).get("face_fit")
         if entry is None:
             raise CranioError(f"{bundle.source}: predict_person needs a face_fit model, the bundle has none")
+        if "person_model" in bundle.manifest:  # bundles built since #15: the model is in the bundle
+            return cls.from_arrays(bundle)
+        # older bundles: the model shipped with the runtime, keyed by the bundle's face_fit bytes
         sha = bundle.files[entry["file"]].sha256
         path = DATA_DIR / f"{sha[:16]}.npz"
         if not path.is_file():
@@ -67,6 +74,32 @@ class PersonModel:
             return cls(z["cov_ind"].astype(np.float64), z["yaw_edges"].astype(np.float64),
                        z["cov_sys"].astype(np.float64), float(z["d2_threshold"]), float(z["d2_quantile"]),
                        z["fit_sd_ratio"].astype(np.float64))
+
+    @classmethod
+    def from_arrays(cls, bundle: Bundle) -> "PersonModel":
+        """The manifest's ``person_model`` entry and its float32 arrays (export/cranio_export/person_model.py)."""
+        e = bundle.manifest["person_model"]
+        where = f"{bundle.source}: manifest.json person_model"
+        if not isinstance(e, dict) or e.get("version") != MODEL_VERSION:
+            raise CranioError(f"{where}: version {e.get('version') if isinstance(e, dict) else e!r}, "
+                              f"expected {MODEL_VERSION}")
+        missing = [k for k in PERSON_ARRAYS if k not in bundle.arrays]
+        if missing:
+            raise CranioError(f"{where}: arrays {missing} missing")
+        a = {k: bundle.arrays[k].astype(np.float64) for k in PERSON_ARRAYS}
+        k = bundle.manifest.get("num_shape")
+        b = a["person_cov_ind"].shape[0] if a["person_cov_ind"].ndim == 3 else 0
+        if (b < 1 or a["person_cov_ind"].shape != (b, k, k) or a["person_cov_sys"].shape != (k, k)
+                or a["person_yaw_edges"].shape != (b - 1,) or a["person_fit_sd_ratio"].ndim != 1
+                or len(a["person_fit_sd_ratio"]) < 2):
+            raise CranioError(f"{where}: array shapes {[list(a[n].shape) for n in PERSON_ARRAYS]} do not fit "
+                              f"num_shape {k} (cov_ind [B,K,K], yaw_edges [B-1], cov_sys [K,K], fit_sd_ratio [N+1])")
+        thr, q = e.get("d2_threshold"), e.get("d2_quantile")
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+                   for v in (thr, q)):
+            raise CranioError(f"{where}: d2_threshold / d2_quantile must be positive numbers, got {thr!r} / {q!r}")
+        return cls(a["person_cov_ind"], a["person_yaw_edges"], a["person_cov_sys"], float(thr), float(q),
+                   a["person_fit_sd_ratio"])
 
     def view_cov(self, abs_yaw: float) -> np.ndarray:
         return self.cov_ind[int(np.searchsorted(self.yaw_edges, abs_yaw))]

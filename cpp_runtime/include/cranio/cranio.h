@@ -194,6 +194,8 @@ struct StageTimings {
   double prepare = 0, detector = 0, landmarker = 0, face_fit = 0, skull_regressor = 0, skull_decoder = 0, total = 0;
 };
 
+struct PersonResult;  // below: the result of Predictor::PredictPerson
+
 class Predictor {
  public:
   // Loads and validates the bundle (checksums, schema, model I/O). Throws Error.
@@ -219,6 +221,14 @@ class Predictor {
   // lacks the face model arrays.
   std::vector<Face> PredictScan(const MeshView& scan, const ScanUnits& units = ScanUnits()) const;
 
+  // One skull from several photos of ONE person (Python's Predictor.predict_person, sdk/cranio/person.py):
+  // each image's best face is fitted on its own, views whose identity shape is far from the others' are
+  // rejected, the rest are combined (precision-weighted) into one shape -> one skull whose sd_mm has its
+  // face-fit part scaled for the number of used views. Thread-safe. Throws Error(kImage) for a bad view,
+  // Error(kNoFace) when no image has a face, Error(kBundle) when the bundle has no multi-view error model
+  // (manifest person_model and the person_* arrays), Error(kInvalidArgument) for no images.
+  PersonResult PredictPerson(const std::vector<ImageView>& images) const;
+
   const PredictorConfig& config() const;  // with thresholds resolved from the bundle
   const BundleInfo& bundle_info() const;
 
@@ -228,6 +238,36 @@ class Predictor {
   explicit Predictor(std::unique_ptr<Impl> impl);
   std::unique_ptr<Impl> impl_;
 };
+
+// One input of PredictPerson: its best face (has_face false: none found, reason says so) and its verdict.
+struct PersonView {
+  int index = 0;
+  bool has_face = false;
+  Face face;
+  bool used = false;
+  std::string reason;        // why it is not used; empty when used
+  double mahalanobis2 = -1;  // squared distance of its shape from the other views; < 0: n/a (a lone view)
+};
+
+struct PersonResult {
+  std::vector<float> shape;         // [K] the combined identity shape
+  float jaw = 0;                    // mean over the used views
+  std::vector<float> skull_coeffs;  // [50]
+  Mesh skull;                       // head frame, mm; sd_mm scaled for the number of used views
+  double skull_sd_mm = -1;          // RMS of skull.sd_mm; < 0 when the bundle has no SD arrays
+  double d2_threshold = 0;          // the rejection threshold (squared Mahalanobis)
+  std::vector<PersonView> views;
+  int num_used() const;
+};
+
+// What person.json says about each input (name as given, image size) and the skull file written.
+struct PersonInput {
+  std::string name;
+  int width = 0, height = 0;
+};
+// The cranio.person v1 document (docs/result_schema.md) exactly as the Python CLI writes it.
+std::string PersonJson(const std::vector<PersonInput>& inputs, const BundleInfo& bundle, const PersonResult& result,
+                       const std::string& skull_file, int indent = -1);
 
 // Files written for one face, named in its result entry: "outputs": {"skull": ..., "parts": {...}}.
 struct FaceOutputs {

@@ -29,7 +29,8 @@ typedef enum cranio_status {
   CRANIO_ERROR_IMAGE = 3,
   CRANIO_ERROR_RUNTIME = 4,
   CRANIO_ERROR_OUT_OF_MEMORY = 5,
-  CRANIO_ERROR_SCAN = 6 /* bad scan mesh, or the face model could not be fitted to it */
+  CRANIO_ERROR_SCAN = 6, /* bad scan mesh, or the face model could not be fitted to it */
+  CRANIO_ERROR_NO_FACE = 7 /* cranio_predict_person: no face in any of the images */
 } cranio_status;
 
 typedef enum cranio_pixel_format {
@@ -140,6 +141,29 @@ CRANIO_API const float* cranio_result_skull_sd(const cranio_result* result, int3
                                                double* rms_mm);
 /* 1 if the result comes from cranio_predict_scan, 0 otherwise (or for NULL). */
 CRANIO_API int32_t cranio_result_is_scan(const cranio_result* result);
+
+/* One skull from several photos of ONE person (cranio::Predictor::PredictPerson, Python's
+ * Predictor.predict_person): each image's best face is fitted, views whose face does not match the others
+ * are rejected, the rest give one skull. CRANIO_ERROR_NO_FACE when no image has a face, CRANIO_ERROR_BUNDLE
+ * when the bundle has no multi-view error model (manifest person_model), CRANIO_ERROR_IMAGE for a bad image. */
+typedef struct cranio_person_result cranio_person_result;
+CRANIO_API cranio_status cranio_predict_person(const cranio_predictor* predictor, const cranio_image* images,
+                                               int32_t num_images, cranio_person_result** out);
+CRANIO_API void cranio_person_result_destroy(cranio_person_result* result);
+CRANIO_API int32_t cranio_person_result_num_views(const cranio_person_result* result);
+CRANIO_API int32_t cranio_person_result_num_used(const cranio_person_result* result);
+/* Per input image: 1 used / 0 not (no face, or rejected); -1 for a bad index. */
+CRANIO_API int32_t cranio_person_result_view_used(const cranio_person_result* result, int32_t view);
+/* Squared Mahalanobis distance of the view's shape from the other views; -1 when none (no face, lone view). */
+CRANIO_API double cranio_person_result_view_mahalanobis2(const cranio_person_result* result, int32_t view);
+CRANIO_API const float* cranio_person_result_shape(const cranio_person_result* result, int32_t* count);
+CRANIO_API const float* cranio_person_result_skull_vertices(const cranio_person_result* result, int32_t* num_vertices);
+/* As cranio_result_skull_sd, with the face-fit part scaled for the number of used views. */
+CRANIO_API const float* cranio_person_result_skull_sd(const cranio_person_result* result, int32_t* num_vertices,
+                                                      double* rms_mm);
+/* The cranio.person document (docs/result_schema.md) naming skull_file, without the per-view "input" and
+ * "image_size" (the C ABI does not know the files); owned by the result. */
+CRANIO_API const char* cranio_person_result_json(cranio_person_result* result, const char* skull_file);
 /* Scan results: the face-model fit's mean residual (mm, inlier samples) and inlier fraction. */
 CRANIO_API cranio_status cranio_result_scan_fit(const cranio_result* result, int32_t face, double* residual_mm,
                                                 double* inlier_fraction);

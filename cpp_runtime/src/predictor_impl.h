@@ -1,0 +1,49 @@
+// Predictor::Impl, shared by predictor.cc (photos, scans) and person.cc (several photos of one person).
+#pragma once
+
+#include <map>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include <Eigen/Dense>
+
+#include "bundle.h"
+#include "cranio/cranio.h"
+#include "stages.h"
+
+namespace cranio {
+
+// The multi-view error model of sdk/cranio/person.py (manifest person_model + person_* float32 arrays),
+// widened to float64 as the Python runtime does.
+struct PersonModel {
+  std::vector<Eigen::MatrixXd> cov_ind;  // [B] K x K: independent per-view shape error, by |yaw| bin
+  std::vector<double> yaw_edges;         // [B-1] |yaw| bin edges (deg)
+  std::vector<double> fit_sd_ratio;      // [N+1] sd_fit scale with n views
+  double d2_threshold = 0;
+};
+// The bundle's model, or null when it has none; throws Error(kBundle) for a malformed one.
+std::shared_ptr<const PersonModel> LoadPersonModel(const Bundle& bundle);
+
+struct Predictor::Impl {
+  PredictorConfig config;
+  BundleInfo info;
+  std::unique_ptr<Detector> detector;
+  std::unique_ptr<Detector> fallback_detector;  // detector_full behind the short-range one (config.fallback)
+  std::unique_ptr<Landmarker> landmarker;
+  std::unique_ptr<FaceFitter> face_fit;
+  std::unique_ptr<SkullRegressor> regressor;
+  std::unique_ptr<SkullDecoder> decoder;
+  std::shared_ptr<const std::vector<uint32_t>> skull_faces;
+  std::shared_ptr<const std::vector<uint8_t>> skull_parts;
+  std::shared_ptr<const std::vector<float>> skull_sd;  // photo input: sqrt(reg² + fit²), null without it
+  double skull_sd_rms = -1;                            // its RMS over vertices (JSON skull_sd_mm)
+  std::vector<float> skull_sd_reg, skull_sd_fit;       // the two parts (PredictPerson rescales fit)
+  std::shared_ptr<const PersonModel> person;           // null: the bundle has no multi-view model
+  std::shared_ptr<const std::vector<std::string>> part_names;
+  // The face model for scan input (arrays as loaded and verified; absent ones are reported by PredictScan).
+  std::map<std::string, RawArray> face_model;
+  int64_t regressor_shape_dim = -1;  // skull_regressor's fixed K (input "shape" [N, K]), -1 if symbolic
+};
+
+}  // namespace cranio
