@@ -122,7 +122,7 @@ def test_java_matches_python(which, java_binding, tmp_path):
              "astronaut_rgba_stride": "pixels:" + _raw(tmp_path, astro, "RGBA8", 12),
              "astronaut_bgr_direct": "direct:" + _raw(tmp_path, astro, "BGR8", 5)}
     out = tmp_path / "java"
-    printed = _driver(java_binding, "predict", bundle, out, 0, *(f"{k}={v}" for k, v in specs.items()))
+    printed = _driver(java_binding, "predict", bundle, out, "maxFaces=0", *(f"{k}={v}" for k, v in specs.items()))
     py = cranio.Predictor.from_bundle(bundle, max_faces=None, num_threads=1)
     assert f"bundle {py.bundle.manifest['name']} {py.bundle.manifest['version']} native " in printed
     source = {"astronaut_file": PHOTOS / "astronaut.png", "camera_bytes": PHOTOS / "camera.png",
@@ -140,9 +140,37 @@ def test_java_matches_python(which, java_binding, tmp_path):
             if f.is_file():
                 z.write(f, Path("bundle") / f.relative_to(bundle))
     out_mem = tmp_path / "java_mem"
-    _driver(java_binding, "predict", f"memory:{zpath}", out_mem, 1, f"astronaut_file=file:{PHOTOS / 'astronaut.png'}")
+    _driver(java_binding, "predict", f"memory:{zpath}", out_mem, "maxFaces=1",
+            f"astronaut_file=file:{PHOTOS / 'astronaut.png'}")
     _check(out_mem, "astronaut_file", cranio.Predictor.from_bundle(bundle, num_threads=1).predict(
         str(PHOTOS / "astronaut.png")))
+
+
+@pytest.mark.skipif(default_bundle() is None, reason="default bundle not built yet")
+def test_java_options_reach_the_pipeline(java_binding, tmp_path):
+    """fallback / recrop / sex set from Java change the result as the same Python options do (tests/test_detector_flags.py's
+    inputs: the 2x2 tiled portrait has four faces only the full-range fallback finds; rotated 35 degrees, the
+    portrait needs the re-crop)."""
+    import cv2
+    img = load_image(PHOTOS / "astronaut.png")
+    tiled, rolled = tmp_path / "tiled.png", tmp_path / "rolled.png"
+    cv2.imwrite(str(tiled), np.tile(img, (2, 2, 1))[:, :, ::-1])
+    m = cv2.getRotationMatrix2D((240, 180), 35, 1.0)
+    cv2.imwrite(str(rolled), cv2.warpAffine(img, m, (512, 512))[:, :, ::-1])
+    bundle = default_bundle()
+    runs = {"default": ("maxFaces=0", {}), "nofb": ("maxFaces=0,fallback=0", {"fallback": False}),
+            "norc": ("maxFaces=0,recrop=0,sex=1", {"recrop": False, "sex": "male"})}
+    counts = {}
+    for name, (java_opts, py_opts) in runs.items():
+        out = tmp_path / name
+        _driver(java_binding, "predict", bundle, out, java_opts, f"tiled=file:{tiled}", f"rolled=file:{rolled}")
+        py = cranio.Predictor.from_bundle(bundle, max_faces=None, num_threads=1, **py_opts)
+        for tag, src in (("tiled", tiled), ("rolled", rolled)):
+            faces = py.predict(str(src))
+            _check(out, tag, faces)
+            counts[name, tag] = (len(faces), [f.recropped for f in faces])
+    assert counts["default", "tiled"][0] == 4 and counts["nofb", "tiled"][0] == 0
+    assert counts["default", "rolled"][1] == [True] and counts["norc", "rolled"][1] == [False]
 
 
 def test_java_errors_name_the_problem(java_binding, tmp_path):

@@ -123,6 +123,12 @@ JNI_FN(void, optionsSetMaxFaces)(JNIEnv* env, jclass, jlong o, jint v) {
 JNI_FN(void, optionsSetFullRange)(JNIEnv* env, jclass, jlong o, jboolean v) {
   Failed(env, cranio_options_set_full_range(P<cranio_options>(o), v ? 1 : 0));
 }
+JNI_FN(void, optionsSetFallback)(JNIEnv* env, jclass, jlong o, jboolean v) {
+  Failed(env, cranio_options_set_fallback(P<cranio_options>(o), v ? 1 : 0));
+}
+JNI_FN(void, optionsSetRecrop)(JNIEnv* env, jclass, jlong o, jboolean v) {
+  Failed(env, cranio_options_set_recrop(P<cranio_options>(o), v ? 1 : 0));
+}
 JNI_FN(void, optionsSetSex)(JNIEnv* env, jclass, jlong o, jfloat v) {
   Failed(env, cranio_options_set_sex(P<cranio_options>(o), v));
 }

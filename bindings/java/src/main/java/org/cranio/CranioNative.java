@@ -31,6 +31,8 @@ final class CranioNative {
   static native void optionsSetPresenceThreshold(long options, float threshold);
   static native void optionsSetMaxFaces(long options, int maxFaces);
   static native void optionsSetFullRange(long options, boolean fullRange);
+  static native void optionsSetFallback(long options, boolean fallback);
+  static native void optionsSetRecrop(long options, boolean recrop);
   static native void optionsSetSex(long options, float sex);
 
   static native long predictorCreate(long options);

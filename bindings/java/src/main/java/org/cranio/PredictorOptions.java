@@ -2,7 +2,8 @@ package org.cranio;
 
 /**
  * What a {@link Predictor} is created with: the C ABI's {@code cranio_options}. Unset fields keep the C
- * ABI's defaults (1 thread, the bundle's thresholds, max 1 face, short range, sex unknown = 0.5).
+ * ABI's defaults (1 thread, the bundle's thresholds, max 1 face, short range with the full-range fallback,
+ * re-crop on, sex unknown = 0.5).
  * Values are checked by the C ABI when the predictor is created; a bad one is a {@link CranioException}
  * ({@link Status#INVALID_ARGUMENT}) naming the field.
  */
@@ -17,6 +18,8 @@ public final class PredictorOptions {
   private Float presenceThreshold;
   private Integer maxFaces;
   private Boolean fullRange;
+  private Boolean fallback;
+  private Boolean recrop;
   private Float sex;
 
   /** Bundle directory or .zip; with {@link Predictor#createFromMemory} it only labels error messages. */
@@ -55,6 +58,21 @@ public final class PredictorOptions {
     return this;
   }
 
+  /**
+   * With the short-range detector, also run the bundle's full-range one when it finds fewer faces than
+   * maxFaces (default on).
+   */
+  public PredictorOptions fallback(boolean on) {
+    this.fallback = on;
+    return this;
+  }
+
+  /** Crop again from the landmarks when presence is low or their roll is off (default on). */
+  public PredictorOptions recrop(boolean on) {
+    this.recrop = on;
+    return this;
+  }
+
   /** Sex covariate: {@link #SEX_MALE} 1, {@link #SEX_FEMALE} 0, {@link #SEX_UNKNOWN} 0.5. */
   public PredictorOptions sex(float sex) {
     this.sex = sex;
@@ -75,6 +93,8 @@ public final class PredictorOptions {
       if (presenceThreshold != null) CranioNative.optionsSetPresenceThreshold(o, presenceThreshold);
       if (maxFaces != null) CranioNative.optionsSetMaxFaces(o, maxFaces);
       if (fullRange != null) CranioNative.optionsSetFullRange(o, fullRange);
+      if (fallback != null) CranioNative.optionsSetFallback(o, fallback);
+      if (recrop != null) CranioNative.optionsSetRecrop(o, recrop);
       if (sex != null) CranioNative.optionsSetSex(o, sex);
       return o;
     } catch (RuntimeException e) {

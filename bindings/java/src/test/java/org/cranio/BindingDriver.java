@@ -15,7 +15,7 @@ import java.util.List;
  * runtime's there).
  *
  * <pre>
- * predict BUNDLE OUT_DIR MAX_FACES SPEC...   SPEC = tag=file:PATH | tag=bytes:PATH
+ * predict BUNDLE OUT_DIR OPTIONS SPEC...      OPTIONS = maxFaces=N[,fallback=0|1][,recrop=0|1][,sex=F][,fullRange=0|1]   SPEC = tag=file:PATH | tag=bytes:PATH
  *                                            | tag=pixels:RAW:W:H:STRIDE:FORMAT | tag=direct:RAW:W:H:STRIDE:FORMAT
  *   BUNDLE "memory:ZIP" loads the zip's bytes with Predictor.createFromMemory. Writes OUT_DIR/tag/: info.txt
  *   (faces width height), per face i: i_NAME.f32 arrays (little-endian) and i_scalars.f64, i_skull.obj.
@@ -37,8 +37,19 @@ public final class BindingDriver {
     }
   }
 
-  private static Predictor open(String bundle, int maxFaces) throws IOException {
-    PredictorOptions o = new PredictorOptions().maxFaces(maxFaces).numThreads(1);
+  private static Predictor open(String bundle, String options) throws IOException {
+    PredictorOptions o = new PredictorOptions().numThreads(1);
+    for (String kv : options.split(",")) {
+      String k = kv.substring(0, kv.indexOf('=')), v = kv.substring(k.length() + 1);
+      switch (k) {
+        case "maxFaces": o.maxFaces(Integer.parseInt(v)); break;
+        case "fallback": o.fallback(v.equals("1")); break;
+        case "recrop": o.recrop(v.equals("1")); break;
+        case "fullRange": o.fullRange(v.equals("1")); break;
+        case "sex": o.sex(Float.parseFloat(v)); break;
+        default: throw new IllegalArgumentException("unknown option " + k);
+      }
+    }
     if (bundle.startsWith("memory:")) {
       Path zip = Path.of(bundle.substring(7));
       return Predictor.createFromMemory(o.bundlePath(zip.getFileName().toString()), Files.readAllBytes(zip));
@@ -48,7 +59,7 @@ public final class BindingDriver {
 
   private static void predict(String[] args) throws IOException {
     Path out = Path.of(args[2]);
-    try (Predictor p = open(args[1], Integer.parseInt(args[3]))) {
+    try (Predictor p = open(args[1], args[3])) {
       System.out.println("bundle " + p.bundleName() + " " + p.bundleVersion() + " native " + Cranio.version());
       for (String spec : Arrays.asList(args).subList(4, args.length)) {
         String tag = spec.substring(0, spec.indexOf('='));
