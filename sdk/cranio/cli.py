@@ -46,7 +46,8 @@ def _parser() -> argparse.ArgumentParser:
                        description="Writes OUTDIR/<name>.skull.<ext> and OUTDIR/<name>.json per input "
                                    "(<name>.face<i>.skull.<ext> when several faces). Inputs are never overwritten.")
     p.add_argument("inputs", nargs="+", metavar="IMAGE_OR_DIR", help="image files, .obj/.ply/.stl face scans, "
-                                                                     "or directories of them (not recursive)")
+                   "a video of one person (.mp4 .mov .avi .mkv .webm .m4v: one skull from its best-spread frames), "
+                   "or directories of images and scans (not recursive)")
     p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output directory (created if needed)")
     p.add_argument("--format", default="obj", choices=["obj", "ply", "stl", "glb"], help="mesh format (default obj)")
     p.add_argument("--parts", action="store_true", help="also write one mesh per part (cranium, mandible, teeth)")
@@ -394,6 +395,7 @@ def _predict_settings(args: argparse.Namespace, usage: type) -> Tuple[Any, Any, 
 def _predict(args: argparse.Namespace) -> int:
     from .fsio import OutputDir
     from .options import PredictorOptions
+    from .person import NoUsableView
     from .predictor import Predictor
 
     if not 1 <= args.threads <= MAX_THREADS:
@@ -416,6 +418,11 @@ def _predict(args: argparse.Namespace) -> int:
             if is_input(out_real / cand):
                 raise _UsageError(f"refusing to run: output {display(out_real / cand)} would overwrite an input file")
 
+    from .video import VIDEO_EXTS
+    videos = [f for f in files if f.suffix.lower() in VIDEO_EXTS]
+    bad = [o for o, on in (("--overlay", args.overlay), ("--render", args.render)) if on]
+    if videos and bad:  # a video gives one skull of a person, not a photo to draw on
+        raise _UsageError(f"{display(videos[0])} is a video: {', '.join(bad)} not supported with video input")
     max_faces = None if args.all_faces else (args.max_faces or 1)
     opts = PredictorOptions(score_threshold=args.score_threshold, presence_threshold=args.presence_threshold,
                             max_faces=max_faces, full_range=args.full_range, num_threads=args.threads, sex=args.sex,
@@ -450,7 +457,7 @@ def _predict(args: argparse.Namespace) -> int:
                 n_output += 1
                 report(count, label, display(f.name), str(e), "output not written")
                 continue
-            except NoFaceInScan as e:  # a scan read fine but with no face in it: exit 3, with the reason
+            except (NoFaceInScan, NoUsableView) as e:  # a scan / video read fine with no face in it: exit 3
                 n_noface += 1
                 report(count, label, display(f.name), str(e), "no face")
                 continue
@@ -487,9 +494,17 @@ def _predict_one(predictor: Any, f: Path, name: str, out: Any, args: argparse.Na
     from .image import load_image
     from .result_json import dumps, result_dict
 
+    from .video import VIDEO_EXTS
+
     ext = args.format
     is_scan = f.suffix.lower() in SCAN_EXTS
-    if is_scan:
+    video = None
+    if f.suffix.lower() in VIDEO_EXTS:
+        if docs is not None:  # batch rows hold photo and scan results
+            raise CranioError(f"{display(f)}: a video is for cranio predict (one skull per video), not cranio batch")
+        video = predictor.predict_video(f)
+        faces, image_size, rgb = [], None, None
+    elif is_scan:
         faces = predictor.predict_scan(f, units=units)
         for face in faces:  # a face far outside the model's prior: the skull is a guess, say so
             if face.scan_fit and not face.scan_fit.get("plausible", True):
@@ -513,6 +528,8 @@ def _predict_one(predictor: Any, f: Path, name: str, out: Any, args: argparse.Na
             raise OutputError(f"output {display(p)} is already written for {display(owner)}")
         return fname
 
+    if video is not None:
+        return _write_video(predictor, f, name, video, out, args, target, claimed)
     outputs: List[Dict[str, Any]] = []
     for i, face in enumerate(faces):
         base = name if len(faces) == 1 else f"{name}.face{i}"
@@ -556,6 +573,33 @@ def _predict_one(predictor: Any, f: Path, name: str, out: Any, args: argparse.Na
     return len(faces)
 
 
+def _write_video(predictor: Any, f: Path, name: str, video: Any, out: Any, args: argparse.Namespace, target,
+                 claimed: Dict[str, Path]) -> int:
+    """A video input: one skull <name>.skull.<ext> and <name>.json (schema cranio.person, input_type video,
+    each view with its frame index and time; docs/result_schema.md)."""
+    from .result_json import dumps
+
+    files: Dict[str, bytes] = {}
+    rec: Dict[str, Any] = {"skull": target(f"{name}.skull.{args.format}")}
+    files[rec["skull"]] = video.person.skull.to_bytes(args.format)
+    if args.parts:
+        rec["parts"] = {}
+        for part, mesh in video.person.skull.split_parts().items():
+            rec["parts"][part] = target(f"{name}.skull.{part}.{args.format}")
+            files[rec["parts"][part]] = mesh.to_bytes(args.format)
+    doc: Dict[str, Any] = {"schema": "cranio.person", "schema_version": 1, "input": display(f),
+                           "bundle": {"name": predictor.bundle.name, "version": predictor.bundle.version}}
+    doc.update(video.to_dict())
+    doc["outputs"] = rec
+    files[target(f"{name}.json")] = (dumps(doc, indent=1) + "\n").encode("utf-8")
+    for fname in files:
+        claimed[fname.lower()] = f
+    out.write_all(files)
+    if args.json:
+        _emit(dumps(doc))
+    return 1
+
+
 def _predict_person(predictor: Any, items: List[Tuple[str, Any, Any]], outdir: Path, args: argparse.Namespace,
                     is_input) -> int:
     """``predict --same-person``: one skull from all the photos (sdk/cranio/person.py). Any unreadable
@@ -564,6 +608,7 @@ def _predict_person(predictor: Any, items: List[Tuple[str, Any, Any]], outdir: P
     from .image import load_image
     from .person import NoUsableView
     from .result_json import dumps
+    from .video import VIDEO_EXTS
 
     unsupported = [o for o, on in (("--parts", args.parts), ("--overlay", args.overlay), ("--render", args.render)) if on]
     if unsupported:
@@ -575,6 +620,9 @@ def _predict_person(predictor: Any, items: List[Tuple[str, Any, Any]], outdir: P
             return EXIT_UNREADABLE
         if f.suffix.lower() in SCAN_EXTS:
             raise _UsageError(f"--same-person takes photos only, {display(f)} is a scan")
+        if f.suffix.lower() in VIDEO_EXTS:
+            raise _UsageError(f"--same-person takes photos; a video ({display(f)}) is one person already: "
+                              f"cranio predict {display(f)} -o OUTDIR")
         try:
             rgbs.append(load_image(f))
         except (CranioError, OSError) as e:

@@ -24,6 +24,7 @@ from .stages.detector import Detections, merge_detections
 
 if TYPE_CHECKING:
     from .person import PersonResult
+    from .video import VideoResult
 
 #: re-crop when the landmarks' eye line is further than this from the crop's rotation (degrees)
 RECROP_ROLL_DEGREES = 10.0
@@ -175,6 +176,14 @@ class Predictor:
             faces.append(found[0] if found else None)
             reasons.append("" if found else "no face found")
         return predict_person(self, faces, reasons)
+
+    def predict_video(self, path: Union[str, os.PathLike], max_frames: int = 8) -> "VideoResult":
+        """One skull from a video of ONE person (sdk/cranio/video.py): frames decoded with OpenCV, up to
+        ``max_frames`` sharp frames of well-spread pose chosen, then :meth:`predict_person` on their faces.
+        Raises ImageError for a file that is not a readable video, NoUsableView when no frame has a face."""
+        from .video import predict_video
+
+        return predict_video(self, path, max_frames)
 
     @property
     def fallback_detector(self) -> Optional[Detector]:
