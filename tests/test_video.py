@@ -116,3 +116,12 @@ def test_bad_videos(predictor, clip, tmp_path, capsys):
         err = capsys.readouterr().err
         assert words in err and "Traceback" not in err
         assert not (out / f"{bad.stem}.json").exists()
+
+
+@pytest.mark.cpp
+def test_cpp_cli_names_the_missing_video_decoder(clip, tmp_path):
+    from cpp_support import build, run_cpp
+
+    build()
+    r = run_cpp(["predict", clip, "-o", tmp_path / "o"], cwd=tmp_path)
+    assert r.returncode == 4 and "the C++ runtime has no video decoder" in r.stderr, r.stderr

@@ -582,6 +582,10 @@ int Predict(int argc, char** argv) {
                          "%.1f > %.1f); the skull may be wrong\n", f.c_str(), face.scan_fit.mahalanobis,
                          face.scan_fit.mahalanobis_limit);
       } else {
+        static const std::set<std::string> kVideoExts = {".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v"};
+        if (kVideoExts.count(Lower(Suffix(BaseName(f)))))  // as cli.py's video input, which C++ does not decode
+          throw std::runtime_error(f + ": a video: the C++ runtime has no video decoder (the Python CLI reads "
+                                   "videos; an app decodes frames and calls Predictor::PredictPerson)");
         img = cranio_io::ReadImageFile(f);
         faces = predictor->Predict(img.View());
       }
