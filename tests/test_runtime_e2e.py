@@ -52,7 +52,7 @@ def sample_rgb():
 def test_default_bundle_validates_and_opens(predictor):
     b = predictor.bundle
     assert b.manifest["num_skull_coeffs"] == 50
-    assert b.manifest["landmark_scheme"] == "mediapipe_face_mesh_468"
+    assert b.manifest["landmark_scheme"] in ("mediapipe_face_mesh_468", "mediapipe_attention_mesh_478")
     assert b.licenses, "the default bundle must carry licences and credit lines"
 
 

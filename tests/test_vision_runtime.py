@@ -252,3 +252,132 @@ def test_skull_hardly_moves_when_the_photo_hardly_changes(bundle):
             rms[f"{name} {what}"] = float(np.sqrt((d * d).sum(1).mean()))
     assert np.median(list(rms.values())) <= 0.5, rms
     assert max(rms.values()) <= 2.0, rms
+
+
+# ---------------------------------------------------------------- 478 landmarks and the iris
+
+def test_iris_from_landmarks():
+    from cranio.face import iris_from_landmarks
+    lm = np.zeros((478, 3), np.float32)
+    assert iris_from_landmarks(lm[:468]) is None
+    for start, (cx, cy, r) in ((468, (100.0, 50.0, 4.0)), (473, (160.0, 52.0, 5.0))):
+        # centre, then the right, top, left, bottom edge (image y points down)
+        lm[start:start + 5, :2] = [(cx, cy), (cx + r, cy), (cx, cy - r), (cx - r, cy), (cx, cy + r)]
+    np.testing.assert_array_equal(iris_from_landmarks(lm), np.float32([[100, 50, 4], [160, 52, 5]]))
+
+
+def test_result_json_documents_iris_with_478_landmarks(bundle):
+    from cranio.result_json import result_dict, validate_result
+    face = cranio.Predictor.from_bundle(bundle).predict(_astronaut())[0]
+    assert face.iris is None and "iris" not in face.to_dict()  # a 468-point bundle
+    lm = np.concatenate([face.landmarks[:468], np.tile(face.landmarks[33], (10, 1))])
+    f478 = cranio.Face(**{**face.__dict__, "landmarks": lm, "iris": cranio.face.iris_from_landmarks(lm)})
+    doc = result_dict("x.png", (512, 512), bundle, [f478])
+    validate_result(doc)
+    assert doc["faces"][0]["iris"] == {"right": [*map(float, lm[468, :2]), 0.0], "left": [*map(float, lm[473, :2]), 0.0]}
+    del doc["faces"][0]["iris"]
+    with pytest.raises(ValueError, match="iris"):
+        validate_result(doc)
+
+
+@pytest.fixture(scope="module")
+def attention_bundle(tmp_path_factory):
+    """The committed default bundle with its landmarker replaced by the attention mesh (478 points),
+    freshly exported (cranio_export.nets.export_vision, ~40 s)."""
+    import hashlib
+    import shutil
+
+    pytest.importorskip("torch")
+    from cranio_export.nets.export_vision import export_landmarker
+    d = tmp_path_factory.mktemp("attention") / "bundle"
+    shutil.copytree(DEFAULT, d)
+    export_landmarker(d / "landmarker.onnx", attention=True)
+    m = json.loads((d / "manifest.json").read_text())
+    data = (d / "landmarker.onnx").read_bytes()
+    for f in m["files"]:
+        if f["path"] == "landmarker.onnx":
+            f.update(sha256=hashlib.sha256(data).hexdigest(), bytes=len(data))
+    for o in m["models"]["landmarker"]["outputs"]:
+        if o["name"] == "landmarks":
+            o["shape"] = ["N", 478, 3]
+    (d / "manifest.json").write_text(json.dumps(m, indent=1))
+    return d
+
+
+@pytest.mark.slow
+def test_attention_bundle_in_python_and_cpp(attention_bundle, tmp_path):
+    # 478 landmarks, the first 468 fitted, the iris in Face / JSON / the C ABI, the same numbers in C++
+    import ctypes
+
+    from cpp_support import build, run_cpp, run_py
+    p = cranio.Predictor.from_bundle(attention_bundle)
+    faces = p.predict(_astronaut())
+    assert len(faces) == 1 and faces[0].landmarks.shape == (478, 3) and faces[0].iris.shape == (2, 3)
+    iod = np.linalg.norm(faces[0].landmarks[33, :2] - faces[0].landmarks[263, :2])
+    # centres inside the eyes, radii a plausible iris (~0.06 of the outer-corner distance here)
+    for (x, y, r), (a, b) in zip(faces[0].iris, ((33, 133), (362, 263))):
+        lo, hi = np.minimum(faces[0].landmarks[a], faces[0].landmarks[b]), np.maximum(faces[0].landmarks[a], faces[0].landmarks[b])
+        assert lo[0] < x < hi[0] and 0.03 * iod < r < 0.1 * iod
+    old = cranio.Predictor.from_bundle(DEFAULT).predict(_astronaut())[0]
+    # same face fit input topology: the 468 of the attention mesh are within ~1 px of the Face Mesh's
+    assert np.abs(faces[0].landmarks[:468, :2] - old.landmarks[:, :2]).max() < 0.05 * iod
+
+    build()
+    imgs = tmp_path / "in"
+    imgs.mkdir()
+    cv2.imwrite(str(imgs / "astronaut.png"), _astronaut()[:, :, ::-1])
+    cv2.imwrite(str(imgs / "rolled.png"), _rolled(35)[:, :, ::-1])
+    docs = {}
+    for who, run in (("py", run_py), ("cpp", run_cpp)):
+        r = run(["predict", imgs, "--bundle", attention_bundle, "--all-faces", "--json", "-q", "-o", tmp_path / who],
+                cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+        docs[who] = {d["input"].rsplit("/", 1)[-1]: d for d in map(json.loads, r.stdout.splitlines())}
+    for name, a in docs["py"].items():
+        b = docs["cpp"][name]
+        assert len(a["faces"]) == len(b["faces"]) >= 1, name
+        for fa, fb in zip(a["faces"], b["faces"]):
+            assert len(fa["landmarks"]) == 478
+            for key in ("landmarks", "iris", "skull_coeffs", "recropped", "presence"):
+                assert fa[key] == fb[key], (name, key)
+
+    lib = ctypes.CDLL(str(build() / "libcranio.so"))
+    lib.cranio_options_create.restype = ctypes.c_void_p
+    lib.cranio_options_set_bundle_path.argtypes = [ctypes.c_void_p, ctypes.c_char_p]
+    lib.cranio_predictor_create.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_void_p)]
+    lib.cranio_last_error.restype = ctypes.c_char_p
+
+    class Image(ctypes.Structure):
+        _fields_ = [("data", ctypes.c_void_p), ("width", ctypes.c_int32), ("height", ctypes.c_int32),
+                    ("stride_bytes", ctypes.c_size_t), ("format", ctypes.c_int32)]
+
+    lib.cranio_predict.argtypes = [ctypes.c_void_p, ctypes.POINTER(Image), ctypes.POINTER(ctypes.c_void_p)]
+    lib.cranio_result_iris.argtypes = [ctypes.c_void_p, ctypes.c_int32, ctypes.POINTER(ctypes.c_float)]
+    lib.cranio_result_landmarks.argtypes = [ctypes.c_void_p, ctypes.c_int32, ctypes.POINTER(ctypes.c_int32)]
+    lib.cranio_result_landmarks.restype = ctypes.POINTER(ctypes.c_float)
+    for fn in ("cranio_result_destroy", "cranio_predictor_destroy", "cranio_options_destroy"):
+        getattr(lib, fn).argtypes = [ctypes.c_void_p]
+
+    def c_iris(bundle: Path):
+        opts = lib.cranio_options_create()
+        assert lib.cranio_options_set_bundle_path(opts, str(bundle).encode()) == 0
+        pred = ctypes.c_void_p()
+        assert lib.cranio_predictor_create(opts, ctypes.byref(pred)) == 0, lib.cranio_last_error()
+        img = _astronaut()
+        im = Image(img.ctypes.data, img.shape[1], img.shape[0], 0, 0)
+        res = ctypes.c_void_p()
+        assert lib.cranio_predict(pred, ctypes.byref(im), ctypes.byref(res)) == 0, lib.cranio_last_error()
+        out = (ctypes.c_float * 6)(*[-7.0] * 6)
+        has = lib.cranio_result_iris(res, 0, out)
+        n = ctypes.c_int32(0)
+        lib.cranio_result_landmarks(res, 0, ctypes.byref(n))
+        for f, o in ((lib.cranio_result_destroy, res), (lib.cranio_predictor_destroy, pred),
+                     (lib.cranio_options_destroy, opts)):
+            f(o)
+        return has, np.array(out[:], np.float32), n.value
+
+    has, iris, n = c_iris(attention_bundle)
+    assert has == 1 and n == 478 * 3
+    np.testing.assert_array_equal(iris, faces[0].iris.reshape(-1))
+    has, iris, n = c_iris(DEFAULT)  # a 468-point bundle: no iris, out untouched
+    assert has == 0 and n == 468 * 3 and (iris == -7.0).all()

@@ -308,6 +308,16 @@ const uint8_t* cranio_result_skull_parts(const cranio_result* r, int32_t* num_ve
   if (num_vertices) *num_vertices = int32_t(f->skull.parts->size());
   return f->skull.parts->data();
 }
+int32_t cranio_result_iris(const cranio_result* r, int32_t i, float out[6]) {
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  if (!f || !f->has_iris) return 0;
+  if (!out) {
+    SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_result_iris: out is NULL");
+    return 0;
+  }
+  std::copy(f->iris.begin(), f->iris.end(), out);
+  return 1;
+}
 const float* cranio_result_skull_sd(const cranio_result* r, int32_t i, int32_t* num_vertices, double* rms_mm) {
   if (num_vertices) *num_vertices = 0;
   if (rms_mm) *rms_mm = -1;

@@ -152,7 +152,7 @@ RefinedLandmarks RefineLandmarks(const Landmarker& landmarker, const PreparedIma
   RefinedLandmarks r{landmarker.Run(img, rois, n), std::vector<char>(std::size_t(n), 0)};
   if (!recrop || !landmarker.has_recrop()) return r;
   LandmarkResult& lm = r.lm;
-  const std::size_t L = std::size_t(kNumLandmarks) * 3;
+  const std::size_t L = std::size_t(lm.num_landmarks) * 3;
   std::vector<int> active(static_cast<std::size_t>(n));
   for (int i = 0; i < n; ++i) active[std::size_t(i)] = i;
   for (int round = 0; round < kMaxRecrops; ++round) {
@@ -218,9 +218,10 @@ std::vector<Face> Predictor::Predict(const ImageView& image, StageTimings* timin
     if (timings) *timings = tm;
     return faces;
   }
-  const std::size_t L = std::size_t(kNumLandmarks) * 3;
-  std::vector<float> kept_lm(static_cast<std::size_t>(m) * L);
-  for (int j = 0; j < m; ++j) std::memcpy(&kept_lm[j * L], &lm.landmarks[keep[j] * L], L * sizeof(float));
+  // The face fit takes the first 468 landmarks of each face (478-point landmarkers: the iris is not fitted).
+  const std::size_t L = std::size_t(lm.num_landmarks) * 3, F = std::size_t(kNumLandmarks) * 3;
+  std::vector<float> kept_lm(static_cast<std::size_t>(m) * F);
+  for (int j = 0; j < m; ++j) std::memcpy(&kept_lm[j * F], &lm.landmarks[keep[j] * L], F * sizeof(float));
   FitResult fit = p.face_fit->Run(kept_lm.data(), m);
   auto t4 = clock::now();
   tm.face_fit = Ms(t3, t4);
@@ -246,6 +247,10 @@ std::vector<Face> Predictor::Predict(const ImageView& image, StageTimings* timin
     for (int c = 0; c < 12; ++c) f.keypoints[c] = det.keypoints[i * 12 + c] * k;
     f.landmarks.assign(&lm.landmarks[i * L], &lm.landmarks[i * L] + L);
     if (img.k != 1) for (float& v : f.landmarks) v *= k;
+    if (lm.num_landmarks == kNumRefinedLandmarks) {
+      IrisFromLandmarks(f.landmarks.data(), f.iris.data());
+      f.has_iris = true;
+    }
     f.presence = lm.presence[i];
     f.detector = det.sources[std::size_t(i)];
     f.recropped = refined.recropped[std::size_t(i)] != 0;

@@ -30,6 +30,12 @@ Json FaceDict(const Face& f) {
     d["presence"] = double(f.presence);
     if (!f.detector.empty()) d["detector"] = f.detector;
     d["recropped"] = f.recropped;
+    if (f.has_iris) {
+      Json iris = Json::object();
+      iris["right"] = Floats(f.iris.data(), 3);
+      iris["left"] = Floats(f.iris.data() + 3, 3);
+      d["iris"] = iris;
+    }
     if (f.in_image >= 0) {
       d["in_image"] = double(f.in_image);
       d["truncated"] = f.truncated();

@@ -33,7 +33,8 @@ Detections MergeDetections(const Detections& primary, const Detections& extra, d
 
 struct LandmarkResult {
   int n = 0;
-  std::vector<float> landmarks, presence;  // [n,468,3] [n]
+  int num_landmarks = 468;                 // 468 (Face Mesh) or 478 (attention mesh: + 10 iris points)
+  std::vector<float> landmarks, presence;  // [n,num_landmarks,3] [n]
   // re-crop outputs (landmarkers exported with them; empty otherwise): [n,2,3] [n] [n]
   std::vector<float> landmark_rois, roll_offset, in_image;
 };
@@ -44,9 +45,11 @@ class Landmarker {
   // rois: the first n detector rois [n,2,3].
   LandmarkResult Run(const PreparedImage& image, const float* rois, int n) const;
   bool has_recrop() const { return recrop_; }
+  int num_landmarks() const { return num_landmarks_; }
  private:
   Model model_;
   bool recrop_ = false;
+  int num_landmarks_ = 468;
 };
 
 struct FitResult {
@@ -82,6 +85,12 @@ class SkullDecoder {
   bool takes_shape_ = false;
 };
 
-constexpr int kNumLandmarks = 468;
+constexpr int kNumLandmarks = 468;  // the face fit's: the Face Mesh (the first 468 of the attention mesh's 478)
+constexpr int kNumRefinedLandmarks = 478;
+// Attention-mesh iris points (centre, then the right, top, left, bottom edge), subject's right eye first.
+constexpr int kIrisStart[2] = {468, 473};
+// (x, y, radius) px of the subject's right and left iris from 478 landmarks (sdk/cranio/face.py
+// iris_from_landmarks: radius = (|right - left edge| + |top - bottom edge|) / 4, float32 in that order).
+void IrisFromLandmarks(const float* landmarks, float out[6]);
 
 }  // namespace cranio

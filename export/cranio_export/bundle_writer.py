@@ -152,10 +152,17 @@ def write_bundle(out_dir: str | Path, *, models: dict[str, str | Path], arrays: 
         files.append(src.name)
 
     skull_v = int(arrays["skull_parts"].shape[0]) if "skull_parts" in arrays else 0
+    # the attention-mesh landmarker (478 points) says so, with where the iris points are
+    lm_shape = next((t["shape"] for t in model_entries.get("landmarker", {}).get("outputs", [])
+                     if t["name"] == "landmarks"), None)
+    refined = lm_shape is not None and len(lm_shape) == 3 and lm_shape[1] == 478
+    scheme = {"landmark_scheme": "mediapipe_attention_mesh_478", "num_landmarks": 478,
+              "iris_ranges": {"right": [468, 473], "left": [473, 478]}} if refined else \
+        {"landmark_scheme": "mediapipe_face_mesh_468"}
     manifest = {
         "schema": SCHEMA, "schema_version": SCHEMA_VERSION, "name": name, "version": version,
         "description": description, "units": "mm", "head_frame": HEAD_FRAME, "camera_frame": "opencv",
-        "landmark_scheme": "mediapipe_face_mesh_468", "num_shape": int(num_shape),
+        **scheme, "num_shape": int(num_shape),
         "num_expression": int(num_expression), "num_skull_coeffs": int(num_skull_coeffs),
         "num_skull_vertices": skull_v, "part_names": PART_NAMES,
         "thresholds": dict(thresholds or DEFAULT_THRESHOLDS), "complete": bool(complete),

@@ -190,7 +190,8 @@ def _reference_inputs(bundle_dir: Path, manifest: dict, rng: np.random.Generator
     else:
         lms = []
     if "face_fit" in models and lms:
-        feeds["face_fit"] = [{"landmarks": np.concatenate(lms).astype(np.float32)}]
+        # the face fit takes the Face Mesh's 468 (the first 468 of a 478-point landmarker's)
+        feeds["face_fit"] = [{"landmarks": np.concatenate(lms)[:, :468].astype(np.float32)}]
     k = manifest["num_shape"]
     n = 16
     if "skull_regressor" in models:

@@ -10,6 +10,29 @@ import numpy as np
 from .mesh import Mesh
 
 FACE_PARAM_KEYS = ("shape", "expression", "jaw", "rotation", "translation", "scale")
+#: the face fit's landmarks: the 468-point Face Mesh (the first 468 of the attention mesh's 478)
+FACE_MESH_POINTS = 468
+#: attention-mesh (478-point) landmarks of each iris, MediaPipe's order: centre, then the right, top,
+#: left and bottom edge; the subject's right eye (around points 33-133) first, then the left eye
+IRIS_POINTS = {"right": 468, "left": 473}
+
+
+def iris_from_landmarks(landmarks: np.ndarray) -> Optional[np.ndarray]:
+    """float32 [2, 3]: (x, y, radius) in px of the subject's right and left iris from 478 landmarks, None
+    for 468. Centre = the iris centre point; radius = (|right - left edge| + |top - bottom edge|) / 4,
+    half of MediaPipe's iris diameter (mean of the two, iris_to_depth_calculator). float32 arithmetic in
+    this order, as the C++ and web runtimes compute it."""
+    lm = np.asarray(landmarks, np.float32)
+    if lm.shape[0] <= FACE_MESH_POINTS:
+        return None
+    out = np.empty((2, 3), np.float32)
+    for row, start in enumerate(IRIS_POINTS.values()):
+        c, r, t, l, b = lm[start:start + 5, :2]
+        dh, dv = r - l, t - b
+        h = np.sqrt(dh[0] * dh[0] + dh[1] * dh[1])
+        v = np.sqrt(dv[0] * dv[0] + dv[1] * dv[1])
+        out[row] = (c[0], c[1], (h + v) * np.float32(0.25))
+    return out
 
 
 def rotation_matrix(axis_angle: np.ndarray) -> np.ndarray:
@@ -73,7 +96,9 @@ class Face:
     """One predicted face. Image-space quantities are in original-image pixels.
 
     box: float32 [4] xmin, ymin, xmax, ymax; score: detector score; keypoints: float32 [6, 2];
-    landmarks: float32 [468, 3] (x, y px, z MediaPipe depth); presence: landmarker probability;
+    landmarks: float32 [468, 3] (x, y px, z MediaPipe depth), [478, 3] with an attention-mesh bundle
+    (the same 468, then the 10 iris points); iris: float32 [2, 3] (x, y, radius px) of the subject's right
+    and left iris (``iris_from_landmarks``), None for 468-point bundles; presence: landmarker probability;
     face_params: {shape [K], expression [E], jaw [1], rotation [3], translation [3], scale [1]} float32;
     skull_coeffs: float32 [50]; skull: :class:`Mesh` in mm, head frame; pose: :class:`Pose`.
     detector: model key of the detector that found the face ("detector" short range, "detector_full");
@@ -98,6 +123,7 @@ class Face:
     detector: Optional[str] = None
     recropped: bool = False
     in_image: Optional[float] = None
+    iris: Optional[np.ndarray] = None
 
     @property
     def skull_sd(self) -> Optional[np.ndarray]:
@@ -135,6 +161,8 @@ class Face:
             if self.detector is not None:
                 d["detector"] = self.detector
             d["recropped"] = bool(self.recropped)
+            if self.iris is not None:
+                d["iris"] = {eye: _floats(self.iris[k]) for k, eye in enumerate(IRIS_POINTS)}
             if self.in_image is not None:
                 d["in_image"] = float(self.in_image)
                 d["truncated"] = self.truncated

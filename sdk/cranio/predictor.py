@@ -15,7 +15,7 @@ import numpy as np
 
 from .bundle import Bundle, skull_sd_photo
 from .errors import NoFaceInScan, ScanError
-from .face import Face, Pose
+from .face import FACE_MESH_POINTS, Face, Pose, iris_from_landmarks
 from .image import ImageInput, load_image, prepare
 from .mesh import Mesh
 from .options import PredictorOptions
@@ -127,7 +127,7 @@ class Predictor:
         presence = lm.presence
 
         # face_fit runs on the graph image's pixels; translation and scale are mapped back with k below.
-        fit = self.face_fit.run(landmarks)
+        fit = self.face_fit.run(landmarks[:, :FACE_MESH_POINTS])  # 478-point bundles: the iris is not fitted
         t = _lap(tm, "face_fit", t)
         coeffs = self.skull_regressor.run(fit["shape"], self.options.sex_value)
         t = _lap(tm, "skull_regressor", t)
@@ -141,11 +141,13 @@ class Predictor:
             if k != 1:  # contract: image-space outputs scaled by k (float32) into original pixels
                 params["translation"] = params["translation"] * kf
                 params["scale"] = params["scale"] * kf
+            face_lm = landmarks[j] * kf if k != 1 else landmarks[j].copy()
             faces.append(Face(
                 box=det.boxes[i] * kf if k != 1 else det.boxes[i].copy(),
                 score=float(det.scores[i]),
                 keypoints=det.keypoints[i] * kf if k != 1 else det.keypoints[i].copy(),
-                landmarks=landmarks[j] * kf if k != 1 else landmarks[j].copy(),
+                landmarks=face_lm,
+                iris=iris_from_landmarks(face_lm),
                 presence=float(presence[i]),
                 detector=det.sources[i],
                 recropped=bool(lm.recropped[i]),

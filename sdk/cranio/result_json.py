@@ -120,7 +120,13 @@ def validate_result(d: Dict[str, Any]) -> None:
             need(len(f.get("box", [])) == 4, f"{w}.box must have 4 numbers")
             need(isinstance(f.get("score"), float), f"{w}.score")
             need(len(f.get("keypoints", [])) == 6 and all(len(k) == 2 for k in f["keypoints"]), f"{w}.keypoints")
-            need(len(f.get("landmarks", [])) == 468 and all(len(p) == 3 for p in f["landmarks"]), f"{w}.landmarks")
+            need(len(f.get("landmarks", [])) in (468, 478) and all(len(p) == 3 for p in f["landmarks"]),
+                 f"{w}.landmarks must have 468 or 478 rows of 3")
+            if len(f["landmarks"]) == 478 or "iris" in f:
+                iris = f.get("iris")
+                need(isinstance(iris, dict) and set(iris) == {"right", "left"}
+                     and all(isinstance(v, list) and len(v) == 3 for v in iris.values()),
+                     f"{w}.iris must be {{right: [x, y, radius], left: [x, y, radius]}} with 478 landmarks")
             need(isinstance(f.get("presence"), float), f"{w}.presence")
         fp = f.get("face_params", {})
         for k, n in (("jaw", 1), ("rotation", 3), ("translation", 3), ("scale", 1)):

@@ -140,7 +140,10 @@ struct Face {
   std::array<float, 4> box{};        // xmin, ymin, xmax, ymax (original image px)
   float score = 0;
   std::array<float, 12> keypoints{}; // 6 x (x, y)
-  std::vector<float> landmarks;      // 468 x (x, y, z)
+  std::vector<float> landmarks;      // 468 x (x, y, z); 478 with an attention-mesh bundle (+ 10 iris points)
+  // 478-point bundles: (x, y, radius) px of the subject's right then left iris (JSON "iris"), else unset
+  bool has_iris = false;
+  std::array<float, 6> iris{};
   float presence = 0;
   std::string detector;              // model key of the detector that found the face
   bool recropped = false;            // landmarks from a second crop around the first landmarks

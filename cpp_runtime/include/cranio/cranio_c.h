@@ -121,7 +121,10 @@ CRANIO_API int32_t cranio_result_image_height(const cranio_result* result);
 CRANIO_API const float* cranio_result_box(const cranio_result* result, int32_t face);        /* 4 */
 CRANIO_API float cranio_result_score(const cranio_result* result, int32_t face);
 CRANIO_API const float* cranio_result_keypoints(const cranio_result* result, int32_t face);  /* 6x2 */
-CRANIO_API const float* cranio_result_landmarks(const cranio_result* result, int32_t face, int32_t* count); /* 468x3 */
+CRANIO_API const float* cranio_result_landmarks(const cranio_result* result, int32_t face, int32_t* count); /* 468x3 or 478x3 */
+/* Iris of face (478-point bundles): out[6] = (x, y, radius) px of the subject's right then left iris (JSON
+ * "iris"). Returns 1 and fills out when there is one, 0 (out untouched) for 468-point bundles and scans. */
+CRANIO_API int32_t cranio_result_iris(const cranio_result* result, int32_t face, float out[6]);
 CRANIO_API float cranio_result_presence(const cranio_result* result, int32_t face);
 CRANIO_API const float* cranio_result_face_shape(const cranio_result* result, int32_t face, int32_t* count);
 CRANIO_API const float* cranio_result_face_expression(const cranio_result* result, int32_t face, int32_t* count);

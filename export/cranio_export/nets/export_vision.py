@@ -18,7 +18,7 @@ import onnx
 import torch
 
 from .blazeface import FULL_RANGE, MAX_DETECTIONS, NMS_IOU, SHORT_RANGE, FaceDetector
-from .facemesh import FaceLandmarker
+from .facemesh import IRIS_RANGES, NUM_LANDMARKS, NUM_REFINED, FaceLandmarker
 from .tflite_weights import MEDIAPIPE_VERSION, MODEL_FILES, MODEL_SHA256
 
 VERSION = "0.1.0"
@@ -57,25 +57,36 @@ def _detector_meta(cfg) -> dict:
     }
 
 
-def _landmarker_meta() -> dict:
-    return {
+def _landmarker_meta(attention: bool) -> dict:
+    n = NUM_REFINED if attention else NUM_LANDMARKS
+    key = "landmarker_attention" if attention else "landmarker"
+    what = ("MediaPipe Face Mesh with attention (face_landmark_with_attention), 478 3D landmarks: the 468 of "
+            "the Face Mesh with eyes and lips refined by the attention heads, then 10 iris points, as "
+            "MediaPipe's refine_landmarks=True (LandmarksRefinementCalculator; iris z = mean z of the eye "
+            "contour)" if attention else "MediaPipe Face Mesh, 468 3D landmarks")
+    meta = {
         "name": "landmarker",
-        "description": ("MediaPipe Face Mesh, 468 3D landmarks, 192x192 input. Bilinear ROI warp "
+        "description": (f"{what}, 192x192 input. Bilinear ROI warp "
                         "(border replicate), [0,1] normalisation and un-warping to image px are inside "
                         "the graph."),
         "inputs": (IMAGE_CONVENTION + "; rois: float32 [N,2,3] affine image px -> 192x192 crop px, "
                    "N >= 1 (as produced by the detector)"),
-        "outputs": ("landmarks [N,468,3] image px (z: MediaPipe relative depth in the same pixel scale, "
+        "outputs": (f"landmarks [N,{n},3] image px (z: MediaPipe relative depth in the same pixel scale, "
                     "smaller = closer); presence [N] face probability 0..1; landmark_rois [N,2,3] the ROI "
                     "the landmarks imply (MediaPipe's landmarks-to-ROI: box of all landmarks x1.5, square, "
                     "rotated by the eye corners 33->263), for a re-crop; roll_offset [N] degrees between "
                     "the given ROI's rotation and the landmarks' eye line; in_image [N] fraction of the "
                     "landmarks inside the image"),
-        "num_landmarks": "468",
+        "num_landmarks": str(n),
         "input_size": "192",
-        "source_file": MODEL_FILES["landmarker"],
-        "source_sha256": MODEL_SHA256["landmarker"],
+        "source_file": MODEL_FILES[key],
+        "source_sha256": MODEL_SHA256[key],
     }
+    if attention:
+        # [start, end) of each iris: centre, then the right, top, left, bottom edge (MediaPipe's order);
+        # the subject's right eye (around points 33-133) first
+        meta["iris_ranges"] = json.dumps({"right": list(IRIS_RANGES[0]), "left": list(IRIS_RANGES[1])})
+    return meta
 
 
 def _fix_output_dims(model: onnx.ModelProto, dims: dict) -> None:
@@ -225,16 +236,17 @@ def export_detector(cfg, path: Path) -> Path:
     return path
 
 
-def export_landmarker(path: Path) -> Path:
-    lmk = FaceLandmarker().eval()
+def export_landmarker(path: Path, attention: bool = False) -> Path:
+    """The landmarker graph; attention=True: the 478-point attention mesh (MediaPipe's refined landmarks)."""
+    lmk = FaceLandmarker(attention=attention).eval()
     rois = torch.tensor([[[1.2, 0.1, -100.0], [-0.1, 1.2, -40.0]],
                          [[0.9, 0.0, -20.0], [0.0, 0.9, -10.0]]])
     outs = ["landmarks", "presence", "landmark_rois", "roll_offset", "in_image"]
     model = _export(lmk, (_sample_image(), rois), ["image", "rois"], outs,
                     {"image": {0: "H", 1: "W"}, "rois": {0: "N"}, **{o: {0: "N"} for o in outs}})
-    _fix_output_dims(model, {"landmarks": ["N", 468, 3], "presence": ["N"], "landmark_rois": ["N", 2, 3],
-                             "roll_offset": ["N"], "in_image": ["N"]})
-    _add_metadata(model, "landmarker", _landmarker_meta())
+    _fix_output_dims(model, {"landmarks": ["N", lmk.num_landmarks, 3], "presence": ["N"],
+                             "landmark_rois": ["N", 2, 3], "roll_offset": ["N"], "in_image": ["N"]})
+    _add_metadata(model, "landmarker", _landmarker_meta(attention))
     onnx.checker.check_model(model)
     onnx.save(model, str(path))
     return path
@@ -262,19 +274,21 @@ def verify(paths: dict[str, Path]) -> None:
     s = ort_session(paths["landmarker"])
     rois = np.array([[[1.0, 0, 0], [0, 1.0, 0]]], np.float32)
     lm, pr, lr, ro, ii = s.run(None, {"image": img, "rois": rois})
-    if lm.shape != (1, 468, 3) or pr.shape != (1,) or lr.shape != (1, 2, 3) or ro.shape != (1,) or ii.shape != (1,):
+    if lm.shape not in ((1, NUM_LANDMARKS, 3), (1, NUM_REFINED, 3)) or pr.shape != (1,) or lr.shape != (1, 2, 3) or ro.shape != (1,) or ii.shape != (1,):
         raise RuntimeError(f"{paths['landmarker']}: unexpected output shapes {lm.shape} {pr.shape}")
 
 
-def export_all(out_dir) -> dict[str, Path]:
-    """Export detector.onnx, detector_full.onnx and landmarker.onnx into out_dir."""
+def export_all(out_dir, attention: bool = False) -> dict[str, Path]:
+    """Export detector.onnx, detector_full.onnx and landmarker.onnx into out_dir; attention=True: the
+    478-point attention mesh instead of face_landmark.tflite's 468 (not the default yet: with it the mobile
+    bundle is 8.80 MiB, over its 8 MiB limit, see benchmarks/results/speed.md)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(min(torch.get_num_threads(), 2))
     paths = {
         "detector": export_detector(SHORT_RANGE, out / "detector.onnx"),
         "detector_full": export_detector(FULL_RANGE, out / "detector_full.onnx"),
-        "landmarker": export_landmarker(out / "landmarker.onnx"),
+        "landmarker": export_landmarker(out / "landmarker.onnx", attention),
     }
     verify(paths)
     return paths
@@ -283,8 +297,10 @@ def export_all(out_dir) -> dict[str, Path]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--landmarks", type=int, choices=(NUM_LANDMARKS, NUM_REFINED), default=NUM_LANDMARKS,
+                    help="468: face_landmark.tflite (default); 478: the attention mesh with the iris")
     a = ap.parse_args(argv)
-    for k, p in export_all(a.out).items():
+    for k, p in export_all(a.out, a.landmarks == NUM_REFINED).items():
         print(f"{k}: {p} ({p.stat().st_size / 1e6:.2f} MB)")
     return 0
 

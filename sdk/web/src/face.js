@@ -5,6 +5,29 @@ import { toGLB, toOBJ, toPLY } from './export.js';
 
 export const FACE_PARAM_KEYS = ['shape', 'expression', 'jaw', 'rotation', 'translation', 'scale'];
 export const RESULT_SCHEMA = 'cranio.result';
+/** The face fit's landmarks: the 468-point Face Mesh (the first 468 of the attention mesh's 478). */
+export const FACE_MESH_POINTS = 468;
+/** Attention-mesh iris points (centre, then the right, top, left, bottom edge), subject's right eye first. */
+export const IRIS_POINTS = { right: 468, left: 473 };
+
+/**
+ * (x, y, radius) px of the subject's right and left iris from 478 landmarks (flat [478*3]), null for 468:
+ * radius = (|right - left edge| + |top - bottom edge|) / 4 in float32, in the order of the Python runtime's
+ * iris_from_landmarks. Float32Array [6].
+ */
+export function irisFromLandmarks(lm) {
+  if (lm.length <= FACE_MESH_POINTS * 3) return null;
+  const f = Math.fround;
+  const out = new Float32Array(6);
+  Object.values(IRIS_POINTS).forEach((start, e) => {
+    const p = (k, c) => lm[(start + k) * 3 + c];
+    const hx = f(p(1, 0) - p(3, 0)), hy = f(p(1, 1) - p(3, 1));
+    const vx = f(p(2, 0) - p(4, 0)), vy = f(p(2, 1) - p(4, 1));
+    const h = f(Math.sqrt(f(f(hx * hx) + f(hy * hy)))), v = f(Math.sqrt(f(f(vx * vx) + f(vy * vy))));
+    out.set([p(0, 0), p(0, 1), f(f(h + v) * 0.25)], e * 3);
+  });
+  return out;
+}
 export const RESULT_SCHEMA_VERSION = 1;
 
 /** Rodrigues: axis-angle vector (rad) -> row-major 3x3 rotation matrix (float64), as face.py rotation_matrix. */
@@ -81,8 +104,10 @@ export class Face {
     this.score = f.score;
     /** Float32Array [6*2] px */
     this.keypoints = f.keypoints;
-    /** Float32Array [468*3] (x, y px, z MediaPipe depth) */
+    /** Float32Array [468*3] (x, y px, z MediaPipe depth); [478*3] with an attention-mesh bundle */
     this.landmarks = f.landmarks;
+    /** Float32Array [6] (x, y, radius px) of the subject's right then left iris, null for 468-point bundles */
+    this.iris = f.iris ?? null;
     this.presence = f.presence;
     /** model key of the detector that found the face */
     this.detector = f.detector;
@@ -115,6 +140,7 @@ export class Face {
     };
     if (this.detector) d.detector = this.detector;
     d.recropped = this.recropped;
+    if (this.iris !== null) d.iris = { right: plain(this.iris.subarray(0, 3)), left: plain(this.iris.subarray(3, 6)) };
     if (this.inImage !== null) {
       d.in_image = this.inImage;
       d.truncated = this.truncated;

@@ -10,7 +10,7 @@
 import { Bundle, requireIO } from './bundle.js';
 import { BundleError, CranioError, OptionsError } from './errors.js';
 import { prepare, toRGB } from './image.js';
-import { Face, Mesh, Pose } from './face.js';
+import { FACE_MESH_POINTS, Face, Mesh, Pose, irisFromLandmarks } from './face.js';
 import { loadOrt, openSession } from './session.js';
 
 /** Re-crop when the landmarks' eye line is further than this from the crop's rotation (degrees). */
@@ -253,9 +253,13 @@ export class Predictor {
     const L = lm.numLandmarks;
     const landmarks = new Float32Array(n * L * 3);
     keep.forEach((i, j) => landmarks.set(lm.landmarks[i], j * L * 3));
+    // the face fit takes the first 468 of each face (478-point landmarkers: the iris is not fitted)
+    const F = FACE_MESH_POINTS;
+    const fitIn = new Float32Array(n * F * 3);
+    keep.forEach((i, j) => fitIn.set(lm.landmarks[i].subarray(0, F * 3), j * F * 3));
 
     // face_fit runs on the graph image's pixels; translation and scale are mapped back with k below
-    const fit = await this.faceFit.run({ landmarks: ['float32', landmarks, [n, L, 3]] });
+    const fit = await this.faceFit.run({ landmarks: ['float32', fitIn, [n, F, 3]] });
     lap('face_fit');
     const shape = fit.shape;
     const sex = new Float32Array(n).fill(this.sexValue);
@@ -278,11 +282,13 @@ export class Predictor {
         fp.scale = fp.scale.map((v) => f32(v * kf));
       }
       const d = det[i];
+      const faceLm = scaleBy(landmarks.subarray(j * L * 3, (j + 1) * L * 3));
       return new Face({
         box: scaleBy(d.box),
         score: d.score,
         keypoints: scaleBy(d.keypoints),
-        landmarks: scaleBy(landmarks.subarray(j * L * 3, (j + 1) * L * 3)),
+        landmarks: faceLm,
+        iris: irisFromLandmarks(faceLm),
         presence: lm.presence[i],
         detector: d.source,
         recropped: lm.recropped[i],
