@@ -188,11 +188,21 @@ def _decoder_from_checkpoint(arrays: dict, skull: Path, log) -> Path:
 
 def _write(out: Path, mobile: Path | None, build_dir: Path, log, models: dict, arrays: dict, nums: dict,
            complete: bool, extra: dict | None = None) -> dict:
-    from .person_model import with_person_model
+    from .person_model import measure, with_person_model
 
-    arrays, extra = with_person_model(arrays, extra, models.get("face_fit"), log)
-    mpath = write_bundle(out, models=models, arrays=arrays, name="default", version=VERSION, extra=extra,
-                         description=DESCRIPTION, licenses=licenses_for(models, arrays), complete=complete, **nums)
+    ff = models.get("face_fit")
+    arrays, extra = with_person_model(arrays, extra, ff, log)
+
+    def write() -> Path:
+        return write_bundle(out, models=models, arrays=arrays, name="default", version=VERSION, extra=extra,
+                            description=DESCRIPTION, licenses=licenses_for(models, arrays), complete=complete, **nums)
+
+    mpath = write()
+    # a face_fit without a measured multi-view error model: measure it on the bundle just written, write again
+    if ff is not None and "person_model" not in extra and measure(out, build_dir / "anatomy",
+                                                                  build_dir / "multiview_default.md", log):
+        arrays, extra = with_person_model(arrays, extra, ff, log)
+        mpath = write()
     shapes = smoke_run(out)
     size = sum(p.stat().st_size for p in out.iterdir())
     log(f"[bundle] {mpath} ({size / 2 ** 20:.2f} MiB, {'complete' if complete else 'INCOMPLETE'}); "

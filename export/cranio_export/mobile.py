@@ -298,12 +298,22 @@ def build_mobile_bundle(bundle_dir: Path, out: Path, work: Path, log=print) -> d
                                "accuracy holds (see the mobile section of docs/bundle.md); "
                                + "".join(f"no {k} (see 'omitted'); " for k in omitted)
                                + "required_operators.config lists the operators for a reduced ONNX Runtime build.")
-    write_bundle(out, models={k: cfg_dir / f"{k}.ort" for k in models}, arrays=arrays, name="mobile", omitted=omitted,
-                 version=m["version"], description=desc, licenses=licenses, num_shape=m["num_shape"],
-                 num_expression=m["num_expression"], num_skull_coeffs=m["num_skull_coeffs"],
-                 thresholds=m["thresholds"], complete=m.get("complete", True), extra_files=[cfg],
-                 extra={"model_format": "ort", "source_bundle": {"name": m["name"], "version": m["version"]},
-                        **person_extra})
+    def write() -> None:  # again when the multi-view error model is measured below
+        write_bundle(out, models={k: cfg_dir / f"{k}.ort" for k in models}, arrays=arrays, name="mobile",
+                     omitted=omitted, version=m["version"], description=desc, licenses=licenses,
+                     num_shape=m["num_shape"], num_expression=m["num_expression"],
+                     num_skull_coeffs=m["num_skull_coeffs"], thresholds=m["thresholds"],
+                     complete=m.get("complete", True), extra_files=[cfg],
+                     extra={"model_format": "ort", "source_bundle": {"name": m["name"], "version": m["version"]},
+                            **person_extra})
+
+    write()
+    if "face_fit" in models and not person_extra:  # a face_fit without a measured model (as build_bundle)
+        from .person_model import measure
+
+        if measure(out, work.parent / "anatomy", work.parent / "multiview_mobile.md", log):
+            arrays, person_extra = with_person_model(arrays, {}, cfg_dir / "face_fit.ort", log)
+            write()
     size = sum(p.stat().st_size for p in out.iterdir())
     report["_end_to_end"] = end_to_end_change(bundle_dir, out)
     log(f"[mobile] end to end on the photo fixtures: {report['_end_to_end']}")

@@ -3,11 +3,16 @@
 ``benchmarks/multiview_eval.py --write-model`` measures it for one face_fit and writes
 sdk/cranio/person_data/<face_fit sha256[:16]>.npz; the bundle carries it as raw float32 arrays (C++ reads
 no npz) plus a ``person_model`` manifest entry with the scalars. The npz is taken, not recomputed (the
-measurement fits 1,500 synthetic photos: minutes), so a bundle whose face_fit has no npz gets no model.
+measurement fits 1,500 synthetic photos: minutes); when a bundle's face_fit has none (a retrained or
+re-exported face_fit), ``measure`` runs that measurement on the written bundle (about 3 min on 2 cores)
+and the bundle is written again with it; without the anatomy build it gets no model (logged).
 """
 from __future__ import annotations
 
 import hashlib
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -25,8 +30,7 @@ def person_model(face_fit: Path, log=print) -> tuple[dict, dict]:
     sha = hashlib.sha256(Path(face_fit).read_bytes()).hexdigest()
     src = DATA_DIR / f"{sha[:16]}.npz"
     if not src.is_file():
-        log(f"[person] no multi-view error model for {face_fit} (sha256 {sha[:16]}): none in the bundle; "
-            f"run benchmarks/multiview_eval.py --write-model and rebuild")
+        log(f"[person] no multi-view error model measured for {face_fit} (sha256 {sha[:16]}) in {DATA_DIR}")
         return {}, {}
     with np.load(src, allow_pickle=False) as z:
         if int(z["version"]) != VERSION or str(z["face_fit_sha256"]) != sha:
@@ -54,3 +58,28 @@ def with_person_model(arrays: dict, extra: dict, face_fit: Path | None, log=prin
         arrays.update(pa)
         extra.update(pe)
     return arrays, extra
+
+
+def has_model(face_fit: Path) -> bool:
+    sha = hashlib.sha256(Path(face_fit).read_bytes()).hexdigest()
+    return (DATA_DIR / f"{sha[:16]}.npz").is_file()
+
+
+def measure(bundle_dir: Path, anatomy: Path, report: Path, log=print) -> bool:
+    """``benchmarks/multiview_eval.py --write-model`` on a written bundle whose face_fit has no npz yet:
+    writes sdk/cranio/person_data/<sha16>.npz (commit it with the bundle) and its table to ``report``.
+    False (logged, the bundle keeps no model) when the anatomy build or the script is missing or it fails."""
+    script = REPO / "benchmarks" / "multiview_eval.py"
+    if not script.is_file() or not (Path(anatomy) / "population.npz").is_file():
+        log(f"[person] {anatomy}: no anatomy build to measure the multi-view error model on; the bundle has none")
+        return False
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO / "sdk"), str(REPO / "export"), env.get("PYTHONPATH", "")])
+    cmd = [sys.executable, str(script), "--write-model", "--bundle", str(bundle_dir), "--anatomy", str(anatomy),
+           "--out", str(report)]
+    log("[person] measuring the multi-view error model: $ " + " ".join(cmd))
+    r = subprocess.run(cmd, cwd=REPO, env=env)
+    if r.returncode != 0:
+        log(f"[person] multiview_eval failed (exit {r.returncode}); the bundle has no multi-view error model")
+        return False
+    return True
