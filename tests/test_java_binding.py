@@ -35,7 +35,8 @@ def java_binding():
     if shutil.which("mvn") is None or shutil.which("java") is None:
         pytest.fail("Maven and a JDK are needed for bindings/java (scripts/install_cpp_deps.sh installs them)")
     lib = build() / "java" / "libcranio_jni.so"
-    assert lib.is_file(), f"{lib} was not built (cpp_runtime CMake option CRANIO_BUILD_JNI)"
+    assert lib.is_file(), (f"{lib} was not built: cpp_runtime's CMake found no JDK jni.h (install a JDK: "
+                           "scripts/install_cpp_deps.sh, or set JAVA_HOME) or CRANIO_BUILD_JNI is OFF")
     r = subprocess.run(["mvn", "-q", "-B", "package"], cwd=JAVA, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     cp = f"{JAVA / 'target' / 'classes'}:{JAVA / 'target' / 'test-classes'}"

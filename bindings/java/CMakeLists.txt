@@ -11,9 +11,11 @@ endif()
 find_path(CRANIO_JNI_INCLUDE jni.h HINTS ${_jdk_hints} PATH_SUFFIXES include NO_DEFAULT_PATH)
 find_path(CRANIO_JNI_INCLUDE jni.h)  # Android NDK sysroot or a system JDK when no hint matched
 find_path(CRANIO_JNI_MD_INCLUDE jni_md.h HINTS "${CRANIO_JNI_INCLUDE}" PATH_SUFFIXES linux darwin win32 NO_DEFAULT_PATH)
+# Without a JDK the C++ runtime still builds; only the Java binding is left out (its test then says so).
 if(NOT CRANIO_JNI_INCLUDE OR NOT CRANIO_JNI_MD_INCLUDE)
-  message(FATAL_ERROR "the Java binding needs a JDK's jni.h (Debian: default-jdk-headless, scripts/install_cpp_deps.sh; "
-                      "or set JAVA_HOME), or configure with -DCRANIO_BUILD_JNI=OFF")
+  message(WARNING "libcranio_jni (Java binding) not built: no JDK jni.h found (Debian: default-jdk-headless, "
+                  "scripts/install_cpp_deps.sh; or set JAVA_HOME). -DCRANIO_BUILD_JNI=OFF silences this.")
+  return()
 endif()
 
 add_library(cranio_jni SHARED src/main/native/cranio_jni.cc)

@@ -19,6 +19,9 @@ import java.util.List;
  *                                            | tag=pixels:RAW:W:H:STRIDE:FORMAT | tag=direct:RAW:W:H:STRIDE:FORMAT
  *   BUNDLE "memory:ZIP" loads the zip's bytes with Predictor.createFromMemory. Writes OUT_DIR/tag/: info.txt
  *   (faces width height), per face i: i_NAME.f32 arrays (little-endian) and i_scalars.f64, i_skull.obj.
+ * bench BUNDLE IMAGE N
+ *   N predictFile calls after one warm-up: per call the native predict (decode + pipeline) and the copy of the
+ *   result into Java objects (Result/Face), as this thread's CPU ms and wall ms (benchmarks/bench_java.py).
  * errors BUNDLE MISSING_BUNDLE JUNK_FILE MISSING_FILE
  *   One line per misuse: name TAB status TAB message (or name TAB OK / name TAB JavaExceptionClass TAB message).
  * </pre>
@@ -29,6 +32,8 @@ public final class BindingDriver {
   public static void main(String[] args) throws IOException {
     if (args.length > 0 && args[0].equals("predict")) {
       predict(args);
+    } else if (args.length > 0 && args[0].equals("bench")) {
+      bench(args[1], args[2], Integer.parseInt(args[3]));
     } else if (args.length > 0 && args[0].equals("errors")) {
       errors(args[1], args[2], Path.of(args[3]), args[4]);
     } else {
@@ -90,6 +95,48 @@ public final class BindingDriver {
       }
       default:
         throw new IllegalArgumentException("unknown input kind " + f[0]);
+    }
+  }
+
+  // This thread's CPU time (ns resolution; ONNX Runtime with 1 intra-op thread runs on the calling thread).
+  private static long cpuNanos() {
+    return java.lang.management.ManagementFactory.getThreadMXBean().getCurrentThreadCpuTime();
+  }
+
+  private static void bench(String bundle, String image, int n) {
+    try (Predictor p = Predictor.create(new PredictorOptions().bundlePath(bundle).numThreads(1))) {
+      long h = CranioNative.predictFile(handleOf(p), image);
+      new Result(h).close();  // warm-up: first-run allocations, JIT of the copy path
+      long predictCpu = 0, predictWall = 0, copyCpu = 0, copyWall = 0;
+      int faces = 0;
+      for (int i = 0; i < n; i++) {
+        long c0 = cpuNanos(), w0 = System.nanoTime();
+        h = CranioNative.predictFile(handleOf(p), image);
+        long c1 = cpuNanos(), w1 = System.nanoTime();
+        try (Result r = new Result(h)) {
+          faces = r.faces().size();
+        }
+        long c2 = cpuNanos(), w2 = System.nanoTime();
+        predictCpu += c1 - c0;
+        predictWall += w1 - w0;
+        copyCpu += c2 - c1;
+        copyWall += w2 - w1;
+      }
+      System.out.printf(java.util.Locale.ROOT,
+          "{\"n\": %d, \"faces\": %d, \"predict_cpu_ms\": %.3f, \"predict_wall_ms\": %.3f, "
+              + "\"copy_cpu_ms\": %.4f, \"copy_wall_ms\": %.4f}%n",
+          n, faces, predictCpu / 1e6 / n, predictWall / 1e6 / n, copyCpu / 1e6 / n, copyWall / 1e6 / n);
+    }
+  }
+
+  // The native predictor handle (same package), to time the C ABI call apart from the Java copy.
+  private static long handleOf(Predictor p) {
+    try {
+      java.lang.reflect.Field f = Predictor.class.getDeclaredField("handle");
+      f.setAccessible(true);
+      return f.getLong(p);
+    } catch (ReflectiveOperationException e) {
+      throw new IllegalStateException(e);
     }
   }
 
