@@ -381,3 +381,28 @@ def test_attention_bundle_in_python_and_cpp(attention_bundle, tmp_path):
     np.testing.assert_array_equal(iris, faces[0].iris.reshape(-1))
     has, iris, n = c_iris(DEFAULT)  # a 468-point bundle: no iris, out untouched
     assert has == 0 and n == 468 * 3 and (iris == -7.0).all()
+
+
+@pytest.mark.slow
+def test_attention_onnx_matches_torch(attention_bundle):
+    # the exported graph (ONNX Runtime, ORT_ENABLE_ALL) against the torch port it was traced from, on
+    # detector crops and a rotated / rescaled crop of the same face
+    import torch
+
+    from cranio_export.nets.blazeface import SHORT_RANGE, FaceDetector
+    from cranio_export.nets.export_vision import ort_session
+    from cranio_export.nets.facemesh import FaceLandmarker
+    img = _astronaut()
+    with torch.no_grad():
+        rois = FaceDetector(SHORT_RANGE).eval()(torch.from_numpy(img), torch.tensor([0.5]))[3]
+        c, s = math.cos(0.4), math.sin(0.4)
+        rot = torch.tensor([[c, s, 0.0], [-s, c, 0.0]]) @ torch.cat([rois[0], torch.tensor([[0.0, 0.0, 1.0]])])
+        rois = torch.cat([rois, rot[None], rois * 1.2])
+        want = FaceLandmarker(attention=True).eval()(torch.from_numpy(img), rois)
+    sess = ort_session(attention_bundle / "landmarker.onnx")
+    got = sess.run(None, {"image": img, "rois": rois.numpy()})
+    names = [o.name for o in sess.get_outputs()]
+    tol = {"landmarks": 1e-3, "presence": 1e-5, "landmark_rois": 1e-3, "roll_offset": 1e-3, "in_image": 0.0}
+    for n, g, w in zip(names, got, want):
+        assert g.shape == tuple(w.shape), n
+        assert np.abs(g - w.numpy()).max() <= tol[n], (n, np.abs(g - w.numpy()).max())
