@@ -95,4 +95,4 @@ def test_graph_is_lean(setup):
     _, _, _, exported = setup
     nodes = onnx.load_from_string(exported["learned"]).graph.node
     ops = [n.op_type for n in nodes if n.op_type != "Constant"]
-    assert ops.count("Loop") == 2 and len(ops) < 450, (len(ops), ops.count("Loop"))
+    assert ops.count("Loop") == 2 and len(ops) < 360, (len(ops), ops.count("Loop"))

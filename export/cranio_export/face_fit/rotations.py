@@ -13,35 +13,39 @@ import torch
 from ..anatomy.face_model import axis_angle_to_matrix, skew  # noqa: F401  (re-exported)
 
 
+# matrix_to_quaternion's tables (row-major flat indices of the 3x3 matrix). Candidate k's quaternion:
+# component k = s_k / 2, the others = (m[a] + sign m[b]) / (2 s_k) for one of six numerators.
+_DIAG = [0, 4, 8]
+_SIGNS = ((1.0, -1.0, -1.0), (-1.0, 1.0, -1.0), (-1.0, -1.0, 1.0))  # 4 q_k^2 - 1 for x, y, z
+_NUM_A, _NUM_B = [7, 2, 3, 1, 2, 5], [5, 6, 1, 3, 6, 7]              # m21-m12, m02-m20, m10-m01,
+_NUM_SIGN = (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0)                          # m01+m10, m02+m20, m12+m21
+_LAYOUT = [6, 0, 1, 2, 0, 6, 3, 4, 1, 3, 6, 5, 2, 4, 5, 6]            # [candidate w,x,y,z][component]; 6: diagonal
+_IS_DIAG = [i % 5 == 0 for i in range(16)]
+_ROW_OF = [i // 4 for i in range(16)]
+
+
 def matrix_to_quaternion(r: torch.Tensor) -> torch.Tensor:
     """[..., 3, 3] rotation -> unit quaternion [..., 4] (w, x, y, z), w >= 0.
 
     Shepperd's method: all four candidate formulas are evaluated and the best-conditioned one
-    (largest denominator) is picked with where(), so there is no data-dependent control flow.
+    (largest denominator; the first on ties) is picked by index, so there is no data-dependent control
+    flow. Written with table Gathers (#13: the component-wise form traced to ~140 ONNX nodes); the
+    same additions, products and divisions in the same order, so the results are bitwise the same.
     """
-    m00, m01, m02 = r[..., 0, 0], r[..., 0, 1], r[..., 0, 2]
-    m10, m11, m12 = r[..., 1, 0], r[..., 1, 1], r[..., 1, 2]
-    m20, m21, m22 = r[..., 2, 0], r[..., 2, 1], r[..., 2, 2]
+    m = r.flatten(-2)
+    diag = m[..., _DIAG]                                           # m00, m11, m22
+    m00, m11, m22 = diag[..., 0:1], diag[..., 1:2], diag[..., 2:3]
     tr = m00 + m11 + m22
-    d = torch.stack([tr, m00, m11, m22], -1)
+    signs = torch.tensor(_SIGNS, dtype=r.dtype)
     # 4*q_k^2 for each candidate k; the largest is >= 1, so sqrt is safe there.
-    s = torch.sqrt(torch.clamp(torch.stack([1 + tr, 1 + m00 - m11 - m22,
-                                            1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1), min=1e-12))
-    q_w = torch.stack([0.5 * s[..., 0], (m21 - m12) / (2 * s[..., 0]),
-                       (m02 - m20) / (2 * s[..., 0]), (m10 - m01) / (2 * s[..., 0])], -1)
-    q_x = torch.stack([(m21 - m12) / (2 * s[..., 1]), 0.5 * s[..., 1],
-                       (m01 + m10) / (2 * s[..., 1]), (m02 + m20) / (2 * s[..., 1])], -1)
-    q_y = torch.stack([(m02 - m20) / (2 * s[..., 2]), (m01 + m10) / (2 * s[..., 2]),
-                       0.5 * s[..., 2], (m12 + m21) / (2 * s[..., 2])], -1)
-    q_z = torch.stack([(m10 - m01) / (2 * s[..., 3]), (m02 + m20) / (2 * s[..., 3]),
-                       (m12 + m21) / (2 * s[..., 3]), 0.5 * s[..., 3]], -1)
-    # pick by the largest of (tr, m00, m11, m22), i.e. the largest 4*q_k^2
-    dw = d[..., 0:1]
-    dx, dy, dz = d[..., 1:2], d[..., 2:3], d[..., 3:4]
-    use_w = (dw >= dx) & (dw >= dy) & (dw >= dz)
-    use_x = (~use_w) & (dx >= dy) & (dx >= dz)
-    use_y = (~use_w) & (~use_x) & (dy >= dz)
-    q = torch.where(use_w, q_w, torch.where(use_x, q_x, torch.where(use_y, q_y, q_z)))
+    s = torch.sqrt(torch.clamp(torch.cat([1 + tr, 1 + signs[:, 0] * m00 + signs[:, 1] * m11 + signs[:, 2] * m22], -1),
+                               min=1e-12))                          # [..., 4]
+    num = m[..., _NUM_A] + torch.tensor(_NUM_SIGN, dtype=r.dtype) * m[..., _NUM_B]
+    num = torch.cat([num, torch.zeros_like(tr)], -1)[..., _LAYOUT]   # [..., 16]
+    s16 = s[..., _ROW_OF]
+    q_all = torch.where(torch.tensor(_IS_DIAG), 0.5 * s16, num / (2 * s16))
+    k = torch.argmax(torch.cat([tr, diag], -1), -1, keepdim=True)   # largest of (tr, m00, m11, m22)
+    q = torch.gather(q_all, -1, k * 4 + torch.arange(4))
     q = q * torch.where(q[..., 0:1] < 0, -torch.ones_like(q[..., 0:1]), torch.ones_like(q[..., 0:1]))
     return q / torch.sqrt((q * q).sum(-1, keepdim=True))
 
