@@ -102,6 +102,11 @@ def _check(out: Path, tag: str, faces) -> None:
         np.testing.assert_array_equal(np.fromfile(d / "skull_triangles.i32", "<i4"),
                                       faces[0].skull.faces.astype(np.int64).ravel())
         np.testing.assert_array_equal(np.fromfile(d / "skull_parts.u8", np.uint8), faces[0].skull.parts)
+    for i, f in enumerate(faces):
+        if getattr(f, "iris", None) is not None:
+            np.testing.assert_array_equal(np.fromfile(d / f"{i}_iris.f32", "<f4"), np.asarray(f.iris, np.float32).ravel())
+        else:
+            assert not (d / f"{i}_iris.f32").exists()
 
 
 def _bundles():
@@ -177,6 +182,7 @@ def test_java_options_reach_the_pipeline(java_binding, tmp_path):
 def test_java_errors_name_the_problem(java_binding, tmp_path):
     junk = tmp_path / "junk.png"
     junk.write_bytes(b"nope, not an image")
+    shutil.copy(PHOTOS / "astronaut.png", tmp_path / "a.png")
     lines = _driver(java_binding, "errors", fixture_bundle(), tmp_path / "no_bundle", junk,
                     tmp_path / "missing.png").splitlines()
     got = {ln.split("\t")[0]: ln.split("\t")[1:] for ln in lines}
@@ -193,6 +199,8 @@ def test_java_errors_name_the_problem(java_binding, tmp_path):
         "short_pixels": ("IMAGE", "pixel buffer holds 100 bytes; a 10x10 RGB8 image with stride 30 needs 300"),
         "short_stride": ("IMAGE", "stride 20 bytes is shorter than a row of 10 RGB8 pixels (30 bytes)"),
         "zero_size": ("IMAGE", "image size must be positive, got 0x10"),
+        "person_no_model": ("BUNDLE", "person_model"),
+        "person_bad_file": ("IMAGE", "missing.png: file not found"),
         "bad_scan": ("SCAN", "scan"),
         "bad_scan_units": ("SCAN", "furlong"),
         "closed_predictor": ("IllegalStateException", "Predictor is closed"),
@@ -201,3 +209,46 @@ def test_java_errors_name_the_problem(java_binding, tmp_path):
     for name, (status, text) in want.items():
         assert name in got, f"{name}: no line in {lines}"
         assert got[name][0] == status and text in got[name][1], f"{name}: {got[name]}"
+
+
+def _person_bundle():
+    """A bundle with the multi-view error model: $CRANIO_PERSON_BUNDLE (as tests/test_person_bundle.py), else the
+    default bundle once the rebuild has given it one; None before that."""
+    import json
+    import os
+    p = Path(os.environ.get("CRANIO_PERSON_BUNDLE", "")) if os.environ.get("CRANIO_PERSON_BUNDLE") else default_bundle()
+    if p is None or not (p / "manifest.json").is_file():
+        return None
+    return p if "person_model" in json.loads((p / "manifest.json").read_text()) else None
+
+
+@pytest.mark.skipif(_person_bundle() is None, reason="no bundle with a person_model yet (default bundle before the rebuild)")
+def test_java_predict_person_matches_python(java_binding, tmp_path):
+    import cv2
+    bundle = _person_bundle()
+    a = cv2.imread(str(PHOTOS / "astronaut.png"))
+    files = []
+    for name, im in (("a.png", a), ("mirror.png", a[:, ::-1]), ("camera.png", cv2.imread(str(PHOTOS / "camera.png"))),
+                     ("stretched.png", cv2.resize(a, None, fx=1.6, fy=1.0))):
+        cv2.imwrite(str(tmp_path / name), im)
+        files.append(tmp_path / name)
+    out = tmp_path / "person"
+    _driver(java_binding, "person", bundle, out, *files)
+    py = cranio.Predictor.from_bundle(bundle, num_threads=1).predict_person([str(f) for f in files])
+    lines = (out / "views.txt").read_text().split("\n")
+    assert int(lines[0]) == py.num_used and py.num_used < len(files)  # the stretched view is rejected
+    for line, v in zip(lines[1:], py.views):
+        used, d2 = line.split()
+        assert (used == "1") == v.used
+        assert (float(d2) != float(d2)) if v.mahalanobis2 is None else float(d2) == pytest.approx(v.mahalanobis2, rel=1e-6)
+    # The views' combination is float64 linear algebra (numpy vs Eigen): numerically equal, not bitwise, as in
+    # tests/test_person_bundle.py (vertices within 1e-3 mm).
+    d_shape = np.abs(np.fromfile(out / "shape.f32", "<f4") - np.asarray(py.shape, np.float32).ravel()).max()
+    d_vert = np.abs(np.fromfile(out / "skull_vertices.f32", "<f4") - py.skull.vertices.ravel()).max()
+    print(f"person: max |shape diff| {d_shape:.3g}, max |vertex diff| {d_vert:.3g} mm")
+    assert d_shape < 1e-4 and d_vert < 1e-3
+    if py.skull.sd_mm is not None:
+        np.testing.assert_allclose(np.fromfile(out / "skull_sd.f32", "<f4"), py.skull.sd_mm, rtol=1e-5, atol=1e-6)
+    import json
+    doc = json.loads((out / "person.json").read_text())
+    assert doc["num_used"] == py.num_used and doc["num_views"] == len(files)

@@ -263,6 +263,11 @@ SCALAR(resultPresence, cranio_result_presence)
 SCALAR(resultFaceJaw, cranio_result_face_jaw)
 SCALAR(resultFaceScale, cranio_result_face_scale)
 
+JNI_FN(jfloatArray, resultIris)(JNIEnv* env, jclass, jlong r, jint i) {
+  float iris[6];
+  return cranio_result_iris(RESULT(r), i, iris) ? Floats(env, iris, 6) : nullptr;
+}
+
 JNI_FN(jintArray, resultSkullFaces)(JNIEnv* env, jclass, jlong r) {
   int32_t n = 0;
   const uint32_t* d = cranio_result_skull_faces(RESULT(r), &n);
@@ -296,4 +301,67 @@ JNI_FN(jdoubleArray, resultScanFit)(JNIEnv* env, jclass, jlong r, jint i) {
 JNI_FN(void, resultSaveSkull)(JNIEnv* env, jclass, jlong r, jint i, jstring path) {
   Utf p(env, path);
   if (!p.failed()) Failed(env, cranio_result_save_skull(RESULT(r), i, p.get()));
+}
+
+// --- one person, several photos ---------------------------------------------------------------------
+JNI_FN(jlong, predictPersonFiles)(JNIEnv* env, jclass, jlong p, jobjectArray paths) {
+  const jsize n = env->GetArrayLength(paths);
+  std::vector<cranio_io::DecodedImage> decoded;
+  for (jsize i = 0; i < n; ++i) {
+    auto path = static_cast<jstring>(env->GetObjectArrayElement(paths, i));
+    Utf file(env, path);
+    if (file.failed()) return 0;
+    jlong ok = Decoding(env, [&] {
+      decoded.push_back(cranio_io::ReadImageFile(file.get()));
+      return jlong(1);
+    });
+    env->DeleteLocalRef(path);
+    if (!ok) return 0;
+  }
+  std::vector<cranio_image> views;
+  for (const auto& img : decoded) {
+    cranio_pixel_format f = img.format == cranio::PixelFormat::kGray8    ? CRANIO_PIXEL_GRAY8
+                            : img.format == cranio::PixelFormat::kGray16 ? CRANIO_PIXEL_GRAY16
+                            : img.format == cranio::PixelFormat::kRGB16  ? CRANIO_PIXEL_RGB16
+                                                                         : CRANIO_PIXEL_RGB8;
+    views.push_back(cranio_image{img.pixels.data(), img.width, img.height, 0, f});
+  }
+  cranio_person_result* r = nullptr;
+  if (Failed(env, cranio_predict_person(P<const cranio_predictor>(p), views.data(), int32_t(views.size()), &r)))
+    return 0;
+  return H(r);
+}
+#define PERSON(h) P<const cranio_person_result>(h)
+JNI_FN(void, personDestroy)(JNIEnv*, jclass, jlong r) { cranio_person_result_destroy(P<cranio_person_result>(r)); }
+JNI_FN(jint, personNumViews)(JNIEnv*, jclass, jlong r) { return cranio_person_result_num_views(PERSON(r)); }
+JNI_FN(jint, personNumUsed)(JNIEnv*, jclass, jlong r) { return cranio_person_result_num_used(PERSON(r)); }
+JNI_FN(jint, personViewUsed)(JNIEnv*, jclass, jlong r, jint v) { return cranio_person_result_view_used(PERSON(r), v); }
+JNI_FN(jdouble, personViewMahalanobis2)(JNIEnv*, jclass, jlong r, jint v) {
+  return cranio_person_result_view_mahalanobis2(PERSON(r), v);
+}
+JNI_FN(jfloatArray, personShape)(JNIEnv* env, jclass, jlong r) {
+  int32_t n = 0;
+  const float* d = cranio_person_result_shape(PERSON(r), &n);
+  return Floats(env, d, d ? n : 0);
+}
+JNI_FN(jfloatArray, personSkullVertices)(JNIEnv* env, jclass, jlong r) {
+  int32_t n = 0;
+  const float* d = cranio_person_result_skull_vertices(PERSON(r), &n);
+  return Floats(env, d, d ? n * 3 : 0);
+}
+JNI_FN(jfloatArray, personSkullSd)(JNIEnv* env, jclass, jlong r, jdoubleArray rms) {
+  int32_t n = 0;
+  double rms_mm = -1;
+  const float* d = cranio_person_result_skull_sd(PERSON(r), &n, &rms_mm);
+  if (!d) return nullptr;
+  jdouble v = rms_mm;
+  env->SetDoubleArrayRegion(rms, 0, 1, &v);
+  return Floats(env, d, n);
+}
+JNI_FN(jstring, personJson)(JNIEnv* env, jclass, jlong r, jstring skull_file) {
+  Utf f(env, skull_file);
+  if (f.failed()) return nullptr;
+  const char* s = cranio_person_result_json(P<cranio_person_result>(r), f.get() ? f.get() : "");
+  if (!s) { ThrowLast(env); return nullptr; }
+  return env->NewStringUTF(s);
 }

@@ -58,6 +58,8 @@ final class CranioNative {
   static native float resultScore(long result, int face);
   static native float[] resultKeypoints(long result, int face);
   static native float[] resultLandmarks(long result, int face);
+  /** {right x, y, radius, left x, y, radius} px, or null (468-point bundles, scans). */
+  static native float[] resultIris(long result, int face);
   static native float resultPresence(long result, int face);
   static native float[] resultFaceShape(long result, int face);
   static native float[] resultFaceExpression(long result, int face);
@@ -74,4 +76,15 @@ final class CranioNative {
   /** {residual_mm, inlier_fraction}. */
   static native double[] resultScanFit(long result, int face);
   static native void resultSaveSkull(long result, int face, String path);
+
+  static native long predictPersonFiles(long predictor, String[] paths);
+  static native void personDestroy(long person);
+  static native int personNumViews(long person);
+  static native int personNumUsed(long person);
+  static native int personViewUsed(long person, int view);
+  static native double personViewMahalanobis2(long person, int view);
+  static native float[] personShape(long person);
+  static native float[] personSkullVertices(long person);
+  static native float[] personSkullSd(long person, double[] rms);
+  static native String personJson(long person, String skullFile);
 }

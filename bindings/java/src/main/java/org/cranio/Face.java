@@ -11,6 +11,7 @@ public final class Face {
   private final float score;
   private final float[] keypoints;
   private final float[] landmarks;
+  private final float[] iris;
   private final float presence;
   private final float[] faceShape;
   private final float[] faceExpression;
@@ -30,6 +31,7 @@ public final class Face {
     score = CranioNative.resultScore(result, i);
     keypoints = scan ? null : CranioNative.resultKeypoints(result, i);
     landmarks = scan ? null : CranioNative.resultLandmarks(result, i);
+    iris = scan ? null : CranioNative.resultIris(result, i);
     presence = CranioNative.resultPresence(result, i);
     faceShape = CranioNative.resultFaceShape(result, i);
     faceExpression = CranioNative.resultFaceExpression(result, i);
@@ -57,8 +59,11 @@ public final class Face {
   public float score() { return score; }
   /** 6 x (x, y) px, MediaPipe order; null for a scan face. */
   public float[] keypoints() { return keypoints; }
-  /** 468 x (x, y, z) px; null for a scan face. */
+  /** 468 x (x, y, z) px (478 with an attention-mesh bundle: + 10 iris points); null for a scan face. */
   public float[] landmarks() { return landmarks; }
+  public int numLandmarks() { return landmarks == null ? 0 : landmarks.length / 3; }
+  /** (x, y, radius) px of the subject's right then left iris [6]; null for 468-point bundles and scans. */
+  public float[] iris() { return iris; }
   public float presence() { return presence; }
   /** Face model shape coefficients [K] (SD units). */
   public float[] faceShape() { return faceShape; }

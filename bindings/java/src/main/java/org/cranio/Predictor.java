@@ -166,6 +166,23 @@ public final class Predictor implements AutoCloseable {
     }
   }
 
+  /**
+   * One skull from several photos of ONE person (Python's {@code Predictor.predict_person}): each image's
+   * best face is fitted, views whose face does not match the others are rejected, the rest give one skull.
+   * Needs a bundle with a multi-view error model (manifest {@code person_model}; else {@link Status#BUNDLE});
+   * no face in any image is {@link Status#NO_FACE}.
+   */
+  public PersonResult predictPerson(Path... files) {
+    String[] paths = new String[files.length];
+    for (int i = 0; i < files.length; i++) paths[i] = files[i].toString();
+    lock.readLock().lock();
+    try {
+      return new PersonResult(CranioNative.predictPersonFiles(live(), paths));
+    } finally {
+      lock.readLock().unlock();
+    }
+  }
+
   @Override
   public void close() {
     lock.writeLock().lock();

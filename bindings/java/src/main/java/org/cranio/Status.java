@@ -9,7 +9,9 @@ public enum Status {
   RUNTIME(4),
   OUT_OF_MEMORY(5),
   /** A bad scan mesh, or the face model could not be fitted to it. */
-  SCAN(6);
+  SCAN(6),
+  /** {@link Predictor#predictPerson}: no face in any of the images. */
+  NO_FACE(7);
 
   private final int code;
 

@@ -19,6 +19,9 @@ import java.util.List;
  *                                            | tag=pixels:RAW:W:H:STRIDE:FORMAT | tag=direct:RAW:W:H:STRIDE:FORMAT
  *   BUNDLE "memory:ZIP" loads the zip's bytes with Predictor.createFromMemory. Writes OUT_DIR/tag/: info.txt
  *   (faces width height), per face i: i_NAME.f32 arrays (little-endian) and i_scalars.f64, i_skull.obj.
+ * person BUNDLE OUT_DIR FILE...
+ *   Predictor.predictPerson: OUT_DIR/views.txt (used 0/1 and mahalanobis2 per view), shape.f32,
+ *   skull_vertices.f32, skull_sd.f32, person.json.
  * bench BUNDLE IMAGE N
  *   N predictFile calls after one warm-up: per call the native predict (decode + pipeline) and the copy of the
  *   result into Java objects (Result/Face), as this thread's CPU ms and wall ms (benchmarks/bench_java.py).
@@ -32,6 +35,8 @@ public final class BindingDriver {
   public static void main(String[] args) throws IOException {
     if (args.length > 0 && args[0].equals("predict")) {
       predict(args);
+    } else if (args.length > 0 && args[0].equals("person")) {
+      person(args);
     } else if (args.length > 0 && args[0].equals("bench")) {
       bench(args[1], args[2], Integer.parseInt(args[3]));
     } else if (args.length > 0 && args[0].equals("errors")) {
@@ -98,6 +103,21 @@ public final class BindingDriver {
     }
   }
 
+  private static void person(String[] args) throws IOException {
+    Path out = Files.createDirectories(Path.of(args[2]));
+    Path[] files = Arrays.stream(args).skip(3).map(Path::of).toArray(Path[]::new);
+    try (Predictor p = Predictor.create(new PredictorOptions().bundlePath(args[1]).numThreads(1));
+         PersonResult r = p.predictPerson(files)) {
+      StringBuilder v = new StringBuilder(r.numUsed() + "\n");
+      for (int i = 0; i < r.numViews(); i++) v.append(r.viewUsed(i) ? 1 : 0).append(' ').append(r.viewMahalanobis2(i)).append('\n');
+      Files.write(out.resolve("views.txt"), v.toString().getBytes(StandardCharsets.UTF_8));
+      f32(out, "shape", r.shape());
+      f32(out, "skull_vertices", r.skullVertices());
+      if (r.skullSd() != null) f32(out, "skull_sd", r.skullSd());
+      Files.write(out.resolve("person.json"), r.json("skull.obj").getBytes(StandardCharsets.UTF_8));
+    }
+  }
+
   // This thread's CPU time (ns resolution; ONNX Runtime with 1 intra-op thread runs on the calling thread).
   private static long cpuNanos() {
     return java.lang.management.ManagementFactory.getThreadMXBean().getCurrentThreadCpuTime();
@@ -155,6 +175,7 @@ public final class BindingDriver {
       f32(dir, i, "box", x.box());
       f32(dir, i, "keypoints", x.keypoints());
       f32(dir, i, "landmarks", x.landmarks());
+      if (x.iris() != null) f32(dir, i, "iris", x.iris());
       f32(dir, i, "face_shape", x.faceShape());
       f32(dir, i, "face_expression", x.faceExpression());
       f32(dir, i, "face_rotation", x.faceRotation());
@@ -171,9 +192,13 @@ public final class BindingDriver {
   }
 
   private static void f32(Path dir, int i, String name, float[] v) throws IOException {
+    f32(dir, i + "_" + name, v);
+  }
+
+  private static void f32(Path dir, String name, float[] v) throws IOException {
     ByteBuffer b = ByteBuffer.allocate(v.length * 4).order(ByteOrder.LITTLE_ENDIAN);
     b.asFloatBuffer().put(v);
-    Files.write(dir.resolve(i + "_" + name + ".f32"), b.array());
+    Files.write(dir.resolve(name + ".f32"), b.array());
   }
 
   interface Call {
@@ -211,6 +236,8 @@ public final class BindingDriver {
     report(o, "short_pixels", () -> p.predictPixels(new byte[100], 10, 10, 0, PixelFormat.RGB8).close());
     report(o, "short_stride", () -> p.predictPixels(new byte[1000], 10, 10, 20, PixelFormat.RGB8).close());
     report(o, "zero_size", () -> p.predictPixels(new byte[10], 0, 10, 0, PixelFormat.RGB8).close());
+    report(o, "person_no_model", () -> p.predictPerson(junk.resolveSibling("a.png"), junk.resolveSibling("a.png")).close());
+    report(o, "person_bad_file", () -> p.predictPerson(Path.of(missingFile)).close());
     report(o, "bad_scan", () -> p.predictScan(new float[] {0, 0, 0, 1, 1, 1}, null, "mm").close());
     report(o, "bad_scan_units", () -> p.predictScan(new float[300], null, "furlong").close());
     // A blank image has no face: not an error, an empty result.
