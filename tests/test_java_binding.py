@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cpp_support import REPO, build, default_bundle, fixture_bundle
+from cpp_support import REPO, build, default_bundle, fixture_bundle, write_scan_fixtures
 
 sys.path.insert(0, str(REPO / "sdk"))
 import cranio  # noqa: E402
@@ -177,6 +177,33 @@ def test_java_options_reach_the_pipeline(java_binding, tmp_path):
             counts[name, tag] = (len(faces), [f.recropped for f in faces])
     assert counts["default", "tiled"][0] == 4 and counts["nofb", "tiled"][0] == 0
     assert counts["default", "rolled"][1] == [True] and counts["norc", "rolled"][1] == [False]
+
+
+@pytest.mark.skipif(default_bundle() is None, reason="default bundle not built yet")
+def test_java_scan_matches_python(java_binding, tmp_path):
+    """predictScan: the C++ scan fit behind the C ABI, so Python's numbers within docs/contract.md's scan
+    tolerances (the fit is float64 algebra: numpy vs Eigen)."""
+    from cranio.mesh import read_mesh
+    bundle = default_bundle()
+    (ply,) = write_scan_fixtures(bundle, tmp_path / "scans", kinds=("ply",))
+    mesh = read_mesh(ply)
+    np.asarray(mesh.vertices, "<f4").tofile(tmp_path / "v.f32")
+    np.asarray(mesh.faces, "<i4").tofile(tmp_path / "t.i32")
+    out = tmp_path / "java"
+    _driver(java_binding, "scan", bundle, out, tmp_path / "v.f32", tmp_path / "t.i32", "mm")
+    (f,) = cranio.Predictor.from_bundle(bundle, num_threads=1).predict_scan(str(ply))
+    d = out / "scan"
+    assert (d / "info.txt").read_text().split()[:3] == ["1", "0", "0"]
+    assert not (d / "0_box.f32").exists() and not (d / "0_landmarks.f32").exists()
+    tol = {"face_shape": ("shape", 0.1), "face_expression": ("expression", 0.05), "face_rotation": ("rotation", 3e-3),
+           "face_translation": ("translation", 0.1), "skull_coeffs": (None, 0.06), "skull_vertices": (None, 0.2)}
+    for name, (key, t) in tol.items():
+        want = f.face_params[key] if key else (f.skull_coeffs if name == "skull_coeffs" else f.skull.vertices)
+        got = np.fromfile(d / f"0_{name}.f32", "<f4")
+        assert np.abs(got - np.asarray(want, np.float32).ravel()).max() <= t, name
+    residual, inlier = np.fromfile(d / "0_scan.f64", "<f8")
+    assert residual == pytest.approx(f.scan_fit["residual_mm"], abs=2e-3)
+    assert inlier == pytest.approx(f.scan_fit["inlier_fraction"], abs=1e-2)
 
 
 def test_java_errors_name_the_problem(java_binding, tmp_path):

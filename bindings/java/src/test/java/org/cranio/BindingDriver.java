@@ -22,6 +22,8 @@ import java.util.List;
  * person BUNDLE OUT_DIR FILE...
  *   Predictor.predictPerson: OUT_DIR/views.txt (used 0/1 and mahalanobis2 per view), shape.f32,
  *   skull_vertices.f32, skull_sd.f32, person.json.
+ * scan BUNDLE OUT_DIR VERTICES.f32 TRIANGLES.i32 UNITS
+ *   Predictor.predictScan; writes OUT_DIR/scan/ as predict does (no box, keypoints, landmarks) plus i_scan.f64.
  * bench BUNDLE IMAGE N
  *   N predictFile calls after one warm-up: per call the native predict (decode + pipeline) and the copy of the
  *   result into Java objects (Result/Face), as this thread's CPU ms and wall ms (benchmarks/bench_java.py).
@@ -37,6 +39,8 @@ public final class BindingDriver {
       predict(args);
     } else if (args.length > 0 && args[0].equals("person")) {
       person(args);
+    } else if (args.length > 0 && args[0].equals("scan")) {
+      scan(args);
     } else if (args.length > 0 && args[0].equals("bench")) {
       bench(args[1], args[2], Integer.parseInt(args[3]));
     } else if (args.length > 0 && args[0].equals("errors")) {
@@ -100,6 +104,26 @@ public final class BindingDriver {
       }
       default:
         throw new IllegalArgumentException("unknown input kind " + f[0]);
+    }
+  }
+
+  private static void scan(String[] args) throws IOException {
+    ByteBuffer v = ByteBuffer.wrap(Files.readAllBytes(Path.of(args[3]))).order(ByteOrder.LITTLE_ENDIAN);
+    ByteBuffer t = ByteBuffer.wrap(Files.readAllBytes(Path.of(args[4]))).order(ByteOrder.LITTLE_ENDIAN);
+    float[] vertices = new float[v.remaining() / 4];
+    int[] triangles = new int[t.remaining() / 4];
+    v.asFloatBuffer().get(vertices);
+    t.asIntBuffer().get(triangles);
+    try (Predictor p = Predictor.create(new PredictorOptions().bundlePath(args[1]).numThreads(1));
+         Result r = p.predictScan(vertices, triangles, args[5])) {
+      Path dir = Files.createDirectories(Path.of(args[2]).resolve("scan"));
+      write(r, dir);
+      for (int i = 0; i < r.faces().size(); i++) {
+        Face f = r.faces().get(i);
+        ByteBuffer b = ByteBuffer.allocate(16).order(ByteOrder.LITTLE_ENDIAN);
+        b.asDoubleBuffer().put(new double[] {f.scanResidualMm(), f.scanInlierFraction()});
+        Files.write(dir.resolve(i + "_scan.f64"), b.array());
+      }
     }
   }
 
@@ -192,7 +216,7 @@ public final class BindingDriver {
   }
 
   private static void f32(Path dir, int i, String name, float[] v) throws IOException {
-    f32(dir, i + "_" + name, v);
+    if (v != null) f32(dir, i + "_" + name, v);  // null: not in a scan result
   }
 
   private static void f32(Path dir, String name, float[] v) throws IOException {
