@@ -167,7 +167,11 @@ def main(argv=None) -> int:
               "synthetic and real photos alike. The residual measures fit consistency, not accuracy.",
               "- **What is not observable**: under weak perspective the overall face size and the camera scale "
               "are confounded; both fits resolve the size component of the shape basis only through the prior "
-              "and (learned) perspective cues.",
+              "and (learned) perspective cues. How much that costs, and what an iris measurement would buy, is "
+              "measured in benchmarks/results/iris_scale.md.",
+              "- **Export graph** (#13): the Newton polar steps of the in-graph alignments are one ONNX Loop each and "
+              "cross products, cofactors and the quaternion conversion are index Gathers: 312 nodes instead of "
+              "2,040, outputs bitwise those of the unrolled export (benchmarks/results/speed.md).",
               f"- torch ↔ ONNX parity of the exported default (max |Δ| / max(1, max |output|)): "
               f"`{json.dumps(ev.get('parity', {}))}`."]
     text = "\n".join(lines) + "\n"
