@@ -1,4 +1,6 @@
-"""Rotation helpers written with elementwise torch ops only, so they export to plain ONNX.
+"""Rotation helpers written with elementwise torch ops, index Gathers and one scripted loop, so they
+export to plain ONNX (standard opset, no contrib ops) with few nodes (#13: ONNX Runtime's session-open
+time grows with the node count).
 
 ONNX has no SVD, eigen-solver or matrix inverse, so the nearest rotation is found by a fixed number
 of scaled Newton polar iterations with an explicit 3x3 cofactor inverse, and matrix -> axis-angle
