@@ -101,6 +101,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-subjects", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0, help="view seed (0: skull_eval.py's)")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "iris_scale.md")
+    ap.add_argument("--iris-bundle", type=Path, default=None,
+                    help="a bundle with the 478-point landmarker (Face.iris): adds the fixture photos' iris vs fit scale")
     a = ap.parse_args(argv)
     t0 = time.time()
     fm_path = a.anatomy / "face_model.npz"
@@ -184,10 +186,39 @@ def main(argv=None) -> int:
              "fit log(scale x size) error SD % (what the image fixes)": 100 * np.std(log_scale + log_size),
              "px/mm at the eyes / at the face centroid, mean": np.mean(eye_s / cen_s),
              "px/mm at the eyes / at the face centroid, SD": np.std(eye_s / cen_s)}
-    md = report(rows, n, sd_fit, a, time.time() - t0, stats)
+    md = report(rows, n, sd_fit, a, time.time() - t0, stats) + (real_photos(a.iris_bundle) if a.iris_bundle else "")
     a.out.write_text(md)
     print(md)
     return 0
+
+
+def real_photos(bundle: Path) -> str:
+    """The fixture photos through a 478-point bundle: the iris-implied px/mm (diameter / 11.7 mm) of each
+    eye against the face fit's scale. No ground truth: a consistency check of the two on real faces."""
+    from cranio import Predictor
+
+    p = Predictor.from_bundle(bundle)
+    lines = ["", "## Real photos: iris vs the fit's scale", "",
+             f"The fixture photos through `{repo_relative(bundle)}` (478-point attention mesh, `Face.iris`: radius = "
+             "mean of the horizontal and vertical half-extents of MediaPipe's 4 iris edge points). No ground truth: "
+             "how the iris-implied px/mm (diameter / 11.7 mm) compares with the fit's scale on real faces.", "",
+             "| photo | inter-ocular px | iris diameter px (right, left) | fit scale px/mm | iris px/mm (right, left) | iris / fit |",
+             "|---|---|---|---|---|---|"]
+    for photo in sorted((REPO / "tests" / "fixtures" / "photos").glob("*.png")):
+        for face in p.predict(str(photo)):
+            if face.iris is None:
+                continue
+            d = 2.0 * face.iris[:, 2].astype(np.float64)
+            s = float(face.face_params["scale"][0])
+            iod = float(np.linalg.norm(face.landmarks[33, :2] - face.landmarks[263, :2]))
+            lines.append(f"| {photo.name} | {iod:.1f} | {d[0]:.2f}, {d[1]:.2f} | {s:.3f} | "
+                         f"{d[0] / IRIS_MM:.3f}, {d[1] / IRIS_MM:.3f} | {d[0] / IRIS_MM / s:.2f}, {d[1] / IRIS_MM / s:.2f} |")
+    lines += ["", "At these sizes (3-8 px irises) one pixel is 13-30 % of the diameter, far beyond the simulated "
+              "noise levels, and the two eyes of one face can disagree by that much; the iris-implied scale also "
+              "sits below the fit's on both photos. Whether the fit or the iris is off on a real face cannot be "
+              "told without ground truth; a real-photo evaluation with measured head sizes would be needed before "
+              "the iris could be trusted as a correction.", ""]
+    return "\n".join(lines) + "\n"
 
 
 def report(rows, n, sd_fit, a, secs, stats) -> str:
