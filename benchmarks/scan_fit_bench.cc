@@ -1,8 +1,9 @@
 // Times cranio::scan_fit::FitFaceToScan alone (no bundle load, no ONNX): built and run by
 // benchmarks/scan_fit_eval.py. Args: model.bin scan.bin runs. model.bin: int32 V K E F, then float32 mean
 // [V,3], shape basis [K,V,3], expression basis [E,V,3], jaw weights [V], jaw hinge [2,3], uint32 faces [F,3].
-// scan.bin: int32 M F, float64 vertices [M,3], int64 faces [F,3]. Prints the best time (s) and the result.
-#include <chrono>
+// scan.bin: int32 M F, float64 vertices [M,3], int64 faces [F,3]. Prints the best CPU time (s, this process: a loaded
+// shared machine inflates wall time, not CPU time) and the result.
+#include <ctime>
 #include <cstdio>
 #include <fstream>
 #include <iterator>
@@ -33,9 +34,11 @@ int main(int argc, char** argv) {
   double best = 1e30;
   sf::FitResult r;
   for (int i = 0; i < std::stoi(argv[3]); ++i) {
-    const auto t0 = std::chrono::steady_clock::now();
+    timespec a{}, b{};
+    clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &a);
     r = sf::FitFaceToScan(pts, nf ? &tris : nullptr, model, u);
-    best = std::min(best, std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+    clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &b);
+    best = std::min(best, double(b.tv_sec - a.tv_sec) + 1e-9 * double(b.tv_nsec - a.tv_nsec));
   }
   std::printf("%.4f %.4f %.4f\n", best, r.residual_mm, r.mahalanobis);
   return 0;

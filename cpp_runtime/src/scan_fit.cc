@@ -5,6 +5,7 @@
 #include "scan_fit.h"
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstdio>
 #include <limits>
@@ -328,6 +329,19 @@ class LinearFace {
                           bw_one_[p] * hd[r];
   }
 
+  // S(jaw1) - S(jaw0) [P,3] at coefficients c: only the jaw-weighted part moves, (BW c + bw_mean - bw_one h) (D1 - D0)
+  Points JawDifference(double jaw1, double jaw0, const Eigen::VectorXd& coef) const {
+    const Mat3 dd = (RotationMatrix(axis_ * jaw1) - RotationMatrix(axis_ * jaw0)).transpose();
+    const Eigen::VectorXd wc = bw_basis_ * coef;
+    Points out(np_, 3);
+    for (Eigen::Index p = 0; p < np_; ++p) {
+      const Vec3 x(wc[3 * p] + bw_mean_(p, 0) - bw_one_[p] * hinge_[0], wc[3 * p + 1] + bw_mean_(p, 1) - bw_one_[p] * hinge_[1],
+                   wc[3 * p + 2] + bw_mean_(p, 2) - bw_one_[p] * hinge_[2]);
+      for (int r = 0; r < 3; ++r) out(p, r) = (x[0] * dd(0, r) + x[1] * dd(1, r)) + x[2] * dd(2, r);
+    }
+    return out;
+  }
+
   Eigen::Index num_samples() const { return np_; }
 
  private:
@@ -549,6 +563,7 @@ constexpr double kFeatureRadiusMm = 45.0, kFeatureWeight = 3.0, kScoreCapMm = 10
 constexpr double kNoFacePoseMm = 3.5, kNoFaceFitMm = 2.5, kNoFaceFeatureMm = 2.5;
 constexpr double kMinSpreadMm[2] = {20.0, 8.0};
 constexpr double kPlausibleZ = 3.090232306167813;
+constexpr double kMapPriorRamp = 10.0, kPoseVoxelMm = 4.0;  // FitOptions::iterations defaults to scan_fit.py's MAP_ITERATIONS
 
 std::string G3(double v) {  // Python's f"{v:.3g}"
   char b[64];
@@ -692,8 +707,35 @@ Pose RigidIcp(const PoseModel& pm, const NearestNeighbours& nn, Pose pose, int i
 
 // Global rigid placement of the mean face: every candidate scored against the scan's points, the
 // kPoseKeep best get a rigid ICP and are re-scored against the surface; lowest (score, index) wins.
+// Row indices (ascending) of the first point in each occupied cube of side `size` (scan_fit.py voxel_subset).
+std::vector<Eigen::Index> VoxelSubset(const Points& p, double size) {
+  const Eigen::RowVector3d lo = p.colwise().minCoeff();
+  std::vector<std::array<int64_t, 3>> key(std::size_t(p.rows()));
+  std::array<int64_t, 3> dims{0, 0, 0};
+  for (Eigen::Index i = 0; i < p.rows(); ++i)
+    for (int r = 0; r < 3; ++r) {
+      key[std::size_t(i)][r] = int64_t(std::floor((p(i, r) - lo[r]) / size));
+      dims[r] = std::max(dims[r], key[std::size_t(i)][r] + 1);
+    }
+  std::vector<std::pair<int64_t, Eigen::Index>> flat(key.size());
+  for (std::size_t i = 0; i < key.size(); ++i)
+    flat[i] = {(key[i][0] * dims[1] + key[i][1]) * dims[2] + key[i][2], Eigen::Index(i)};
+  std::sort(flat.begin(), flat.end());  // by voxel, then index: the first of each run is the voxel's first point
+  std::vector<Eigen::Index> out;
+  for (std::size_t i = 0; i < flat.size(); ++i)
+    if (i == 0 || flat[i].first != flat[i - 1].first) out.push_back(flat[i].second);
+  std::sort(out.begin(), out.end());
+  return out;
+}
+
 Pose PoseSearch(const ScanSurface& surf, const PoseModel& pm, double* score) {
   const std::vector<Pose> cands = PoseCandidates(surf.used, pm);
+  // the coarse ranking queries a voxel thinning of the scan: a query far from the surface (most candidates)
+  // costs a dense k-d tree dearly, and the ranking needs no sub-voxel distances
+  const std::vector<Eigen::Index> sub = VoxelSubset(surf.used, kPoseVoxelMm);
+  Points thin(Eigen::Index(sub.size()), 3);
+  for (std::size_t i = 0; i < sub.size(); ++i) thin.row(Eigen::Index(i)) = surf.used.row(sub[i]);
+  const NearestNeighbours coarse_nn(thin);
   // coarse scores on every kPoseCoarseStride-th pose point: most candidates are far off and cheap to rank
   Points pts((pm.points.rows() + kPoseCoarseStride - 1) / kPoseCoarseStride, 3);
   std::vector<double> wts;
@@ -705,7 +747,7 @@ Pose PoseSearch(const ScanSurface& surf, const PoseModel& pm, double* score) {
   std::vector<int64_t> idx;
   std::vector<double> d2, d(static_cast<std::size_t>(pts.rows()));
   for (std::size_t c = 0; c < cands.size(); ++c) {
-    surf.nn->Query(Transform(pts, 1.0, cands[c].rot, cands[c].t), 1, &idx, &d2);
+    coarse_nn.Query(Transform(pts, 1.0, cands[c].rot, cands[c].t), 1, &idx, &d2);
     for (std::size_t i = 0; i < d.size(); ++i) d[i] = std::sqrt(d2[i]);
     coarse[c] = RobustScore(d, wts);
   }
@@ -751,8 +793,8 @@ class MapFit {
   // One Gauss-Newton step; returns the largest parameter change.
   double Step(State* s, int it) const {
     const int na = int(ia_.size()), n = n_pose_ + na;
-    Eigen::MatrixXd a, ap, am;
-    Eigen::VectorXd b, bp, bm;
+    Eigen::MatrixXd& a = a_;  // reused across steps (no 2 MB allocation per step)
+    Eigen::VectorXd b;
     lin.Design(s->jaw, &a, &b);
     const Points samp = Samples(a, b, s->coef);  // head frame
     const Points moved = Transform(samp, 1.0, s->rot, s->t);
@@ -770,13 +812,13 @@ class MapFit {
     Points dsj;
     if (o_.fit_jaw) {
       const double eps = 1e-3;
-      lin.Design(s->jaw + eps, &ap, &bp);
-      lin.Design(s->jaw - eps, &am, &bm);
-      dsj = (Samples(ap, bp, s->coef) - Samples(am, bm, s->coef)) / (2 * eps);
+      dsj = lin.JawDifference(s->jaw + eps, s->jaw - eps, s->coef) / (2 * eps);
     }
     // stacked weighted rows per used sample (point-to-plane row, then the three point-to-point rows), so the
     // normal equations are one matrix product
-    Eigen::MatrixXd rows(4 * nuse, n), jac(3, n);
+    rows_.resize(4 * P, n);  // the first 4 * nuse rows are used; kept across steps
+    Eigen::MatrixXd& rows = rows_;
+    Eigen::MatrixXd jac(3, n);
     Eigen::VectorXd rr(4 * nuse);
     const double sw = std::sqrt(wv), sp = std::sqrt(wv * o_.point_weight);
     Eigen::Index row = 0;
@@ -800,10 +842,13 @@ class MapFit {
       rr.segment<3>(row + 1) = sp * res;
       row += 4;
     }
-    Eigen::MatrixXd h = rows.transpose() * rows;
-    Eigen::VectorXd g = rows.transpose() * rr;
+    // H = rows^T rows: only the lower triangle is computed (half the work), then mirrored
+    Eigen::MatrixXd h = Eigen::MatrixXd::Zero(n, n);
+    h.selfadjointView<Eigen::Lower>().rankUpdate(rows.topRows(4 * nuse).transpose());
+    h.triangularView<Eigen::StrictlyUpper>() = h.transpose();
+    Eigen::VectorXd g = rows.topRows(4 * nuse).transpose() * rr;
     // coarse to fine: a stiff prior for the first iterations lets pose and jaw settle first
-    const double ramp = std::min(1.0, 0.1 + it / 10.0);
+    const double ramp = std::min(1.0, 0.1 + it / kMapPriorRamp);
     for (int j = 0; j < na; ++j) {
       const bool is_shape = ia_[std::size_t(j)] < k;
       const double pa = (is_shape ? o_.shape_prior : o_.expression_prior) * ramp;
@@ -848,6 +893,7 @@ class MapFit {
   const FitOptions& o_;
   std::vector<int> ia_;
   int n_pose_ = 6;
+  mutable Eigen::MatrixXd a_, rows_;  // workspaces of Step
 };
 
 }  // namespace

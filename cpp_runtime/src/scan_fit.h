@@ -58,7 +58,7 @@ struct Units {
 double ScanUnitsToMm(const Points& scan_vertices, const Units& units);
 
 struct FitOptions {  // MapFit's options in scan_fit.py
-  int iterations = 40;
+  int iterations = 40;  // scan_fit.py MAP_ITERATIONS
   double shape_prior = 1.0, expression_prior = 1.0, noise_mm = 1.0;
   bool fit_expression = true, fit_jaw = true;
   double jaw_lo = -0.1, jaw_hi = 0.6;

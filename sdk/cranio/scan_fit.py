@@ -112,11 +112,15 @@ def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: n
     tests. With `barycentric`, also their barycentric coordinates [..., 3] (the export side interpolates
     with them); the points are the same either way (the C++ scan fit mirrors this arithmetic)."""
     ab, ac, ap = b - a, c - a, p - a
-    d1, d2 = (ab * ap).sum(-1), (ac * ap).sum(-1)
+
+    def dot(x, y):                 # = (x * y).sum(-1), same summation order, without the slow reduce
+        return x[..., 0] * y[..., 0] + x[..., 1] * y[..., 1] + x[..., 2] * y[..., 2]
+
+    d1, d2 = dot(ab, ap), dot(ac, ap)
     bp = p - b
-    d3, d4 = (ab * bp).sum(-1), (ac * bp).sum(-1)
+    d3, d4 = dot(ab, bp), dot(ac, bp)
     cp = p - c
-    d5, d6 = (ab * cp).sum(-1), (ac * cp).sum(-1)
+    d5, d6 = dot(ab, cp), dot(ac, cp)
     va = d3 * d6 - d5 * d4
     vb = d5 * d2 - d1 * d6
     vc = d1 * d4 - d3 * d2
@@ -159,7 +163,8 @@ def closest_on_candidates(p: np.ndarray, vertices: np.ndarray, faces: np.ndarray
     tri = vertices[faces[face]]                                         # [C, 3, 3]
     r = closest_point_on_triangles(p[owner], tri[:, 0], tri[:, 1], tri[:, 2], barycentric)
     q, bary = r if barycentric else (r, None)
-    dist2 = ((q - p[owner]) ** 2).sum(-1)
+    dq = q - p[owner]
+    dist2 = dq[:, 0] * dq[:, 0] + dq[:, 1] * dq[:, 1] + dq[:, 2] * dq[:, 2]   # = (dq ** 2).sum(-1)
     # per point, the candidate with the smallest distance (owner is sorted ascending)
     order = np.lexsort((dist2, owner))
     first = np.r_[0, np.nonzero(np.diff(owner[order]))[0] + 1]
@@ -209,7 +214,9 @@ class ScanSurface:
             f = f.astype(np.int64)
             self.faces = f
             # vertices no triangle uses cannot carry a closest point: keep them out of the index
-            self._ids = np.unique(f)
+            used = np.zeros(len(v), bool)
+            used[f.ravel()] = True
+            self._ids = np.nonzero(used)[0]                               # = np.unique(f), without the sort
             self.nn = NearestNeighbours(v[self._ids])
             # vertex -> incident faces, padded with -1
             order = np.argsort(f.ravel(), kind="stable")
@@ -236,7 +243,15 @@ class ScanSurface:
             j = idx[:, 0]
             return self.vertices[j], np.sqrt(d2[:, 0]), self.boundary[j], self.point_normals()[j]
         cand = self.vf[idx].reshape(len(p), -1)                            # [P, k*deg], -1 padded
-        owner, slot = np.nonzero(cand >= 0)                                 # flat, no padding work
+        # neighbouring vertices share triangles: test each triangle once per row, at its first
+        # occurrence (the same pairs win as without the repeats: ties go to the earlier pair)
+        order = np.argsort(cand, axis=1, kind="stable")
+        srt = np.take_along_axis(cand, order, 1)
+        first = np.ones(cand.shape, bool)
+        first[:, 1:] = srt[:, 1:] != srt[:, :-1]
+        keep = np.zeros(cand.shape, bool)
+        np.put_along_axis(keep, order, first & (srt >= 0), 1)
+        owner, slot = np.nonzero(keep)                                      # flat, no padding work
         face = cand[owner, slot]
         pick, best, dist = closest_on_candidates(p, self.vertices, self.faces, owner, face)
         # a closest point on the open boundary means the scan does not cover that model part
@@ -448,6 +463,13 @@ class _LinearFace:
         self.bw_one = samp(np.repeat(w[:, None], 3, 1))[:, 0]    # [P]
         self.hinge, self.axis = m["jaw_hinge"][0], m["jaw_hinge"][1]
 
+    def jaw_difference(self, jaw1: float, jaw0: float, coef) -> np.ndarray:
+        """S(jaw1) - S(jaw0) [P,3] at coefficients coef: only the jaw-weighted part moves,
+        (BW c + BW mean - BW 1 h^T)(D1 - D0); O(P B) instead of two designs."""
+        dd = (rotation_matrix(self.axis * jaw1) - rotation_matrix(self.axis * jaw0)).T
+        x = np.tensordot(coef, self.bw_basis, 1) + self.bw_mean - self.bw_one[:, None] * self.hinge[None, :]
+        return x[:, 0:1] * dd[0] + x[:, 1:2] * dd[1] + x[:, 2:3] * dd[2]
+
     def design(self, jaw: float):
         """(A [P*3, B], b [P*3]) with samples = (A c + b).reshape(P, 3)."""
         d = (rotation_matrix(self.axis * jaw) - np.eye(3)).T
@@ -503,7 +525,9 @@ POSE_DIRECTIONS = 64
 POSE_ROLLS = 12
 POSE_MODEL_POINTS = 160          # mean-face vertices scored per candidate (a fixed stride)
 POSE_COARSE_STRIDE = 3          # of those, every 3rd ranks the candidates before ICP
-POSE_KEEP = 24                   # candidates that get a rigid ICP
+POSE_VOXEL_MM = 4.0              # the coarse ranking queries one scan point per 4 mm voxel (far fewer, same ranking)
+POSE_KEEP = 24                   # candidates that get a rigid ICP (8 are enough for faces, but on a sphere the
+                                 # principal axes are arbitrary and Python and C++ would rank different 8)
 POSE_ICP_ITERS = 8
 FEATURE_RADIUS_MM = 45.0         # around the nose tip: nose, eye sockets, mouth (weight 3 in the score)
 FEATURE_WEIGHT = 3.0
@@ -514,6 +538,10 @@ NO_FACE_POSE_MM = 3.5            # robust residual of the best rigid mean-face p
 NO_FACE_FIT_MM = 2.5             # robust residual of the final fit
 NO_FACE_FEATURE_MM = 2.5         # median distance of the nose/eye samples after the fit
 MIN_SPREAD_MM = (20.0, 8.0)      # second / third principal standard deviation of a face scan
+# MAP fit: Gauss-Newton steps and the steps over which the prior relaxes from stiff (0.1) to its value
+# (fewer, e.g. 24 / 6, leave the jaw of a low-poly head half-open: 13 mm p95 face error instead of 4.2)
+MAP_ITERATIONS = 40
+MAP_PRIOR_RAMP = 10.0
 PLAUSIBLE_Z = 3.090232306167813  # 99.9 % one-sided normal quantile
 
 
@@ -566,26 +594,34 @@ class PoseModel:
         self.weights = np.where(near, FEATURE_WEIGHT, 1.0)
 
 
-def pose_candidates(points: np.ndarray, pm: PoseModel) -> list:
+def voxel_subset(points: np.ndarray, size: float) -> np.ndarray:
+    """Indices (ascending) of the first point in each occupied cube of side `size` (grid from the points'
+    minimum): a fixed, deterministic thinning of a dense scan."""
+    key = np.floor((points - points.min(0)) / size).astype(np.int64)
+    dims = key.max(0) + 1
+    flat = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
+    return np.sort(np.unique(flat, return_index=True)[1])
+
+
+def pose_candidates(points: np.ndarray, pm: PoseModel):
     """Deterministic (R, t) head -> scan starts: for each forward direction f (Fibonacci table plus the
     scan's principal axes, both signs) and each of POSE_ROLLS up directions around it, the model's
-    nose tip on the scan's most extreme point along f (a nose tip is the most anterior point of a face)."""
+    nose tip on the scan's most extreme point along f (a nose tip is the most anterior point of a face).
+    Returns (rotations [C,3,3], translations [C,3]), direction-major, roll-minor."""
     c = points - points.mean(0)
     axes = np.linalg.eigh(c.T @ c)[1]
     dirs = np.concatenate([fibonacci_directions(POSE_DIRECTIONS), axes.T, -axes.T], 0)
-    support = points[np.argmax(points @ dirs.T, axis=0)]          # [D,3]
-    out = []
-    for f, p in zip(dirs, support):
-        a = axes[:, int(np.argmin(np.abs(f @ axes)))]              # the principal axis most across f
-        u0 = a - (a @ f) * f
-        u0 /= np.linalg.norm(u0)
-        w0 = np.cross(f, u0)
-        for k in range(POSE_ROLLS):
-            ang = 2.0 * np.pi * k / POSE_ROLLS
-            up = np.cos(ang) * u0 + np.sin(ang) * w0
-            rot = np.stack([np.cross(up, f), up, f], 1)            # columns: head x, y, z in the scan
-            out.append((rot, p - rot @ pm.nose))
-    return out
+    support = points[np.argmax(dirs @ points.T, axis=1)]          # [D,3] (rows: contiguous argmax)
+    a = axes[:, np.argmin(np.abs(dirs @ axes), axis=1)].T          # [D,3] the principal axis most across f
+    u0 = a - (a * dirs).sum(1, keepdims=True) * dirs
+    u0 /= np.linalg.norm(u0, axis=1, keepdims=True)
+    w0 = np.cross(dirs, u0)
+    ang = 2.0 * np.pi * np.arange(POSE_ROLLS) / POSE_ROLLS
+    up = np.cos(ang)[None, :, None] * u0[:, None] + np.sin(ang)[None, :, None] * w0[:, None]   # [D,R,3]
+    f = np.broadcast_to(dirs[:, None], up.shape)
+    rots = np.stack([np.cross(up, f), up, f], -1).reshape(-1, 3, 3)   # columns: head x, y, z in the scan
+    ts = np.repeat(support, POSE_ROLLS, 0) - rots @ pm.nose
+    return rots, ts
 
 
 def rigid_icp(pm: PoseModel, nn: NearestNeighbours, rot, t, iters: int):
@@ -604,21 +640,23 @@ def rigid_icp(pm: PoseModel, nn: NearestNeighbours, rot, t, iters: int):
 
 def pose_search(surf: ScanSurface, pm: PoseModel):
     """Global rigid placement of the mean face, not fooled by shape freedom (there is none here):
-    every candidate scored by the robust residual against the scan's points, the POSE_KEEP best get a
+    every candidate scored by the robust residual against a voxel thinning of the scan's points, the POSE_KEEP best get a
     rigid ICP and are re-scored against the surface. Returns (R, t, score mm), lowest score first
     (ties: the earlier candidate)."""
     nn = surf.nn
-    cands = pose_candidates(surf.used_vertices, pm)
-    rots = np.stack([c[0] for c in cands])                               # [C,3,3]
-    ts = np.stack([c[1] for c in cands])
+    rots, ts = pose_candidates(surf.used_vertices, pm)                   # [C,3,3], [C,3]
     # coarse scores on every POSE_COARSE_STRIDE-th pose point: most candidates are far off and cheap to rank
     pts, wts = pm.points[::POSE_COARSE_STRIDE], pm.weights[::POSE_COARSE_STRIDE]
+    # against a voxel thinning of the scan: a query far from the surface (most candidates) costs a
+    # dense k-d tree dearly, and the ranking needs no sub-voxel distances
+    used = surf.used_vertices
+    coarse_nn = NearestNeighbours(used[voxel_subset(used, POSE_VOXEL_MM)])
     moved = np.einsum("cij,pj->cpi", rots, pts) + ts[:, None, :]          # one k-d tree query for all
-    d = np.sqrt(nn.query(moved.reshape(-1, 3))[1][:, 0]).reshape(len(cands), -1)
+    d = np.sqrt(coarse_nn.query(moved.reshape(-1, 3))[1][:, 0]).reshape(len(rots), -1)
     coarse = (np.minimum(d, SCORE_CAP_MM) * wts).sum(1) / wts.sum()
     best = []
     for i in np.argsort(coarse, kind="stable")[:POSE_KEEP]:
-        rot, t = rigid_icp(pm, nn, *cands[i], POSE_ICP_ITERS)
+        rot, t = rigid_icp(pm, nn, rots[i], ts[i], POSE_ICP_ITERS)
         d = surf.closest(pm.points @ rot.T + t)[1]
         best.append((robust_score(d, pm.weights), int(i), rot, t))
     best.sort(key=lambda x: (x[0], x[1]))
@@ -673,7 +711,7 @@ class MapFit:
         cols = [-np.tensordot(_skew_batch(samp), rot, axes=([1], [1])).transpose(0, 2, 1), np.broadcast_to(np.eye(3), (len(samp), 3, 3))]
         if self.fit_jaw:
             eps = 1e-3
-            dsj = (self.samples(jaw + eps, coef) - self.samples(jaw - eps, coef)) / (2 * eps)
+            dsj = self.lin.jaw_difference(jaw + eps, jaw - eps, coef) / (2 * eps)
             cols.append((dsj @ rot.T)[:, :, None])
         cols.append(np.tensordot(a3[:, :, self.ia], rot, axes=([1], [1])).transpose(0, 2, 1))
         jac = np.concatenate(cols, axis=2)                                  # [P,3,n]
@@ -685,7 +723,7 @@ class MapFit:
         h = (jp * w[:, None]).T @ jp + self.point_weight * (jw.T @ j2)
         g = (jp * w[:, None]).T @ rp + self.point_weight * (jw.T @ res.reshape(-1))
         # coarse to fine: a stiff prior for the first iterations lets pose and jaw settle first
-        pa = self.prior_a * min(1.0, 0.1 + it / 10.0)
+        pa = self.prior_a * min(1.0, 0.1 + it / MAP_PRIOR_RAMP)
         n = self.n_pose
         h[n:, n:] += np.diag(1.0 / pa ** 2)
         g[n:] += coef[self.ia] / pa ** 2
@@ -726,7 +764,7 @@ def _sample_weights(m: dict, nose: np.ndarray) -> np.ndarray:
     return np.where(np.linalg.norm(s - nose, axis=1) <= FEATURE_RADIUS_MM, FEATURE_WEIGHT, 1.0)
 
 
-def fit_face_to_scan(scan_vertices, scan_faces, face_model: dict, *, units="mm", iterations: int = 40,
+def fit_face_to_scan(scan_vertices, scan_faces, face_model: dict, *, units="mm", iterations: int = MAP_ITERATIONS,
                      init=None, **options) -> dict:
     """Fit shape, expression, jaw and a rigid placement (head -> scan) to a face or head scan.
 
