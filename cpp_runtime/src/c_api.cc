@@ -237,6 +237,19 @@ cranio_status cranio_result_scan_fit(const cranio_result* r, int32_t i, double* 
   return CRANIO_OK;
 }
 
+cranio_status cranio_result_scan_plausibility(const cranio_result* r, int32_t i, int32_t* plausible, double* mahalanobis,
+                                              double* mahalanobis_limit) {
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  if (!f) return CRANIO_ERROR_INVALID_ARGUMENT;
+  if (!f->from_scan)
+    return SetError(CRANIO_ERROR_INVALID_ARGUMENT,
+                    "cranio_result_scan_plausibility: face " + std::to_string(i) + " comes from a photo");
+  if (plausible) *plausible = f->scan_fit.plausible ? 1 : 0;
+  if (mahalanobis) *mahalanobis = f->scan_fit.mahalanobis;
+  if (mahalanobis_limit) *mahalanobis_limit = f->scan_fit.mahalanobis_limit;
+  return CRANIO_OK;
+}
+
 int32_t cranio_result_num_faces(const cranio_result* r) { return r ? int32_t(r->faces.size()) : 0; }
 int32_t cranio_result_image_width(const cranio_result* r) { return r ? r->width : 0; }
 int32_t cranio_result_image_height(const cranio_result* r) { return r ? r->height : 0; }

@@ -284,6 +284,21 @@ TEST(PredictScan, CApi) {
   EXPECT_NE(std::string(cranio_last_error()).find("comes from a scan"), std::string::npos);
   EXPECT_EQ(cranio_result_box(r, 0), nullptr);
   EXPECT_EQ(cranio_result_scan_fit(r, 3, &res, &inl), CRANIO_ERROR_INVALID_ARGUMENT);
+  // plausibility: the distance is the norm of the shape coefficients (prior SDs), the limit chi(K) 99.9 %
+  int32_t plausible = -1, k = 0;
+  double mah = -1, lim = -1;
+  EXPECT_EQ(cranio_result_scan_plausibility(r, 0, &plausible, &mah, &lim), CRANIO_OK);
+  const float* shape = cranio_result_face_shape(r, 0, &k);
+  ASSERT_NE(shape, nullptr);
+  double ss = 0;
+  for (int32_t j = 0; j < k; ++j) ss += double(shape[j]) * double(shape[j]);
+  EXPECT_NEAR(mah, std::sqrt(ss), 1e-4 * (1.0 + mah));
+  const double kk = k, wh = 1.0 - 2.0 / (9.0 * kk) + 3.090232306167813 * std::sqrt(2.0 / (9.0 * kk));
+  EXPECT_NEAR(lim, std::sqrt(kk * wh * wh * wh), 1e-9);
+  EXPECT_EQ(plausible, mah <= lim ? 1 : 0);
+  EXPECT_EQ(cranio_result_scan_plausibility(r, 0, nullptr, nullptr, nullptr), CRANIO_OK);
+  EXPECT_EQ(cranio_result_scan_plausibility(r, 3, &plausible, &mah, &lim), CRANIO_ERROR_INVALID_ARGUMENT);
+  EXPECT_EQ(cranio_result_scan_plausibility(nullptr, 0, &plausible, &mah, &lim), CRANIO_ERROR_INVALID_ARGUMENT);
   cranio_result_destroy(r);
   // bad input: status + message, never an exception or a crash
   r = reinterpret_cast<cranio_result*>(0x1);

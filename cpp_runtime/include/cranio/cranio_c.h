@@ -170,6 +170,12 @@ CRANIO_API const char* cranio_person_result_json(cranio_person_result* result, c
 /* Scan results: the face-model fit's mean residual (mm, inlier samples) and inlier fraction. */
 CRANIO_API cranio_status cranio_result_scan_fit(const cranio_result* result, int32_t face, double* residual_mm,
                                                 double* inlier_fraction);
+/* Scan results: whether the fitted face shape lies within the model's prior (plausible = 1 when
+ * mahalanobis <= mahalanobis_limit), the Mahalanobis distance of the shape coefficients and its limit (the
+ * chi(K) 99.9 % quantile); the JSON's scan_fit.plausible / mahalanobis / mahalanobis_limit. Any out
+ * pointer may be NULL. */
+CRANIO_API cranio_status cranio_result_scan_plausibility(const cranio_result* result, int32_t face, int32_t* plausible,
+                                                         double* mahalanobis, double* mahalanobis_limit);
 /* Writes face's skull mesh by extension (.obj .ply .stl). */
 CRANIO_API cranio_status cranio_result_save_skull(const cranio_result* result, int32_t face, const char* path);
 
