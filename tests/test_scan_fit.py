@@ -77,6 +77,16 @@ def test_non_faces_are_refused(model, scans):
         assert e.value.reason, name
 
 
+def test_box_refused_with_margin(model, scans, monkeypatch):
+    """The box's rigid residual (3.58 mm) sits just over the hard 3.5 mm limit; were it under, the second rule
+    still refuses it: a placement over 2.8 mm that the fit closes only with an implausible shape."""
+    import cranio.scan_fit as sf
+    monkeypatch.setattr(sf, "NO_FACE_POSE_MM", 1e9)
+    v, f = scans.non_faces()["box"]
+    with pytest.raises(NoFaceFound, match="implausible shape"):
+        fit_face_to_scan(v, f, model)
+
+
 def test_implausible_shape_is_flagged():
     d, lim = shape_plausibility(np.zeros(53))
     assert d == 0 and 9.0 < lim < 10.0                             # chi(53) 99.9 %: about 9.5

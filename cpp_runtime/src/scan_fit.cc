@@ -560,7 +560,7 @@ namespace {
 constexpr int kPoseDirections = 64, kPoseRolls = 12, kPoseModelPoints = 160, kPoseCoarseStride = 3, kPoseKeep = 24,
               kPoseIcpIters = 8;
 constexpr double kFeatureRadiusMm = 45.0, kFeatureWeight = 3.0, kScoreCapMm = 10.0;
-constexpr double kNoFacePoseMm = 3.5, kNoFaceFitMm = 2.5, kNoFaceFeatureMm = 2.5;
+constexpr double kNoFacePoseMm = 3.5, kNoFacePoseSoftMm = 2.8, kNoFaceFitMm = 2.5, kNoFaceFeatureMm = 2.5;
 constexpr double kMinSpreadMm[2] = {20.0, 8.0};
 constexpr double kPlausibleZ = 3.090232306167813;
 constexpr double kMapPriorRamp = 10.0, kPoseVoxelMm = 4.0;  // FitOptions::iterations defaults to scan_fit.py's MAP_ITERATIONS
@@ -958,6 +958,10 @@ FitResult FitFaceToScan(const Points& sv, const Triangles* scan_faces, const Fac
   r.pose_score_mm = pose_score;
   ShapePlausibility(r.shape, &r.mahalanobis, &r.mahalanobis_limit);
   r.plausible = r.mahalanobis <= r.mahalanobis_limit;
+  if (pose_score > kNoFacePoseSoftMm && !r.plausible)
+    NoFace("the best placement of the mean face leaves a robust residual of " + G3(pose_score) + " mm (a face scan leaves < " +
+           G4(kNoFacePoseSoftMm) + " mm) and fitting the scan takes an implausible shape (Mahalanobis distance " +
+           G3(r.mahalanobis) + ", limit " + G3(r.mahalanobis_limit) + ")");
   r.vertices = Transform(DecodeFace(m, r.shape, r.expression, fin.jaw), 1.0, fin.rot, fin.t) / mm;
   return r;
 }

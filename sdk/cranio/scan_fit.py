@@ -17,7 +17,8 @@ The fit (fit_face_to_scan) runs in steps, each a function here and in cpp_runtim
 3. MapFit: Gauss-Newton on the posterior (point-to-plane data term + Gaussian prior on the
    coefficients) over pose, jaw, shape and expression, model-to-scan pairs only (scalp and neck do
    not pull the mask);
-4. score_fit: a fit still far from the scan (overall or around nose and eyes) is no face; the
+4. score_fit: a fit still far from the scan (overall or around nose and eyes) is no face, and so is
+   a poor rigid placement (over NO_FACE_POSE_SOFT_MM) that only an implausible shape can close; the
    shape's Mahalanobis distance against its chi-square 99.9 % limit gives ``plausible``.
 
 No random draws anywhere: the same scan gives the same fit.
@@ -535,6 +536,9 @@ SCORE_CAP_MM = 10.0              # robust residual: distances truncated here (sc
 # refusal: a face fitted by the model (MAP) sits within a millimetre or two of a face scan; random points,
 # spheres, boxes, hands leave several millimetres around the nose and eyes (benchmarks/results/scan_fit.md)
 NO_FACE_POSE_MM = 3.5            # robust residual of the best rigid mean-face placement
+# ... or a placement over NO_FACE_POSE_SOFT_MM that the fit can only close with an implausible shape (beyond the
+# chi(K) 99.9 % limit): a box corner (3.6 mm, Mahalanobis 14) or a sphere (4.7, 21) against faces (1.0-2.1, 4-6)
+NO_FACE_POSE_SOFT_MM = 2.8
 NO_FACE_FIT_MM = 2.5             # robust residual of the final fit
 NO_FACE_FEATURE_MM = 2.5         # median distance of the nose/eye samples after the fit
 MIN_SPREAD_MM = (20.0, 8.0)      # second / third principal standard deviation of a face scan
@@ -813,6 +817,10 @@ def fit_face_to_scan(scan_vertices, scan_faces, face_model: dict, *, units="mm",
                           f"around the nose and eyes; a face scan: < {NO_FACE_FIT_MM:g} and < {NO_FACE_FEATURE_MM:g} mm)")
     k = fit.k
     dist, limit = shape_plausibility(coef[:k])
+    if pose_score > NO_FACE_POSE_SOFT_MM and dist > limit:
+        raise NoFaceFound(f"the best placement of the mean face leaves a robust residual of {pose_score:.3g} mm (a face "
+                          f"scan leaves < {NO_FACE_POSE_SOFT_MM:g} mm) and fitting the scan takes an implausible shape "
+                          f"(Mahalanobis distance {dist:.3g}, limit {limit:.3g})")
     verts = decode_face(m, coef[:k], coef[k:], jaw)
     return {
         "shape": coef[:k].astype(np.float32),
