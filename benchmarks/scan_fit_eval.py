@@ -51,9 +51,9 @@ def main():
         for seed in SEEDS:
             s = make_scan(m, seed, kind, nv, units=units)
             faces = None if cloud else s["faces"]
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             r = sf.fit_face_to_scan(s["scan"], faces, m, units="auto")
-            dt = time.perf_counter() - t0
+            dt = time.process_time() - t0
             mm = s["mm"]
             face_err = np.linalg.norm(r["vertices"] - s["truth"], axis=1) * mm
             shape = np.asarray(r["shape"], np.float32)[None]
@@ -66,7 +66,7 @@ def main():
                              face=float(np.median(face_err)), shape=float(np.abs(r["shape"] - s["shape"]).mean()),
                              mah=r["mahalanobis"], plausible=r["plausible"], bounds=int((np.abs(r["shape"]) >= 3.99).sum()),
                              skull_med=float(np.median(np.linalg.norm(placed - truth, axis=1))),
-                             skull_ch=float(chamfer(placed, truth)), res=r["residual_mm"]))
+                             skull_ch=float(chamfer(placed, truth)), res=r["residual_mm"], pose_score=r["pose_score_mm"]))
             print(rows[-1], flush=True)
     refusals = []
     for name, (v, f) in non_faces().items():
@@ -75,11 +75,55 @@ def main():
             refusals.append((name, "ACCEPTED"))
         except sf.NoFaceFound as e:
             refusals.append((name, str(e)))
-    write(rows, refusals, speed(m))
+    write(rows, refusals, speed(m), margins(m), cli_time(m))
+
+
+def margins(m):
+    """Each non-face's scores with the hard pose limit lifted: (name, pose score mm, final Mahalanobis or the
+    reason it is refused without that limit)."""
+    out = []
+    hard = sf.NO_FACE_POSE_MM
+    sf.NO_FACE_POSE_MM = 1e9
+    try:
+        for name, (v, f) in non_faces().items():
+            try:
+                r = sf.fit_face_to_scan(v, f, m)
+                out.append((name, f"ACCEPTED (pose {r['pose_score_mm']:.2f} mm, Mahalanobis {r['mahalanobis']:.1f})"))
+            except sf.NoFaceFound as e:
+                out.append((name, e.reason))
+    finally:
+        sf.NO_FACE_POSE_MM = hard
+    return out
+
+
+def cli_time(m):
+    """CPU time (user + sys, s) of the whole `cranio predict scan.ply` (process start, imports, bundle load, PLY
+    read, fit, ONNX skull, writing) for the 100k-vertex head, Python CLI and C++ CLI, best of 2."""
+    import resource
+    out = []
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        s = make_scan(m, 1, "head", 100000)
+        cranio.Mesh(s["scan"], s["faces"]).save(d / "scan.ply")
+        cpp = REPO / "cpp_runtime" / "build" / "cranio-cli"
+        for tag, cmd in (("Python", [sys.executable, "-m", "cranio"]), ("C++", [str(cpp)])):
+            if tag == "C++" and not cpp.exists():
+                continue
+            best = float("inf")
+            for i in range(2):
+                r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+                p = subprocess.run(["taskset", "-c", "0", *cmd, "predict", str(d / "scan.ply"), "-o", str(d / f"o{tag}{i}")],
+                                   capture_output=True, text=True)
+                r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+                if p.returncode:
+                    raise RuntimeError(p.stderr[-2000:])
+                best = min(best, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime))
+            out.append((tag, best))
+    return out
 
 
 def speed(m, runs=3):
-    """Fit-only time (no file reading, no bundle load, no ONNX) of a whole-head scan at 2k / 20k / 100k
+    """Fit-only CPU time (no file reading, no bundle load, no ONNX) of a whole-head scan at 2k / 20k / 100k
     vertices: Python fit_face_to_scan and the C++ FitFaceToScan (benchmarks/scan_fit_bench.cc, built
     here with the project's flags), best of `runs`, one core."""
     out = []
@@ -107,9 +151,9 @@ def speed(m, runs=3):
                                          + np.ascontiguousarray(s["faces"], "<i8").tobytes())
             tp = []
             for _ in range(runs):
-                t0 = time.perf_counter()
+                t0 = time.process_time()
                 sf.fit_face_to_scan(v, s["faces"], m)
-                tp.append(time.perf_counter() - t0)
+                tp.append(time.process_time() - t0)
             r = subprocess.run(["taskset", "-c", "0", str(exe), str(d / "model.bin"), str(d / "scan.bin"), str(runs)],
                                capture_output=True, text=True)
             out.append((len(v), min(tp), float(r.stdout.split()[0]) if r.returncode == 0 else float("nan")))
@@ -119,7 +163,7 @@ def speed(m, runs=3):
 
 
 
-def write(rows, refusals, times):
+def write(rows, refusals, times, margin_rows, cli_times):
     lines = ["# Scan fit (issue #12)", "",
              "`benchmarks/scan_fit_eval.py`: `cranio.scan_fit.fit_face_to_scan` on synthetic subjects built from the "
              "default bundle's face model by `benchmarks/scan_fit_scans.py`: a whole head (the model's face, a scalp "
@@ -140,25 +184,49 @@ def write(rows, refusals, times):
                      f"{r['skull_ch']:.2f} | {r['res']:.2f} | {r['t']:.2f} |")
     lines += ["", "Scans with no face in them (exit 3 from the CLI):", "", "| scan | result |", "|---|---|"]
     lines += [f"| {n} | {msg} |" for n, msg in refusals]
-    lines += ["", "Fit time alone (whole-head scan, best of 3, one core; no file reading, bundle load or ONNX):", "",
+    lines += ["", "The same non-faces with the hard 3.5 mm pose limit lifted (what refuses them then):", "",
+              "| scan | result |", "|---|---|"]
+    lines += [f"| {n} | {msg} |" for n, msg in margin_rows]
+    ps = [r["pose_score"] for r in rows]
+    lines += ["", f"Faces above: rigid pose score {min(ps):.2f}-{max(ps):.2f} mm, Mahalanobis "
+              f"{min(r['mah'] for r in rows):.1f}-{max(r['mah'] for r in rows):.1f} (limit about 9.45 for K = 52)."]
+    lines += ["", "Fit CPU time alone (whole-head scan, best of 3, one core, `taskset -c 0`; no file reading, bundle "
+              "load or ONNX; C++: benchmarks/scan_fit_bench.cc, CLOCK_PROCESS_CPUTIME_ID):", "",
               "| vertices | Python s | C++ s |", "|---|---|---|"]
     lines += [f"| {n} | {tp:.2f} | {tc:.2f} |" for n, tp, tc in times]
-    lines += ["", "Notes:", "",
-              "- Every fit above found the face's pose (within 4 degrees); none put the mean face facing down or onto "
+    lines += ["", "Whole `predict scan.ply` CPU time (user + sys of the process: start, imports, bundle load, PLY read, "
+              "fit, ONNX skull, writing), 100k-vertex head, best of 2, one core:", "", "| CLI | CPU s |", "|---|---|"]
+    lines += [f"| {tag} | {t:.2f} |" for tag, t in cli_times]
+    lines += ["", f"Load average at the end of the run: {os.getloadavg()[0]:.1f} (2 cores shared with other helpers' "
+              "builds and tests; CPU times are less affected than wall times, but shared caches still slow them).", "",
+              "Notes:", "",
+              "- Every fit above found the face's pose (within 2 degrees); none put the mean face facing down or onto "
               "the scalp, and the shapes stay inside the prior (Mahalanobis distance below the chi(K) 99.9 % limit, "
-              "about 9.5 for K = 53). One fit is worse than the rest: the dense whole head of seed 2 converged to a "
-              "poorer local fit (3.9 degrees, 3.1 mm median face error, one coefficient on the 4 SD bound) where the "
-              "20k-vertex resampling of the same subject fits to 1.0 mm; not yet understood. The skull error floor "
-              "is the shape error the MAP prior leaves: the prior shrinks the coefficients towards the mean by design.",
+              "about 9.5 for K = 52). The skull error floor is the MAP prior's shrinkage: the new face model has "
+              "components the surface barely observes, and the prior shrinks them towards the mean by design.",
               "- Not measured here: the skull against the same subject's photo path (that needs rendered photos of "
               "these synthetic subjects) and real scans from outside the project (none in /work/shared/data); the "
               "subjects are the face model's own, so the shape error is the fit's, not the model's.",
-              "- Speed: the issue's target is <= 1 s per 100k-vertex scan on one core. Measured on a shared, loaded "
-              "machine (timings vary by about 30 % from run to run), C++ is near it and Python is 2-3x over it. "
-              "In C++ most of the time is k-d tree search (the pose search's 832 candidates, then the 40 "
-              "Gauss-Newton steps of the MAP fit); in Python, the MAP fit's steps.",
-              "- The hand is refused as nearly planar (its depth is 25 mm of palm); a thicker hand would reach the "
-              "pose search, whose residual threshold then decides: 3.5 mm, against 1.0-2.5 mm for the faces above, 3.0 mm for the sparse metre point cloud of the C++ parity fixtures, 3.6 mm for the box, 4.6 mm for the sphere, 7.8 mm for random points. The margin to box-like surfaces is thin (the mean face placed rigidly on a box corner fits to 3.6 mm); a feature test (nose tip and eye sockets found as such) would widen it.",
+              "- Speed (issue #12 item 4, <= 1 s per 100k-vertex fit on one core). Before this change (commit "
+              "69ad3bf), same machine and day, CPU time: Python 2.61 s (100k) / 1.58 s (2k), C++ 0.90 / 0.90 s. "
+              "Changes: the pose search ranks its 840 candidates against a 4 mm voxel thinning of the scan (queries "
+              "far from a dense surface were most of C++'s k-d tree time), the jaw derivative is one O(P*B) "
+              "difference instead of two full designs, C++ forms the normal equations by a symmetric rank update in "
+              "reused workspaces (no 2-3 MB allocation per step), Python tests each candidate triangle once per "
+              "query and builds the candidate table vectorised. C++ meets the target; Python does not yet: the 40 "
+              "Gauss-Newton steps of the MAP fit (each a closest-point search of 1,366 model samples over the "
+              "scan's triangles) are most of what is left. Tried and not kept: 24 steps with a faster prior ramp "
+              "(the low-poly head of seed 1 then ends with its jaw half-open, 13 mm p95 face error instead of 4.2); "
+              "8 instead of 24 ICP-refined pose candidates (faces unchanged, but on a sphere the principal axes are "
+              "arbitrary and Python and C++ refine different candidates, so their refusal reasons differ).",
+              "- Refusal: a rigid placement over 3.5 mm is no face (hard), and so is one over 2.8 mm that the MAP fit "
+              "closes only with an implausible shape (Mahalanobis over the limit). The box's rigid residual sits "
+              "just over the hard limit, but it needs Mahalanobis 14 to fit, so the second rule refuses it with "
+              "margin (0.8 mm on the pose score, 1.5x on the distance); faces keep 0.7 mm to 2.8 mm and 1.6x to "
+              "the limit. The sphere and random points are refused by the final fit's residual (2.6 and 8.8 mm "
+              "against 2.5) even without the pose limits; the hand and collinear points by the spread test. A "
+              "genuine face with an implausible shape and a poor placement (over 2.8 mm) would now be refused "
+              "rather than flagged.",
               ""]
     (REPO / "benchmarks" / "results" / "scan_fit.md").write_text("\n".join(lines))
 
