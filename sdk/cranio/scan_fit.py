@@ -134,6 +134,9 @@ def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: n
 
     def put(mask, val, bval):                  # bval: a thunk, so the scan fit pays nothing for it
         nonlocal out, bary
+        if out.ndim == 2 and not barycentric:  # the scan fit's flat case: assign the masked rows only
+            out[mask] = val[mask] if np.ndim(val) == 2 else val
+            return
         out = np.where(mask[..., None], val, out)
         if barycentric:
             bary = np.where(mask[..., None], bval(), bary)
@@ -166,10 +169,12 @@ def closest_on_candidates(p: np.ndarray, vertices: np.ndarray, faces: np.ndarray
     q, bary = r if barycentric else (r, None)
     dq = q - p[owner]
     dist2 = dq[:, 0] * dq[:, 0] + dq[:, 1] * dq[:, 1] + dq[:, 2] * dq[:, 2]   # = (dq ** 2).sum(-1)
-    # per point, the candidate with the smallest distance (owner is sorted ascending)
-    order = np.lexsort((dist2, owner))
-    first = np.r_[0, np.nonzero(np.diff(owner[order]))[0] + 1]
-    pick = order[first]
+    # per point, the first candidate with the smallest distance (owner is sorted ascending, so each
+    # point's candidates are one run: a segmented minimum, then the run's first pair reaching it)
+    start = np.r_[0, np.nonzero(np.diff(owner))[0] + 1]
+    best = np.minimum.reduceat(dist2, start)
+    hit = np.nonzero(dist2 == np.repeat(best, np.diff(np.r_[start, len(owner)])))[0]
+    pick = hit[np.r_[0, np.nonzero(np.diff(owner[hit]))[0] + 1]]
     out = pick, q[pick], np.sqrt(dist2[pick])
     return out + (bary[pick],) if barycentric else out
 
