@@ -215,7 +215,7 @@ def write(rows, refusals, times, margin_rows, cli_times):
               "reused workspaces (no 2-3 MB allocation per step), Python tests each candidate triangle once per "
               "query and builds the candidate table vectorised. C++ meets the target; Python does not yet: the 40 "
               "Gauss-Newton steps of the MAP fit (each a closest-point search of 1,366 model samples over the "
-              "scan's triangles) are most of what is left. Tried and not kept: 24 steps with a faster prior ramp "
+              "scan's triangles) are most of what is left. The whole-CLI CPU time is mostly fixed cost outside the fit: the C++ CLI on a 2k-vertex head takes 2.6 s CPU, its fit 0.5 s (process start, bundle load and ONNX not timed apart). Per-fit times vary by about 30 % between runs on this shared machine. Tried and not kept: 24 steps with a faster prior ramp "
               "(the low-poly head of seed 1 then ends with its jaw half-open, 13 mm p95 face error instead of 4.2); "
               "8 instead of 24 ICP-refined pose candidates (faces unchanged, but on a sphere the principal axes are "
               "arbitrary and Python and C++ refine different candidates, so their refusal reasons differ).",
