@@ -13,7 +13,12 @@ For every model of the source bundle:
    contract's dtypes). It is converted with the same tool at level "disable", because ORT's constant
    folding would otherwise fold the Casts and store float32 weights again (the runtime may still fold
    them in memory when it loads the model); and, for models holding a matrix of >= 1M weights (the skull
-   decoder's PCA basis), weight-only int8 of those matrices (per-row scales, DequantizeLinear).
+   decoder's PCA basis), weight-only int8 of those matrices (per-row scales, DequantizeLinear); and
+   int8w_mixed: int8 for the conv kernels / matrices (>= MIN_MIXED_ELEMS) picked one by one, cheapest
+   first, while the measured change stays within MIXED_MARGIN of the tolerance (mixed_int8).
+   Before the rewrites the graph is pre-folded (ORT's basic optimisations, prefold) and every variant gets
+   short tensor names without doc strings or value_info (compact_names): both lossless, and they cut
+   the ORT-format overhead (the 478-point landmarker: 3.45 -> 3.05 MB as fp16w).
 
 The smallest variant whose outputs stay within the tolerance below against the float32 model goes into
 the bundle on realistic inputs (photos for detector/landmarker, the landmarker's output for
@@ -147,6 +152,152 @@ def int8_weights(model: onnx.ModelProto, min_elems: int = MIN_INT8_ELEMS,
     return m, count
 
 
+# Per-tensor int8 (the int8w_mixed variant): candidates are conv kernels / matrices of >= MIN_MIXED_ELEMS
+# weights; each is quantised alone and measured, then they are added cheapest-first (error per byte saved)
+# while the combined change of every output stays within MIXED_MARGIN of its tolerance (headroom for
+# photos beyond the reference set). The 478-point attention landmarker needs it: its fp16w .ort is 3.05 MB,
+# the budget leaves it ~2.6 MB, all-int8 moves landmarks 1 px.
+MIN_MIXED_ELEMS = 4096
+MIXED_MARGIN = 0.6
+
+
+def compact_names(model: onnx.ModelProto) -> onnx.ModelProto:
+    """Lossless size cut for the ORT format: every intermediate tensor and initializer gets a short hex
+    name, node names and doc strings go, and value_info is dropped (ORT infers it again). The graph's
+    inputs/outputs (the contract) and metadata_props (read by the runtimes and the manifest) stay."""
+    m = onnx.ModelProto()
+    m.CopyFrom(model)
+    g = m.graph
+    keep = {i.name for i in g.input} | {o.name for o in g.output}
+    new: dict[str, str] = {}
+
+    def short(x: str) -> str:
+        if not x or x in keep:
+            return x
+        return new.setdefault(x, format(len(new), "x") + "_")  # the "_" keeps them apart from graph names
+
+    for init in g.initializer:
+        init.name, init.doc_string = short(init.name), ""
+    for n in g.node:
+        if any(a.type in (onnx.AttributeProto.GRAPH, onnx.AttributeProto.GRAPHS) for a in n.attribute):
+            return model  # subgraphs capture outer names implicitly: leave such models as they are
+        n.input[:] = [short(x) for x in n.input]
+        n.output[:] = [short(x) for x in n.output]
+        n.name, n.doc_string = "", ""
+    del g.value_info[:]
+    g.doc_string = ""
+    onnx.checker.check_model(m)
+    return m
+
+
+def prefold(model: onnx.ModelProto) -> onnx.ModelProto:
+    """ORT's basic graph optimisations (constant folding, redundant node elimination: what every session
+    does when it loads the model) applied before the fp16/int8 rewrites, so the .ort stores ~20 % fewer
+    nodes (the fp16 variants are converted at level "disable", which would otherwise keep them all)."""
+    import tempfile
+
+    import onnxruntime as ort
+
+    with tempfile.TemporaryDirectory() as td:
+        so = ort.SessionOptions()
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
+        so.optimized_model_filepath = str(Path(td) / "opt.onnx")
+        so.log_severity_level = 3
+        ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
+        out = onnx.load(so.optimized_model_filepath)
+    used = {n.domain or "" for n in out.graph.node} | {""}
+    keep = [o for o in out.opset_import if (o.domain or "") in used]
+    del out.opset_import[:]
+    out.opset_import.extend(keep)
+    del out.metadata_props[:]
+    out.metadata_props.extend(model.metadata_props)
+    onnx.checker.check_model(out)
+    return out
+
+
+def mixed_candidates(model: onnx.ModelProto) -> dict[str, int]:
+    """{initializer: element count} of the float kernels int8_selected can quantise."""
+    return {i.name: int(np.prod(i.dims)) for i in model.graph.initializer
+            if i.data_type in (TensorProto.FLOAT, TensorProto.FLOAT16) and len(i.dims) >= 2
+            and int(np.prod(i.dims)) >= MIN_MIXED_ELEMS}
+
+
+def int8_selected(model: onnx.ModelProto, names) -> onnx.ModelProto:
+    """Weight-only int8 (symmetric, per output channel) of the named initializers. A float16-stored
+    weight's Cast back to float32 becomes the DequantizeLinear itself, so the graph gains no node."""
+    m = onnx.ModelProto()
+    m.CopyFrom(model)
+    g = m.graph
+    names = set(names)
+    consumers: dict[str, list] = {}
+    for n in g.node:
+        for x in n.input:
+            consumers.setdefault(x, []).append(n)
+    for init in [i for i in g.initializer if i.name in names]:
+        a = numpy_helper.to_array(init).astype(np.float64)
+        scale = np.maximum(np.abs(a).reshape(len(a), -1).max(1), 1e-30) / 127.0
+        q = np.clip(np.round(a / scale.reshape(-1, *[1] * (a.ndim - 1))), -127, 127).astype(np.int8)
+        name = init.name
+        g.initializer.remove(init)
+        g.initializer.extend([numpy_helper.from_array(q, name + "q"), numpy_helper.from_array(scale.astype(np.float32), name + "s"),
+                              numpy_helper.from_array(np.zeros(len(scale), np.int8), name + "z")])
+        cs = consumers.get(name, [])
+        cast = cs[0] if len(cs) == 1 and cs[0].op_type == "Cast" and \
+            next(at.i for at in cs[0].attribute if at.name == "to") == TensorProto.FLOAT else None
+        if init.data_type == TensorProto.FLOAT16 and cast is not None:
+            out = cast.output[0]
+            g.node.remove(cast)
+            g.node.insert(0, helper.make_node("DequantizeLinear", [name + "q", name + "s", name + "z"], [out], axis=0))
+        else:
+            dq = name if init.data_type == TensorProto.FLOAT else name + "f"
+            g.node.insert(0, helper.make_node("DequantizeLinear", [name + "q", name + "s", name + "z"], [dq], axis=0))
+            if dq != name:
+                g.node.insert(1, helper.make_node("Cast", [dq], [name], to=TensorProto.FLOAT16))
+    onnx.checker.check_model(m)
+    return m
+
+
+def _rel_change(ref_sess, model: onnx.ModelProto, feeds: list[dict], ref_out: list, tol: dict) -> float:
+    """Largest output change as a fraction of its tolerance (inf for a shape change or a zero tolerance)."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = so.inter_op_num_threads = 1
+    so.log_severity_level = 3
+    s = ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    names = [o.name for o in ref_sess.get_outputs()]
+    worst = 0.0
+    for f, ra in zip(feeds, ref_out):
+        for n, x, y in zip(names, ra, s.run(names, f)):
+            if x.shape != y.shape:
+                return float("inf")
+            if x.size:
+                d = float(np.abs(x.astype(np.float64) - y.astype(np.float64)).max())
+                if d > 0:
+                    worst = max(worst, d / tol[n] if tol.get(n, 0.0) > 0 else float("inf"))
+    return worst
+
+
+def mixed_int8(model: onnx.ModelProto, ref_path: Path, feeds: list[dict], tol: dict, log=print) -> tuple[onnx.ModelProto, int]:
+    """Greedy per-tensor int8 selection measured on the reference feeds (see MIXED_MARGIN)."""
+    cands = mixed_candidates(model)
+    if not cands or not tol:
+        return model, 0
+    ref = _session(ref_path)
+    ref_out = [ref.run(None, f) for f in feeds]
+    alone = {n: _rel_change(ref, int8_selected(model, [n]), feeds, ref_out, tol) for n in cands}
+    # A kernel whose int8 copy changes no output on the reference inputs is not measured by them (the
+    # detector's large-anchor branch on photos of mid-sized faces): it stays float16.
+    order = sorted((n for n in cands if 0 < alone[n] <= MIXED_MARGIN), key=lambda n: (alone[n] / cands[n], n))
+    chosen: list[str] = []
+    for n in order:
+        if _rel_change(ref, int8_selected(model, chosen + [n]), feeds, ref_out, tol) <= MIXED_MARGIN:
+            chosen.append(n)
+    log(f"[mobile] int8w_mixed: {len(chosen)} of {len(cands)} kernels int8 "
+        f"({sum(cands[n] for n in chosen)} of {sum(cands.values())} weights)")
+    return (int8_selected(model, chosen) if chosen else model), len(chosen)
+
+
 def convert_to_ort(src_dir: Path, out_dir: Path, level: str) -> dict[str, Path]:
     """Official converter on every .onnx in src_dir; returns {stem: .ort path} and writes the config."""
     env = dict(os.environ, ORT_CONVERT_ONNX_MODELS_TO_ORT_OPTIMIZATION_LEVEL=level)
@@ -231,27 +382,38 @@ def compare(ref_path: Path, var_path: Path, feeds: list[dict]) -> dict[str, floa
 def build_mobile_bundle(bundle_dir: Path, out: Path, work: Path, log=print) -> dict:
     bundle_dir, out, work = Path(bundle_dir), Path(out), Path(work)
     m = validate_bundle(bundle_dir, runtime=False)["manifest"]
-    fp32_src, fp16_src, int8_src, mixed_src = (work / f"src_{v}" for v in ("fp32", "fp16w", "int8w", "int8w_fp16head"))
-    for d in (fp32_src, fp16_src, int8_src, mixed_src):
+    variant_names = ("fp32", "fp16w", "int8w", "int8w_fp16head", "int8w_mixed")
+    fp32_src, fp16_src, int8_src, mixed_src, sel_src = (work / f"src_{v}" for v in variant_names)
+    for d in (fp32_src, fp16_src, int8_src, mixed_src, sel_src):
         if d.exists():
             shutil.rmtree(d)
         d.mkdir(parents=True)
-    n16 = {}
+    n16, n_sel = {}, {}
     models = {k: md for k, md in m["models"].items() if k not in MOBILE_OMIT}
+    feeds = _reference_inputs(bundle_dir, m, np.random.default_rng(0))
+    save = lambda model, path: onnx.save(compact_names(model), str(path))  # noqa: E731
     for key, md in models.items():
         src = bundle_dir / md["file"]
-        shutil.copyfile(src, fp32_src / f"{key}.onnx")
-        reduced, n16[key] = fp16_weights(onnx.load(str(src)))
-        onnx.save(reduced, str(fp16_src / f"{key}.onnx"))
+        save(onnx.load(str(src)), fp32_src / f"{key}.onnx")
+        # pre-folding also folds Casts a source graph stores on purpose (the skull decoder's float16 basis,
+        # its int32/float32 index tables become int64/double: +0.3 MB), so keep whichever fp16w graph is smaller
+        reduced, n16[key] = min((fp16_weights(g) for g in (onnx.load(str(src)), prefold(onnx.load(str(src))))),
+                                key=lambda r: compact_names(r[0]).ByteSize())
+        save(reduced, fp16_src / f"{key}.onnx")
         q, n8 = int8_weights(reduced)
         if n8:
-            onnx.save(q, str(int8_src / f"{key}.onnx"))
-            onnx.save(int8_weights(reduced, fp16_head=FP16_HEAD)[0], str(mixed_src / f"{key}.onnx"))
+            save(q, int8_src / f"{key}.onnx")
+            save(int8_weights(reduced, fp16_head=FP16_HEAD)[0], mixed_src / f"{key}.onnx")
+        if feeds.get(key):
+            sel, nsel = mixed_int8(reduced, src, feeds[key], TOLERANCE.get(key, {}), log)
+            n_sel[key] = {"int8_kernels": nsel, "int8_candidates": len(mixed_candidates(reduced))}
+            if nsel:
+                save(sel, sel_src / f"{key}.onnx")
     ort32 = convert_to_ort(fp32_src, work / "ort_fp32", "all")
     ort16 = convert_to_ort(fp16_src, work / "ort_fp16w", "disable")
     ort8 = convert_to_ort(int8_src, work / "ort_int8w", "disable") if any(int8_src.glob("*.onnx")) else {}
     ort8h = convert_to_ort(mixed_src, work / "ort_int8w_fp16head", "disable") if ort8 else {}
-    feeds = _reference_inputs(bundle_dir, m, np.random.default_rng(0))
+    ort8s = convert_to_ort(sel_src, work / "ort_int8w_mixed", "disable") if any(sel_src.glob("*.onnx")) else {}
     report, chosen = {}, {}
     for key, md in models.items():
         ref = bundle_dir / md["file"]
@@ -260,9 +422,11 @@ def build_mobile_bundle(bundle_dir: Path, out: Path, work: Path, log=print) -> d
             raise RuntimeError(f"mobile: no reference inputs for model '{key}'")
         tol = TOLERANCE.get(key, {})
         variants = {"fp32": ort32[key], "fp16w": ort16[key],
-                    **({"int8w": ort8[key], "int8w_fp16head": ort8h[key]} if key in ort8 else {})}
+                    **({"int8w": ort8[key], "int8w_fp16head": ort8h[key]} if key in ort8 else {}),
+                    **({"int8w_mixed": ort8s[key]} if key in ort8s else {})}
         entry = {"onnx_bytes": ref.stat().st_size, "fp16_initializers": n16[key], "tolerance": tol,
-                 "reference_runs": len(fds), "variants": {}}
+                 "reference_runs": len(fds), "variants": {},
+                 **n_sel.get(key, {})}
         best = None
         for vname, vpath in variants.items():
             d = compare(ref, vpath, fds)
@@ -351,9 +515,9 @@ def end_to_end_change(default_dir: Path, mobile_dir: Path) -> dict:
 
 
 def report_markdown(report: dict) -> str:
-    lines = ["| model | float32 ONNX | ORT fp32 | ORT fp16w | ORT int8w | ORT int8w, 30 % rows fp16 | shipped | "
-             "max abs change of the shipped variant |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| model | float32 ONNX | ORT fp32 | ORT fp16w | ORT int8w | ORT int8w, 30 % rows fp16 | "
+             "ORT int8w per kernel (int8 kernels / candidates) | shipped | max abs change of the shipped variant |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for key, e in report.items():
         if key.startswith("_"):
             continue
@@ -361,8 +525,9 @@ def report_markdown(report: dict) -> str:
         cell = lambda n: f"{v[n]['bytes'] / 1e6:.2f} MB" + ("" if v[n]["within_tolerance"] else " (out of tol.)") \
             if n in v else "–"  # noqa: E731
         ch = v[e["chosen"]]["max_abs_change"]
+        sel = lambda e: f" ({e['int8_kernels']} / {e['int8_candidates']})" if "int8_kernels" in e else ""  # noqa: E731
         lines.append(f"| {key} | {e['onnx_bytes'] / 1e6:.2f} MB | {cell('fp32')} | {cell('fp16w')} | {cell('int8w')} | "
-                     f"{cell('int8w_fp16head')} | {e['chosen']} | " + ", ".join(f"{n} {x:.2g}" for n, x in ch.items()) + " |")
+                     f"{cell('int8w_fp16head')} | {cell('int8w_mixed')}{sel(e)} | {e['chosen']} | " + ", ".join(f"{n} {x:.2g}" for n, x in ch.items()) + " |")
     t = report["_total"]
     e2e = report.get("_end_to_end")
     if e2e:
