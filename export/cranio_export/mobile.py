@@ -535,6 +535,12 @@ def report_markdown(report: dict) -> str:
                       f"best face): landmarks differ by at most {e2e['landmarks_px']:.3f} px, skull coefficients by "
                       f"{e2e['skull_coeffs_sd']:.4f} SD, skull vertices by {e2e['skull_vertices_mm']:.3f} mm; "
                       f"photos with a different number of faces: {e2e['faces_differ']}."]
+    lines += ["", "Every ORT file has short tensor names and no doc strings or value_info (`compact_names`, lossless); "
+                  "the fp16w/int8 variants start from ORT's basic pre-folding of the graph where that is smaller "
+                  "(`prefold`). int8w per kernel: int8 for the kernels (>= "
+                  f"{MIN_MIXED_ELEMS} weights) picked cheapest first (change per byte saved, each measured alone) while "
+                  f"every output stays within {MIXED_MARGIN:.0%} of its tolerance on the reference inputs; kernels "
+                  "those inputs do not measure (no output changes) stay fp16."]
     omitted = report.get("_omitted")
     if omitted:
         lines += ["", "Left out of the mobile bundle: " + "; ".join(f"`{k}` ({v})" for k, v in omitted.items()) + "."]

@@ -280,8 +280,9 @@ def verify(paths: dict[str, Path]) -> None:
 
 def export_all(out_dir, attention: bool = False) -> dict[str, Path]:
     """Export detector.onnx, detector_full.onnx and landmarker.onnx into out_dir; attention=True: the
-    478-point attention mesh instead of face_landmark.tflite's 468 (not the default yet: with it the mobile
-    bundle is 8.80 MiB, over its 8 MiB limit, see benchmarks/results/speed.md)."""
+    478-point attention mesh instead of face_landmark.tflite's 468 (the bundles ship it from build/vision,
+    exported with --landmarks 478; the mobile bundle fits it in 8 MiB with per-kernel int8, see
+    benchmarks/results/mobile_bundle.md)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(min(torch.get_num_threads(), 2))
