@@ -196,12 +196,12 @@ def main(argv=None) -> int:
         name = it["name"]
         ref = [np.asarray(f, np.float64) for f in mp["images"][name]]
         got_faces = now[name]["faces"]
-        got = [np.asarray(f.landmarks, np.float64) for f in got_faces]
+        got = [np.asarray(f.landmarks[:468], np.float64) for f in got_faces]  # a 478 bundle: the mesh points
         pairs = match(ref, got)
         e = [nme_pct(ref[i], got[j]) for i, j in pairs]
         nmes += e
         # the same pipeline as MediaPipe's (short range, detector ROI, no re-crop): the port's own agreement
-        got0 = [np.asarray(f.landmarks, np.float64) for f in before[name]["faces"]]
+        got0 = [np.asarray(f.landmarks[:468], np.float64) for f in before[name]["faces"]]
         e0 = [nme_pct(ref[i], got0[j]) for i, j in match(ref, got0)]
         nmes0 += e0
         # faces cranio finds beyond MediaPipe's, capped by what a person sees in the photo

@@ -52,7 +52,10 @@ FP16_MAX_ROUNDING = 5e-3
 # Optional models the mobile bundle leaves out, with the reason recorded in its manifest.
 MOBILE_OMIT = {"detector_full": "size: 2.2 MB of the 8 MiB budget, and phone apps see near faces (selfie or rear "
                                 "camera at arm's length), which the short-range detector covers; use the default "
-                                "bundle for small or distant faces"}
+                                "bundle for small or distant faces",
+              "landmarker_attention": "size: the 478-point attention mesh (refine_landmarks) would take ~2.7 MB "
+                                      "(int8w_mixed) of the 8 MiB budget beside the 468-point landmarker; use the "
+                                      "default bundle for refined landmarks with the iris"}
 MAX_BYTES = 8 * 2 ** 20
 # Largest acceptable max-abs change per model output (units: px for image-space outputs, mm for vertices,
 # SD units for coefficients, probability for scores). Discrete outputs (number of boxes) must not change.
