@@ -4,7 +4,7 @@
 
 Stages (each cached under build/, rerun with --force [STAGE ...]):
 
-1. vision     build/vision/{detector,detector_full,landmarker}.onnx   cranio_export.nets.export_vision
+1. vision     build/vision/{detector,detector_full,landmarker,landmarker_attention}.onnx   cranio_export.nets.export_vision
 2. anatomy    build/anatomy/{template,population,skull_pca}.npz       cranio_export.anatomy.build
 3. face_model build/anatomy/face_model.npz                          cranio_export.anatomy.face_model_build
 4. face_fit   build/face_fit/face_fit.onnx                            cranio_export.face_fit.train
@@ -75,7 +75,7 @@ def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, m
     if not data.is_dir():
         raise FileNotFoundError(f"{data}: reference data not found (set CRANIO_SHARED_DATA)")
 
-    vis = {k: vision / f"{k}.onnx" for k in ("detector", "detector_full", "landmarker")}
+    vis = {k: vision / f"{k}.onnx" for k in ("detector", "detector_full", "landmarker", "landmarker_attention")}
     if not _fresh(list(vis.values()), "vision", force):
         from .nets.export_vision import export_all
 

@@ -29,7 +29,10 @@ ORT_TYPES = {"tensor(float)": "float32", "tensor(uint8)": "uint8", "tensor(int64
 # Expected models and arrays of a complete bundle (docs/contract.md).
 # The face decoder and the face mirror table are not shipped: no runtime stage uses them (the face model's
 # own ONNX export, anatomy.face_model.export_face_decoder, stays available for users of the face mesh).
-CONTRACT_MODELS = ("detector", "detector_full", "landmarker", "face_fit", "skull_regressor", "skull_decoder")
+# landmarker_attention: the optional 478-point attention mesh, run instead of landmarker only when asked
+# (refine_landmarks, as MediaPipe's); same contract as landmarker.
+CONTRACT_MODELS = ("detector", "detector_full", "landmarker", "landmarker_attention", "face_fit",
+                   "skull_regressor", "skull_decoder")
 CONTRACT_ARRAYS = {"skull_faces": "uint32", "skull_parts": "uint8", "face_faces": "uint32",
                    "face_mean": "float32", "face_shape_basis": "float32", "face_expression_basis": "float32",
                    "face_jaw_weights": "float32", "jaw_hinge": "float32"}

@@ -687,6 +687,8 @@ def run_batch(args: argparse.Namespace) -> int:
     from .options import PredictorOptions
     PredictorOptions(**opts)  # bad values are a usage error here, not in every worker
     bundle = Bundle.load(args.bundle)  # validated once here; each worker loads it again, once
+    from .predictor import landmarker_key
+    landmarker_key(bundle, bool(opts.get("refine_landmarks")))  # a bundle lacking the model: said once here
     fingerprint = _fingerprint(args, opts, bundle)
 
     out = OutputDir(outdir)

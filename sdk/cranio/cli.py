@@ -128,12 +128,19 @@ def _detector_flags(p: argparse.ArgumentParser) -> None:
                    help="short-range detector only: no full-range pass when it finds fewer faces than asked")
     p.add_argument("--no-recrop", action="store_true",
                    help="no second crop from the landmarks when presence is low or the roll is off")
+    p.add_argument("--refine-landmarks", action="store_true",
+                   help="the bundle's 478-point attention mesh (refined eyes and lips, iris) instead of the "
+                        "468-point landmarker, as MediaPipe's refine_landmarks (finds fewer hard faces)")
 
 
 def detector_options(args: argparse.Namespace) -> Dict[str, bool]:
-    """PredictorOptions' fallback / recrop from --no-fallback / --no-recrop (checked by _predict_settings).
+    """PredictorOptions' fallback / recrop / refine_landmarks from --no-fallback / --no-recrop /
+    --refine-landmarks (checked by _predict_settings).
     Only the flags given: batch's resume fingerprint of a default run stays what it was before them."""
-    return {k: False for k, off in (("fallback", args.no_fallback), ("recrop", args.no_recrop)) if off}
+    opts: Dict[str, bool] = {k: False for k, off in (("fallback", args.no_fallback), ("recrop", args.no_recrop)) if off}
+    if getattr(args, "refine_landmarks", False):
+        opts["refine_landmarks"] = True
+    return opts
 
 
 def _common(p: argparse.ArgumentParser) -> None:

@@ -25,6 +25,10 @@ class PredictorOptions:
     recrop: when a face's landmark presence is below the threshold or its landmarks' eye line is more
         than ``RECROP_ROLL_DEGREES`` off the crop's rotation, crop again from the landmarks (as MediaPipe
         does between video frames) and keep the better result (needs a landmarker with the re-crop outputs).
+    refine_landmarks: run the bundle's optional 478-point attention mesh (``landmarker_attention``: eyes and
+        lips refined, plus the iris, ``Face.iris``) instead of its 468-point landmarker, as MediaPipe's
+        ``refine_landmarks=True``. Off by default: it finds fewer hard faces (benchmarks/results/
+        vision_attention_mesh.md). A bundle without the model is an error unless its landmarker is 478-point.
     num_threads: ONNX Runtime intra-op threads per session (1 gives the parity-tested, most predictable timing).
     sex: None / "unknown" (0.5), "male" (1.0) or "female" (0.0), the skull regressor's covariate.
     """
@@ -36,6 +40,7 @@ class PredictorOptions:
     num_threads: int = 1
     fallback: bool = True
     recrop: bool = True
+    refine_landmarks: bool = False
     sex: Optional[str] = None
 
     def __post_init__(self) -> None:
@@ -54,7 +59,7 @@ class PredictorOptions:
             raise OptionsError(f"max_faces must be an integer >= 1 or None (all faces), got {self.max_faces!r}")
         if isinstance(self.num_threads, bool) or not isinstance(self.num_threads, int) or self.num_threads < 1:
             raise OptionsError(f"num_threads must be an integer >= 1, got {self.num_threads!r}")
-        for name in ("full_range", "fallback", "recrop"):
+        for name in ("full_range", "fallback", "recrop", "refine_landmarks"):
             if not isinstance(getattr(self, name), bool):
                 raise OptionsError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.sex not in SEX_VALUES:

@@ -34,6 +34,20 @@ MAX_RECROPS = 2
 STAGES = ("decode", "prepare", "detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder")
 
 
+def landmarker_key(bundle: Bundle, refine_landmarks: bool) -> str:
+    """The bundle model the landmarker stage runs: with refine_landmarks (MediaPipe's) the optional
+    478-point attention mesh, ``landmarker_attention``, or a 478-point ``landmarker`` itself."""
+    if not refine_landmarks or "landmarker_attention" not in bundle.models and any(
+            t.name == "landmarks" and list(t.shape)[1:2] == [478] for t in bundle.models["landmarker"].outputs):
+        return "landmarker"
+    if "landmarker_attention" in bundle.models:
+        return "landmarker_attention"
+    from .errors import BundleError
+    raise BundleError(f"{bundle.source}: refine_landmarks needs model 'landmarker_attention' (the 478-point "
+                      "attention mesh), which this bundle lacks (the default bundle ships it, the mobile one "
+                      "does not)")
+
+
 class Predictor:
     """Use :meth:`from_bundle`. ``predict(image)`` returns a list of :class:`Face` (empty if none)."""
 
@@ -68,7 +82,8 @@ class Predictor:
         self._fallback = None
         self._fallback_wanted = not o.full_range and o.fallback and "detector_full" in bundle.models
         self._fallback_lock = threading.Lock()
-        self.landmarker = timed(lambda: Landmarker(bundle, n), "landmarker")
+        lm_key = landmarker_key(bundle, o.refine_landmarks)
+        self.landmarker = timed(lambda: Landmarker(bundle, n, key=lm_key), lm_key)
         self.face_fit = timed(lambda: FaceFit(bundle, n), "face_fit")
         self.skull_regressor = timed(lambda: SkullRegressor(bundle, n), "skull_regressor")
         self.skull_decoder = timed(lambda: SkullDecoder(bundle, n), "skull_decoder")

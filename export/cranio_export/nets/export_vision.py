@@ -2,7 +2,7 @@
 
     python -m cranio_export.nets.export_vision --out build/vision
 
-Writes detector.onnx, detector_full.onnx and landmarker.onnx with the inputs/outputs of
+Writes detector.onnx, detector_full.onnx, landmarker.onnx and landmarker_attention.onnx with the inputs/outputs of
 docs/contract.md, metadata_props on each file, and checks that each loads and runs in
 onnxruntime with ORT_ENABLE_ALL.
 """
@@ -271,18 +271,22 @@ def verify(paths: dict[str, Path]) -> None:
         out = s.run(None, {"image": img, "score_threshold": np.array([2.0], np.float32)})
         if out[0].shape != (0, 4) or out[3].shape != (0, 2, 3):
             raise RuntimeError(f"{paths[key]}: expected zero detections above threshold 2, got {out[0].shape}")
-    s = ort_session(paths["landmarker"])
-    rois = np.array([[[1.0, 0, 0], [0, 1.0, 0]]], np.float32)
-    lm, pr, lr, ro, ii = s.run(None, {"image": img, "rois": rois})
-    if lm.shape not in ((1, NUM_LANDMARKS, 3), (1, NUM_REFINED, 3)) or pr.shape != (1,) or lr.shape != (1, 2, 3) or ro.shape != (1,) or ii.shape != (1,):
-        raise RuntimeError(f"{paths['landmarker']}: unexpected output shapes {lm.shape} {pr.shape}")
+    for key in ("landmarker", "landmarker_attention"):
+        if key not in paths:
+            continue
+        s = ort_session(paths[key])
+        rois = np.array([[[1.0, 0, 0], [0, 1.0, 0]]], np.float32)
+        lm, pr, lr, ro, ii = s.run(None, {"image": img, "rois": rois})
+        if lm.shape not in ((1, NUM_LANDMARKS, 3), (1, NUM_REFINED, 3)) or pr.shape != (1,) or lr.shape != (1, 2, 3) or ro.shape != (1,) or ii.shape != (1,):
+            raise RuntimeError(f"{paths[key]}: unexpected output shapes {lm.shape} {pr.shape}")
 
 
 def export_all(out_dir, attention: bool = False) -> dict[str, Path]:
-    """Export detector.onnx, detector_full.onnx and landmarker.onnx into out_dir; attention=True: the
-    478-point attention mesh instead of face_landmark.tflite's 468 (the bundles ship it from build/vision,
-    exported with --landmarks 478; the mobile bundle fits it in 8 MiB with per-kernel int8, see
-    benchmarks/results/mobile_bundle.md)."""
+    """Export detector.onnx, detector_full.onnx, landmarker.onnx (face_landmark.tflite's 468 points) and
+    landmarker_attention.onnx (the 478-point attention mesh with the iris, the bundle's optional model for
+    refine_landmarks) into out_dir. attention=True: landmarker.onnx is the 478-point mesh too (a bundle whose
+    default landmarker is the attention mesh; the default bundle keeps 468 as the default: the attention
+    mesh finds fewer hard faces, benchmarks/results/vision_attention_mesh.md)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(min(torch.get_num_threads(), 2))
@@ -290,6 +294,7 @@ def export_all(out_dir, attention: bool = False) -> dict[str, Path]:
         "detector": export_detector(SHORT_RANGE, out / "detector.onnx"),
         "detector_full": export_detector(FULL_RANGE, out / "detector_full.onnx"),
         "landmarker": export_landmarker(out / "landmarker.onnx", attention),
+        "landmarker_attention": export_landmarker(out / "landmarker_attention.onnx", True),
     }
     verify(paths)
     return paths
@@ -299,7 +304,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, help="output folder")
     ap.add_argument("--landmarks", type=int, choices=(NUM_LANDMARKS, NUM_REFINED), default=NUM_LANDMARKS,
-                    help="468: face_landmark.tflite (default); 478: the attention mesh with the iris")
+                    help="landmarker.onnx: 468 face_landmark.tflite (default) or 478 the attention mesh with "
+                         "the iris; landmarker_attention.onnx is always the 478-point mesh")
     a = ap.parse_args(argv)
     for k, p in export_all(a.out, a.landmarks == NUM_REFINED).items():
         print(f"{k}: {p} ({p.stat().st_size / 1e6:.2f} MB)")
