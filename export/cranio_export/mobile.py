@@ -158,10 +158,12 @@ def int8_weights(model: onnx.ModelProto, min_elems: int = MIN_INT8_ELEMS,
 # Per-tensor int8 (the int8w_mixed variant): candidates are conv kernels / matrices of >= MIN_MIXED_ELEMS
 # weights; each is quantised alone and measured, then they are added cheapest-first (error per byte saved)
 # while the combined change of every output stays within MIXED_MARGIN of its tolerance (headroom for
-# photos beyond the reference set). The 478-point attention landmarker needs it: its fp16w .ort is 3.05 MB,
-# the budget leaves it ~2.6 MB, all-int8 moves landmarks 1 px.
+# photos beyond the reference set). Measured on the 478-point attention mesh as the mobile landmarker (a
+# scratch build, 08:18 UTC): fp16w .ort 3.06 MB, all-int8 moves landmarks 1 px; int8w_mixed 2.71 MB / 0.035 px
+# with a margin of 0.6, 2.77 MB / 0.024 px with 0.3 (bundle 7.71 MiB); on 53 rolled (+-30 deg) / rescaled
+# (0.5-2x) crops of the fixtures up to 0.13 px (0.6) and 0.11 px (0.3).
 MIN_MIXED_ELEMS = 4096
-MIXED_MARGIN = 0.6
+MIXED_MARGIN = 0.3
 
 
 def compact_names(model: onnx.ModelProto) -> onnx.ModelProto:
