@@ -23,7 +23,10 @@ def test_bundle_validates_and_fits_its_budget(bundle, limit):
     m = res["manifest"]
     assert _size(bundle) <= limit * 2 ** 20
     omitted = set(m.get("omitted", {}))
-    assert set(CONTRACT_MODELS) - omitted <= set(m["models"]) and set(CONTRACT_ARRAYS) <= set(m["arrays"])
+    # landmarker_attention (#11): bundles built before it lack it; test_detector_flags.py
+    # test_default_bundle_ships_the_attention_mesh checks the rebuilt ones
+    assert set(CONTRACT_MODELS) - omitted - set(m["models"]) <= {"landmarker_attention"}
+    assert set(CONTRACT_ARRAYS) <= set(m["arrays"])
     assert m["complete"] is True and m["num_skull_coeffs"] == 50
     assert all(lic["license"] and lic["credit"] for lic in m["licenses"])
 
@@ -31,7 +34,8 @@ def test_bundle_validates_and_fits_its_budget(bundle, limit):
 def test_mobile_bundle_is_ort_and_says_what_it_left_out():
     m = json.loads((MOBILE / "manifest.json").read_text())
     assert all(md["file"].endswith(".ort") for md in m["models"].values())
-    assert set(m["omitted"]) == {"detector_full"} and "detector_full" not in m["models"]
+    assert set(m["omitted"]) - {"landmarker_attention"} == {"detector_full"} and "detector_full" not in m["models"]
+    assert not set(m["omitted"]) & set(m["models"])
     assert (MOBILE / "required_operators.config").is_file()
 
 

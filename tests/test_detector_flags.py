@@ -134,3 +134,121 @@ def test_c_abi_setters(inputs):
         lib.cranio_predictor_destroy(pred)
         lib.cranio_options_destroy(opts)
     assert counts == {1: 4, 0: 0}
+
+
+# -- refine_landmarks (#11): the optional 478-point attention mesh, as MediaPipe's refine_landmarks ---------
+
+DEFAULT = REPO / "sdk" / "cranio" / "models" / "default"
+MOBILE = REPO / "sdk" / "cranio" / "models" / "mobile"
+
+
+def _has_attention(bundle: Path) -> bool:
+    return "landmarker_attention" in json.loads((bundle / "manifest.json").read_text())["models"]
+
+
+@pytest.fixture(scope="module")
+def refined_bundle(tmp_path_factory) -> Path:
+    """The default bundle when it ships landmarker_attention (after the rebuild), else a copy of it with
+    the attention mesh freshly exported beside its landmarker (cranio_export.nets.export_vision, ~40 s)."""
+    if _has_attention(DEFAULT):
+        return DEFAULT
+    import shutil
+
+    pytest.importorskip("torch")
+    from cranio_export.bundle_writer import model_io, sha256_file
+    from cranio_export.nets.export_vision import export_landmarker
+    d = tmp_path_factory.mktemp("refined") / "bundle"
+    shutil.copytree(DEFAULT, d)
+    f = export_landmarker(d / "landmarker_attention.onnx", attention=True)
+    m = json.loads((d / "manifest.json").read_text())
+    m["models"]["landmarker_attention"] = {"file": f.name, **model_io(f)}
+    m["files"].append({"path": f.name, "sha256": sha256_file(f), "bytes": f.stat().st_size})
+    (d / "manifest.json").write_text(json.dumps(m, indent=1))
+    return d
+
+
+@pytest.mark.slow
+def test_refine_landmarks_in_python(refined_bundle):
+    import cranio
+    from cranio.errors import BundleError, OptionsError
+    from cranio.options import PredictorOptions
+
+    plain = cranio.Predictor.from_bundle(refined_bundle).predict(_astronaut())
+    refined = cranio.Predictor.from_bundle(refined_bundle, options=PredictorOptions(refine_landmarks=True)
+                                           ).predict(_astronaut())
+    assert len(plain) == len(refined) == 1
+    assert plain[0].landmarks.shape == (468, 3) and plain[0].iris is None
+    assert refined[0].landmarks.shape == (478, 3) and refined[0].iris.shape == (2, 3)
+    iod = np.linalg.norm(plain[0].landmarks[33, :2] - plain[0].landmarks[263, :2])
+    # the same face: the attention mesh's first 468 are within a few px of the Face Mesh's
+    assert np.abs(refined[0].landmarks[:468, :2] - plain[0].landmarks[:, :2]).max() < 0.05 * iod
+    with pytest.raises(OptionsError, match="refine_landmarks must be True or False"):
+        PredictorOptions(refine_landmarks=1)
+    assert not _has_attention(MOBILE)  # the mobile bundle omits it (size): a clear error, not the 468 model
+    with pytest.raises(BundleError, match="refine_landmarks needs model 'landmarker_attention'"):
+        cranio.Predictor.from_bundle(MOBILE, options=PredictorOptions(refine_landmarks=True))
+
+
+@pytest.mark.parametrize("command", ["predict", "batch"])
+def test_refine_landmarks_without_the_model_is_exit_2(inputs, tmp_path, command):
+    if command == "batch":
+        pytest.importorskip("pyarrow")
+        pytest.importorskip("tqdm")
+    r = _cranio([command, inputs / "rolled.png", "--refine-landmarks", "--bundle", MOBILE, "-q",
+                 "-o", tmp_path / "o"], tmp_path)
+    assert r.returncode == 2 and "needs model 'landmarker_attention'" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
+
+
+@pytest.mark.skipif(not _has_attention(DEFAULT), reason="the committed default bundle predates landmarker_attention")
+def test_default_bundle_ships_the_attention_mesh():
+    m = json.loads((DEFAULT / "manifest.json").read_text())
+    lm = {k: next(t["shape"] for t in m["models"][k]["outputs"] if t["name"] == "landmarks")
+          for k in ("landmarker", "landmarker_attention")}
+    assert lm == {"landmarker": ["N", 468, 3], "landmarker_attention": ["N", 478, 3]}
+    assert m["landmark_scheme"] == "mediapipe_face_mesh_468"  # the default landmarker stays the 468 one
+    mob = json.loads((MOBILE / "manifest.json").read_text())
+    assert "landmarker_attention" not in mob["models"] and "size" in mob["omitted"]["landmarker_attention"]
+
+
+@pytest.mark.cpp
+@pytest.mark.slow
+def test_refine_landmarks_cpp_agrees_with_python(refined_bundle, inputs, tmp_path):
+    import ctypes
+
+    from cpp_support import build, run_cpp, run_py
+
+    build()
+    docs = {}
+    for who, run in (("py", run_py), ("cpp", run_cpp)):
+        r = run(["predict", inputs, "--refine-landmarks", "--bundle", refined_bundle, "--all-faces", "--json", "-q",
+                 "-o", tmp_path / who], cwd=tmp_path)
+        assert r.returncode in (0, 3), r.stderr
+        docs[who] = _docs(r.stdout)
+    assert docs["py"]["rolled.png"]["faces"], docs["py"]
+    for name, a in docs["py"].items():
+        b = docs["cpp"][name]
+        assert len(a["faces"]) == len(b["faces"]), name
+        for fa, fb in zip(a["faces"], b["faces"]):
+            assert len(fa["landmarks"]) == 478 and fa["iris"] is not None
+            for key in ("detector", "recropped", "presence", "landmarks", "iris", "skull_coeffs"):
+                assert fa[key] == fb[key], (name, key)
+    r = run_cpp(["predict", inputs / "rolled.png", "--refine-landmarks", "--bundle", MOBILE, "-q",
+                 "-o", tmp_path / "x"], cwd=tmp_path)
+    assert r.returncode == 2 and "needs model 'landmarker_attention'" in r.stderr, (r.returncode, r.stderr)
+
+    lib = ctypes.CDLL(str(build() / "libcranio.so"))
+    lib.cranio_options_create.restype = ctypes.c_void_p
+    lib.cranio_options_set_refine_landmarks.argtypes = [ctypes.c_void_p, ctypes.c_int32]
+    lib.cranio_options_set_bundle_path.argtypes = [ctypes.c_void_p, ctypes.c_char_p]
+    lib.cranio_predictor_create.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_void_p)]
+    lib.cranio_last_error.restype = ctypes.c_char_p
+    lib.cranio_options_destroy.argtypes = [ctypes.c_void_p]
+    assert lib.cranio_options_set_refine_landmarks(None, 1) != 0 and b"options" in lib.cranio_last_error()
+    opts = lib.cranio_options_create()
+    assert lib.cranio_options_set_bundle_path(opts, str(MOBILE).encode()) == 0
+    assert lib.cranio_options_set_refine_landmarks(opts, 1) == 0
+    pred = ctypes.c_void_p()
+    assert lib.cranio_predictor_create(opts, ctypes.byref(pred)) == 2  # CRANIO_ERROR_BUNDLE
+    assert b"landmarker_attention" in lib.cranio_last_error()
+    lib.cranio_options_destroy(opts)

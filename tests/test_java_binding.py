@@ -179,6 +179,41 @@ def test_java_options_reach_the_pipeline(java_binding, tmp_path):
     assert counts["default", "rolled"][1] == [True] and counts["norc", "rolled"][1] == [False]
 
 
+def test_java_refine_landmarks(java_binding, tmp_path):
+    """refineLandmarks from Java runs the attention mesh as Python's refine_landmarks does (478 landmarks, the
+    same bits; test_detector_flags.py's refined_bundle: the default bundle or a copy with the model added)."""
+    import cv2
+    from test_detector_flags import DEFAULT, MOBILE, _has_attention
+
+    if _has_attention(DEFAULT):
+        bundle = DEFAULT
+    else:  # the committed default bundle predates landmarker_attention: add it to a copy
+        pytest.importorskip("torch")
+        import json
+        import shutil
+
+        from cranio_export.bundle_writer import model_io, sha256_file
+        from cranio_export.nets.export_vision import export_landmarker
+        bundle = tmp_path / "bundle"
+        shutil.copytree(DEFAULT, bundle)
+        f = export_landmarker(bundle / "landmarker_attention.onnx", attention=True)
+        m = json.loads((bundle / "manifest.json").read_text())
+        m["models"]["landmarker_attention"] = {"file": f.name, **model_io(f)}
+        m["files"].append({"path": f.name, "sha256": sha256_file(f), "bytes": f.stat().st_size})
+        (bundle / "manifest.json").write_text(json.dumps(m, indent=1))
+    img = load_image(PHOTOS / "astronaut.png")
+    rolled = tmp_path / "rolled.png"
+    cv2.imwrite(str(rolled), cv2.warpAffine(img, cv2.getRotationMatrix2D((240, 180), 35, 1.0), (512, 512))[:, :, ::-1])
+    out = tmp_path / "refined"
+    _driver(java_binding, "predict", bundle, out, "maxFaces=0,refineLandmarks=1", f"rolled=file:{rolled}")
+    faces = cranio.Predictor.from_bundle(bundle, max_faces=None, num_threads=1, refine_landmarks=True).predict(str(rolled))
+    assert len(faces) == 1 and faces[0].landmarks.shape == (478, 3)
+    _check(out, "rolled", faces)
+    r = subprocess.run([*java_binding, "predict", MOBILE, tmp_path / "m", "maxFaces=1,refineLandmarks=1",
+                        f"rolled=file:{rolled}"], capture_output=True, text=True, timeout=600)
+    assert r.returncode != 0 and "landmarker_attention" in r.stdout + r.stderr, r.stdout + r.stderr
+
+
 @pytest.mark.skipif(default_bundle() is None, reason="default bundle not built yet")
 def test_java_scan_matches_python(java_binding, tmp_path):
     """predictScan: the C++ scan fit behind the C ABI, so Python's numbers within docs/contract.md's scan

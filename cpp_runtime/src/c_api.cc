@@ -137,6 +137,12 @@ cranio_status cranio_options_set_recrop(cranio_options* o, int32_t recrop) {
   return CRANIO_OK;
 }
 
+cranio_status cranio_options_set_refine_landmarks(cranio_options* o, int32_t refine_landmarks) {
+  if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
+  o->config.refine_landmarks = refine_landmarks != 0;
+  return CRANIO_OK;
+}
+
 cranio_status cranio_predictor_create(const cranio_options* o, cranio_predictor** out) {
   if (!out) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predictor_create: out is NULL");
   *out = nullptr;

@@ -9,15 +9,15 @@
 
 namespace cranio {
 
-Landmarker::Landmarker(const Bundle& b, int threads) : model_(b, "landmarker", threads) {
+Landmarker::Landmarker(const Bundle& b, int threads, const std::string& key) : model_(b, key, threads) {
   int found = 0;
-  for (const TensorSpec& t : b.models.at("landmarker").outputs)
+  for (const TensorSpec& t : b.models.at(key).outputs)
     if (t.name == "landmark_rois" || t.name == "roll_offset" || t.name == "in_image") ++found;
   recrop_ = found == 3;  // all three or none (sdk/cranio/stages/landmarker.py RECROP_OUTPUTS)
-  for (const TensorSpec& t : b.models.at("landmarker").outputs) {
+  for (const TensorSpec& t : b.models.at(key).outputs) {
     if (t.name != "landmarks") continue;
     if (t.dims.size() != 3 || (t.dims[1] != kNumLandmarks && t.dims[1] != kNumRefinedLandmarks) || t.dims[2] != 3)
-      throw Error(ErrorCode::kBundle, "landmarker: output landmarks must have shape [N, 468, 3] or [N, 478, 3]");
+      throw Error(ErrorCode::kBundle, key + ": output landmarks must have shape [N, 468, 3] or [N, 478, 3]");
     num_landmarks_ = int(t.dims[1]);
   }
 }

@@ -43,7 +43,8 @@ std::string PredictorConfig::ToString() const {
   s << "PredictorConfig(bundle_path=\"" << bundle_path << "\", num_threads=" << num_threads
     << ", score_threshold=" << score_threshold << ", presence_threshold=" << presence_threshold
     << ", max_faces=" << max_faces << ", full_range=" << (full_range ? "true" : "false")
-    << ", fallback=" << (fallback ? "true" : "false") << ", recrop=" << (recrop ? "true" : "false") << ", sex=" << sex
+    << ", fallback=" << (fallback ? "true" : "false") << ", recrop=" << (recrop ? "true" : "false")
+    << ", refine_landmarks=" << (refine_landmarks ? "true" : "false") << ", sex=" << sex
     << ")";
   return s.str();
 }
@@ -88,7 +89,23 @@ std::unique_ptr<Predictor::Impl> MakeImpl(const PredictorConfig& config, Bundle 
   impl->detector = std::make_unique<Detector>(bundle, det, t);
   if (!config.full_range && config.fallback && bundle.models.count("detector_full"))
     impl->fallback_detector = std::make_unique<Detector>(bundle, "detector_full", t);
-  impl->landmarker = std::make_unique<Landmarker>(bundle, t);
+  // refine_landmarks (as Python's predictor.landmarker_key): the optional attention mesh, or a bundle whose
+  // own landmarker already has the 478 points
+  std::string lm = "landmarker";
+  if (config.refine_landmarks) {
+    if (bundle.models.count("landmarker_attention")) {
+      lm = "landmarker_attention";
+    } else {
+      bool has478 = false;
+      for (const TensorSpec& s : bundle.models.at("landmarker").outputs)
+        has478 = has478 || (s.name == "landmarks" && s.dims.size() == 3 && s.dims[1] == kNumRefinedLandmarks);
+      if (!has478)
+        throw Error(ErrorCode::kBundle, bundle.info.path + ": refine_landmarks needs model 'landmarker_attention' "
+                    "(the 478-point attention mesh), which this bundle lacks (the default bundle ships it, the "
+                    "mobile one does not)");
+    }
+  }
+  impl->landmarker = std::make_unique<Landmarker>(bundle, t, lm);
   impl->face_fit = std::make_unique<FaceFitter>(bundle, t);
   impl->regressor = std::make_unique<SkullRegressor>(bundle, t);
   impl->decoder = std::make_unique<SkullDecoder>(bundle, t);

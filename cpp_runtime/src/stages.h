@@ -41,7 +41,8 @@ struct LandmarkResult {
 
 class Landmarker {
  public:
-  Landmarker(const Bundle& b, int threads);
+  // key: "landmarker", or "landmarker_attention" (PredictorConfig::refine_landmarks)
+  Landmarker(const Bundle& b, int threads, const std::string& key = "landmarker");
   // rois: the first n detector rois [n,2,3].
   LandmarkResult Run(const PreparedImage& image, const float* rois, int n) const;
   bool has_recrop() const { return recrop_; }

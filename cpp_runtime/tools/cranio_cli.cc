@@ -64,7 +64,7 @@ const char* kUsage =
     "usage: cranio-cli [--version] {predict,info,bench} ...\n"
     "  predict IMAGE_OR_DIR... -o OUTDIR [--format {obj,ply,stl,glb}] [--parts] [--all-faces | --max-faces N]\n"
     "          [--overlay] [--overlay-mode {fill,wireframe,uncertainty}] [--render {front,side,both}] [--bundle PATH]\n"
-    "          [--threads N] [--full-range] [--no-fallback] [--no-recrop] [--sex {male,female}]\n"
+    "          [--threads N] [--full-range] [--no-fallback] [--no-recrop] [--refine-landmarks] [--sex {male,female}]\n"
     "          [--score-threshold S] [--presence-threshold P]\n"
     "          [--scan-units U] [--json] [-q] [--same-person]\n"
     "          --same-person: the photos show ONE person: one skull OUTDIR/person.skull.<ext> + OUTDIR/person.json\n"
@@ -343,8 +343,8 @@ int Predict(int argc, char** argv) {
   Args a = Parse(argc, argv, 2,
                  {"-o", "--format", "--overlay-mode", "--render", "--max-faces", "--bundle", "--threads", "--sex",
                   "--score-threshold", "--presence-threshold", "--scan-units"},
-                 {"--parts", "--overlay", "--all-faces", "--full-range", "--no-fallback", "--no-recrop", "--same-person",
-                  "--json", "-q"},
+                 {"--parts", "--overlay", "--all-faces", "--full-range", "--no-fallback", "--no-recrop", "--refine-landmarks",
+                  "--same-person", "--json", "-q"},
                  {{"--output", "-o"}, {"--quiet", "-q"}});
   if (a.positional.empty()) throw UsageError("the following arguments are required: IMAGE_OR_DIR");
   if (!a.values.count("-o")) throw UsageError("the following arguments are required: -o/--output");
@@ -387,6 +387,7 @@ int Predict(int argc, char** argv) {
   cfg.full_range = a.flags.count("--full-range") > 0;
   cfg.fallback = a.flags.count("--no-fallback") == 0;
   cfg.recrop = a.flags.count("--no-recrop") == 0;
+  cfg.refine_landmarks = a.flags.count("--refine-landmarks") > 0;
   if (cfg.full_range && !cfg.fallback)  // as cli.py _predict_settings: the fallback is the full-range pass
     throw UsageError("--no-fallback is for the short-range detector; --full-range runs the full-range one alone");
   // mm (default), cm, m, in, auto, or a positive finite number of mm per unit

@@ -458,7 +458,9 @@ def build_mobile_bundle(bundle_dir: Path, out: Path, work: Path, log=print) -> d
     from .person_model import with_person_model  # the mobile face_fit's own multi-view error model
 
     arrays, person_extra = with_person_model(arrays, {}, cfg_dir / "face_fit.ort" if "face_fit" in models else None, log)
-    omitted = {k: MOBILE_OMIT[k] for k in m["models"] if k in MOBILE_OMIT}
+    # every optional model it leaves out, also those a base bundle predating them lacks (a complete bundle
+    # names each contract model it does not ship)
+    omitted = {k: why for k, why in MOBILE_OMIT.items() if k not in models}
     report["_omitted"] = omitted
     gone = {f"{k}.onnx" for k in omitted}
     licenses = [{**lic, "files": [f.replace(".onnx", ".ort") for f in lic.get("files", []) if f not in gone]}

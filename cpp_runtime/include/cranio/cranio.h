@@ -96,6 +96,8 @@ struct PredictorConfig {
   bool full_range = false;          // use only detector_full (small / distant faces)
   bool fallback = true;             // short range, then detector_full (if bundled) when it finds < max_faces
   bool recrop = true;               // re-crop from the landmarks when presence is low or the roll is off
+  bool refine_landmarks = false;    // the bundle's 478-point landmarker_attention (iris), as MediaPipe's
+                                    // refine_landmarks; a bundle without it: kBundle unless landmarker is 478
   float sex = 0.5f;                 // covariate: 1 male, 0 female, 0.5 unknown
 
   void Validate() const;            // throws Error(kInvalidArgument) naming the field

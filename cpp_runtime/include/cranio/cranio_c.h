@@ -88,6 +88,11 @@ CRANIO_API cranio_status cranio_options_set_full_range(cranio_options* options, 
  * their roll is off (PredictorConfig::fallback / recrop; Python's PredictorOptions). */
 CRANIO_API cranio_status cranio_options_set_fallback(cranio_options* options, int32_t fallback);
 CRANIO_API cranio_status cranio_options_set_recrop(cranio_options* options, int32_t recrop);
+/* refine_landmarks (default 0): run the bundle's 478-point attention mesh (landmarker_attention: refined eyes
+ * and lips, the iris, cranio_result_iris) instead of its 468-point landmarker, as MediaPipe's
+ * refine_landmarks; cranio_predictor_create then fails with CRANIO_ERROR_BUNDLE on a bundle without it
+ * (unless its landmarker has 478 points). */
+CRANIO_API cranio_status cranio_options_set_refine_landmarks(cranio_options* options, int32_t refine_landmarks);
 CRANIO_API cranio_status cranio_options_set_sex(cranio_options* options, float sex);
 
 CRANIO_API cranio_status cranio_predictor_create(const cranio_options* options, cranio_predictor** out);

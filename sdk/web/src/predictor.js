@@ -34,6 +34,8 @@ const f32 = Math.fround;
  * @property {boolean} [fullRange=false]  use only the full-range detector
  * @property {boolean} [fallback=true]  run the full-range detector too when short range finds fewer than maxFaces
  * @property {boolean} [recrop=true]  re-crop from the landmarks when the detector's crop was off
+ * @property {boolean} [refineLandmarks=false]  the bundle's 478-point attention mesh (landmarker_attention:
+ *   refined eyes and lips, the iris) instead of its 468-point landmarker, as MediaPipe's refine_landmarks
  * @property {null|'unknown'|'male'|'female'} [sex]  the skull regressor's covariate (null = unknown, 0.5)
  * @property {'wasm'|'webgpu'|'auto'} [backend='wasm']  'auto' = WebGPU where available, else WASM
  * @property {number} [numThreads=1]  WASM threads (more than 1 needs a cross-origin-isolated page)
@@ -43,9 +45,9 @@ const f32 = Math.fround;
 function validateOptions(o) {
   const out = {
     scoreThreshold: null, maxFaces: 1, presenceThreshold: null, fullRange: false, fallback: true, recrop: true,
-    sex: null, backend: 'wasm', numThreads: 1, fetch: undefined, ...o,
+    refineLandmarks: false, sex: null, backend: 'wasm', numThreads: 1, fetch: undefined, ...o,
   };
-  const known = new Set(['scoreThreshold', 'maxFaces', 'presenceThreshold', 'fullRange', 'fallback', 'recrop', 'sex', 'backend', 'numThreads', 'fetch']);
+  const known = new Set(['scoreThreshold', 'maxFaces', 'presenceThreshold', 'fullRange', 'fallback', 'recrop', 'refineLandmarks', 'sex', 'backend', 'numThreads', 'fetch']);
   for (const k of Object.keys(out)) if (!known.has(k)) throw new OptionsError(`unknown option '${k}' (known: ${[...known].join(', ')})`);
   for (const name of ['scoreThreshold', 'presenceThreshold']) {
     const v = out[name];
@@ -57,7 +59,7 @@ function validateOptions(o) {
     throw new OptionsError(`maxFaces must be an integer >= 1 or null (all faces), got ${JSON.stringify(out.maxFaces)}`);
   }
   if (!(Number.isInteger(out.numThreads) && out.numThreads >= 1)) throw new OptionsError(`numThreads must be an integer >= 1, got ${JSON.stringify(out.numThreads)}`);
-  for (const name of ['fullRange', 'fallback', 'recrop']) {
+  for (const name of ['fullRange', 'fallback', 'recrop', 'refineLandmarks']) {
     if (typeof out[name] !== 'boolean') throw new OptionsError(`${name} must be true or false, got ${JSON.stringify(out[name])}`);
   }
   if (!(out.sex === null || out.sex in SEX_VALUES)) throw new OptionsError(`sex must be null, 'unknown', 'male' or 'female', got ${JSON.stringify(out.sex)}`);
@@ -178,10 +180,16 @@ export class Predictor {
     if (!o.fullRange && o.fallback && 'detector_full' in b.models) {
       this.fallbackDetector = await timed(new Stage(this, 'detector_full', ...detIO));
     }
-    const lmSpec = b.models.landmarker;
+    // refineLandmarks (as predictor.py landmarker_key): the optional attention mesh, or a 478-point landmarker
+    let lmKey = 'landmarker';
+    if (o.refineLandmarks && 'landmarker_attention' in b.models) lmKey = 'landmarker_attention';
+    else if (o.refineLandmarks && !b.models.landmarker.outputs.some((t) => t.name === 'landmarks' && t.shape[1] === 478)) {
+      throw new BundleError(`${b.source}: refineLandmarks needs model 'landmarker_attention' (the 478-point attention mesh), which this bundle lacks (the default bundle ships it, the mobile one does not)`);
+    }
+    const lmSpec = b.models[lmKey];
     const lmOut = new Set(lmSpec.outputs.map((t) => t.name));
     this.landmarkerRecrop = RECROP_OUTPUTS.every((n) => lmOut.has(n));
-    this.landmarker = await timed(new Stage(this, 'landmarker', ['image', 'rois'],
+    this.landmarker = await timed(new Stage(this, lmKey, ['image', 'rois'],
       ['landmarks', 'presence', ...(this.landmarkerRecrop ? RECROP_OUTPUTS : [])]));
     this.faceFit = await timed(new Stage(this, 'face_fit', ['landmarks'], ['shape', 'expression', 'jaw', 'rotation', 'translation', 'scale']));
     this.skullRegressor = await timed(new Stage(this, 'skull_regressor', ['shape', 'sex'], ['skull_coeffs']));

@@ -129,6 +129,9 @@ JNI_FN(void, optionsSetFallback)(JNIEnv* env, jclass, jlong o, jboolean v) {
 JNI_FN(void, optionsSetRecrop)(JNIEnv* env, jclass, jlong o, jboolean v) {
   Failed(env, cranio_options_set_recrop(P<cranio_options>(o), v ? 1 : 0));
 }
+JNI_FN(void, optionsSetRefineLandmarks)(JNIEnv* env, jclass, jlong o, jboolean v) {
+  Failed(env, cranio_options_set_refine_landmarks(P<cranio_options>(o), v ? 1 : 0));
+}
 JNI_FN(void, optionsSetSex)(JNIEnv* env, jclass, jlong o, jfloat v) {
   Failed(env, cranio_options_set_sex(P<cranio_options>(o), v));
 }

@@ -33,6 +33,7 @@ final class CranioNative {
   static native void optionsSetFullRange(long options, boolean fullRange);
   static native void optionsSetFallback(long options, boolean fallback);
   static native void optionsSetRecrop(long options, boolean recrop);
+  static native void optionsSetRefineLandmarks(long options, boolean refineLandmarks);
   static native void optionsSetSex(long options, float sex);
 
   static native long predictorCreate(long options);

@@ -20,6 +20,7 @@ public final class PredictorOptions {
   private Boolean fullRange;
   private Boolean fallback;
   private Boolean recrop;
+  private Boolean refineLandmarks;
   private Float sex;
 
   /** Bundle directory or .zip; with {@link Predictor#createFromMemory} it only labels error messages. */
@@ -73,6 +74,16 @@ public final class PredictorOptions {
     return this;
   }
 
+  /**
+   * Run the bundle's 478-point attention mesh (refined eyes and lips, the iris) instead of its 468-point
+   * landmarker, as MediaPipe's refine_landmarks (default off: it finds fewer hard faces). Creating the
+   * predictor on a bundle without it (the mobile one) is a {@link CranioException} ({@link Status#BUNDLE}).
+   */
+  public PredictorOptions refineLandmarks(boolean on) {
+    this.refineLandmarks = on;
+    return this;
+  }
+
   /** Sex covariate: {@link #SEX_MALE} 1, {@link #SEX_FEMALE} 0, {@link #SEX_UNKNOWN} 0.5. */
   public PredictorOptions sex(float sex) {
     this.sex = sex;
@@ -95,6 +106,7 @@ public final class PredictorOptions {
       if (fullRange != null) CranioNative.optionsSetFullRange(o, fullRange);
       if (fallback != null) CranioNative.optionsSetFallback(o, fallback);
       if (recrop != null) CranioNative.optionsSetRecrop(o, recrop);
+      if (refineLandmarks != null) CranioNative.optionsSetRefineLandmarks(o, refineLandmarks);
       if (sex != null) CranioNative.optionsSetSex(o, sex);
       return o;
     } catch (RuntimeException e) {
