@@ -36,7 +36,11 @@ def _photo(name: str) -> np.ndarray:
 def onnx_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("vision")
     paths = export_all(out)
-    assert set(paths) == {"detector", "detector_full", "landmarker"}
+    assert set(paths) == {"detector", "detector_full", "landmarker", "landmarker_attention"}
+    import onnxruntime as ort
+    for key, n in (("landmarker", 468), ("landmarker_attention", 478)):  # the bundle's default and its optional
+        out_shapes = {o.name: o.shape for o in ort.InferenceSession(str(paths[key])).get_outputs()}
+        assert out_shapes["landmarks"][1:] == [n, 3], (key, out_shapes)
     return out
 
 

@@ -48,6 +48,7 @@ def bundle_dir(tmp_path_factory) -> Path:
     vision = export_all(tmp_path_factory.mktemp("vision"))
     m = json.loads((DEFAULT / "manifest.json").read_text())
     models = {k: vision.get(k, DEFAULT / v["file"]) for k, v in m["models"].items()}
+    models.setdefault("landmarker_attention", vision["landmarker_attention"])  # a contract model since #11
     dt = {"float32": "<f4", "uint32": "<u4", "uint8": "u1"}
     arrays = {k: np.fromfile(DEFAULT / v["file"], dtype=dt[v["dtype"]]).reshape(v["shape"]).astype(v["dtype"])
               for k, v in m["arrays"].items()}
