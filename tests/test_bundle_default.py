@@ -17,7 +17,8 @@ def _size(d):
     return sum(p.stat().st_size for p in d.iterdir())
 
 
-@pytest.mark.parametrize("bundle,limit", [(DEFAULT, 16), (MOBILE, 8)])
+# default: 14.2 MiB of the photo pipeline + 5.0 MiB of the optional attention mesh (#11, refine_landmarks)
+@pytest.mark.parametrize("bundle,limit", [(DEFAULT, 20), (MOBILE, 8)])
 def test_bundle_validates_and_fits_its_budget(bundle, limit):
     res = validate_bundle(bundle)  # also the runtime loader (cranio.bundle) when it is importable
     m = res["manifest"]
