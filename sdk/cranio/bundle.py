@@ -33,7 +33,7 @@ DTYPES = {"uint8": np.uint8, "uint32": np.uint32, "float32": np.float32}
 _ORT_TYPES = {"tensor(uint8)": "uint8", "tensor(uint32)": "uint32", "tensor(float)": "float32",
               "tensor(int64)": "int64", "tensor(int32)": "int32", "tensor(double)": "float64",
               "tensor(float16)": "float16", "tensor(bool)": "bool"}
-#: models and arrays the photo pipeline needs; other keys (detector_full, face arrays) are optional;
+#: models and arrays the photo pipeline needs; other keys (detector_full, landmarker_attention, face arrays) are optional;
 #: older bundles' face_decoder and face_flip are accepted and ignored.
 REQUIRED_MODELS = ("detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder")
 REQUIRED_ARRAYS = ("skull_faces", "skull_parts")
