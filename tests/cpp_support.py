@@ -6,6 +6,7 @@ seconds. Needs cmake, a C++17 compiler, nlohmann-json, libpng/libjpeg and gtest 
 """
 from __future__ import annotations
 
+import ctypes
 import functools
 import os
 import subprocess
@@ -138,3 +139,30 @@ def write_scan_fixtures(bundle: Path, out: Path, kinds: Sequence[str] = ("ply", 
         paths.append(out / "ascii_face.stl")
         paths[-1].write_text("\n".join(body) + "\n")
     return paths
+
+
+
+class CImage(ctypes.Structure):
+    """The C ABI's cranio_image."""
+    _fields_ = [("data", ctypes.c_void_p), ("width", ctypes.c_int32), ("height", ctypes.c_int32),
+                ("stride_bytes", ctypes.c_size_t), ("format", ctypes.c_int32)]
+
+
+def c_abi():
+    """libcranio.so through ctypes, with the C ABI signatures the tests share declared (options, predictor,
+    predict, result count, errors, destroy); a test declares the accessors it uses itself."""
+    vp = ctypes.c_void_p
+    lib = ctypes.CDLL(str(build() / "libcranio.so"))
+    lib.cranio_options_create.restype = vp
+    lib.cranio_options_set_bundle_path.argtypes = [vp, ctypes.c_char_p]
+    for fn in ("cranio_options_set_fallback", "cranio_options_set_recrop", "cranio_options_set_max_faces",
+               "cranio_options_set_refine_landmarks"):
+        getattr(lib, fn).argtypes = [vp, ctypes.c_int32]
+    lib.cranio_predictor_create.argtypes = [vp, ctypes.POINTER(vp)]
+    lib.cranio_last_error.restype = ctypes.c_char_p
+    lib.cranio_predict.argtypes = [vp, ctypes.POINTER(CImage), ctypes.POINTER(vp)]
+    lib.cranio_result_num_faces.argtypes = [vp]
+    for fn in ("cranio_result_destroy", "cranio_person_result_destroy", "cranio_predictor_destroy",
+               "cranio_options_destroy"):
+        getattr(lib, fn).argtypes = [vp]
+    return lib

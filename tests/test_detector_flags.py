@@ -96,24 +96,9 @@ def test_cpp_cli_agrees_with_python(inputs, tmp_path):
 def test_c_abi_setters(inputs):
     import ctypes
 
-    from cpp_support import build, default_bundle
+    from cpp_support import CImage, c_abi, default_bundle
 
-    lib = ctypes.CDLL(str(build() / "libcranio.so"))
-    lib.cranio_options_create.restype = ctypes.c_void_p
-    for fn in ("cranio_options_set_fallback", "cranio_options_set_recrop", "cranio_options_set_max_faces"):
-        getattr(lib, fn).argtypes = [ctypes.c_void_p, ctypes.c_int32]
-    lib.cranio_options_set_bundle_path.argtypes = [ctypes.c_void_p, ctypes.c_char_p]
-    lib.cranio_predictor_create.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_void_p)]
-    lib.cranio_last_error.restype = ctypes.c_char_p
-
-    class Image(ctypes.Structure):
-        _fields_ = [("data", ctypes.c_void_p), ("width", ctypes.c_int32), ("height", ctypes.c_int32),
-                    ("stride_bytes", ctypes.c_size_t), ("format", ctypes.c_int32)]
-
-    lib.cranio_predict.argtypes = [ctypes.c_void_p, ctypes.POINTER(Image), ctypes.POINTER(ctypes.c_void_p)]
-    lib.cranio_result_num_faces.argtypes = [ctypes.c_void_p]
-    for fn in ("cranio_result_destroy", "cranio_predictor_destroy", "cranio_options_destroy"):
-        getattr(lib, fn).argtypes = [ctypes.c_void_p]
+    lib, Image = c_abi(), CImage
     assert lib.cranio_options_set_fallback(None, 0) != 0 and b"options" in lib.cranio_last_error()
     assert lib.cranio_options_set_recrop(None, 0) != 0
     img = np.ascontiguousarray(np.tile(_astronaut(), (2, 2, 1)))
@@ -216,7 +201,7 @@ def test_default_bundle_ships_the_attention_mesh():
 def test_refine_landmarks_cpp_agrees_with_python(refined_bundle, inputs, tmp_path):
     import ctypes
 
-    from cpp_support import build, run_cpp, run_py
+    from cpp_support import build, c_abi, run_cpp, run_py
 
     build()
     docs = {}
@@ -237,13 +222,7 @@ def test_refine_landmarks_cpp_agrees_with_python(refined_bundle, inputs, tmp_pat
                  "-o", tmp_path / "x"], cwd=tmp_path)
     assert r.returncode == 2 and "needs model 'landmarker_attention'" in r.stderr, (r.returncode, r.stderr)
 
-    lib = ctypes.CDLL(str(build() / "libcranio.so"))
-    lib.cranio_options_create.restype = ctypes.c_void_p
-    lib.cranio_options_set_refine_landmarks.argtypes = [ctypes.c_void_p, ctypes.c_int32]
-    lib.cranio_options_set_bundle_path.argtypes = [ctypes.c_void_p, ctypes.c_char_p]
-    lib.cranio_predictor_create.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_void_p)]
-    lib.cranio_last_error.restype = ctypes.c_char_p
-    lib.cranio_options_destroy.argtypes = [ctypes.c_void_p]
+    lib = c_abi()
     assert lib.cranio_options_set_refine_landmarks(None, 1) != 0 and b"options" in lib.cranio_last_error()
     opts = lib.cranio_options_create()
     assert lib.cranio_options_set_bundle_path(opts, str(MOBILE).encode()) == 0

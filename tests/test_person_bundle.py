@@ -143,18 +143,9 @@ def test_cpp_same_person_matches_python(bundle_dir, photos, tmp_path):
 def test_c_abi_predict_person(bundle_dir, photos):
     import ctypes
 
-    from cpp_support import build
+    from cpp_support import CImage, c_abi
 
-    lib = ctypes.CDLL(str(build() / "libcranio.so"))
-    lib.cranio_options_create.restype = ctypes.c_void_p
-    lib.cranio_options_set_bundle_path.argtypes = [ctypes.c_void_p, ctypes.c_char_p]
-    lib.cranio_predictor_create.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_void_p)]
-    lib.cranio_last_error.restype = ctypes.c_char_p
-
-    class Image(ctypes.Structure):
-        _fields_ = [("data", ctypes.c_void_p), ("width", ctypes.c_int32), ("height", ctypes.c_int32),
-                    ("stride_bytes", ctypes.c_size_t), ("format", ctypes.c_int32)]
-
+    lib, Image = c_abi(), CImage
     lib.cranio_predict_person.argtypes = [ctypes.c_void_p, ctypes.POINTER(Image), ctypes.c_int32,
                                           ctypes.POINTER(ctypes.c_void_p)]
     for fn in ("cranio_person_result_num_views", "cranio_person_result_num_used"):
@@ -166,8 +157,6 @@ def test_c_abi_predict_person(bundle_dir, photos):
     lib.cranio_person_result_skull_vertices.restype = ctypes.POINTER(ctypes.c_float)
     lib.cranio_person_result_json.argtypes = [ctypes.c_void_p, ctypes.c_char_p]
     lib.cranio_person_result_json.restype = ctypes.c_char_p
-    for fn in ("cranio_person_result_destroy", "cranio_predictor_destroy", "cranio_options_destroy"):
-        getattr(lib, fn).argtypes = [ctypes.c_void_p]
 
     rgbs = [np.ascontiguousarray(cv2.imread(str(p))[:, :, ::-1]) for p in photos]
     expect = cranio.Predictor.from_bundle(bundle_dir).predict_person(rgbs)

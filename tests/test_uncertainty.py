@@ -223,27 +223,13 @@ def test_cpp_cli_writes_the_same_sd(sd_bundle, fmt, tmp_path):
 def test_c_abi_skull_sd(sd_bundle, tmp_path):
     import ctypes
 
-    from cpp_support import build
+    from cpp_support import CImage, c_abi
 
     path, reg, fit = sd_bundle
-    lib = ctypes.CDLL(str(build() / "libcranio.so"))
-    lib.cranio_options_create.restype = ctypes.c_void_p
-    lib.cranio_options_set_bundle_path.argtypes = [ctypes.c_void_p, ctypes.c_char_p]
-    lib.cranio_options_set_max_faces.argtypes = [ctypes.c_void_p, ctypes.c_int32]
-    lib.cranio_predictor_create.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_void_p)]
-    lib.cranio_last_error.restype = ctypes.c_char_p
-
-    class Image(ctypes.Structure):
-        _fields_ = [("data", ctypes.c_void_p), ("width", ctypes.c_int32), ("height", ctypes.c_int32),
-                    ("stride_bytes", ctypes.c_size_t), ("format", ctypes.c_int32)]
-
-    lib.cranio_predict.argtypes = [ctypes.c_void_p, ctypes.POINTER(Image), ctypes.POINTER(ctypes.c_void_p)]
-    lib.cranio_result_num_faces.argtypes = [ctypes.c_void_p]
+    lib, Image = c_abi(), CImage
     lib.cranio_result_skull_sd.argtypes = [ctypes.c_void_p, ctypes.c_int32, ctypes.POINTER(ctypes.c_int32),
                                            ctypes.POINTER(ctypes.c_double)]
     lib.cranio_result_skull_sd.restype = ctypes.POINTER(ctypes.c_float)
-    for fn in ("cranio_result_destroy", "cranio_predictor_destroy", "cranio_options_destroy"):
-        getattr(lib, fn).argtypes = [ctypes.c_void_p]
 
     def run(bundle: Path):
         opts = lib.cranio_options_create()

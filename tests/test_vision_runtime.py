@@ -310,7 +310,7 @@ def test_attention_bundle_in_python_and_cpp(attention_bundle, tmp_path):
     # 478 landmarks, the first 468 fitted, the iris in Face / JSON / the C ABI, the same numbers in C++
     import ctypes
 
-    from cpp_support import build, run_cpp, run_py
+    from cpp_support import CImage, build, c_abi, run_cpp, run_py
     p = cranio.Predictor.from_bundle(attention_bundle)
     faces = p.predict(_astronaut())
     assert len(faces) == 1 and faces[0].landmarks.shape == (478, 3) and faces[0].iris.shape == (2, 3)
@@ -342,22 +342,10 @@ def test_attention_bundle_in_python_and_cpp(attention_bundle, tmp_path):
             for key in ("landmarks", "iris", "skull_coeffs", "recropped", "presence"):
                 assert fa[key] == fb[key], (name, key)
 
-    lib = ctypes.CDLL(str(build() / "libcranio.so"))
-    lib.cranio_options_create.restype = ctypes.c_void_p
-    lib.cranio_options_set_bundle_path.argtypes = [ctypes.c_void_p, ctypes.c_char_p]
-    lib.cranio_predictor_create.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_void_p)]
-    lib.cranio_last_error.restype = ctypes.c_char_p
-
-    class Image(ctypes.Structure):
-        _fields_ = [("data", ctypes.c_void_p), ("width", ctypes.c_int32), ("height", ctypes.c_int32),
-                    ("stride_bytes", ctypes.c_size_t), ("format", ctypes.c_int32)]
-
-    lib.cranio_predict.argtypes = [ctypes.c_void_p, ctypes.POINTER(Image), ctypes.POINTER(ctypes.c_void_p)]
+    lib, Image = c_abi(), CImage
     lib.cranio_result_iris.argtypes = [ctypes.c_void_p, ctypes.c_int32, ctypes.POINTER(ctypes.c_float)]
     lib.cranio_result_landmarks.argtypes = [ctypes.c_void_p, ctypes.c_int32, ctypes.POINTER(ctypes.c_int32)]
     lib.cranio_result_landmarks.restype = ctypes.POINTER(ctypes.c_float)
-    for fn in ("cranio_result_destroy", "cranio_predictor_destroy", "cranio_options_destroy"):
-        getattr(lib, fn).argtypes = [ctypes.c_void_p]
 
     def c_iris(bundle: Path):
         opts = lib.cranio_options_create()
