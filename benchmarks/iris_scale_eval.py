@@ -37,7 +37,7 @@ from cranio_export.bundle_writer import _session  # noqa: E402
 from cranio_export.face_fit.iris import IRIS_MM, IRIS_SD_MM, combine_scale, rescale_identity  # noqa: E402
 from cranio_export.skull.metrics import chamfer  # noqa: E402
 from cranio_export.skull.train import load_data  # noqa: E402
-from cranio_export.skull.views import _axis_angle, synthetic_landmarks  # noqa: E402
+from cranio_export.skull.views import synthetic_views  # noqa: E402
 
 # MediaPipe eye-corner landmarks (outer, inner) of each eye: the iris centre lies between them.
 EYES = ((33, 133), (263, 362))
@@ -45,31 +45,15 @@ NOISE_LEVELS = (0.01, 0.03, 0.05, 0.10)
 
 
 def views_with_eye_scale(faces: np.ndarray, seed: int, noise_iod: float = 0.01):
-    """synthetic_landmarks' views (same random stream, checked equal) plus, per subject, the true
-    px/mm at the eye centres (focal / depth) and at the face centroid (focal / depth of the centroid)."""
-    rng = np.random.default_rng(seed)
-    w, h = 1000.0, 1333.0
-    front = np.diag([1.0, -1.0, -1.0])
+    """synthetic_landmarks' views (the same random stream) plus, per subject, the true px/mm at the eye
+    centres (focal / depth) and at the face centroid (focal / depth of the centroid)."""
     eye_scale, centroid_scale = np.empty(len(faces)), np.empty(len(faces))
     out = np.empty(faces.shape, np.float64)
-    for i, f in enumerate(faces):  # the body of views.synthetic_landmarks, keeping the camera
-        yaw, pitch, roll = np.deg2rad(rng.uniform(-1, 1, 3) * [45, 30, 45])
-        r = front @ _axis_angle(np.array([0, yaw, 0])) @ _axis_angle(np.array([pitch, 0, 0])) @ _axis_angle(
-            np.array([0, 0, roll]))
-        focal = np.exp(rng.uniform(np.log(24), np.log(70))) / 43.27 * np.hypot(w, h)
-        depth = rng.uniform(300, 1000)
-        centre = f.mean(0)
-        cam = (f - centre) @ r.T + np.array([rng.uniform(-0.1, 0.1) * depth, rng.uniform(-0.1, 0.1) * depth, depth])
-        p = np.stack([focal * cam[:, 0] / cam[:, 2] + w / 2, focal * cam[:, 1] / cam[:, 2] + h / 2,
-                      focal / depth * (cam[:, 2] - depth)], 1)
-        iod = np.linalg.norm(p[33, :2] - p[263, :2])
-        out[i] = p + rng.normal(0, noise_iod * iod, size=p.shape) * np.array([1.0, 1.0, 2.0])
+    for i, (p, cam, focal, depth) in enumerate(synthetic_views(faces, np.random.default_rng(seed), noise_iod)):
+        out[i] = p
         z_eyes = np.mean([cam[list(e), 2].mean() for e in EYES])
         eye_scale[i], centroid_scale[i] = focal / z_eyes, focal / depth
-    ref = synthetic_landmarks(faces, np.random.default_rng(seed), noise_iod)
-    if not np.array_equal(out.astype(np.float32), ref):
-        raise RuntimeError("views_with_eye_scale drifted from skull.views.synthetic_landmarks")
-    return ref, eye_scale, centroid_scale
+    return out.astype(np.float32), eye_scale, centroid_scale
 
 
 def align(p: np.ndarray, t: np.ndarray, mode: str) -> np.ndarray:

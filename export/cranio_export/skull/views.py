@@ -27,9 +27,18 @@ def synthetic_landmarks(faces: np.ndarray, rng: np.random.Generator, noise_iod: 
     distance in x and y, twice that in z. Outer eye corners are MediaPipe landmarks 33 and 263.
     """
     out = np.empty(faces.shape, np.float64)
+    for i, (p, _, _, _) in enumerate(synthetic_views(faces, rng, noise_iod, yaw_deg, pitch_deg, roll_deg)):
+        out[i] = p
+    return out.astype(np.float32)
+
+
+def synthetic_views(faces: np.ndarray, rng: np.random.Generator, noise_iod: float = 0.01,
+                    yaw_deg: float = 45, pitch_deg: float = 30, roll_deg: float = 45):
+    """synthetic_landmarks one face at a time, with its camera: yields (landmarks [468,3] float64 px,
+    camera-frame vertices [468,3] mm, focal px, depth mm of the face centroid)."""
     front = np.diag([1.0, -1.0, -1.0])
     w, h = 1000.0, 1333.0
-    for i, f in enumerate(faces):
+    for f in faces:
         yaw, pitch, roll = np.deg2rad(rng.uniform(-1, 1, 3) * [yaw_deg, pitch_deg, roll_deg])
         r = front @ _axis_angle(np.array([0, yaw, 0])) @ _axis_angle(np.array([pitch, 0, 0])) @ _axis_angle(
             np.array([0, 0, roll]))
@@ -40,8 +49,7 @@ def synthetic_landmarks(faces: np.ndarray, rng: np.random.Generator, noise_iod: 
         p = np.stack([focal * cam[:, 0] / cam[:, 2] + w / 2, focal * cam[:, 1] / cam[:, 2] + h / 2,
                       focal / depth * (cam[:, 2] - depth)], 1)
         iod = np.linalg.norm(p[33, :2] - p[263, :2])
-        out[i] = p + rng.normal(0, noise_iod * iod, size=p.shape) * np.array([1.0, 1.0, 2.0])
-    return out.astype(np.float32)
+        yield p + rng.normal(0, noise_iod * iod, size=p.shape) * np.array([1.0, 1.0, 2.0]), cam, focal, depth
 
 
 def fitted_shapes(face_fit_path, faces: np.ndarray, rng: np.random.Generator, batch: int = 256) -> dict:
