@@ -132,6 +132,10 @@ def test_cli_same_person(tmp_path, capsys):
 
 
 def test_missing_error_model_is_a_clear_error(predictor, monkeypatch, tmp_path):
+    """A bundle from before the person_* arrays, whose face_fit has no runtime-shipped model either."""
+    import copy
+    older = copy.copy(predictor.bundle)
+    older.manifest = {k: v for k, v in predictor.bundle.manifest.items() if k != "person_model"}
     monkeypatch.setattr("cranio.person.DATA_DIR", tmp_path)
     with pytest.raises(Exception, match="no multi-view error model"):
-        PersonModel.for_bundle(predictor.bundle)
+        PersonModel.for_bundle(older)
