@@ -60,11 +60,6 @@ def with_person_model(arrays: dict, extra: dict, face_fit: Path | None, log=prin
     return arrays, extra
 
 
-def has_model(face_fit: Path) -> bool:
-    sha = hashlib.sha256(Path(face_fit).read_bytes()).hexdigest()
-    return (DATA_DIR / f"{sha[:16]}.npz").is_file()
-
-
 def measure(bundle_dir: Path, anatomy: Path, report: Path, log=print) -> bool:
     """``benchmarks/multiview_eval.py --write-model`` on a written bundle whose face_fit has no npz yet:
     writes sdk/cranio/person_data/<sha16>.npz (commit it with the bundle) and its table to ``report``.
