@@ -120,7 +120,7 @@ def bench_images() -> dict:
     return {k: np.ascontiguousarray(v) for k, v in out.items()}
 
 
-#: image -> max_faces for both sides (None = cranio finds all; MediaPipe needs a number)
+#: image -> max_faces for both sides (MediaPipe needs a number; cranio would take 0 = all)
 MAX_FACES = {"tiles512_1face": 4, "tiles512_4faces": 4}
 
 

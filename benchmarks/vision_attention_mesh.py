@@ -87,7 +87,7 @@ def main(argv=None) -> int:
     mp = run_mediapipe_refined(a.mediapipe_python, imgs)
     if not mp.get("refine_landmarks"):
         raise SystemExit("the MediaPipe side did not run with refine_landmarks=True")
-    pred = cranio.Predictor.from_bundle(a.bundle, max_faces=None, fallback=False, recrop=False)
+    pred = cranio.Predictor.from_bundle(a.bundle, max_faces=0, fallback=False, recrop=False)
     errs = {k: [] for k in REGIONS}
     iris_c, iris_r, rows = [], [], []
     n_mp = n_match = 0

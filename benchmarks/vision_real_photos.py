@@ -167,7 +167,7 @@ def nme_pct(ref: np.ndarray, got: np.ndarray) -> float:
 
 
 def run_cranio(bundle, imgs, **opts) -> dict:
-    p = cranio.Predictor.from_bundle(bundle, max_faces=None, **opts)
+    p = cranio.Predictor.from_bundle(bundle, max_faces=0, **opts)
     out = {}
     for it in imgs:
         t = time.perf_counter()

@@ -129,7 +129,7 @@ def test_java_matches_python(which, java_binding, tmp_path):
              "astronaut_bgr_direct": "direct:" + _raw(tmp_path, astro, "BGR8", 5)}
     out = tmp_path / "java"
     printed = _driver(java_binding, "predict", bundle, out, "maxFaces=0", *(f"{k}={v}" for k, v in specs.items()))
-    py = cranio.Predictor.from_bundle(bundle, max_faces=None, num_threads=1)
+    py = cranio.Predictor.from_bundle(bundle, max_faces=0, num_threads=1)
     assert f"bundle {py.bundle.manifest['name']} {py.bundle.manifest['version']} native " in printed
     source = {"astronaut_file": PHOTOS / "astronaut.png", "camera_bytes": PHOTOS / "camera.png",
               "jpeg_file": JPEG, "two_file": two}
@@ -170,7 +170,7 @@ def test_java_options_reach_the_pipeline(java_binding, tmp_path):
     for name, (java_opts, py_opts) in runs.items():
         out = tmp_path / name
         _driver(java_binding, "predict", bundle, out, java_opts, f"tiled=file:{tiled}", f"rolled=file:{rolled}")
-        py = cranio.Predictor.from_bundle(bundle, max_faces=None, num_threads=1, **py_opts)
+        py = cranio.Predictor.from_bundle(bundle, max_faces=0, num_threads=1, **py_opts)
         for tag, src in (("tiled", tiled), ("rolled", rolled)):
             faces = py.predict(str(src))
             _check(out, tag, faces)
@@ -206,7 +206,7 @@ def test_java_refine_landmarks(java_binding, tmp_path):
     cv2.imwrite(str(rolled), cv2.warpAffine(img, cv2.getRotationMatrix2D((240, 180), 35, 1.0), (512, 512))[:, :, ::-1])
     out = tmp_path / "refined"
     _driver(java_binding, "predict", bundle, out, "maxFaces=0,refineLandmarks=1", f"rolled=file:{rolled}")
-    faces = cranio.Predictor.from_bundle(bundle, max_faces=None, num_threads=1, refine_landmarks=True).predict(str(rolled))
+    faces = cranio.Predictor.from_bundle(bundle, max_faces=0, num_threads=1, refine_landmarks=True).predict(str(rolled))
     assert len(faces) == 1 and faces[0].landmarks.shape == (478, 3)
     _check(out, "rolled", faces)
     r = subprocess.run([*java_binding, "predict", MOBILE, tmp_path / "m", "maxFaces=1,refineLandmarks=1",

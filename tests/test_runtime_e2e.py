@@ -96,14 +96,14 @@ def test_no_face_gives_empty_list(predictor):
 def test_many_faces(predictor, sample_rgb):
     crop = sample_rgb[40:300, 150:410]  # 260x260 around the face
     two = np.ascontiguousarray(np.concatenate([crop, crop[:, ::-1]], axis=1))  # two people side by side
-    faces = cranio.Predictor.from_bundle(predictor.bundle, max_faces=None).predict(two)
+    faces = cranio.Predictor.from_bundle(predictor.bundle, max_faces=0).predict(two)
     assert len(faces) == 2
     xs = sorted(float((f.box[0] + f.box[2]) / 2) for f in faces)
     assert xs[0] < 260 < xs[1]
     assert len(predictor.predict(two)) == 1  # default max_faces = 1
     # small faces in a wide frame: the full-range detector finds both
     wide = np.ascontiguousarray(np.concatenate([sample_rgb, sample_rgb[:, ::-1]], axis=1))
-    faces = cranio.Predictor.from_bundle(predictor.bundle, max_faces=None, full_range=True).predict(wide)
+    faces = cranio.Predictor.from_bundle(predictor.bundle, max_faces=0, full_range=True).predict(wide)
     assert len(faces) == 2
 
 

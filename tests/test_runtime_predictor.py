@@ -46,7 +46,7 @@ def test_one_face_by_default_with_all_fields(predictor):
 
 def test_max_faces_and_all_faces(bundle_dir):
     img = bf.face_image()
-    all_faces = cranio.Predictor.from_bundle(bundle_dir, max_faces=None).predict(img)
+    all_faces = cranio.Predictor.from_bundle(bundle_dir, max_faces=0).predict(img)
     assert [round(f.score, 3) for f in all_faces] == [0.9, 0.8, 0.7]  # sorted by score
     two = cranio.Predictor.from_bundle(bundle_dir, max_faces=2).predict(img)
     assert len(two) == 2 and np.array_equal(two[1].box, all_faces[1].box)
@@ -65,9 +65,10 @@ def test_presence_threshold_drops_faces(bundle_dir):
 
 def test_sex_option_changes_coefficients(bundle_dir):
     img = bf.face_image()
-    c = {s: cranio.Predictor.from_bundle(bundle_dir, sex=s).predict(img)[0].skull_coeffs for s in (None, "male", "female")}
+    c = {s: cranio.Predictor.from_bundle(bundle_dir, sex=s).predict(img)[0].skull_coeffs for s in ("unknown", "male", "female")}
     assert not np.array_equal(c["male"], c["female"])
-    assert np.allclose(c[None], (c["male"] + c["female"]) / 2, atol=1e-4)  # fixture regressor is linear in sex
+    assert np.allclose(c["unknown"], (c["male"] + c["female"]) / 2, atol=1e-4)  # fixture regressor is linear in sex
+    assert np.array_equal(cranio.Predictor.from_bundle(bundle_dir).predict(img)[0].skull_coeffs, c["unknown"])
 
 
 def test_full_range_option_uses_detector_full(bundle_dir):
@@ -76,8 +77,10 @@ def test_full_range_option_uses_detector_full(bundle_dir):
 
 
 def test_options_validated():
-    for bad in (dict(max_faces=0), dict(max_faces=1.5), dict(score_threshold=1.5), dict(score_threshold=float("nan")),
-                dict(presence_threshold=-0.1), dict(num_threads=0), dict(sex="x"), dict(full_range="yes")):
+    for bad in (dict(max_faces=-1), dict(max_faces=None), dict(max_faces=1.5), dict(score_threshold=1.5),
+                dict(score_threshold=float("nan")), dict(presence_threshold=-0.1), dict(num_threads=0), dict(sex="x"),
+                dict(sex=None), dict(sex=0.5), dict(full_range="yes"), dict(output_skull=1),
+                dict(output_face_params=False)):  # a skull needs the face fit
         with pytest.raises(OptionsError):
             cranio.PredictorOptions(**bad)
     with pytest.raises(TypeError):
@@ -153,3 +156,41 @@ def test_zip_bundle_predicts_the_same(bundle_dir, tmp_path):
     a = cranio.Predictor.from_bundle(z).predict(bf.face_image())[0]
     b = cranio.Predictor.from_bundle(bundle_dir).predict(bf.face_image())[0]
     assert np.array_equal(a.skull.vertices, b.skull.vertices)
+
+
+def _bitwise(a, b):
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+@pytest.mark.parametrize("bundle_name", ["fixture", "default"])
+def test_stage_options_skip_stages_and_keep_landmarks_bitwise(bundle_name, bundle_dir):
+    """Landmarks only (no face fit, no skull) and face fit without skull: the skipped stages open no
+    session, their Face fields are None and the JSON omits them; everything computed is bitwise the full
+    predict's (the fixture bundle and the real default one on a real photo)."""
+    from pathlib import Path
+    if bundle_name == "fixture":
+        bundle, img = bundle_dir, bf.face_image()
+    else:
+        bundle = Path(cranio.__file__).parent / "models" / "default"
+        img = str(Path(cranio.__file__).parent / "samples" / "astronaut_640x480.jpg")
+    full = cranio.Predictor.from_bundle(bundle)
+    lm_only = cranio.Predictor.from_bundle(bundle, output_face_params=False, output_skull=False)
+    no_skull = cranio.Predictor.from_bundle(bundle, output_skull=False)
+    assert lm_only.face_fit is None and lm_only.skull_regressor is None and lm_only.skull_decoder is None
+    assert {"face_fit", "skull_regressor", "skull_decoder"}.isdisjoint(lm_only.load_timings)
+    assert no_skull.face_fit is not None and no_skull.skull_regressor is None and "skull_decoder" not in no_skull.load_timings
+    (f,), (a,), (b,) = full.predict(img), lm_only.predict(img), no_skull.predict(img)
+    for g in (a, b):
+        for name in ("box", "keypoints", "landmarks"):
+            assert _bitwise(getattr(g, name), getattr(f, name)), name
+        assert g.score == f.score and g.presence == f.presence and g.skull is None and g.skull_coeffs is None
+    assert a.face_params is None and a.pose is None
+    assert set(b.face_params) == set(f.face_params) and all(_bitwise(b.face_params[k], f.face_params[k]) for k in f.face_params)
+    da, db = result_dict("x.png", (10, 10), full.bundle, [a]), result_dict("x.png", (10, 10), full.bundle, [b])
+    validate_result(da), validate_result(db)
+    assert "face_params" not in da["faces"][0] and "skull_coeffs" not in da["faces"][0]
+    assert "face_params" in db["faces"][0] and "skull_coeffs" not in db["faces"][0] and "skull_sd_mm" not in db["faces"][0]
+    with pytest.raises(OptionsError, match="output_skull"):
+        no_skull.predict_person([img])
+    with pytest.raises(ValueError, match="no skull"):
+        b.skull_in_image()

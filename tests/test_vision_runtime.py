@@ -111,11 +111,11 @@ def test_merge_keeps_primary_adds_new_faces_sorted_by_score():
 
 def test_tiled_faces_are_found_without_flags(bundle):
     img = _tiled()
-    faces = cranio.Predictor.from_bundle(bundle, max_faces=None).predict_rgb(img)
+    faces = cranio.Predictor.from_bundle(bundle, max_faces=0).predict_rgb(img)
     assert len(faces) == 4 and {f.detector for f in faces} == {"detector_full"}
     centres = sorted((int(f.box[1] // 512), int(f.box[0] // 512)) for f in faces)
     assert centres == [(0, 0), (0, 1), (1, 0), (1, 1)]  # one per tile
-    assert cranio.Predictor.from_bundle(bundle, max_faces=None, fallback=False).predict_rgb(img) == []
+    assert cranio.Predictor.from_bundle(bundle, max_faces=0, fallback=False).predict_rgb(img) == []
     # the default max_faces=1: the fallback runs because the short-range detector found 0 < 1
     one = cranio.Predictor.from_bundle(bundle).predict_rgb(img)
     assert len(one) == 1 and one[0].detector == "detector_full"
@@ -123,7 +123,7 @@ def test_tiled_faces_are_found_without_flags(bundle):
 
 
 def test_fallback_does_not_duplicate_a_face_found_by_short_range(bundle):
-    faces = cranio.Predictor.from_bundle(bundle, max_faces=None).predict_rgb(_astronaut())
+    faces = cranio.Predictor.from_bundle(bundle, max_faces=0).predict_rgb(_astronaut())
     assert len(faces) == 1 and faces[0].detector == "detector"
     full = cranio.Predictor.from_bundle(bundle, full_range=True).predict_rgb(_astronaut())
     assert full[0].detector == "detector_full"
@@ -134,10 +134,10 @@ def test_fallback_session_opens_on_first_use_once_across_threads(bundle):
     needs it, once even when several threads need it together; the faces are those of above."""
     from concurrent.futures import ThreadPoolExecutor
 
-    p = cranio.Predictor.from_bundle(bundle, max_faces=None)
+    p = cranio.Predictor.from_bundle(bundle, max_faces=0)
     assert "detector_full" not in p.load_timings and p._fallback is None
     assert len(p.predict_rgb(_astronaut())) == 1 and p._fallback is not None  # short range found 1 of "all"
-    q = cranio.Predictor.from_bundle(bundle, max_faces=None)
+    q = cranio.Predictor.from_bundle(bundle, max_faces=0)
     opened = []
     real = q._timed
     q._timed = lambda make, key: opened.append(key) or real(make, key)
@@ -148,7 +148,7 @@ def test_fallback_session_opens_on_first_use_once_across_threads(bundle):
 
 
 def test_mobile_bundle_has_no_fallback():
-    p = cranio.Predictor.from_bundle(MOBILE, max_faces=None)
+    p = cranio.Predictor.from_bundle(MOBILE, max_faces=0)
     assert p.fallback_detector is None
     assert p.predict_rgb(_tiled()) == []  # what the fallback would have found; see docs/contract.md
 

@@ -680,7 +680,7 @@ def run_batch(args: argparse.Namespace) -> int:
     jobs = args.jobs or max(1, cores() // (threads or 1))
     if threads is None:
         threads = max(1, cores() // jobs) if args.ray is None else 1
-    max_faces = None if args.all_faces else (args.max_faces or 1)
+    max_faces = 0 if args.all_faces else (args.max_faces or 1)  # 0 = all faces
     opts = {"score_threshold": args.score_threshold, "presence_threshold": args.presence_threshold,
             "max_faces": max_faces, "full_range": args.full_range, "num_threads": threads, "sex": args.sex,
             **detector_options(args)}

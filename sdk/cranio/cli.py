@@ -65,7 +65,8 @@ def _parser() -> argparse.ArgumentParser:
     _common(p)
     p.add_argument("--full-range", action="store_true", help="full-range detector (small or distant faces)")
     _detector_flags(p)
-    p.add_argument("--sex", choices=["male", "female"], help="sex covariate of the skull regressor (default unknown)")
+    p.add_argument("--sex", default="unknown", choices=["unknown", "female", "male"],
+                   help="sex covariate of the skull regressor (default unknown)")
     p.add_argument("--score-threshold", type=float, metavar="S", help="detector score threshold (default: bundle's)")
     p.add_argument("--presence-threshold", type=float, metavar="P", help="landmark presence threshold")
     p.add_argument("--scan-units", default="mm", metavar="U",
@@ -116,7 +117,8 @@ def _batch_parser(sub: Any) -> None:
     p.add_argument("--bundle", metavar="PATH", help="bundle directory, .zip, or the name of an embedded bundle")
     p.add_argument("--full-range", action="store_true", help="full-range detector (small or distant faces)")
     _detector_flags(p)
-    p.add_argument("--sex", choices=["male", "female"], help="sex covariate of the skull regressor (default unknown)")
+    p.add_argument("--sex", default="unknown", choices=["unknown", "female", "male"],
+                   help="sex covariate of the skull regressor (default unknown)")
     p.add_argument("--score-threshold", type=float, metavar="S", help="detector score threshold (default: bundle's)")
     p.add_argument("--presence-threshold", type=float, metavar="P", help="landmark presence threshold")
     p.add_argument("--scan-units", default="mm", metavar="U", help="unit of scan inputs (as predict)")
@@ -430,7 +432,7 @@ def _predict(args: argparse.Namespace) -> int:
     bad = [o for o, on in (("--overlay", args.overlay), ("--render", args.render)) if on]
     if videos and bad:  # a video gives one skull of a person, not a photo to draw on
         raise _UsageError(f"{display(videos[0])} is a video: {', '.join(bad)} not supported with video input")
-    max_faces = None if args.all_faces else (args.max_faces or 1)
+    max_faces = 0 if args.all_faces else (args.max_faces or 1)  # PredictorOptions: 0 = all faces
     opts = PredictorOptions(score_threshold=args.score_threshold, presence_threshold=args.presence_threshold,
                             max_faces=max_faces, full_range=args.full_range, num_threads=args.threads, sex=args.sex,
                             **detector_options(args))

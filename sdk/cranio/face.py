@@ -100,7 +100,9 @@ class Face:
     (the same 468, then the 10 iris points); iris: float32 [2, 3] (x, y, radius px) of the subject's right
     and left iris (``iris_from_landmarks``), None for 468-point bundles; presence: landmarker probability;
     face_params: {shape [K], expression [E], jaw [1], rotation [3], translation [3], scale [1]} float32;
-    skull_coeffs: float32 [50]; skull: :class:`Mesh` in mm, head frame; pose: :class:`Pose`.
+    skull_coeffs: float32 [50]; skull: :class:`Mesh` in mm, head frame; pose: :class:`Pose`
+    (face_params and pose None when the predictor skips the face fit, skull and skull_coeffs None when it
+    skips the skull: PredictorOptions.output_face_params / output_skull).
     detector: model key of the detector that found the face ("detector" short range, "detector_full");
     recropped: the landmarks come from a second crop around the first landmarks (the detector's crop
     was off); in_image: fraction of the 468 landmarks inside the image (< 1: the face is cut by the
@@ -114,9 +116,9 @@ class Face:
     keypoints: Optional[np.ndarray]
     landmarks: Optional[np.ndarray]
     presence: Optional[float]
-    face_params: Dict[str, np.ndarray]
-    skull_coeffs: np.ndarray
-    skull: Mesh
+    face_params: Optional[Dict[str, np.ndarray]]  # None: PredictorOptions.output_face_params False
+    skull_coeffs: Optional[np.ndarray]             # None: PredictorOptions.output_skull False
+    skull: Optional[Mesh]                          # None: PredictorOptions.output_skull False
     pose: Optional[Pose]
     skull_frame: str = "head"
     scan_fit: Optional[Dict[str, Any]] = None  # residual_mm, inlier_fraction, plausible, mahalanobis(_limit) (scans)
@@ -131,12 +133,12 @@ class Face:
         scan input). The spread of the model on its synthetic population, not a clinical error bar: a
         true vertex lies within 2.5003 * sd of the predicted one with 90 % probability (isotropic 3D
         Gaussian; calibration in benchmarks/results/uncertainty.md)."""
-        return self.skull.sd_mm
+        return None if self.skull is None else self.skull.sd_mm
 
     @property
     def skull_sd_summary(self) -> Optional[float]:
         """RMS over vertices of :attr:`skull_sd` (mm), or None: JSON ``skull_sd_mm``."""
-        return sd_summary(self.skull.sd_mm)
+        return sd_summary(self.skull_sd)
 
     @property
     def truncated(self) -> bool:
@@ -145,6 +147,8 @@ class Face:
 
     def skull_in_image(self) -> np.ndarray:
         """Skull vertices projected into the image through the fitted pose: float32 [V, 3] (u, v, z)."""
+        if self.skull is None:
+            raise ValueError("this face has no skull (PredictorOptions.output_skull False)")
         if self.pose is None:
             raise ValueError("this face has no image pose (scan input)")
         return self.pose.project(self.skull.vertices)
@@ -166,8 +170,10 @@ class Face:
             if self.in_image is not None:
                 d["in_image"] = float(self.in_image)
                 d["truncated"] = self.truncated
-        d["face_params"] = {k: _floats(self.face_params[k]) for k in FACE_PARAM_KEYS if k in self.face_params}
-        d["skull_coeffs"] = _floats(self.skull_coeffs)
+        if self.face_params is not None:  # omitted when not computed (output_face_params False)
+            d["face_params"] = {k: _floats(self.face_params[k]) for k in FACE_PARAM_KEYS if k in self.face_params}
+        if self.skull_coeffs is not None:  # omitted when not computed (output_skull False)
+            d["skull_coeffs"] = _floats(self.skull_coeffs)
         if self.skull_sd_summary is not None:
             d["skull_sd_mm"] = self.skull_sd_summary
         if self.skull_frame != "head":

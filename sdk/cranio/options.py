@@ -7,8 +7,9 @@ from typing import Optional
 
 from .errors import OptionsError
 
-#: Sex covariate values of the skull regressor (contract: 1 = male, 0 = female, 0.5 = unknown).
-SEX_VALUES = {None: 0.5, "unknown": 0.5, "male": 1.0, "female": 0.0}
+#: The subject's sex, mapped to the skull regressor's covariate (contract: 1 = male, 0 = female, 0.5 =
+#: unknown); the C/C++ enums (CRANIO_SEX_* / cranio::Sex) and Java's org.cranio.Sex name the same three.
+SEX_VALUES = {"unknown": 0.5, "female": 0.0, "male": 1.0}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -16,11 +17,12 @@ class PredictorOptions:
     """How a :class:`cranio.Predictor` runs.
 
     score_threshold: minimum detector score; None = the bundle manifest's ``thresholds.detection_score``.
-    max_faces: keep at most this many detections (highest scores first); None = all detections.
+    max_faces: keep at most this many detections (highest scores first); 0 = all faces (the same in
+        every API: C++ PredictorOptions, C cranio_options_set_max_faces, Java, web).
     presence_threshold: drop faces whose landmark presence is below it; None = manifest ``thresholds.presence``.
     full_range: use only the full-range detector (small/distant faces) instead of the short-range one.
     fallback: with the short-range detector, also run the full-range one (when the bundle has it) whenever
-        the short-range one finds fewer faces than ``max_faces`` (always when ``max_faces`` is None), and
+        the short-range one finds fewer faces than ``max_faces`` (always when ``max_faces`` is 0), and
         add the faces it finds that overlap none found already (each Face says which detector found it).
     recrop: when a face's landmark presence is below the threshold or its landmarks' eye line is more
         than ``RECROP_ROLL_DEGREES`` off the crop's rotation, crop again from the landmarks (as MediaPipe
@@ -30,7 +32,13 @@ class PredictorOptions:
         ``refine_landmarks=True``. Off by default: it finds fewer hard faces (benchmarks/results/
         vision_attention_mesh.md). A bundle without the model is an error unless its landmarker is 478-point.
     num_threads: ONNX Runtime intra-op threads per session (1 gives the parity-tested, most predictable timing).
-    sex: None / "unknown" (0.5), "male" (1.0) or "female" (0.0), the skull regressor's covariate.
+    sex: "unknown" (covariate 0.5), "female" (0.0) or "male" (1.0), the skull regressor's covariate.
+    output_face_params: run the face fit (``Face.face_params``, ``Face.pose``); False = landmarks only
+        (as MediaPipe's output flags: the face_fit, skull_regressor and skull_decoder sessions are not
+        even opened), which needs ``output_skull=False`` too.
+    output_skull: run the skull regressor and decoder (``Face.skull``, ``Face.skull_coeffs``); False =
+        face fit without a skull (their sessions are not opened). Faces of skipped stages have those
+        fields None and the JSON omits them (docs/result_schema.md).
     """
 
     score_threshold: Optional[float] = None
@@ -41,7 +49,9 @@ class PredictorOptions:
     fallback: bool = True
     recrop: bool = True
     refine_landmarks: bool = False
-    sex: Optional[str] = None
+    sex: str = "unknown"
+    output_face_params: bool = True
+    output_skull: bool = True
 
     def __post_init__(self) -> None:
         self.validate()
@@ -53,17 +63,18 @@ class PredictorOptions:
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0.0 <= v <= 1.0:
                 raise OptionsError(f"{name} must be a number in [0, 1] or None, got {v!r}")
-        if self.max_faces is not None and (
-            isinstance(self.max_faces, bool) or not isinstance(self.max_faces, int) or self.max_faces < 1
-        ):
-            raise OptionsError(f"max_faces must be an integer >= 1 or None (all faces), got {self.max_faces!r}")
+        if isinstance(self.max_faces, bool) or not isinstance(self.max_faces, int) or self.max_faces < 0:
+            raise OptionsError(f"max_faces must be an integer >= 1, or 0 for all faces, got {self.max_faces!r}")
         if isinstance(self.num_threads, bool) or not isinstance(self.num_threads, int) or self.num_threads < 1:
             raise OptionsError(f"num_threads must be an integer >= 1, got {self.num_threads!r}")
-        for name in ("full_range", "fallback", "recrop", "refine_landmarks"):
+        for name in ("full_range", "fallback", "recrop", "refine_landmarks", "output_face_params", "output_skull"):
             if not isinstance(getattr(self, name), bool):
                 raise OptionsError(f"{name} must be True or False, got {getattr(self, name)!r}")
-        if self.sex not in SEX_VALUES:
-            raise OptionsError(f"sex must be None, 'unknown', 'male' or 'female', got {self.sex!r}")
+        if not isinstance(self.sex, str) or self.sex not in SEX_VALUES:
+            raise OptionsError(f"sex must be 'unknown', 'female' or 'male', got {self.sex!r}")
+        if self.output_skull and not self.output_face_params:
+            raise OptionsError("output_skull needs output_face_params (the skull is regressed from the fitted face "
+                               "shape): for landmarks only set both False")
         return self
 
     @property

@@ -19,7 +19,8 @@ from .face import FACE_MESH_POINTS, Face, Pose, iris_from_landmarks
 from .image import ImageInput, load_image, prepare
 from .mesh import Mesh
 from .options import PredictorOptions
-from .stages import Detector, FaceFit, Landmarker, SkullDecoder, SkullRegressor
+from .errors import OptionsError
+from .stages import Detector, FaceFitter, Landmarker, SkullDecoder, SkullRegressor
 from .stages.detector import Detections, merge_detections
 
 if TYPE_CHECKING:
@@ -84,9 +85,10 @@ class Predictor:
         self._fallback_lock = threading.Lock()
         lm_key = landmarker_key(bundle, o.refine_landmarks)
         self.landmarker = timed(lambda: Landmarker(bundle, n, key=lm_key), lm_key)
-        self.face_fit = timed(lambda: FaceFit(bundle, n), "face_fit")
-        self.skull_regressor = timed(lambda: SkullRegressor(bundle, n), "skull_regressor")
-        self.skull_decoder = timed(lambda: SkullDecoder(bundle, n), "skull_decoder")
+        # Stages the options skip (output_face_params / output_skull False) open no session: None.
+        self.face_fit = timed(lambda: FaceFitter(bundle, n), "face_fit") if o.output_face_params else None
+        self.skull_regressor = timed(lambda: SkullRegressor(bundle, n), "skull_regressor") if o.output_skull else None
+        self.skull_decoder = timed(lambda: SkullDecoder(bundle, n), "skull_decoder") if o.output_skull else None
         self.skull_faces = bundle.arrays["skull_faces"]
         self.skull_parts = bundle.arrays["skull_parts"]
         self.part_names = tuple(bundle.part_names)
@@ -142,20 +144,26 @@ class Predictor:
         presence = lm.presence
 
         # face_fit runs on the graph image's pixels; translation and scale are mapped back with k below.
-        fit = self.face_fit.run(landmarks[:, :FACE_MESH_POINTS])  # 478-point bundles: the iris is not fitted
-        t = _lap(tm, "face_fit", t)
-        coeffs = self.skull_regressor.run(fit["shape"], self.options.sex_value)
-        t = _lap(tm, "skull_regressor", t)
-        vertices = self.skull_decoder.run(coeffs, fit["jaw"], fit["shape"])
-        t = _lap(tm, "skull_decoder", t)
+        # Stages the options skip leave their outputs None (landmarks bitwise the same either way).
+        fit = coeffs = vertices = None
+        if self.face_fit is not None:
+            fit = self.face_fit.run(landmarks[:, :FACE_MESH_POINTS])  # 478-point bundles: the iris is not fitted
+            t = _lap(tm, "face_fit", t)
+        if self.skull_regressor is not None:
+            coeffs = self.skull_regressor.run(fit["shape"], self.options.sex_value)
+            t = _lap(tm, "skull_regressor", t)
+            vertices = self.skull_decoder.run(coeffs, fit["jaw"], fit["shape"])
+            t = _lap(tm, "skull_decoder", t)
 
         kf = np.float32(k)
         faces = []
         for j, i in enumerate(keep):
-            params = {name: np.asarray(fit[name][j], np.float32).reshape(-1) for name in fit}
-            if k != 1:  # contract: image-space outputs scaled by k (float32) into original pixels
-                params["translation"] = params["translation"] * kf
-                params["scale"] = params["scale"] * kf
+            params = None
+            if fit is not None:
+                params = {name: np.asarray(fit[name][j], np.float32).reshape(-1) for name in fit}
+                if k != 1:  # contract: image-space outputs scaled by k (float32) into original pixels
+                    params["translation"] = params["translation"] * kf
+                    params["scale"] = params["scale"] * kf
             face_lm = landmarks[j] * kf if k != 1 else landmarks[j].copy()
             faces.append(Face(
                 box=det.boxes[i] * kf if k != 1 else det.boxes[i].copy(),
@@ -168,9 +176,11 @@ class Predictor:
                 recropped=bool(lm.recropped[i]),
                 in_image=None if lm.in_image is None else float(lm.in_image[i]),
                 face_params=params,
-                skull_coeffs=np.asarray(coeffs[j], np.float32).copy(),
-                skull=Mesh(vertices[j], self.skull_faces, self.skull_parts, self.part_names, self.skull_sd),
-                pose=Pose(params["rotation"].copy(), params["translation"].copy(), float(params["scale"][0])),
+                skull_coeffs=None if coeffs is None else np.asarray(coeffs[j], np.float32).copy(),
+                skull=None if vertices is None else Mesh(vertices[j], self.skull_faces, self.skull_parts,
+                                                         self.part_names, self.skull_sd),
+                pose=None if params is None else Pose(params["rotation"].copy(), params["translation"].copy(),
+                                                      float(params["scale"][0])),
             ))
         return faces
 
@@ -185,6 +195,7 @@ class Predictor:
         """
         from .person import predict_person
 
+        self._need_skull("predict_person")
         if isinstance(images, (str, bytes, os.PathLike, np.ndarray)) or len(images) == 0:
             raise TypeError("predict_person takes a non-empty sequence of images (paths, bytes or RGB arrays)")
         faces, reasons = [], []
@@ -200,6 +211,7 @@ class Predictor:
         Raises ImageError for a file that is not a readable video, NoUsableView when no frame has a face."""
         from .video import predict_video
 
+        self._need_skull("predict_video")
         return predict_video(self, path, max_frames)
 
     @property
@@ -217,9 +229,9 @@ class Predictor:
         detector, then the full-range fallback when it found fewer faces than asked (options.fallback)."""
         mf = self.options.max_faces
         det = self.detector.run(graph_image, self.score_threshold)
-        if self._fallback_wanted and (mf is None or len(det) < mf):
+        if self._fallback_wanted and (mf == 0 or len(det) < mf):  # max_faces 0 = all faces
             det = merge_detections(det, self.fallback_detector.run(graph_image, self.score_threshold))
-        return det.first(mf) if mf is not None else det
+        return det.first(mf) if mf else det
 
     def landmarks(self, graph_image: np.ndarray, rois: np.ndarray) -> "_Landmarks":
         """Landmarks for each ROI, re-cropped from the landmarks themselves where the presence is below
@@ -269,6 +281,7 @@ class Predictor:
         from . import scan_fit
         from .mesh import read_mesh
 
+        self._need_skull("predict_scan")
         if isinstance(mesh_or_path, (str, os.PathLike)):
             mesh = read_mesh(mesh_or_path)
             name = str(mesh_or_path)
@@ -312,6 +325,10 @@ class Predictor:
                                "inlier_fraction": float(fit["inlier_fraction"]),
                                "plausible": bool(fit["plausible"]), "mahalanobis": float(fit["mahalanobis"]),
                                "mahalanobis_limit": float(fit["mahalanobis_limit"])})]
+
+    def _need_skull(self, what: str) -> None:
+        if self.skull_regressor is None:
+            raise OptionsError(f"{what} makes a skull, but this Predictor was created with output_skull=False")
 
     def _face_model(self) -> Dict[str, np.ndarray]:
         a = self.bundle.arrays

@@ -128,11 +128,18 @@ def validate_result(d: Dict[str, Any]) -> None:
                      and all(isinstance(v, list) and len(v) == 3 for v in iris.values()),
                      f"{w}.iris must be {{right: [x, y, radius], left: [x, y, radius]}} with 478 landmarks")
             need(isinstance(f.get("presence"), float), f"{w}.presence")
-        fp = f.get("face_params", {})
-        for k, n in (("jaw", 1), ("rotation", 3), ("translation", 3), ("scale", 1)):
-            need(len(fp.get(k, [])) == n, f"{w}.face_params.{k} must have {n} numbers")
-        need(isinstance(fp.get("shape"), list) and isinstance(fp.get("expression"), list), f"{w}.face_params shape/expression")
-        need(len(f.get("skull_coeffs", [])) == 50, f"{w}.skull_coeffs must have 50 numbers")
+        # face_params and skull_coeffs are omitted when the predictor skipped those stages (landmarks only:
+        # neither; face fit without skull: no skull_coeffs), never the face fit without the landmarks' face
+        need("face_params" in f or "skull_coeffs" not in f, f"{w}: skull_coeffs without face_params")
+        need(d.get("input_type", "image") == "image" or "face_params" in f, f"{w}.face_params (scan input)")
+        if "face_params" in f:
+            fp = f["face_params"]
+            for k, n in (("jaw", 1), ("rotation", 3), ("translation", 3), ("scale", 1)):
+                need(len(fp.get(k, [])) == n, f"{w}.face_params.{k} must have {n} numbers")
+            need(isinstance(fp.get("shape"), list) and isinstance(fp.get("expression"), list),
+                 f"{w}.face_params shape/expression")
+        if "skull_coeffs" in f:
+            need(len(f["skull_coeffs"]) == 50, f"{w}.skull_coeffs must have 50 numbers")
         if "skull_sd_mm" in f:
             v = f["skull_sd_mm"]  # JavaScript writes a whole number without ".0"
             need(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0, f"{w}.skull_sd_mm must be a number >= 0")

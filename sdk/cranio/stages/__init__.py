@@ -4,8 +4,8 @@ Each stage only moves tensors in and out of its graph by the contract's names; a
 changes numbers lives inside the graphs, so the Python and C++ runtimes cannot drift apart.
 """
 from .detector import Detections, Detector
-from .face_fit import FaceFit
+from .face_fit import FaceFitter
 from .landmarker import Landmarker
 from .skull import SkullDecoder, SkullRegressor
 
-__all__ = ["Detections", "Detector", "FaceFit", "Landmarker", "SkullDecoder", "SkullRegressor"]
+__all__ = ["Detections", "Detector", "FaceFitter", "Landmarker", "SkullDecoder", "SkullRegressor"]

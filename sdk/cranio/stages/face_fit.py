@@ -8,7 +8,7 @@ import numpy as np
 from ._base import Stage
 
 
-class FaceFit(Stage):
+class FaceFitter(Stage):
     key = "face_fit"
     inputs = ("landmarks",)
     outputs = ("shape", "expression", "jaw", "rotation", "translation", "scale")
