@@ -194,3 +194,30 @@ def test_stage_options_skip_stages_and_keep_landmarks_bitwise(bundle_name, bundl
         no_skull.predict_person([img])
     with pytest.raises(ValueError, match="no skull"):
         b.skull_in_image()
+
+
+def test_cli_landmarks_only_and_no_skull(bundle_dir, tmp_path):
+    """cranio predict --landmarks-only / --no-skull: the JSON has what was computed (the landmarks the full
+    run's, bit for bit as JSON doubles), no mesh is written, and flags that need a skull are usage errors."""
+    import cv2
+    from cranio.cli import main
+
+    photo = tmp_path / "face.png"
+    cv2.imwrite(str(photo), bf.face_image()[:, :, ::-1])
+    docs = {}
+    for flag in ("", "--landmarks-only", "--no-skull"):
+        out = tmp_path / (flag.strip("-") or "full")
+        assert main(["predict", str(photo), "-o", str(out), "--bundle", str(bundle_dir), "-q", *([flag] if flag else [])]) == 0
+        docs[flag] = json.loads((out / "face.json").read_text())
+        validate_result(docs[flag])
+        assert (out / "face.skull.obj").exists() == (flag == "")
+    full, lm, fit = (docs[k]["faces"][0] for k in ("", "--landmarks-only", "--no-skull"))
+    assert lm["landmarks"] == full["landmarks"] == fit["landmarks"] and lm["box"] == full["box"]
+    assert "face_params" not in lm and "skull_coeffs" not in lm and lm["outputs"] == {}
+    assert fit["face_params"] == full["face_params"] and "skull_coeffs" not in fit
+    base = ["predict", str(photo), "-o", str(tmp_path / "x"), "--bundle", str(bundle_dir), "--no-skull"]
+    for extra in (["--parts"], ["--overlay"]):
+        assert main(base + extra) == 2
+    with pytest.raises(SystemExit) as e:  # argparse: the two flags exclude each other
+        main(base + ["--landmarks-only"])
+    assert e.value.code == 2

@@ -213,7 +213,7 @@ def test_api_errors_name_the_problem(page):
     assert e["float_pixels"].startswith("ImageError: image: raw pixels must be a Uint8Array")
     assert e["empty_canvas"].startswith("ImageError: image: image has no pixels (0x0)")
     assert e["empty_blob"].startswith("ImageError: image: file is empty")
-    assert e["bad_option"].startswith("OptionsError: maxFaces must be an integer >= 1")
+    assert e["bad_option"].startswith("OptionsError: maxFaces must be an integer >= 1, or 0 for all faces, got -1")
     assert e["unknown_option"].startswith("OptionsError: unknown option 'max_faces'")
     assert e["webgpu"].startswith("CranioError: backend 'webgpu' asked for, but this browser offers no WebGPU adapter")
     assert e["blank_faces"] == 0

@@ -62,6 +62,12 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--same-person", action="store_true",
                    help="the photos show ONE person: write one skull OUTDIR/person.skull.<ext> and OUTDIR/person.json "
                         "(every input with its pose and whether it was used; docs/result_schema.md)")
+    st = p.add_mutually_exclusive_group()  # PredictorOptions.output_face_params / output_skull
+    st.add_argument("--landmarks-only", action="store_true",
+                    help="detector and landmarks only: no face fit, no skull (the JSON has no face_params or "
+                         "skull_coeffs and no mesh is written; photos only)")
+    st.add_argument("--no-skull", action="store_true",
+                    help="detector, landmarks and face fit, no skull (no mesh is written; photos only)")
     _common(p)
     p.add_argument("--full-range", action="store_true", help="full-range detector (small or distant faces)")
     _detector_flags(p)
@@ -432,10 +438,20 @@ def _predict(args: argparse.Namespace) -> int:
     bad = [o for o, on in (("--overlay", args.overlay), ("--render", args.render)) if on]
     if videos and bad:  # a video gives one skull of a person, not a photo to draw on
         raise _UsageError(f"{display(videos[0])} is a video: {', '.join(bad)} not supported with video input")
+    stage_flag = "--landmarks-only" if args.landmarks_only else "--no-skull" if args.no_skull else None
+    if stage_flag:  # stages skipped: no skull to write, draw or combine
+        no_photo = [f for f in files if f.suffix.lower() in SCAN_EXTS or f.suffix.lower() in VIDEO_EXTS]
+        clash = [o for o, on in (("--parts", args.parts), ("--overlay", args.overlay), ("--render", args.render),
+                                 ("--same-person", args.same_person)) if on]
+        if clash:
+            raise _UsageError(f"{stage_flag} writes no skull: not allowed with {', '.join(clash)}")
+        if no_photo:
+            raise _UsageError(f"{stage_flag} is for photos: {display(no_photo[0])} is a scan or a video")
     max_faces = 0 if args.all_faces else (args.max_faces or 1)  # PredictorOptions: 0 = all faces
     opts = PredictorOptions(score_threshold=args.score_threshold, presence_threshold=args.presence_threshold,
                             max_faces=max_faces, full_range=args.full_range, num_threads=args.threads, sex=args.sex,
-                            **detector_options(args))
+                            output_face_params=not args.landmarks_only,
+                            output_skull=not (args.landmarks_only or args.no_skull), **detector_options(args))
     predictor = Predictor.from_bundle(args.bundle, options=opts)
     if getattr(args, "same_person", False):
         return _predict_person(predictor, items, outdir, args, is_input)
@@ -543,6 +559,9 @@ def _predict_one(predictor: Any, f: Path, name: str, out: Any, args: argparse.Na
     for i, face in enumerate(faces):
         base = name if len(faces) == 1 else f"{name}.face{i}"
         rec: Dict[str, Any] = {}
+        if face.skull is None:  # --landmarks-only / --no-skull: nothing but the JSON entry
+            outputs.append(rec)
+            continue
         p = target(f"{base}.skull.{ext}")
         files[p] = face.skull.to_bytes(ext)
         rec["skull"] = p

@@ -41,7 +41,7 @@ const overlay = new SkullOverlay($('overlay'));
 
 async function makePredictor() {
   const mf = $('max-faces').value;
-  demo.predictor = await Predictor.fromBundle(demo.bundle, { maxFaces: mf === '' ? null : Number(mf), backend: BACKEND });
+  demo.predictor = await Predictor.fromBundle(demo.bundle, { maxFaces: mf === '' ? 0 : Number(mf), backend: BACKEND });
 }
 
 /** Store what this first visit loaded before the service worker took control, so a reload works offline. */

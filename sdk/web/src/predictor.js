@@ -29,14 +29,14 @@ const f32 = Math.fround;
 /**
  * @typedef {Object} PredictorOptions
  * @property {number|null} [scoreThreshold]  minimum detector score; null = manifest thresholds.detection_score
- * @property {number|null} [maxFaces=1]  at most this many faces (best first); null = all
+ * @property {number} [maxFaces=1]  at most this many faces (best first); 0 = all (as every cranio API)
  * @property {number|null} [presenceThreshold]  null = manifest thresholds.presence
  * @property {boolean} [fullRange=false]  use only the full-range detector
  * @property {boolean} [fallback=true]  run the full-range detector too when short range finds fewer than maxFaces
  * @property {boolean} [recrop=true]  re-crop from the landmarks when the detector's crop was off
  * @property {boolean} [refineLandmarks=false]  the bundle's 478-point attention mesh (landmarker_attention:
  *   refined eyes and lips, the iris) instead of its 468-point landmarker, as MediaPipe's refine_landmarks
- * @property {null|'unknown'|'male'|'female'} [sex]  the skull regressor's covariate (null = unknown, 0.5)
+ * @property {'unknown'|'female'|'male'} [sex='unknown']  the skull regressor's covariate (0.5, 0, 1)
  * @property {'wasm'|'webgpu'|'auto'} [backend='wasm']  'auto' = WebGPU where available, else WASM
  * @property {number} [numThreads=1]  WASM threads (more than 1 needs a cross-origin-isolated page)
  * @property {typeof fetch} [fetch]  custom fetch for the bundle files
@@ -45,7 +45,7 @@ const f32 = Math.fround;
 function validateOptions(o) {
   const out = {
     scoreThreshold: null, maxFaces: 1, presenceThreshold: null, fullRange: false, fallback: true, recrop: true,
-    refineLandmarks: false, sex: null, backend: 'wasm', numThreads: 1, fetch: undefined, ...o,
+    refineLandmarks: false, sex: 'unknown', backend: 'wasm', numThreads: 1, fetch: undefined, ...o,
   };
   const known = new Set(['scoreThreshold', 'maxFaces', 'presenceThreshold', 'fullRange', 'fallback', 'recrop', 'refineLandmarks', 'sex', 'backend', 'numThreads', 'fetch']);
   for (const k of Object.keys(out)) if (!known.has(k)) throw new OptionsError(`unknown option '${k}' (known: ${[...known].join(', ')})`);
@@ -55,14 +55,14 @@ function validateOptions(o) {
       throw new OptionsError(`${name} must be a number in [0, 1] or null, got ${JSON.stringify(v)}`);
     }
   }
-  if (out.maxFaces !== null && !(Number.isInteger(out.maxFaces) && out.maxFaces >= 1)) {
-    throw new OptionsError(`maxFaces must be an integer >= 1 or null (all faces), got ${JSON.stringify(out.maxFaces)}`);
+  if (!(Number.isInteger(out.maxFaces) && out.maxFaces >= 0)) {
+    throw new OptionsError(`maxFaces must be an integer >= 1, or 0 for all faces, got ${JSON.stringify(out.maxFaces)}`);
   }
   if (!(Number.isInteger(out.numThreads) && out.numThreads >= 1)) throw new OptionsError(`numThreads must be an integer >= 1, got ${JSON.stringify(out.numThreads)}`);
   for (const name of ['fullRange', 'fallback', 'recrop', 'refineLandmarks']) {
     if (typeof out[name] !== 'boolean') throw new OptionsError(`${name} must be true or false, got ${JSON.stringify(out[name])}`);
   }
-  if (!(out.sex === null || out.sex in SEX_VALUES)) throw new OptionsError(`sex must be null, 'unknown', 'male' or 'female', got ${JSON.stringify(out.sex)}`);
+  if (!(typeof out.sex === 'string' && Object.prototype.hasOwnProperty.call(SEX_VALUES, out.sex))) throw new OptionsError(`sex must be 'unknown', 'female' or 'male', got ${JSON.stringify(out.sex)}`);
   if (!['wasm', 'webgpu', 'auto'].includes(out.backend)) throw new OptionsError(`backend must be 'wasm', 'webgpu' or 'auto', got ${JSON.stringify(out.backend)}`);
   return out;
 }
@@ -135,7 +135,7 @@ export class Predictor {
     const th = bundle.thresholds;
     this.scoreThreshold = options.scoreThreshold ?? th.detection_score ?? 0.5;
     this.presenceThreshold = options.presenceThreshold ?? th.presence ?? 0.5;
-    this.sexValue = options.sex === null ? 0.5 : SEX_VALUES[options.sex];
+    this.sexValue = SEX_VALUES[options.sex];
     /** which ORT build and execution providers run the models */
     this.backend = { build: ortInfo.build, providers: [...ortInfo.providers] };
     /** milliseconds per stage of the last predict() */
@@ -330,10 +330,10 @@ export class Predictor {
   async detect(img) {
     const mf = this.options.maxFaces;
     let det = await this._runDetector(this.detector, img);
-    if (this.fallbackDetector !== null && (mf === null || det.length < mf)) {
+    if (this.fallbackDetector !== null && (mf === 0 || det.length < mf)) {  // maxFaces 0 = all faces
       det = mergeDetections(det, await this._runDetector(this.fallbackDetector, img));
     }
-    return mf !== null ? det.slice(0, mf) : det;
+    return mf !== 0 ? det.slice(0, mf) : det;
   }
 
   async _runLandmarker(img, rois) {

@@ -105,7 +105,7 @@ try {
         float_pixels: () => p.predict({ data: new Float32Array(12), width: 2, height: 2 }),
         empty_canvas: () => p.predict(new OffscreenCanvas(0, 0)),
         empty_blob: () => p.predict(new Blob([])),
-        bad_option: () => Predictor.fromBundle(window.cranioDemo.bundle, { maxFaces: 0 }),
+        bad_option: () => Predictor.fromBundle(window.cranioDemo.bundle, { maxFaces: -1 }),
         unknown_option: () => Predictor.fromBundle(window.cranioDemo.bundle, { max_faces: 2 }),
         // headless Chromium runs with --disable-gpu: no adapter, so 'webgpu' must say so ('auto' falls back)
         webgpu: () => Predictor.fromBundle(window.cranioDemo.bundle, { backend: 'webgpu' }),
