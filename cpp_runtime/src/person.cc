@@ -8,8 +8,8 @@
 #include <string>
 #include <vector>
 
+#include "json_write.h"
 #include "predictor_impl.h"
-#include "pyjson.h"
 
 namespace cranio {
 namespace {
@@ -116,9 +116,9 @@ std::string Fixed1(double v) {  // Python's f"{v:.1f}"
 }  // namespace
 
 std::shared_ptr<const PersonModel> LoadPersonModel(const Bundle& b) {
-  const pyjson::Json m = pyjson::Json::parse(b.info.manifest_json);
+  const nlohmann::json m = nlohmann::json::parse(b.info.manifest_json);
   if (!m.contains("person_model")) return nullptr;
-  const pyjson::Json& e = m["person_model"];
+  const nlohmann::json& e = m["person_model"];
   if (!e.is_object() || !e.contains("version") || !e["version"].is_number_integer() || e["version"].get<int64_t>() != 1)
     BadModel(b, "version " + (e.is_object() && e.contains("version") ? e["version"].dump() : std::string("missing")) +
                     ", expected 1");
@@ -245,54 +245,54 @@ PersonResult Predictor::PredictPerson(const std::vector<ImageView>& images) cons
   return res;
 }
 
+// The cranio.person v1 document (docs/result_schema.md): the Python CLI's keys in its order; the values are
+// the contract (float32 numbers exact once parsed), the text is nlohmann's (json_write.h).
 std::string PersonJson(const std::vector<PersonInput>& inputs, const BundleInfo& bundle, const PersonResult& r,
                        const std::string& skull_file, int indent) {
-  using pyjson::Json;
-  auto floats = [](const float* v, std::size_t n) {
-    Json a = Json::array();
-    for (std::size_t i = 0; i < n; ++i) a.push_back(double(v[i]));
-    return a;
-  };
-  Json d = Json::object();
-  d["schema"] = "cranio.person";
-  d["schema_version"] = 1;
-  d["bundle"] = Json::object({{"name", bundle.name}, {"version", bundle.version}});
-  d["num_views"] = r.views.size();
-  d["num_used"] = r.num_used();
-  d["mahalanobis2_threshold"] = r.d2_threshold;
-  d["shape"] = floats(r.shape.data(), r.shape.size());
-  d["jaw"] = floats(&r.jaw, 1);
-  d["skull_coeffs"] = floats(r.skull_coeffs.data(), r.skull_coeffs.size());
-  if (r.skull.sd_mm && r.skull_sd_mm >= 0) d["skull_sd_mm"] = r.skull_sd_mm;
-  Json views = Json::array();
-  for (std::size_t i = 0; i < r.views.size(); ++i) {
-    const PersonView& v = r.views[i];
-    Json vd = Json::object();
-    vd["index"] = v.index;
-    vd["used"] = v.used;
-    if (!v.used) vd["reason"] = v.reason;
-    if (v.has_face) {
-      const FaceParams& fp = v.face.face_params;
-      const Euler e = EulerDegrees(fp.rotation);
-      vd["pose"] = Json::object({{"rotation", floats(fp.rotation.data(), 3)},
-                                 {"translation", floats(fp.translation.data(), 3)},
-                                 {"scale", double(fp.scale)}, {"yaw", e.yaw}, {"pitch", e.pitch}, {"roll", e.roll}});
-      vd["score"] = double(v.face.score);
-      vd["face_params"] = Json::object({{"expression", floats(fp.expression.data(), fp.expression.size())},
-                                        {"jaw", floats(&fp.jaw, 1)}});
-    }
-    if (v.mahalanobis2 >= 0) vd["mahalanobis2"] = v.mahalanobis2;
-    if (i < inputs.size()) {
-      vd["input"] = inputs[i].name;
-      vd["image_size"] = Json::array({inputs[i].width, inputs[i].height});
-    }
-    views.push_back(vd);
-  }
-  d["views"] = views;
-  d["outputs"] = Json::object({{"skull", skull_file}});
+  using json_write::Finite;
+  using json_write::Floats;
+  using json_write::Json;
   try {
-    return pyjson::Dumps(d, indent);
-  } catch (const std::invalid_argument& e) {
+    Json d = Json::object();
+    d["schema"] = "cranio.person";
+    d["schema_version"] = 1;
+    d["bundle"] = Json::object({{"name", bundle.name}, {"version", bundle.version}});
+    d["num_views"] = r.views.size();
+    d["num_used"] = r.num_used();
+    d["mahalanobis2_threshold"] = Finite(r.d2_threshold, "mahalanobis2_threshold");
+    d["shape"] = Floats(r.shape.data(), r.shape.size(), "shape");
+    d["jaw"] = Floats(&r.jaw, 1, "jaw");
+    d["skull_coeffs"] = Floats(r.skull_coeffs.data(), r.skull_coeffs.size(), "skull_coeffs");
+    if (r.skull.sd_mm && r.skull_sd_mm >= 0) d["skull_sd_mm"] = Finite(r.skull_sd_mm, "skull_sd_mm");
+    Json views = Json::array();
+    for (std::size_t i = 0; i < r.views.size(); ++i) {
+      const PersonView& v = r.views[i];
+      Json vd = Json::object();
+      vd["index"] = v.index;
+      vd["used"] = v.used;
+      if (!v.used) vd["reason"] = v.reason;
+      if (v.has_face) {
+        const FaceParams& fp = v.face.face_params;
+        const Euler e = EulerDegrees(fp.rotation);
+        vd["pose"] = Json::object({{"rotation", Floats(fp.rotation.data(), 3, "pose.rotation")},
+                                   {"translation", Floats(fp.translation.data(), 3, "pose.translation")},
+                                   {"scale", Finite(double(fp.scale), "pose.scale")}, {"yaw", Finite(e.yaw, "pose.yaw")},
+                                   {"pitch", Finite(e.pitch, "pose.pitch")}, {"roll", Finite(e.roll, "pose.roll")}});
+        vd["score"] = Finite(double(v.face.score), "score");
+        vd["face_params"] = Json::object({{"expression", Floats(fp.expression.data(), fp.expression.size(), "expression")},
+                                          {"jaw", Floats(&fp.jaw, 1, "jaw")}});
+      }
+      if (v.mahalanobis2 >= 0) vd["mahalanobis2"] = Finite(v.mahalanobis2, "mahalanobis2");
+      if (i < inputs.size()) {
+        vd["input"] = inputs[i].name;
+        vd["image_size"] = Json::array({inputs[i].width, inputs[i].height});
+      }
+      views.push_back(vd);
+    }
+    d["views"] = views;
+    d["outputs"] = Json::object({{"skull", skull_file}});
+    return json_write::Dump(d, indent);
+  } catch (const json_write::NonFinite& e) {  // NaN/inf: a bug upstream, never invalid JSON
     throw Error(ErrorCode::kRuntime, std::string("person result contains a non-finite number (") + e.what() + ")");
   }
 }
