@@ -57,7 +57,8 @@ endif()
 # operations done outside ONNX graphs (STL normals) match numpy bit for bit.
 set(CRANIO_FLAGS -Wall -Wextra -ffp-contract=off)
 if(CRANIO_SANITIZE)
-  list(APPEND CRANIO_FLAGS -fsanitize=address,undefined -fno-sanitize-recover=undefined -fno-omit-frame-pointer -g)
+  # -g1: line tables are all a sanitizer report needs; full debug info doubled the build's compile time
+  list(APPEND CRANIO_FLAGS -fsanitize=address,undefined -fno-sanitize-recover=undefined -fno-omit-frame-pointer -g1)
   add_link_options(-fsanitize=address,undefined)
 endif()
 
@@ -185,7 +186,7 @@ if(CRANIO_BUILD_FUZZERS)
   endif()
   foreach(fz fuzz_bundle fuzz_image_decode fuzz_mesh_read)
     add_executable(${fz} fuzz/${fz}.cc)
-    target_compile_options(${fz} PRIVATE -fsanitize=fuzzer,address,undefined -g)
+    target_compile_options(${fz} PRIVATE -fsanitize=fuzzer,address,undefined -g1)
     target_link_options(${fz} PRIVATE -fsanitize=fuzzer,address,undefined)
     target_link_libraries(${fz} PRIVATE cranio_internal cranio_image_io)
     set_target_properties(${fz} PROPERTIES BUILD_RPATH "${ONNXRUNTIME_ROOT}/lib")

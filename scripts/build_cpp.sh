@@ -38,6 +38,11 @@ if [ "$fuzz" = ON ]; then
 elif [ "$sanitize" = ON ]; then
   cmake_args+=(-DCMAKE_BUILD_TYPE=RelWithDebInfo)
 fi
+# Instrumented builds at -O1 with line tables only (ASan's recommended level): half the compile time of
+# -O2 -g on this 2-core machine (predictor.cc: 40 -> 20 s CPU), and the reports keep file:line.
+if [ "$fuzz" = ON ] || [ "$sanitize" = ON ]; then
+  cmake_args+=(-DCMAKE_CXX_FLAGS_RELWITHDEBINFO="-O1 -g1 -DNDEBUG" -DCMAKE_C_FLAGS_RELWITHDEBINFO="-O1 -g1 -DNDEBUG")
+fi
 [ -n "$prefix" ] && cmake_args+=(-DCMAKE_INSTALL_PREFIX="$prefix")
 cmake "${cmake_args[@]}" >/dev/null
 cmake --build "$build_dir" -j "${CRANIO_JOBS:-2}"

@@ -103,7 +103,7 @@ def test_cli_bad_inputs_are_clean_under_sanitizers(asan_build, tmp_path):
 def test_fuzz_targets_run_clean():
     if shutil.which("clang++") is None:
         pytest.fail("clang++ is needed for the libFuzzer targets (scripts/install_cpp_deps.sh installs it)")
-    secs = os.environ.get("CRANIO_FUZZ_SECONDS", "20")
+    secs = os.environ.get("CRANIO_FUZZ_SECONDS", "10")  # a smoke run; the long runs: benchmarks/results/fuzz.md
     r = subprocess.run(["bash", str(REPO / "scripts" / "fuzz_cpp.sh"), secs], cwd=REPO, capture_output=True,
                        text=True, timeout=1800)
     assert r.returncode == 0, r.stdout[-5000:] + r.stderr[-3000:]
