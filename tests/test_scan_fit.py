@@ -6,7 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cranio.scan_fit import (NearestNeighbours, NoFaceFound, ScanSurface, closest_point_on_triangles, decode_face,
+from cranio.scan_fit import (NearestNeighbours, NoFaceFound, ScanSurface, TrackedClosest, closest_point_on_triangles,
+                             decode_face, rigid_icp, rigid_icp_batch, PoseModel,
                              fit_face_to_scan, rotation_matrix, scan_units_to_mm, rotation_vector, shape_plausibility,
                              similarity_procrustes)
 
@@ -169,3 +170,46 @@ def test_face_far_outside_the_prior_is_flagged_implausible(model):
     r = fit_face_to_scan(v @ rot.T + [50.0, -20.0, 300.0], model["faces"], model)
     assert not r["plausible"] and r["mahalanobis"] > r["mahalanobis_limit"], r["mahalanobis"]
     assert _rot_err_deg(r["rotation"], rot) < 5.0
+
+
+def test_tracked_closest_equals_a_fresh_search(model, scans):
+    """The MAP fit's cached closest points (TrackedClosest) are ScanSurface.closest's, bit for bit, along a path
+    of small and large moves over a holed whole-head scan (ties included: a sample sitting on a vertex), while
+    most samples are not searched afresh on the small moves."""
+    s = scans.make_scan(model, 2, "head", 20000)
+    surf = ScanSurface(s["scan"], s["faces"])
+    tr = TrackedClosest(surf)
+    rng = np.random.default_rng(5)
+    p = s["scan"][rng.choice(len(s["scan"]), 1500, replace=False)] + rng.normal(0, 1.0, (1500, 3))
+    p[:20] = s["scan"][s["faces"][:20, 0]]                   # exactly on scan vertices (equal-distance ties)
+    p[20:40] = s["scan"][s["faces"][:20]].mean(1)           # on triangle centroids
+    for step in range(12):
+        want, got = surf.closest(p), tr.closest(p)
+        for w, g in zip(want, got):
+            assert np.array_equal(w, g), step
+        p = p + rng.normal(0, 0.02 if step % 4 else 2.0, p.shape)
+        p[:40] = want[0][:40] if step % 2 else p[:40]
+    assert tr.refreshed < 0.75 * 12 * len(p), tr.refreshed
+    with pytest.raises(ValueError, match="needs a mesh"):
+        TrackedClosest(ScanSurface(s["scan"]))
+
+
+def test_batched_rigid_icp_is_each_starts_own(model, scans):
+    """rigid_icp_batch runs each start's ICP on its own (the result of one start does not depend on the others)."""
+    s = scans.make_scan(model, 1, "face", 4000)
+    nn = NearestNeighbours(s["scan"])
+    pm = PoseModel(model)
+    rots = np.stack([rotation_matrix(a) for a in ([0.1, 0.2, 0.0], [2.5, 0.0, 0.3], [0.0, -0.4, 1.0])]) @ s["rot"]
+    ts = s["t"] * s["mm"] + np.array([[3.0, -2.0, 1.0], [0, 0, 0], [40.0, 10.0, 0.0]])
+    rb, tb = rigid_icp_batch(pm, nn, rots, ts, 8)
+    for i in range(3):
+        rot, t = rots[i], ts[i]                              # the one-start ICP, written out
+        for _ in range(8):
+            idx, d2 = nn.query(pm.points @ rot.T + t)
+            d = np.sqrt(d2[:, 0])
+            w = pm.weights * (d <= max(2.5 * np.median(d), 3.0))
+            _, rot, t = similarity_procrustes(pm.points, nn.points[idx[:, 0]], w, with_scale=False)
+        np.testing.assert_allclose(rb[i], rot, atol=1e-9)
+        np.testing.assert_allclose(tb[i], t, atol=1e-6)
+        r1, t1 = rigid_icp(pm, nn, rots[i], ts[i], 8)
+        np.testing.assert_allclose(r1, rb[i], atol=1e-12)

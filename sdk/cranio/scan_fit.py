@@ -248,7 +248,19 @@ class ScanSurface:
         if self.faces is None:
             j = idx[:, 0]
             return self.vertices[j], np.sqrt(d2[:, 0]), self.boundary[j], self.point_normals()[j]
-        cand = self.vf[idx].reshape(len(p), -1)                            # [P, k*deg], -1 padded
+        owner, face = self.candidates(idx)
+        pick, best, dist = closest_on_candidates(p, self.vertices, self.faces, owner, face)
+        # a closest point on the open boundary means the scan does not cover that model part
+        on_b = self.boundary[idx[:, 0]] & (dist > 1e-9)
+        if with_face:
+            return best, dist, on_b, self.face_normals[face[pick]], face[pick]
+        return best, dist, on_b, self.face_normals[face[pick]]
+
+    def candidates(self, idx: np.ndarray):
+        """Candidate (row, triangle) pairs: the triangles around the scan vertices idx [P,k] (nearest first),
+        each once per row at its first occurrence (the nearest vertex's triangles first, each vertex's in
+        ascending index; equal distances go to the earlier pair). Returns (owner [C] ascending, face [C])."""
+        cand = self.vf[idx].reshape(len(idx), -1)                          # [P, k*deg], -1 padded
         # neighbouring vertices share triangles: test each triangle once per row, at its first
         # occurrence (the same pairs win as without the repeats: ties go to the earlier pair)
         order = np.argsort(cand, axis=1, kind="stable")
@@ -258,14 +270,7 @@ class ScanSurface:
         keep = np.zeros(cand.shape, bool)
         np.put_along_axis(keep, order, first & (srt >= 0), 1)
         owner, slot = np.nonzero(keep)                                      # flat, no padding work
-        face = cand[owner, slot]
-        pick, best, dist = closest_on_candidates(p, self.vertices, self.faces, owner, face)
-        # a closest point on the open boundary means the scan does not cover that model part
-        on_b = self.boundary[idx[:, 0]] & (dist > 1e-9)
-        if with_face:
-            return best, dist, on_b, self.face_normals[face[pick]], face[pick]
-        return best, dist, on_b, self.face_normals[face[pick]]
-
+        return owner, cand[owner, slot]
 
     @property
     def used_vertices(self) -> np.ndarray:
@@ -297,6 +302,92 @@ class ScanSurface:
         off_t = off - (off * self._pn).sum(1, keepdims=True) * self._pn
         spread = np.sqrt(d2[:, 1:]).mean(1)
         self.boundary = np.linalg.norm(off_t, axis=1) > 0.35 * np.maximum(spread, 1e-12)
+
+
+class TrackedClosest:
+    """ScanSurface.closest (meshes) for model samples that move a little at a time (the MAP fit's steps),
+    with the same results, exactly: a sample searched at p0 keeps its three nearest scan vertices and only
+    the candidate triangles that can still hold its closest point, and is searched afresh once it has moved
+    r = min(TRACK_SLACK_MM, (d4 - d3) / 2 - TRACK_MARGIN_MM) or more (d_k: its k-th nearest scan vertex's
+    distance at p0). Closer than r to p0, its three nearest vertices are the same set (each moved by less
+    than half the gap to the fourth), and a triangle that was farther than best + 2 r from p0 cannot be the
+    closest (the winner is within best + r of p, so within best + 2 r of p0). Equal distances go where
+    ScanSurface.closest sends them: to the triangle of the nearest of the three vertices (now), then the
+    lowest triangle index."""
+
+    def __init__(self, surf: ScanSurface):
+        if surf.faces is None:
+            raise ValueError("TrackedClosest needs a mesh (point clouds use ScanSurface.closest)")
+        self.surf = surf
+        self.p0 = self.r = self.nn3 = self.owner = self.face = self.inc = None
+        self.refreshed = 0                                  # rows searched afresh (for benchmarks)
+
+    def _refresh(self, p: np.ndarray, rows: np.ndarray) -> None:
+        s = self.surf
+        pr = p[rows]
+        k = min(s.k + 1, len(s.nn.points))
+        idx, d2 = s.nn.query(pr, k)
+        idx = s._ids[idx]
+        nn3 = idx[:, :s.k]
+        gap = np.sqrt(d2[:, s.k]) - np.sqrt(d2[:, s.k - 1]) if k > s.k else np.full(len(pr), np.inf)
+        r = np.minimum(TRACK_SLACK_MM, 0.5 * gap - TRACK_MARGIN_MM)
+        owner, face = s.candidates(nn3)
+        tri = s.vertices[s.faces[face]]
+        dq = closest_point_on_triangles(pr[owner], tri[:, 0], tri[:, 1], tri[:, 2]) - pr[owner]
+        dist = np.sqrt(dq[:, 0] * dq[:, 0] + dq[:, 1] * dq[:, 1] + dq[:, 2] * dq[:, 2])
+        start = np.r_[0, np.nonzero(np.diff(owner))[0] + 1]
+        best = np.minimum.reduceat(dist, start)
+        keep = dist <= (best + 2.0 * np.maximum(r, 0.0) + 1e-9)[owner]
+        owner, face = owner[keep], face[keep]
+        inc = (s.faces[face][:, :, None] == nn3[owner][:, None, :]).any(1)   # [C,3] which of the three it touches
+        owner = rows[owner]
+        if self.p0 is None:
+            self.p0, self.r, self.nn3 = pr.copy(), r, nn3
+            self.owner, self.face, self.inc = owner, face, inc
+        else:
+            self.p0[rows], self.r[rows], self.nn3[rows] = pr, r, nn3
+            stay = np.ones(len(p), bool)
+            stay[rows] = False
+            old = stay[self.owner]
+            o = np.r_[self.owner[old], owner]
+            order = np.argsort(o, kind="stable")                           # rows ascending
+            self.owner = o[order]
+            self.face = np.r_[self.face[old], face][order]
+            self.inc = np.concatenate([self.inc[old], inc])[order]
+        self.refreshed += len(rows)
+
+    def closest(self, points: np.ndarray):
+        """As ScanSurface.closest(points) for a mesh: (points [P,3], distances [P], on_boundary [P], normals [P,3])."""
+        p = np.asarray(points, np.float64)
+        if self.p0 is None or len(self.p0) != len(p):
+            self.p0 = None
+            self._refresh(p, np.arange(len(p)))
+        else:
+            dp = p - self.p0
+            moved = np.sqrt(dp[:, 0] * dp[:, 0] + dp[:, 1] * dp[:, 1] + dp[:, 2] * dp[:, 2])
+            stale = np.nonzero(~(moved < self.r))[0]
+            if len(stale):
+                self._refresh(p, stale)
+        s = self.surf
+        # the three vertices' order now (as NearestNeighbours.query sorts them), and each candidate's rank
+        # in ScanSurface.candidates' order: (the nearest of the three it touches, triangle index)
+        dv = s.vertices[self.nn3] - p[:, None, :]
+        rank = np.argsort(np.argsort((dv ** 2).sum(-1), axis=1, kind="stable"), axis=1)
+        first = self.nn3[np.arange(len(p)), np.argmin(rank, axis=1)]
+        owner, face = self.owner, self.face
+        tri = s.vertices[s.faces[face]]
+        q = closest_point_on_triangles(p[owner], tri[:, 0], tri[:, 1], tri[:, 2])
+        dq = q - p[owner]
+        dist2 = dq[:, 0] * dq[:, 0] + dq[:, 1] * dq[:, 1] + dq[:, 2] * dq[:, 2]
+        start = np.r_[0, np.nonzero(np.diff(owner))[0] + 1]
+        best = np.minimum.reduceat(dist2, start)
+        key = np.where(self.inc, rank[owner], s.k).min(1) * len(s.faces) + face
+        key = np.where(dist2 == best[owner], key, np.iinfo(np.int64).max)
+        win = np.minimum.reduceat(key, start)
+        pick = np.nonzero(key == win[owner])[0]                             # one per row (faces unique per row)
+        dist = np.sqrt(dist2[pick])
+        on_b = s.boundary[first] & (dist > 1e-9)
+        return q[pick], dist, on_b, s.face_normals[face[pick]]
 
 
 # ----------------------------------------------------------------------------- face model helpers
@@ -462,8 +553,11 @@ class _LinearFace:
         def samp(x):                                              # [..., V, 3] -> [..., P, 3]
             return x if f is None else np.concatenate([x, x[..., f, :].mean(-2)], -2)
 
-        self.b_basis = samp(basis)                                # [B,P,3]
-        self.bw_basis = samp(basis * w[None, :, None])
+        # [P,3,B]: the design's layout (Jacobian rows gathered by sample)
+        self.b_t = np.ascontiguousarray(samp(basis).transpose(1, 2, 0))
+        self.bw_t = np.ascontiguousarray(samp(basis * w[None, :, None]).transpose(1, 2, 0))
+        self.jaw_rows = np.nonzero(np.abs(self.bw_t).sum((1, 2)) > 0)[0]    # samples the jaw moves
+        self.bw_c = np.ascontiguousarray(self.bw_t[self.jaw_rows].transpose(1, 0, 2)).reshape(3, -1)
         self.b_mean = samp(m["mean"])                             # [P,3]
         self.bw_mean = samp(m["mean"] * w[:, None])
         self.bw_one = samp(np.repeat(w[:, None], 3, 1))[:, 0]    # [P]
@@ -473,15 +567,23 @@ class _LinearFace:
         """S(jaw1) - S(jaw0) [P,3] at coefficients coef: only the jaw-weighted part moves,
         (BW c + BW mean - BW 1 h^T)(D1 - D0); O(P B) instead of two designs."""
         dd = (rotation_matrix(self.axis * jaw1) - rotation_matrix(self.axis * jaw0)).T
-        x = np.tensordot(coef, self.bw_basis, 1) + self.bw_mean - self.bw_one[:, None] * self.hinge[None, :]
+        x = self.bw_t @ np.asarray(coef, np.float64) + self.bw_mean - self.bw_one[:, None] * self.hinge[None, :]
         return x[:, 0:1] * dd[0] + x[:, 1:2] * dd[1] + x[:, 2:3] * dd[2]
+
+    def design3(self, jaw: float):
+        """(A [P,3,B], b [P,3]) with samples = A @ c + b."""
+        d = (rotation_matrix(self.axis * jaw) - np.eye(3)).T
+        # A[:, r] = B[:, r] + sum_c BW[:, c] d[c, r], over the jaw-weighted samples only (BW is 0 elsewhere)
+        a = self.b_t.copy()
+        j = self.jaw_rows
+        a[j] += (d.T @ self.bw_c).reshape(3, len(j), -1).transpose(1, 0, 2)
+        b = self.b_mean + self.bw_mean @ d - self.bw_one[:, None] * (self.hinge @ d)[None, :]
+        return a, b
 
     def design(self, jaw: float):
         """(A [P*3, B], b [P*3]) with samples = (A c + b).reshape(P, 3)."""
-        d = (rotation_matrix(self.axis * jaw) - np.eye(3)).T
-        a = self.b_basis + self.bw_basis @ d                      # [B,P,3]
-        b = self.b_mean + self.bw_mean @ d - self.bw_one[:, None] * (self.hinge @ d)[None, :]
-        return a.reshape(len(a), -1).T, b.reshape(-1)
+        a, b = self.design3(jaw)
+        return a.reshape(-1, a.shape[2]), b.reshape(-1)
 
 
 # ----------------------------------------------------------------------------- the fit
@@ -552,6 +654,10 @@ MIN_SPREAD_MM = (20.0, 8.0)      # second / third principal standard deviation o
 MAP_ITERATIONS = 40
 MAP_PRIOR_RAMP = 10.0
 PLAUSIBLE_Z = 3.090232306167813  # 99.9 % one-sided normal quantile
+# the MAP fit's closest points (TrackedClosest): a sample is searched afresh once it moved this far (or half
+# the gap between its third and fourth nearest scan vertex, less the margin for float32 k-d tree distances)
+TRACK_SLACK_MM = 0.25
+TRACK_MARGIN_MM = 1e-4
 
 
 def fibonacci_directions(n: int) -> np.ndarray:
@@ -636,15 +742,38 @@ def pose_candidates(points: np.ndarray, pm: PoseModel):
 def rigid_icp(pm: PoseModel, nn: NearestNeighbours, rot, t, iters: int):
     """Weighted point-to-point ICP of the mean face onto the scan points; pairs beyond
     max(2.5 x median, 3 mm) are dropped each iteration. Returns (R, t)."""
+    r, tt = rigid_icp_batch(pm, nn, np.asarray(rot, np.float64)[None], np.asarray(t, np.float64)[None], iters)
+    return r[0], tt[0]
+
+
+def rigid_icp_batch(pm: PoseModel, nn: NearestNeighbours, rots: np.ndarray, ts: np.ndarray, iters: int):
+    """rigid_icp for C starts at once (rotations [C,3,3], translations [C,3]; one k-d tree query per
+    iteration for all of them): each start's iterations are its own, and a start whose pairs fall below 3
+    stops there. Returns (rotations [C,3,3], translations [C,3])."""
     src = pm.points
+    rots, ts = rots.copy(), ts.copy()
+    c, n = len(rots), len(src)
+    live = np.ones(c, bool)
     for _ in range(iters):
-        idx, d2 = nn.query(src @ rot.T + t)
-        d = np.sqrt(d2[:, 0])
-        w = pm.weights * (d <= max(2.5 * np.median(d), 3.0))
-        if (w > 0).sum() < 3:
+        idx, d2 = nn.query((np.einsum("cij,pj->cpi", rots, src) + ts[:, None, :]).reshape(-1, 3))
+        d = np.sqrt(d2[:, 0]).reshape(c, n)
+        w = pm.weights * (d <= np.maximum(2.5 * np.median(d, axis=1), 3.0)[:, None])
+        live &= (w > 0).sum(1) >= 3
+        if not live.any():
             break
-        _, rot, t = similarity_procrustes(src, nn.points[idx[:, 0]], w, with_scale=False)
-    return rot, t
+        dst = nn.points[idx[:, 0]].reshape(c, n, 3)
+        # weighted Umeyama without scale per start (similarity_procrustes, batched)
+        wn = w / np.where(live, w.sum(1), 1.0)[:, None]
+        ms = wn @ src
+        md = np.einsum("cn,cnk->ck", wn, dst)
+        cov = np.einsum("cni,cnj->cij", (dst - md[:, None]) * wn[:, :, None], src[None] - ms[:, None])
+        u, _, vt = np.linalg.svd(cov)
+        sgn = np.where(np.linalg.det(u) * np.linalg.det(vt) < 0, -1.0, 1.0)
+        u[:, :, 2] *= sgn[:, None]
+        rot = u @ vt
+        rots[live] = rot[live]
+        ts[live] = (md - np.einsum("cij,cj->ci", rot, ms))[live]
+    return rots, ts
 
 
 def pose_search(surf: ScanSurface, pm: PoseModel):
@@ -663,12 +792,12 @@ def pose_search(surf: ScanSurface, pm: PoseModel):
     moved = np.einsum("cij,pj->cpi", rots, pts) + ts[:, None, :]          # one k-d tree query for all
     d = np.sqrt(coarse_nn.query(moved.reshape(-1, 3))[1][:, 0]).reshape(len(rots), -1)
     coarse = (np.minimum(d, SCORE_CAP_MM) * wts).sum(1) / wts.sum()
-    best = []
-    for i in np.argsort(coarse, kind="stable")[:POSE_KEEP]:
-        rot, t = rigid_icp(pm, nn, rots[i], ts[i], POSE_ICP_ITERS)
-        d = surf.closest(pm.points @ rot.T + t)[1]
-        best.append((robust_score(d, pm.weights), int(i), rot, t))
-    best.sort(key=lambda x: (x[0], x[1]))
+    keep = np.argsort(coarse, kind="stable")[:POSE_KEEP]
+    rs, tt = rigid_icp_batch(pm, nn, rots[keep], ts[keep], POSE_ICP_ITERS)
+    # the kept starts re-scored against the surface, in one closest-point query (rows are independent)
+    d = surf.closest((np.einsum("cij,pj->cpi", rs, pm.points) + tt[:, None, :]).reshape(-1, 3))[1]
+    d = d.reshape(len(keep), -1)
+    best = sorted((robust_score(d[j], pm.weights), int(i), rs[j], tt[j]) for j, i in enumerate(keep))
     return best[0][2], best[0][3], best[0][0]
 
 
@@ -699,6 +828,9 @@ class MapFit:
         self.noise_mm, self.point_weight, self.tol = noise_mm, point_weight, tol
         self.effective_samples = effective_samples
         self.n_pose = 6 + int(fit_jaw)
+        # meshes: the steps' closest points tracked between steps (exactly ScanSurface.closest, cheaper)
+        self.tracker = TrackedClosest(surf) if surf.faces is not None else None
+        self.closest = self.tracker.closest if self.tracker is not None else surf.closest
 
     def samples(self, jaw, coef):
         a, b = self.lin.design(jaw)
@@ -706,31 +838,37 @@ class MapFit:
 
     def step(self, rot, t, jaw, coef, it):
         """One Gauss-Newton step; returns the new state and the largest parameter change."""
-        a, b = self.lin.design(jaw)
-        samp = (a @ coef + b).reshape(-1, 3)                                # head frame
+        a3, b3 = self.lin.design3(jaw)                                      # [P,3,B], [P,3]
+        samp = a3 @ coef + b3                                               # head frame
         moved = samp @ rot.T + t
-        q, dist, on_b, nrm = self.surf.closest(moved)
+        q, dist, on_b, nrm = self.closest(moved)
         thr = max(3.0 * np.median(dist), 2.0 * self.noise_mm if it > 3 else 10.0)
-        use = (dist <= thr) & ~on_b
-        if use.sum() < 10:
+        u = np.nonzero((dist <= thr) & ~on_b)[0]
+        if len(u) < 10:
             raise NoFaceFound("the face model lost the scan (fewer than 10 model samples near it)")
-        w = use * (min(1.0, self.effective_samples / use.sum()) / self.noise_mm ** 2)
-        # Jacobian of the moved points [P,3,n] wrt (omega, dt, [djaw], dc); moved = R (x + omega x x) + t
-        a3 = a.reshape(-1, 3, self.nb)
-        cols = [-np.tensordot(_skew_batch(samp), rot, axes=([1], [1])).transpose(0, 2, 1), np.broadcast_to(np.eye(3), (len(samp), 3, 3))]
+        wv = min(1.0, self.effective_samples / len(u)) / self.noise_mm ** 2
+        # Jacobian of the moved points wrt (omega, dt, [djaw], dc), moved = R (x + omega x x) + t: R J with
+        # J = [-[x]_x, R^T, dS/djaw, A] in the head frame. |R v| = |v|, and a point-to-plane row is
+        # n^T R J = (R^T n)^T J, so the normal equations need no rotated Jacobian.
+        x = samp[u]
+        n = self.n_pose + len(self.ia)
+        jac = np.zeros((len(u), 3, n))
+        jac[:, 0, 1], jac[:, 0, 2] = x[:, 2], -x[:, 1]
+        jac[:, 1, 0], jac[:, 1, 2] = -x[:, 2], x[:, 0]
+        jac[:, 2, 0], jac[:, 2, 1] = x[:, 1], -x[:, 0]
+        jac[:, :, 3:6] = rot.T
         if self.fit_jaw:
             eps = 1e-3
-            dsj = self.lin.jaw_difference(jaw + eps, jaw - eps, coef) / (2 * eps)
-            cols.append((dsj @ rot.T)[:, :, None])
-        cols.append(np.tensordot(a3[:, :, self.ia], rot, axes=([1], [1])).transpose(0, 2, 1))
-        jac = np.concatenate(cols, axis=2)                                  # [P,3,n]
-        res = moved - q
-        jp = (nrm[:, :, None] * jac).sum(1)                              # point-to-plane rows
-        rp = (nrm * res).sum(1)
-        j2 = jac.reshape(-1, jac.shape[2])
-        jw = j2 * np.repeat(w, 3)[:, None]
-        h = (jp * w[:, None]).T @ jp + self.point_weight * (jw.T @ j2)
-        g = (jp * w[:, None]).T @ rp + self.point_weight * (jw.T @ res.reshape(-1))
+            jac[:, :, 6] = self.lin.jaw_difference(jaw + eps, jaw - eps, coef)[u] / (2 * eps)
+        jac[:, :, self.n_pose:] = a3[u] if len(self.ia) == self.nb else a3[u][:, :, self.ia]
+        res = moved[u] - q[u]
+        nh = nrm[u] @ rot                                                   # R^T n, as rows
+        rh = res @ rot                                                      # R^T res
+        jp = nh[:, 0, None] * jac[:, 0] + nh[:, 1, None] * jac[:, 1] + nh[:, 2, None] * jac[:, 2]   # point-to-plane rows
+        rp = nh[:, 0] * rh[:, 0] + nh[:, 1] * rh[:, 1] + nh[:, 2] * rh[:, 2]
+        j2 = jac.reshape(-1, n)
+        h = wv * (jp.T @ jp + self.point_weight * (j2.T @ j2))
+        g = wv * (jp.T @ rp + self.point_weight * (j2.T @ rh.reshape(-1)))
         # coarse to fine: a stiff prior for the first iterations lets pose and jaw settle first
         pa = self.prior_a * min(1.0, 0.1 + it / MAP_PRIOR_RAMP)
         n = self.n_pose
