@@ -14,7 +14,6 @@ sdk/cranio/person_data/<face_fit sha256[:16]>.npz; the table is measured on the 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 import time
@@ -25,77 +24,89 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(REPO / "sdk"), str(REPO / "export")]
 
-NV = 5  # views per subject
-YAW_EDGES = np.array([15.0, 30.0])  # |yaw| bins of the per-view covariance (deg)
-D2_QUANTILE = 0.995  # the threshold keeps this share of genuine (same-subject) views on split 1
+from cranio_export.person_eval import NV, joint, make_views, skulls, write_model  # noqa: E402  (shared with the bundle build)
 
 
-def make_views(ch, idx, seed):
-    """face_fit outputs of NV synthetic photos per subject: dict of [S, NV, ...] plus abs yaw [S, NV]."""
+def proxy(bundle: Path, out: Path, n_subjects: int = 40) -> int:
+    """Without the anatomy build: the 40 held-out subjects of tests/data/skull_heldout_small.npz (true shape
+    and skull coefficients of test-split subjects). Their faces are the face MODEL's (mean + shape basis x true
+    shape, no out-of-model residual, so this flatters any fit) and their true skull is its 50-coefficient PCA
+    projection decoded (no truncation residual); photos as make_views (seed 0). Mean vs joint fit, default
+    focal (35 mm-equivalent prior) and the true focal as the prior centre (as from EXIF)."""
+    from cranio import Predictor
     from cranio.face import Pose
-    from cranio_export.skull.views import synthetic_landmarks
+    from cranio.person import JOINT, PersonModel, _face_model
+    from cranio_export.skull import uncertainty as U
+    from cranio_export.skull.metrics import chamfer
+    from cranio_export.skull.views import synthetic_views
 
-    with np.load(ch.anatomy / "population.npz", allow_pickle=False) as z:
-        faces = z["face_vertices"][idx].astype(np.float64)
-    with np.load(ch.face_model, allow_pickle=False) as z:
-        eb = z["expression_basis"].astype(np.float64)
-    names = [o.name for o in ch.fit.get_outputs()]
-    per, lm = [], []
+    t0 = time.time()
+    p = Predictor.from_bundle(bundle)
+    arr = p.bundle.arrays
+    fm, model = _face_model(p.bundle), PersonModel.for_bundle(p.bundle)
+    with np.load(REPO / "tests" / "data" / "skull_heldout_small.npz") as z:
+        shape = z["shape"].astype(np.float64)[:n_subjects]
+        sc = z["skull_coeffs"][:n_subjects].astype(np.float32)
+    s = len(shape)
+    eb = arr["face_expression_basis"].astype(np.float64)
+    faces = arr["face_mean"][None] + np.einsum("sk,kvd->svd", shape, arr["face_shape_basis"].astype(np.float64))
+    zero = np.zeros((s, 1), np.float32)
+    true = p.skull_decoder.run(sc, zero, shape.astype(np.float32)).astype(np.float64)
+    mean_skull = p.skull_decoder.run(np.zeros_like(sc), zero, np.zeros_like(sc[:, :1]).repeat(shape.shape[1], 1))
+    cm = np.mean([chamfer(mean_skull[0].astype(np.float64), t) for t in true])
+    fits, lms, foc = [], [], []
     for v in range(NV):
-        rng = np.random.default_rng([seed, v])
-        e = np.where(rng.uniform(size=(len(idx), len(eb))) < 0.35, rng.uniform(size=(len(idx), len(eb))), 0.0)
-        lms = synthetic_landmarks(faces + np.einsum("se,evd->svd", e, eb), rng)
-        per.append(dict(zip(names, ch.fit.run(None, {"landmarks": lms}))))
-        lm.append(lms)
-    out = {n: np.stack([p[n] for p in per], 1) for n in names}
-    out["landmarks"] = np.stack(lm, 1)
-    out["abs_yaw"] = np.array([[abs(Pose(r, np.zeros(3), 1.0).euler_degrees()["yaw"]) for r in rs]
-                               for rs in out["rotation"]])
-    return out
-
-
-def fit_model(err, abs_yaw, k):
-    """Shared (cross-view) and independent (by |yaw| bin) parts of the per-view shape error."""
-    s, nv, _ = err.shape
-    tot = np.einsum("svi,svj->ij", err, err)
-    sum_e = err.sum(1)
-    cross = (np.einsum("si,sj->ij", sum_e, sum_e) - tot) / (s * nv * (nv - 1))
-    cov_sys = 0.5 * (cross + cross.T)
-    w, u = np.linalg.eigh(cov_sys)
-    cov_sys = (u * np.clip(w, 0, None)) @ u.T  # a covariance: no negative directions from sampling noise
-    bins = np.searchsorted(YAW_EDGES, abs_yaw)
-    cov_ind = []
-    for b in range(len(YAW_EDGES) + 1):
-        e = err[bins == b]
-        c = e.T @ e / len(e) - cov_sys
-        w, u = np.linalg.eigh(0.5 * (c + c.T))
-        cov_ind.append((u * np.clip(w, 1e-3 * w.max(), None)) @ u.T)
-    return np.stack(cov_ind), cov_sys, tot / (s * nv)
-
-
-def joint(views, sel, model):
-    """Combined shape, jaw and used mask per subject from the views ``sel`` (list of view indices)."""
-    from cranio.person import combine_shapes
-
-    s = len(views["shape"])
-    shape = np.empty((s, views["shape"].shape[2]))
-    jaw = np.empty((s, 1))
-    used = np.zeros((s, len(sel)), bool)
-    for i in range(s):
-        shp = views["shape"][i, sel].astype(np.float64)
-        covs = np.stack([model.view_cov(y) for y in views["abs_yaw"][i, sel]])
-        shape[i], used[i], _ = combine_shapes(shp, covs, model.d2_threshold)
-        jaw[i] = views["jaw"][i, sel][used[i]].mean(0)
-    return shape, jaw, used
-
-
-def skulls(ch, shape, jaw):
-    sex = np.full(len(shape), 0.5, np.float32)
-    return ch.decode(ch.coeffs(shape.astype(np.float32), sex), jaw.astype(np.float32), shape.astype(np.float32))
+        rng = np.random.default_rng([0, v])
+        e = np.where(rng.uniform(size=(s, len(eb))) < 0.35, rng.uniform(size=(s, len(eb))), 0.0)
+        o = list(synthetic_views(faces + np.einsum("se,evd->svd", e, eb), rng))
+        lm = np.stack([x[0] for x in o]).astype(np.float32)
+        fits.append(p.face_fit.run(lm))
+        lms.append(lm)
+        foc.append([x[2] for x in o])
+    tv = {k: np.stack([f[k] for f in fits], 1) for k in fits[0]}
+    tv["landmarks"], tv["focal_px"] = np.stack(lms, 1), np.array(foc).T
+    tv["abs_yaw"] = np.array([[abs(Pose(r, np.zeros(3), 1.0).euler_degrees()["yaw"]) for r in rs]
+                              for rs in tv["rotation"]])
+    reg, fit = arr["skull_sd_reg_mm"].astype(np.float64), arr["skull_sd_fit_mm"].astype(np.float64)
+    rows, res, disp = [], {}, {}
+    ref = p.skull_decoder.run(p.skull_regressor.run(shape.astype(np.float32), 0.5), zero, shape.astype(np.float32))
+    for method in ("mean", "joint", "joint, true focal"):
+        for n in (1, 2, 3, 5):
+            shp, jaw, _ = joint(tv, list(range(n)), model, None if method == "mean" else fm, method.endswith("focal"))
+            c32 = p.skull_regressor.run(shp.astype(np.float32), 0.5)
+            pred = p.skull_decoder.run(c32, jaw.astype(np.float32), shp.astype(np.float32)).astype(np.float64)
+            c = np.array([chamfer(a_, b_) for a_, b_ in zip(pred, true)])
+            disp[method, n] = np.mean(np.sum((pred - ref) ** 2, -1))  # vs the true-shape skull
+            dist = np.linalg.norm(pred - true, axis=-1)
+            cover = []
+            for r in (model.sd_ratio(n), np.sqrt(disp[method, n] / disp["mean", 1])):
+                cover.append(100 * np.mean(dist <= U.K90 * np.sqrt(reg ** 2 + (r * fit) ** 2)[None]))
+            res[method, n] = c.mean() / cm
+            rows.append(f"| {method} | {n} | {c.mean():.3f} | {c.mean() / cm:.3f} | "
+                        f"{np.sqrt(np.mean((shp - shape) ** 2)):.3f} | {cover[0]:.1f} % | "
+                        f"{np.sqrt(disp[method, n] / disp['mean', 1]):.3f} | {cover[1]:.1f} % |")
+    text = "\n".join([
+        "# Joint multi-view fit: proxy measurement (no anatomy build)", "",
+        f"Generated by `python benchmarks/multiview_eval.py --proxy` in {time.time() - t0:.0f} s on the 2-core machine "
+        f"(load from other sessions). Bundle `{bundle.name}`. The " + (proxy.__doc__ or "").split("Without the anatomy build: the ")[1]
+        .replace("\n   ", "").replace("    ", " ").strip(), "",
+        f"Mean-skull Chamfer against these truths: {cm:.3f} mm. Coverage: the share of true vertices within "
+        "2.5003 · sd, sd = sqrt(sd_reg² + (r · sd_fit)²), against the PCA-projected truth, with the bundle's "
+        "(mean-method, validation) r_n and with r = the RMS skull displacement from the true-shape skull of this "
+        "row over face_fit's one view, measured on these same subjects (in-sample: it shows what a validation-split "
+        "r_n for the joint fit would give, it is not one).", "",
+        "| method | views | Chamfer mean (mm) | / mean skull | shape coeff RMS error | inside 90 % (bundle r_n) | "
+        "r (this row) | inside 90 % (r) |", "|---|---|---|---|---|---|---|---|"] + rows + ["",
+        "The joint fit's settings: cranio.person.JOINT " + json.dumps(JOINT) + ".", ""])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+    print(text)
+    return 0
 
 
 def main(argv=None) -> int:
-    from cranio.person import DATA_DIR, MODEL_VERSION, PersonModel, combine_shapes
+    from cranio.person import DATA_DIR, PersonModel, combine_shapes
+    from cranio_export.person_eval import face_fit_sha, face_model_arrays
     from cranio_export.skull import uncertainty as U
     from cranio_export.skull.metrics import chamfer
 
@@ -104,42 +115,19 @@ def main(argv=None) -> int:
     ap.add_argument("--bundle", type=Path, default=REPO / "sdk" / "cranio" / "models" / "default")
     ap.add_argument("--write-model", action="store_true", help="fit the runtime's error model on split 1 first")
     ap.add_argument("--max-subjects", type=int, default=None)
+    ap.add_argument("--proxy", action="store_true", help="no anatomy build: tests/data's 40 held-out subjects "
+                    "(in-model faces), to benchmarks/results/multiview_proxy.md unless --out")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "multiview.md")
     a = ap.parse_args(argv)
+    if a.proxy:
+        return proxy(a.bundle, a.out if "--out" in (argv or sys.argv) else REPO / "benchmarks" / "results" /
+                     "multiview_proxy.md")
     t0 = time.time()
     ch = U.open_chain(a.anatomy, a.anatomy / "face_model.npz", a.bundle)
     d = ch.data
-    mf = json.loads((a.bundle / "manifest.json").read_text())["models"]["face_fit"]
-    sha = hashlib.sha256((a.bundle / mf["file"]).read_bytes()).hexdigest()
-    path = DATA_DIR / f"{sha[:16]}.npz"
-    k = d.shape.shape[1]
+    path = DATA_DIR / f"{face_fit_sha(a.bundle)[:16]}.npz"
     if a.write_model:
-        val = np.flatnonzero(d.split == 1)[:a.max_subjects]
-        vv = make_views(ch, val, seed=11)
-        err = vv["shape"].astype(np.float64) - d.shape[val][:, None].astype(np.float64)
-        cov_ind, cov_sys, cov_tot = fit_model(err, vv["abs_yaw"], k)
-        model = PersonModel(cov_ind, YAW_EDGES, cov_sys, np.inf, D2_QUANTILE, np.ones(NV + 1))
-        # genuine distances: each view of a validation subject against its other 4 views
-        g = [combine_shapes(vv["shape"][i].astype(np.float64), np.stack([model.view_cov(y) for y in vv["abs_yaw"][i]]),
-                            np.inf)[2] for i in range(len(val))]
-        thr = float(np.quantile(np.concatenate(g), D2_QUANTILE))
-        model.d2_threshold = thr
-        # sd_fit ratio with n views: RMS skull displacement vs the true-shape skull, n views / 1 view
-        ref = skulls(ch, d.shape[val].astype(np.float64), np.zeros((len(val), 1)))
-        msd = np.zeros(NV + 1)
-        for n in range(1, NV + 1):
-            shp, jaw, _ = joint(vv, list(range(n)), model)
-            msd[n] = np.mean(np.sum((skulls(ch, shp, jaw) - ref) ** 2, -1))
-        ratio = np.sqrt(msd / msd[1])
-        ratio[0] = 1.0
-        model.fit_sd_ratio = ratio
-        path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(path, version=np.int32(MODEL_VERSION), cov_ind=cov_ind.astype(np.float32),
-                 yaw_edges=YAW_EDGES.astype(np.float32), cov_sys=cov_sys.astype(np.float32),
-                 d2_threshold=np.float64(thr), d2_quantile=np.float64(D2_QUANTILE),
-                 fit_sd_ratio=ratio.astype(np.float32), face_fit_sha256=np.str_(sha))
-        print(f"[multiview] wrote {path}: shared share {np.trace(cov_sys) / np.trace(cov_tot):.3f}, "
-              f"sd ratio {np.round(ratio[1:], 3)}")
+        write_model(ch, a.bundle, a.max_subjects)
     from cranio.bundle import Bundle
 
     model = PersonModel.for_bundle(Bundle.load(a.bundle))
@@ -162,29 +150,33 @@ def main(argv=None) -> int:
              "### Skull Chamfer (mm) as views are added", "",
              f"Mean-skull Chamfer (no face information): {ch_mean.mean():.3f} mm. 90 % interval: a true vertex is "
              "inside when ||pred − true|| ≤ 2.5003 · sd, sd = sqrt(sd_reg² + (r_n · sd_fit)²).", "",
-             "| views | Chamfer mean | median | / mean skull | views rejected | shape coeff RMS error | "
-             "sd_fit ratio r_n | skull_sd_mm (RMS) | inside 90 % |", "|---|---|---|---|---|---|---|---|---|"]
+             "| method | views | Chamfer mean | median | / mean skull | views rejected | shape coeff RMS error | "
+             "sd_fit ratio r_n | skull_sd_mm (RMS) | inside 90 % |", "|---|---|---|---|---|---|---|---|---|---|"]
     from cranio_export.skull.metrics import REGION_NAMES, region_labels
     tpl = d.template
     regl = region_labels(tpl["vertices"], tpl["parts"], tpl["landmark_names"], tpl["landmark_ids"])
     res, cov_rows = {}, []
-    for n in (1, 2, 3, 5):
-        shp, jaw, used = joint(tv, list(range(n)), model)
-        pred = skulls(ch, shp, jaw)
-        c = np.array([chamfer(p, t) for p, t in zip(pred, true)])
-        r = model.sd_ratio(n)
-        sd = np.sqrt(reg ** 2 + (r * fit) ** 2)
-        inside = np.linalg.norm(pred - true, axis=-1) <= U.K90 * sd[None]
-        rms = np.sqrt(np.mean((shp - d.shape[test]) ** 2))
-        res[n] = c.mean() / ch_mean.mean()
-        cov_rows.append(f"| {n} | " + " | ".join(f"{100 * inside[:, regl == r].mean():.1f} %"
-                                                 for r in range(len(REGION_NAMES))) + " |")
-        lines.append(f"| {n} | {c.mean():.3f} | {np.median(c):.3f} | {c.mean() / ch_mean.mean():.3f} | "
-                     f"{100 * (1 - used.mean()):.1f} % | {rms:.3f} | {r:.3f} | {np.sqrt(np.mean(sd ** 2)):.3f} | "
-                     f"{100 * inside.mean():.1f} % |")
-    lines += ["", f"Target (issue #15): end-to-end / mean skull ≤ 0.75 with 3 views. **Not reached**: {res[3]:.3f} "
-              "(the next section says why).", "", "### 90 % interval coverage by region", "",
-              "| views | " + " | ".join(REGION_NAMES) + " |", "|---" * (len(REGION_NAMES) + 1) + "|"] + cov_rows
+    fm = face_model_arrays(a.bundle)
+    for method in ("mean", "joint"):
+        for n in (1, 2, 3, 5):
+            shp, jaw, used = joint(tv, list(range(n)), model, fm if method == "joint" else None)
+            pred = skulls(ch, shp, jaw)
+            c = np.array([chamfer(p, t) for p, t in zip(pred, true)])
+            r = model.sd_ratio(n) if method == "mean" else model.joint_sd_ratio(n)
+            sd = np.sqrt(reg ** 2 + (r * fit) ** 2)
+            inside = np.linalg.norm(pred - true, axis=-1) <= U.K90 * sd[None]
+            rms = np.sqrt(np.mean((shp - d.shape[test]) ** 2))
+            res[method, n] = c.mean() / ch_mean.mean()
+            cov_rows.append(f"| {method} | {n} | " + " | ".join(f"{100 * inside[:, regl == r].mean():.1f} %"
+                                                               for r in range(len(REGION_NAMES))) + " |")
+            lines.append(f"| {method} | {n} | {c.mean():.3f} | {np.median(c):.3f} | {c.mean() / ch_mean.mean():.3f} | "
+                         f"{100 * (1 - used.mean()):.1f} % | {rms:.3f} | {r:.3f} | {np.sqrt(np.mean(sd ** 2)):.3f} | "
+                         f"{100 * inside.mean():.1f} % |")
+    ok = res["joint", 3] <= 0.75
+    lines += ["", f"Target (issue #15): end-to-end / mean skull ≤ 0.75 with 3 views: joint fit {res['joint', 3]:.3f} "
+              f"({'reached' if ok else 'not reached'}), mean of the face_fit shapes {res['mean', 3]:.3f}.", "",
+              "### 90 % interval coverage by region", "",
+              "| method | views | " + " | ".join(REGION_NAMES) + " |", "|---" * (len(REGION_NAMES) + 2) + "|"] + cov_rows
     # independence of the per-view errors on the test split: shared share of the shape error
     e = err_t
     tot = np.mean(np.sum(e ** 2, -1))
@@ -221,15 +213,15 @@ def main(argv=None) -> int:
               "* The independent part is the small difference of two large covariances (≈ 1 % of the error), so "
               "it is under-estimated and genuine distances are far above χ²₅₂; the threshold is therefore the "
               "empirical 99.5th percentile of genuine distances on the validation split, not a χ² quantile.",
-              "* Tried and not shipped (one-off experiment, 30 test subjects, code not kept): a joint re-fit of the "
-              "shared shape with per-view expressions, alternating the linear MAP solve on the landmarks "
-              "(weak perspective, jaw fixed, shape prior N(0, I) or N(face_fit mean, its error covariance)) with "
-              "per-view Procrustes poses. Chamfer 2.33 / 2.13 / 2.08 mm with 1 / 3 / 5 views against 1.89 / 1.88 / "
-              "1.88 mm for the face_fit mean on the same subjects: worse (probably, not checked: the weak-perspective "
-              "model misreads photos taken at 30–100 cm, which the learned face_fit was trained on).",
+              "* joint rows: cranio.person.joint_fit (what predict_person runs when it has every kept view's "
+              "landmarks and image size): the shared shape fitted to all kept views' landmarks in full perspective "
+              "(per-view rotation, scale, translation, focal length with a 35 mm-equivalent prior, expression, jaw), "
+              "Levenberg-Marquardt from the face_fit outputs; its r_n is the model's joint_fit_sd_ratio (relative to "
+              "ONE view's face_fit), else the mean's. An earlier weak-perspective joint re-fit (session 6, 30 "
+              "subjects, not kept) was worse than the mean: 2.33 / 2.13 / 2.08 mm with 1 / 3 / 5 views.",
               "* The mobile bundle's face_fit (face_fit.ort, its own error model, `--bundle sdk/cranio/models/mobile "
               "--out /tmp/x.md`) gives the same table to within 0.001 mm and the same 92.0 % rejection.",
-              "* Not done yet: the C++ runtime / C ABI (parity), video input (`cranio predict selfie.mp4`).",
+              "* Not done yet: the joint fit in the C++ runtime (PredictPerson keeps the mean).",
               "* The synthetic population is built from one real skull (BodyParts3D) and published statistics: "
               "these numbers measure how well the models recover that population, not accuracy on real people.", ""]
     text = "\n".join(lines).replace("{secs}", f"{time.time() - t0:.0f}")

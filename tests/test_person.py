@@ -15,7 +15,7 @@ from cranio import Predictor
 from cranio.cli import EXIT_NO_FACE, EXIT_OK, main
 from cranio.face import Face, Pose
 from cranio.mesh import Mesh
-from cranio.person import NoUsableView, PersonModel, combine_shapes, predict_person
+from cranio.person import NoUsableView, PersonModel, _face_model, combine_shapes, joint_fit, predict_person
 
 DATA = Path(__file__).parent / "data" / "skull_heldout_small.npz"
 SAMPLE = Path(__file__).resolve().parents[1] / "sdk" / "cranio" / "samples" / "astronaut_640x480.jpg"
@@ -41,11 +41,90 @@ def views(predictor):
     return shape, {k: np.stack([f[k] for f in fits], 1) for k in fits[0]}
 
 
-def _face(fit, i, v):
-    params = {k: np.asarray(fit[k][i, v], np.float32).reshape(-1) for k in fit}
+def _face(fit, i, v, landmarks=None):
+    params = {k: np.asarray(fit[k][i, v], np.float32).reshape(-1) for k in fit if k != "landmarks"}
     pose = Pose(params["rotation"], params["translation"], float(params["scale"][0]))
-    return Face(None, 0.9, None, None, None, params, np.zeros(50, np.float32),
+    return Face(None, 0.9, None, landmarks, None, params, np.zeros(50, np.float32),
                 Mesh(np.zeros((3, 3), np.float32), np.zeros((1, 3), np.uint32)), pose)
+
+
+@pytest.fixture(scope="module")
+def photo_views(predictor):
+    """Like ``views`` with a random expression per photo (as benchmarks/multiview_eval.py), keeping each
+    photo's landmarks and true focal length: [S, NV] face_fit outputs, landmarks [S, NV, 468, 3], focal [S, NV]."""
+    from cranio_export.skull.views import synthetic_views
+
+    with np.load(DATA) as z:
+        shape = z["shape"].astype(np.float64)[:8]
+    a = predictor.bundle.arrays
+    eb = a["face_expression_basis"].astype(np.float64)
+    faces = a["face_mean"][None] + np.einsum("sk,kvd->svd", shape, a["face_shape_basis"].astype(np.float64))
+    fits, lms, foc = [], [], []
+    for v in range(NV):
+        rng = np.random.default_rng([21, v])
+        e = np.where(rng.uniform(size=(len(shape), len(eb))) < 0.35, rng.uniform(size=(len(shape), len(eb))), 0.0)
+        out = list(synthetic_views(faces + np.einsum("se,evd->svd", e, eb), rng))
+        lm = np.stack([o[0] for o in out]).astype(np.float32)
+        fits.append(predictor.face_fit.run(lm))
+        lms.append(lm)
+        foc.append([o[2] for o in out])
+    fit = {k: np.stack([f[k] for f in fits], 1) for k in fits[0]}
+    return shape, fit, np.stack(lms, 1), np.array(foc).T
+
+
+SIZE = (1000, 1333)  # skull.views.synthetic_views' frame
+
+
+def test_joint_fit_beats_the_mean_of_views(predictor, photo_views):
+    """The perspective joint fit recovers the identity far better than averaging face_fit's shapes (whose
+    error is a per-subject bias), improves with views, and finds each photo's focal length without EXIF."""
+    shape, fit, lms, foc = photo_views
+    sex = 0.5
+    ref = predictor.skull_regressor.run(shape.astype(np.float32), sex)
+    err = {"mean": [], 1: [], 3: []}
+    focal_err = []
+    for i in range(len(shape)):
+        faces3 = [_face(fit, i, v, lms[i, v]) for v in range(3)]
+        mean = predict_person(predictor, faces3, [""] * 3)  # no image sizes: the weighted mean
+        assert mean.method == "mean"
+        err["mean"].append(np.sum((mean.skull_coeffs - ref[i]) ** 2))
+        for n in (1, 3):
+            res = predict_person(predictor, faces3[:n], [""] * n, [SIZE] * n)
+            assert res.method == "joint" and res.num_used == n
+            err[n].append(np.sum((res.skull_coeffs - ref[i]) ** 2))
+        j = joint_fit(_face_model(predictor.bundle), list(lms[i, :3]), [_face(fit, i, v).face_params for v in range(3)],
+                      [SIZE] * 3)
+        focal_err.append(np.log(j.focal_px / foc[i, :3]))
+        assert j.shape.shape == (shape.shape[1],) and j.expression.shape == (3, fit["expression"].shape[2])
+    m, one, three = (float(np.mean(err[k])) for k in ("mean", 1, 3))
+    assert three < one < m and three < 0.3 * m, (m, one, three)  # measured 23.4 / 2.3 / 0.54 (8 subjects)
+    assert np.sqrt(np.mean(np.square(focal_err))) < 0.15  # default 35 mm-equivalent prior; truth 24-70 mm
+
+
+def test_joint_fit_robust_to_missing_and_wrong_landmarks(predictor, photo_views):
+    """NaN landmarks are dropped; a few grossly wrong ones (an occluder) move the shape little (Huber)."""
+    shape, fit, lms, _ = photo_views
+    fm = _face_model(predictor.bundle)
+    inits = [_face(fit, 0, v).face_params for v in range(3)]
+    clean = joint_fit(fm, list(lms[0, :3]), inits, [SIZE] * 3)
+    bad = lms[0, :3].copy()
+    rng = np.random.default_rng(0)
+    bad[0, rng.choice(468, 40, replace=False)] = np.nan
+    bad[1, rng.choice(468, 20, replace=False), :2] += 60.0  # ~ an inter-ocular distance off
+    dirty = joint_fit(fm, list(bad), inits, [SIZE] * 3)
+    assert np.all(np.isfinite(dirty.shape))
+    e_clean = np.sqrt(np.mean((clean.shape - shape[0]) ** 2))
+    e_dirty = np.sqrt(np.mean((dirty.shape - shape[0]) ** 2))
+    assert e_dirty < e_clean + 0.1 and e_dirty < 0.5, (e_clean, e_dirty)
+
+
+def test_predict_person_checks_image_sizes(predictor, views):
+    _, fit = views
+    faces = [_face(fit, 0, v) for v in range(2)]
+    with pytest.raises(ValueError, match="image_sizes has 1 entries for 2 views"):
+        predict_person(predictor, faces, [""] * 2, [SIZE])
+    # faces without landmarks (e.g. from a scan): the weighted mean, as before
+    assert predict_person(predictor, faces, [""] * 2, [SIZE] * 2).method == "mean"
 
 
 def test_joint_shape_beats_single_views(predictor, views):

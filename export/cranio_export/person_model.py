@@ -4,15 +4,12 @@
 sdk/cranio/person_data/<face_fit sha256[:16]>.npz; the bundle carries it as raw float32 arrays (C++ reads
 no npz) plus a ``person_model`` manifest entry with the scalars. The npz is taken, not recomputed (the
 measurement fits 1,500 synthetic photos: minutes); when a bundle's face_fit has none (a retrained or
-re-exported face_fit), ``measure`` runs that measurement on the written bundle (about 3 min on 2 cores)
-and the bundle is written again with it; without the anatomy build it gets no model (logged).
+re-exported face_fit), ``measure`` runs that measurement (cranio_export.person_eval.write_model) on the
+written bundle and the bundle is written again with it; without the anatomy build it gets no model (logged).
 """
 from __future__ import annotations
 
 import hashlib
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +20,7 @@ DATA_DIR = REPO / "sdk" / "cranio" / "person_data"
 ARRAYS = {"person_cov_ind": "cov_ind", "person_yaw_edges": "yaw_edges", "person_cov_sys": "cov_sys",
           "person_fit_sd_ratio": "fit_sd_ratio"}
 VERSION = 1
+JOINT_ARRAY = "person_joint_fit_sd_ratio"  # optional: the joint fit's sd_fit ratio (cranio.person.JOINT_ARRAY)
 
 
 def person_model(face_fit: Path, log=print) -> tuple[dict, dict]:
@@ -37,8 +35,10 @@ def person_model(face_fit: Path, log=print) -> tuple[dict, dict]:
             raise RuntimeError(f"{src}: version {int(z['version'])} / face_fit {str(z['face_fit_sha256'])[:16]} "
                                f"does not match version {VERSION} / {sha[:16]}")
         arrays = {k: np.ascontiguousarray(z[n], np.float32) for k, n in ARRAYS.items()}
+        if "joint_fit_sd_ratio" in z.files:  # models measured since the joint fit (cranio.person.JOINT_ARRAY)
+            arrays[JOINT_ARRAY] = np.ascontiguousarray(z["joint_fit_sd_ratio"], np.float32)
         entry = {"version": VERSION, "d2_threshold": float(z["d2_threshold"]), "d2_quantile": float(z["d2_quantile"]),
-                 "arrays": list(ARRAYS), "face_fit_sha256": sha,
+                 "arrays": list(arrays), "face_fit_sha256": sha,
                  "fitted_on": "validation split (benchmarks/multiview_eval.py --write-model)"}
     b, k = arrays["person_cov_ind"].shape[0], arrays["person_cov_sys"].shape[0]
     if arrays["person_cov_ind"].shape != (b, k, k) or arrays["person_yaw_edges"].shape != (b - 1,):
@@ -51,7 +51,7 @@ def person_model(face_fit: Path, log=print) -> tuple[dict, dict]:
 def with_person_model(arrays: dict, extra: dict, face_fit: Path | None, log=print) -> tuple[dict, dict]:
     """``arrays`` / ``extra`` with any person model replaced by the one of ``face_fit`` (a base bundle's
     model belongs to the base's face_fit; the mobile face_fit has its own)."""
-    arrays = {k: v for k, v in arrays.items() if k not in ARRAYS}
+    arrays = {k: v for k, v in arrays.items() if k not in ARRAYS and k != JOINT_ARRAY}
     extra = {k: v for k, v in (extra or {}).items() if k != "person_model"}
     if face_fit is not None:
         pa, pe = person_model(face_fit, log)
@@ -61,20 +61,26 @@ def with_person_model(arrays: dict, extra: dict, face_fit: Path | None, log=prin
 
 
 def measure(bundle_dir: Path, anatomy: Path, report: Path, log=print) -> bool:
-    """``benchmarks/multiview_eval.py --write-model`` on a written bundle whose face_fit has no npz yet:
-    writes sdk/cranio/person_data/<sha16>.npz (commit it with the bundle) and its table to ``report``.
-    False (logged, the bundle keeps no model) when the anatomy build or the script is missing or it fails."""
-    script = REPO / "benchmarks" / "multiview_eval.py"
-    if not script.is_file() or not (Path(anatomy) / "population.npz").is_file():
+    """Measure the multi-view error model of a written bundle whose face_fit has no npz yet
+    (cranio_export.person_eval.write_model, the code benchmarks/multiview_eval.py --write-model runs):
+    writes sdk/cranio/person_data/<sha16>.npz (commit it with the bundle) and a one-line summary to
+    ``report`` (the full table: benchmarks/multiview_eval.py). False (logged, the bundle keeps no model)
+    when the anatomy build is missing or the measurement fails."""
+    if not (Path(anatomy) / "population.npz").is_file():
         log(f"[person] {anatomy}: no anatomy build to measure the multi-view error model on; the bundle has none")
         return False
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO / "sdk"), str(REPO / "export"), env.get("PYTHONPATH", "")])
-    cmd = [sys.executable, str(script), "--write-model", "--bundle", str(bundle_dir), "--anatomy", str(anatomy),
-           "--out", str(report)]
-    log("[person] measuring the multi-view error model: $ " + " ".join(cmd))
-    r = subprocess.run(cmd, cwd=REPO, env=env)
-    if r.returncode != 0:
-        log(f"[person] multiview_eval failed (exit {r.returncode}); the bundle has no multi-view error model")
+    from .person_eval import write_model
+    from .skull.uncertainty import open_chain
+
+    log(f"[person] measuring the multi-view error model of {bundle_dir} on {anatomy} (validation split)")
+    try:
+        ch = open_chain(Path(anatomy), Path(anatomy) / "face_model.npz", Path(bundle_dir))
+        lines = []
+        path = write_model(ch, Path(bundle_dir), log=lambda m: (lines.append(m), log(m)))
+    except Exception as e:  # the bundle stays valid without a model; say why
+        log(f"[person] measuring the multi-view error model failed ({type(e).__name__}: {e}); the bundle has none")
         return False
+    Path(report).parent.mkdir(parents=True, exist_ok=True)
+    Path(report).write_text("\n".join(lines + [f"model: {path}", "table: python benchmarks/multiview_eval.py "
+                                                f"--bundle {bundle_dir} --anatomy {anatomy}", ""]))
     return True

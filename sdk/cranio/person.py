@@ -17,9 +17,15 @@ identity shapes are then combined into ONE shape:
   cancels in the difference) above ``d2_threshold`` (the 99.5th percentile of that distance for genuine
   views of validation subjects, stored with the model); the worst
   view goes first, then the test is repeated. With two views that disagree, the first image is kept;
-* combination: precision-weighted mean of the kept shapes (weights cov_ind⁻¹);
+* combination: with each view's landmarks and image size, :func:`joint_fit`: one identity shape fitted
+  jointly to the landmarks of all kept views in full perspective (per-view pose, focal length, expression
+  and jaw), started from the views' face_fit outputs; what one photo cannot say about depth, the
+  perspective and the other views' angles do (benchmarks/results/multiview_proxy.md: 0.685 of the mean
+  skull's Chamfer with 3 views against 0.891 for the mean). Without them (faces without landmarks, or no
+  image sizes given): the precision-weighted mean of the kept face_fit shapes (weights cov_ind⁻¹);
 * uncertainty: the face-fit part of the skull SD is scaled by the measured ratio ``fit_sd_ratio[n]``
-  (RMS skull displacement from n views / from one view, validation split); the regressor part stays.
+  (RMS skull displacement from n views / from one view, validation split; the joint fit's own ratio
+  ``joint_fit_sd_ratio`` when the model has it, else the mean's, which over-covers); the regressor part stays.
 """
 from __future__ import annotations
 
@@ -40,6 +46,8 @@ DATA_DIR = Path(__file__).resolve().parent / "person_data"
 MODEL_VERSION = 1
 #: the bundle arrays of the model (float32; manifest ``person_model`` holds version and threshold)
 PERSON_ARRAYS = ("person_cov_ind", "person_yaw_edges", "person_cov_sys", "person_fit_sd_ratio")
+#: optional (bundles since the joint fit): the joint fit's sd_fit ratio [N+1]
+JOINT_ARRAY = "person_joint_fit_sd_ratio"
 
 
 class NoUsableView(CranioError, ValueError):
@@ -54,6 +62,7 @@ class PersonModel:
     d2_threshold: float  # squared Mahalanobis distance above which a view is rejected
     d2_quantile: float  # the share of genuine validation views whose distance is below d2_threshold
     fit_sd_ratio: np.ndarray  # float64 [N+1]: sd_fit scale with n views (index n; [0] unused)
+    joint_fit_sd_ratio: Optional[np.ndarray] = None  # the same for joint_fit (vs one view's face_fit); optional
 
     @classmethod
     def for_bundle(cls, bundle: Bundle) -> "PersonModel":
@@ -73,7 +82,8 @@ class PersonModel:
                 raise CranioError(f"{path}: multi-view model version {int(z['version'])}, expected {MODEL_VERSION}")
             return cls(z["cov_ind"].astype(np.float64), z["yaw_edges"].astype(np.float64),
                        z["cov_sys"].astype(np.float64), float(z["d2_threshold"]), float(z["d2_quantile"]),
-                       z["fit_sd_ratio"].astype(np.float64))
+                       z["fit_sd_ratio"].astype(np.float64),
+                       z["joint_fit_sd_ratio"].astype(np.float64) if "joint_fit_sd_ratio" in z.files else None)
 
     @classmethod
     def from_arrays(cls, bundle: Bundle) -> "PersonModel":
@@ -98,11 +108,25 @@ class PersonModel:
         if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
                    for v in (thr, q)):
             raise CranioError(f"{where}: d2_threshold / d2_quantile must be positive numbers, got {thr!r} / {q!r}")
+        joint = bundle.arrays.get(JOINT_ARRAY)
+        if joint is not None:
+            joint = np.asarray(joint, np.float64)
+            if joint.ndim != 1 or len(joint) < 2 or not np.all(np.isfinite(joint)) or np.any(joint[1:] <= 0):
+                raise CranioError(f"{where}: {JOINT_ARRAY} must be positive finite numbers [N+1], "
+                                  f"got shape {list(joint.shape)}")
         return cls(a["person_cov_ind"], a["person_yaw_edges"], a["person_cov_sys"], float(thr), float(q),
-                   a["person_fit_sd_ratio"])
+                   a["person_fit_sd_ratio"], joint)
 
     def view_cov(self, abs_yaw: float) -> np.ndarray:
         return self.cov_ind[int(np.searchsorted(self.yaw_edges, abs_yaw))]
+
+    def joint_sd_ratio(self, n: int) -> float:
+        """sd_fit scale of the joint fit with n views (``joint_fit_sd_ratio``, relative to ONE view's face_fit),
+        measured for n <= len-1; beyond, the last. Bundles without it: the mean's ratio (conservative: the
+        joint fit is measured to be at least as good, benchmarks/results/multiview.md)."""
+        if self.joint_fit_sd_ratio is None:
+            return self.sd_ratio(n)
+        return float(self.joint_fit_sd_ratio[min(n, len(self.joint_fit_sd_ratio) - 1)])
 
     def sd_ratio(self, n: int) -> float:
         """Measured for n <= len-1; beyond, the shared part alone (the last ratio, conservatively)."""
@@ -149,6 +173,207 @@ def combine_shapes(shapes: np.ndarray, covs: np.ndarray, d2_threshold: float):
     return wmean(used)[0], used, d2
 
 
+# ----------------------------------------------------------------------------- joint multi-view fit
+
+#: the joint fit's settings (benchmarks/results/multiview.md): priors, noise floor, robust scale, iterations
+JOINT = {"focal_35mm": 35.0, "focal_log_sd": 0.5, "expression_sd": 0.5, "jaw_mean": 0.0, "jaw_sd": 0.2,
+         "z_weight": 0.5, "noise_floor_iod": 0.003, "huber": 3.0, "iterations": 15, "damping_tries": 8}
+FULL_FRAME_DIAGONAL_MM = 43.2666  # 35 mm film: the 35 mm-equivalent focal length's reference diagonal
+
+
+def default_focal_px(width: float, height: float) -> float:
+    """Focal length (px) of a JOINT['focal_35mm'] 35 mm-equivalent lens on a width x height photo."""
+    return JOINT["focal_35mm"] / FULL_FRAME_DIAGONAL_MM * math.hypot(width, height)
+
+
+def _rotation(aa) -> np.ndarray:
+    a = np.asarray(aa, np.float64)
+    t = math.sqrt(float(a @ a))
+    if t < 1e-12:
+        return np.eye(3)
+    k = a / t
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(t) * kx + (1 - math.cos(t)) * (kx @ kx)
+
+
+def _axis_angle(r: np.ndarray) -> np.ndarray:
+    from .scan_fit import rotation_vector
+    return rotation_vector(r)
+
+
+@dataclasses.dataclass
+class JointFit:
+    """The joint fit's result: the shared identity ``shape`` [K] and per view (index order of the input)
+    expression [n,E], jaw [n], head->camera rotation [n,3,3], scale [n] (px per mm at the face),
+    translation [n,3] (px, relative to the principal point), focal length [n] (px), landmark noise [n] (px)
+    and the number of iterations run."""
+    shape: np.ndarray
+    expression: np.ndarray
+    jaw: np.ndarray
+    rotation: np.ndarray
+    scale: np.ndarray
+    translation: np.ndarray
+    focal_px: np.ndarray
+    noise_px: np.ndarray
+    iterations: int
+
+
+def joint_fit(face_model: Dict[str, np.ndarray], landmarks: Sequence[np.ndarray], inits: Sequence[Dict[str, np.ndarray]],
+              image_sizes: Sequence[Sequence[float]], focal_px: Optional[Sequence[Optional[float]]] = None) -> JointFit:
+    """One identity shape fitted jointly to the landmarks of several photos of one person, in full perspective.
+
+    Model of view v: camera point C = s_v R_v V(shape, expr_v, jaw_v) + t_v (V the face model in mm, s_v px per
+    mm, t_v px relative to the principal point = the image centre), observed landmark x = C_x / (1 + C_z / f_v),
+    y = C_y / (1 + C_z / f_v), z = C_z (the landmarker's depth, in the pixel scale at the face: exactly how
+    a pinhole camera of focal f_v at depth f_v / s_v sees it; views.synthetic_views). Unknowns: the shared shape
+    (prior N(0, I)), per view rotation, scale, translation, expression (prior N(0, expression_sd²)), jaw
+    (N(jaw_mean, jaw_sd²)) and log focal length (N(log f_default or the given f, focal_log_sd²); a given focal
+    length, e.g. from EXIF, only moves the prior's centre). Levenberg-Marquardt on the whitened reprojection
+    residuals (x, y weight 1, z ``z_weight``; per-view noise re-estimated from the residuals each iteration,
+    floor noise_floor_iod x inter-ocular distance; Huber weights at ``huber`` noise), analytic Jacobian
+    (numerical in jaw only), started from the views' face_fit outputs (their mean shape). NaN landmarks are
+    dropped. Float64 throughout."""
+    cfg = JOINT
+    n = len(landmarks)
+    mean = np.asarray(face_model["mean"], np.float64)
+    sb = np.asarray(face_model["shape_basis"], np.float64)
+    eb = np.asarray(face_model["expression_basis"], np.float64)
+    jw = np.asarray(face_model["jaw_weights"], np.float64)
+    hinge, axis = np.asarray(face_model["jaw_hinge"], np.float64)
+    k, e, nvert = sb.shape[0], eb.shape[0], mean.shape[0]
+    sbt = np.ascontiguousarray(sb.transpose(1, 2, 0))  # [V,3,K]
+    ebt = np.ascontiguousarray(eb.transpose(1, 2, 0))
+    nv = 9 + e  # per view: rotation 3, log scale 1, translation 3, expression E, jaw 1, log focal 1
+    npar = k + n * nv
+    obs = np.empty((n, nvert, 3))
+    u0 = np.empty(n)
+    for v in range(n):
+        lm = np.asarray(landmarks[v], np.float64)[:nvert]
+        w, h = float(image_sizes[v][0]), float(image_sizes[v][1])
+        obs[v] = lm - np.array([w / 2, h / 2, 0.0])
+        f = None if focal_px is None else focal_px[v]
+        u0[v] = math.log(float(f) if f is not None else default_focal_px(w, h))
+    valid = np.all(np.isfinite(obs), -1)
+    obs = np.where(valid[..., None], obs, 0.0)
+    iod = np.array([math.hypot(*(obs[v, 33, :2] - obs[v, 263, :2])) if valid[v, 33] and valid[v, 263] else 0.0
+                    for v in range(n)])
+    iod = np.where(iod > 0, iod, 1.0)
+    zw = np.array([1.0, 1.0, cfg["z_weight"]])
+
+    shape = np.mean([np.asarray(i["shape"], np.float64).reshape(k) for i in inits], 0)
+    rot = np.stack([_rotation(np.asarray(i["rotation"], np.float64).reshape(3)) for i in inits])
+    logs = np.array([math.log(float(np.ravel(i["scale"])[0])) for i in inits])
+    trans = np.stack([np.asarray(i["translation"], np.float64).reshape(3) - np.array(
+        [float(image_sizes[v][0]) / 2, float(image_sizes[v][1]) / 2, 0.0]) for v, i in enumerate(inits)])
+    expr = np.stack([np.asarray(i["expression"], np.float64).reshape(e) for i in inits])
+    jaw = np.array([float(np.ravel(i["jaw"])[0]) for i in inits])
+    u = u0.copy()
+
+    def jaw_affine(j):
+        rj = _rotation(axis * j)
+        return np.eye(3)[None] + jw[:, None, None] * (rj - np.eye(3))[None], jw[:, None] * ((np.eye(3) - rj) @ hinge)[None]
+
+    def forward(shape, rot, logs, trans, expr, jaw, u, jac):
+        preds, jacs = np.empty((n, nvert, 3)), []
+        base = mean + np.tensordot(shape, sb, 1)
+        for v in range(n):
+            v0 = base + np.tensordot(expr[v], eb, 1)
+            m, c = jaw_affine(jaw[v])
+            vert = np.einsum("pij,pj->pi", m, v0) + c
+            su = math.exp(logs[v]) * (vert @ rot[v].T)
+            cam = su + trans[v]
+            q = math.exp(-u[v])
+            den = 1.0 + q * cam[:, 2]
+            preds[v] = np.stack([cam[:, 0] / den, cam[:, 1] / den, cam[:, 2]], 1)
+            if not jac:
+                continue
+            d = np.zeros((nvert, 3, 3))  # d pred / d cam
+            d[:, 0, 0] = d[:, 1, 1] = 1.0 / den
+            d[:, 0, 2] = -q * cam[:, 0] / den ** 2
+            d[:, 1, 2] = -q * cam[:, 1] / den ** 2
+            d[:, 2, 2] = 1.0
+            a = np.matmul(d @ (math.exp(logs[v]) * rot[v]), m)  # d pred / d V0
+            sk = np.zeros((nvert, 3, 3))  # d cam / d omega (rotation update exp(omega) R) = -[s R V]x
+            sk[:, 0, 1], sk[:, 0, 2], sk[:, 1, 2] = su[:, 2], -su[:, 1], su[:, 0]
+            sk[:, 1, 0], sk[:, 2, 0], sk[:, 2, 1] = -su[:, 2], su[:, 1], -su[:, 0]
+            eps = 1e-4
+            mp, cp = jaw_affine(jaw[v] + eps)
+            mm, cm = jaw_affine(jaw[v] - eps)
+            dvert = (np.einsum("pij,pj->pi", mp - mm, v0) + cp - cm) / (2 * eps)
+            ju = np.zeros((nvert, 3, 1))
+            ju[:, 0, 0] = q * cam[:, 0] * cam[:, 2] / den ** 2
+            ju[:, 1, 0] = q * cam[:, 1] * cam[:, 2] / den ** 2
+            jacs.append(np.concatenate([np.matmul(a, sbt), np.matmul(d, sk), np.matmul(d, su[..., None]), d,
+                                        np.matmul(a, ebt), np.matmul(d, (dvert @ (math.exp(logs[v]) * rot[v]).T)[..., None]),
+                                        ju], 2).reshape(nvert * 3, k + nv))
+        return preds, jacs
+
+    def cost(pred, shape, expr, jaw, u, wgt, sig):
+        r = (obs - pred) * zw / sig[:, None, None]
+        return float(np.sum(wgt[..., None] * r * r) + shape @ shape + np.sum((expr / cfg["expression_sd"]) ** 2)
+                     + np.sum(((jaw - cfg["jaw_mean"]) / cfg["jaw_sd"]) ** 2)
+                     + np.sum(((u - u0) / cfg["focal_log_sd"]) ** 2))
+
+    lam = 1e-3
+    it = 0
+    for it in range(1, cfg["iterations"] + 1):
+        pred, jacs = forward(shape, rot, logs, trans, expr, jaw, u, True)
+        r = (obs - pred) * zw
+        sig = np.empty(n)
+        for v in range(n):
+            cnt = 3.0 * valid[v].sum()
+            sig[v] = max(math.sqrt(float(np.sum(r[v][valid[v]] ** 2)) / max(cnt, 1.0)), cfg["noise_floor_iod"] * iod[v])
+        enorm = np.sqrt(np.sum(r * r, -1))
+        cut = cfg["huber"] * sig[:, None]
+        wgt = valid * np.where(enorm <= cut, 1.0, cut / np.maximum(enorm, 1e-300))
+        c0 = cost(pred, shape, expr, jaw, u, wgt, sig)
+        hess = np.zeros((npar, npar))
+        grad = np.zeros(npar)
+        for v in range(n):
+            sw = (np.sqrt(wgt[v])[:, None] * zw[None] / sig[v]).reshape(-1, 1)
+            jv = jacs[v] * sw
+            rv = (obs[v] - pred[v]).reshape(-1) * sw[:, 0]
+            hb, gb = jv.T @ jv, jv.T @ rv
+            idx = np.r_[0:k, k + v * nv:k + (v + 1) * nv]
+            hess[np.ix_(idx, idx)] += hb
+            grad[idx] += gb
+        prior_h = np.zeros(npar)
+        prior_h[:k] = 1.0
+        grad[:k] -= shape
+        for v in range(n):
+            b = k + v * nv
+            prior_h[b + 7:b + 7 + e] = cfg["expression_sd"] ** -2
+            grad[b + 7:b + 7 + e] -= expr[v] * cfg["expression_sd"] ** -2
+            prior_h[b + 7 + e] = cfg["jaw_sd"] ** -2
+            grad[b + 7 + e] -= (jaw[v] - cfg["jaw_mean"]) * cfg["jaw_sd"] ** -2
+            prior_h[b + 8 + e] = cfg["focal_log_sd"] ** -2
+            grad[b + 8 + e] -= (u[v] - u0[v]) * cfg["focal_log_sd"] ** -2
+        hess[np.diag_indices(npar)] += prior_h
+        diag = np.diag(hess).copy()
+        step = None
+        for _ in range(cfg["damping_tries"]):
+            dx = np.linalg.solve(hess + np.diag(lam * diag), grad)
+            cand = (shape + dx[:k], np.stack([_rotation(dx[k + v * nv:k + v * nv + 3]) @ rot[v] for v in range(n)]),
+                    logs + dx[k + 3::nv][:n], trans + np.stack([dx[k + v * nv + 4:k + v * nv + 7] for v in range(n)]),
+                    expr + np.stack([dx[k + v * nv + 7:k + v * nv + 7 + e] for v in range(n)]),
+                    jaw + dx[k + 7 + e::nv][:n], u + dx[k + 8 + e::nv][:n])
+            c1 = cost(forward(*cand, False)[0], cand[0], cand[4], cand[5], cand[6], wgt, sig)
+            if c1 < c0:
+                step = cand
+                lam = max(lam / 3.0, 1e-7)
+                break
+            lam *= 10.0
+        if step is None:
+            break
+        shape, rot, logs, trans, expr, jaw, u = step
+        if c0 - c1 <= 1e-9 * c0:
+            break
+    pred = forward(shape, rot, logs, trans, expr, jaw, u, False)[0]
+    r = (obs - pred) * zw
+    noise = np.array([math.sqrt(float(np.sum(r[v][valid[v]] ** 2)) / max(3.0 * valid[v].sum(), 1.0)) for v in range(n)])
+    return JointFit(shape, expr, jaw, rot, np.exp(logs), trans, np.exp(u), noise, it)
+
+
 @dataclasses.dataclass
 class PersonView:
     """One input of :meth:`Predictor.predict_person`: its best face (None when none) and its verdict."""
@@ -184,6 +409,7 @@ class PersonResult:
     skull: Mesh
     views: List[PersonView]
     d2_threshold: float
+    method: str = "mean"  # "joint": joint_fit of the kept views; "mean": weighted mean of their face_fit shapes
 
     @property
     def num_used(self) -> int:
@@ -205,9 +431,19 @@ class PersonResult:
         return d
 
 
-def predict_person(predictor: Any, faces: Sequence[Optional[Face]], no_face_reasons: Sequence[str]) -> PersonResult:
-    """Combine the best face of each view (None where a view has none; ``no_face_reasons`` says why)."""
+def predict_person(predictor: Any, faces: Sequence[Optional[Face]], no_face_reasons: Sequence[str],
+                   image_sizes: Optional[Sequence[Optional[Sequence[int]]]] = None,
+                   focal_px: Optional[Sequence[Optional[float]]] = None) -> PersonResult:
+    """Combine the best face of each view (None where a view has none; ``no_face_reasons`` says why).
+
+    With ``image_sizes`` ((width, height) px of each input; the principal point is the image centre) and
+    landmarks on every kept face, the identity is the :func:`joint_fit` of the kept views (``focal_px``: a
+    known focal length per view, e.g. from EXIF, else None: the default 35 mm-equivalent); otherwise the
+    precision-weighted mean of the kept face_fit shapes (the runtime before the joint fit)."""
     model = PersonModel.for_bundle(predictor.bundle)
+    for name, seq in (("image_sizes", image_sizes), ("focal_px", focal_px)):
+        if seq is not None and len(seq) != len(faces):
+            raise ValueError(f"predict_person: {name} has {len(seq)} entries for {len(faces)} views")
     have = [i for i, f in enumerate(faces) if f is not None]
     if not have:
         raise NoUsableView("no face found in any of the %d images: %s" % (
@@ -225,9 +461,19 @@ def predict_person(predictor: Any, faces: Sequence[Optional[Face]], no_face_reas
         reason = None if used_sub[j] else (
             f"face does not match the other views (Mahalanobis² {m2:.1f} > {model.d2_threshold:.1f})")
         views.append(PersonView(i, f, bool(used_sub[j]), reason, m2))
-    used = [faces[have[j]] for j in np.flatnonzero(used_sub)]
-    # the skull's jaw: the mean over the used views (the mandible of a closed-mouth view if all are closed)
-    jaw = np.mean([np.asarray(f.face_params["jaw"], np.float64) for f in used], 0)
+    used_idx = [have[j] for j in np.flatnonzero(used_sub)]
+    used = [faces[i] for i in used_idx]
+    joint = None
+    if image_sizes is not None and all(f.landmarks is not None and image_sizes[i] is not None
+                                       for i, f in zip(used_idx, used)):
+        joint = joint_fit(_face_model(predictor.bundle), [np.asarray(f.landmarks)[:FACE_POINTS] for f in used],
+                          [f.face_params for f in used], [image_sizes[i] for i in used_idx],
+                          None if focal_px is None else [focal_px[i] for i in used_idx])
+        shape = joint.shape
+        jaw = np.array([np.mean(joint.jaw)])
+    else:
+        # the skull's jaw: the mean over the used views (the mandible of a closed-mouth view if all are closed)
+        jaw = np.mean([np.asarray(f.face_params["jaw"], np.float64) for f in used], 0)
     s32 = shape.astype(np.float32)[None]
     j32 = jaw.astype(np.float32)[None]
     coeffs = predictor.skull_regressor.run(s32, predictor.options.sex_value)
@@ -235,11 +481,26 @@ def predict_person(predictor: Any, faces: Sequence[Optional[Face]], no_face_reas
     sd = None
     arrays = predictor.bundle.arrays
     if predictor.skull_sd is not None:
-        reg, fit = arrays["skull_sd_reg_mm"], arrays["skull_sd_fit_mm"] * np.float32(model.sd_ratio(len(used)))
+        ratio = model.joint_sd_ratio(len(used)) if joint is not None else model.sd_ratio(len(used))
+        reg, fit = arrays["skull_sd_reg_mm"], arrays["skull_sd_fit_mm"] * np.float32(ratio)
         sd = np.sqrt(reg * reg + fit * fit).astype(np.float32)
     skull = Mesh(verts, predictor.skull_faces, predictor.skull_parts, predictor.part_names, sd)
     return PersonResult(shape.astype(np.float32), jaw.astype(np.float32), np.asarray(coeffs[0], np.float32),
-                        skull, views, model.d2_threshold)
+                        skull, views, model.d2_threshold, "joint" if joint is not None else "mean")
 
 
-__all__ = ["PersonModel", "PersonResult", "PersonView", "NoUsableView", "combine_shapes", "predict_person", "Pose"]
+FACE_POINTS = 468
+
+
+def _face_model(bundle: Bundle) -> Dict[str, np.ndarray]:
+    a = bundle.arrays
+    need = ("face_mean", "face_shape_basis", "face_expression_basis", "face_jaw_weights", "jaw_hinge")
+    missing = [k for k in need if k not in a]
+    if missing:
+        raise CranioError(f"{bundle.source}: the joint multi-view fit needs the face model arrays {missing}")
+    return {"mean": a["face_mean"], "shape_basis": a["face_shape_basis"], "expression_basis": a["face_expression_basis"],
+            "jaw_weights": a["face_jaw_weights"], "jaw_hinge": a["jaw_hinge"]}
+
+
+__all__ = ["PersonModel", "PersonResult", "PersonView", "NoUsableView", "JointFit", "combine_shapes", "joint_fit",
+           "predict_person", "Pose"]
