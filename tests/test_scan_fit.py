@@ -213,3 +213,31 @@ def test_batched_rigid_icp_is_each_starts_own(model, scans):
         np.testing.assert_allclose(tb[i], t, atol=1e-6)
         r1, t1 = rigid_icp(pm, nn, rots[i], ts[i], 8)
         np.testing.assert_allclose(r1, rb[i], atol=1e-12)
+
+
+def _fsaverage_head():
+    """MNE-Python's fsaverage scalp surface (mne/data/fsaverage/fsaverage-head.fif, shipped in the mne wheel): a real
+    MRI head surface the project did not make (2,033 vertices, metres, MRI RAS frame: +y anterior, +z superior),
+    and its nasion fiducial (mm)."""
+    mne = pytest.importorskip("mne")
+    d = Path(mne.__file__).parent / "data" / "fsaverage"
+    surf = mne.read_bem_surfaces(str(d / "fsaverage-head.fif"), verbose=False)[0]
+    fid = mne.io.read_fiducials(str(d / "fsaverage-fiducials.fif"), verbose=False)[0]
+    nasion = [p["r"] for p in fid if p["ident"] == 2][0] * 1000.0
+    return surf["rr"], surf["tris"], nasion
+
+
+def test_real_mri_head_surface_fsaverage(model):
+    """The fit on a real head (MNE's fsaverage scalp, metres, read with units='auto'): the face found facing
+    anterior with the head upright (the issue #12 failure was face-down), its nose bridge on the MRI's nasion
+    fiducial, the surface fitted closely. fsaverage is a 40-subject average (a very smooth face), and its shape
+    comes out outside the prior (Mahalanobis 13.0 against 9.45): the result flags that rather than hiding it."""
+    v, f, nasion = _fsaverage_head()
+    r = fit_face_to_scan(v, f, model, units="auto")
+    ang = lambda a, b: np.degrees(np.arccos(np.clip(np.dot(a, b), -1, 1)))  # noqa: E731
+    assert ang(r["rotation"][:, 2], [0, 1, 0]) < 20, r["rotation"]     # head +z (forward) -> anterior
+    assert ang(r["rotation"][:, 1], [0, 0, 1]) < 20, r["rotation"]     # head +y (up) -> superior
+    face_mm = r["vertices"] * 1000.0
+    assert np.linalg.norm(face_mm[168] - nasion) < 8.0                  # MediaPipe 168: between the eyes
+    assert r["residual_mm"] < 1.0 and r["inlier_fraction"] > 0.9, r
+    assert r["plausible"] == (r["mahalanobis"] <= r["mahalanobis_limit"])

@@ -306,46 +306,44 @@ class ScanSurface:
 
 class TrackedClosest:
     """ScanSurface.closest (meshes) for model samples that move a little at a time (the MAP fit's steps),
-    with the same results, exactly: a sample searched at p0 keeps its three nearest scan vertices and only
-    the candidate triangles that can still hold its closest point, and is searched afresh once it has moved
-    r = min(TRACK_SLACK_MM, (d4 - d3) / 2 - TRACK_MARGIN_MM) or more (d_k: its k-th nearest scan vertex's
-    distance at p0). Closer than r to p0, its three nearest vertices are the same set (each moved by less
-    than half the gap to the fourth), and a triangle that was farther than best + 2 r from p0 cannot be the
-    closest (the winner is within best + r of p, so within best + 2 r of p0). Equal distances go where
-    ScanSurface.closest sends them: to the triangle of the nearest of the three vertices (now), then the
-    lowest triangle index."""
+    with the same results, exactly. A sample searched at p0 keeps its 4 nearest scan vertices, the distance
+    d5 of its 5th, and only the candidate triangles that can still hold its closest point; at p it is searched
+    afresh unless it moved less than TRACK_SLACK_MM and its 3 nearest vertices provably stay the same set: the
+    farthest of the kept three, at p, is nearer than the kept 4th and than d5 - |p - p0| (no vertex outside the
+    kept 4 can be nearer than that), each with TRACK_MARGIN_MM to spare for the k-d tree's float32 distances.
+    With the same 3 vertices the candidate triangles are the same, and one farther than best + 2 TRACK_SLACK_MM
+    from p0 cannot be the closest (the winner is within best + |p - p0| of p). Equal distances go where
+    ScanSurface.closest sends them: to the triangle of the nearest of the three vertices (now), then the lowest
+    triangle index."""
 
     def __init__(self, surf: ScanSurface):
-        if surf.faces is None:
-            raise ValueError("TrackedClosest needs a mesh (point clouds use ScanSurface.closest)")
+        if surf.faces is None or len(surf.nn.points) < 5:
+            raise ValueError("TrackedClosest needs a mesh of at least 5 used vertices (else use ScanSurface.closest)")
         self.surf = surf
-        self.p0 = self.r = self.nn3 = self.owner = self.face = self.inc = None
+        self.p0 = self.d5 = self.nn4 = self.owner = self.face = self.inc = None
         self.refreshed = 0                                  # rows searched afresh (for benchmarks)
 
     def _refresh(self, p: np.ndarray, rows: np.ndarray) -> None:
         s = self.surf
         pr = p[rows]
-        k = min(s.k + 1, len(s.nn.points))
-        idx, d2 = s.nn.query(pr, k)
-        idx = s._ids[idx]
-        nn3 = idx[:, :s.k]
-        gap = np.sqrt(d2[:, s.k]) - np.sqrt(d2[:, s.k - 1]) if k > s.k else np.full(len(pr), np.inf)
-        r = np.minimum(TRACK_SLACK_MM, 0.5 * gap - TRACK_MARGIN_MM)
+        idx, d2 = s.nn.query(pr, 5)
+        nn4 = s._ids[idx[:, :4]]
+        nn3 = nn4[:, :3]
         owner, face = s.candidates(nn3)
         tri = s.vertices[s.faces[face]]
         dq = closest_point_on_triangles(pr[owner], tri[:, 0], tri[:, 1], tri[:, 2]) - pr[owner]
         dist = np.sqrt(dq[:, 0] * dq[:, 0] + dq[:, 1] * dq[:, 1] + dq[:, 2] * dq[:, 2])
         start = np.r_[0, np.nonzero(np.diff(owner))[0] + 1]
         best = np.minimum.reduceat(dist, start)
-        keep = dist <= (best + 2.0 * np.maximum(r, 0.0) + 1e-9)[owner]
+        keep = dist <= (best + (2.0 * TRACK_SLACK_MM + 1e-9))[owner]
         owner, face = owner[keep], face[keep]
         inc = (s.faces[face][:, :, None] == nn3[owner][:, None, :]).any(1)   # [C,3] which of the three it touches
         owner = rows[owner]
         if self.p0 is None:
-            self.p0, self.r, self.nn3 = pr.copy(), r, nn3
+            self.p0, self.d5, self.nn4 = pr.copy(), np.sqrt(d2[:, 4]), nn4
             self.owner, self.face, self.inc = owner, face, inc
         else:
-            self.p0[rows], self.r[rows], self.nn3[rows] = pr, r, nn3
+            self.p0[rows], self.d5[rows], self.nn4[rows] = pr, np.sqrt(d2[:, 4]), nn4
             stay = np.ones(len(p), bool)
             stay[rows] = False
             old = stay[self.owner]
@@ -356,24 +354,33 @@ class TrackedClosest:
             self.inc = np.concatenate([self.inc[old], inc])[order]
         self.refreshed += len(rows)
 
+    def _kept_distances(self, p: np.ndarray) -> np.ndarray:
+        dv = self.surf.vertices[self.nn4] - p[:, None, :]
+        return (dv ** 2).sum(-1)                                            # [P,4] squared
+
     def closest(self, points: np.ndarray):
         """As ScanSurface.closest(points) for a mesh: (points [P,3], distances [P], on_boundary [P], normals [P,3])."""
         p = np.asarray(points, np.float64)
         if self.p0 is None or len(self.p0) != len(p):
             self.p0 = None
             self._refresh(p, np.arange(len(p)))
+            d2 = self._kept_distances(p)
         else:
             dp = p - self.p0
             moved = np.sqrt(dp[:, 0] * dp[:, 0] + dp[:, 1] * dp[:, 1] + dp[:, 2] * dp[:, 2])
-            stale = np.nonzero(~(moved < self.r))[0]
+            d2 = self._kept_distances(p)
+            c = np.sqrt(d2)
+            c3 = c[:, :3].max(1)
+            ok = (moved < TRACK_SLACK_MM) & (c3 < c[:, 3] - TRACK_MARGIN_MM) & (c3 < self.d5 - moved - TRACK_MARGIN_MM)
+            stale = np.nonzero(~ok)[0]
             if len(stale):
                 self._refresh(p, stale)
+                d2[stale] = ((self.surf.vertices[self.nn4[stale]] - p[stale][:, None, :]) ** 2).sum(-1)
         s = self.surf
         # the three vertices' order now (as NearestNeighbours.query sorts them), and each candidate's rank
         # in ScanSurface.candidates' order: (the nearest of the three it touches, triangle index)
-        dv = s.vertices[self.nn3] - p[:, None, :]
-        rank = np.argsort(np.argsort((dv ** 2).sum(-1), axis=1, kind="stable"), axis=1)
-        first = self.nn3[np.arange(len(p)), np.argmin(rank, axis=1)]
+        rank = np.argsort(np.argsort(d2[:, :3], axis=1, kind="stable"), axis=1)
+        first = self.nn4[np.arange(len(p)), np.argmin(rank, axis=1)]
         owner, face = self.owner, self.face
         tri = s.vertices[s.faces[face]]
         q = closest_point_on_triangles(p[owner], tri[:, 0], tri[:, 1], tri[:, 2])
@@ -381,7 +388,7 @@ class TrackedClosest:
         dist2 = dq[:, 0] * dq[:, 0] + dq[:, 1] * dq[:, 1] + dq[:, 2] * dq[:, 2]
         start = np.r_[0, np.nonzero(np.diff(owner))[0] + 1]
         best = np.minimum.reduceat(dist2, start)
-        key = np.where(self.inc, rank[owner], s.k).min(1) * len(s.faces) + face
+        key = np.where(self.inc, rank[owner], 3).min(1) * len(s.faces) + face
         key = np.where(dist2 == best[owner], key, np.iinfo(np.int64).max)
         win = np.minimum.reduceat(key, start)
         pick = np.nonzero(key == win[owner])[0]                             # one per row (faces unique per row)
@@ -654,9 +661,9 @@ MIN_SPREAD_MM = (20.0, 8.0)      # second / third principal standard deviation o
 MAP_ITERATIONS = 40
 MAP_PRIOR_RAMP = 10.0
 PLAUSIBLE_Z = 3.090232306167813  # 99.9 % one-sided normal quantile
-# the MAP fit's closest points (TrackedClosest): a sample is searched afresh once it moved this far (or half
-# the gap between its third and fourth nearest scan vertex, less the margin for float32 k-d tree distances)
-TRACK_SLACK_MM = 0.25
+# the MAP fit's closest points (TrackedClosest): a sample is searched afresh once it moved this far, or when its
+# three nearest scan vertices could have changed (TRACK_MARGIN_MM: room for the k-d tree's float32 distances)
+TRACK_SLACK_MM = 0.1
 TRACK_MARGIN_MM = 1e-4
 
 
@@ -829,7 +836,7 @@ class MapFit:
         self.effective_samples = effective_samples
         self.n_pose = 6 + int(fit_jaw)
         # meshes: the steps' closest points tracked between steps (exactly ScanSurface.closest, cheaper)
-        self.tracker = TrackedClosest(surf) if surf.faces is not None else None
+        self.tracker = TrackedClosest(surf) if surf.faces is not None and len(surf.nn.points) >= 5 else None
         self.closest = self.tracker.closest if self.tracker is not None else surf.closest
 
     def samples(self, jaw, coef):
