@@ -11,7 +11,7 @@ if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
   set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
 endif()
 
-option(CRANIO_BUILD_CLI "Build cranio-cli (needs libpng and libjpeg)" ON)
+option(CRANIO_BUILD_CLI "Build cranio-cli (needs OpenCV core, imgproc and imgcodecs)" ON)
 option(CRANIO_BUILD_TESTS "Build the gtest unit tests" ON)
 option(CRANIO_BUILD_FUZZERS "Build libFuzzer targets (needs clang)" OFF)
 option(CRANIO_SANITIZE "Build with AddressSanitizer + UndefinedBehaviorSanitizer" OFF)
@@ -98,32 +98,33 @@ target_link_libraries(cranio_internal PUBLIC onnxruntime::onnxruntime nlohmann_j
 
 # --- CLI -----------------------------------------------------------------------------------------
 if(CRANIO_BUILD_CLI OR CRANIO_BUILD_FUZZERS)
-  find_package(PNG REQUIRED)
-  find_package(JPEG REQUIRED)
+  # Image decoding (cv::imdecode, as the Python runtime's cv2), --overlay drawing and PNG encoding use
+  # OpenCV core + imgproc + imgcodecs. Linked into the CLI, the JNI shim and the tools only: libcranio
+  # stays free of OpenCV. Debian: libopencv-imgcodecs-dev libopencv-imgproc-dev (no CMake package
+  # without libopencv-dev, so the headers and libraries are found directly when OpenCVConfig.cmake is absent).
+  find_package(OpenCV QUIET COMPONENTS core imgproc imgcodecs)
+  if(OpenCV_FOUND)
+    set(CRANIO_OPENCV_LIBS opencv_imgcodecs opencv_imgproc opencv_core)
+    set(CRANIO_OPENCV_INCLUDE ${OpenCV_INCLUDE_DIRS})
+  else()
+    find_path(CRANIO_OPENCV_INCLUDE opencv2/imgcodecs.hpp PATH_SUFFIXES opencv4)
+    find_library(CRANIO_OPENCV_CORE opencv_core)
+    find_library(CRANIO_OPENCV_IMGPROC opencv_imgproc)
+    find_library(CRANIO_OPENCV_IMGCODECS opencv_imgcodecs)
+    if(NOT CRANIO_OPENCV_INCLUDE OR NOT CRANIO_OPENCV_CORE OR NOT CRANIO_OPENCV_IMGPROC OR NOT CRANIO_OPENCV_IMGCODECS)
+      message(FATAL_ERROR "cranio-cli needs OpenCV core + imgproc + imgcodecs (Debian: libopencv-imgcodecs-dev "
+                          "libopencv-imgproc-dev; scripts/install_cpp_deps.sh), or configure with -DCRANIO_BUILD_CLI=OFF")
+    endif()
+    set(CRANIO_OPENCV_LIBS ${CRANIO_OPENCV_IMGCODECS} ${CRANIO_OPENCV_IMGPROC} ${CRANIO_OPENCV_CORE})
+  endif()
   add_library(cranio_image_io STATIC tools/image_io.cc tools/mesh_read.cc tools/input_file.cc)
   target_include_directories(cranio_image_io PUBLIC tools include PRIVATE src)  # src: header-only pyfloat.h
-  target_link_libraries(cranio_image_io PUBLIC PNG::PNG JPEG::JPEG)
+  target_include_directories(cranio_image_io SYSTEM PUBLIC ${CRANIO_OPENCV_INCLUDE})
+  target_link_libraries(cranio_image_io PUBLIC ${CRANIO_OPENCV_LIBS})
   target_compile_options(cranio_image_io PRIVATE ${CRANIO_FLAGS})
   set_target_properties(cranio_image_io PROPERTIES POSITION_INDEPENDENT_CODE ON)  # linked into libcranio_jni.so
 endif()
 if(CRANIO_BUILD_CLI)
-  # --overlay draws with OpenCV core + imgproc (as the Python runtime's overlay.py). Linked into the CLI
-  # only: libcranio stays free of OpenCV. Debian: libopencv-imgproc-dev (no CMake package without
-  # libopencv-dev, so the headers and libraries are found directly when OpenCVConfig.cmake is absent).
-  find_package(OpenCV QUIET COMPONENTS core imgproc)
-  if(OpenCV_FOUND)
-    set(CRANIO_OPENCV_LIBS opencv_core opencv_imgproc)
-    set(CRANIO_OPENCV_INCLUDE ${OpenCV_INCLUDE_DIRS})
-  else()
-    find_path(CRANIO_OPENCV_INCLUDE opencv2/imgproc.hpp PATH_SUFFIXES opencv4)
-    find_library(CRANIO_OPENCV_CORE opencv_core)
-    find_library(CRANIO_OPENCV_IMGPROC opencv_imgproc)
-    if(NOT CRANIO_OPENCV_INCLUDE OR NOT CRANIO_OPENCV_CORE OR NOT CRANIO_OPENCV_IMGPROC)
-      message(FATAL_ERROR "cranio-cli needs OpenCV core + imgproc for --overlay (Debian: libopencv-imgproc-dev; "
-                          "scripts/install_cpp_deps.sh), or configure with -DCRANIO_BUILD_CLI=OFF")
-    endif()
-    set(CRANIO_OPENCV_LIBS ${CRANIO_OPENCV_IMGPROC} ${CRANIO_OPENCV_CORE})
-  endif()
   add_library(cranio_overlay STATIC tools/overlay.cc)
   target_include_directories(cranio_overlay PUBLIC tools include)
   target_include_directories(cranio_overlay SYSTEM PRIVATE ${CRANIO_OPENCV_INCLUDE})

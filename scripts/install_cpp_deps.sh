@@ -2,11 +2,11 @@
 # Debian packages the C++ runtime, its tests, sanitiser/fuzz builds and the Java binding (JDK for jni.h, Maven) need,
 # plus npm for scripts/fetch_onnxruntime.sh.
 # The library itself only needs a C++17 compiler, CMake, nlohmann-json, zlib and the header-only Eigen 3 and
-# nanoflann (scan fit); libpng/libjpeg are for the CLI and examples, OpenCV core + imgproc for cranio-cli
-# --overlay only.
+# nanoflann (scan fit); OpenCV core + imgproc + imgcodecs are for cranio-cli, its tools and the JNI shim
+# (image decoding as the Python runtime's cv2, --overlay), libpng for examples/cpp.
 set -euo pipefail
-pkgs=(cmake g++ make pkg-config nlohmann-json3-dev zlib1g-dev libssl-dev libgtest-dev libpng-dev libjpeg-dev
-      libopencv-imgproc-dev libopencv-core-dev libeigen3-dev libnanoflann-dev clang libclang-rt-dev maven)
+pkgs=(cmake g++ make pkg-config nlohmann-json3-dev libcli11-dev zlib1g-dev libssl-dev libgtest-dev libpng-dev
+      libopencv-imgcodecs-dev libopencv-imgproc-dev libopencv-core-dev libeigen3-dev libnanoflann-dev clang libclang-rt-dev maven)
 missing=()
 command -v javac >/dev/null || missing+=(default-jdk-headless)
 command -v npm >/dev/null || missing+=(npm)   # fetch_onnxruntime.sh takes the ORT headers from an npm package

@@ -1,153 +1,94 @@
 #include "image_io.h"
 #include "input_file.h"
 
-#include <png.h>
-#include <setjmp.h>
-
-#include <cerrno>
-#include <cstdio>
 #include <cstring>
+#include <mutex>
 
-// jpeglib.h needs FILE and size_t declared first.
-#include <jpeglib.h>
-#include <jerror.h>
+#include <opencv2/core.hpp>
+#include <opencv2/core/utils/logger.hpp>
+#include <opencv2/imgproc.hpp>
+#include <opencv2/imgcodecs.hpp>
 
 namespace cranio_io {
 namespace {
 
 [[noreturn]] void Fail(const std::string& name, const std::string& why) { throw ImageReadError(name + ": " + why); }
 
-// --- EXIF orientation (as OpenCV's ApplyExifOrientation) -------------------------------------------
-void Orient(DecodedImage& img, int orientation) {
-  if (orientation < 2 || orientation > 8) return;
-  const int bpp = cranio::BytesPerPixel(img.format);
-  const int W = img.width, H = img.height;
-  const bool transpose = orientation >= 5;
-  const int OW = transpose ? H : W, OH = transpose ? W : H;
-  // After the optional transpose: flip horizontal (2, 6), both (3, 7), vertical (4, 8).
-  const bool fx = orientation == 2 || orientation == 3 || orientation == 6 || orientation == 7;
-  const bool fy = orientation == 3 || orientation == 4 || orientation == 7 || orientation == 8;
-  std::vector<uint8_t> out(img.pixels.size());
-  for (int oy = 0; oy < OH; ++oy)
-    for (int ox = 0; ox < OW; ++ox) {
-      int tx = fx ? OW - 1 - ox : ox, ty = fy ? OH - 1 - oy : oy;  // position in the transposed image
-      int sx = transpose ? ty : tx, sy = transpose ? tx : ty;
-      std::memcpy(&out[(std::size_t(oy) * OW + ox) * bpp], &img.pixels[(std::size_t(sy) * W + sx) * bpp], std::size_t(bpp));
+uint32_t Be32(const uint8_t* p) { return uint32_t(p[0]) << 24 | uint32_t(p[1]) << 16 | uint32_t(p[2]) << 8 | p[3]; }
+uint32_t Le32(const uint8_t* p) { return uint32_t(p[3]) << 24 | uint32_t(p[2]) << 16 | uint32_t(p[1]) << 8 | p[0]; }
+uint32_t Be16(const uint8_t* p) { return uint32_t(p[0]) << 8 | p[1]; }
+uint32_t Le16(const uint8_t* p) { return uint32_t(p[1]) << 8 | p[0]; }
+uint32_t Le24(const uint8_t* p) { return uint32_t(p[2]) << 16 | uint32_t(p[1]) << 8 | p[0]; }
+
+using Size = std::optional<std::pair<int64_t, int64_t>>;
+
+Size JpegSize(const uint8_t* d, std::size_t n) {
+  std::size_t i = 2;
+  while (i + 4 <= n) {
+    if (d[i] != 0xFF) return std::nullopt;
+    const uint8_t m = d[i + 1];
+    if (m == 0xFF) { ++i; continue; }  // fill byte
+    if (m == 0x01 || m == 0xD8 || (m >= 0xD0 && m <= 0xD7)) { i += 2; continue; }
+    const uint32_t seg = Be16(d + i + 2);
+    if (m >= 0xC0 && m <= 0xCF && m != 0xC4 && m != 0xC8 && m != 0xCC) {  // start of frame
+      if (i + 9 > n) return std::nullopt;
+      return std::make_pair(int64_t(Be16(d + i + 7)), int64_t(Be16(d + i + 5)));
     }
-  img.pixels.swap(out);
-  img.width = OW;
-  img.height = OH;
-}
-
-// --- PNG ------------------------------------------------------------------------------------------
-struct PngReader {
-  const uint8_t* data;
-  std::size_t size, pos;
-  std::string error;
-};
-
-void PngRead(png_structp png, png_bytep out, png_size_t n) {
-  auto* r = static_cast<PngReader*>(png_get_io_ptr(png));
-  if (n > r->size - r->pos) {
-    r->error = "truncated PNG (data ends early)";
-    png_error(png, "truncated");
+    if (m == 0xDA || seg < 2) return std::nullopt;
+    i += 2 + seg;
   }
-  std::memcpy(out, r->data + r->pos, n);
-  r->pos += n;
+  return std::nullopt;
 }
 
-void PngError(png_structp png, png_const_charp msg) {
-  auto* r = static_cast<PngReader*>(png_get_io_ptr(png));
-  if (r && r->error.empty()) r->error = std::string("corrupt PNG (") + msg + ")";
-  png_longjmp(png, 1);
-}
-void PngWarning(png_structp, png_const_charp) {}
-
-DecodedImage DecodePng(const uint8_t* data, std::size_t size, const std::string& name) {
-  PngReader reader{data, size, 0, {}};
-  png_structp png = png_create_read_struct(PNG_LIBPNG_VER_STRING, &reader, PngError, PngWarning);
-  if (!png) Fail(name, "out of memory");
-  png_infop info = png_create_info_struct(png);
-  if (!info) { png_destroy_read_struct(&png, nullptr, nullptr); Fail(name, "out of memory"); }
-  DecodedImage img;
-  std::vector<png_bytep> rows;
-  // Nothing with a non-trivial destructor may be created between setjmp and a longjmp back to it.
-  if (setjmp(png_jmpbuf(png))) {
-    png_destroy_read_struct(&png, &info, nullptr);
-    Fail(name, reader.error.empty() ? "corrupt PNG" : reader.error);
+Size TiffSize(const uint8_t* d, std::size_t n) {
+  const bool le = d[0] == 'I';
+  auto u16 = [&](std::size_t o) { return le ? Le16(d + o) : Be16(d + o); };
+  auto u32 = [&](std::size_t o) { return le ? Le32(d + o) : Be32(d + o); };
+  if (n < 8) return std::nullopt;
+  const std::size_t off = u32(4);
+  if (off > n || n - off < 2) return std::nullopt;
+  const uint32_t count = std::min<uint32_t>(u16(off), 4096);
+  int64_t dims[2] = {-1, -1};
+  for (uint32_t k = 0; k < count; ++k) {
+    const std::size_t e = off + 2 + 12 * std::size_t(k);
+    if (e > n || n - e < 12) return std::nullopt;
+    const uint32_t tag = u16(e), typ = u16(e + 2);
+    if (tag == 256 || tag == 257) dims[tag - 256] = typ == 3 ? u16(e + 8) : u32(e + 8);
   }
-  png_set_read_fn(png, &reader, PngRead);
-  png_set_user_limits(png, 0x7fffffff, 0x7fffffff);
-  png_set_chunk_malloc_max(png, 64u << 20);
-  png_read_info(png, info);
-  png_uint_32 w = 0, h = 0;
-  int depth = 0, color = 0;
-  png_get_IHDR(png, info, &w, &h, &depth, &color, nullptr, nullptr, nullptr);
-  if (w == 0 || h == 0 || uint64_t(w) * h > kMaxPixels) {
-    reader.error = w == 0 || h == 0 ? "image has no pixels" : std::to_string(w) + "x" + std::to_string(h) +
-                                                                  " is more than " + std::to_string(kMaxPixels) + " pixels";
-    png_error(png, "size");
-  }
-  if (color == PNG_COLOR_TYPE_PALETTE) png_set_palette_to_rgb(png);
-  if (color == PNG_COLOR_TYPE_GRAY && depth < 8) png_set_expand_gray_1_2_4_to_8(png);
-  if (color & PNG_COLOR_MASK_ALPHA) png_set_strip_alpha(png);  // no blending, as OpenCV
-  if (depth == 16) png_set_swap(png);                          // host (little) endian samples
-  png_set_interlace_handling(png);
-  png_read_update_info(png, info);
-  const int channels = png_get_channels(png, info);
-  const int out_depth = png_get_bit_depth(png, info);
-  if (channels == 1) img.format = out_depth == 16 ? cranio::PixelFormat::kGray16 : cranio::PixelFormat::kGray8;
-  else img.format = out_depth == 16 ? cranio::PixelFormat::kRGB16 : cranio::PixelFormat::kRGB8;
-  img.width = int(w);
-  img.height = int(h);
-  const std::size_t row_bytes = png_get_rowbytes(png, info);
-  if (row_bytes != std::size_t(w) * std::size_t(cranio::BytesPerPixel(img.format))) {
-    reader.error = "unsupported PNG layout";
-    png_error(png, "layout");
-  }
-  img.pixels.resize(row_bytes * h);
-  rows.resize(h);
-  for (png_uint_32 y = 0; y < h; ++y) rows[y] = img.pixels.data() + row_bytes * y;
-  png_read_image(png, rows.data());
-  int orientation = 1;
-#ifdef PNG_eXIf_SUPPORTED
-  png_uint_32 exif_len = 0;
-  png_bytep exif = nullptr;
-  if (png_get_eXIf_1(png, info, &exif_len, &exif) && exif) orientation = ExifOrientation(exif, exif_len);
-#endif
-  png_destroy_read_struct(&png, &info, nullptr);
-  Orient(img, orientation);
-  return img;
+  if (dims[0] < 0 || dims[1] < 0) return std::nullopt;
+  return std::make_pair(dims[0], dims[1]);
 }
 
-// --- JPEG -----------------------------------------------------------------------------------------
-struct JpegError {
-  jpeg_error_mgr mgr;
-  jmp_buf jump;
-  char message[JMSG_LENGTH_MAX];
-  bool truncated = false;
-};
-
-void JpegErrorExit(j_common_ptr cinfo) {
-  auto* e = reinterpret_cast<JpegError*>(cinfo->err);
-  (*cinfo->err->format_message)(cinfo, e->message);
-  longjmp(e->jump, 1);
-}
-void JpegOutput(j_common_ptr) {}
-
-// Warnings that the compressed data ran out (or hit a marker) mid-image are errors here: libjpeg would
-// fill the rest with grey, so a 200-byte file declaring 39457x2304 decodes 90 Mpx of nothing (found by
-// fuzz_image_decode; benchmarks/results/fuzz.md). Other warnings stay silent, as in OpenCV.
-void JpegEmit(j_common_ptr cinfo, int level) {
-  if (level == -1 && (cinfo->err->msg_code == JWRN_JPEG_EOF || cinfo->err->msg_code == JWRN_HIT_MARKER)) {
-    auto* e = reinterpret_cast<JpegError*>(cinfo->err);
-    std::snprintf(e->message, sizeof e->message, "truncated JPEG (the compressed data ends before the image does)");
-    e->truncated = true;
-    longjmp(e->jump, 1);
+Size PnmSize(const uint8_t* d, std::size_t n) {
+  const std::size_t head = std::min<std::size_t>(n, 1024);
+  int64_t tokens[2];
+  int found = 0;
+  std::size_t i = 2;
+  auto space = [](uint8_t c) { return c == ' ' || (c >= '\t' && c <= '\r'); };
+  while (found < 2 && i < head) {
+    if (d[i] == '#') {
+      const void* nl = std::memchr(d + i, '\n', head - i);
+      i = nl ? std::size_t(static_cast<const uint8_t*>(nl) - d) + 1 : head;
+    } else if (space(d[i])) {
+      ++i;
+    } else {
+      std::size_t j = i;
+      int64_t v = 0;
+      while (j < head && d[j] >= '0' && d[j] <= '9') {
+        v = v > (int64_t(1) << 40) ? v : v * 10 + (d[j] - '0');  // saturates far above any limit
+        ++j;
+      }
+      if (j == i) return std::nullopt;
+      tokens[found++] = v;
+      i = j;
+    }
   }
+  if (found < 2) return std::nullopt;
+  return std::make_pair(tokens[0], tokens[1]);
 }
 
-// A complete JPEG has an EOI marker after its last start-of-scan (sdk/cranio/image.py _jpeg_truncated).
+// A complete JPEG has an EOI marker after its last start-of-scan (sdk/cranio/image.py _jpeg_truncated):
+// some libjpeg builds return a grey-filled partial image for a cut-off JPEG with only a warning.
 bool JpegTruncated(const uint8_t* d, std::size_t n) {
   if (n < 4) return true;
   std::size_t sos = n;  // last FF DA
@@ -159,137 +100,122 @@ bool JpegTruncated(const uint8_t* d, std::size_t n) {
   return true;
 }
 
-int JpegOrientation(j_decompress_ptr cinfo) {
-  for (jpeg_saved_marker_ptr m = cinfo->marker_list; m; m = m->next)
-    if (m->marker == JPEG_APP0 + 1 && m->data_length > 6 && std::memcmp(m->data, "Exif\0\0", 6) == 0)
-      return ExifOrientation(m->data + 6, m->data_length - 6);
-  return 1;
-}
-
-DecodedImage DecodeJpeg(const uint8_t* data, std::size_t size, const std::string& name) {
-  if (JpegTruncated(data, size)) Fail(name, "truncated JPEG (no end-of-image marker after the last scan)");
-  jpeg_decompress_struct cinfo;
-  JpegError err;
-  cinfo.err = jpeg_std_error(&err.mgr);
-  err.mgr.error_exit = JpegErrorExit;
-  err.mgr.output_message = JpegOutput;
-  err.mgr.emit_message = JpegEmit;
-  err.message[0] = 0;
-  DecodedImage img;
-  std::vector<uint8_t> cmyk;
-  if (setjmp(err.jump)) {
-    jpeg_destroy_decompress(&cinfo);
-    Fail(name, err.truncated ? std::string(err.message) : std::string("corrupt JPEG (") + err.message + ")");
-  }
-  jpeg_create_decompress(&cinfo);
-  jpeg_mem_src(&cinfo, data, static_cast<unsigned long>(size));
-  jpeg_save_markers(&cinfo, JPEG_APP0 + 1, 0xFFFF);
-  jpeg_read_header(&cinfo, TRUE);
-  if (cinfo.image_width == 0 || cinfo.image_height == 0 || uint64_t(cinfo.image_width) * cinfo.image_height > kMaxPixels) {
-    std::snprintf(err.message, sizeof err.message, "%ux%u is more than %llu pixels or empty", cinfo.image_width,
-                  cinfo.image_height, (unsigned long long)kMaxPixels);
-    jpeg_destroy_decompress(&cinfo);
-    Fail(name, err.message);
-  }
-  const bool gray = cinfo.jpeg_color_space == JCS_GRAYSCALE;
-  const bool is_cmyk = cinfo.jpeg_color_space == JCS_CMYK || cinfo.jpeg_color_space == JCS_YCCK;
-  cinfo.out_color_space = gray ? JCS_GRAYSCALE : is_cmyk ? JCS_CMYK : JCS_RGB;
-  jpeg_start_decompress(&cinfo);
-  img.width = int(cinfo.output_width);
-  img.height = int(cinfo.output_height);
-  img.format = gray ? cranio::PixelFormat::kGray8 : cranio::PixelFormat::kRGB8;
-  const std::size_t out_row = std::size_t(img.width) * (gray ? 1 : 3);
-  img.pixels.resize(out_row * img.height);
-  if (is_cmyk) cmyk.resize(std::size_t(img.width) * 4);
-  while (cinfo.output_scanline < cinfo.output_height) {
-    uint8_t* dst = &img.pixels[out_row * cinfo.output_scanline];
-    JSAMPROW row = is_cmyk ? cmyk.data() : dst;
-    jpeg_read_scanlines(&cinfo, &row, 1);
-    if (is_cmyk)  // OpenCV's icvCvt_CMYK2BGR_8u_C4C3R (Adobe inverted CMYK)
-      for (int x = 0; x < img.width; ++x) {
-        int c = cmyk[4 * x], m = cmyk[4 * x + 1], y = cmyk[4 * x + 2], k = cmyk[4 * x + 3];
-        dst[3 * x] = uint8_t(k - ((255 - c) * k >> 8));
-        dst[3 * x + 1] = uint8_t(k - ((255 - m) * k >> 8));
-        dst[3 * x + 2] = uint8_t(k - ((255 - y) * k >> 8));
-      }
-  }
-  int orientation = JpegOrientation(&cinfo);
-  jpeg_finish_decompress(&cinfo);
-  jpeg_destroy_decompress(&cinfo);
-  Orient(img, orientation);
-  return img;
+// OpenCV logs header and decoder failures to stderr beside cranio's own message; keep its log quiet.
+void QuietOpenCv() {
+  static std::once_flag once;
+  std::call_once(once, [] { cv::utils::logging::setLogLevel(cv::utils::logging::LOG_LEVEL_SILENT); });
 }
 
 }  // namespace
 
-int ExifOrientation(const uint8_t* t, std::size_t n) {
-  if (n < 8) return 1;
-  bool le;
-  if (t[0] == 'I' && t[1] == 'I') le = true;
-  else if (t[0] == 'M' && t[1] == 'M') le = false;
-  else return 1;
-  auto u16 = [&](std::size_t o) -> uint32_t { return le ? t[o] | t[o + 1] << 8 : t[o] << 8 | t[o + 1]; };
-  auto u32 = [&](std::size_t o) -> uint32_t {
-    return le ? uint32_t(t[o]) | uint32_t(t[o + 1]) << 8 | uint32_t(t[o + 2]) << 16 | uint32_t(t[o + 3]) << 24
-              : uint32_t(t[o]) << 24 | uint32_t(t[o + 1]) << 16 | uint32_t(t[o + 2]) << 8 | uint32_t(t[o + 3]);
-  };
-  if (u16(2) != 42) return 1;
-  std::size_t ifd = u32(4);
-  if (ifd > n || n - ifd < 2) return 1;
-  uint32_t count = u16(ifd);
-  for (uint32_t i = 0; i < count; ++i) {
-    std::size_t e = ifd + 2 + std::size_t(i) * 12;
-    if (e > n || n - e < 12) return 1;
-    if (u16(e) == 0x0112) {  // Orientation, SHORT
-      uint32_t v = u16(e + 8);
-      return v >= 1 && v <= 8 ? int(v) : 1;
+std::optional<std::pair<int64_t, int64_t>> HeaderSize(const uint8_t* d, std::size_t n) {
+  if (n >= 24 && std::memcmp(d, "\x89PNG\r\n\x1a\n", 8) == 0 && std::memcmp(d + 12, "IHDR", 4) == 0)
+    return std::make_pair(int64_t(Be32(d + 16)), int64_t(Be32(d + 20)));
+  if (n >= 2 && d[0] == 0xFF && d[1] == 0xD8) return JpegSize(d, n);
+  if (n >= 26 && d[0] == 'B' && d[1] == 'M') {
+    if (Le32(d + 14) >= 40) {
+      const int64_t w = int32_t(Le32(d + 18)), h = int32_t(Le32(d + 22));
+      return std::make_pair(w < 0 ? -w : w, h < 0 ? -h : h);
     }
+    return std::make_pair(int64_t(Le16(d + 18)), int64_t(Le16(d + 20)));
   }
-  return 1;
+  if (n >= 16 && std::memcmp(d, "RIFF", 4) == 0 && std::memcmp(d + 8, "WEBP", 4) == 0) {
+    if (std::memcmp(d + 12, "VP8X", 4) == 0 && n >= 30)
+      return std::make_pair(1 + int64_t(Le24(d + 24)), 1 + int64_t(Le24(d + 27)));
+    if (std::memcmp(d + 12, "VP8L", 4) == 0 && n >= 25) {
+      const uint32_t b = Le32(d + 21);
+      return std::make_pair(1 + int64_t(b & 0x3FFF), 1 + int64_t((b >> 14) & 0x3FFF));
+    }
+    if (std::memcmp(d + 12, "VP8 ", 4) == 0 && n >= 30)
+      return std::make_pair(int64_t(Le16(d + 26) & 0x3FFF), int64_t(Le16(d + 28) & 0x3FFF));
+    return std::nullopt;
+  }
+  if (n >= 4 && (std::memcmp(d, "II*\0", 4) == 0 || std::memcmp(d, "MM\0*", 4) == 0)) return TiffSize(d, n);
+  if (n > 2 && d[0] == 'P' && d[1] >= '1' && d[1] <= '6') return PnmSize(d, n);
+  if (n >= 10 && (std::memcmp(d, "GIF87a", 6) == 0 || std::memcmp(d, "GIF89a", 6) == 0))
+    return std::make_pair(int64_t(Le16(d + 6)), int64_t(Le16(d + 8)));
+  if (n >= 12 && std::memcmp(d, "\x59\xa6\x6a\x95", 4) == 0)
+    return std::make_pair(int64_t(Be32(d + 4)), int64_t(Be32(d + 8)));
+  const bool codestream = n >= 4 && std::memcmp(d, "\xff\x4f\xff\x51", 4) == 0;
+  if ((n >= 8 && std::memcmp(d + 4, "jP  ", 4) == 0) || codestream) {
+    for (std::size_t i = 0; i + 4 <= n; ++i)
+      if (std::memcmp(d + i, "ihdr", 4) == 0) {
+        if (i + 12 > n) return std::nullopt;
+        return std::make_pair(int64_t(Be32(d + i + 8)), int64_t(Be32(d + i + 4)));
+      }
+    if (codestream && n >= 24)  // raw codestream: SIZ marker segment
+      return std::make_pair(int64_t(Be32(d + 8)) - Be32(d + 16), int64_t(Be32(d + 12)) - Be32(d + 20));
+  }
+  return std::nullopt;
 }
 
-DecodedImage DecodeImage(const uint8_t* data, std::size_t size, const std::string& name) {
+DecodedImage DecodeImage(const uint8_t* data, std::size_t size, const std::string& name, uint64_t max_pixels) {
   if (size == 0) Fail(name, "file is empty (0 bytes)");
-  if (size >= 8 && std::memcmp(data, "\x89PNG\r\n\x1a\n", 8) == 0) return DecodePng(data, size, name);
-  if (size >= 3 && data[0] == 0xFF && data[1] == 0xD8 && data[2] == 0xFF) return DecodeJpeg(data, size, name);
-  bool known = (size >= 4 && (std::memcmp(data, "RIFF", 4) == 0 || std::memcmp(data, "II*\0", 4) == 0 ||
-                              std::memcmp(data, "MM\0*", 4) == 0)) || (size >= 2 && std::memcmp(data, "BM", 2) == 0);
-  if (size >= 4 && std::memcmp(data, "\x89PNG", 4) == 0) Fail(name, "truncated or corrupt image data");
-  Fail(name, known ? "image format not supported by cranio-cli (PNG and JPEG only)"
-                   : "not an image file (format not recognised)");
+  const bool is_jpeg = size >= 3 && data[0] == 0xFF && data[1] == 0xD8 && data[2] == 0xFF;
+  if (is_jpeg && JpegTruncated(data, size)) Fail(name, "truncated JPEG (no end-of-image marker after the last scan)");
+  const bool known = (size >= 4 && (std::memcmp(data, "\x89PNG", 4) == 0 || std::memcmp(data, "RIFF", 4) == 0 ||
+                                    std::memcmp(data, "II*\0", 4) == 0 || std::memcmp(data, "MM\0*", 4) == 0)) ||
+                     is_jpeg || (size >= 2 && std::memcmp(data, "BM", 2) == 0);
+  const auto dims = HeaderSize(data, size);
+  // Refused before a single pixel is decoded. Python leaves formats without a header parser to OpenCV's
+  // own limit; here that limit is OpenCV's default (2^30 pixels), so those formats are not decoded at all.
+  if (!dims) {
+    const bool other = (size >= 2 && (std::memcmp(data, "#?", 2) == 0 || std::memcmp(data, "P7", 2) == 0 ||
+                                      std::memcmp(data, "Pf", 2) == 0 || std::memcmp(data, "PF", 2) == 0)) ||
+                       (size >= 4 && std::memcmp(data, "\x76\x2f\x31\x01", 4) == 0);  // HDR, PAM, PFM, EXR
+    Fail(name, other ? "image format not supported by cranio-cli (its size cannot be checked before decoding; use "
+                       "PNG, JPEG, BMP, WebP, TIFF, PNM, Sun raster or JPEG 2000)"
+               : known ? "truncated or corrupt image data" : "not an image file (format not recognised)");
+  }
+  if (__int128(dims->first) * dims->second > __int128(max_pixels))
+    Fail(name, std::to_string(dims->first) + "x" + std::to_string(dims->second) + " is more than " +
+                   std::to_string(max_pixels) + " pixels");
+  QuietOpenCv();
+  cv::Mat img;
+  try {
+    const cv::Mat buf(1, int(size), CV_8U, const_cast<uint8_t*>(data));
+    img = cv::imdecode(buf, cv::IMREAD_ANYCOLOR | cv::IMREAD_ANYDEPTH);
+  } catch (const cv::Exception& e) {
+    std::string msg = e.what();
+    while (!msg.empty() && (msg.back() == '\n' || msg.back() == ' ')) msg.pop_back();
+    const std::size_t nl = msg.rfind('\n');
+    Fail(name, "cannot decode image (" + (nl == std::string::npos ? msg : msg.substr(nl + 1)) + ")");
+  }
+  if (img.empty()) Fail(name, known ? "truncated or corrupt image data" : "not an image file (format not recognised)");
+  if (uint64_t(img.cols) * uint64_t(img.rows) > max_pixels)
+    Fail(name, std::to_string(img.cols) + "x" + std::to_string(img.rows) + " is more than " +
+                   std::to_string(max_pixels) + " pixels");
+  const int depth = img.depth(), cn = img.channels();
+  if (depth != CV_8U && depth != CV_16U)
+    Fail(name, "decoded sample type " + std::string(depth == CV_32F ? "float32" : depth == CV_64F ? "float64" : "other") +
+                   " not supported (8- or 16-bit images only)");
+  if (cn != 1 && cn != 3 && cn != 4) Fail(name, std::to_string(cn) + " channels not supported");
+  DecodedImage out;
+  out.width = img.cols;
+  out.height = img.rows;
+  const bool wide = depth == CV_16U;
+  out.format = cn == 1 ? (wide ? cranio::PixelFormat::kGray16 : cranio::PixelFormat::kGray8)
+                       : (wide ? cranio::PixelFormat::kRGB16 : cranio::PixelFormat::kRGB8);
+  // OpenCV hands out BGR(A); the contract's rules are applied to RGB samples (alpha dropped, no blending).
+  cv::Mat packed(img.rows, img.cols, CV_MAKETYPE(depth, cn == 1 ? 1 : 3));
+  if (cn == 1) img.copyTo(packed);
+  else cv::cvtColor(img, packed, cn == 4 ? cv::COLOR_BGRA2RGB : cv::COLOR_BGR2RGB);
+  out.pixels.assign(packed.datastart, packed.dataend);
+  return out;
 }
-
-namespace {
-void PngWrite(png_structp png, png_bytep data, png_size_t n) {
-  static_cast<std::string*>(png_get_io_ptr(png))->append(reinterpret_cast<const char*>(data), n);
-}
-void PngFlush(png_structp) {}
-void PngWriteError(png_structp png, png_const_charp) { png_longjmp(png, 1); }
-}  // namespace
 
 std::string EncodePngRGB8(const uint8_t* rgb, int width, int height) {
   if (width <= 0 || height <= 0) throw std::runtime_error("PNG encoding: image has no pixels");
-  std::string out;
-  png_structp png = png_create_write_struct(PNG_LIBPNG_VER_STRING, nullptr, PngWriteError, PngWarning);
-  if (!png) throw std::runtime_error("PNG encoding failed (out of memory)");
-  png_infop info = png_create_info_struct(png);
-  if (!info) {
-    png_destroy_write_struct(&png, nullptr);
-    throw std::runtime_error("PNG encoding failed (out of memory)");
+  QuietOpenCv();
+  cv::Mat bgr;
+  cv::cvtColor(cv::Mat(height, width, CV_8UC3, const_cast<uint8_t*>(rgb)), bgr, cv::COLOR_RGB2BGR);
+  std::vector<uint8_t> out;
+  try {
+    if (!cv::imencode(".png", bgr, out)) throw std::runtime_error("PNG encoding failed");
+  } catch (const cv::Exception& e) {
+    throw std::runtime_error(std::string("PNG encoding failed (") + e.what() + ")");
   }
-  std::vector<png_bytep> rows(static_cast<std::size_t>(height));
-  if (setjmp(png_jmpbuf(png))) {
-    png_destroy_write_struct(&png, &info);
-    throw std::runtime_error("PNG encoding failed");
-  }
-  png_set_write_fn(png, &out, PngWrite, PngFlush);
-  png_set_IHDR(png, info, png_uint_32(width), png_uint_32(height), 8, PNG_COLOR_TYPE_RGB, PNG_INTERLACE_NONE,
-               PNG_COMPRESSION_TYPE_DEFAULT, PNG_FILTER_TYPE_DEFAULT);
-  for (int y = 0; y < height; ++y) rows[std::size_t(y)] = const_cast<png_bytep>(rgb + std::size_t(y) * std::size_t(width) * 3);
-  png_set_rows(png, info, rows.data());
-  png_write_png(png, info, PNG_TRANSFORM_IDENTITY, nullptr);
-  png_destroy_write_struct(&png, &info);
-  return out;
+  return std::string(out.begin(), out.end());
 }
 
 DecodedImage ReadImageFile(const std::string& path) {

@@ -1,14 +1,19 @@
-// Image file decoding (and PNG encoding for --overlay) for cranio-cli and the examples (the library itself
-// takes decoded buffers).
-// PNG (libpng) and JPEG (libjpeg-turbo), decoded the way the Python runtime's OpenCV call
-// (IMREAD_ANYCOLOR | IMREAD_ANYDEPTH) does: gray stays gray, 16-bit stays 16-bit, alpha is stripped
-// without blending, palettes are expanded, EXIF orientation is applied. Bounded memory: the header's
-// size is checked against kMaxPixels before any pixel is decoded.
+// Image file decoding (and PNG encoding for --overlay) for cranio-cli, the JNI binding and the examples
+// (the library itself takes decoded buffers).
+// Decoding is OpenCV's cv::imdecode with the Python runtime's flags (IMREAD_ANYCOLOR | IMREAD_ANYDEPTH:
+// gray stays gray, 16-bit stays 16-bit, alpha is dropped without blending, palettes are expanded, EXIF
+// orientation is applied), so both runtimes share one decoder library. What cranio adds, as
+// sdk/cranio/image.py does: the size read from the file's header is checked against kMaxPixels before any
+// pixel is decoded (a decompression bomb is refused; OpenCV's own limit, OPENCV_IO_MAX_IMAGE_PIXELS, is
+// read once when libopencv_imgcodecs loads and cannot be lowered from here), a JPEG without an
+// end-of-image marker after its last scan is refused as truncated, and errors name the file and problem.
 #pragma once
 
 #include <cstdint>
+#include <optional>
 #include <stdexcept>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "cranio/cranio.h"
@@ -29,15 +34,19 @@ class ImageReadError : public std::runtime_error {
   using std::runtime_error::runtime_error;
 };
 
-// `name` prefixes error messages ("photo.png: truncated PNG ...").
-DecodedImage DecodeImage(const uint8_t* data, std::size_t size, const std::string& name);
+// `name` prefixes error messages ("photo.png: truncated or corrupt image data"). max_pixels: the
+// header-time limit (the fuzz target lowers it to keep each run short).
+DecodedImage DecodeImage(const uint8_t* data, std::size_t size, const std::string& name,
+                         uint64_t max_pixels = kMaxPixels);
 DecodedImage ReadImageFile(const std::string& path);
 
-// PNG file bytes (8-bit RGB, libpng defaults) of a tightly packed [height, width, 3] RGB8 image: the
-// --overlay output. Throws std::runtime_error if libpng fails.
-std::string EncodePngRGB8(const uint8_t* rgb, int width, int height);
+// (width, height) from the header of a PNG, JPEG, BMP, WebP, TIFF, PNM, GIF, Sun raster or JPEG 2000
+// file without decoding (sdk/cranio/image.py header_size); nullopt when the format is not one of these or
+// the header cannot be parsed. Values as the header states them (JPEG 2000 offsets can make them negative).
+std::optional<std::pair<int64_t, int64_t>> HeaderSize(const uint8_t* data, std::size_t size);
 
-// EXIF orientation tag (1..8) from a TIFF-structured EXIF block ("II*\0..." / "MM\0*..."); 1 if absent.
-int ExifOrientation(const uint8_t* tiff, std::size_t size);
+// PNG file bytes (OpenCV's encoder, 8-bit RGB) of a tightly packed [height, width, 3] RGB8 image: the
+// --overlay output. Throws std::runtime_error if encoding fails.
+std::string EncodePngRGB8(const uint8_t* rgb, int width, int height);
 
 }  // namespace cranio_io
