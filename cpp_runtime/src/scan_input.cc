@@ -1,10 +1,10 @@
 // Scan input checks (MeshView) and units (ScanUnits), with the Python runtime's messages
 // (sdk/cranio/predictor.py predict_scan, sdk/cranio/mesh.py Mesh).
 #include <cmath>
+#include <cstdlib>
 #include <string>
 
 #include "cranio/cranio.h"
-#include "pyfloat.h"
 
 namespace cranio {
 
@@ -63,9 +63,16 @@ ScanUnits ScanUnits::Number(double mm) {
   return u;
 }
 
+// --scan-units: a number (the whole text, surrounding whitespace allowed, as strtod reads it: decimal or exponent
+// form, inf, nan; not hex or "nan(...)", which Python's float() refuses) is mm per unit, anything else a name.
 ScanUnits ScanUnits::Parse(const std::string& text) {
-  double v = 0;
-  return pyfloat::ParseFloat(text, &v) ? Number(v) : Named(text);
+  const std::size_t b = text.find_first_not_of(" \t\n\r\f\v"), e = text.find_last_not_of(" \t\n\r\f\v");
+  if (b == std::string::npos) return Named(text);
+  const std::string t = text.substr(b, e - b + 1);
+  if (t.find_first_of("xX(") != std::string::npos) return Named(text);
+  char* end = nullptr;
+  const double v = std::strtod(t.c_str(), &end);
+  return end == t.c_str() + t.size() ? Number(v) : Named(text);
 }
 
 }  // namespace cranio

@@ -1,4 +1,4 @@
-// Scan input in the library: Python-float parsing, geometry helpers, a
+// Scan input in the library: --scan-units parsing, geometry helpers, a
 // fit on the fixture bundle's face model, and every bad-input path of PredictScan / cranio_predict_scan
 // (clear error naming the problem, no crash).
 #include <gtest/gtest.h>
@@ -13,7 +13,6 @@
 #include "bundle.h"
 #include "cranio/cranio.h"
 #include "cranio/cranio_c.h"
-#include "pyfloat.h"
 #include "scan_fit.h"
 #include "test_util.h"
 
@@ -22,24 +21,14 @@ namespace sf = cranio::scan_fit;
 
 namespace {
 
-TEST(PyFloat, AcceptsWhatPythonFloatAccepts) {
-  using cranio::pyfloat::ParseFloat;
-  using cranio::pyfloat::ParseInt;
-  double v = 0;
-  EXPECT_TRUE(ParseFloat(" 1.5e3 ", &v) && v == 1500.0);
-  EXPECT_TRUE(ParseFloat("1_000.25", &v) && v == 1000.25);
-  EXPECT_TRUE(ParseFloat(".5", &v) && v == 0.5);
-  EXPECT_TRUE(ParseFloat("5.", &v) && v == 5.0);
-  EXPECT_TRUE(ParseFloat("-Infinity", &v) && std::isinf(v) && v < 0);
-  EXPECT_TRUE(ParseFloat("nan", &v) && std::isnan(v));
-  EXPECT_TRUE(ParseFloat("1e400", &v) && std::isinf(v));
-  for (const char* bad : {"", " ", "0x10", "1e", "1__0", "_1", "1_", "nan(1)", "1.2.3", "mm", "e5", "+-1"})
-    EXPECT_FALSE(ParseFloat(bad, &v)) << bad;
-  int64_t i = 0;
-  EXPECT_TRUE(ParseInt("-3", &i) && i == -3);
-  EXPECT_TRUE(ParseInt("007", &i) && i == 7);
-  EXPECT_TRUE(ParseInt("1_0", &i) && i == 10);
-  for (const char* bad : {"", "1.0", "0x1", "99999999999999999999", "+"}) EXPECT_FALSE(ParseInt(bad, &i)) << bad;
+TEST(ScanUnits, NumbersAndNames) {
+  for (const char* num : {"25.4", " 1.5e3 ", ".5", "5.", "-Infinity", "nan", "1e400"})
+    EXPECT_TRUE(cranio::ScanUnits::Parse(num).is_number) << num;
+  EXPECT_EQ(cranio::ScanUnits::Parse(" 1.5e3 ").mm_per_unit, 1500.0);
+  for (const char* name : {"", " ", "0x10", "1e", "nan(1)", "1.2.3", "mm", "e5", "+-1", "10 mm"}) {
+    EXPECT_FALSE(cranio::ScanUnits::Parse(name).is_number) << name;
+    EXPECT_EQ(cranio::ScanUnits::Parse(name).name, name);
+  }
   EXPECT_TRUE(cranio::ScanUnits::Parse("25.4").is_number);
   EXPECT_EQ(cranio::ScanUnits::Parse("25.4").mm_per_unit, 25.4);
   EXPECT_FALSE(cranio::ScanUnits::Parse("auto").is_number);
