@@ -79,11 +79,15 @@ def _check(out: Path, tag: str, faces) -> None:
     for i, f in enumerate(faces):
         def got(name):
             return np.fromfile(d / f"{i}_{name}.f32", "<f4")
+        fp = f.face_params or {}  # None: the face fit was skipped (output_face_params), as the skull (output_skull)
         want = {"box": f.box, "keypoints": f.keypoints, "landmarks": f.landmarks,
-                "face_shape": f.face_params["shape"], "face_expression": f.face_params["expression"],
-                "face_rotation": f.face_params["rotation"], "face_translation": f.face_params["translation"],
-                "skull_coeffs": f.skull_coeffs, "skull_vertices": f.skull.vertices}
+                "face_shape": fp.get("shape"), "face_expression": fp.get("expression"),
+                "face_rotation": fp.get("rotation"), "face_translation": fp.get("translation"),
+                "skull_coeffs": f.skull_coeffs, "skull_vertices": None if f.skull is None else f.skull.vertices}
         for name, w in want.items():
+            if w is None:
+                assert not (d / f"{i}_{name}.f32").exists(), f"{tag} face {i} {name}: Java has it, Python not"
+                continue
             np.testing.assert_array_equal(got(name), np.asarray(w, np.float32).ravel(), err_msg=f"{tag} face {i} {name}")
         if f.skull_sd is not None:
             np.testing.assert_array_equal(got("skull_sd"), f.skull_sd, err_msg=f"{tag} face {i} skull_sd")
@@ -91,14 +95,20 @@ def _check(out: Path, tag: str, faces) -> None:
             assert not (d / f"{i}_skull_sd.f32").exists()
         score, presence, jaw, scale, sd_mm = np.fromfile(d / f"{i}_scalars.f64", "<f8")
         assert np.float32(score) == np.float32(f.score) and np.float32(presence) == np.float32(f.presence)
-        assert np.float32(jaw) == np.float32(f.face_params["jaw"][0])
-        assert np.float32(scale) == np.float32(f.face_params["scale"][0])
+        if f.face_params is None:
+            assert np.isnan(jaw) and np.isnan(scale)
+        else:
+            assert np.float32(jaw) == np.float32(f.face_params["jaw"][0])
+            assert np.float32(scale) == np.float32(f.face_params["scale"][0])
         if f.skull_sd is not None:
             assert sd_mm == pytest.approx(f.skull_sd_summary, rel=1e-12)
         else:
             assert np.isnan(sd_mm)
-        assert (d / f"{i}_skull.obj").read_bytes() == f.skull.to_bytes("obj")
-    if faces:
+        if f.skull is None:
+            assert not (d / f"{i}_skull.obj").exists()
+        else:
+            assert (d / f"{i}_skull.obj").read_bytes() == f.skull.to_bytes("obj")
+    if faces and faces[0].skull is not None:
         np.testing.assert_array_equal(np.fromfile(d / "skull_triangles.i32", "<i4"),
                                       faces[0].skull.faces.astype(np.int64).ravel())
         np.testing.assert_array_equal(np.fromfile(d / "skull_parts.u8", np.uint8), faces[0].skull.parts)
@@ -152,6 +162,25 @@ def test_java_matches_python(which, java_binding, tmp_path):
         str(PHOTOS / "astronaut.png")))
 
 
+@pytest.mark.parametrize("which", _bundles())
+def test_java_stage_options(which, java_binding, tmp_path):
+    """outputFaceParams / outputSkull from Java skip the stages as Python's output_face_params / output_skull:
+    the landmarks (and, without the skull, the face fit) bitwise Python's, the skipped outputs absent."""
+    bundle = fixture_bundle() if which == "fixture" else default_bundle()
+    two = _two_faces(tmp_path)
+    for name, java_opts, py_opts in (("lm", "maxFaces=0,outputFaceParams=0,outputSkull=0",
+                                      {"output_face_params": False, "output_skull": False}),
+                                     ("fit", "maxFaces=0,outputSkull=0", {"output_skull": False})):
+        out = tmp_path / name
+        _driver(java_binding, "predict", bundle, out, java_opts, f"astronaut=file:{PHOTOS / 'astronaut.png'}",
+                f"two=file:{two}")
+        py = cranio.Predictor.from_bundle(bundle, max_faces=0, num_threads=1, **py_opts)
+        for tag, src in (("astronaut", PHOTOS / "astronaut.png"), ("two", two)):
+            faces = py.predict(str(src))
+            assert faces and all(f.skull is None for f in faces)
+            _check(out, tag, faces)
+
+
 @pytest.mark.skipif(default_bundle() is None, reason="default bundle not built yet")
 def test_java_options_reach_the_pipeline(java_binding, tmp_path):
     """fallback / recrop / sex set from Java change the result as the same Python options do (tests/test_detector_flags.py's
@@ -165,7 +194,7 @@ def test_java_options_reach_the_pipeline(java_binding, tmp_path):
     cv2.imwrite(str(rolled), cv2.warpAffine(img, m, (512, 512))[:, :, ::-1])
     bundle = default_bundle()
     runs = {"default": ("maxFaces=0", {}), "nofb": ("maxFaces=0,fallback=0", {"fallback": False}),
-            "norc": ("maxFaces=0,recrop=0,sex=1", {"recrop": False, "sex": "male"})}
+            "norc": ("maxFaces=0,recrop=0,sex=male", {"recrop": False, "sex": "male"})}
     counts = {}
     for name, (java_opts, py_opts) in runs.items():
         out = tmp_path / name
@@ -253,8 +282,8 @@ def test_java_errors_name_the_problem(java_binding, tmp_path):
         "junk_zip": ("BUNDLE", "bundle.zip (in memory): not a readable zip archive"),
         "junk_zip_direct": ("BUNDLE", "asset.zip: not a readable zip archive"),
         "bad_threads": ("INVALID_ARGUMENT", "num_threads must be an integer in [1, 256], got 0"),
-        "bad_sex": ("INVALID_ARGUMENT", "sex must be in [0, 1]"),
-        "bad_max_faces": ("INVALID_ARGUMENT", "max_faces must be >= 1 (or 0 for all)"),
+        "bad_stages": ("INVALID_ARGUMENT", "output_skull needs output_face_params"),
+        "bad_max_faces": ("INVALID_ARGUMENT", "max_faces must be >= 1, or 0 for all faces"),
         "junk_image_file": ("IMAGE", "junk.png: "),
         "missing_image_file": ("IMAGE", "missing.png: file not found"),
         "junk_image_bytes": ("IMAGE", "image bytes: "),

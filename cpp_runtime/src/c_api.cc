@@ -7,7 +7,7 @@
 
 #include "cranio/cranio.h"
 
-struct cranio_options { cranio::PredictorConfig config; };
+struct cranio_options { cranio::PredictorOptions options; };
 struct cranio_predictor {
   std::unique_ptr<cranio::Predictor> impl;
 };
@@ -30,17 +30,15 @@ cranio_status SetError(cranio_status s, const std::string& m) {
   return s;
 }
 
-cranio_status FromError(const cranio::Error& e) {
-  switch (e.code()) {
-    case cranio::ErrorCode::kInvalidArgument: return SetError(CRANIO_ERROR_INVALID_ARGUMENT, e.what());
-    case cranio::ErrorCode::kBundle: return SetError(CRANIO_ERROR_BUNDLE, e.what());
-    case cranio::ErrorCode::kImage: return SetError(CRANIO_ERROR_IMAGE, e.what());
-    case cranio::ErrorCode::kScan: return SetError(CRANIO_ERROR_SCAN, e.what());
-    case cranio::ErrorCode::kNoFace: return SetError(CRANIO_ERROR_SCAN, e.what());  // "...: no face found in scan: ..."
-    case cranio::ErrorCode::kRuntime: break;
-  }
-  return SetError(CRANIO_ERROR_RUNTIME, e.what());
-}
+// cranio::ErrorCode and cranio_status are one table (cranio.h): the code is the status.
+static_assert(int(cranio::ErrorCode::kInvalidArgument) == CRANIO_ERROR_INVALID_ARGUMENT &&
+                  int(cranio::ErrorCode::kBundle) == CRANIO_ERROR_BUNDLE &&
+                  int(cranio::ErrorCode::kImage) == CRANIO_ERROR_IMAGE &&
+                  int(cranio::ErrorCode::kRuntime) == CRANIO_ERROR_RUNTIME &&
+                  int(cranio::ErrorCode::kOutOfMemory) == CRANIO_ERROR_OUT_OF_MEMORY &&
+                  int(cranio::ErrorCode::kScan) == CRANIO_ERROR_SCAN && int(cranio::ErrorCode::kNoFace) == CRANIO_ERROR_NO_FACE,
+              "cranio::ErrorCode values must equal the C ABI's cranio_status codes");
+cranio_status FromError(const cranio::Error& e) { return SetError(static_cast<cranio_status>(e.code()), e.what()); }
 
 template <typename F>
 cranio_status Guard(F&& f) {
@@ -78,6 +76,26 @@ const cranio::Face* PhotoFaceAt(const cranio_result* r, int32_t i, const char* f
   return f;
 }
 
+// Faces of a predictor that skipped the face fit / the skull (output_face_params / output_skull 0).
+const cranio::Face* FitFaceAt(const cranio_result* r, int32_t i, const char* fn) {
+  const cranio::Face* f = FaceAt(r, i, fn);
+  if (f && !f->has_face_params) {
+    SetError(CRANIO_ERROR_INVALID_ARGUMENT, std::string(fn) + ": face " + std::to_string(i) +
+                                                " has no face fit (the predictor was created with output_face_params 0)");
+    return nullptr;
+  }
+  return f;
+}
+const cranio::Face* SkullFaceAt(const cranio_result* r, int32_t i, const char* fn) {
+  const cranio::Face* f = FaceAt(r, i, fn);
+  if (f && !f->has_skull) {
+    SetError(CRANIO_ERROR_INVALID_ARGUMENT, std::string(fn) + ": face " + std::to_string(i) +
+                                                " has no skull (the predictor was created with output_skull 0)");
+    return nullptr;
+  }
+  return f;
+}
+
 const float* Arr(const std::vector<float>& v, int32_t* count) {
   if (count) *count = int32_t(v.size());
   return v.data();
@@ -99,14 +117,14 @@ void cranio_options_destroy(cranio_options* o) { delete o; }
 cranio_status cranio_options_set_bundle_path(cranio_options* o, const char* path) {
   if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
   if (!path) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_options_set_bundle_path: path is NULL");
-  return Guard([&] { o->config.bundle_path = path; return CRANIO_OK; });
+  return Guard([&] { o->options.bundle_path = path; return CRANIO_OK; });
 }
 
 #define CRANIO_SETTER(fn, type, field, check, what)                                              \
   cranio_status fn(cranio_options* o, type v) {                                                  \
     if (NeedOptions(o, #fn)) return CRANIO_ERROR_INVALID_ARGUMENT;                               \
     if (!(check)) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, std::string(#fn ": ") + what);   \
-    o->config.field = v;                                                                         \
+    o->options.field = v;                                                                         \
     return CRANIO_OK;                                                                            \
   }
 CRANIO_SETTER(cranio_options_set_num_threads, int32_t, num_threads, v >= 1 && v <= 256,
@@ -115,31 +133,54 @@ CRANIO_SETTER(cranio_options_set_score_threshold, float, score_threshold, v < 0 
               "threshold must be in [0, 1] (or < 0 for the bundle's default)")
 CRANIO_SETTER(cranio_options_set_presence_threshold, float, presence_threshold, v < 0 || (v >= 0 && v <= 1),
               "threshold must be in [0, 1] (or < 0 for the bundle's default)")
-CRANIO_SETTER(cranio_options_set_max_faces, int32_t, max_faces, v >= 0, "max_faces must be >= 1 (or 0 for all)")
-CRANIO_SETTER(cranio_options_set_sex, float, sex, v >= 0 && v <= 1, "sex must be in [0, 1] (1 male, 0 female, 0.5 unknown)")
+CRANIO_SETTER(cranio_options_set_max_faces, int32_t, max_faces, v >= 0,
+              "max_faces must be >= 1, or 0 for all faces, got " + std::to_string(v))
 #undef CRANIO_SETTER
+
+cranio_status cranio_options_set_sex(cranio_options* o, int32_t sex) {
+  if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
+  if (sex != CRANIO_SEX_UNKNOWN && sex != CRANIO_SEX_FEMALE && sex != CRANIO_SEX_MALE)
+    return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_options_set_sex: sex must be CRANIO_SEX_UNKNOWN (0), "
+                                                   "CRANIO_SEX_FEMALE (1) or CRANIO_SEX_MALE (2), got " + std::to_string(sex));
+  static_assert(int(cranio::Sex::kUnknown) == CRANIO_SEX_UNKNOWN && int(cranio::Sex::kFemale) == CRANIO_SEX_FEMALE &&
+                    int(cranio::Sex::kMale) == CRANIO_SEX_MALE, "cranio::Sex values must equal CRANIO_SEX_*");
+  o->options.sex = static_cast<cranio::Sex>(sex);
+  return CRANIO_OK;
+}
+
+cranio_status cranio_options_set_output_face_params(cranio_options* o, int32_t output_face_params) {
+  if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
+  o->options.output_face_params = output_face_params != 0;
+  return CRANIO_OK;
+}
+
+cranio_status cranio_options_set_output_skull(cranio_options* o, int32_t output_skull) {
+  if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
+  o->options.output_skull = output_skull != 0;
+  return CRANIO_OK;
+}
 
 cranio_status cranio_options_set_full_range(cranio_options* o, int32_t full_range) {
   if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
-  o->config.full_range = full_range != 0;
+  o->options.full_range = full_range != 0;
   return CRANIO_OK;
 }
 
 cranio_status cranio_options_set_fallback(cranio_options* o, int32_t fallback) {
   if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
-  o->config.fallback = fallback != 0;
+  o->options.fallback = fallback != 0;
   return CRANIO_OK;
 }
 
 cranio_status cranio_options_set_recrop(cranio_options* o, int32_t recrop) {
   if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
-  o->config.recrop = recrop != 0;
+  o->options.recrop = recrop != 0;
   return CRANIO_OK;
 }
 
 cranio_status cranio_options_set_refine_landmarks(cranio_options* o, int32_t refine_landmarks) {
   if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
-  o->config.refine_landmarks = refine_landmarks != 0;
+  o->options.refine_landmarks = refine_landmarks != 0;
   return CRANIO_OK;
 }
 
@@ -149,7 +190,7 @@ cranio_status cranio_predictor_create(const cranio_options* o, cranio_predictor*
   if (!o) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predictor_create: options is NULL");
   return Guard([&] {
     auto p = std::make_unique<cranio_predictor>();
-    p->impl = cranio::Predictor::Create(o->config);
+    p->impl = cranio::Predictor::Create(o->options);
     *out = p.release();
     return CRANIO_OK;
   });
@@ -163,11 +204,11 @@ cranio_status cranio_predictor_create_from_memory(const cranio_options* o, const
   if (!zip_data && zip_size)
     return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predictor_create_from_memory: zip_data is NULL");
   return Guard([&] {
-    cranio::PredictorConfig config = o->config;
-    if (config.bundle_path.empty()) config.bundle_path = "bundle.zip (in memory)";
+    cranio::PredictorOptions options = o->options;
+    if (options.bundle_path.empty()) options.bundle_path = "bundle.zip (in memory)";
     const auto* bytes = static_cast<const uint8_t*>(zip_data);
     auto p = std::make_unique<cranio_predictor>();
-    p->impl = cranio::Predictor::CreateFromZip(config, std::vector<uint8_t>(bytes, bytes + zip_size));
+    p->impl = cranio::Predictor::CreateFromZip(options, std::vector<uint8_t>(bytes, bytes + zip_size));
     *out = p.release();
     return CRANIO_OK;
   });
@@ -232,6 +273,14 @@ cranio_status cranio_predict_scan(const cranio_predictor* p, const cranio_mesh* 
 void cranio_result_destroy(cranio_result* r) { delete r; }
 
 int32_t cranio_result_is_scan(const cranio_result* r) { return r && r->scan ? 1 : 0; }
+int32_t cranio_result_has_face_params(const cranio_result* r, int32_t i) {
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  return f && f->has_face_params ? 1 : 0;
+}
+int32_t cranio_result_has_skull(const cranio_result* r, int32_t i) {
+  const cranio::Face* f = FaceAt(r, i, __func__);
+  return f && f->has_skull ? 1 : 0;
+}
 
 cranio_status cranio_result_scan_fit(const cranio_result* r, int32_t i, double* residual_mm, double* inlier_fraction) {
   const cranio::Face* f = FaceAt(r, i, __func__);
@@ -282,47 +331,47 @@ float cranio_result_presence(const cranio_result* r, int32_t i) {
   return f ? f->presence : 0.0f;
 }
 const float* cranio_result_face_shape(const cranio_result* r, int32_t i, int32_t* count) {
-  const cranio::Face* f = FaceAt(r, i, __func__);
+  const cranio::Face* f = FitFaceAt(r, i, __func__);
   return f ? Arr(f->face_params.shape, count) : nullptr;
 }
 const float* cranio_result_face_expression(const cranio_result* r, int32_t i, int32_t* count) {
-  const cranio::Face* f = FaceAt(r, i, __func__);
+  const cranio::Face* f = FitFaceAt(r, i, __func__);
   return f ? Arr(f->face_params.expression, count) : nullptr;
 }
 float cranio_result_face_jaw(const cranio_result* r, int32_t i) {
-  const cranio::Face* f = FaceAt(r, i, __func__);
+  const cranio::Face* f = FitFaceAt(r, i, __func__);
   return f ? f->face_params.jaw : 0.0f;
 }
 const float* cranio_result_face_rotation(const cranio_result* r, int32_t i) {
-  const cranio::Face* f = FaceAt(r, i, __func__);
+  const cranio::Face* f = FitFaceAt(r, i, __func__);
   return f ? f->face_params.rotation.data() : nullptr;
 }
 const float* cranio_result_face_translation(const cranio_result* r, int32_t i) {
-  const cranio::Face* f = FaceAt(r, i, __func__);
+  const cranio::Face* f = FitFaceAt(r, i, __func__);
   return f ? f->face_params.translation.data() : nullptr;
 }
 float cranio_result_face_scale(const cranio_result* r, int32_t i) {
-  const cranio::Face* f = FaceAt(r, i, __func__);
+  const cranio::Face* f = FitFaceAt(r, i, __func__);
   return f ? f->face_params.scale : 0.0f;
 }
 const float* cranio_result_skull_coeffs(const cranio_result* r, int32_t i, int32_t* count) {
-  const cranio::Face* f = FaceAt(r, i, __func__);
+  const cranio::Face* f = SkullFaceAt(r, i, __func__);
   return f ? Arr(f->skull_coeffs, count) : nullptr;
 }
 const float* cranio_result_skull_vertices(const cranio_result* r, int32_t i, int32_t* num_vertices) {
-  const cranio::Face* f = FaceAt(r, i, __func__);
+  const cranio::Face* f = SkullFaceAt(r, i, __func__);
   if (!f) return nullptr;
   if (num_vertices) *num_vertices = int32_t(f->skull.num_vertices());
   return f->skull.vertices.data();
 }
 const uint32_t* cranio_result_skull_faces(const cranio_result* r, int32_t* num_triangles) {
-  const cranio::Face* f = FaceAt(r, 0, __func__);
+  const cranio::Face* f = SkullFaceAt(r, 0, __func__);
   if (!f || !f->skull.faces) return nullptr;
   if (num_triangles) *num_triangles = int32_t(f->skull.num_faces());
   return f->skull.faces->data();
 }
 const uint8_t* cranio_result_skull_parts(const cranio_result* r, int32_t* num_vertices) {
-  const cranio::Face* f = FaceAt(r, 0, __func__);
+  const cranio::Face* f = SkullFaceAt(r, 0, __func__);
   if (!f || !f->skull.parts) return nullptr;
   if (num_vertices) *num_vertices = int32_t(f->skull.parts->size());
   return f->skull.parts->data();
@@ -347,7 +396,7 @@ const float* cranio_result_skull_sd(const cranio_result* r, int32_t i, int32_t* 
   return f->skull.sd_mm->data();
 }
 cranio_status cranio_result_save_skull(const cranio_result* r, int32_t i, const char* path) {
-  const cranio::Face* f = FaceAt(r, i, __func__);
+  const cranio::Face* f = SkullFaceAt(r, i, __func__);
   if (!f) return CRANIO_ERROR_INVALID_ARGUMENT;
   if (!path) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_result_save_skull: path is NULL");
   return Guard([&] { f->skull.Save(path); return CRANIO_OK; });
@@ -370,14 +419,9 @@ cranio_status cranio_predict_person(const cranio_predictor* p, const cranio_imag
   }
   return Guard([&] {
     auto r = std::make_unique<cranio_person_result>();
-    try {
-      r->person = p->impl->PredictPerson(views);
-      r->bundle.name = p->impl->bundle_info().name;
-      r->bundle.version = p->impl->bundle_info().version;
-    } catch (const cranio::Error& e) {
-      if (e.code() != cranio::ErrorCode::kNoFace) throw;
-      return SetError(CRANIO_ERROR_NO_FACE, e.what());
-    }
+    r->person = p->impl->PredictPerson(views);  // no face in any image: kNoFace = CRANIO_ERROR_NO_FACE
+    r->bundle.name = p->impl->bundle_info().name;
+    r->bundle.version = p->impl->bundle_info().version;
     *out = r.release();
     return CRANIO_OK;
   });

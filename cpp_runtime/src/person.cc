@@ -163,6 +163,9 @@ int PersonResult::num_used() const {
 PersonResult Predictor::PredictPerson(const std::vector<ImageView>& images) const {
   const Impl& p = *impl_;
   if (images.empty()) throw Error(ErrorCode::kInvalidArgument, "PredictPerson takes a non-empty list of images");
+  if (!p.regressor)
+    throw Error(ErrorCode::kInvalidArgument, "PredictPerson makes a skull, but this Predictor was created with "
+                                             "output_skull = false");
   if (!p.person)
     throw Error(ErrorCode::kBundle, p.info.path + ": the bundle has no multi-view error model (manifest person_model "
                                                   "and the person_* arrays; bundles built since #15 have it)");
@@ -221,7 +224,7 @@ PersonResult Predictor::PredictPerson(const std::vector<ImageView>& images) cons
   res.shape.resize(std::size_t(k));
   for (int j = 0; j < k; ++j) res.shape[std::size_t(j)] = float(c.shape[j]);
   int nc = 0, nv = 0;
-  res.skull_coeffs = p.regressor->Run(res.shape, 1, k, p.config.sex, &nc);
+  res.skull_coeffs = p.regressor->Run(res.shape, 1, k, SexCovariate(p.options.sex), &nc);
   std::vector<float> verts = p.decoder->Run(res.skull_coeffs, 1, nc, std::vector<float>{res.jaw}, res.shape, k, &nv);
   if (std::size_t(nv) != p.skull_parts->size())
     throw Error(ErrorCode::kRuntime, "skull_decoder: produced " + std::to_string(nv) + " vertices but skull_parts has " +

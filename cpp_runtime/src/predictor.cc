@@ -16,7 +16,7 @@ const char* Version() { return "0.1.0"; }
 const char* OnnxRuntimeVersion() { return OrtGetApiBase()->GetVersionString(); }
 
 namespace {
-[[noreturn]] void BadConfig(const std::string& m) { throw Error(ErrorCode::kInvalidArgument, "PredictorConfig: " + m); }
+[[noreturn]] void BadOptions(const std::string& m) { throw Error(ErrorCode::kInvalidArgument, "PredictorOptions: " + m); }
 
 bool ThresholdOk(float v) { return v < 0 || (std::isfinite(v) && v <= 1.0f); }
 
@@ -25,74 +25,92 @@ double Ms(std::chrono::steady_clock::time_point a, std::chrono::steady_clock::ti
 }
 }  // namespace
 
-void PredictorConfig::Validate() const {
-  if (bundle_path.empty()) BadConfig("bundle_path is empty");
-  // bounded: ONNX Runtime would try to start that many threads per session (1e9: std::bad_alloc)
-  if (num_threads < 1 || num_threads > 256)
-    BadConfig("num_threads must be an integer in [1, 256], got " + std::to_string(num_threads));
-  if (std::isnan(score_threshold) || !ThresholdOk(score_threshold))
-    BadConfig("score_threshold must be in [0, 1] (or < 0 for the bundle's default), got " + std::to_string(score_threshold));
-  if (std::isnan(presence_threshold) || !ThresholdOk(presence_threshold))
-    BadConfig("presence_threshold must be in [0, 1] (or < 0 for the bundle's default), got " + std::to_string(presence_threshold));
-  if (max_faces < 0) BadConfig("max_faces must be >= 1 (or 0 for all faces), got " + std::to_string(max_faces));
-  if (!(sex >= 0.0f && sex <= 1.0f)) BadConfig("sex must be in [0, 1] (1 male, 0 female, 0.5 unknown), got " + std::to_string(sex));
+float SexCovariate(Sex sex) {
+  switch (sex) {  // contract: 1 male, 0 female, 0.5 unknown (Python's options.SEX_VALUES)
+    case Sex::kMale: return 1.0f;
+    case Sex::kFemale: return 0.0f;
+    case Sex::kUnknown: break;
+  }
+  return 0.5f;
 }
 
-std::string PredictorConfig::ToString() const {
+const char* SexName(Sex sex) {
+  return sex == Sex::kMale ? "male" : sex == Sex::kFemale ? "female" : "unknown";
+}
+
+void PredictorOptions::Validate() const {
+  if (bundle_path.empty()) BadOptions("bundle_path is empty");
+  // bounded: ONNX Runtime would try to start that many threads per session (1e9: std::bad_alloc)
+  if (num_threads < 1 || num_threads > 256)
+    BadOptions("num_threads must be an integer in [1, 256], got " + std::to_string(num_threads));
+  if (std::isnan(score_threshold) || !ThresholdOk(score_threshold))
+    BadOptions("score_threshold must be in [0, 1] (or < 0 for the bundle's default), got " + std::to_string(score_threshold));
+  if (std::isnan(presence_threshold) || !ThresholdOk(presence_threshold))
+    BadOptions("presence_threshold must be in [0, 1] (or < 0 for the bundle's default), got " + std::to_string(presence_threshold));
+  if (max_faces < 0) BadOptions("max_faces must be >= 1, or 0 for all faces, got " + std::to_string(max_faces));
+  if (sex != Sex::kUnknown && sex != Sex::kFemale && sex != Sex::kMale)
+    BadOptions("sex must be Sex::kUnknown, kFemale or kMale, got " + std::to_string(int(sex)));
+  if (output_skull && !output_face_params)
+    BadOptions("output_skull needs output_face_params (the skull is regressed from the fitted face shape): for "
+               "landmarks only set both false");
+}
+
+std::string PredictorOptions::ToString() const {
   std::ostringstream s;
-  s << "PredictorConfig(bundle_path=\"" << bundle_path << "\", num_threads=" << num_threads
+  s << "PredictorOptions(bundle_path=\"" << bundle_path << "\", num_threads=" << num_threads
     << ", score_threshold=" << score_threshold << ", presence_threshold=" << presence_threshold
     << ", max_faces=" << max_faces << ", full_range=" << (full_range ? "true" : "false")
     << ", fallback=" << (fallback ? "true" : "false") << ", recrop=" << (recrop ? "true" : "false")
-    << ", refine_landmarks=" << (refine_landmarks ? "true" : "false") << ", sex=" << sex
-    << ")";
+    << ", refine_landmarks=" << (refine_landmarks ? "true" : "false") << ", sex=" << SexName(sex)
+    << ", output_face_params=" << (output_face_params ? "true" : "false")
+    << ", output_skull=" << (output_skull ? "true" : "false") << ")";
   return s.str();
 }
 
 Predictor::Predictor(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
 Predictor::~Predictor() = default;
-const PredictorConfig& Predictor::config() const { return impl_->config; }
+const PredictorOptions& Predictor::options() const { return impl_->options; }
 const BundleInfo& Predictor::bundle_info() const { return impl_->info; }
 
 namespace {
-std::unique_ptr<Predictor::Impl> MakeImpl(const PredictorConfig& config, Bundle bundle);
+std::unique_ptr<Predictor::Impl> MakeImpl(const PredictorOptions& options, Bundle bundle);
 }
 
-std::unique_ptr<Predictor> Predictor::Create(const PredictorConfig& config) {
-  config.Validate();
-  return std::unique_ptr<Predictor>(new Predictor(MakeImpl(config, LoadBundle(config.bundle_path))));
+std::unique_ptr<Predictor> Predictor::Create(const PredictorOptions& options) {
+  options.Validate();
+  return std::unique_ptr<Predictor>(new Predictor(MakeImpl(options, LoadBundle(options.bundle_path))));
 }
 
-std::unique_ptr<Predictor> Predictor::CreateFromMemory(const PredictorConfig& config,
+std::unique_ptr<Predictor> Predictor::CreateFromMemory(const PredictorOptions& options,
                                                        std::map<std::string, std::vector<uint8_t>> files) {
-  config.Validate();
-  auto src = MemorySource(config.bundle_path, std::move(files));
-  return std::unique_ptr<Predictor>(new Predictor(MakeImpl(config, LoadBundle(*src))));
+  options.Validate();
+  auto src = MemorySource(options.bundle_path, std::move(files));
+  return std::unique_ptr<Predictor>(new Predictor(MakeImpl(options, LoadBundle(*src))));
 }
 
-std::unique_ptr<Predictor> Predictor::CreateFromZip(const PredictorConfig& config, std::vector<uint8_t> zip) {
-  config.Validate();
-  auto src = ZipMemorySource(config.bundle_path, std::move(zip));
-  return std::unique_ptr<Predictor>(new Predictor(MakeImpl(config, LoadBundle(*src))));
+std::unique_ptr<Predictor> Predictor::CreateFromZip(const PredictorOptions& options, std::vector<uint8_t> zip) {
+  options.Validate();
+  auto src = ZipMemorySource(options.bundle_path, std::move(zip));
+  return std::unique_ptr<Predictor>(new Predictor(MakeImpl(options, LoadBundle(*src))));
 }
 
 namespace {
-std::unique_ptr<Predictor::Impl> MakeImpl(const PredictorConfig& config, Bundle bundle) {
+std::unique_ptr<Predictor::Impl> MakeImpl(const PredictorOptions& options, Bundle bundle) {
   auto impl = std::make_unique<Predictor::Impl>();
-  impl->config = config;
-  if (config.score_threshold < 0) impl->config.score_threshold = bundle.info.detection_score;
-  if (config.presence_threshold < 0) impl->config.presence_threshold = bundle.info.presence;
-  const std::string det = config.full_range ? "detector_full" : "detector";
+  impl->options = options;
+  if (options.score_threshold < 0) impl->options.score_threshold = bundle.info.detection_score;
+  if (options.presence_threshold < 0) impl->options.presence_threshold = bundle.info.presence;
+  const std::string det = options.full_range ? "detector_full" : "detector";
   if (!bundle.models.count(det))
     throw Error(ErrorCode::kBundle, bundle.info.path + ": bundle has no model '" + det + "' (needed for full_range)");
-  const int t = config.num_threads;
+  const int t = options.num_threads;
   impl->detector = std::make_unique<Detector>(bundle, det, t);
-  if (!config.full_range && config.fallback && bundle.models.count("detector_full"))
+  if (!options.full_range && options.fallback && bundle.models.count("detector_full"))
     impl->fallback_detector = std::make_unique<Detector>(bundle, "detector_full", t);
   // refine_landmarks (as Python's predictor.landmarker_key): the optional attention mesh, or a bundle whose
   // own landmarker already has the 478 points
   std::string lm = "landmarker";
-  if (config.refine_landmarks) {
+  if (options.refine_landmarks) {
     if (bundle.models.count("landmarker_attention")) {
       lm = "landmarker_attention";
     } else {
@@ -106,9 +124,12 @@ std::unique_ptr<Predictor::Impl> MakeImpl(const PredictorConfig& config, Bundle 
     }
   }
   impl->landmarker = std::make_unique<Landmarker>(bundle, t, lm);
-  impl->face_fit = std::make_unique<FaceFitter>(bundle, t);
-  impl->regressor = std::make_unique<SkullRegressor>(bundle, t);
-  impl->decoder = std::make_unique<SkullDecoder>(bundle, t);
+  // Stages the options skip open no session (null).
+  if (options.output_face_params) impl->face_fit = std::make_unique<FaceFitter>(bundle, t);
+  if (options.output_skull) {
+    impl->regressor = std::make_unique<SkullRegressor>(bundle, t);
+    impl->decoder = std::make_unique<SkullDecoder>(bundle, t);
+  }
   impl->skull_faces = std::make_shared<const std::vector<uint32_t>>(UInt32s(bundle.arrays.at("skull_faces")));
   impl->skull_parts = bundle.arrays.at("skull_parts").bytes;
   impl->part_names = std::make_shared<std::vector<std::string>>(bundle.info.part_names);
@@ -206,10 +227,10 @@ std::vector<Face> Predictor::Predict(const ImageView& image, StageTimings* timin
   PreparedImage img = PrepareImage(image);
   auto t1 = clock::now();
   tm.prepare = Ms(t0, t1);
-  Detections det = p.detector->Run(img, p.config.score_threshold);
-  const int mf = p.config.max_faces;  // 0 = all faces
+  Detections det = p.detector->Run(img, p.options.score_threshold);
+  const int mf = p.options.max_faces;  // 0 = all faces
   if (p.fallback_detector && (mf == 0 || det.n < mf))
-    det = MergeDetections(det, p.fallback_detector->Run(img, p.config.score_threshold));
+    det = MergeDetections(det, p.fallback_detector->Run(img, p.options.score_threshold));
   if (mf > 0) det.Truncate(mf);
   auto t2 = clock::now();
   tm.detector = Ms(t1, t2);
@@ -220,15 +241,15 @@ std::vector<Face> Predictor::Predict(const ImageView& image, StageTimings* timin
     if (timings) *timings = tm;
     return faces;
   }
-  RefinedLandmarks refined = RefineLandmarks(*p.landmarker, img, det.rois.data(), n, p.config.presence_threshold,
-                                             p.config.recrop);
+  RefinedLandmarks refined = RefineLandmarks(*p.landmarker, img, det.rois.data(), n, p.options.presence_threshold,
+                                             p.options.recrop);
   const LandmarkResult& lm = refined.lm;
   auto t3 = clock::now();
   tm.landmarker = Ms(t2, t3);
   // Faces whose landmark presence is below the threshold are dropped before fitting.
   std::vector<int> keep;
   for (int i = 0; i < n; ++i)
-    if (lm.presence[i] >= p.config.presence_threshold) keep.push_back(i);
+    if (lm.presence[i] >= p.options.presence_threshold) keep.push_back(i);
   const int m = int(keep.size());
   if (m == 0) {
     tm.total = Ms(t0, clock::now());
@@ -239,17 +260,20 @@ std::vector<Face> Predictor::Predict(const ImageView& image, StageTimings* timin
   const std::size_t L = std::size_t(lm.num_landmarks) * 3, F = std::size_t(kNumLandmarks) * 3;
   std::vector<float> kept_lm(static_cast<std::size_t>(m) * F);
   for (int j = 0; j < m; ++j) std::memcpy(&kept_lm[j * F], &lm.landmarks[keep[j] * L], F * sizeof(float));
-  FitResult fit = p.face_fit->Run(kept_lm.data(), m);
+  // Stages the options skip leave their outputs empty (the landmarks are bitwise the same either way).
+  FitResult fit;
+  if (p.face_fit) fit = p.face_fit->Run(kept_lm.data(), m);
   auto t4 = clock::now();
   tm.face_fit = Ms(t3, t4);
   int nc = 0, nv = 0;
-  std::vector<float> coeffs = p.regressor->Run(fit.shape, m, fit.num_shape, p.config.sex, &nc);
+  std::vector<float> coeffs, verts;
+  if (p.regressor) coeffs = p.regressor->Run(fit.shape, m, fit.num_shape, SexCovariate(p.options.sex), &nc);
   auto t5 = clock::now();
   tm.skull_regressor = Ms(t4, t5);
-  std::vector<float> verts = p.decoder->Run(coeffs, m, nc, fit.jaw, fit.shape, fit.num_shape, &nv);
+  if (p.decoder) verts = p.decoder->Run(coeffs, m, nc, fit.jaw, fit.shape, fit.num_shape, &nv);
   auto t6 = clock::now();
   tm.skull_decoder = Ms(t5, t6);
-  if (std::size_t(nv) != p.skull_parts->size())
+  if (p.decoder && std::size_t(nv) != p.skull_parts->size())
     throw Error(ErrorCode::kRuntime, "skull_decoder: produced " + std::to_string(nv) + " vertices but skull_parts has " +
                                          std::to_string(p.skull_parts->size()));
 
@@ -272,6 +296,9 @@ std::vector<Face> Predictor::Predict(const ImageView& image, StageTimings* timin
     f.detector = det.sources[std::size_t(i)];
     f.recropped = refined.recropped[std::size_t(i)] != 0;
     if (!lm.in_image.empty()) f.in_image = lm.in_image[std::size_t(i)];
+    f.has_face_params = p.face_fit != nullptr;
+    f.has_skull = p.decoder != nullptr;
+    if (!f.has_face_params) continue;
     FaceParams& fp = f.face_params;
     fp.shape.assign(&fit.shape[j * fit.num_shape], &fit.shape[j * fit.num_shape] + fit.num_shape);
     fp.expression.assign(&fit.expression[j * fit.num_expression], &fit.expression[j * fit.num_expression] + fit.num_expression);
@@ -281,6 +308,7 @@ std::vector<Face> Predictor::Predict(const ImageView& image, StageTimings* timin
       fp.translation[c] = fit.translation[j * 3 + c] * k;
     }
     fp.scale = fit.scale[j] * k;
+    if (!f.has_skull) continue;
     f.skull_coeffs.assign(&coeffs[j * nc], &coeffs[j * nc] + nc);
     f.skull.vertices.assign(&verts[std::size_t(j) * nv * 3], &verts[std::size_t(j) * nv * 3] + std::size_t(nv) * 3);
     f.skull.faces = p.skull_faces;
@@ -296,6 +324,9 @@ std::vector<Face> Predictor::Predict(const ImageView& image, StageTimings* timin
 
 std::vector<Face> Predictor::PredictScan(const MeshView& scan, const ScanUnits& units) const {
   const Impl& p = *impl_;
+  if (!p.regressor)
+    throw Error(ErrorCode::kInvalidArgument, "PredictScan makes a skull, but this Predictor was created with "
+                                             "output_skull = false");
   scan.Validate();
   const std::size_t nv = scan.num_vertices, nf = scan.faces ? scan.num_faces : 0;
   // The Python runtime holds scans in a Mesh: float32 vertices, uint32 faces (none = a point cloud).
@@ -357,7 +388,7 @@ std::vector<Face> Predictor::PredictScan(const MeshView& scan, const ScanUnits& 
   std::vector<float> shape(static_cast<std::size_t>(fit.shape.size())), jaw{float(fit.jaw)};
   for (std::size_t i = 0; i < shape.size(); ++i) shape[i] = float(fit.shape[Eigen::Index(i)]);
   int nc = 0, nsv = 0;
-  std::vector<float> coeffs = p.regressor->Run(shape, 1, int(shape.size()), p.config.sex, &nc);
+  std::vector<float> coeffs = p.regressor->Run(shape, 1, int(shape.size()), SexCovariate(p.options.sex), &nc);
   std::vector<float> head = p.decoder->Run(coeffs, 1, nc, jaw, shape, int(shape.size()), &nsv);
   if (std::size_t(nsv) != p.skull_parts->size())
     throw Error(ErrorCode::kRuntime, "skull_decoder: produced " + std::to_string(nsv) + " vertices but skull_parts has " +

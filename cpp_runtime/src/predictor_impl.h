@@ -26,13 +26,13 @@ struct PersonModel {
 std::shared_ptr<const PersonModel> LoadPersonModel(const Bundle& bundle);
 
 struct Predictor::Impl {
-  PredictorConfig config;
+  PredictorOptions options;
   BundleInfo info;
   std::unique_ptr<Detector> detector;
-  std::unique_ptr<Detector> fallback_detector;  // detector_full behind the short-range one (config.fallback)
+  std::unique_ptr<Detector> fallback_detector;  // detector_full behind the short-range one (options.fallback)
   std::unique_ptr<Landmarker> landmarker;
-  std::unique_ptr<FaceFitter> face_fit;
-  std::unique_ptr<SkullRegressor> regressor;
+  std::unique_ptr<FaceFitter> face_fit;       // null: options.output_face_params false
+  std::unique_ptr<SkullRegressor> regressor;  // null (and decoder): options.output_skull false
   std::unique_ptr<SkullDecoder> decoder;
   std::shared_ptr<const std::vector<uint32_t>> skull_faces;
   std::shared_ptr<const std::vector<uint8_t>> skull_parts;

@@ -41,7 +41,7 @@ struct LandmarkResult {
 
 class Landmarker {
  public:
-  // key: "landmarker", or "landmarker_attention" (PredictorConfig::refine_landmarks)
+  // key: "landmarker", or "landmarker_attention" (PredictorOptions::refine_landmarks)
   Landmarker(const Bundle& b, int threads, const std::string& key = "landmarker");
   // rois: the first n detector rois [n,2,3].
   LandmarkResult Run(const PreparedImage& image, const float* rois, int n) const;

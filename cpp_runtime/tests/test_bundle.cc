@@ -259,7 +259,7 @@ TEST(Bundle, ModelIoIsCheckedAgainstOnnxRuntime) {
     ojson m = b.Manifest();
     m["models"]["face_fit"]["inputs"][0]["name"] = "points";
     b.SetManifest(m);
-    cranio::PredictorConfig cfg = b.Config();
+    cranio::PredictorOptions cfg = b.Options();
     try {
       cranio::Predictor::Create(cfg);
       FAIL() << "expected an error";
@@ -272,7 +272,7 @@ TEST(Bundle, ModelIoIsCheckedAgainstOnnxRuntime) {
     ojson m = b.Manifest();
     m["models"]["landmarker"]["inputs"][1]["dtype"] = "uint8";
     b.SetManifest(m);
-    cranio::PredictorConfig cfg = b.Config();
+    cranio::PredictorOptions cfg = b.Options();
     EXPECT_THROW(cranio::Predictor::Create(cfg), Error);
   }
   {
@@ -280,7 +280,7 @@ TEST(Bundle, ModelIoIsCheckedAgainstOnnxRuntime) {
     BundleCopy b;
     WriteBytes(b.path() / "skull_regressor.onnx", {'n', 'o', 't', ' ', 'o', 'n', 'n', 'x'});
     b.RefreshChecksum("skull_regressor.onnx");
-    cranio::PredictorConfig cfg = b.Config();
+    cranio::PredictorOptions cfg = b.Options();
     try {
       cranio::Predictor::Create(cfg);
       FAIL() << "expected an error";

@@ -38,7 +38,9 @@ TEST(CApi, OptionSettersValidate) {
   EXPECT_EQ(cranio_options_set_max_faces(o, -2), CRANIO_ERROR_INVALID_ARGUMENT);
   EXPECT_EQ(cranio_options_set_bundle_path(o, nullptr), CRANIO_ERROR_INVALID_ARGUMENT);
   EXPECT_EQ(cranio_options_set_max_faces(o, 2), CRANIO_OK);
-  EXPECT_EQ(cranio_options_set_sex(o, 1.0f), CRANIO_OK);
+  EXPECT_EQ(cranio_options_set_sex(o, 3), CRANIO_ERROR_INVALID_ARGUMENT);
+  EXPECT_NE(std::string(cranio_last_error()).find("CRANIO_SEX_MALE"), std::string::npos);
+  EXPECT_EQ(cranio_options_set_sex(o, CRANIO_SEX_MALE), CRANIO_OK);
   cranio_options_destroy(o);
 }
 

@@ -20,7 +20,7 @@ std::vector<uint8_t> GreyImage(int w, int h, unsigned seed = 7) {
 }
 
 std::unique_ptr<cranio::Predictor> Make(int max_faces = 1, float score = -1) {
-  cranio::PredictorConfig cfg;
+  cranio::PredictorOptions cfg;
   cfg.bundle_path = FixtureBundle();
   cfg.max_faces = max_faces;
   cfg.score_threshold = score;
@@ -29,11 +29,11 @@ std::unique_ptr<cranio::Predictor> Make(int max_faces = 1, float score = -1) {
 
 }  // namespace
 
-TEST(PredictorConfig, ValidateNamesTheField) {
-  cranio::PredictorConfig c;
+TEST(PredictorOptions, ValidateNamesTheField) {
+  cranio::PredictorOptions c;
   c.bundle_path = "x";
   EXPECT_NO_THROW(c.Validate());
-  auto bad = [](cranio::PredictorConfig c, const char* field) {
+  auto bad = [](cranio::PredictorOptions c, const char* field) {
     try {
       c.Validate();
       ADD_FAILURE() << "no error for " << field;
@@ -42,20 +42,21 @@ TEST(PredictorConfig, ValidateNamesTheField) {
       EXPECT_NE(std::string(e.what()).find(field), std::string::npos) << e.what();
     }
   };
-  cranio::PredictorConfig d = c;
+  cranio::PredictorOptions d = c;
   d.num_threads = 0; bad(d, "num_threads");
   d = c; d.num_threads = 1000000000; bad(d, "num_threads must be an integer in [1, 256]");  // not std::bad_alloc
   d = c; d.score_threshold = 1.5f; bad(d, "score_threshold");
   d = c; d.presence_threshold = NAN; bad(d, "presence_threshold");
   d = c; d.max_faces = -1; bad(d, "max_faces");
-  d = c; d.sex = 2; bad(d, "sex");
+  d = c; d.sex = static_cast<cranio::Sex>(7); bad(d, "sex");
+  d = c; d.output_face_params = false; bad(d, "output_skull needs output_face_params");
   d = c; d.bundle_path = ""; bad(d, "bundle_path");
   EXPECT_NE(c.ToString().find("num_threads=1"), std::string::npos);
 }
 
 TEST(Predictor, FindsFacesWithAllFields) {
   auto p = Make(0);
-  EXPECT_FLOAT_EQ(p->config().score_threshold, 0.5f);  // from the manifest
+  EXPECT_FLOAT_EQ(p->options().score_threshold, 0.5f);  // from the manifest
   auto img = GreyImage(640, 480);
   auto faces = p->Predict(cranio::ImageView::RGB(img.data(), 640, 480));
   ASSERT_EQ(faces.size(), 3u);
@@ -80,7 +81,7 @@ TEST(Predictor, FindsFacesWithAllFields) {
 TEST(Predictor, LoadsFromMemory) {
   std::map<std::string, std::vector<uint8_t>> files;
   for (const auto& e : fs::directory_iterator(FixtureBundle())) files[e.path().filename().string()] = ReadBytes(e.path());
-  cranio::PredictorConfig cfg;
+  cranio::PredictorOptions cfg;
   cfg.bundle_path = "assets/bundle";
   auto mem = cranio::Predictor::CreateFromMemory(cfg, files);
   auto img = GreyImage(64, 48);
@@ -152,7 +153,7 @@ TEST(Predictor, FullRangeNeedsItsModel) {
   ojson m = b.Manifest();
   m["models"].erase("detector_full");
   b.SetManifest(m);
-  cranio::PredictorConfig cfg = b.Config();
+  cranio::PredictorOptions cfg = b.Options();
   cfg.full_range = true;
   try {
     cranio::Predictor::Create(cfg);

@@ -110,7 +110,7 @@ SyntheticScan MakeScan() {
 }
 
 std::unique_ptr<cranio::Predictor> MakePredictor() {
-  cranio::PredictorConfig cfg;
+  cranio::PredictorOptions cfg;
   cfg.bundle_path = FixtureBundle();
   return cranio::Predictor::Create(cfg);
 }
@@ -237,7 +237,7 @@ TEST(PredictScan, MissingFaceModelIsABundleError) {
   ojson m = b.Manifest();
   m["arrays"].erase("face_mean");
   b.SetManifest(m);
-  cranio::PredictorConfig cfg = b.Config();
+  cranio::PredictorOptions cfg = b.Options();
   auto p = cranio::Predictor::Create(cfg);
   const SyntheticScan s = MakeScan();
   try {

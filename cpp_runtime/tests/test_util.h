@@ -48,8 +48,8 @@ class BundleCopy {
   ~BundleCopy() { std::error_code ec; fs::remove_all(dir_, ec); }
   fs::path path() const { return dir_ / "b"; }
   // A predictor config that loads this copy (defaults otherwise).
-  cranio::PredictorConfig Config() const {
-    cranio::PredictorConfig c;
+  cranio::PredictorOptions Options() const {
+    cranio::PredictorOptions c;
     c.bundle_path = path().string();
     return c;
   }

@@ -64,7 +64,7 @@ const char* kUsage =
     "usage: cranio-cli [--version] {predict,info,bench} ...\n"
     "  predict IMAGE_OR_DIR... -o OUTDIR [--format {obj,ply,stl,glb}] [--parts] [--all-faces | --max-faces N]\n"
     "          [--overlay] [--overlay-mode {fill,wireframe,uncertainty}] [--render {front,side,both}] [--bundle PATH]\n"
-    "          [--threads N] [--full-range] [--no-fallback] [--no-recrop] [--refine-landmarks] [--sex {male,female}]\n"
+    "          [--threads N] [--full-range] [--no-fallback] [--no-recrop] [--refine-landmarks] [--sex {unknown,female,male}]\n"
     "          [--score-threshold S] [--presence-threshold P]\n"
     "          [--scan-units U] [--json] [-q] [--same-person]\n"
     "          --same-person: the photos show ONE person: one skull OUTDIR/person.skull.<ext> + OUTDIR/person.json\n"
@@ -366,7 +366,7 @@ int Predict(int argc, char** argv) {
   for (const char* other : {"--all-faces", "--max-faces"})
     if (same_person && (a.flags.count(other) || a.values.count(other)))
       throw UsageError(std::string("argument --same-person: not allowed with argument ") + other);
-  cranio::PredictorConfig cfg;
+  cranio::PredictorOptions cfg;
   cfg.max_faces = 1;
   if (a.flags.count("--all-faces")) cfg.max_faces = 0;
   if (a.values.count("--max-faces")) {
@@ -375,7 +375,10 @@ int Predict(int argc, char** argv) {
   }
   cfg.num_threads = a.values.count("--threads") ? ToInt("--threads", a.values["--threads"]) : 1;
   if (cfg.num_threads < 1 || cfg.num_threads > 256) throw UsageError("--threads must be in [1, 256], got " + a.values["--threads"]);
-  if (a.values.count("--sex")) cfg.sex = Choice("--sex", a.values["--sex"], {"male", "female"}) == "male" ? 1.0f : 0.0f;
+  if (a.values.count("--sex")) {
+    const std::string sex = Choice("--sex", a.values["--sex"], {"unknown", "female", "male"});
+    cfg.sex = sex == "male" ? cranio::Sex::kMale : sex == "female" ? cranio::Sex::kFemale : cranio::Sex::kUnknown;
+  }
   for (const char* opt : {"--score-threshold", "--presence-threshold"})
     if (a.values.count(opt)) {
       float v = ToFloat(opt, a.values[opt]);
@@ -810,7 +813,7 @@ int Bench(int argc, char** argv) {
   std::string image = a.values.count("--image") ? a.values["--image"] : CRANIO_SAMPLE_IMAGE;
   if (image.empty() || !IsFile(image)) throw UsageError(image.empty() ? "no sample photo configured; pass --image" : image + ": file not found");
   cranio_io::DecodedImage img = cranio_io::ReadImageFile(image);
-  cranio::PredictorConfig cfg;
+  cranio::PredictorOptions cfg;
   cfg.bundle_path = DefaultBundle(a.values.count("--bundle") ? a.values["--bundle"] : "");
   cfg.num_threads = threads;
   cfg.full_range = a.flags.count("--full-range") > 0;

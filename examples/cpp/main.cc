@@ -28,11 +28,11 @@ int main(int argc, char** argv) {
     return 4;
   }
   try {
-    cranio::PredictorConfig config;
-    config.bundle_path = argv[1];
-    config.num_threads = 1;
-    config.Validate();
-    std::unique_ptr<cranio::Predictor> predictor = cranio::Predictor::Create(config);
+    cranio::PredictorOptions options;
+    options.bundle_path = argv[1];
+    options.num_threads = 1;
+    options.Validate();
+    std::unique_ptr<cranio::Predictor> predictor = cranio::Predictor::Create(options);
     std::vector<cranio::Face> faces = predictor->Predict(
         cranio::ImageView::RGBA(pixels.data(), int(image.width), int(image.height), std::size_t(image.width) * 4));
     std::printf("{\"faces\": [");

@@ -21,8 +21,19 @@ namespace cranio {
 const char* Version();             // library version, e.g. "0.1.0"
 const char* OnnxRuntimeVersion();  // version string reported by the linked ONNX Runtime
 
-enum class ErrorCode { kInvalidArgument = 1, kBundle = 2, kImage = 3, kRuntime = 4, kScan = 5, kNoFace = 6 };
-// kNoFace: a scan that was read but holds no face ("<name>: no face found in scan: <reason>"); the CLI exits 3.
+// One table with the C ABI: each value equals its cranio_status (cranio_c.h CRANIO_ERROR_*), and the C ABI
+// returns it unchanged. kOutOfMemory is what the C ABI reports for std::bad_alloc. kNoFace: a scan that was
+// read but holds no face ("<name>: no face found in scan: <reason>"), or PredictPerson with no face in any
+// image; the CLIs exit 3 for it (their exit codes are their own table: docs/runtime_cpp.md).
+enum class ErrorCode {
+  kInvalidArgument = 1,
+  kBundle = 2,
+  kImage = 3,
+  kRuntime = 4,
+  kOutOfMemory = 5,
+  kScan = 6,
+  kNoFace = 7,
+};
 
 class Error : public std::runtime_error {
  public:
@@ -87,18 +98,29 @@ struct ScanUnits {
   static ScanUnits Parse(const std::string& text);
 };
 
-struct PredictorConfig {
-  std::string bundle_path;          // bundle directory (contains manifest.json)
+// The subject's sex, mapped to the skull regressor's covariate in one place (SexCovariate: male 1, female 0,
+// unknown 0.5); the same three as Python's PredictorOptions.sex strings and the C ABI's CRANIO_SEX_*.
+enum class Sex { kUnknown = 0, kFemale = 1, kMale = 2 };
+float SexCovariate(Sex sex);
+
+// How a Predictor runs: the same options, names and defaults as Python's cranio.PredictorOptions and the C
+// ABI's cranio_options. The bundle path sits here as MediaPipe's BaseOptions.model_asset_path does (Python
+// takes it as Predictor.from_bundle's first argument, where None is the embedded default bundle).
+struct PredictorOptions {
+  std::string bundle_path;          // bundle directory or .zip (contains manifest.json)
   int num_threads = 1;              // ONNX Runtime intra-op threads (inter-op is always 1)
   float score_threshold = -1.0f;    // detection score threshold; < 0 = the bundle's thresholds.detection_score
   float presence_threshold = -1.0f; // landmark presence threshold; < 0 = the bundle's thresholds.presence
-  int max_faces = 1;                // keep the first max_faces detections (sorted by score)
+  int max_faces = 1;                // keep the first max_faces detections (sorted by score); 0 = all faces
   bool full_range = false;          // use only detector_full (small / distant faces)
   bool fallback = true;             // short range, then detector_full (if bundled) when it finds < max_faces
   bool recrop = true;               // re-crop from the landmarks when presence is low or the roll is off
   bool refine_landmarks = false;    // the bundle's 478-point landmarker_attention (iris), as MediaPipe's
                                     // refine_landmarks; a bundle without it: kBundle unless landmarker is 478
-  float sex = 0.5f;                 // covariate: 1 male, 0 female, 0.5 unknown
+  Sex sex = Sex::kUnknown;          // the skull regressor's covariate (SexCovariate)
+  // Stages to run (MediaPipe-style output flags); skipped ones open no ONNX Runtime session.
+  bool output_face_params = true;   // face_fit (Face::face_params); false = landmarks only (needs output_skull false)
+  bool output_skull = true;         // skull_regressor + skull_decoder (Face::skull, skull_coeffs)
 
   void Validate() const;            // throws Error(kInvalidArgument) naming the field
   std::string ToString() const;
@@ -155,6 +177,10 @@ struct Face {
   std::vector<float> skull_coeffs;   // [50]
   Mesh skull;
   // Uncertainty (bundles with skull_sd_*_mm arrays, photo input): skull.sd_mm holds the per-vertex SD
+  // false when the predictor skipped that stage (PredictorOptions::output_face_params / output_skull): the
+  // fields above stay empty and the JSON omits "face_params" / "skull_coeffs"
+  bool has_face_params = true;
+  bool has_skull = true;
   // (mm, per axis; a true vertex lies within 2.5003 * sd with 90 % probability on the synthetic
   // population: not a clinical error bar) and skull_sd_mm its RMS over vertices; < 0 when there is none.
   double skull_sd_mm = -1;
@@ -204,13 +230,13 @@ struct PersonResult;  // below: the result of Predictor::PredictPerson
 class Predictor {
  public:
   // Loads and validates the bundle (checksums, schema, model I/O). Throws Error.
-  static std::unique_ptr<Predictor> Create(const PredictorConfig& config);
+  static std::unique_ptr<Predictor> Create(const PredictorOptions& options);
   // The same from a bundle held in memory (e.g. read from Android assets): manifest-relative path ->
-  // file bytes, including "manifest.json"; config.bundle_path only labels error messages.
-  static std::unique_ptr<Predictor> CreateFromMemory(const PredictorConfig& config,
+  // file bytes, including "manifest.json"; options.bundle_path only labels error messages.
+  static std::unique_ptr<Predictor> CreateFromMemory(const PredictorOptions& options,
                                                      std::map<std::string, std::vector<uint8_t>> files);
   // The same from the bytes of a zipped bundle (an Android asset, a download): as Create on a .zip file.
-  static std::unique_ptr<Predictor> CreateFromZip(const PredictorConfig& config, std::vector<uint8_t> zip);
+  static std::unique_ptr<Predictor> CreateFromZip(const PredictorOptions& options, std::vector<uint8_t> zip);
   ~Predictor();
   Predictor(const Predictor&) = delete;
   Predictor& operator=(const Predictor&) = delete;
@@ -234,7 +260,7 @@ class Predictor {
   // (manifest person_model and the person_* arrays), Error(kInvalidArgument) for no images.
   PersonResult PredictPerson(const std::vector<ImageView>& images) const;
 
-  const PredictorConfig& config() const;  // with thresholds resolved from the bundle
+  const PredictorOptions& options() const;  // with thresholds resolved from the bundle
   const BundleInfo& bundle_info() const;
 
   struct Impl;

@@ -22,6 +22,7 @@
 extern "C" {
 #endif
 
+/* The same numbers as cranio::ErrorCode (cranio.h): one table. */
 typedef enum cranio_status {
   CRANIO_OK = 0,
   CRANIO_ERROR_INVALID_ARGUMENT = 1,
@@ -30,7 +31,7 @@ typedef enum cranio_status {
   CRANIO_ERROR_RUNTIME = 4,
   CRANIO_ERROR_OUT_OF_MEMORY = 5,
   CRANIO_ERROR_SCAN = 6, /* bad scan mesh, or the face model could not be fitted to it */
-  CRANIO_ERROR_NO_FACE = 7 /* cranio_predict_person: no face in any of the images */
+  CRANIO_ERROR_NO_FACE = 7 /* cranio_predict_scan: a scan with no face; cranio_predict_person: none in any image */
 } cranio_status;
 
 typedef enum cranio_pixel_format {
@@ -67,6 +68,10 @@ typedef struct cranio_mesh {
   int32_t index_type; /* cranio_index_type */
 } cranio_mesh;
 
+/* The subject's sex, the skull regressor's covariate (male 1, female 0, unknown 0.5: cranio::SexCovariate);
+ * the same values as cranio::Sex, Python's PredictorOptions.sex strings and Java's org.cranio.Sex. */
+typedef enum cranio_sex { CRANIO_SEX_UNKNOWN = 0, CRANIO_SEX_FEMALE = 1, CRANIO_SEX_MALE = 2 } cranio_sex;
+
 typedef struct cranio_options cranio_options;
 typedef struct cranio_predictor cranio_predictor;
 typedef struct cranio_result cranio_result;
@@ -74,7 +79,9 @@ typedef struct cranio_result cranio_result;
 CRANIO_API const char* cranio_version(void);
 CRANIO_API const char* cranio_last_error(void);
 
-/* Options (defaults: 1 thread, bundle thresholds, max_faces 1, short range, sex unknown = 0.5). */
+/* Options: the C spelling of cranio::PredictorOptions / Python's cranio.PredictorOptions, the same names and
+ * defaults (1 thread, bundle thresholds, max_faces 1 (0 = all faces), short range with the fallback, re-crop,
+ * sex CRANIO_SEX_UNKNOWN, every stage). The bundle path is an option, as MediaPipe's model_asset_path. */
 CRANIO_API cranio_options* cranio_options_create(void);
 CRANIO_API void cranio_options_destroy(cranio_options* options);
 CRANIO_API cranio_status cranio_options_set_bundle_path(cranio_options* options, const char* path);
@@ -85,7 +92,7 @@ CRANIO_API cranio_status cranio_options_set_max_faces(cranio_options* options, i
 CRANIO_API cranio_status cranio_options_set_full_range(cranio_options* options, int32_t full_range);
 /* fallback (default 1): with the short-range detector, also run the bundle's full-range one when it finds
  * fewer faces than max_faces. recrop (default 1): crop again from the landmarks when presence is low or
- * their roll is off (PredictorConfig::fallback / recrop; Python's PredictorOptions). */
+ * their roll is off (PredictorOptions::fallback / recrop). */
 CRANIO_API cranio_status cranio_options_set_fallback(cranio_options* options, int32_t fallback);
 CRANIO_API cranio_status cranio_options_set_recrop(cranio_options* options, int32_t recrop);
 /* refine_landmarks (default 0): run the bundle's 478-point attention mesh (landmarker_attention: refined eyes
@@ -93,7 +100,14 @@ CRANIO_API cranio_status cranio_options_set_recrop(cranio_options* options, int3
  * refine_landmarks; cranio_predictor_create then fails with CRANIO_ERROR_BUNDLE on a bundle without it
  * (unless its landmarker has 478 points). */
 CRANIO_API cranio_status cranio_options_set_refine_landmarks(cranio_options* options, int32_t refine_landmarks);
-CRANIO_API cranio_status cranio_options_set_sex(cranio_options* options, float sex);
+CRANIO_API cranio_status cranio_options_set_sex(cranio_options* options, int32_t sex /* cranio_sex */);
+/* Stages to run, as MediaPipe's output flags (default 1 each; skipped stages open no session):
+ * output_face_params 0 = landmarks only (needs output_skull 0: cranio_predictor_create fails with
+ * CRANIO_ERROR_INVALID_ARGUMENT otherwise); output_skull 0 = the face fit without a skull. The accessors
+ * of what was not computed (face_* / skull_* / save_skull) return NULL / 0 and set the error message;
+ * cranio_predict_scan and cranio_predict_person need the skull (CRANIO_ERROR_INVALID_ARGUMENT). */
+CRANIO_API cranio_status cranio_options_set_output_face_params(cranio_options* options, int32_t output_face_params);
+CRANIO_API cranio_status cranio_options_set_output_skull(cranio_options* options, int32_t output_skull);
 
 CRANIO_API cranio_status cranio_predictor_create(const cranio_options* options, cranio_predictor** out);
 /* The same from the bytes of a zipped bundle held in memory (Android assets, a download); the bytes are
@@ -113,7 +127,8 @@ CRANIO_API cranio_status cranio_predict(const cranio_predictor* predictor, const
  * surface, then the skull regressor and decoder run. units: "mm" (also for NULL), "cm", "m", "in", "auto"
  * (told from the scan's size) or a number of millimetres per scan unit as text ("25.4"). The result has one
  * face whose skull is in the scan's frame and units; the image-only accessors (box, keypoints, landmarks)
- * return NULL for it. A bad mesh or a failed fit is CRANIO_ERROR_SCAN. */
+ * return NULL for it. A bad mesh or a failed fit is CRANIO_ERROR_SCAN, a scan that holds no face
+ * CRANIO_ERROR_NO_FACE ("<name>: no face found in scan: <reason>"). */
 CRANIO_API cranio_status cranio_predict_scan(const cranio_predictor* predictor, const cranio_mesh* mesh,
                                              const char* units, cranio_result** out);
 CRANIO_API void cranio_result_destroy(cranio_result* result);
@@ -149,6 +164,10 @@ CRANIO_API const float* cranio_result_skull_sd(const cranio_result* result, int3
                                                double* rms_mm);
 /* 1 if the result comes from cranio_predict_scan, 0 otherwise (or for NULL). */
 CRANIO_API int32_t cranio_result_is_scan(const cranio_result* result);
+/* 1 if face has the face fit's outputs (face_*) / a skull (skull_*), 0 when the predictor skipped that stage
+ * (cranio_options_set_output_face_params / _output_skull 0) or for a bad result or index. */
+CRANIO_API int32_t cranio_result_has_face_params(const cranio_result* result, int32_t face);
+CRANIO_API int32_t cranio_result_has_skull(const cranio_result* result, int32_t face);
 
 /* One skull from several photos of ONE person (cranio::Predictor::PredictPerson, Python's
  * Predictor.predict_person): each image's best face is fitted, views whose face does not match the others

@@ -132,8 +132,14 @@ JNI_FN(void, optionsSetRecrop)(JNIEnv* env, jclass, jlong o, jboolean v) {
 JNI_FN(void, optionsSetRefineLandmarks)(JNIEnv* env, jclass, jlong o, jboolean v) {
   Failed(env, cranio_options_set_refine_landmarks(P<cranio_options>(o), v ? 1 : 0));
 }
-JNI_FN(void, optionsSetSex)(JNIEnv* env, jclass, jlong o, jfloat v) {
+JNI_FN(void, optionsSetSex)(JNIEnv* env, jclass, jlong o, jint v) {
   Failed(env, cranio_options_set_sex(P<cranio_options>(o), v));
+}
+JNI_FN(void, optionsSetOutputFaceParams)(JNIEnv* env, jclass, jlong o, jboolean v) {
+  Failed(env, cranio_options_set_output_face_params(P<cranio_options>(o), v ? 1 : 0));
+}
+JNI_FN(void, optionsSetOutputSkull)(JNIEnv* env, jclass, jlong o, jboolean v) {
+  Failed(env, cranio_options_set_output_skull(P<cranio_options>(o), v ? 1 : 0));
 }
 
 // --- predictor -------------------------------------------------------------------------------------
@@ -258,6 +264,13 @@ COUNTED_ARRAY(resultFaceShape, cranio_result_face_shape, 1)
 COUNTED_ARRAY(resultFaceExpression, cranio_result_face_expression, 1)
 COUNTED_ARRAY(resultSkullCoeffs, cranio_result_skull_coeffs, 1)
 COUNTED_ARRAY(resultSkullVertices, cranio_result_skull_vertices, 3)
+
+JNI_FN(jboolean, resultHasFaceParams)(JNIEnv*, jclass, jlong r, jint i) {
+  return cranio_result_has_face_params(RESULT(r), i) ? JNI_TRUE : JNI_FALSE;
+}
+JNI_FN(jboolean, resultHasSkull)(JNIEnv*, jclass, jlong r, jint i) {
+  return cranio_result_has_skull(RESULT(r), i) ? JNI_TRUE : JNI_FALSE;
+}
 
 #define SCALAR(name, fn) \
   JNI_FN(jfloat, name)(JNIEnv*, jclass, jlong r, jint i) { return fn(RESULT(r), i); }

@@ -34,7 +34,9 @@ final class CranioNative {
   static native void optionsSetFallback(long options, boolean fallback);
   static native void optionsSetRecrop(long options, boolean recrop);
   static native void optionsSetRefineLandmarks(long options, boolean refineLandmarks);
-  static native void optionsSetSex(long options, float sex);
+  static native void optionsSetSex(long options, int sex);
+  static native void optionsSetOutputFaceParams(long options, boolean outputFaceParams);
+  static native void optionsSetOutputSkull(long options, boolean outputSkull);
 
   static native long predictorCreate(long options);
   static native long predictorCreateFromMemory(long options, byte[] zip);
@@ -62,6 +64,8 @@ final class CranioNative {
   /** {right x, y, radius, left x, y, radius} px, or null (468-point bundles, scans). */
   static native float[] resultIris(long result, int face);
   static native float resultPresence(long result, int face);
+  static native boolean resultHasFaceParams(long result, int face);
+  static native boolean resultHasSkull(long result, int face);
   static native float[] resultFaceShape(long result, int face);
   static native float[] resultFaceExpression(long result, int face);
   static native float resultFaceJaw(long result, int face);

@@ -4,7 +4,9 @@ package org.cranio;
  * One predicted face, copied out of the native result (valid after the {@link Result} is closed). Arrays
  * are this face's own copies, in the C ABI's layout (row-major float32). Image-space values are in
  * input-image pixels; meshes in mm in the head frame (docs/contract.md). For a scan result
- * ({@link Result#isScan()}) the image-only fields (box, keypoints, landmarks) are null.
+ * ({@link Result#isScan()}) the image-only fields (box, keypoints, landmarks) are null. Stages the predictor
+ * skipped ({@link PredictorOptions#outputFaceParams}, {@link PredictorOptions#outputSkull}) leave their
+ * arrays null and their numbers NaN ({@link #hasFaceParams()}, {@link #hasSkull()}).
  */
 public final class Face {
   private final float[] box;
@@ -22,6 +24,8 @@ public final class Face {
   private final float[] skullCoeffs;
   private final float[] skullVertices;
   private final float[] skullSd;
+  private final boolean hasFaceParams;
+  private final boolean hasSkull;
   private final double skullSdMm;
   private final double scanResidualMm;
   private final double scanInlierFraction;
@@ -33,16 +37,18 @@ public final class Face {
     landmarks = scan ? null : CranioNative.resultLandmarks(result, i);
     iris = scan ? null : CranioNative.resultIris(result, i);
     presence = CranioNative.resultPresence(result, i);
-    faceShape = CranioNative.resultFaceShape(result, i);
-    faceExpression = CranioNative.resultFaceExpression(result, i);
-    faceJaw = CranioNative.resultFaceJaw(result, i);
-    faceRotation = CranioNative.resultFaceRotation(result, i);
-    faceTranslation = CranioNative.resultFaceTranslation(result, i);
-    faceScale = CranioNative.resultFaceScale(result, i);
-    skullCoeffs = CranioNative.resultSkullCoeffs(result, i);
-    skullVertices = CranioNative.resultSkullVertices(result, i);
+    hasFaceParams = CranioNative.resultHasFaceParams(result, i);
+    hasSkull = CranioNative.resultHasSkull(result, i);
+    faceShape = hasFaceParams ? CranioNative.resultFaceShape(result, i) : null;
+    faceExpression = hasFaceParams ? CranioNative.resultFaceExpression(result, i) : null;
+    faceJaw = hasFaceParams ? CranioNative.resultFaceJaw(result, i) : Float.NaN;
+    faceRotation = hasFaceParams ? CranioNative.resultFaceRotation(result, i) : null;
+    faceTranslation = hasFaceParams ? CranioNative.resultFaceTranslation(result, i) : null;
+    faceScale = hasFaceParams ? CranioNative.resultFaceScale(result, i) : Float.NaN;
+    skullCoeffs = hasSkull ? CranioNative.resultSkullCoeffs(result, i) : null;
+    skullVertices = hasSkull ? CranioNative.resultSkullVertices(result, i) : null;
     double[] rms = {-1};
-    skullSd = CranioNative.resultSkullSd(result, i, rms);
+    skullSd = hasSkull ? CranioNative.resultSkullSd(result, i, rms) : null;
     skullSdMm = skullSd == null ? Double.NaN : rms[0];
     if (scan) {
       double[] fit = CranioNative.resultScanFit(result, i);
@@ -65,6 +71,10 @@ public final class Face {
   /** (x, y, radius) px of the subject's right then left iris [6]; null for 468-point bundles and scans. */
   public float[] iris() { return iris; }
   public float presence() { return presence; }
+  /** Whether the face fit ran (face* fields set): false with {@link PredictorOptions#outputFaceParams} off. */
+  public boolean hasFaceParams() { return hasFaceParams; }
+  /** Whether the skull ran (skull* fields set): false with {@link PredictorOptions#outputSkull} off. */
+  public boolean hasSkull() { return hasSkull; }
   /** Face model shape coefficients [K] (SD units). */
   public float[] faceShape() { return faceShape; }
   /** Expression coefficients [E]. */
@@ -81,7 +91,7 @@ public final class Face {
   public float[] skullCoeffs() { return skullCoeffs; }
   /** Skull vertices [V x 3] (mm, head frame; scan: the scan's frame and units). */
   public float[] skullVertices() { return skullVertices; }
-  public int numSkullVertices() { return skullVertices.length / 3; }
+  public int numSkullVertices() { return skullVertices == null ? 0 : skullVertices.length / 3; }
   public boolean hasSkullSd() { return skullSd != null; }
   /** Per-vertex SD (mm per axis) [V], or null (bundle without it, scan input). */
   public float[] skullSd() { return skullSd; }

@@ -1,17 +1,14 @@
 package org.cranio;
 
 /**
- * What a {@link Predictor} is created with: the C ABI's {@code cranio_options}. Unset fields keep the C
- * ABI's defaults (1 thread, the bundle's thresholds, max 1 face, short range with the full-range fallback,
- * re-crop on, sex unknown = 0.5).
+ * What a {@link Predictor} is created with: the C ABI's {@code cranio_options}, the same options as Python's
+ * {@code cranio.PredictorOptions} and C++ {@code cranio::PredictorOptions}. Unset fields keep the C ABI's
+ * defaults (1 thread, the bundle's thresholds, max 1 face, short range with the full-range fallback,
+ * re-crop on, {@link Sex#UNKNOWN}, every stage).
  * Values are checked by the C ABI when the predictor is created; a bad one is a {@link CranioException}
  * ({@link Status#INVALID_ARGUMENT}) naming the field.
  */
 public final class PredictorOptions {
-  public static final float SEX_FEMALE = 0.0f;
-  public static final float SEX_UNKNOWN = 0.5f;
-  public static final float SEX_MALE = 1.0f;
-
   private String bundlePath;
   private Integer numThreads;
   private Float scoreThreshold;
@@ -21,7 +18,9 @@ public final class PredictorOptions {
   private Boolean fallback;
   private Boolean recrop;
   private Boolean refineLandmarks;
-  private Float sex;
+  private Sex sex;
+  private Boolean outputFaceParams;
+  private Boolean outputSkull;
 
   /** Bundle directory or .zip; with {@link Predictor#createFromMemory} it only labels error messages. */
   public PredictorOptions bundlePath(String path) {
@@ -84,9 +83,29 @@ public final class PredictorOptions {
     return this;
   }
 
-  /** Sex covariate: {@link #SEX_MALE} 1, {@link #SEX_FEMALE} 0, {@link #SEX_UNKNOWN} 0.5. */
-  public PredictorOptions sex(float sex) {
+  /** The subject's sex, the skull regressor's covariate (default {@link Sex#UNKNOWN}). */
+  public PredictorOptions sex(Sex sex) {
+    if (sex == null) throw new IllegalArgumentException("sex must be Sex.UNKNOWN, FEMALE or MALE, not null");
     this.sex = sex;
+    return this;
+  }
+
+  /**
+   * Run the face fit (default on). Off = landmarks only, as MediaPipe's output flags: the face fit and skull
+   * sessions are not opened and {@link Face#hasFaceParams()} is false; needs {@link #outputSkull} off too
+   * (else creating the predictor is a {@link CranioException}, {@link Status#INVALID_ARGUMENT}).
+   */
+  public PredictorOptions outputFaceParams(boolean on) {
+    this.outputFaceParams = on;
+    return this;
+  }
+
+  /**
+   * Run the skull regressor and decoder (default on). Off = the face fit without a skull: their sessions are
+   * not opened and {@link Face#hasSkull()} is false; predictScan / predictPerson then fail.
+   */
+  public PredictorOptions outputSkull(boolean on) {
+    this.outputSkull = on;
     return this;
   }
 
@@ -107,7 +126,9 @@ public final class PredictorOptions {
       if (fallback != null) CranioNative.optionsSetFallback(o, fallback);
       if (recrop != null) CranioNative.optionsSetRecrop(o, recrop);
       if (refineLandmarks != null) CranioNative.optionsSetRefineLandmarks(o, refineLandmarks);
-      if (sex != null) CranioNative.optionsSetSex(o, sex);
+      if (sex != null) CranioNative.optionsSetSex(o, sex.code());
+      if (outputFaceParams != null) CranioNative.optionsSetOutputFaceParams(o, outputFaceParams);
+      if (outputSkull != null) CranioNative.optionsSetOutputSkull(o, outputSkull);
       return o;
     } catch (RuntimeException e) {
       CranioNative.optionsDestroy(o);

@@ -10,7 +10,7 @@ public enum Status {
   OUT_OF_MEMORY(5),
   /** A bad scan mesh, or the face model could not be fitted to it. */
   SCAN(6),
-  /** {@link Predictor#predictPerson}: no face in any of the images. */
+  /** {@link Predictor#predictScan}: a scan that holds no face; {@link Predictor#predictPerson}: no face in any image. */
   NO_FACE(7);
 
   private final int code;

@@ -15,7 +15,7 @@ import java.util.List;
  * runtime's there).
  *
  * <pre>
- * predict BUNDLE OUT_DIR OPTIONS SPEC...      OPTIONS = maxFaces=N[,fallback=0|1][,recrop=0|1][,sex=F][,fullRange=0|1][,refineLandmarks=0|1]   SPEC = tag=file:PATH | tag=bytes:PATH
+ * predict BUNDLE OUT_DIR OPTIONS SPEC...      OPTIONS = maxFaces=N[,fallback=0|1][,recrop=0|1][,sex=unknown|female|male][,fullRange=0|1][,refineLandmarks=0|1][,outputFaceParams=0|1][,outputSkull=0|1]   SPEC = tag=file:PATH | tag=bytes:PATH
  *                                            | tag=pixels:RAW:W:H:STRIDE:FORMAT | tag=direct:RAW:W:H:STRIDE:FORMAT
  *   BUNDLE "memory:ZIP" loads the zip's bytes with Predictor.createFromMemory. Writes OUT_DIR/tag/: info.txt
  *   (faces width height), per face i: i_NAME.f32 arrays (little-endian) and i_scalars.f64, i_skull.obj.
@@ -61,7 +61,9 @@ public final class BindingDriver {
         case "recrop": o.recrop(v.equals("1")); break;
         case "fullRange": o.fullRange(v.equals("1")); break;
         case "refineLandmarks": o.refineLandmarks(v.equals("1")); break;
-        case "sex": o.sex(Float.parseFloat(v)); break;
+        case "sex": o.sex(Sex.valueOf(v.toUpperCase(java.util.Locale.ROOT))); break;
+        case "outputFaceParams": o.outputFaceParams(v.equals("1")); break;
+        case "outputSkull": o.outputSkull(v.equals("1")); break;
         default: throw new IllegalArgumentException("unknown option " + k);
       }
     }
@@ -212,12 +214,12 @@ public final class BindingDriver {
       ByteBuffer b = ByteBuffer.allocate(s.length * 8).order(ByteOrder.LITTLE_ENDIAN);
       b.asDoubleBuffer().put(s);
       Files.write(dir.resolve(i + "_scalars.f64"), b.array());
-      r.saveSkull(i, dir.resolve(i + "_skull.obj"));
+      if (x.hasSkull()) r.saveSkull(i, dir.resolve(i + "_skull.obj"));
     }
   }
 
   private static void f32(Path dir, int i, String name, float[] v) throws IOException {
-    if (v != null) f32(dir, i + "_" + name, v);  // null: not in a scan result
+    if (v != null) f32(dir, i + "_" + name, v);  // null: not in a scan result, or a skipped stage
   }
 
   private static void f32(Path dir, String name, float[] v) throws IOException {
@@ -252,7 +254,7 @@ public final class BindingDriver {
       Predictor.createFromMemory(new PredictorOptions().bundlePath("asset.zip"), b).close();
     });
     report(o, "bad_threads", () -> Predictor.create(new PredictorOptions().bundlePath(bundle).numThreads(0)).close());
-    report(o, "bad_sex", () -> Predictor.create(new PredictorOptions().bundlePath(bundle).sex(2f)).close());
+    report(o, "bad_stages", () -> Predictor.create(new PredictorOptions().bundlePath(bundle).outputFaceParams(false)).close());
     report(o, "bad_max_faces", () -> Predictor.create(new PredictorOptions().bundlePath(bundle).maxFaces(-1)).close());
     Predictor p = Predictor.create(bundle);
     report(o, "junk_image_file", () -> p.predictFile(junk).close());
