@@ -75,7 +75,39 @@ def main():
             refusals.append((name, "ACCEPTED"))
         except sf.NoFaceFound as e:
             refusals.append((name, str(e)))
-    write(rows, refusals, speed(m), margins(m), cli_time(m))
+    write(rows, refusals, speed(m), margins(m), cli_time(m), real_scans(pred, m))
+
+
+def real_scans(pred, m):
+    """Real head surfaces from outside the project that a registry package ships: MNE-Python's fsaverage scalp
+    (mne/data/fsaverage/fsaverage-head.fif in the mne wheel; MRI RAS frame in metres: +y anterior, +z superior)
+    with its nasion fiducial and inner-skull surface. Returns rows (empty when mne is not installed)."""
+    try:
+        import mne
+    except ImportError:
+        return []
+    d = Path(mne.__file__).parent / "data" / "fsaverage"
+    head = mne.read_bem_surfaces(str(d / "fsaverage-head.fif"), verbose=False)[0]
+    inner = mne.read_bem_surfaces(str(d / "fsaverage-inner_skull-bem.fif"), verbose=False)[0]["rr"] * 1000.0
+    fid = mne.io.read_fiducials(str(d / "fsaverage-fiducials.fif"), verbose=False)[0]
+    nasion = [p["r"] for p in fid if p["ident"] == 2][0] * 1000.0
+    t0 = time.process_time()
+    r = sf.fit_face_to_scan(head["rr"], head["tris"], m, units="auto")
+    dt = time.process_time() - t0
+    ang = lambda a, b: float(np.degrees(np.arccos(np.clip(np.dot(a, b), -1, 1))))  # noqa: E731
+    shape = np.asarray(r["shape"], np.float32)[None]
+    sk = pred.skull_decoder.run(pred.skull_regressor.run(shape, 0.5), np.float32([[r["jaw"][0]]]), shape)[0]
+    skull = sk.astype(np.float64) @ r["rotation"].T + r["translation"] * 1000.0       # scan frame, mm
+    # the inner skull lies inside the predicted (outer) skull by the vault's thickness: its distance to the
+    # predicted skull over the vault (above the nasion), and the two tops
+    vault = inner[inner[:, 2] > nasion[2] + 20.0]
+    return [dict(name="MNE fsaverage scalp (MRI head surface, metres)", n=len(head["rr"]),
+                 fwd=ang(r["rotation"][:, 2], [0, 1, 0]), up=ang(r["rotation"][:, 1], [0, 0, 1]),
+                 nasion=float(np.linalg.norm(r["vertices"][168] * 1000.0 - nasion)), res=r["residual_mm"],
+                 inl=r["inlier_fraction"], mah=r["mahalanobis"], lim=r["mahalanobis_limit"], plausible=r["plausible"],
+                 bounds=int((np.abs(r["shape"]) >= 3.99).sum()),
+                 vault=float(np.median(cKDTree(skull).query(vault)[0])),
+                 top=float(skull[:, 2].max() - inner[:, 2].max()), t=dt)]
 
 
 def margins(m):
@@ -105,7 +137,7 @@ def cli_time(m):
         d = Path(d)
         s = make_scan(m, 1, "head", 100000)
         cranio.Mesh(s["scan"], s["faces"]).save(d / "scan.ply")
-        cpp = REPO / "cpp_runtime" / "build" / "cranio-cli"
+        cpp = Path(os.environ.get("CRANIO_CPP_BUILD", REPO / "cpp_runtime" / "build")) / "cranio-cli"
         for tag, cmd in (("Python", [sys.executable, "-m", "cranio"]), ("C++", [str(cpp)])):
             if tag == "C++" and not cpp.exists():
                 continue
@@ -163,7 +195,7 @@ def speed(m, runs=3):
 
 
 
-def write(rows, refusals, times, margin_rows, cli_times):
+def write(rows, refusals, times, margin_rows, cli_times, real_rows=()):
     lines = ["# Scan fit (issue #12)", "",
              "`benchmarks/scan_fit_eval.py`: `cranio.scan_fit.fit_face_to_scan` on synthetic subjects built from the "
              "default bundle's face model by `benchmarks/scan_fit_scans.py`: a whole head (the model's face, a scalp "
@@ -182,6 +214,18 @@ def write(rows, refusals, times, margin_rows, cli_times):
         lines.append(f"| {r['label']} (seed {r['seed']}) | {r['n']} | {r['rot']:.2f} | {r['face']:.2f} | {r['shape']:.2f} | "
                      f"{r['mah']:.1f}{'' if r['plausible'] else ' (implausible)'} | {r['bounds']} | {r['skull_med']:.2f} | "
                      f"{r['skull_ch']:.2f} | {r['res']:.2f} | {r['t']:.2f} |")
+    if real_rows:
+        lines += ["", "A real head surface from outside the project (a registry package's data, read with `units='auto'`): "
+                  "forward / up: angle of the fitted head's +z / +y to the MRI frame's anterior / superior axis (the MRI "
+                  "frame is not the face model's, so a few degrees of pitch are the frame's); nasion: fitted face vertex "
+                  "168 (between the eyes) to the MRI's nasion fiducial; vault: median distance of the fsaverage inner "
+                  "skull (above the nasion + 20 mm) to the predicted skull, top: predicted skull top minus inner-skull "
+                  "top (the vault's thickness, ~5-10 mm in a real head, would make both positive):", "",
+                  "| scan | vertices | forward ° | up ° | nasion mm | residual mm | inliers | Mahalanobis (limit) | at ±4 SD "
+                  "| vault mm | top mm | time s |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [f"| {r['name']} | {r['n']} | {r['fwd']:.1f} | {r['up']:.1f} | {r['nasion']:.1f} | {r['res']:.2f} | "
+                  f"{r['inl']:.2f} | {r['mah']:.1f} ({r['lim']:.2f}){'' if r['plausible'] else ' implausible'} | "
+                  f"{r['bounds']} | {r['vault']:.1f} | {r['top']:+.1f} | {r['t']:.2f} |" for r in real_rows]
     lines += ["", "Scans with no face in them (exit 3 from the CLI):", "", "| scan | result |", "|---|---|"]
     lines += [f"| {n} | {msg} |" for n, msg in refusals]
     lines += ["", "The same non-faces with the hard 3.5 mm pose limit lifted (what refuses them then):", "",
@@ -205,20 +249,40 @@ def write(rows, refusals, times, margin_rows, cli_times):
               "about 9.5 for K = 52). The skull error floor is the MAP prior's shrinkage: the new face model has "
               "components the surface barely observes, and the prior shrinks them towards the mean by design.",
               "- Not measured here: the skull against the same subject's photo path (that needs rendered photos of "
-              "these synthetic subjects) and real scans from outside the project (none in /work/shared/data); the "
-              "subjects are the face model's own, so the shape error is the fit's, not the model's.",
-              "- Speed (issue #12 item 4, <= 1 s per 100k-vertex fit on one core). Before this change (commit "
-              "69ad3bf), same machine and day, CPU time: Python 2.61 s (100k) / 1.58 s (2k), C++ 0.90 / 0.90 s. "
-              "Changes: the pose search ranks its 840 candidates against a 4 mm voxel thinning of the scan (queries "
-              "far from a dense surface were most of C++'s k-d tree time), the jaw derivative is one O(P*B) "
-              "difference instead of two full designs, C++ forms the normal equations by a symmetric rank update in "
-              "reused workspaces (no 2-3 MB allocation per step), Python tests each candidate triangle once per "
-              "query and builds the candidate table vectorised. C++ meets the target; Python does not yet: the 40 "
-              "Gauss-Newton steps of the MAP fit (each a closest-point search of 1,366 model samples over the "
-              "scan's triangles) are most of what is left. The whole-CLI CPU time is mostly fixed cost outside the fit: the C++ CLI on a 2k-vertex head takes 2.6 s CPU, its fit 0.5 s (process start, bundle load and ONNX not timed apart). Per-fit times vary by about 30 % between runs on this shared machine. Tried and not kept: 24 steps with a faster prior ramp "
+              "these synthetic subjects); the subjects are the face model's own, so the shape error is the fit's, not "
+              "the model's. One real head from outside the project is measured (table above, MNE's fsaverage scalp, "
+              "shipped in the mne wheel; tests/test_scan_fit.py skips it without mne): the pose is right (face "
+              "anterior, head upright, nose bridge 5 mm from the MRI nasion, 95 % inliers), but the shape comes out "
+              "beyond the prior (fsaverage is a 40-subject average, an unusually smooth face) and the predicted skull's "
+              "vault sits below the real inner skull's top: the skull from this face is flagged implausible, and "
+              "rightly so. Other registry data looked at and not usable: trimesh's models are not in its wheel; the "
+              "MediaPipe canonical face is the model's own topology.",
+              "- Speed (issue #12 item 4, <= 1 s per 100k-vertex fit on one core). Session 6 (commit 69ad3bf -> "
+              "6e620d9): the pose search ranks its 840 candidates against a 4 mm voxel thinning of the scan, the jaw "
+              "derivative is one O(P*B) difference, C++ forms the normal equations by a symmetric rank update in "
+              "reused workspaces. Session 7, Python only (the algorithm and its results are unchanged, so C++ is "
+              "too): the MAP fit's closest points are tracked between steps (TrackedClosest: a model sample keeps "
+              "its 3 nearest scan vertices and only the triangles that can still hold its closest point, and is "
+              "searched afresh once it moved 0.1 mm or its 3 nearest vertices could have changed: bit for "
+              "bit the untracked search; on the dense head a third of the samples are searched afresh per step, "
+              "on the 2k head a half), the normal equations are formed in the head frame (the design kept as [P,3,B], "
+              "no rotated Jacobian), and the 24 pose ICPs run batched (one k-d tree query per iteration). "
+              "Tried and not kept (session 6): 24 steps with a faster prior ramp "
               "(the low-poly head of seed 1 then ends with its jaw half-open, 13 mm p95 face error instead of 4.2); "
               "8 instead of 24 ICP-refined pose candidates (faces unchanged, but on a sphere the principal axes are "
-              "arbitrary and Python and C++ refine different candidates, so their refusal reasons differ).",
+              "arbitrary and Python and C++ refine different candidates, so their refusal reasons differ). The MAP "
+              "fit does not converge to its 1e-3 step test before 40 steps (its later steps still move coefficients "
+              "by 0.01-0.05 SD as pairs change), so an early stop would change results. Per-fit times vary by about "
+              "30 % between runs on this shared machine, more under heavy load.",
+              "- Session 7's run above was at load average 8-9 (session 6's at 2.0): the unchanged C++ fit took "
+              "0.47 / 0.61 / 0.93 s against 0.36 / 0.57 / 0.75 s then, so the machine ran 1.1-1.3x slower; Python went "
+              "0.96 / 1.21 / 1.61 -> 0.93 / 1.07 / 1.50 s all the same (Python / C++: 2.7 / 2.1 / 2.1 -> 2.0 / 1.8 / 1.6). "
+              "Old and new Python fits interleaved in one process (load 7-15, scratch copy of the previous "
+              "scan_fit.py): 2k 2.0-2.3 -> 1.0-1.2 s, 100k 2.2-3.1 -> 1.9-2.4 s. The 100k Python fit is still over "
+              "the 1 s target (about 1.2 s at load 2 by the C++ ratio). Left in it (100k, shares of the fit): pose "
+              "search 30 % (mostly cv2.flann exact queries of far-off ICP starts against the 100k points), MAP fit "
+              "50 % (a third of the samples re-searched per step; the tracked rest costs ~3 ms of triangle tests "
+              "per step), ScanSurface setup 10 % (vertex-face table, boundary edges, face normals).",
               "- Refusal: a rigid placement over 3.5 mm is no face (hard), and so is one over 2.8 mm that the MAP fit "
               "closes only with an implausible shape (Mahalanobis over the limit). The box's rigid residual sits "
               "just over the hard limit, but it needs Mahalanobis 14 to fit, so the second rule refuses it with "
