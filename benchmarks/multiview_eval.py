@@ -36,6 +36,7 @@ def proxy(bundle: Path, out: Path, n_subjects: int = 40) -> int:
     from cranio import Predictor
     from cranio.face import Pose
     from cranio.person import JOINT, PersonModel, _face_model
+    from cranio_export.person_eval import landmarker_errors
     from cranio_export.skull import uncertainty as U
     from cranio_export.skull.metrics import chamfer
     from cranio_export.skull.views import synthetic_views
@@ -54,37 +55,45 @@ def proxy(bundle: Path, out: Path, n_subjects: int = 40) -> int:
     true = p.skull_decoder.run(sc, zero, shape.astype(np.float32)).astype(np.float64)
     mean_skull = p.skull_decoder.run(np.zeros_like(sc), zero, np.zeros_like(sc[:, :1]).repeat(shape.shape[1], 1))
     cm = np.mean([chamfer(mean_skull[0].astype(np.float64), t) for t in true])
-    fits, lms, foc = [], [], []
-    for v in range(NV):
-        rng = np.random.default_rng([0, v])
-        e = np.where(rng.uniform(size=(s, len(eb))) < 0.35, rng.uniform(size=(s, len(eb))), 0.0)
-        o = list(synthetic_views(faces + np.einsum("se,evd->svd", e, eb), rng))
-        lm = np.stack([x[0] for x in o]).astype(np.float32)
-        fits.append(p.face_fit.run(lm))
-        lms.append(lm)
-        foc.append([x[2] for x in o])
-    tv = {k: np.stack([f[k] for f in fits], 1) for k in fits[0]}
-    tv["landmarks"], tv["focal_px"] = np.stack(lms, 1), np.array(foc).T
-    tv["abs_yaw"] = np.array([[abs(Pose(r, np.zeros(3), 1.0).euler_degrees()["yaw"]) for r in rs]
-                              for rs in tv["rotation"]])
     reg, fit = arr["skull_sd_reg_mm"].astype(np.float64), arr["skull_sd_fit_mm"].astype(np.float64)
-    rows, res, disp = [], {}, {}
     ref = p.skull_decoder.run(p.skull_regressor.run(shape.astype(np.float32), 0.5), zero, shape.astype(np.float32))
-    for method in ("mean", "joint", "joint, true focal"):
-        for n in (1, 2, 3, 5):
-            shp, jaw, _ = joint(tv, list(range(n)), model, None if method == "mean" else fm, method.endswith("focal"))
-            c32 = p.skull_regressor.run(shp.astype(np.float32), 0.5)
-            pred = p.skull_decoder.run(c32, jaw.astype(np.float32), shp.astype(np.float32)).astype(np.float64)
-            c = np.array([chamfer(a_, b_) for a_, b_ in zip(pred, true)])
-            disp[method, n] = np.mean(np.sum((pred - ref) ** 2, -1))  # vs the true-shape skull
-            dist = np.linalg.norm(pred - true, axis=-1)
-            cover = []
-            for r in (model.sd_ratio(n), np.sqrt(disp[method, n] / disp["mean", 1])):
-                cover.append(100 * np.mean(dist <= U.K90 * np.sqrt(reg ** 2 + (r * fit) ** 2)[None]))
-            res[method, n] = c.mean() / cm
-            rows.append(f"| {method} | {n} | {c.mean():.3f} | {c.mean() / cm:.3f} | "
-                        f"{np.sqrt(np.mean((shp - shape) ** 2)):.3f} | {cover[0]:.1f} % | "
-                        f"{np.sqrt(disp[method, n] / disp['mean', 1]):.3f} | {cover[1]:.1f} % |")
+    rows, res = [], {}
+
+    def photos(cond):
+        fits, lms, foc = [], [], []
+        for v in range(NV):
+            rng = np.random.default_rng([0, v])
+            e = np.where(rng.uniform(size=(s, len(eb))) < 0.35, rng.uniform(size=(s, len(eb))), 0.0)
+            o = list(synthetic_views(faces + np.einsum("se,evd->svd", e, eb), rng,
+                                     noise_iod=0.01 if cond == "sim" else 0.0))
+            r2 = np.random.default_rng([99, v])
+            lm = np.stack([x[0] if cond == "sim" else landmarker_errors(x[0], r2) for x in o]).astype(np.float32)
+            fits.append(p.face_fit.run(lm))
+            lms.append(lm)
+            foc.append([x[2] for x in o])
+        tv = {k: np.stack([f[k] for f in fits], 1) for k in fits[0]}
+        tv["landmarks"], tv["focal_px"] = np.stack(lms, 1), np.array(foc).T
+        tv["abs_yaw"] = np.array([[abs(Pose(r, np.zeros(3), 1.0).euler_degrees()["yaw"]) for r in rs]
+                                  for rs in tv["rotation"]])
+        return tv
+
+    for cond in ("sim", "landmarker"):
+        tv, disp = photos(cond), {}
+        for method in ("mean", "joint", "joint, true focal") if cond == "sim" else ("mean", "joint"):
+            for n in (1, 2, 3, 5):
+                shp, jaw, _ = joint(tv, list(range(n)), model, None if method == "mean" else fm, method.endswith("focal"))
+                c32 = p.skull_regressor.run(shp.astype(np.float32), 0.5)
+                pred = p.skull_decoder.run(c32, jaw.astype(np.float32), shp.astype(np.float32)).astype(np.float64)
+                c = np.array([chamfer(a_, b_) for a_, b_ in zip(pred, true)])
+                disp[method, n] = np.mean(np.sum((pred - ref) ** 2, -1))  # vs the true-shape skull
+                dist = np.linalg.norm(pred - true, axis=-1)
+                r_row = np.sqrt(disp[method, n] / disp["mean", 1])
+                cover = [100 * np.mean(dist <= U.K90 * np.sqrt(reg ** 2 + (r * fit) ** 2)[None])
+                         for r in (model.sd_ratio(n), r_row)]
+                res[cond, method, n] = c.mean() / cm
+                rows.append(f"| {cond} | {method} | {n} | {c.mean():.3f} | {c.mean() / cm:.3f} | "
+                            f"{np.sqrt(np.mean((shp - shape) ** 2)):.3f} | {cover[0]:.1f} % | {r_row:.3f} | "
+                            f"{cover[1]:.1f} % |")
     text = "\n".join([
         "# Joint multi-view fit: proxy measurement (no anatomy build)", "",
         f"Generated by `python benchmarks/multiview_eval.py --proxy` in {time.time() - t0:.0f} s on the 2-core machine "
@@ -95,8 +104,11 @@ def proxy(bundle: Path, out: Path, n_subjects: int = 40) -> int:
         "(mean-method, validation) r_n and with r = the RMS skull displacement from the true-shape skull of this "
         "row over face_fit's one view, measured on these same subjects (in-sample: it shows what a validation-split "
         "r_n for the joint fit would give, it is not one).", "",
-        "| method | views | Chamfer mean (mm) | / mean skull | shape coeff RMS error | inside 90 % (bundle r_n) | "
-        "r (this row) | inside 90 % (r) |", "|---|---|---|---|---|---|---|---|"] + rows + ["",
+        "Photos: sim = make_views' camera and 1 % IOD independent noise (the table above's); landmarker = the same "
+        "camera without that noise, with person_eval.landmarker_errors instead (z scale 0.9-1.05, jitter 0.4-3 % "
+        "IOD, smooth systematic field 0.5-3.5 % IOD: face_fit's training noise model).", "",
+        "| photos | method | views | Chamfer mean (mm) | / mean skull | shape coeff RMS error | inside 90 % (bundle r_n) | "
+        "r (this row) | inside 90 % (r) |", "|---|---|---|---|---|---|---|---|---|"] + rows + ["",
         "The joint fit's settings: cranio.person.JOINT " + json.dumps(JOINT) + ".", ""])
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text)

@@ -76,28 +76,31 @@ SIZE = (1000, 1333)  # skull.views.synthetic_views' frame
 
 
 def test_joint_fit_beats_the_mean_of_views(predictor, photo_views):
-    """The perspective joint fit recovers the identity far better than averaging face_fit's shapes (whose
-    error is a per-subject bias), improves with views, and finds each photo's focal length without EXIF."""
+    """On photos with independent landmark noise (multiview_eval's camera) the perspective joint fit recovers
+    the identity far better than averaging face_fit's shapes (whose error is a per-subject bias), improves
+    with views, and finds each photo's focal length without EXIF."""
     shape, fit, lms, foc = photo_views
     sex = 0.5
     ref = predictor.skull_regressor.run(shape.astype(np.float32), sex)
-    err = {"mean": [], 1: [], 3: []}
+    err = {"mean": [], 2: [], 3: []}
     focal_err = []
     for i in range(len(shape)):
         faces3 = [_face(fit, i, v, lms[i, v]) for v in range(3)]
         mean = predict_person(predictor, faces3, [""] * 3)  # no image sizes: the weighted mean
         assert mean.method == "mean"
         err["mean"].append(np.sum((mean.skull_coeffs - ref[i]) ** 2))
-        for n in (1, 3):
+        for n in (2, 3):
             res = predict_person(predictor, faces3[:n], [""] * n, [SIZE] * n)
             assert res.method == "joint" and res.num_used == n
             err[n].append(np.sum((res.skull_coeffs - ref[i]) ** 2))
+        # one view: face_fit's own shape (the joint fit needs JOINT["min_views"] = 2)
+        assert predict_person(predictor, faces3[:1], [""], [SIZE]).method == "mean"
         j = joint_fit(_face_model(predictor.bundle), list(lms[i, :3]), [_face(fit, i, v).face_params for v in range(3)],
                       [SIZE] * 3)
         focal_err.append(np.log(j.focal_px / foc[i, :3]))
         assert j.shape.shape == (shape.shape[1],) and j.expression.shape == (3, fit["expression"].shape[2])
-    m, one, three = (float(np.mean(err[k])) for k in ("mean", 1, 3))
-    assert three < one < m and three < 0.3 * m, (m, one, three)  # measured 23.4 / 2.3 / 0.54 (8 subjects)
+    m, two, three = (float(np.mean(err[k])) for k in ("mean", 2, 3))
+    assert three < two < m and three < 0.3 * m, (m, two, three)  # measured 23.4 / 3.1 / 2.2 (8 subjects)
     assert np.sqrt(np.mean(np.square(focal_err))) < 0.15  # default 35 mm-equivalent prior; truth 24-70 mm
 
 

@@ -49,6 +49,21 @@ def make_views(ch, idx, seed):
     return out
 
 
+def landmarker_errors(lm, rng):
+    """Landmarker-like errors on clean landmarks [468, 3] (levels of face_fit/synthetic.py, from
+    vision_eval.md §3): z scaled by U(0.9, 1.05), Gaussian jitter log-uniform 0.4-3 % IOD per coordinate, and a
+    smooth systematic field (4 Gaussian bumps of radius 0.6 IOD on random landmarks) of RMS U(0.5, 3.5) % IOD."""
+    lm = np.array(lm, np.float64)
+    iod = np.linalg.norm(lm[33, :2] - lm[263, :2])
+    lm[:, 2] *= rng.uniform(0.9, 1.05)
+    err = rng.normal(size=lm.shape) * np.exp(rng.uniform(np.log(0.004), np.log(0.03))) * iod
+    cen = lm[rng.integers(0, len(lm), 4), :2]
+    field = np.exp(-((lm[:, None, :2] - cen[None]) ** 2).sum(-1) / (2 * (0.6 * iod) ** 2)) @ rng.normal(size=(4, 3))
+    field -= field.mean(0)
+    field *= rng.uniform(0.005, 0.035) * iod / np.sqrt((field ** 2).sum(-1).mean() / 3)
+    return lm + err + field
+
+
 def fit_model(err, abs_yaw, k):
     """Shared (cross-view) and independent (by |yaw| bin) parts of the per-view shape error."""
     s, nv, _ = err.shape
@@ -68,11 +83,11 @@ def fit_model(err, abs_yaw, k):
     return np.stack(cov_ind), cov_sys, tot / (s * nv)
 
 
-def joint(views, sel, model, face_model=None, known_focal=False):
+def joint(views, sel, model, face_model=None, known_focal=False, config=None, fused=False):
     """Combined shape, jaw and used mask per subject from the views ``sel`` (list of view indices), as
     predict_person: combine_shapes' rejection, then (``face_model`` given) cranio.person.joint_fit of the
     kept views, else the precision-weighted mean of their face_fit shapes."""
-    from cranio.person import combine_shapes, joint_fit
+    from cranio.person import JOINT, combine_shapes, joint_fit
 
     s = len(views["shape"])
     names = ("shape", "expression", "jaw", "rotation", "translation", "scale")
@@ -84,12 +99,14 @@ def joint(views, sel, model, face_model=None, known_focal=False):
         covs = np.stack([model.view_cov(y) for y in views["abs_yaw"][i, sel]])
         shape[i], used[i], _ = combine_shapes(shp, covs, model.d2_threshold)
         kept = [v for v, u in zip(sel, used[i]) if u]
-        if face_model is None:
+        if face_model is None or len(kept) < JOINT["min_views"]:  # as predict_person
             jaw[i] = views["jaw"][i, kept].mean(0)
             continue
         r = joint_fit(face_model, [views["landmarks"][i, v] for v in kept],
                       [{n: views[n][i, v] for n in names} for v in kept], [IMAGE_SIZE] * len(kept),
-                      [views["focal_px"][i, v] for v in kept] if known_focal else None)
+                      [views["focal_px"][i, v] for v in kept] if known_focal else None, config,
+                      (shape[i], model.cov_sys + np.mean([model.view_cov(y) for y in views["abs_yaw"][i, kept]], 0)
+                       / len(kept)) if fused else None)
         shape[i], jaw[i] = r.shape, np.mean(r.jaw)
     return shape, jaw, used
 

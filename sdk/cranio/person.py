@@ -177,7 +177,8 @@ def combine_shapes(shapes: np.ndarray, covs: np.ndarray, d2_threshold: float):
 
 #: the joint fit's settings (benchmarks/results/multiview.md): priors, noise floor, robust scale, iterations
 JOINT = {"focal_35mm": 35.0, "focal_log_sd": 0.5, "expression_sd": 0.5, "jaw_mean": 0.0, "jaw_sd": 0.2,
-         "z_weight": 0.5, "noise_floor_iod": 0.003, "huber": 3.0, "iterations": 15, "damping_tries": 8}
+         "z_weight": 0.5, "z_scale_log_sd": 0.1, "data_weight": 0.1, "min_views": 2, "noise_floor_iod": 0.003,
+         "huber": 3.0, "iterations": 15, "damping_tries": 8}
 FULL_FRAME_DIAGONAL_MM = 43.2666  # 35 mm film: the 35 mm-equivalent focal length's reference diagonal
 
 
@@ -219,21 +220,35 @@ class JointFit:
 
 
 def joint_fit(face_model: Dict[str, np.ndarray], landmarks: Sequence[np.ndarray], inits: Sequence[Dict[str, np.ndarray]],
-              image_sizes: Sequence[Sequence[float]], focal_px: Optional[Sequence[Optional[float]]] = None) -> JointFit:
+              image_sizes: Sequence[Sequence[float]], focal_px: Optional[Sequence[Optional[float]]] = None,
+              config: Optional[Dict[str, Any]] = None, shape_prior: Optional[Any] = None) -> JointFit:
     """One identity shape fitted jointly to the landmarks of several photos of one person, in full perspective.
 
     Model of view v: camera point C = s_v R_v V(shape, expr_v, jaw_v) + t_v (V the face model in mm, s_v px per
     mm, t_v px relative to the principal point = the image centre), observed landmark x = C_x / (1 + C_z / f_v),
-    y = C_y / (1 + C_z / f_v), z = C_z (the landmarker's depth, in the pixel scale at the face: exactly how
+    y = C_y / (1 + C_z / f_v), z = k_v C_z (the landmarker's depth, in the pixel scale at the face: exactly how
     a pinhole camera of focal f_v at depth f_v / s_v sees it; views.synthetic_views). Unknowns: the shared shape
     (prior N(0, I)), per view rotation, scale, translation, expression (prior N(0, expression_sd²)), jaw
     (N(jaw_mean, jaw_sd²)) and log focal length (N(log f_default or the given f, focal_log_sd²); a given focal
-    length, e.g. from EXIF, only moves the prior's centre). Levenberg-Marquardt on the whitened reprojection
+    length, e.g. from EXIF, only moves the prior's centre) and log z scale (the landmarker's depth scale relative
+    to x, y, N(0, z_scale_log_sd²); a real landmarker's is 0.9-1.05). The data term is down-weighted by
+    ``data_weight``: landmarker errors are smooth fields, not independent per point (face_fit/synthetic.py's
+    model), so 468 points carry far less information than independent noise would; 0.1 was chosen on the
+    proxy set under such errors (benchmarks/results/multiview.md). Levenberg-Marquardt on the whitened reprojection
     residuals (x, y weight 1, z ``z_weight``; per-view noise re-estimated from the residuals each iteration,
     floor noise_floor_iod x inter-ocular distance; Huber weights at ``huber`` noise), analytic Jacobian
     (numerical in jaw only), started from the views' face_fit outputs (their mean shape). NaN landmarks are
-    dropped. Float64 throughout."""
-    cfg = JOINT
+    dropped. Float64 throughout. predict_person runs it for ``min_views`` or more kept views (with one view
+    it did not beat face_fit under landmarker-like errors)."""
+    cfg = {**JOINT, **(config or {})}
+    if shape_prior is None:
+        pm, pp = None, None
+    else:  # (mean [K], covariance [K,K]) instead of N(0, I)
+        pm, pp = np.asarray(shape_prior[0], np.float64), np.linalg.inv(np.asarray(shape_prior[1], np.float64))
+    dw = float(cfg["data_weight"])
+
+    def shape_cost(x):
+        return float(x @ x) if pm is None else float((x - pm) @ pp @ (x - pm))
     n = len(landmarks)
     mean = np.asarray(face_model["mean"], np.float64)
     sb = np.asarray(face_model["shape_basis"], np.float64)
@@ -243,7 +258,7 @@ def joint_fit(face_model: Dict[str, np.ndarray], landmarks: Sequence[np.ndarray]
     k, e, nvert = sb.shape[0], eb.shape[0], mean.shape[0]
     sbt = np.ascontiguousarray(sb.transpose(1, 2, 0))  # [V,3,K]
     ebt = np.ascontiguousarray(eb.transpose(1, 2, 0))
-    nv = 9 + e  # per view: rotation 3, log scale 1, translation 3, expression E, jaw 1, log focal 1
+    nv = 10 + e  # per view: rotation 3, log scale 1, translation 3, expression E, jaw 1, log focal 1, log z scale 1
     npar = k + n * nv
     obs = np.empty((n, nvert, 3))
     u0 = np.empty(n)
@@ -268,12 +283,13 @@ def joint_fit(face_model: Dict[str, np.ndarray], landmarks: Sequence[np.ndarray]
     expr = np.stack([np.asarray(i["expression"], np.float64).reshape(e) for i in inits])
     jaw = np.array([float(np.ravel(i["jaw"])[0]) for i in inits])
     u = u0.copy()
+    lz = np.zeros(n)  # log of the landmarker's z scale relative to x, y
 
     def jaw_affine(j):
         rj = _rotation(axis * j)
         return np.eye(3)[None] + jw[:, None, None] * (rj - np.eye(3))[None], jw[:, None] * ((np.eye(3) - rj) @ hinge)[None]
 
-    def forward(shape, rot, logs, trans, expr, jaw, u, jac):
+    def forward(shape, rot, logs, trans, expr, jaw, u, lz, jac):
         preds, jacs = np.empty((n, nvert, 3)), []
         base = mean + np.tensordot(shape, sb, 1)
         for v in range(n):
@@ -284,14 +300,15 @@ def joint_fit(face_model: Dict[str, np.ndarray], landmarks: Sequence[np.ndarray]
             cam = su + trans[v]
             q = math.exp(-u[v])
             den = 1.0 + q * cam[:, 2]
-            preds[v] = np.stack([cam[:, 0] / den, cam[:, 1] / den, cam[:, 2]], 1)
+            kap = math.exp(lz[v])
+            preds[v] = np.stack([cam[:, 0] / den, cam[:, 1] / den, kap * cam[:, 2]], 1)
             if not jac:
                 continue
             d = np.zeros((nvert, 3, 3))  # d pred / d cam
             d[:, 0, 0] = d[:, 1, 1] = 1.0 / den
             d[:, 0, 2] = -q * cam[:, 0] / den ** 2
             d[:, 1, 2] = -q * cam[:, 1] / den ** 2
-            d[:, 2, 2] = 1.0
+            d[:, 2, 2] = kap
             a = np.matmul(d @ (math.exp(logs[v]) * rot[v]), m)  # d pred / d V0
             sk = np.zeros((nvert, 3, 3))  # d cam / d omega (rotation update exp(omega) R) = -[s R V]x
             sk[:, 0, 1], sk[:, 0, 2], sk[:, 1, 2] = su[:, 2], -su[:, 1], su[:, 0]
@@ -303,21 +320,23 @@ def joint_fit(face_model: Dict[str, np.ndarray], landmarks: Sequence[np.ndarray]
             ju = np.zeros((nvert, 3, 1))
             ju[:, 0, 0] = q * cam[:, 0] * cam[:, 2] / den ** 2
             ju[:, 1, 0] = q * cam[:, 1] * cam[:, 2] / den ** 2
+            jz = np.zeros((nvert, 3, 1))
+            jz[:, 2, 0] = kap * cam[:, 2]
             jacs.append(np.concatenate([np.matmul(a, sbt), np.matmul(d, sk), np.matmul(d, su[..., None]), d,
                                         np.matmul(a, ebt), np.matmul(d, (dvert @ (math.exp(logs[v]) * rot[v]).T)[..., None]),
-                                        ju], 2).reshape(nvert * 3, k + nv))
+                                        ju, jz], 2).reshape(nvert * 3, k + nv))
         return preds, jacs
 
-    def cost(pred, shape, expr, jaw, u, wgt, sig):
+    def cost(pred, shape, expr, jaw, u, lz, wgt, sig):
         r = (obs - pred) * zw / sig[:, None, None]
-        return float(np.sum(wgt[..., None] * r * r) + shape @ shape + np.sum((expr / cfg["expression_sd"]) ** 2)
+        return float(dw * np.sum(wgt[..., None] * r * r) + shape_cost(shape) + np.sum((expr / cfg["expression_sd"]) ** 2)
                      + np.sum(((jaw - cfg["jaw_mean"]) / cfg["jaw_sd"]) ** 2)
-                     + np.sum(((u - u0) / cfg["focal_log_sd"]) ** 2))
+                     + np.sum(((u - u0) / cfg["focal_log_sd"]) ** 2) + np.sum((lz / cfg["z_scale_log_sd"]) ** 2))
 
     lam = 1e-3
     it = 0
     for it in range(1, cfg["iterations"] + 1):
-        pred, jacs = forward(shape, rot, logs, trans, expr, jaw, u, True)
+        pred, jacs = forward(shape, rot, logs, trans, expr, jaw, u, lz, True)
         r = (obs - pred) * zw
         sig = np.empty(n)
         for v in range(n):
@@ -326,11 +345,11 @@ def joint_fit(face_model: Dict[str, np.ndarray], landmarks: Sequence[np.ndarray]
         enorm = np.sqrt(np.sum(r * r, -1))
         cut = cfg["huber"] * sig[:, None]
         wgt = valid * np.where(enorm <= cut, 1.0, cut / np.maximum(enorm, 1e-300))
-        c0 = cost(pred, shape, expr, jaw, u, wgt, sig)
+        c0 = cost(pred, shape, expr, jaw, u, lz, wgt, sig)
         hess = np.zeros((npar, npar))
         grad = np.zeros(npar)
         for v in range(n):
-            sw = (np.sqrt(wgt[v])[:, None] * zw[None] / sig[v]).reshape(-1, 1)
+            sw = (np.sqrt(dw * wgt[v])[:, None] * zw[None] / sig[v]).reshape(-1, 1)
             jv = jacs[v] * sw
             rv = (obs[v] - pred[v]).reshape(-1) * sw[:, 0]
             hb, gb = jv.T @ jv, jv.T @ rv
@@ -338,8 +357,12 @@ def joint_fit(face_model: Dict[str, np.ndarray], landmarks: Sequence[np.ndarray]
             hess[np.ix_(idx, idx)] += hb
             grad[idx] += gb
         prior_h = np.zeros(npar)
-        prior_h[:k] = 1.0
-        grad[:k] -= shape
+        if pm is None:
+            prior_h[:k] = 1.0
+            grad[:k] -= shape
+        else:
+            hess[:k, :k] += pp
+            grad[:k] -= pp @ (shape - pm)
         for v in range(n):
             b = k + v * nv
             prior_h[b + 7:b + 7 + e] = cfg["expression_sd"] ** -2
@@ -348,6 +371,8 @@ def joint_fit(face_model: Dict[str, np.ndarray], landmarks: Sequence[np.ndarray]
             grad[b + 7 + e] -= (jaw[v] - cfg["jaw_mean"]) * cfg["jaw_sd"] ** -2
             prior_h[b + 8 + e] = cfg["focal_log_sd"] ** -2
             grad[b + 8 + e] -= (u[v] - u0[v]) * cfg["focal_log_sd"] ** -2
+            prior_h[b + 9 + e] = cfg["z_scale_log_sd"] ** -2
+            grad[b + 9 + e] -= lz[v] * cfg["z_scale_log_sd"] ** -2
         hess[np.diag_indices(npar)] += prior_h
         diag = np.diag(hess).copy()
         step = None
@@ -356,8 +381,8 @@ def joint_fit(face_model: Dict[str, np.ndarray], landmarks: Sequence[np.ndarray]
             cand = (shape + dx[:k], np.stack([_rotation(dx[k + v * nv:k + v * nv + 3]) @ rot[v] for v in range(n)]),
                     logs + dx[k + 3::nv][:n], trans + np.stack([dx[k + v * nv + 4:k + v * nv + 7] for v in range(n)]),
                     expr + np.stack([dx[k + v * nv + 7:k + v * nv + 7 + e] for v in range(n)]),
-                    jaw + dx[k + 7 + e::nv][:n], u + dx[k + 8 + e::nv][:n])
-            c1 = cost(forward(*cand, False)[0], cand[0], cand[4], cand[5], cand[6], wgt, sig)
+                    jaw + dx[k + 7 + e::nv][:n], u + dx[k + 8 + e::nv][:n], lz + dx[k + 9 + e::nv][:n])
+            c1 = cost(forward(*cand, False)[0], cand[0], cand[4], cand[5], cand[6], cand[7], wgt, sig)
             if c1 < c0:
                 step = cand
                 lam = max(lam / 3.0, 1e-7)
@@ -365,10 +390,10 @@ def joint_fit(face_model: Dict[str, np.ndarray], landmarks: Sequence[np.ndarray]
             lam *= 10.0
         if step is None:
             break
-        shape, rot, logs, trans, expr, jaw, u = step
+        shape, rot, logs, trans, expr, jaw, u, lz = step
         if c0 - c1 <= 1e-9 * c0:
             break
-    pred = forward(shape, rot, logs, trans, expr, jaw, u, False)[0]
+    pred = forward(shape, rot, logs, trans, expr, jaw, u, lz, False)[0]
     r = (obs - pred) * zw
     noise = np.array([math.sqrt(float(np.sum(r[v][valid[v]] ** 2)) / max(3.0 * valid[v].sum(), 1.0)) for v in range(n)])
     return JointFit(shape, expr, jaw, rot, np.exp(logs), trans, np.exp(u), noise, it)
@@ -464,8 +489,8 @@ def predict_person(predictor: Any, faces: Sequence[Optional[Face]], no_face_reas
     used_idx = [have[j] for j in np.flatnonzero(used_sub)]
     used = [faces[i] for i in used_idx]
     joint = None
-    if image_sizes is not None and all(f.landmarks is not None and image_sizes[i] is not None
-                                       for i, f in zip(used_idx, used)):
+    if image_sizes is not None and len(used) >= JOINT["min_views"] and all(
+            f.landmarks is not None and image_sizes[i] is not None for i, f in zip(used_idx, used)):
         joint = joint_fit(_face_model(predictor.bundle), [np.asarray(f.landmarks)[:FACE_POINTS] for f in used],
                           [f.face_params for f in used], [image_sizes[i] for i in used_idx],
                           None if focal_px is None else [focal_px[i] for i in used_idx])
