@@ -20,10 +20,40 @@ CONFIGS = {"full": {}, "no skull (output_skull=False)": {"output_skull": False},
            "landmarks only (both False)": {"output_face_params": False, "output_skull": False}}
 
 
+def cpp_create_times(lib_path: str, bundle: str, runs: int) -> dict:
+    """Seconds of cranio_predictor_create (bundle load + checksums + sessions) per configuration, through
+    the C ABI of libcranio.so at lib_path (output_face_params, output_skull as in CONFIGS)."""
+    import ctypes
+    vp = ctypes.c_void_p
+    lib = ctypes.CDLL(lib_path)
+    lib.cranio_options_create.restype = vp
+    lib.cranio_options_set_bundle_path.argtypes = [vp, ctypes.c_char_p]
+    for fn in ("cranio_options_set_output_face_params", "cranio_options_set_output_skull"):
+        getattr(lib, fn).argtypes = [vp, ctypes.c_int32]
+    lib.cranio_predictor_create.argtypes = [vp, ctypes.POINTER(vp)]
+    lib.cranio_predictor_destroy.argtypes = [vp]
+    lib.cranio_options_destroy.argtypes = [vp]
+    out = {k: [] for k in CONFIGS}
+    for _ in range(runs):
+        for name, opts in CONFIGS.items():
+            o = lib.cranio_options_create()
+            lib.cranio_options_set_bundle_path(o, bundle.encode())
+            lib.cranio_options_set_output_face_params(o, int(opts.get("output_face_params", True)))
+            lib.cranio_options_set_output_skull(o, int(opts.get("output_skull", True)))
+            p = vp()
+            t = time.perf_counter()
+            assert lib.cranio_predictor_create(o, ctypes.byref(p)) == 0
+            out[name].append(time.perf_counter() - t)
+            lib.cranio_predictor_destroy(p)
+            lib.cranio_options_destroy(o)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--bundle", default=str(REPO / "sdk" / "cranio" / "models" / "default"))
     ap.add_argument("--runs", type=int, default=7)
+    ap.add_argument("--libcranio", help="also time cranio_predictor_create of this libcranio.so (C++ runtime)")
     a = ap.parse_args()
     photo = str(REPO / "sdk" / "cranio" / "samples" / "astronaut_640x480.jpg")
     load, sessions, predict = ({k: [] for k in CONFIGS} for _ in range(3))
@@ -40,7 +70,11 @@ def main() -> None:
             t = time.perf_counter()
             p.predict(photo)
             predict[name].append(time.perf_counter() - t)
+    cpp = cpp_create_times(a.libcranio, a.bundle, a.runs) if a.libcranio else None
     print(f"bundle {a.bundle}, {a.runs} interleaved runs, load average {os.getloadavg()[0]:.1f} (at the end)")
+    if cpp:
+        print("C++ cranio_predictor_create (ms, median): " + ", ".join(
+            f"{k} {statistics.median(v) * 1e3:.0f}" for k, v in cpp.items()))
     print("| configuration | from_bundle (ms, median) | sessions only (ms) | predict, warm (ms) |")
     print("| --- | --- | --- | --- |")
     for name in CONFIGS:
