@@ -118,7 +118,7 @@ if(CRANIO_BUILD_CLI OR CRANIO_BUILD_FUZZERS)
     set(CRANIO_OPENCV_LIBS ${CRANIO_OPENCV_IMGCODECS} ${CRANIO_OPENCV_IMGPROC} ${CRANIO_OPENCV_CORE})
   endif()
   add_library(cranio_image_io STATIC tools/image_io.cc tools/mesh_read.cc tools/input_file.cc)
-  target_include_directories(cranio_image_io PUBLIC tools include PRIVATE src)  # src: header-only pyfloat.h
+  target_include_directories(cranio_image_io PUBLIC tools include)
   target_include_directories(cranio_image_io SYSTEM PUBLIC ${CRANIO_OPENCV_INCLUDE})
   target_link_libraries(cranio_image_io PUBLIC ${CRANIO_OPENCV_LIBS})
   target_compile_options(cranio_image_io PRIVATE ${CRANIO_FLAGS})

@@ -139,6 +139,25 @@ def test_scan_reader_quads_and_errors(tmp_path):
         read_mesh(tmp_path / "x.off")
 
 
+def test_scan_reader_number_rule(tmp_path):
+    """One number rule with the C++ reader (std::from_chars): Python's float()/int() less underscores
+    ("1_0" is 10 to Python, an error to from_chars); underscores elsewhere (names, comments) are fine."""
+    (tmp_path / "ok.obj").write_text("o left_eye\nv +1e1 0 0\nv 1 0 -1e-999\nv 0 1 0 # a_note\nf 1 2 +3\n")
+    m = read_mesh(tmp_path / "ok.obj")
+    assert m.vertices.tolist() == [[10, 0, 0], [1, 0, 0], [0, 1, 0]] and m.faces.tolist() == [[0, 1, 2]]
+    cases = {"u.obj": "v 0 0 0\nv 1_0 0 0\nv 0 1 0\n", "f.obj": "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3_0\n",
+             "u.stl": "solid s\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1_0 0 0\nvertex 0 1 0\n"
+                      "endloop\nendfacet\nendsolid s\n",
+             "u.ply": "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                      "property float z\nend_header\n0 0 0\n1_0 0 0\n0 1 0\n",
+             "h.ply": "ply\nformat ascii 1.0\nelement vertex 1_0\nproperty float x\nend_header\n"}
+    for name, text in cases.items():
+        (tmp_path / name).write_text(text)
+        with pytest.raises(ScanError, match=rf"{name}: malformed (OBJ|PLY|STL) file \((could not convert string to float"
+                                            rf"|invalid literal for int\(\) with base 10): b?'[13]_0'\)"):
+            read_mesh(tmp_path / name)
+
+
 def test_scan_reader_refuses_malformed_ply_headers_quickly(tmp_path):
     head = b"ply\nformat ascii 1.0\n"
     xyz = b"element vertex 3\nproperty float x\nproperty float y\nproperty float z\n"

@@ -50,8 +50,11 @@ TEST(MeshRead, ObjPolygonsAndIndexForms) {
   EXPECT_EQ(m.vertices, (std::vector<double>{0, 0, 0, 1, 0, 0, 1, 1, 0, 0, 1, 0}));
   // the quad is fanned (0,1,2), (0,2,3); relative indices count from the vertices read so far
   EXPECT_EQ(m.faces, (std::vector<uint32_t>{0, 1, 2, 0, 2, 3, 0, 2, 3, 0, 2, 1}));
-  const ScanMesh cloud = Decode("v 1_0 2 3\nv 4 5 6\nv 7 8 9e0\n", "obj");
+  const ScanMesh cloud = Decode("v +1e1 2 3\nv 4 5 6\nv 7 8 9e0\nv 0.1 -0 -1e-999\n", "obj");
   EXPECT_EQ(cloud.vertices[0], 10.0);
+  EXPECT_EQ(cloud.vertices[9], 0.1);
+  EXPECT_TRUE(std::signbit(cloud.vertices[10]));
+  EXPECT_EQ(cloud.vertices[11], 0.0);  // as Python's float(): underflow is 0, overflow inf (refused below)
   EXPECT_TRUE(cloud.faces.empty());
 }
 
@@ -113,6 +116,9 @@ TEST(MeshRead, MalformedFilesNameTheProblem) {
   has(ErrorOf("v 0 0 0\n", "obj"), "mesh has only 1 vertices");
   has(ErrorOf("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 7\n", "obj"), "face index out of range for 3 vertices");
   has(ErrorOf("v 0 0 0\nv 1 0 0\nv 0 1 inf\n", "obj"), "vertex coordinates contain NaN or inf");
+  has(ErrorOf("v 0 0 0\nv 1 0 0\nv 0 1 1e999\n", "obj"), "vertex coordinates contain NaN or inf");
+  has(ErrorOf("v 0 0 0\nv 1 0 0\nv 0 1_0 1\n", "obj"), "malformed OBJ file (could not convert string to float: '1_0')");
+  has(ErrorOf("v 0 0 0\nv 1 0 0\nv 0 1 0x1p3\n", "obj"), "could not convert string to float: '0x1p3'");
   has(ErrorOf("v 0 0 zero\n", "obj"), "malformed OBJ file");
   has(ErrorOf("v 0 0\n", "obj"), "malformed OBJ file");
   has(ErrorOf("f a b c\n", "obj"), "malformed OBJ file");

@@ -1,4 +1,4 @@
-// Port of sdk/cranio/mesh.py read_mesh (_read_obj, _read_ply, _read_stl, _weld). Malformed files (an
+// The rules of sdk/cranio/mesh.py read_mesh (_read_obj, _read_ply, _read_stl, _weld), on the same values. Malformed files (an
 // unknown PLY type, a face element without a list, a negative list length) are reported as malformed,
 // as the Python reader does. Line and token splitting follow Python's
 // str.splitlines()/str.split() for ASCII text (non-ASCII whitespace is not treated as a separator).
@@ -7,19 +7,18 @@
 
 
 #include <algorithm>
+#include <charconv>
+#include <cstdlib>
 #include <cerrno>
 #include <cmath>
 #include <cstdio>
 #include <cstring>
 #include <numeric>
 
-#include "pyfloat.h"
 
 namespace cranio_io {
 namespace {
 
-using cranio::pyfloat::ParseFloat;
-using cranio::pyfloat::ParseInt;
 
 // What Python reports as "malformed ... (reason)" (ValueError, IndexError, struct.error in the readers).
 struct Malformed : std::runtime_error {
@@ -61,15 +60,28 @@ std::vector<std::string> Split(const std::string& s, bool (*space)(unsigned char
   return out;
 }
 
+// Numbers are read by the standard library (std::from_chars: correctly rounded, so every decimal token
+// gives the double Python's float() gives). The rule both readers share: decimal or exponent form, an
+// optional sign, inf/infinity/nan; no underscores (Python's float("1_0") is 10.0, its reader refuses it).
 double Float(const std::string& tok) {
-  double v;
-  if (!ParseFloat(tok, &v)) throw Malformed("could not convert string to float: '" + tok + "'");
+  const char* b = tok.data();
+  const char* e = b + tok.size();
+  if (e - b > 1 && *b == '+' && b[1] != '-' && b[1] != '+') ++b;
+  double v = 0;
+  const auto r = std::from_chars(b, e, v);
+  if (r.ptr != e || (r.ec != std::errc() && r.ec != std::errc::result_out_of_range) || tok.find('(') != std::string::npos)
+    throw Malformed("could not convert string to float: '" + tok + "'");
+  if (r.ec == std::errc::result_out_of_range) v = std::strtod(tok.c_str(), nullptr);  // +-inf or 0, as float()
   return v;
 }
 
 int64_t Int(const std::string& tok) {
-  int64_t v;
-  if (!ParseInt(tok, &v)) throw Malformed("invalid literal for int() with base 10: '" + tok + "'");
+  const char* b = tok.data();
+  const char* e = b + tok.size();
+  if (e - b > 1 && *b == '+' && b[1] != '-') ++b;
+  int64_t v = 0;
+  const auto r = std::from_chars(b, e, v);
+  if (r.ec != std::errc() || r.ptr != e) throw Malformed("invalid literal for int() with base 10: '" + tok + "'");
   return v;
 }
 

@@ -3,7 +3,7 @@
 // binary little/big endian; vertex x/y/z of any numeric type, face lists of any index type) and .stl
 // (binary, or ascii "solid"; triangle soup welded by exact corner equality, vertices in sorted order as
 // numpy.unique(axis=0)), so the vertex and face arrays equal the Python runtime's exactly. Numbers are
-// parsed as Python's float()/int() do.
+// read with std::from_chars (correctly rounded, as Python's float()); underscores are refused by both.
 #pragma once
 
 #include <cstdint>

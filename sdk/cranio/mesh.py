@@ -361,6 +361,18 @@ def read_mesh(path: Union[str, os.PathLike]) -> Mesh:
     return Mesh(v, f)
 
 
+def _strict(conv):
+    """float / int without the underscores Python allows ("1_0" is 10): the C++ reader (std::from_chars)
+    refuses them, so both readers share one number rule. Used only when the file has an underscore at all."""
+    def parse(x):
+        if ("_" if isinstance(x, str) else b"_") in x:
+            kind = "float" if conv is float else "int() with base 10"
+            raise ValueError(f"could not convert string to float: {x!r}" if conv is float
+                             else f"invalid literal for {kind}: {x!r}")
+        return conv(x)
+    return parse
+
+
 def _list_length(n: int, element: str, available: int) -> int:
     """A PLY list length, bounded: never negative, never past the data, and a face needs 3 indices."""
     if n < 0:
@@ -386,14 +398,15 @@ def _fan(polys: List[List[int]]) -> np.ndarray:
 
 def _read_obj(data: bytes):
     verts, polys = [], []
+    num, whole = (float, int) if b"_" not in data else (_strict(float), _strict(int))
     for line in data.decode("utf-8", errors="replace").splitlines():
         t = line.split()
         if not t:
             continue
         if t[0] == "v":
-            verts.append([float(x) for x in t[1:4]])
+            verts.append([num(x) for x in t[1:4]])
         elif t[0] == "f":
-            idx = [int(x.split("/")[0]) for x in t[1:]]
+            idx = [whole(x.split("/")[0]) for x in t[1:]]
             n = len(verts)
             polys.append([i - 1 if i > 0 else n + i for i in idx])
     return np.asarray(verts, np.float64).reshape(-1, 3), _fan(polys)
@@ -419,7 +432,7 @@ def _read_ply(data: bytes):
         if t[0] == "format":
             fmt = t[1]
         elif t[0] == "element":
-            elements.append([t[1], int(t[2]), []])
+            elements.append([t[1], _strict(int)(t[2]), []])
         elif t[0] == "property" and elements:
             pr = t[1:]
             types = pr[1:3] if pr[:1] == ["list"] else pr[:1]
@@ -440,16 +453,17 @@ def _read_ply(data: bytes):
     verts, polys = None, []
     if fmt == "ascii":
         tokens = body.split()
+        num, whole = (float, int) if b"_" not in body else (_strict(float), _strict(int))
         pos = 0
         for name, count, props in elements:
             for _ in range(count):
                 row = []
                 for pr in props:
                     if pr[0] == "list":
-                        n = _list_length(int(tokens[pos]), name, len(tokens) - pos - 1); pos += 1
-                        row.append([int(x) for x in tokens[pos:pos + n]]); pos += n
+                        n = _list_length(whole(tokens[pos]), name, len(tokens) - pos - 1); pos += 1
+                        row.append([whole(x) for x in tokens[pos:pos + n]]); pos += n
                     else:
-                        row.append(float(tokens[pos])); pos += 1
+                        row.append(num(tokens[pos])); pos += 1
                 if name == "vertex":
                     verts = verts if verts is not None else []
                     names = [pr[-1] for pr in props]
@@ -513,7 +527,8 @@ def _read_stl(data: bytes):
     text = data.decode("ascii", errors="replace")
     if not text.lstrip().startswith("solid"):
         raise ScanError("not an STL file (binary size mismatch and no 'solid' header)")
-    pts = [[float(x) for x in line.split()[1:4]] for line in text.splitlines() if line.strip().startswith("vertex")]
+    num = float if "_" not in text else _strict(float)
+    pts = [[num(x) for x in line.split()[1:4]] for line in text.splitlines() if line.strip().startswith("vertex")]
     if len(pts) % 3:
         raise ScanError("ASCII STL vertex count is not a multiple of 3")
     return _weld(np.asarray(pts, np.float64).reshape(-1, 3))
