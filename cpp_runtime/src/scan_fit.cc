@@ -896,6 +896,35 @@ class MapFit {
   mutable Eigen::MatrixXd a_, rows_;  // workspaces of Step
 };
 
+// The fitted face's residuals (scan_fit.py score_fit): robust score (as the pose search's, weights of the fit's
+// samples on the mean face), median distance of the nose/eye samples, inliers and their mean distance.
+struct FitScore {
+  double score_mm = 0, feature_mm = 0, residual_mm = 0, inlier_fraction = 0;
+};
+
+FitScore ScoreFit(const MapFit& fit, const ScanSurface& surf, const PoseModel& pm, const State& fin, const FitOptions& o) {
+  Eigen::MatrixXd a0;
+  Eigen::VectorXd b0;
+  fit.lin.Design(0.0, &a0, &b0);
+  const Points mean_samples = Samples(a0, b0, Eigen::VectorXd::Zero(fit.k + fit.e));
+  std::vector<double> sw(static_cast<std::size_t>(mean_samples.rows()));
+  for (Eigen::Index i = 0; i < mean_samples.rows(); ++i)
+    sw[std::size_t(i)] = Norm3(Row(mean_samples, i) - pm.nose) <= kFeatureRadiusMm ? kFeatureWeight : 1.0;
+  const ScanSurface::Closest cl = surf.Query(fit.Sampled(fin));
+  const double thr = std::max(3.0 * Median(cl.dist), 2.0 * o.noise_mm);
+  std::vector<double> inl, feat;
+  for (std::size_t i = 0; i < cl.dist.size(); ++i) {
+    if (cl.dist[i] <= thr && !cl.on_b[i]) inl.push_back(cl.dist[i]);
+    if (sw[i] > 1.0) feat.push_back(cl.dist[i]);
+  }
+  FitScore sc;
+  sc.score_mm = RobustScore(cl.dist, sw);
+  sc.feature_mm = Median(feat);
+  sc.residual_mm = inl.empty() ? std::nan("") : Mean(inl);
+  sc.inlier_fraction = double(inl.size()) / double(cl.dist.size());
+  return sc;
+}
+
 }  // namespace
 
 void ShapePlausibility(const Eigen::VectorXd& shape, double* distance, double* limit) {
@@ -926,24 +955,10 @@ FitResult FitFaceToScan(const Points& sv, const Triangles* scan_faces, const Fac
   const MapFit fit(m, surf, o);
   const State fin = fit.Run(State{pose.rot, pose.t, 0.0, Eigen::VectorXd::Zero(fit.k + fit.e)}, o.iterations);
 
-  // score_fit: robust score, inliers, nose/eye median
-  Eigen::MatrixXd a0;
-  Eigen::VectorXd b0;
-  fit.lin.Design(0.0, &a0, &b0);
-  const Points mean_samples = Samples(a0, b0, Eigen::VectorXd::Zero(fit.k + fit.e));
-  std::vector<double> sw(static_cast<std::size_t>(mean_samples.rows()));
-  for (Eigen::Index i = 0; i < mean_samples.rows(); ++i)
-    sw[std::size_t(i)] = Norm3(Row(mean_samples, i) - pm.nose) <= kFeatureRadiusMm ? kFeatureWeight : 1.0;
-  const ScanSurface::Closest cl = surf.Query(fit.Sampled(fin));
-  const double thr = std::max(3.0 * Median(cl.dist), 2.0 * o.noise_mm);
-  std::vector<double> inl, feat;
-  for (std::size_t i = 0; i < cl.dist.size(); ++i) {
-    if (cl.dist[i] <= thr && !cl.on_b[i]) inl.push_back(cl.dist[i]);
-    if (sw[i] > 1.0) feat.push_back(cl.dist[i]);
-  }
+  const FitScore sc = ScoreFit(fit, surf, pm, fin, o);
   FitResult r;
-  r.score_mm = RobustScore(cl.dist, sw);
-  r.feature_mm = Median(feat);
+  r.score_mm = sc.score_mm;
+  r.feature_mm = sc.feature_mm;
   if (r.score_mm > kNoFaceFitMm || r.feature_mm > kNoFaceFeatureMm)
     NoFace("the fitted face model stays " + G3(r.score_mm) + " mm from the scan (" + G3(r.feature_mm) +
            " mm around the nose and eyes; a face scan: < " + G4(kNoFaceFitMm) + " and < " + G4(kNoFaceFeatureMm) + " mm)");
@@ -953,8 +968,8 @@ FitResult FitFaceToScan(const Points& sv, const Triangles* scan_faces, const Fac
   r.rotation = fin.rot;
   r.translation = fin.t / mm;
   r.scale = 1.0 / mm;
-  r.residual_mm = inl.empty() ? std::nan("") : Mean(inl);
-  r.inlier_fraction = double(inl.size()) / double(cl.dist.size());
+  r.residual_mm = sc.residual_mm;
+  r.inlier_fraction = sc.inlier_fraction;
   r.pose_score_mm = pose_score;
   ShapePlausibility(r.shape, &r.mahalanobis, &r.mahalanobis_limit);
   r.plausible = r.mahalanobis <= r.mahalanobis_limit;
