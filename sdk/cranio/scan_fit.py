@@ -16,7 +16,9 @@ The fit (fit_face_to_scan) runs in steps, each a function here and in cpp_runtim
    up); the best 24 get a rigid ICP and are re-scored against the surface. A best residual over NO_FACE_POSE_MM: no face;
 3. MapFit: Gauss-Newton on the posterior (point-to-plane data term + Gaussian prior on the
    coefficients) over pose, jaw, shape and expression, model-to-scan pairs only (scalp and neck do
-   not pull the mask);
+   not pull the mask); its closest points are tracked between steps (TrackedClosest: the same points
+   as a fresh search, bit for bit, re-searching only the samples whose nearest scan vertices may
+   have changed);
 4. score_fit: a fit still far from the scan (overall or around nose and eyes) is no face, and so is
    a poor rigid placement (over NO_FACE_POSE_SOFT_MM) that only an implausible shape can close; the
    shape's Mahalanobis distance against its chi-square 99.9 % limit gives ``plausible``.
