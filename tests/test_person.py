@@ -15,7 +15,7 @@ from cranio import Predictor
 from cranio.cli import EXIT_NO_FACE, EXIT_OK, main
 from cranio.face import Face, Pose
 from cranio.mesh import Mesh
-from cranio.person import NoUsableView, PersonModel, _face_model, combine_shapes, joint_fit, predict_person
+from cranio.person import JOINT, NoUsableView, PersonModel, _face_model, combine_shapes, joint_fit, predict_person
 
 DATA = Path(__file__).parent / "data" / "skull_heldout_small.npz"
 SAMPLE = Path(__file__).resolve().parents[1] / "sdk" / "cranio" / "samples" / "astronaut_640x480.jpg"
@@ -119,6 +119,22 @@ def test_joint_fit_robust_to_missing_and_wrong_landmarks(predictor, photo_views)
     e_clean = np.sqrt(np.mean((clean.shape - shape[0]) ** 2))
     e_dirty = np.sqrt(np.mean((dirty.shape - shape[0]) ** 2))
     assert e_dirty < e_clean + 0.1 and e_dirty < 0.5, (e_clean, e_dirty)
+
+
+def test_joint_fit_not_trusted_on_real_photos(predictor):
+    """Real photos (the sample, mirrored and rotated: one person): the joint fit's shape lands far outside
+    face_fit's error model (Mahalanobis² 420-560 measured, synthetic photos <= 130), so predict_person keeps
+    the mean: its skull is the mean method's, bit for bit."""
+    rgb = cv2.imread(str(SAMPLE))[:, :, ::-1]
+    h, w = rgb.shape[:2]
+    rot = cv2.warpAffine(rgb, cv2.getRotationMatrix2D((w / 2, h / 2), 12, 1.0), (w, h))
+    imgs = [np.ascontiguousarray(rgb), np.ascontiguousarray(rgb[:, ::-1]), rot]
+    faces = [predictor.predict_rgb(im)[0] for im in imgs]
+    sizes = [(im.shape[1], im.shape[0]) for im in imgs]
+    mean = predict_person(predictor, faces, [""] * 3)
+    res = predict_person(predictor, faces, [""] * 3, sizes)
+    assert res.joint_d2 is not None and res.joint_d2 > JOINT["max_d2"] and res.method == "mean"
+    assert np.array_equal(res.skull.vertices, mean.skull.vertices)
 
 
 def test_predict_person_checks_image_sizes(predictor, views):

@@ -87,7 +87,7 @@ def joint(views, sel, model, face_model=None, known_focal=False, config=None, fu
     """Combined shape, jaw and used mask per subject from the views ``sel`` (list of view indices), as
     predict_person: combine_shapes' rejection, then (``face_model`` given) cranio.person.joint_fit of the
     kept views, else the precision-weighted mean of their face_fit shapes."""
-    from cranio.person import JOINT, combine_shapes, joint_fit
+    from cranio.person import JOINT, combine_shapes, joint_distance, joint_fit
 
     s = len(views["shape"])
     names = ("shape", "expression", "jaw", "rotation", "translation", "scale")
@@ -107,7 +107,10 @@ def joint(views, sel, model, face_model=None, known_focal=False, config=None, fu
                       [views["focal_px"][i, v] for v in kept] if known_focal else None, config,
                       (shape[i], model.cov_sys + np.mean([model.view_cov(y) for y in views["abs_yaw"][i, kept]], 0)
                        / len(kept)) if fused else None)
-        shape[i], jaw[i] = r.shape, np.mean(r.jaw)
+        if joint_distance(model, r.shape, shape[i], views["abs_yaw"][i, kept]) <= JOINT["max_d2"]:  # as predict_person
+            shape[i], jaw[i] = r.shape, np.mean(r.jaw)
+        else:
+            jaw[i] = views["jaw"][i, kept].mean(0)
     return shape, jaw, used
 
 

@@ -20,9 +20,12 @@ identity shapes are then combined into ONE shape:
 * combination: with each view's landmarks and image size, :func:`joint_fit`: one identity shape fitted
   jointly to the landmarks of all kept views in full perspective (per-view pose, focal length, expression
   and jaw), started from the views' face_fit outputs; what one photo cannot say about depth, the
-  perspective and the other views' angles do (benchmarks/results/multiview_proxy.md: 0.685 of the mean
-  skull's Chamfer with 3 views against 0.891 for the mean). Without them (faces without landmarks, or no
-  image sizes given): the precision-weighted mean of the kept face_fit shapes (weights cov_ind⁻¹);
+  perspective and the other views' angles do (benchmarks/results/multiview_proxy.md: 0.721 of the mean
+  skull's Chamfer with 3 views against 0.891 for the mean on photos with independent landmark noise, 0.883
+  vs 0.906 under landmarker-like errors). Its shape is kept only when it stays within face_fit's error model
+  (``joint_distance`` <= JOINT['max_d2']); on the real test photos it does not, so there the mean is kept.
+  Without landmarks or image sizes (Predictor.predict_person does not pass them yet: opt-in), or with one
+  view: the precision-weighted mean of the kept face_fit shapes (weights cov_ind⁻¹);
 * uncertainty: the face-fit part of the skull SD is scaled by the measured ratio ``fit_sd_ratio[n]``
   (RMS skull displacement from n views / from one view, validation split; the joint fit's own ratio
   ``joint_fit_sd_ratio`` when the model has it, else the mean's, which over-covers); the regressor part stays.
@@ -177,7 +180,7 @@ def combine_shapes(shapes: np.ndarray, covs: np.ndarray, d2_threshold: float):
 
 #: the joint fit's settings (benchmarks/results/multiview.md): priors, noise floor, robust scale, iterations
 JOINT = {"focal_35mm": 35.0, "focal_log_sd": 0.5, "expression_sd": 0.5, "jaw_mean": 0.0, "jaw_sd": 0.2,
-         "z_weight": 0.5, "z_scale_log_sd": 0.1, "data_weight": 0.1, "min_views": 2, "noise_floor_iod": 0.003,
+         "z_weight": 0.5, "z_scale_log_sd": 0.1, "data_weight": 0.1, "min_views": 2, "max_d2": 200.0, "noise_floor_iod": 0.003,
          "huber": 3.0, "iterations": 15, "damping_tries": 8}
 FULL_FRAME_DIAGONAL_MM = 43.2666  # 35 mm film: the 35 mm-equivalent focal length's reference diagonal
 
@@ -399,6 +402,14 @@ def joint_fit(face_model: Dict[str, np.ndarray], landmarks: Sequence[np.ndarray]
     return JointFit(shape, expr, jaw, rot, np.exp(logs), trans, np.exp(u), noise, it)
 
 
+def joint_distance(model: PersonModel, joint_shape: np.ndarray, mean_shape: np.ndarray, abs_yaws: Sequence[float]) -> float:
+    """Squared Mahalanobis distance of the joint fit's shape from the kept views' face_fit mean under face_fit's
+    error covariance for that mean (cov_sys + mean cov_ind / n); predict_person keeps the mean above JOINT['max_d2']."""
+    covs = np.stack([model.view_cov(y) for y in abs_yaws])
+    d = np.asarray(joint_shape, np.float64) - np.asarray(mean_shape, np.float64)
+    return float(d @ np.linalg.solve(model.cov_sys + covs.mean(0) / len(covs), d))
+
+
 @dataclasses.dataclass
 class PersonView:
     """One input of :meth:`Predictor.predict_person`: its best face (None when none) and its verdict."""
@@ -435,6 +446,7 @@ class PersonResult:
     views: List[PersonView]
     d2_threshold: float
     method: str = "mean"  # "joint": joint_fit of the kept views; "mean": weighted mean of their face_fit shapes
+    joint_d2: Optional[float] = None  # the joint shape's distance from the mean (None: not fitted); > max_d2: mean kept
 
     @property
     def num_used(self) -> int:
@@ -486,6 +498,7 @@ def predict_person(predictor: Any, faces: Sequence[Optional[Face]], no_face_reas
         reason = None if used_sub[j] else (
             f"face does not match the other views (Mahalanobis² {m2:.1f} > {model.d2_threshold:.1f})")
         views.append(PersonView(i, f, bool(used_sub[j]), reason, m2))
+    joint_d2 = None
     used_idx = [have[j] for j in np.flatnonzero(used_sub)]
     used = [faces[i] for i in used_idx]
     joint = None
@@ -494,9 +507,16 @@ def predict_person(predictor: Any, faces: Sequence[Optional[Face]], no_face_reas
         joint = joint_fit(_face_model(predictor.bundle), [np.asarray(f.landmarks)[:FACE_POINTS] for f in used],
                           [f.face_params for f in used], [image_sizes[i] for i in used_idx],
                           None if focal_px is None else [focal_px[i] for i in used_idx])
-        shape = joint.shape
-        jaw = np.array([np.mean(joint.jaw)])
-    else:
+        # plausibility: the joint shape's squared Mahalanobis distance from the face_fit mean under face_fit's
+        # own error covariance; on synthetic photos <= 130 (landmarker-like errors), on real photos 420-560
+        # (benchmarks/results/multiview.md): there the model's camera does not explain the landmarks, keep the mean
+        joint_d2 = joint_distance(model, joint.shape, shape, [abs(f.pose.euler_degrees()["yaw"]) for f in used])
+        if joint_d2 <= JOINT["max_d2"]:
+            shape = joint.shape
+            jaw = np.array([np.mean(joint.jaw)])
+        else:
+            joint = None
+    if joint is None:
         # the skull's jaw: the mean over the used views (the mandible of a closed-mouth view if all are closed)
         jaw = np.mean([np.asarray(f.face_params["jaw"], np.float64) for f in used], 0)
     s32 = shape.astype(np.float32)[None]
@@ -511,7 +531,7 @@ def predict_person(predictor: Any, faces: Sequence[Optional[Face]], no_face_reas
         sd = np.sqrt(reg * reg + fit * fit).astype(np.float32)
     skull = Mesh(verts, predictor.skull_faces, predictor.skull_parts, predictor.part_names, sd)
     return PersonResult(shape.astype(np.float32), jaw.astype(np.float32), np.asarray(coeffs[0], np.float32),
-                        skull, views, model.d2_threshold, "joint" if joint is not None else "mean")
+                        skull, views, model.d2_threshold, "joint" if joint is not None else "mean", joint_d2)
 
 
 FACE_POINTS = 468
@@ -528,4 +548,4 @@ def _face_model(bundle: Bundle) -> Dict[str, np.ndarray]:
 
 
 __all__ = ["PersonModel", "PersonResult", "PersonView", "NoUsableView", "JointFit", "combine_shapes", "joint_fit",
-           "predict_person", "Pose"]
+           "joint_distance", "predict_person", "Pose"]
