@@ -241,3 +241,18 @@ def test_real_mri_head_surface_fsaverage(model):
     assert np.linalg.norm(face_mm[168] - nasion) < 8.0                  # MediaPipe 168: between the eyes
     assert r["residual_mm"] < 1.0 and r["inlier_fraction"] > 0.9, r
     assert r["plausible"] == (r["mahalanobis"] <= r["mahalanobis_limit"])
+
+
+def test_near_points_keeps_every_query_within_the_radius():
+    """The pose search's prefilter: every query with a point within the radius is kept (so the capped coarse
+    scores are those of querying all), and far queries are dropped."""
+    from cranio.scan_fit import near_points
+    rng = np.random.default_rng(3)
+    pts = rng.normal(0, 40, (3000, 3)) * [1, 1, 0.3]
+    q = rng.uniform(-200, 200, (5000, 3))
+    d = np.sqrt(((q[:, None, :] - pts[None]) ** 2).sum(-1)).min(1)
+    keep = np.zeros(len(q), bool)
+    keep[near_points(pts, q, 10.0)] = True
+    assert keep[d <= 10.0].all() and (d <= 10.0).any()
+    assert not keep[d > 20.0 * np.sqrt(3)].any() and (~keep).sum() > 1000
+    assert len(near_points(pts, q, 10.0, max_cells=10)) == len(q)          # grid too large: keep every query

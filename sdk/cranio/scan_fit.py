@@ -727,6 +727,35 @@ def voxel_subset(points: np.ndarray, size: float) -> np.ndarray:
     return np.sort(np.unique(flat, return_index=True)[1])
 
 
+def near_points(points: np.ndarray, queries: np.ndarray, radius: float, max_cells: int = 4_000_000) -> np.ndarray:
+    """Indices of the queries that may have a point within `radius` (all that do, and some that do not): those
+    whose cell of a `radius` grid over the points has an occupied cell among its 27 neighbours. Every query
+    when the grid would exceed max_cells."""
+    lo = points.min(0) - radius
+    dims = np.floor((points.max(0) + radius - lo) / radius).astype(np.int64) + 1
+    if np.prod(dims) > max_cells:
+        return np.arange(len(queries))
+    occ = np.zeros(dims + 2, bool)                                      # one empty cell of padding all round
+    cell = np.floor((points - lo) / radius).astype(np.int64) + 1
+    occ[cell[:, 0], cell[:, 1], cell[:, 2]] = True
+    grown = occ.copy()                                                  # dilate by one cell (27-neighbourhood)
+    for ax in range(3):
+        g = grown.copy()
+        sl = [slice(None)] * 3
+        sl[ax] = slice(1, None)
+        lo_sl = [slice(None)] * 3
+        lo_sl[ax] = slice(None, -1)
+        g[tuple(sl)] |= grown[tuple(lo_sl)]
+        g[tuple(lo_sl)] |= grown[tuple(sl)]
+        grown = g
+    q = np.floor((queries - lo) / radius).astype(np.int64) + 1
+    inside = ((q >= 0) & (q < dims + 2)).all(1)
+    hit = np.zeros(len(queries), bool)
+    qi = q[inside]
+    hit[np.nonzero(inside)[0]] = grown[qi[:, 0], qi[:, 1], qi[:, 2]]
+    return np.nonzero(hit)[0]
+
+
 def pose_candidates(points: np.ndarray, pm: PoseModel):
     """Deterministic (R, t) head -> scan starts: for each forward direction f (Fibonacci table plus the
     scan's principal axes, both signs) and each of POSE_ROLLS up directions around it, the model's
@@ -798,9 +827,11 @@ def pose_search(surf: ScanSurface, pm: PoseModel):
     # dense k-d tree dearly, and the ranking needs no sub-voxel distances
     used = surf.used_vertices
     coarse_nn = NearestNeighbours(used[voxel_subset(used, POSE_VOXEL_MM)])
-    moved = np.einsum("cij,pj->cpi", rots, pts) + ts[:, None, :]          # one k-d tree query for all
-    d = np.sqrt(coarse_nn.query(moved.reshape(-1, 3))[1][:, 0]).reshape(len(rots), -1)
-    coarse = (np.minimum(d, SCORE_CAP_MM) * wts).sum(1) / wts.sum()
+    moved = (np.einsum("cij,pj->cpi", rots, pts) + ts[:, None, :]).reshape(-1, 3)   # one k-d tree query for all
+    d = np.full(len(moved), SCORE_CAP_MM)
+    near = near_points(coarse_nn.points, moved, SCORE_CAP_MM)           # the rest are capped anyway
+    d[near] = np.sqrt(coarse_nn.query(moved[near])[1][:, 0])
+    coarse = (np.minimum(d.reshape(len(rots), -1), SCORE_CAP_MM) * wts).sum(1) / wts.sum()
     keep = np.argsort(coarse, kind="stable")[:POSE_KEEP]
     rs, tt = rigid_icp_batch(pm, nn, rots[keep], ts[keep], POSE_ICP_ITERS)
     # the kept starts re-scored against the surface, in one closest-point query (rows are independent)
