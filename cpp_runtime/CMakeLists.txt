@@ -65,7 +65,7 @@ endif()
 # --- library -------------------------------------------------------------------------------------
 set(CRANIO_SOURCES
   src/bundle.cc src/sha256.cc src/image.cc src/model.cc src/detector.cc src/landmarker.cc
-  src/face_fit.cc src/skull.cc src/predictor.cc src/mesh_io.cc src/result_json.cc src/c_api.cc src/zip_source.cc
+  src/face_fit.cc src/skull.cc src/predictor.cc src/mesh_io.cc src/c_api.cc src/zip_source.cc
   src/scan_fit.cc src/scan_input.cc src/onnx_external.cc src/person.cc)
 # Compiled once, linked into the shared library (the product) and a static twin for tests/fuzzers
 # that reach internal headers (bundle loader, SHA-256).
@@ -95,6 +95,13 @@ target_include_directories(cranio_internal PUBLIC include src)
 target_include_directories(cranio_internal SYSTEM PUBLIC ${NANOFLANN_INCLUDE_DIR})
 target_link_libraries(cranio_internal PUBLIC onnxruntime::onnxruntime nlohmann_json::nlohmann_json ZLIB::ZLIB Eigen3::Eigen
                       $<$<BOOL:${OPENSSL_FOUND}>:OpenSSL::Crypto>)
+
+# --- tools library: what the CLI and tests need beyond the library's API ----------------------------
+# The result documents (cranio.result JSON) of `cranio-cli predict`: not in libcranio (issue #18 item 6).
+add_library(cranio_tools STATIC tools/result_json.cc)
+target_include_directories(cranio_tools PUBLIC tools include PRIVATE src)  # src: header-only json_write.h
+target_link_libraries(cranio_tools PUBLIC nlohmann_json::nlohmann_json)
+target_compile_options(cranio_tools PRIVATE ${CRANIO_FLAGS})
 
 # --- CLI -----------------------------------------------------------------------------------------
 if(CRANIO_BUILD_CLI OR CRANIO_BUILD_FUZZERS)
@@ -130,15 +137,16 @@ if(CRANIO_BUILD_CLI)
   target_include_directories(cranio_overlay SYSTEM PRIVATE ${CRANIO_OPENCV_INCLUDE})
   target_link_libraries(cranio_overlay PUBLIC ${CRANIO_OPENCV_LIBS})
   target_compile_options(cranio_overlay PRIVATE ${CRANIO_FLAGS})
+  find_package(CLI11 CONFIG REQUIRED)  # argument parsing; Debian: libcli11-dev (header-only)
   add_executable(cranio-cli tools/cranio_cli.cc)
-  target_include_directories(cranio-cli PRIVATE src)  # header-only pyjson.h
   # Defaults when neither --bundle nor $CRANIO_BUNDLE is given: the repo's embedded bundle and sample photo.
   get_filename_component(_repo "${CMAKE_CURRENT_SOURCE_DIR}/.." ABSOLUTE)
   set(CRANIO_DEFAULT_BUNDLE "${_repo}/sdk/cranio/models/default" CACHE PATH "cranio-cli's default bundle")
   set(CRANIO_SAMPLE_IMAGE "${_repo}/sdk/cranio/samples/astronaut_640x480.jpg" CACHE FILEPATH "cranio-cli bench's default photo")
   target_compile_definitions(cranio-cli PRIVATE CRANIO_DEFAULT_BUNDLE="${CRANIO_DEFAULT_BUNDLE}"
                                                 CRANIO_SAMPLE_IMAGE="${CRANIO_SAMPLE_IMAGE}")
-  target_link_libraries(cranio-cli PRIVATE cranio cranio_image_io cranio_overlay nlohmann_json::nlohmann_json)
+  target_link_libraries(cranio-cli PRIVATE cranio cranio_tools cranio_image_io cranio_overlay nlohmann_json::nlohmann_json
+                                         CLI11::CLI11)
   target_compile_options(cranio-cli PRIVATE ${CRANIO_FLAGS})
   set_target_properties(cranio-cli PROPERTIES BUILD_RPATH "$<TARGET_FILE_DIR:cranio>;${ONNXRUNTIME_ROOT}/lib"
                                               INSTALL_RPATH "$ORIGIN/../${CMAKE_INSTALL_LIBDIR}")
@@ -157,7 +165,7 @@ if(CRANIO_BUILD_TESTS)
   find_package(Python3 COMPONENTS Interpreter REQUIRED)
   add_executable(cranio_tests tests/test_sha256.cc tests/test_bundle.cc tests/test_image.cc tests/test_mesh.cc
                               tests/test_c_api.cc tests/test_predictor.cc tests/test_scan_fit.cc)
-  target_link_libraries(cranio_tests PRIVATE cranio_internal GTest::gtest GTest::gtest_main)
+  target_link_libraries(cranio_tests PRIVATE cranio_internal cranio_tools GTest::gtest GTest::gtest_main)
   if(CRANIO_BUILD_CLI)
     target_sources(cranio_tests PRIVATE tests/test_image_io.cc tests/test_mesh_read.cc)
     target_link_libraries(cranio_tests PRIVATE cranio_image_io)

@@ -12,7 +12,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -65,6 +65,77 @@ def run_cpp(args: Sequence[str], cwd: Path, kind: str = "release", env: Optional
 def run_py(args: Sequence[str], cwd: Path) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "cranio.cli", *map(str, args)], cwd=cwd, capture_output=True,
                           text=True, env=_env(), timeout=600)
+
+
+def assert_same_json(a: Any, b: Any, where: str = "") -> None:
+    """The JSON parity contract (docs/contract.md "JSON documents"): two parsed documents have the same
+    structure, keys in the same order, equal strings, ints and bools (of the same JSON type), and numbers
+    equal as float32 bit patterns. The text (separators, digits) is each writer's own: Python's json.dumps,
+    nlohmann-json in C++. Deliberate tolerance: double-valued fields (skull_sd_mm, scan_fit.*, mahalanobis2,
+    pose angles) are compared at float32 precision too, the contract's precision for every number."""
+    import numpy as np
+
+    if isinstance(a, dict):
+        assert isinstance(b, dict), f"{where}: object vs {type(b).__name__}"
+        assert list(a) == list(b), f"{where}: keys {list(a)} vs {list(b)}"
+        for k in a:
+            assert_same_json(a[k], b[k], f"{where}.{k}" if where else k)
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), f"{where}: list of {len(a)} vs {b!r:.80}"
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same_json(x, y, f"{where}[{i}]")
+    elif isinstance(a, float):
+        assert isinstance(b, float), f"{where}: {a!r} vs {b!r} (number types differ)"
+        fa, fb = np.float32(a), np.float32(b)
+        assert fa.view(np.uint32) == fb.view(np.uint32), f"{where}: {a!r} vs {b!r} (as float32: {fa!r} vs {fb!r})"
+    else:  # str, int, bool, None: the same value and the same type (True is not 1)
+        assert type(a) is type(b) and a == b, f"{where}: {a!r} vs {b!r}"
+
+
+def assert_same_json_text(a: str, b: str, where: str = "") -> None:
+    """assert_same_json on two JSON texts (files, --json lines)."""
+    import json
+    assert_same_json(json.loads(a), json.loads(b), where)
+
+
+def _glb_chunks(data: bytes, where: str):
+    import struct
+    magic, version, total = struct.unpack_from("<III", data, 0)
+    assert magic == 0x46546C67 and version == 2 and total == len(data), f"{where}: not a GLB 2 file"
+    chunks, off = {}, 12
+    while off < len(data):
+        n, kind = struct.unpack_from("<II", data, off)
+        chunks[kind] = data[off + 8:off + 8 + n]
+        off += 8 + n
+    return chunks
+
+
+def assert_same_glb(a: bytes, b: bytes, where: str = "") -> None:
+    """GLB parity: the BIN chunk (positions, normals, indices, SD) byte for byte, the JSON chunk by value
+    (assert_same_json): its float32 accessor min/max may be printed with other digits by nlohmann."""
+    import json
+    ca, cb = _glb_chunks(a, where), _glb_chunks(b, where)
+    assert sorted(ca) == sorted(cb) == [0x004E4942, 0x4E4F534A], f"{where}: chunks {sorted(ca)} vs {sorted(cb)}"
+    assert ca[0x004E4942] == cb[0x004E4942], f"{where}: BIN chunks differ"
+    assert_same_json(json.loads(ca[0x4E4F534A]), json.loads(cb[0x4E4F534A]), f"{where} JSON chunk")
+
+
+def assert_same_output(rel: str, a: bytes, b: bytes) -> None:
+    """One output file of both CLIs: JSON by value, GLB by BIN bytes + JSON values, other meshes byte for byte."""
+    if rel.endswith(".json"):
+        assert_same_json_text(a.decode("utf-8"), b.decode("utf-8"), rel)
+    elif rel.endswith(".glb"):
+        assert_same_glb(a, b, rel)
+    else:
+        assert a == b, f"{rel} differs between the Python and C++ CLIs"
+
+
+def assert_same_json_lines(a: str, b: str, where: str = "stdout") -> None:
+    """`--json` output of both CLIs: the same number of lines, each the same document by value."""
+    la, lb = a.splitlines(), b.splitlines()
+    assert len(la) == len(lb), f"{where}: {len(la)} vs {len(lb)} lines"
+    for i, (x, y) in enumerate(zip(la, lb)):
+        assert_same_json_text(x, y, f"{where} line {i + 1}")
 
 
 def files_under(d: Path) -> List[str]:

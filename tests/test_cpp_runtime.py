@@ -1,9 +1,11 @@
 """C++ runtime (cpp_runtime/): gtest units via ctest, and cranio-cli against the Python CLI.
 
-Parity: on the same PNG fixtures and bundle, both CLIs must write the same files byte for byte (meshes,
-per-input JSON with float32 values printed as Python reprs) and print the same --json lines; landmarks,
-face parameters, skull coefficients and vertices are additionally compared as float32 arrays so a
-failure says which quantity drifted. Exit codes must agree on no-face, unreadable and usage cases.
+Parity: on the same PNG fixtures and bundle, both CLIs must write the same files: meshes byte for byte
+(GLB: its BIN chunk, and its JSON chunk by value), JSON documents and --json lines by value
+(cpp_support.assert_same_json: same structure and keys, numbers equal as float32 bit patterns; the text is
+Python's json.dumps on one side and nlohmann-json on the other); landmarks, face parameters, skull
+coefficients and vertices are additionally compared as float32 arrays so a failure says which quantity
+drifted. Exit codes must agree on no-face, unreadable and usage cases.
 Overlays decode to the same pixels. Face scans: the readers give the same arrays exactly; the scan fit's
 numbers agree within the tolerances measured and stated in test_cli_scan_outputs_match_python.
 """
@@ -19,8 +21,8 @@ import cv2
 import numpy as np
 import pytest
 
-from cpp_support import (REPO, build, default_bundle, files_under, fixture_bundle, run_cpp, run_py,
-                         write_scan_fixtures)
+from cpp_support import (REPO, assert_same_json, assert_same_json_lines, assert_same_json_text, assert_same_output,
+                         build, default_bundle, files_under, fixture_bundle, run_cpp, run_py, write_scan_fixtures)
 
 pytestmark = [pytest.mark.cpp]
 
@@ -110,12 +112,27 @@ def test_cli_outputs_bitwise_equal(bundle, fmt, images, tmp_path):
             _assert_same_numbers(json.loads(a), json.loads(c), rel)
         elif fmt == "ply":  # skull vertices as float32, so a failure names the quantity
             np.testing.assert_array_equal(_ply_vertices(a), _ply_vertices(c), err_msg=rel)
-        assert a == c, f"{rel} differs between the Python and C++ CLIs"
-    assert py.stdout.splitlines() == cpp.stdout.splitlines()
+        assert_same_output(rel, a, c)
+    assert_same_json_lines(py.stdout, cpp.stdout)
     docs = [json.loads(line) for line in cpp.stdout.splitlines()]
     assert docs and all(d["schema"] == "cranio.result" for d in docs)
     if bundle == "default":
         assert sum(len(d["faces"]) for d in docs) >= 5, "the real models should find the photo faces"
+
+
+def test_json_parity_helper_catches_differences():
+    """assert_same_json is the contract the parity tests rest on: it must fail on one float32 ulp, a key
+    order, a number type (1 vs 1.0, true vs 1), a string; and pass on other digits for the same float32."""
+    import struct
+    x = struct.unpack("<f", struct.pack("<f", 916.9915161132812))[0]  # a float32 at a 17-digit tie
+    assert_same_json_text('{"a": [916.9915161132812, 1, true]}', '{"a":[916.9915161132813,1,true]}')
+    assert_same_json({"v": x}, {"v": float(np.float32(x))})
+    bad = [({"v": x}, {"v": float(np.nextafter(np.float32(x), np.float32(1e9)))}),
+           ({"a": 1, "b": 2}, {"b": 2, "a": 1}), ({"a": 1}, {"a": 1.0}), ({"a": True}, {"a": 1}),
+           ({"a": "x"}, {"a": "y"}), ({"a": [1.0]}, {"a": [1.0, 2.0]})]
+    for a, b in bad:
+        with pytest.raises(AssertionError):
+            assert_same_json(a, b)
 
 
 def test_cli_exit_codes_match_python(built, tmp_path):
@@ -155,6 +172,34 @@ def test_cli_exit_codes_match_python(built, tmp_path):
             assert "error" in r.stderr.lower()
 
 
+def test_cli_arguments_parse_as_argparse(built, tmp_path):
+    """cranio-cli's CLI11 parsing behaves as the Python CLI's argparse where users meet it: --opt=value,
+    options after positionals, "--", the last repeated option wins, -o/--output and -q/--quiet aliases;
+    and its usage errors exit 2 with argparse's wording (missing value, unknown argument, bad choice/int)."""
+    b = fixture_bundle()
+    face = tmp_path / "face.png"
+    cv2.imwrite(str(face), np.full((60, 80, 3), 120, np.uint8))
+    ok = {"eq": ["predict", face, f"--bundle={b}", "--output=o_eq", "--quiet", "--format=ply"],
+          "last_wins": ["predict", "--format", "stl", face, "-o", "o_last", "--bundle", b, "-q", "--format", "ply"],
+          "dashdash": ["predict", "-o", "o_dd", "--bundle", b, "-q", "--format", "ply", "--", face]}
+    for name, args in ok.items():
+        for runner, tag in ((run_py, "py"), (run_cpp, "cpp")):
+            r = runner(args, cwd=tmp_path)
+            assert r.returncode == 0, (name, tag, r.stderr)
+    for d in ("o_eq", "o_last", "o_dd"):
+        assert (tmp_path / d / "face.skull.ply").is_file() and not (tmp_path / d / "face.skull.stl").exists(), d
+    bad = {"missing_value": (["predict", face, "-o", "u", "--bundle"], "argument --bundle: expected one argument"),
+           "unknown": (["predict", face, "-o", "u", "--bogus", "1"], "unrecognized arguments: --bogus"),
+           "choice": (["predict", face, "-o", "u", "--format", "xyz"], "argument --format: invalid choice: 'xyz'"),
+           "int": (["predict", face, "-o", "u", "--threads", "x"], "argument --threads: invalid int value: 'x'"),
+           "info_positional": (["info", "extra"], "unrecognized arguments: extra")}
+    for name, (args, msg) in bad.items():
+        for runner, tag in ((run_py, "py"), (run_cpp, "cpp")):
+            r = runner(args, cwd=tmp_path)
+            assert r.returncode == 2 and msg in r.stderr, (name, tag, r.stderr)
+    assert not (tmp_path / "u").exists()
+
+
 def test_cli_never_overwrites_inputs(built, tmp_path):
     b = fixture_bundle()
     face = tmp_path / "face.png"
@@ -179,7 +224,7 @@ def test_cli_name_collisions_match_python(built, tmp_path):
     assert py.returncode == cpp.returncode == 0, (py.stderr, cpp.stderr)
     assert files_under(tmp_path / "py") == files_under(tmp_path / "cpp")
     for rel in files_under(tmp_path / "py"):
-        assert (tmp_path / "py" / rel).read_bytes() == (tmp_path / "cpp" / rel).read_bytes(), rel
+        assert_same_output(rel, (tmp_path / "py" / rel).read_bytes(), (tmp_path / "cpp" / rel).read_bytes())
 
 
 @pytest.mark.parametrize("bundle", _bundles())
@@ -188,7 +233,7 @@ def test_info_json_matches_python(bundle, built, tmp_path):
     py = run_py(["info", "--bundle", b, "--json"], cwd=tmp_path)
     cpp = run_cpp(["info", "--bundle", b, "--json"], cwd=tmp_path)
     assert py.returncode == cpp.returncode == 0, (py.stderr, cpp.stderr)
-    assert cpp.stdout == py.stdout
+    assert_same_json_text(py.stdout, cpp.stdout, "info --json")
     text = run_cpp(["info", "--bundle", b], cwd=tmp_path)
     assert text.returncode == 0 and "SHA-256 and byte counts: ok" in text.stdout
 
@@ -251,8 +296,8 @@ def test_cli_overlay_matches_python(bundle, mode, images, tmp_path):
             diff = np.abs(pa.astype(int) - pc.astype(int)).max(axis=2)
             assert (diff > 0).sum() == 0, f"{rel}: {(diff > 0).sum()} pixels differ (max {diff.max()})"
         else:
-            assert a.read_bytes() == c.read_bytes(), f"{rel} differs between the Python and C++ CLIs"
-    assert py.stdout.splitlines() == cpp.stdout.splitlines()
+            assert_same_output(rel, a.read_bytes(), c.read_bytes())
+    assert_same_json_lines(py.stdout, cpp.stdout)
     docs = [json.loads(line) for line in cpp.stdout.splitlines()]
     assert all(d["outputs"]["overlay"] == Path(d["input"]).stem + ".overlay.png" for d in docs)
     if mode == "fill":  # a view per face and view, named in its outputs, drawing a skull

@@ -12,7 +12,7 @@
 #include <cstring>
 
 #include "cranio/cranio.h"
-#include "pyjson.h"
+#include "json_write.h"
 
 namespace cranio {
 namespace {
@@ -195,7 +195,7 @@ std::string ToStl(const Mesh& m) {
 // area-weighted vertex normals (float64 accumulation in face order, as np.add.at), uint32 indices,
 // a root node scaling by 0.001 (glTF's unit is the metre).
 std::string ToGlb(const Mesh& m) {
-  using pyjson::Json;
+  using json_write::Json;
   const std::size_t nv = m.num_vertices();
   const float* v = m.vertices.data();
   const uint32_t* f = m.faces->data();
@@ -268,7 +268,10 @@ std::string ToGlb(const Mesh& m) {
   gltf["accessors"] = accessors;
   gltf["bufferViews"] = views;
   gltf["buffers"] = Json::array({Json::object({{"byteLength", bin.size()}})});
-  std::string js = pyjson::Dumps(gltf, -1, true);
+  // nlohmann's compact text: the same values as Python's json.dumps(separators=(",", ":")), not always the
+  // same digits (a float32 min/max at a 17-digit tie may end ...13 here, ...12 there): GLB parity is the
+  // BIN chunk byte for byte and the JSON chunk by value (tests/cpp_support.py assert_same_glb).
+  std::string js = json_write::Dump(gltf);
   js.resize((js.size() + 3) / 4 * 4, ' ');
   std::string out;
   PutLE(out, uint32_t(0x46546C67));

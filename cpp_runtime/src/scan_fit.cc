@@ -5,6 +5,7 @@
 #include "scan_fit.h"
 
 #include <algorithm>
+#include <charconv>
 #include <array>
 #include <cmath>
 #include <cstdio>
@@ -14,7 +15,6 @@
 #define NANOFLANN_FIRST_MATCH  // equal distances: the lower index first (deterministic)
 #include <nanoflann.hpp>
 
-#include "pyjson.h"
 
 namespace cranio {
 namespace scan_fit {
@@ -467,12 +467,20 @@ FaceModel MakeFaceModel(const float* mean, int nv, const float* shape_basis, int
   return m;
 }
 
-std::string Units::Repr() const { return is_number ? pyjson::FloatRepr(factor) : "'" + name + "'"; }
+// A number in a message: shortest round-trip digits ("0.001", "1e-05", "nan"), not Python's repr layout.
+static std::string Num(double v) {
+  if (std::isnan(v)) return "nan";
+  if (std::isinf(v)) return v > 0 ? "inf" : "-inf";
+  char b[32];
+  return std::string(b, std::to_chars(b, b + sizeof b, v).ptr);
+}
+
+std::string Units::Repr() const { return is_number ? Num(factor) : "'" + name + "'"; }
 
 double ScanUnitsToMm(const Points& v, const Units& u) {
   if (u.is_number) {
     if (!std::isfinite(u.factor) || u.factor <= 0)
-      Fail("units factor must be a positive number of mm per scan unit, got " + pyjson::FloatRepr(u.factor));
+      Fail("units factor must be a positive number of mm per scan unit, got " + Num(u.factor));
     return u.factor;
   }
   static const std::pair<const char*, double> kUnits[] = {{"mm", 1.0}, {"cm", 10.0}, {"m", 1000.0}, {"in", 25.4}};

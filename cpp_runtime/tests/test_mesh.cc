@@ -5,9 +5,11 @@
 #include <cstdio>
 #include <cstring>
 #include <filesystem>
+#include <random>
+#include <vector>
 
 #include "cranio/cranio.h"
-#include "pyjson.h"
+#include "json_write.h"
 #include "sha256.h"
 
 namespace {
@@ -126,22 +128,29 @@ TEST(Mesh, SaveIsAtomicAndChecksFormat) {
   EXPECT_THROW(bad.ToBytes("obj"), cranio::Error);
 }
 
-TEST(PyJson, FloatReprMatchesPython) {
-  using cranio::pyjson::FloatRepr;
-  // Expected values from Python's repr(float(np.float32(x))).
-  EXPECT_EQ(FloatRepr(0.0), "0.0");
-  EXPECT_EQ(FloatRepr(-0.0), "-0.0");
-  EXPECT_EQ(FloatRepr(1.0), "1.0");
-  EXPECT_EQ(FloatRepr(double(0.1f)), "0.10000000149011612");
-  EXPECT_EQ(FloatRepr(1e-5), "1e-05");
-  EXPECT_EQ(FloatRepr(0.0001), "0.0001");
-  EXPECT_EQ(FloatRepr(1e16), "1e+16");
-  EXPECT_EQ(FloatRepr(1234567890123456.0), "1234567890123456.0");
-  EXPECT_EQ(FloatRepr(-2.5e-7), "-2.5e-07");
-  EXPECT_EQ(FloatRepr(123.456), "123.456");
-  EXPECT_EQ(FloatRepr(double(3.4028234663852886e38f)), "3.4028234663852886e+38");
-  EXPECT_THROW(FloatRepr(NAN), std::invalid_argument);
-  cranio::pyjson::Json j = cranio::pyjson::Json::object({{"a", cranio::pyjson::Json::array({1, 2.5})}, {"b", "x\"\n\x01"}});
-  EXPECT_EQ(cranio::pyjson::Dumps(j), "{\"a\": [1, 2.5], \"b\": \"x\\\"\\n\\u0001\"}");
-  EXPECT_EQ(cranio::pyjson::Dumps(j, 1), "{\n \"a\": [\n  1,\n  2.5\n ],\n \"b\": \"x\\\"\\n\\u0001\"\n}");
+TEST(JsonWrite, Float32ValuesRoundTripExactly) {
+  // The parity contract for JSON is the values: every float32, widened to double and printed by nlohmann,
+  // parses back to the same float32 bits (shortest round-trip digits; not always Python repr's digits).
+  using cranio::json_write::Json;
+  std::mt19937 g(7);
+  std::vector<float> v = {0.0f, -0.0f, 1.0f, 0.1f, 1e-5f, 3.4028234663852886e38f, 1.17549435e-38f, 1.4e-45f, -916.99151611328125f};
+  for (int i = 0; i < 200000; ++i) {
+    uint32_t u = g();
+    float f;
+    std::memcpy(&f, &u, 4);
+    if (std::isfinite(f)) v.push_back(f);
+  }
+  const std::string text = cranio::json_write::Dump(cranio::json_write::Floats(v.data(), v.size(), "v"));
+  const Json back = Json::parse(text);
+  ASSERT_EQ(back.size(), v.size());
+  for (std::size_t i = 0; i < v.size(); ++i) {
+    const float f = float(back[i].get<double>());
+    ASSERT_EQ(std::memcmp(&f, &v[i], 4), 0) << i << " " << v[i] << " " << back[i].dump();
+  }
+  const float bad[] = {1.0f, NAN};
+  EXPECT_THROW(cranio::json_write::Floats(bad, 2, "v"), cranio::json_write::NonFinite);
+  EXPECT_THROW(cranio::json_write::Finite(INFINITY, "x"), cranio::json_write::NonFinite);
+  // a file name that is not UTF-8: U+FFFD, as the Python CLI's fsio.display (valid UTF-8, no exception)
+  EXPECT_EQ(cranio::json_write::Dump(Json("caf\xe9.png")), "\"caf\xef\xbf\xbd.png\"");
+  EXPECT_EQ(cranio::json_write::Dump(Json::object({{"b", 1}, {"a", 2.5}}), 1), "{\n \"b\": 1,\n \"a\": 2.5\n}");
 }

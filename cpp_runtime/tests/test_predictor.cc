@@ -6,6 +6,7 @@
 #include <thread>
 
 #include "cranio/cranio.h"
+#include "result_json.h"
 #include "test_util.h"
 
 using namespace cranio_test;
@@ -168,9 +169,9 @@ TEST(Predictor, ResultJsonHasTheSchema) {
   auto img = GreyImage(64, 48);
   auto faces = p->Predict(cranio::ImageView::RGB(img.data(), 64, 48));
   ASSERT_EQ(faces.size(), 1u);
-  cranio::FaceOutputs o;
+  cranio_tools::FaceOutputs o;
   o.skull = "x.skull.obj";
-  std::string j = cranio::ResultJson("x.png", 64, 48, p->bundle_info(), faces, {o});
+  std::string j = cranio_tools::ResultJson(cranio_tools::ResultInput{"x.png", "image", 64, 48, ""}, p->bundle_info(), faces, {o});
   auto d = nlohmann::ordered_json::parse(j);
   EXPECT_EQ(d["schema"], "cranio.result");
   EXPECT_EQ(d["image_size"], nlohmann::ordered_json::array({64, 48}));

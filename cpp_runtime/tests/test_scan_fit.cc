@@ -13,6 +13,7 @@
 #include "bundle.h"
 #include "cranio/cranio.h"
 #include "cranio/cranio_c.h"
+#include "result_json.h"
 #include "scan_fit.h"
 #include "test_util.h"
 
@@ -151,11 +152,13 @@ TEST(PredictScan, FitsAFaceScanAndPlacesTheSkullInItsFrame) {
   const auto faces_cm = p->PredictScan(view_cm, cranio::ScanUnits::Named("cm"));
   ASSERT_EQ(faces_cm.size(), 1u);
   EXPECT_FLOAT_EQ(faces_cm[0].face_params.scale, 0.1f);
-  std::string json = cranio::ResultJson(cranio::ResultInput{"scan.ply", "scan", 0, 0, ""}, p->bundle_info(), faces, {});
-  EXPECT_NE(json.find("\"input_type\": \"scan\""), std::string::npos);
-  EXPECT_NE(json.find("\"skull_frame\": \"scan\""), std::string::npos);
-  EXPECT_EQ(json.find("image_size"), std::string::npos);
-  EXPECT_EQ(json.find("landmarks"), std::string::npos);
+  const auto doc = nlohmann::ordered_json::parse(
+      cranio_tools::ResultJson(cranio_tools::ResultInput{"scan.ply", "scan", 0, 0, ""}, p->bundle_info(), faces, {}));
+  EXPECT_EQ(doc["input_type"], "scan");
+  EXPECT_EQ(doc["faces"][0]["skull_frame"], "scan");
+  EXPECT_FALSE(doc.contains("image_size"));
+  EXPECT_FALSE(doc["faces"][0].contains("landmarks"));
+  EXPECT_EQ(float(doc["faces"][0]["skull_coeffs"][0].get<double>()), faces[0].skull_coeffs[0]);
 }
 
 TEST(PredictScan, ScansWithoutAFaceAreRefused) {

@@ -29,12 +29,15 @@
 #include <string>
 #include <vector>
 
+#include <CLI/CLI.hpp>
+#include <nlohmann/json.hpp>
+
 #include "cranio/cranio.h"
 #include "image_io.h"
 #include "input_file.h"
 #include "mesh_read.h"
 #include "overlay.h"
-#include "pyjson.h"
+#include "result_json.h"
 
 #ifndef CRANIO_DEFAULT_BUNDLE
 #define CRANIO_DEFAULT_BUNDLE ""
@@ -45,7 +48,18 @@
 
 namespace {
 
-using cranio::pyjson::Json;
+using Json = nlohmann::ordered_json;  // keeps the Python CLI's key order
+
+// JSON text as nlohmann writes it (indent < 0: one line); bytes that are not UTF-8 become U+FFFD.
+std::string Dump(const Json& j, int indent = -1) { return j.dump(indent, ' ', false, Json::error_handler_t::replace); }
+
+// A JSON array or number for human text: "[1, 3, 128, 128]", "0.5".
+std::string Text(const Json& j) {
+  if (!j.is_array()) return Dump(j);
+  std::string s = "[";
+  for (const auto& v : j) s += (s.size() > 1 ? ", " : "") + Text(v);
+  return s + "]";
+}
 constexpr int kExitOk = 0, kExitUsage = 2, kExitNoFace = 3, kExitUnreadable = 4, kExitOutput = 5;
 const std::set<std::string> kImageExts = {".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff",
                                           ".jp2", ".pgm", ".ppm", ".pbm", ".pnm"};
@@ -208,48 +222,53 @@ std::string DefaultBundle(const std::string& given) {
   throw UsageError("no bundle given: pass --bundle PATH or set CRANIO_BUNDLE");
 }
 
-// --- argument parsing (argparse-like: --opt value, --opt=value, flags, positionals anywhere) --------
+// --- argument parsing: CLI11, argparse's behaviour and wording where the Python CLI's tests look ---------
+// --opt value and --opt=value, flags, positionals anywhere and after "--", the last of a repeated option
+// wins; -h/--help and --version are handled in main. Values are kept as text and checked by ToInt /
+// ToFloat / Choice below, which word their errors as argparse does.
 struct Args {
   std::vector<std::string> positional;
-  std::map<std::string, std::string> values;
+  std::map<std::string, std::string> values;  // by the option's first name ("-o", "--format")
   std::set<std::string> flags;
 };
 
-Args Parse(int argc, char** argv, int start, const std::set<std::string>& valued, const std::set<std::string>& flags,
-           const std::map<std::string, std::string>& aliases) {
+// `valued` and `flags`: CLI11 names ("-o,--output"); the key is the first name. Parses argv[start..].
+Args Parse(int argc, char** argv, int start, const std::vector<std::string>& valued, const std::vector<std::string>& flags,
+           bool positionals = false) {
+  CLI::App app;
+  app.set_help_flag();  // -h/--help: main prints the usage text
+  app.option_defaults()->multi_option_policy(CLI::MultiOptionPolicy::TakeLast);
   Args a;
-  for (int i = start; i < argc; ++i) {
-    std::string s = argv[i];
-    if (s == "--") {
-      for (++i; i < argc; ++i) a.positional.push_back(argv[i]);
-      break;
-    }
-    if (s.size() > 1 && s[0] == '-' && !(s.size() > 1 && (std::isdigit(static_cast<unsigned char>(s[1])) || s[1] == '.'))) {
-      std::string key = s, val;
-      bool has_val = false;
-      std::size_t eq = s.find('=');
-      if (s.rfind("--", 0) == 0 && eq != std::string::npos) {
-        key = s.substr(0, eq);
-        val = s.substr(eq + 1);
-        has_val = true;
-      }
-      auto al = aliases.find(key);
-      if (al != aliases.end()) key = al->second;
-      if (valued.count(key)) {
-        if (!has_val) {
-          if (i + 1 >= argc) throw UsageError("argument " + key + ": expected one argument");
-          val = argv[++i];
-        }
-        a.values[key] = val;
-      } else if (flags.count(key) && !has_val) {
-        a.flags.insert(key);
-      } else {
-        throw UsageError("unrecognized arguments: " + s);
-      }
-    } else {
-      a.positional.push_back(s);
-    }
+  auto key = [](const std::string& names) { return names.substr(0, names.find(',')); };
+  std::vector<std::pair<std::string, CLI::Option*>> opts, fl;
+  std::map<CLI::Option*, std::string> shown;  // argparse's "-o/--output"
+  for (const auto& n : valued) {
+    opts.emplace_back(key(n), app.add_option(n)->type_size(1)->expected(1));
+    shown[opts.back().second] = n;
+    std::replace(shown[opts.back().second].begin(), shown[opts.back().second].end(), ',', '/');
   }
+  for (const auto& n : flags) fl.emplace_back(key(n), app.add_flag(n));
+  if (positionals) app.add_option("inputs", a.positional)->multi_option_policy(CLI::MultiOptionPolicy::TakeAll);
+  std::vector<std::string> args;  // CLI11 takes them last to first
+  for (int i = argc - 1; i >= start; --i) args.emplace_back(argv[i]);
+  try {
+    app.parse(args);
+  } catch (const CLI::ExtrasError&) {
+    std::string extra;
+    for (const auto& x : app.remaining()) extra += (extra.empty() ? "" : " ") + x;
+    throw UsageError("unrecognized arguments: " + extra);
+  } catch (const CLI::ArgumentMismatch& e) {  // an option without its value
+    const std::string m = e.what();  // "--bundle: 1 required TEXT missing"
+    for (const auto& o : opts)
+      if (m.rfind(o.second->get_name() + ":", 0) == 0) throw UsageError("argument " + shown[o.second] + ": expected one argument");
+    throw UsageError(m);
+  } catch (const CLI::ParseError& e) {
+    throw UsageError(e.what());
+  }
+  for (const auto& o : opts)
+    if (o.second->count()) a.values[o.first] = o.second->results().back();
+  for (const auto& f : fl)
+    if (f.second->count()) a.flags.insert(f.first);
   return a;
 }
 
@@ -341,11 +360,11 @@ std::vector<std::string> OutputNames(const std::vector<std::string>& files) {
 
 int Predict(int argc, char** argv) {
   Args a = Parse(argc, argv, 2,
-                 {"-o", "--format", "--overlay-mode", "--render", "--max-faces", "--bundle", "--threads", "--sex",
+                 {"-o,--output", "--format", "--overlay-mode", "--render", "--max-faces", "--bundle", "--threads", "--sex",
                   "--score-threshold", "--presence-threshold", "--scan-units"},
                  {"--parts", "--overlay", "--all-faces", "--full-range", "--no-fallback", "--no-recrop", "--refine-landmarks",
-                  "--same-person", "--json", "-q"},
-                 {{"--output", "-o"}, {"--quiet", "-q"}});
+                  "--same-person", "--json", "-q,--quiet"},
+                 true);
   if (a.positional.empty()) throw UsageError("the following arguments are required: IMAGE_OR_DIR");
   if (!a.values.count("-o")) throw UsageError("the following arguments are required: -o/--output");
   std::string ext = a.values.count("--format") ? Choice("--format", a.values["--format"], {"obj", "ply", "stl", "glb"}) : "obj";
@@ -562,7 +581,7 @@ int Predict(int argc, char** argv) {
       ++n_unreadable;
       progress.Problem(item.path, item.problem);
       progress.Item(count, item.path, "skipped");
-      if (json_out) std::printf("%s\n", cranio::ErrorJson(item.path, item.problem).c_str()), std::fflush(stdout);
+      if (json_out) std::printf("%s\n", cranio_tools::ErrorJson(item.path, item.problem).c_str()), std::fflush(stdout);
       continue;
     }
     const std::string& f = files[fi];
@@ -595,10 +614,10 @@ int Predict(int argc, char** argv) {
       }
       // All of this input's files, named and checked before the first is written.
       std::vector<std::pair<std::string, std::string>> writes;  // (file name, bytes)
-      std::vector<cranio::FaceOutputs> outputs;
+      std::vector<cranio_tools::FaceOutputs> outputs;
       for (std::size_t i = 0; i < faces.size(); ++i) {
         std::string base = faces.size() == 1 ? name : name + ".face" + std::to_string(i);
-        cranio::FaceOutputs rec;
+        cranio_tools::FaceOutputs rec;
         rec.skull = base + ".skull." + ext;
         writes.emplace_back(rec.skull, faces[i].skull.ToBytes(ext));
         if (parts) {
@@ -620,7 +639,7 @@ int Predict(int argc, char** argv) {
         }
         outputs.push_back(rec);
       }
-      cranio::ResultInput doc_in{f, is_scan ? "scan" : "image", img.width, img.height, ""};
+      cranio_tools::ResultInput doc_in{f, is_scan ? "scan" : "image", img.width, img.height, ""};
       if (overlay && !is_scan) {  // the photo as the Python runtime loads it (RGB8, full size), skulls drawn over it
         cranio::PreparedImage rgb = cranio::PrepareImage(img.View(), INT_MAX);
         std::vector<uint8_t> drawn = cranio_cli::RenderOverlay(rgb.data, rgb.width, rgb.height, faces, overlay_mode);
@@ -628,7 +647,7 @@ int Predict(int argc, char** argv) {
         writes.emplace_back(doc_in.overlay, cranio_io::EncodePngRGB8(drawn.data(), rgb.width, rgb.height));
       }
       const auto& info = predictor->bundle_info();
-      writes.emplace_back(name + ".json", cranio::ResultJson(doc_in, info, faces, outputs, 1) + "\n");  // last: it names the others
+      writes.emplace_back(name + ".json", cranio_tools::ResultJson(doc_in, info, faces, outputs, 1) + "\n");  // last: it names the others
       for (const auto& w : writes) {
         if (is_input(w.first)) throw OutputError("refusing to overwrite input file " + Join(outdir, w.first));
         auto c = claimed.find(Lower(w.first));
@@ -638,13 +657,13 @@ int Predict(int argc, char** argv) {
       }
       for (const auto& w : writes) claimed.emplace(Lower(w.first), self);
       for (const auto& w : writes) WriteAtomic(Join(outdir, w.first), w.second);
-      if (json_out) std::printf("%s\n", cranio::ResultJson(doc_in, info, faces, outputs, -1).c_str()), std::fflush(stdout);
+      if (json_out) std::printf("%s\n", cranio_tools::ResultJson(doc_in, info, faces, outputs, -1).c_str()), std::fflush(stdout);
       nf = faces.size();
     } catch (const OutputError& e) {  // the input was fine; its outputs could not be written
       ++n_output;
       progress.Problem(f, e.what());
       progress.Item(count, BaseName(f), "outputs not written");
-      if (json_out) std::printf("%s\n", cranio::ErrorJson(f, e.what()).c_str()), std::fflush(stdout);
+      if (json_out) std::printf("%s\n", cranio_tools::ErrorJson(f, e.what()).c_str()), std::fflush(stdout);
       continue;
     } catch (const cranio::Error& e) {  // a scan with no face in it: exit 3 with the reason; others as below
       if (e.code() != cranio::ErrorCode::kNoFace) {
@@ -656,13 +675,13 @@ int Predict(int argc, char** argv) {
         progress.Problem(f, e.what());
         progress.Item(count, BaseName(f), "no face");
       }
-      if (json_out) std::printf("%s\n", cranio::ErrorJson(f, e.what()).c_str()), std::fflush(stdout);
+      if (json_out) std::printf("%s\n", cranio_tools::ErrorJson(f, e.what()).c_str()), std::fflush(stdout);
       continue;
     } catch (const std::exception& e) {  // bad file, or a model failing on it: report and keep going
       ++n_unreadable;
       progress.Problem(f, e.what());
       progress.Item(count, BaseName(f), "could not be read");
-      if (json_out) std::printf("%s\n", cranio::ErrorJson(f, e.what()).c_str()), std::fflush(stdout);
+      if (json_out) std::printf("%s\n", cranio_tools::ErrorJson(f, e.what()).c_str()), std::fflush(stdout);
       continue;
     }
     if (nf == 0) ++n_noface;
@@ -691,8 +710,7 @@ std::string Fixed(double v, int prec) {
 }
 
 int Info(int argc, char** argv) {
-  Args a = Parse(argc, argv, 2, {"--bundle"}, {"--json"}, {});
-  if (!a.positional.empty()) throw UsageError("unrecognized arguments: " + a.positional[0]);
+  Args a = Parse(argc, argv, 2, {"--bundle"}, {"--json"});
   std::string path = DefaultBundle(a.values.count("--bundle") ? a.values["--bundle"] : "");
   cranio::BundleInfo b = cranio::InspectBundle(path);
   Json m = Json::parse(b.manifest_json);
@@ -731,16 +749,16 @@ int Info(int argc, char** argv) {
   s["arrays"] = arrays;
   s["licenses"] = m.value("licenses", Json::array());
   if (a.flags.count("--json")) {
-    std::printf("%s\n", cranio::pyjson::Dumps(s, 1).c_str());
+    std::printf("%s\n", Dump(s, 1).c_str());
     return kExitOk;
   }
   std::printf("bundle %s %s  (%s)\n  %s\n", b.name.c_str(), b.version.c_str(), PyPath(b.path).c_str(),
               s["description"].is_string() ? s["description"].get<std::string>().c_str() : "");
   std::printf("  %d files, %s MB; SHA-256 and byte counts: ok; model I/O vs ONNX Runtime: ok\n", b.num_files,
               Fixed(double(b.total_bytes) / 1e6, 2).c_str());
-  std::string th = "{";  // Python's dict repr, as the Python CLI prints it
+  std::string th = "{";  // as the Python CLI prints its dict (the text need not equal it byte for byte)
   for (auto it = s["thresholds"].begin(); it != s["thresholds"].end(); ++it)
-    th += (th.size() > 1 ? ", '" : "'") + it.key() + "': " + cranio::pyjson::Dumps(it.value());
+    th += (th.size() > 1 ? ", '" : "'") + it.key() + "': " + Text(it.value());
   th += "}";
   std::printf("  thresholds: %s\n  parts: ", th.c_str());
   for (std::size_t i = 0; i < b.part_names.size(); ++i) std::printf("%s%s", i ? ", " : "", b.part_names[i].c_str());
@@ -753,12 +771,12 @@ int Info(int argc, char** argv) {
       std::string line;
       for (const auto& t : models[mi.name][io])
         line += (line.empty() ? "" : ", ") + t["name"].get<std::string>() + " " + t["dtype"].get<std::string>() +
-                cranio::pyjson::Dumps(t["shape"]);
+                Text(t["shape"]);
       std::printf("      %s %s\n", io == std::string("inputs") ? "in: " : "out:", line.c_str());
     }
   }
   std::printf("arrays:\n");
-  for (const auto& ai : b.arrays) std::printf("  %-22s %-8s %s\n", ai.name.c_str(), ai.dtype.c_str(), cranio::pyjson::Dumps(Json(ai.shape)).c_str());
+  for (const auto& ai : b.arrays) std::printf("  %-22s %-8s %s\n", ai.name.c_str(), ai.dtype.c_str(), Text(Json(ai.shape)).c_str());
   std::printf("licences:\n");
   for (const auto& lic : s["licenses"]) {
     auto str = [&](const char* k, const char* d) { return lic.contains(k) && lic[k].is_string() ? lic[k].get<std::string>() : std::string(d); };
@@ -803,8 +821,7 @@ Json Machine() {
 }
 
 int Bench(int argc, char** argv) {
-  Args a = Parse(argc, argv, 2, {"--image", "--runs", "--warmup", "--bundle", "--threads"}, {"--full-range", "--json"}, {});
-  if (!a.positional.empty()) throw UsageError("unrecognized arguments: " + a.positional[0]);
+  Args a = Parse(argc, argv, 2, {"--image", "--runs", "--warmup", "--bundle", "--threads"}, {"--full-range", "--json"});
   int runs = a.values.count("--runs") ? ToInt("--runs", a.values["--runs"]) : 50;
   int warmup = a.values.count("--warmup") ? ToInt("--warmup", a.values["--warmup"]) : 3;
   int threads = a.values.count("--threads") ? ToInt("--threads", a.values["--threads"]) : 1;
@@ -856,7 +873,7 @@ int Bench(int argc, char** argv) {
   r["peak_rss_mb"] = double(ru.ru_maxrss) / 1024.0;
   r["machine"] = Machine();
   if (a.flags.count("--json")) {
-    std::printf("%s\n", cranio::pyjson::Dumps(r, 1).c_str());
+    std::printf("%s\n", Dump(r, 1).c_str());
     return kExitOk;
   }
   std::printf("bundle %s %s  image %dx%d (%zu face(s))  threads %d  runs %d\n", pred->bundle_info().name.c_str(),

@@ -138,7 +138,8 @@ struct Mesh {
   std::size_t num_vertices() const { return vertices.size() / 3; }
   std::size_t num_faces() const { return faces ? faces->size() / 3 : 0; }
   // Writes by extension: .obj .ply (binary little-endian) .stl (binary) .glb, byte-identical to the Python
-  // runtime's writers; written to PATH.partial and renamed. Throws Error(kInvalidArgument/kRuntime).
+  // runtime's writers (.glb: its BIN chunk; its JSON chunk has the same values); written to PATH.partial
+  // and renamed. Throws Error(kInvalidArgument/kRuntime).
   void Save(const std::string& path) const;
   std::string ToBytes(const std::string& format) const;  // "obj", "ply", "stl" or "glb"
   // The sub-mesh of one part (triangles whose first vertex has that label), vertices re-indexed in
@@ -296,35 +297,11 @@ struct PersonInput {
   std::string name;
   int width = 0, height = 0;
 };
-// The cranio.person v1 document (docs/result_schema.md) exactly as the Python CLI writes it.
+// The cranio.person v1 document (docs/result_schema.md): the Python CLI's keys and values (float32 numbers
+// parse back bit for bit; the text is nlohmann-json's, not json.dumps' byte for byte). indent < 0: one line.
+// In the library because the C ABI (cranio_person_result_json) and the Java binding return it.
 std::string PersonJson(const std::vector<PersonInput>& inputs, const BundleInfo& bundle, const PersonResult& result,
                        const std::string& skull_file, int indent = -1);
-
-// Files written for one face, named in its result entry: "outputs": {"skull": ..., "parts": {...}}.
-struct FaceOutputs {
-  std::string skull;
-  std::vector<std::pair<std::string, std::string>> parts;  // (part name, file name)
-  bool with_parts = false;                                 // emit "parts" (cranio predict --parts)
-  std::vector<std::pair<std::string, std::string>> render;  // (view, file name): "render" when non-empty (--render)
-};
-
-// What a result document says about its input and the files written for the input as a whole.
-struct ResultInput {
-  std::string name;            // "input"
-  std::string type = "image";  // "input_type": "image" (photo) or "scan" (face scan: no image_size)
-  int width = 0, height = 0;   // "image_size" [W, H] (images)
-  std::string overlay;         // non-empty: top-level "outputs": {"overlay": overlay} (cranio predict --overlay)
-};
-
-// The result document of one input (schema cranio.result v1, docs/result_schema.md), written exactly as
-// the Python runtime's json.dumps(doc, indent=indent) (indent < 0: one line), so files compare bytewise.
-std::string ResultJson(const ResultInput& input, const BundleInfo& bundle, const std::vector<Face>& faces,
-                       const std::vector<FaceOutputs>& outputs, int indent = -1);
-// The same for an image input without an overlay.
-std::string ResultJson(const std::string& input, int width, int height, const BundleInfo& bundle,
-                       const std::vector<Face>& faces, const std::vector<FaceOutputs>& outputs, int indent = -1);
-// The record for an input that could not be read.
-std::string ErrorJson(const std::string& input, const std::string& message);
 
 // Image preparation shared with the Python runtime (docs/contract.md "Images", "Huge images").
 // A tightly packed RGB8 view of the caller's buffer is used in place (no copy); anything else is
