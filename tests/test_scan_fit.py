@@ -219,7 +219,7 @@ def _fsaverage_head():
     """MNE-Python's fsaverage scalp surface (mne/data/fsaverage/fsaverage-head.fif, shipped in the mne wheel): a real
     MRI head surface the project did not make (2,033 vertices, metres, MRI RAS frame: +y anterior, +z superior),
     and its nasion fiducial (mm)."""
-    mne = pytest.importorskip("mne")
+    import mne  # declared in [dev]: this real scan must run wherever the suite runs
     d = Path(mne.__file__).parent / "data" / "fsaverage"
     surf = mne.read_bem_surfaces(str(d / "fsaverage-head.fif"), verbose=False)[0]
     fid = mne.io.read_fiducials(str(d / "fsaverage-fiducials.fif"), verbose=False)[0]
