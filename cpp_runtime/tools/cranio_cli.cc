@@ -322,11 +322,15 @@ struct Progress {
   }
 };
 
+// A file name as valid UTF-8 text: bytes that are not UTF-8 become U+FFFD (the Python CLI's fsio.display, and
+// what the JSON writer does), so the outputs on disk are the names their result document gives.
+std::string Display(const std::string& s) { return Json::parse(Dump(Json(s))).get<std::string>(); }
+
 // Output base names: the stem; the full file name when stems collide; then -2, -3, ... (cli.py _output_names).
 std::vector<std::string> OutputNames(const std::vector<std::string>& files) {
   std::vector<std::string> stems, lower, names, out;
   for (const auto& f : files) {
-    stems.push_back(Stem(BaseName(f)));
+    stems.push_back(Display(Stem(BaseName(f))));
     lower.push_back(Lower(stems.back()));
   }
   // A stem that is another stem plus ".face<digits>" would take that input's per-face names (x.face0.png
@@ -339,7 +343,7 @@ std::vector<std::string> OutputNames(const std::vector<std::string>& files) {
     return std::find(lower.begin(), lower.end(), lower[i].substr(0, f)) != lower.end();
   };
   for (std::size_t i = 0; i < files.size(); ++i)
-    names.push_back(std::count(lower.begin(), lower.end(), lower[i]) > 1 || face_of_other(i) ? BaseName(files[i]) : stems[i]);
+    names.push_back(std::count(lower.begin(), lower.end(), lower[i]) > 1 || face_of_other(i) ? Display(BaseName(files[i])) : stems[i]);
   std::map<std::string, int> used;
   for (std::string n : names) {
     std::string key = Lower(n);

@@ -34,16 +34,18 @@ Json FaceDict(const Face& f) {
       d["truncated"] = f.truncated();
     }
   }
-  const cranio::FaceParams& p = f.face_params;
-  Json fp = Json::object();
-  fp["shape"] = Floats(p.shape.data(), p.shape.size(), "face_params.shape");
-  fp["expression"] = Floats(p.expression.data(), p.expression.size(), "face_params.expression");
-  fp["jaw"] = Floats(&p.jaw, 1, "face_params.jaw");
-  fp["rotation"] = Floats(p.rotation.data(), 3, "face_params.rotation");
-  fp["translation"] = Floats(p.translation.data(), 3, "face_params.translation");
-  fp["scale"] = Floats(&p.scale, 1, "face_params.scale");
-  d["face_params"] = fp;
-  d["skull_coeffs"] = Floats(f.skull_coeffs.data(), f.skull_coeffs.size(), "skull_coeffs");
+  if (f.has_face_params) {  // omitted when not computed (PredictorOptions::output_face_params false), as Face.to_dict
+    const cranio::FaceParams& p = f.face_params;
+    Json fp = Json::object();
+    fp["shape"] = Floats(p.shape.data(), p.shape.size(), "face_params.shape");
+    fp["expression"] = Floats(p.expression.data(), p.expression.size(), "face_params.expression");
+    fp["jaw"] = Floats(&p.jaw, 1, "face_params.jaw");
+    fp["rotation"] = Floats(p.rotation.data(), 3, "face_params.rotation");
+    fp["translation"] = Floats(p.translation.data(), 3, "face_params.translation");
+    fp["scale"] = Floats(&p.scale, 1, "face_params.scale");
+    d["face_params"] = fp;
+  }
+  if (f.has_skull) d["skull_coeffs"] = Floats(f.skull_coeffs.data(), f.skull_coeffs.size(), "skull_coeffs");
   if (f.has_skull_sd() && f.skull_sd_mm >= 0) d["skull_sd_mm"] = Finite(f.skull_sd_mm, "skull_sd_mm");
   if (f.from_scan) {
     const Face::ScanFit& s = f.scan_fit;
