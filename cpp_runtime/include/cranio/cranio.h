@@ -177,11 +177,11 @@ struct Face {
   FaceParams face_params;
   std::vector<float> skull_coeffs;   // [50]
   Mesh skull;
-  // Uncertainty (bundles with skull_sd_*_mm arrays, photo input): skull.sd_mm holds the per-vertex SD
   // false when the predictor skipped that stage (PredictorOptions::output_face_params / output_skull): the
   // fields above stay empty and the JSON omits "face_params" / "skull_coeffs"
   bool has_face_params = true;
   bool has_skull = true;
+  // Uncertainty (bundles with skull_sd_*_mm arrays, photo input): skull.sd_mm holds the per-vertex SD
   // (mm, per axis; a true vertex lies within 2.5003 * sd with 90 % probability on the synthetic
   // population: not a clinical error bar) and skull_sd_mm its RMS over vertices; < 0 when there is none.
   double skull_sd_mm = -1;
