@@ -120,6 +120,30 @@ def test_cli_outputs_bitwise_equal(bundle, fmt, images, tmp_path):
         assert sum(len(d["faces"]) for d in docs) >= 5, "the real models should find the photo faces"
 
 
+@pytest.mark.parametrize("flag", ["--landmarks-only", "--no-skull"])
+def test_cli_stage_options_match_python(flag, images, tmp_path):
+    """Both CLIs' stage options (PredictorOptions output_face_params / output_skull): the same JSON (no
+    skull_coeffs; no face_params with --landmarks-only), no mesh written, and the same usage errors."""
+    args = ["predict", images, "--bundle", fixture_bundle(), "--all-faces", flag, "--json", "-q"]
+    py = run_py([*args, "-o", tmp_path / "py"], cwd=tmp_path)
+    cpp = run_cpp([*args, "-o", tmp_path / "cpp"], cwd=tmp_path)
+    assert py.returncode == cpp.returncode and py.returncode in (0, 3), (py.stderr, cpp.stderr)
+    assert files_under(tmp_path / "py") == files_under(tmp_path / "cpp")
+    assert files_under(tmp_path / "py") and all(f.endswith(".json") for f in files_under(tmp_path / "py"))
+    for rel in files_under(tmp_path / "py"):
+        assert_same_json(json.loads((tmp_path / "py" / rel).read_text()), json.loads((tmp_path / "cpp" / rel).read_text()),
+                         rel)
+    docs = [json.loads(line) for line in cpp.stdout.splitlines()]
+    faces = [f for d in docs for f in d["faces"]]
+    assert faces and all("skull_coeffs" not in f and f["outputs"] == {} for f in faces)
+    assert all(("face_params" in f) == (flag == "--no-skull") for f in faces)
+    for extra in (["--parts"], ["--overlay"], ["--render", "front"], ["--landmarks-only", "--no-skull"]):
+        bad = ["predict", images, "--bundle", fixture_bundle(), flag, *extra, "-o", tmp_path / "bad"]
+        rp, rc = run_py(bad, cwd=tmp_path), run_cpp(bad, cwd=tmp_path)
+        assert rp.returncode == rc.returncode == 2, (extra, rp.stderr, rc.stderr)
+        assert not (tmp_path / "bad").exists()
+
+
 def test_json_parity_helper_catches_differences():
     """assert_same_json is the contract the parity tests rest on: it must fail on one float32 ulp, a key
     order, a number type (1 vs 1.0, true vs 1), a string; and pass on other digits for the same float32."""

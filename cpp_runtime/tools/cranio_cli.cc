@@ -80,7 +80,9 @@ const char* kUsage =
     "          [--overlay] [--overlay-mode {fill,wireframe,uncertainty}] [--render {front,side,both}] [--bundle PATH]\n"
     "          [--threads N] [--full-range] [--no-fallback] [--no-recrop] [--refine-landmarks] [--sex {unknown,female,male}]\n"
     "          [--score-threshold S] [--presence-threshold P]\n"
-    "          [--scan-units U] [--json] [-q] [--same-person]\n"
+    "          [--scan-units U] [--json] [-q] [--same-person] [--landmarks-only | --no-skull]\n"
+    "          --landmarks-only: detector and landmarks only (no face fit, no skull, no mesh; photos only);\n"
+    "          --no-skull: landmarks and face fit, no skull (no mesh; photos only)\n"
     "          --same-person: the photos show ONE person: one skull OUTDIR/person.skull.<ext> + OUTDIR/person.json\n"
     "          --overlay: OUTDIR/<name>.overlay.png, the skull over the photo; --render: the skull alone (512x512\n"
     "          PNG, photos and scans), OUTDIR/<name>.skull_front.png (facing it) and/or .skull_side.png (its left)\n"
@@ -367,7 +369,7 @@ int Predict(int argc, char** argv) {
                  {"-o,--output", "--format", "--overlay-mode", "--render", "--max-faces", "--bundle", "--threads", "--sex",
                   "--score-threshold", "--presence-threshold", "--scan-units"},
                  {"--parts", "--overlay", "--all-faces", "--full-range", "--no-fallback", "--no-recrop", "--refine-landmarks",
-                  "--same-person", "--json", "-q,--quiet"},
+                  "--same-person", "--landmarks-only", "--no-skull", "--json", "-q,--quiet"},
                  true);
   if (a.positional.empty()) throw UsageError("the following arguments are required: IMAGE_OR_DIR");
   if (!a.values.count("-o")) throw UsageError("the following arguments are required: -o/--output");
@@ -518,6 +520,26 @@ int Predict(int argc, char** argv) {
   for (std::size_t i = 0; i < files.size(); ++i)
     for (const std::string& c : fixed_names(i)) claimed.emplace(Lower(c), i);
 
+  // Stage options (cli.py --landmarks-only / --no-skull, PredictorOptions::output_face_params / output_skull):
+  // no skull to write, draw or combine, so the flags that need one are usage errors, as are scans and videos.
+  const bool landmarks_only = a.flags.count("--landmarks-only") > 0, no_skull = a.flags.count("--no-skull") > 0;
+  if (landmarks_only && no_skull) throw UsageError("argument --no-skull: not allowed with argument --landmarks-only");
+  const std::string stage_flag = landmarks_only ? "--landmarks-only" : no_skull ? "--no-skull" : "";
+  if (!stage_flag.empty()) {
+    std::string clash;
+    for (const auto& o : {std::make_pair("--parts", parts), std::make_pair("--overlay", overlay),
+                          std::make_pair("--render", !views.empty()), std::make_pair("--same-person", same_person)})
+      if (o.second) clash += (clash.empty() ? "" : ", ") + std::string(o.first);
+    if (!clash.empty()) throw UsageError(stage_flag + " writes no skull: not allowed with " + clash);
+    static const std::set<std::string> kVideo = {".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v"};
+    for (const std::string& f : files) {
+      const std::string sfx = Lower(Suffix(BaseName(f)));
+      if (kScanExts.count(sfx) || kVideo.count(sfx))
+        throw UsageError(stage_flag + " is for photos: " + f + " is a scan or a video");
+    }
+    cfg.output_face_params = !landmarks_only;
+    cfg.output_skull = false;
+  }
   cfg.bundle_path = DefaultBundle(a.values.count("--bundle") ? a.values["--bundle"] : "");
   auto predictor = cranio::Predictor::Create(cfg);
   if (same_person) {  // one skull from all the photos (cli.py _predict_person): any unreadable input is an error
@@ -622,6 +644,11 @@ int Predict(int argc, char** argv) {
       for (std::size_t i = 0; i < faces.size(); ++i) {
         std::string base = faces.size() == 1 ? name : name + ".face" + std::to_string(i);
         cranio_tools::FaceOutputs rec;
+        if (!faces[i].has_skull) {  // --landmarks-only / --no-skull: nothing but the JSON entry
+          rec.skull.clear();
+          outputs.push_back(rec);
+          continue;
+        }
         rec.skull = base + ".skull." + ext;
         writes.emplace_back(rec.skull, faces[i].skull.ToBytes(ext));
         if (parts) {

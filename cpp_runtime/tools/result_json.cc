@@ -75,7 +75,7 @@ std::string ResultJson(const ResultInput& in, const cranio::BundleInfo& bundle, 
     for (std::size_t i = 0; i < faces.size(); ++i) {
       Json fd = FaceDict(faces[i]);
       Json out = Json::object();
-      if (i < outputs.size()) {
+      if (i < outputs.size() && !outputs[i].skull.empty()) {  // empty: no skull computed, outputs {}
         out["skull"] = outputs[i].skull;
         if (outputs[i].with_parts) {
           Json parts = Json::object();
