@@ -148,41 +148,20 @@ cranio_status cranio_options_set_sex(cranio_options* o, int32_t sex) {
   return CRANIO_OK;
 }
 
-cranio_status cranio_options_set_output_face_params(cranio_options* o, int32_t output_face_params) {
-  if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
-  o->options.output_face_params = output_face_params != 0;
-  return CRANIO_OK;
-}
-
-cranio_status cranio_options_set_output_skull(cranio_options* o, int32_t output_skull) {
-  if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
-  o->options.output_skull = output_skull != 0;
-  return CRANIO_OK;
-}
-
-cranio_status cranio_options_set_full_range(cranio_options* o, int32_t full_range) {
-  if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
-  o->options.full_range = full_range != 0;
-  return CRANIO_OK;
-}
-
-cranio_status cranio_options_set_fallback(cranio_options* o, int32_t fallback) {
-  if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
-  o->options.fallback = fallback != 0;
-  return CRANIO_OK;
-}
-
-cranio_status cranio_options_set_recrop(cranio_options* o, int32_t recrop) {
-  if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
-  o->options.recrop = recrop != 0;
-  return CRANIO_OK;
-}
-
-cranio_status cranio_options_set_refine_landmarks(cranio_options* o, int32_t refine_landmarks) {
-  if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
-  o->options.refine_landmarks = refine_landmarks != 0;
-  return CRANIO_OK;
-}
+// The on/off options: nonzero is true, as C's int flags.
+#define CRANIO_BOOL_OPTION(field)                                              \
+  cranio_status cranio_options_set_##field(cranio_options* o, int32_t value) {  \
+    if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;           \
+    o->options.field = value != 0;                                               \
+    return CRANIO_OK;                                                            \
+  }
+CRANIO_BOOL_OPTION(output_face_params)
+CRANIO_BOOL_OPTION(output_skull)
+CRANIO_BOOL_OPTION(full_range)
+CRANIO_BOOL_OPTION(fallback)
+CRANIO_BOOL_OPTION(recrop)
+CRANIO_BOOL_OPTION(refine_landmarks)
+#undef CRANIO_BOOL_OPTION
 
 cranio_status cranio_predictor_create(const cranio_options* o, cranio_predictor** out) {
   if (!out) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predictor_create: out is NULL");
