@@ -30,21 +30,12 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .face import rotation_matrix  # the runtime's one Rodrigues map
+
 _MODEL_KEYS = ("mean", "shape_basis", "expression_basis", "jaw_weights", "jaw_hinge")
 
 
 # ----------------------------------------------------------------------------- geometry helpers
-
-def rotation_matrix(axis_angle) -> np.ndarray:
-    """Rodrigues: axis-angle [3] (rad) -> [3,3]."""
-    r = np.asarray(axis_angle, np.float64)
-    t = np.linalg.norm(r)
-    if t < 1e-12:
-        return np.eye(3)
-    k = r / t
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(t) * kx + (1 - np.cos(t)) * (kx @ kx)
-
 
 def rotation_vector(rot: np.ndarray) -> np.ndarray:
     """[3,3] rotation -> axis-angle [3] (inverse of rotation_matrix, stable near 0 and pi)."""
