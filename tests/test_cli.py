@@ -192,8 +192,8 @@ def test_console_script_subprocess(bundle_dir, photos, tmp_path):
 
 def test_result_json_indented_text_is_json_dumps_text(bundle_dir, photos, tmp_path):
     """result_json.dumps(doc, indent) formats the plain types itself (json.dumps' pure-Python indent
-    encoder is 2.5 ms a result): the text must be json.dumps' byte for byte (the C++ CLI's pyjson writes
-    the same), and what it does not handle -- NaN, numpy scalars, non-string keys -- must end in
+    encoder is 2.5 ms a result): the text must be json.dumps' byte for byte (the C++ CLI's nlohmann
+    text is compared by value: tests/cpp_support.py assert_same_json), and what it does not handle -- NaN, numpy scalars, non-string keys -- must end in
     json.dumps' own result or error."""
     from cranio.result_json import dumps
 
