@@ -190,12 +190,12 @@ def test_committed_bundle_uncertainty():
         np.testing.assert_array_equal(mobile.arrays[k], b.arrays[k])
 
 
-# -- C++ runtime: the same SD, JSON value and mesh bytes (C++ API via cranio-cli, C ABI via ctypes) ------
+# -- C++ runtime: the same SD, JSON values and mesh data (C++ API via cranio-cli, C ABI via ctypes) ------
 
 @pytest.mark.cpp
 @pytest.mark.parametrize("fmt", ["ply", "glb"])
 def test_cpp_cli_writes_the_same_sd(sd_bundle, fmt, tmp_path):
-    from cpp_support import files_under, run_cpp, run_py
+    from cpp_support import assert_same_json_lines, assert_same_output, files_under, run_cpp, run_py
 
     path, reg, fit = sd_bundle
     import cv2
@@ -207,13 +207,13 @@ def test_cpp_cli_writes_the_same_sd(sd_bundle, fmt, tmp_path):
     assert py.returncode == cpp.returncode == 0, (py.stderr, cpp.stderr)
     assert files_under(tmp_path / "py") == files_under(tmp_path / "cpp")
     for rel in files_under(tmp_path / "py"):
-        a, c = (tmp_path / "py" / rel).read_bytes(), (tmp_path / "cpp" / rel).read_bytes()
-        assert a == c, f"{rel} differs between the Python and C++ CLIs"
+        # PLY bytes equal; JSON (and GLB's JSON chunk) by value: the contract (tests/cpp_support.py)
+        assert_same_output(rel, (tmp_path / "py" / rel).read_bytes(), (tmp_path / "cpp" / rel).read_bytes())
     docs = [json.loads(line) for line in cpp.stdout.splitlines()]
     want = np.sqrt(reg * reg + fit * fit)
     rms = math.sqrt(sum(float(x) * float(x) for x in want) / len(want))
     assert [f["skull_sd_mm"] for d in docs for f in d["faces"]] == [rms] * sum(len(d["faces"]) for d in docs)
-    assert py.stdout.splitlines() == cpp.stdout.splitlines()
+    assert_same_json_lines(py.stdout, cpp.stdout)
     meshes = [r for r in files_under(tmp_path / "cpp") if r.endswith(f".{fmt}")]
     assert any(b"sd_mm" in (tmp_path / "cpp" / r).read_bytes()[:4000] or b"_SD_MM" in (tmp_path / "cpp" / r).read_bytes()
                for r in meshes)
