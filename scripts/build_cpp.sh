@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Builds the C++ runtime (library, cranio-cli, gtest units, fixture bundle) and optionally runs ctest.
 # Usage: scripts/build_cpp.sh [--build-dir DIR] [--sanitize] [--fuzz] [--test] [--install PREFIX]
-#   --sanitize   ASan + UBSan build (default dir cpp_runtime/build-asan)
+#   --sanitize   ASan + UBSan build (default dir cpp_runtime/build-asan); with clang it holds the fuzz targets too
 #   --fuzz       clang libFuzzer targets (default dir cpp_runtime/build-fuzz)
 #   --test       run ctest afterwards
 # ONNX Runtime comes from scripts/fetch_onnxruntime.sh (run here if missing) or $ONNXRUNTIME_ROOT.
@@ -37,6 +37,12 @@ if [ "$fuzz" = ON ]; then
                -DCMAKE_C_COMPILER=clang -DCMAKE_CXX_COMPILER=clang++ -DCMAKE_BUILD_TYPE=RelWithDebInfo)
 elif [ "$sanitize" = ON ]; then
   cmake_args+=(-DCMAKE_BUILD_TYPE=RelWithDebInfo)
+  # With clang the ASan/UBSan build also carries the libFuzzer targets (the library compiled once with
+  # fuzzer-no-link coverage hooks, which the ASan runtime stubs out for the tests and the CLI), so the
+  # test suite's fuzz smoke run needs no second instrumented build of the library.
+  if command -v clang++ >/dev/null; then
+    cmake_args+=(-DCRANIO_BUILD_FUZZERS=ON -DCMAKE_C_COMPILER=clang -DCMAKE_CXX_COMPILER=clang++)
+  fi
 fi
 # Instrumented builds at -O1 with line tables only (ASan's recommended level): half the compile time of
 # -O2 -g on this 2-core machine (predictor.cc: 40 -> 20 s CPU), and the reports keep file:line.

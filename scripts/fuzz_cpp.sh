@@ -3,7 +3,8 @@
 # Usage: scripts/fuzz_cpp.sh [SECONDS_PER_TARGET] [TARGET...]   (default 20 s, all three targets)
 #   CRANIO_FUZZ_RUNS=N   run each target for N executions instead (the recorded long runs use 1000000;
 #                        they take minutes each, so they stay out of the CI test command)
-#   CRANIO_FUZZ_BUILD    build dir (default cpp_runtime/build-fuzz)
+#   CRANIO_FUZZ_BUILD    build dir (default cpp_runtime/build-fuzz); one that already holds the three targets
+#                        (e.g. a clang ASan build: scripts/build_cpp.sh --sanitize) is used as it is
 # Prints executions, seconds, coverage (libFuzzer's cov/ft) and corpus size per target. Exit status is
 # non-zero if a target finds a crash, leak, timeout or UB; the reproducer is left in the work dir.
 set -euo pipefail
@@ -13,7 +14,11 @@ shift || true
 targets=("$@")
 [ ${#targets[@]} -eq 0 ] && targets=(fuzz_bundle fuzz_image_decode fuzz_mesh_read)
 build="${CRANIO_FUZZ_BUILD:-cpp_runtime/build-fuzz}"
-bash scripts/build_cpp.sh --fuzz --build-dir "$build" >/dev/null
+prebuilt=1
+for target in fuzz_bundle fuzz_image_decode fuzz_mesh_read; do [ -x "$build/$target" ] || prebuilt=0; done
+if [ "$prebuilt" = 0 ] || [ ! -f "$build/CMakeCache.txt" ] || ! grep -q "CRANIO_SANITIZE:BOOL=ON" "$build/CMakeCache.txt"; then
+  bash scripts/build_cpp.sh --fuzz --build-dir "$build" >/dev/null
+fi
 build="$(cd "$build" && pwd)"
 work="$build/fuzz-work"
 rm -rf "$work/seeds"; mkdir -p "$work"

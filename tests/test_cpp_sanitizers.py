@@ -100,11 +100,12 @@ def test_cli_bad_inputs_are_clean_under_sanitizers(asan_build, tmp_path):
     assert not any(m in r.stderr for m in SANITIZER_MARKS), r.stderr[-4000:]
 
 
-def test_fuzz_targets_run_clean():
+def test_fuzz_targets_run_clean(asan_build):
     if shutil.which("clang++") is None:
         pytest.fail("clang++ is needed for the libFuzzer targets (scripts/install_cpp_deps.sh installs it)")
     secs = os.environ.get("CRANIO_FUZZ_SECONDS", "10")  # a smoke run; the long runs: benchmarks/results/fuzz.md
+    # the ASan build already holds the targets (clang): no second instrumented build of the library
     r = subprocess.run(["bash", str(REPO / "scripts" / "fuzz_cpp.sh"), secs], cwd=REPO, capture_output=True,
-                       text=True, timeout=1800)
+                       text=True, timeout=1800, env=dict(os.environ, CRANIO_FUZZ_BUILD=str(asan_build)))
     assert r.returncode == 0, r.stdout[-5000:] + r.stderr[-3000:]
     assert "fuzz_bundle: ok" in r.stdout and "fuzz_image_decode: ok" in r.stdout and "fuzz_mesh_read: ok" in r.stdout
