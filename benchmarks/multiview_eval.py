@@ -35,7 +35,7 @@ def proxy(bundle: Path, out: Path, n_subjects: int = 40) -> int:
     focal (35 mm-equivalent prior) and the true focal as the prior centre (as from EXIF)."""
     from cranio import Predictor
     from cranio.face import Pose
-    from cranio.person import JOINT, PersonModel, _face_model
+    from cranio.person import JOINT, PersonModel
     from cranio_export.person_eval import landmarker_errors
     from cranio_export.skull import uncertainty as U
     from cranio_export.skull.metrics import chamfer
@@ -44,7 +44,7 @@ def proxy(bundle: Path, out: Path, n_subjects: int = 40) -> int:
     t0 = time.time()
     p = Predictor.from_bundle(bundle)
     arr = p.bundle.arrays
-    fm, model = _face_model(p.bundle), PersonModel.for_bundle(p.bundle)
+    fm, model = p._face_model(), PersonModel.for_bundle(p.bundle)
     with np.load(REPO / "tests" / "data" / "skull_heldout_small.npz") as z:
         shape = z["shape"].astype(np.float64)[:n_subjects]
         sc = z["skull_coeffs"][:n_subjects].astype(np.float32)

@@ -15,7 +15,7 @@ from cranio import Predictor
 from cranio.cli import EXIT_NO_FACE, EXIT_OK, main
 from cranio.face import Face, Pose
 from cranio.mesh import Mesh
-from cranio.person import JOINT, NoUsableView, PersonModel, _face_model, combine_shapes, joint_fit, predict_person
+from cranio.person import JOINT, NoUsableView, PersonModel, combine_shapes, joint_fit, predict_person
 
 DATA = Path(__file__).parent / "data" / "skull_heldout_small.npz"
 SAMPLE = Path(__file__).resolve().parents[1] / "sdk" / "cranio" / "samples" / "astronaut_640x480.jpg"
@@ -95,7 +95,7 @@ def test_joint_fit_beats_the_mean_of_views(predictor, photo_views):
             err[n].append(np.sum((res.skull_coeffs - ref[i]) ** 2))
         # one view: face_fit's own shape (the joint fit needs JOINT["min_views"] = 2)
         assert predict_person(predictor, faces3[:1], [""], [SIZE]).method == "mean"
-        j = joint_fit(_face_model(predictor.bundle), list(lms[i, :3]), [_face(fit, i, v).face_params for v in range(3)],
+        j = joint_fit(predictor._face_model(), list(lms[i, :3]), [_face(fit, i, v).face_params for v in range(3)],
                       [SIZE] * 3)
         focal_err.append(np.log(j.focal_px / foc[i, :3]))
         assert j.shape.shape == (shape.shape[1],) and j.expression.shape == (3, fit["expression"].shape[2])
@@ -107,7 +107,7 @@ def test_joint_fit_beats_the_mean_of_views(predictor, photo_views):
 def test_joint_fit_robust_to_missing_and_wrong_landmarks(predictor, photo_views):
     """NaN landmarks are dropped; a few grossly wrong ones (an occluder) move the shape little (Huber)."""
     shape, fit, lms, _ = photo_views
-    fm = _face_model(predictor.bundle)
+    fm = predictor._face_model()
     inits = [_face(fit, 0, v).face_params for v in range(3)]
     clean = joint_fit(fm, list(lms[0, :3]), inits, [SIZE] * 3)
     bad = lms[0, :3].copy()

@@ -120,10 +120,9 @@ def skulls(ch, shape, jaw):
 
 
 def face_model_arrays(bundle_dir: Path) -> dict:
-    from cranio.bundle import Bundle
-    from cranio.person import _face_model
+    from cranio import Predictor
 
-    return _face_model(Bundle.load(bundle_dir))
+    return Predictor.from_bundle(bundle_dir)._face_model("the joint multi-view fit")
 
 
 def face_fit_sha(bundle_dir: Path) -> str:

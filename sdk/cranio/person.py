@@ -42,7 +42,7 @@ import numpy as np
 
 from .bundle import Bundle
 from .errors import CranioError
-from .face import Face, Pose, sd_summary
+from .face import Face, Pose, rotation_matrix, sd_summary
 from .mesh import Mesh
 
 DATA_DIR = Path(__file__).resolve().parent / "person_data"
@@ -190,21 +190,6 @@ def default_focal_px(width: float, height: float) -> float:
     return JOINT["focal_35mm"] / FULL_FRAME_DIAGONAL_MM * math.hypot(width, height)
 
 
-def _rotation(aa) -> np.ndarray:
-    a = np.asarray(aa, np.float64)
-    t = math.sqrt(float(a @ a))
-    if t < 1e-12:
-        return np.eye(3)
-    k = a / t
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(t) * kx + (1 - math.cos(t)) * (kx @ kx)
-
-
-def _axis_angle(r: np.ndarray) -> np.ndarray:
-    from .scan_fit import rotation_vector
-    return rotation_vector(r)
-
-
 @dataclasses.dataclass
 class JointFit:
     """The joint fit's result: the shared identity ``shape`` [K] and per view (index order of the input)
@@ -279,7 +264,7 @@ def joint_fit(face_model: Dict[str, np.ndarray], landmarks: Sequence[np.ndarray]
     zw = np.array([1.0, 1.0, cfg["z_weight"]])
 
     shape = np.mean([np.asarray(i["shape"], np.float64).reshape(k) for i in inits], 0)
-    rot = np.stack([_rotation(np.asarray(i["rotation"], np.float64).reshape(3)) for i in inits])
+    rot = np.stack([rotation_matrix(np.asarray(i["rotation"], np.float64).reshape(3)) for i in inits])
     logs = np.array([math.log(float(np.ravel(i["scale"])[0])) for i in inits])
     trans = np.stack([np.asarray(i["translation"], np.float64).reshape(3) - np.array(
         [float(image_sizes[v][0]) / 2, float(image_sizes[v][1]) / 2, 0.0]) for v, i in enumerate(inits)])
@@ -289,7 +274,7 @@ def joint_fit(face_model: Dict[str, np.ndarray], landmarks: Sequence[np.ndarray]
     lz = np.zeros(n)  # log of the landmarker's z scale relative to x, y
 
     def jaw_affine(j):
-        rj = _rotation(axis * j)
+        rj = rotation_matrix(axis * j)
         return np.eye(3)[None] + jw[:, None, None] * (rj - np.eye(3))[None], jw[:, None] * ((np.eye(3) - rj) @ hinge)[None]
 
     def forward(shape, rot, logs, trans, expr, jaw, u, lz, jac):
@@ -381,7 +366,7 @@ def joint_fit(face_model: Dict[str, np.ndarray], landmarks: Sequence[np.ndarray]
         step = None
         for _ in range(cfg["damping_tries"]):
             dx = np.linalg.solve(hess + np.diag(lam * diag), grad)
-            cand = (shape + dx[:k], np.stack([_rotation(dx[k + v * nv:k + v * nv + 3]) @ rot[v] for v in range(n)]),
+            cand = (shape + dx[:k], np.stack([rotation_matrix(dx[k + v * nv:k + v * nv + 3]) @ rot[v] for v in range(n)]),
                     logs + dx[k + 3::nv][:n], trans + np.stack([dx[k + v * nv + 4:k + v * nv + 7] for v in range(n)]),
                     expr + np.stack([dx[k + v * nv + 7:k + v * nv + 7 + e] for v in range(n)]),
                     jaw + dx[k + 7 + e::nv][:n], u + dx[k + 8 + e::nv][:n], lz + dx[k + 9 + e::nv][:n])
@@ -504,7 +489,7 @@ def predict_person(predictor: Any, faces: Sequence[Optional[Face]], no_face_reas
     joint = None
     if image_sizes is not None and len(used) >= JOINT["min_views"] and all(
             f.landmarks is not None and image_sizes[i] is not None for i, f in zip(used_idx, used)):
-        joint = joint_fit(_face_model(predictor.bundle), [np.asarray(f.landmarks)[:FACE_POINTS] for f in used],
+        joint = joint_fit(predictor._face_model("the joint multi-view fit"), [np.asarray(f.landmarks)[:FACE_POINTS] for f in used],
                           [f.face_params for f in used], [image_sizes[i] for i in used_idx],
                           None if focal_px is None else [focal_px[i] for i in used_idx])
         # plausibility: the joint shape's squared Mahalanobis distance from the face_fit mean under face_fit's
@@ -535,16 +520,6 @@ def predict_person(predictor: Any, faces: Sequence[Optional[Face]], no_face_reas
 
 
 FACE_POINTS = 468
-
-
-def _face_model(bundle: Bundle) -> Dict[str, np.ndarray]:
-    a = bundle.arrays
-    need = ("face_mean", "face_shape_basis", "face_expression_basis", "face_jaw_weights", "jaw_hinge")
-    missing = [k for k in need if k not in a]
-    if missing:
-        raise CranioError(f"{bundle.source}: the joint multi-view fit needs the face model arrays {missing}")
-    return {"mean": a["face_mean"], "shape_basis": a["face_shape_basis"], "expression_basis": a["face_expression_basis"],
-            "jaw_weights": a["face_jaw_weights"], "jaw_hinge": a["jaw_hinge"]}
 
 
 __all__ = ["PersonModel", "PersonResult", "PersonView", "NoUsableView", "JointFit", "combine_shapes", "joint_fit",

@@ -330,12 +330,13 @@ class Predictor:
         if self.skull_regressor is None:
             raise OptionsError(f"{what} makes a skull, but this Predictor was created with output_skull=False")
 
-    def _face_model(self) -> Dict[str, np.ndarray]:
+    def _face_model(self, use: str = "scan input") -> Dict[str, np.ndarray]:
+        """The bundle's face model (scan fit, joint multi-view fit); ScanError naming ``use`` without it."""
         a = self.bundle.arrays
         need = ("face_mean", "face_shape_basis", "face_expression_basis", "face_jaw_weights", "jaw_hinge")
         missing = [k for k in need if k not in a]
         if missing:
-            raise ScanError(f"{self.bundle.source}: scan input needs the face model arrays {missing} in the bundle")
+            raise ScanError(f"{self.bundle.source}: {use} needs the face model arrays {missing} in the bundle")
         k_reg = self.skull_regressor.spec.inputs[0].shape[-1]
         if isinstance(k_reg, int) and a["face_shape_basis"].shape[0] != k_reg:
             raise ScanError(f"{self.bundle.source}: face_shape_basis has {a['face_shape_basis'].shape[0]} components "
