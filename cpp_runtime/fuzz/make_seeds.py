@@ -1,7 +1,9 @@
 """Seed corpora for the fuzz targets: a valid in-memory manifest (matching fuzz_bundle.cc's files),
 small PNG/JPEG images (gray, RGB, RGBA, 16-bit, palette, EXIF-rotated JPEG) and small scan files (OBJ,
-PLY ascii/binary, STL ascii/binary; first byte = format for fuzz_mesh_read). Usage: make_seeds.py OUT_DIR"""
+PLY ascii/binary, STL ascii/binary; first byte = format for fuzz_mesh_read), plus every input a fuzz run
+once found (regressions/<corpus>/), so each smoke run replays them. Usage: make_seeds.py OUT_DIR"""
 import hashlib
+import shutil
 import json
 import sys
 from pathlib import Path
@@ -71,3 +73,7 @@ tensor = (b"\x08\x01\x10\x01" + field(8, b"w") + field(13, field(1, b"location")
 (out / "bundle" / "ext.onnx").write_bytes(b"\x08\x08" + field(7, field(5, tensor)))
 node = field(5, field(1, b"then_branch") + b"\x20\x05" + field(6, field(5, tensor)))  # AttributeProto.g
 (out / "bundle" / "nested.onnx").write_bytes(b"\x08\x08" + field(7, field(1, node)))
+
+for found in sorted((Path(__file__).parent / "regressions").glob("*/*")):
+    (out / found.parent.name).mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(found, out / found.parent.name / found.name)

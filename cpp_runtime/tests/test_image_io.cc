@@ -5,6 +5,9 @@
 #include <zlib.h>
 
 #include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <iterator>
 #include <opencv2/imgcodecs.hpp>
 
 #include "image_io.h"
@@ -191,4 +194,22 @@ TEST(ImageIo, JpegWithUnreadableHeaderIsRefusedBeforeDecoding) {
   ASSERT_TRUE(cranio_io::HeaderSize(fixed.data(), fixed.size()));
   EXPECT_EQ(*cranio_io::HeaderSize(fixed.data(), fixed.size()), std::make_pair(int64_t(2304), int64_t(39457)));
   EXPECT_EQ(DecodeError(fixed, uint64_t(1) << 22), "img: 2304x39457 is more than 4194304 pixels");
+}
+
+// Inputs fuzz runs found (fuzz/regressions/image, also replayed as seeds by every fuzz run). The first: a JPEG
+// 2000 codestream header with DICOM's "DICM" at byte 128, which Debian's OpenCV handed to GDCM, whose length
+// field then asked for gigabytes (libFuzzer out-of-memory, fresh-clone CI of ea01fe0).
+TEST(ImageIo, FuzzFindingsFailCleanly) {
+  int seen = 0;
+  for (const auto& entry : std::filesystem::directory_iterator(CRANIO_FUZZ_REGRESSIONS "/image")) {
+    std::ifstream f(entry.path(), std::ios::binary);
+    const std::vector<uint8_t> d((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+    ASSERT_FALSE(d.empty()) << entry.path();
+    (void)DecodeError(d);  // a clear error or an image; never a crash
+    ++seen;
+  }
+  EXPECT_GE(seen, 1);
+  std::ifstream f(CRANIO_FUZZ_REGRESSIONS "/image/j2k_dicom_oom.bin", std::ios::binary);
+  const std::vector<uint8_t> d((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+  EXPECT_NE(DecodeError(d).find("DICOM signature"), std::string::npos) << DecodeError(d);
 }

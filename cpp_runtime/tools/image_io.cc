@@ -167,6 +167,15 @@ DecodedImage DecodeImage(const uint8_t* data, std::size_t size, const std::strin
                        "PNG, JPEG, BMP, WebP, TIFF, PNM, Sun raster or JPEG 2000)"
                : known ? "truncated or corrupt image data" : "not an image file (format not recognised)");
   }
+  // cv::imdecode hands a buffer to the first decoder whose signature matches, and Debian's OpenCV lists its
+  // DICOM reader (GDCM, which a hostile length field drives out of memory) before JPEG 2000 and GIF: such a
+  // file that also carries DICOM's "DICM" at byte 128 would not reach the decoder its header names.
+  const bool late_decoder = std::memcmp(data, "GIF8", std::min<std::size_t>(size, 4)) == 0 ||
+                            (size >= 4 && std::memcmp(data, "\xff\x4f\xff\x51", 4) == 0) ||
+                            (size >= 8 && std::memcmp(data + 4, "jP  ", 4) == 0);
+  if (late_decoder && size >= 132 && std::memcmp(data + 128, "DICM", 4) == 0)
+    Fail(name, "not decoded: the file also carries a DICOM signature (\"DICM\" at byte 128), which OpenCV "
+               "would hand to its DICOM reader instead of the decoder its header names");
   if (__int128(dims->first) * dims->second > __int128(max_pixels))
     Fail(name, std::to_string(dims->first) + "x" + std::to_string(dims->second) + " is more than " +
                    std::to_string(max_pixels) + " pixels");
