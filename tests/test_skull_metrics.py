@@ -3,8 +3,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from cranio_export.skull.metrics import (REGION_NAMES, SkullMetrics, Surface, chamfer, region_labels,
-                                         skin_penetration)
+from cranio_export.anatomy.surface import SurfaceQuery
+from cranio_export.skull.metrics import REGION_NAMES, SkullMetrics, chamfer, region_labels, skin_penetration
+
+
+def _point_to_surface(vertices, faces, points):
+    """The skull metrics' query (SkullMetrics: k = 4 nearest vertices + 8 nearest centroids)."""
+    return SurfaceQuery(vertices, faces, k=4, centroid_k=8).closest(points, signed=False)[1]
 
 
 def test_chamfer_of_concentric_spheres_is_the_radius_gap():
@@ -18,20 +23,19 @@ def test_chamfer_of_concentric_spheres_is_the_radius_gap():
 
 def test_point_to_surface_of_a_cube_is_exact_and_matches_trimesh():
     cube = trimesh.creation.box(extents=(20, 20, 20)).subdivide().subdivide()
-    surf = Surface(cube.faces, len(cube.vertices))
     rng = np.random.default_rng(0)
     # Points straight out from face centres: distance is exactly the offset.
     pts = np.array([[0, 0, 13.0], [0, -14.5, 0], [16.0, 2.0, -3.0]])
-    np.testing.assert_allclose(surf.point_to_surface(cube.vertices, pts), [3.0, 4.5, 6.0], atol=1e-9)
+    np.testing.assert_allclose(_point_to_surface(cube.vertices, cube.faces, pts), [3.0, 4.5, 6.0], atol=1e-9)
     q = rng.uniform(-14, 14, size=(300, 3))
     ref = np.abs(trimesh.proximity.signed_distance(cube, q))
-    np.testing.assert_allclose(surf.point_to_surface(cube.vertices, q), ref, atol=1e-6)
+    np.testing.assert_allclose(_point_to_surface(cube.vertices, cube.faces, q), ref, atol=1e-6)
 
 
 def test_point_to_surface_on_a_sphere_matches_trimesh_exhaustive_search():
     s = trimesh.creation.icosphere(subdivisions=3, radius=40.0)
     q = np.random.default_rng(1).normal(size=(400, 3)) * 30
-    got = Surface(s.faces, len(s.vertices)).point_to_surface(s.vertices, q)
+    got = _point_to_surface(s.vertices, s.faces, q)
     _, ref, _ = trimesh.proximity.closest_point(s, q)
     np.testing.assert_allclose(got, ref, atol=1e-6)
 
@@ -91,7 +95,7 @@ def test_point_to_surface_on_an_irregular_mesh_with_long_triangles_is_near_exact
     v, f = fast_simplification.simplify(s.vertices, s.faces, target_reduction=0.9)
     m = trimesh.Trimesh(v, f, process=False)
     q = v + np.random.default_rng(2).normal(0, 1.0, v.shape)
-    got = Surface(f, len(v)).point_to_surface(v, q)
+    got = _point_to_surface(v, f, q)
     _, ref, _ = trimesh.proximity.closest_point(m, q)
     assert np.all(got >= ref - 1e-9)  # never below the exact distance (it is a real surface point)
     assert abs(got.mean() - ref.mean()) < 0.01 * ref.mean()
@@ -102,7 +106,6 @@ def test_surface_inside_is_exact_for_overlapping_closed_shells():
     # two overlapping spheres (a tooth in its socket): the overlap is inside, as is each sphere alone;
     # the interpolated-normal sign of closest() is not used for this
     pytest.importorskip("gpytoolbox")
-    from cranio_export.anatomy.surface import SurfaceQuery
 
     a = trimesh.creation.icosphere(subdivisions=3, radius=20.0)
     b = trimesh.creation.icosphere(subdivisions=3, radius=20.0)

@@ -35,39 +35,61 @@ def wound_anterior(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 class SurfaceQuery:
-    """Closest points on one triangle mesh for many query points.
+    """Closest points on one triangle mesh for many query points: the export side's one surface query
+    (anatomy build, validation, skin clearance, skull metrics).
 
-    Candidates: the triangles incident to the k nearest mesh vertices of each query. Exact when
-    the closest triangle touches one of those vertices; otherwise the distance found is an
-    overestimate (tests: >= 90 % exact and < 1 mm off on the coarse test template; on the full
-    template with its ~4-6 mm isotropic triangles misses are rarer).
+    Candidates: the triangles incident to the k nearest used mesh vertices of each query, and with
+    ``centroid_k`` also the triangles with the ``centroid_k`` nearest centroids (catches large triangles whose
+    corners are all far from the query). Exact when the closest triangle is a candidate; otherwise the
+    distance found is an overestimate (tests: >= 90 % exact and < 1 mm off on the coarse test template,
+    > 97 % exact with centroids on a decimated sphere; on the full template with its ~4-6 mm isotropic
+    triangles misses are rarer). ``vt`` (vertex_triangles of the topology) can be passed to reuse it across
+    meshes of one topology; ``vn`` (vertex normals, only the signed distance needs them) is computed on first use.
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, k: int = 8, vt: np.ndarray | None = None,
-                 vn: np.ndarray | None = None):
+                 vn: np.ndarray | None = None, centroid_k: int = 0):
         self.v = np.asarray(vertices, np.float64)
         self.f = np.asarray(faces, np.int64)
-        self.k = k
-        self.tree = cKDTree(self.v)
+        if self.f.ndim != 2 or self.f.shape[1] != 3 or len(self.f) == 0:
+            raise ValueError(f"SurfaceQuery: faces must be [F,3] and non-empty, got {self.f.shape}")
+        if self.f.min() < 0 or self.f.max() >= len(self.v):
+            raise ValueError("SurfaceQuery: face index out of range")
+        self.used = np.unique(self.f)  # vertices of at least one triangle: the only useful neighbours
+        self.k = min(k, len(self.used))
+        self.centroid_k = min(centroid_k, len(self.f))
+        self.tree = cKDTree(self.v[self.used])
         self.vt = vertex_triangles(self.f, len(self.v)) if vt is None else vt
-        self.vn = vertex_normals(self.v, self.f) if vn is None else vn
+        self._vn = vn
 
-    def closest(self, p: np.ndarray):
+    @property
+    def vn(self) -> np.ndarray:
+        if self._vn is None:
+            self._vn = vertex_normals(self.v, self.f)
+        return self._vn
+
+    def closest(self, p: np.ndarray, signed: bool = True):
         """(closest points [N,3], distance [N], triangle id [N], barycentric [N,3], signed distance [N]).
 
-        The sign is positive outside (along the interpolated vertex normal at the closest point).
+        The sign is positive outside (along the interpolated vertex normal at the closest point); with
+        ``signed=False`` the last item is None and no normals are needed.
         """
         p = np.asarray(p, np.float64)
         n = len(p)
         _, nn = self.tree.query(p, k=self.k)
         # flat (query, triangle) candidate pairs, padding dropped (duplicates are harmless)
-        cand = self.vt[nn].reshape(n, -1)
+        cand = self.vt[self.used[np.asarray(nn).reshape(n, self.k)]].reshape(n, -1)
+        if self.centroid_k:
+            _, nc = cKDTree(self.v[self.f].mean(1)).query(p, k=self.centroid_k)
+            cand = np.concatenate([cand, np.asarray(nc).reshape(n, self.centroid_k)], axis=1)
         qi = np.repeat(np.arange(n), cand.shape[1])
         ti = cand.ravel()
         ok = ti >= 0
         qi, ti = qi[ok], ti[ok]
         pick, qb, dist, bb = closest_on_candidates(p, self.v, self.f, qi, ti, barycentric=True)
         tb = ti[pick]
+        if not signed:
+            return qb, dist, tb, bb, None
         nrm = (bb[:, :, None] * self.vn[self.f[tb]]).sum(1)
         sign = np.sign(((p - qb) * nrm).sum(-1))
         return qb, dist, tb, bb, sign * dist

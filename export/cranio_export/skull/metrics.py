@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from cranio.scan_fit import closest_on_candidates
+from ..anatomy.surface import SurfaceQuery, vertex_triangles
 
 REGION_NAMES = ("cranial_vault", "face", "mandible", "teeth")
 
@@ -76,55 +76,6 @@ def chamfer(a: np.ndarray, b: np.ndarray, tree_a: cKDTree | None = None, tree_b:
     return 0.5 * (float(d_ab.mean()) + float(d_ba.mean()))
 
 
-class Surface:
-    """A triangle topology with vertex→incident-face lookup (CSR), reused across meshes of one topology."""
-
-    def __init__(self, faces: np.ndarray, num_vertices: int, k: int = 4):
-        faces = np.asarray(faces, np.int64)
-        if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
-            raise ValueError(f"Surface: faces must be [F,3] and non-empty, got {faces.shape}")
-        if faces.min() < 0 or faces.max() >= num_vertices:
-            raise ValueError("Surface: face index out of range")
-        self.faces = faces
-        self.k = k
-        self.k_centroid = 2 * k
-        self.used = np.unique(faces)  # vertices that belong to at least one face
-        order = np.argsort(faces.ravel(), kind="stable")
-        self.inc_faces = order // 3  # incident faces, grouped by vertex
-        self.inc_count = np.bincount(faces.ravel(), minlength=num_vertices)
-        self.inc_start = np.concatenate([[0], np.cumsum(self.inc_count)[:-1]])
-
-    def closest(self, vertices: np.ndarray, points: np.ndarray, tree: cKDTree | None = None):
-        """Closest surface point for each query: returns (distance, face index, barycentrics)."""
-        verts = np.asarray(vertices, np.float64)
-        pts = np.asarray(points, np.float64)
-        tree = tree or cKDTree(verts[self.used])
-        m = len(pts)
-        k = min(self.k, len(self.used))
-        _, nn = tree.query(pts, k=k)
-        nn = self.used[np.asarray(nn).reshape(m, k)].ravel()  # [M*k]
-        cnt = self.inc_count[nn]
-        # Candidates 1: triangles incident to the k nearest vertices (position inside each vertex's list).
-        first = np.repeat(self.inc_start[nn], cnt)
-        offs = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-        cand_v = self.inc_faces[first + offs].reshape(-1)
-        row_v = np.repeat(np.repeat(np.arange(m), k), cnt)
-        # Candidates 2: the triangles with the nearest centroids (catches large triangles whose corners
-        # are all far from the query).
-        kc = min(self.k_centroid, len(self.faces))
-        _, nc = cKDTree(verts[self.faces].mean(1)).query(pts, k=kc)
-        cand_c = np.asarray(nc).reshape(m, kc).ravel()
-        row_c = np.repeat(np.arange(m), kc)
-        row = np.concatenate([row_v, row_c])
-        order = np.argsort(row, kind="stable")
-        row, cand = row[order], np.concatenate([cand_v, cand_c])[order]
-        pick, _, dmin, bary = closest_on_candidates(pts, verts, self.faces, row, cand, barycentric=True)
-        return dmin, cand[pick], bary
-
-    def point_to_surface(self, vertices, points, tree=None) -> np.ndarray:
-        return self.closest(vertices, points, tree)[0]
-
-
 class SkullMetrics:
     """Chamfer and point-to-surface per region for meshes in the template's topology.
 
@@ -145,7 +96,9 @@ class SkullMetrics:
             if not mask.any():
                 raise ValueError(f"SkullMetrics: region '{name}' has no vertices")
             self.masks[name] = mask
-        self.surface = Surface(np.asarray(faces, np.int64), v, k)
+        self.faces = np.asarray(faces, np.int64)
+        self.k = k
+        self.vt = vertex_triangles(self.faces, v)  # the topology's table, shared by every true mesh
 
     def evaluate(self, pred: np.ndarray, true: np.ndarray) -> dict:
         """{region: {'chamfer': mm, 'p2s': mm}} for one predicted vs true mesh ([V,3] each)."""
@@ -154,7 +107,8 @@ class SkullMetrics:
         if pred.shape != true.shape or pred.shape != (len(self.region), 3):
             raise ValueError(f"SkullMetrics: pred and true must be [{len(self.region)},3], got {pred.shape}, {true.shape}")
         p2s = np.full(len(pred), np.nan)
-        p2s[self.p2s_sel] = self.surface.point_to_surface(true, pred[self.p2s_sel])
+        surface = SurfaceQuery(true, self.faces, k=self.k, vt=self.vt, centroid_k=2 * self.k)
+        p2s[self.p2s_sel] = surface.closest(pred[self.p2s_sel], signed=False)[1]
         out = {}
         for name, mask in self.masks.items():
             out[name] = {"chamfer": chamfer(pred[mask], true[mask]), "p2s": float(np.nanmean(p2s[mask]))}
@@ -172,7 +126,7 @@ def skin_penetration(skull_vertices, face_vertices, face_faces, max_depth_mm: fl
     from the skin. Returns dict(judged=count, penetrating=count, max_depth=mm).
     """
     from ..anatomy.skin import COVER_DEPTH_MM, covered
-    from ..anatomy.surface import SurfaceQuery, boundary_vertices, wound_anterior
+    from ..anatomy.surface import boundary_vertices, wound_anterior
 
     depth = COVER_DEPTH_MM if max_depth_mm is None else max_depth_mm
     sk = np.asarray(skull_vertices, np.float64)
