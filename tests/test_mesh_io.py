@@ -236,3 +236,41 @@ def test_writer_topology_cache_keys_on_faces_labels_and_size(skull):
         assert (cm.to_obj(m), cm.to_glb(m)) == cold[name], name
     assert len(cm._TOPOLOGIES) == 3
     assert cold["relabeled"][0] != cold["skull"][0] and cold["moved"][1] != cold["skull"][1]
+
+
+def test_obj_number_formatter_is_percent_9g():
+    """_fmt_rows (the OBJ writer's vectorised '%.9g' for float32 rows) against Python's %-format, byte
+    for byte: random bit patterns (every exponent, subnormals, inf, nan), the fast path's range
+    densely, unit normals, exact decimal ties (powers of two like 2^-13 = 0.0001220703125, which
+    %.9g rounds half to even), values next to powers of ten (where the rounding carries into a new
+    digit), zeros and signs, and one-column / empty blocks. A mismatch names the first differing line."""
+    from cranio.mesh import _fmt_rows
+
+    def ref(a, prefix):
+        line = prefix.decode() + " ".join(["%.9g"] * a.shape[1]) + "\n"
+        return (line * len(a) % tuple(a.ravel().tolist())).encode()
+
+    def check(a, prefix=b"v "):
+        a = np.asarray(a, np.float32)
+        got, want = _fmt_rows(a, prefix), ref(a, prefix)
+        if got != want:
+            bad = next((g, w) for g, w in zip(got.split(b"\n") + [b""], want.split(b"\n")) if g != w)
+            pytest.fail(f"first differing line: {bad[0]!r} (Python: {bad[1]!r})")
+
+    rng = np.random.default_rng(11)
+    check(rng.integers(0, 2 ** 32, size=(200_000, 3), dtype=np.uint64).astype(np.uint32).view(np.float32))
+    bits = ((rng.integers(0, 2, (200_000, 3)).astype(np.uint32) << 31)
+            | (rng.integers(127 - 15, 127 + 28, (200_000, 3)).astype(np.uint32) << 23)
+            | rng.integers(0, 2 ** 23, (200_000, 3)).astype(np.uint32))
+    check(bits.view(np.float32))  # |x| in [2^-15, 2^28]: the fast path and both its edges
+    n = rng.standard_normal((50_000, 3))
+    check(n / np.linalg.norm(n, axis=1, keepdims=True), b"vn ")
+    p2 = [s * 2.0 ** i for i in range(-40, 40) for s in (1, -1)]
+    assert b"0.000122070312\n" in _fmt_rows(np.float32([[2.0 ** -13]]), b"")  # tie, to even
+    check(np.reshape(p2, (-1, 2)))
+    dec = np.float32([10.0 ** i * f for i in range(-6, 10) for f in (1, 0.99999999, 1.00000001, 0.5, 9.9999999)])
+    dec = np.concatenate([dec, np.nextafter(dec, np.float32(np.inf)), np.nextafter(dec, np.float32(0)), -dec])
+    check(dec[: len(dec) // 4 * 4].reshape(-1, 4))
+    check(np.arange(-3000, 3000, dtype=np.float32).reshape(-1, 3))
+    check(np.float32([0.0, -0.0, np.inf, -np.inf, np.nan, 1e-45, 3e38, 1e-4, 99999999.0, 1e8, 123.0]).reshape(-1, 1))
+    check(np.zeros((0, 3), np.float32))

@@ -132,18 +132,103 @@ def _groups(mesh: Mesh):
 
 
 def to_obj(mesh: Mesh) -> bytes:
-    # One %-format call per block instead of one per line (3x faster; the same bytes: %.9g round-trips
-    # float32 exactly and is correctly rounded, like the C++ writer's printf).
-    out = ["# cranio skull mesh, millimetres, head frame (+x subject's left, +y up, +z anterior)\n"]
+    # Numbers as '%.9g' (round-trips float32 exactly and is correctly rounded, like the C++ writer's
+    # printf-equivalent to_chars), the vertex and normal blocks by _fmt_rows (the same bytes as
+    # Python's %-format, 2x faster), the face block cached per topology.
+    out = [b"# cranio skull mesh, millimetres, head frame (+x subject's left, +y up, +z anterior)\n"]
     v = mesh.vertices
     topo = _topology(mesh)
     if len(v):
-        out.append(("v %.9g %.9g %.9g\n" * len(v)) % tuple(v.ravel().tolist()))
+        out.append(_fmt_rows(v, b"v "))
         # one outward vertex normal per vertex, same index as its vertex (viewers shade smoothly)
-        vn = _vertex_normals(v, mesh.faces, topo)
-        out.append(("vn %.9g %.9g %.9g\n" * len(vn)) % tuple(vn.ravel().tolist()))
+        out.append(_fmt_rows(_vertex_normals(v, mesh.faces, topo), b"vn "))
     out.append(topo.obj_faces(mesh))
-    return "".join(out).encode("ascii")
+    return b"".join(out)
+
+
+# --- '%.9g' of float32 values, vectorised (the OBJ writer's vertex and normal blocks) -------------
+# For 1e-4 <= |x| < 1e8 '%.9g' is fixed notation: the 9 significant digits d = round(|x| * 10^(8-E)),
+# E = floor(log10 |x|), with the decimal point after digit E (or "0." and -E-1 zeros before them when
+# E < 0), trailing zeros and a bare point dropped. |x| * 10^(8-E) is computed in float64 (10^k is exact
+# there, the product is off by <= half an ulp, < 6e-8 at 1e9); where that could move the rounding (the
+# fraction within 1e-6 of one half) or the value is outside the range (zero, tiny, huge, subnormal,
+# inf, nan), Python's '%.9g' formats it, so every byte is CPython's correctly rounded '%.9g'.
+_EXP_E0 = np.floor((np.arange(256) - 127) * np.log10(2.0)).astype(np.int64)  # floor(log10 2^(e-127)) (+-1)
+_POW10 = 10.0 ** np.arange(-60, 61)  # 10.0**k at [k + 60] (exact for k >= 0)
+_LUT3 = np.frombuffer(b"".join(b"%03d\0" % i for i in range(1000)), np.uint32)
+_SIG3 = np.array([len(("%03d" % i).rstrip("0")) for i in range(1000)], np.int8)  # digits up to the last non-zero
+# the 24 bytes of one number: sign, "0." and 3 zeros (E < 0), 9 digits each followed by a possible point
+# (the last: the separator). Per column: the condition that keeps it, as a threshold on a per-number value.
+_W = 24
+_COL_Z = np.full(_W, 99, np.int8); _COL_Z[1:3] = -1; _COL_Z[3:6] = np.arange(3)  # kept if < -E-1
+_COL_D = np.full(_W, 99, np.int8); _COL_D[6:24:2] = np.arange(9)  # digit i kept if i < max(L, E+1)
+_COL_P = np.full(_W, -100, np.int8); _COL_P[7:23:2] = np.arange(8)  # point after digit i kept if i == E < L-1
+_FIXED = np.zeros(_W, np.uint8); _FIXED[1:6] = np.frombuffer(b"0.000", np.uint8); _FIXED[7:23:2] = ord(".")
+
+
+
+def _keep_table():
+    """[code, 24] bool: the bytes kept for code = ((E + 4) * 10 + L) * 2 + negative, L significant digits."""
+    E, L, neg = np.meshgrid(np.arange(-4, 9), np.arange(10), np.arange(2), indexing="ij")
+    E, L, neg = E.reshape(-1, 1), L.reshape(-1, 1), neg.reshape(-1, 1)
+    keep = (_COL_Z < -1 - E) | (_COL_D < np.maximum(L, E + 1)) | (_COL_P == np.where(E < L - 1, E, -1))
+    keep[:, 0] = neg[:, 0] == 1
+    keep[:, _W - 1] = True
+    return keep
+
+
+_KEEP = _keep_table()
+_KEEP_LEN = _KEEP.sum(axis=1)
+
+def _fmt_rows(a: np.ndarray, prefix: bytes) -> bytes:
+    """b''.join(prefix + b' '.join(b'%.9g' % c for c in row) + b'\\n' for row in a), a float32 [n, k]."""
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    rows, k = a.shape
+    x = a.reshape(-1)
+    u = x.view(np.uint32)
+    with np.errstate(invalid="ignore"):
+        ax = np.abs(x).astype(np.float64)
+    E = _EXP_E0[(u >> 23) & 0xFF]
+    E += ax >= _POW10[E + 61]  # 10^(E0+1) <= |x|: one more (the table's floor is off by at most one)
+    Ec = np.clip(E, -4, 8)
+    y = ax * _POW10[68 - Ec]  # 10^(8-E)
+    d = np.rint(y)
+    with np.errstate(invalid="ignore"):
+        ok = (E == Ec) & (ax >= 1e-4) & (d < 1e9) & (d >= 1e8) & (np.abs(y - np.floor(y) - 0.5) > 1e-6)
+    di = np.where(ok, d, 1e8).astype(np.uint32)
+    c0, c12 = np.divmod(di, 1000000)
+    c1, c2 = np.divmod(c12, 1000)
+    sig = np.where(c2 != 0, 6 + _SIG3[c2], np.where(c1 != 0, 3 + _SIG3[c1], _SIG3[c0]))  # L: significant digits
+    code = ((Ec + 4) * 10 + sig) * 2 + (u >> 31)
+    g = np.empty((rows, len(prefix) + k * _W), np.uint8)
+    g[:, :len(prefix)] = np.frombuffer(prefix, np.uint8)
+    f = g[:, len(prefix):].reshape(rows, k, _W)  # a view: one row's k numbers
+    f[:] = _FIXED
+    f[:, :, 0] = ord("-")
+    for j, c in enumerate((c0, c1, c2)):
+        f[:, :, 6 + 6 * j:12 + 6 * j:2] = _LUT3[c].view(np.uint8).reshape(rows, k, 4)[:, :, :3]
+    sep = f[:, :, _W - 1]
+    sep[:] = ord(" ")
+    sep[:, -1] = ord("\n")
+    keep = np.empty(g.shape, bool)
+    keep[:, :len(prefix)] = True
+    keep[:, len(prefix):].reshape(rows, k, _W)[:] = _KEEP.take(code.reshape(rows, k), axis=0)
+    bad = ~ok.reshape(rows, k).all(axis=1)
+    bad_rows = np.flatnonzero(bad)
+    if len(bad_rows) == 0:
+        return g.reshape(-1).take(np.flatnonzero(keep)).tobytes()
+    keep[bad_rows] = False
+    ends = np.cumsum((len(prefix) + _KEEP_LEN[code].reshape(rows, k).sum(axis=1)) * ~bad)
+    body = g.reshape(-1).take(np.flatnonzero(keep)).tobytes()
+    line = prefix + b" ".join([b"%.9g"] * k) + b"\n"
+    out, pos = [], 0
+    for r in bad_rows.tolist():
+        e = int(ends[r])
+        out.append(body[pos:e])
+        out.append(line % tuple(a[r].tolist()))
+        pos = e
+    out.append(body[pos:])
+    return b"".join(out)
 
 
 class _Topology:
@@ -157,10 +242,10 @@ class _Topology:
         self.faces64 = fi
         # corner-major (corner 0 of every face, then 1, then 2) x 3 components: the bincount order below
         self.corner_bins = (fi.T.reshape(-1, 1) * 3 + np.arange(3)).ravel()
-        self._obj: Optional[str] = None
+        self._obj: Optional[bytes] = None
         self._glb: Optional[list] = None
 
-    def obj_faces(self, mesh: Mesh) -> str:
+    def obj_faces(self, mesh: Mesh) -> bytes:
         if self._obj is None:
             f1 = self.faces64 + 1
             blocks = []
@@ -168,7 +253,7 @@ class _Topology:
                 blocks.append(f"o {name}\n")
                 if len(sel):
                     blocks.append(("f %d//%d %d//%d %d//%d\n" * len(sel)) % tuple(np.repeat(f1[sel], 2, axis=1).ravel().tolist()))
-            self._obj = "".join(blocks)
+            self._obj = "".join(blocks).encode("ascii")
         return self._obj
 
     def glb_groups(self, mesh: Mesh) -> list:
