@@ -35,7 +35,8 @@ def proxy(bundle: Path, out: Path, n_subjects: int = 40) -> int:
     focal (35 mm-equivalent prior) and the true focal as the prior centre (as from EXIF)."""
     from cranio import Predictor
     from cranio.face import Pose
-    from cranio.person import JOINT, PersonModel
+    from cranio.person import PersonModel
+    from cranio_export.person_joint import JOINT
     from cranio_export.person_eval import landmarker_errors
     from cranio_export.skull import uncertainty as U
     from cranio_export.skull.metrics import chamfer
@@ -109,7 +110,7 @@ def proxy(bundle: Path, out: Path, n_subjects: int = 40) -> int:
         "IOD, smooth systematic field 0.5-3.5 % IOD: face_fit's training noise model).", "",
         "| photos | method | views | Chamfer mean (mm) | / mean skull | shape coeff RMS error | inside 90 % (bundle r_n) | "
         "r (this row) | inside 90 % (r) |", "|---|---|---|---|---|---|---|---|---|"] + rows + ["",
-        "The joint fit's settings: cranio.person.JOINT " + json.dumps(JOINT) + ".", ""])
+        "The joint fit's settings: cranio_export.person_joint.JOINT " + json.dumps(JOINT) + ".", ""])
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text)
     print(text)
@@ -225,7 +226,7 @@ def main(argv=None) -> int:
               "* The independent part is the small difference of two large covariances (≈ 1 % of the error), so "
               "it is under-estimated and genuine distances are far above χ²₅₂; the threshold is therefore the "
               "empirical 99.5th percentile of genuine distances on the validation split, not a χ² quantile.",
-              "* joint rows: cranio.person.joint_fit (what predict_person runs when it has every kept view's "
+              "* joint rows: cranio_export.person_joint.joint_fit (what predict_person_joint runs when it has every kept view's "
               "landmarks and image size): the shared shape fitted to all kept views' landmarks in full perspective "
               "(per-view rotation, scale, translation, focal length with a 35 mm-equivalent prior, expression, jaw), "
               "Levenberg-Marquardt from the face_fit outputs; its r_n is the model's joint_fit_sd_ratio (relative to "

@@ -15,7 +15,8 @@ from cranio import Predictor
 from cranio.cli import EXIT_NO_FACE, EXIT_OK, main
 from cranio.face import Face, Pose
 from cranio.mesh import Mesh
-from cranio.person import JOINT, NoUsableView, PersonModel, combine_shapes, joint_fit, predict_person
+from cranio.person import NoUsableView, PersonModel, combine_shapes, predict_person
+from cranio_export.person_joint import JOINT, joint_fit, predict_person_joint
 
 DATA = Path(__file__).parent / "data" / "skull_heldout_small.npz"
 SAMPLE = Path(__file__).resolve().parents[1] / "sdk" / "cranio" / "samples" / "astronaut_640x480.jpg"
@@ -86,15 +87,14 @@ def test_joint_fit_beats_the_mean_of_views(predictor, photo_views):
     focal_err = []
     for i in range(len(shape)):
         faces3 = [_face(fit, i, v, lms[i, v]) for v in range(3)]
-        mean = predict_person(predictor, faces3, [""] * 3)  # no image sizes: the weighted mean
-        assert mean.method == "mean"
+        mean = predict_person(predictor, faces3, [""] * 3)  # the runtime: the weighted mean
         err["mean"].append(np.sum((mean.skull_coeffs - ref[i]) ** 2))
         for n in (2, 3):
-            res = predict_person(predictor, faces3[:n], [""] * n, [SIZE] * n)
-            assert res.method == "joint" and res.num_used == n
-            err[n].append(np.sum((res.skull_coeffs - ref[i]) ** 2))
+            res = predict_person_joint(predictor, faces3[:n], [""] * n, [SIZE] * n)
+            assert res.method == "joint" and res.result.num_used == n
+            err[n].append(np.sum((res.result.skull_coeffs - ref[i]) ** 2))
         # one view: face_fit's own shape (the joint fit needs JOINT["min_views"] = 2)
-        assert predict_person(predictor, faces3[:1], [""], [SIZE]).method == "mean"
+        assert predict_person_joint(predictor, faces3[:1], [""], [SIZE]).method == "mean"
         j = joint_fit(predictor._face_model(), list(lms[i, :3]), [_face(fit, i, v).face_params for v in range(3)],
                       [SIZE] * 3)
         focal_err.append(np.log(j.focal_px / foc[i, :3]))
@@ -123,8 +123,8 @@ def test_joint_fit_robust_to_missing_and_wrong_landmarks(predictor, photo_views)
 
 def test_joint_fit_not_trusted_on_real_photos(predictor):
     """Real photos (the sample, mirrored and rotated: one person): the joint fit's shape lands far outside
-    face_fit's error model (Mahalanobis² 420-560 measured, synthetic photos <= 130), so predict_person keeps
-    the mean: its skull is the mean method's, bit for bit."""
+    face_fit's error model (Mahalanobis² 420-560 measured, synthetic photos <= 130), so predict_person_joint
+    keeps the mean: its skull is the runtime's predict_person's, bit for bit."""
     rgb = cv2.imread(str(SAMPLE))[:, :, ::-1]
     h, w = rgb.shape[:2]
     rot = cv2.warpAffine(rgb, cv2.getRotationMatrix2D((w / 2, h / 2), 12, 1.0), (w, h))
@@ -132,18 +132,20 @@ def test_joint_fit_not_trusted_on_real_photos(predictor):
     faces = [predictor.predict_rgb(im)[0] for im in imgs]
     sizes = [(im.shape[1], im.shape[0]) for im in imgs]
     mean = predict_person(predictor, faces, [""] * 3)
-    res = predict_person(predictor, faces, [""] * 3, sizes)
+    res = predict_person_joint(predictor, faces, [""] * 3, sizes)
     assert res.joint_d2 is not None and res.joint_d2 > JOINT["max_d2"] and res.method == "mean"
-    assert np.array_equal(res.skull.vertices, mean.skull.vertices)
+    assert np.array_equal(res.result.skull.vertices, mean.skull.vertices)
 
 
 def test_predict_person_checks_image_sizes(predictor, views):
     _, fit = views
     faces = [_face(fit, 0, v) for v in range(2)]
-    with pytest.raises(ValueError, match="image_sizes has 1 entries for 2 views"):
-        predict_person(predictor, faces, [""] * 2, [SIZE])
-    # faces without landmarks (e.g. from a scan): the weighted mean, as before
-    assert predict_person(predictor, faces, [""] * 2, [SIZE] * 2).method == "mean"
+    with pytest.raises(ValueError, match="predict_person_joint: image_sizes has 1 entries for 2 views"):
+        predict_person_joint(predictor, faces, [""] * 2, [SIZE])
+    # faces without landmarks (e.g. from a scan): the weighted mean, as the runtime
+    res = predict_person_joint(predictor, faces, [""] * 2, [SIZE] * 2)
+    assert res.method == "mean" and res.joint_d2 is None
+    assert np.array_equal(res.result.skull.vertices, predict_person(predictor, faces, [""] * 2).skull.vertices)
 
 
 def test_joint_shape_beats_single_views(predictor, views):
