@@ -150,6 +150,52 @@ def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: n
     return (out, bary) if barycentric else out
 
 
+def _closest_on_triangles_t(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """closest_point_on_triangles for coordinate-major arrays (p, a, b, c [3,C], contiguous rows; returns [3,C]):
+    the same arithmetic in the same order, so the same points bit for bit, at a fraction of the cost (each
+    region's formula evaluated on its own candidates only; the scan fit's hot loop)."""
+    ab, ac = b - a, c - a
+    ap = p - a
+    d1 = ab[0] * ap[0] + ab[1] * ap[1] + ab[2] * ap[2]
+    d2 = ac[0] * ap[0] + ac[1] * ap[1] + ac[2] * ap[2]
+    bp = p - b
+    d3 = ab[0] * bp[0] + ab[1] * bp[1] + ab[2] * bp[2]
+    d4 = ac[0] * bp[0] + ac[1] * bp[1] + ac[2] * bp[2]
+    cp = p - c
+    d5 = ab[0] * cp[0] + ab[1] * cp[1] + ab[2] * cp[2]
+    d6 = ac[0] * cp[0] + ac[1] * cp[1] + ac[2] * cp[2]
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    denom = va + vb + vc
+    denom[np.abs(denom) < 1e-30] = 1e-30
+    out = a + ab * (vb / denom) + ac * (vc / denom)                    # interior
+    eps = 1e-30
+    # edges, then vertices, in closest_point_on_triangles' precedence (a later region overwrites)
+    e43, e56 = d4 - d3, d5 - d6
+    i = np.flatnonzero((va <= 0) & (e43 >= 0) & (e56 >= 0))
+    if len(i):
+        bi = b[:, i]
+        out[:, i] = bi + (c[:, i] - bi) * (e43[i] / np.maximum(e43[i] + e56[i], eps))
+    i = np.flatnonzero((vb <= 0) & (d2 >= 0) & (d6 <= 0))
+    if len(i):
+        out[:, i] = a[:, i] + ac[:, i] * (d2[i] / np.maximum(d2[i] - d6[i], eps))
+    i = np.flatnonzero((vc <= 0) & (d1 >= 0) & (d3 <= 0))
+    if len(i):
+        out[:, i] = a[:, i] + ab[:, i] * (d1[i] / np.maximum(d1[i] - d3[i], eps))
+    for m, x in (((d6 >= 0) & (d5 <= d6), c), ((d3 >= 0) & (d4 <= d3), b), ((d1 <= 0) & (d2 <= 0), a)):
+        i = np.flatnonzero(m)
+        if len(i):
+            out[:, i] = x[:, i]
+    return out
+
+
+def _sq_dist_t(q: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """|q - p|^2 per column of [3,C] arrays (summed x, y, z in that order, as the row-major code does)."""
+    d = q - p
+    return d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+
+
 def closest_on_candidates(p: np.ndarray, vertices: np.ndarray, faces: np.ndarray, owner: np.ndarray,
                           face: np.ndarray, barycentric: bool = False):
     """Closest surface point per query over candidate (query, triangle) pairs: owner [C] the query row
@@ -175,10 +221,13 @@ def closest_on_candidates(p: np.ndarray, vertices: np.ndarray, faces: np.ndarray
 def boundary_vertices(faces: np.ndarray, n: int) -> np.ndarray:
     """[n] bool: open-boundary vertices, on an edge used by exactly one triangle."""
     f = np.asarray(faces, np.int64)
-    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    key = e[:, 0] * n + e[:, 1]
-    uniq, cnt = np.unique(key, return_counts=True)
-    be = uniq[cnt == 1]
+    a, b = f.T.ravel(), f[:, [1, 2, 0]].T.ravel()                      # the edges (0,1), (1,2), (2,0)
+    key = np.sort(np.minimum(a, b) * n + np.maximum(a, b))
+    single = np.ones(len(key), bool)                                    # keys that occur once
+    same = key[1:] == key[:-1]
+    single[1:] &= ~same
+    single[:-1] &= ~same
+    be = key[single]
     b = np.zeros(n, bool)
     b[be // n] = True
     b[be % n] = True
@@ -217,9 +266,17 @@ class ScanSurface:
             used[f.ravel()] = True
             self._ids = np.nonzero(used)[0]                               # = np.unique(f), without the sort
             self.nn = NearestNeighbours(v[self._ids])
-            # vertex -> incident faces, padded with -1
-            order = np.argsort(f.ravel(), kind="stable")
-            vert = f.ravel()[order]
+            # coordinate-major copies for the candidate tests' gathers (np.take along rows)
+            self._vt = np.ascontiguousarray(v.T)
+            self._ft = np.ascontiguousarray(f.T)
+            # vertex -> incident faces, padded with -1 (each vertex's in ascending face order)
+            flat = f.ravel()
+            n3 = len(flat)
+            if len(v) * n3 < 2 ** 62:      # = argsort(flat, kind="stable"): the keys are unique, so any sort is
+                order = np.sort(flat * n3 + np.arange(n3)) % n3
+            else:
+                order = np.argsort(flat, kind="stable")
+            vert = flat[order]
             face = order // 3
             counts = np.bincount(vert, minlength=len(v))
             self.vf = -np.ones((len(v), max(int(counts.max()), 1)), np.int64)
@@ -242,7 +299,7 @@ class ScanSurface:
             j = idx[:, 0]
             return self.vertices[j], np.sqrt(d2[:, 0]), self.boundary[j], self.point_normals()[j]
         owner, face = self.candidates(idx)
-        pick, best, dist = closest_on_candidates(p, self.vertices, self.faces, owner, face)
+        pick, best, dist = self._closest_on(p, owner, face)
         # a closest point on the open boundary means the scan does not cover that model part
         on_b = self.boundary[idx[:, 0]] & (dist > 1e-9)
         if with_face:
@@ -253,7 +310,7 @@ class ScanSurface:
         """Candidate (row, triangle) pairs: the triangles around the scan vertices idx [P,k] (nearest first),
         each once per row at its first occurrence (the nearest vertex's triangles first, each vertex's in
         ascending index; equal distances go to the earlier pair). Returns (owner [C] ascending, face [C])."""
-        cand = self.vf[idx].reshape(len(idx), -1)                          # [P, k*deg], -1 padded
+        cand = np.take(self.vf, idx, axis=0).reshape(len(idx), -1)         # [P, k*deg], -1 padded
         # neighbouring vertices share triangles: test each triangle once per row, at its first
         # occurrence (the same pairs win as without the repeats: ties go to the earlier pair)
         order = np.argsort(cand, axis=1, kind="stable")
@@ -265,17 +322,32 @@ class ScanSurface:
         owner, slot = np.nonzero(keep)                                      # flat, no padding work
         return owner, cand[owner, slot]
 
+    def _closest_on(self, p: np.ndarray, owner: np.ndarray, face: np.ndarray):
+        """closest_on_candidates(p, vertices, faces, owner, face) for this mesh, the same numbers, coordinate-major."""
+        pt = np.take(np.ascontiguousarray(p.T), owner, axis=1)
+        ft = np.take(self._ft, face, axis=1)
+        qt = _closest_on_triangles_t(pt, *(np.take(self._vt, ft[j], axis=1) for j in range(3)))
+        dist2 = _sq_dist_t(qt, pt)
+        start = np.r_[0, np.nonzero(np.diff(owner))[0] + 1]
+        best = np.minimum.reduceat(dist2, start)
+        hit = np.nonzero(dist2 == np.repeat(best, np.diff(np.r_[start, len(owner)])))[0]
+        pick = hit[np.r_[0, np.nonzero(np.diff(owner[hit]))[0] + 1]]
+        return pick, np.ascontiguousarray(np.take(qt, pick, axis=1).T), np.sqrt(dist2[pick])
+
     @property
     def used_vertices(self) -> np.ndarray:
         """Vertices that can carry a closest point (for meshes: those some triangle uses)."""
-        return self.vertices if self._ids is None else self.vertices[self._ids]
+        return self.vertices if self._ids is None else self.nn.points          # nn.points = vertices[_ids]
 
     @property
     def face_normals(self) -> np.ndarray:
         if not hasattr(self, "_fn"):
-            t = self.vertices[self.faces]
-            n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
-            self._fn = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+            a, b, c = (np.take(self._vt, self._ft[j], axis=1) for j in range(3))
+            u, w = b - a, c - a
+            # = np.cross(u, w) and np.linalg.norm, in their arithmetic order
+            n = np.stack([u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]])
+            ln = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+            self._fn = np.ascontiguousarray((n / np.maximum(ln, 1e-30)).T)
         return self._fn
 
     def point_normals(self) -> np.ndarray:
@@ -317,43 +389,52 @@ class TrackedClosest:
         self.refreshed = 0                                  # rows searched afresh (for benchmarks)
 
     def _refresh(self, p: np.ndarray, rows: np.ndarray) -> None:
+        """Search rows afresh at p; their kept candidates' closest points at p are kept for this step's closest()
+        (self._new: positions in the candidate arrays, points [3,C], squared distances)."""
         s = self.surf
         pr = p[rows]
         idx, d2 = s.nn.query(pr, 5)
-        nn4 = s._ids[idx[:, :4]]
+        nn4 = np.take(s._ids, idx[:, :4])
         nn3 = nn4[:, :3]
         owner, face = s.candidates(nn3)
-        tri = s.vertices[s.faces[face]]
-        dq = closest_point_on_triangles(pr[owner], tri[:, 0], tri[:, 1], tri[:, 2]) - pr[owner]
-        dist = np.sqrt(dq[:, 0] * dq[:, 0] + dq[:, 1] * dq[:, 1] + dq[:, 2] * dq[:, 2])
+        prt = np.take(np.ascontiguousarray(pr.T), owner, axis=1)
+        ft = np.take(s._ft, face, axis=1)
+        qt = _closest_on_triangles_t(prt, *(np.take(s._vt, ft[j], axis=1) for j in range(3)))
+        dq2 = _sq_dist_t(qt, prt)
+        dist = np.sqrt(dq2)
         start = np.r_[0, np.nonzero(np.diff(owner))[0] + 1]
         best = np.minimum.reduceat(dist, start)
-        keep = dist <= (best + (2.0 * TRACK_SLACK_MM + 1e-9))[owner]
-        owner, face = owner[keep], face[keep]
-        inc = (s.faces[face][:, :, None] == nn3[owner][:, None, :]).any(1)   # [C,3] which of the three it touches
+        keep = np.flatnonzero(dist <= (best + (2.0 * TRACK_SLACK_MM + 1e-9))[owner])
+        owner, face, ft = owner[keep], face[keep], ft[:, keep]
+        no3 = np.take(nn3, owner, axis=0)
+        inc = (ft[0][:, None] == no3) | (ft[1][:, None] == no3) | (ft[2][:, None] == no3)   # [C,3] which of the three it touches
         owner = rows[owner]
+        new_q, new_d2 = np.take(qt, keep, axis=1), dq2[keep]
         if self.p0 is None:
             self.p0, self.d5, self.nn4 = pr.copy(), np.sqrt(d2[:, 4]), nn4
             self.owner, self.face, self.inc = owner, face, inc
+            self._new = (np.arange(len(owner)), new_q, new_d2)
         else:
             self.p0[rows], self.d5[rows], self.nn4[rows] = pr, np.sqrt(d2[:, 4]), nn4
             stay = np.ones(len(p), bool)
             stay[rows] = False
-            old = stay[self.owner]
+            old = np.flatnonzero(stay[self.owner])
             o = np.r_[self.owner[old], owner]
             order = np.argsort(o, kind="stable")                           # rows ascending
             self.owner = o[order]
             self.face = np.r_[self.face[old], face][order]
             self.inc = np.concatenate([self.inc[old], inc])[order]
+            self._new = (np.flatnonzero(order >= len(old)), new_q, new_d2)   # the new ones keep their order
         self.refreshed += len(rows)
 
     def _kept_distances(self, p: np.ndarray) -> np.ndarray:
-        dv = self.surf.vertices[self.nn4] - p[:, None, :]
+        dv = np.take(self.surf.vertices, self.nn4, axis=0) - p[:, None, :]
         return (dv ** 2).sum(-1)                                            # [P,4] squared
 
     def closest(self, points: np.ndarray):
         """As ScanSurface.closest(points) for a mesh: (points [P,3], distances [P], on_boundary [P], normals [P,3])."""
         p = np.asarray(points, np.float64)
+        self._new = None
         if self.p0 is None or len(self.p0) != len(p):
             self.p0 = None
             self._refresh(p, np.arange(len(p)))
@@ -368,17 +449,31 @@ class TrackedClosest:
             stale = np.nonzero(~ok)[0]
             if len(stale):
                 self._refresh(p, stale)
-                d2[stale] = ((self.surf.vertices[self.nn4[stale]] - p[stale][:, None, :]) ** 2).sum(-1)
+                dv = np.take(self.surf.vertices, self.nn4[stale], axis=0) - p[stale][:, None, :]
+                d2[stale] = (dv ** 2).sum(-1)
         s = self.surf
         # the three vertices' order now (as NearestNeighbours.query sorts them), and each candidate's rank
         # in ScanSurface.candidates' order: (the nearest of the three it touches, triangle index)
         rank = np.argsort(np.argsort(d2[:, :3], axis=1, kind="stable"), axis=1)
         first = self.nn4[np.arange(len(p)), np.argmin(rank, axis=1)]
         owner, face = self.owner, self.face
-        tri = s.vertices[s.faces[face]]
-        q = closest_point_on_triangles(p[owner], tri[:, 0], tri[:, 1], tri[:, 2])
-        dq = q - p[owner]
-        dist2 = dq[:, 0] * dq[:, 0] + dq[:, 1] * dq[:, 1] + dq[:, 2] * dq[:, 2]
+        # closest points on the candidates: those of rows just searched afresh are known (the same arithmetic at
+        # the same p), the rest are computed here
+        n = len(owner)
+        pos, nq, nd2 = self._new if self._new is not None else (np.zeros(0, np.int64), np.zeros((3, 0)), np.zeros(0))
+        if len(pos) == n:
+            qt, dist2 = nq, nd2
+        else:
+            rest = np.ones(n, bool)
+            rest[pos] = False
+            ri = np.flatnonzero(rest)
+            pt = np.take(np.ascontiguousarray(p.T), owner[ri], axis=1)
+            ft = np.take(s._ft, face[ri], axis=1)
+            q_r = _closest_on_triangles_t(pt, *(np.take(s._vt, ft[j], axis=1) for j in range(3)))
+            qt, dist2 = np.empty((3, n)), np.empty(n)
+            qt[:, ri], dist2[ri] = q_r, _sq_dist_t(q_r, pt)
+            qt[:, pos], dist2[pos] = nq, nd2
+        self._new = None
         start = np.r_[0, np.nonzero(np.diff(owner))[0] + 1]
         best = np.minimum.reduceat(dist2, start)
         key = np.where(self.inc, rank[owner], 3).min(1) * len(s.faces) + face
@@ -387,7 +482,7 @@ class TrackedClosest:
         pick = np.nonzero(key == win[owner])[0]                             # one per row (faces unique per row)
         dist = np.sqrt(dist2[pick])
         on_b = s.boundary[first] & (dist > 1e-9)
-        return q[pick], dist, on_b, s.face_normals[face[pick]]
+        return np.ascontiguousarray(np.take(qt, pick, axis=1).T), dist, on_b, np.take(s.face_normals, face[pick], axis=0)
 
 
 # ----------------------------------------------------------------------------- face model helpers
