@@ -153,72 +153,73 @@ def to_obj(mesh: Mesh) -> bytes:
 # there, the product is off by <= half an ulp, < 6e-8 at 1e9); where that could move the rounding (the
 # fraction within 1e-6 of one half) or the value is outside the range (zero, tiny, huge, subnormal,
 # inf, nan), Python's '%.9g' formats it, so every byte is CPython's correctly rounded '%.9g'.
-_EXP_E0 = np.floor((np.arange(256) - 127) * np.log10(2.0)).astype(np.int64)  # floor(log10 2^(e-127)) (+-1)
-_POW10 = 10.0 ** np.arange(-60, 61)  # 10.0**k at [k + 60] (exact for k >= 0)
-_LUT3 = np.frombuffer(b"".join(b"%03d\0" % i for i in range(1000)), np.uint32)
-_SIG3 = np.array([len(("%03d" % i).rstrip("0")) for i in range(1000)], np.int8)  # digits up to the last non-zero
-# the 24 bytes of one number: sign, "0." and 3 zeros (E < 0), 9 digits each followed by a possible point
-# (the last: the separator). Per column: the condition that keeps it, as a threshold on a per-number value.
-_W = 24
-_COL_Z = np.full(_W, 99, np.int8); _COL_Z[1:3] = -1; _COL_Z[3:6] = np.arange(3)  # kept if < -E-1
-_COL_D = np.full(_W, 99, np.int8); _COL_D[6:24:2] = np.arange(9)  # digit i kept if i < max(L, E+1)
-_COL_P = np.full(_W, -100, np.int8); _COL_P[7:23:2] = np.arange(8)  # point after digit i kept if i == E < L-1
-_FIXED = np.zeros(_W, np.uint8); _FIXED[1:6] = np.frombuffer(b"0.000", np.uint8); _FIXED[7:23:2] = ord(".")
+_FMT: Optional[Dict[str, np.ndarray]] = None  # the formatter's tables, built at its first use (not at import)
+_W = 24  # bytes per number: sign, "0." and 3 zeros (E < 0), 9 digits each followed by a possible point
 
 
-
-def _keep_table():
-    """[code, 24] bool: the bytes kept for code = ((E + 4) * 10 + L) * 2 + negative, L significant digits."""
-    E, L, neg = np.meshgrid(np.arange(-4, 9), np.arange(10), np.arange(2), indexing="ij")
-    E, L, neg = E.reshape(-1, 1), L.reshape(-1, 1), neg.reshape(-1, 1)
-    keep = (_COL_Z < -1 - E) | (_COL_D < np.maximum(L, E + 1)) | (_COL_P == np.where(E < L - 1, E, -1))
+def _fmt_tables() -> Dict[str, np.ndarray]:
+    global _FMT
+    if _FMT is not None:
+        return _FMT
+    t = {"exp_e0": np.floor((np.arange(256) - 127) * np.log10(2.0)).astype(np.int64),  # floor(log10 2^(e-127)) (+-1)
+         "pow10": 10.0 ** np.arange(-60, 61),  # 10.0**k at [k + 60] (exact for k >= 0)
+         "lut3": np.frombuffer(b"".join(b"%03d\0" % i for i in range(1000)), np.uint32),
+         "sig3": np.array([len(("%03d" % i).rstrip("0")) for i in range(1000)], np.int8)}  # up to the last non-zero
+    # per column of the 24 bytes, the condition that keeps it (the last: the separator), as a threshold
+    col_z = np.full(_W, 99); col_z[1:3] = -1; col_z[3:6] = np.arange(3)  # "0." and zero j: kept if < -E-1
+    col_d = np.full(_W, 99); col_d[6:24:2] = np.arange(9)  # digit i: kept if i < max(L, E+1)
+    col_p = np.full(_W, -100); col_p[7:23:2] = np.arange(8)  # point after digit i: kept if i == E < L-1
+    fixed = np.zeros(_W, np.uint8); fixed[1:6] = np.frombuffer(b"0.000", np.uint8); fixed[7:23:2] = ord(".")
+    # [code, 24] bool, code = ((E + 4) * 10 + L) * 2 + negative, L significant digits
+    E, L, neg = (g.reshape(-1, 1) for g in np.meshgrid(np.arange(-4, 9), np.arange(10), np.arange(2), indexing="ij"))
+    keep = (col_z < -1 - E) | (col_d < np.maximum(L, E + 1)) | (col_p == np.where(E < L - 1, E, -1))
     keep[:, 0] = neg[:, 0] == 1
     keep[:, _W - 1] = True
-    return keep
+    t.update(fixed=fixed, keep=keep, keep_len=keep.sum(axis=1))
+    _FMT = t  # one assignment: a racing thread builds its own equal copy
+    return t
 
-
-_KEEP = _keep_table()
-_KEEP_LEN = _KEEP.sum(axis=1)
 
 def _fmt_rows(a: np.ndarray, prefix: bytes) -> bytes:
     """b''.join(prefix + b' '.join(b'%.9g' % c for c in row) + b'\\n' for row in a), a float32 [n, k]."""
+    t = _fmt_tables()
     a = np.ascontiguousarray(a, dtype=np.float32)
     rows, k = a.shape
     x = a.reshape(-1)
     u = x.view(np.uint32)
     with np.errstate(invalid="ignore"):
         ax = np.abs(x).astype(np.float64)
-    E = _EXP_E0[(u >> 23) & 0xFF]
-    E += ax >= _POW10[E + 61]  # 10^(E0+1) <= |x|: one more (the table's floor is off by at most one)
+    E = t["exp_e0"][(u >> 23) & 0xFF]
+    E += ax >= t["pow10"][E + 61]  # 10^(E0+1) <= |x|: one more (the table's floor is off by at most one)
     Ec = np.clip(E, -4, 8)
-    y = ax * _POW10[68 - Ec]  # 10^(8-E)
+    y = ax * t["pow10"][68 - Ec]  # 10^(8-E)
     d = np.rint(y)
     with np.errstate(invalid="ignore"):
         ok = (E == Ec) & (ax >= 1e-4) & (d < 1e9) & (d >= 1e8) & (np.abs(y - np.floor(y) - 0.5) > 1e-6)
     di = np.where(ok, d, 1e8).astype(np.uint32)
     c0, c12 = np.divmod(di, 1000000)
     c1, c2 = np.divmod(c12, 1000)
-    sig = np.where(c2 != 0, 6 + _SIG3[c2], np.where(c1 != 0, 3 + _SIG3[c1], _SIG3[c0]))  # L: significant digits
+    sig = np.where(c2 != 0, 6 + t["sig3"][c2], np.where(c1 != 0, 3 + t["sig3"][c1], t["sig3"][c0]))  # L: significant digits
     code = ((Ec + 4) * 10 + sig) * 2 + (u >> 31)
     g = np.empty((rows, len(prefix) + k * _W), np.uint8)
     g[:, :len(prefix)] = np.frombuffer(prefix, np.uint8)
     f = g[:, len(prefix):].reshape(rows, k, _W)  # a view: one row's k numbers
-    f[:] = _FIXED
+    f[:] = t["fixed"]
     f[:, :, 0] = ord("-")
     for j, c in enumerate((c0, c1, c2)):
-        f[:, :, 6 + 6 * j:12 + 6 * j:2] = _LUT3[c].view(np.uint8).reshape(rows, k, 4)[:, :, :3]
+        f[:, :, 6 + 6 * j:12 + 6 * j:2] = t["lut3"][c].view(np.uint8).reshape(rows, k, 4)[:, :, :3]
     sep = f[:, :, _W - 1]
     sep[:] = ord(" ")
     sep[:, -1] = ord("\n")
     keep = np.empty(g.shape, bool)
     keep[:, :len(prefix)] = True
-    keep[:, len(prefix):].reshape(rows, k, _W)[:] = _KEEP.take(code.reshape(rows, k), axis=0)
+    keep[:, len(prefix):].reshape(rows, k, _W)[:] = t["keep"].take(code.reshape(rows, k), axis=0)
     bad = ~ok.reshape(rows, k).all(axis=1)
     bad_rows = np.flatnonzero(bad)
     if len(bad_rows) == 0:
         return g.reshape(-1).take(np.flatnonzero(keep)).tobytes()
     keep[bad_rows] = False
-    ends = np.cumsum((len(prefix) + _KEEP_LEN[code].reshape(rows, k).sum(axis=1)) * ~bad)
+    ends = np.cumsum((len(prefix) + t["keep_len"][code].reshape(rows, k).sum(axis=1)) * ~bad)
     body = g.reshape(-1).take(np.flatnonzero(keep)).tobytes()
     line = prefix + b" ".join([b"%.9g"] * k) + b"\n"
     out, pos = [], 0
