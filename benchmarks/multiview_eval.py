@@ -120,6 +120,7 @@ def proxy(bundle: Path, out: Path, n_subjects: int = 40) -> int:
 def main(argv=None) -> int:
     from cranio.person import DATA_DIR, PersonModel, combine_shapes
     from cranio_export.person_eval import face_fit_sha, face_model_arrays
+    from cranio_export.person_joint import joint_sd_ratio, joint_sd_ratios
     from cranio_export.skull import uncertainty as U
     from cranio_export.skull.metrics import chamfer
 
@@ -170,12 +171,13 @@ def main(argv=None) -> int:
     regl = region_labels(tpl["vertices"], tpl["parts"], tpl["landmark_names"], tpl["landmark_ids"])
     res, cov_rows = {}, []
     fm = face_model_arrays(a.bundle)
+    joint_ratios = joint_sd_ratios(Bundle.load(a.bundle))
     for method in ("mean", "joint"):
         for n in (1, 2, 3, 5):
             shp, jaw, used = joint(tv, list(range(n)), model, fm if method == "joint" else None)
             pred = skulls(ch, shp, jaw)
             c = np.array([chamfer(p, t) for p, t in zip(pred, true)])
-            r = model.sd_ratio(n) if method == "mean" else model.joint_sd_ratio(n)
+            r = model.sd_ratio(n) if method == "mean" else joint_sd_ratio(model, joint_ratios, n)
             sd = np.sqrt(reg ** 2 + (r * fit) ** 2)
             inside = np.linalg.norm(pred - true, axis=-1) <= U.K90 * sd[None]
             rms = np.sqrt(np.mean((shp - d.shape[test]) ** 2))

@@ -15,7 +15,7 @@ from typing import Any, Dict, Optional, Sequence
 import numpy as np
 
 from cranio.face import Face, rotation_matrix
-from cranio.person import PersonModel, PersonResult, person_skull, select_views
+from cranio.person import DATA_DIR, PersonModel, PersonResult, person_skull, select_views
 
 #: optional bundle array (models measured since the joint fit): the joint fit's sd_fit ratio [N+1], relative
 #: to ONE view's face_fit (person_eval.write_model's joint_fit_sd_ratio)
@@ -239,18 +239,32 @@ def joint_distance(model: PersonModel, joint_shape: np.ndarray, mean_shape: np.n
     return float(d @ np.linalg.solve(model.cov_sys + covs.mean(0) / len(covs), d))
 
 
-def joint_sd_ratio(model: PersonModel, bundle: Any, n: int) -> float:
-    """sd_fit scale of the joint fit with n views (the bundle's ``person_joint_fit_sd_ratio``), measured for
-    n <= len-1; beyond, the last. Bundles without it: the mean's ratio (conservative: the joint fit is measured
-    to be at least as good, benchmarks/results/multiview.md)."""
+def joint_sd_ratios(bundle: Any) -> Optional[np.ndarray]:
+    """The joint fit's sd_fit ratios [N+1] for this bundle's face_fit: the bundle's ``person_joint_fit_sd_ratio``,
+    else ``joint_fit_sd_ratio`` of the runtime's person_data npz of its face_fit, else None (not measured)."""
     ratio = bundle.arrays.get(JOINT_ARRAY)
     if ratio is None:
-        return model.sd_ratio(n)
+        sha = bundle.files[bundle.manifest["models"]["face_fit"]["file"]].sha256
+        path = DATA_DIR / f"{sha[:16]}.npz"
+        if path.is_file():
+            with np.load(path, allow_pickle=False) as z:
+                ratio = z["joint_fit_sd_ratio"] if "joint_fit_sd_ratio" in z.files else None
+    if ratio is None:
+        return None
     ratio = np.asarray(ratio, np.float64)
     if ratio.ndim != 1 or len(ratio) < 2 or not np.all(np.isfinite(ratio)) or np.any(ratio[1:] <= 0):
         raise ValueError(f"{bundle.source}: {JOINT_ARRAY} must be positive finite numbers [N+1], got shape "
                          f"{list(ratio.shape)}")
-    return float(ratio[min(n, len(ratio) - 1)])
+    return ratio
+
+
+def joint_sd_ratio(model: PersonModel, ratios: Optional[np.ndarray], n: int) -> float:
+    """sd_fit scale of the joint fit with n views (``ratios`` from :func:`joint_sd_ratios`, relative to ONE view's
+    face_fit), measured for n <= len-1; beyond, the last. Without them: the mean's ratio (conservative: the
+    joint fit is measured to be at least as good, benchmarks/results/multiview.md)."""
+    if ratios is None:
+        return model.sd_ratio(n)
+    return float(ratios[min(n, len(ratios) - 1)])
 
 
 @dataclasses.dataclass
@@ -287,7 +301,7 @@ def predict_person_joint(predictor: Any, faces: Sequence[Optional[Face]], no_fac
         d2 = joint_distance(model, joint.shape, shape, [abs(f.pose.euler_degrees()["yaw"]) for f in used])
         if d2 <= JOINT["max_d2"]:
             res = person_skull(predictor, model, joint.shape, np.array([np.mean(joint.jaw)]), views,
-                               joint_sd_ratio(model, predictor.bundle, len(used)))
+                               joint_sd_ratio(model, joint_sd_ratios(predictor.bundle), len(used)))
             return JointPersonResult(res, "joint", d2)
         mean_d2: Optional[float] = d2
     else:
