@@ -241,8 +241,8 @@ class _Topology:
         self.groups = _groups(mesh)
         fi = mesh.faces.astype(np.int64)
         self.faces64 = fi
-        # corner-major (corner 0 of every face, then 1, then 2) x 3 components: the bincount order below
-        self.corner_bins = (fi.T.reshape(-1, 1) * 3 + np.arange(3)).ravel()
+        # corner-major vertex indices (corner 0 of every face, then 1, then 2): vertex_normals' order
+        self.corners = np.ascontiguousarray(fi.T).ravel()
         self._obj: Optional[bytes] = None
         self._glb: Optional[list] = None
 
@@ -393,18 +393,22 @@ def vertex_normals(v: np.ndarray, f: np.ndarray, topo: Optional[_Topology] = Non
     are wound outward, so these point out of the bone. A vertex in no triangle gets +z. ``topo``: f's
     cached topology (its index arrays), or None. The one copy: the export side (registration, anatomy,
     face-fit training) uses it too."""
-    fi = topo.faces64 if topo is not None else f.astype(np.int64)
-    vd = v.astype(np.float64)
-    a, b, c = vd[fi[:, 0]], vd[fi[:, 1]], vd[fi[:, 2]]
-    e1, e2 = b - a, c - a
-    fn = np.empty((len(fi), 3))  # area-weighted face normals, e1 x e2 (np.cross's arithmetic, without its overhead)
-    fn[:, 0] = e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]
-    fn[:, 1] = e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]
-    fn[:, 2] = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-    # one bincount over (vertex, component) bins, adding in array order, i.e. corner 0 of every face, then
-    # corner 1, then corner 2: the same float64 sums as the np.add.at per corner this replaces (bitwise)
-    bins = topo.corner_bins if topo is not None else (fi.T.reshape(-1, 1) * 3 + np.arange(3)).ravel()
-    vn = np.bincount(bins, weights=np.tile(fn, (3, 1)).ravel(), minlength=3 * len(v)).reshape(-1, 3)
+    corners = topo.corners if topo is not None else np.ascontiguousarray(f.astype(np.int64).T).ravel()
+    nf = len(corners) // 3
+    i0, i1, i2 = corners[:nf], corners[nf:2 * nf], corners[2 * nf:]
+    # per coordinate, contiguous: the face's corners a, b, c and e1 = b - a, e2 = c - a
+    x, y, z = (np.ascontiguousarray(v[:, j], dtype=np.float64) for j in range(3))
+    ax, ay, az = x.take(i0), y.take(i0), z.take(i0)
+    e1x, e1y, e1z = x.take(i1) - ax, y.take(i1) - ay, z.take(i1) - az
+    e2x, e2y, e2z = x.take(i2) - ax, y.take(i2) - ay, z.take(i2) - az
+    # area-weighted face normals e1 x e2 (np.cross's arithmetic, without its overhead)
+    fn = (e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x)
+    # one bincount per component over the corners in corner-major order (corner 0 of every face, then
+    # corner 1, then corner 2), adding in array order: the same float64 sums as the np.add.at per corner
+    # (and the former single bincount over (vertex, component) bins) -- bitwise
+    vn = np.empty((len(v), 3))
+    for j in range(3):
+        vn[:, j] = np.bincount(corners, weights=np.concatenate((fn[j], fn[j], fn[j])), minlength=len(v))
     ln = np.sqrt((vn[:, 0] * vn[:, 0] + vn[:, 1] * vn[:, 1]) + vn[:, 2] * vn[:, 2])[:, None]  # np.linalg.norm's order
     return np.where(ln > 0, vn / np.where(ln > 0, ln, 1), [0.0, 0.0, 1.0])
 
