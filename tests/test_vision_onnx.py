@@ -95,9 +95,9 @@ def test_contract_inputs_outputs_and_metadata(onnx_dir):
         assert meta["name"] == fname[:-5]
         assert "mediapipe" in json.loads(meta["model_cards"])["detector"]
         ops = {n.op_type for n in m.graph.node}
-        # crops sampled inside the graph from the uint8 image by roi.sample_crops (Gather of the taps;
-        # no GridSample, no whole-image Cast), PRelu written as Relu/Min/Mul/Add (issue #13)
-        assert "Gather" in ops and not {"GridSample", "PRelu"} & ops
+        # crops sampled inside the graph from the uint8 image by roi.sample_crops (GatherElements of the
+        # taps; no GridSample, no whole-image Cast), PRelu written as depthwise 1x1 Convs (issue #13)
+        assert "GatherElements" in ops and not {"GridSample", "PRelu"} & ops
         # SAME padding lives in the Convs (export_vision.fold_pads_into_convs): no Pad feeds only a Conv
         readers = {}
         for n in m.graph.node:
@@ -106,6 +106,40 @@ def test_contract_inputs_outputs_and_metadata(onnx_dir):
         assert not any(n.op_type == "Pad" and readers[n.output[0]] == ["Conv"] for n in m.graph.node)
         if fname.startswith("detector"):
             assert "NonMaxSuppression" in ops
+        if fname != "detector_full.onnx":  # its upsampling path (Gather-based resize, Concat) leaves NCHWc
+            _assert_convs_stay_nchwc(onnx_dir / fname)
+
+
+def _assert_convs_stay_nchwc(path):
+    """export_vision.optimize_layout's purpose: ONNX Runtime (ORT_ENABLE_ALL) runs every Conv in its NCHWc
+    layout with no reorder between the first and the last Conv of the network body. Checked where the
+    NCHWc layout is active with the block the graphs are aligned to (x86 AVX2: 8 floats)."""
+    import tempfile
+
+    from cranio_export.nets.export_vision import NCHWC_BLOCK
+
+    with tempfile.TemporaryDirectory() as tmp:
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.log_severity_level = 3
+        opts.optimized_model_filepath = str(Path(tmp) / "opt.onnx")
+        ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        opt = onnx.load(opts.optimized_model_filepath)
+    nchwc = [n for n in opt.graph.node if n.domain == "com.microsoft.nchwc" and n.op_type == "Conv"]
+    inits = {i.name: list(i.dims) for i in opt.graph.initializer}
+    # NCHWc pads each Conv's filters to the block: the heads' 1- and 2-filter Convs show its size
+    block = min((inits[n.input[1]][0] for n in nchwc if n.input[1] in inits), default=0)
+    if block != NCHWC_BLOCK:
+        pytest.skip(f"ONNX Runtime's NCHWc block here is {block or 'off'}, the graphs are aligned to {NCHWC_BLOCK}")
+    ops = [n.op_type for n in opt.graph.node]
+    convs = [i for i, n in enumerate(opt.graph.node) if n.op_type in ("Conv", "FusedConv")]
+    body = opt.graph.node[convs[0]:convs[-1] + 1]
+    plain_convs = [n.name for n in body if n.op_type in ("Conv", "FusedConv") and n.domain != "com.microsoft.nchwc"]
+    assert not plain_convs, f"{path.name}: Convs outside NCHWc: {plain_convs}"
+    # the landmarker's two heads leave NCHWc in the middle of the body (its landmark head is read while the
+    # presence head still runs); the detector's four heads likewise: at most one ReorderOutput per head
+    reorders = [n for n in body if n.op_type == "ReorderInput"]
+    assert not reorders, f"{path.name}: {len(reorders)} ReorderInput between Convs ({ops.count('ReorderOutput')} ReorderOutput)"
 
 
 # ---------------------------------------------------------------- torch vs ONNX
@@ -351,3 +385,120 @@ def test_pad_folding_is_bitwise_the_padded_conv():
     conv = next(n for n in m2.graph.node if n.name == "conv")
     assert conv.input[0] == "image" and list(next(a for a in conv.attribute if a.name == "pads").ints) == [0, 0, 1, 1]
     assert all(np.array_equal(a, b) for a, b in zip(run(m2), ref))
+
+
+def test_prelu_as_depthwise_is_bitwise_prelu():
+    """export_vision.prelu_as_depthwise: ONNX Runtime's outputs are PRelu's bit for bit (slopes below 0, in
+    [0, 1] and above 1; inputs of both signs and zero), with the NCHWc layout active (a Conv before and
+    after, 16 channels) and on a bare PRelu; a PRelu whose channels are not a multiple of the block stays."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    from cranio_export.nets.export_vision import prelu_as_depthwise
+
+    rng = np.random.default_rng(2)
+    slope = np.concatenate([np.array([-1.6, -0.25, 0.0, 0.3, 1.0, 1.37], np.float32),
+                            rng.normal(size=10).astype(np.float32)]).reshape(16, 1, 1)
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    run = lambda m, x: ort.InferenceSession(m.SerializeToString(), opts, providers=["CPUExecutionProvider"]).run(None, {"x": x})  # noqa: E731
+    w1 = numpy_helper.from_array(rng.normal(size=(16, 16, 1, 1)).astype(np.float32), "w1")
+    w2 = numpy_helper.from_array(rng.normal(size=(16, 1, 3, 3)).astype(np.float32), "w2")
+    graphs = {
+        "conv-prelu-conv": [helper.make_node("Conv", ["x", "w1"], ["c"]), helper.make_node("PRelu", ["c", "s"], ["p"]),
+                            helper.make_node("Conv", ["p", "w2"], ["y"], group=16, pads=[1, 1, 1, 1]),
+                            helper.make_node("Identity", ["p"], ["p_out"])],
+        "prelu": [helper.make_node("PRelu", ["x", "s"], ["p_out"]), helper.make_node("Identity", ["p_out"], ["y"])],
+    }
+    x = (rng.normal(size=(1, 16, 9, 11)) * 100).astype(np.float32)
+    x[0, :, 0, :3] = 0.0
+    for name, nodes in graphs.items():
+        g = helper.make_graph(nodes, name, [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 16, 9, 11])],
+                              [helper.make_tensor_value_info(o, TensorProto.FLOAT, None) for o in ("p_out", "y")],
+                              [numpy_helper.from_array(slope, "s"), w1, w2])
+        m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+        ref = run(m, x)
+        m2 = prelu_as_depthwise(m)
+        assert "PRelu" not in {n.op_type for n in m2.graph.node}, name
+        got = run(m2, x)
+        prelu_out = ref[0] if name == "prelu" else None
+        assert np.array_equal(got[0], ref[0]), f"{name}: PRelu output differs"
+        if prelu_out is None:  # the Conv after it sums in NCHWc now, in a different order
+            np.testing.assert_allclose(got[1], ref[1], rtol=1e-5, atol=1e-3)
+    odd = helper.make_model(helper.make_graph(
+        [helper.make_node("PRelu", ["x", "s"], ["y"])], "odd", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 6, 4, 4])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)], [numpy_helper.from_array(slope[:6], "s")]),
+        opset_imports=[helper.make_opsetid("", 17)])
+    assert [n.op_type for n in prelu_as_depthwise(odd).graph.node] == ["PRelu"]
+
+
+def _residual_chain(rng, channels=(24, 28, 32, 36)):
+    """A BlazeFace-like ONNX graph: stem Conv + Relu, then blocks y = Relu(pw(dw(x)) + Pad_channels(x)) with
+    the channel growths of `channels` (pads as a computed tensor, as the torch export writes them), an
+    unaligned depthwise, a MaxPool residual, and a 2-filter head Conv read by a Transpose."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    inits, nodes = [], []
+
+    def const(name, arr):
+        inits.append(numpy_helper.from_array(np.asarray(arr), name))
+        return name
+
+    c0 = channels[0]
+    nodes += [helper.make_node("Conv", ["x", const("w0", rng.normal(size=(c0, 3, 3, 3)).astype(np.float32)),
+                                        const("b0", rng.normal(size=c0).astype(np.float32))], ["s"], pads=[1, 1, 1, 1]),
+              helper.make_node("Relu", ["s"], ["t0"])]
+    t = "t0"
+    for k, (cin, cout) in enumerate(zip(channels[:-1], channels[1:])):
+        dw = const(f"dw{k}", (rng.normal(size=(cin, 1, 3, 3)) * 0.3).astype(np.float32))
+        pw = const(f"pw{k}", (rng.normal(size=(cout, cin, 1, 1)) * 0.3).astype(np.float32))
+        pb = const(f"pb{k}", rng.normal(size=cout).astype(np.float32))
+        res = t
+        if k == 1:  # a stride-2 block: MaxPool residual
+            nodes.append(helper.make_node("MaxPool", [t], [f"mp{k}"], kernel_shape=[2, 2], strides=[2, 2]))
+            res = f"mp{k}"
+        nodes += [helper.make_node("Conv", [t, dw], [f"d{k}"], group=cin, pads=[1, 1, 1, 1] if k != 1 else [0, 0, 1, 1],
+                                   strides=[2, 2] if k == 1 else [1, 1]),
+                  helper.make_node("Conv", [f"d{k}", pw, pb], [f"c{k}"]),
+                  helper.make_node("Constant", [], [f"pc{k}"], value=numpy_helper.from_array(
+                      np.array([0, 0, 0, 0, 0, cout - cin, 0, 0], np.int64))),
+                  helper.make_node("Identity", [f"pc{k}"], [f"pads{k}"]),
+                  helper.make_node("Pad", [res, f"pads{k}"], [f"r{k}"], mode="constant"),
+                  helper.make_node("Add", [f"r{k}", f"c{k}"], [f"a{k}"]),
+                  helper.make_node("Relu", [f"a{k}"], [f"t{k + 1}"])]
+        t = f"t{k + 1}"
+    nodes += [helper.make_node("Conv", [t, const("wh", rng.normal(size=(2, channels[-1], 1, 1)).astype(np.float32))], ["h"]),
+              helper.make_node("Transpose", ["h"], ["y"], perm=[0, 2, 3, 1])]
+    g = helper.make_graph(nodes, "chain", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 16, 16])],
+                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)], inits)
+    return helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+
+
+@pytest.mark.parametrize("channels", [(24, 28, 32, 36), (16, 32, 64, 72), (24, 28, 40, 42)])
+def test_channel_alignment_and_concat_keep_the_values(channels):
+    """export_vision.align_channels + channel_pads_as_concat on BlazeFace-like residual blocks (unaligned
+    widths, channel-padded and MaxPool residuals, a narrow head): the same outputs as the original graph
+    up to float summation order, no Pad left, and every Conv in ONNX Runtime's NCHWc layout."""
+    import tempfile
+
+    from cranio_export.nets.export_vision import NCHWC_BLOCK, align_channels, channel_pads_as_concat
+
+    rng = np.random.default_rng(3)
+    m = _residual_chain(rng, channels)
+    x = rng.normal(size=(1, 3, 16, 16)).astype(np.float32)
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.log_severity_level = 3
+    ref = ort.InferenceSession(m.SerializeToString(), opts, providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
+    m2 = channel_pads_as_concat(align_channels(m))
+    assert "Pad" not in {n.op_type for n in m2.graph.node}
+    with tempfile.TemporaryDirectory() as tmp:
+        opts.optimized_model_filepath = str(Path(tmp) / "opt.onnx")
+        got = ort.InferenceSession(m2.SerializeToString(), opts, providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
+        opt = onnx.load(opts.optimized_model_filepath)
+    assert got.shape == ref.shape
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-4 * np.abs(ref).max())
+    inits = {i.name: list(i.dims) for i in opt.graph.initializer}
+    nchwc = [n for n in opt.graph.node if n.domain == "com.microsoft.nchwc" and n.op_type == "Conv"]
+    if min((inits[n.input[1]][0] for n in nchwc if n.input[1] in inits), default=0) == NCHWC_BLOCK:
+        assert all(n.domain == "com.microsoft.nchwc" for n in opt.graph.node if n.op_type in ("Conv", "FusedConv"))
+        assert "ReorderInput" not in {n.op_type for n in opt.graph.node}

@@ -171,7 +171,7 @@ class FaceDetector(nn.Module):
         h, w = roi.image_hw(image)
         s = self.cfg.input_size
         lb = roi.letterbox_affine(h, w, s)
-        crop = roi.sample_crops(image, roi.invert_affine(lb), s, "zeros")
+        crop = roi.sample_crops(image, roi.invert_affine(lb), s, "zeros", axis_aligned=True)  # the letterbox has no rotation
         return (crop / 127.5 - 1.0).permute(0, 2, 3, 1), lb
 
     def decode(self, raw: torch.Tensor, lb: torch.Tensor) -> torch.Tensor:

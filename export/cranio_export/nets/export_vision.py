@@ -126,66 +126,61 @@ def _export(module: torch.nn.Module, args: tuple, input_names, output_names, dyn
         torch.onnx.export(module, args, buf, dynamo=False, opset_version=OPSET,
                           input_names=input_names, output_names=output_names,
                           dynamic_axes=dynamic_axes, do_constant_folding=True)
-    return fold_pads_into_convs(prelu_as_relu_min(onnx.load_from_string(buf.getvalue())))
+    return optimize_layout(onnx.load_from_string(buf.getvalue()))
 
 
-def fold_pads_into_convs(model: onnx.ModelProto) -> onnx.ModelProto:
-    """Each zero Pad (spatial axes only) whose one consumer is a Conv becomes that Conv's own ``pads``
-    (TFLite's SAME padding arrives as an explicit Pad; the padded values are zeros either way, and
-    ONNX Runtime's outputs stay bitwise the same, tests/test_vision_onnx.py): 17-43 Pad nodes and their
-    constant pads subgraphs less per graph, ~10 % of the landmarker and detectors' time (issue #13).
-    The pads are computed by constant subgraphs in the torch export; they are evaluated once here."""
+def optimize_layout(model: onnx.ModelProto) -> onnx.ModelProto:
+    """The graph rewrites the exports get (issue #13), in order: PRelu as NCHWc-friendly depthwise 1x1
+    convolutions, SAME pads folded into the Convs, channel counts aligned to ONNX Runtime's NCHWc block,
+    channel-padded residuals as Concat, and PRelu as Relu/Min/Mul/Add where the first does not apply.
+    With them ONNX Runtime (ORT_ENABLE_ALL, x86 AVX2) runs the whole convolution body of the detector and
+    the landmarker in its NCHWc layout, without a reorder between two Convs (benchmarks/results/speed.md,
+    "Graph rewrites (session 8)")."""
+    model = prelu_as_depthwise(model)
+    model = fold_pads_into_convs(model)
+    model = align_channels(model)
+    model = channel_pads_as_concat(model)
+    return prelu_as_relu_min(model)
+
+
+def _readers(g) -> dict:
     import collections
-
-    import onnxruntime as ort
-
-    g = model.graph
     readers = collections.defaultdict(list)
     for n in g.node:
         for i in n.input:
             readers[i].append(n)
+    return readers
 
-    def zero_constant_pad(n) -> bool:
-        mode = next((a.s for a in n.attribute if a.name == "mode"), b"constant")
-        return mode == b"constant" and (len(n.input) < 3 or not n.input[2])
 
-    cands = [n for n in g.node if n.op_type == "Pad" and zero_constant_pad(n) and len(readers[n.output[0]]) == 1
-             and readers[n.output[0]][0].op_type == "Conv"]
-    if not cands:
-        return model
-    probe = onnx.ModelProto()
-    probe.CopyFrom(model)
-    names = sorted({n.input[1] for n in cands})
-    for name in names:
-        probe.graph.output.append(onnx.helper.make_tensor_value_info(name, onnx.TensorProto.INT64, None))
-    so = ort.SessionOptions()
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
-    sess = ort.InferenceSession(probe.SerializeToString(), so, providers=["CPUExecutionProvider"])
-    feeds = {"image": _sample_image(100, 130).numpy(), "rois": np.array([[[1.0, 0, 0], [0, 1.0, 0]]], np.float32),
-             "score_threshold": np.array([0.5], np.float32)}
-    for i in g.input:  # other inputs (tests): zeros of the static shape
-        if i.name not in feeds or feeds[i.name].dtype != onnx.helper.tensor_dtype_to_np_dtype(i.type.tensor_type.elem_type):
-            dims = [d.dim_value or 1 for d in i.type.tensor_type.shape.dim]
-            feeds[i.name] = np.zeros(dims, onnx.helper.tensor_dtype_to_np_dtype(i.type.tensor_type.elem_type))
-    pads = dict(zip(names, sess.run(names, {i.name: feeds[i.name] for i in sess.get_inputs()})))
-    dropped = set()
-    for n in cands:
-        p = [int(v) for v in pads[n.input[1]].reshape(-1)]
-        conv = readers[n.output[0]][0]
-        attrs = {a.name: a for a in conv.attribute}
-        if len(p) != 8 or any(p[i] for i in (0, 1, 4, 5)) or min(p) < 0 or \
-                attrs.get("auto_pad") is not None and attrs["auto_pad"].s not in (b"", b"NOTSET"):
-            continue
-        old = list(attrs["pads"].ints) if "pads" in attrs else [0, 0, 0, 0]
-        if "pads" in attrs:
-            conv.attribute.remove(attrs["pads"])
-        conv.attribute.append(onnx.helper.make_attribute("pads", [old[0] + p[2], old[1] + p[3], old[2] + p[6],
-                                                                  old[3] + p[7]]))
-        conv.input[0] = n.input[0]
-        dropped.add(n.name)
-    keep = [n for n in g.node if n.name not in dropped]
+def _initializer(g, name: str):
+    """The initializer behind `name`, through the Identity nodes torch inserts for shared constants."""
+    inits = {i.name: i for i in g.initializer}
+    producer = {o: n for n in g.node for o in n.output}
+    while name not in inits and name in producer and producer[name].op_type == "Identity":
+        name = producer[name].input[0]
+    return inits.get(name)
+
+
+def _fresh_name(g, base: str) -> str:
+    names = {i.name for i in g.initializer} | {o for n in g.node for o in n.output} | {i.name for i in g.input}
+    k = 0
+    while f"{base}_{k}" in names:
+        k += 1
+    return f"{base}_{k}"
+
+
+def _add_initializer(g, base: str, value: np.ndarray) -> str:
+    name = _fresh_name(g, base)
+    g.initializer.append(onnx.numpy_helper.from_array(np.ascontiguousarray(value), name))
+    return name
+
+
+def _prune(model: onnx.ModelProto) -> onnx.ModelProto:
+    """Drop nodes and initializers nothing reads any more (e.g. the constant pads subgraphs of folded Pads)."""
+    g = model.graph
+    keep = list(g.node)
     outputs = {o.name for o in g.output}
-    while True:  # drop what only fed the folded Pads (their constant pads subgraphs)
+    while True:
         used = {i for n in keep for i in n.input} | outputs
         live = [n for n in keep if any(o in used for o in n.output)]
         if len(live) == len(keep):
@@ -193,7 +188,303 @@ def fold_pads_into_convs(model: onnx.ModelProto) -> onnx.ModelProto:
         keep = live
     del g.node[:]
     g.node.extend(keep)
+    if any(a.type in (onnx.AttributeProto.GRAPH, onnx.AttributeProto.GRAPHS) for n in keep for a in n.attribute):
+        return model  # subgraphs may read outer initializers: keep them all
+    used = {i for n in keep for i in n.input}
+    inits = [i for i in g.initializer if i.name in used]
+    del g.initializer[:]
+    g.initializer.extend(inits)
     return model
+
+
+def _zero_pads(model: onnx.ModelProto) -> dict:
+    """{id(Pad node): its 8 pads (NCHW begins then ends)} for every zero constant Pad of a 4-D tensor.
+    The torch export computes the pads by constant subgraphs; they are evaluated once here (ONNX Runtime,
+    no optimisation, on a sample input: they do not depend on it)."""
+    import onnxruntime as ort
+
+    g = model.graph
+
+    def zero_constant_pad(n) -> bool:
+        mode = next((a.s for a in n.attribute if a.name == "mode"), b"constant")
+        return mode == b"constant" and (len(n.input) < 3 or not n.input[2]) and (len(n.input) < 4 or not n.input[3])
+
+    cands = [n for n in g.node if n.op_type == "Pad" and zero_constant_pad(n)]
+    if not cands:
+        return {}
+    probe = onnx.ModelProto()
+    probe.CopyFrom(model)
+    names = sorted({n.input[1] for n in cands})
+    for name in names:
+        probe.graph.output.append(onnx.helper.make_tensor_value_info(name, onnx.TensorProto.INT64, None))
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    so.log_severity_level = 3
+    sess = ort.InferenceSession(probe.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    feeds = {"image": _sample_image(100, 130).numpy(), "rois": np.array([[[1.0, 0, 0], [0, 1.0, 0]]], np.float32),
+             "score_threshold": np.array([0.5], np.float32)}
+    for i in g.input:  # other inputs (tests): zeros of the static shape
+        if i.name not in feeds or feeds[i.name].dtype != onnx.helper.tensor_dtype_to_np_dtype(i.type.tensor_type.elem_type):
+            dims = [d.dim_value or 1 for d in i.type.tensor_type.shape.dim]
+            feeds[i.name] = np.zeros(dims, onnx.helper.tensor_dtype_to_np_dtype(i.type.tensor_type.elem_type))
+    values = dict(zip(names, sess.run(names, {i.name: feeds[i.name] for i in sess.get_inputs()})))
+    out = {}
+    for n in cands:
+        p = [int(v) for v in values[n.input[1]].reshape(-1)]
+        if len(p) == 8 and min(p) >= 0:
+            out[id(n)] = p
+    return out
+
+
+def fold_pads_into_convs(model: onnx.ModelProto) -> onnx.ModelProto:
+    """Each zero Pad (spatial axes only) whose consumers are all Convs becomes those Convs' own ``pads``
+    (TFLite's SAME padding arrives as an explicit Pad; the padded values are zeros either way, and
+    ONNX Runtime's outputs stay bitwise the same, tests/test_vision_onnx.py): 17-43 Pad nodes and their
+    constant pads subgraphs less per graph, ~10 % of the landmarker and detectors' time (issue #13)."""
+    g = model.graph
+    readers = _readers(g)
+    pads = _zero_pads(model)
+    dropped = set()
+    for n in g.node:
+        p = pads.get(id(n))
+        convs = readers[n.output[0]]
+        if p is None or any(p[i] for i in (0, 1, 4, 5)) or not convs or \
+                any(c.op_type != "Conv" or c.input[0] != n.output[0] for c in convs):
+            continue
+        attrs = [{a.name: a for a in c.attribute} for c in convs]
+        if any(a.get("auto_pad") is not None and a["auto_pad"].s not in (b"", b"NOTSET") for a in attrs):
+            continue
+        for conv, a in zip(convs, attrs):
+            old = list(a["pads"].ints) if "pads" in a else [0, 0, 0, 0]
+            if "pads" in a:
+                conv.attribute.remove(a["pads"])
+            conv.attribute.append(onnx.helper.make_attribute("pads", [old[0] + p[2], old[1] + p[3], old[2] + p[6],
+                                                                      old[3] + p[7]]))
+            conv.input[0] = n.input[0]
+        dropped.add(id(n))
+    keep = [n for n in g.node if id(n) not in dropped]
+    del g.node[:]
+    g.node.extend(keep)
+    return _prune(model)
+
+
+def _channel_pad(p) -> int:
+    """Channels a Pad appends at the end of axis 1 (and nothing else), or 0."""
+    if p is None or any(p[i] for i in (0, 1, 2, 3, 4, 6, 7)):
+        return 0
+    return p[5]
+
+
+#: ops that keep a tensor's channels where they are (align_channels widens through them)
+_CHANNELWISE = {"Add", "Relu", "MaxPool"}
+#: ONNX Runtime's NCHWc block on x86 AVX2 (MlasNchwcGetBlockSize: 8 floats; 16 with AVX-512)
+NCHWC_BLOCK = 8
+
+
+def align_channels(model: onnx.ModelProto, block: int = NCHWC_BLOCK) -> onnx.ModelProto:
+    """Zero channels up to a multiple of `block` for every tensor of the convolution body whose channel
+    count is not one (BlazeFace's 28, 36, 42): the Conv that makes it gets zero filters (zero bias), the
+    Convs that read it zero weight columns, its depthwise Convs zero kernels and a larger group, and the
+    channel Pads of its residuals pad to the wider count (or vanish). ONNX Runtime's NCHWc transformer
+    refuses Convs whose input channels are not a multiple of its block and falls back to NCHW with a
+    reorder on each side; NCHWc pads the channels to the block in memory anyway, so the extra channels
+    cost no extra arithmetic there. Values: the zero channels hold exact zeros (0 * x summed; Relu, Add
+    and MaxPool keep them 0), the real channels add only exact zeros, so outputs change by the
+    convolution's summation order only. Tensors that reach anything but Conv inputs, Add, Relu, MaxPool
+    and channel Pads (the heads' outputs) keep their width."""
+    g = model.graph
+    readers = _readers(g)
+    pads = _zero_pads(model)
+    chans: dict[str, int] = {}  # real channel counts of the body's tensors
+    for n in g.node:  # the export's nodes are in topological order
+        w = _initializer(g, n.input[1]) if n.op_type == "Conv" and len(n.input) > 1 else None
+        if n.op_type == "Conv" and w is not None and len(w.dims) == 4:
+            chans[n.output[0]] = w.dims[0]
+        elif n.op_type in _CHANNELWISE and n.input[0] in chans and all(chans.get(i) == chans[n.input[0]] for i in n.input):
+            chans[n.output[0]] = chans[n.input[0]]
+        elif n.op_type == "Pad" and n.input[0] in chans and _channel_pad(pads.get(id(n))):
+            chans[n.output[0]] = chans[n.input[0]] + _channel_pad(pads[id(n)])
+    parent = {t: t for t in chans}  # tensors tied by a channel-wise op share one width
+
+    def find(t):
+        while parent[t] != t:
+            parent[t] = parent[parent[t]]
+            t = parent[t]
+        return t
+
+    def depthwise(n) -> bool:
+        w = _initializer(g, n.input[1])
+        group = next((a.i for a in n.attribute if a.name == "group"), 1)
+        return w is not None and group > 1 and w.dims[1] == 1 and group == w.dims[0]
+
+    for n in g.node:  # a depthwise Conv is channel-wise too: its input and output share the width
+        if (n.op_type in _CHANNELWISE or n.op_type == "Conv" and depthwise(n)) and n.output[0] in chans:
+            for i in n.input[:1] if n.op_type == "Conv" else n.input:
+                if i in chans:
+                    parent[find(i)] = find(n.output[0])
+    graph_outputs = {o.name for o in g.output}
+
+    def widenable(t) -> bool:
+        if t in graph_outputs:
+            return False
+        for r in readers[t]:
+            if r.op_type == "Conv" and r.input[0] == t and _initializer(g, r.input[1]) is not None:
+                continue
+            if r.output[0] in chans and (r.op_type in _CHANNELWISE or r.op_type == "Pad"):
+                continue
+            return False
+        return True
+
+    groups: dict[str, list] = {}
+    for t in chans:
+        groups.setdefault(find(t), []).append(t)
+    width = {}
+    for members in groups.values():
+        c = chans[members[0]]
+        wide = c % block and all(chans[t] == c and widenable(t) for t in members)
+        for t in members:
+            width[t] = -(-c // block) * block if wide else chans[t]
+    if all(width[t] == c for t, c in chans.items()):
+        return model
+    for n in g.node:  # a channel Pad that would have to shrink: leave the graph as it is
+        if n.op_type == "Pad" and n.output[0] in width and width[n.output[0]] < width[n.input[0]]:
+            return model
+    dropped = set()
+    for n in g.node:
+        if n.op_type == "Conv" and (n.output[0] in width or n.input[0] in width):
+            w = onnx.numpy_helper.to_array(_initializer(g, n.input[1]))
+            attrs = {a.name: a for a in n.attribute}
+            group = attrs["group"].i if "group" in attrs else 1
+            cout = w.shape[0]
+            cout_w = width.get(n.output[0], cout)
+            if group > 1:  # depthwise: one kernel per channel
+                if not (group == cout and w.shape[1] == 1 and width.get(n.input[0], cout) == cout_w):
+                    raise ValueError(f"{n.name}: grouped Conv that is not depthwise in the channel alignment")  # not reached: tied above
+                wide = np.zeros((cout_w,) + w.shape[1:], np.float32)
+                wide[:cout] = w
+                n.attribute.remove(attrs["group"])
+                n.attribute.append(onnx.helper.make_attribute("group", cout_w))
+            else:
+                cin = w.shape[1]
+                wide = np.zeros((cout_w, width.get(n.input[0], cin)) + w.shape[2:], np.float32)
+                wide[:cout, :cin] = w
+            if wide.shape != w.shape:
+                n.input[1] = _add_initializer(g, n.input[1] + "_aligned", wide)
+                if cout_w != cout and len(n.input) > 2 and n.input[2]:
+                    bias = np.zeros(cout_w, np.float32)
+                    bias[:cout] = onnx.numpy_helper.to_array(_initializer(g, n.input[2]))
+                    n.input[2] = _add_initializer(g, n.input[2] + "_aligned", bias)
+        elif n.op_type == "Pad" and n.output[0] in width:
+            extra = width[n.output[0]] - width[n.input[0]]
+            if extra == 0:
+                dropped.add(id(n))
+                for r in readers[n.output[0]]:
+                    r.input[:] = [n.input[0] if i == n.output[0] else i for i in r.input]
+            elif extra != _channel_pad(pads[id(n)]):
+                n.input[1] = _add_initializer(g, (n.name or "Pad") + "_pads_aligned",
+                                              np.array([0, 0, 0, 0, 0, extra, 0, 0], np.int64))
+    keep = [n for n in g.node if id(n) not in dropped]
+    del g.node[:]
+    g.node.extend(keep)
+    return _prune(model)
+
+
+def channel_pads_as_concat(model: onnx.ModelProto) -> onnx.ModelProto:
+    """A block whose residual is zero-padded in channels, Add(Conv(d), Pad(r)), becomes
+    Concat(Add(Conv_lo(d), r), Conv_hi(d)): the Conv split at the residual's channel count (the same
+    filters, so the same values; x + 0 = x for the padded channels); a Relu after the Add moves into both
+    halves (Relu commutes with Concat). ONNX Runtime has no NCHWc Pad but an NCHWc Concat (for channel
+    counts that are multiples of its block: align_channels first), and it fuses each half's Add and Relu
+    into its Conv."""
+    g = model.graph
+    readers = _readers(g)
+    producer = {o: n for n in g.node for o in n.output}
+    pads = _zero_pads(model)
+    replace: dict[int, list] = {}  # by node identity: exported nodes have names, hand-made ones may not
+    dropped = set()
+    for k, pn in enumerate([n for n in g.node if n.op_type == "Pad"]):
+        extra = _channel_pad(pads.get(id(pn)))
+        if not extra or len(readers[pn.output[0]]) != 1 or readers[pn.output[0]][0].op_type != "Add":
+            continue
+        add = readers[pn.output[0]][0]
+        other = add.input[1] if add.input[0] == pn.output[0] else add.input[0]
+        conv = producer.get(other)
+        w = _initializer(g, conv.input[1]) if conv is not None and conv.op_type == "Conv" else None
+        if w is None or len(readers[other]) != 1 or any(a.name == "group" and a.i != 1 for a in conv.attribute):
+            continue
+        w = onnx.numpy_helper.to_array(w)
+        b = onnx.numpy_helper.to_array(_initializer(g, conv.input[2])) if len(conv.input) > 2 and conv.input[2] else None
+        cin = w.shape[0] - extra
+        after = readers[add.output[0]]
+        relu = after[0] if len(after) == 1 and after[0].op_type == "Relu" and add.output[0] not in {o.name for o in g.output} else None
+        attrs = {a.name: onnx.helper.get_attribute_value(a) for a in conv.attribute}
+        new, halves = [], []
+        for tag, part in (("lo", slice(0, cin)), ("hi", slice(cin, None))):
+            ins = [conv.input[0], _add_initializer(g, f"{conv.name}_w_{tag}", w[part])]
+            if b is not None:
+                ins.append(_add_initializer(g, f"{conv.name}_b_{tag}", b[part]))
+            out = _fresh_name(g, f"{conv.output[0]}_{tag}")
+            new.append(onnx.helper.make_node("Conv", ins, [out], name=f"{conv.name or 'Conv'}_{k}_{tag}", **attrs))
+            halves.append(out)
+        lo_sum = _fresh_name(g, f"{add.output[0]}_lo")
+        new.append(onnx.helper.make_node("Add", [halves[0], pn.input[0]] if add.input[0] == other else
+                                         [pn.input[0], halves[0]], [lo_sum], name=f"{add.name or 'Add'}_{k}_lo"))
+        halves[0] = lo_sum
+        if relu is not None:
+            for j, h in enumerate(halves):
+                r = _fresh_name(g, f"{h}_relu")
+                new.append(onnx.helper.make_node("Relu", [h], [r], name=f"{relu.name or 'Relu'}_{k}_{j}"))
+                halves[j] = r
+            concat_out = relu.output[0]
+            dropped.add(id(relu))
+        else:
+            concat_out = add.output[0]
+        new.append(onnx.helper.make_node("Concat", halves, [concat_out], name=f"{add.name or 'Add'}_{k}_concat", axis=1))
+        replace[id(add)] = new
+        dropped |= {id(conv), id(pn)}
+    if not replace:
+        return model
+    nodes = []
+    for n in g.node:
+        if id(n) in replace:
+            nodes += replace[id(n)]
+        elif id(n) not in dropped:
+            nodes.append(n)
+    del g.node[:]
+    g.node.extend(nodes)
+    return _prune(model)
+
+
+def prelu_as_depthwise(model: onnx.ModelProto, block: int = NCHWC_BLOCK) -> onnx.ModelProto:
+    """Every per-channel PRelu(x, slope) with a multiple of `block` channels as
+    Relu(x) + DepthwiseConv1x1(-slope)(Relu(DepthwiseConv1x1(-1)(x))): ONNX Runtime's NCHWc layout has
+    Conv, Relu and Add but no PRelu, Min or per-channel Mul, so the landmarker's 29 PRelus (as
+    prelu_as_relu_min writes them) each cost a reorder out of NCHWc and back. Values are PRelu's bit for
+    bit: -1 * x is exact; for x >= 0 the sum is x + (-slope) * 0 = x, for x < 0 it is
+    0 + (-slope) * (-x) = slope * x rounded once, as PRelu (ORT fuses the Add into the second Conv as its
+    sum input, with one FMA)."""
+    g = model.graph
+    nodes = []
+    for k, n in enumerate(g.node):
+        t = _initializer(g, n.input[1]) if n.op_type == "PRelu" else None
+        s = onnx.numpy_helper.to_array(t).astype(np.float32) if t is not None else None
+        if s is None or s.shape != (s.size, 1, 1) or s.size % block:
+            nodes.append(n)
+            continue
+        c = s.size
+        x = n.input[0]
+        p = f"{n.name or 'PRelu'}_{k}/"
+        neg_w = _add_initializer(g, p + "minus_one", -np.ones((c, 1, 1, 1), np.float32))
+        slope_w = _add_initializer(g, p + "minus_slope", (-s).reshape(c, 1, 1, 1))
+        nodes += [onnx.helper.make_node("Relu", [x], [p + "pos"], name=p + "Relu"),
+                  onnx.helper.make_node("Conv", [x, neg_w], [p + "negx"], name=p + "Negate", group=c, kernel_shape=[1, 1]),
+                  onnx.helper.make_node("Relu", [p + "negx"], [p + "negpart"], name=p + "NegRelu"),
+                  onnx.helper.make_node("Conv", [p + "negpart", slope_w], [p + "scaled"], name=p + "Slope", group=c,
+                                        kernel_shape=[1, 1]),
+                  onnx.helper.make_node("Add", [p + "pos", p + "scaled"], list(n.output), name=p + "Add")]
+    del g.node[:]
+    g.node.extend(nodes)
+    return _prune(model)
 
 
 def prelu_as_relu_min(model: onnx.ModelProto) -> onnx.ModelProto:

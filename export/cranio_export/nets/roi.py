@@ -79,49 +79,67 @@ def warp_crops(img: torch.Tensor, inv_affine: torch.Tensor, size: int, h: torch.
     return out.reshape(3, n, size, size).permute(1, 0, 2, 3)
 
 
-def sample_crops(image: torch.Tensor, inv_affine: torch.Tensor, size: int, padding_mode: str) -> torch.Tensor:
+def sample_crops(image: torch.Tensor, inv_affine: torch.Tensor, size: int, padding_mode: str,
+                 axis_aligned: bool = False) -> torch.Tensor:
     """Bilinear crops [N, 3, size, size] float32 (0..255) of the uint8 image [H, W, 3]; inv_affine maps crop px -> image px. The same sampling as :func:`warp_crops`
     (crop pixel index (u, v) reads image pixel index A^-1(u, v); "border" clamps to the edge pixels,
-    "zeros" reads 0 outside), but only the crop's 4 x size^2 taps are read and cast: no transpose or
+    "zeros" reads 0 outside), but only the crop's 4 x 3 x size^2 taps are read and cast: no transpose or
     cast of the whole image, and no GridSample (ONNX Runtime's runs at ~20 ns per sample). Cost is
     independent of the image size (issue #13). The coordinates skip GridSample's normalise /
-    unnormalise round trip, so the crops differ from warp_crops' by float rounding only."""
+    unnormalise round trip, so the crops differ from warp_crops' by float rounding only.
+
+    The taps are four GatherElements over the flat image bytes with int32 indices, channel-major
+    ([N, 3, size, size], no transpose): ONNX Runtime's GatherElements reads ~2-3 ns per byte, its Gather
+    of 3-byte pixel rows ~9 ns per row, and int64 indices cost a third more again. int32 indices hold
+    images of up to 2^31 / 3 pixels (~715 Mpx, a 2 GB input; the runtimes hand over at most 2048 px a
+    side). axis_aligned=True (the detector's letterbox: scale and shift only, inv_affine[:, 0, 1] and
+    [:, 1, 0] are taken as 0) computes the coordinates, clamps and weights per column and per row
+    ([N, 1, size] and [N, size, 1]) and broadcasts them."""
     n = inv_affine.shape[0]
     shp = torch._shape_as_tensor(image)
     hi, wi = shp[0], shp[1]  # int64
-    hf, wf = hi.to(torch.float32), wi.to(torch.float32)
+    wmax, hmax = wi.to(torch.float32) - 1.0, hi.to(torch.float32) - 1.0
     c = torch.arange(size, dtype=torch.float32)
     xs, ys = c.reshape(1, 1, size), c.reshape(1, size, 1)
     a = inv_affine.unsqueeze(-1).unsqueeze(-1)  # [N, 2, 3, 1, 1]
-    x = a[:, 0, 0] * xs + a[:, 0, 1] * ys + a[:, 0, 2]  # [N, size, size] image pixel index
-    y = a[:, 1, 0] * xs + a[:, 1, 1] * ys + a[:, 1, 2]
+    if axis_aligned:
+        x = a[:, 0, 0] * xs + a[:, 0, 2]  # [N, 1, size] image pixel index
+        y = a[:, 1, 1] * ys + a[:, 1, 2]  # [N, size, 1]
+    else:
+        x = a[:, 0, 0] * xs + a[:, 0, 1] * ys + a[:, 0, 2]  # [N, size, size]
+        y = a[:, 1, 0] * xs + a[:, 1, 1] * ys + a[:, 1, 2]
     if padding_mode == "border":
-        x = torch.minimum(torch.clamp(x, min=0.0), wf - 1.0)
-        y = torch.minimum(torch.clamp(y, min=0.0), hf - 1.0)
+        x = torch.minimum(torch.clamp(x, min=0.0), wmax)
+        y = torch.minimum(torch.clamp(y, min=0.0), hmax)
     elif padding_mode != "zeros":
         raise ValueError(f"padding_mode {padding_mode!r}")
     x0, y0 = torch.floor(x), torch.floor(y)
     fx, fy = x - x0, y - y0
-    flat = image.reshape(-1, 3)
-    rows, weights = [], []
-    for dy, wy in ((0.0, 1.0 - fy), (1.0, fy)):
-        for dx, wx in ((0.0, 1.0 - fx), (1.0, fx)):
-            xi, yi = x0 + dx, y0 + dy
-            wgt = wx * wy
-            if padding_mode == "zeros":  # taps outside the image read 0
-                inside = (xi >= 0) & (xi <= wf - 1.0) & (yi >= 0) & (yi <= hf - 1.0)
-                wgt = wgt * inside.to(torch.float32)
-            xi = torch.minimum(torch.clamp(xi, min=0.0), wf - 1.0).to(torch.int64)
-            yi = torch.minimum(torch.clamp(yi, min=0.0), hf - 1.0).to(torch.int64)
-            rows.append(yi * wi + xi)
-            weights.append(wgt.unsqueeze(1))  # [N, 1, size, size]
-    # One gather of the 4 taps' 3-byte rows, channels to the front while still uint8 (one small
-    # transpose); the weights then broadcast over the channel axis (ONNX Runtime's broadcasting is
-    # slow when the broadcast axis is the innermost one) and the taps are summed by Adds (a
-    # ReduceSum over the leading axis is slower).
-    t = flat[torch.stack(rows)].permute(0, 1, 4, 2, 3).to(torch.float32)  # [4, N, 3, size, size]
-    t0, t1, t2, t3 = t.unbind(0)
-    return t0 * weights[0] + t1 * weights[1] + t2 * weights[2] + t3 * weights[3]  # [N, 3, size, size]
+    wx, wy = [1.0 - fx, fx], [1.0 - fy, fy]
+    xt, yt = [x0, x0 + 1.0], [y0, y0 + 1.0]
+    if padding_mode == "zeros":  # taps outside the image read 0
+        wx = [w * ((t >= 0) & (t <= wmax)).to(torch.float32) for w, t in zip(wx, xt)]
+        wy = [w * ((t >= 0) & (t <= hmax)).to(torch.float32) for w, t in zip(wy, yt)]
+        xt = [torch.minimum(torch.clamp(t, min=0.0), wmax) for t in xt]
+        yt = [torch.minimum(torch.clamp(t, min=0.0), hmax) for t in yt]
+    else:  # x0, y0 are inside already; only the + 1 taps can pass the last column / row (weight 0 there)
+        xt[1] = torch.minimum(xt[1], wmax)
+        yt[1] = torch.minimum(yt[1], hmax)
+    cols = [t.to(torch.int32) * 3 for t in xt]
+    rows = [t.to(torch.int32) * (wi * 3).to(torch.int32) for t in yt]
+    channel = torch.arange(3, dtype=torch.int32).reshape(1, 3, 1, 1)
+    flat = image.reshape(-1)
+    out = None
+    # the 4 taps as 4 gathers, weighted and summed tap by tap: fewer and smaller temporaries than one
+    # gather of a [2, 2, N, 3, size, size] index tensor; the weights broadcast over the channel axis
+    # (ONNX Runtime's broadcasting is slow when the broadcast axis is the innermost one)
+    for i in range(2):
+        for j in range(2):
+            idx = (rows[i] + cols[j]).unsqueeze(1) + channel  # [N, 3, size, size] (axis_aligned: a row + a column)
+            tap = torch.gather(flat, 0, idx.reshape(-1)).reshape(n, 3, size, size).to(torch.float32)
+            term = tap * (wy[i] * wx[j]).unsqueeze(1)
+            out = term if out is None else out + term
+    return out
 
 
 def letterbox_affine(h: torch.Tensor, w: torch.Tensor, size: int) -> torch.Tensor:

@@ -1,0 +1,149 @@
+"""A/B the detector and landmarker graphs of several folders in one process: CPU ms per call and
+output differences against the first folder.
+
+    python benchmarks/bench_vision_graphs.py BASE_DIR OTHER_DIR... [--rounds 7] [--calls 20] [--profile]
+
+Each folder holds detector.onnx and landmarker.onnx (the default bundle's sdk/cranio/models/default, or
+the export's output of `python -m cranio_export.nets.export_vision --out DIR`). Sessions use the
+runtime's own contract options (cranio.session.session_options: ORT_ENABLE_ALL, one thread). The
+folders' sessions are timed interleaved, round by round (a block of --calls calls per folder and image
+per round), so the load of a shared machine falls on all of them alike; the reported number is the
+median (and the minimum: the least disturbed round) over rounds of the per-call CPU time
+(time.process_time), each with its ratio to the first folder.
+Images: the fixture photos (astronaut 512x512, camera 512x512) and the astronaut on a 1920x1080 canvas;
+the landmarker gets the base folder's detector ROIs (one face each). --profile adds ONNX Runtime's
+per-op-type profile (ms per call, profiler overhead included) of each graph on the astronaut.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from recorded import REPO
+
+sys.path.insert(0, str(REPO / "sdk"))
+
+
+def _images() -> dict[str, np.ndarray]:
+    import cv2
+    photos = REPO / "tests" / "fixtures" / "photos"
+    out = {}
+    for name in ("astronaut", "camera"):
+        img = cv2.imread(str(photos / f"{name}.png"), cv2.IMREAD_COLOR)
+        if img.ndim == 2 or img.shape[2] == 1:
+            img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        out[name] = np.ascontiguousarray(img[:, :, ::-1])
+    canvas = np.full((1080, 1920, 3), 40, np.uint8)
+    canvas[300:812, 900:1412] = out["astronaut"]
+    out["astronaut_1080p"] = canvas
+    return out
+
+
+def _session(path: Path, profile_prefix: str | None = None):
+    import onnxruntime as ort
+    from cranio.session import session_options
+    so = session_options(1, True)
+    if profile_prefix:
+        so.enable_profiling = True
+        so.profile_file_prefix = profile_prefix
+    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+
+def _profile(path: Path, feeds: dict, runs: int = 40) -> dict[str, float]:
+    tmp = tempfile.mkdtemp(prefix="vision_prof_")
+    s = _session(path, os.path.join(tmp, "p"))
+    for _ in range(runs):
+        s.run(None, feeds)
+    events = json.load(open(s.end_profiling()))
+    calls, cur = [], collections.Counter()
+    for e in events:
+        if e.get("cat") == "Node" and e["name"].endswith("_kernel_time"):
+            cur[e["args"]["op_name"]] += e["dur"]
+        elif e.get("cat") == "Session" and e["name"] == "model_run":
+            calls.append(cur)
+            cur = collections.Counter()
+    calls = calls[runs // 3:]
+    ops = {op for c in calls for op in c}
+    return {op: float(np.median([c.get(op, 0) for c in calls])) / 1e3 for op in ops}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("folders", nargs="+", type=Path)
+    ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--calls", type=int, default=20)
+    ap.add_argument("--models", default="detector,landmarker")
+    ap.add_argument("--profile", action="store_true")
+    a = ap.parse_args()
+    images = _images()
+    models = a.models.split(",")
+    sess = {(f, m): _session(f / f"{m}.onnx") for f in a.folders for m in models}
+    thr = np.array([0.5], np.float32)
+    det0 = _session(a.folders[0] / "detector.onnx")
+    rois = {k: det0.run(None, {"image": img, "score_threshold": thr})[3][:1] for k, img in images.items()}
+    feeds = {}
+    for k, img in images.items():
+        feeds[("detector", k)] = {"image": img, "score_threshold": thr}
+        feeds[("landmarker", k)] = {"image": img, "rois": rois[k]}
+    # outputs against the first folder
+    print("max |difference| against", a.folders[0])
+    for m in models:
+        for f in a.folders[1:]:
+            worst = collections.defaultdict(float)
+            for k in images:
+                ref = sess[(a.folders[0], m)].run(None, feeds[(m, k)])
+                got = sess[(f, m)].run(None, feeds[(m, k)])
+                names = [o.name for o in sess[(f, m)].get_outputs()]
+                for n, r, g in zip(names, ref, got):
+                    if r.shape != g.shape:
+                        worst[n] = float("inf")
+                    elif r.size:
+                        worst[n] = max(worst[n], float(np.abs(r.astype(np.float64) - g).max()))
+            print(f"  {m:<11}{str(f):<40}" + "  ".join(f"{n} {v:.2e}" for n, v in worst.items()))
+    times = collections.defaultdict(list)
+    for (f, m), s in sess.items():  # warm-up
+        for k in images:
+            for _ in range(3):
+                s.run(None, feeds[(m, k)])
+    for r in range(a.rounds):
+        order = list(a.folders) if r % 2 == 0 else list(reversed(a.folders))
+        for m in models:
+            for k in images:
+                for f in order:
+                    s, fd = sess[(f, m)], feeds[(m, k)]
+                    t0 = time.process_time()
+                    for _ in range(a.calls):
+                        s.run(None, fd)
+                    times[(f, m, k)].append((time.process_time() - t0) / a.calls * 1e3)
+    print(f"\nCPU ms per call, median and min of {a.rounds} rounds x {a.calls} calls (ratio to {a.folders[0]}); "
+          f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    for m in models:
+        for k in images:
+            base = float(np.median(times[(a.folders[0], m, k)]))
+            bmin = float(np.min(times[(a.folders[0], m, k)]))
+            row = [f"{m:<11}{k:<17}"]
+            for f in a.folders:
+                v = float(np.median(times[(f, m, k)]))
+                lo = float(np.min(times[(f, m, k)]))
+                row.append(f"{f.name}: {v:6.2f} ({v / base:4.2f}) min {lo:5.2f} ({lo / bmin:4.2f})")
+            print("  ".join(row))
+    if a.profile:
+        for m in models:
+            for f in a.folders:
+                p = _profile(f / f"{m}.onnx", feeds[(m, "astronaut")])
+                top = sorted(p.items(), key=lambda t: -t[1])
+                print(f"profile {m} {f}: total {sum(p.values()):.2f} ms: " +
+                      ", ".join(f"{op} {ms:.2f}" for op, ms in top[:12]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
