@@ -452,10 +452,7 @@ class TrackedClosest:
                 dv = np.take(self.surf.vertices, self.nn4[stale], axis=0) - p[stale][:, None, :]
                 d2[stale] = (dv ** 2).sum(-1)
         s = self.surf
-        # the three vertices' order now (as NearestNeighbours.query sorts them), and each candidate's rank
-        # in ScanSurface.candidates' order: (the nearest of the three it touches, triangle index)
-        rank = np.argsort(np.argsort(d2[:, :3], axis=1, kind="stable"), axis=1)
-        first = self.nn4[np.arange(len(p)), np.argmin(rank, axis=1)]
+        first = self.nn4[np.arange(len(p)), np.argmin(d2[:, :3], axis=1)]   # the nearest of the three now
         owner, face = self.owner, self.face
         # closest points on the candidates: those of rows just searched afresh are known (the same arithmetic at
         # the same p), the rest are computed here
@@ -476,10 +473,22 @@ class TrackedClosest:
         self._new = None
         start = np.r_[0, np.nonzero(np.diff(owner))[0] + 1]
         best = np.minimum.reduceat(dist2, start)
-        key = np.where(self.inc, rank[owner], 3).min(1) * len(s.faces) + face
-        key = np.where(dist2 == best[owner], key, np.iinfo(np.int64).max)
-        win = np.minimum.reduceat(key, start)
-        pick = np.nonzero(key == win[owner])[0]                             # one per row (faces unique per row)
+        pick = np.flatnonzero(dist2 == best[owner])
+        if len(pick) > len(p):
+            # equal distances: the candidate ScanSurface.candidates lists first wins, i.e. the lowest (rank of the
+            # nearest of the three vertices it touches, as NearestNeighbours.query orders them now, triangle index)
+            tie = np.zeros(len(p), bool)
+            tie[owner[pick[np.nonzero(np.diff(owner[pick]) == 0)[0]]]] = True
+            rows = np.flatnonzero(tie)
+            rank = np.argsort(np.argsort(d2[rows, :3], axis=1, kind="stable"), axis=1)
+            at = np.full(len(p), -1)
+            at[rows] = np.arange(len(rows))
+            cand = pick[tie[owner[pick]]]
+            key = np.where(self.inc[cand], rank[at[owner[cand]]], 3).min(1) * len(s.faces) + face[cand]
+            win = np.minimum.reduceat(key, np.r_[0, np.nonzero(np.diff(owner[cand]))[0] + 1])
+            keep = np.ones(len(pick), bool)
+            keep[np.flatnonzero(tie[owner[pick]])] = key == np.repeat(win, np.bincount(owner[cand])[rows])
+            pick = pick[keep]                                               # one per row (faces unique per row)
         dist = np.sqrt(dist2[pick])
         on_b = s.boundary[first] & (dist > 1e-9)
         return np.ascontiguousarray(np.take(qt, pick, axis=1).T), dist, on_b, np.take(s.face_normals, face[pick], axis=0)
@@ -652,26 +661,46 @@ class _LinearFace:
         self.b_t = np.ascontiguousarray(samp(basis).transpose(1, 2, 0))
         self.bw_t = np.ascontiguousarray(samp(basis * w[None, :, None]).transpose(1, 2, 0))
         self.jaw_rows = np.nonzero(np.abs(self.bw_t).sum((1, 2)) > 0)[0]    # samples the jaw moves
-        self.bw_c = np.ascontiguousarray(self.bw_t[self.jaw_rows].transpose(1, 0, 2)).reshape(3, -1)
+        self.bw_j = np.ascontiguousarray(self.bw_t[self.jaw_rows])           # [J,3,B]
         self.b_mean = samp(m["mean"])                             # [P,3]
         self.bw_mean = samp(m["mean"] * w[:, None])
         self.bw_one = samp(np.repeat(w[:, None], 3, 1))[:, 0]    # [P]
         self.hinge, self.axis = m["jaw_hinge"][0], m["jaw_hinge"][1]
+        self._gram = None
+
+    def gram(self, jaw: float) -> np.ndarray:
+        """[B,B] sum over all samples of A_p^T A_p (A_p = design3's [3,B] block of sample p) at this jaw angle,
+        from Gram matrices of the basis precomputed once: with A_p[r] = B_p[r] + sum_c d[c,r] BW_p[c],
+        sum_p A_p^T A_p = G + T + T^T + sum_cc' (d d^T)[c,c'] K_cc', T = sum_rc d[c,r] M_rc,
+        G = sum_pr B_p[r]^T B_p[r], M_rc = sum_p B_p[r]^T BW_p[c], K_cc' = sum_p BW_p[c]^T BW_p[c']."""
+        if self._gram is None:
+            nb = self.b_t.shape[2]
+            b2 = self.b_t.reshape(-1, nb)
+            bj = self.b_t[self.jaw_rows]
+            mm = np.stack([np.stack([bj[:, r].T @ self.bw_j[:, c] for c in range(3)]) for r in range(3)])
+            kk = np.stack([np.stack([self.bw_j[:, c].T @ self.bw_j[:, c2] for c2 in range(3)]) for c in range(3)])
+            self._gram = (b2.T @ b2, mm, kk)
+        g, mm, kk = self._gram
+        d = (rotation_matrix(self.axis * jaw) - np.eye(3)).T
+        tt = np.tensordot(d.T, mm, 2)
+        return g + tt + tt.T + np.tensordot(d @ d.T, kk, 2)
 
     def jaw_difference(self, jaw1: float, jaw0: float, coef) -> np.ndarray:
         """S(jaw1) - S(jaw0) [P,3] at coefficients coef: only the jaw-weighted part moves,
         (BW c + BW mean - BW 1 h^T)(D1 - D0); O(P B) instead of two designs."""
         dd = (rotation_matrix(self.axis * jaw1) - rotation_matrix(self.axis * jaw0)).T
-        x = self.bw_t @ np.asarray(coef, np.float64) + self.bw_mean - self.bw_one[:, None] * self.hinge[None, :]
-        return x[:, 0:1] * dd[0] + x[:, 1:2] * dd[1] + x[:, 2:3] * dd[2]
+        j = self.jaw_rows                                          # elsewhere BW is 0: no motion
+        x = self.bw_j @ np.asarray(coef, np.float64) + self.bw_mean[j] - self.bw_one[j, None] * self.hinge[None, :]
+        out = np.zeros_like(self.b_mean)
+        out[j] = x[:, 0:1] * dd[0] + x[:, 1:2] * dd[1] + x[:, 2:3] * dd[2]
+        return out
 
     def design3(self, jaw: float):
         """(A [P,3,B], b [P,3]) with samples = A @ c + b."""
         d = (rotation_matrix(self.axis * jaw) - np.eye(3)).T
         # A[:, r] = B[:, r] + sum_c BW[:, c] d[c, r], over the jaw-weighted samples only (BW is 0 elsewhere)
         a = self.b_t.copy()
-        j = self.jaw_rows
-        a[j] += (d.T @ self.bw_c).reshape(3, len(j), -1).transpose(1, 0, 2)
+        a[self.jaw_rows] += np.matmul(d.T, self.bw_j)
         b = self.b_mean + self.bw_mean @ d - self.bw_one[:, None] * (self.hinge @ d)[None, :]
         return a, b
 
@@ -842,6 +871,21 @@ def near_points(points: np.ndarray, queries: np.ndarray, radius: float, max_cell
     return np.nonzero(hit)[0]
 
 
+def _argmax_projection(dirs: np.ndarray, points: np.ndarray, chunk: int = 4096) -> np.ndarray:
+    """np.argmax(dirs @ points.T, axis=1) (the first point of largest projection per direction), in chunks of
+    points that stay in cache (the whole [D,M] product is memory-bound on a dense scan)."""
+    best_v = np.full(len(dirs), -np.inf)
+    best_i = np.zeros(len(dirs), np.int64)
+    rows = np.arange(len(dirs))
+    for j in range(0, len(points), chunk):
+        x = dirs @ points[j:j + chunk].T
+        a = np.argmax(x, axis=1)
+        v = x[rows, a]
+        up = v > best_v                                     # strictly: ties stay with the earlier point
+        best_v[up], best_i[up] = v[up], a[up] + j
+    return best_i
+
+
 def pose_candidates(points: np.ndarray, pm: PoseModel):
     """Deterministic (R, t) head -> scan starts: for each forward direction f (Fibonacci table plus the
     scan's principal axes, both signs) and each of POSE_ROLLS up directions around it, the model's
@@ -850,7 +894,7 @@ def pose_candidates(points: np.ndarray, pm: PoseModel):
     c = points - points.mean(0)
     axes = np.linalg.eigh(c.T @ c)[1]
     dirs = np.concatenate([fibonacci_directions(POSE_DIRECTIONS), axes.T, -axes.T], 0)
-    support = points[np.argmax(dirs @ points.T, axis=1)]          # [D,3] (rows: contiguous argmax)
+    support = points[_argmax_projection(dirs, points)]              # [D,3]
     a = axes[:, np.argmin(np.abs(dirs @ axes), axis=1)].T          # [D,3] the principal axis most across f
     u0 = a - (a * dirs).sum(1, keepdims=True) * dirs
     u0 /= np.linalg.norm(u0, axis=1, keepdims=True)
@@ -969,32 +1013,48 @@ class MapFit:
         moved = samp @ rot.T + t
         q, dist, on_b, nrm = self.closest(moved)
         thr = max(3.0 * np.median(dist), 2.0 * self.noise_mm if it > 3 else 10.0)
-        u = np.nonzero((dist <= thr) & ~on_b)[0]
+        inl = (dist <= thr) & ~on_b
+        u = np.nonzero(inl)[0]
         if len(u) < 10:
             raise NoFaceFound("the face model lost the scan (fewer than 10 model samples near it)")
         wv = min(1.0, self.effective_samples / len(u)) / self.noise_mm ** 2
         # Jacobian of the moved points wrt (omega, dt, [djaw], dc), moved = R (x + omega x x) + t: R J with
         # J = [-[x]_x, R^T, dS/djaw, A] in the head frame. |R v| = |v|, and a point-to-plane row is
-        # n^T R J = (R^T n)^T J, so the normal equations need no rotated Jacobian.
+        # n^T R J = (R^T n)^T J, so the normal equations need no rotated Jacobian. The pose columns (jp6) and the
+        # coefficient columns (A) are kept apart: the point-to-point term's A^T A block is the whole model's
+        # (from precomputed Gram matrices, _LinearFace.gram) less that of the samples left out.
         x = samp[u]
-        n = self.n_pose + len(self.ia)
-        jac = np.zeros((len(u), 3, n))
-        jac[:, 0, 1], jac[:, 0, 2] = x[:, 2], -x[:, 1]
-        jac[:, 1, 0], jac[:, 1, 2] = -x[:, 2], x[:, 0]
-        jac[:, 2, 0], jac[:, 2, 1] = x[:, 1], -x[:, 0]
-        jac[:, :, 3:6] = rot.T
+        npo = self.n_pose
+        n = npo + len(self.ia)
+        jpo = np.zeros((len(u), 3, npo))
+        jpo[:, 0, 1], jpo[:, 0, 2] = x[:, 2], -x[:, 1]
+        jpo[:, 1, 0], jpo[:, 1, 2] = -x[:, 2], x[:, 0]
+        jpo[:, 2, 0], jpo[:, 2, 1] = x[:, 1], -x[:, 0]
+        jpo[:, :, 3:6] = rot.T
         if self.fit_jaw:
             eps = 1e-3
-            jac[:, :, 6] = self.lin.jaw_difference(jaw + eps, jaw - eps, coef)[u] / (2 * eps)
-        jac[:, :, self.n_pose:] = a3[u] if len(self.ia) == self.nb else a3[u][:, :, self.ia]
+            jpo[:, :, 6] = self.lin.jaw_difference(jaw + eps, jaw - eps, coef)[u] / (2 * eps)
+        full = len(self.ia) == self.nb
+        aa = a3 if full else a3[:, :, self.ia]
+        au = np.take(aa, u, axis=0)                                         # [U,3,B]
         res = moved[u] - q[u]
         nh = nrm[u] @ rot                                                   # R^T n, as rows
         rh = res @ rot                                                      # R^T res
-        jp = nh[:, 0, None] * jac[:, 0] + nh[:, 1, None] * jac[:, 1] + nh[:, 2, None] * jac[:, 2]   # point-to-plane rows
+        jp = np.empty((len(u), n))                                          # point-to-plane rows
+        jp[:, :npo] = nh[:, 0, None] * jpo[:, 0] + nh[:, 1, None] * jpo[:, 1] + nh[:, 2, None] * jpo[:, 2]
+        jp[:, npo:] = nh[:, 0, None] * au[:, 0] + nh[:, 1, None] * au[:, 1] + nh[:, 2, None] * au[:, 2]
         rp = nh[:, 0] * rh[:, 0] + nh[:, 1] * rh[:, 1] + nh[:, 2] * rh[:, 2]
-        j2 = jac.reshape(-1, n)
-        h = wv * (jp.T @ jp + self.point_weight * (j2.T @ j2))
-        g = wv * (jp.T @ rp + self.point_weight * (j2.T @ rh.reshape(-1)))
+        j2, a2, r2 = jpo.reshape(-1, npo), au.reshape(-1, len(self.ia)), rh.reshape(-1)
+        out = np.nonzero(~inl)[0]
+        ao = np.take(aa, out, axis=0).reshape(-1, len(self.ia))
+        gram = self.lin.gram(jaw)
+        h2 = np.empty((n, n))
+        h2[:npo, :npo] = j2.T @ j2
+        h2[:npo, npo:] = j2.T @ a2
+        h2[npo:, :npo] = h2[:npo, npo:].T
+        h2[npo:, npo:] = (gram if full else gram[np.ix_(self.ia, self.ia)]) - ao.T @ ao
+        h = wv * (jp.T @ jp + self.point_weight * h2)
+        g = wv * (jp.T @ rp + self.point_weight * np.r_[j2.T @ r2, a2.T @ r2])
         # coarse to fine: a stiff prior for the first iterations lets pose and jaw settle first
         pa = self.prior_a * min(1.0, 0.1 + it / MAP_PRIOR_RAMP)
         n = self.n_pose
