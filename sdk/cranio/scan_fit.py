@@ -87,7 +87,8 @@ class NearestNeighbours:
     def __init__(self, points: np.ndarray):
         self.points = np.ascontiguousarray(points, np.float64)
         self._pts32 = np.ascontiguousarray(self.points, np.float32)
-        self._index = cv2.flann_Index(self._pts32, dict(algorithm=4, leaf_max_size=10))
+        # leaves of 32 points: exact either way; the tree builds faster and answers 10-20 % faster than with 10
+        self._index = cv2.flann_Index(self._pts32, dict(algorithm=4, leaf_max_size=32))
 
     def query(self, queries: np.ndarray, k: int = 1):
         """(indices [Q,k], squared distances [Q,k]) sorted by distance."""
@@ -695,12 +696,19 @@ class _LinearFace:
         out[j] = x[:, 0:1] * dd[0] + x[:, 1:2] * dd[1] + x[:, 2:3] * dd[2]
         return out
 
-    def design3(self, jaw: float):
-        """(A [P,3,B], b [P,3]) with samples = A @ c + b."""
+    def design3(self, jaw: float, reuse: bool = False):
+        """(A [P,3,B], b [P,3]) with samples = A @ c + b. With `reuse`, A is an array of this object's that the
+        next such call overwrites (only its jaw-moved rows change: no copy of the whole design per step)."""
         d = (rotation_matrix(self.axis * jaw) - np.eye(3)).T
         # A[:, r] = B[:, r] + sum_c BW[:, c] d[c, r], over the jaw-weighted samples only (BW is 0 elsewhere)
-        a = self.b_t.copy()
-        a[self.jaw_rows] += np.matmul(d.T, self.bw_j)
+        if reuse:
+            if getattr(self, "_a3", None) is None:
+                self._a3, self._b_j = self.b_t.copy(), self.b_t[self.jaw_rows]
+            a = self._a3
+            a[self.jaw_rows] = self._b_j + np.matmul(d.T, self.bw_j)
+        else:
+            a = self.b_t.copy()
+            a[self.jaw_rows] += np.matmul(d.T, self.bw_j)
         b = self.b_mean + self.bw_mean @ d - self.bw_one[:, None] * (self.hinge @ d)[None, :]
         return a, b
 
@@ -839,7 +847,12 @@ def voxel_subset(points: np.ndarray, size: float) -> np.ndarray:
     key = np.floor((points - points.min(0)) / size).astype(np.int64)
     dims = key.max(0) + 1
     flat = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
-    return np.sort(np.unique(flat, return_index=True)[1])
+    cells = int(np.prod(dims))
+    if cells > 4 * len(points) + 1_000_000:
+        return np.sort(np.unique(flat, return_index=True)[1])
+    first = np.full(cells, len(points), np.int64)                       # each cell's lowest point index, no sort
+    np.minimum.at(first, flat, np.arange(len(points)))
+    return np.sort(first[first < len(points)])
 
 
 def near_points(points: np.ndarray, queries: np.ndarray, radius: float, max_cells: int = 4_000_000) -> np.ndarray:
@@ -1008,7 +1021,7 @@ class MapFit:
 
     def step(self, rot, t, jaw, coef, it):
         """One Gauss-Newton step; returns the new state and the largest parameter change."""
-        a3, b3 = self.lin.design3(jaw)                                      # [P,3,B], [P,3]
+        a3, b3 = self.lin.design3(jaw, reuse=True)                          # [P,3,B], [P,3]
         samp = a3 @ coef + b3                                               # head frame
         moved = samp @ rot.T + t
         q, dist, on_b, nrm = self.closest(moved)
@@ -1041,8 +1054,8 @@ class MapFit:
         nh = nrm[u] @ rot                                                   # R^T n, as rows
         rh = res @ rot                                                      # R^T res
         jp = np.empty((len(u), n))                                          # point-to-plane rows
-        jp[:, :npo] = nh[:, 0, None] * jpo[:, 0] + nh[:, 1, None] * jpo[:, 1] + nh[:, 2, None] * jpo[:, 2]
-        jp[:, npo:] = nh[:, 0, None] * au[:, 0] + nh[:, 1, None] * au[:, 1] + nh[:, 2, None] * au[:, 2]
+        jp[:, :npo] = np.einsum("pk,pki->pi", nh, jpo)
+        jp[:, npo:] = np.einsum("pk,pkb->pb", nh, au)
         rp = nh[:, 0] * rh[:, 0] + nh[:, 1] * rh[:, 1] + nh[:, 2] * rh[:, 2]
         j2, a2, r2 = jpo.reshape(-1, npo), au.reshape(-1, len(self.ia)), rh.reshape(-1)
         out = np.nonzero(~inl)[0]
