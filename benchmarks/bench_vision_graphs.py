@@ -10,7 +10,7 @@ folders' sessions are timed interleaved, round by round (a block of --calls call
 per round), so the load of a shared machine falls on all of them alike; the reported number is the
 median (and the minimum: the least disturbed round) over rounds of the per-call CPU time
 (time.process_time), each with its ratio to the first folder.
-Images: the fixture photos (astronaut 512x512, camera 512x512) and the astronaut on a 1920x1080 canvas;
+Images: the fixture photos (astronaut 512x512, camera 512x512) and the astronaut upscaled to 1440x1440;
 the landmarker gets the base folder's detector ROIs (one face each). --profile adds ONNX Runtime's
 per-op-type profile (ms per call, profiler overhead included) of each graph on the astronaut.
 """
@@ -41,9 +41,7 @@ def _images() -> dict[str, np.ndarray]:
         if img.ndim == 2 or img.shape[2] == 1:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
         out[name] = np.ascontiguousarray(img[:, :, ::-1])
-    canvas = np.full((1080, 1920, 3), 40, np.uint8)
-    canvas[300:812, 900:1412] = out["astronaut"]
-    out["astronaut_1080p"] = canvas
+    out["astronaut_1440"] = cv2.resize(out["astronaut"], (1440, 1440), interpolation=cv2.INTER_LINEAR)
     return out
 
 
@@ -89,6 +87,9 @@ def main() -> int:
     thr = np.array([0.5], np.float32)
     det0 = _session(a.folders[0] / "detector.onnx")
     rois = {k: det0.run(None, {"image": img, "score_threshold": thr})[3][:1] for k, img in images.items()}
+    missing = [k for k, r in rois.items() if not len(r)]
+    if missing:
+        raise SystemExit(f"the base detector finds no face on {missing}")
     feeds = {}
     for k, img in images.items():
         feeds[("detector", k)] = {"image": img, "score_threshold": thr}

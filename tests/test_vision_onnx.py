@@ -285,6 +285,14 @@ def test_black_and_tiny_images_give_zero_faces(pipes, shape):
         assert d["scores"].shape == (0,) and d["rois"].shape == (0, 2, 3)
 
 
+def test_landmarker_runs_on_zero_rois(pipes):
+    """N = 0 ROIs give empty outputs, not an error (the runtimes skip the call, a direct user of the graph
+    may not): ONNX Runtime's NCHWc Reshape of a zero batch fails in some layouts (a channel Pad inside
+    the NCHWc body did, issue #13's rewrites)."""
+    out = pipes[False].landmarker.run(None, {"image": np.zeros((90, 120, 3), np.uint8), "rois": np.zeros((0, 2, 3), np.float32)})
+    assert [o.shape for o in out] == [(0, 468, 3), (0,), (0, 2, 3), (0,), (0,)]
+
+
 def test_grayscale_replicated_by_caller_runs(pipes):
     gray = _photo("camera.png")[:, :, 0]
     img = np.repeat(gray[:, :, None], 3, axis=2)
