@@ -12,7 +12,10 @@ median (and the minimum: the least disturbed round) over rounds of the per-call 
 (time.process_time), each with its ratio to the first folder.
 Images: the fixture photos (astronaut 512x512, camera 512x512) and the astronaut upscaled to 1440x1440;
 the landmarker gets the base folder's detector ROIs (one face each). --profile adds ONNX Runtime's
-per-op-type profile (ms per call, profiler overhead included) of each graph on the astronaut.
+per-op-type profile (ms per call, profiler overhead included) of each graph on the astronaut. --options times
+the last folder's graphs under ONNX Runtime's own options instead (optimisation levels, prepacking off, no CPU
+memory arena, the ORT-format file of the ORT_ENABLE_ALL-optimised graph), each as a ratio to the contract's
+settings and checked bitwise against them.
 """
 from __future__ import annotations
 
@@ -73,6 +76,56 @@ def _profile(path: Path, feeds: dict, runs: int = 40) -> dict[str, float]:
     return {op: float(np.median([c.get(op, 0) for c in calls])) / 1e3 for op in ops}
 
 
+def _option_sessions(path: Path, tmp: str) -> dict:
+    import onnxruntime as ort
+    from cranio.session import session_options
+
+    out = {"contract (ALL)": session_options(1, True)}
+    for name, level in (("EXTENDED", ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED),
+                        ("BASIC", ort.GraphOptimizationLevel.ORT_ENABLE_BASIC)):
+        out[name] = session_options(1, True)
+        out[name].graph_optimization_level = level
+    out["prepacking off"] = session_options(1, True)
+    out["prepacking off"].add_session_config_entry("session.disable_prepacking", "1")
+    out["no CPU arena"] = session_options(1, True)
+    out["no CPU arena"].enable_cpu_mem_arena = False
+    sess = {k: ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"]) for k, so in out.items()}
+    so = session_options(1, True)
+    so.optimized_model_filepath = os.path.join(tmp, path.stem + ".ort")
+    so.add_session_config_entry("session.save_model_format", "ORT")
+    ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    sess["ORT format (ALL-optimised)"] = ort.InferenceSession(so.optimized_model_filepath, session_options(1, True),
+                                                              providers=["CPUExecutionProvider"])
+    return sess
+
+
+def _options(a) -> int:
+    images = _images()
+    img = images["astronaut"]
+    thr = np.array([0.5], np.float32)
+    folder = a.folders[-1]
+    rois = _session(folder / "detector.onnx").run(None, {"image": img, "score_threshold": thr})[3][:1]
+    feeds = {"detector": {"image": img, "score_threshold": thr}, "landmarker": {"image": img, "rois": rois}}
+    tmp = tempfile.mkdtemp(prefix="vision_opts_")
+    sess = {(m, k): s for m in a.models.split(",") for k, s in _option_sessions(folder / f"{m}.onnx", tmp).items()}
+    ref = {key: s.run(None, feeds[key[0]]) for key, s in sess.items()}
+    times = collections.defaultdict(list)
+    for _ in range(a.rounds):
+        for key, s in sess.items():
+            t0 = time.process_time()
+            for _ in range(a.calls):
+                s.run(None, feeds[key[0]])
+            times[key].append((time.process_time() - t0) / a.calls * 1e3)
+    print(f"{folder}, astronaut, CPU ms per call, median of {a.rounds} rounds x {a.calls} calls; load average "
+          f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    for (m, k), v in times.items():
+        base = float(np.median(times[(m, "contract (ALL)")]))
+        same = all(np.array_equal(x, y) for x, y in zip(ref[(m, k)], ref[(m, "contract (ALL)")]))
+        print(f"  {m:<11}{k:<28}{np.median(v):6.2f} ({np.median(v) / base:4.2f}x)  "
+              f"{'bitwise = contract' if same else 'differs from the contract settings'}")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("folders", nargs="+", type=Path)
@@ -80,7 +133,10 @@ def main() -> int:
     ap.add_argument("--calls", type=int, default=20)
     ap.add_argument("--models", default="detector,landmarker")
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--options", action="store_true", help="ONNX Runtime's own options on the last folder's graphs")
     a = ap.parse_args()
+    if a.options:
+        return _options(a)
     images = _images()
     models = a.models.split(",")
     sess = {(f, m): _session(f / f"{m}.onnx") for f in a.folders for m in models}
