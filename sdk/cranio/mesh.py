@@ -319,8 +319,17 @@ def to_ply(mesh: Mesh) -> bytes:
 
 
 def _normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    tri = v[f.astype(np.int64)]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    """Unit face normals (float32 arithmetic: np.cross's products and differences, per coordinate)."""
+    fi = f.astype(np.int64)
+    x, y, z = (np.ascontiguousarray(v[:, j]) for j in range(3))
+    i0, i1, i2 = fi[:, 0], fi[:, 1], fi[:, 2]
+    ax, ay, az = x[i0], y[i0], z[i0]
+    e1x, e1y, e1z = x[i1] - ax, y[i1] - ay, z[i1] - az
+    e2x, e2y, e2z = x[i2] - ax, y[i2] - ay, z[i2] - az
+    n = np.empty((len(fi), 3), v.dtype)
+    n[:, 0] = e1y * e2z - e1z * e2y
+    n[:, 1] = e1z * e2x - e1x * e2z
+    n[:, 2] = e1x * e2y - e1y * e2x
     ln = np.linalg.norm(n, axis=1, keepdims=True)
     return np.where(ln > 0, n / np.where(ln > 0, ln, 1), 0).astype(np.float32)
 
