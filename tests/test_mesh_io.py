@@ -274,3 +274,23 @@ def test_obj_number_formatter_is_percent_9g():
     check(np.arange(-3000, 3000, dtype=np.float32).reshape(-1, 3))
     check(np.float32([0.0, -0.0, np.inf, -np.inf, np.nan, 1e-45, 3e38, 1e-4, 99999999.0, 1e8, 123.0]).reshape(-1, 1))
     check(np.zeros((0, 3), np.float32))
+
+
+def test_stl_face_normals_match_np_cross(skull):
+    """_normals (the STL writer's) computes np.cross's float32 products per coordinate: the same bits as
+    np.cross on the gathered triangles, also for a zero-area triangle (normal 0) and float64 input."""
+    from cranio.mesh import _normals
+
+    def ref(v, f):
+        tri = v[f.astype(np.int64)]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        ln = np.linalg.norm(n, axis=1, keepdims=True)
+        return np.where(ln > 0, n / np.where(ln > 0, ln, 1), 0).astype(np.float32)
+
+    rng = np.random.default_rng(5)
+    v64 = rng.normal(0, 40, (300, 3))
+    f = rng.integers(0, 300, (1000, 3))
+    f[0] = [7, 7, 9]  # degenerate
+    for v, faces in ((skull.vertices, skull.faces), (v64, f), (v64.astype(np.float32), f)):
+        assert _normals(v, faces).tobytes() == ref(v, faces).tobytes()
+    assert not _normals(v64, f)[0].any()
