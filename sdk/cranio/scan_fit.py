@@ -249,7 +249,7 @@ class ScanSurface:
         self.vertices = v
         self.k = k_vertices
         self.faces = None
-        self.boundary = np.zeros(len(v), bool)
+        self._bnd = np.zeros(len(v), bool)         # open-boundary vertices (meshes: found when first asked)
         self._ids = None                           # NN index row -> vertex id (meshes: used ones)
         if faces is None:
             self.nn = NearestNeighbours(v)
@@ -284,7 +284,45 @@ class ScanSurface:
             start = np.r_[0, np.cumsum(counts)[:-1]]
             slot = np.arange(len(vert)) - start[vert]
             self.vf[vert, slot] = face
-            self.boundary = boundary_vertices(f, len(v))
+            # boundary vertices: per vertex when first asked (the fit asks for a few thousand of them), or all at once
+            # (boundary_vertices) for meshes with degenerate triangles
+            self._bnd = None
+            self._bknown = np.zeros(len(v), bool)
+            self._bval = np.zeros(len(v), bool)
+            self._degenerate = bool(((f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])).any())
+
+    @property
+    def boundary(self) -> np.ndarray:
+        """[M] bool: open-boundary vertices (meshes: on an edge used by exactly one triangle, boundary_vertices)."""
+        if self._bnd is None:
+            self._bnd = boundary_vertices(self.faces, len(self.vertices))
+        return self._bnd
+
+    @boundary.setter
+    def boundary(self, value: np.ndarray) -> None:
+        self._bnd = value
+
+    def _boundary_of(self, verts: np.ndarray) -> np.ndarray:
+        """boundary[verts], finding only the vertices not asked before: vertex v is on the open boundary when one of
+        its neighbours w occurs once among the other two vertices of v's triangles (edge v-w in one triangle)."""
+        if self._bnd is not None or self._degenerate:
+            return self.boundary[verts]
+        need = np.unique(verts[~self._bknown[verts]])
+        if len(need):
+            fl = np.take(self.vf, need, axis=0)                                # [Q,deg], -1 padded
+            tri = np.take(self.faces, np.maximum(fl, 0), axis=0)               # [Q,deg,3]
+            vv = need[:, None]
+            o1 = np.where(tri[..., 0] == vv, tri[..., 1], tri[..., 0])
+            o2 = np.where(tri[..., 2] == vv, tri[..., 1], tri[..., 2])
+            nb = np.concatenate([np.where(fl >= 0, o1, -1), np.where(fl >= 0, o2, -1)], 1)
+            nb.sort(axis=1)
+            once = nb >= 0
+            same = nb[:, 1:] == nb[:, :-1]
+            once[:, 1:] &= ~same
+            once[:, :-1] &= ~same
+            self._bval[need] = once.any(1)
+            self._bknown[need] = True
+        return self._bval[verts]
 
     def closest(self, points: np.ndarray, with_face: bool = False):
         """(closest points [P,3], distances [P], on_boundary [P], unit normals [P,3]) and, with
@@ -302,10 +340,10 @@ class ScanSurface:
         owner, face = self.candidates(idx)
         pick, best, dist = self._closest_on(p, owner, face)
         # a closest point on the open boundary means the scan does not cover that model part
-        on_b = self.boundary[idx[:, 0]] & (dist > 1e-9)
+        on_b = self._boundary_of(idx[:, 0]) & (dist > 1e-9)
         if with_face:
-            return best, dist, on_b, self.face_normals[face[pick]], face[pick]
-        return best, dist, on_b, self.face_normals[face[pick]]
+            return best, dist, on_b, self._normals_of(face[pick]), face[pick]
+        return best, dist, on_b, self._normals_of(face[pick])
 
     def candidates(self, idx: np.ndarray):
         """Candidate (row, triangle) pairs: the triangles around the scan vertices idx [P,k] (nearest first),
@@ -343,13 +381,20 @@ class ScanSurface:
     @property
     def face_normals(self) -> np.ndarray:
         if not hasattr(self, "_fn"):
-            a, b, c = (np.take(self._vt, self._ft[j], axis=1) for j in range(3))
-            u, w = b - a, c - a
-            # = np.cross(u, w) and np.linalg.norm, in their arithmetic order
-            n = np.stack([u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]])
-            ln = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
-            self._fn = np.ascontiguousarray((n / np.maximum(ln, 1e-30)).T)
+            self._fn = self._normals_of(None)
         return self._fn
+
+    def _normals_of(self, faces) -> np.ndarray:
+        """Unit normals [k,3] of the triangles `faces` (None: all), as face_normals has them (the fit needs a few)."""
+        if hasattr(self, "_fn") and faces is not None:
+            return np.take(self._fn, faces, axis=0)
+        ft = self._ft if faces is None else np.take(self._ft, faces, axis=1)
+        a, b, c = (np.take(self._vt, ft[j], axis=1) for j in range(3))
+        u, w = b - a, c - a
+        # = np.cross(u, w) and np.linalg.norm, in their arithmetic order
+        n = np.stack([u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]])
+        ln = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+        return np.ascontiguousarray((n / np.maximum(ln, 1e-30)).T)
 
     def point_normals(self) -> np.ndarray:
         return self._pn
@@ -491,8 +536,8 @@ class TrackedClosest:
             keep[np.flatnonzero(tie[owner[pick]])] = key == np.repeat(win, np.bincount(owner[cand])[rows])
             pick = pick[keep]                                               # one per row (faces unique per row)
         dist = np.sqrt(dist2[pick])
-        on_b = s.boundary[first] & (dist > 1e-9)
-        return np.ascontiguousarray(np.take(qt, pick, axis=1).T), dist, on_b, np.take(s.face_normals, face[pick], axis=0)
+        on_b = s._boundary_of(first) & (dist > 1e-9)
+        return np.ascontiguousarray(np.take(qt, pick, axis=1).T), dist, on_b, s._normals_of(face[pick])
 
 
 # ----------------------------------------------------------------------------- face model helpers
