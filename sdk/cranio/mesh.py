@@ -180,10 +180,19 @@ def _fmt_tables() -> Dict[str, np.ndarray]:
     return t
 
 
+_FMT_CHUNK = 1 << 15  # rows per pass: bounds the working arrays (~100 bytes a row) for big meshes
+
+
 def _fmt_rows(a: np.ndarray, prefix: bytes) -> bytes:
     """b''.join(prefix + b' '.join(b'%.9g' % c for c in row) + b'\\n' for row in a), a float32 [n, k]."""
-    t = _fmt_tables()
     a = np.ascontiguousarray(a, dtype=np.float32)
+    if len(a) <= _FMT_CHUNK:
+        return _fmt_chunk(a, prefix)
+    return b"".join(_fmt_chunk(a[i:i + _FMT_CHUNK], prefix) for i in range(0, len(a), _FMT_CHUNK))
+
+
+def _fmt_chunk(a: np.ndarray, prefix: bytes) -> bytes:
+    t = _fmt_tables()
     rows, k = a.shape
     x = a.reshape(-1)
     u = x.view(np.uint32)
