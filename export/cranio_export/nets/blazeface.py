@@ -181,10 +181,12 @@ class FaceDetector(nn.Module):
         anchor_px = self.anchors * s
         centre = raw[:, 0:2] + anchor_px
         half = raw[:, 2:4] * 0.5
-        kps = raw[:, 4:].reshape(-1, NUM_KEYPOINTS, 2) + anchor_px[:, None, :]
-        pts = torch.cat([(centre - half)[:, None], (centre + half)[:, None], kps], dim=1)  # crop px
-        pts = pts * inv[0, 0] + inv[:, 2]  # letterbox is scale + translation only
-        return pts.reshape(-1, 4 + 2 * NUM_KEYPOINTS)
+        # flat [M, 12] / [M, 16] rows with the anchors and the shift tiled to them, not [M, 6, 2] + [M, 1, 2]
+        # and [M, 8, 2] + [2]: the same sums, but ONNX Runtime broadcasts a 2-float innermost axis row by row
+        # (~0.15 ms each on 896 anchors, issue #13)
+        kps = raw[:, 4:] + anchor_px.repeat(1, NUM_KEYPOINTS)  # crop px
+        pts = torch.cat([centre - half, centre + half, kps], dim=1)
+        return pts * inv[0, 0] + inv[:, 2].repeat(2 + NUM_KEYPOINTS)  # letterbox is scale + translation only
 
     def forward(self, image: torch.Tensor, score_threshold: torch.Tensor):
         x, lb = self.preprocess(image)
