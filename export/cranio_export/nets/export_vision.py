@@ -458,7 +458,7 @@ def channel_pads_as_concat(model: onnx.ModelProto) -> onnx.ModelProto:
 def prelu_as_depthwise(model: onnx.ModelProto, block: int = NCHWC_BLOCK) -> onnx.ModelProto:
     """Every per-channel PRelu(x, slope) with a multiple of `block` channels as
     Relu(x) + DepthwiseConv1x1(-slope)(Relu(DepthwiseConv1x1(-1)(x))): ONNX Runtime's NCHWc layout has
-    Conv, Relu and Add but no PRelu, Min or per-channel Mul, so the landmarker's 29 PRelus (as
+    Conv, Relu and Add but no PRelu, Min or per-channel Mul, so the landmarker's 23 PRelus (as
     prelu_as_relu_min writes them) each cost a reorder out of NCHWc and back. Values are PRelu's bit for
     bit: -1 * x is exact; for x >= 0 the sum is x + (-slope) * 0 = x, for x < 0 it is
     0 + (-slope) * (-x) = slope * x rounded once, as PRelu (ORT fuses the Add into the second Conv as its
