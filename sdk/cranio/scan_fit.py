@@ -277,19 +277,33 @@ class ScanSurface:
                 order = np.sort(flat * n3 + np.arange(n3)) % n3
             else:
                 order = np.argsort(flat, kind="stable")
-            vert = flat[order]
-            face = order // 3
-            counts = np.bincount(vert, minlength=len(v))
-            self.vf = -np.ones((len(v), max(int(counts.max()), 1)), np.int64)
-            start = np.r_[0, np.cumsum(counts)[:-1]]
-            slot = np.arange(len(vert)) - start[vert]
-            self.vf[vert, slot] = face
+            # as compressed rows: vertex i's triangles are _vf_face[_vf_start[i]:][:_vf_count[i]]
+            self._vf_face = order // 3
+            self._vf_count = np.bincount(flat, minlength=len(v))
+            self._vf_start = np.r_[0, np.cumsum(self._vf_count)[:-1]]
             # boundary vertices: per vertex when first asked (the fit asks for a few thousand of them), or all at once
             # (boundary_vertices) for meshes with degenerate triangles
             self._bnd = None
             self._bknown = np.zeros(len(v), bool)
             self._bval = np.zeros(len(v), bool)
             self._degenerate = bool(((f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])).any())
+
+    @property
+    def vf(self) -> np.ndarray:
+        """[M, max degree] vertex -> incident triangles (ascending), padded with -1."""
+        if getattr(self, "_vf", None) is None:
+            vert = np.repeat(np.arange(len(self.vertices)), self._vf_count)
+            self._vf = -np.ones((len(self.vertices), max(int(self._vf_count.max()), 1)), np.int64)
+            self._vf[vert, np.arange(len(vert)) - self._vf_start[vert]] = self._vf_face
+        return self._vf
+
+    def _incident(self, verts: np.ndarray):
+        """The triangles around each of verts [N] (each vertex's ascending, vertex after vertex): (triangles [T],
+        how many per vertex [N])."""
+        lens = self._vf_count[verts]
+        ends = np.cumsum(lens)
+        pos = np.arange(int(ends[-1]) if len(ends) else 0) + np.repeat(self._vf_start[verts] - (ends - lens), lens)
+        return self._vf_face[pos], lens
 
     @property
     def boundary(self) -> np.ndarray:
@@ -309,18 +323,20 @@ class ScanSurface:
             return self.boundary[verts]
         need = np.unique(verts[~self._bknown[verts]])
         if len(need):
-            fl = np.take(self.vf, need, axis=0)                                # [Q,deg], -1 padded
-            tri = np.take(self.faces, np.maximum(fl, 0), axis=0)               # [Q,deg,3]
-            vv = need[:, None]
-            o1 = np.where(tri[..., 0] == vv, tri[..., 1], tri[..., 0])
-            o2 = np.where(tri[..., 2] == vv, tri[..., 1], tri[..., 2])
-            nb = np.concatenate([np.where(fl >= 0, o1, -1), np.where(fl >= 0, o2, -1)], 1)
-            nb.sort(axis=1)
-            once = nb >= 0
-            same = nb[:, 1:] == nb[:, :-1]
-            once[:, 1:] &= ~same
-            once[:, :-1] &= ~same
-            self._bval[need] = once.any(1)
+            fl, lens = self._incident(need)
+            grp = np.repeat(np.arange(len(need)), lens)
+            tri = np.take(self.faces, fl, axis=0)                               # [T,3]
+            vv = need[grp]
+            o1 = np.where(tri[:, 0] == vv, tri[:, 1], tri[:, 0])                # the other two vertices
+            o2 = np.where(tri[:, 2] == vv, tri[:, 1], tri[:, 2])
+            key = np.sort(np.r_[grp * len(self.vertices) + o1, grp * len(self.vertices) + o2])
+            once = np.ones(len(key), bool)
+            same = key[1:] == key[:-1]
+            once[1:] &= ~same
+            once[:-1] &= ~same
+            b = np.zeros(len(need), bool)
+            b[key[once] // len(self.vertices)] = True
+            self._bval[need] = b
             self._bknown[need] = True
         return self._bval[verts]
 
@@ -349,17 +365,13 @@ class ScanSurface:
         """Candidate (row, triangle) pairs: the triangles around the scan vertices idx [P,k] (nearest first),
         each once per row at its first occurrence (the nearest vertex's triangles first, each vertex's in
         ascending index; equal distances go to the earlier pair). Returns (owner [C] ascending, face [C])."""
-        cand = np.take(self.vf, idx, axis=0).reshape(len(idx), -1)         # [P, k*deg], -1 padded
+        face, lens = self._incident(idx.ravel())
+        row = np.repeat(np.arange(len(idx)), lens.reshape(idx.shape).sum(1))
         # neighbouring vertices share triangles: test each triangle once per row, at its first
         # occurrence (the same pairs win as without the repeats: ties go to the earlier pair)
-        order = np.argsort(cand, axis=1, kind="stable")
-        srt = np.take_along_axis(cand, order, 1)
-        first = np.ones(cand.shape, bool)
-        first[:, 1:] = srt[:, 1:] != srt[:, :-1]
-        keep = np.zeros(cand.shape, bool)
-        np.put_along_axis(keep, order, first & (srt >= 0), 1)
-        owner, slot = np.nonzero(keep)                                      # flat, no padding work
-        return owner, cand[owner, slot]
+        first = np.unique(row * len(self.faces) + face, return_index=True)[1]   # first occurrences (stable)
+        first.sort()
+        return row[first], face[first]
 
     def _closest_on(self, p: np.ndarray, owner: np.ndarray, face: np.ndarray):
         """closest_on_candidates(p, vertices, faces, owner, face) for this mesh, the same numbers, coordinate-major."""
