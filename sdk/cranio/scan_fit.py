@@ -272,13 +272,14 @@ class ScanSurface:
             self._ft = np.ascontiguousarray(f.T)
             # vertex -> incident faces, padded with -1 (each vertex's in ascending face order)
             flat = f.ravel()
-            n3 = len(flat)
-            if len(v) * n3 < 2 ** 62:      # = argsort(flat, kind="stable"): the keys are unique, so any sort is
-                order = np.sort(flat * n3 + np.arange(n3)) % n3
+            # as compressed rows: vertex i's triangles are _vf_face[_vf_start[i]:][:_vf_count[i]], ascending: the
+            # corners sorted by (vertex, triangle, corner), one sort of unique keys (= a stable argsort of flat)
+            sb = int(len(f) - 1).bit_length() + 2
+            if int(len(v) - 1).bit_length() + sb <= 62:
+                tc = ((np.arange(len(f), dtype=np.int64) << 2)[:, None] | np.arange(3)).ravel()
+                self._vf_face = (np.sort((flat << sb) | tc) & ((1 << sb) - 1)) >> 2
             else:
-                order = np.argsort(flat, kind="stable")
-            # as compressed rows: vertex i's triangles are _vf_face[_vf_start[i]:][:_vf_count[i]]
-            self._vf_face = order // 3
+                self._vf_face = np.argsort(flat, kind="stable") // 3
             self._vf_count = np.bincount(flat, minlength=len(v))
             self._vf_start = np.r_[0, np.cumsum(self._vf_count)[:-1]]
             # boundary vertices: per vertex when first asked (the fit asks for a few thousand of them), or all at once
@@ -1153,7 +1154,7 @@ def score_fit(fit: MapFit, pm_weights_full: np.ndarray, rot, t, jaw, coef) -> di
     """Final residuals of the fitted face: robust score (as the pose search's), inliers, feature
     (nose/eyes) median distance, mean inlier distance."""
     samp = fit.samples(jaw, coef) @ rot.T + t
-    _, dist, on_b, _ = fit.surf.closest(samp)
+    _, dist, on_b, _ = fit.closest(samp)                 # = fit.surf.closest(samp), from the steps' tracked search
     inl = (dist <= max(3.0 * np.median(dist), 2.0 * fit.noise_mm)) & ~on_b
     feat = pm_weights_full > 1.0
     return {"score_mm": robust_score(dist, pm_weights_full), "inliers": inl,
