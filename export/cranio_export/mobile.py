@@ -28,6 +28,7 @@ The accuracy report lands in build/mobile/report.json and is printed.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import shutil
@@ -445,6 +446,23 @@ def build_mobile_bundle(bundle_dir: Path, out: Path, work: Path, log=print) -> d
         log(f"[mobile] {key}: onnx {ref.stat().st_size / 1e6:.2f} MB; " + "; ".join(
             f"{vn} {e['bytes'] / 1e6:.2f} MB max|Δ| {max(e['max_abs_change'].values()):.2e}"
             for vn, e in entry["variants"].items()) + f" -> {best}")
+    # ONNX Runtime's converter writes other bytes for the same ONNX file on every run (2,368 of face_fit's 917k
+    # bytes differ between two conversions of one input), so the manifest records the SHA-256 of the ONNX each
+    # .ort was converted from, and where the bundle being replaced was converted from the same ONNX bytes its
+    # .ort is kept: an unchanged model keeps its SHA-256, and with it its multi-view error model
+    # (sdk/cranio/person_data is keyed by the face_fit's bytes)
+    sources = {key: {"variant": report[key]["chosen"], "sha256": hashlib.sha256(
+        (work / f"src_{report[key]['chosen']}" / f"{key}.onnx").read_bytes()).hexdigest()} for key in chosen}
+    try:
+        prev_sources = json.loads((out / "manifest.json").read_text()).get("ort_sources", {})
+    except (OSError, ValueError):
+        prev_sources = {}
+    for key in chosen:
+        prev = out / f"{key}.ort"
+        if prev_sources.get(key) == sources[key] and prev.is_file():
+            log(f"[mobile] {key}: converted from the same ONNX as {prev}: its bytes are kept")
+            report[key]["kept_previous_bytes"] = True
+            chosen[key] = prev
     # The reduced-build operator config must cover exactly the models shipped.
     cfg_dir = work / "chosen"
     if cfg_dir.exists():
@@ -476,7 +494,7 @@ def build_mobile_bundle(bundle_dir: Path, out: Path, work: Path, log=print) -> d
                      num_skull_coeffs=m["num_skull_coeffs"], thresholds=m["thresholds"],
                      complete=m.get("complete", True), extra_files=[cfg],
                      extra={"model_format": "ort", "source_bundle": {"name": m["name"], "version": m["version"]},
-                            **person_extra})
+                            "ort_sources": sources, **person_extra})
 
     write()
     if "face_fit" in models and not person_extra:  # a face_fit without a measured model (as build_bundle)
