@@ -203,7 +203,7 @@ def closest_on_candidates(p: np.ndarray, vertices: np.ndarray, faces: np.ndarray
     of each pair, sorted ascending and covering every row of p; face [C] its triangle. Returns (pick [P]
     the winning pair of each row, points [P,3], distances [P]) and, with `barycentric`, the points'
     barycentrics [P,3]. Ties go to the earlier pair. The one candidate search of ScanSurface and the
-    export side's surface queries (anatomy.surface.SurfaceQuery, skull.metrics.Surface)."""
+    export side's one surface query (anatomy.surface.SurfaceQuery)."""
     tri = vertices[faces[face]]                                         # [C, 3, 3]
     r = closest_point_on_triangles(p[owner], tri[:, 0], tri[:, 1], tri[:, 2], barycentric)
     q, bary = r if barycentric else (r, None)
