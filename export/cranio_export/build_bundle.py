@@ -88,8 +88,10 @@ def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, m
         extra = {}
         if (anatomy / "population.npz").is_file() and (anatomy / "face_model.npz").is_file():
             extra = _add_uncertainty(anatomy, anatomy / "face_model.npz", models, arrays, log)
-        else:
+        else:  # the base's SD arrays stay in `arrays`, and its manifest entry that describes them with them
             log(f"[uncertainty] {anatomy}: no anatomy build, the base's skull SD arrays (if any) are kept")
+            entry = json.loads((Path(base) / "manifest.json").read_text()).get("skull_uncertainty")
+            extra = {"skull_uncertainty": entry} if entry is not None and "skull_sd_reg_mm" in arrays else {}
         return _write(out, mobile, build_dir, log, models, arrays, nums, complete, extra)
     anat = [anatomy / n for n in ("template.npz", "population.npz", "skull_pca.npz")]
     if not _fresh(anat, "anatomy", force):
