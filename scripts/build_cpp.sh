@@ -36,7 +36,7 @@ if [ "$fuzz" = ON ]; then
   cmake_args+=(-DCRANIO_BUILD_FUZZERS=ON -DCRANIO_BUILD_TESTS=OFF -DCRANIO_BUILD_CLI=OFF
                -DCMAKE_C_COMPILER=clang -DCMAKE_CXX_COMPILER=clang++ -DCMAKE_BUILD_TYPE=RelWithDebInfo)
 elif [ "$sanitize" = ON ]; then
-  cmake_args+=(-DCMAKE_BUILD_TYPE=RelWithDebInfo)
+  cmake_args+=(-DCMAKE_BUILD_TYPE=RelWithDebInfo -DCRANIO_BUILD_JNI=OFF)  # no test runs the JNI shim instrumented
   # With clang the ASan/UBSan build also carries the libFuzzer targets (the library compiled once with
   # fuzzer-no-link coverage hooks, which the ASan runtime stubs out for the tests and the CLI), so the
   # test suite's fuzz smoke run needs no second instrumented build of the library.
