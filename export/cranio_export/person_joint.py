@@ -14,13 +14,12 @@ from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
 
-from cranio.face import Face, rotation_matrix
+from cranio.face import FACE_MESH_POINTS, Face, rotation_matrix
 from cranio.person import DATA_DIR, PersonModel, PersonResult, person_skull, select_views
 
 #: optional bundle array (models measured since the joint fit): the joint fit's sd_fit ratio [N+1], relative
 #: to ONE view's face_fit (person_eval.write_model's joint_fit_sd_ratio)
 JOINT_ARRAY = "person_joint_fit_sd_ratio"
-FACE_POINTS = 468
 
 #: the joint fit's settings (benchmarks/results/multiview.md): priors, noise floor, robust scale, iterations
 JOINT = {"focal_35mm": 35.0, "focal_log_sd": 0.5, "expression_sd": 0.5, "jaw_mean": 0.0, "jaw_sd": 0.2,
@@ -293,7 +292,7 @@ def predict_person_joint(predictor: Any, faces: Sequence[Optional[Face]], no_fac
     if len(used) >= JOINT["min_views"] and all(
             f.landmarks is not None and image_sizes[i] is not None for i, f in zip(used_idx, used)):
         joint = joint_fit(predictor._face_model("the joint multi-view fit"),
-                          [np.asarray(f.landmarks)[:FACE_POINTS] for f in used], [f.face_params for f in used],
+                          [np.asarray(f.landmarks)[:FACE_MESH_POINTS] for f in used], [f.face_params for f in used],
                           [image_sizes[i] for i in used_idx], None if focal_px is None else [focal_px[i] for i in used_idx])
         # plausibility: the joint shape's squared Mahalanobis distance from the face_fit mean under face_fit's
         # own error covariance; on synthetic photos <= 130 (landmarker-like errors), on real photos 420-560
