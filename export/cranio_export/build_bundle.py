@@ -82,7 +82,7 @@ def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, m
         log("[vision] exporting BlazeFace + Face Mesh")
         vis = {k: Path(p) for k, p in export_all(vision).items()}
     if base is not None:
-        models, arrays, nums, complete = _from_base(base, vis, log)
+        models, arrays, nums, complete, base_manifest = _from_base(base, vis, log)
         if from_checkpoints:  # and the skull decoder re-exported from its checkpoint (a decoder graph change)
             models["skull_decoder"] = _decoder_from_checkpoint(arrays, skull, log)
         extra = {}
@@ -90,7 +90,7 @@ def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, m
             extra = _add_uncertainty(anatomy, anatomy / "face_model.npz", models, arrays, log)
         else:  # the base's SD arrays stay in `arrays`, and its manifest entry that describes them with them
             log(f"[uncertainty] {anatomy}: no anatomy build, the base's skull SD arrays (if any) are kept")
-            entry = json.loads((Path(base) / "manifest.json").read_text()).get("skull_uncertainty")
+            entry = base_manifest.get("skull_uncertainty")
             extra = {"skull_uncertainty": entry} if entry is not None and "skull_sd_reg_mm" in arrays else {}
         return _write(out, mobile, build_dir, log, models, arrays, nums, complete, extra)
     anat = [anatomy / n for n in ("template.npz", "population.npz", "skull_pca.npz")]
@@ -154,7 +154,7 @@ def _add_uncertainty(anatomy: Path, fm_npz: Path, models: dict, arrays: dict, lo
     return {"skull_uncertainty": unc.manifest()}
 
 
-def _from_base(base: Path, vision: dict, log) -> tuple[dict, dict, dict, bool]:
+def _from_base(base: Path, vision: dict, log) -> tuple[dict, dict, dict, bool, dict]:
     """Every model and array of an existing bundle, with the vision models replaced by `vision`.
 
     For refreshing the vision stage while the anatomy stages are not built here (the population takes
@@ -171,7 +171,7 @@ def _from_base(base: Path, vision: dict, log) -> tuple[dict, dict, dict, bool]:
     arrays = {k: np.asarray(v) for k, v in b.arrays.items() if k != "face_flip"}  # no longer shipped
     nums = {k: int(man[k]) for k in ("num_shape", "num_expression", "num_skull_coeffs")}
     log(f"[base] {base}: {sorted(set(models) - set(vision))} and all arrays taken unchanged; vision models rebuilt")
-    return models, arrays, nums, bool(man.get("complete", True))
+    return models, arrays, nums, bool(man.get("complete", True)), man
 
 
 def _decoder_from_checkpoint(arrays: dict, skull: Path, log) -> Path:
