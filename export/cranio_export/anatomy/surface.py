@@ -6,7 +6,7 @@ from scipy.spatial import cKDTree
 
 from cranio.mesh import vertex_normals
 # boundary_vertices is re-exported: skin, validate and clearance import it from here
-from cranio.scan_fit import boundary_vertices, closest_on_candidates  # noqa: F401
+from cranio.scan_fit import boundary_vertices, closest_point_on_triangles  # noqa: F401
 
 
 def vertex_triangles(faces: np.ndarray, n_vertices: int) -> np.ndarray:
@@ -32,6 +32,27 @@ def wound_anterior(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     if vertex_normals(np.asarray(vertices, np.float64), f)[np.unique(f), 2].mean() < 0:
         f = f[:, ::-1]
     return np.ascontiguousarray(f)
+
+
+def _closest_barycentric(p: np.ndarray, vertices: np.ndarray, faces: np.ndarray, owner: np.ndarray,
+                         face: np.ndarray):
+    """cranio.scan_fit.closest_on_candidates (same arguments; returns pick, points, distances,
+    barycentrics) with the export side's own arithmetic, which the population's skin clearing, and so
+    the shipped face model, were built with: each point as the barycentric combination b0*a + b1*b + b2*c
+    (the scan fit forms a + ab*v + ac*w), ranked by np.linalg.norm distance (not squared), ties to the
+    earlier pair. The two differ by rounding only (~1e-15 mm), but the clearing pushes all three corners
+    of the winning skin triangle, so a shared-edge tie that goes the other way moves a face by up to
+    ~1 mm: 71d28f3 moved the face model's mean by 1.14 mm so (tests/test_face_model_repro.py)."""
+    tri = vertices[faces[face]]                                         # [C, 3, 3]
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    bary = closest_point_on_triangles(p[owner], a, b, c, barycentric=True)[1]
+    q = bary[:, :1] * a + bary[:, 1:2] * b + bary[:, 2:] * c
+    d = np.linalg.norm(q - p[owner], axis=1)
+    start = np.r_[0, np.nonzero(np.diff(owner))[0] + 1]                # owner sorted: one run per query
+    best = np.minimum.reduceat(d, start)
+    hit = np.nonzero(d == np.repeat(best, np.diff(np.r_[start, len(owner)])))[0]
+    pick = hit[np.r_[0, np.nonzero(np.diff(owner[hit]))[0] + 1]]      # each run's first pair reaching it
+    return pick, q[pick], d[pick], bary[pick]
 
 
 class SurfaceQuery:
@@ -86,7 +107,7 @@ class SurfaceQuery:
         ti = cand.ravel()
         ok = ti >= 0
         qi, ti = qi[ok], ti[ok]
-        pick, qb, dist, bb = closest_on_candidates(p, self.v, self.f, qi, ti, barycentric=True)
+        pick, qb, dist, bb = _closest_barycentric(p, self.v, self.f, qi, ti)
         tb = ti[pick]
         if not signed:
             return qb, dist, tb, bb, None
