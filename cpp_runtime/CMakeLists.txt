@@ -66,7 +66,7 @@ endif()
 set(CRANIO_SOURCES
   src/bundle.cc src/sha256.cc src/image.cc src/model.cc src/detector.cc src/landmarker.cc
   src/face_fit.cc src/skull.cc src/predictor.cc src/mesh_io.cc src/c_api.cc src/zip_source.cc
-  src/scan_fit.cc src/scan_input.cc src/onnx_external.cc src/person.cc)
+  src/scan_fit.cc src/scan_input.cc src/onnx_external.cc src/person.cc src/session_cache.cc)
 # Compiled once, linked into the shared library (the product) and a static twin for tests/fuzzers
 # that reach internal headers (bundle loader, SHA-256).
 add_library(cranio_objects OBJECT ${CRANIO_SOURCES})

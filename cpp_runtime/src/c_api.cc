@@ -120,6 +120,11 @@ cranio_status cranio_options_set_bundle_path(cranio_options* o, const char* path
   return Guard([&] { o->options.bundle_path = path; return CRANIO_OK; });
 }
 
+cranio_status cranio_options_set_session_cache_dir(cranio_options* o, const char* dir) {
+  if (NeedOptions(o, __func__)) return CRANIO_ERROR_INVALID_ARGUMENT;
+  return Guard([&] { o->options.session_cache_dir = dir ? dir : ""; return CRANIO_OK; });
+}
+
 #define CRANIO_SETTER(fn, type, field, check, what)                                              \
   cranio_status fn(cranio_options* o, type v) {                                                  \
     if (NeedOptions(o, #fn)) return CRANIO_ERROR_INVALID_ARGUMENT;                               \

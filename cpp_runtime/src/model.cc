@@ -2,6 +2,8 @@
 
 #include <algorithm>
 
+#include "session_cache.h"
+
 namespace cranio {
 namespace {
 
@@ -82,11 +84,8 @@ Ort::MemoryInfo& CpuMemory() {
   return info;
 }
 
-Model::Model(const Bundle& bundle, const std::string& key, int num_threads) {
-  auto it = bundle.models.find(key);
-  if (it == bundle.models.end()) Fail(bundle.info.path, "bundle has no model '" + key + "'");
-  spec_ = it->second;
-  const std::vector<uint8_t>& bytes = *bundle.model_bytes.at(key);
+namespace {
+Ort::SessionOptions ContractOptions(int num_threads) {
   // Contract: ORT_ENABLE_ALL, CPU provider, intra-op threads from options, inter-op 1, sequential.
   Ort::SessionOptions so;
   so.SetGraphOptimizationLevel(GraphOptimizationLevel::ORT_ENABLE_ALL);
@@ -99,11 +98,54 @@ Model::Model(const Bundle& bundle, const std::string& key, int num_threads) {
   // models (enable_mem_reuse, a load-time cost on the 8k-node face_fit graph); the C/C++ and Java APIs
   // expose no such setting, so it stays on here -- allocation only, the outputs are bitwise the same.
   so.AddConfigEntry("session.intra_op.allow_spinning", "0");
-  try {
-    session_ = std::make_unique<Ort::Session>(OrtEnvironment(), bytes.data(), bytes.size(), so);
-  } catch (const Ort::Exception& e) {
-    Fail(spec_.file, "ONNX Runtime cannot load model '" + key + "': " + e.what());
+  return so;
+}
+}  // namespace
+
+Model::Model(const Bundle& bundle, const std::string& key, const ModelOptions& options) {
+  auto it = bundle.models.find(key);
+  if (it == bundle.models.end()) Fail(bundle.info.path, "bundle has no model '" + key + "'");
+  spec_ = it->second;
+  const std::vector<uint8_t>& bytes = *bundle.model_bytes.at(key);
+  const int num_threads = options.num_threads;
+  SessionCache* cache = options.cache;
+  std::string sha256;
+  for (const ModelInfo& m : bundle.info.models)
+    if (m.name == key) sha256 = m.sha256;
+  if (cache && sha256.empty()) cache = nullptr;
+  if (cache) {  // a valid cached optimised graph opens at ORT_DISABLE_ALL: the optimiser already ran
+    std::vector<uint8_t> graph;
+    if (cache->Lookup(key, sha256, num_threads, bytes, &graph)) {
+      Ort::SessionOptions so = ContractOptions(num_threads);
+      so.SetGraphOptimizationLevel(GraphOptimizationLevel::ORT_DISABLE_ALL);
+      try {
+        session_ = std::make_unique<Ort::Session>(OrtEnvironment(), graph.data(), graph.size(), so);
+        CheckSession();
+        cache->MarkHit(key);
+        return;
+      } catch (const std::exception&) {  // a graph this ONNX Runtime cannot open after all: rewrite it
+        session_.reset();
+      }
+    }
   }
+  Ort::SessionOptions so = ContractOptions(num_threads);
+  const std::string tmp = cache ? cache->BeginWrite(key, sha256, num_threads, bytes) : std::string();
+  if (!tmp.empty()) so.SetOptimizedModelFilePath(tmp.c_str());
+  try {
+    try {
+      session_ = std::make_unique<Ort::Session>(OrtEnvironment(), bytes.data(), bytes.size(), so);
+    } catch (const Ort::Exception& e) {
+      Fail(spec_.file, "ONNX Runtime cannot load model '" + key + "': " + e.what());
+    }
+    CheckSession();
+  } catch (...) {
+    SessionCache::Discard(tmp);
+    throw;
+  }
+  if (!tmp.empty()) cache->FinishWrite(key, sha256, num_threads, tmp);
+}
+
+void Model::CheckSession() const {
   Ort::AllocatorWithDefaultOptions alloc;
   for (int pass = 0; pass < 2; ++pass) {
     std::size_t n = pass == 0 ? session_->GetInputCount() : session_->GetOutputCount();

@@ -25,9 +25,19 @@ struct Tensor {
 
 Ort::Env& OrtEnvironment();
 
+class SessionCache;
+
+// How a model's session opens: intra-op threads, and the optional session cache (session_cache.h; not
+// owned, it outlives the constructor call). Converts from a thread count.
+struct ModelOptions {
+  ModelOptions(int threads = 1, SessionCache* session_cache = nullptr) : num_threads(threads), cache(session_cache) {}
+  int num_threads;
+  SessionCache* cache;
+};
+
 class Model {
  public:
-  Model(const Bundle& bundle, const std::string& key, int num_threads);
+  Model(const Bundle& bundle, const std::string& key, const ModelOptions& options);
   const std::string& key() const { return spec_.key; }
   // The ONNX file's metadata_props value for `name`, "" if absent.
   std::string Metadata(const char* name) const;
@@ -37,6 +47,7 @@ class Model {
                           const std::vector<const char*>& outputs) const;
 
  private:
+  void CheckSession() const;  // I/O names, dtypes and fixed dims against the manifest (throws kBundle)
   ModelSpec spec_;
   std::unique_ptr<Ort::Session> session_;
 };

@@ -50,6 +50,7 @@ void PredictorOptions::Validate() const {
   if (max_faces < 0) BadOptions("max_faces must be >= 1, or 0 for all faces, got " + std::to_string(max_faces));
   if (sex != Sex::kUnknown && sex != Sex::kFemale && sex != Sex::kMale)
     BadOptions("sex must be Sex::kUnknown, kFemale or kMale, got " + std::to_string(int(sex)));
+  if (session_cache_dir.find('\0') != std::string::npos) BadOptions("session_cache_dir contains a NUL byte");
   if (output_skull && !output_face_params)
     BadOptions("output_skull needs output_face_params (the skull is regressed from the fitted face shape): for "
                "landmarks only set both false");
@@ -63,7 +64,8 @@ std::string PredictorOptions::ToString() const {
     << ", fallback=" << (fallback ? "true" : "false") << ", recrop=" << (recrop ? "true" : "false")
     << ", refine_landmarks=" << (refine_landmarks ? "true" : "false") << ", sex=" << SexName(sex)
     << ", output_face_params=" << (output_face_params ? "true" : "false")
-    << ", output_skull=" << (output_skull ? "true" : "false") << ")";
+    << ", output_skull=" << (output_skull ? "true" : "false") << ", session_cache_dir=\"" << session_cache_dir
+    << "\")";
   return s.str();
 }
 
@@ -71,6 +73,9 @@ Predictor::Predictor(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
 Predictor::~Predictor() = default;
 const PredictorOptions& Predictor::options() const { return impl_->options; }
 const BundleInfo& Predictor::bundle_info() const { return impl_->info; }
+std::map<std::string, std::string> Predictor::session_cache_events() const {
+  return impl_->session_cache ? impl_->session_cache->events() : std::map<std::string, std::string>();
+}
 
 namespace {
 std::unique_ptr<Predictor::Impl> MakeImpl(const PredictorOptions& options, Bundle bundle);
@@ -103,7 +108,8 @@ std::unique_ptr<Predictor::Impl> MakeImpl(const PredictorOptions& options, Bundl
   const std::string det = options.full_range ? "detector_full" : "detector";
   if (!bundle.models.count(det))
     throw Error(ErrorCode::kBundle, bundle.info.path + ": bundle has no model '" + det + "' (needed for full_range)");
-  const int t = options.num_threads;
+  if (!options.session_cache_dir.empty()) impl->session_cache = std::make_unique<SessionCache>(options.session_cache_dir);
+  const ModelOptions t(options.num_threads, impl->session_cache.get());
   impl->detector = std::make_unique<Detector>(bundle, det, t);
   if (!options.full_range && options.fallback && bundle.models.count("detector_full"))
     impl->fallback_detector = std::make_unique<Detector>(bundle, "detector_full", t);

@@ -10,6 +10,7 @@
 
 #include "bundle.h"
 #include "cranio/cranio.h"
+#include "session_cache.h"
 #include "stages.h"
 
 namespace cranio {
@@ -28,6 +29,7 @@ std::shared_ptr<const PersonModel> LoadPersonModel(const Bundle& bundle);
 struct Predictor::Impl {
   PredictorOptions options;
   BundleInfo info;
+  std::unique_ptr<SessionCache> session_cache;  // null: options.session_cache_dir empty
   std::unique_ptr<Detector> detector;
   std::unique_ptr<Detector> fallback_detector;  // detector_full behind the short-range one (options.fallback)
   std::unique_ptr<Landmarker> landmarker;

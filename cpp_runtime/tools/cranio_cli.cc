@@ -79,8 +79,9 @@ const char* kUsage =
     "  predict IMAGE_OR_DIR... -o OUTDIR [--format {obj,ply,stl,glb}] [--parts] [--all-faces | --max-faces N]\n"
     "          [--overlay] [--overlay-mode {fill,wireframe,uncertainty}] [--render {front,side,both}] [--bundle PATH]\n"
     "          [--threads N] [--full-range] [--no-fallback] [--no-recrop] [--refine-landmarks] [--sex {unknown,female,male}]\n"
-    "          [--score-threshold S] [--presence-threshold P]\n"
+    "          [--score-threshold S] [--presence-threshold P] [--session-cache DIR]\n"
     "          [--scan-units U] [--json] [-q] [--same-person] [--landmarks-only | --no-skull]\n"
+    "          --session-cache DIR: keep ONNX Runtime's optimised graphs in DIR (this machine's cache; faster start)\n"
     "          --landmarks-only: detector and landmarks only (no face fit, no skull, no mesh; photos only);\n"
     "          --no-skull: landmarks and face fit, no skull (no mesh; photos only)\n"
     "          --same-person: the photos show ONE person: one skull OUTDIR/person.skull.<ext> + OUTDIR/person.json\n"
@@ -367,7 +368,7 @@ std::vector<std::string> OutputNames(const std::vector<std::string>& files) {
 int Predict(int argc, char** argv) {
   Args a = Parse(argc, argv, 2,
                  {"-o,--output", "--format", "--overlay-mode", "--render", "--max-faces", "--bundle", "--threads", "--sex",
-                  "--score-threshold", "--presence-threshold", "--scan-units"},
+                  "--score-threshold", "--presence-threshold", "--scan-units", "--session-cache"},
                  {"--parts", "--overlay", "--all-faces", "--full-range", "--no-fallback", "--no-recrop", "--refine-landmarks",
                   "--same-person", "--landmarks-only", "--no-skull", "--json", "-q,--quiet"},
                  true);
@@ -416,6 +417,10 @@ int Predict(int argc, char** argv) {
   cfg.fallback = a.flags.count("--no-fallback") == 0;
   cfg.recrop = a.flags.count("--no-recrop") == 0;
   cfg.refine_landmarks = a.flags.count("--refine-landmarks") > 0;
+  if (a.values.count("--session-cache")) {
+    cfg.session_cache_dir = a.values["--session-cache"];
+    if (cfg.session_cache_dir.empty()) throw UsageError("--session-cache needs a directory");
+  }
   if (cfg.full_range && !cfg.fallback)  // as cli.py _predict_settings: the fallback is the full-range pass
     throw UsageError("--no-fallback is for the short-range detector; --full-range runs the full-range one alone");
   // mm (default), cm, m, in, auto, or a positive finite number of mm per unit

@@ -77,6 +77,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--presence-threshold", type=float, metavar="P", help="landmark presence threshold")
     p.add_argument("--scan-units", default="mm", metavar="U",
                    help="unit of .obj/.ply/.stl scan inputs: mm (default), cm, m, in, auto, or mm per unit")
+    p.add_argument("--session-cache", metavar="DIR",
+                   help="keep ONNX Runtime's optimised graphs in DIR (this machine's cache: later runs start "
+                        "faster, the same results; PredictorOptions.session_cache_dir)")
     p.add_argument("--json", action="store_true", help="also print each result as one JSON line on stdout")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output on stderr")
 
@@ -451,7 +454,8 @@ def _predict(args: argparse.Namespace) -> int:
     opts = PredictorOptions(score_threshold=args.score_threshold, presence_threshold=args.presence_threshold,
                             max_faces=max_faces, full_range=args.full_range, num_threads=args.threads, sex=args.sex,
                             output_face_params=not args.landmarks_only,
-                            output_skull=not (args.landmarks_only or args.no_skull), **detector_options(args))
+                            output_skull=not (args.landmarks_only or args.no_skull), **detector_options(args),
+                            **({"session_cache_dir": args.session_cache} if getattr(args, "session_cache", None) is not None else {}))
     predictor = Predictor.from_bundle(args.bundle, options=opts)
     if getattr(args, "same_person", False):
         return _predict_person(predictor, items, outdir, args, is_input)

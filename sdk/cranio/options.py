@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Optional
+import os
+from typing import Optional, Union
 
 from .errors import OptionsError
 
@@ -39,6 +40,12 @@ class PredictorOptions:
     output_skull: run the skull regressor and decoder (``Face.skull``, ``Face.skull_coeffs``); False =
         face fit without a skull (their sessions are not opened). Faces of skipped stages have those
         fields None and the JSON omits them (docs/result_schema.md).
+    session_cache_dir: a directory (created if missing) where each model's ONNX Runtime-optimised graph
+        is kept for this machine, so that later Predictors skip ONNX Runtime's graph optimiser (about
+        half of opening the sessions; the outputs are bitwise the same). None = off (the default). As
+        OpenVINO's ``cache_dir``: opt-in, per machine, never part of a bundle; a bad cache file is
+        rewritten, an unwritable directory gives one warning (docs/session_cache.md). The C++ runtime
+        shares the same files.
     """
 
     score_threshold: Optional[float] = None
@@ -52,6 +59,7 @@ class PredictorOptions:
     sex: str = "unknown"
     output_face_params: bool = True
     output_skull: bool = True
+    session_cache_dir: Union[None, str, "os.PathLike[str]"] = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -72,6 +80,10 @@ class PredictorOptions:
                 raise OptionsError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if not isinstance(self.sex, str) or self.sex not in SEX_VALUES:
             raise OptionsError(f"sex must be 'unknown', 'female' or 'male', got {self.sex!r}")
+        d = self.session_cache_dir
+        if d is not None and (not isinstance(d, (str, os.PathLike)) or not isinstance(os.fspath(d), str)
+                              or not os.fspath(d) or "\0" in os.fspath(d)):
+            raise OptionsError(f"session_cache_dir must be a directory path (str or os.PathLike) or None, got {d!r}")
         if self.output_skull and not self.output_face_params:
             raise OptionsError("output_skull needs output_face_params (the skull is regressed from the fitted face "
                                "shape): for landmarks only set both False")

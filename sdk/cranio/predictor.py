@@ -19,6 +19,7 @@ from .face import FACE_MESH_POINTS, Face, Pose, iris_from_landmarks
 from .image import ImageInput, load_image, prepare
 from .mesh import Mesh
 from .options import PredictorOptions
+from .session import SessionCache
 from .errors import OptionsError
 from .stages import Detector, FaceFitter, Landmarker, SkullDecoder, SkullRegressor
 from .stages.detector import Detections, merge_detections
@@ -68,6 +69,10 @@ class Predictor:
             raise BundleError(f"{bundle.source}: full_range needs model 'detector_full', which this bundle lacks")
         #: seconds spent opening each model's session (cold-start accounting for benchmarks)
         self.load_timings: Dict[str, float] = {}
+        #: the session cache (options.session_cache_dir) or None; its ``events`` say per model "hit",
+        #: "miss" (written), "rewritten" (a bad entry replaced) or "off"
+        self.session_cache = SessionCache(o.session_cache_dir) if o.session_cache_dir is not None else None
+        sc = self.session_cache
 
         def timed(make, key):
             t = time.perf_counter()
@@ -75,7 +80,7 @@ class Predictor:
             self.load_timings[key] = time.perf_counter() - t
             return stage
 
-        self.detector = timed(lambda: Detector(bundle, n, key=det_key), det_key)
+        self.detector = timed(lambda: Detector(bundle, n, key=det_key, session_cache=sc), det_key)
         # The fallback detector (full range behind short range, when the bundle has it; the mobile one
         # does not) opens on its first use: a photo whose faces short range finds never needs it, and
         # its session is 15 % of the cold start (issue #13). Its bytes were verified with the bundle.
@@ -84,11 +89,11 @@ class Predictor:
         self._fallback_wanted = not o.full_range and o.fallback and "detector_full" in bundle.models
         self._fallback_lock = threading.Lock()
         lm_key = landmarker_key(bundle, o.refine_landmarks)
-        self.landmarker = timed(lambda: Landmarker(bundle, n, key=lm_key), lm_key)
+        self.landmarker = timed(lambda: Landmarker(bundle, n, key=lm_key, session_cache=sc), lm_key)
         # Stages the options skip (output_face_params / output_skull False) open no session: None.
-        self.face_fit = timed(lambda: FaceFitter(bundle, n), "face_fit") if o.output_face_params else None
-        self.skull_regressor = timed(lambda: SkullRegressor(bundle, n), "skull_regressor") if o.output_skull else None
-        self.skull_decoder = timed(lambda: SkullDecoder(bundle, n), "skull_decoder") if o.output_skull else None
+        self.face_fit = timed(lambda: FaceFitter(bundle, n, session_cache=sc), "face_fit") if o.output_face_params else None
+        self.skull_regressor = timed(lambda: SkullRegressor(bundle, n, session_cache=sc), "skull_regressor") if o.output_skull else None
+        self.skull_decoder = timed(lambda: SkullDecoder(bundle, n, session_cache=sc), "skull_decoder") if o.output_skull else None
         self.skull_faces = bundle.arrays["skull_faces"]
         self.skull_parts = bundle.arrays["skull_parts"]
         self.part_names = tuple(bundle.part_names)
@@ -221,7 +226,8 @@ class Predictor:
             with self._fallback_lock:  # one session even when several threads need it at once
                 if self._fallback is None:
                     self._fallback = self._timed(lambda: Detector(self.bundle, self.options.num_threads,
-                                                                  key="detector_full"), "detector_full")
+                                                                  key="detector_full",
+                                                                  session_cache=self.session_cache), "detector_full")
         return self._fallback
 
     def detect(self, graph_image: np.ndarray) -> Detections:

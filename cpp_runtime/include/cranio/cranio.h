@@ -121,6 +121,11 @@ struct PredictorOptions {
   // Stages to run (MediaPipe-style output flags); skipped ones open no ONNX Runtime session.
   bool output_face_params = true;   // face_fit (Face::face_params); false = landmarks only (needs output_skull false)
   bool output_skull = true;         // skull_regressor + skull_decoder (Face::skull, skull_coeffs)
+  // A directory (created if missing) keeping each model's ONNX Runtime-optimised graph for this machine, so
+  // later predictors skip ONNX Runtime's graph optimiser (about half of opening the sessions; outputs
+  // bitwise the same); "" = off. The same files as Python's session_cache_dir (docs/session_cache.md): a bad
+  // entry is rewritten, an unwritable directory gives one warning on stderr, never an error.
+  std::string session_cache_dir;
 
   void Validate() const;            // throws Error(kInvalidArgument) naming the field
   std::string ToString() const;
@@ -263,6 +268,9 @@ class Predictor {
 
   const PredictorOptions& options() const;  // with thresholds resolved from the bundle
   const BundleInfo& bundle_info() const;
+  // What the session cache did per model key ("hit", "miss" = written, "rewritten" = a bad entry replaced,
+  // "off" = not cached); empty without PredictorOptions::session_cache_dir.
+  std::map<std::string, std::string> session_cache_events() const;
 
   struct Impl;
 

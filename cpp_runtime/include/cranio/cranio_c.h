@@ -108,6 +108,11 @@ CRANIO_API cranio_status cranio_options_set_sex(cranio_options* options, int32_t
  * cranio_predict_scan and cranio_predict_person need the skull (CRANIO_ERROR_INVALID_ARGUMENT). */
 CRANIO_API cranio_status cranio_options_set_output_face_params(cranio_options* options, int32_t output_face_params);
 CRANIO_API cranio_status cranio_options_set_output_skull(cranio_options* options, int32_t output_skull);
+/* session_cache_dir (default NULL or "" = off): a directory keeping each model's ONNX Runtime-optimised graph
+ * for this machine, so later predictors open faster with bitwise the same outputs (PredictorOptions::
+ * session_cache_dir, Python's session_cache_dir; the same files, docs/session_cache.md). A bad entry is
+ * rewritten and an unwritable directory gives one warning on stderr: never an error. */
+CRANIO_API cranio_status cranio_options_set_session_cache_dir(cranio_options* options, const char* dir);
 
 CRANIO_API cranio_status cranio_predictor_create(const cranio_options* options, cranio_predictor** out);
 /* The same from the bytes of a zipped bundle held in memory (Android assets, a download); the bytes are

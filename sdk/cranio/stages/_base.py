@@ -15,11 +15,11 @@ class Stage:
     inputs: Sequence[str] = ()
     outputs: Sequence[str] = ()
 
-    def __init__(self, bundle: Bundle, num_threads: int = 1, key: str = ""):
+    def __init__(self, bundle: Bundle, num_threads: int = 1, key: str = "", session_cache=None):
         self.key = key or self.key
         self.spec = bundle.models[self.key]
         require_io(self.spec, self.inputs, self.outputs)
-        self.session = open_session(bundle, self.key, num_threads)  # run() is thread-safe in ORT
+        self.session = open_session(bundle, self.key, num_threads, session_cache)  # run() is thread-safe in ORT
 
     def _run(self, feeds: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
         try:

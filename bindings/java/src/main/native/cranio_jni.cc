@@ -141,6 +141,10 @@ JNI_FN(void, optionsSetOutputFaceParams)(JNIEnv* env, jclass, jlong o, jboolean 
 JNI_FN(void, optionsSetOutputSkull)(JNIEnv* env, jclass, jlong o, jboolean v) {
   Failed(env, cranio_options_set_output_skull(P<cranio_options>(o), v ? 1 : 0));
 }
+JNI_FN(void, optionsSetSessionCacheDir)(JNIEnv* env, jclass, jlong o, jstring dir) {
+  Utf d(env, dir);
+  if (!d.failed()) Failed(env, cranio_options_set_session_cache_dir(P<cranio_options>(o), d.get()));
+}
 
 // --- predictor -------------------------------------------------------------------------------------
 JNI_FN(jlong, predictorCreate)(JNIEnv* env, jclass, jlong o) {

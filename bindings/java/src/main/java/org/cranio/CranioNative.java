@@ -37,6 +37,7 @@ final class CranioNative {
   static native void optionsSetSex(long options, int sex);
   static native void optionsSetOutputFaceParams(long options, boolean outputFaceParams);
   static native void optionsSetOutputSkull(long options, boolean outputSkull);
+  static native void optionsSetSessionCacheDir(long options, String dir);
 
   static native long predictorCreate(long options);
   static native long predictorCreateFromMemory(long options, byte[] zip);

@@ -21,6 +21,7 @@ public final class PredictorOptions {
   private Sex sex;
   private Boolean outputFaceParams;
   private Boolean outputSkull;
+  private String sessionCacheDir;
 
   /** Bundle directory or .zip; with {@link Predictor#createFromMemory} it only labels error messages. */
   public PredictorOptions bundlePath(String path) {
@@ -109,6 +110,17 @@ public final class PredictorOptions {
     return this;
   }
 
+  /**
+   * A directory keeping each model's ONNX Runtime-optimised graph for this machine (default none = off):
+   * later predictors open faster with bitwise the same outputs; the same files as Python's
+   * {@code session_cache_dir} (docs/session_cache.md). A bad entry is rewritten, an unwritable directory gives
+   * one warning on stderr: never an exception.
+   */
+  public PredictorOptions sessionCacheDir(String dir) {
+    this.sessionCacheDir = dir;
+    return this;
+  }
+
   public String bundlePath() {
     return bundlePath;
   }
@@ -129,6 +141,7 @@ public final class PredictorOptions {
       if (sex != null) CranioNative.optionsSetSex(o, sex.code());
       if (outputFaceParams != null) CranioNative.optionsSetOutputFaceParams(o, outputFaceParams);
       if (outputSkull != null) CranioNative.optionsSetOutputSkull(o, outputSkull);
+      if (sessionCacheDir != null) CranioNative.optionsSetSessionCacheDir(o, sessionCacheDir);
       return o;
     } catch (RuntimeException e) {
       CranioNative.optionsDestroy(o);

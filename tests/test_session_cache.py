@@ -1,0 +1,268 @@
+"""The session cache (PredictorOptions.session_cache_dir, C++ PredictorOptions::session_cache_dir, both CLIs'
+--session-cache; docs/session_cache.md): ONNX Runtime's optimised graphs kept per machine.
+
+On the real default bundle and the fixture photos: a miss and then a hit give bitwise the landmarks, boxes,
+face parameters, skull coefficients and vertices of a predictor without the cache; truncated, corrupted,
+tampered and symlinked entries are detected, ignored and rewritten (nothing outside the directory is read or
+written); a directory that cannot be written gives one warning and the same results; the C++ runtime writes
+the same file names (the same keys) and its CLI with the cache gives Python's outputs. No timings here
+(benchmarks/bench_session_open.py --cold measures them).
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import cranio
+from cranio.errors import OptionsError
+from cranio.session import SessionCache, cache_key_text, cpu_signature
+
+REPO = Path(__file__).resolve().parents[1]
+PHOTOS = [REPO / "tests" / "fixtures" / "photos" / "astronaut.png", REPO / "tests" / "fixtures" / "photos" / "camera.png",
+          REPO / "sdk" / "cranio" / "samples" / "astronaut_640x480.jpg"]
+MODELS = {"detector", "detector_full", "landmarker", "face_fit", "skull_regressor", "skull_decoder"}
+
+pytestmark = pytest.mark.skipif(cpu_signature() is None, reason="no /proc/cpuinfo flags: the cache is off here")
+
+
+@pytest.fixture(scope="module")
+def bundle():
+    path = cranio.Bundle.default_path()
+    if not (path / "manifest.json").is_file():
+        pytest.skip(f"REAL DEFAULT BUNDLE ABSENT at {path}")
+    return cranio.Bundle.load(path)
+
+
+def _predict_all(pred):
+    """Every number a photo gives, per photo and face (max_faces=0 also opens the lazy detector_full)."""
+    out = []
+    for photo in PHOTOS:
+        faces = pred.predict(photo)
+        assert faces, photo
+        for f in faces:
+            out.append({"box": f.box, "landmarks": f.landmarks, **{f"face_params.{k}": v for k, v in f.face_params.items()},
+                        "coeffs": f.skull_coeffs, "skull": f.skull.vertices})
+    return out
+
+
+def _assert_bitwise(a, b):
+    assert len(a) == len(b)
+    for fa, fb in zip(a, b):
+        for k in fa:
+            np.testing.assert_array_equal(np.asarray(fa[k]), np.asarray(fb[k]), err_msg=k)
+            assert np.asarray(fa[k]).dtype == np.asarray(fb[k]).dtype
+
+
+@pytest.fixture(scope="module")
+def reference(bundle):
+    return _predict_all(cranio.Predictor.from_bundle(bundle, max_faces=0))
+
+
+def _entries(d: Path):
+    return sorted(p.name for p in d.iterdir() if p.suffix == ".onnx")
+
+
+def _check_sidecars(d: Path):
+    for name in _entries(d):
+        side = (d / (name + ".sha256")).read_text()
+        assert side == f"{hashlib.sha256((d / name).read_bytes()).hexdigest()}  {name}\n"
+
+
+def test_miss_then_hit_bitwise(bundle, reference, tmp_path):
+    d = tmp_path / "cache" / "sub"  # created when missing
+    miss = cranio.Predictor.from_bundle(bundle, max_faces=0, session_cache_dir=d)
+    got_miss = _predict_all(miss)
+    assert miss.session_cache.events == {k: "miss" for k in MODELS}
+    assert len(_entries(d)) == len(MODELS) and not [p for p in d.iterdir() if p.name.startswith(".")]
+    _check_sidecars(d)
+    for name in _entries(d):
+        assert (d / name).stat().st_size > 1000
+    hit = cranio.Predictor.from_bundle(bundle, max_faces=0, session_cache_dir=str(d))
+    got_hit = _predict_all(hit)
+    assert hit.session_cache.events == {k: "hit" for k in MODELS}
+    _assert_bitwise(reference, got_miss)
+    _assert_bitwise(reference, got_hit)
+
+
+def test_file_names_follow_the_key(bundle, tmp_path):
+    cranio.Predictor.from_bundle(bundle, session_cache_dir=tmp_path, output_face_params=False, output_skull=False)
+    spec = bundle.models["detector"]
+    import onnxruntime as ort
+    text = cache_key_text(bundle.files[spec.file].sha256, ort.__version__, 1, cpu_signature())
+    assert text.startswith("cranio-session-cache 1\nmodel_sha256 ") and text.endswith("\n")
+    assert f"detector-{hashlib.sha256(text.encode()).hexdigest()[:16]}.onnx" in _entries(tmp_path)
+    # another thread count is another entry (the key holds it)
+    cranio.Predictor.from_bundle(bundle, session_cache_dir=tmp_path, output_face_params=False, output_skull=False,
+                                 num_threads=2)
+    assert len([n for n in _entries(tmp_path) if n.startswith("detector-")]) == 2
+
+
+def test_bad_entries_are_rewritten(bundle, reference, tmp_path):
+    d = tmp_path / "cache"
+    cranio.Predictor.from_bundle(bundle, max_faces=0, session_cache_dir=d).fallback_detector  # opens detector_full
+    by_model = {n.rsplit("-", 1)[0]: d / n for n in _entries(d)}
+    outside = tmp_path / "outside.onnx"
+    outside.write_bytes(by_model["skull_regressor"].read_bytes())
+    outside_bytes = outside.read_bytes()
+    # truncated graph, one flipped byte (sidecar not updated), a wrong sidecar, a missing sidecar, a symlink
+    # to a valid graph outside the directory (never followed), and a graph ONNX Runtime refuses with a
+    # matching sidecar (as a tampered pair would be)
+    p = by_model["detector"]
+    p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+    p = by_model["landmarker"]
+    b = bytearray(p.read_bytes())
+    b[len(b) // 2] ^= 0x55
+    p.write_bytes(bytes(b))
+    Path(str(by_model["face_fit"]) + ".sha256").write_text("0" * 64 + "  x\n")
+    os.unlink(str(by_model["skull_decoder"]) + ".sha256")
+    os.unlink(by_model["skull_regressor"])
+    os.symlink(outside, by_model["skull_regressor"])
+    junk = b"not an onnx model"
+    by_model["detector_full"].write_bytes(junk)
+    Path(str(by_model["detector_full"]) + ".sha256").write_text(hashlib.sha256(junk).hexdigest() + "  x\n")
+
+    pred = cranio.Predictor.from_bundle(bundle, max_faces=0, session_cache_dir=d)
+    got = _predict_all(pred)
+    assert pred.session_cache.events == {k: "rewritten" for k in MODELS}
+    _assert_bitwise(reference, got)
+    assert not by_model["skull_regressor"].is_symlink() and outside.read_bytes() == outside_bytes
+    _check_sidecars(d)
+    again = cranio.Predictor.from_bundle(bundle, max_faces=0, session_cache_dir=d)
+    _assert_bitwise(reference, _predict_all(again))
+    assert again.session_cache.events == {k: "hit" for k in MODELS}
+
+
+def test_unwritable_directory_warns_once_and_runs_uncached(bundle, reference, tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    with pytest.warns(RuntimeWarning, match="session_cache_dir .*cannot write there") as rec:
+        pred = cranio.Predictor.from_bundle(bundle, max_faces=0, session_cache_dir=blocker / "cache")
+        got = _predict_all(pred)
+    assert len([w for w in rec if "session_cache_dir" in str(w.message)]) == 1
+    assert set(pred.session_cache.events.values()) == {"off"}
+    _assert_bitwise(reference, got)
+    assert blocker.read_text() == "x"
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into a read-only directory")
+def test_read_only_directory(bundle, reference, tmp_path):
+    d = tmp_path / "ro"
+    d.mkdir()
+    d.chmod(0o555)
+    try:
+        with pytest.warns(RuntimeWarning, match="cannot write there"):
+            pred = cranio.Predictor.from_bundle(bundle, max_faces=0, session_cache_dir=d)
+        _assert_bitwise(reference, _predict_all(pred))
+        assert list(d.iterdir()) == []
+        # a warm cache in a read-only directory is used without a warning
+        d.chmod(0o755)
+        cranio.Predictor.from_bundle(bundle, max_faces=0, session_cache_dir=d).fallback_detector
+        d.chmod(0o555)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            warm = cranio.Predictor.from_bundle(bundle, max_faces=0, session_cache_dir=d)
+            _assert_bitwise(reference, _predict_all(warm))
+        assert set(warm.session_cache.events.values()) == {"hit"}
+    finally:
+        d.chmod(0o755)
+
+
+def test_ort_format_models_are_not_cached(tmp_path):
+    mobile = REPO / "sdk" / "cranio" / "models" / "mobile"
+    if not (mobile / "manifest.json").is_file():
+        pytest.skip("no mobile bundle")
+    b = cranio.Bundle.load(mobile)
+    ort_keys = {k for k in b.models if b.models[k].file.endswith(".ort")}
+    assert ort_keys
+    pred = cranio.Predictor.from_bundle(b, session_cache_dir=tmp_path)
+    for k in ort_keys & set(pred.session_cache.events):
+        assert pred.session_cache.events[k] == "off"
+    assert not any(n.startswith(tuple(ort_keys)) for n in _entries(tmp_path))
+    assert pred.predict(PHOTOS[0])
+
+
+def test_cpu_signature(tmp_path):
+    x86 = tmp_path / "x86"
+    x86.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx2 avx fma hypervisor avx512f\n\nprocessor\t: 1\nflags\t: fpu\n")
+    import platform
+    assert cpu_signature(str(x86)) == platform.machine() + ":avx,avx2,avx512f,fma"
+    arm = tmp_path / "arm"
+    arm.write_text("processor\t: 0\nFeatures\t: fp asimd evtstrm aes asimddp sve\n")
+    assert cpu_signature(str(arm)) == platform.machine() + ":asimd,asimddp,fp,sve"
+    assert cpu_signature(str(tmp_path / "missing")) is None
+    (tmp_path / "noflags").write_text("processor : 0\n")
+    assert cpu_signature(str(tmp_path / "noflags")) is None
+    assert cpu_signature() == cpu_signature()  # the real one parses
+
+
+def test_option_validation():
+    for bad in ("", 3, b"/tmp/x", "a\0b"):
+        with pytest.raises(OptionsError, match="session_cache_dir"):
+            cranio.PredictorOptions(session_cache_dir=bad)
+    assert cranio.PredictorOptions(session_cache_dir=Path("/tmp/x")).session_cache_dir == Path("/tmp/x")
+    assert SessionCache("/nonexistent/never/created").events == {}  # nothing happens before a session opens
+
+
+# -- C++ -------------------------------------------------------------------------------------------
+@pytest.mark.cpp
+def test_cpp_shares_the_cache_and_matches_python(bundle, tmp_path):
+    from cpp_support import assert_same_output, build, files_under, run_cpp, run_py
+
+    build()
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for p in PHOTOS:
+        shutil.copy(p, photos / p.name)
+    args = ["predict", photos, "--bundle", cranio.Bundle.default_path(), "--all-faces", "--json", "-q"]
+    ref = run_py([*args, "-o", tmp_path / "ref"], cwd=tmp_path)
+    assert ref.returncode == 0, ref.stderr
+
+    # C++ writes the cache: the same file names as Python's (the same keys)
+    cpp_dir, py_dir = tmp_path / "cpp_cache", tmp_path / "py_cache"
+    cpp = run_cpp([*args, "-o", tmp_path / "cpp_miss", "--session-cache", cpp_dir], cwd=tmp_path)
+    assert cpp.returncode == 0, cpp.stderr
+    py = run_py([*args, "-o", tmp_path / "py_miss", "--session-cache", py_dir], cwd=tmp_path)
+    assert py.returncode == 0, py.stderr
+    assert _entries(cpp_dir) == _entries(py_dir) and len(_entries(cpp_dir)) == len(MODELS)
+    _check_sidecars(cpp_dir)
+    # Python on the C++-written cache (hits), C++ on the Python-written one (hits) and on its own
+    pred = cranio.Predictor.from_bundle(bundle, max_faces=0, session_cache_dir=cpp_dir)
+    pred.fallback_detector
+    assert set(pred.session_cache.events.values()) == {"hit"}
+    runs = {"cpp_miss": cpp, "py_miss": py}
+    for name, cache, runner in (("cpp_hit_py", py_dir, run_cpp), ("cpp_hit_cpp", cpp_dir, run_cpp),
+                                ("py_hit_cpp", cpp_dir, run_py)):
+        before = {n: (cache / n).read_bytes() for n in _entries(cache)}
+        runs[name] = runner([*args, "-o", tmp_path / name, "--session-cache", cache], cwd=tmp_path)
+        assert runs[name].returncode == 0, runs[name].stderr
+        assert {n: (cache / n).read_bytes() for n in _entries(cache)} == before  # hits: nothing rewritten
+    for name, r in runs.items():
+        assert files_under(tmp_path / name) == files_under(tmp_path / "ref"), name
+        for rel in files_under(tmp_path / "ref"):
+            assert_same_output(rel, (tmp_path / "ref" / rel).read_bytes(), (tmp_path / name / rel).read_bytes())
+        assert "session_cache_dir" not in r.stderr, (name, r.stderr)
+
+
+@pytest.mark.cpp
+def test_cpp_unwritable_directory_warns_and_runs(bundle, tmp_path):
+    from cpp_support import assert_same_output, build, files_under, run_cpp
+
+    build()
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    args = ["predict", PHOTOS[0], "--bundle", cranio.Bundle.default_path(), "-q"]
+    ref = run_cpp([*args, "-o", tmp_path / "ref"], cwd=tmp_path)
+    r = run_cpp([*args, "-o", tmp_path / "out", "--session-cache", blocker / "cache"], cwd=tmp_path)
+    assert ref.returncode == 0 and r.returncode == 0, r.stderr
+    assert r.stderr.count("cranio: warning: session_cache_dir") == 1, r.stderr
+    assert files_under(tmp_path / "out") == files_under(tmp_path / "ref")
+    for rel in files_under(tmp_path / "ref"):
+        assert_same_output(rel, (tmp_path / "ref" / rel).read_bytes(), (tmp_path / "out" / rel).read_bytes())
+    usage = run_cpp([*args, "-o", tmp_path / "u", "--session-cache", ""], cwd=tmp_path)
+    assert usage.returncode == 2 and "--session-cache" in usage.stderr
