@@ -173,6 +173,33 @@ def test_read_only_directory(bundle, reference, tmp_path):
         d.chmod(0o755)
 
 
+def test_write_refused_after_a_warm_cache(bundle, reference, tmp_path, monkeypatch):
+    """What a read-only directory does where root can write anyway (os.geteuid() == 0 here): mkstemp
+    refused with EACCES. Cold: one warning, nothing written, the same results; warm: hits, no warning."""
+    import tempfile
+
+    def refuse(*a, **k):
+        raise PermissionError(13, "Permission denied")
+
+    d = tmp_path / "c"
+    d.mkdir()
+    with monkeypatch.context() as m:
+        m.setattr(tempfile, "mkstemp", refuse)
+        with pytest.warns(RuntimeWarning, match="cannot write there .Permission denied") as rec:
+            pred = cranio.Predictor.from_bundle(bundle, max_faces=0, session_cache_dir=d)
+            _assert_bitwise(reference, _predict_all(pred))
+        assert len([w for w in rec if "session_cache_dir" in str(w.message)]) == 1
+        assert list(d.iterdir()) == []
+    cranio.Predictor.from_bundle(bundle, max_faces=0, session_cache_dir=d).fallback_detector
+    with monkeypatch.context() as m:
+        m.setattr(tempfile, "mkstemp", refuse)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            warm = cranio.Predictor.from_bundle(bundle, max_faces=0, session_cache_dir=d)
+            _assert_bitwise(reference, _predict_all(warm))
+    assert set(warm.session_cache.events.values()) == {"hit"}
+
+
 def test_ort_format_models_are_not_cached(tmp_path):
     mobile = REPO / "sdk" / "cranio" / "models" / "mobile"
     if not (mobile / "manifest.json").is_file():
@@ -247,6 +274,34 @@ def test_cpp_shares_the_cache_and_matches_python(bundle, tmp_path):
         for rel in files_under(tmp_path / "ref"):
             assert_same_output(rel, (tmp_path / "ref" / rel).read_bytes(), (tmp_path / name / rel).read_bytes())
         assert "session_cache_dir" not in r.stderr, (name, r.stderr)
+
+
+@pytest.mark.cpp
+def test_c_abi_option(bundle, tmp_path):
+    """cranio_options_set_session_cache_dir: the C ABI's predictor writes the entries Python reads as hits."""
+    import ctypes
+
+    from cpp_support import c_abi
+
+    lib = c_abi()
+    vp = ctypes.c_void_p
+    lib.cranio_options_set_session_cache_dir.argtypes = [vp, ctypes.c_char_p]
+    d = tmp_path / "c_abi"
+    opts = lib.cranio_options_create()
+    try:
+        assert lib.cranio_options_set_bundle_path(opts, str(cranio.Bundle.default_path()).encode()) == 0
+        assert lib.cranio_options_set_session_cache_dir(opts, None) == 0  # NULL = off
+        assert lib.cranio_options_set_session_cache_dir(opts, str(d).encode()) == 0
+        pred = vp()
+        assert lib.cranio_predictor_create(opts, ctypes.byref(pred)) == 0, lib.cranio_last_error()
+        lib.cranio_predictor_destroy(pred)
+    finally:
+        lib.cranio_options_destroy(opts)
+    assert len(_entries(d)) == len(MODELS)  # C++ opens the fallback detector with the predictor
+    _check_sidecars(d)
+    py = cranio.Predictor.from_bundle(bundle, max_faces=0, session_cache_dir=d)
+    py.fallback_detector
+    assert set(py.session_cache.events.values()) == {"hit"}
 
 
 @pytest.mark.cpp
