@@ -15,7 +15,15 @@ Every variant's outputs are compared with the shipped model's on random inputs (
 graphs go to --out (default build/session_open); `--bundle-out DIR` also writes a copy of the bundle whose
 models are the basic-optimised graphs (manifest checksums updated) for an end-to-end check.
 
+`--cold N`: instead, the session cache (PredictorOptions.session_cache_dir) end to end in fresh processes,
+N rounds interleaved: CPU ms of `import cranio`, of `Predictor.from_bundle()` to ready and of the first
+photo, with no cache, with an empty cache (the run that writes it) and with a warm one; with `--cpp CLI`
+also the C++ CLI's whole `predict PHOTO` (children's CPU time) without and with a warm cache; with
+`--mediapipe-python PY` also MediaPipe's import + FaceMesh() and its first photo (bench_vs_mediapipe.py's
+MP_COLD), on the same photo.
+
     python benchmarks/bench_session_open.py [--bundle DIR] [--repeats 3] [--bundle-out DIR]
+    python benchmarks/bench_session_open.py --cold 7 [--cpp build/cpp/cranio-cli] [--mediapipe-python /work/mpvenv/bin/python]
 """
 from __future__ import annotations
 
@@ -23,7 +31,11 @@ import argparse
 import hashlib
 import json
 import os
+import resource
 import shutil
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -65,13 +77,97 @@ def _feeds(sess, rng):
     return out
 
 
+COLD = r"""
+import json, sys, time
+t0 = time.process_time()
+import cranio
+t1 = time.process_time()
+p = cranio.Predictor.from_bundle(sys.argv[1] or None, num_threads=1, session_cache_dir=sys.argv[2] or None)
+t2 = time.process_time()
+import numpy as np
+img = np.load(sys.argv[3])
+t3 = time.process_time()
+faces = p.predict(img)
+t4 = time.process_time()
+ev = sorted(set(p.session_cache.events.values())) if p.session_cache else []
+print(json.dumps({"import": t1 - t0, "from_bundle": t2 - t1, "ready": t2 - t0, "first_photo": t4 - t3,
+                  "faces": len(faces), "cache": ev}))
+"""
+
+
+def _children_cpu(cmd) -> float:
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    subprocess.run(cmd, check=True, capture_output=True)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def cold(args) -> int:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_vs_mediapipe import MP_COLD
+
+    import cv2
+
+    photo = Path(__file__).resolve().parents[1] / "tests/fixtures/photos/astronaut.png"
+    work = Path(tempfile.mkdtemp(prefix="cranio_cold_"))
+    npy = work / "photo.npy"
+    np.save(npy, cv2.cvtColor(cv2.imread(str(photo)), cv2.COLOR_BGR2RGB))
+    warm = work / "warm"
+    bundle = args.bundle or ""
+
+    def py(cache: str) -> dict:
+        r = subprocess.run([sys.executable, "-c", COLD, bundle, cache, str(npy)], capture_output=True, text=True,
+                           check=True)
+        return json.loads(r.stdout.strip().splitlines()[-1])
+
+    py(str(warm))  # writes the warm cache
+    rows: dict = {}
+    for i in range(args.cold):
+        for name in ("no cache", "empty cache (writes it)", "warm cache"):
+            cache = {"no cache": "", "warm cache": str(warm)}.get(name, str(work / f"empty{i}"))
+            d = py(cache)
+            want = {"no cache": [], "warm cache": ["hit"]}.get(name, ["miss"])
+            assert d["cache"] == want and d["faces"] == 1, (name, d)
+            rows.setdefault(name, []).append(d)
+        if args.cpp:
+            cmd = [args.cpp, "predict", str(photo), "-o", str(work / "cpp_out"), "-q"] + (
+                ["--bundle", bundle] if bundle else [])
+            if i == 0:
+                _children_cpu(cmd + ["--session-cache", str(work / "cpp_warm")])
+            rows.setdefault("C++ predict, no cache", []).append({"process": _children_cpu(cmd)})
+            rows.setdefault("C++ predict, warm cache", []).append(
+                {"process": _children_cpu(cmd + ["--session-cache", str(work / "cpp_warm")])})
+        if args.mediapipe_python and Path(args.mediapipe_python).exists():
+            r = subprocess.run([args.mediapipe_python, "-c", MP_COLD, str(npy)], capture_output=True, text=True,
+                               env={**os.environ, "GLOG_minloglevel": "2"})
+            if r.returncode == 0:
+                d = json.loads(r.stdout.strip().splitlines()[-1])
+                rows.setdefault("MediaPipe", []).append({"import": d["import_s"], "from_bundle": d["ready_s"] - d["import_s"],
+                                                         "ready": d["ready_s"], "first_photo": d["first_s"]})
+    shutil.rmtree(work, ignore_errors=True)
+    print(f"load average {' / '.join(f'{x:.2f}' for x in os.getloadavg())} at the end, onnxruntime {ort.__version__}, "
+          f"{args.cold} fresh processes each, interleaved; CPU ms, median (min)")
+    cols = ("import", "from_bundle", "ready", "first_photo", "process")
+    print(f"{'':28s}" + "".join(f"{c:>20s}" for c in cols))
+    for name, ds in rows.items():
+        cells = "".join(f"{np.median([d[c] for d in ds]) * 1e3:>12.1f} ({min(d[c] for d in ds) * 1e3:>5.1f})"
+                        if c in ds[0] else f"{'':>20s}" for c in cols)
+        print(f"{name:28s}{cells}")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--bundle", default=None)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default="build/session_open")
     ap.add_argument("--bundle-out", default="")
+    ap.add_argument("--cold", type=int, default=0, metavar="N", help="the session cache in N rounds of fresh processes")
+    ap.add_argument("--cpp", default="", metavar="CLI", help="with --cold: also the C++ cranio-cli")
+    ap.add_argument("--mediapipe-python", default="", metavar="PY", help="with --cold: also MediaPipe (its venv's python)")
     args = ap.parse_args()
+    if args.cold:
+        return cold(args)
     b = Bundle.load(args.bundle)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
