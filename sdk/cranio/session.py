@@ -153,9 +153,10 @@ def _read_regular(path: Path, limit: int) -> Optional[bytes]:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode) or st.st_size > limit:
             return None
-        with os.fdopen(fd, "rb") as f:
+        with os.fdopen(fd, "rb", buffering=0) as f:  # unbuffered: one read into a bytes of the file's size
             fd = -1
-            return f.read(limit + 1)
+            blob = f.read(st.st_size)
+            return blob if len(blob) == st.st_size else None
     except OSError:
         return None
     finally:
