@@ -90,6 +90,28 @@ def test_miss_then_hit_bitwise(bundle, reference, tmp_path):
     _assert_bitwise(reference, got_hit)
 
 
+def test_concurrent_writers(bundle, tmp_path):
+    """Three processes start on one empty directory at once: all run, the entries they leave are whole
+    (checksums hold) and the next predictor only hits; no temporary file is left."""
+    import subprocess
+    import sys
+
+    code = ("import sys, cranio; p = cranio.Predictor.from_bundle(session_cache_dir=sys.argv[1]); "
+            "print(len(p.predict(sys.argv[2])))")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO / "sdk"), os.environ.get("PYTHONPATH", "")]))
+    d = tmp_path / "shared"
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(d), str(PHOTOS[0])], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(3)]
+    for pr in procs:
+        out, err = pr.communicate(timeout=300)
+        assert pr.returncode == 0 and out.strip() == "1", err
+        assert "session_cache_dir" not in err, err
+    _check_sidecars(d)
+    assert not [p.name for p in d.iterdir() if p.name.startswith(".")]
+    pred = cranio.Predictor.from_bundle(bundle, session_cache_dir=d)
+    assert set(pred.session_cache.events.values()) == {"hit"}
+
+
 def test_file_names_follow_the_key(bundle, tmp_path):
     cranio.Predictor.from_bundle(bundle, session_cache_dir=tmp_path, output_face_params=False, output_skull=False)
     spec = bundle.models["detector"]
