@@ -208,6 +208,25 @@ def test_java_options_reach_the_pipeline(java_binding, tmp_path):
     assert counts["default", "rolled"][1] == [True] and counts["norc", "rolled"][1] == [False]
 
 
+def test_java_session_cache(java_binding, tmp_path):
+    """PredictorOptions.sessionCacheDir: Java writes the entries Python's session_cache_dir reads as hits (the
+    same keys), and with the cache (miss, then hit) gives Python's numbers bit for bit."""
+    bundle = default_bundle()
+    cache = tmp_path / "cache"
+    py = cranio.Predictor.from_bundle(bundle, max_faces=0, num_threads=1)
+    for run in ("miss", "hit"):
+        out = tmp_path / run
+        _driver(java_binding, "predict", bundle, out, f"maxFaces=0,sessionCacheDir={cache}",
+                f"astronaut=file:{PHOTOS / 'astronaut.png'}", f"camera=file:{PHOTOS / 'camera.png'}")
+        for tag in ("astronaut", "camera"):
+            _check(out, tag, py.predict(str(PHOTOS / f"{tag}.png")))
+    entries = sorted(p.name for p in cache.glob("*.onnx"))
+    assert len(entries) == 6  # detector, detector_full, landmarker, face_fit, skull_regressor, skull_decoder
+    hit = cranio.Predictor.from_bundle(bundle, max_faces=0, session_cache_dir=cache)
+    hit.fallback_detector
+    assert set(hit.session_cache.events.values()) == {"hit"}
+
+
 def test_java_refine_landmarks(java_binding, tmp_path):
     """refineLandmarks from Java runs the attention mesh as Python's refine_landmarks does (478 landmarks, the
     same bits; test_detector_flags.py's refined_bundle: the default bundle or a copy with the model added)."""

@@ -15,7 +15,7 @@ import java.util.List;
  * runtime's there).
  *
  * <pre>
- * predict BUNDLE OUT_DIR OPTIONS SPEC...      OPTIONS = maxFaces=N[,fallback=0|1][,recrop=0|1][,sex=unknown|female|male][,fullRange=0|1][,refineLandmarks=0|1][,outputFaceParams=0|1][,outputSkull=0|1]   SPEC = tag=file:PATH | tag=bytes:PATH
+ * predict BUNDLE OUT_DIR OPTIONS SPEC...      OPTIONS = maxFaces=N[,fallback=0|1][,recrop=0|1][,sex=unknown|female|male][,fullRange=0|1][,refineLandmarks=0|1][,outputFaceParams=0|1][,outputSkull=0|1][,sessionCacheDir=DIR]   SPEC = tag=file:PATH | tag=bytes:PATH
  *                                            | tag=pixels:RAW:W:H:STRIDE:FORMAT | tag=direct:RAW:W:H:STRIDE:FORMAT
  *   BUNDLE "memory:ZIP" loads the zip's bytes with Predictor.createFromMemory. Writes OUT_DIR/tag/: info.txt
  *   (faces width height), per face i: i_NAME.f32 arrays (little-endian) and i_scalars.f64, i_skull.obj.
@@ -64,6 +64,7 @@ public final class BindingDriver {
         case "sex": o.sex(Sex.valueOf(v.toUpperCase(java.util.Locale.ROOT))); break;
         case "outputFaceParams": o.outputFaceParams(v.equals("1")); break;
         case "outputSkull": o.outputSkull(v.equals("1")); break;
+        case "sessionCacheDir": o.sessionCacheDir(v); break;
         default: throw new IllegalArgumentException("unknown option " + k);
       }
     }
