@@ -24,9 +24,16 @@ if [ -z "$build_dir" ]; then
   [ "$sanitize" = ON ] && build_dir=cpp_runtime/build-asan
   [ "$fuzz" = ON ] && build_dir=cpp_runtime/build-fuzz
 fi
+# The test suite runs on every core (pytest-xdist), so two workers may ask for the same build at once:
+# one builds, the other waits for it and then finds it up to date. flock is util-linux (always on Debian).
+mkdir -p "$build_dir"
+exec 9>"$build_dir/.build.lock"
+flock 9
 ort_root="${ONNXRUNTIME_ROOT:-$PWD/cpp_runtime/third_party/onnxruntime}"
 if [ ! -f "$ort_root/include/onnxruntime_cxx_api.h" ]; then
-  bash scripts/fetch_onnxruntime.sh "$ort_root"
+  mkdir -p "$(dirname "$ort_root")"
+  (flock 8; [ -f "$ort_root/include/onnxruntime_cxx_api.h" ] || bash scripts/fetch_onnxruntime.sh "$ort_root"
+  ) 8>"$ort_root.lock"
 fi
 # The fixture bundle is written by the Python that has the project's packages (onnx, numpy).
 python="${PYTHON:-$(command -v python3)}"
