@@ -164,7 +164,8 @@ if(CRANIO_BUILD_TESTS)
   find_package(GTest REQUIRED)
   find_package(Python3 COMPONENTS Interpreter REQUIRED)
   add_executable(cranio_tests tests/test_sha256.cc tests/test_bundle.cc tests/test_image.cc tests/test_mesh.cc
-                              tests/test_c_api.cc tests/test_predictor.cc tests/test_scan_fit.cc)
+                              tests/test_c_api.cc tests/test_predictor.cc tests/test_scan_fit.cc
+                              tests/test_session_cache.cc)
   target_link_libraries(cranio_tests PRIVATE cranio_internal cranio_tools GTest::gtest GTest::gtest_main)
   if(CRANIO_BUILD_CLI)
     target_sources(cranio_tests PRIVATE tests/test_image_io.cc tests/test_mesh_read.cc)
