@@ -9,6 +9,9 @@ a + ab*v + ac*w). These tests pin the export side's arithmetic and check real su
 """
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -76,15 +79,9 @@ def _chunk_stream(fat: np.ndarray, seed: int, chunk: int) -> np.random.Generator
     return rng
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(not (ANATOMY / "population.npz").is_file() or not (ANATOMY / "template.npz").is_file(),
-                    reason="needs the anatomy build (build/anatomy/population.npz, template.npz)")
-def test_skin_placement_reproduces_the_bundles_face_model():
-    """Three test-split subjects' faces placed again on their stored skulls (the skull population is
-    reproducible bit for bit) and projected on the committed face model give the shape coefficients the
-    face fit was trained with (its checkpoint's test_identities) to float32 rounding; with 71d28f3's
-    arithmetic every one of the 300 test subjects was off by 0.009-0.75 SD."""
-    safetensors = pytest.importorskip("safetensors.numpy")
+def _replaced_test_faces(n: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """(faces [n,468,3] float32, indices) of the first n test-split subjects (3, 10, 13: chunk 0) placed again
+    on their stored skulls (the skull population is reproducible bit for bit) with the build's own draws."""
     from cranio_export.anatomy.skin import SkinModel
     from cranio_export.anatomy.template import load_template
 
@@ -92,18 +89,40 @@ def test_skin_placement_reproduces_the_bundles_face_model():
         split, fat_all, thick_all = z["split"], z["fat_factor"], z["thickness_drawn"]
         seed = int(z["seed"])
         chunk = 250                                  # population.generate_population's default
-        sub = np.flatnonzero(split == 2)[:3]         # test subjects 3, 10, 13 of chunk 0
+        sub = np.flatnonzero(split == 2)[:n]
         assert (sub < chunk).all()
         skulls = z["skull_vertices"][:chunk][sub].astype(np.float64)
-    ck = safetensors.load_file(str(FACE_MODEL_CKPT))
     skin = SkinModel(load_template(ANATOMY / "template.npz"))
     rng = _chunk_stream(fat_all[:chunk], seed, 0)
     fat, thick = skin.draw_thickness(rng, chunk)
     own = rng.standard_normal((chunk, 7))
     assert np.array_equal(fat.astype(np.float32), fat_all[:chunk])
     assert np.array_equal(thick.astype(np.float32), thick_all[:chunk])
-    faces = np.stack([skin.place_one(s, thick[i], own[i]) for s, i in zip(skulls, sub)]).astype(np.float32)
+    return np.stack([skin.place_one(s, thick[i], own[i]) for s, i in zip(skulls, sub)]).astype(np.float32), sub
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (ANATOMY / "population.npz").is_file() or not (ANATOMY / "template.npz").is_file(),
+                    reason="needs the anatomy build (build/anatomy/population.npz, template.npz)")
+def test_skin_placement_reproduces_the_bundles_face_model(tmp_path):
+    """Three test-split subjects' faces placed again and projected on the committed face model give the
+    shape coefficients the face fit was trained with (its checkpoint's test_identities) to float32
+    rounding; with 71d28f3's arithmetic every one of the 300 test subjects was off by 0.009-0.75 SD.
+
+    In a child process with 2 OpenBLAS threads, the bundle build's (its 2-core machine's default): the
+    placement's small matrix products round differently with 1 thread, and the clearing's ties carry that
+    to the faces (up to 0.9 mm on 2 of these 3 subjects), so the population is reproducible only at the
+    thread count (and presumably the CPU kernels) it was built with."""
+    safetensors = pytest.importorskip("safetensors.numpy")
+    out = tmp_path / "faces.npy"
+    code = ("import sys; import numpy as np; sys.path.insert(0, sys.argv[1]); import test_face_model_repro as t; "
+            "np.save(sys.argv[2], t._replaced_test_faces()[0])")
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "2", "OMP_NUM_THREADS": "2"}
+    subprocess.run([sys.executable, "-c", code, str(Path(__file__).parent), str(out)], env=env, check=True,
+                   timeout=600)
+    faces = np.load(out)
+    ck = safetensors.load_file(str(FACE_MODEL_CKPT))
     basis = ck["shape_basis"].reshape(len(ck["shape_basis"]), -1).astype(np.float64)
-    coeffs = ((faces.reshape(len(sub), -1).astype(np.float64) - ck["mean"].reshape(-1)) @ basis.T
+    coeffs = ((faces.reshape(len(faces), -1).astype(np.float64) - ck["mean"].reshape(-1)) @ basis.T
               / (basis ** 2).sum(1))
-    np.testing.assert_allclose(coeffs, ck["test_identities"][:3], atol=2e-4)
+    np.testing.assert_allclose(coeffs, ck["test_identities"][:len(faces)], atol=2e-4)
