@@ -103,7 +103,9 @@ def build_population_step(out: Path, n_subjects: int, seed: int, force: bool = F
     path = out / "population.npz"
     key = {"version": STEP_VERSION["population"], "template": _file_digest(tpath), "subjects": n_subjects,
            "seed": seed, "sources": _source_digest("craniometrics") + _source_digest("soft_tissue"),
-           "code": _code_digest("population", "craniometrics", "skin")}
+           # surface: the skin clearing's closest points (their last bits decide which skin corners a
+           # tie pushes, so the faces move by millimetres with them: tests/test_face_model_repro.py)
+           "code": _code_digest("population", "craniometrics", "skin", "surface")}
     if _cached(path, key, force):
         print(f"population: cached {path}")
         return path
