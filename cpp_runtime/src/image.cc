@@ -2,10 +2,8 @@
 // exact integer rules (gray -> replicate, alpha dropped, 16-bit -> v >> 8), and images whose longer side
 // exceeds 2048 are downscaled by the integer factor k with rounded block means, reading the caller's buffer
 // once, so memory stays bounded by the output size.
-#include <algorithm>
 #include <cstring>
 #include <limits>
-#include <vector>
 
 #include "cranio/cranio.h"
 
@@ -68,55 +66,6 @@ inline void Pixel(const uint8_t* row, int x, PixelFormat f, uint32_t rgb[3]) {
   }
 }
 
-// The portable build targets baseline x86-64 (SSE2); on glibc x86-64 the RGB8 downscale is also compiled for
-// AVX2 and picked at load time (GCC/clang function multiversioning), which halves the 12 Mpx case. Integer
-// arithmetic: every version writes the same bytes. ARM's baseline NEON needs no second version.
-#if defined(__x86_64__) && defined(__GLIBC__) && !defined(__ANDROID__)
-#define CRANIO_X86_CLONES __attribute__((target_clones("avx2", "default")))
-#else
-#define CRANIO_X86_CLONES
-#endif
-
-// The common case (decoded photos are RGB8): the block sums of the general loop with 32-bit accumulators
-// (255 * k^2 fits for k <= 4096) and no per-pixel format switch; k = 2 without accumulators. The same bytes
-// as the general loop (tests/test_image.cc), several times faster at 4000x3000 (issue #13).
-CRANIO_X86_CLONES
-void DownscaleRGB8(const uint8_t* base, std::size_t stride, int k, int ow, int oh, uint8_t* out) {
-  const uint32_t kk = uint32_t(k) * uint32_t(k), half = kk / 2;
-  const std::size_t n = std::size_t(ow) * 3;
-  if (k == 2) {  // 12 Mpx phone photos: vertical pair sums (vectorised), then each byte from its 2x2 block
-    std::vector<uint16_t> rows(2 * n);
-    for (int oy = 0; oy < oh; ++oy) {
-      const uint8_t* r0 = base + std::size_t(2 * oy) * stride;
-      const uint8_t* r1 = r0 + stride;
-      for (std::size_t j = 0; j < 2 * n; ++j) rows[j] = uint16_t(r0[j] + r1[j]);
-      uint8_t* o = out + std::size_t(oy) * n;
-      const uint16_t* t = rows.data();
-      for (int ox = 0; ox < ow; ++ox, o += 3, t += 6) {
-        o[0] = uint8_t((t[0] + t[3] + 2u) >> 2);
-        o[1] = uint8_t((t[1] + t[4] + 2u) >> 2);
-        o[2] = uint8_t((t[2] + t[5] + 2u) >> 2);
-      }
-    }
-    return;
-  }
-  std::vector<uint32_t> acc(n);
-  for (int oy = 0; oy < oh; ++oy) {
-    std::fill(acc.begin(), acc.end(), 0u);
-    for (int dy = 0; dy < k; ++dy) {
-      const uint8_t* p = base + std::size_t(oy * k + dy) * stride;
-      uint32_t* a = acc.data();
-      for (int ox = 0; ox < ow; ++ox, a += 3) {
-        for (int dx = 0; dx < k; ++dx, p += 3) {
-          a[0] += p[0]; a[1] += p[1]; a[2] += p[2];
-        }
-      }
-    }
-    uint8_t* o = out + std::size_t(oy) * n;
-    for (std::size_t i = 0; i < n; ++i) o[i] = uint8_t((acc[i] + half) / kk);
-  }
-}
-
 }  // namespace
 
 PreparedImage PrepareImage(const ImageView& image, int max_side) {
@@ -155,7 +104,43 @@ PreparedImage PrepareImage(const ImageView& image, int max_side) {
     return out;
   }
   if (f == PixelFormat::kRGB8 && k <= 4096) {
-    DownscaleRGB8(base, stride, k, out.width, out.height, out.storage.data());
+    // The common case (decoded photos are RGB8): the same block sums with 32-bit accumulators (255 * k^2
+    // fits for k <= 4096) and no per-pixel format switch, k = 2 without accumulators; the same bytes as
+    // the general loop below (tests/test_image.cc), several times faster at 4000x3000 (issue #13).
+    const uint32_t kk = uint32_t(k) * uint32_t(k), half = kk / 2;
+    const std::size_t n = std::size_t(out.width) * 3;
+    if (k == 2) {  // 12 Mpx phone photos: each output byte straight from its 2x2 block
+      std::vector<uint16_t> rows(2 * n);
+      for (int oy = 0; oy < out.height; ++oy) {
+        const uint8_t* r0 = base + std::size_t(2 * oy) * stride;
+        const uint8_t* r1 = r0 + stride;
+        for (std::size_t j = 0; j < 2 * n; ++j) rows[j] = uint16_t(r0[j] + r1[j]);  // vertical pairs
+        uint8_t* o = &out.storage[std::size_t(oy) * n];
+        const uint16_t* t = rows.data();
+        for (int ox = 0; ox < out.width; ++ox, o += 3, t += 6) {
+          o[0] = uint8_t((t[0] + t[3] + 2u) >> 2);
+          o[1] = uint8_t((t[1] + t[4] + 2u) >> 2);
+          o[2] = uint8_t((t[2] + t[5] + 2u) >> 2);
+        }
+      }
+      out.data = out.storage.data();
+      return out;
+    }
+    std::vector<uint32_t> acc(n);
+    for (int oy = 0; oy < out.height; ++oy) {
+      std::fill(acc.begin(), acc.end(), 0u);
+      for (int dy = 0; dy < k; ++dy) {
+        const uint8_t* p = base + std::size_t(oy * k + dy) * stride;
+        uint32_t* a = acc.data();
+        for (int ox = 0; ox < out.width; ++ox, a += 3) {
+          for (int dx = 0; dx < k; ++dx, p += 3) {
+            a[0] += p[0]; a[1] += p[1]; a[2] += p[2];
+          }
+        }
+      }
+      uint8_t* o = &out.storage[std::size_t(oy) * n];
+      for (std::size_t i = 0; i < n; ++i) o[i] = uint8_t((acc[i] + half) / kk);
+    }
     out.data = out.storage.data();
     return out;
   }
