@@ -175,7 +175,7 @@ if(CRANIO_BUILD_TESTS)
   target_compile_options(cranio_tests PRIVATE ${CRANIO_FLAGS})
   # Compile time is the test suite's largest cost on 2 cores: the test files parse gtest and nlohmann-json
   # once (a precompiled header) and, in release builds, are compiled at -O1 while the library under test
-  # keeps -O3 (their compile CPU 161 -> 89 s; no float result depends on -O under -ffp-contract=off).
+  # keeps -O3 (their compile CPU 120 -> 72 s, quiet machine; no float result depends on -O under -ffp-contract=off).
   target_precompile_headers(cranio_tests PRIVATE <gtest/gtest.h> <nlohmann/json.hpp> <filesystem> <random>)
   target_compile_options(cranio_tests PRIVATE $<$<CONFIG:Release>:-O1>)
   set_target_properties(cranio_tests PROPERTIES BUILD_RPATH "${ONNXRUNTIME_ROOT}/lib")
