@@ -455,7 +455,7 @@ def _predict(args: argparse.Namespace) -> int:
                             max_faces=max_faces, full_range=args.full_range, num_threads=args.threads, sex=args.sex,
                             output_face_params=not args.landmarks_only,
                             output_skull=not (args.landmarks_only or args.no_skull), **detector_options(args),
-                            **({"session_cache_dir": args.session_cache} if getattr(args, "session_cache", None) is not None else {}))
+                            session_cache_dir=getattr(args, "session_cache", None))
     predictor = Predictor.from_bundle(args.bundle, options=opts)
     if getattr(args, "same_person", False):
         return _predict_person(predictor, items, outdir, args, is_input)
