@@ -70,11 +70,13 @@ def _kind(mode: int) -> str:
 
 
 def read_regular_file(path: PathLike, limit: int = MAX_INPUT_BYTES,
-                      error: Type[Exception] = CranioError) -> bytes:
-    """The bytes of a regular file of at most ``limit`` bytes; otherwise ``error("<path>: <problem>")``."""
+                      error: Type[Exception] = CranioError, follow_symlinks: bool = True) -> bytes:
+    """The bytes of a regular file of at most ``limit`` bytes; otherwise ``error("<path>: <problem>")``.
+    ``follow_symlinks=False``: a symlink is refused too (O_NOFOLLOW), for files the program owns."""
     name = display(path)
     try:
-        fd = os.open(os.fspath(path), os.O_RDONLY | _O_NONBLOCK | _O_CLOEXEC | _O_BINARY)
+        fd = os.open(os.fspath(path), os.O_RDONLY | _O_NONBLOCK | _O_CLOEXEC | _O_BINARY
+                     | (0 if follow_symlinks else _O_NOFOLLOW))
     except OSError:
         raise error(f"{name}: {input_problem(path) or 'cannot open file'}") from None
     try:

@@ -5,7 +5,6 @@ import hashlib
 import numbers
 import os
 import platform
-import stat
 import tempfile
 import warnings
 from pathlib import Path
@@ -15,6 +14,7 @@ import onnxruntime as ort
 
 from .bundle import Bundle, check_session_io
 from .errors import BundleError, OptionsError
+from .fsio import read_regular_file
 
 #: more intra-op threads than this is refused (ONNX Runtime would try to start every one of them)
 MAX_THREADS = 256
@@ -142,26 +142,16 @@ class _Entry:
             pass
 
 
-def _read_regular(path: Path, limit: int) -> Optional[bytes]:
-    """The bytes of ``path`` if it is a regular file (not through a symlink) of at most ``limit`` bytes."""
-    flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_BINARY", 0)
+class _BadEntry(Exception):
+    pass
+
+
+def _read_entry(path: Path, limit: int) -> Optional[bytes]:
+    """A cache file's bytes if it is a regular file (not a symlink) of at most ``limit`` bytes, else None."""
     try:
-        fd = os.open(path, flags)
-    except OSError:
+        return read_regular_file(path, limit, _BadEntry, follow_symlinks=False)
+    except _BadEntry:
         return None
-    try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode) or st.st_size > limit:
-            return None
-        with os.fdopen(fd, "rb", buffering=0) as f:  # unbuffered: one read into a bytes of the file's size
-            fd = -1
-            blob = f.read(st.st_size)
-            return blob if len(blob) == st.st_size else None
-    except OSError:
-        return None
-    finally:
-        if fd >= 0:
-            os.close(fd)
 
 
 class SessionCache:
@@ -173,17 +163,15 @@ class SessionCache:
     def __init__(self, directory: "os.PathLike[str] | str"):
         self.directory = Path(os.fspath(directory))
         self.cpu = cpu_signature()
-        self.writable = True
-        self.warned = False
+        self.writable = True  # False after the one warning: nothing more is written
         #: per model key: "hit", "miss" (written), "rewritten" (a bad entry replaced), "off" (not cached)
         self.events: dict = {}
         if self.cpu is None:
             self._warn("this platform has no /proc/cpuinfo feature flags to key the cache on")
 
     def _warn(self, why: str) -> None:
-        self.writable = False
-        if not self.warned:
-            self.warned = True
+        if self.writable:
+            self.writable = False
             warnings.warn(f"session_cache_dir {str(self.directory)!r}: {why}; sessions open without the cache",
                           RuntimeWarning, stacklevel=2)
 
@@ -205,8 +193,8 @@ class SessionCache:
         if not self._usable(bundle, key):
             return None
         final, sidecar, _ = self._names(bundle, key, num_threads)
-        blob = _read_regular(final, MAX_CACHED_BYTES)
-        side = _read_regular(sidecar, 4096)
+        blob = _read_entry(final, MAX_CACHED_BYTES)
+        side = _read_entry(sidecar, 4096)
         if os.path.lexists(final):
             self.events[key] = "rewritten"  # unless it checks out below (a symlink, a huge file: never read)
         if blob is None:
@@ -243,7 +231,7 @@ class SessionCache:
         readers see the old entry or the new one, never half a file)."""
         side_tmp = None
         try:
-            blob = _read_regular(entry.tmp, MAX_CACHED_BYTES)
+            blob = _read_entry(entry.tmp, MAX_CACHED_BYTES)
             if not blob:
                 raise OSError(0, "ONNX Runtime saved no optimised graph")
             fd, side_tmp = tempfile.mkstemp(prefix=".sha256-", suffix=".tmp", dir=self.directory)
