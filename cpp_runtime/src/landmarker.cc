@@ -9,7 +9,7 @@
 
 namespace cranio {
 
-Landmarker::Landmarker(const Bundle& b, const ModelOptions& threads, const std::string& key) : model_(b, key, threads) {
+Landmarker::Landmarker(const Bundle& b, const ModelOptions& options, const std::string& key) : model_(b, key, options) {
   int found = 0;
   for (const TensorSpec& t : b.models.at(key).outputs)
     if (t.name == "landmark_rois" || t.name == "roll_offset" || t.name == "in_image") ++found;

@@ -138,9 +138,8 @@ SessionCache::SessionCache(std::string dir) : dir_(std::move(dir)), cpu_(CpuSign
 }
 
 void SessionCache::Warn(const std::string& why) {
+  if (!writable_) return;  // one warning; nothing is written after it
   writable_ = false;
-  if (warned_) return;
-  warned_ = true;
   std::fprintf(stderr, "cranio: warning: session_cache_dir '%s': %s; sessions open without the cache\n", dir_.c_str(),
                why.c_str());
 }

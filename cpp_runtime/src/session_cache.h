@@ -46,7 +46,7 @@ class SessionCache {
   std::string Final(const std::string& key, const std::string& sha256, int num_threads) const;
   void Warn(const std::string& why);
   std::string dir_, cpu_;
-  bool writable_ = true, warned_ = false;
+  bool writable_ = true;  // false after the one warning
   std::map<std::string, std::string> events_;
 };
 

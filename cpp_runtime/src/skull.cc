@@ -18,7 +18,7 @@ std::vector<float> SkullRegressor::Run(const std::vector<float>& shape, int n, i
   return std::move(out[0].f32);
 }
 
-SkullDecoder::SkullDecoder(const Bundle& b, const ModelOptions& threads) : model_(b, "skull_decoder", threads) {
+SkullDecoder::SkullDecoder(const Bundle& b, const ModelOptions& options) : model_(b, "skull_decoder", options) {
   // Optional input: decoders with skin clearance also take the face identity shape.
   for (const TensorSpec& t : b.models.at("skull_decoder").inputs)
     if (t.name == "shape") takes_shape_ = true;

@@ -17,7 +17,7 @@ struct Detections {
 
 class Detector {
  public:
-  Detector(const Bundle& b, const std::string& key, const ModelOptions& threads) : model_(b, key, threads) {}
+  Detector(const Bundle& b, const std::string& key, const ModelOptions& options) : model_(b, key, options) {}
   Detections Run(const PreparedImage& image, float score_threshold) const;
  private:
   Model model_;
@@ -42,7 +42,7 @@ struct LandmarkResult {
 class Landmarker {
  public:
   // key: "landmarker", or "landmarker_attention" (PredictorOptions::refine_landmarks)
-  Landmarker(const Bundle& b, const ModelOptions& threads, const std::string& key = "landmarker");
+  Landmarker(const Bundle& b, const ModelOptions& options, const std::string& key = "landmarker");
   // rois: the first n detector rois [n,2,3].
   LandmarkResult Run(const PreparedImage& image, const float* rois, int n) const;
   bool has_recrop() const { return recrop_; }
@@ -60,7 +60,7 @@ struct FitResult {
 
 class FaceFitter {
  public:
-  FaceFitter(const Bundle& b, const ModelOptions& threads) : model_(b, "face_fit", threads) {}
+  FaceFitter(const Bundle& b, const ModelOptions& options) : model_(b, "face_fit", options) {}
   FitResult Run(const float* landmarks, int n) const;  // landmarks [n,468,3]
  private:
   Model model_;
@@ -68,7 +68,7 @@ class FaceFitter {
 
 class SkullRegressor {
  public:
-  SkullRegressor(const Bundle& b, const ModelOptions& threads) : model_(b, "skull_regressor", threads) {}
+  SkullRegressor(const Bundle& b, const ModelOptions& options) : model_(b, "skull_regressor", options) {}
   // returns [n, C] coefficients
   std::vector<float> Run(const std::vector<float>& shape, int n, int num_shape, float sex, int* num_coeffs) const;
  private:
@@ -77,7 +77,7 @@ class SkullRegressor {
 
 class SkullDecoder {
  public:
-  SkullDecoder(const Bundle& b, const ModelOptions& threads);
+  SkullDecoder(const Bundle& b, const ModelOptions& options);
   // returns [n, V, 3] vertices; shape [n, num_shape] is fed when the model takes it (skin clearance)
   std::vector<float> Run(const std::vector<float>& coeffs, int n, int num_coeffs, const std::vector<float>& jaw,
                          const std::vector<float>& shape, int num_shape, int* num_vertices) const;
