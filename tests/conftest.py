@@ -7,13 +7,13 @@ ending the run alone on one core. The order inside each file, and of every other
 from __future__ import annotations
 
 LONG_FIRST = (
-    "test_cpp_sanitizers.py",       # the ASan/UBSan + libFuzzer build (~4-5 min), its ctest and the fuzz smoke run
-    "test_cpp_runtime.py",          # the release build (~2-4 min) every other C++ test reuses
-    "test_anatomy_population.py",   # the anatomy template (~1-2 min)
+    "test_cpp_sanitizers.py",       # the ASan/UBSan + libFuzzer build, its ctest and the fuzz smoke run
+    "test_cpp_runtime.py",          # the release build every other C++ test reuses
+    "test_anatomy_population.py",   # the anatomy template
     "test_skull_heldout.py",
     "test_face_fit_learned.py",
     "test_batch.py",
-)
+)  # the slowest files of benchmarks/results/test_suite.md's runs
 
 
 def pytest_collection_modifyitems(config, items):
