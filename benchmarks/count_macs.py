@@ -1,7 +1,7 @@
 """Multiply-accumulates per model from the real shapes of one real photo, beside ONNX Runtime's measured
 time per model and per op type, and each model's MAC bound on this CPU.
 
-    python benchmarks/count_macs.py [--bundle DIR] [--image PHOTO] [--runs 30] [--ghz 2.45] [--json OUT]
+    python benchmarks/count_macs.py [--bundle DIR] [--image PHOTO] [--runs 30] [--ghz G] [--lanes L] [--json OUT]
 
 Every model runs through the Python runtime's own stages (contract session settings, one thread) with
 ONNX Runtime's profiler on; the profiler records each node's input and output shapes as they were on
@@ -9,8 +9,10 @@ this photo (not guessed: the image size, the number of faces and the re-crops de
 Conv = prod(output) * Cin/group * prod(kernel); ConvTranspose = prod(input) * Cout/group * prod(kernel);
 MatMul/Gemm = prod(output) * K; FusedConv/FusedGemm/FusedMatMul (ORT's fusions) likewise.
 
-Bound: MACs / (lanes * 2 FMA units * GHz) at half that peak (AVX2: 8 float32 or 4 float64 lanes per FMA;
-Zen 3 has two FMA pipes), the same yardstick as issue #13. Measured = median over --runs of the stage's CPU
+Bound: MACs / (lanes * 2 FMA units * GHz) at half that peak, the same yardstick as issue #13: AVX2 has 8
+float32 (4 float64) lanes per FMA and Zen 2/3 and Intel's cores two FMA pipes; Zen 1 (AMD family 23, model
+< 0x30) splits every 256-bit FMA into two 128-bit halves, so 4 lanes there. Clock and lanes default to what
+/proc/cpuinfo says of this machine. Measured = median over --runs of the stage's CPU
 time per photo (process CPU clock, profiler off); op shares are of the profiled node time.
 """
 from __future__ import annotations
@@ -137,25 +139,40 @@ def profile_models(bundle, image, runs: int) -> dict:
     return {"faces": len(faces), "models": out}
 
 
+def machine_cpu() -> dict:
+    """Clock (GHz) and float32 lanes per FMA of this machine's CPU, from /proc/cpuinfo (2.45 / 8 if unknown)."""
+    sys.path.insert(0, str(REPO / "sdk"))
+    from cranio.bench import machine_info
+    m = machine_info()
+    ghz = float(m.get("cpu_mhz", 2450.0)) / 1e3
+    zen1 = m["cpu"].startswith("AMD") and m.get("cpu_family") == "23" and int(m.get("cpu_model", "0")) < 0x30
+    return {"ghz": ghz, "lanes": 4 if zen1 else 8}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--bundle", default=None)
     ap.add_argument("--image", default=str(REPO / "tests/fixtures/photos/astronaut.png"))
     ap.add_argument("--runs", type=int, default=30)
-    ap.add_argument("--ghz", type=float, default=2.45, help="core clock for the bound (EPYC here: 2.45)")
+    cpu = machine_cpu()
+    ap.add_argument("--ghz", type=float, default=cpu["ghz"], help=f"core clock for the bound (here {cpu['ghz']:.2f})")
+    ap.add_argument("--lanes", type=int, default=cpu["lanes"],
+                    help=f"float32 lanes per FMA instruction (here {cpu['lanes']})")
     ap.add_argument("--json", default="")
     args = ap.parse_args()
     r = profile_models(args.bundle, args.image, args.runs)
     total_macs = 0
     print(f"{'model':<16}{'MACs M':>9}{'mostly':>8}{'nodes':>7}{'runs':>6}{'ms':>8}{'bound ms':>10}{'x bound':>9}  top ops")
     for k, m in r["models"].items():
-        bound = m["macs_f32_equiv"] / (8 * 2 * args.ghz * 1e9 * 0.5) * 1e3 * m["calls_per_photo"]
+        bound = m["macs_f32_equiv"] / (args.lanes * 2 * args.ghz * 1e9 * 0.5) * 1e3 * m["calls_per_photo"]
         m["bound_ms"] = bound
         total_macs += m["macs"] * m["calls_per_photo"]
         top = ", ".join(f"{op} {100 * f:.0f}%" for op, _, f in m["top_ops"][:5])
         print(f"{k:<16}{m['macs'] / 1e6:>9.2f}{m['mac_dtype']:>8}{m['nodes']:>7}{m['calls_per_photo']:>6.1f}"
               f"{m['cpu_ms']:>8.2f}{bound:>10.2f}{m['cpu_ms'] / bound if bound else float('nan'):>9.1f}  {top}")
-    print(f"total {total_macs / 1e6:.1f} M MACs per photo ({r['faces']} face(s)); bound {total_macs / (8 * args.ghz * 1e9) * 1e3:.2f} ms")
+    print(f"total {total_macs / 1e6:.1f} M MACs per photo ({r['faces']} face(s)); bound "
+          f"{total_macs / (args.lanes * args.ghz * 1e9) * 1e3:.2f} ms ({args.lanes} lanes x 2 FMA at half peak, "
+          f"{args.ghz:.2f} GHz)")
     if args.json:
         Path(args.json).write_text(json.dumps(r, indent=1))
     return 0

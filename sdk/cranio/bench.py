@@ -39,20 +39,38 @@ def percentile_ms(values: List[float], q: float) -> float:
 
 
 def machine_info() -> Dict[str, Any]:
+    """The machine a measurement ran on. Beside the model name, the CPU family / model and clock from
+    /proc/cpuinfo: a cloud VM's "AMD EPYC" can be a Zen 1 at 2.0 GHz one day and a Zen 3 at 2.45 GHz the
+    next, and timings are comparable only on the same one."""
     import onnxruntime as ort
     import cv2
-    cpu = platform.processor() or ""
+    info: Dict[str, str] = {}
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
+                if not line.strip():
+                    break  # the first processor's block is enough
+                key, _, value = line.partition(":")
+                info.setdefault(key.strip(), value.strip())
     except OSError:
         pass
-    return {"cpu": cpu, "logical_cpus": os.cpu_count(), "machine": platform.machine(),
-            "system": f"{platform.system()} {platform.release()}", "python": platform.python_version(),
-            "onnxruntime": ort.__version__, "opencv": cv2.__version__, "numpy": np.__version__}
+    out = {"cpu": info.get("model name") or platform.processor() or "", "logical_cpus": os.cpu_count(), "machine": platform.machine(),
+           "system": f"{platform.system()} {platform.release()}", "python": platform.python_version(),
+           "onnxruntime": ort.__version__, "opencv": cv2.__version__, "numpy": np.__version__}
+    for key, name in (("cpu family", "cpu_family"), ("model", "cpu_model"), ("cpu MHz", "cpu_mhz")):
+        if key in info:
+            out[name] = info[key]
+    return out
+
+
+def cpu_text(m: Dict[str, Any]) -> str:
+    """'AMD EPYC, family 23 model 1, 1996 MHz' from machine_info() (the parts /proc/cpuinfo gave)."""
+    parts = [m["cpu"]]
+    if "cpu_family" in m and "cpu_model" in m:
+        parts.append(f"family {m['cpu_family']} model {m['cpu_model']}")
+    if "cpu_mhz" in m:
+        parts.append(f"{float(m['cpu_mhz']):.0f} MHz")
+    return ", ".join(parts)
 
 
 def run_bench(bundle: Union[None, str, os.PathLike] = None, image: Union[None, str, os.PathLike, np.ndarray] = None,
@@ -104,6 +122,6 @@ def format_bench(r: Dict[str, Any]) -> str:
     lines.append(f"cold start {r['cold_start_ms']:.1f} ms (load {r['load_ms']:.1f} + first predict "
                  f"{r['first_predict_ms']:.1f})   peak RSS {r['peak_rss_mb']:.1f} MB")
     m = r["machine"]
-    lines.append(f"machine: {m['cpu']} ({m['logical_cpus']} logical CPUs), {m['system']}, python {m['python']}, "
+    lines.append(f"machine: {cpu_text(m)} ({m['logical_cpus']} logical CPUs), {m['system']}, python {m['python']}, "
                  f"onnxruntime {m['onnxruntime']}, opencv {m['opencv']}")
     return "\n".join(lines)
