@@ -2,10 +2,20 @@
 // exact integer rules (gray -> replicate, alpha dropped, 16-bit -> v >> 8), and images whose longer side
 // exceeds 2048 are downscaled by the integer factor k with rounded block means, reading the caller's buffer
 // once, so memory stays bounded by the output size.
+#include <atomic>
 #include <cstring>
 #include <limits>
 
 #include "cranio/cranio.h"
+#include "image_internal.h"
+
+// The k = 2 downscale of 8-bit 3/4-channel pixels has an SSSE3 kernel on x86 (GCC/Clang, picked at run time:
+// the x86-64 baseline is SSE2); everything else, arm64 included, runs the portable loops below, which stay
+// the reference (tests/test_image.cc holds both to the block rule).
+#if (defined(__x86_64__) || defined(__i386__)) && (defined(__GNUC__) || defined(__clang__))
+#define CRANIO_DOWNSCALE_SSSE3 1
+#include <tmmintrin.h>
+#endif
 
 namespace cranio {
 
@@ -66,7 +76,96 @@ inline void Pixel(const uint8_t* row, int x, PixelFormat f, uint32_t rgb[3]) {
   }
 }
 
+std::atomic<bool> g_simd{true};
+
+#if CRANIO_DOWNSCALE_SSSE3
+bool HaveSsse3() {
+#ifdef __SSSE3__
+  return true;
+#else
+  static const bool have = __builtin_cpu_supports("ssse3");
+  return have;
+#endif
+}
+
+// k = 2 of 8-bit pixels with bpp (3 or 4) bytes, channel order given by r/g/b (byte offsets in a pixel):
+// out[3x + c] = (sum of the 2x2 block's channel c + 2) >> 2, the contract's rounded mean, for x < ow.
+// Each step reads 4 input pixel pairs per row (16-byte loads at 2 * bpp-pixel units), gathers every
+// channel's horizontal pair next to each other (pshufb), adds the pairs (pmaddubsw by 1), the two rows
+// (16-bit), rounds (pmulhrsw by 2^13 = (s + 2) >> 2 exactly for s <= 1020), packs and stores 12 output bytes
+// (a 16-byte store; the next step or the scalar tail overwrites the 4 extra bytes). The loads stay inside
+// the 2 * ow pixels of each row and the stores inside the output row.
+__attribute__((target("ssse3"))) void DownscaleBy2Ssse3(const uint8_t* base, std::size_t stride, int bpp, int r,
+                                                         int g, int b, int ow, int oh, uint8_t* out) {
+  const int u = 2 * bpp;  // input bytes of one output pixel
+  const char U = char(u);
+  const __m128i gather = _mm_setr_epi8(char(r), char(r + bpp), char(g), char(g + bpp), char(b), char(b + bpp),
+                                       char(U + r), char(U + r + bpp), char(U + g), char(U + g + bpp),
+                                       char(U + b), char(U + b + bpp), -1, -1, -1, -1);
+  const __m128i ones = _mm_set1_epi8(1);
+  const __m128i round = _mm_set1_epi16(1 << 13);
+  const __m128i compact = _mm_setr_epi8(0, 1, 2, 3, 4, 5, 8, 9, 10, 11, 12, 13, -1, -1, -1, -1);
+  const std::size_t n = std::size_t(ow) * 3;
+  for (int oy = 0; oy < oh; ++oy) {
+    const uint8_t* r0 = base + std::size_t(2 * oy) * stride;
+    const uint8_t* r1 = r0 + stride;
+    uint8_t* o = out + std::size_t(oy) * n;
+    int x = 0;
+    // Output pixels x..x+3 per step: loads end at input byte u * x + 2u + 16 <= u * ow and the store at
+    // output byte 3x + 16 <= 3 ow, both true while x + 6 <= ow (bpp 3 or 4).
+    for (; x + 6 <= ow; x += 4) {
+      const uint8_t* a = r0 + std::size_t(u) * x;
+      const uint8_t* c = r1 + std::size_t(u) * x;
+// (a macro, not a lambda: a lambda would not inherit the function's target("ssse3"))
+#define CRANIO_PAIRS(p) _mm_maddubs_epi16(_mm_shuffle_epi8(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p)), gather), ones)
+      __m128i s0 = _mm_add_epi16(CRANIO_PAIRS(a), CRANIO_PAIRS(c));
+      __m128i s1 = _mm_add_epi16(CRANIO_PAIRS(a + 2 * u), CRANIO_PAIRS(c + 2 * u));
+#undef CRANIO_PAIRS
+      __m128i q = _mm_packus_epi16(_mm_mulhrs_epi16(s0, round), _mm_mulhrs_epi16(s1, round));
+      _mm_storeu_si128(reinterpret_cast<__m128i*>(o + 3 * x), _mm_shuffle_epi8(q, compact));
+    }
+    for (; x < ow; ++x) {
+      const uint8_t* a = r0 + std::size_t(u) * x;
+      const uint8_t* c = r1 + std::size_t(u) * x;
+      o[3 * x] = uint8_t((a[r] + a[r + bpp] + c[r] + c[r + bpp] + 2u) >> 2);
+      o[3 * x + 1] = uint8_t((a[g] + a[g + bpp] + c[g] + c[g + bpp] + 2u) >> 2);
+      o[3 * x + 2] = uint8_t((a[b] + a[b + bpp] + c[b] + c[b + bpp] + 2u) >> 2);
+    }
+  }
+}
+#endif
+
+// The vector kernel for k = 2 where one applies (8-bit RGB/BGR/RGBA/BGRA on an SSSE3 CPU); false otherwise.
+bool DownscaleBy2Simd(const uint8_t* base, std::size_t stride, PixelFormat f, int ow, int oh, uint8_t* out) {
+#if CRANIO_DOWNSCALE_SSSE3
+  if (!g_simd.load(std::memory_order_relaxed) || !HaveSsse3()) return false;
+  switch (f) {
+    case PixelFormat::kRGB8: DownscaleBy2Ssse3(base, stride, 3, 0, 1, 2, ow, oh, out); return true;
+    case PixelFormat::kBGR8: DownscaleBy2Ssse3(base, stride, 3, 2, 1, 0, ow, oh, out); return true;
+    case PixelFormat::kRGBA8: DownscaleBy2Ssse3(base, stride, 4, 0, 1, 2, ow, oh, out); return true;
+    case PixelFormat::kBGRA8: DownscaleBy2Ssse3(base, stride, 4, 2, 1, 0, ow, oh, out); return true;
+    default: return false;
+  }
+#else
+  (void)base; (void)stride; (void)f; (void)ow; (void)oh; (void)out;
+  return false;
+#endif
+}
+
 }  // namespace
+
+namespace detail {
+
+const char* DownscaleKernel() {
+#if CRANIO_DOWNSCALE_SSSE3
+  if (HaveSsse3()) return "ssse3";
+#endif
+  return "scalar";
+}
+
+void SetDownscaleSimd(bool enabled) { g_simd.store(enabled, std::memory_order_relaxed); }
+
+}  // namespace detail
 
 PreparedImage PrepareImage(const ImageView& image, int max_side) {
   image.Validate();
@@ -89,6 +188,10 @@ PreparedImage PrepareImage(const ImageView& image, int max_side) {
     return out;
   }
   out.storage.resize(std::size_t(out.width) * out.height * 3);
+  if (k == 2 && DownscaleBy2Simd(base, stride, f, out.width, out.height, out.storage.data())) {
+    out.data = out.storage.data();  // 12 Mpx phone photos: 4000x3000 RGB8 10 -> 4 ms (speed.md, session 10)
+    return out;
+  }
   if (k == 1) {
     for (int y = 0; y < H; ++y) {
       const uint8_t* row = base + std::size_t(y) * stride;
