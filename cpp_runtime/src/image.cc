@@ -5,6 +5,8 @@
 #include <atomic>
 #include <cstring>
 #include <limits>
+#include <type_traits>
+#include <utility>
 
 #include "cranio/cranio.h"
 #include "image_internal.h"
@@ -152,6 +154,75 @@ bool DownscaleBy2Simd(const uint8_t* base, std::size_t stride, PixelFormat f, in
 #endif
 }
 
+
+// k x k block means of 8-bit pixels for 2 <= k <= 256, portable: per output row the k input rows are added
+// into 16-bit column sums (255 k fits; plain contiguous loops that compilers vectorise), then each output
+// channel adds its k column sums and takes the rounded mean (a shift for k = 2, 4, else multiply and shift).
+// Compile-time pixel layout (BPP bytes, BGR order when SWAP, gray replicated when BPP = 1) and K > 0 (K = 0:
+// k read at run time): with run-time channel offsets the k = 2 loop took 15.5 ms at 4000x3000, 10.4 without.
+template <int K, int BPP, bool SWAP>
+void DownscaleBlocks8(const uint8_t* base, std::size_t stride, int k_runtime, int ow, int oh, uint8_t* out) {
+  const int k = K > 0 ? K : k_runtime;
+  constexpr int bpp = BPP, r = BPP == 1 ? 0 : SWAP ? 2 : 0, g = BPP == 1 ? 0 : 1, b = BPP == 1 ? 0 : SWAP ? 0 : 2;
+  const std::size_t used = std::size_t(ow) * k * bpp;  // bytes of a row inside whole blocks
+  std::vector<uint16_t> cols(used);
+  const detail::RoundedMean mean(uint32_t(k) * uint32_t(k));
+  for (int oy = 0; oy < oh; ++oy) {
+    const uint8_t* row = base + std::size_t(oy) * k * stride;
+    uint16_t* __restrict c = cols.data();
+    const uint8_t* __restrict q1 = row + stride;
+    for (std::size_t j = 0; j < used; ++j) c[j] = uint16_t(row[j] + q1[j]);
+    for (int dy = 2; dy < k; ++dy) {
+      const uint8_t* __restrict q = row + std::size_t(dy) * stride;
+      for (std::size_t j = 0; j < used; ++j) c[j] = uint16_t(c[j] + q[j]);
+    }
+    uint8_t* o = out + std::size_t(oy) * ow * 3;
+    const uint16_t* p = cols.data();
+    if constexpr (K == 2) {  // 12 Mpx photos where the SSSE3 kernel is not: each byte from its pair sums
+      for (int ox = 0; ox < ow; ++ox, o += 3, p += 2 * bpp) {
+        o[0] = uint8_t((p[r] + p[r + bpp] + 2u) >> 2);
+        o[1] = uint8_t((p[g] + p[g + bpp] + 2u) >> 2);
+        o[2] = uint8_t((p[b] + p[b + bpp] + 2u) >> 2);
+      }
+      continue;
+    }
+    for (int ox = 0; ox < ow; ++ox, o += 3) {
+      uint32_t sr = 0, sg = 0, sb = 0;
+      for (int dx = 0; dx < k; ++dx, p += bpp) {
+        sr += p[r]; sg += p[g]; sb += p[b];
+      }
+      if constexpr (K == 4) {  // k * k a power of two: the rounded mean is a shift
+        o[0] = uint8_t((sr + 8u) >> 4); o[1] = uint8_t((sg + 8u) >> 4); o[2] = uint8_t((sb + 8u) >> 4);
+      } else {
+        o[0] = uint8_t(mean(sr)); o[1] = uint8_t(mean(sg)); o[2] = uint8_t(mean(sb));
+      }
+    }
+  }
+}
+
+// The portable 8-bit path where it applies (every 8-bit format, 2 <= k <= 256); false otherwise.
+bool DownscaleBlocks8(const uint8_t* base, std::size_t stride, PixelFormat f, int k, int ow, int oh, uint8_t* out) {
+  if (k < 2 || k > 256) return false;
+  auto run = [&](auto layout) {
+    using L = decltype(layout);
+    constexpr int P = L::first_type::value;
+    constexpr bool S = L::second_type::value;
+    if (k == 2) DownscaleBlocks8<2, P, S>(base, stride, k, ow, oh, out);
+    else if (k == 3) DownscaleBlocks8<3, P, S>(base, stride, k, ow, oh, out);
+    else if (k == 4) DownscaleBlocks8<4, P, S>(base, stride, k, ow, oh, out);
+    else DownscaleBlocks8<0, P, S>(base, stride, k, ow, oh, out);
+  };
+  using std::integral_constant, std::pair;
+  switch (f) {
+    case PixelFormat::kRGB8: run(pair<integral_constant<int, 3>, std::false_type>()); return true;
+    case PixelFormat::kBGR8: run(pair<integral_constant<int, 3>, std::true_type>()); return true;
+    case PixelFormat::kRGBA8: run(pair<integral_constant<int, 4>, std::false_type>()); return true;
+    case PixelFormat::kBGRA8: run(pair<integral_constant<int, 4>, std::true_type>()); return true;
+    case PixelFormat::kGray8: run(pair<integral_constant<int, 1>, std::false_type>()); return true;
+    default: return false;
+  }
+}
+
 }  // namespace
 
 namespace detail {
@@ -189,7 +260,7 @@ PreparedImage PrepareImage(const ImageView& image, int max_side) {
   }
   out.storage.resize(std::size_t(out.width) * out.height * 3);
   if (k == 2 && DownscaleBy2Simd(base, stride, f, out.width, out.height, out.storage.data())) {
-    out.data = out.storage.data();  // 12 Mpx phone photos: 4000x3000 RGB8 10 -> 4 ms (speed.md, session 10)
+    out.data = out.storage.data();  // 12 Mpx phone photos: 4000x3000 RGB8 13.4 -> 5.8 ms (speed.md, session 10)
     return out;
   }
   if (k == 1) {
@@ -206,47 +277,11 @@ PreparedImage PrepareImage(const ImageView& image, int max_side) {
     out.data = out.storage.data();
     return out;
   }
-  if (f == PixelFormat::kRGB8 && k <= 4096) {
-    // The common case (decoded photos are RGB8): the same block sums with 32-bit accumulators (255 * k^2
-    // fits for k <= 4096) and no per-pixel format switch, k = 2 without accumulators; the same bytes as
-    // the general loop below (tests/test_image.cc), several times faster at 4000x3000 (issue #13).
-    const uint32_t kk = uint32_t(k) * uint32_t(k), half = kk / 2;
-    const std::size_t n = std::size_t(out.width) * 3;
-    if (k == 2) {  // 12 Mpx phone photos: each output byte straight from its 2x2 block
-      std::vector<uint16_t> rows(2 * n);
-      for (int oy = 0; oy < out.height; ++oy) {
-        const uint8_t* r0 = base + std::size_t(2 * oy) * stride;
-        const uint8_t* r1 = r0 + stride;
-        for (std::size_t j = 0; j < 2 * n; ++j) rows[j] = uint16_t(r0[j] + r1[j]);  // vertical pairs
-        uint8_t* o = &out.storage[std::size_t(oy) * n];
-        const uint16_t* t = rows.data();
-        for (int ox = 0; ox < out.width; ++ox, o += 3, t += 6) {
-          o[0] = uint8_t((t[0] + t[3] + 2u) >> 2);
-          o[1] = uint8_t((t[1] + t[4] + 2u) >> 2);
-          o[2] = uint8_t((t[2] + t[5] + 2u) >> 2);
-        }
-      }
-      out.data = out.storage.data();
-      return out;
-    }
-    std::vector<uint32_t> acc(n);
-    for (int oy = 0; oy < out.height; ++oy) {
-      std::fill(acc.begin(), acc.end(), 0u);
-      for (int dy = 0; dy < k; ++dy) {
-        const uint8_t* p = base + std::size_t(oy * k + dy) * stride;
-        uint32_t* a = acc.data();
-        for (int ox = 0; ox < out.width; ++ox, a += 3) {
-          for (int dx = 0; dx < k; ++dx, p += 3) {
-            a[0] += p[0]; a[1] += p[1]; a[2] += p[2];
-          }
-        }
-      }
-      uint8_t* o = &out.storage[std::size_t(oy) * n];
-      for (std::size_t i = 0; i < n; ++i) o[i] = uint8_t((acc[i] + half) / kk);
-    }
+  if (DownscaleBlocks8(base, stride, f, k, out.width, out.height, out.storage.data())) {
     out.data = out.storage.data();
     return out;
   }
+  // The reference loops: 16-bit formats and k > 256 (64-bit sums, each pixel through the format's rule).
   const uint64_t kk = uint64_t(k) * k, half = kk / 2;
   std::vector<uint64_t> acc(std::size_t(out.width) * 3);
   for (int oy = 0; oy < out.height; ++oy) {

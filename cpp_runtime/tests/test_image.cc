@@ -120,6 +120,18 @@ TEST(Image, DownscaleKernelsMatchTheBlockRuleBitForBit) {
   for (int k = 2; k <= 12; ++k) EXPECT_EQ(ks.count(k), 1u) << "no case with k = " << k;
 }
 
+TEST(Image, RoundedMeanByMultiplyIsTheDivisionForEverySum) {
+  // Every block sum 0..255 k^2 for k = 1..64, and the ends of the range up to k = 256.
+  for (uint32_t k = 1; k <= 256; ++k) {
+    const uint32_t d = k * k;
+    const cranio::detail::RoundedMean mean(d);
+    const uint32_t top = 255 * d;
+    for (uint32_t s = 0; s <= top; s += (k <= 64 || s < 4096 || top - s < 4096) ? 1 : 997)
+      ASSERT_EQ(mean(s), (s + d / 2) / d) << "k=" << k << " sum=" << s;
+    ASSERT_EQ(mean(top), 255u) << k;
+  }
+}
+
 TEST(Image, RgbWithStrideIsCopiedRowByRow) {
   const int W = 5, H = 3;
   const std::size_t stride = W * 3 + 7;
@@ -180,8 +192,8 @@ TEST(Image, HugeImagesAreBlockDownscaledWithRounding) {
 }
 
 TEST(Image, Rgb8DownscaleFastPathMatchesTheBlockRule) {
-  // The RGB8 path (32-bit sums, k = 2 by shift) for k = 2..5 and 8, with a row stride and remainders,
-  // on noise and on blocks whose mean ends in exactly .5 (round half up).
+  // The RGB8 paths (SSSE3 for k = 2, 16-bit column sums otherwise) for k = 2..5 and 8, with a row stride
+  // and remainders, on noise and on blocks whose mean ends in exactly .5 (round half up).
   for (int k : {2, 3, 4, 5, 8}) {
     const int W = 2048 * (k - 1) + 2 * k + 1, H = 2 * k + 1;
     const std::size_t stride = std::size_t(W) * 3 + 5;
