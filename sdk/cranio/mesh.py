@@ -14,7 +14,7 @@ import json
 import os
 import struct
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Union
+from typing import Any, Dict, List, Optional, Sequence, Union
 
 import numpy as np
 
@@ -254,6 +254,20 @@ class _Topology:
         self.corners = np.ascontiguousarray(fi.T).ravel()
         self._obj: Optional[bytes] = None
         self._glb: Optional[list] = None
+        self._glb_layout: Dict[bool, Optional[tuple]] = {}
+        self._ply: Optional[bytes] = None
+        # what _topology compares a mesh with before hashing it (a copy: the caller's arrays may change)
+        self.faces = mesh.faces.copy()
+        self.parts = None if mesh.parts is None else mesh.parts.copy()
+        self.part_names = mesh.part_names
+        self.n_vertices = len(mesh.vertices)
+
+    def matches(self, mesh: Mesh) -> bool:
+        """mesh has this topology's faces, part labels and vertex count (0.03 ms; hashing them: 0.8 ms)."""
+        return (len(mesh.vertices) == self.n_vertices and mesh.part_names == self.part_names
+                and mesh.faces.shape == self.faces.shape and (mesh.parts is None) == (self.parts is None)
+                and np.array_equal(mesh.faces, self.faces)
+                and (mesh.parts is None or np.array_equal(mesh.parts, self.parts)))
 
     def obj_faces(self, mesh: Mesh) -> bytes:
         if self._obj is None:
@@ -265,6 +279,36 @@ class _Topology:
                     blocks.append(("f %d//%d %d//%d %d//%d\n" * len(sel)) % tuple(np.repeat(f1[sel], 2, axis=1).ravel().tolist()))
             self._obj = "".join(blocks).encode("ascii")
         return self._obj
+
+    def glb_layout(self, mesh: Mesh) -> Optional[tuple]:
+        """to_glb's cached parts (per mesh.sd_mm or not): its JSON text split where the parts' min and
+        max go, the vertices of all parts in order (intp), where each part starts, and per part (start,
+        count, index bytes); None where to_glb writes the reference (a part without triangles, or a
+        part name holding the marker)."""
+        key = mesh.sd_mm is not None
+        if key not in self._glb_layout:
+            groups, lay = self.glb_groups(mesh), None
+            counts = [len(used) for _, used, _ in groups]
+            if groups and min(counts) > 0:
+                data = _glb_reference(mesh, _vertex_normals(mesh.vertices, mesh.faces, self), self,
+                                      minmax=lambda pos: ("@M@", "@M@"))
+                n_js = struct.unpack_from("<I", data, 12)[0]
+                pieces = data[20:20 + n_js].decode("utf-8").rstrip(" ").split('"@M@"')  # the JSON ends with '}'
+                starts = np.cumsum([0] + counts[:-1])
+                if len(pieces) == 2 * len(groups) + 1:
+                    lay = (pieces, np.concatenate([used for _, used, _ in groups]).astype(np.intp), starts,
+                           [(int(a), c, idx) for a, c, (_, _, idx) in zip(starts, counts, groups)])
+            self._glb_layout[key] = lay
+        return self._glb_layout[key]
+
+    def ply_faces(self, mesh: Mesh) -> bytes:
+        """The PLY face block (a count byte 3 and three little-endian uint32 per triangle)."""
+        if self._ply is None:
+            f = np.empty(len(mesh.faces), dtype=[("n", "u1"), ("i", "<u4", (3,))])
+            f["n"] = 3
+            f["i"] = mesh.faces
+            self._ply = f.tobytes()
+        return self._ply
 
     def glb_groups(self, mesh: Mesh) -> list:
         """(name, vertices used, their triangles re-indexed as little-endian uint32 bytes) per part."""
@@ -286,6 +330,9 @@ _TOPOLOGIES: Dict[bytes, _Topology] = {}
 def _topology(mesh: Mesh) -> _Topology:
     import hashlib
 
+    for topo in _TOPOLOGIES.values():  # the same faces and parts as a cached one: no hashing
+        if topo.matches(mesh):
+            return topo
     labels = mesh.face_parts()
     key = hashlib.blake2b(mesh.faces.tobytes() + labels.tobytes() + "\0".join(mesh.part_names or ()).encode()
                           + b"\0%d %d %d" % (len(mesh.vertices), mesh.parts is None, mesh.faces.dtype.itemsize),
@@ -316,15 +363,13 @@ def to_ply(mesh: Mesh) -> bytes:
     vdt += [("sd_mm", "<f4")] if has_sd else []
     v = np.empty(len(mesh.vertices), dtype=vdt)
     v["x"], v["y"], v["z"] = mesh.vertices.T
-    v["nx"], v["ny"], v["nz"] = _vertex_normals(mesh.vertices, mesh.faces).T
+    topo = _topology(mesh)
+    v["nx"], v["ny"], v["nz"] = _vertex_normals(mesh.vertices, mesh.faces, topo).T
     if has_parts:
         v["part"] = mesh.parts
     if has_sd:
         v["sd_mm"] = mesh.sd_mm
-    f = np.empty(len(mesh.faces), dtype=[("n", "u1"), ("i", "<u4", (3,))])
-    f["n"] = 3
-    f["i"] = mesh.faces
-    return ("\n".join(head) + "\n").encode("ascii") + v.tobytes() + f.tobytes()
+    return b"".join([("\n".join(head) + "\n").encode("ascii"), v, topo.ply_faces(mesh)])  # one copy
 
 
 def _normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -356,7 +401,39 @@ def _pad4(b: bytes, fill: bytes = b"\x00") -> bytes:
 
 
 def to_glb(mesh: Mesh) -> bytes:
-    """glTF 2.0 binary: one mesh/node per part, uint32 indices, float32 positions (mm) and normals."""
+    """glTF 2.0 binary: one mesh/node per part, uint32 indices, float32 positions (mm) and normals.
+    The bytes of _glb_reference: its JSON and index buffers are the topology's (cached) but for the
+    parts' min/max, the vertex data is two gathers (the reference: 1.6 ms of fancy indexing, copies)."""
+    topo = _topology(mesh)
+    vnorm = _vertex_normals(mesh.vertices, mesh.faces, topo)
+    lay = topo.glb_layout(mesh)
+    if lay is None:
+        return _glb_reference(mesh, vnorm, topo)
+    pieces, used, starts, groups = lay
+    pos = mesh.vertices.take(used, axis=0).astype("<f4", copy=False)
+    nrm = vnorm.take(used, axis=0).astype("<f4", copy=False)
+    lo, hi = np.minimum.reduceat(pos, starts, axis=0), np.maximum.reduceat(pos, starts, axis=0)
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all()):  # json.dumps writes NaN / Infinity
+        return _glb_reference(mesh, vnorm, topo)
+    text = [pieces[0]]
+    for a, b, after_min, after_max in zip(lo.tolist(), hi.tolist(), pieces[1::2], pieces[2::2]):
+        text += ["[%s]" % ",".join(map(float.__repr__, a)), after_min, "[%s]" % ",".join(map(float.__repr__, b)), after_max]
+    js = _pad4("".join(text).encode("utf-8"), b" ")
+    sd = None if mesh.sd_mm is None else mesh.sd_mm.take(used).astype("<f4", copy=False)
+    binary: List[Any] = []
+    for (start, count, idx_bytes) in groups:  # the reference's buffer views, all multiples of 4 bytes
+        binary += [pos[start:start + count], nrm[start:start + count], idx_bytes]
+        if sd is not None:
+            binary.append(sd[start:start + count])
+    n_bin = sum(x.nbytes if isinstance(x, np.ndarray) else len(x) for x in binary)
+    return b"".join([struct.pack("<IIIII", 0x46546C67, 2, 12 + 8 + len(js) + 8 + n_bin, len(js), 0x4E4F534A), js,
+                     struct.pack("<II", n_bin, 0x004E4942), *binary])
+
+
+def _glb_reference(mesh: Mesh, vnorm: Optional[np.ndarray] = None, topo: Optional[_Topology] = None,
+                   minmax=None) -> bytes:
+    """to_glb's bytes, built the plain way. ``minmax(pos)``: the accessors' (min, max) values instead of
+    pos.min/max (the topology's JSON template puts markers there)."""
     bin_parts: List[bytes] = []
     offset = 0
     buffer_views, accessors, meshes, nodes, materials = [], [], [], [], []
@@ -369,8 +446,8 @@ def to_glb(mesh: Mesh) -> bytes:
         offset += len(padded)
         return len(buffer_views) - 1
 
-    topo = _topology(mesh)
-    vnorm = _vertex_normals(mesh.vertices, mesh.faces, topo)
+    topo = topo or _topology(mesh)
+    vnorm = _vertex_normals(mesh.vertices, mesh.faces, topo) if vnorm is None else vnorm
     for name, used, idx_bytes in topo.glb_groups(mesh):
         pos = np.ascontiguousarray(mesh.vertices[used], dtype="<f4")
         nrm = np.ascontiguousarray(vnorm[used], dtype="<f4")
@@ -378,8 +455,9 @@ def to_glb(mesh: Mesh) -> bytes:
         nv = add_view(nrm.tobytes(), 34962)
         iv = add_view(idx_bytes, 34963)
         first = len(accessors)
+        lo, hi = minmax(pos) if minmax else (pos.min(axis=0).tolist(), pos.max(axis=0).tolist())
         accessors.append({"bufferView": pv, "componentType": 5126, "count": len(pos), "type": "VEC3",
-                          "min": pos.min(axis=0).tolist(), "max": pos.max(axis=0).tolist()})
+                          "min": lo, "max": hi})
         accessors.append({"bufferView": nv, "componentType": 5126, "count": len(nrm), "type": "VEC3"})
         accessors.append({"bufferView": iv, "componentType": 5125, "count": len(idx_bytes) // 4, "type": "SCALAR"})
         attributes = {"POSITION": first, "NORMAL": first + 1}
@@ -427,8 +505,12 @@ def vertex_normals(v: np.ndarray, f: np.ndarray, topo: Optional[_Topology] = Non
     vn = np.empty((len(v), 3))
     for j in range(3):
         vn[:, j] = np.bincount(corners, weights=np.concatenate((fn[j], fn[j], fn[j])), minlength=len(v))
-    ln = np.sqrt((vn[:, 0] * vn[:, 0] + vn[:, 1] * vn[:, 1]) + vn[:, 2] * vn[:, 2])[:, None]  # np.linalg.norm's order
-    return np.where(ln > 0, vn / np.where(ln > 0, ln, 1), [0.0, 0.0, 1.0])
+    ln = np.sqrt((vn[:, 0] * vn[:, 0] + vn[:, 1] * vn[:, 1]) + vn[:, 2] * vn[:, 2])  # np.linalg.norm's order
+    zero = ~(ln > 0)  # no area (or NaN): +z
+    ln[zero] = 1
+    vn /= ln[:, None]
+    vn[zero] = (0.0, 0.0, 1.0)
+    return vn
 
 
 def _vertex_normals(v: np.ndarray, f: np.ndarray, topo: Optional[_Topology] = None) -> np.ndarray:
