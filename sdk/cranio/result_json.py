@@ -173,11 +173,9 @@ def _float_text(values: List[float], width: int, sep: str, row_sep: str) -> str:
     d = np.array(values, dtype=np.float64)
     n = len(d)
     a = np.abs(d)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        e = np.floor(np.log10(a))
-        fast = (a >= 1e-4) & (a < 1e16) & ((a.view(np.uint64) & np.uint64((1 << 52) - 1)) != 0)
-    e = np.where(fast, e, 0).astype(np.intp)
+    fast = (a >= 1e-4) & (a < 1e16) & ((a.view(np.uint64) & np.uint64((1 << 52) - 1)) != 0)
     a = np.where(fast, a, 1.5)  # the others are formatted by Python: keep the arithmetic finite
+    e = np.floor(np.log10(a)).astype(np.intp)
     bits = a.view(np.uint64)
     p = 16 - e
     b, bh, bl = t["pow10"][p], t["p10_hi"][p], t["p10_lo"][p]
@@ -189,35 +187,43 @@ def _float_text(values: List[float], width: int, sep: str, row_sep: str) -> str:
     fl = np.floor(lo)
     f = lo - fl  # exact, in [0, 1)
     nh, nl = np.divmod(np.where(fast, hi, 1.5e16).astype(np.int64) + fl.astype(np.int64), 1000000000)
+    odd = (nl & 1) == 1
     nh, nl = nh.astype(np.float64), nl.astype(np.float64)  # N = nh * 1e9 + nl + f, all exact
     hn = np.ldexp(b, ((bits >> np.uint64(52)).astype(np.intp) & 0x7FF) - 1076)  # half an ulp of |d| * 10^p
-    even = (bits & np.uint64(1)) == 0
-    # 17 digits: N rounded to an integer (a tie to the even digit), always within hn
-    up = (f > 0.5) | ((f == 0.5) & (nl % 2 == 1))
+    # within the interval: dist <= hn for an even mantissa (the reader rounds a tie to even), else < hn
+    hn = np.where((bits & np.uint64(1)) == 0, hn, np.nextafter(hn, 0.0))
+    # 17 digits: N rounded to an integer (a tie to the even digit), always within hn. f is a multiple
+    # of 2^-47, so f > 0.5 - 2^-54 is f >= 0.5
+    low = nl + (f > np.where(odd, 0.49999999999999994, 0.5))  # N rounded, its last 9 digits
     # 16, 15 digits: N rounded to a multiple of P = 10, 100 (a tie to the even digit), kept while within
-    # hn (on it: if the mantissa is even, as the reader rounds ties to even); 14 or fewer (0.5% of float32
-    # values; 0.1, 104.25): Python. r + f and (P - r) - f are exact where they can be <= hn (< 64).
-    low = nl + up  # N rounded, its last 9 digits
+    # hn; 14 or fewer (0.5% of float32 values; 0.1, 104.25): Python. r + f and (P - r) - f are exact
+    # where they can be <= hn (< 64).
     dropped = np.zeros(n, np.intp)
     ok = fast
     for P in (10.0, 100.0, 1000.0):
         q = np.floor(nl / P)  # exact: nl < 1e9 (a remainder leaves q + r/P >= 1/P from an integer)
         r = nl - q * P
         dd, du = r + f, (P - r) - f
-        dist = np.minimum(dd, du)
-        ok = ok & ((dist < hn) | ((dist == hn) & even))
+        ok = ok & (np.minimum(dd, du) <= hn)
         if P == 1000.0:
             fast &= ~ok
             break
-        low = np.where(ok, nl - r + P * np.where(dd == du, q % 2 == 1, du < dd), low)
+        up = du < dd
+        tie = dd == du
+        if tie.any():
+            up |= tie & (q % 2 == 1)
+        low = np.where(ok, nl - r + P * up, low)
         dropped += ok
     carry = low >= 1e9
     x = np.stack([nh + carry, low - 1e9 * carry], axis=1)  # 8 + 9 digits
-    g0 = np.floor(x / 1e6)  # exact (as q1)
+    g0 = np.floor(x / 1e6)  # exact (as q)
     rem = x - g0 * 1e6
     g1 = np.floor(rem / 1e3)
     groups = np.stack([g0, g1, rem - g1 * 1e3], axis=2).astype(np.intp)  # [n, 2, 3] of 3 digits each
-    cells = np.empty((n, _CELL), np.uint8)
+    seps = [sep.encode("ascii"), row_sep.encode("ascii")]
+    w = _CELL + max(map(len, seps))
+    out = np.zeros((n, w), np.uint8)  # a number's cell, then the separator after it
+    cells = out[:, :_CELL]
     cells[:] = t["template"]
     cells[:, 6::2] = t["lut3"].take(groups, axis=0).reshape(n, 18)[:, 1:]
     code = (np.signbit(d) * 20 + np.where(fast, e, 0) + 4) * 18 + 17 - dropped
@@ -229,13 +235,12 @@ def _float_text(values: List[float], width: int, sep: str, row_sep: str) -> str:
             raise _Unusual
         block = "".join(x.ljust(_CELL, "\0") for x in texts).encode("ascii")
         cells[others] = np.frombuffer(block, np.uint8).reshape(-1, _CELL)
-    seps = [sep.encode("ascii"), row_sep.encode("ascii"), b""]
-    table = np.zeros((3, max(map(len, seps))), np.uint8)
-    for k, sp in enumerate(seps):
-        table[k, :len(sp)] = np.frombuffer(sp, np.uint8)
-    kind = (np.arange(1, n + 1) % width == 0).astype(np.intp)
-    kind[-1] = 2
-    out = np.concatenate([cells, table.take(kind, axis=0)], axis=1).reshape(-1)
+    out[:, _CELL:_CELL + len(seps[0])] = np.frombuffer(seps[0], np.uint8)
+    ends = out[width - 1::width, _CELL:]
+    ends[:] = 0
+    ends[:, :len(seps[1])] = np.frombuffer(seps[1], np.uint8)
+    out[-1, _CELL:] = 0
+    out = out.reshape(-1)
     return out[out != 0].tobytes().decode("ascii")
 
 
