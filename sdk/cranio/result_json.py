@@ -241,7 +241,7 @@ def _float_text(values: List[float], width: int, sep: str, row_sep: str) -> str:
     ends[:, :len(seps[1])] = np.frombuffer(seps[1], np.uint8)
     out[-1, _CELL:] = 0
     out = out.reshape(-1)
-    return out[out != 0].tobytes().decode("ascii")
+    return out.take(np.flatnonzero(out)).tobytes().decode("ascii")  # take: 0.1 ms less than out[out != 0]
 
 
 def validate_result(d: Dict[str, Any]) -> None:
