@@ -263,9 +263,9 @@ PreparedImage PrepareImage(const ImageView& image, int max_side) {
     out.data = base;  // already the graph's layout: use the caller's buffer as is
     return out;
   }
-  out.storage.resize(std::size_t(out.width) * out.height * 3);
-  if (k == 2 && DownscaleBy2Simd(base, stride, f, out.width, out.height, out.storage.data())) {
-    out.data = out.storage.data();  // 12 Mpx phone photos: 4000x3000 RGB8 13.4 -> 5.8 ms (speed.md, session 10)
+  out.storage.reset(new uint8_t[std::size_t(out.width) * out.height * 3]);  // every byte written below
+  if (k == 2 && DownscaleBy2Simd(base, stride, f, out.width, out.height, out.storage.get())) {
+    out.data = out.storage.get();  // 12 Mpx phone photos: 4000x3000 RGB8 13.4 -> 5.8 ms (speed.md, session 10)
     return out;
   }
   if (k == 1) {
@@ -279,11 +279,11 @@ PreparedImage PrepareImage(const ImageView& image, int max_side) {
         o[3 * x] = uint8_t(rgb[0]); o[3 * x + 1] = uint8_t(rgb[1]); o[3 * x + 2] = uint8_t(rgb[2]);
       }
     }
-    out.data = out.storage.data();
+    out.data = out.storage.get();
     return out;
   }
-  if (DownscaleBlocks8(base, stride, f, k, out.width, out.height, out.storage.data())) {
-    out.data = out.storage.data();
+  if (DownscaleBlocks8(base, stride, f, k, out.width, out.height, out.storage.get())) {
+    out.data = out.storage.get();
     return out;
   }
   // The reference loops: 16-bit formats and k > 256 (64-bit sums, each pixel through the format's rule).
@@ -305,7 +305,7 @@ PreparedImage PrepareImage(const ImageView& image, int max_side) {
     uint8_t* o = &out.storage[std::size_t(oy) * out.width * 3];
     for (std::size_t i = 0; i < acc.size(); ++i) o[i] = uint8_t((acc[i] + half) / kk);
   }
-  out.data = out.storage.data();
+  out.data = out.storage.get();
   return out;
 }
 

@@ -144,7 +144,7 @@ TEST(Image, RgbWithStrideIsCopiedRowByRow) {
   // Tightly packed RGB is already the graph's layout: used in place, no copy.
   auto q = PrepareImage(ImageView::RGB(buf.data(), W, H));
   EXPECT_EQ(q.data, buf.data());
-  EXPECT_TRUE(q.storage.empty());
+  EXPECT_EQ(q.storage, nullptr);
 }
 
 TEST(Image, AlphaIsDroppedWithoutBlendingAndBgraSwapped) {

@@ -316,7 +316,9 @@ std::string PersonJson(const std::vector<PersonInput>& inputs, const BundleInfo&
 // converted into `storage`.
 struct PreparedImage {
   const uint8_t* data = nullptr;  // [height, width, 3] RGB
-  std::vector<uint8_t> storage;   // owns the pixels when they had to be converted
+  // Owns the pixels when they had to be converted; new uint8_t[] because a std::vector would zero-fill them
+  // first (1.4 ms of the 4.9 of a 4000x3000 downscale on the EPYC VM, speed.md session 10).
+  std::unique_ptr<uint8_t[]> storage;
   int width = 0, height = 0;
   int k = 1;                      // integer downscale factor; image-space outputs are multiplied by k
   std::size_t size() const { return std::size_t(width) * std::size_t(height) * 3; }
