@@ -159,7 +159,6 @@ bool DownscaleBy2Simd(const uint8_t* base, std::size_t stride, PixelFormat f, in
 #endif
 }
 
-
 // k x k block means of 8-bit pixels for 2 <= k <= 256, portable: per output row the k input rows are added
 // into 16-bit column sums (255 k fits; plain contiguous loops that compilers vectorise), then each output
 // channel adds its k column sums and takes the rounded mean (a shift for k = 2, 4, else multiply and shift).
