@@ -359,16 +359,17 @@ def to_ply(mesh: Mesh) -> bytes:
     if has_sd:  # per-vertex SD of the prediction, mm per axis (docs/result_schema.md)
         head.append("property float sd_mm")
     head += [f"element face {len(mesh.faces)}", "property list uchar uint vertex_indices", "end_header"]
-    vdt = [(c, "<f4") for c in ("x", "y", "z", "nx", "ny", "nz")] + ([("part", "u1")] if has_parts else [])
-    vdt += [("sd_mm", "<f4")] if has_sd else []
-    v = np.empty(len(mesh.vertices), dtype=vdt)
-    v["x"], v["y"], v["z"] = mesh.vertices.T
+    # the packed records x y z nx ny nz [part] [sd_mm] as byte columns (a structured array's 8 field
+    # copies: 0.48 ms, these 4: 0.33)
     topo = _topology(mesh)
-    v["nx"], v["ny"], v["nz"] = _vertex_normals(mesh.vertices, mesh.faces, topo).T
+    nv = len(mesh.vertices)
+    v = np.empty((nv, 24 + has_parts + 4 * has_sd), np.uint8)
+    v[:, 0:12] = mesh.vertices.astype("<f4", copy=False).view(np.uint8).reshape(nv, 12)
+    v[:, 12:24] = _vertex_normals(mesh.vertices, mesh.faces, topo).astype("<f4", copy=False).view(np.uint8).reshape(nv, 12)
     if has_parts:
-        v["part"] = mesh.parts
+        v[:, 24] = mesh.parts
     if has_sd:
-        v["sd_mm"] = mesh.sd_mm
+        v[:, 24 + has_parts:] = mesh.sd_mm.astype("<f4", copy=False).view(np.uint8).reshape(nv, 4)
     return b"".join([("\n".join(head) + "\n").encode("ascii"), v, topo.ply_faces(mesh)])  # one copy
 
 
