@@ -5,8 +5,8 @@
 #include <atomic>
 #include <cstring>
 #include <limits>
+#include <tuple>
 #include <type_traits>
-#include <utility>
 
 #include "cranio/cranio.h"
 #include "image_internal.h"
@@ -159,15 +159,16 @@ bool DownscaleBy2Simd(const uint8_t* base, std::size_t stride, PixelFormat f, in
 #endif
 }
 
-// k x k block means of 8-bit pixels for 2 <= k <= 256, portable: per output row the k input rows are added
-// into 16-bit column sums (255 k fits; plain contiguous loops that compilers vectorise), then each output
+// k x k block means for 2 <= k <= 256, portable: per output row the k input rows are added into 16-bit
+// column sums of their bytes (255 k fits; plain contiguous loops that compilers vectorise), then each output
 // channel adds its k column sums and takes the rounded mean (a shift for k = 2, 4, else multiply and shift).
-// Compile-time pixel layout (BPP bytes, BGR order when SWAP, gray replicated when BPP = 1) and K > 0 (K = 0:
-// k read at run time): with run-time channel offsets the k = 2 loop took 15.5 ms at 4000x3000, 10.4 without.
-template <int K, int BPP, bool SWAP>
-void DownscaleBlocks8(const uint8_t* base, std::size_t stride, int k_runtime, int ow, int oh, uint8_t* out) {
+// The pixel layout is compile time: BPP bytes, the byte offsets R, G, B of the 8-bit values (for 16-bit
+// samples the high byte, v >> 8, so the low bytes are summed but never read). K > 0 fixes k too (K = 0: k
+// read at run time). With run-time channel offsets the k = 2 loop took 15.5 ms at 4000x3000, 10.4 without.
+template <int K, int BPP, int R, int G, int B>
+[[gnu::noinline]] void DownscaleBlocks(const uint8_t* base, std::size_t stride, int k_runtime, int ow, int oh, uint8_t* out) {
   const int k = K > 0 ? K : k_runtime;
-  constexpr int bpp = BPP, r = BPP == 1 ? 0 : SWAP ? 2 : 0, g = BPP == 1 ? 0 : 1, b = BPP == 1 ? 0 : SWAP ? 0 : 2;
+  constexpr int bpp = BPP, r = R, g = G, b = B;
   const std::size_t used = std::size_t(ow) * k * bpp;  // bytes of a row inside whole blocks
   std::vector<uint16_t> cols(used);
   const detail::RoundedMean mean(uint32_t(k) * uint32_t(k));
@@ -204,27 +205,44 @@ void DownscaleBlocks8(const uint8_t* base, std::size_t stride, int k_runtime, in
   }
 }
 
-// The portable 8-bit path where it applies (every 8-bit format, 2 <= k <= 256); false otherwise.
-bool DownscaleBlocks8(const uint8_t* base, std::size_t stride, PixelFormat f, int k, int ow, int oh, uint8_t* out) {
+template <int P, int R, int G, int B>
+using Layout = std::tuple<std::integral_constant<int, P>, std::integral_constant<int, R>, std::integral_constant<int, G>,
+                          std::integral_constant<int, B>>;
+
+// The portable path where it applies (every pixel format, 2 <= k <= 256); false otherwise.
+bool DownscaleBlocks(const uint8_t* base, std::size_t stride, PixelFormat f, int k, int ow, int oh, uint8_t* out) {
   if (k < 2 || k > 256) return false;
+#if defined(__BYTE_ORDER__) && __BYTE_ORDER__ == __ORDER_BIG_ENDIAN__
+  constexpr int hi = 0;  // the byte of a 16-bit sample that is v >> 8
+#else
+  constexpr int hi = 1;
+#endif
+  // 8-bit formats: k = 2, 3, 4 unrolled; 16-bit ones (rare at this size): k = 2 and any k
   auto run = [&](auto layout) {
     using L = decltype(layout);
-    constexpr int P = L::first_type::value;
-    constexpr bool S = L::second_type::value;
-    if (k == 2) DownscaleBlocks8<2, P, S>(base, stride, k, ow, oh, out);
-    else if (k == 3) DownscaleBlocks8<3, P, S>(base, stride, k, ow, oh, out);
-    else if (k == 4) DownscaleBlocks8<4, P, S>(base, stride, k, ow, oh, out);
-    else DownscaleBlocks8<0, P, S>(base, stride, k, ow, oh, out);
+    constexpr int P = std::tuple_element_t<0, L>::value, R = std::tuple_element_t<1, L>::value,
+                  G = std::tuple_element_t<2, L>::value, B = std::tuple_element_t<3, L>::value;
+    if (k == 2) {
+      DownscaleBlocks<2, P, R, G, B>(base, stride, k, ow, oh, out);
+    } else if constexpr (P == 1 || P == 3 || P == 4) {
+      if (k == 3) DownscaleBlocks<3, P, R, G, B>(base, stride, k, ow, oh, out);
+      else if (k == 4) DownscaleBlocks<4, P, R, G, B>(base, stride, k, ow, oh, out);
+      else DownscaleBlocks<0, P, R, G, B>(base, stride, k, ow, oh, out);
+    } else {
+      DownscaleBlocks<0, P, R, G, B>(base, stride, k, ow, oh, out);
+    }
   };
-  using std::integral_constant, std::pair;
   switch (f) {
-    case PixelFormat::kRGB8: run(pair<integral_constant<int, 3>, std::false_type>()); return true;
-    case PixelFormat::kBGR8: run(pair<integral_constant<int, 3>, std::true_type>()); return true;
-    case PixelFormat::kRGBA8: run(pair<integral_constant<int, 4>, std::false_type>()); return true;
-    case PixelFormat::kBGRA8: run(pair<integral_constant<int, 4>, std::true_type>()); return true;
-    case PixelFormat::kGray8: run(pair<integral_constant<int, 1>, std::false_type>()); return true;
-    default: return false;
+    case PixelFormat::kRGB8: run(Layout<3, 0, 1, 2>()); return true;
+    case PixelFormat::kBGR8: run(Layout<3, 2, 1, 0>()); return true;
+    case PixelFormat::kRGBA8: run(Layout<4, 0, 1, 2>()); return true;
+    case PixelFormat::kBGRA8: run(Layout<4, 2, 1, 0>()); return true;
+    case PixelFormat::kGray8: run(Layout<1, 0, 0, 0>()); return true;
+    case PixelFormat::kGray16: run(Layout<2, hi, hi, hi>()); return true;
+    case PixelFormat::kRGB16: run(Layout<6, hi, 2 + hi, 4 + hi>()); return true;
+    case PixelFormat::kRGBA16: run(Layout<8, hi, 2 + hi, 4 + hi>()); return true;
   }
+  return false;
 }
 
 }  // namespace
@@ -281,11 +299,11 @@ PreparedImage PrepareImage(const ImageView& image, int max_side) {
     out.data = out.storage.get();
     return out;
   }
-  if (DownscaleBlocks8(base, stride, f, k, out.width, out.height, out.storage.get())) {
+  if (DownscaleBlocks(base, stride, f, k, out.width, out.height, out.storage.get())) {
     out.data = out.storage.get();
     return out;
   }
-  // The reference loops: 16-bit formats and k > 256 (64-bit sums, each pixel through the format's rule).
+  // The reference loop for k > 256 (64-bit sums, each pixel through the format's rule).
   const uint64_t kk = uint64_t(k) * k, half = kk / 2;
   std::vector<uint64_t> acc(std::size_t(out.width) * 3);
   for (int oy = 0; oy < out.height; ++oy) {
