@@ -294,3 +294,18 @@ def test_stl_face_normals_match_np_cross(skull):
     for v, faces in ((skull.vertices, skull.faces), (v64, f), (v64.astype(np.float32), f)):
         assert _normals(v, faces).tobytes() == ref(v, faces).tobytes()
     assert not _normals(v64, f)[0].any()
+
+
+def test_stl_weld_is_numpy_unique():
+    """The STL weld (a stable lexsort) gives numpy.unique(axis=0)'s vertices and inverse on a soup where most
+    corners repeat, and keeps NaN corners apart (as numpy.unique and tools/mesh_read.cc do)."""
+    from cranio.mesh import _weld
+    rng = np.random.default_rng(7)
+    pts = np.round(rng.normal(0, 20, (3000, 3)), 0)  # few distinct values per column: ties in x and in (x, y)
+    corners = pts[rng.integers(0, len(pts), 30000)]
+    v, f = _weld(corners)
+    uv, inv = np.unique(corners, axis=0, return_inverse=True)
+    assert np.array_equal(v, uv) and np.array_equal(f.ravel(), inv.ravel())
+    nan = np.array([[np.nan, 0, 0], [1, 2, 3], [np.nan, 0, 0], [1, 2, 3], [0, 0, 1], [0, 0, 1]], float)
+    v, f = _weld(nan)
+    assert len(v) == 4 and f.ravel().tolist() == [2, 1, 3, 1, 0, 0] and np.isnan(v[2:, 0]).all()
