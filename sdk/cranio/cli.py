@@ -719,15 +719,18 @@ def _info(args: argparse.Namespace) -> int:
            f"  {len(b.files)} files, {summary['total_bytes'] / 1e6:.2f} MB; SHA-256 and byte counts: ok; "
            f"model I/O vs ONNX Runtime: ok", f"  thresholds: {b.thresholds}", f"  parts: {', '.join(b.part_names)}",
            "models:"]
+    kw = max(map(len, models), default=0)  # columns as wide as the longest key / file name
+    fw = max((len(m["file"]) for m in models.values()), default=0)
     for key, m in models.items():
-        out.append(f"  {key:<16} {m['file']:<22} {m['bytes'] / 1e6:8.3f} MB  sha256 {m['sha256'][:12]}…  "
+        out.append(f"  {key:<{kw}} {m['file']:<{fw}} {m['bytes'] / 1e6:8.3f} MB  sha256 {m['sha256'][:12]}…  "
                    f"licence: {m['license'] or '-'}")
         fmt = lambda ts: ", ".join(f"{t['name']} {t['dtype']}{t['shape']}" for t in ts)
         out.append(f"      in:  {fmt(m['inputs'])}")
         out.append(f"      out: {fmt(m['outputs'])}")
     out.append("arrays:")
+    aw = max(map(len, arrays), default=0)
     for key, a in arrays.items():
-        out.append(f"  {key:<22} {a['dtype']:<8} {a['shape']}")
+        out.append(f"  {key:<{aw}} {a['dtype']:<8} {a['shape']}")
     out.append("licences:")
     for lic in b.licenses:
         out.append(f"  {lic.get('component', '?')}: {lic.get('license', '?')} — {lic.get('credit', '')}"
