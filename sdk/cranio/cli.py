@@ -196,7 +196,18 @@ def _emit(text: str) -> None:
         _stdout_gone()
 
 
+def _idle_blas_threads_sleep() -> None:
+    # numpy's OpenBLAS starts one worker per core at import, and each spins ~2^28 cycles waiting for work
+    # before it sleeps: on 2 cores ~120-200 ms of CPU for nothing at every start (the CLI's own numpy work
+    # is elementwise; ONNX Runtime has its own threads). A short timeout makes them sleep at once; the
+    # thread count, so every BLAS result, stays the same. Only before numpy loads, and the user's own
+    # setting wins.
+    if "numpy" not in sys.modules:
+        os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", "4")
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    _idle_blas_threads_sleep()
     _safe_streams()
     _quiet_opencv()
     ap = _parser()
