@@ -181,6 +181,19 @@ def test_bench(bundle_dir, capsys):
     assert "p50" in capsys.readouterr().out
 
 
+def test_bench_session_cache(bundle_dir, tmp_path, capsys):
+    """cranio bench --session-cache DIR: the cold start through the session cache (written, then read)."""
+    img = tmp_path / "bench.png"
+    _png(img, bf.face_image())
+    cache = tmp_path / "cache"
+    for _ in range(2):
+        assert main(["bench", "--bundle", bundle_dir, "--image", str(img), "--runs", "2", "--warmup", "0",
+                     "--session-cache", str(cache), "--json"]) == 0
+        r = json.loads(capsys.readouterr().out)
+        assert r["session_cache"] == str(cache) and r["image"]["faces"] == 1
+    assert sorted(p.suffix for p in cache.iterdir() if p.name.startswith("detector-")) == [".onnx", ".sha256"]
+
+
 def test_console_script_subprocess(bundle_dir, photos, tmp_path):
     out = tmp_path / "out"
     r = subprocess.run([sys.executable, "-m", "cranio.cli", "predict", str(photos / "alice.png"), "-o", str(out),

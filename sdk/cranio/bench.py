@@ -74,13 +74,14 @@ def cpu_text(m: Dict[str, Any]) -> str:
 
 
 def run_bench(bundle: Union[None, str, os.PathLike] = None, image: Union[None, str, os.PathLike, np.ndarray] = None,
-              runs: int = 50, warmup: int = 3, threads: int = 1, full_range: bool = False) -> Dict[str, Any]:
+              runs: int = 50, warmup: int = 3, threads: int = 1, full_range: bool = False,
+              session_cache_dir: Union[None, str, os.PathLike] = None) -> Dict[str, Any]:
     if image is None:
         image = sample_image_path()
         if image is None:
             raise FileNotFoundError("no sample photo shipped with this install; pass an image")
     rgb = load_image(image)
-    opts = PredictorOptions(num_threads=threads, full_range=full_range)
+    opts = PredictorOptions(num_threads=threads, full_range=full_range, session_cache_dir=session_cache_dir)
     t0 = time.perf_counter()
     pred = Predictor.from_bundle(bundle, options=opts)
     t_load = time.perf_counter() - t0
@@ -104,6 +105,7 @@ def run_bench(bundle: Union[None, str, os.PathLike] = None, image: Union[None, s
         "image": {"source": str(image) if not isinstance(image, np.ndarray) else "array",
                   "size": [int(rgb.shape[1]), int(rgb.shape[0])], "faces": len(faces)},
         "threads": threads, "runs": runs,
+        "session_cache": None if session_cache_dir is None else os.fspath(session_cache_dir),
         "cold_start_ms": (t_load + t_first) * 1000.0, "load_ms": t_load * 1000.0, "first_predict_ms": t_first * 1000.0,
         "stages_ms": {s: {"p50": percentile_ms(v, 50), "p90": percentile_ms(v, 90)} for s, v in per_stage.items() if v},
         "total_ms": {"p50": percentile_ms(totals, 50), "p90": percentile_ms(totals, 90)},
@@ -119,8 +121,9 @@ def format_bench(r: Dict[str, Any]) -> str:
     for s, v in r["stages_ms"].items():
         lines.append(f"{s:<16}{v['p50']:>10.3f}{v['p90']:>10.3f}")
     lines.append(f"{'total':<16}{r['total_ms']['p50']:>10.3f}{r['total_ms']['p90']:>10.3f}")
+    cache = f", session cache {r['session_cache']}" if r.get("session_cache") else ""
     lines.append(f"cold start {r['cold_start_ms']:.1f} ms (load {r['load_ms']:.1f} + first predict "
-                 f"{r['first_predict_ms']:.1f})   peak RSS {r['peak_rss_mb']:.1f} MB")
+                 f"{r['first_predict_ms']:.1f}{cache})   peak RSS {r['peak_rss_mb']:.1f} MB")
     m = r["machine"]
     lines.append(f"machine: {cpu_text(m)} ({m['logical_cpus']} logical CPUs), {m['system']}, python {m['python']}, "
                  f"onnxruntime {m['onnxruntime']}, opencv {m['opencv']}")

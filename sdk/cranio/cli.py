@@ -77,9 +77,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--presence-threshold", type=float, metavar="P", help="landmark presence threshold")
     p.add_argument("--scan-units", default="mm", metavar="U",
                    help="unit of .obj/.ply/.stl scan inputs: mm (default), cm, m, in, auto, or mm per unit")
-    p.add_argument("--session-cache", metavar="DIR",
-                   help="keep ONNX Runtime's optimised graphs in DIR (this machine's cache: later runs start "
-                        "faster, the same results; PredictorOptions.session_cache_dir)")
+    _session_cache_flag(p)
     p.add_argument("--json", action="store_true", help="also print each result as one JSON line on stdout")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output on stderr")
 
@@ -95,8 +93,15 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--warmup", type=int, default=3)
     b.add_argument("--full-range", action="store_true")
     _common(b)
+    _session_cache_flag(b)
     b.add_argument("--json", action="store_true", help="print the measurements as JSON")
     return ap
+
+
+def _session_cache_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--session-cache", metavar="DIR",
+                   help="keep ONNX Runtime's optimised graphs in DIR (this machine's cache: later runs start "
+                        "faster, the same results; PredictorOptions.session_cache_dir)")
 
 
 def _batch_parser(sub: Any) -> None:
@@ -759,7 +764,7 @@ def _bench(args: argparse.Namespace) -> int:
         raise _UsageError("--runs and --threads must be >= 1, --warmup >= 0")
     try:
         r = run_bench(args.bundle, args.image, runs=args.runs, warmup=args.warmup, threads=args.threads,
-                      full_range=args.full_range)
+                      full_range=args.full_range, session_cache_dir=args.session_cache)
     except FileNotFoundError as e:
         raise _UsageError(str(e)) from None
     print(json.dumps(r, indent=1) if args.json else format_bench(r))

@@ -174,8 +174,9 @@ class Face:
             d["face_params"] = {k: _floats(self.face_params[k]) for k in FACE_PARAM_KEYS if k in self.face_params}
         if self.skull_coeffs is not None:  # omitted when not computed (output_skull False)
             d["skull_coeffs"] = _floats(self.skull_coeffs)
-        if self.skull_sd_summary is not None:
-            d["skull_sd_mm"] = self.skull_sd_summary
+        sd_rms = self.skull_sd_summary  # once: an RMS over the 13k vertices
+        if sd_rms is not None:
+            d["skull_sd_mm"] = sd_rms
         if self.skull_frame != "head":
             d["skull_frame"] = self.skull_frame
         if self.scan_fit is not None:
