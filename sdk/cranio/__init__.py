@@ -29,11 +29,17 @@ if TYPE_CHECKING:
 
 
 def __getattr__(name: str):
+    import importlib
     if name in _LAZY:
-        import importlib
         value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
         globals()[name] = value  # later lookups skip __getattr__
         return value
+    if not name.startswith("_"):  # a submodule, as `cranio.mesh` was when the package imported them all
+        try:
+            return importlib.import_module(f".{name}", __name__)
+        except ModuleNotFoundError as e:
+            if e.name != f"{__name__}.{name}":
+                raise
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
