@@ -284,6 +284,14 @@ def test_bench_reports_every_stage(built, tmp_path):
     assert set(d["stages_ms"]) == {"prepare", "detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder"}
     assert d["image"]["faces"] == 1 and d["machine"]["onnxruntime"] == "1.29.0"
     assert all(v["p50"] >= 0 for v in d["stages_ms"].values())
+    assert d["session_cache"] is None
+    cache = tmp_path / "cache"  # --session-cache: written by the first run, read by the second
+    for _ in range(2):
+        r = run_cpp(["bench", "--bundle", fixture_bundle(), "--image", face, "--runs", "1", "--warmup", "0",
+                     "--session-cache", cache, "--json"], cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout)["session_cache"] == str(cache)
+    assert any(p.name.startswith("detector-") and p.suffix == ".onnx" for p in cache.iterdir())
 
 
 def _png_pixels(path: Path) -> np.ndarray:

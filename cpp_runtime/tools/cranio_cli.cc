@@ -88,7 +88,8 @@ const char* kUsage =
     "          --overlay: OUTDIR/<name>.overlay.png, the skull over the photo; --render: the skull alone (512x512\n"
     "          PNG, photos and scans), OUTDIR/<name>.skull_front.png (facing it) and/or .skull_side.png (its left)\n"
     "  info    [--bundle PATH] [--json]\n"
-    "  bench   [--image PATH] [--runs N] [--warmup N] [--full-range] [--bundle PATH] [--threads N] [--json]\n"
+    "  bench   [--image PATH] [--runs N] [--warmup N] [--full-range] [--bundle PATH] [--threads N]\n"
+    "          [--session-cache DIR] [--json]\n"
     "The bundle defaults to $CRANIO_BUNDLE, else the one this build was configured with.\n";
 
 // --- small path helpers (Python pathlib semantics where outputs depend on them) ----------------------
@@ -831,18 +832,26 @@ double Percentile(std::vector<double> v, double q) {  // numpy's default (linear
   return v[lo] + (v[hi] - v[lo]) * (pos - double(lo));
 }
 
+// As cranio.bench.machine_info: the first processor's model name, family, model and clock (a VM's "AMD EPYC"
+// can be a Zen 1 at 2.0 GHz or a Zen 3 at 2.45 GHz; timings compare only on the same one).
 Json Machine() {
-  std::string cpu;
+  std::map<std::string, std::string> info;
   std::ifstream ci("/proc/cpuinfo");
-  for (std::string line; std::getline(ci, line);)
-    if (line.rfind("model name", 0) == 0) {
-      cpu = line.substr(line.find(':') + 2);
-      break;
-    }
+  for (std::string line; std::getline(ci, line) && !line.empty();) {
+    const std::size_t colon = line.find(':');
+    if (colon == std::string::npos) continue;
+    std::string key = line.substr(0, colon);
+    while (!key.empty() && (key.back() == ' ' || key.back() == '\t')) key.pop_back();
+    const std::size_t v = line.find_first_not_of(' ', colon + 1);
+    info.emplace(key, v == std::string::npos ? "" : line.substr(v));
+  }
   struct utsname u;
   uname(&u);
   Json m = Json::object();
-  m["cpu"] = cpu;
+  m["cpu"] = info["model name"];
+  for (const auto& [key, name] : {std::pair<const char*, const char*>{"cpu family", "cpu_family"}, {"model", "cpu_model"},
+                                   {"cpu MHz", "cpu_mhz"}})
+    if (info.count(key)) m[name] = info[key];
   m["logical_cpus"] = long(sysconf(_SC_NPROCESSORS_ONLN));
   m["machine"] = u.machine;
   m["system"] = std::string(u.sysname) + " " + u.release;
@@ -857,7 +866,8 @@ Json Machine() {
 }
 
 int Bench(int argc, char** argv) {
-  Args a = Parse(argc, argv, 2, {"--image", "--runs", "--warmup", "--bundle", "--threads"}, {"--full-range", "--json"});
+  Args a = Parse(argc, argv, 2, {"--image", "--runs", "--warmup", "--bundle", "--threads", "--session-cache"},
+               {"--full-range", "--json"});
   int runs = a.values.count("--runs") ? ToInt("--runs", a.values["--runs"]) : 50;
   int warmup = a.values.count("--warmup") ? ToInt("--warmup", a.values["--warmup"]) : 3;
   int threads = a.values.count("--threads") ? ToInt("--threads", a.values["--threads"]) : 1;
@@ -870,6 +880,10 @@ int Bench(int argc, char** argv) {
   cfg.bundle_path = DefaultBundle(a.values.count("--bundle") ? a.values["--bundle"] : "");
   cfg.num_threads = threads;
   cfg.full_range = a.flags.count("--full-range") > 0;
+  if (a.values.count("--session-cache")) {
+    cfg.session_cache_dir = a.values["--session-cache"];
+    if (cfg.session_cache_dir.empty()) throw UsageError("--session-cache needs a directory");
+  }
   using clock = std::chrono::steady_clock;
   auto ms = [](clock::time_point x, clock::time_point y) { return std::chrono::duration<double, std::milli>(y - x).count(); };
   auto t0 = clock::now();
@@ -898,6 +912,7 @@ int Bench(int argc, char** argv) {
   r["image"] = Json::object({{"source", image}, {"size", Json::array({img.width, img.height})}, {"faces", faces.size()}});
   r["threads"] = threads;
   r["runs"] = runs;
+  r["session_cache"] = cfg.session_cache_dir.empty() ? Json(nullptr) : Json(cfg.session_cache_dir);
   r["cold_start_ms"] = ms(t0, t2);
   r["load_ms"] = ms(t0, t1);
   r["first_predict_ms"] = ms(t1, t2);
@@ -918,10 +933,15 @@ int Bench(int argc, char** argv) {
   for (auto it = st.begin(); it != st.end(); ++it)
     std::printf("%-16s%10.3f%10.3f\n", it.key().c_str(), it.value()["p50"].get<double>(), it.value()["p90"].get<double>());
   std::printf("%-16s%10.3f%10.3f\n", "total", Percentile(totals, 50), Percentile(totals, 90));
-  std::printf("cold start %.1f ms (load %.1f + first predict %.1f)   peak RSS %.1f MB\n", ms(t0, t2), ms(t0, t1), ms(t1, t2),
-              double(ru.ru_maxrss) / 1024.0);
+  const std::string cache = cfg.session_cache_dir.empty() ? "" : ", session cache " + cfg.session_cache_dir;
+  std::printf("cold start %.1f ms (load %.1f + first predict %.1f%s)   peak RSS %.1f MB\n", ms(t0, t2), ms(t0, t1),
+              ms(t1, t2), cache.c_str(), double(ru.ru_maxrss) / 1024.0);
   Json mach = r["machine"];
-  std::printf("machine: %s (%ld logical CPUs), %s, %s, onnxruntime %s\n", mach["cpu"].get<std::string>().c_str(),
+  std::string cpu = mach["cpu"].get<std::string>();
+  if (mach.contains("cpu_family") && mach.contains("cpu_model"))
+    cpu += ", family " + mach["cpu_family"].get<std::string>() + " model " + mach["cpu_model"].get<std::string>();
+  if (mach.contains("cpu_mhz")) cpu += ", " + std::to_string(std::lround(std::atof(mach["cpu_mhz"].get<std::string>().c_str()))) + " MHz";
+  std::printf("machine: %s (%ld logical CPUs), %s, %s, onnxruntime %s\n", cpu.c_str(),
               mach["logical_cpus"].get<long>(), mach["system"].get<std::string>().c_str(),
               mach.value("compiler", std::string("?")).c_str(), mach["onnxruntime"].get<std::string>().c_str());
   return kExitOk;
