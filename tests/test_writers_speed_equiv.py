@@ -91,17 +91,3 @@ def test_vertex_normals_zero_and_nan_rows_are_plus_z():
     n = vertex_normals(v, f)
     assert np.array_equal(n[[3, 4, 5]], [[0, 0, 1]] * 3)  # NaN face, a degenerate one, no face
     assert np.allclose(n[0], [0, 0, 1]) and np.isnan(n[1:3]).sum() == 0
-
-
-def test_vertex_normals_add_at_and_bincount_sums_agree(predicted, monkeypatch):
-    """numpy >= 1.25 sums the corners with np.add.at, older numpy with bincount: the same order, the same bits."""
-    from cranio import mesh as cm
-    rng = np.random.default_rng(5)
-    v = rng.normal(0, 10, (500, 3)).astype(np.float32)
-    f = rng.integers(0, 520, (1200, 3)) % 500  # repeated and missing vertices
-    for verts, faces in ((predicted.vertices, predicted.faces), (v, f)):
-        got = {}
-        for fast in (True, False):
-            monkeypatch.setattr(cm, "_FAST_UFUNC_AT", fast)
-            got[fast] = cm.vertex_normals(verts, faces)
-        assert np.array_equal(got[True], got[False])

@@ -485,9 +485,6 @@ def _glb_reference(mesh: Mesh, vnorm: Optional[np.ndarray] = None, topo: Optiona
             + struct.pack("<II", len(binary), 0x004E4942) + binary)
 
 
-_FAST_UFUNC_AT = tuple(int(x) for x in np.__version__.split(".")[:2]) >= (1, 25)
-
-
 def vertex_normals(v: np.ndarray, f: np.ndarray, topo: Optional[_Topology] = None) -> np.ndarray:
     """Area-weighted unit vertex normals [V,3] float64 (float64 sums in face order); the skull's faces
     are wound outward, so these point out of the bone. A vertex in no triangle gets +z. ``topo``: f's
@@ -503,19 +500,12 @@ def vertex_normals(v: np.ndarray, f: np.ndarray, topo: Optional[_Topology] = Non
     e2x, e2y, e2z = x.take(i2) - ax, y.take(i2) - ay, z.take(i2) - az
     # area-weighted face normals e1 x e2 (np.cross's arithmetic, without its overhead)
     fn = (e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x)
-    # per component, the corners in corner-major order (corner 0 of every face, then corner 1, then
-    # corner 2) added in that order from 0.0: the same float64 sums as the np.add.at per corner (and the
-    # former single bincount over (vertex, component) bins) -- bitwise. np.add.at is the faster of the
-    # two since numpy 1.25 (1.6 -> 1.2 ms for the skull), bincount before
-    if _FAST_UFUNC_AT:
-        vn = np.zeros((len(v), 3))
-        for j in range(3):
-            for c in (i0, i1, i2):
-                np.add.at(vn[:, j], c, fn[j])
-    else:
-        vn = np.empty((len(v), 3))
-        for j in range(3):
-            vn[:, j] = np.bincount(corners, weights=np.concatenate((fn[j], fn[j], fn[j])), minlength=len(v))
+    # one bincount per component over the corners in corner-major order (corner 0 of every face, then
+    # corner 1, then corner 2), adding in array order: the same float64 sums as the np.add.at per corner
+    # (and the former single bincount over (vertex, component) bins) -- bitwise
+    vn = np.empty((len(v), 3))
+    for j in range(3):
+        vn[:, j] = np.bincount(corners, weights=np.concatenate((fn[j], fn[j], fn[j])), minlength=len(v))
     ln = np.sqrt((vn[:, 0] * vn[:, 0] + vn[:, 1] * vn[:, 1]) + vn[:, 2] * vn[:, 2])  # np.linalg.norm's order
     zero = ~(ln > 0)  # no area (or NaN): +z
     ln[zero] = 1
