@@ -44,19 +44,13 @@ def machine_info() -> Dict[str, Any]:
     next, and timings are comparable only on the same one."""
     import onnxruntime as ort
     import cv2
-    info: Dict[str, str] = {}
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if not line.strip():
-                    break  # the first processor's block is enough
-                key, _, value = line.partition(":")
-                info.setdefault(key.strip(), value.strip())
-    except OSError:
-        pass
-    out = {"cpu": info.get("model name") or platform.processor() or "", "logical_cpus": os.cpu_count(), "machine": platform.machine(),
-           "system": f"{platform.system()} {platform.release()}", "python": platform.python_version(),
-           "onnxruntime": ort.__version__, "opencv": cv2.__version__, "numpy": np.__version__}
+
+    from .session import cpuinfo_fields
+    info = cpuinfo_fields() or {}
+    out = {"cpu": info.get("model name") or platform.processor() or "", "logical_cpus": os.cpu_count(),
+           "machine": platform.machine(), "system": f"{platform.system()} {platform.release()}",
+           "python": platform.python_version(), "onnxruntime": ort.__version__, "opencv": cv2.__version__,
+           "numpy": np.__version__}
     for key, name in (("cpu family", "cpu_family"), ("model", "cpu_model"), ("cpu MHz", "cpu_mhz")):
         if key in info:
             out[name] = info[key]

@@ -8,7 +8,7 @@ import platform
 import tempfile
 import warnings
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Dict, Optional
 
 import onnxruntime as ort
 
@@ -103,20 +103,31 @@ CPU_FLAGS = (
 MAX_CACHED_BYTES = 1 << 30
 
 
-def cpu_signature(cpuinfo: str = "/proc/cpuinfo") -> Optional[str]:
-    """``"<machine>:<flag>,<flag>,..."`` from the first processor's feature flags, or None where the file
-    is not there or has no flags line (not Linux / Android: the cache is then off)."""
+def cpuinfo_fields(cpuinfo: str = "/proc/cpuinfo") -> Optional[Dict[str, str]]:
+    """The first value of every ``key : value`` line of /proc/cpuinfo (so the first processor's), or None
+    where the file is not there (not Linux / Android)."""
     try:
         with open(cpuinfo, "r", encoding="ascii", errors="replace") as f:
             text = f.read(1 << 20)
     except OSError:
         return None
+    fields: Dict[str, str] = {}
     for line in text.splitlines():
         name, sep, value = line.partition(":")
-        if sep and name.strip() in ("flags", "Features"):
-            have = set(value.split())
-            return platform.machine() + ":" + ",".join(sorted(f for f in CPU_FLAGS if f in have))
-    return None
+        if sep:
+            fields.setdefault(name.strip(), value.strip())
+    return fields
+
+
+def cpu_signature(cpuinfo: str = "/proc/cpuinfo") -> Optional[str]:
+    """``"<machine>:<flag>,<flag>,..."`` from the first processor's feature flags (x86 "flags", ARM
+    "Features"), or None where there are none (not Linux / Android: the cache is then off)."""
+    fields = cpuinfo_fields(cpuinfo) or {}
+    flags = fields.get("flags", fields.get("Features"))
+    if flags is None:
+        return None
+    have = set(flags.split())
+    return platform.machine() + ":" + ",".join(sorted(f for f in CPU_FLAGS if f in have))
 
 
 def is_ort_format(blob: bytes) -> bool:
