@@ -276,6 +276,15 @@ Args Parse(int argc, char** argv, int start, const std::vector<std::string>& val
   return a;
 }
 
+// --session-cache DIR of predict and bench ("" = off, PredictorOptions::session_cache_dir).
+std::string SessionCacheDir(const Args& a) {
+  const auto it = a.values.find("--session-cache");
+  if (it == a.values.end()) return "";
+  const std::string& dir = it->second;
+  if (dir.empty()) throw UsageError("--session-cache needs a directory");
+  return dir;
+}
+
 int ToInt(const std::string& opt, const std::string& v) {
   char* end = nullptr;
   errno = 0;
@@ -418,10 +427,7 @@ int Predict(int argc, char** argv) {
   cfg.fallback = a.flags.count("--no-fallback") == 0;
   cfg.recrop = a.flags.count("--no-recrop") == 0;
   cfg.refine_landmarks = a.flags.count("--refine-landmarks") > 0;
-  if (a.values.count("--session-cache")) {
-    cfg.session_cache_dir = a.values["--session-cache"];
-    if (cfg.session_cache_dir.empty()) throw UsageError("--session-cache needs a directory");
-  }
+  cfg.session_cache_dir = SessionCacheDir(a);
   if (cfg.full_range && !cfg.fallback)  // as cli.py _predict_settings: the fallback is the full-range pass
     throw UsageError("--no-fallback is for the short-range detector; --full-range runs the full-range one alone");
   // mm (default), cm, m, in, auto, or a positive finite number of mm per unit
@@ -880,10 +886,7 @@ int Bench(int argc, char** argv) {
   cfg.bundle_path = DefaultBundle(a.values.count("--bundle") ? a.values["--bundle"] : "");
   cfg.num_threads = threads;
   cfg.full_range = a.flags.count("--full-range") > 0;
-  if (a.values.count("--session-cache")) {
-    cfg.session_cache_dir = a.values["--session-cache"];
-    if (cfg.session_cache_dir.empty()) throw UsageError("--session-cache needs a directory");
-  }
+  cfg.session_cache_dir = SessionCacheDir(a);
   using clock = std::chrono::steady_clock;
   auto ms = [](clock::time_point x, clock::time_point y) { return std::chrono::duration<double, std::milli>(y - x).count(); };
   auto t0 = clock::now();
