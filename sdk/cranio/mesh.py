@@ -730,7 +730,7 @@ def _weld(corners: np.ndarray):
 
     Vertices come out sorted lexicographically (NaN last, -0.0 == 0.0, the first corner of a run kept),
     the rule tools/mesh_read.cc follows: numpy.unique(axis=0)'s result, by a stable lexsort of the three
-    columns instead of its sort of structured rows (4-5x faster: 2.9 s -> 0.6 s for 600k corners)."""
+    columns instead of numpy.unique's sort of structured rows, which is several times slower."""
     corners = np.asarray(corners, np.float64)
     order = np.lexsort((corners[:, 2], corners[:, 1], corners[:, 0]))
     s = corners[order]
