@@ -38,3 +38,14 @@ def test_cli_lets_idle_blas_workers_sleep():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        env={**env, "OPENBLAS_THREAD_TIMEOUT": "28"}, timeout=120)
     assert r.returncode == 0 and r.stdout.strip() == "28", r.stderr[-2000:]
+
+
+def test_blas_results_do_not_depend_on_the_thread_timeout():
+    """OPENBLAS_THREAD_TIMEOUT only says how long idle workers spin; the thread count and so the results of a
+    BLAS product large enough to be split between threads stay the same."""
+    code = ("import hashlib, numpy as np\nr = np.random.default_rng(3)\na, b = r.normal(size=(400, 300)), r.normal(size=(300, 500))\n"
+            "print(hashlib.sha256((a @ b).tobytes()).hexdigest())")
+    env = {k: v for k, v in __import__("os").environ.items() if k != "OPENBLAS_THREAD_TIMEOUT"}
+    out = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          env={**env, "OPENBLAS_THREAD_TIMEOUT": t}).stdout.strip() for t in ("4", "28")]
+    assert len(out[0]) == 64 and out[0] == out[1]
