@@ -256,17 +256,16 @@ class _Topology:
         self._glb: Optional[list] = None
         self._glb_layout: Dict[bool, Optional[tuple]] = {}
         self._ply: Optional[bytes] = None
-        # what _topology compares a mesh with before hashing it (a copy: the caller's arrays may change)
-        self.faces = mesh.faces.copy()
+        # what _topology compares a mesh with (copies: the caller's arrays may change; faces64 is one)
         self.parts = None if mesh.parts is None else mesh.parts.copy()
         self.part_names = mesh.part_names
         self.n_vertices = len(mesh.vertices)
 
     def matches(self, mesh: Mesh) -> bool:
-        """mesh has this topology's faces, part labels and vertex count (0.03 ms; hashing them: 0.8 ms)."""
+        """mesh has this topology's faces, part labels and vertex count (0.03 ms; hashing them was 0.8 ms)."""
         return (len(mesh.vertices) == self.n_vertices and mesh.part_names == self.part_names
-                and mesh.faces.shape == self.faces.shape and (mesh.parts is None) == (self.parts is None)
-                and np.array_equal(mesh.faces, self.faces)
+                and mesh.faces.shape == self.faces64.shape and (mesh.parts is None) == (self.parts is None)
+                and np.array_equal(mesh.faces, self.faces64)
                 and (mesh.parts is None or np.array_equal(mesh.parts, self.parts)))
 
     def obj_faces(self, mesh: Mesh) -> bytes:
@@ -324,25 +323,17 @@ class _Topology:
         return self._glb
 
 
-_TOPOLOGIES: Dict[bytes, _Topology] = {}
+_TOPOLOGIES: List[_Topology] = []  # a few at most (default and mobile bundle, split parts, tests)
 
 
 def _topology(mesh: Mesh) -> _Topology:
-    import hashlib
-
-    for topo in _TOPOLOGIES.values():  # the same faces and parts as a cached one: no hashing
+    for topo in _TOPOLOGIES:
         if topo.matches(mesh):
             return topo
-    labels = mesh.face_parts()
-    key = hashlib.blake2b(mesh.faces.tobytes() + labels.tobytes() + "\0".join(mesh.part_names or ()).encode()
-                          + b"\0%d %d %d" % (len(mesh.vertices), mesh.parts is None, mesh.faces.dtype.itemsize),
-                          digest_size=16).digest()
-    topo = _TOPOLOGIES.get(key)
-    if topo is None:
-        topo = _Topology(mesh)
-        if len(_TOPOLOGIES) >= 8:  # a few topologies at most (default and mobile bundle, tests)
-            _TOPOLOGIES.clear()
-        _TOPOLOGIES[key] = topo
+    topo = _Topology(mesh)
+    if len(_TOPOLOGIES) >= 8:
+        _TOPOLOGIES.clear()
+    _TOPOLOGIES.append(topo)
     return topo
 
 
