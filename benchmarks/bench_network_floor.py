@@ -192,14 +192,12 @@ def main() -> int:
 
 
 def _identity_call():
-    import onnx
     from onnx import TensorProto, helper
     g = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "id",
                           [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
                           [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])])
     s = ort_session(helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]))
     x = np.zeros(1, np.float32)
-    onnx.checker.check_model(helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]))
     return lambda: s.run(None, {"x": x})
 
 
