@@ -36,7 +36,7 @@ def proxy(bundle: Path, out: Path, n_subjects: int = 40) -> int:
     from cranio import Predictor
     from cranio.face import Pose
     from cranio.person import PersonModel
-    from cranio_export.person_joint import JOINT
+    from cranio.joint_fit import JOINT
     from cranio_export.person_eval import landmarker_errors
     from cranio_export.skull import uncertainty as U
     from cranio_export.skull.metrics import chamfer
@@ -110,7 +110,7 @@ def proxy(bundle: Path, out: Path, n_subjects: int = 40) -> int:
         "IOD, smooth systematic field 0.5-3.5 % IOD: face_fit's training noise model).", "",
         "| photos | method | views | Chamfer mean (mm) | / mean skull | shape coeff RMS error | inside 90 % (bundle r_n) | "
         "r (this row) | inside 90 % (r) |", "|---|---|---|---|---|---|---|---|---|"] + rows + ["",
-        "The joint fit's settings: cranio_export.person_joint.JOINT " + json.dumps(JOINT) + ".", ""])
+        "The joint fit's settings: cranio.joint_fit.JOINT " + json.dumps(JOINT) + ".", ""])
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text)
     print(text)
@@ -120,7 +120,7 @@ def proxy(bundle: Path, out: Path, n_subjects: int = 40) -> int:
 def main(argv=None) -> int:
     from cranio.person import DATA_DIR, PersonModel, combine_shapes
     from cranio_export.person_eval import face_fit_sha, face_model_arrays
-    from cranio_export.person_joint import joint_sd_ratio, joint_sd_ratios
+    from cranio.joint_fit import joint_sd_ratio, joint_sd_ratios
     from cranio_export.skull import uncertainty as U
     from cranio_export.skull.metrics import chamfer
 
@@ -228,7 +228,7 @@ def main(argv=None) -> int:
               "* The independent part is the small difference of two large covariances (≈ 1 % of the error), so "
               "it is under-estimated and genuine distances are far above χ²₅₂; the threshold is therefore the "
               "empirical 99.5th percentile of genuine distances on the validation split, not a χ² quantile.",
-              "* joint rows: cranio_export.person_joint.joint_fit (what predict_person_joint runs when it has every kept view's "
+              "* joint rows: cranio.joint_fit.joint_fit (what predict_person(joint=True) runs when it has every kept view's "
               "landmarks and image size): the shared shape fitted to all kept views' landmarks in full perspective "
               "(per-view rotation, scale, translation, focal length with a 35 mm-equivalent prior, expression, jaw), "
               "Levenberg-Marquardt from the face_fit outputs; its r_n is the model's joint_fit_sd_ratio (relative to "

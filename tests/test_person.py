@@ -16,7 +16,7 @@ from cranio.cli import EXIT_NO_FACE, EXIT_OK, main
 from cranio.face import Face, Pose
 from cranio.mesh import Mesh
 from cranio.person import NoUsableView, PersonModel, combine_shapes, predict_person
-from cranio_export.person_joint import JOINT, joint_fit, predict_person_joint
+from cranio.joint_fit import JOINT, joint_fit
 
 DATA = Path(__file__).parent / "data" / "skull_heldout_small.npz"
 SAMPLE = Path(__file__).resolve().parents[1] / "sdk" / "cranio" / "samples" / "astronaut_640x480.jpg"
@@ -90,11 +90,12 @@ def test_joint_fit_beats_the_mean_of_views(predictor, photo_views):
         mean = predict_person(predictor, faces3, [""] * 3)  # the runtime: the weighted mean
         err["mean"].append(np.sum((mean.skull_coeffs - ref[i]) ** 2))
         for n in (2, 3):
-            res = predict_person_joint(predictor, faces3[:n], [""] * n, [SIZE] * n)
-            assert res.method == "joint" and res.result.num_used == n
-            err[n].append(np.sum((res.result.skull_coeffs - ref[i]) ** 2))
+            res = predict_person(predictor, faces3[:n], [""] * n, [SIZE] * n, joint=True)
+            assert res.combination == "joint" and res.num_used == n and res.joint_mahalanobis2 <= JOINT["max_d2"]
+            err[n].append(np.sum((res.skull_coeffs - ref[i]) ** 2))
         # one view: face_fit's own shape (the joint fit needs JOINT["min_views"] = 2)
-        assert predict_person_joint(predictor, faces3[:1], [""], [SIZE]).method == "mean"
+        one = predict_person(predictor, faces3[:1], [""], [SIZE], joint=True)
+        assert one.combination == "mean" and one.joint_mahalanobis2 is None
         j = joint_fit(predictor._face_model(), list(lms[i, :3]), [_face(fit, i, v).face_params for v in range(3)],
                       [SIZE] * 3)
         focal_err.append(np.log(j.focal_px / foc[i, :3]))
@@ -123,7 +124,7 @@ def test_joint_fit_robust_to_missing_and_wrong_landmarks(predictor, photo_views)
 
 def test_joint_fit_not_trusted_on_real_photos(predictor):
     """Real photos (the sample, mirrored and rotated: one person): the joint fit's shape lands far outside
-    face_fit's error model (Mahalanobis² 420-560 measured, synthetic photos <= 130), so predict_person_joint
+    face_fit's error model (Mahalanobis² 420-560 measured, synthetic photos <= 130), so predict_person(joint=True)
     keeps the mean: its skull is the runtime's predict_person's, bit for bit."""
     rgb = cv2.imread(str(SAMPLE))[:, :, ::-1]
     h, w = rgb.shape[:2]
@@ -132,20 +133,23 @@ def test_joint_fit_not_trusted_on_real_photos(predictor):
     faces = [predictor.predict_rgb(im)[0] for im in imgs]
     sizes = [(im.shape[1], im.shape[0]) for im in imgs]
     mean = predict_person(predictor, faces, [""] * 3)
-    res = predict_person_joint(predictor, faces, [""] * 3, sizes)
-    assert res.joint_d2 is not None and res.joint_d2 > JOINT["max_d2"] and res.method == "mean"
-    assert np.array_equal(res.result.skull.vertices, mean.skull.vertices)
+    res = predict_person(predictor, faces, [""] * 3, sizes, joint=True)
+    assert res.joint_mahalanobis2 is not None and res.joint_mahalanobis2 > JOINT["max_d2"] and res.combination == "mean"
+    assert np.array_equal(res.skull.vertices, mean.skull.vertices)
+    d = res.to_dict()
+    assert d["combination"] == "mean" and d["joint_mahalanobis2"] == res.joint_mahalanobis2
+    assert d["joint_max_mahalanobis2"] == JOINT["max_d2"] and "joint_mahalanobis2" not in mean.to_dict()
 
 
 def test_predict_person_checks_image_sizes(predictor, views):
     _, fit = views
     faces = [_face(fit, 0, v) for v in range(2)]
-    with pytest.raises(ValueError, match="predict_person_joint: image_sizes has 1 entries for 2 views"):
-        predict_person_joint(predictor, faces, [""] * 2, [SIZE])
-    # faces without landmarks (e.g. from a scan): the weighted mean, as the runtime
-    res = predict_person_joint(predictor, faces, [""] * 2, [SIZE] * 2)
-    assert res.method == "mean" and res.joint_d2 is None
-    assert np.array_equal(res.result.skull.vertices, predict_person(predictor, faces, [""] * 2).skull.vertices)
+    with pytest.raises(ValueError, match="predict_person: image_sizes has 1 entries for 2 views"):
+        predict_person(predictor, faces, [""] * 2, [SIZE], joint=True)
+    # faces without landmarks (e.g. from a scan): the weighted mean, as without joint
+    res = predict_person(predictor, faces, [""] * 2, [SIZE] * 2, joint=True)
+    assert res.combination == "mean" and res.joint_mahalanobis2 is None
+    assert np.array_equal(res.skull.vertices, predict_person(predictor, faces, [""] * 2).skull.vertices)
 
 
 def test_joint_shape_beats_single_views(predictor, views):
@@ -220,6 +224,18 @@ def test_cli_same_person(tmp_path, capsys):
     assert set(doc["views"][0]["pose"]) >= {"rotation", "translation", "scale", "yaw", "pitch", "roll"}
     assert doc["views"][1]["input"].endswith("flip.jpg") and (out / doc["outputs"]["skull"]).stat().st_size > 0
     assert "gray.png: not used: no face found" in capsys.readouterr().err
+    assert doc["combination"] == "mean" and "joint_mahalanobis2" not in doc
+    # --joint: the joint fit runs on the two used views; on this real photo and its mirror the gate keeps the mean
+    rc = main(["predict", "--same-person", "--joint", str(SAMPLE), str(tmp_path / "flip.jpg"), "-o", str(tmp_path / "j"),
+               "--format", "ply"])
+    assert rc == EXIT_OK
+    jdoc = json.loads((tmp_path / "j" / "person.json").read_text())
+    assert jdoc["combination"] == "mean" and jdoc["joint_mahalanobis2"] > jdoc["joint_max_mahalanobis2"] == 200.0
+    assert jdoc["shape"] == doc["shape"] and (tmp_path / "j" / "person.skull.ply").read_bytes() == (
+        out / "person.skull.ply").read_bytes()
+    capsys.readouterr()
+    rc = main(["predict", "--joint", str(SAMPLE), "-o", str(tmp_path / "o5")])
+    assert rc == 2 and "--joint: only with --same-person or a video" in capsys.readouterr().err
     rc = main(["predict", "--same-person", str(tmp_path / "gray.png"), str(tmp_path / "gray.png"), "-o",
                str(tmp_path / "o2")])
     assert rc == EXIT_NO_FACE

@@ -71,6 +71,10 @@ def test_predict_video_chooses_sharp_spread_frames(predictor, clip):
     again = predictor.predict_video(clip)  # deterministic
     assert [f.index for f in again.frames] == idx and np.array_equal(again.person.shape, res.person.shape)
     assert len(predictor.predict_video(clip, max_frames=3).frames) == 3
+    # joint=True fits the chosen frames' landmarks (each with the video's size); a real face: the gate decides
+    joint = predictor.predict_video(clip, joint=True)
+    assert [f.index for f in joint.frames] == idx and joint.person.joint_mahalanobis2 is not None
+    assert joint.person.combination == ("joint" if joint.person.joint_mahalanobis2 <= 200.0 else "mean")
     with pytest.raises(ValueError):
         predictor.predict_video(clip, max_frames=0)
 

@@ -85,11 +85,11 @@ def fit_model(err, abs_yaw, k):
 
 def joint(views, sel, model, face_model=None, known_focal=False, config=None, fused=False):
     """Combined shape, jaw and used mask per subject from the views ``sel`` (list of view indices), as
-    predict_person: combine_shapes' rejection, then (``face_model`` given) cranio_export.person_joint.joint_fit of the
+    predict_person: combine_shapes' rejection, then (``face_model`` given) cranio.joint_fit.joint_fit of the
     kept views, else the precision-weighted mean of their face_fit shapes."""
     from cranio.person import combine_shapes
 
-    from .person_joint import JOINT, joint_distance, joint_fit
+    from cranio.joint_fit import JOINT, joint_distance, joint_fit
 
     s = len(views["shape"])
     names = ("shape", "expression", "jaw", "rotation", "translation", "scale")

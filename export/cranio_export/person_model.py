@@ -20,7 +20,7 @@ DATA_DIR = REPO / "sdk" / "cranio" / "person_data"
 ARRAYS = {"person_cov_ind": "cov_ind", "person_yaw_edges": "yaw_edges", "person_cov_sys": "cov_sys",
           "person_fit_sd_ratio": "fit_sd_ratio"}
 VERSION = 1
-JOINT_ARRAY = "person_joint_fit_sd_ratio"  # optional: the joint fit's sd_fit ratio (cranio_export.person_joint.JOINT_ARRAY)
+JOINT_ARRAY = "person_joint_fit_sd_ratio"  # optional: the joint fit's sd_fit ratio (cranio.joint_fit.JOINT_ARRAY)
 
 
 def person_model(face_fit: Path, log=print) -> tuple[dict, dict]:
@@ -35,7 +35,7 @@ def person_model(face_fit: Path, log=print) -> tuple[dict, dict]:
             raise RuntimeError(f"{src}: version {int(z['version'])} / face_fit {str(z['face_fit_sha256'])[:16]} "
                                f"does not match version {VERSION} / {sha[:16]}")
         arrays = {k: np.ascontiguousarray(z[n], np.float32) for k, n in ARRAYS.items()}
-        if "joint_fit_sd_ratio" in z.files:  # models measured since the joint fit (cranio_export.person_joint.JOINT_ARRAY)
+        if "joint_fit_sd_ratio" in z.files:  # models measured since the joint fit (cranio.joint_fit.JOINT_ARRAY)
             arrays[JOINT_ARRAY] = np.ascontiguousarray(z["joint_fit_sd_ratio"], np.float32)
         entry = {"version": VERSION, "d2_threshold": float(z["d2_threshold"]), "d2_quantile": float(z["d2_quantile"]),
                  "arrays": list(arrays), "face_fit_sha256": sha,

@@ -62,6 +62,10 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--same-person", action="store_true",
                    help="the photos show ONE person: write one skull OUTDIR/person.skull.<ext> and OUTDIR/person.json "
                         "(every input with its pose and whether it was used; docs/result_schema.md)")
+    p.add_argument("--joint", action="store_true",
+                   help="with --same-person or a video: fit one face shape to all kept views' landmarks in perspective "
+                        "instead of averaging the views' shapes; kept only when plausible, else the average (the JSON's "
+                        "combination says which). Measured on synthetic photos only (benchmarks/results/multiview.md)")
     st = p.add_mutually_exclusive_group()  # PredictorOptions.output_face_params / output_skull
     st.add_argument("--landmarks-only", action="store_true",
                     help="detector and landmarks only: no face fit, no skull (the JSON has no face_params or "
@@ -457,6 +461,8 @@ def _predict(args: argparse.Namespace) -> int:
     bad = [o for o, on in (("--overlay", args.overlay), ("--render", args.render)) if on]
     if videos and bad:  # a video gives one skull of a person, not a photo to draw on
         raise _UsageError(f"{display(videos[0])} is a video: {', '.join(bad)} not supported with video input")
+    if args.joint and not (args.same_person or videos):
+        raise _UsageError("argument --joint: only with --same-person or a video input")
     stage_flag = "--landmarks-only" if args.landmarks_only else "--no-skull" if args.no_skull else None
     if stage_flag:  # stages skipped: no skull to write, draw or combine
         no_photo = [f for f in files if f.suffix.lower() in SCAN_EXTS or f.suffix.lower() in VIDEO_EXTS]
@@ -547,7 +553,7 @@ def _predict_one(predictor: Any, f: Path, name: str, out: Any, args: argparse.Na
     if f.suffix.lower() in VIDEO_EXTS:
         if docs is not None:  # batch rows hold photo and scan results
             raise CranioError(f"{display(f)}: a video is for cranio predict (one skull per video), not cranio batch")
-        video = predictor.predict_video(f)
+        video = predictor.predict_video(f, joint=getattr(args, "joint", False))
         faces, image_size, rgb = [], None, None
     elif is_scan:
         faces = predictor.predict_scan(f, units=units)
@@ -678,7 +684,7 @@ def _predict_person(predictor: Any, items: List[Tuple[str, Any, Any]], outdir: P
             return EXIT_UNREADABLE
         labels.append(display(f))
     try:
-        res = predictor.predict_person(rgbs)
+        res = predictor.predict_person(rgbs, joint=args.joint)
     except NoUsableView as e:
         sys.stderr.write(f"cranio predict: {e}\n")
         return EXIT_NO_FACE

@@ -17,10 +17,11 @@ identity shapes are then combined into ONE shape:
   cancels in the difference) above ``d2_threshold`` (the 99.5th percentile of that distance for genuine
   views of validation subjects, stored with the model); the worst
   view goes first, then the test is repeated. With two views that disagree, the first image is kept;
-* combination: the precision-weighted mean of the kept face_fit shapes (weights cov_ind⁻¹). A joint
-  perspective fit of one shape to all views' landmarks (cranio_export.person_joint) beats it on synthetic
-  photos but is not trusted on real ones (benchmarks/results/multiview.md), so it stays on the export side
-  until it is: the runtimes (Python, C++, C, Java) run this same mean;
+* combination: the precision-weighted mean of the kept face_fit shapes (weights cov_ind⁻¹), what every
+  runtime (Python, C++, C, Java) runs by default. Opt-in (``joint=True``; Python and C++/C ABI): the joint
+  perspective fit of one shape to all kept views' landmarks (cranio/joint_fit.py), kept when its shape is
+  plausible under face_fit's error model; it beats the mean on synthetic photos but on the real photos
+  tried so far the gate keeps the mean (benchmarks/results/multiview.md);
 * uncertainty: the face-fit part of the skull SD is scaled by the measured ratio ``fit_sd_ratio[n]``
   (RMS skull displacement from n views / from one view, validation split); the regressor part stays.
 """
@@ -187,6 +188,9 @@ class PersonResult:
     skull: Mesh
     views: List[PersonView]
     d2_threshold: float
+    combination: str = "mean"  # "mean" or "joint": what gave the shape
+    joint_mahalanobis2: Optional[float] = None  # the joint shape's d2 from the mean (None: the joint fit did not run)
+    joint_max_mahalanobis2: Optional[float] = None  # the gate it was compared with (JOINT["max_d2"])
 
     @property
     def num_used(self) -> int:
@@ -197,11 +201,14 @@ class PersonResult:
         return sd_summary(self.skull.sd_mm)
 
     def to_dict(self) -> Dict[str, Any]:
-        d: Dict[str, Any] = {"num_views": len(self.views), "num_used": self.num_used,
-                             "mahalanobis2_threshold": self.d2_threshold,
+        d: Dict[str, Any] = {"num_views": len(self.views), "num_used": self.num_used, "combination": self.combination}
+        if self.joint_mahalanobis2 is not None:
+            d["joint_mahalanobis2"] = self.joint_mahalanobis2
+            d["joint_max_mahalanobis2"] = self.joint_max_mahalanobis2
+        d.update({"mahalanobis2_threshold": self.d2_threshold,
                              "shape": np.asarray(self.shape, np.float32).tolist(),
                              "jaw": np.asarray(self.jaw, np.float32).tolist(),
-                             "skull_coeffs": np.asarray(self.skull_coeffs, np.float32).tolist()}
+                  "skull_coeffs": np.asarray(self.skull_coeffs, np.float32).tolist()})
         if self.skull_sd_summary is not None:
             d["skull_sd_mm"] = self.skull_sd_summary
         d["views"] = [v.to_dict() for v in self.views]
@@ -246,14 +253,42 @@ def person_skull(predictor: Any, model: PersonModel, shape: np.ndarray, jaw: np.
     return PersonResult(s32[0], j32[0], np.asarray(coeffs[0], np.float32), skull, views, model.d2_threshold)
 
 
-def predict_person(predictor: Any, faces: Sequence[Optional[Face]], no_face_reasons: Sequence[str]) -> PersonResult:
+def predict_person(predictor: Any, faces: Sequence[Optional[Face]], no_face_reasons: Sequence[str],
+                   image_sizes: Optional[Sequence[Optional[Sequence[int]]]] = None, joint: bool = False) -> PersonResult:
     """Combine the best face of each view (None where a view has none; ``no_face_reasons`` says why): the
     precision-weighted mean of the kept face_fit shapes; the skull's jaw is the mean over the used views
-    (the mandible of a closed-mouth view if all are closed)."""
+    (the mandible of a closed-mouth view if all are closed).
+
+    ``joint``: with at least JOINT["min_views"] kept views, each with landmarks and an image size ((width,
+    height) px; the principal point is the image centre, the focal length a 35 mm-equivalent prior), the
+    joint perspective fit of the kept views (cranio.joint_fit) gives the shape and jaw instead, when its shape
+    lies within JOINT["max_d2"] (squared Mahalanobis under face_fit's error model) of the mean; otherwise the
+    mean is kept. ``combination`` and ``joint_mahalanobis2`` say which and why."""
+    if image_sizes is not None and len(image_sizes) != len(faces):
+        raise ValueError(f"predict_person: image_sizes has {len(image_sizes)} entries for {len(faces)} views")
     model = PersonModel.for_bundle(predictor.bundle)
     shape, used_idx, views = select_views(model, faces, no_face_reasons)
-    jaw = np.mean([np.asarray(faces[i].face_params["jaw"], np.float64) for i in used_idx], 0)
-    return person_skull(predictor, model, shape, jaw, views, model.sd_ratio(len(used_idx)))
+    used = [faces[i] for i in used_idx]
+    gate: Dict[str, Any] = {}
+    if joint:
+        from .face import FACE_MESH_POINTS
+        from .joint_fit import JOINT, joint_distance, joint_fit, joint_sd_ratio, joint_sd_ratios
+
+        if len(used) >= JOINT["min_views"] and image_sizes is not None and all(
+                f.landmarks is not None and image_sizes[i] is not None for i, f in zip(used_idx, used)):
+            fit = joint_fit(predictor._face_model("the joint multi-view fit"),
+                            [np.asarray(f.landmarks)[:FACE_MESH_POINTS] for f in used], [f.face_params for f in used],
+                            [image_sizes[i] for i in used_idx])
+            # plausibility: on synthetic photos d2 <= 130 (landmarker-like errors), on real photos tried 420-560
+            # (benchmarks/results/multiview.md): there the model's camera does not explain the landmarks
+            d2 = joint_distance(model, fit.shape, shape, [abs(f.pose.euler_degrees()["yaw"]) for f in used])
+            gate = {"joint_mahalanobis2": d2, "joint_max_mahalanobis2": float(JOINT["max_d2"])}
+            if d2 <= JOINT["max_d2"]:
+                res = person_skull(predictor, model, fit.shape, np.array([np.mean(fit.jaw)]), views,
+                                   joint_sd_ratio(model, joint_sd_ratios(predictor.bundle), len(used)))
+                return dataclasses.replace(res, combination="joint", **gate)
+    jaw = np.mean([np.asarray(f.face_params["jaw"], np.float64) for f in used], 0)
+    return dataclasses.replace(person_skull(predictor, model, shape, jaw, views, model.sd_ratio(len(used_idx))), **gate)
 
 
 __all__ = ["PersonModel", "PersonResult", "PersonView", "NoUsableView", "combine_shapes", "select_views", "person_skull",

@@ -189,13 +189,15 @@ class Predictor:
             ))
         return faces
 
-    def predict_person(self, images: "Sequence[ImageInput]") -> "PersonResult":
+    def predict_person(self, images: "Sequence[ImageInput]", joint: bool = False) -> "PersonResult":
         """One skull from several photos of ONE person (issue #15 item 3; sdk/cranio/person.py).
 
         The best face of each image is fitted on its own; views whose identity shape is far from the
         others' are rejected, the rest are combined into one shape -> one skull, whose SD (sd_mm) has
         its face-fit part scaled for the number of used views. Every input is listed in
-        ``PersonResult.views`` with its pose and whether it was used (and why not). Raises
+        ``PersonResult.views`` with its pose and whether it was used (and why not). ``joint``: fit one
+        shape to all kept views' landmarks in perspective instead (cranio/joint_fit.py), kept only when
+        plausible (``PersonResult.combination`` says "joint" or "mean"). Raises
         :class:`cranio.person.NoUsableView` when no image has a face, ImageError for unreadable input.
         """
         from .person import predict_person
@@ -203,21 +205,24 @@ class Predictor:
         self._need_skull("predict_person")
         if isinstance(images, (str, bytes, os.PathLike, np.ndarray)) or len(images) == 0:
             raise TypeError("predict_person takes a non-empty sequence of images (paths, bytes or RGB arrays)")
-        faces, reasons = [], []
+        faces, reasons, sizes = [], [], []
         for image in images:
-            found = self.predict(image)
+            rgb = load_image(image)
+            found = self.predict_rgb(rgb)
             faces.append(found[0] if found else None)
             reasons.append("" if found else "no face found")
-        return predict_person(self, faces, reasons)
+            sizes.append((rgb.shape[1], rgb.shape[0]))
+        return predict_person(self, faces, reasons, sizes, joint)
 
-    def predict_video(self, path: Union[str, os.PathLike], max_frames: int = 8) -> "VideoResult":
+    def predict_video(self, path: Union[str, os.PathLike], max_frames: int = 8, joint: bool = False) -> "VideoResult":
         """One skull from a video of ONE person (sdk/cranio/video.py): frames decoded with OpenCV, up to
-        ``max_frames`` sharp frames of well-spread pose chosen, then :meth:`predict_person` on their faces.
+        ``max_frames`` sharp frames of well-spread pose chosen, then :meth:`predict_person` on their faces
+        (``joint`` as there).
         Raises ImageError for a file that is not a readable video, NoUsableView when no frame has a face."""
         from .video import predict_video
 
         self._need_skull("predict_video")
-        return predict_video(self, path, max_frames)
+        return predict_video(self, path, max_frames, joint)
 
     @property
     def fallback_detector(self) -> Optional[Detector]:

@@ -88,9 +88,11 @@ def choose_frames(poses: np.ndarray, sharpness: np.ndarray, max_frames: int) -> 
     return sorted(chosen)
 
 
-def predict_video(predictor: Any, path: Union[str, os.PathLike], max_frames: int = MAX_FRAMES) -> VideoResult:
+def predict_video(predictor: Any, path: Union[str, os.PathLike], max_frames: int = MAX_FRAMES,
+                  joint: bool = False) -> VideoResult:
     """See the module docstring. Raises ImageError for a file that cannot be opened or decoded as a
-    video, :class:`cranio.person.NoUsableView` when no examined frame has a face."""
+    video, :class:`cranio.person.NoUsableView` when no examined frame has a face. ``joint``: as
+    :func:`cranio.person.predict_person`'s (every frame has the video's size)."""
     import cv2
 
     if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1:
@@ -132,7 +134,7 @@ def predict_video(predictor: Any, path: Union[str, os.PathLike], max_frames: int
     poses = np.array([[faces[j].pose.euler_degrees()[k] for k in ("yaw", "pitch")] for j in have], np.float64)
     sharp = np.array([frames[j].sharpness for j in have], np.float64)
     pick = [have[j] for j in choose_frames(poses, sharp, max_frames)]
-    person = predict_person(predictor, [faces[j] for j in pick], [""] * len(pick))
+    person = predict_person(predictor, [faces[j] for j in pick], [""] * len(pick), [size] * len(pick), joint)
     for k, v in enumerate(person.views):  # view indices count chosen frames; the frame index is in frames
         v.index = k
     return VideoResult(person, [frames[j] for j in pick], i, len(frames), fps, size)

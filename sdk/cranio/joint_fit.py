@@ -1,10 +1,12 @@
 """The joint multi-view fit (issue #15 item 3): one identity shape fitted to the landmarks of several photos
-of one person in full perspective. Research code on the export side: on synthetic photos it beats the
-runtimes' precision-weighted mean of the views' face_fit shapes (benchmarks/results/multiview_proxy.md: 0.721
-of the mean skull's Chamfer with 3 views against 0.891; 0.883 vs 0.906 under landmarker-like errors), but on
-real photos its shape lands far outside face_fit's error model (Mahalanobis² 420-560 against <= 130 on
-synthetic photos), so no runtime runs it. It moves into the runtimes (Python and C++ alike) once it is
-trusted on real photos. Measured by benchmarks/multiview_eval.py and cranio_export.person_eval.
+of one person in full perspective; ``predict_person(..., joint=True)`` runs it (opt-in, Python and C++ alike:
+cpp_runtime/src/joint_fit.cc is a port).
+
+On synthetic photos it beats the precision-weighted mean of the views' face_fit shapes (300 held-out subjects,
+benchmarks/results/multiview.md: 0.778 of the mean skull's Chamfer with 3 views against 0.900). On the real
+photos tried so far its shape lands far outside face_fit's error model (Mahalanobis² 420-560 against <= 130
+on synthetic photos), so the plausibility gate (JOINT["max_d2"]) keeps the mean there: on real photos it is
+usually a no-op until it is measured on real multi-view photos of known heads.
 """
 from __future__ import annotations
 
@@ -14,8 +16,8 @@ from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
 
-from cranio.face import FACE_MESH_POINTS, Face, rotation_matrix
-from cranio.person import DATA_DIR, PersonModel, PersonResult, person_skull, select_views
+from .face import rotation_matrix
+from .person import DATA_DIR, PersonModel
 
 #: optional bundle array (models measured since the joint fit): the joint fit's sd_fit ratio [N+1], relative
 #: to ONE view's face_fit (person_eval.write_model's joint_fit_sd_ratio)
@@ -264,47 +266,3 @@ def joint_sd_ratio(model: PersonModel, ratios: Optional[np.ndarray], n: int) -> 
     if ratios is None:
         return model.sd_ratio(n)
     return float(ratios[min(n, len(ratios) - 1)])
-
-
-@dataclasses.dataclass
-class JointPersonResult:
-    """predict_person_joint's answer: the runtime's PersonResult of the shape kept, which method gave it
-    ("joint" or "mean") and the joint shape's distance from the mean (None: not fitted; > max_d2: mean kept)."""
-    result: PersonResult
-    method: str
-    joint_d2: Optional[float]
-
-
-def predict_person_joint(predictor: Any, faces: Sequence[Optional[Face]], no_face_reasons: Sequence[str],
-                         image_sizes: Sequence[Optional[Sequence[int]]],
-                         focal_px: Optional[Sequence[Optional[float]]] = None) -> JointPersonResult:
-    """cranio.person.predict_person with the joint fit: the same view selection, then, with landmarks and an
-    image size ((width, height) px; the principal point is the image centre) for every kept view and at least
-    JOINT['min_views'] of them, the :func:`joint_fit` of the kept views when its shape is plausible
-    (``focal_px``: a known focal length per view, e.g. from EXIF, else the default 35 mm-equivalent);
-    otherwise the runtime's weighted mean."""
-    for name, seq in (("image_sizes", image_sizes), ("focal_px", focal_px)):
-        if seq is not None and len(seq) != len(faces):
-            raise ValueError(f"predict_person_joint: {name} has {len(seq)} entries for {len(faces)} views")
-    model = PersonModel.for_bundle(predictor.bundle)
-    shape, used_idx, views = select_views(model, faces, no_face_reasons)
-    used = [faces[i] for i in used_idx]
-    if len(used) >= JOINT["min_views"] and all(
-            f.landmarks is not None and image_sizes[i] is not None for i, f in zip(used_idx, used)):
-        joint = joint_fit(predictor._face_model("the joint multi-view fit"),
-                          [np.asarray(f.landmarks)[:FACE_MESH_POINTS] for f in used], [f.face_params for f in used],
-                          [image_sizes[i] for i in used_idx], None if focal_px is None else [focal_px[i] for i in used_idx])
-        # plausibility: the joint shape's squared Mahalanobis distance from the face_fit mean under face_fit's
-        # own error covariance; on synthetic photos <= 130 (landmarker-like errors), on real photos 420-560
-        # (benchmarks/results/multiview.md): there the model's camera does not explain the landmarks, keep the mean
-        d2 = joint_distance(model, joint.shape, shape, [abs(f.pose.euler_degrees()["yaw"]) for f in used])
-        if d2 <= JOINT["max_d2"]:
-            res = person_skull(predictor, model, joint.shape, np.array([np.mean(joint.jaw)]), views,
-                               joint_sd_ratio(model, joint_sd_ratios(predictor.bundle), len(used)))
-            return JointPersonResult(res, "joint", d2)
-        mean_d2: Optional[float] = d2
-    else:
-        mean_d2 = None
-    jaw = np.mean([np.asarray(f.face_params["jaw"], np.float64) for f in used], 0)
-    return JointPersonResult(person_skull(predictor, model, shape, jaw, views, model.sd_ratio(len(used))),
-                             "mean", mean_d2)
