@@ -66,7 +66,7 @@ endif()
 set(CRANIO_SOURCES
   src/bundle.cc src/sha256.cc src/image.cc src/model.cc src/detector.cc src/landmarker.cc
   src/face_fit.cc src/skull.cc src/predictor.cc src/mesh_io.cc src/c_api.cc src/zip_source.cc
-  src/scan_fit.cc src/scan_input.cc src/onnx_external.cc src/person.cc src/session_cache.cc)
+  src/scan_fit.cc src/scan_input.cc src/onnx_external.cc src/person.cc src/session_cache.cc src/joint_fit.cc)
 # Compiled once, linked into the shared library (the product) and a static twin for tests/fuzzers
 # that reach internal headers (bundle loader, SHA-256).
 add_library(cranio_objects OBJECT ${CRANIO_SOURCES})
@@ -165,7 +165,7 @@ if(CRANIO_BUILD_TESTS)
   find_package(Python3 COMPONENTS Interpreter REQUIRED)
   add_executable(cranio_tests tests/test_sha256.cc tests/test_bundle.cc tests/test_image.cc tests/test_mesh.cc
                               tests/test_c_api.cc tests/test_predictor.cc tests/test_scan_fit.cc
-                              tests/test_session_cache.cc)
+                              tests/test_session_cache.cc tests/test_joint_fit.cc)
   target_link_libraries(cranio_tests PRIVATE cranio_internal cranio_tools GTest::gtest GTest::gtest_main)
   if(CRANIO_BUILD_CLI)
     target_sources(cranio_tests PRIVATE tests/test_image_io.cc tests/test_mesh_read.cc)
