@@ -8,6 +8,7 @@
 #include <string>
 #include <vector>
 
+#include "joint_fit.h"
 #include "json_write.h"
 #include "predictor_impl.h"
 
@@ -151,6 +152,23 @@ std::shared_ptr<const PersonModel> LoadPersonModel(const Bundle& b) {
   for (float v : Float32s(ye)) model->yaw_edges.push_back(double(v));
   for (float v : Float32s(sr)) model->fit_sd_ratio.push_back(double(v));
   model->d2_threshold = e["d2_threshold"].get<double>();
+  model->cov_sys.resize(k, k);
+  const std::vector<float> sys = Float32s(cs);
+  for (int64_t r = 0; r < k; ++r)
+    for (int64_t q = 0; q < k; ++q) model->cov_sys(r, q) = double(sys[std::size_t(r * k + q)]);
+  auto jr = b.arrays.find("person_joint_fit_sd_ratio");  // optional (joint_fit.py joint_sd_ratios)
+  if (jr != b.arrays.end()) {
+    bool good = jr->second.dtype == "float32" && jr->second.shape.size() == 1 && jr->second.shape[0] >= 2;
+    std::vector<double> ratio;
+    if (good)
+      for (float v : Float32s(jr->second)) ratio.push_back(double(v));
+    for (std::size_t i = 0; good && i < ratio.size(); ++i) good = std::isfinite(ratio[i]) && (i == 0 || ratio[i] > 0);
+    if (good)
+      model->joint_fit_sd_ratio = ratio;
+    else
+      model->joint_fit_sd_ratio_error = b.info.path + ": person_joint_fit_sd_ratio must be positive finite numbers [N+1], "
+                                        "got " + jr->second.dtype + " shape " + Shape(jr->second);
+  }
   return model;
 }
 
@@ -160,7 +178,35 @@ int PersonResult::num_used() const {
   return n;
 }
 
-PersonResult Predictor::PredictPerson(const std::vector<ImageView>& images) const {
+// The bundle's face model for the joint fit (sdk/cranio/predictor.py _face_model("the joint multi-view fit")).
+JointFaceModel JointModel(const Predictor::Impl& p) {
+  std::string missing;
+  for (const char* key : {"face_mean", "face_shape_basis", "face_expression_basis", "face_jaw_weights", "jaw_hinge"})
+    if (!p.face_model.count(key)) missing += std::string(missing.empty() ? "'" : ", '") + key + "'";
+  if (!missing.empty())
+    throw Error(ErrorCode::kBundle, p.info.path + ": the joint multi-view fit needs the face model arrays [" + missing +
+                                        "] in the bundle");
+  const RawArray &mean = p.face_model.at("face_mean"), &sb = p.face_model.at("face_shape_basis"),
+                 &eb = p.face_model.at("face_expression_basis"), &jw = p.face_model.at("face_jaw_weights"),
+                 &jh = p.face_model.at("jaw_hinge");
+  const int64_t k = sb.shape.empty() ? 0 : sb.shape[0], v = mean.shape.empty() ? 0 : mean.shape[0],
+                e = eb.shape.empty() ? 0 : eb.shape[0];
+  if (p.regressor_shape_dim >= 0 && k != p.regressor_shape_dim)
+    throw Error(ErrorCode::kBundle, p.info.path + ": face_shape_basis has " + std::to_string(k) +
+                                        " components but skull_regressor takes " + std::to_string(p.regressor_shape_dim));
+  const bool ok = v >= 468 && mean.shape == std::vector<int64_t>{v, 3} && sb.shape == std::vector<int64_t>{k, v, 3} &&
+                  eb.shape == std::vector<int64_t>{e, v, 3} && jw.shape == std::vector<int64_t>{v} &&
+                  jh.shape == std::vector<int64_t>{2, 3} && mean.dtype == "float32" && sb.dtype == "float32" &&
+                  eb.dtype == "float32" && jw.dtype == "float32" && jh.dtype == "float32";
+  if (!ok)
+    throw Error(ErrorCode::kBundle, p.info.path + ": the joint multi-view fit needs face model arrays of consistent "
+                                        "shapes: mean [468,3], shape_basis [K,468,3], expression_basis [E,468,3], "
+                                        "jaw_weights [468], jaw_hinge [2,3] (float32)");
+  const std::vector<float> mf = Float32s(mean), sf = Float32s(sb), ef = Float32s(eb), wf = Float32s(jw), hf = Float32s(jh);
+  return MakeJointFaceModel(mf.data(), 468, sf.data(), int(k), ef.data(), int(e), wf.data(), hf.data());
+}
+
+PersonResult Predictor::PredictPerson(const std::vector<ImageView>& images, const PersonOptions& options) const {
   const Impl& p = *impl_;
   if (images.empty()) throw Error(ErrorCode::kInvalidArgument, "PredictPerson takes a non-empty list of images");
   if (!p.regressor)
@@ -193,6 +239,7 @@ PersonResult Predictor::PredictPerson(const std::vector<ImageView>& images) cons
   }
   std::vector<Eigen::VectorXd> shapes;
   std::vector<Eigen::MatrixXd> covs;
+  std::vector<double> abs_yaws;
   for (int i : have) {
     const FaceParams& fp = res.views[std::size_t(i)].face.face_params;
     Eigen::VectorXd s(Eigen::Index(fp.shape.size()));
@@ -202,6 +249,7 @@ PersonResult Predictor::PredictPerson(const std::vector<ImageView>& images) cons
     std::size_t bin = 0;  // np.searchsorted(yaw_edges, yaw): edges below yaw
     while (bin < model.yaw_edges.size() && model.yaw_edges[bin] < yaw) ++bin;
     covs.push_back(model.cov_ind[bin]);
+    abs_yaws.push_back(yaw);
   }
   const Combined c = CombineShapes(shapes, covs, model.d2_threshold);
   double jaw_sum = 0;
@@ -223,6 +271,61 @@ PersonResult Predictor::PredictPerson(const std::vector<ImageView>& images) cons
   const int k = int(c.shape.size());
   res.shape.resize(std::size_t(k));
   for (int j = 0; j < k; ++j) res.shape[std::size_t(j)] = float(c.shape[j]);
+  double sd_ratio = model.fit_sd_ratio[std::min(std::size_t(n_used), model.fit_sd_ratio.size() - 1)];
+  const JointFitSettings joint_cfg;
+  if (options.joint_fit && n_used >= joint_cfg.min_views) {
+    // sdk/cranio/joint_fit.py (predict_person with joint): the joint fit of the kept views, from their face_fit
+    // outputs, in the images' pixel frames (principal point = the centre, the default focal length)
+    const JointFaceModel jm = JointModel(p);
+    std::vector<JointView> jv;
+    std::vector<Eigen::MatrixXd> used_covs;
+    for (std::size_t j = 0; j < have.size(); ++j) {
+      if (!c.used[j]) continue;
+      const Face& f = res.views[std::size_t(have[j])].face;
+      const FaceParams& fp = f.face_params;
+      if (f.landmarks.size() < std::size_t(3 * jm.num_vertices))
+        throw Error(ErrorCode::kRuntime, "the joint multi-view fit: view " + std::to_string(have[j]) + " has " +
+                                             std::to_string(f.landmarks.size() / 3) + " landmarks");
+      JointView v;
+      v.landmarks.assign(f.landmarks.begin(), f.landmarks.begin() + 3 * jm.num_vertices);  // the first 468
+      v.width = images[std::size_t(have[j])].width;
+      v.height = images[std::size_t(have[j])].height;
+      v.shape = shapes[j];
+      v.expression.resize(Eigen::Index(fp.expression.size()));
+      for (std::size_t i = 0; i < fp.expression.size(); ++i) v.expression[Eigen::Index(i)] = double(fp.expression[i]);
+      v.jaw = double(fp.jaw);
+      v.rotation = Eigen::Vector3d(fp.rotation[0], fp.rotation[1], fp.rotation[2]);
+      v.translation = Eigen::Vector3d(fp.translation[0], fp.translation[1], fp.translation[2]);
+      v.scale = double(fp.scale);
+      jv.push_back(std::move(v));
+      used_covs.push_back(covs[j]);
+    }
+    JointFitResult joint;
+    try {
+      joint = JointFit(jm, jv, joint_cfg);
+    } catch (const std::invalid_argument& e) {
+      throw Error(ErrorCode::kRuntime, std::string("the joint multi-view fit: ") + e.what());
+    }
+    // plausibility (joint_distance): Mahalanobis² of the joint shape from the face_fit mean under face_fit's
+    // error covariance for that mean, cov_sys + mean(cov_ind) / n
+    Eigen::MatrixXd cm = Eigen::MatrixXd::Zero(k, k);
+    for (const Eigen::MatrixXd& cv : used_covs) cm += cv;
+    cm /= double(used_covs.size());
+    const Eigen::MatrixXd cov = model.cov_sys + cm / double(used_covs.size());
+    const Eigen::VectorXd d = joint.shape - c.shape;
+    const double d2 = d.dot(cov.partialPivLu().solve(d));
+    res.joint_mahalanobis2 = d2;
+    if (d2 <= joint_cfg.max_d2) {
+      if (!model.joint_fit_sd_ratio_error.empty()) throw Error(ErrorCode::kBundle, model.joint_fit_sd_ratio_error);
+      res.combination = "joint";
+      for (int j = 0; j < k; ++j) res.shape[std::size_t(j)] = float(joint.shape[j]);
+      double js = 0;
+      for (double x : joint.jaw) js += x;
+      res.jaw = float(js / double(joint.jaw.size()));
+      if (!model.joint_fit_sd_ratio.empty())
+        sd_ratio = model.joint_fit_sd_ratio[std::min(std::size_t(n_used), model.joint_fit_sd_ratio.size() - 1)];
+    }
+  }
   int nc = 0, nv = 0;
   res.skull_coeffs = p.regressor->Run(res.shape, 1, k, SexCovariate(p.options.sex), &nc);
   std::vector<float> verts = p.decoder->Run(res.skull_coeffs, 1, nc, std::vector<float>{res.jaw}, res.shape, k, &nv);
@@ -234,7 +337,7 @@ PersonResult Predictor::PredictPerson(const std::vector<ImageView>& images) cons
   res.skull.parts = p.skull_parts;
   res.skull.part_names = p.part_names;
   if (p.skull_sd) {  // float32 steps as numpy: reg, fit * float32(ratio), sqrt(reg * reg + fit * fit)
-    const float ratio = float(model.fit_sd_ratio[std::min(std::size_t(n_used), model.fit_sd_ratio.size() - 1)]);
+    const float ratio = float(sd_ratio);
     auto sd = std::make_shared<std::vector<float>>(p.skull_sd_reg.size());
     double acc = 0;
     for (std::size_t i = 0; i < sd->size(); ++i) {
@@ -262,6 +365,11 @@ std::string PersonJson(const std::vector<PersonInput>& inputs, const BundleInfo&
     d["bundle"] = Json::object({{"name", bundle.name}, {"version", bundle.version}});
     d["num_views"] = r.views.size();
     d["num_used"] = r.num_used();
+    d["combination"] = r.combination;
+    if (r.joint_mahalanobis2 >= 0) {  // the joint fit ran (kept or not)
+      d["joint_mahalanobis2"] = Finite(r.joint_mahalanobis2, "joint_mahalanobis2");
+      d["joint_max_mahalanobis2"] = JointFitSettings().max_d2;
+    }
     d["mahalanobis2_threshold"] = Finite(r.d2_threshold, "mahalanobis2_threshold");
     d["shape"] = Floats(r.shape.data(), r.shape.size(), "shape");
     d["jaw"] = Floats(&r.jaw, 1, "jaw");

@@ -22,6 +22,11 @@ struct PersonModel {
   std::vector<double> yaw_edges;         // [B-1] |yaw| bin edges (deg)
   std::vector<double> fit_sd_ratio;      // [N+1] sd_fit scale with n views
   double d2_threshold = 0;
+  Eigen::MatrixXd cov_sys;               // K x K: the part shared by all views (the joint fit's plausibility)
+  // optional person_joint_fit_sd_ratio [N+1] (the joint fit's sd_fit scale); empty: none; a malformed one
+  // is reported (kBundle) when a joint fit is kept, as Python's joint_sd_ratios does
+  std::vector<double> joint_fit_sd_ratio;
+  std::string joint_fit_sd_ratio_error;
 };
 // The bundle's model, or null when it has none; throws Error(kBundle) for a malformed one.
 std::shared_ptr<const PersonModel> LoadPersonModel(const Bundle& bundle);

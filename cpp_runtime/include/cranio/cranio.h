@@ -233,6 +233,16 @@ struct StageTimings {
 
 struct PersonResult;  // below: the result of Predictor::PredictPerson
 
+// How PredictPerson combines the kept views (Python's predict_person(images, joint=...)).
+struct PersonOptions {
+  // Fit one face shape to all kept views' landmarks in perspective (sdk/cranio/joint_fit.py) when >= 2 views
+  // are kept, instead of the precision-weighted mean of their shapes; kept only when plausible (its squared
+  // Mahalanobis distance from the mean <= 200), else the mean (PersonResult::combination says which).
+  // Measured on synthetic photos only (benchmarks/results/multiview.md); on the real photos tried so far the
+  // gate rejects it (Mahalanobis² 420-560).
+  bool joint_fit = false;
+};
+
 class Predictor {
  public:
   // Loads and validates the bundle (checksums, schema, model I/O). Throws Error.
@@ -263,8 +273,9 @@ class Predictor {
   // rejected, the rest are combined (precision-weighted) into one shape -> one skull whose sd_mm has its
   // face-fit part scaled for the number of used views. Thread-safe. Throws Error(kImage) for a bad view,
   // Error(kNoFace) when no image has a face, Error(kBundle) when the bundle has no multi-view error model
-  // (manifest person_model and the person_* arrays), Error(kInvalidArgument) for no images.
-  PersonResult PredictPerson(const std::vector<ImageView>& images) const;
+  // (manifest person_model and the person_* arrays; with joint_fit also the face model arrays),
+  // Error(kInvalidArgument) for no images.
+  PersonResult PredictPerson(const std::vector<ImageView>& images, const PersonOptions& options = PersonOptions()) const;
 
   const PredictorOptions& options() const;  // with thresholds resolved from the bundle
   const BundleInfo& bundle_info() const;
@@ -296,6 +307,8 @@ struct PersonResult {
   Mesh skull;                       // head frame, mm; sd_mm scaled for the number of used views
   double skull_sd_mm = -1;          // RMS of skull.sd_mm; < 0 when the bundle has no SD arrays
   double d2_threshold = 0;          // the rejection threshold (squared Mahalanobis)
+  std::string combination = "mean";  // "mean" or "joint" (PersonOptions::joint_fit, kept)
+  double joint_mahalanobis2 = -1;    // d2 of the joint shape from the mean; < 0: the joint fit did not run
   std::vector<PersonView> views;
   int num_used() const;
 };
