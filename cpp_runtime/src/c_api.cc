@@ -386,29 +386,51 @@ cranio_status cranio_result_save_skull(const cranio_result* r, int32_t i, const 
   return Guard([&] { f->skull.Save(path); return CRANIO_OK; });
 }
 
-cranio_status cranio_predict_person(const cranio_predictor* p, const cranio_image* images, int32_t num_images,
-                                    cranio_person_result** out) {
-  if (!out) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predict_person: out is NULL");
+// cranio_predict_person and cranio_predict_person_joint
+static cranio_status PersonCall(const char* fn, const cranio_predictor* p, const cranio_image* images,
+                                int32_t num_images, int32_t joint_fit, cranio_person_result** out) {
+  const std::string f = fn;
+  if (!out) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, f + ": out is NULL");
   *out = nullptr;
-  if (!p) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predict_person: predictor is NULL");
-  if (!images || num_images < 1)
-    return SetError(CRANIO_ERROR_INVALID_ARGUMENT, "cranio_predict_person: needs images and num_images >= 1");
+  if (!p) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, f + ": predictor is NULL");
+  if (!images || num_images < 1) return SetError(CRANIO_ERROR_INVALID_ARGUMENT, f + ": needs images and num_images >= 1");
   std::vector<cranio::ImageView> views;
   for (int32_t i = 0; i < num_images; ++i) {
     const cranio_image& im = images[i];
     if (im.format < CRANIO_PIXEL_RGB8 || im.format > CRANIO_PIXEL_RGBA16)
-      return SetError(CRANIO_ERROR_IMAGE, "cranio_predict_person: image " + std::to_string(i) + ": unknown pixel format " +
+      return SetError(CRANIO_ERROR_IMAGE, f + ": image " + std::to_string(i) + ": unknown pixel format " +
                                               std::to_string(im.format));
     views.push_back({im.data, im.width, im.height, im.stride_bytes, static_cast<cranio::PixelFormat>(im.format)});
   }
+  cranio::PersonOptions options;
+  options.joint_fit = joint_fit != 0;  // as the C ABI's boolean options
   return Guard([&] {
     auto r = std::make_unique<cranio_person_result>();
-    r->person = p->impl->PredictPerson(views);  // no face in any image: kNoFace = CRANIO_ERROR_NO_FACE
+    r->person = p->impl->PredictPerson(views, options);  // no face in any image: kNoFace = CRANIO_ERROR_NO_FACE
     r->bundle.name = p->impl->bundle_info().name;
     r->bundle.version = p->impl->bundle_info().version;
     *out = r.release();
     return CRANIO_OK;
   });
+}
+
+cranio_status cranio_predict_person(const cranio_predictor* p, const cranio_image* images, int32_t num_images,
+                                    cranio_person_result** out) {
+  return PersonCall(__func__, p, images, num_images, 0, out);
+}
+
+cranio_status cranio_predict_person_joint(const cranio_predictor* p, const cranio_image* images, int32_t num_images,
+                                          int32_t joint_fit, cranio_person_result** out) {
+  return PersonCall(__func__, p, images, num_images, joint_fit, out);
+}
+
+int32_t cranio_person_result_combination(const cranio_person_result* r) {
+  if (!r) return -1;
+  return r->person.combination == "joint" ? 1 : 0;
+}
+
+double cranio_person_result_joint_mahalanobis2(const cranio_person_result* r) {
+  return r ? r->person.joint_mahalanobis2 : -1;
 }
 
 void cranio_person_result_destroy(cranio_person_result* r) { delete r; }

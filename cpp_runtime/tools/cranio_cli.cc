@@ -80,11 +80,13 @@ const char* kUsage =
     "          [--overlay] [--overlay-mode {fill,wireframe,uncertainty}] [--render {front,side,both}] [--bundle PATH]\n"
     "          [--threads N] [--full-range] [--no-fallback] [--no-recrop] [--refine-landmarks] [--sex {unknown,female,male}]\n"
     "          [--score-threshold S] [--presence-threshold P] [--session-cache DIR]\n"
-    "          [--scan-units U] [--json] [-q] [--same-person] [--landmarks-only | --no-skull]\n"
+    "          [--scan-units U] [--json] [-q] [--same-person [--joint]] [--landmarks-only | --no-skull]\n"
     "          --session-cache DIR: keep ONNX Runtime's optimised graphs in DIR (this machine's cache; faster start)\n"
     "          --landmarks-only: detector and landmarks only (no face fit, no skull, no mesh; photos only);\n"
     "          --no-skull: landmarks and face fit, no skull (no mesh; photos only)\n"
     "          --same-person: the photos show ONE person: one skull OUTDIR/person.skull.<ext> + OUTDIR/person.json\n"
+    "          --joint: with --same-person, fit one face shape to all kept views' landmarks in perspective instead of\n"
+    "          averaging the views' shapes; kept only when plausible, else the average (person.json's combination)\n"
     "          --overlay: OUTDIR/<name>.overlay.png, the skull over the photo; --render: the skull alone (512x512\n"
     "          PNG, photos and scans), OUTDIR/<name>.skull_front.png (facing it) and/or .skull_side.png (its left)\n"
     "  info    [--bundle PATH] [--json]\n"
@@ -380,7 +382,7 @@ int Predict(int argc, char** argv) {
                  {"-o,--output", "--format", "--overlay-mode", "--render", "--max-faces", "--bundle", "--threads", "--sex",
                   "--score-threshold", "--presence-threshold", "--scan-units", "--session-cache"},
                  {"--parts", "--overlay", "--all-faces", "--full-range", "--no-fallback", "--no-recrop", "--refine-landmarks",
-                  "--same-person", "--landmarks-only", "--no-skull", "--json", "-q,--quiet"},
+                  "--same-person", "--joint", "--landmarks-only", "--no-skull", "--json", "-q,--quiet"},
                  true);
   if (a.positional.empty()) throw UsageError("the following arguments are required: IMAGE_OR_DIR");
   if (!a.values.count("-o")) throw UsageError("the following arguments are required: -o/--output");
@@ -399,6 +401,8 @@ int Predict(int argc, char** argv) {
   if (a.flags.count("--all-faces") && a.values.count("--max-faces"))
     throw UsageError("argument --max-faces: not allowed with argument --all-faces");
   const bool same_person = a.flags.count("--same-person") > 0;
+  const bool joint = a.flags.count("--joint") > 0;
+  if (joint && !same_person) throw UsageError("argument --joint: only with --same-person");
   for (const char* other : {"--all-faces", "--max-faces"})
     if (same_person && (a.flags.count(other) || a.values.count(other)))
       throw UsageError(std::string("argument --same-person: not allowed with argument ") + other);
@@ -584,7 +588,9 @@ int Predict(int argc, char** argv) {
     for (const auto& im : imgs) image_views.push_back(im.View());
     cranio::PersonResult res;
     try {
-      res = predictor->PredictPerson(image_views);
+      cranio::PersonOptions person_options;
+      person_options.joint_fit = joint;
+      res = predictor->PredictPerson(image_views, person_options);
     } catch (const cranio::Error& e) {
       if (e.code() != cranio::ErrorCode::kNoFace) throw;
       std::fprintf(stderr, "cranio predict: %s\n", e.what());

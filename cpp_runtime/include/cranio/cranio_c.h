@@ -181,6 +181,17 @@ CRANIO_API int32_t cranio_result_has_skull(const cranio_result* result, int32_t 
 typedef struct cranio_person_result cranio_person_result;
 CRANIO_API cranio_status cranio_predict_person(const cranio_predictor* predictor, const cranio_image* images,
                                                int32_t num_images, cranio_person_result** out);
+/* As cranio_predict_person; joint_fit non-zero: fit one face shape to all kept views' landmarks in perspective when
+ * >= 2 views are kept (cranio::PersonOptions::joint_fit), kept only when plausible, else the mean
+ * (cranio_person_result_combination says which); 0: as cranio_predict_person. CRANIO_ERROR_BUNDLE also when
+ * the joint fit needs the face model arrays and the bundle lacks them. */
+CRANIO_API cranio_status cranio_predict_person_joint(const cranio_predictor* predictor, const cranio_image* images,
+                                                     int32_t num_images, int32_t joint_fit, cranio_person_result** out);
+/* How the views were combined: 0 the precision-weighted mean, 1 the joint fit; -1 for NULL. */
+CRANIO_API int32_t cranio_person_result_combination(const cranio_person_result* result);
+/* Squared Mahalanobis distance of the joint fit's shape from the mean (the joint fit is kept when <= 200);
+ * -1 when the joint fit did not run (not asked for, fewer than 2 kept views) or for NULL. */
+CRANIO_API double cranio_person_result_joint_mahalanobis2(const cranio_person_result* result);
 CRANIO_API void cranio_person_result_destroy(cranio_person_result* result);
 CRANIO_API int32_t cranio_person_result_num_views(const cranio_person_result* result);
 CRANIO_API int32_t cranio_person_result_num_used(const cranio_person_result* result);

@@ -1,0 +1,246 @@
+"""The C++ runtime's joint multi-view fit (cpp_runtime/src/joint_fit.cc, issue #15 item 3) against the Python
+runtime's (cranio/joint_fit.py):
+
+* the fit itself where it is ACCEPTED: synthetic perspective views of a known face-model shape with
+  landmarker-like noise and face_fit-like starts, fitted by both (the C++ side through the gtest
+  JointFit.FixtureFromPytest on a fixture file written here), compared within the parity tolerance;
+* the whole chain on the real fixture photos (tests/test_person_bundle.py's): both CLIs with
+  ``--same-person --joint`` run the fit, reject it (its Mahalanobis² is far above 200 on real photos,
+  benchmarks/results/multiview.md) and keep the mean, with the same numbers; the C ABI's
+  cranio_predict_person_joint says the same.
+"""
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import cranio
+from cranio.face import rotation_matrix
+from cranio.joint_fit import JOINT, default_focal_px, joint_distance, joint_fit
+from cranio.person import PersonModel
+from cranio.scan_fit import rotation_vector
+
+REPO = Path(__file__).resolve().parents[1]
+PHOTOS = REPO / "tests" / "fixtures" / "photos"
+DEFAULT = REPO / "sdk" / "cranio" / "models" / "default"
+pytestmark = pytest.mark.cpp
+
+
+def _close(a, b, path=""):
+    """JSON documents equal in structure, strings and booleans; numbers within the contract's tolerance
+    (tests/test_person_bundle.py's rule: rel 1e-6, abs 1e-5)."""
+    if isinstance(a, dict):
+        assert list(a) == list(b), (path, list(a), list(b))
+        for k in a:
+            _close(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _close(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and not isinstance(b, bool):
+        assert b == pytest.approx(a, rel=1e-6, abs=1e-5), (path, a, b)
+    else:
+        assert a == b, (path, a, b)
+
+
+def _face_model(bundle: Path):
+    a = cranio.Bundle.load(bundle).arrays
+    return {"mean": a["face_mean"], "shape_basis": a["face_shape_basis"], "expression_basis": a["face_expression_basis"],
+            "jaw_weights": a["face_jaw_weights"], "jaw_hinge": a["jaw_hinge"]}
+
+
+def _synthetic_views(model, seed=3, noise_px=0.7):
+    """Three photos (yaw -25, 0, +30 degrees) of one known shape through pinhole cameras of the default focal
+    length (joint_fit.py's observation model), landmarks with noise, and face_fit-like starts off in every
+    parameter; every number float32 as the runtime's landmarks and face_params are."""
+    rng = np.random.default_rng(seed)
+    mean, sb, eb = (np.asarray(model[k], np.float64) for k in ("mean", "shape_basis", "expression_basis"))
+    jw = np.asarray(model["jaw_weights"], np.float64)
+    hinge, axis = np.asarray(model["jaw_hinge"], np.float64)
+    k, e = sb.shape[0], eb.shape[0]
+    truth = rng.normal(0, 0.8, k)
+    front = np.diag([1.0, -1.0, -1.0])  # head -> camera of a frontal face (face.py Pose)
+    landmarks, inits, sizes = [], [], []
+    for v, (yaw, (w, h)) in enumerate(zip((-25.0, 0.0, 30.0), ((640, 480), (720, 960), (800, 600)))):
+        expr, jaw = rng.normal(0, 0.15, e), 0.04 * v
+        rot = front @ rotation_matrix(np.radians([4.0 - 3 * v, yaw, 2.0 * v]))
+        scale, t = 2.2 + 0.3 * v, np.array([w / 2 + 15.0 * v, h / 2 - 10.0, 0.0])
+        v0 = mean + np.tensordot(truth, sb, 1) + np.tensordot(expr, eb, 1)
+        rj = rotation_matrix(axis * jaw)
+        vert = v0 + jw[:, None] * ((v0 - hinge) @ rj.T + hinge - v0)
+        cam = scale * vert @ rot.T + t - np.array([w / 2, h / 2, 0.0])
+        den = 1.0 + cam[:, 2] / default_focal_px(w, h)
+        lm = np.stack([cam[:, 0] / den + w / 2, cam[:, 1] / den + h / 2, cam[:, 2]], 1) + rng.normal(0, noise_px, cam.shape)
+        landmarks.append(lm.astype(np.float32))
+        start_rot = rotation_matrix(rng.normal(0, 0.03, 3)) @ rot
+        inits.append({"shape": (truth + rng.normal(0, 0.4, k)).astype(np.float32),
+                      "expression": (expr + rng.normal(0, 0.1, e)).astype(np.float32),
+                      "jaw": np.array([jaw + 0.02], np.float32),
+                      "rotation": rotation_vector(start_rot).astype(np.float32),
+                      "translation": (t + np.array([3.0, -2.0, 5.0])).astype(np.float32),
+                      "scale": np.array([scale * 1.04], np.float32)})
+        sizes.append((w, h))
+    return truth, landmarks, inits, sizes
+
+
+def _cpp_joint_fit(tmp_path: Path, bundle: Path, landmarks, inits, sizes) -> dict:
+    """The C++ JointFit of these inputs with the bundle's face model, through the gtest entry point."""
+    from cpp_support import build
+
+    # JSON has no NaN: a dropped landmark is null
+    views = [{"landmarks": [None if np.isnan(x) else x for x in np.asarray(lm, np.float64).ravel().tolist()],
+              "width": float(w), "height": float(h),
+              **{k: np.asarray(i[k], np.float64).ravel().tolist() for k in ("shape", "expression", "rotation",
+                                                                             "translation")},
+              "jaw": float(np.ravel(i["jaw"])[0]), "scale": float(np.ravel(i["scale"])[0])}
+             for lm, i, (w, h) in zip(landmarks, inits, sizes)]
+    fixture, out = tmp_path / "joint_in.json", tmp_path / "joint_out.json"
+    fixture.write_text(json.dumps({"bundle": str(bundle), "views": views}))
+    r = subprocess.run([str(build() / "cranio_tests"), "--gtest_filter=JointFit.FixtureFromPytest"], capture_output=True,
+                       text=True, timeout=600,
+                       env={**os.environ, "CRANIO_JOINT_FIXTURE": str(fixture), "CRANIO_JOINT_OUT": str(out)})
+    assert r.returncode == 0 and "[  PASSED  ] 1 test" in r.stdout, r.stdout[-3000:] + r.stderr[-3000:]
+    return json.loads(out.read_text())
+
+
+def _compare_fits(py, cpp) -> dict:
+    """Max differences of the two fits; asserts the parity tolerance (shape 1e-4, the rest rel 1e-6 / abs 1e-5)."""
+    diffs = {"shape": float(np.abs(np.asarray(cpp["shape"]) - py.shape).max())}
+    assert diffs["shape"] <= 1e-4, diffs
+    assert cpp["iterations"] == py.iterations
+    for key in ("jaw", "scale", "focal_px", "noise_px", "expression", "rotation", "translation"):
+        a = np.asarray(getattr(py, key), np.float64).reshape(len(cpp[key]), -1)
+        b = np.asarray(cpp[key], np.float64).reshape(a.shape)
+        diffs[key] = float(np.abs(a - b).max())
+        np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-5, err_msg=key)
+    return diffs
+
+
+def test_joint_fit_matches_python_where_it_is_accepted(tmp_path):
+    """Synthetic views of a known shape: the joint fit recovers it better than the starts' mean, its distance
+    from that mean is within the runtime's gate (the accepted path), and C++ gives Python's numbers."""
+    model = _face_model(DEFAULT)
+    truth, landmarks, inits, sizes = _synthetic_views(model)
+    py = joint_fit(model, landmarks, inits, sizes)
+    start = np.mean([np.asarray(i["shape"], np.float64) for i in inits], 0)
+    assert np.abs(py.shape - truth).max() < 0.5 * np.abs(start - truth).max()  # the fit did something real
+    yaws = [abs(float(np.degrees(np.arctan2(*(np.diag([1.0, -1.0, -1.0]) @ rotation_matrix(i["rotation"]))[[0, 2], 2]))))
+            for i in inits]
+    d2 = joint_distance(PersonModel.for_bundle(cranio.Bundle.load(DEFAULT)), py.shape, start, yaws)
+    assert d2 <= JOINT["max_d2"], d2
+    cpp = _cpp_joint_fit(tmp_path, DEFAULT, landmarks, inits, sizes)
+    diffs = _compare_fits(py, cpp)
+    print("joint fit C++ vs Python, max |difference|:", diffs, "iterations", py.iterations, "d2", d2)
+
+
+def test_joint_fit_drops_nan_landmarks_alike(tmp_path):
+    """NaN landmarks (dropped by both) and a missing eye corner (the noise floor's inter-ocular distance falls
+    back to 1 px): the same numbers."""
+    model = _face_model(DEFAULT)
+    _, landmarks, inits, sizes = _synthetic_views(model, seed=11, noise_px=1.5)
+    landmarks[0][[5, 77, 300]] = np.nan
+    landmarks[1][263, 1] = np.nan
+    py = joint_fit(model, landmarks, inits, sizes)
+    cpp = _cpp_joint_fit(tmp_path, DEFAULT, landmarks, inits, sizes)
+    _compare_fits(py, cpp)
+
+
+@pytest.fixture(scope="module")
+def photos(tmp_path_factory) -> list:
+    """tests/test_person_bundle.py's photos: the sample photo, its mirror, the cameraman (accepted by the view
+    test) and the sample stretched 1.6x wide (rejected)."""
+    d = tmp_path_factory.mktemp("joint_photos")
+    a = cv2.imread(str(PHOTOS / "astronaut.png"))
+    paths = []
+    for name, im in (("a.png", a), ("mirror.png", a[:, ::-1]), ("camera.png", cv2.imread(str(PHOTOS / "camera.png"))),
+                     ("stretched.png", cv2.resize(a, None, fx=1.6, fy=1.0))):
+        cv2.imwrite(str(d / name), im)
+        paths.append(d / name)
+    return paths
+
+
+@pytest.mark.slow
+def test_cpp_same_person_joint_matches_python(photos, tmp_path):
+    from cpp_support import build, run_cpp, run_py
+
+    build()
+    docs = {}
+    for who, run in (("py", run_py), ("cpp", run_cpp)):
+        out = tmp_path / who
+        r = run(["predict", "--same-person", "--joint", *photos, "--bundle", DEFAULT, "--format", "ply", "-o", out],
+                cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+        docs[who] = json.loads((out / "person.json").read_text())
+    py, cpp = docs["py"], docs["cpp"]
+    keys = list(cpp)
+    assert keys[keys.index("num_used") + 1:keys.index("num_used") + 4] == [
+        "combination", "joint_mahalanobis2", "joint_max_mahalanobis2"]
+    # real photos: the joint fit runs on the 3 kept views and is rejected, the mean is kept
+    assert cpp["combination"] == py["combination"] == "mean"
+    assert cpp["joint_max_mahalanobis2"] == 200.0 and cpp["joint_mahalanobis2"] > 200.0
+    _close(py, cpp)
+    print("joint_mahalanobis2 py", py["joint_mahalanobis2"], "cpp", cpp["joint_mahalanobis2"],
+          "rel", abs(py["joint_mahalanobis2"] / cpp["joint_mahalanobis2"] - 1))
+    # without --joint: combination "mean" and no joint keys; --joint alone: a usage error, as in Python
+    r = run_cpp(["predict", "--same-person", *photos[:2], "--bundle", DEFAULT, "-o", tmp_path / "plain"], cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    plain = json.loads((tmp_path / "plain" / "person.json").read_text())
+    assert plain["combination"] == "mean" and "joint_mahalanobis2" not in plain
+    r = run_cpp(["predict", "--joint", photos[0], "--bundle", DEFAULT, "-o", tmp_path / "x"], cwd=tmp_path)
+    assert r.returncode == 2 and "argument --joint: only with --same-person" in r.stderr, r.stderr
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.slow
+def test_c_abi_predict_person_joint(photos):
+    from cpp_support import CImage, c_abi
+
+    lib = c_abi()
+    vp = ctypes.c_void_p
+    lib.cranio_predict_person_joint.argtypes = [vp, ctypes.POINTER(CImage), ctypes.c_int32, ctypes.c_int32,
+                                                ctypes.POINTER(vp)]
+    lib.cranio_person_result_combination.argtypes = [vp]
+    lib.cranio_person_result_joint_mahalanobis2.argtypes = [vp]
+    lib.cranio_person_result_joint_mahalanobis2.restype = ctypes.c_double
+    lib.cranio_person_result_shape.argtypes = [vp, ctypes.POINTER(ctypes.c_int32)]
+    lib.cranio_person_result_shape.restype = ctypes.POINTER(ctypes.c_float)
+    lib.cranio_person_result_json.argtypes = [vp, ctypes.c_char_p]
+    lib.cranio_person_result_json.restype = ctypes.c_char_p
+
+    rgbs = [np.ascontiguousarray(cv2.imread(str(p))[:, :, ::-1]) for p in photos[:3]]
+    expect = cranio.Predictor.from_bundle(DEFAULT).predict_person(rgbs, joint=True)
+    opts = lib.cranio_options_create()
+    assert lib.cranio_options_set_bundle_path(opts, str(DEFAULT).encode()) == 0
+    pred = vp()
+    assert lib.cranio_predictor_create(opts, ctypes.byref(pred)) == 0, lib.cranio_last_error()
+    ims = (CImage * len(rgbs))(*[CImage(x.ctypes.data, x.shape[1], x.shape[0], 0, 0) for x in rgbs])
+    for joint in (1, 0):
+        res = vp()
+        assert lib.cranio_predict_person_joint(pred, ims, len(rgbs), joint, ctypes.byref(res)) == 0, lib.cranio_last_error()
+        n = ctypes.c_int32()
+        shape = np.ctypeslib.as_array(lib.cranio_person_result_shape(res, ctypes.byref(n)), (52,))[:n.value]
+        assert np.abs(shape - expect.shape).max() <= 1e-4  # the mean either way: the joint fit is rejected here
+        assert lib.cranio_person_result_combination(res) == 0
+        doc = json.loads(lib.cranio_person_result_json(res, b"x.obj"))
+        if joint:
+            d2 = lib.cranio_person_result_joint_mahalanobis2(res)
+            assert d2 == pytest.approx(expect.joint_mahalanobis2, rel=1e-6) and d2 > 200
+            assert doc["combination"] == "mean" and doc["joint_mahalanobis2"] == pytest.approx(d2, rel=1e-12)
+        else:
+            assert lib.cranio_person_result_joint_mahalanobis2(res) == -1
+            assert doc["combination"] == "mean" and "joint_mahalanobis2" not in doc
+        lib.cranio_person_result_destroy(res)
+    assert lib.cranio_person_result_combination(None) == -1
+    assert lib.cranio_person_result_joint_mahalanobis2(None) == -1
+    out = vp()
+    assert lib.cranio_predict_person_joint(pred, ims, 0, 1, ctypes.byref(out)) == 1  # CRANIO_ERROR_INVALID_ARGUMENT
+    assert b"cranio_predict_person_joint: needs images" in lib.cranio_last_error()
+    lib.cranio_predictor_destroy(pred)
+    lib.cranio_options_destroy(opts)
