@@ -56,16 +56,18 @@ def _face_model(bundle: Path):
             "jaw_weights": a["face_jaw_weights"], "jaw_hinge": a["jaw_hinge"]}
 
 
-def _synthetic_views(model, seed=3, noise_px=0.7):
+def _synthetic_views(model, seed=3, noise_px=0.7, shared_start=False):
     """Three photos (yaw -25, 0, +30 degrees) of one known shape through pinhole cameras of the default focal
     length (joint_fit.py's observation model), landmarks with noise, and face_fit-like starts off in every
-    parameter; every number float32 as the runtime's landmarks and face_params are."""
+    parameter (shared_start: their shapes off mostly by one shared error, as face_fit's are, so that the view
+    test keeps all three); every number float32 as the runtime's landmarks and face_params are."""
     rng = np.random.default_rng(seed)
     mean, sb, eb = (np.asarray(model[k], np.float64) for k in ("mean", "shape_basis", "expression_basis"))
     jw = np.asarray(model["jaw_weights"], np.float64)
     hinge, axis = np.asarray(model["jaw_hinge"], np.float64)
     k, e = sb.shape[0], eb.shape[0]
     truth = rng.normal(0, 0.8, k)
+    shared = rng.normal(0, 0.4, k) if shared_start else None
     front = np.diag([1.0, -1.0, -1.0])  # head -> camera of a frontal face (face.py Pose)
     landmarks, inits, sizes = [], [], []
     for v, (yaw, (w, h)) in enumerate(zip((-25.0, 0.0, 30.0), ((640, 480), (720, 960), (800, 600)))):
@@ -80,7 +82,8 @@ def _synthetic_views(model, seed=3, noise_px=0.7):
         lm = np.stack([cam[:, 0] / den + w / 2, cam[:, 1] / den + h / 2, cam[:, 2]], 1) + rng.normal(0, noise_px, cam.shape)
         landmarks.append(lm.astype(np.float32))
         start_rot = rotation_matrix(rng.normal(0, 0.03, 3)) @ rot
-        inits.append({"shape": (truth + rng.normal(0, 0.4, k)).astype(np.float32),
+        start = truth + shared + rng.normal(0, 0.03, k) if shared_start else truth + rng.normal(0, 0.4, k)
+        inits.append({"shape": start.astype(np.float32),
                       "expression": (expr + rng.normal(0, 0.1, e)).astype(np.float32),
                       "jaw": np.array([jaw + 0.02], np.float32),
                       "rotation": rotation_vector(start_rot).astype(np.float32),
@@ -150,6 +153,73 @@ def test_joint_fit_drops_nan_landmarks_alike(tmp_path):
     py = joint_fit(model, landmarks, inits, sizes)
     cpp = _cpp_joint_fit(tmp_path, DEFAULT, landmarks, inits, sizes)
     _compare_fits(py, cpp)
+
+
+def _bundle_with_joint_ratio(tmp_path: Path) -> Path:
+    """A scratch copy of the default bundle carrying person_joint_fit_sd_ratio (other numbers than
+    person_fit_sd_ratio's, so that which one an accepted joint fit uses shows in skull_sd_mm)."""
+    import hashlib
+    import shutil
+
+    out = tmp_path / "bundle"
+    shutil.copytree(DEFAULT, out)
+    man = json.loads((out / "manifest.json").read_text())
+    if "person_joint_fit_sd_ratio" not in man["arrays"]:
+        data = np.array([1.0, 0.9, 0.62, 0.55, 0.52, 0.5], "<f4").tobytes()
+        (out / "person_joint_fit_sd_ratio.f32").write_bytes(data)
+        man["files"].append({"path": "person_joint_fit_sd_ratio.f32", "sha256": hashlib.sha256(data).hexdigest(),
+                             "bytes": len(data)})
+        man["arrays"]["person_joint_fit_sd_ratio"] = {"file": "person_joint_fit_sd_ratio.f32", "dtype": "float32",
+                                                      "shape": [6]}
+        man["person_model"]["arrays"].append("person_joint_fit_sd_ratio")
+        (out / "manifest.json").write_text(json.dumps(man, indent=1))
+    return out
+
+
+def test_predict_person_joint_accepted_matches_python(tmp_path):
+    """The accepted joint path end to end: PredictPerson on faces (synthetic landmarks and face_fit-like
+    params of one known shape) keeps the joint fit, with the joint shape, the mean of its jaws and the bundle's
+    joint SD ratio; the C++ person document (through the gtest JointFit.PersonFixtureFromPytest) is Python's
+    predict_person(..., joint=True) within the tolerance."""
+    from cpp_support import build
+
+    from cranio.face import Face, Pose
+    from cranio.person import predict_person
+
+    bundle = _bundle_with_joint_ratio(tmp_path)
+    model = _face_model(bundle)
+    truth, landmarks, inits, sizes = _synthetic_views(model, seed=5, shared_start=True)
+    score = float(np.float32(0.9))
+    faces = [Face(box=None, score=score, keypoints=None, landmarks=lm, presence=1.0, face_params=i, skull_coeffs=None,
+                  skull=None, pose=Pose(i["rotation"], i["translation"], float(i["scale"][0]))) for lm, i in zip(landmarks, inits)]
+    predictor = cranio.Predictor.from_bundle(bundle)
+    py = {j: predict_person(predictor, faces, [""] * 3, sizes, joint=j) for j in (True, False)}
+    assert py[True].combination == "joint" and py[True].num_used == 3
+    assert py[True].joint_mahalanobis2 <= JOINT["max_d2"]
+    assert py[True].skull_sd_summary != py[False].skull_sd_summary  # the joint ratio, not the mean's
+    assert np.abs(py[True].shape - truth).max() < np.abs(py[False].shape - truth).max()
+    docs = {}
+    for joint in (True, False):
+        fixture, out = tmp_path / f"person_in_{joint}.json", tmp_path / f"person_out_{joint}.json"
+        fixture.write_text(json.dumps({"bundle": str(bundle), "joint": joint, "views": [
+            {"width": w, "height": h, "score": score, "landmarks": np.asarray(lm, np.float64).ravel().tolist(),
+             "face_params": {k: np.asarray(i[k], np.float64).ravel().tolist() if k in ("shape", "expression", "rotation",
+                                                                                      "translation")
+                             else float(np.ravel(i[k])[0]) for k in i}}
+            for lm, i, (w, h) in zip(landmarks, inits, sizes)]}))
+        r = subprocess.run([str(build() / "cranio_tests"), "--gtest_filter=JointFit.PersonFixtureFromPytest"],
+                           capture_output=True, text=True, timeout=600,
+                           env={**os.environ, "CRANIO_PERSON_FIXTURE": str(fixture), "CRANIO_PERSON_OUT": str(out)})
+        assert r.returncode == 0 and "[  PASSED  ] 1 test" in r.stdout, r.stdout[-3000:] + r.stderr[-3000:]
+        doc = json.loads(out.read_text())
+        assert doc["schema"] == "cranio.person" and doc["outputs"] == {"skull": "person.skull.ply"}
+        docs[joint] = {k: v for k, v in doc.items() if k not in ("schema", "schema_version", "bundle", "outputs")}
+        _close(py[joint].to_dict(), docs[joint])
+        assert np.abs(np.float32(docs[joint]["shape"]) - py[joint].shape).max() <= 1e-4
+    assert docs[True]["combination"] == "joint" and docs[False]["combination"] == "mean"
+    assert "joint_mahalanobis2" not in docs[False]
+    print("accepted joint path: d2 py", py[True].joint_mahalanobis2, "cpp", docs[True]["joint_mahalanobis2"],
+          "max |shape diff|", float(np.abs(np.float32(docs[True]["shape"]) - py[True].shape).max()))
 
 
 @pytest.fixture(scope="module")

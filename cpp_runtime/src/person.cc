@@ -206,19 +206,22 @@ JointFaceModel JointModel(const Predictor::Impl& p) {
   return MakeJointFaceModel(mf.data(), 468, sf.data(), int(k), ef.data(), int(e), wf.data(), hf.data());
 }
 
-PersonResult Predictor::PredictPerson(const std::vector<ImageView>& images, const PersonOptions& options) const {
-  const Impl& p = *impl_;
-  if (images.empty()) throw Error(ErrorCode::kInvalidArgument, "PredictPerson takes a non-empty list of images");
+namespace {
+void NeedPersonModel(const Predictor::Impl& p) {
   if (!p.regressor)
     throw Error(ErrorCode::kInvalidArgument, "PredictPerson makes a skull, but this Predictor was created with "
                                              "output_skull = false");
   if (!p.person)
     throw Error(ErrorCode::kBundle, p.info.path + ": the bundle has no multi-view error model (manifest person_model "
                                                   "and the person_* arrays; bundles built since #15 have it)");
-  const PersonModel& model = *p.person;
-  PersonResult res;
-  res.d2_threshold = model.d2_threshold;
-  std::vector<int> have;
+}
+}  // namespace
+
+PersonResult Predictor::PredictPerson(const std::vector<ImageView>& images, const PersonOptions& options) const {
+  if (images.empty()) throw Error(ErrorCode::kInvalidArgument, "PredictPerson takes a non-empty list of images");
+  NeedPersonModel(*impl_);
+  std::vector<PersonView> views;
+  std::vector<std::array<int, 2>> sizes;
   for (std::size_t i = 0; i < images.size(); ++i) {
     PersonView v;
     v.index = int(i);
@@ -226,20 +229,52 @@ PersonResult Predictor::PredictPerson(const std::vector<ImageView>& images, cons
     if (!found.empty()) {
       v.has_face = true;
       v.face = std::move(found[0]);
-      have.push_back(int(i));
     } else {
       v.reason = "no face found";
+    }
+    views.push_back(std::move(v));
+    sizes.push_back({images[i].width, images[i].height});
+  }
+  return PredictPerson(views, sizes, options);
+}
+
+PersonResult Predictor::PredictPerson(const std::vector<PersonView>& views, const std::vector<std::array<int, 2>>& sizes,
+                                      const PersonOptions& options) const {
+  const Impl& p = *impl_;
+  if (views.empty()) throw Error(ErrorCode::kInvalidArgument, "PredictPerson takes a non-empty list of views");
+  if (sizes.size() != views.size())
+    throw Error(ErrorCode::kInvalidArgument, "PredictPerson: " + std::to_string(sizes.size()) + " image sizes for " +
+                                                 std::to_string(views.size()) + " views");
+  NeedPersonModel(p);
+  const PersonModel& model = *p.person;
+  PersonResult res;
+  res.d2_threshold = model.d2_threshold;
+  std::vector<int> have;
+  for (std::size_t i = 0; i < views.size(); ++i) {
+    PersonView v;
+    v.index = int(i);
+    v.has_face = views[i].has_face;
+    if (v.has_face) {
+      v.face = views[i].face;
+      if (!v.face.has_face_params || Eigen::Index(v.face.face_params.shape.size()) != model.cov_sys.rows())
+        throw Error(ErrorCode::kInvalidArgument, "PredictPerson: view " + std::to_string(i) + ": its face has " +
+                                                     (v.face.has_face_params ? std::to_string(v.face.face_params.shape.size())
+                                                                             : std::string("no")) +
+                                                     " shape coefficients; this bundle's face_fit gives " +
+                                                     std::to_string(model.cov_sys.rows()));
+      have.push_back(int(i));
+    } else {
+      v.reason = views[i].reason;
     }
     res.views.push_back(std::move(v));
   }
   if (have.empty()) {
-    std::string m = "no face found in any of the " + std::to_string(images.size()) + " images: ";
-    for (std::size_t i = 0; i < images.size(); ++i) m += (i ? "; image " : "image ") + std::to_string(i) + ": no face found";
+    std::string m = "no face found in any of the " + std::to_string(views.size()) + " images: ";
+    for (std::size_t i = 0; i < views.size(); ++i) m += (i ? "; image " : "image ") + std::to_string(i) + ": " + views[i].reason;
     throw Error(ErrorCode::kNoFace, m);
   }
   std::vector<Eigen::VectorXd> shapes;
   std::vector<Eigen::MatrixXd> covs;
-  std::vector<double> abs_yaws;
   for (int i : have) {
     const FaceParams& fp = res.views[std::size_t(i)].face.face_params;
     Eigen::VectorXd s(Eigen::Index(fp.shape.size()));
@@ -249,7 +284,6 @@ PersonResult Predictor::PredictPerson(const std::vector<ImageView>& images, cons
     std::size_t bin = 0;  // np.searchsorted(yaw_edges, yaw): edges below yaw
     while (bin < model.yaw_edges.size() && model.yaw_edges[bin] < yaw) ++bin;
     covs.push_back(model.cov_ind[bin]);
-    abs_yaws.push_back(yaw);
   }
   const Combined c = CombineShapes(shapes, covs, model.d2_threshold);
   double jaw_sum = 0;
@@ -273,7 +307,13 @@ PersonResult Predictor::PredictPerson(const std::vector<ImageView>& images, cons
   for (int j = 0; j < k; ++j) res.shape[std::size_t(j)] = float(c.shape[j]);
   double sd_ratio = model.fit_sd_ratio[std::min(std::size_t(n_used), model.fit_sd_ratio.size() - 1)];
   const JointFitSettings joint_cfg;
-  if (options.joint_fit && n_used >= joint_cfg.min_views) {
+  bool joint_inputs = true;  // every kept view has its landmarks and image size (else Python skips the fit too)
+  for (std::size_t j = 0; j < have.size(); ++j)
+    if (c.used[j]) {
+      const std::array<int, 2>& sz = sizes[std::size_t(have[j])];
+      joint_inputs = joint_inputs && sz[0] > 0 && sz[1] > 0 && !res.views[std::size_t(have[j])].face.landmarks.empty();
+    }
+  if (options.joint_fit && n_used >= joint_cfg.min_views && joint_inputs) {
     // sdk/cranio/joint_fit.py (predict_person with joint): the joint fit of the kept views, from their face_fit
     // outputs, in the images' pixel frames (principal point = the centre, the default focal length)
     const JointFaceModel jm = JointModel(p);
@@ -284,12 +324,13 @@ PersonResult Predictor::PredictPerson(const std::vector<ImageView>& images, cons
       const Face& f = res.views[std::size_t(have[j])].face;
       const FaceParams& fp = f.face_params;
       if (f.landmarks.size() < std::size_t(3 * jm.num_vertices))
-        throw Error(ErrorCode::kRuntime, "the joint multi-view fit: view " + std::to_string(have[j]) + " has " +
-                                             std::to_string(f.landmarks.size() / 3) + " landmarks");
+        throw Error(ErrorCode::kInvalidArgument, "PredictPerson: view " + std::to_string(have[j]) + " has " +
+                                                     std::to_string(f.landmarks.size() / 3) +
+                                                     " landmarks; the joint multi-view fit needs 468");
       JointView v;
       v.landmarks.assign(f.landmarks.begin(), f.landmarks.begin() + 3 * jm.num_vertices);  // the first 468
-      v.width = images[std::size_t(have[j])].width;
-      v.height = images[std::size_t(have[j])].height;
+      v.width = sizes[std::size_t(have[j])][0];
+      v.height = sizes[std::size_t(have[j])][1];
       v.shape = shapes[j];
       v.expression.resize(Eigen::Index(fp.expression.size()));
       for (std::size_t i = 0; i < fp.expression.size(); ++i) v.expression[Eigen::Index(i)] = double(fp.expression[i]);

@@ -1,6 +1,7 @@
 // The joint multi-view fit (src/joint_fit.cc): recovery of a known shape from synthetic perspective views of
 // a small random face model, its input checks, and (CRANIO_JOINT_FIXTURE set, tests/test_joint_fit_cpp.py)
-// a fit of the inputs the pytest wrote, whose result it compares with the Python runtime's joint_fit.
+// a fit of the inputs the pytest wrote, whose result it compares with the Python runtime's joint_fit; with
+// CRANIO_PERSON_FIXTURE, PredictPerson on faces the pytest wrote (its accepted joint path end to end).
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -11,6 +12,7 @@
 #include <nlohmann/json.hpp>
 
 #include "bundle.h"
+#include "cranio/cranio.h"
 #include "joint_fit.h"
 
 namespace {
@@ -180,6 +182,44 @@ TEST(JointFit, FixtureFromPytest) {
   }
   std::ofstream(out) << o.dump();
   EXPECT_TRUE(r.shape.allFinite());
+}
+
+// Driven by tests/test_joint_fit_cpp.py: CRANIO_PERSON_FIXTURE names a JSON file {"bundle": path, "joint": bool,
+// "views": [{"width", "height", "score", "landmarks" [V*3], "face_params": {"shape", "expression", "jaw",
+// "rotation", "translation", "scale"}}]}: faces as Predict gives them; PredictPerson's result for them
+// (person.json without inputs) is written to CRANIO_PERSON_OUT for the pytest to compare with Python's
+// predict_person on the same faces.
+TEST(JointFit, PersonFixtureFromPytest) {
+  const char* in = std::getenv("CRANIO_PERSON_FIXTURE");
+  const char* out = std::getenv("CRANIO_PERSON_OUT");
+  if (!in || !out) GTEST_SKIP() << "CRANIO_PERSON_FIXTURE / CRANIO_PERSON_OUT not set (tests/test_joint_fit_cpp.py sets them)";
+  std::ifstream f(in);
+  const nlohmann::json doc = nlohmann::json::parse(f);
+  cranio::PredictorOptions opts;
+  opts.bundle_path = doc["bundle"].get<std::string>();
+  const auto predictor = cranio::Predictor::Create(opts);
+  std::vector<cranio::PersonView> views;
+  std::vector<std::array<int, 2>> sizes;
+  for (const nlohmann::json& jv : doc["views"]) {
+    cranio::PersonView v;
+    v.has_face = true;
+    v.face.score = jv["score"].get<float>();
+    v.face.landmarks = jv["landmarks"].get<std::vector<float>>();
+    const nlohmann::json& fp = jv["face_params"];
+    v.face.face_params.shape = fp["shape"].get<std::vector<float>>();
+    v.face.face_params.expression = fp["expression"].get<std::vector<float>>();
+    v.face.face_params.jaw = fp["jaw"].get<float>();
+    v.face.face_params.rotation = fp["rotation"].get<std::array<float, 3>>();
+    v.face.face_params.translation = fp["translation"].get<std::array<float, 3>>();
+    v.face.face_params.scale = fp["scale"].get<float>();
+    views.push_back(v);
+    sizes.push_back({jv["width"].get<int>(), jv["height"].get<int>()});
+  }
+  cranio::PersonOptions po;
+  po.joint_fit = doc["joint"].get<bool>();
+  const cranio::PersonResult r = predictor->PredictPerson(views, sizes, po);
+  std::ofstream(out) << cranio::PersonJson({}, predictor->bundle_info(), r, "person.skull.ply", -1);
+  EXPECT_EQ(r.num_used(), int(views.size()));
 }
 
 }  // namespace

@@ -232,6 +232,7 @@ struct StageTimings {
 };
 
 struct PersonResult;  // below: the result of Predictor::PredictPerson
+struct PersonView;    // below: one input of it
 
 // How PredictPerson combines the kept views (Python's predict_person(images, joint=...)).
 struct PersonOptions {
@@ -276,6 +277,14 @@ class Predictor {
   // (manifest person_model and the person_* arrays; with joint_fit also the face model arrays),
   // Error(kInvalidArgument) for no images.
   PersonResult PredictPerson(const std::vector<ImageView>& images, const PersonOptions& options = PersonOptions()) const;
+  // The same from faces already found (Python's cranio.person.predict_person(predictor, faces, reasons,
+  // image_sizes, joint)), e.g. by an app that ran Predict on the photos or video frames itself: views[i]'s
+  // has_face, face (image i's best face, from this bundle's Predict) and reason (why none; the kNoFace message
+  // quotes it); image_sizes[i] = {width, height} px of image i, {0, 0} when unknown (then no joint fit, as in
+  // Python). Their used and mahalanobis2 are ignored. Throws as above, Error(kInvalidArgument) for sizes
+  // that do not match the views or a face without this bundle's shape coefficients.
+  PersonResult PredictPerson(const std::vector<PersonView>& views, const std::vector<std::array<int, 2>>& image_sizes,
+                             const PersonOptions& options = PersonOptions()) const;
 
   const PredictorOptions& options() const;  // with thresholds resolved from the bundle
   const BundleInfo& bundle_info() const;
