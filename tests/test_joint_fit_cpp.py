@@ -140,7 +140,15 @@ def test_joint_fit_matches_python_where_it_is_accepted(tmp_path):
     assert d2 <= JOINT["max_d2"], d2
     cpp = _cpp_joint_fit(tmp_path, DEFAULT, landmarks, inits, sizes)
     diffs = _compare_fits(py, cpp)
-    print("joint fit C++ vs Python, max |difference|:", diffs, "iterations", py.iterations, "d2", d2)
+    import time
+    runs = []
+    for _ in range(5):  # a one-off timing for the report (printed, never asserted)
+        t0 = time.perf_counter()
+        joint_fit(model, landmarks, inits, sizes)
+        runs.append((time.perf_counter() - t0) * 1e3)
+    py_ms = min(runs)
+    print("joint fit C++ vs Python, max |difference|:", diffs, "iterations", py.iterations, "d2", d2,
+          f"one-off wall ms (best of 5): C++ {cpp['wall_ms']:.2f}, Python {py_ms:.2f}")
 
 
 def test_joint_fit_drops_nan_landmarks_alike(tmp_path):
@@ -155,25 +163,58 @@ def test_joint_fit_drops_nan_landmarks_alike(tmp_path):
     _compare_fits(py, cpp)
 
 
-def _bundle_with_joint_ratio(tmp_path: Path) -> Path:
-    """A scratch copy of the default bundle carrying person_joint_fit_sd_ratio (other numbers than
-    person_fit_sd_ratio's, so that which one an accepted joint fit uses shows in skull_sd_mm)."""
+def _bundle_with_joint_ratio(tmp_path: Path, ratio=(1.0, 0.9, 0.62, 0.55, 0.52, 0.5), name="bundle") -> Path:
+    """A scratch copy of the default bundle carrying person_joint_fit_sd_ratio = ``ratio`` (by default other
+    numbers than person_fit_sd_ratio's, so that which one an accepted joint fit uses shows in skull_sd_mm)."""
     import hashlib
     import shutil
 
-    out = tmp_path / "bundle"
+    out = tmp_path / name
     shutil.copytree(DEFAULT, out)
     man = json.loads((out / "manifest.json").read_text())
-    if "person_joint_fit_sd_ratio" not in man["arrays"]:
-        data = np.array([1.0, 0.9, 0.62, 0.55, 0.52, 0.5], "<f4").tobytes()
-        (out / "person_joint_fit_sd_ratio.f32").write_bytes(data)
-        man["files"].append({"path": "person_joint_fit_sd_ratio.f32", "sha256": hashlib.sha256(data).hexdigest(),
-                             "bytes": len(data)})
-        man["arrays"]["person_joint_fit_sd_ratio"] = {"file": "person_joint_fit_sd_ratio.f32", "dtype": "float32",
-                                                      "shape": [6]}
+    man["files"] = [f for f in man["files"] if f["path"] != "person_joint_fit_sd_ratio.f32"]
+    data = np.asarray(ratio, "<f4").tobytes()
+    (out / "person_joint_fit_sd_ratio.f32").write_bytes(data)
+    man["files"].append({"path": "person_joint_fit_sd_ratio.f32", "sha256": hashlib.sha256(data).hexdigest(),
+                         "bytes": len(data)})
+    man["arrays"]["person_joint_fit_sd_ratio"] = {"file": "person_joint_fit_sd_ratio.f32", "dtype": "float32",
+                                                  "shape": [len(ratio)]}
+    if "person_joint_fit_sd_ratio" not in man["person_model"]["arrays"]:
         man["person_model"]["arrays"].append("person_joint_fit_sd_ratio")
-        (out / "manifest.json").write_text(json.dumps(man, indent=1))
+    (out / "manifest.json").write_text(json.dumps(man, indent=1))
     return out
+
+
+def _synthetic_faces(model, seed=5):
+    """_synthetic_views as the runtime's Face objects (pose = the face_params' weak-perspective pose)."""
+    from cranio.face import Face, Pose
+
+    truth, landmarks, inits, sizes = _synthetic_views(model, seed=seed, shared_start=True)
+    score = float(np.float32(0.9))
+    faces = [Face(box=None, score=score, keypoints=None, landmarks=lm, presence=1.0, face_params=i, skull_coeffs=None,
+                  skull=None, pose=Pose(i["rotation"], i["translation"], float(i["scale"][0])))
+             for lm, i in zip(landmarks, inits)]
+    return truth, faces, sizes
+
+
+def _cpp_predict_person(tmp_path: Path, bundle: Path, faces, sizes, joint: bool) -> dict:
+    """C++ PredictPerson(views, image_sizes, {joint}) on these faces through the gtest entry point: its
+    person.json document, or {"error", "code"}."""
+    from cpp_support import build
+
+    fixture, out = tmp_path / "person_in.json", tmp_path / "person_out.json"
+    out.unlink(missing_ok=True)
+    fixture.write_text(json.dumps({"bundle": str(bundle), "joint": joint, "views": [
+        {"width": w, "height": h, "score": f.score, "landmarks": np.asarray(f.landmarks, np.float64).ravel().tolist(),
+         "face_params": {k: np.asarray(v, np.float64).ravel().tolist() if k in ("shape", "expression", "rotation",
+                                                                               "translation")
+                         else float(np.ravel(v)[0]) for k, v in f.face_params.items()}}
+        for f, (w, h) in zip(faces, sizes)]}))
+    r = subprocess.run([str(build() / "cranio_tests"), "--gtest_filter=JointFit.PersonFixtureFromPytest"],
+                       capture_output=True, text=True, timeout=600,
+                       env={**os.environ, "CRANIO_PERSON_FIXTURE": str(fixture), "CRANIO_PERSON_OUT": str(out)})
+    assert r.returncode == 0 and "[  PASSED  ] 1 test" in r.stdout, r.stdout[-3000:] + r.stderr[-3000:]
+    return json.loads(out.read_text())
 
 
 def test_predict_person_joint_accepted_matches_python(tmp_path):
@@ -181,17 +222,10 @@ def test_predict_person_joint_accepted_matches_python(tmp_path):
     params of one known shape) keeps the joint fit, with the joint shape, the mean of its jaws and the bundle's
     joint SD ratio; the C++ person document (through the gtest JointFit.PersonFixtureFromPytest) is Python's
     predict_person(..., joint=True) within the tolerance."""
-    from cpp_support import build
-
-    from cranio.face import Face, Pose
     from cranio.person import predict_person
 
     bundle = _bundle_with_joint_ratio(tmp_path)
-    model = _face_model(bundle)
-    truth, landmarks, inits, sizes = _synthetic_views(model, seed=5, shared_start=True)
-    score = float(np.float32(0.9))
-    faces = [Face(box=None, score=score, keypoints=None, landmarks=lm, presence=1.0, face_params=i, skull_coeffs=None,
-                  skull=None, pose=Pose(i["rotation"], i["translation"], float(i["scale"][0]))) for lm, i in zip(landmarks, inits)]
+    truth, faces, sizes = _synthetic_faces(_face_model(bundle))
     predictor = cranio.Predictor.from_bundle(bundle)
     py = {j: predict_person(predictor, faces, [""] * 3, sizes, joint=j) for j in (True, False)}
     assert py[True].combination == "joint" and py[True].num_used == 3
@@ -200,18 +234,7 @@ def test_predict_person_joint_accepted_matches_python(tmp_path):
     assert np.abs(py[True].shape - truth).max() < np.abs(py[False].shape - truth).max()
     docs = {}
     for joint in (True, False):
-        fixture, out = tmp_path / f"person_in_{joint}.json", tmp_path / f"person_out_{joint}.json"
-        fixture.write_text(json.dumps({"bundle": str(bundle), "joint": joint, "views": [
-            {"width": w, "height": h, "score": score, "landmarks": np.asarray(lm, np.float64).ravel().tolist(),
-             "face_params": {k: np.asarray(i[k], np.float64).ravel().tolist() if k in ("shape", "expression", "rotation",
-                                                                                      "translation")
-                             else float(np.ravel(i[k])[0]) for k in i}}
-            for lm, i, (w, h) in zip(landmarks, inits, sizes)]}))
-        r = subprocess.run([str(build() / "cranio_tests"), "--gtest_filter=JointFit.PersonFixtureFromPytest"],
-                           capture_output=True, text=True, timeout=600,
-                           env={**os.environ, "CRANIO_PERSON_FIXTURE": str(fixture), "CRANIO_PERSON_OUT": str(out)})
-        assert r.returncode == 0 and "[  PASSED  ] 1 test" in r.stdout, r.stdout[-3000:] + r.stderr[-3000:]
-        doc = json.loads(out.read_text())
+        doc = _cpp_predict_person(tmp_path, bundle, faces, sizes, joint)
         assert doc["schema"] == "cranio.person" and doc["outputs"] == {"skull": "person.skull.ply"}
         docs[joint] = {k: v for k, v in doc.items() if k not in ("schema", "schema_version", "bundle", "outputs")}
         _close(py[joint].to_dict(), docs[joint])
@@ -220,6 +243,26 @@ def test_predict_person_joint_accepted_matches_python(tmp_path):
     assert "joint_mahalanobis2" not in docs[False]
     print("accepted joint path: d2 py", py[True].joint_mahalanobis2, "cpp", docs[True]["joint_mahalanobis2"],
           "max |shape diff|", float(np.abs(np.float32(docs[True]["shape"]) - py[True].shape).max()))
+
+
+def test_malformed_joint_ratio_is_a_bundle_error_when_kept(tmp_path):
+    """A person_joint_fit_sd_ratio that is not positive [N+1]: both runtimes name it when an accepted joint fit
+    needs it (Python's joint_sd_ratios: ValueError; C++: kBundle); the mean path does not read it."""
+    from cranio.person import predict_person
+
+    bundle = _bundle_with_joint_ratio(tmp_path, ratio=(1.0, 0.9, -0.6, 0.5), name="bad")
+    _, faces, sizes = _synthetic_faces(_face_model(bundle))
+    predictor = cranio.Predictor.from_bundle(bundle)
+    with pytest.raises(ValueError, match="person_joint_fit_sd_ratio must be positive finite numbers"):
+        predict_person(predictor, faces, [""] * 3, sizes, joint=True)
+    err = _cpp_predict_person(tmp_path, bundle, faces, sizes, True)
+    assert err.get("code") == 2, err  # ErrorCode::kBundle
+    assert "person_joint_fit_sd_ratio must be positive finite numbers [N+1]" in err["error"] and str(bundle) in err["error"]
+    assert _cpp_predict_person(tmp_path, bundle, faces, sizes, False)["combination"] == "mean"
+    # unknown image sizes ({0, 0} in C++, None in Python): no joint fit, the mean
+    assert predict_person(predictor, faces, [""] * 3, None, joint=True).combination == "mean"
+    doc = _cpp_predict_person(tmp_path, bundle, faces, [(0, 0)] * 3, True)
+    assert doc["combination"] == "mean" and "joint_mahalanobis2" not in doc
 
 
 @pytest.fixture(scope="module")

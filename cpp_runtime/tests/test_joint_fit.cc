@@ -4,6 +4,7 @@
 // CRANIO_PERSON_FIXTURE, PredictPerson on faces the pytest wrote (its accepted joint path end to end).
 #include <gtest/gtest.h>
 
+#include <chrono>
 #include <cmath>
 #include <cstdlib>
 #include <fstream>
@@ -164,8 +165,15 @@ TEST(JointFit, FixtureFromPytest) {
     v.rotation = vec(jv["rotation"]), v.translation = vec(jv["translation"]);
     views.push_back(v);
   }
-  const JointFitResult r = cranio::JointFit(m, views);
+  JointFitResult r;
+  double best_ms = 1e300;  // the fastest of 5 runs (a one-off timing the pytest prints; never asserted)
+  for (int run = 0; run < 5; ++run) {
+    const auto t0 = std::chrono::steady_clock::now();
+    r = cranio::JointFit(m, views);
+    best_ms = std::min(best_ms, std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
+  }
   nlohmann::json o;
+  o["wall_ms"] = best_ms;
   o["shape"] = std::vector<double>(r.shape.data(), r.shape.data() + r.shape.size());
   o["jaw"] = r.jaw, o["scale"] = r.scale, o["focal_px"] = r.focal_px, o["noise_px"] = r.noise_px;
   o["iterations"] = r.iterations;
@@ -188,7 +196,7 @@ TEST(JointFit, FixtureFromPytest) {
 // "views": [{"width", "height", "score", "landmarks" [V*3], "face_params": {"shape", "expression", "jaw",
 // "rotation", "translation", "scale"}}]}: faces as Predict gives them; PredictPerson's result for them
 // (person.json without inputs) is written to CRANIO_PERSON_OUT for the pytest to compare with Python's
-// predict_person on the same faces.
+// predict_person on the same faces (or {"error", "code"} when it throws cranio::Error).
 TEST(JointFit, PersonFixtureFromPytest) {
   const char* in = std::getenv("CRANIO_PERSON_FIXTURE");
   const char* out = std::getenv("CRANIO_PERSON_OUT");
@@ -217,7 +225,13 @@ TEST(JointFit, PersonFixtureFromPytest) {
   }
   cranio::PersonOptions po;
   po.joint_fit = doc["joint"].get<bool>();
-  const cranio::PersonResult r = predictor->PredictPerson(views, sizes, po);
+  cranio::PersonResult r;
+  try {
+    r = predictor->PredictPerson(views, sizes, po);
+  } catch (const cranio::Error& e) {  // the pytest checks bad bundles' errors too
+    std::ofstream(out) << nlohmann::json({{"error", e.what()}, {"code", int(e.code())}}).dump();
+    return;
+  }
   std::ofstream(out) << cranio::PersonJson({}, predictor->bundle_info(), r, "person.skull.ply", -1);
   EXPECT_EQ(r.num_used(), int(views.size()));
 }
