@@ -66,7 +66,7 @@ def _fresh(outputs: list[Path], stage: str, force: set[str], inputs: list[Path] 
 
 def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, mobile: Path | None,
           allow_incomplete: bool, skull_epochs: int, fitted_views: int = 2, log=print,
-          base: Path | None = None) -> dict:
+          base: Path | None = None, keep_vision: bool = False) -> dict:
     py = sys.executable
     # Only the canonical build refreshes the committed checkpoints; scratch builds leave them alone.
     canonical = build_dir.resolve() == (REPO / "build").resolve()
@@ -76,7 +76,9 @@ def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, m
         raise FileNotFoundError(f"{data}: reference data not found (set CRANIO_SHARED_DATA)")
 
     vis = {k: vision / f"{k}.onnx" for k in ("detector", "detector_full", "landmarker", "landmarker_attention")}
-    if not _fresh(list(vis.values()), "vision", force):
+    if base is not None and keep_vision:
+        vis = {}  # the base's vision models as they are
+    elif not _fresh(list(vis.values()), "vision", force):
         from .nets.export_vision import export_all
 
         log("[vision] exporting BlazeFace + Face Mesh")
@@ -170,7 +172,8 @@ def _from_base(base: Path, vision: dict, log) -> tuple[dict, dict, dict, bool, d
     models = {k: models[k] for k in CONTRACT_MODELS if k in models}
     arrays = {k: np.asarray(v) for k, v in b.arrays.items() if k != "face_flip"}  # no longer shipped
     nums = {k: int(man[k]) for k in ("num_shape", "num_expression", "num_skull_coeffs")}
-    log(f"[base] {base}: {sorted(set(models) - set(vision))} and all arrays taken unchanged; vision models rebuilt")
+    log(f"[base] {base}: {sorted(set(models) - set(vision))} and all arrays taken unchanged"
+        + ("; vision models rebuilt" if vision else ""))
     return models, arrays, nums, bool(man.get("complete", True)), man
 
 
@@ -298,6 +301,9 @@ def main(argv=None) -> int:
                     help="take every stage but vision from this existing bundle (e.g. the committed one) "
                          "instead of building it; the written bundle replaces only the vision models "
                          "(and, with --from-checkpoints, the skull decoder re-exported from its checkpoint)")
+    ap.add_argument("--keep-vision", action="store_true",
+                    help="with --base: keep the base's vision models too (e.g. to refresh only the multi-view error "
+                         "model from sdk/cranio/person_data; with a --build without anatomy the SD arrays are kept)")
     ap.add_argument("--skull-epochs", type=int, default=300)
     ap.add_argument("--skull-fitted-views", type=int, default=2,
                     help="synthetic photos per subject fitted by face_fit and added to the skull training (0: off)")
@@ -309,10 +315,12 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(1)
+    if a.keep_vision and a.base is None:
+        ap.error("--keep-vision needs --base")
     if a.base is not None and a.base.resolve() == a.out.resolve():
         ap.error("--base must differ from --out (copy the bundle first: --out overwrites its folder)")
     res = build(a.out, a.build, force, a.from_checkpoints, a.mobile, a.allow_incomplete, a.skull_epochs,
-                a.skull_fitted_views, base=a.base)
+                a.skull_fitted_views, base=a.base, keep_vision=a.keep_vision)
     print(json.dumps(res, indent=1, default=str))
     return 0
 

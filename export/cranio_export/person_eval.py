@@ -132,6 +132,45 @@ def face_fit_sha(bundle_dir: Path) -> str:
     return hashlib.sha256((Path(bundle_dir) / mf["file"]).read_bytes()).hexdigest()
 
 
+def joint_ratio(ch, bundle_dir: Path, vv: dict, model, ref: np.ndarray, joint_subjects: int):
+    """(``joint_fit_sd_ratio`` [NV+1], subjects used): RMS skull displacement (vs the true-shape skull ``ref``)
+    of the joint fit with n views over that of ONE view's face_fit, on the first ``joint_subjects`` subjects
+    of the views ``vv`` (skull_sd_fit_mm is face_fit's one-view spread)."""
+    fm = face_model_arrays(bundle_dir)
+    js = min(joint_subjects, len(ref))
+    sub = {n: a[:js] for n, a in vv.items()}
+    msd_j = np.zeros(NV + 1)
+    for n in range(1, NV + 1):
+        shp, jaw, _ = joint(sub, list(range(n)), model, fm)
+        msd_j[n] = np.mean(np.sum((skulls(ch, shp, jaw) - ref[:js]) ** 2, -1))
+    shp1, jaw1, _ = joint(sub, [0], model)
+    msd_f1 = np.mean(np.sum((skulls(ch, shp1, jaw1) - ref[:js]) ** 2, -1))
+    jratio = np.sqrt(msd_j / msd_f1)
+    jratio[0] = 1.0
+    return jratio, js
+
+
+def add_joint_ratio(ch, bundle_dir: Path, joint_subjects=100, log=print) -> Path:
+    """Measure ``joint_fit_sd_ratio`` for the bundle's SHIPPED error model (its covariances, threshold and
+    ratios kept as they are: re-fitting them moves their last digits with the machine's BLAS) on the same
+    validation photos as write_model, and add it to sdk/cranio/person_data/<sha16>.npz."""
+    from cranio.bundle import Bundle
+    from cranio.person import DATA_DIR, PersonModel
+
+    d = ch.data
+    path = DATA_DIR / f"{face_fit_sha(bundle_dir)[:16]}.npz"
+    with np.load(path, allow_pickle=False) as z:
+        keep = {k: z[k] for k in z.files if k not in ("joint_fit_sd_ratio", "joint_subjects")}
+    model = PersonModel.for_bundle(Bundle.load(bundle_dir))
+    val = np.flatnonzero(d.split == 1)
+    vv = make_views(ch, val, seed=11)
+    ref = skulls(ch, d.shape[val].astype(np.float64), np.zeros((len(val), 1)))
+    jratio, js = joint_ratio(ch, bundle_dir, vv, model, ref, joint_subjects)
+    np.savez(path, **keep, joint_fit_sd_ratio=jratio.astype(np.float32), joint_subjects=np.int32(js))
+    log(f"[multiview] added the joint fit's sd ratio {np.round(jratio[1:], 3)} ({js} subjects) to {path}")
+    return path
+
+
 def write_model(ch, bundle_dir: Path, max_subjects=None, joint_subjects=100, log=print) -> Path:
     """Fit the error model on the validation split and write sdk/cranio/person_data/<sha16>.npz.
 
@@ -163,18 +202,7 @@ def write_model(ch, bundle_dir: Path, max_subjects=None, joint_subjects=100, log
     ratio = np.sqrt(msd / msd[1])
     ratio[0] = 1.0
     model.fit_sd_ratio = ratio
-    fm = face_model_arrays(bundle_dir)
-    js = min(joint_subjects, len(val))
-    sub = {n: a[:js] for n, a in vv.items()}
-    msd_j = np.zeros(NV + 1)
-    for n in range(1, NV + 1):
-        shp, jaw, _ = joint(sub, list(range(n)), model, fm)
-        msd_j[n] = np.mean(np.sum((skulls(ch, shp, jaw) - ref[:js]) ** 2, -1))
-    # relative to face_fit's one view on the same subjects (skull_sd_fit_mm is face_fit's)
-    shp1, jaw1, _ = joint(sub, [0], model)
-    msd_f1 = np.mean(np.sum((skulls(ch, shp1, jaw1) - ref[:js]) ** 2, -1))
-    jratio = np.sqrt(msd_j / msd_f1)
-    jratio[0] = 1.0
+    jratio, js = joint_ratio(ch, bundle_dir, vv, model, ref, joint_subjects)
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez(path, version=np.int32(MODEL_VERSION), cov_ind=cov_ind.astype(np.float32),
              yaw_edges=YAW_EDGES.astype(np.float32), cov_sys=cov_sys.astype(np.float32),

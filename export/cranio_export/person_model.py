@@ -40,6 +40,8 @@ def person_model(face_fit: Path, log=print) -> tuple[dict, dict]:
         entry = {"version": VERSION, "d2_threshold": float(z["d2_threshold"]), "d2_quantile": float(z["d2_quantile"]),
                  "arrays": list(arrays), "face_fit_sha256": sha,
                  "fitted_on": "validation split (benchmarks/multiview_eval.py --write-model)"}
+        if "d2_source" in z.files:  # a threshold raised by what real photos need (benchmarks/person_real_views.py)
+            entry["d2_threshold_source"] = str(z["d2_source"])
     b, k = arrays["person_cov_ind"].shape[0], arrays["person_cov_sys"].shape[0]
     if arrays["person_cov_ind"].shape != (b, k, k) or arrays["person_yaw_edges"].shape != (b - 1,):
         raise RuntimeError(f"{src}: cov_ind {arrays['person_cov_ind'].shape} / yaw_edges "
