@@ -178,7 +178,7 @@ def _bundle_with_joint_ratio(tmp_path: Path, ratio=(1.0, 0.9, 0.62, 0.55, 0.52, 
     man["files"].append({"path": "person_joint_fit_sd_ratio.f32", "sha256": hashlib.sha256(data).hexdigest(),
                          "bytes": len(data)})
     man["arrays"]["person_joint_fit_sd_ratio"] = {"file": "person_joint_fit_sd_ratio.f32", "dtype": "float32",
-                                                  "shape": [len(ratio)]}
+                                                  "shape": list(np.shape(ratio))}
     if "person_joint_fit_sd_ratio" not in man["person_model"]["arrays"]:
         man["person_model"]["arrays"].append("person_joint_fit_sd_ratio")
     (out / "manifest.json").write_text(json.dumps(man, indent=1))
@@ -217,20 +217,31 @@ def _cpp_predict_person(tmp_path: Path, bundle: Path, faces, sizes, joint: bool)
     return json.loads(out.read_text())
 
 
-def test_predict_person_joint_accepted_matches_python(tmp_path):
+def _per_vertex_ratio() -> np.ndarray:
+    """A [6, V] ratio (one per skull vertex, as the default bundle's), varying over the vertices."""
+    nv = int(np.fromfile(DEFAULT / "skull_parts.u8", np.uint8).size)
+    return 0.55 + 0.3 * np.sin(np.arange(6)[:, None] + 0.01 * np.arange(nv)[None]) ** 2
+
+
+@pytest.mark.parametrize("per_vertex", [False, True], ids=["ratio_per_view_count", "ratio_per_vertex"])
+def test_predict_person_joint_accepted_matches_python(tmp_path, per_vertex):
     """The accepted joint path end to end: PredictPerson on faces (synthetic landmarks and face_fit-like
     params of one known shape) keeps the joint fit, with the joint shape, the mean of its jaws and the bundle's
-    joint SD ratio; the C++ person document (through the gtest JointFit.PersonFixtureFromPytest) is Python's
-    predict_person(..., joint=True) within the tolerance."""
+    joint SD ratio ([N+1], or [N+1, V] per skull vertex); the C++ person document (through the gtest
+    JointFit.PersonFixtureFromPytest) is Python's predict_person(..., joint=True) within the tolerance."""
     from cranio.person import predict_person
 
-    bundle = _bundle_with_joint_ratio(tmp_path)
+    bundle = _bundle_with_joint_ratio(tmp_path, _per_vertex_ratio()) if per_vertex else _bundle_with_joint_ratio(tmp_path)
     truth, faces, sizes = _synthetic_faces(_face_model(bundle))
     predictor = cranio.Predictor.from_bundle(bundle)
     py = {j: predict_person(predictor, faces, [""] * 3, sizes, joint=j) for j in (True, False)}
     assert py[True].combination == "joint" and py[True].num_used == 3
     assert py[True].joint_mahalanobis2 <= JOINT["max_d2"]
     assert py[True].skull_sd_summary != py[False].skull_sd_summary  # the joint ratio, not the mean's
+    if per_vertex:  # each vertex's own ratio (3 used views: row 3)
+        arr = predictor.bundle.arrays
+        fit = arr["skull_sd_fit_mm"] * np.float32(_per_vertex_ratio()[3]).astype(np.float32)
+        assert np.array_equal(py[True].skull.sd_mm, np.sqrt(arr["skull_sd_reg_mm"] ** 2 + fit * fit))
     assert np.abs(py[True].shape - truth).max() < np.abs(py[False].shape - truth).max()
     docs = {}
     for joint in (True, False):
@@ -258,6 +269,12 @@ def test_malformed_joint_ratio_is_a_bundle_error_when_kept(tmp_path):
     err = _cpp_predict_person(tmp_path, bundle, faces, sizes, True)
     assert err.get("code") == 2, err  # ErrorCode::kBundle
     assert "person_joint_fit_sd_ratio must be positive finite numbers [N+1]" in err["error"] and str(bundle) in err["error"]
+    # a per-vertex ratio whose columns are not the skull's vertices: the same error in both
+    wrong = _bundle_with_joint_ratio(tmp_path, np.ones((6, 7)), name="cols")
+    with pytest.raises(ValueError, match="person_joint_fit_sd_ratio must be positive finite numbers"):
+        predict_person(cranio.Predictor.from_bundle(wrong), faces, [""] * 3, sizes, joint=True)
+    err = _cpp_predict_person(tmp_path, wrong, faces, sizes, True)
+    assert err.get("code") == 2 and "or [N+1, " in err["error"], err
     assert _cpp_predict_person(tmp_path, bundle, faces, sizes, False)["combination"] == "mean"
     # unknown image sizes ({0, 0} in C++, None in Python): no joint fit, the mean
     assert predict_person(predictor, faces, [""] * 3, None, joint=True).combination == "mean"

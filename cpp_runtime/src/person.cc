@@ -158,16 +158,23 @@ std::shared_ptr<const PersonModel> LoadPersonModel(const Bundle& b) {
     for (int64_t q = 0; q < k; ++q) model->cov_sys(r, q) = double(sys[std::size_t(r * k + q)]);
   auto jr = b.arrays.find("person_joint_fit_sd_ratio");  // optional (joint_fit.py joint_sd_ratios)
   if (jr != b.arrays.end()) {
-    bool good = jr->second.dtype == "float32" && jr->second.shape.size() == 1 && jr->second.shape[0] >= 2;
+    const std::vector<int64_t>& js = jr->second.shape;
+    auto parts = b.arrays.find("skull_parts");
+    const int64_t nv = parts != b.arrays.end() && parts->second.shape.size() == 1 ? parts->second.shape[0] : -1;
+    bool good = jr->second.dtype == "float32" && (js.size() == 1 || (js.size() == 2 && js[1] == nv)) && js[0] >= 2;
+    const std::size_t cols = js.size() == 2 ? std::size_t(nv) : 1;
     std::vector<double> ratio;
     if (good)
       for (float v : Float32s(jr->second)) ratio.push_back(double(v));
-    for (std::size_t i = 0; good && i < ratio.size(); ++i) good = std::isfinite(ratio[i]) && (i == 0 || ratio[i] > 0);
-    if (good)
+    for (std::size_t i = 0; good && i < ratio.size(); ++i) good = std::isfinite(ratio[i]) && (i < cols || ratio[i] > 0);
+    if (good) {
       model->joint_fit_sd_ratio = ratio;
-    else
-      model->joint_fit_sd_ratio_error = b.info.path + ": person_joint_fit_sd_ratio must be positive finite numbers [N+1], "
-                                        "got " + jr->second.dtype + " shape " + Shape(jr->second);
+      model->joint_fit_sd_ratio_cols = cols;
+    } else {
+      model->joint_fit_sd_ratio_error = b.info.path + ": person_joint_fit_sd_ratio must be positive finite numbers [N+1] "
+                                        "or [N+1, " + std::to_string(nv) + "] (skull vertices), got " + jr->second.dtype +
+                                        " shape " + Shape(jr->second);
+    }
   }
   return model;
 }
@@ -306,6 +313,7 @@ PersonResult Predictor::PredictPerson(const std::vector<PersonView>& views, cons
   res.shape.resize(std::size_t(k));
   for (int j = 0; j < k; ++j) res.shape[std::size_t(j)] = float(c.shape[j]);
   double sd_ratio = model.fit_sd_ratio[std::min(std::size_t(n_used), model.fit_sd_ratio.size() - 1)];
+  const double* sd_ratio_row = nullptr;  // the joint fit's ratio per skull vertex (a [N+1, V] array), else null
   const JointFitSettings joint_cfg;
   bool joint_inputs = true;  // every kept view has its landmarks and image size (else Python skips the fit too)
   for (std::size_t j = 0; j < have.size(); ++j)
@@ -363,8 +371,14 @@ PersonResult Predictor::PredictPerson(const std::vector<PersonView>& views, cons
       double js = 0;
       for (double x : joint.jaw) js += x;
       res.jaw = float(js / double(joint.jaw.size()));
-      if (!model.joint_fit_sd_ratio.empty())
-        sd_ratio = model.joint_fit_sd_ratio[std::min(std::size_t(n_used), model.joint_fit_sd_ratio.size() - 1)];
+      if (!model.joint_fit_sd_ratio.empty()) {
+        const std::size_t cols = model.joint_fit_sd_ratio_cols;
+        const std::size_t row = std::min(std::size_t(n_used), model.joint_fit_sd_ratio.size() / cols - 1);
+        if (cols == 1)
+          sd_ratio = model.joint_fit_sd_ratio[row];
+        else
+          sd_ratio_row = model.joint_fit_sd_ratio.data() + row * cols;
+      }
     }
   }
   int nc = 0, nv = 0;
@@ -380,9 +394,13 @@ PersonResult Predictor::PredictPerson(const std::vector<PersonView>& views, cons
   if (p.skull_sd) {  // float32 steps as numpy: reg, fit * float32(ratio), sqrt(reg * reg + fit * fit)
     const float ratio = float(sd_ratio);
     auto sd = std::make_shared<std::vector<float>>(p.skull_sd_reg.size());
+    if (sd_ratio_row && sd->size() != model.joint_fit_sd_ratio_cols)
+      throw Error(ErrorCode::kBundle, p.info.path + ": person_joint_fit_sd_ratio has " +
+                                          std::to_string(model.joint_fit_sd_ratio_cols) + " columns for " +
+                                          std::to_string(sd->size()) + " skull SD vertices");
     double acc = 0;
     for (std::size_t i = 0; i < sd->size(); ++i) {
-      const float r = p.skull_sd_reg[i], f = p.skull_sd_fit[i] * ratio;
+      const float r = p.skull_sd_reg[i], f = p.skull_sd_fit[i] * (sd_ratio_row ? float(sd_ratio_row[i]) : ratio);
       (*sd)[i] = std::sqrt(r * r + f * f);
       acc += double((*sd)[i]) * double((*sd)[i]);
     }

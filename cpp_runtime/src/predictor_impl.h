@@ -23,9 +23,11 @@ struct PersonModel {
   std::vector<double> fit_sd_ratio;      // [N+1] sd_fit scale with n views
   double d2_threshold = 0;
   Eigen::MatrixXd cov_sys;               // K x K: the part shared by all views (the joint fit's plausibility)
-  // optional person_joint_fit_sd_ratio [N+1] (the joint fit's sd_fit scale); empty: none; a malformed one
-  // is reported (kBundle) when a joint fit is kept, as Python's joint_sd_ratios does
+  // optional person_joint_fit_sd_ratio [N+1] or [N+1, V] (the joint fit's sd_fit scale, per skull vertex when
+  // joint_fit_sd_ratio_cols = V), row-major; empty: none; a malformed one is reported (kBundle) when a joint fit
+  // is kept, as Python's joint_sd_ratios does
   std::vector<double> joint_fit_sd_ratio;
+  std::size_t joint_fit_sd_ratio_cols = 1;
   std::string joint_fit_sd_ratio_error;
 };
 // The bundle's model, or null when it has none; throws Error(kBundle) for a malformed one.

@@ -133,24 +133,24 @@ def face_fit_sha(bundle_dir: Path) -> str:
 
 
 def joint_ratio(ch, bundle_dir: Path, vv: dict, model, ref: np.ndarray, joint_subjects: int):
-    """(``joint_fit_sd_ratio`` [NV+1], subjects used): RMS skull displacement (vs the true-shape skull ``ref``)
-    of the joint fit with n views over that of ONE view's face_fit, on the first ``joint_subjects`` subjects
-    of the views ``vv`` (skull_sd_fit_mm is face_fit's one-view spread)."""
+    """(``joint_fit_sd_ratio`` [NV+1, V], subjects used): per skull vertex, the RMS displacement (vs the
+    true-shape skull ``ref``) of the joint fit with n views over that of ONE view's face_fit, on the first
+    ``joint_subjects`` subjects of the views ``vv`` (skull_sd_fit_mm is face_fit's one-view spread). Per vertex
+    because the joint fit's error is spread unlike face_fit's: one ratio for the whole skull left the teeth at
+    79-84 % inside their 90 % interval and the vault at 91.5 % (300 test subjects, multiview.md)."""
     fm = face_model_arrays(bundle_dir)
     js = min(joint_subjects, len(ref))
     sub = {n: a[:js] for n, a in vv.items()}
-    msd_j = np.zeros(NV + 1)
-    for n in range(1, NV + 1):
-        shp, jaw, _ = joint(sub, list(range(n)), model, fm)
-        msd_j[n] = np.mean(np.sum((skulls(ch, shp, jaw) - ref[:js]) ** 2, -1))
     shp1, jaw1, _ = joint(sub, [0], model)
-    msd_f1 = np.mean(np.sum((skulls(ch, shp1, jaw1) - ref[:js]) ** 2, -1))
-    jratio = np.sqrt(msd_j / msd_f1)
-    jratio[0] = 1.0
+    msd_f1 = np.mean(np.sum((skulls(ch, shp1, jaw1) - ref[:js]) ** 2, -1), 0)  # [V]
+    jratio = np.ones((NV + 1, ref.shape[1]))
+    for n in range(2, NV + 1):  # one view: the joint fit is face_fit's (min_views 2), ratio 1
+        shp, jaw, _ = joint(sub, list(range(n)), model, fm)
+        jratio[n] = np.sqrt(np.mean(np.sum((skulls(ch, shp, jaw) - ref[:js]) ** 2, -1), 0) / msd_f1)
     return jratio, js
 
 
-def add_joint_ratio(ch, bundle_dir: Path, joint_subjects=100, log=print) -> Path:
+def add_joint_ratio(ch, bundle_dir: Path, joint_subjects=300, log=print) -> Path:
     """Measure ``joint_fit_sd_ratio`` for the bundle's SHIPPED error model (its covariances, threshold and
     ratios kept as they are: re-fitting them moves their last digits with the machine's BLAS) on the same
     validation photos as write_model, and add it to sdk/cranio/person_data/<sha16>.npz."""
@@ -167,7 +167,8 @@ def add_joint_ratio(ch, bundle_dir: Path, joint_subjects=100, log=print) -> Path
     ref = skulls(ch, d.shape[val].astype(np.float64), np.zeros((len(val), 1)))
     jratio, js = joint_ratio(ch, bundle_dir, vv, model, ref, joint_subjects)
     np.savez(path, **keep, joint_fit_sd_ratio=jratio.astype(np.float32), joint_subjects=np.int32(js))
-    log(f"[multiview] added the joint fit's sd ratio {np.round(jratio[1:], 3)} ({js} subjects) to {path}")
+    log(f"[multiview] added the joint fit's per-vertex sd ratio (RMS over vertices {np.round(np.sqrt(np.mean(jratio[1:] ** 2, 1)), 3)}, "
+        f"{js} subjects) to {path}")
     return path
 
 
@@ -210,5 +211,6 @@ def write_model(ch, bundle_dir: Path, max_subjects=None, joint_subjects=100, log
              fit_sd_ratio=ratio.astype(np.float32), joint_fit_sd_ratio=jratio.astype(np.float32),
              joint_subjects=np.int32(js), face_fit_sha256=np.str_(sha))
     log(f"[multiview] wrote {path}: shared share {np.trace(cov_sys) / np.trace(cov_tot):.3f}, "
-        f"sd ratio {np.round(ratio[1:], 3)}, joint {np.round(jratio[1:], 3)} ({js} subjects)")
+        f"sd ratio {np.round(ratio[1:], 3)}, joint (RMS over vertices) {np.round(np.sqrt(np.mean(jratio[1:] ** 2, 1)), 3)} "
+        f"({js} subjects)")
     return path

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Dict, Optional, Sequence
+from typing import Any, Dict, Optional, Sequence, Union
 
 import numpy as np
 
@@ -241,10 +241,13 @@ def joint_distance(model: PersonModel, joint_shape: np.ndarray, mean_shape: np.n
 
 
 def joint_sd_ratios(bundle: Any) -> Optional[np.ndarray]:
-    """The joint fit's sd_fit ratios [N+1] for this bundle's face_fit: the bundle's ``person_joint_fit_sd_ratio``,
-    else ``joint_fit_sd_ratio`` of the runtime's person_data npz of its face_fit, else None (not measured)."""
+    """The joint fit's sd_fit ratios for this bundle's face_fit, [N+1] (one per view count) or [N+1, V] (per
+    skull vertex: the joint fit's error is spread over the skull unlike face_fit's, measured on the validation
+    split by cranio_export.person_eval.joint_ratio): the bundle's ``person_joint_fit_sd_ratio``; for bundles
+    from before the person model was bundled, ``joint_fit_sd_ratio`` of the runtime's person_data npz of its
+    face_fit; else None (not measured; C++ reads bundles only, and so agrees)."""
     ratio = bundle.arrays.get(JOINT_ARRAY)
-    if ratio is None:
+    if ratio is None and "person_model" not in bundle.manifest:
         sha = bundle.files[bundle.manifest["models"]["face_fit"]["file"]].sha256
         path = DATA_DIR / f"{sha[:16]}.npz"
         if path.is_file():
@@ -253,16 +256,20 @@ def joint_sd_ratios(bundle: Any) -> Optional[np.ndarray]:
     if ratio is None:
         return None
     ratio = np.asarray(ratio, np.float64)
-    if ratio.ndim != 1 or len(ratio) < 2 or not np.all(np.isfinite(ratio)) or np.any(ratio[1:] <= 0):
-        raise ValueError(f"{bundle.source}: {JOINT_ARRAY} must be positive finite numbers [N+1], got shape "
-                         f"{list(ratio.shape)}")
+    nv = len(bundle.arrays["skull_parts"]) if "skull_parts" in bundle.arrays else None
+    if (ratio.ndim not in (1, 2) or len(ratio) < 2 or (ratio.ndim == 2 and ratio.shape[1] != nv)
+            or not np.all(np.isfinite(ratio)) or np.any(ratio[1:] <= 0)):
+        raise ValueError(f"{bundle.source}: {JOINT_ARRAY} must be positive finite numbers [N+1] or [N+1, {nv}] "
+                         f"(skull vertices), got shape {list(ratio.shape)}")
     return ratio
 
 
-def joint_sd_ratio(model: PersonModel, ratios: Optional[np.ndarray], n: int) -> float:
+def joint_sd_ratio(model: PersonModel, ratios: Optional[np.ndarray], n: int) -> Union[float, np.ndarray]:
     """sd_fit scale of the joint fit with n views (``ratios`` from :func:`joint_sd_ratios`, relative to ONE view's
-    face_fit), measured for n <= len-1; beyond, the last. Without them: the mean's ratio (conservative: the
-    joint fit is measured to be at least as good, benchmarks/results/multiview.md)."""
+    face_fit): a number, or one per skull vertex [V]; measured for n <= len-1, beyond that the last. Without
+    them: the mean's ratio (conservative: the joint fit is measured to be at least as good,
+    benchmarks/results/multiview.md)."""
     if ratios is None:
         return model.sd_ratio(n)
-    return float(ratios[min(n, len(ratios) - 1)])
+    row = ratios[min(n, len(ratios) - 1)]
+    return float(row) if np.ndim(row) == 0 else row

@@ -238,8 +238,9 @@ def select_views(model: PersonModel, faces: Sequence[Optional[Face]], no_face_re
 
 
 def person_skull(predictor: Any, model: PersonModel, shape: np.ndarray, jaw: np.ndarray, views: List[PersonView],
-                 sd_ratio: float) -> PersonResult:
-    """The skull of one identity ``shape`` [K] and ``jaw`` [1]; the face-fit part of its SD scaled by ``sd_ratio``."""
+                 sd_ratio: Any) -> PersonResult:
+    """The skull of one identity ``shape`` [K] and ``jaw`` [1]; the face-fit part of its SD scaled by ``sd_ratio``
+    (a number, or one per skull vertex)."""
     s32 = np.asarray(shape, np.float64).astype(np.float32)[None]
     j32 = np.asarray(jaw, np.float64).astype(np.float32)[None]
     coeffs = predictor.skull_regressor.run(s32, predictor.options.sex_value)
