@@ -333,15 +333,21 @@ def _person_bundle():
 
 
 @pytest.mark.skipif(_person_bundle() is None, reason="no bundle with a person_model yet (default bundle before the rebuild)")
-def test_java_predict_person_matches_python(java_binding, tmp_path):
+def _person_photos(tmp_path: Path) -> list:
+    """The sample photo, its mirror, the cameraman and the sample stretched 1.6x wide (rejected), as PNGs."""
     import cv2
-    bundle = _person_bundle()
     a = cv2.imread(str(PHOTOS / "astronaut.png"))
     files = []
     for name, im in (("a.png", a), ("mirror.png", a[:, ::-1]), ("camera.png", cv2.imread(str(PHOTOS / "camera.png"))),
                      ("stretched.png", cv2.resize(a, None, fx=1.6, fy=1.0))):
         cv2.imwrite(str(tmp_path / name), im)
         files.append(tmp_path / name)
+    return files
+
+
+def test_java_predict_person_matches_python(java_binding, tmp_path):
+    bundle = _person_bundle()
+    files = _person_photos(tmp_path)
     out = tmp_path / "person"
     _driver(java_binding, "person", bundle, out, *files)
     py = cranio.Predictor.from_bundle(bundle, num_threads=1).predict_person([str(f) for f in files])
@@ -362,3 +368,63 @@ def test_java_predict_person_matches_python(java_binding, tmp_path):
     import json
     doc = json.loads((out / "person.json").read_text())
     assert doc["num_used"] == py.num_used and doc["num_views"] == len(files)
+    # predictPerson(files) is the mean without the joint fit: combination "mean", jointMahalanobis2 empty
+    assert py.combination == "mean" and py.joint_mahalanobis2 is None
+    assert (out / "combination.txt").read_text().split() == ["mean", "NaN"]
+    assert doc["combination"] == "mean" and "joint_mahalanobis2" not in doc
+
+
+def _wider_person_model(bundle: Path, tmp_path: Path, factor: float = 4.0) -> Path:
+    """A scratch copy of ``bundle`` whose multi-view error model's covariances (person_cov_ind, person_cov_sys) are
+    ``factor`` times wider: every Mahalanobis² is 1/factor of the bundle's (the same views kept, the same mean), so on
+    the fixture photos the joint fit (d2 ~489 with the shipped model) passes the gate of 200 and is kept."""
+    import hashlib
+    import json
+    out = tmp_path / "wider_bundle"
+    shutil.copytree(bundle, out)
+    man = json.loads((out / "manifest.json").read_text())
+    for name in ("person_cov_ind", "person_cov_sys"):
+        entry = man["arrays"][name]
+        f = out / entry["file"]
+        data = (np.fromfile(f, "<f4") * np.float32(factor)).astype("<f4").tobytes()
+        f.write_bytes(data)
+        for e in man["files"]:
+            if e["path"] == entry["file"]:
+                e["sha256"], e["bytes"] = hashlib.sha256(data).hexdigest(), len(data)
+    (out / "manifest.json").write_text(json.dumps(man, indent=1))
+    return out
+
+
+@pytest.mark.skipif(_person_bundle() is None, reason="no bundle with a person_model yet (default bundle before the rebuild)")
+@pytest.mark.parametrize("model", ["shipped", "wider"])
+def test_java_predict_person_joint_matches_python(model, java_binding, tmp_path):
+    """predictPerson(true, files) (cranio_predict_person_joint) is Python's predict_person(files, joint=True) on the
+    fixture photos: with the shipped error model the joint fit runs on the 3 kept views and is rejected
+    (combination "mean", jointMahalanobis2 ~489 > 200); with the covariances 4x wider it is kept ("joint")."""
+    import json
+    bundle = _person_bundle() if model == "shipped" else _wider_person_model(_person_bundle(), tmp_path)
+    files = _person_photos(tmp_path)
+    out = tmp_path / "person"
+    _driver(java_binding, "person", bundle, out, "--joint", *files)
+    py = cranio.Predictor.from_bundle(bundle, num_threads=1).predict_person([str(f) for f in files], joint=True)
+    assert py.combination == ("mean" if model == "shipped" else "joint")
+    assert py.joint_mahalanobis2 is not None and (py.joint_mahalanobis2 > 200) == (model == "shipped")
+    combination, d2 = (out / "combination.txt").read_text().split()
+    assert combination == py.combination
+    assert float(d2) == pytest.approx(py.joint_mahalanobis2, rel=1e-6)
+    lines = (out / "views.txt").read_text().split("\n")
+    assert int(lines[0]) == py.num_used == 3
+    for line, v in zip(lines[1:], py.views):
+        used, vd2 = line.split()
+        assert (used == "1") == v.used
+        assert (vd2 == "NaN") if v.mahalanobis2 is None else float(vd2) == pytest.approx(v.mahalanobis2, rel=1e-6)
+    d_shape = np.abs(np.fromfile(out / "shape.f32", "<f4") - np.asarray(py.shape, np.float32).ravel()).max()
+    d_vert = np.abs(np.fromfile(out / "skull_vertices.f32", "<f4") - py.skull.vertices.ravel()).max()
+    print(f"person joint ({model}): combination {combination}, d2 java {d2} python {py.joint_mahalanobis2!r}, "
+          f"max |shape diff| {d_shape:.3g}, max |vertex diff| {d_vert:.3g} mm")
+    assert d_shape < 1e-4 and d_vert < 1e-3
+    if py.skull.sd_mm is not None:
+        np.testing.assert_allclose(np.fromfile(out / "skull_sd.f32", "<f4"), py.skull.sd_mm, rtol=1e-5, atol=1e-6)
+    doc = json.loads((out / "person.json").read_text())
+    assert doc["combination"] == py.combination and doc["joint_max_mahalanobis2"] == 200.0
+    assert doc["joint_mahalanobis2"] == pytest.approx(float(d2), rel=1e-12)

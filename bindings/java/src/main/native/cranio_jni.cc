@@ -324,7 +324,7 @@ JNI_FN(void, resultSaveSkull)(JNIEnv* env, jclass, jlong r, jint i, jstring path
 }
 
 // --- one person, several photos ---------------------------------------------------------------------
-JNI_FN(jlong, predictPersonFiles)(JNIEnv* env, jclass, jlong p, jobjectArray paths) {
+JNI_FN(jlong, predictPersonFiles)(JNIEnv* env, jclass, jlong p, jobjectArray paths, jboolean joint) {
   const jsize n = env->GetArrayLength(paths);
   std::vector<cranio_io::DecodedImage> decoded;
   for (jsize i = 0; i < n; ++i) {
@@ -347,13 +347,18 @@ JNI_FN(jlong, predictPersonFiles)(JNIEnv* env, jclass, jlong p, jobjectArray pat
     views.push_back(cranio_image{img.pixels.data(), img.width, img.height, 0, f});
   }
   cranio_person_result* r = nullptr;
-  if (Failed(env, cranio_predict_person(P<const cranio_predictor>(p), views.data(), int32_t(views.size()), &r)))
+  if (Failed(env, cranio_predict_person_joint(P<const cranio_predictor>(p), views.data(), int32_t(views.size()),
+                                             joint ? 1 : 0, &r)))
     return 0;
   return H(r);
 }
 #define PERSON(h) P<const cranio_person_result>(h)
 JNI_FN(void, personDestroy)(JNIEnv*, jclass, jlong r) { cranio_person_result_destroy(P<cranio_person_result>(r)); }
 JNI_FN(jint, personNumViews)(JNIEnv*, jclass, jlong r) { return cranio_person_result_num_views(PERSON(r)); }
+JNI_FN(jint, personCombination)(JNIEnv*, jclass, jlong r) { return cranio_person_result_combination(PERSON(r)); }
+JNI_FN(jdouble, personJointMahalanobis2)(JNIEnv*, jclass, jlong r) {
+  return cranio_person_result_joint_mahalanobis2(PERSON(r));
+}
 JNI_FN(jint, personNumUsed)(JNIEnv*, jclass, jlong r) { return cranio_person_result_num_used(PERSON(r)); }
 JNI_FN(jint, personViewUsed)(JNIEnv*, jclass, jlong r, jint v) { return cranio_person_result_view_used(PERSON(r), v); }
 JNI_FN(jdouble, personViewMahalanobis2)(JNIEnv*, jclass, jlong r, jint v) {

@@ -83,10 +83,12 @@ final class CranioNative {
   static native double[] resultScanFit(long result, int face);
   static native void resultSaveSkull(long result, int face, String path);
 
-  static native long predictPersonFiles(long predictor, String[] paths);
+  static native long predictPersonFiles(long predictor, String[] paths, boolean joint);
   static native void personDestroy(long person);
   static native int personNumViews(long person);
   static native int personNumUsed(long person);
+  static native int personCombination(long person);
+  static native double personJointMahalanobis2(long person);
   static native int personViewUsed(long person, int view);
   static native double personViewMahalanobis2(long person, int view);
   static native float[] personShape(long person);

@@ -170,14 +170,25 @@ public final class Predictor implements AutoCloseable {
    * One skull from several photos of ONE person (Python's {@code Predictor.predict_person}): each image's
    * best face is fitted, views whose face does not match the others are rejected, the rest give one skull.
    * Needs a bundle with a multi-view error model (manifest {@code person_model}; else {@link Status#BUNDLE});
-   * no face in any image is {@link Status#NO_FACE}.
+   * no face in any image is {@link Status#NO_FACE}. The same as {@code predictPerson(false, files)}.
    */
   public PersonResult predictPerson(Path... files) {
+    return predictPerson(false, files);
+  }
+
+  /**
+   * As {@link #predictPerson(Path...)}; {@code joint} true (Python's {@code predict_person(images, joint=True)}):
+   * when at least 2 views are kept, one face shape is fitted to all kept views' landmarks in perspective and kept
+   * only when plausible (squared Mahalanobis distance from the views' mean at most 200), else the mean is kept;
+   * {@link PersonResult#combination()} says which, {@link PersonResult#jointMahalanobis2()} the distance. A bundle
+   * without the face model arrays the joint fit needs is {@link Status#BUNDLE}. {@code joint} false: the mean.
+   */
+  public PersonResult predictPerson(boolean joint, Path... files) {
     String[] paths = new String[files.length];
     for (int i = 0; i < files.length; i++) paths[i] = files[i].toString();
     lock.readLock().lock();
     try {
-      return new PersonResult(CranioNative.predictPersonFiles(live(), paths));
+      return new PersonResult(CranioNative.predictPersonFiles(live(), paths, joint));
     } finally {
       lock.readLock().unlock();
     }

@@ -19,9 +19,10 @@ import java.util.List;
  *                                            | tag=pixels:RAW:W:H:STRIDE:FORMAT | tag=direct:RAW:W:H:STRIDE:FORMAT
  *   BUNDLE "memory:ZIP" loads the zip's bytes with Predictor.createFromMemory. Writes OUT_DIR/tag/: info.txt
  *   (faces width height), per face i: i_NAME.f32 arrays (little-endian) and i_scalars.f64, i_skull.obj.
- * person BUNDLE OUT_DIR FILE...
- *   Predictor.predictPerson: OUT_DIR/views.txt (used 0/1 and mahalanobis2 per view), shape.f32,
- *   skull_vertices.f32, skull_sd.f32, person.json.
+ * person BUNDLE OUT_DIR [--joint] FILE...
+ *   Predictor.predictPerson (--joint: predictPerson(true, ...)): OUT_DIR/views.txt (used 0/1 and mahalanobis2 per
+ *   view), combination.txt (combination and jointMahalanobis2, NaN when empty), shape.f32, skull_vertices.f32,
+ *   skull_sd.f32, person.json.
  * scan BUNDLE OUT_DIR VERTICES.f32 TRIANGLES.i32 UNITS
  *   Predictor.predictScan; writes OUT_DIR/scan/ as predict does (no box, keypoints, landmarks) plus i_scan.f64.
  * bench BUNDLE IMAGE N
@@ -133,12 +134,15 @@ public final class BindingDriver {
 
   private static void person(String[] args) throws IOException {
     Path out = Files.createDirectories(Path.of(args[2]));
-    Path[] files = Arrays.stream(args).skip(3).map(Path::of).toArray(Path[]::new);
+    boolean joint = args.length > 3 && args[3].equals("--joint");
+    Path[] files = Arrays.stream(args).skip(joint ? 4 : 3).map(Path::of).toArray(Path[]::new);
     try (Predictor p = Predictor.create(new PredictorOptions().bundlePath(args[1]).numThreads(1));
-         PersonResult r = p.predictPerson(files)) {
+         PersonResult r = joint ? p.predictPerson(true, files) : p.predictPerson(files)) {
       StringBuilder v = new StringBuilder(r.numUsed() + "\n");
       for (int i = 0; i < r.numViews(); i++) v.append(r.viewUsed(i) ? 1 : 0).append(' ').append(r.viewMahalanobis2(i)).append('\n');
       Files.write(out.resolve("views.txt"), v.toString().getBytes(StandardCharsets.UTF_8));
+      Files.write(out.resolve("combination.txt"), (r.combination() + " " + r.jointMahalanobis2().orElse(Double.NaN)
+          + "\n").getBytes(StandardCharsets.UTF_8));
       f32(out, "shape", r.shape());
       f32(out, "skull_vertices", r.skullVertices());
       if (r.skullSd() != null) f32(out, "skull_sd", r.skullSd());
