@@ -270,6 +270,9 @@ public final class BindingDriver {
     report(o, "zero_size", () -> p.predictPixels(new byte[10], 0, 10, 0, PixelFormat.RGB8).close());
     report(o, "person_no_model", () -> p.predictPerson(junk.resolveSibling("a.png"), junk.resolveSibling("a.png")).close());
     report(o, "person_bad_file", () -> p.predictPerson(Path.of(missingFile)).close());
+    report(o, "person_joint_no_model", () -> p.predictPerson(true, junk.resolveSibling("a.png"), junk.resolveSibling("a.png")).close());
+    report(o, "person_joint_bad_file", () -> p.predictPerson(true, Path.of(missingFile)).close());
+    report(o, "person_joint_no_images", () -> p.predictPerson(true).close());
     report(o, "bad_scan", () -> p.predictScan(new float[] {0, 0, 0, 1, 1, 1}, null, "mm").close());
     report(o, "bad_scan_units", () -> p.predictScan(new float[300], null, "furlong").close());
     // A blank image has no face: not an error, an empty result.
