@@ -174,17 +174,33 @@ def test_joint_shape_beats_single_views(predictor, views):
 
 
 def test_rejects_another_persons_view(predictor, views):
+    """The bundle's threshold keeps a real person's own views (benchmarks/results/person_real_views.md: on real
+    faces another person's view is about as far as one's own, so it is set from real videos) and rejects a gross
+    mismatch; at the synthetic validation threshold (kept in the person_data npz) the error model still tells
+    synthetic subjects apart (92 % of such sets on the 300 test subjects, benchmarks/results/multiview.md)."""
+    from cranio.person import DATA_DIR
+
     shape, fit = views
+    model = PersonModel.for_bundle(predictor.bundle)
+    sha = predictor.bundle.files[predictor.bundle.manifest["models"]["face_fit"]["file"]].sha256
+    with np.load(DATA_DIR / f"{sha[:16]}.npz") as z:
+        synthetic = float(z["d2_threshold_synthetic"])
+    assert synthetic < model.d2_threshold
     caught = 0
     for i in range(6):
         other = (i + 6) % len(shape)
         faces = [_face(fit, i, v) for v in range(3)] + [_face(fit, other, 3)]
         res = predict_person(predictor, faces, [""] * 4)
-        caught += not res.views[3].used
-        assert sum(v.used for v in res.views[:3]) >= 2
-        if not res.views[3].used:
-            assert "does not match" in res.views[3].reason and res.views[3].mahalanobis2 > res.d2_threshold
-    assert caught >= 5  # 92 % of such sets on the 300 test subjects (benchmarks/results/multiview.md)
+        assert all(v.used for v in res.views[:3])
+        s = np.stack([np.asarray(f.face_params["shape"], np.float64) for f in faces])
+        covs = np.stack([model.view_cov(abs(f.pose.euler_degrees()["yaw"])) for f in faces])
+        caught += not combine_shapes(s, covs, synthetic)[1][3]
+        gross = _face(fit, other, 3)
+        gross.face_params = {**gross.face_params, "shape": (gross.face_params["shape"] * 4.0).astype(np.float32)}
+        res = predict_person(predictor, faces[:3] + [gross], [""] * 4)
+        assert not res.views[3].used and "does not match" in res.views[3].reason
+        assert res.views[3].mahalanobis2 > res.d2_threshold
+    assert caught >= 5
 
 
 def test_combine_shapes_rules():

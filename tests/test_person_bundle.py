@@ -48,9 +48,9 @@ def bundle_dir(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def photos(tmp_path_factory) -> list:
-    """Two photos of one person, a photo of someone else (the cameraman: accepted, d2 about 410 < 851: face_fit's
-    shape error is mostly shared, so the test is weak; benchmarks/results/multiview.md) and one that is
-    rejected (the first stretched 1.6x wide: d2 about 4900)."""
+    """Two photos of one person, a photo of someone else (the cameraman: accepted, d2 about 410: on real faces
+    another person's view is about as far as one's own, benchmarks/results/person_real_views.md) and one that
+    is rejected (the first stretched 1.6x wide: d2 about 4900 > the threshold 3262.6)."""
     d = tmp_path_factory.mktemp("person_photos")
     a = cv2.imread(str(PHOTOS / "astronaut.png"))
     paths = []
@@ -75,6 +75,10 @@ def test_bundle_carries_the_npz_model(bundle_dir):
         assert np.array_equal(model.cov_ind, z["cov_ind"].astype(np.float64))
         assert np.array_equal(model.fit_sd_ratio, z["fit_sd_ratio"].astype(np.float64))
         assert model.d2_threshold == float(z["d2_threshold"])
+        # the joint fit's per-vertex SD ratio and the threshold's source travel with it
+        assert np.array_equal(b.arrays["person_joint_fit_sd_ratio"], z["joint_fit_sd_ratio"].astype(np.float32))
+        assert b.arrays["person_joint_fit_sd_ratio"].shape == (len(z["fit_sd_ratio"]), len(b.arrays["skull_parts"]))
+        assert m["d2_threshold_source"] == str(z["d2_source"]) and "real videos" in m["d2_threshold_source"]
     lic = [x for x in b.manifest["licenses"] if x["component"].startswith("multi-view")]
     assert len(lic) == 1 and sorted(lic[0]["files"]) == sorted(f"{k}.f32" for k in m["arrays"])
 
