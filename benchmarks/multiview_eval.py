@@ -217,18 +217,27 @@ def main(argv=None) -> int:
     # rejection: 3 views of a subject + 1 view of another subject
     rng = np.random.default_rng(5)
     other = (np.arange(len(test)) + 1 + rng.integers(0, len(test) - 1, len(test))) % len(test)
-    caught = kept_genuine = 0
+    with np.load(path, allow_pickle=False) as z:  # the synthetic threshold, when a real-photo one replaced it
+        synth = float(z["d2_threshold_synthetic"]) if "d2_threshold_synthetic" in z.files else None
+    thresholds = [model.d2_threshold] + ([synth] if synth is not None else [])
+    caught, kept_genuine = np.zeros(len(thresholds)), np.zeros(len(thresholds))
     for i in range(len(test)):
         shp = np.concatenate([tv["shape"][i, :3], tv["shape"][other[i], 3:4]]).astype(np.float64)
         yaws = np.concatenate([tv["abs_yaw"][i, :3], tv["abs_yaw"][other[i], 3:4]])
-        _, used, _ = combine_shapes(shp, np.stack([model.view_cov(y) for y in yaws]), model.d2_threshold)
-        caught += not used[3]
-        kept_genuine += used[:3].sum()
+        for t, thr in enumerate(thresholds):
+            _, used, _ = combine_shapes(shp, np.stack([model.view_cov(y) for y in yaws]), thr)
+            caught[t] += not used[3]
+            kept_genuine[t] += used[:3].sum()
+    source = json.loads((a.bundle / "manifest.json").read_text())["person_model"].get(
+        "d2_threshold_source", f"the {100 * model.d2_quantile:.1f}th percentile of genuine distances, validation split")
     lines += ["", "### Rejecting a view of someone else", "",
               f"3 photos of a subject + 1 photo of a different test subject, squared Mahalanobis threshold "
-              f"{model.d2_threshold:.1f} (the {100 * model.d2_quantile:.1f}th percentile of genuine distances, validation split): the other person's photo is rejected in "
-              f"{100 * caught / len(test):.1f} % of the {len(test)} sets; {100 * kept_genuine / (3 * len(test)):.1f} % "
-              "of the genuine photos are kept.", "",
+              f"{model.d2_threshold:.1f} ({source}): the other person's photo is rejected in "
+              f"{100 * caught[0] / len(test):.1f} % of the {len(test)} sets; {100 * kept_genuine[0] / (3 * len(test)):.1f} % "
+              "of the genuine photos are kept." + (
+                  f" At the synthetic threshold {synth:.1f}: {100 * caught[1] / len(test):.1f} % rejected, "
+                  f"{100 * kept_genuine[1] / (3 * len(test)):.1f} % kept (it threw away a quarter of a real person's own "
+                  "views: benchmarks/results/person_real_views.md)." if synth is not None else ""), "",
               "### Notes", "",
               "* The combination is a precision-weighted mean of the per-view face_fit shapes (weights: inverse "
               "of the independent per-view error covariance of the view's |yaw| bin, 0–15°, 15–30°, > 30°).",
@@ -238,12 +247,13 @@ def main(argv=None) -> int:
               "* joint rows: cranio.joint_fit.joint_fit (what predict_person(joint=True) runs when it has every kept view's "
               "landmarks and image size): the shared shape fitted to all kept views' landmarks in full perspective "
               "(per-view rotation, scale, translation, focal length with a 35 mm-equivalent prior, expression, jaw), "
-              "Levenberg-Marquardt from the face_fit outputs; its r_n is the model's joint_fit_sd_ratio (relative to "
-              "ONE view's face_fit), else the mean's. An earlier weak-perspective joint re-fit (session 6, 30 "
+              "Levenberg-Marquardt from the face_fit outputs; its r_n is the bundle's person_joint_fit_sd_ratio "
+              "(per skull vertex, relative to ONE view's face_fit; the column gives its RMS weighted by sd_fit), else the "
+              "mean's. Both runtimes run it (cpp_runtime/src/joint_fit.cc; C ABI, Java). An earlier weak-perspective joint re-fit (session 6, 30 "
               "subjects, not kept) was worse than the mean: 2.33 / 2.13 / 2.08 mm with 1 / 3 / 5 views.",
               "* The mobile bundle's face_fit (face_fit.ort, its own error model, `--bundle sdk/cranio/models/mobile "
-              "--out /tmp/x.md`) gives the same table to within 0.001 mm and the same 92.0 % rejection.",
-              "* Not done yet: the joint fit in the C++ runtime (PredictPerson keeps the mean).",
+              "--out /tmp/x.md`) gave the same mean rows to within 0.001 mm (session 7); it carries no joint SD ratio "
+              "(its joint results use the mean's ratio, which over-covers).",
               "* The synthetic population is built from one real skull (BodyParts3D) and published statistics: "
               "these numbers measure how well the models recover that population, not accuracy on real people.", ""]
     text = "\n".join(lines).replace("{secs}", f"{time.time() - t0:.0f}")
