@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from cpp_support import REPO, build, default_bundle, fixture_bundle, write_scan_fixtures
+from person_support import write_person_photos
 
 sys.path.insert(0, str(REPO / "sdk"))
 import cranio  # noqa: E402
@@ -336,21 +337,9 @@ def _person_bundle():
 
 
 @pytest.mark.skipif(_person_bundle() is None, reason="no bundle with a person_model yet (default bundle before the rebuild)")
-def _person_photos(tmp_path: Path) -> list:
-    """The sample photo, its mirror, the cameraman and the sample stretched 1.6x wide (rejected), as PNGs."""
-    import cv2
-    a = cv2.imread(str(PHOTOS / "astronaut.png"))
-    files = []
-    for name, im in (("a.png", a), ("mirror.png", a[:, ::-1]), ("camera.png", cv2.imread(str(PHOTOS / "camera.png"))),
-                     ("stretched.png", cv2.resize(a, None, fx=1.6, fy=1.0))):
-        cv2.imwrite(str(tmp_path / name), im)
-        files.append(tmp_path / name)
-    return files
-
-
 def test_java_predict_person_matches_python(java_binding, tmp_path):
     bundle = _person_bundle()
-    files = _person_photos(tmp_path)
+    files = write_person_photos(tmp_path)
     out = tmp_path / "person"
     _driver(java_binding, "person", bundle, out, *files)
     py = cranio.Predictor.from_bundle(bundle, num_threads=1).predict_person([str(f) for f in files])
@@ -379,8 +368,9 @@ def test_java_predict_person_matches_python(java_binding, tmp_path):
 
 def _wider_person_model(bundle: Path, tmp_path: Path, factor: float = 4.0) -> Path:
     """A scratch copy of ``bundle`` whose multi-view error model's covariances (person_cov_ind, person_cov_sys) are
-    ``factor`` times wider: every Mahalanobis² is 1/factor of the bundle's (the same views kept, the same mean), so on
-    the fixture photos the joint fit (d2 ~489 with the shipped model) passes the gate of 200 and is kept."""
+    ``factor`` times wider and its rejection threshold 1/factor: every Mahalanobis² is 1/factor of the bundle's (the
+    same views kept, the same mean), so on the fixture photos the joint fit (d2 ~489 with the shipped model) passes
+    the gate of 200 and is kept."""
     import hashlib
     import json
     out = tmp_path / "wider_bundle"
@@ -394,6 +384,7 @@ def _wider_person_model(bundle: Path, tmp_path: Path, factor: float = 4.0) -> Pa
         for e in man["files"]:
             if e["path"] == entry["file"]:
                 e["sha256"], e["bytes"] = hashlib.sha256(data).hexdigest(), len(data)
+    man["person_model"]["d2_threshold"] /= factor
     (out / "manifest.json").write_text(json.dumps(man, indent=1))
     return out
 
@@ -406,7 +397,7 @@ def test_java_predict_person_joint_matches_python(model, java_binding, tmp_path)
     (combination "mean", jointMahalanobis2 ~489 > 200); with the covariances 4x wider it is kept ("joint")."""
     import json
     bundle = _person_bundle() if model == "shipped" else _wider_person_model(_person_bundle(), tmp_path)
-    files = _person_photos(tmp_path)
+    files = write_person_photos(tmp_path)
     out = tmp_path / "person"
     _driver(java_binding, "person", bundle, out, "--joint", *files)
     py = cranio.Predictor.from_bundle(bundle, num_threads=1).predict_person([str(f) for f in files], joint=True)

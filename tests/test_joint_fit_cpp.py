@@ -26,28 +26,11 @@ from cranio.face import rotation_matrix
 from cranio.joint_fit import JOINT, default_focal_px, joint_distance, joint_fit
 from cranio.person import PersonModel
 from cranio.scan_fit import rotation_vector
+from person_support import assert_close_docs, write_person_photos
 
 REPO = Path(__file__).resolve().parents[1]
-PHOTOS = REPO / "tests" / "fixtures" / "photos"
 DEFAULT = REPO / "sdk" / "cranio" / "models" / "default"
 pytestmark = pytest.mark.cpp
-
-
-def _close(a, b, path=""):
-    """JSON documents equal in structure, strings and booleans; numbers within the contract's tolerance
-    (tests/test_person_bundle.py's rule: rel 1e-6, abs 1e-5)."""
-    if isinstance(a, dict):
-        assert list(a) == list(b), (path, list(a), list(b))
-        for k in a:
-            _close(a[k], b[k], f"{path}.{k}")
-    elif isinstance(a, list):
-        assert len(a) == len(b), path
-        for i, (x, y) in enumerate(zip(a, b)):
-            _close(x, y, f"{path}[{i}]")
-    elif isinstance(a, float) and not isinstance(b, bool):
-        assert b == pytest.approx(a, rel=1e-6, abs=1e-5), (path, a, b)
-    else:
-        assert a == b, (path, a, b)
 
 
 def _face_model(bundle: Path):
@@ -248,7 +231,7 @@ def test_predict_person_joint_accepted_matches_python(tmp_path, per_vertex):
         doc = _cpp_predict_person(tmp_path, bundle, faces, sizes, joint)
         assert doc["schema"] == "cranio.person" and doc["outputs"] == {"skull": "person.skull.ply"}
         docs[joint] = {k: v for k, v in doc.items() if k not in ("schema", "schema_version", "bundle", "outputs")}
-        _close(py[joint].to_dict(), docs[joint])
+        assert_close_docs(py[joint].to_dict(), docs[joint])
         assert np.abs(np.float32(docs[joint]["shape"]) - py[joint].shape).max() <= 1e-4
     assert docs[True]["combination"] == "joint" and docs[False]["combination"] == "mean"
     assert "joint_mahalanobis2" not in docs[False]
@@ -284,16 +267,8 @@ def test_malformed_joint_ratio_is_a_bundle_error_when_kept(tmp_path):
 
 @pytest.fixture(scope="module")
 def photos(tmp_path_factory) -> list:
-    """tests/test_person_bundle.py's photos: the sample photo, its mirror, the cameraman (accepted by the view
-    test) and the sample stretched 1.6x wide (rejected)."""
-    d = tmp_path_factory.mktemp("joint_photos")
-    a = cv2.imread(str(PHOTOS / "astronaut.png"))
-    paths = []
-    for name, im in (("a.png", a), ("mirror.png", a[:, ::-1]), ("camera.png", cv2.imread(str(PHOTOS / "camera.png"))),
-                     ("stretched.png", cv2.resize(a, None, fx=1.6, fy=1.0))):
-        cv2.imwrite(str(d / name), im)
-        paths.append(d / name)
-    return paths
+    """tests/test_person_bundle.py's photos (person_support.write_person_photos)."""
+    return write_person_photos(tmp_path_factory.mktemp("joint_photos"))
 
 
 @pytest.mark.slow
@@ -315,7 +290,7 @@ def test_cpp_same_person_joint_matches_python(photos, tmp_path):
     # real photos: the joint fit runs on the 3 kept views and is rejected, the mean is kept
     assert cpp["combination"] == py["combination"] == "mean"
     assert cpp["joint_max_mahalanobis2"] == 200.0 and cpp["joint_mahalanobis2"] > 200.0
-    _close(py, cpp)
+    assert_close_docs(py, cpp)
     print("joint_mahalanobis2 py", py["joint_mahalanobis2"], "cpp", cpp["joint_mahalanobis2"],
           "rel", abs(py["joint_mahalanobis2"] / cpp["joint_mahalanobis2"] - 1))
     # without --joint: combination "mean" and no joint keys; --joint alone: a usage error, as in Python

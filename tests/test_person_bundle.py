@@ -20,9 +20,9 @@ import pytest
 
 import cranio
 from cranio.person import PersonModel
+from person_support import assert_close_docs, write_person_photos
 
 REPO = Path(__file__).resolve().parents[1]
-PHOTOS = REPO / "tests" / "fixtures" / "photos"
 DEFAULT = REPO / "sdk" / "cranio" / "models" / "default"
 pytestmark = pytest.mark.slow
 
@@ -48,17 +48,7 @@ def bundle_dir(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def photos(tmp_path_factory) -> list:
-    """Two photos of one person, a photo of someone else (the cameraman: accepted, d2 about 410: on real faces
-    another person's view is about as far as one's own, benchmarks/results/person_real_views.md) and one that
-    is rejected (the first stretched 1.6x wide: d2 about 4900 > the threshold 3262.6)."""
-    d = tmp_path_factory.mktemp("person_photos")
-    a = cv2.imread(str(PHOTOS / "astronaut.png"))
-    paths = []
-    for name, im in (("a.png", a), ("mirror.png", a[:, ::-1]), ("camera.png", cv2.imread(str(PHOTOS / "camera.png"))),
-                     ("stretched.png", cv2.resize(a, None, fx=1.6, fy=1.0))):
-        cv2.imwrite(str(d / name), im)
-        paths.append(d / name)
-    return paths
+    return write_person_photos(tmp_path_factory.mktemp("person_photos"))
 
 
 def test_bundle_carries_the_npz_model(bundle_dir):
@@ -95,22 +85,6 @@ def test_malformed_model_is_a_bundle_error(bundle_dir, tmp_path):
         PersonModel.for_bundle(cranio.Bundle.load(bad))
 
 
-def _close(a, b, path=""):
-    """JSON documents equal in structure, strings and booleans; numbers within the contract's tolerance."""
-    if isinstance(a, dict):
-        assert list(a) == list(b), (path, list(a), list(b))
-        for k in a:
-            _close(a[k], b[k], f"{path}.{k}")
-    elif isinstance(a, list):
-        assert len(a) == len(b), path
-        for i, (x, y) in enumerate(zip(a, b)):
-            _close(x, y, f"{path}[{i}]")
-    elif isinstance(a, float) and not isinstance(b, bool):
-        assert b == pytest.approx(a, rel=1e-6, abs=1e-5), (path, a, b)
-    else:
-        assert a == b, (path, a, b)
-
-
 @pytest.mark.cpp
 def test_cpp_same_person_matches_python(bundle_dir, photos, tmp_path):
     from cpp_support import build, run_cpp, run_py
@@ -125,7 +99,7 @@ def test_cpp_same_person_matches_python(bundle_dir, photos, tmp_path):
         docs[who] = json.loads((out / "person.json").read_text())
     py, cpp = docs["py"], docs["cpp"]
     assert [v["used"] for v in py["views"]] == [v["used"] for v in cpp["views"]] == [True, True, True, False]
-    _close(py, cpp)
+    assert_close_docs(py, cpp)
     # the per-view faces are the photo pipeline's (bitwise); the combination differs by rounding only
     for a, b in zip(py["views"], cpp["views"]):
         assert a["pose"]["rotation"] == b["pose"]["rotation"] and a["face_params"] == b["face_params"]
