@@ -239,8 +239,8 @@ struct PersonOptions {
   // Fit one face shape to all kept views' landmarks in perspective (sdk/cranio/joint_fit.py) when >= 2 views
   // are kept, instead of the precision-weighted mean of their shapes; kept only when plausible (its squared
   // Mahalanobis distance from the mean <= 200), else the mean (PersonResult::combination says which).
-  // Measured on synthetic photos only (benchmarks/results/multiview.md); on the real photos tried so far the
-  // gate rejects it (Mahalanobis² 420-560).
+  // Measured on synthetic photos only (benchmarks/results/multiview.md); on the real photos and videos tried so
+  // far the gate rejects it (Mahalanobis² 233-606).
   bool joint_fit = false;
 };
 
@@ -313,7 +313,8 @@ struct PersonResult {
   std::vector<float> shape;         // [K] the combined identity shape
   float jaw = 0;                    // mean over the used views
   std::vector<float> skull_coeffs;  // [50]
-  Mesh skull;                       // head frame, mm; sd_mm scaled for the number of used views
+  Mesh skull;                       // head frame, mm; sd_mm's face-fit part scaled for the number of used views
+                                    // (per vertex for a kept joint fit: person_joint_fit_sd_ratio)
   double skull_sd_mm = -1;          // RMS of skull.sd_mm; < 0 when the bundle has no SD arrays
   double d2_threshold = 0;          // the rejection threshold (squared Mahalanobis)
   std::string combination = "mean";  // "mean" or "joint" (PersonOptions::joint_fit, kept)
