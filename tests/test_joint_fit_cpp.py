@@ -283,6 +283,10 @@ def test_cpp_same_person_joint_matches_python(photos, tmp_path):
                 cwd=tmp_path)
         assert r.returncode == 0, r.stderr
         docs[who] = json.loads((out / "person.json").read_text())
+        # the user is told that --joint fell back to the average, in the same words by both CLIs
+        line = [x for x in r.stderr.splitlines() if "--joint: the joint fit was not kept" in x]
+        assert len(line) == 1 and line[0].endswith(f"{docs[who]['joint_mahalanobis2']:.1f} > 200.0); the views' "
+                                                   "average is used"), r.stderr
     py, cpp = docs["py"], docs["cpp"]
     keys = list(cpp)
     assert keys[keys.index("num_used") + 1:keys.index("num_used") + 4] == [

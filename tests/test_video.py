@@ -101,6 +101,12 @@ def test_cli_video(clip, tmp_path, capsys):
     assert "is a video: --overlay not supported" in capsys.readouterr().err
     assert main(["predict", "--same-person", str(clip), str(PHOTO), "-o", str(tmp_path / "o3")]) == 2
     assert "--same-person takes photos" in capsys.readouterr().err
+    # --joint on a video: the JSON says how the frames were combined; a joint fit not kept is also said on stderr
+    assert main(["predict", str(clip), "--joint", "-o", str(tmp_path / "o4")]) == 0
+    jdoc = json.loads((tmp_path / "o4" / "selfie.json").read_text())
+    assert jdoc["combination"] in ("mean", "joint") and jdoc["joint_max_mahalanobis2"] == 200.0
+    err = capsys.readouterr().err
+    assert ("--joint: the joint fit was not kept" in err) == (jdoc["combination"] == "mean"), err
 
 
 def test_bad_videos(predictor, clip, tmp_path, capsys):

@@ -364,6 +364,7 @@ PersonResult Predictor::PredictPerson(const std::vector<PersonView>& views, cons
     const Eigen::VectorXd d = joint.shape - c.shape;
     const double d2 = d.dot(cov.partialPivLu().solve(d));
     res.joint_mahalanobis2 = d2;
+    res.joint_max_mahalanobis2 = joint_cfg.max_d2;
     if (d2 <= joint_cfg.max_d2) {
       if (!model.joint_fit_sd_ratio_error.empty()) throw Error(ErrorCode::kBundle, model.joint_fit_sd_ratio_error);
       res.combination = "joint";
@@ -427,7 +428,7 @@ std::string PersonJson(const std::vector<PersonInput>& inputs, const BundleInfo&
     d["combination"] = r.combination;
     if (r.joint_mahalanobis2 >= 0) {  // the joint fit ran (kept or not)
       d["joint_mahalanobis2"] = Finite(r.joint_mahalanobis2, "joint_mahalanobis2");
-      d["joint_max_mahalanobis2"] = JointFitSettings().max_d2;
+      d["joint_max_mahalanobis2"] = Finite(r.joint_max_mahalanobis2, "joint_max_mahalanobis2");
     }
     d["mahalanobis2_threshold"] = Finite(r.d2_threshold, "mahalanobis2_threshold");
     d["shape"] = Floats(r.shape.data(), r.shape.size(), "shape");

@@ -607,6 +607,11 @@ int Predict(int argc, char** argv) {
       for (std::size_t i = 0; i < res.views.size(); ++i)
         if (!res.views[i].used)
           std::fprintf(stderr, "cranio predict: %s: not used: %s\n", inputs[i].name.c_str(), res.views[i].reason.c_str());
+      if (res.joint_mahalanobis2 >= 0 && res.combination == "mean")
+        std::fprintf(stderr,
+                     "cranio predict: --joint: the joint fit was not kept (Mahalanobis\xC2\xB2 %.1f > %.1f); the views' "
+                     "average is used\n",
+                     res.joint_mahalanobis2, res.joint_max_mahalanobis2);
       std::fprintf(stderr, "cranio predict: one skull from %d/%zu photos; outputs in %s\n", res.num_used(),
                    inputs.size(), PyPath(outdir).c_str());
     }

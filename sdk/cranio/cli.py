@@ -649,9 +649,18 @@ def _write_video(predictor: Any, f: Path, name: str, video: Any, out: Any, args:
     for fname in files:
         claimed[fname.lower()] = f
     out.write_all(files)
+    if not args.quiet:
+        _note_joint_fallback(video.person, f"{display(f)}: ")
     if args.json:
         _emit(dumps(doc))
     return 1
+
+
+def _note_joint_fallback(res: Any, where: str = "") -> None:
+    """--joint ran the joint fit but its shape was implausible: say that the average is used (the JSON has it)."""
+    if res.joint_mahalanobis2 is not None and res.combination == "mean":
+        sys.stderr.write(f"cranio predict: {where}--joint: the joint fit was not kept (Mahalanobis² "
+                         f"{res.joint_mahalanobis2:.1f} > {res.joint_max_mahalanobis2:.1f}); the views' average is used\n")
 
 
 def _predict_person(predictor: Any, items: List[Tuple[str, Any, Any]], outdir: Path, args: argparse.Namespace,
@@ -705,6 +714,7 @@ def _predict_person(predictor: Any, items: List[Tuple[str, Any, Any]], outdir: P
         for v in doc["views"]:
             if not v["used"]:
                 sys.stderr.write(f"cranio predict: {v['input']}: not used: {v['reason']}\n")
+        _note_joint_fallback(res)
         sys.stderr.write(f"cranio predict: one skull from {res.num_used}/{len(labels)} photos; outputs in "
                          f"{display(outdir)}\n")
     if args.json:

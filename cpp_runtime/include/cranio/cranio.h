@@ -319,6 +319,7 @@ struct PersonResult {
   double d2_threshold = 0;          // the rejection threshold (squared Mahalanobis)
   std::string combination = "mean";  // "mean" or "joint" (PersonOptions::joint_fit, kept)
   double joint_mahalanobis2 = -1;    // d2 of the joint shape from the mean; < 0: the joint fit did not run
+  double joint_max_mahalanobis2 = -1;  // the gate it was compared with (200); < 0: the joint fit did not run
   std::vector<PersonView> views;
   int num_used() const;
 };
