@@ -172,12 +172,12 @@ def add_joint_ratio(ch, bundle_dir: Path, joint_subjects=300, log=print) -> Path
     return path
 
 
-def write_model(ch, bundle_dir: Path, max_subjects=None, joint_subjects=100, log=print) -> Path:
+def write_model(ch, bundle_dir: Path, max_subjects=None, joint_subjects=300, log=print) -> Path:
     """Fit the error model on the validation split and write sdk/cranio/person_data/<sha16>.npz.
 
-    ``joint_fit_sd_ratio`` [NV+1]: RMS skull displacement (vs the true-shape skull) of the joint fit with n
-    views over that of ONE view's face_fit, on the first ``joint_subjects`` validation subjects (the joint
-    fit takes ~0.3 s per view on the 2-core machine)."""
+    ``joint_fit_sd_ratio`` [NV+1, V]: :func:`joint_ratio` on the first ``joint_subjects`` validation subjects.
+    The threshold written is the synthetic one; real photos need more (benchmarks/person_real_views.py
+    --write-threshold raises it, run it after this and before building the bundle)."""
     from cranio.person import DATA_DIR, MODEL_VERSION, PersonModel, combine_shapes
 
     d = ch.data
