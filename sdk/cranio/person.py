@@ -14,8 +14,9 @@ identity shapes are then combined into ONE shape:
   for older bundles without them Python falls back to the npz keyed by the bundle's face_fit bytes;
 * consistency: a view is rejected when its shape is far from the mean of the other kept views:
   squared Mahalanobis distance under ``cov_ind_i + mean(cov_ind_others) / (n-1)`` (the shared part
-  cancels in the difference) above ``d2_threshold`` (the 99.5th percentile of that distance for genuine
-  views of validation subjects, stored with the model); the worst
+  cancels in the difference) above ``d2_threshold`` (stored with the model: the 99.5th percentile of that
+  distance for genuine views, of validation subjects or, larger, of real videos of one person:
+  benchmarks/results/person_real_views.md; on real faces it catches gross misfits, not strangers); the worst
   view goes first, then the test is repeated. With two views that disagree, the first image is kept;
 * combination: the precision-weighted mean of the kept face_fit shapes (weights cov_ind⁻¹), what every
   runtime (Python, C++, C, Java) runs by default. Opt-in (``joint=True``; Python and C++/C ABI): the joint
@@ -205,9 +206,8 @@ class PersonResult:
         if self.joint_mahalanobis2 is not None:
             d["joint_mahalanobis2"] = self.joint_mahalanobis2
             d["joint_max_mahalanobis2"] = self.joint_max_mahalanobis2
-        d.update({"mahalanobis2_threshold": self.d2_threshold,
-                             "shape": np.asarray(self.shape, np.float32).tolist(),
-                             "jaw": np.asarray(self.jaw, np.float32).tolist(),
+        d.update({"mahalanobis2_threshold": self.d2_threshold, "shape": np.asarray(self.shape, np.float32).tolist(),
+                  "jaw": np.asarray(self.jaw, np.float32).tolist(),
                   "skull_coeffs": np.asarray(self.skull_coeffs, np.float32).tolist()})
         if self.skull_sd_summary is not None:
             d["skull_sd_mm"] = self.skull_sd_summary
@@ -280,8 +280,8 @@ def predict_person(predictor: Any, faces: Sequence[Optional[Face]], no_face_reas
             fit = joint_fit(predictor._face_model("the joint multi-view fit"),
                             [np.asarray(f.landmarks)[:FACE_MESH_POINTS] for f in used], [f.face_params for f in used],
                             [image_sizes[i] for i in used_idx])
-            # plausibility: on synthetic photos d2 <= 130 (landmarker-like errors), on real photos tried 420-560
-            # (benchmarks/results/multiview.md): there the model's camera does not explain the landmarks
+            # plausibility: on synthetic photos d2 <= 130 (landmarker-like errors), on the real photos and videos
+            # tried 233-606 (benchmarks/results/multiview.md): there the model's camera does not explain the landmarks
             d2 = joint_distance(model, fit.shape, shape, [abs(f.pose.euler_degrees()["yaw"]) for f in used])
             gate = {"joint_mahalanobis2": d2, "joint_max_mahalanobis2": float(JOINT["max_d2"])}
             if d2 <= JOINT["max_d2"]:
