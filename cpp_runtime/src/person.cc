@@ -185,35 +185,18 @@ int PersonResult::num_used() const {
   return n;
 }
 
+namespace {
 // The bundle's face model for the joint fit (sdk/cranio/predictor.py _face_model("the joint multi-view fit")).
 JointFaceModel JointModel(const Predictor::Impl& p) {
-  std::string missing;
-  for (const char* key : {"face_mean", "face_shape_basis", "face_expression_basis", "face_jaw_weights", "jaw_hinge"})
-    if (!p.face_model.count(key)) missing += std::string(missing.empty() ? "'" : ", '") + key + "'";
-  if (!missing.empty())
-    throw Error(ErrorCode::kBundle, p.info.path + ": the joint multi-view fit needs the face model arrays [" + missing +
-                                        "] in the bundle");
-  const RawArray &mean = p.face_model.at("face_mean"), &sb = p.face_model.at("face_shape_basis"),
-                 &eb = p.face_model.at("face_expression_basis"), &jw = p.face_model.at("face_jaw_weights"),
-                 &jh = p.face_model.at("jaw_hinge");
-  const int64_t k = sb.shape.empty() ? 0 : sb.shape[0], v = mean.shape.empty() ? 0 : mean.shape[0],
-                e = eb.shape.empty() ? 0 : eb.shape[0];
-  if (p.regressor_shape_dim >= 0 && k != p.regressor_shape_dim)
-    throw Error(ErrorCode::kBundle, p.info.path + ": face_shape_basis has " + std::to_string(k) +
-                                        " components but skull_regressor takes " + std::to_string(p.regressor_shape_dim));
-  const bool ok = v >= 468 && mean.shape == std::vector<int64_t>{v, 3} && sb.shape == std::vector<int64_t>{k, v, 3} &&
-                  eb.shape == std::vector<int64_t>{e, v, 3} && jw.shape == std::vector<int64_t>{v} &&
-                  jh.shape == std::vector<int64_t>{2, 3} && mean.dtype == "float32" && sb.dtype == "float32" &&
-                  eb.dtype == "float32" && jw.dtype == "float32" && jh.dtype == "float32";
-  if (!ok)
+  const FaceModelArrays fm = BundleFaceModel(p, "the joint multi-view fit");
+  if (!fm.consistent || fm.num_vertices != 468)
     throw Error(ErrorCode::kBundle, p.info.path + ": the joint multi-view fit needs face model arrays of consistent "
                                         "shapes: mean [468,3], shape_basis [K,468,3], expression_basis [E,468,3], "
                                         "jaw_weights [468], jaw_hinge [2,3] (float32)");
-  const std::vector<float> mf = Float32s(mean), sf = Float32s(sb), ef = Float32s(eb), wf = Float32s(jw), hf = Float32s(jh);
-  return MakeJointFaceModel(mf.data(), 468, sf.data(), int(k), ef.data(), int(e), wf.data(), hf.data());
+  return MakeJointFaceModel(fm.mean.data(), fm.num_vertices, fm.shape_basis.data(), fm.num_shape,
+                            fm.expression_basis.data(), fm.num_expression, fm.jaw_weights.data(), fm.jaw_hinge.data());
 }
 
-namespace {
 void NeedPersonModel(const Predictor::Impl& p) {
   if (!p.regressor)
     throw Error(ErrorCode::kInvalidArgument, "PredictPerson makes a skull, but this Predictor was created with "
@@ -395,10 +378,6 @@ PersonResult Predictor::PredictPerson(const std::vector<PersonView>& views, cons
   if (p.skull_sd) {  // float32 steps as numpy: reg, fit * float32(ratio), sqrt(reg * reg + fit * fit)
     const float ratio = float(sd_ratio);
     auto sd = std::make_shared<std::vector<float>>(p.skull_sd_reg.size());
-    if (sd_ratio_row && sd->size() != model.joint_fit_sd_ratio_cols)
-      throw Error(ErrorCode::kBundle, p.info.path + ": person_joint_fit_sd_ratio has " +
-                                          std::to_string(model.joint_fit_sd_ratio_cols) + " columns for " +
-                                          std::to_string(sd->size()) + " skull SD vertices");
     double acc = 0;
     for (std::size_t i = 0; i < sd->size(); ++i) {
       const float r = p.skull_sd_reg[i], f = p.skull_sd_fit[i] * (sd_ratio_row ? float(sd_ratio_row[i]) : ratio);

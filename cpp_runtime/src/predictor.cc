@@ -328,6 +328,33 @@ std::vector<Face> Predictor::Predict(const ImageView& image, StageTimings* timin
   return faces;
 }
 
+FaceModelArrays BundleFaceModel(const Predictor::Impl& p, const std::string& use) {
+  std::string missing;
+  for (const char* key : {"face_mean", "face_shape_basis", "face_expression_basis", "face_jaw_weights", "jaw_hinge"})
+    if (!p.face_model.count(key)) missing += std::string(missing.empty() ? "'" : ", '") + key + "'";
+  if (!missing.empty())
+    throw Error(ErrorCode::kBundle, p.info.path + ": " + use + " needs the face model arrays [" + missing + "] in the bundle");
+  const RawArray &mean = p.face_model.at("face_mean"), &sb = p.face_model.at("face_shape_basis"),
+                 &eb = p.face_model.at("face_expression_basis"), &jw = p.face_model.at("face_jaw_weights"),
+                 &jh = p.face_model.at("jaw_hinge");
+  const int64_t k = sb.shape.empty() ? 0 : sb.shape[0], v = mean.shape.empty() ? 0 : mean.shape[0],
+                e = eb.shape.empty() ? 0 : eb.shape[0];
+  if (p.regressor_shape_dim >= 0 && k != p.regressor_shape_dim)
+    throw Error(ErrorCode::kBundle, p.info.path + ": face_shape_basis has " + std::to_string(k) +
+                                        " components but skull_regressor takes " + std::to_string(p.regressor_shape_dim));
+  FaceModelArrays fm;
+  fm.num_vertices = int(v), fm.num_shape = int(k), fm.num_expression = int(e);
+  fm.consistent = mean.shape == std::vector<int64_t>{v, 3} && sb.shape == std::vector<int64_t>{k, v, 3} &&
+                  eb.shape == std::vector<int64_t>{e, v, 3} && jw.shape == std::vector<int64_t>{v} &&
+                  jh.shape == std::vector<int64_t>{2, 3} && mean.dtype == "float32" && sb.dtype == "float32" &&
+                  eb.dtype == "float32" && jw.dtype == "float32" && jh.dtype == "float32";
+  if (fm.consistent) {
+    fm.mean = Float32s(mean), fm.shape_basis = Float32s(sb), fm.expression_basis = Float32s(eb);
+    fm.jaw_weights = Float32s(jw), fm.jaw_hinge = Float32s(jh);
+  }
+  return fm;
+}
+
 std::vector<Face> Predictor::PredictScan(const MeshView& scan, const ScanUnits& units) const {
   const Impl& p = *impl_;
   if (!p.regressor)
@@ -345,32 +372,13 @@ std::vector<Face> Predictor::PredictScan(const MeshView& scan, const ScanUnits& 
   for (std::size_t i = 0; i < nf * 3; ++i)
     tris.data()[i] = scan.index_type == MeshView::IndexType::kUInt32 ? int64_t(static_cast<const uint32_t*>(scan.faces)[i])
                                                                       : int64_t(static_cast<const int32_t*>(scan.faces)[i]);
-  // the face model (sdk/cranio/predictor.py _face_model)
-  std::string missing;
-  for (const char* key : {"face_mean", "face_shape_basis", "face_expression_basis", "face_jaw_weights", "jaw_hinge"})
-    if (!p.face_model.count(key)) missing += std::string(missing.empty() ? "'" : ", '") + key + "'";
-  if (!missing.empty())
-    throw Error(ErrorCode::kBundle, p.info.path + ": scan input needs the face model arrays [" + missing + "] in the bundle");
-  const RawArray &mean = p.face_model.at("face_mean"), &sb = p.face_model.at("face_shape_basis"),
-                 &eb = p.face_model.at("face_expression_basis"), &jw = p.face_model.at("face_jaw_weights"),
-                 &jh = p.face_model.at("jaw_hinge");
-  const int64_t k = sb.shape.empty() ? 0 : sb.shape[0];
-  if (p.regressor_shape_dim >= 0 && k != p.regressor_shape_dim)
-    throw Error(ErrorCode::kBundle, p.info.path + ": face_shape_basis has " + std::to_string(k) +
-                                        " components but skull_regressor takes " + std::to_string(p.regressor_shape_dim));
-  const int64_t v = mean.shape.empty() ? 0 : mean.shape[0];
-  const int64_t e = eb.shape.empty() ? 0 : eb.shape[0];
-  const bool shapes_ok = mean.shape == std::vector<int64_t>{v, 3} && sb.shape == std::vector<int64_t>{k, v, 3} &&
-                         eb.shape == std::vector<int64_t>{e, v, 3} && jw.shape == std::vector<int64_t>{v} &&
-                         jh.shape == std::vector<int64_t>{2, 3} && mean.dtype == "float32" && sb.dtype == "float32" &&
-                         eb.dtype == "float32" && jw.dtype == "float32" && jh.dtype == "float32";
+  const FaceModelArrays fm = BundleFaceModel(p, "scan input");
   const std::string& name = scan.name;
   scan_fit::FitResult fit;
   try {
-    if (!shapes_ok)
+    if (!fm.consistent)
       throw scan_fit::FitError("face model arrays have inconsistent shapes: mean [V,3], shape_basis [K,V,3], "
                                "expression_basis [E,V,3], jaw_weights [V], jaw_hinge [2,3]");
-    const std::vector<float> mf = Float32s(mean), sf = Float32s(sb), ef = Float32s(eb), wf = Float32s(jw), hf = Float32s(jh);
     std::vector<uint32_t> ff;
     int n_ff = 0;
     auto fit_faces = p.face_model.find("face_faces");
@@ -379,8 +387,10 @@ std::vector<Face> Predictor::PredictScan(const MeshView& scan, const ScanUnits& 
       ff = UInt32s(fit_faces->second);
       n_ff = int(fit_faces->second.shape[0]);
     }
-    const scan_fit::FaceModel model = scan_fit::MakeFaceModel(mf.data(), int(v), sf.data(), int(k), ef.data(), int(e),
-                                                              wf.data(), hf.data(), ff.empty() ? nullptr : ff.data(), n_ff);
+    const scan_fit::FaceModel model =
+        scan_fit::MakeFaceModel(fm.mean.data(), fm.num_vertices, fm.shape_basis.data(), fm.num_shape,
+                                fm.expression_basis.data(), fm.num_expression, fm.jaw_weights.data(), fm.jaw_hinge.data(),
+                                ff.empty() ? nullptr : ff.data(), n_ff);
     scan_fit::Units u;
     u.name = units.name;
     u.is_number = units.is_number;

@@ -50,9 +50,21 @@ struct Predictor::Impl {
   std::vector<float> skull_sd_reg, skull_sd_fit;       // the two parts (PredictPerson rescales fit)
   std::shared_ptr<const PersonModel> person;           // null: the bundle has no multi-view model
   std::shared_ptr<const std::vector<std::string>> part_names;
-  // The face model for scan input (arrays as loaded and verified; absent ones are reported by PredictScan).
+  // The face model for scan input and the joint fit (arrays as loaded and verified; read by BundleFaceModel).
   std::map<std::string, RawArray> face_model;
   int64_t regressor_shape_dim = -1;  // skull_regressor's fixed K (input "shape" [N, K]), -1 if symbolic
 };
+
+// The bundle's face model as float32 arrays (sdk/cranio/predictor.py _face_model), for PredictScan and the
+// joint multi-view fit: mean [V,3], shape_basis [K,V,3], expression_basis [E,V,3], jaw_weights [V], jaw_hinge
+// [2,3]. Throws Error(kBundle) "<path>: <use> needs the face model arrays [...] in the bundle" when one is
+// missing, and when K is not the skull regressor's; `consistent` says whether the shapes and dtypes agree
+// (each caller reports that its own way).
+struct FaceModelArrays {
+  std::vector<float> mean, shape_basis, expression_basis, jaw_weights, jaw_hinge;
+  int num_vertices = 0, num_shape = 0, num_expression = 0;
+  bool consistent = false;
+};
+FaceModelArrays BundleFaceModel(const Predictor::Impl& p, const std::string& use);
 
 }  // namespace cranio
