@@ -123,15 +123,7 @@ def test_joint_fit_matches_python_where_it_is_accepted(tmp_path):
     assert d2 <= JOINT["max_d2"], d2
     cpp = _cpp_joint_fit(tmp_path, DEFAULT, landmarks, inits, sizes)
     diffs = _compare_fits(py, cpp)
-    import time
-    runs = []
-    for _ in range(5):  # a one-off timing for the report (printed, never asserted)
-        t0 = time.perf_counter()
-        joint_fit(model, landmarks, inits, sizes)
-        runs.append((time.perf_counter() - t0) * 1e3)
-    py_ms = min(runs)
-    print("joint fit C++ vs Python, max |difference|:", diffs, "iterations", py.iterations, "d2", d2,
-          f"one-off wall ms (best of 5): C++ {cpp['wall_ms']:.2f}, Python {py_ms:.2f}")
+    print("joint fit C++ vs Python, max |difference|:", diffs, "iterations", py.iterations, "d2", d2)
 
 
 def test_joint_fit_drops_nan_landmarks_alike(tmp_path):

@@ -4,7 +4,6 @@
 // CRANIO_PERSON_FIXTURE, PredictPerson on faces the pytest wrote (its accepted joint path end to end).
 #include <gtest/gtest.h>
 
-#include <chrono>
 #include <cmath>
 #include <cstdlib>
 #include <fstream>
@@ -165,15 +164,8 @@ TEST(JointFit, FixtureFromPytest) {
     v.rotation = vec(jv["rotation"]), v.translation = vec(jv["translation"]);
     views.push_back(v);
   }
-  JointFitResult r;
-  double best_ms = 1e300;  // the fastest of 5 runs (a one-off timing the pytest prints; never asserted)
-  for (int run = 0; run < 5; ++run) {
-    const auto t0 = std::chrono::steady_clock::now();
-    r = cranio::JointFit(m, views);
-    best_ms = std::min(best_ms, std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
-  }
+  const JointFitResult r = cranio::JointFit(m, views);
   nlohmann::json o;
-  o["wall_ms"] = best_ms;
   o["shape"] = std::vector<double>(r.shape.data(), r.shape.data() + r.shape.size());
   o["jaw"] = r.jaw, o["scale"] = r.scale, o["focal_px"] = r.focal_px, o["noise_px"] = r.noise_px;
   o["iterations"] = r.iterations;
