@@ -3,10 +3,10 @@ of one person in full perspective; ``predict_person(..., joint=True)`` runs it (
 cpp_runtime/src/joint_fit.cc is a port).
 
 On synthetic photos it beats the precision-weighted mean of the views' face_fit shapes (300 held-out subjects,
-benchmarks/results/multiview.md: 0.778 of the mean skull's Chamfer with 3 views against 0.900). On the real
-photos tried so far its shape lands far outside face_fit's error model (Mahalanobis² 420-560 against <= 130
-on synthetic photos), so the plausibility gate (JOINT["max_d2"]) keeps the mean there: on real photos it is
-usually a no-op until it is measured on real multi-view photos of known heads.
+benchmarks/results/multiview.md: 0.778 of the mean skull's Chamfer with 3 views against 0.899). On the real
+photos and videos tried so far its shape lands far outside face_fit's error model (Mahalanobis² 233-606 against
+<= 130 on synthetic photos), so the plausibility gate (JOINT["max_d2"]) keeps the mean there: on real input it
+is a no-op until it is measured on real multi-view photos of known heads.
 """
 from __future__ import annotations
 
@@ -19,8 +19,8 @@ import numpy as np
 from .face import rotation_matrix
 from .person import DATA_DIR, PersonModel
 
-#: optional bundle array (models measured since the joint fit): the joint fit's sd_fit ratio [N+1], relative
-#: to ONE view's face_fit (person_eval.write_model's joint_fit_sd_ratio)
+#: optional bundle array (models measured since the joint fit): the joint fit's sd_fit ratio [N+1] or per skull
+#: vertex [N+1, V], relative to ONE view's face_fit (cranio_export.person_eval.joint_ratio)
 JOINT_ARRAY = "person_joint_fit_sd_ratio"
 
 #: the joint fit's settings (benchmarks/results/multiview.md): priors, noise floor, robust scale, iterations

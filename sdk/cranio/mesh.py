@@ -721,7 +721,7 @@ def _weld(corners: np.ndarray):
 
     Vertices come out sorted lexicographically (NaN last, -0.0 == 0.0, the first corner of a run kept),
     the rule tools/mesh_read.cc follows: numpy.unique(axis=0)'s result, by a stable lexsort of the three
-    columns instead of numpy.unique's sort of structured rows, which is several times slower."""
+    float columns instead of numpy.unique's sort of the rows as structured (void) records."""
     corners = np.asarray(corners, np.float64)
     order = np.lexsort((corners[:, 2], corners[:, 1], corners[:, 0]))
     s = corners[order]
