@@ -3,11 +3,18 @@ OPENBLAS_THREAD_TIMEOUT=4 saves (docs/runtime_python.md, "Start-up CPU").
 
     python benchmarks/bench_cli_start.py [--rounds 7]
 
-Each round runs, in fresh processes and alternating: `import numpy` alone, and a whole `python -m cranio
+Before the rounds one run writes bytecode. Each round runs, in fresh processes and alternating: `import numpy` alone, and a whole `python -m cranio
 predict tests/fixtures/photos/astronaut.png -o TMP -q`, once as the CLI runs now (it sets the timeout
 unless the environment has one) and once with OPENBLAS_THREAD_TIMEOUT=28 (OpenBLAS's default: the workers
 spin ~2^28 cycles before they sleep, as before the CLI set it). CPU = the child's user + system time
 (getrusage of the children), wall = its elapsed time; medians over the rounds.
+
+    python benchmarks/bench_cli_start.py --cache [--rounds 7] [--cpp build/cpp/cranio-cli]
+
+instead times the CLIs' default session cache (docs/session_cache.md): each round runs the same whole
+`predict PHOTO` with `--no-session-cache`, on an empty cache (the first run ever: it writes the entries) and
+on a warm one, under a temporary HOME (CRANIO_SESSION_CACHE unset), for `python -m cranio` and, with --cpp,
+cranio-cli.
 """
 from __future__ import annotations
 
@@ -25,6 +32,12 @@ import numpy as np
 from recorded import REPO
 
 
+def no_source_compiles(env: dict) -> dict:
+    """The children may write bytecode (a sandbox's PYTHONDONTWRITEBYTECODE=1 would make every run compile
+    cranio's edited modules from source, ~120 ms CPU that no installed copy pays: pip compiles at install)."""
+    return {k: v for k, v in env.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
 def child(cmd: list, env: dict) -> tuple:
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
@@ -37,8 +50,12 @@ def child(cmd: list, env: dict) -> tuple:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--cache", action="store_true", help="time the CLIs' default session cache instead")
+    ap.add_argument("--cpp", type=Path, help="with --cache: also this cranio-cli")
     a = ap.parse_args()
-    base = {k: v for k, v in os.environ.items() if k != "OPENBLAS_THREAD_TIMEOUT"}
+    if a.cache:
+        return cache_rounds(a.rounds, a.cpp)
+    base = no_source_compiles({k: v for k, v in os.environ.items() if k != "OPENBLAS_THREAD_TIMEOUT"})
     envs = {"CLI as shipped (timeout 4)": base, "OPENBLAS_THREAD_TIMEOUT=28 (OpenBLAS default)":
             {**base, "OPENBLAS_THREAD_TIMEOUT": "28"}}
     photo = REPO / "tests/fixtures/photos/astronaut.png"
@@ -55,6 +72,34 @@ def main() -> int:
     for (what, name), v in res.items():
         cpu, wall = np.median([x[0] for x in v]), np.median([x[1] for x in v])
         print(f"{what:<22} {name:<46} CPU {cpu * 1e3:7.0f} ms   wall {wall * 1e3:7.0f} ms")
+    return 0
+
+
+def cache_rounds(rounds: int, cpp) -> int:
+    photo = REPO / "tests/fixtures/photos/astronaut.png"
+    clis = {"cranio predict": [sys.executable, "-m", "cranio"]}
+    if cpp is not None:
+        clis["cranio-cli predict"] = [str(cpp)]
+    res: dict = {}
+    with tempfile.TemporaryDirectory() as td:
+        env = no_source_compiles({k: v for k, v in os.environ.items() if k not in ("CRANIO_SESSION_CACHE", "XDG_CACHE_HOME")})
+        env["PYTHONPATH"] = os.pathsep.join([str(REPO / "sdk"), env.get("PYTHONPATH", "")])
+        child([*clis["cranio predict"], "--version"], env)  # bytecode written before the first timed run
+        for r in range(rounds):
+            for name, cmd in clis.items():
+                home = Path(td) / f"home{r}_{name.split()[0]}"
+                home.mkdir()
+                henv = {**env, "HOME": str(home)}
+                base = [*cmd, "predict", str(photo), "-q", "--bundle", str(REPO / "sdk/cranio/models/default")]
+                for mode, extra in (("--no-session-cache", ["--no-session-cache"]), ("empty cache (writes it)", []),
+                                    ("warm cache", [])):
+                    out = home / f"out_{mode.split()[0].strip('-')}"
+                    res.setdefault((name, mode), []).append(child([*base, "-o", str(out), *extra], henv))
+    print(f"load average {os.getloadavg()[0]:.2f}, {rounds} rounds, medians (min)")
+    for (name, mode), v in res.items():
+        cpu, wall = [x[0] for x in v], [x[1] for x in v]
+        print(f"{name:<20} {mode:<26} CPU {np.median(cpu) * 1e3:5.0f} ({min(cpu) * 1e3:4.0f}) ms   "
+              f"wall {np.median(wall) * 1e3:5.0f} ({min(wall) * 1e3:4.0f}) ms")
     return 0
 
 

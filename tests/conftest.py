@@ -6,6 +6,13 @@ ending the run alone on one core. The order inside each file, and of every other
 """
 from __future__ import annotations
 
+import os
+
+# `cranio predict` and `cranio-cli predict` keep a session cache in the user's cache directory unless
+# CRANIO_SESSION_CACHE says otherwise: the suite writes nothing there ("" = off); tests/test_session_cache.py
+# runs the default itself, under a temporary HOME.
+os.environ["CRANIO_SESSION_CACHE"] = ""
+
 LONG_FIRST = (
     "test_cpp_sanitizers.py",       # the ASan/UBSan + libFuzzer build, its ctest and the fuzz smoke run
     "test_cpp_runtime.py",          # the release build every other C++ test reuses

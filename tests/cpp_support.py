@@ -62,9 +62,9 @@ def run_cpp(args: Sequence[str], cwd: Path, kind: str = "release", env: Optional
                           env=env or _env(), timeout=600)
 
 
-def run_py(args: Sequence[str], cwd: Path) -> subprocess.CompletedProcess:
+def run_py(args: Sequence[str], cwd: Path, env: Optional[Dict[str, str]] = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "cranio.cli", *map(str, args)], cwd=cwd, capture_output=True,
-                          text=True, env=_env(), timeout=600)
+                          text=True, env=env or _env(), timeout=600)
 
 
 def assert_same_json(a: Any, b: Any, where: str = "") -> None:

@@ -357,3 +357,69 @@ def test_cpp_unwritable_directory_warns_and_runs(bundle, tmp_path):
         assert_same_output(rel, (tmp_path / "ref" / rel).read_bytes(), (tmp_path / "out" / rel).read_bytes())
     usage = run_cpp([*args, "-o", tmp_path / "u", "--session-cache", ""], cwd=tmp_path)
     assert usage.returncode == 2 and "--session-cache" in usage.stderr
+
+
+def test_default_cache_dir_rule(tmp_path):
+    """cranio.session.default_cache_dir: $CRANIO_SESSION_CACHE ("" = off), else an absolute $XDG_CACHE_HOME,
+    else ~/.cache, plus cranio/sessions, created 0700; None (off, no warning) where it cannot be made."""
+    from cranio.session import default_cache_dir
+
+    home = tmp_path / "home"
+    home.mkdir()
+    assert default_cache_dir({"CRANIO_SESSION_CACHE": "", "HOME": str(home)}) is None
+    assert default_cache_dir({"CRANIO_SESSION_CACHE": "rel/dir"}) == Path("rel/dir")  # explicit: taken as given
+    d = default_cache_dir({"HOME": str(home), "XDG_CACHE_HOME": "relative/ignored"})
+    assert d == home / ".cache" / "cranio" / "sessions" and d.is_dir() and (d.stat().st_mode & 0o777) == 0o700
+    assert default_cache_dir({"HOME": str(home), "XDG_CACHE_HOME": str(tmp_path / "xdg")}) == \
+        tmp_path / "xdg" / "cranio" / "sessions"
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert default_cache_dir({"HOME": str(blocker)}) is None  # cannot be created: off, silently
+        assert default_cache_dir({"HOME": "relative"}) is None and default_cache_dir({}) is None
+    assert blocker.read_text() == "x"
+
+
+@pytest.mark.cpp
+def test_clis_default_to_the_user_cache(tmp_path):
+    """`cranio predict` and `cranio-cli predict` without --session-cache use the per-user cache (the same
+    entries, written by one and hit by the other, outputs bitwise the same as without it); --no-session-cache
+    and CRANIO_SESSION_CACHE="" leave it alone; a home where it cannot be made runs without it, silently."""
+    from cpp_support import _env, assert_same_output, build, files_under, run_cpp, run_py
+
+    build()
+    args = ["predict", PHOTOS[0], "--bundle", cranio.Bundle.default_path(), "--json", "-q"]
+    home = tmp_path / "home"
+    home.mkdir()
+    env = {k: v for k, v in _env().items() if k not in ("CRANIO_SESSION_CACHE", "XDG_CACHE_HOME")}
+    env["HOME"] = str(home)
+    d = home / ".cache" / "cranio" / "sessions"
+    off = run_py([*args, "-o", tmp_path / "off", "--no-session-cache"], cwd=tmp_path, env=env)
+    assert off.returncode == 0 and not d.exists(), off.stderr
+    runs = {"py_miss": run_py([*args, "-o", tmp_path / "py_miss"], cwd=tmp_path, env=env)}
+    written = _entries(d)
+    assert len(written) == len(MODELS) - 1, written  # Python opens detector_full only when it is needed
+    _check_sidecars(d)
+    before = {n: (d / n).read_bytes() for n in written}
+    runs["cpp_hit"] = run_cpp([*args, "-o", tmp_path / "cpp_hit"], cwd=tmp_path, env=env)
+    written = _entries(d)
+    assert len(written) == len(MODELS)  # C++ hits Python's five and adds detector_full
+    runs["py_hit"] = run_py([*args, "-o", tmp_path / "py_hit"], cwd=tmp_path, env=env)
+    assert {n: (d / n).read_bytes() for n in before} == before and _entries(d) == written
+    _check_sidecars(d)
+    runs["cpp_off"] = run_cpp([*args, "-o", tmp_path / "cpp_off"], cwd=tmp_path, env=dict(env, CRANIO_SESSION_CACHE=""))
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    runs["cpp_no_home"] = run_cpp([*args, "-o", tmp_path / "cpp_no_home"], cwd=tmp_path, env=dict(env, HOME=str(blocker)))
+    runs["py_no_home"] = run_py([*args, "-o", tmp_path / "py_no_home"], cwd=tmp_path, env=dict(env, HOME=str(blocker)))
+    for name, r in runs.items():
+        assert r.returncode == 0 and "session_cache_dir" not in r.stderr, (name, r.stderr)
+        assert files_under(tmp_path / name) == files_under(tmp_path / "off"), name
+        for rel in files_under(tmp_path / "off"):
+            assert_same_output(rel, (tmp_path / "off" / rel).read_bytes(), (tmp_path / name / rel).read_bytes())
+    assert _entries(d) == written and blocker.read_text() == "x"
+    for runner in (run_py, run_cpp):
+        r = runner([*args, "-o", tmp_path / "u", "--no-session-cache", "--session-cache", tmp_path / "c"], cwd=tmp_path,
+                   env=env)
+        assert r.returncode == 2 and "contradict" in r.stderr, r.stderr

@@ -79,9 +79,10 @@ const char* kUsage =
     "  predict IMAGE_OR_DIR... -o OUTDIR [--format {obj,ply,stl,glb}] [--parts] [--all-faces | --max-faces N]\n"
     "          [--overlay] [--overlay-mode {fill,wireframe,uncertainty}] [--render {front,side,both}] [--bundle PATH]\n"
     "          [--threads N] [--full-range] [--no-fallback] [--no-recrop] [--refine-landmarks] [--sex {unknown,female,male}]\n"
-    "          [--score-threshold S] [--presence-threshold P] [--session-cache DIR]\n"
+    "          [--score-threshold S] [--presence-threshold P] [--session-cache DIR | --no-session-cache]\n"
     "          [--scan-units U] [--json] [-q] [--same-person [--joint]] [--landmarks-only | --no-skull]\n"
-    "          --session-cache DIR: keep ONNX Runtime's optimised graphs in DIR (this machine's cache; faster start)\n"
+    "          --session-cache DIR: keep ONNX Runtime's optimised graphs in DIR (this machine's cache; faster start);\n"
+    "          default $CRANIO_SESSION_CACHE (\"\" = off), else $XDG_CACHE_HOME/cranio/sessions or ~/.cache/cranio/sessions\n"
     "          --landmarks-only: detector and landmarks only (no face fit, no skull, no mesh; photos only);\n"
     "          --no-skull: landmarks and face fit, no skull (no mesh; photos only)\n"
     "          --same-person: the photos show ONE person: one skull OUTDIR/person.skull.<ext> + OUTDIR/person.json\n"
@@ -287,6 +288,39 @@ std::string SessionCacheDir(const Args& a) {
   return dir;
 }
 
+// predict's cache when neither --session-cache nor --no-session-cache is given: cranio.session.default_cache_dir
+// (docs/session_cache.md): $CRANIO_SESSION_CACHE ("" = off), else $XDG_CACHE_HOME (absolute) or ~/.cache, plus
+// cranio/sessions, created 0700; "" (off, silently) where it cannot be created or written.
+std::string DefaultSessionCacheDir() {
+  if (const char* env = std::getenv("CRANIO_SESSION_CACHE")) return env;
+  std::string base;
+  const char* xdg = std::getenv("XDG_CACHE_HOME");
+  const char* home = std::getenv("HOME");
+  if (xdg && xdg[0] == '/')
+    base = xdg;
+  else if (home && home[0] == '/')
+    base = std::string(home) + "/.cache";
+  else
+    return "";
+  const std::string dir = base + "/cranio/sessions";
+  // mkdir -p, the last component 0700 (as Python's Path.mkdir(0o700, parents=True)); EEXIST is fine
+  for (size_t i = 1; i <= dir.size(); ++i)
+    if ((i == dir.size() || dir[i] == '/') && mkdir(dir.substr(0, i).c_str(), i == dir.size() ? 0700 : 0777) != 0 &&
+        errno != EEXIST)
+      return "";
+  struct stat st;
+  if (stat(dir.c_str(), &st) != 0 || !S_ISDIR(st.st_mode) || access(dir.c_str(), W_OK | X_OK) != 0) return "";
+  return dir;
+}
+
+std::string PredictSessionCacheDir(const Args& a) {
+  if (a.flags.count("--no-session-cache")) {
+    if (a.values.count("--session-cache")) throw UsageError("--session-cache and --no-session-cache contradict each other");
+    return "";
+  }
+  return a.values.count("--session-cache") ? SessionCacheDir(a) : DefaultSessionCacheDir();
+}
+
 int ToInt(const std::string& opt, const std::string& v) {
   char* end = nullptr;
   errno = 0;
@@ -382,7 +416,7 @@ int Predict(int argc, char** argv) {
                  {"-o,--output", "--format", "--overlay-mode", "--render", "--max-faces", "--bundle", "--threads", "--sex",
                   "--score-threshold", "--presence-threshold", "--scan-units", "--session-cache"},
                  {"--parts", "--overlay", "--all-faces", "--full-range", "--no-fallback", "--no-recrop", "--refine-landmarks",
-                  "--same-person", "--joint", "--landmarks-only", "--no-skull", "--json", "-q,--quiet"},
+                  "--same-person", "--joint", "--landmarks-only", "--no-skull", "--json", "-q,--quiet", "--no-session-cache"},
                  true);
   if (a.positional.empty()) throw UsageError("the following arguments are required: IMAGE_OR_DIR");
   if (!a.values.count("-o")) throw UsageError("the following arguments are required: -o/--output");
@@ -431,7 +465,7 @@ int Predict(int argc, char** argv) {
   cfg.fallback = a.flags.count("--no-fallback") == 0;
   cfg.recrop = a.flags.count("--no-recrop") == 0;
   cfg.refine_landmarks = a.flags.count("--refine-landmarks") > 0;
-  cfg.session_cache_dir = SessionCacheDir(a);
+  cfg.session_cache_dir = PredictSessionCacheDir(a);
   if (cfg.full_range && !cfg.fallback)  // as cli.py _predict_settings: the fallback is the full-range pass
     throw UsageError("--no-fallback is for the short-range detector; --full-range runs the full-range one alone");
   // mm (default), cm, m, in, auto, or a positive finite number of mm per unit

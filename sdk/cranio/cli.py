@@ -81,7 +81,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--presence-threshold", type=float, metavar="P", help="landmark presence threshold")
     p.add_argument("--scan-units", default="mm", metavar="U",
                    help="unit of .obj/.ply/.stl scan inputs: mm (default), cm, m, in, auto, or mm per unit")
-    _session_cache_flag(p)
+    _session_cache_flag(p, default_on=True)
     p.add_argument("--json", action="store_true", help="also print each result as one JSON line on stdout")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output on stderr")
 
@@ -102,10 +102,28 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _session_cache_flag(p: argparse.ArgumentParser) -> None:
+def _session_cache_flag(p: argparse.ArgumentParser, default_on: bool = False) -> None:
     p.add_argument("--session-cache", metavar="DIR",
                    help="keep ONNX Runtime's optimised graphs in DIR (this machine's cache: later runs start "
-                        "faster, the same results; PredictorOptions.session_cache_dir)")
+                        "faster, the same results; PredictorOptions.session_cache_dir)"
+                        + ("; default $CRANIO_SESSION_CACHE, else $XDG_CACHE_HOME/cranio/sessions or "
+                           "~/.cache/cranio/sessions" if default_on else ""))
+    if default_on:
+        p.add_argument("--no-session-cache", action="store_true", help="open the sessions without the cache")
+
+
+def _session_cache_dir(args: argparse.Namespace) -> Optional[str]:
+    """predict's cache: --session-cache, else the per-user default (docs/session_cache.md, "The CLIs' default")."""
+    if getattr(args, "no_session_cache", False):
+        if args.session_cache is not None:
+            raise _UsageError("--session-cache and --no-session-cache contradict each other")
+        return None
+    if args.session_cache is not None:
+        return args.session_cache
+    from .session import default_cache_dir
+
+    d = default_cache_dir()
+    return None if d is None else str(d)
 
 
 def _batch_parser(sub: Any) -> None:
@@ -477,7 +495,7 @@ def _predict(args: argparse.Namespace) -> int:
                             max_faces=max_faces, full_range=args.full_range, num_threads=args.threads, sex=args.sex,
                             output_face_params=not args.landmarks_only,
                             output_skull=not (args.landmarks_only or args.no_skull), **detector_options(args),
-                            session_cache_dir=getattr(args, "session_cache", None))
+                            session_cache_dir=_session_cache_dir(args))
     predictor = Predictor.from_bundle(args.bundle, options=opts)
     if getattr(args, "same_person", False):
         return _predict_person(predictor, items, outdir, args, is_input)

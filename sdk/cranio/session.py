@@ -98,6 +98,35 @@ CPU_FLAGS = (
     "fp", "asimd", "asimdhp", "fphp", "asimddp", "asimdfhm", "asimdrdm", "i8mm", "bf16", "sve", "sve2", "sme",
 )
 
+#: the CLIs' default cache directory: this variable ("" = off), else the XDG user cache
+CACHE_ENV = "CRANIO_SESSION_CACHE"
+
+
+def default_cache_dir(environ: Optional[Dict[str, str]] = None) -> Optional[Path]:
+    """Where ``cranio predict`` keeps the session cache unless told otherwise (the library's own default
+    is off): ``$CRANIO_SESSION_CACHE`` ("" = off), else ``$XDG_CACHE_HOME/cranio/sessions`` (an absolute
+    XDG_CACHE_HOME, as the XDG spec says), else ``~/.cache/cranio/sessions``. The per-user default is
+    created here (mode 0700); where it cannot be (no home, a read-only one) the result is None and the
+    sessions open without a cache, silently: the user asked for nothing. The same rule is in cranio-cli."""
+    env = os.environ if environ is None else environ
+    if CACHE_ENV in env:
+        return Path(env[CACHE_ENV]) if env[CACHE_ENV] else None  # explicit: problems warn as for any directory
+    xdg = env.get("XDG_CACHE_HOME", "")
+    if os.path.isabs(xdg):
+        base = Path(xdg)
+    else:
+        home = env.get("HOME", "")
+        if not os.path.isabs(home):
+            return None
+        base = Path(home) / ".cache"
+    d = base / "cranio" / "sessions"
+    try:
+        d.mkdir(mode=0o700, parents=True, exist_ok=True)
+    except OSError:
+        return None
+    return d if d.is_dir() and os.access(d, os.W_OK | os.X_OK) else None
+
+
 #: a cached graph larger than this is not read (a real one is about the model's size; the default
 #: bundle's largest is 4.5 MB)
 MAX_CACHED_BYTES = 1 << 30
