@@ -95,9 +95,15 @@ print(json.dumps({"import": t1 - t0, "from_bundle": t2 - t1, "ready": t2 - t0, "
 """
 
 
+# The children may write bytecode: under a sandbox's PYTHONDONTWRITEBYTECODE=1 every fresh process compiled
+# cranio's edited sources (~100 ms CPU of from_bundle) that an installed wheel never does (pip compiles them).
+# CRANIO_SESSION_CACHE="" keeps cranio-cli's own default cache out of its "no cache" row.
+CHILD_ENV = {**{k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}, "CRANIO_SESSION_CACHE": ""}
+
+
 def _children_cpu(cmd) -> float:
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    subprocess.run(cmd, check=True, capture_output=True)
+    subprocess.run(cmd, check=True, capture_output=True, env=CHILD_ENV)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
@@ -117,10 +123,10 @@ def cold(args) -> int:
 
     def py(cache: str) -> dict:
         r = subprocess.run([sys.executable, "-c", COLD, bundle, cache, str(npy)], capture_output=True, text=True,
-                           check=True)
+                           check=True, env=CHILD_ENV)
         return json.loads(r.stdout.strip().splitlines()[-1])
 
-    py(str(warm))  # writes the warm cache
+    py(str(warm))  # writes the warm cache (and the bytecode)
     rows: dict = {}
     for i in range(args.cold):
         for name in ("no cache", "empty cache (writes it)", "warm cache"):
@@ -139,7 +145,7 @@ def cold(args) -> int:
                 {"process": _children_cpu(cmd + ["--session-cache", str(work / "cpp_warm")])})
         if args.mediapipe_python and Path(args.mediapipe_python).exists():
             r = subprocess.run([args.mediapipe_python, "-c", MP_COLD, str(npy)], capture_output=True, text=True,
-                               env={**os.environ, "GLOG_minloglevel": "2"})
+                               env={**CHILD_ENV, "GLOG_minloglevel": "2"})
             if r.returncode == 0:
                 d = json.loads(r.stdout.strip().splitlines()[-1])
                 rows.setdefault("MediaPipe", []).append({"import": d["import_s"], "from_bundle": d["ready_s"] - d["import_s"],
