@@ -66,7 +66,7 @@ def _fresh(outputs: list[Path], stage: str, force: set[str], inputs: list[Path] 
 
 def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, mobile: Path | None,
           allow_incomplete: bool, skull_epochs: int, fitted_views: int = 2, log=print,
-          base: Path | None = None, keep_vision: bool = False) -> dict:
+          base: Path | None = None, keep_vision: bool = False, replace: dict | None = None) -> dict:
     py = sys.executable
     # Only the canonical build refreshes the committed checkpoints; scratch builds leave them alone.
     canonical = build_dir.resolve() == (REPO / "build").resolve()
@@ -85,6 +85,9 @@ def build(out: Path, build_dir: Path, force: set[str], from_checkpoints: bool, m
         vis = {k: Path(p) for k, p in export_all(vision).items()}
     if base is not None:
         models, arrays, nums, complete, base_manifest = _from_base(base, vis, log)
+        for key, path in (replace or {}).items():  # --model KEY=PATH: e.g. a leaner re-export of the same weights
+            log(f"[base] {key}: {path} in place of the base's")
+            models[key] = Path(path)
         if from_checkpoints:  # and the skull decoder re-exported from its checkpoint (a decoder graph change)
             models["skull_decoder"] = _decoder_from_checkpoint(arrays, skull, log)
         extra = {}
@@ -304,6 +307,10 @@ def main(argv=None) -> int:
     ap.add_argument("--keep-vision", action="store_true",
                     help="with --base: keep the base's vision models too (e.g. to refresh only the multi-view error "
                          "model from sdk/cranio/person_data; with a --build without anatomy the SD arrays are kept)")
+    ap.add_argument("--model", action="append", default=[], metavar="KEY=PATH",
+                    help="with --base: this ONNX file as bundle model KEY (e.g. face_fit=build/x/face_fit.onnx); a "
+                         "face_fit needs its multi-view error model in sdk/cranio/person_data (measured, or "
+                         "`python -m cranio_export.person_model` for a re-export with bitwise the same outputs)")
     ap.add_argument("--skull-epochs", type=int, default=300)
     ap.add_argument("--skull-fitted-views", type=int, default=2,
                     help="synthetic photos per subject fitted by face_fit and added to the skull training (0: off)")
@@ -317,10 +324,18 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     if a.keep_vision and a.base is None:
         ap.error("--keep-vision needs --base")
+    replace = {}
+    for item in a.model:
+        key, sep, path = item.partition("=")
+        if not sep or key not in CONTRACT_MODELS or not Path(path).is_file():
+            ap.error(f"--model {item!r}: expected KEY=PATH with KEY one of {list(CONTRACT_MODELS)} and PATH a file")
+        replace[key] = Path(path)
+    if replace and a.base is None:
+        ap.error("--model needs --base")
     if a.base is not None and a.base.resolve() == a.out.resolve():
         ap.error("--base must differ from --out (copy the bundle first: --out overwrites its folder)")
     res = build(a.out, a.build, force, a.from_checkpoints, a.mobile, a.allow_incomplete, a.skull_epochs,
-                a.skull_fitted_views, base=a.base, keep_vision=a.keep_vision)
+                a.skull_fitted_views, base=a.base, keep_vision=a.keep_vision, replace=replace)
     print(json.dumps(res, indent=1, default=str))
     return 0
 

@@ -86,3 +86,51 @@ def measure(bundle_dir: Path, anatomy: Path, report: Path, log=print) -> bool:
     Path(report).write_text("\n".join(lines + [f"model: {path}", "table: python benchmarks/multiview_eval.py "
                                                 f"--bundle {bundle_dir} --anatomy {anatomy}", ""]))
     return True
+
+
+def alias(old_face_fit: Path, new_face_fit: Path, landmarks: np.ndarray, log=print, data_dir: Path = DATA_DIR) -> Path:
+    """The measured error model of ``old_face_fit`` written for ``new_face_fit`` (a re-export of the same
+    checkpoint, e.g. a leaner graph), refused unless the two graphs give bitwise the same outputs on
+    ``landmarks`` [N,468,3] float32. Re-measuring instead would not reproduce the shipped model (a fresh
+    write_model moves cov_ind by ~0.009) nor its threshold raised for real photos (person_real_views.py)."""
+    import onnxruntime as ort
+
+    old_sha, new_sha = (hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in (old_face_fit, new_face_fit))
+    src, dst = Path(data_dir) / f"{old_sha[:16]}.npz", Path(data_dir) / f"{new_sha[:16]}.npz"
+    if not src.is_file():
+        raise FileNotFoundError(f"{src}: no error model measured for {old_face_fit}")
+    so = ort.SessionOptions()
+    so.intra_op_num_threads, so.inter_op_num_threads = 1, 1
+    runs = []
+    for p in (old_face_fit, new_face_fit):
+        s = ort.InferenceSession(str(p), so, providers=["CPUExecutionProvider"])
+        runs.append([s.run(None, {"landmarks": landmarks[i:i + 64]}) for i in range(0, len(landmarks), 64)])
+    for a, b in zip(*runs):
+        for x, y in zip(a, b):
+            if x.dtype != y.dtype or not np.array_equal(x, y, equal_nan=True):
+                raise RuntimeError(f"{new_face_fit}: outputs differ from {old_face_fit}'s; measure its model instead "
+                                   "(benchmarks/multiview_eval.py --write-model)")
+    with np.load(src, allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
+    data["face_fit_sha256"] = np.asarray(new_sha)
+    data["aliased_from"] = np.asarray(old_sha)
+    np.savez(dst, **data)
+    log(f"[person] {dst}: {src.name}'s model, the outputs bitwise equal on {len(landmarks)} landmark sets")
+    return dst
+
+
+def _alias_main(argv=None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(description="python -m cranio_export.person_model OLD.onnx NEW.onnx LANDMARKS.npy: "
+                                             + (alias.__doc__ or "").split("\n")[0])
+    ap.add_argument("old", type=Path)
+    ap.add_argument("new", type=Path)
+    ap.add_argument("landmarks", type=Path, help="[N,468,3] float32 landmark sets to compare the graphs on")
+    a = ap.parse_args(argv)
+    alias(a.old, a.new, np.load(a.landmarks).astype(np.float32))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_alias_main())
