@@ -319,23 +319,47 @@ def test_landmarker_batch_equals_single_calls(pipes, astronaut):
         np.testing.assert_allclose(pres[i], p1[0], atol=1e-6)
 
 
+# (affines image px -> crop px, crop size): the landmarker's rotated "border" crops and the detector's
+# axis-aligned "zeros" letterbox crops, partly outside the image and past every edge
+_CROP_CASES = {
+    "border": ([[[0.9, 0.3, -150], [-0.3, 0.9, -40]], [[0.2, 0, 10], [0, 0.2, 5]],
+                [[1.2, 0.1, 80], [-0.1, 1.2, 90]], [[0.37, -0.05, 0], [0.05, 0.37, 0]]], 192),
+    "zeros": ([[[0.2, 0, 10], [0, 0.2, 5]], [[1.3, 0, -40], [0, 0.9, 30]], [[0.3, 0, -20], [0, 0.3, -20]],
+               [[0.25, 0, 0], [0, 0.25, 0]]], 128),
+}
+
+
 @pytest.mark.parametrize("mode", ["border", "zeros"])
-def test_sample_crops_match_grid_sample(astronaut, mode):
+@pytest.mark.parametrize("shape", [None, (1, 1), (1, 37), (29, 1), (2, 3)])
+def test_sample_crops_match_grid_sample(astronaut, mode, shape):
     """roi.sample_crops (the graphs' crop: gathers of the 4 taps, no whole-image cast) gives
     warp_crops' GridSample crops up to float rounding, for rotated and scaled ROIs partly outside
-    the image (border replicate / zeros outside) and crops reaching past every edge."""
+    the image (border replicate / zeros outside, the latter axis-aligned as the detector's letterbox),
+    crops reaching past every edge, and images one or two pixels wide or high (where the border crop's
+    upper tap cannot step one pixel on)."""
+    from cranio_export.nets import roi
+
+    img = astronaut if shape is None else cv2.resize(astronaut, shape[::-1], interpolation=cv2.INTER_AREA).reshape(*shape, 3)
+    t = torch.from_numpy(np.ascontiguousarray(img))
+    h, w = roi.image_hw(t)
+    affines, size = _CROP_CASES[mode]
+    a = torch.tensor(affines, dtype=torch.float32)
+    ref = roi.warp_crops(roi.to_nchw_float(t), roi.invert_affine(a), size, h, w, mode)
+    got = roi.sample_crops(t, roi.invert_affine(a), size, mode, axis_aligned=mode == "zeros")
+    assert got.shape == ref.shape == (4, 3, size, size)
+    assert (got - ref).abs().max().item() < 0.01  # of 0..255
+    if mode == "zeros" and shape is None:
+        assert (got[0] == 0).float().mean() > 0.3  # a third of that crop lies outside the image
+
+
+def test_sample_crops_rejects_modes_the_graphs_do_not_use(astronaut):
     from cranio_export.nets import roi
 
     t = torch.from_numpy(np.ascontiguousarray(astronaut))
-    h, w = roi.image_hw(t)
-    a = torch.tensor([[[0.9, 0.3, -150], [-0.3, 0.9, -40]], [[0.2, 0, 10], [0, 0.2, 5]],
-                      [[1.2, 0.1, 80], [-0.1, 1.2, 90]], [[0.37, -0.05, 0], [0.05, 0.37, 0]]], dtype=torch.float32)
-    ref = roi.warp_crops(roi.to_nchw_float(t), roi.invert_affine(a), 192, h, w, mode)
-    got = roi.sample_crops(t, roi.invert_affine(a), 192, mode)
-    assert got.shape == ref.shape == (4, 3, 192, 192)
-    assert (got - ref).abs().max().item() < 0.01  # of 0..255
-    if mode == "zeros":
-        assert (got[1] == 0).float().mean() > 0.5  # most of that crop lies outside the image
+    inv = roi.invert_affine(torch.tensor([[[0.9, 0.3, -150], [-0.3, 0.9, -40]]]))
+    for mode, aligned in (("zeros", False), ("reflection", False), ("reflection", True)):
+        with pytest.raises(ValueError, match="padding_mode"):
+            roi.sample_crops(t, inv, 64, mode, axis_aligned=aligned)
 
 
 def test_prelu_rewrite_is_bitwise_prelu():

@@ -34,16 +34,16 @@ def to_nchw_float(image: torch.Tensor) -> torch.Tensor:
 
 
 def invert_affine(a: torch.Tensor) -> torch.Tensor:
-    """Closed-form inverse of affines [..., 2, 3]."""
-    p, q, tx = a[..., 0, 0], a[..., 0, 1], a[..., 0, 2]
-    r, s, ty = a[..., 1, 0], a[..., 1, 1], a[..., 1, 2]
+    """Closed-form inverse of affines [N, 2, 3]: det = p s - q r, the linear part [s, -q; -r, p] / det, the
+    shift -(linear part x shift). Written on the [N, 6] rows at once (one Split, one Div), so that it exports
+    to ~15 ONNX nodes rather than ~40 (each costs ONNX Runtime ~1-2 us, issue #13); the same float
+    operations as entry by entry."""
+    p, q, tx, r, s, ty = a.reshape(-1, 6).split(1, dim=-1)  # reshape, not flatten: ORT's Reshape {0, -1} fails on N = 0
     det = p * s - q * r
-    ip, iq, ir, is_ = s / det, -q / det, -r / det, p / det
-    itx = -(ip * tx + iq * ty)
-    ity = -(ir * tx + is_ * ty)
-    row0 = torch.stack([ip, iq, itx], dim=-1)
-    row1 = torch.stack([ir, is_, ity], dim=-1)
-    return torch.stack([row0, row1], dim=-2)
+    lin = torch.cat([s, -q, -r, p], dim=-1) / det  # ip, iq, ir, is
+    prod = lin * torch.cat([tx, ty, tx, ty], dim=-1)
+    shift = -(prod[:, 0::2] + prod[:, 1::2])  # -(ip tx + iq ty), -(ir tx + is ty)
+    return torch.cat([lin.reshape(-1, 2, 2), shift.unsqueeze(-1)], dim=-1)
 
 
 def apply_affine(a: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
@@ -81,65 +81,96 @@ def warp_crops(img: torch.Tensor, inv_affine: torch.Tensor, size: int, h: torch.
 
 def sample_crops(image: torch.Tensor, inv_affine: torch.Tensor, size: int, padding_mode: str,
                  axis_aligned: bool = False) -> torch.Tensor:
-    """Bilinear crops [N, 3, size, size] float32 (0..255) of the uint8 image [H, W, 3]; inv_affine maps crop px -> image px. The same sampling as :func:`warp_crops`
-    (crop pixel index (u, v) reads image pixel index A^-1(u, v); "border" clamps to the edge pixels,
-    "zeros" reads 0 outside), but only the crop's 4 x 3 x size^2 taps are read and cast: no transpose or
-    cast of the whole image, and no GridSample (ONNX Runtime's runs at ~20 ns per sample). Cost is
-    independent of the image size (issue #13). The coordinates skip GridSample's normalise /
-    unnormalise round trip, so the crops differ from warp_crops' by float rounding only.
+    """Bilinear crops [N, 3, size, size] float32 (0..255) of the uint8 image [H, W, 3]; inv_affine [N, 2, 3]
+    maps crop px -> image px. The same sampling as :func:`warp_crops` (crop pixel index (u, v) reads image
+    pixel index A^-1(u, v); "border" clamps to the edge pixels, "zeros" reads 0 outside), but only the
+    crop's 4 x 3 x size^2 taps are read and cast: no transpose or cast of the whole image, and no
+    GridSample (ONNX Runtime's runs at ~20 ns per sample). Cost is independent of the image size (issue
+    #13). The coordinates skip GridSample's normalise / unnormalise round trip, so the crops differ from
+    warp_crops' by float rounding only.
 
     The taps are four GatherElements over the flat image bytes with int32 indices, channel-major
-    ([N, 3, size, size], no transpose): ONNX Runtime's GatherElements reads ~2-3 ns per byte, its Gather
-    of 3-byte pixel rows ~9 ns per row, and int64 indices cost a third more again. int32 indices hold
+    ([N, 3, size, size], no transpose): ONNX Runtime's GatherElements reads ~2 ns per byte, its Gather
+    of 3-byte pixel rows ~9 ns per row, and its Resize (nearest) ~3.5 ns per byte. int32 indices hold
     images of up to 2^31 / 3 pixels (~715 Mpx, a 2 GB input; the runtimes hand over at most 2048 px a
-    side). axis_aligned=True (the detector's letterbox: scale and shift only, inv_affine[:, 0, 1] and
-    [:, 1, 0] are taken as 0) computes the coordinates, clamps and weights per column and per row
-    ([N, 1, size] and [N, size, 1]) and broadcasts them."""
-    n = inv_affine.shape[0]
+    side). "border" is the landmarker's rotated crop (any affine); "zeros" with axis_aligned=True the
+    detector's letterbox (scale and shift only: inv_affine[:, 0, 1] and [:, 1, 0] are taken as 0)."""
+    if padding_mode == "border" and not axis_aligned:
+        return _crops_border(image, inv_affine, size)
+    if padding_mode == "zeros" and axis_aligned:
+        return _crops_zeros_axis_aligned(image, inv_affine, size)
+    raise ValueError(f"padding_mode {padding_mode!r} with axis_aligned={axis_aligned}: the graphs use "
+                     "'border' (any affine) and 'zeros' (axis-aligned)")
+
+
+def _weighted_taps(flat: torch.Tensor, taps) -> torch.Tensor:
+    """sum of gather(flat, index) * weight over the 4 (index [N, 3, S, S] int32, weight [N, 1, S, S]) taps,
+    tap by tap (one gather of all four taps is slower: its [4, N, 3, S, S] temporaries leave the cache);
+    the weights broadcast over the channel axis (ONNX Runtime's broadcasting is slow when the broadcast
+    axis is the innermost one)."""
+    out = None
+    for idx, wgt in taps:
+        term = torch.gather(flat, 0, idx.reshape(-1)).reshape_as(idx).to(torch.float32) * wgt
+        out = term if out is None else out + term
+    return out
+
+
+def _crops_border(image: torch.Tensor, inv_affine: torch.Tensor, size: int) -> torch.Tensor:
+    """sample_crops for any affine, taps outside the image clamped to its edge. x and y are computed
+    together as [N, 2, S, S] (each operation once for both axes, ~15 fewer ONNX nodes than axis by axis),
+    with the arithmetic of the per-axis form. The lower tap is clamped to W - 2 (H - 2), so that the upper
+    one is always lower + 1 (+ 3 bytes, + one row): at the last column x = W - 1 gives x0 = W - 2 and
+    fx = 1, the same value as x0 = W - 1, fx = 0 (the zero-weight terms add exact zeros). Images one pixel
+    wide (high) step by 0 instead."""
     shp = torch._shape_as_tensor(image)
     hi, wi = shp[0], shp[1]  # int64
-    wmax, hmax = wi.to(torch.float32) - 1.0, hi.to(torch.float32) - 1.0
+    lim = (torch.stack([wi, hi]).to(torch.float32) - 1.0).reshape(1, 2, 1, 1)  # last pixel index, x then y
+    lim0 = torch.clamp(lim - 1.0, min=0.0)
     c = torch.arange(size, dtype=torch.float32)
-    xs, ys = c.reshape(1, 1, size), c.reshape(1, size, 1)
-    a = inv_affine.unsqueeze(-1).unsqueeze(-1)  # [N, 2, 3, 1, 1]
-    if axis_aligned:
-        x = a[:, 0, 0] * xs + a[:, 0, 2]  # [N, 1, size] image pixel index
-        y = a[:, 1, 1] * ys + a[:, 1, 2]  # [N, size, 1]
-    else:
-        x = a[:, 0, 0] * xs + a[:, 0, 1] * ys + a[:, 0, 2]  # [N, size, size]
-        y = a[:, 1, 0] * xs + a[:, 1, 1] * ys + a[:, 1, 2]
-    if padding_mode == "border":
-        x = torch.minimum(torch.clamp(x, min=0.0), wmax)
-        y = torch.minimum(torch.clamp(y, min=0.0), hmax)
-    elif padding_mode != "zeros":
-        raise ValueError(f"padding_mode {padding_mode!r}")
-    x0, y0 = torch.floor(x), torch.floor(y)
-    fx, fy = x - x0, y - y0
-    wx, wy = [1.0 - fx, fx], [1.0 - fy, fy]
-    xt, yt = [x0, x0 + 1.0], [y0, y0 + 1.0]
-    if padding_mode == "zeros":  # taps outside the image read 0
-        wx = [w * ((t >= 0) & (t <= wmax)).to(torch.float32) for w, t in zip(wx, xt)]
-        wy = [w * ((t >= 0) & (t <= hmax)).to(torch.float32) for w, t in zip(wy, yt)]
-        xt = [torch.minimum(torch.clamp(t, min=0.0), wmax) for t in xt]
-        yt = [torch.minimum(torch.clamp(t, min=0.0), hmax) for t in yt]
-    else:  # x0, y0 are inside already; only the + 1 taps can pass the last column / row (weight 0 there)
-        xt[1] = torch.minimum(xt[1], wmax)
-        yt[1] = torch.minimum(yt[1], hmax)
-    cols = [t.to(torch.int32) * 3 for t in xt]
-    rows = [t.to(torch.int32) * (wi * 3).to(torch.int32) for t in yt]
-    channel = torch.arange(3, dtype=torch.int32).reshape(1, 3, 1, 1)
-    flat = image.reshape(-1)
-    out = None
-    # the 4 taps as 4 gathers, weighted and summed tap by tap: fewer and smaller temporaries than one
-    # gather of a [2, 2, N, 3, size, size] index tensor; the weights broadcast over the channel axis
-    # (ONNX Runtime's broadcasting is slow when the broadcast axis is the innermost one)
-    for i in range(2):
-        for j in range(2):
-            idx = (rows[i] + cols[j]).unsqueeze(1) + channel  # [N, 3, size, size] (axis_aligned: a row + a column)
-            tap = torch.gather(flat, 0, idx.reshape(-1)).reshape(n, 3, size, size).to(torch.float32)
-            term = tap * (wy[i] * wx[j]).unsqueeze(1)
-            out = term if out is None else out + term
-    return out
+    xs, ys = c.reshape(1, 1, 1, size), c.reshape(1, 1, size, 1)
+    a0, a1, a2 = inv_affine.unsqueeze(-1).split(1, dim=2)  # [N, 2, 1, 1]: the columns of A^-1
+    p = a0 * xs + a1 * ys + a2  # [N, 2, S, S] image pixel index, x then y
+    p = torch.minimum(torch.clamp(p, min=0.0), lim)
+    p0 = torch.minimum(torch.floor(p), lim0)
+    f = p - p0
+    g = 1.0 - f
+    w3 = (wi * 3).to(torch.int32)
+    offs = p0.to(torch.int32) * torch.stack([torch.full_like(w3, 3), w3]).reshape(1, 2, 1, 1)
+    ox, oy = offs.split(1, dim=1)
+    base = (oy + ox) + torch.arange(3, dtype=torch.int32).reshape(1, 3, 1, 1)  # [N, 3, S, S] tap (x0, y0)
+    dx = torch.clamp(wi - 1, max=1).to(torch.int32) * 3
+    dy = torch.clamp(hi - 1, max=1).to(torch.int32) * w3
+    fx, fy = f.split(1, dim=1)
+    gx, gy = g.split(1, dim=1)
+    return _weighted_taps(image.reshape(-1), ((base, gy * gx), (base + dx, gy * fx), (base + dy, fy * gx),
+                                              (base + (dx + dy), fy * fx)))
+
+
+def _crops_zeros_axis_aligned(image: torch.Tensor, inv_affine: torch.Tensor, size: int) -> torch.Tensor:
+    """sample_crops for scale + shift affines, taps outside the image weighted 0: coordinates, clamps and
+    weights per column ([N, 2, S]: both taps of each column) and per row, broadcast only in the index sum
+    and the weight products."""
+    shp = torch._shape_as_tensor(image)
+    hi, wi = shp[0], shp[1]  # int64
+    c = torch.arange(size, dtype=torch.float32)
+    d = torch.tensor([0.0, 1.0]).reshape(1, 2, 1)
+
+    def axis(scale, shift, last):  # [N, 1, 1] each -> tap indices [N, 2, S] (clamped, int32), weights [N, 2, S]
+        t = scale * c + shift
+        t0 = torch.floor(t)
+        f = t - t0
+        taps = t0 + d
+        inside = ((taps >= 0) & (taps <= last)).to(torch.float32)
+        return torch.minimum(torch.clamp(taps, min=0.0), last).to(torch.int32), torch.cat([1.0 - f, f], dim=1) * inside
+
+    inv = inv_affine.unsqueeze(-1)  # [N, 2, 3, 1]
+    xt, wx = axis(inv[:, 0, 0:1], inv[:, 0, 2:3], wi.to(torch.float32) - 1.0)
+    yt, wy = axis(inv[:, 1, 1:2], inv[:, 1, 2:3], hi.to(torch.float32) - 1.0)
+    cols = (xt * 3).unsqueeze(2) + torch.arange(3, dtype=torch.int32).reshape(1, 1, 3, 1)  # [N, 2, 3, S]
+    rows = (yt * (wi * 3).to(torch.int32)).unsqueeze(-1)  # [N, 2, S, 1]
+    wx, wy = wx.unsqueeze(2), wy.unsqueeze(-1)  # [N, 2, 1, S], [N, 2, S, 1]
+    return _weighted_taps(image.reshape(-1), [(rows[:, i:i + 1] + cols[:, j].unsqueeze(2), wy[:, i:i + 1] * wx[:, j:j + 1])
+                                              for i in range(2) for j in range(2)])
 
 
 def letterbox_affine(h: torch.Tensor, w: torch.Tensor, size: int) -> torch.Tensor:
