@@ -149,26 +149,20 @@ def _closest_weights(d1, d2, aa, bc, cc):
 
 
 class SkinClearance(nn.Module):
-    """(risk vertices [N,R,3], face vertices [N,468,3], mean skull [V,3]) float64 -> inward
-    displacement of the risk vertices [N,R,3].
+    """(risk vertices [N,R,3], face vertices [N,468,3]) float64 -> inward displacement of the risk
+    vertices [N,R,3].
 
-    The mean skull gives the smoothing weights: a Wendland kernel (1 − d/r)⁴(4d/r + 1) over each
-    risk vertex's NEIGHBOURS, r = the distance to the first neighbour left out."""
+    The mean skull ``rest`` [V,3] gives the smoothing weights: a Wendland kernel (1 − d/r)⁴(4d/r + 1)
+    over each risk vertex's NEIGHBOURS, r = the distance to the first neighbour left out. They are
+    a fixed function of constants, computed here in float64 and stored in the graph ([R,K] doubles):
+    ONNX Runtime used to fold them at every session load."""
 
-    def __init__(self, tables: dict[str, np.ndarray]):
+    def __init__(self, tables: dict[str, np.ndarray], rest: np.ndarray):
         super().__init__()
         for k in TABLE_KEYS[:9]:
             self.register_buffer(k, torch.from_numpy(np.ascontiguousarray(tables[k])))
         self.search = min(SEARCH, len(tables["clear_risk_ids"]))
-
-    def weights(self, rest: torch.Tensor) -> torch.Tensor:
-        # A fixed function of constants, not a stored table (R*K floats less in the bundle); ONNX
-        # Runtime folds it once at load.
-        x = rest[self.clear_risk_ids.long()]
-        nb = x[self.clear_neighbours.long()]
-        d = _norm(nb - x.unsqueeze(1)) / self.clear_radius.to(rest.dtype).unsqueeze(1)
-        u = torch.clamp(1 - d, min=0.0)
-        return u ** 4 * (4 * d + 1)
+        self.register_buffer("kernel", torch.from_numpy(kernel_weights(tables, rest)))
 
     def normals(self, ab: torch.Tensor, ac: torch.Tensor) -> torch.Tensor:
         """Area-weighted vertex normals (unnormalised) from the triangles' edge vectors [N,F,3]."""
@@ -178,28 +172,36 @@ class SkinClearance(nn.Module):
         # Sum over each vertex's m triangles as one small MatMul (a ReduceSum over the middle axis
         # is several times slower in ONNX Runtime).
         summed = torch.eye(3, dtype=tn.dtype).repeat(vt.shape[1], 1)  # [3m,3]
-        return tn[:, vt].reshape(tn.shape[0], vt.shape[0], -1) @ summed
+        return tn[:, vt].reshape(-1, vt.shape[0], 3 * vt.shape[1]) @ summed
 
-    def forward(self, p: torch.Tensor, face: torch.Tensor, rest: torch.Tensor) -> torch.Tensor:
+    def forward(self, p: torch.Tensor, face: torch.Tensor) -> torch.Tensor:
         """N >= 1: ONNX Runtime cannot broadcast the tables against an empty batch (the decoder pads)."""
         f = self.clear_faces.long()
         ta = face[:, f[:, 0]]
         ab, ac = face[:, f[:, 1]] - ta, face[:, f[:, 2]] - ta  # [N,F,3] per face triangle
         vn = self.normals(ab, ac)
-        ab_w, anchor = self.clear_anchor_bary.to(face.dtype), f[self.clear_anchor_tris.long()]
-        dirs = sum(ab_w[:, k:k + 1] * vn[:, anchor[:, k]] for k in range(3))  # [N,R,3]
-        dirs = dirs / torch.clamp(_norm(dirs), min=1e-12).unsqueeze(-1)
+        # The anchor points and normals: one gather of (position | normal) rows at the anchor triangles'
+        # corners, weighted by the barycentric weights expanded to the rows they multiply (a [R,1] *
+        # [N,R,3] broadcast costs ONNX Runtime several times a same-shape product), summed over corners.
+        # (A ReduceSum over the corner axis of one [N,3,R,6] gather is slower than three gathers.)
+        anchor = f[self.clear_anchor_tris.long()]  # [R,3]
+        r = anchor.shape[0]
+        w = self.clear_anchor_bary.to(face.dtype).t().reshape(3, r, 1).expand(3, r, 6)  # folded at load
+        fv = torch.cat([face, vn], -1)  # [N,468,6]
+        ad = w[0] * fv[:, anchor[:, 0]] + w[1] * fv[:, anchor[:, 1]] + w[2] * fv[:, anchor[:, 2]]  # [N,R,6]
+        a_pt, dirs = ad[..., :3], ad[..., 3:]
+        inv = 1.0 / torch.clamp(_norm(dirs), min=1e-12)  # [N,R]: dirs * inv is the unit anchor normal
         # One round: the closest of each risk vertex's candidate triangles, its signed distance, the
         # push along the anchor normal. One round leaves no held-out skull through the skin
         # (skull_eval.md); a second would be a search that torch and ORT can break differently at
         # exact ties between adjacent triangles. The exact search runs on the SEARCH vertices
         # nearest the skin by the anchor-plane distance (the held-out results are measured with it).
-        a_pt = sum(ab_w[:, k:k + 1] * face[:, anchor[:, k]] for k in range(3))  # [N,R,3]
-        plane = ((p - a_pt) * dirs).sum(-1)  # [N,R], positive outside
+        plane = ((p - a_pt) * dirs).sum(-1) * inv  # [N,R], positive outside
         sel = torch.topk(plane, self.search, dim=1).indices  # [N,S]
-        ps = _batch_gather(p, sel)  # [N,S,3]
         ct = self.clear_candidates.long()[sel]  # [N,S,T] triangle ids
-        ap = ps.unsqueeze(2) - _batch_gather(ta, ct)  # [N,S,T,3]
+        ps = _batch_gather(p, sel)  # [N,S,3]
+        # ap per (vertex, candidate) by a gather of p's rows, not a [N,S,1,3] - [N,S,T,3] broadcast
+        ap = _batch_gather(p, sel.unsqueeze(-1).expand(ct.shape)) - _batch_gather(ta, ct)  # [N,S,T,3]
         e_ab, e_ac = _batch_gather(ab, ct), _batch_gather(ac, ct)
         d1, d2 = (e_ab * ap).sum(-1), (e_ac * ap).sum(-1)
         aa, bc, cc = (e_ab * e_ab).sum(-1), (e_ab * e_ac).sum(-1), (e_ac * e_ac).sum(-1)
@@ -224,5 +226,14 @@ class SkinClearance(nn.Module):
         judged = (~on_b) & (torch.abs(signed) <= COVER_DEPTH_MM)
         need = torch.where(judged, torch.clamp(signed + CLEARANCE_MM, min=0.0), torch.zeros((), dtype=signed.dtype))
         need = torch.scatter(plane * 0.0, 1, sel, need)  # back to all risk vertices [N,R]
-        push = (self.weights(rest) * need[:, self.clear_neighbours.long()]).amax(-1)  # [N,R]
-        return push.unsqueeze(-1) * dirs
+        push = (self.kernel * need[:, self.clear_neighbours.long()]).amax(-1)  # [N,R]
+        return (push * inv).unsqueeze(-1) * dirs
+
+
+def kernel_weights(tables: dict[str, np.ndarray], rest: np.ndarray) -> np.ndarray:
+    """[R,NEIGHBOURS] float64 Wendland weights of each risk vertex's neighbours on the mean skull."""
+    x = np.asarray(rest, np.float32).astype(np.float64)[np.asarray(tables["clear_risk_ids"], np.int64)]
+    nb = x[np.asarray(tables["clear_neighbours"], np.int64)]
+    d = np.sqrt(((nb - x[:, None]) ** 2).sum(-1)) / np.asarray(tables["clear_radius"], np.float64)[:, None]
+    u = np.maximum(1 - d, 0.0)
+    return np.ascontiguousarray(u ** 4 * (4 * d + 1))

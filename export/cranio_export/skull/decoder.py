@@ -87,6 +87,7 @@ class SkullDecoder(nn.Module):
         jaw_slot = np.zeros(v, np.int32)
         jaw_slot[jaw_ids] = np.arange(1, len(jaw_ids) + 1)
         self.register_buffer("jaw_ids", torch.from_numpy(jaw_ids.astype(np.int32)))
+        self.num_jaw = len(jaw_ids)
         self.register_buffer("jaw_slot", torch.from_numpy(jaw_slot))
         self.clearance_tables = clearance
         self.clearance = None
@@ -102,7 +103,13 @@ class SkullDecoder(nn.Module):
             self.register_buffer("face_basis", torch.from_numpy(fb.reshape(fb.shape[0], -1).astype(np.float16)))
             self.register_buffer("face_jaw_weight", torch.from_numpy(
                 np.asarray(clearance["face_jaw_weights"], np.float32).reshape(1, -1, 1).copy()))
-            self.clearance = SkinClearance(clearance)
+            self.clearance = SkinClearance(clearance, mean)
+            # The jaw rotation as R^T - I = sin(t) (-K) + cos(t) (-K^2) + K^2 (K^2 symmetric), from one
+            # Sin of (t, t + pi/2), so that a jaw delta is one product (x - hinge) @ (R^T - I).
+            k64 = k.astype(np.float64)
+            self.register_buffer("sc_phase", torch.tensor([0.0, np.pi / 2], dtype=torch.float64))
+            self.register_buffer("rot_coef", torch.from_numpy(np.stack([-k64.reshape(9), -(k64 @ k64).reshape(9)])))
+            self.register_buffer("rot_bias", torch.from_numpy((k64 @ k64).reshape(9).copy()))
             # Both moves reach the vertices in one gather: the union of jaw and risk rows, each with
             # its row in [0 | jaw deltas] and in [0 | clearance pushes].
             risk = np.asarray(clearance["clear_risk_ids"], np.int64)
@@ -111,7 +118,7 @@ class SkullDecoder(nn.Module):
             union = np.union1d(jaw_ids, risk)
             union_slot = np.zeros(v, np.int32)
             union_slot[union] = np.arange(1, len(union) + 1)
-            for name, a in (("union_jaw_slot", jaw_slot[union]),
+            for name, a in (("union_ids", union), ("union_jaw_slot", jaw_slot[union]),
                             ("union_risk_slot", risk_slot[union]), ("union_slot", union_slot),
                             ("risk_jaw_slot", jaw_slot[risk])):
                 self.register_buffer(name, torch.from_numpy(np.asarray(a, np.int32)))
@@ -134,19 +141,25 @@ class SkullDecoder(nn.Module):
         # float16/float32 in the file (Cast in the graph, folded by ONNX Runtime at load).
         d = torch.float64
         lin = torch.float32 if self.precision == "float32" else d
-        n = skull_coeffs.shape[0]
-        v0 = (self.mean.to(lin) + skull_coeffs.to(lin) @ self.basis.to(lin)).reshape(n, self.num_vertices, 3)
+        v0 = (self.mean.to(lin) + skull_coeffs.to(lin) @ self.basis.to(lin)).reshape(-1, self.num_vertices, 3)
         out_dtype = skull_coeffs.dtype
-        t = jaw.to(d).unsqueeze(-1)  # [N,1,1]
-        rot = torch.eye(3, dtype=d) + torch.sin(t) * self.rod_k.to(d) + (1.0 - torch.cos(t)) * self.rod_k2.to(d)
         hinge = self.hinge_point.to(d)
         moving = v0[:, self.jaw_ids.long()].to(d)  # [N,J,3]
-        jaw_delta = _zero_row_first((moving - hinge) @ rot.transpose(1, 2) + hinge - moving)
         if self.clearance is None:
+            t = jaw.to(d).unsqueeze(-1)  # [N,1,1]
+            rot = torch.eye(3, dtype=d) + torch.sin(t) * self.rod_k.to(d) + (1.0 - torch.cos(t)) * self.rod_k2.to(d)
+            jaw_delta = _zero_row_first((moving - hinge) @ rot.transpose(1, 2) + hinge - moving)
             return (v0 + jaw_delta.to(lin)[:, self.jaw_slot.long()]).to(out_dtype)
-        f0 = (self.face_mean.to(d) + shape.to(d) @ self.face_basis.to(d)).reshape(n, self.num_face_vertices, 3)
-        face = f0 + self.face_jaw_weight.to(d) * ((f0 - hinge) @ rot.transpose(1, 2) + hinge - f0)
-        rest = self.mean.to(d).reshape(self.num_vertices, 3)
+        # ONNX Runtime's broadcasts along a short innermost axis ([N,M,3] - [3], [N,M,1] * [N,M,3]) cost
+        # ~15 ns per row, 5-10x a same-shape op, so constants are expanded to the tensors' own shapes
+        # (Expand of constants: folded at load) and per-row scalars stay scalars as long as they can.
+        q = (torch.sin(jaw.to(d) + self.sc_phase) @ self.rot_coef + self.rot_bias).reshape(-1, 3, 3)  # R^T - I
+        jaw_delta = _zero_row_first((moving - hinge.expand(self.num_jaw, 3)) @ q)
+        # The face's identity part in `lin` as the skull's (a double GEMV is slow in ONNX Runtime; float32:
+        # ~1e-5 mm on a face 100 mm across), posed in float64.
+        f0 = (self.face_mean.to(lin) + shape.to(lin) @ self.face_basis.to(lin)).reshape(-1, self.num_face_vertices, 3).to(d)
+        fshape = (self.num_face_vertices, 3)
+        face = f0 + self.face_jaw_weight.to(d).reshape(fshape[:1] + (1,)).expand(fshape) * ((f0 - hinge.expand(fshape)) @ q)
         # The clearance sees the jaw-posed risk rows only. ONNX Runtime cannot broadcast its tables
         # against an empty batch, so it runs on max(N, 1) rows (the mean pair fills in for N = 0).
         risk = self.clearance.clear_risk_ids.long()
@@ -154,12 +167,17 @@ class SkullDecoder(nn.Module):
         n_t = torch._shape_as_tensor(v0)[0]
         rows = torch.arange(torch.clamp(n_t, min=1))
         face_mean = self.face_mean.to(d).reshape(1, self.num_face_vertices, 3)
-        push = self.clearance(torch.cat([p, rest[risk].unsqueeze(0)], 0).index_select(0, rows),
-                              torch.cat([face, face_mean], 0).index_select(0, rows), rest)
+        rest_risk = self.mean.to(d).reshape(self.num_vertices, 3)[risk].unsqueeze(0)
+        push = self.clearance(torch.cat([p, rest_risk], 0).index_select(0, rows),
+                              torch.cat([face, face_mean], 0).index_select(0, rows))
         push = _zero_row_first(push.index_select(0, torch.arange(n_t)))
         moved = jaw_delta[:, self.union_jaw_slot.long()] - push[:, self.union_risk_slot.long()]
-        out = v0 + _zero_row_first(moved).to(lin)[:, self.union_slot.long()]
-        return out.to(out_dtype)
+        # Only the union rows change: written into v0 by one ScatterND on the flattened rows (a gather
+        # of all V rows through union_slot cost ONNX Runtime 3x as much).
+        rows_u = (torch.arange(n_t).unsqueeze(1) * self.num_vertices + self.union_ids.long()).reshape(-1)
+        new_u = (v0[:, self.union_ids.long()] + moved.to(lin)).reshape(-1, 3)
+        out = v0.reshape(-1, 3).index_put((rows_u,), new_u).reshape(-1, self.num_vertices, 3)
+        return out if out.dtype == out_dtype else out.to(out_dtype)  # no Cast node for float32 -> float32
 
 
 def _zero_row_first(x: torch.Tensor) -> torch.Tensor:
