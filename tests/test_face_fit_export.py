@@ -80,19 +80,88 @@ def _polar_reference(x: torch.Tensor, iterations: int) -> torch.Tensor:
     return x
 
 
-def test_polar_loop_is_the_unrolled_iteration_bitwise():
-    from cranio_export.face_fit.rotations import _polar_newton
+def _random_h(n, cond, seed):
+    g = torch.Generator().manual_seed(seed)
+    q1, q2 = (torch.linalg.qr(torch.randn(n, 3, 3, generator=g, dtype=torch.float64))[0] for _ in range(2))
+    s = torch.exp(torch.rand(n, 3, generator=g, dtype=torch.float64) * np.log(cond))
+    s[:, 0], s[:, 1] = 1.0, cond
+    return q1 @ torch.diag_embed(s) @ q2
+
+
+def test_polar_steps_are_the_componentwise_iteration():
+    """The lean Newton step (cofactors by one Gather, [9, N] layout, scripted Loop) is the component-wise
+    iteration to rounding, including the tiny-determinant guard; the Loop and the unrolled steps agree
+    bitwise."""
+    from cranio_export.face_fit.rotations import _newton_step, _polar_consts, _polar_newton, nearest_rotation
 
     h = torch.randn(200, 3, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
     h[:3] = h[:3, :1].transpose(1, 2) * h[:3, 1:2]  # rank 1: the tiny-determinant guard
-    h[3] = 0.0
-    assert np.array_equal(_polar_newton(h, 10).numpy(), _polar_reference(h, 10).numpy(), equal_nan=True)
+    x0 = h / torch.sqrt((h * h).sum((1, 2), keepdim=True))
+    consts = _polar_consts(torch.float64)
+    cols = x0.permute(1, 2, 0).reshape(9, -1)
+    looped = _polar_newton(cols, 10, *consts)
+    unrolled = cols
+    for _ in range(10):
+        unrolled = _newton_step(unrolled, *consts)
+    assert torch.equal(looped, unrolled)
+    got = looped.T.reshape(-1, 3, 3)
+    ref = _polar_reference(x0, 10)
+    ok = torch.isfinite(ref).all(-1).all(-1)
+    assert ok[3:].all()
+    assert (got[ok] - ref[ok]).abs().max() < 1e-13, (got[ok] - ref[ok]).abs().max()
+    assert torch.equal(nearest_rotation(h, 6, loop=True), nearest_rotation(h, 6, loop=False))
+
+
+@pytest.mark.parametrize("cond", [1.0, 11.0, 1e3, 1e6])
+def test_six_polar_steps_reach_the_ten_step_rotation(cond):
+    """The face fit's alignments run 6 Newton steps (RegressorConfig.polar_steps; the faces' cross-covariances
+    have condition numbers <= 11): on random matrices up to condition 1e6 that is the 10-step rotation to
+    rounding (5 steps would not be at 1e6: ~3e-10), and a reflection still comes out a proper rotation."""
+    from cranio_export.face_fit.rotations import nearest_rotation
+
+    h = _random_h(500, cond, seed=int(cond))
+    h[:50, 2] *= -1.0                                   # det < 0: the third row is the cross product
+    r6, r10 = nearest_rotation(h, 6), nearest_rotation(h, 10)
+    assert (r6 - r10).abs().max() < 2e-15, (r6 - r10).abs().max()
+    assert torch.allclose(torch.det(r6), torch.ones(500, dtype=torch.float64), atol=1e-12)
+    if cond >= 1e6:
+        assert (nearest_rotation(h, 5) - r10).abs().max() > 1e-12  # the margin is real
+
+
+def test_folded_first_layer_is_the_trained_layer(setup):
+    """The export's first layer (0.2 and the ridge projection folded into the dev columns, mask interleaved)
+    is the trained layer on the trained feature layout [0.2 dev, mask, R0, projection^T dev]."""
+    arrays, batch, fitters, _ = setup
+    reg = fitters["learned"]
+    with torch.no_grad():
+        dev, mask, _, rot0, _ = reg.align(batch["landmarks"])
+        n = dev.shape[0]
+        flat = dev.float().reshape(n, -1)
+        trained = reg.body[0](torch.cat([flat * 0.2, mask.float().reshape(n, -1), rot0.float().reshape(n, 9),
+                                         flat @ reg.projection], 1))
+        feats = torch.cat([torch.cat([dev, mask], -1).reshape(n, -1), rot0.reshape(n, 9)], 1).float()
+        lean = torch.nn.functional.linear(feats, reg.first_layer_weight(), reg.body[0].bias)
+    assert (lean - trained).abs().max() <= 1e-5 * max(1.0, float(trained.abs().max()))
 
 
 def test_graph_is_lean(setup):
-    """#13: the Newton polar steps export as ONNX Loop nodes and the cross products as Gathers, not
-    2,000+ unrolled elementwise nodes (session-open time grows with the node count)."""
+    """#13: the Newton polar steps export as ONNX Loop nodes with a 17-op body, the alignment's sums as
+    MatMuls and the rest without shape arithmetic: face_fit is ONNX Runtime's per-node cost."""
     _, _, _, exported = setup
-    nodes = onnx.load_from_string(exported["learned"]).graph.node
-    ops = [n.op_type for n in nodes if n.op_type != "Constant"]
-    assert ops.count("Loop") == 2 and len(ops) < 360, (len(ops), ops.count("Loop"))
+    model = onnx.load_from_string(exported["learned"])
+    ops = [n.op_type for n in model.graph.node if n.op_type != "Constant"]
+    assert ops.count("Loop") == 2 and len(ops) < 200, (len(ops), ops.count("Loop"))
+    assert not {"Shape", "ConstantOfShape", "Expand"} & set(ops), ops
+    for loop in (n for n in model.graph.node if n.op_type == "Loop"):
+        body = [n.op_type for n in loop.attribute[0].g.node if n.op_type not in ("Constant", "Identity")]
+        assert len(body) <= 17, body
+
+
+def test_output_dims_are_named(setup):
+    """Output dims: N, then the fixed sizes (the exporter named them after ops, e.g. Mulrotation_dim_1)."""
+    _, _, _, exported = setup
+    for method in exported:
+        dims = {o.name: [d.dim_param or d.dim_value for d in o.type.tensor_type.shape.dim]
+                for o in onnx.load_from_string(exported[method]).graph.output}
+        assert dims == {"shape": ["N", 10], "expression": ["N", 4], "jaw": ["N", 1], "rotation": ["N", 3],
+                        "translation": ["N", 3], "scale": ["N", 1]}, (method, dims)

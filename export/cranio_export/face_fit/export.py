@@ -44,11 +44,16 @@ def onnx_bytes(fitter: nn.Module, metadata: dict[str, str]) -> bytes:
     example[..., 2] = torch.linspace(0, 1, 468).cos() * 30
     buf = io.BytesIO()
     with torch.no_grad():
+        shapes = [tuple(o.shape) for o in graph(example)]
         torch.onnx.export(graph, (example,), buf, dynamo=False, opset_version=OPSET,
                           input_names=["landmarks"], output_names=list(OUTPUT_NAMES),
                           dynamic_axes={"landmarks": {0: "N"}, **{k: {0: "N"} for k in OUTPUT_NAMES}},
                           do_constant_folding=True)
     model = onnx.load_from_string(buf.getvalue())
+    for out, shape in zip(model.graph.output, shapes):  # the exporter names fixed dims after ops ("Mulrotation_dim_1")
+        for d, size in zip(out.type.tensor_type.shape.dim[1:], shape[1:]):
+            d.Clear()
+            d.dim_value = size
     del model.metadata_props[:]
     for k, v in sorted(metadata.items()):
         p = model.metadata_props.add()

@@ -11,6 +11,7 @@ correction on top of the alignment: a rotation in the continuous 6D representati
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -18,9 +19,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from .closed_form import ClosedFormFit
 from .face_model_arrays import NUM_LANDMARKS, FaceModelArrays
-from .rotations import matrix_to_axis_angle, six_d_to_matrix
+from .rotations import matrix_to_axis_angle, nearest_rotation, six_d_to_matrix
 
 
 @dataclass(frozen=True)
@@ -31,6 +31,9 @@ class RegressorConfig:
     layers: int = 3
     align_passes: int = 2
     align_robust_mm: float = 6.0
+    # Newton steps of each alignment's polar factor: 6 give the 10-step result to 4.4e-16 (float64) for
+    # condition numbers up to 1e6 (faces: <= 11); trained with 10 (#13: fewer nodes, same rotations).
+    polar_steps: int = 6
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -62,44 +65,87 @@ class FaceFitRegressor(nn.Module):
                                  .reshape(nb, -1).astype(np.float64))
         proj = torch.linalg.solve(basis @ basis.T + torch.eye(nb, dtype=torch.float64), basis)  # [nb, 3V]
         self.register_buffer("projection", proj.T.float().contiguous())
+        x = torch.from_numpy(arrays.mean.astype(np.float64))               # align's [mean | 1 | |mean|^2]^T
+        self.register_buffer("moments", torch.cat([x, torch.ones_like(x[:, :1]), (x * x).sum(-1, keepdim=True)],
+                                                  -1).T.contiguous(), persistent=False)
 
     def align(self, landmarks: torch.Tensor):
         """Robust similarity alignment of the landmarks to the mean face.
 
         In float64: landmarks are hundreds of px, and float32 summation-order differences between
         torch and ONNX Runtime in the centroid and rotation would otherwise reach the network's
-        output at the 1e-5 level (the parity bound)."""
-        landmarks = landmarks.double()
-        valid = torch.isfinite(landmarks[..., 0] + landmarks[..., 1] + landmarks[..., 2])  # [N,V] (no reduce op: N may be 0)
-        mask = valid.to(landmarks.dtype)
-        p = torch.where(valid[..., None], landmarks, torch.zeros_like(landmarks))
-        x = self.mean.double().expand(p.shape[0], -1, -1)
+        output at the 1e-5 level (the parity bound).
+
+        Written for a lean ONNX graph (#13: face_fit's cost is ONNX Runtime's per-node overhead on
+        tiny tensors): every weighted sum of a pass comes from one MatMul of the constant
+        [mean | 1 | |mean|^2]^T with the weighted [p | mask] (the centred cross-covariance is the raw
+        one minus the centroids' outer product), and no op depends on the batch size's value.
+        Returns dev [N,V,3] (mm, 0 at dropped points), mask [N,V,1], scale [N,1,1],
+        rotation [N,3,3] and translation [N,1,3] (float64)."""
+        lm = landmarks.double()
+        tot = lm.sum(-1, keepdim=True)
+        valid = (tot - tot) == 0                                            # [N,V,1]: x - x is 0 iff finite
+        mask = valid.double()
+        p = torch.where(valid, lm, 0.0)
+        a = torch.cat([p, mask], -1)                                        # [N,V,4]; mask * w = w
+        x, moments = self.mean.double(), self.moments
         w = mask
         for i in range(self.cfg.align_passes):
-            s, rot, t = ClosedFormFit.procrustes(p, x, w, 10)
+            s, rot, rot_t, t = self._procrustes(moments @ (a if i == 0 else a * w))
             if i + 1 < self.cfg.align_passes:
-                res = (p - (s[:, :, None] * (x @ rot.transpose(1, 2)) + t[:, None, :])) / s[:, :, None]
-                w = mask / (1.0 + (res * res).sum(-1) / self.cfg.align_robust_mm ** 2)
-        head = ((p - t[:, None, :]) @ rot) / s[:, :, None]                 # R^T (p - t) / s, mm
-        dev = (head - self.mean.double()) * mask[..., None]
-        return dev.float(), mask.float(), s, rot, t
+                res = (p - t) / s - x @ rot_t                               # (p - (s R x + t)) / s, mm
+                w = mask / (1.0 + (res * res).sum(-1, keepdim=True) / self.cfg.align_robust_mm ** 2)
+        head = ((p - t) @ rot) / s                                          # R^T (p - t) / s, mm
+        dev = (head - x) * mask
+        return dev, mask, s, rot, t
+
+    def _procrustes(self, m: torch.Tensor):
+        """Similarity (s, R, t) minimising sum_i w_i |p_i - (s R x_i + t)|^2 from the weighted moments
+        m [N,5,4] = sum_i w_i (x_i, 1, |x_i|^2) (p_i, 1)^T (the same solver as ClosedFormFit.procrustes)."""
+        mp, mw = m.split([3, 1], 2)
+        sxp, sp, _ = mp.split([3, 1, 1], 1)                                 # sum w x p^T [N,3,3], sum w p [N,1,3]
+        sx, wsum, sq = mw.split([3, 1, 1], 1)                               # sum w x [N,3,1], sum w, sum w |x|^2
+        wsum = torch.clamp(wsum, min=1e-12)
+        pc, xc = sp / wsum, sx / wsum
+        h = (sxp - sx * pc).transpose(1, 2)                                 # sum w dp dx^T
+        sdx = torch.clamp(sq - (sx * xc).sum(1, keepdim=True), min=1e-12)   # sum w |dx|^2
+        rot = nearest_rotation(h, self.cfg.polar_steps)
+        rot_t = rot.transpose(1, 2)
+        s = (rot * h).sum((1, 2), keepdim=True) / sdx                       # [N,1,1]
+        t = pc - s * (rot_t * xc).sum(1, keepdim=True)                      # [N,1,3]: pc - s R xc
+        return s, rot, rot_t, t
+
+    def first_layer_weight(self) -> torch.Tensor:
+        """body[0]'s weight for the lean feature layout [(dev_i, mask_i) for each landmark i, R0 (9)].
+
+        The trained layout is [0.2 dev (3V), mask (V), R0 (9), projection^T dev (nb)]; the scale and the
+        linear projection are folded into the dev columns (in float64, rounded once), so the graph needs
+        no projection MatMul and one Concat."""
+        wt = self.body[0].weight.double()
+        v = NUM_LANDMARKS
+        w_dev = 0.2 * wt[:, :3 * v] + wt[:, 4 * v + 9:] @ self.projection.double().T
+        w_lm = torch.cat([w_dev.reshape(-1, v, 3), wt[:, 3 * v:4 * v, None]], -1).reshape(-1, 4 * v)
+        w = torch.cat([w_lm, wt[:, 4 * v:4 * v + 9]], 1).to(self.body[0].weight.dtype)
+        if torch.jit.is_tracing():  # an ONNX export: one constant, not this arithmetic on the initializers
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                w = torch.from_numpy(w.detach().numpy().copy())
+        return w
 
     def forward(self, landmarks: torch.Tensor) -> dict[str, torch.Tensor]:
         dev, mask, s0, rot0, t0 = self.align(landmarks)
-        n = landmarks.shape[0]
-        flat = dev.reshape(n, -1)
-        feats = torch.cat([flat * 0.2, mask, rot0.float().reshape(n, 9), flat @ self.projection], 1)
-        out = self.head(self.body(feats))
+        feats = torch.cat([torch.cat([dev, mask], -1).reshape(-1, 4 * NUM_LANDMARKS),
+                           rot0.reshape(-1, 9)], 1).float()
+        hid = nn.functional.linear(feats, self.first_layer_weight(), self.body[0].bias)
+        out = self.head(self.body[1:](hid))
         k, e = self.cfg.num_shape, self.cfg.num_expression
-        i = 0
-        shape = out[:, i:i + k]; i += k                                     # noqa: E702
-        expression = out[:, i:i + e]; i += e                                # noqa: E702
-        jaw = out[:, i:i + 1]; i += 1                                       # noqa: E702
-        rot = rot0 @ six_d_to_matrix(out[:, i:i + 6].double()); i += 6      # noqa: E702
-        dt = out[:, i:i + 3].double(); i += 3                               # noqa: E702
-        log_s = out[:, i:i + 1].double()
+        shape, expression, jaw, rest = out.split([k, e, 1, 10], 1)
+        r6, dt, log_s = rest.double().split([6, 3, 1], 1)
+        rot = rot0 @ six_d_to_matrix(r6)
+        s0, t0 = s0.reshape(-1, 1), t0.reshape(-1, 3)
         scale = s0 * torch.exp(0.1 * log_s)
         translation = t0 + s0 * dt * 10.0                                   # head-frame mm offset
+        rot = rot.float()
         return {"shape": shape, "expression": expression, "jaw": jaw,
-                "rotation": matrix_to_axis_angle(rot.float()), "translation": translation.float(),
-                "scale": scale.float(), "rotation_matrix": rot.float()}
+                "rotation": matrix_to_axis_angle(rot), "translation": translation.float(),
+                "scale": scale.float(), "rotation_matrix": rot}

@@ -15,66 +15,20 @@ import torch
 from ..anatomy.face_model import axis_angle_to_matrix, skew  # noqa: F401  (re-exported)
 
 
-# matrix_to_quaternion's tables (row-major flat indices of the 3x3 matrix). Candidate k's quaternion:
-# component k = s_k / 2, the others = (m[a] + sign m[b]) / (2 s_k) for one of six numerators.
-_DIAG = [0, 4, 8]
-_SIGNS = ((1.0, -1.0, -1.0), (-1.0, 1.0, -1.0), (-1.0, -1.0, 1.0))  # 4 q_k^2 - 1 for x, y, z
-_NUM_A, _NUM_B = [7, 2, 3, 1, 2, 5], [5, 6, 1, 3, 6, 7]              # m21-m12, m02-m20, m10-m01,
-_NUM_SIGN = (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0)                          # m01+m10, m02+m20, m12+m21
-_LAYOUT = [6, 0, 1, 2, 0, 6, 3, 4, 1, 3, 6, 5, 2, 4, 5, 6]            # [candidate w,x,y,z][component]; 6: diagonal
-_IS_DIAG = [i % 5 == 0 for i in range(16)]
-_ROW_OF = [i // 4 for i in range(16)]
-
-
-def matrix_to_quaternion(r: torch.Tensor) -> torch.Tensor:
-    """[..., 3, 3] rotation -> unit quaternion [..., 4] (w, x, y, z), w >= 0.
-
-    Shepperd's method: all four candidate formulas are evaluated and the best-conditioned one
-    (largest denominator; the first on ties) is picked by index, so there is no data-dependent control
-    flow. Written with table Gathers (#13: the component-wise form traced to ~140 ONNX nodes); the
-    same additions, products and divisions in the same order, so the results are bitwise the same.
-    """
-    m = r.flatten(-2)
-    diag = m[..., _DIAG]                                           # m00, m11, m22
-    m00, m11, m22 = diag[..., 0:1], diag[..., 1:2], diag[..., 2:3]
-    tr = m00 + m11 + m22
-    signs = torch.tensor(_SIGNS, dtype=r.dtype)
-    # 4*q_k^2 for each candidate k; the largest is >= 1, so sqrt is safe there.
-    s = torch.sqrt(torch.clamp(torch.cat([1 + tr, 1 + signs[:, 0] * m00 + signs[:, 1] * m11 + signs[:, 2] * m22], -1),
-                               min=1e-12))                          # [..., 4]
-    num = m[..., _NUM_A] + torch.tensor(_NUM_SIGN, dtype=r.dtype) * m[..., _NUM_B]
-    num = torch.cat([num, torch.zeros_like(tr)], -1)[..., _LAYOUT]   # [..., 16]
-    s16 = s[..., _ROW_OF]
-    q_all = torch.where(torch.tensor(_IS_DIAG), 0.5 * s16, num / (2 * s16))
-    k = torch.argmax(torch.cat([tr, diag], -1), -1, keepdim=True)   # largest of (tr, m00, m11, m22)
-    q = torch.gather(q_all, -1, k * 4 + torch.arange(4))
-    q = q * torch.where(q[..., 0:1] < 0, -torch.ones_like(q[..., 0:1]), torch.ones_like(q[..., 0:1]))
-    return q / torch.sqrt((q * q).sum(-1, keepdim=True))
-
-
-def matrix_to_axis_angle(r: torch.Tensor) -> torch.Tensor:
-    """[..., 3, 3] rotation -> axis-angle [..., 3] rad, angle in [0, pi]."""
-    q = matrix_to_quaternion(r)
-    w, v = q[..., :1], q[..., 1:]
-    n = torch.sqrt((v * v).sum(-1, keepdim=True))
-    small = n < 1e-7
-    angle = 2.0 * torch.atan2(n, w)
-    factor = torch.where(small, 2.0 / torch.clamp(w, min=1e-12), angle / torch.where(small, torch.ones_like(n), n))
-    return v * factor
-
-
-# Index permutations for the gather-based cross product / cofactor: one Gather per operand instead
-# of unbind + stack, which traced to ~21 ONNX nodes per cross product (issue #13: face_fit's graph
-# was 2,812 nodes, most of them these). Same products and subtractions in the same order, so the
-# results are bitwise those of the component-wise formulas.
+# Pair-product tables (#13: face_fit is per-node cost on tiny tensors, so every formula below is written
+# to export to as few ONNX nodes as possible). _pair_diff(v, idx)[..., m] = v[i00] v[i01] - v[i10] v[i11]
+# for idx[m] = ((i00, i01), (i10, i11)): one Gather, one ReduceProd and one MatMul with (1, -1) (exact:
+# a product by +-1 and one rounding, the same bits as a Sub) instead of 6 Gathers, 2 Muls and a Sub.
 _NEXT, _PREV = [1, 2, 0], [2, 0, 1]
+# cross product of the two halves of a [..., 6] vector (a, b): a_n b_p - a_p b_n
+_CROSS_IDX = [[[_NEXT[i], 3 + _PREV[i]], [_PREV[i], 3 + _NEXT[i]]] for i in range(3)]
+# cofactor matrix of a row-major [..., 9] 3x3 (rows: cross products of rows (b, c), (c, a), (a, b))
+_COF_IDX = [[[3 * _NEXT[i] + _NEXT[j], 3 * _PREV[i] + _PREV[j]], [3 * _NEXT[i] + _PREV[j], 3 * _PREV[i] + _NEXT[j]]]
+            for i in range(3) for j in range(3)]
 
 
-def _cofactor(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Cofactor matrix (rows: cross products of the rows) and determinant [..., 1, 1] of [..., 3, 3]."""
-    cof = _cross(m[..., _NEXT, :], m[..., _PREV, :])       # rows (b x c, c x a, a x b)
-    det = (m[..., 0:1, :] * cof[..., 0:1, :]).sum(-1, keepdim=True)
-    return cof, det
+def _pair_diff(v: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    return v[:, idx].prod(-1) @ torch.tensor([1.0, -1.0], dtype=v.dtype)
 
 
 def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -82,52 +36,109 @@ def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return a[..., _NEXT] * b[..., _PREV] - a[..., _PREV] * b[..., _NEXT]
 
 
+# matrix_to_axis_angle's table: 4 q q^T (row-major 4x4, q = (w, x, y, z)) as an affine map of the
+# row-major rotation: the diagonal is 1 + (+-m00 +- m11 +- m22), the off-diagonal entries the sums and
+# differences m21 - m12, m02 - m20, m10 - m01, m01 + m10, m02 + m20, m12 + m21 (Shepperd's numerators).
+def _qq_table() -> tuple[list[list[float]], list[float]]:
+    w = [[0.0] * 16 for _ in range(9)]
+    diag_signs = ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))
+    for k, sg in enumerate(diag_signs):
+        for c, d in enumerate((0, 4, 8)):
+            w[d][5 * k] = float(sg[c])
+    pairs = {(0, 1): (7, 5, -1), (0, 2): (2, 6, -1), (0, 3): (3, 1, -1),
+             (1, 2): (1, 3, 1), (1, 3): (2, 6, 1), (2, 3): (5, 7, 1)}
+    for (i, j), (a, b, sg) in pairs.items():
+        for col in (4 * i + j, 4 * j + i):
+            w[a][col] += 1.0
+            w[b][col] += float(sg)
+    return w, [1.0 if i % 5 == 0 else 0.0 for i in range(16)]
+
+
+_QQ_W, _QQ_B = _qq_table()
+
+
+def matrix_to_axis_angle(r: torch.Tensor) -> torch.Tensor:
+    """[N, 3, 3] rotation -> axis-angle [N, 3] rad, angle in [0, pi].
+
+    Shepperd's method without data-dependent control flow: 4 q q^T is an affine function of the matrix
+    (one Gemm); its row with the largest diagonal (best conditioned; the first on ties) is 4 q_k q, a
+    multiple of the quaternion. The axis-angle vector v * 2 atan(|v| / w) / |v| of (w, v) is invariant
+    to that multiple and to its sign, so the row is used as it is (no normalisation, no sign flip).
+    w = 0 (angle pi) gives atan(inf) = pi / 2; |v| = 0 gives 0.
+    """
+    m = r.reshape(-1, 9)
+    qq = torch.addmm(torch.tensor(_QQ_B, dtype=r.dtype), m, torch.tensor(_QQ_W, dtype=r.dtype))   # [N, 16]
+    k = torch.argmax(qq[:, [0, 5, 10, 15]], -1, keepdim=True)
+    row = torch.gather(qq, 1, k * 4 + torch.arange(4))                 # 4 q_k (w, x, y, z)
+    w, v = row.split([1, 3], 1)
+    n = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+    angle = torch.atan(n / (w + 0.0))                                  # + 0: w = -0 reads as +0 (atan2's pi)
+    return v * (2.0 * angle / torch.clamp(n, min=1e-30))
+
+
+def _newton_step(x: torch.Tensor, cof_idx: torch.Tensor, sign: torch.Tensor, first_row: torch.Tensor,
+                 tiny: torch.Tensor) -> torch.Tensor:
+    """One scaled Newton step of nearest_rotation on row-major 3x3 matrices stored as the columns of
+    x [9, N] (the batch last, so the cofactor Gather needs no Slice): 17 ONNX nodes."""
+    cof = sign @ x[cof_idx].prod(-2)                          # cofactor matrix, [9, N]
+    det = first_row @ (x * cof)                               # [1, N], expansion along the first row
+    det = torch.where(det.abs() < tiny, tiny, det)
+    inv_t = cof / det                                         # X^{-T}
+    g = torch.sqrt(torch.linalg.vector_norm(inv_t, dim=0, keepdim=True) /
+                   torch.linalg.vector_norm(x, dim=0, keepdim=True))
+    return 0.5 * (g * x + inv_t / g)
+
+
 @torch.jit.script
-def _polar_newton(x: torch.Tensor, iterations: int) -> torch.Tensor:
-    """The scaled Newton steps of nearest_rotation. Scripted so that the ONNX export writes one Loop
-    node with a ~25-node body instead of `iterations` unrolled copies (issue #13: session-open time
-    grows with the node count). Same arithmetic as _cofactor / _cross, step for step."""
-    nxt = torch.tensor([1, 2, 0])
-    prv = torch.tensor([2, 0, 1])
+def _polar_newton(x: torch.Tensor, iterations: int, cof_idx: torch.Tensor, sign: torch.Tensor,
+                  first_row: torch.Tensor, tiny: torch.Tensor) -> torch.Tensor:
+    """Scripted so that the ONNX export writes one Loop node around _newton_step (issue #13: session-open
+    time grows with the node count)."""
     for _ in range(iterations):
-        a = x.index_select(-2, nxt)                           # rows (b, c, a)
-        b = x.index_select(-2, prv)                           # rows (c, a, b)
-        cof = a.index_select(-1, nxt) * b.index_select(-1, prv) - a.index_select(-1, prv) * b.index_select(-1, nxt)
-        det = (x[..., 0:1, :] * cof[..., 0:1, :]).sum(-1, keepdim=True)
-        det = torch.where(det.abs() < 1e-30, torch.full_like(det, 1e-30), det)
-        inv_t = cof / det                                     # X^{-T}
-        g = torch.sqrt(torch.sqrt((inv_t * inv_t).sum((-1, -2), keepdim=True) /
-                                  torch.clamp((x * x).sum((-1, -2), keepdim=True), min=1e-30)))
-        x = 0.5 * (g * x + inv_t / g)
+        x = _newton_step(x, cof_idx, sign, first_row, tiny)
     return x
 
 
-def nearest_rotation(h: torch.Tensor, iterations: int = 10) -> torch.Tensor:
-    """Orthogonal polar factor of [..., 3, 3] (the Procrustes rotation maximising tr(R^T h)).
+def _polar_consts(dtype: torch.dtype) -> tuple[torch.Tensor, ...]:
+    """_newton_step's constants: cofactor table, (1, -1), first-row selector, determinant floor."""
+    return (torch.tensor(_COF_IDX), torch.tensor([1.0, -1.0], dtype=dtype),
+            torch.tensor([1.0] * 3 + [0.0] * 6, dtype=dtype), torch.tensor(1e-30, dtype=dtype))
 
-    Scaled Newton iteration X <- (g X + X^{-T} / g) / 2 with Frobenius scaling (Higham), which
-    converges quadratically from any nonsingular start; 10 steps reach float32 precision for
-    condition numbers up to ~1e6. If h has negative determinant (a reflection would fit better,
-    which a face never does unless the data are degenerate), the third row is replaced by the cross
-    product of the first two so the result is always a proper rotation that keeps the image-plane
-    rows.
+
+def nearest_rotation(h: torch.Tensor, iterations: int = 10, loop: bool = True) -> torch.Tensor:
+    """Orthogonal polar factor of [N, 3, 3] (the Procrustes rotation maximising tr(R^T h)).
+
+    Scaled Newton iteration X <- (g X + X^{-T} / g) / 2 with Frobenius scaling g = (|X^-1| / |X|)^(1/2)
+    (Higham), which converges quadratically from any nonsingular start: on random matrices of condition
+    number 10 to 1e6, 6 steps give the 10-step result to 4.4e-16 (tests/test_face_fit_export.py), 5 steps
+    are within 1e-10. If h has negative determinant (a reflection would fit better, which a face never
+    does unless the data are degenerate), the third row is replaced by the cross product of the first
+    two so the result is always a proper rotation that keeps the image-plane rows. loop=False unrolls
+    the steps in an ONNX export (more nodes, no Loop).
     """
-    fro = torch.sqrt((h * h).sum((-1, -2), keepdim=True))
-    x = _polar_newton(h / torch.clamp(fro, min=1e-30), iterations)
-    r0, r1 = x[..., 0, :], x[..., 1, :]
-    r0 = r0 / torch.sqrt((r0 * r0).sum(-1, keepdim=True))
-    r1 = r1 - (r0 * r1).sum(-1, keepdim=True) * r0
-    r1 = r1 / torch.sqrt((r1 * r1).sum(-1, keepdim=True))
-    return torch.stack([r0, r1, _cross(r0, r1)], -2)
+    x = h.permute(1, 2, 0).reshape(9, -1)                     # row-major matrices as columns
+    x = x / torch.clamp(torch.linalg.vector_norm(x, dim=0, keepdim=True), min=1e-30)
+    consts = _polar_consts(x.dtype)
+    if loop:
+        x = _polar_newton(x, iterations, *consts)
+    else:
+        for _ in range(iterations):
+            x = _newton_step(x, *consts)
+    a, b, _ = x.T.split(3, 1)
+    return _rows_to_rotation(a, b)
+
+
+def _rows_to_rotation(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Gram-Schmidt of two rows [N, 3] -> rows-orthonormal [N, 3, 3], the third row their cross product."""
+    r0 = a / torch.clamp(torch.linalg.vector_norm(a, dim=-1, keepdim=True), min=1e-6)
+    b = b - (r0 * b).sum(-1, keepdim=True) * r0
+    r01 = torch.cat([r0, b / torch.clamp(torch.linalg.vector_norm(b, dim=-1, keepdim=True), min=1e-6)], -1)
+    return torch.cat([r01, _pair_diff(r01, torch.tensor(_CROSS_IDX))], -1).reshape(-1, 3, 3)
 
 
 def six_d_to_matrix(x: torch.Tensor) -> torch.Tensor:
-    """Zhou et al.'s continuous 6D rotation representation [..., 6] -> rows-orthonormal [..., 3, 3]."""
-    a, b = x[..., :3], x[..., 3:]
-    r0 = a / torch.sqrt(torch.clamp((a * a).sum(-1, keepdim=True), min=1e-12))
-    b = b - (r0 * b).sum(-1, keepdim=True) * r0
-    r1 = b / torch.sqrt(torch.clamp((b * b).sum(-1, keepdim=True), min=1e-12))
-    return torch.stack([r0, r1, _cross(r0, r1)], -2)
+    """Zhou et al.'s continuous 6D rotation representation [N, 6] -> rows-orthonormal [N, 3, 3]."""
+    return _rows_to_rotation(*x.split(3, 1))
 
 
 def rotation_angle_deg(r_a: torch.Tensor, r_b: torch.Tensor) -> torch.Tensor:
@@ -148,5 +159,5 @@ def euler_camera(yaw: torch.Tensor, pitch: torch.Tensor, roll: torch.Tensor) -> 
     return rot(2, roll) @ rot(0, pitch) @ rot(1, -yaw) @ frontal
 
 
-__all__ = ["skew", "axis_angle_to_matrix", "matrix_to_quaternion", "matrix_to_axis_angle",
+__all__ = ["skew", "axis_angle_to_matrix", "matrix_to_axis_angle",
            "nearest_rotation", "six_d_to_matrix", "rotation_angle_deg", "euler_camera"]
