@@ -163,6 +163,11 @@ class SkinClearance(nn.Module):
             self.register_buffer(k, torch.from_numpy(np.ascontiguousarray(tables[k])))
         self.search = min(SEARCH, len(tables["clear_risk_ids"]))
         self.register_buffer("kernel", torch.from_numpy(kernel_weights(tables, rest)))
+        # Per face triangle and corner j: the edge opposite j lies on the mesh border, corner j is a
+        # border vertex ([F,6] bool; anatomy.skin.covered's test of the closest point).
+        fb = np.asarray(tables["clear_boundary"], bool)[np.asarray(tables["clear_faces"], np.int64)]  # [F,3]
+        edge = np.stack([fb[:, (j + 1) % 3] & fb[:, (j + 2) % 3] for j in range(3)], 1)
+        self.register_buffer("tri_border", torch.from_numpy(np.concatenate([edge, fb], 1)))
 
     def normals(self, ab: torch.Tensor, ac: torch.Tensor) -> torch.Tensor:
         """Area-weighted vertex normals (unnormalised) from the triangles' edge vectors [N,F,3]."""
@@ -199,30 +204,36 @@ class SkinClearance(nn.Module):
         plane = ((p - a_pt) * dirs).sum(-1) * inv  # [N,R], positive outside
         sel = torch.topk(plane, self.search, dim=1).indices  # [N,S]
         ct = self.clear_candidates.long()[sel]  # [N,S,T] triangle ids
-        ps = _batch_gather(p, sel)  # [N,S,3]
+        # Per-batch rows by one flat gather each; each candidate triangle's corner, edges and corner
+        # normals come from one [N*F, 18] table.
+        nb = torch._shape_as_tensor(p)[0]
+        rows = (torch.arange(nb) * p.shape[1]).reshape(-1, 1) + sel  # [N,S] rows of p.reshape(-1, 3)
+        pf = p.reshape(-1, 3)
+        ps = pf[rows]  # [N,S,3]
+        f3 = f.shape[0]
+        tt = torch.cat([ta, ab, ac, vn[:, f].reshape(-1, f3, 9)], -1).reshape(-1, 18)
+        g = tt[(torch.arange(nb) * f3).reshape(-1, 1, 1) + ct]  # [N,S,T,18]
         # ap per (vertex, candidate) by a gather of p's rows, not a [N,S,1,3] - [N,S,T,3] broadcast
-        ap = _batch_gather(p, sel.unsqueeze(-1).expand(ct.shape)) - _batch_gather(ta, ct)  # [N,S,T,3]
-        e_ab, e_ac = _batch_gather(ab, ct), _batch_gather(ac, ct)
+        ap = pf[rows.unsqueeze(-1).expand(ct.shape)] - g[..., 0:3]  # [N,S,T,3]
+        e_ab, e_ac = g[..., 3:6], g[..., 6:9]
         d1, d2 = (e_ab * ap).sum(-1), (e_ac * ap).sum(-1)
         aa, bc, cc = (e_ab * e_ab).sum(-1), (e_ab * e_ac).sum(-1), (e_ac * e_ac).sum(-1)
         bv, bw = _closest_weights(d1, d2, aa, bc, cc)
         dist2 = (ap * ap).sum(-1) - 2 * (bv * d1 + bw * d2) + bv * bv * aa + 2 * bv * bw * bc + bw * bw * cc
-        # The nearest candidate picked by a one-hot product (exact: one 1, the rest 0).
-        pick = (torch.argmin(dist2, dim=-1).unsqueeze(-1) == torch.arange(ct.shape[-1])).to(dist2.dtype)
-        tri = (ct.to(dist2.dtype) * pick).sum(-1).long()  # [N,S] triangle ids (exact below 2**53)
-        bv, bw = (bv * pick).sum(-1), (bw * pick).sum(-1)
-        p = ps
-        corners = [f[:, k][tri] for k in range(3)]  # 3 x [N,S]
-        q = _batch_gather(ta, tri) + bv.unsqueeze(-1) * _batch_gather(ab, tri) + bw.unsqueeze(-1) * _batch_gather(ac, tri)
-        bary = (1 - bv - bw, bv, bw)
-        nrm = sum(bary[k].unsqueeze(-1) * _batch_gather(vn, corners[k]) for k in range(3))
-        signed = torch.sign(((p - q) * nrm).sum(-1)) * _norm(p - q)
-        # anatomy.skin.covered: the closest point is not on the mesh border, and not too deep.
-        border = self.clear_boundary.to(torch.bool)
-        cb = [border[c] for c in corners]
-        on_b = [((bary[j] < 1e-6) & cb[(j + 1) % 3] & cb[(j + 2) % 3]) | ((bary[j] > 1 - 1e-6) & cb[j])
-                for j in range(3)]
-        on_b = on_b[0] | on_b[1] | on_b[2]
+        # The nearest candidate (the first of exact ties) and its table row, weights and border flags.
+        am = torch.argmin(dist2, dim=-1, keepdim=True)  # [N,S,1]
+        ta_p, ab_p, ac_p, n0, n1, n2 = torch.gather(g, 2, am.unsqueeze(-1).expand(-1, -1, 1, 18)).squeeze(2).split(3, -1)
+        bv, bw = torch.gather(bv, 2, am), torch.gather(bw, 2, am)  # [N,S,1]
+        flags = self.tri_border[torch.gather(ct, 2, am).squeeze(-1)]  # [N,S,6]
+        b0 = 1 - bv - bw
+        pq = ps - ta_p - bv * ab_p - bw * ac_p  # p - q, q the closest point
+        nrm = b0 * n0 + bv * n1 + bw * n2
+        signed = torch.sign((pq * nrm).sum(-1)) * _norm(pq)  # [N,S]
+        # anatomy.skin.covered: the closest point is not on the mesh border, and not too deep. On the
+        # border: on an edge (its opposite weight ~0) whose both corners are border vertices, or at a
+        # border corner (its weight ~1); tri_border holds those two flags per corner.
+        bary = torch.cat([b0, bv, bw], -1)  # [N,S,3]
+        on_b = (torch.cat([bary < 1e-6, bary > 1 - 1e-6], -1) & flags).any(-1)
         judged = (~on_b) & (torch.abs(signed) <= COVER_DEPTH_MM)
         need = torch.where(judged, torch.clamp(signed + CLEARANCE_MM, min=0.0), torch.zeros((), dtype=signed.dtype))
         need = torch.scatter(plane * 0.0, 1, sel, need)  # back to all risk vertices [N,R]
