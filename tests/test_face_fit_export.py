@@ -89,9 +89,9 @@ def _random_h(n, cond, seed):
 
 
 def test_polar_steps_are_the_componentwise_iteration():
-    """The lean Newton step (cofactors by one Gather, [9, N] layout, scripted Loop) is the component-wise
-    iteration to rounding, including the tiny-determinant guard; the Loop and the unrolled steps agree
-    bitwise."""
+    """The lean Newton step (cofactors by one Gather, [9, N] layout, scripted Loop, no / 2) is the
+    component-wise iteration to rounding, including the tiny-determinant guard; the Loop and the unrolled
+    steps agree bitwise."""
     from cranio_export.face_fit.rotations import _newton_step, _polar_consts, _polar_newton, nearest_rotation
 
     h = torch.randn(200, 3, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
@@ -104,7 +104,7 @@ def test_polar_steps_are_the_componentwise_iteration():
     for _ in range(10):
         unrolled = _newton_step(unrolled, *consts)
     assert torch.equal(looped, unrolled)
-    got = looped.T.reshape(-1, 3, 3)
+    got = looped.T.reshape(-1, 3, 3) / 2.0  # the lean step leaves Newton's / 2 out: each iterate is 2x (exact)
     ref = _polar_reference(x0, 10)
     ok = torch.isfinite(ref).all(-1).all(-1)
     assert ok[3:].all()
@@ -112,20 +112,24 @@ def test_polar_steps_are_the_componentwise_iteration():
     assert torch.equal(nearest_rotation(h, 6, loop=True), nearest_rotation(h, 6, loop=False))
 
 
-@pytest.mark.parametrize("cond", [1.0, 11.0, 1e3, 1e6])
-def test_six_polar_steps_reach_the_ten_step_rotation(cond):
-    """The face fit's alignments run 6 Newton steps (RegressorConfig.polar_steps; the faces' cross-covariances
-    have condition numbers <= 11): on random matrices up to condition 1e6 that is the 10-step rotation to
-    rounding (5 steps would not be at 1e6: ~3e-10), and a reflection still comes out a proper rotation."""
+@pytest.mark.parametrize("cond", [1.0, 11.0, 1e3, 1e6, 1e12])
+def test_five_polar_steps_reach_the_ten_step_rotation(cond):
+    """The face fit's alignments run 5 Newton steps (RegressorConfig.polar_steps): the faces' cross-covariances
+    have condition numbers <= 11 (2,000 held-out synthetic sets), where that is the 10-step rotation to
+    rounding; at any condition number within 1e-9 (6 steps: to rounding). A reflection still comes out a
+    proper rotation. 4 steps would not do (1.7e-8 at condition 11)."""
+    from cranio_export.face_fit.regressor import RegressorConfig
     from cranio_export.face_fit.rotations import nearest_rotation
 
-    h = _random_h(500, cond, seed=int(cond))
+    steps = RegressorConfig(1, 1).polar_steps
+    h = _random_h(500, cond, seed=int(np.log10(cond)) + 1)
     h[:50, 2] *= -1.0                                   # det < 0: the third row is the cross product
-    r6, r10 = nearest_rotation(h, 6), nearest_rotation(h, 10)
-    assert (r6 - r10).abs().max() < 2e-15, (r6 - r10).abs().max()
-    assert torch.allclose(torch.det(r6), torch.ones(500, dtype=torch.float64), atol=1e-12)
-    if cond >= 1e6:
-        assert (nearest_rotation(h, 5) - r10).abs().max() > 1e-12  # the margin is real
+    r, r10 = nearest_rotation(h, steps), nearest_rotation(h, 10)
+    assert (r - r10).abs().max() < (2e-15 if cond <= 11 else 1e-9), (r - r10).abs().max()
+    assert (nearest_rotation(h, 6) - r10).abs().max() < 2e-15
+    assert torch.allclose(torch.det(r), torch.ones(500, dtype=torch.float64), atol=1e-12)
+    if cond == 11.0:
+        assert (nearest_rotation(h, steps - 1) - r10).abs().max() > 1e-10  # the margin is real
 
 
 def test_folded_first_layer_is_the_trained_layer(setup):
@@ -145,7 +149,7 @@ def test_folded_first_layer_is_the_trained_layer(setup):
 
 
 def test_graph_is_lean(setup):
-    """#13: the Newton polar steps export as ONNX Loop nodes with a 17-op body, the alignment's sums as
+    """#13: the Newton polar steps export as ONNX Loop nodes with a 16-op body, the alignment's sums as
     MatMuls and the rest without shape arithmetic: face_fit is ONNX Runtime's per-node cost."""
     _, _, _, exported = setup
     model = onnx.load_from_string(exported["learned"])
@@ -154,7 +158,7 @@ def test_graph_is_lean(setup):
     assert not {"Shape", "ConstantOfShape", "Expand"} & set(ops), ops
     for loop in (n for n in model.graph.node if n.op_type == "Loop"):
         body = [n.op_type for n in loop.attribute[0].g.node if n.op_type not in ("Constant", "Identity")]
-        assert len(body) <= 17, body
+        assert len(body) <= 16, body
 
 
 def test_output_dims_are_named(setup):

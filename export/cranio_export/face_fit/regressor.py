@@ -31,9 +31,11 @@ class RegressorConfig:
     layers: int = 3
     align_passes: int = 2
     align_robust_mm: float = 6.0
-    # Newton steps of each alignment's polar factor: 6 give the 10-step result to 4.4e-16 (float64) for
-    # condition numbers up to 1e6 (faces: <= 11); trained with 10 (#13: fewer nodes, same rotations).
-    polar_steps: int = 6
+    # Newton steps of each alignment's polar factor (trained with 10; #13: each step is 16 ONNX nodes):
+    # the faces' cross-covariances have condition numbers <= 11, where 5 steps give the 10-step rotation
+    # to 3.3e-16 (any condition number: within 3.1e-10; 6 steps: 4.4e-16). 5, 6 and 10 steps export
+    # bitwise-equal outputs on 2,000 held-out synthetic landmark sets and the fixture photos'.
+    polar_steps: int = 5
 
     def to_dict(self) -> dict:
         return asdict(self)

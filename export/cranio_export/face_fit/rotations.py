@@ -79,14 +79,15 @@ def matrix_to_axis_angle(r: torch.Tensor) -> torch.Tensor:
 def _newton_step(x: torch.Tensor, cof_idx: torch.Tensor, sign: torch.Tensor, first_row: torch.Tensor,
                  tiny: torch.Tensor) -> torch.Tensor:
     """One scaled Newton step of nearest_rotation on row-major 3x3 matrices stored as the columns of
-    x [9, N] (the batch last, so the cofactor Gather needs no Slice): 17 ONNX nodes."""
+    x [9, N] (the batch last, so the cofactor Gather needs no Slice): 16 ONNX nodes."""
     cof = sign @ x[cof_idx].prod(-2)                          # cofactor matrix, [9, N]
     det = first_row @ (x * cof)                               # [1, N], expansion along the first row
     det = torch.where(det.abs() < tiny, tiny, det)
     inv_t = cof / det                                         # X^{-T}
     g = torch.sqrt(torch.linalg.vector_norm(inv_t, dim=0, keepdim=True) /
                    torch.linalg.vector_norm(x, dim=0, keepdim=True))
-    return 0.5 * (g * x + inv_t / g)
+    return g * x + inv_t / g  # Newton's (...) / 2 left out: the next step and the row normalisation
+    #                           undo any power-of-2 scale of x exactly, so the result has the same bits
 
 
 @torch.jit.script
@@ -109,9 +110,9 @@ def nearest_rotation(h: torch.Tensor, iterations: int = 10, loop: bool = True) -
     """Orthogonal polar factor of [N, 3, 3] (the Procrustes rotation maximising tr(R^T h)).
 
     Scaled Newton iteration X <- (g X + X^{-T} / g) / 2 with Frobenius scaling g = (|X^-1| / |X|)^(1/2)
-    (Higham), which converges quadratically from any nonsingular start: on random matrices of condition
-    number 10 to 1e6, 6 steps give the 10-step result to 4.4e-16 (tests/test_face_fit_export.py), 5 steps
-    are within 1e-10. If h has negative determinant (a reflection would fit better, which a face never
+    (Higham), which converges quadratically from any nonsingular start: on random matrices, 5 steps give
+    the 10-step result to 3.3e-16 up to condition number 11 and within 3.1e-10 at any condition number,
+    6 steps to 4.4e-16 (tests/test_face_fit_export.py). If h has negative determinant (a reflection would fit better, which a face never
     does unless the data are degenerate), the third row is replaced by the cross product of the first
     two so the result is always a proper rotation that keeps the image-plane rows. loop=False unrolls
     the steps in an ONNX export (more nodes, no Loop).
