@@ -15,7 +15,10 @@ the landmarker gets the base folder's detector ROIs (one face each). --profile a
 per-op-type profile (ms per call, profiler overhead included) of each graph on the astronaut. --options times
 the last folder's graphs under ONNX Runtime's own options instead (optimisation levels, prepacking off, no CPU
 memory arena, the ORT-format file of the ORT_ENABLE_ALL-optimised graph), each as a ratio to the contract's
-settings and checked bitwise against them.
+settings and checked bitwise against them. --photos compares the folders' outputs only (no timing) on real
+photos (benchmarks/vision_real_photos.py's registry photos and variants) and on the astronaut resized to 2000x1500 and
+to 4000x3000 then downscaled to 2048x1536 as the runtimes do: the whole pipeline (detector, short and full range, then
+the landmarker on that folder's own ROIs), and the landmarker on the base folder's ROIs.
 """
 from __future__ import annotations
 
@@ -126,6 +129,48 @@ def _options(a) -> int:
     return 0
 
 
+def _photos(a) -> int:
+    import cv2
+    from vision_real_photos import images as real_photos
+    imgs = [(d["name"], d["image"]) for d in real_photos()]
+    ast = _images()["astronaut"]
+    imgs.append(("astronaut_2000x1500", cv2.resize(ast, (2000, 1500), interpolation=cv2.INTER_LINEAR)))
+    big = cv2.resize(ast, (4000, 3000), interpolation=cv2.INTER_LINEAR)
+    imgs.append(("astronaut_4000x3000_to_2048", cv2.resize(big, (2048, 1536), interpolation=cv2.INTER_AREA)))
+    thr = np.array([0.5], np.float32)
+    base, others = a.folders[0], a.folders[1:]
+    sess = {(f, m): _session(f / f"{m}.onnx") for f in a.folders for m in ("detector", "detector_full", "landmarker")}
+    worst = {f: collections.defaultdict(float) for f in others}
+    faces = 0
+    for name, img in imgs:
+        for det in ("detector", "detector_full"):
+            ref = sess[(base, det)].run(None, {"image": img, "score_threshold": thr})
+            faces += len(ref[0])
+            ref_lm = sess[(base, "landmarker")].run(None, {"image": img, "rois": ref[3]}) if len(ref[3]) else None
+            for f in others:
+                got = sess[(f, det)].run(None, {"image": img, "score_threshold": thr})
+                w = worst[f]
+                if [g.shape for g in got] != [r.shape for r in ref]:
+                    w[f"{det} faces differ"] += 1
+                    continue
+                for k, r, g in zip(("boxes", "keypoints", "scores", "rois"), ref, got):
+                    if r.size:
+                        w[f"{det} {k}"] = max(w[f"{det} {k}"], float(np.abs(r.astype(np.float64) - g).max()))
+                if ref_lm is None:
+                    continue
+                for tag, rois in (("own ROIs", got[3]), ("base ROIs", ref[3])):
+                    lm = sess[(f, "landmarker")].run(None, {"image": img, "rois": rois})
+                    for k, r, g in zip(("landmarks", "presence"), ref_lm, lm):
+                        key = f"landmarker ({tag}, {det}) {k}"
+                        w[key] = max(w[key], float(np.abs(r.astype(np.float64) - g).max()))
+    print(f"{len(imgs)} images, {faces} detections by the base graphs (short + full range); max |difference| against {base}:")
+    for f in others:
+        print(f"  {f}")
+        for k, v in worst[f].items():
+            print(f"    {k:<48} {v:.2e}")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("folders", nargs="+", type=Path)
@@ -134,9 +179,12 @@ def main() -> int:
     ap.add_argument("--models", default="detector,landmarker")
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--options", action="store_true", help="ONNX Runtime's own options on the last folder's graphs")
+    ap.add_argument("--photos", action="store_true", help="output differences on real photos and large images, no timing")
     a = ap.parse_args()
     if a.options:
         return _options(a)
+    if a.photos:
+        return _photos(a)
     images = _images()
     models = a.models.split(",")
     sess = {(f, m): _session(f / f"{m}.onnx") for f in a.folders for m in models}

@@ -83,14 +83,15 @@ class BlazeFace(nn.Module):
 
 
 def _iou_matrix(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """IoU [K, M] of boxes a [K, 4] and b [M, 4] (xmin, ymin, xmax, ymax); 0 for empty boxes."""
-    ix0 = torch.maximum(a[:, None, 0], b[None, :, 0])
-    iy0 = torch.maximum(a[:, None, 1], b[None, :, 1])
-    ix1 = torch.minimum(a[:, None, 2], b[None, :, 2])
-    iy1 = torch.minimum(a[:, None, 3], b[None, :, 3])
-    inter = (ix1 - ix0).clamp(min=0) * (iy1 - iy0).clamp(min=0)
-    area_a = ((a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1]))[:, None]
-    area_b = ((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]))[None, :]
+    """IoU [K, M] of boxes a [K, 4] and b [M, 4] (xmin, ymin, xmax, ymax); 0 for empty boxes. x and y
+    together ([K, 2, M], b transposed: the broadcast runs along M, not along a 2-float innermost axis),
+    the same float operations as coordinate by coordinate."""
+    bt = b.t()  # [4, M]
+    wh = (torch.minimum(a[:, 2:4, None], bt[None, 2:4]) - torch.maximum(a[:, 0:2, None], bt[None, 0:2])).clamp(min=0)
+    inter = wh[:, 0] * wh[:, 1]
+    da, db = a[:, 2:4] - a[:, 0:2], bt[2:4] - bt[0:2]
+    area_a = da[:, 0:1] * da[:, 1:2]  # [K, 1]
+    area_b = db[0:1] * db[1:2]  # [1, M]
     union = area_a + area_b - inter
     valid = (area_a > 0) & (area_b > 0) & (union > 0)
     v = valid.to(torch.float32)
@@ -133,14 +134,15 @@ def weighted_nms(boxes: torch.Tensor, coords: torch.Tensor, scores: torch.Tensor
     Selection equals hard NMS; each kept detection's coordinates become the score-weighted
     mean over the candidates it absorbs (IoU > iou and not absorbed by a higher-scored kept
     detection); its score stays the top candidate's. Returns (blended coords [K, C],
-    scores [K]) sorted by descending score."""
+    scores [K]) sorted by descending score. (The blend runs over all anchors, non-candidates
+    weighted 0: picking the candidates first would change the matmul's summation order, and so the
+    detections' last bits and the landmarks of their ROIs by up to ~5e-4 px.)"""
     sel = _NonMaxSuppression.apply(
         boxes.unsqueeze(0), scores.reshape(1, 1, -1),
         torch.tensor([max_detections], dtype=torch.int64),
         torch.tensor([iou], dtype=torch.float32), score_threshold)[:, 2]
-    kept_boxes = boxes.index_select(0, sel)
     cand = (scores > score_threshold).to(torch.float32)
-    member = (_iou_matrix(kept_boxes, boxes) > iou).to(torch.float32) * cand[None, :]
+    member = (_iou_matrix(boxes.index_select(0, sel), boxes) > iou).to(torch.float32) * cand[None, :]
     # a kept detection always belongs to its own cluster (guards degenerate zero-area boxes,
     # whose IoU is 0, against a 0/0)
     own = (torch.arange(boxes.shape[0])[None, :] == sel[:, None]).to(torch.float32)
@@ -165,6 +167,10 @@ class FaceDetector(nn.Module):
         self.cfg = cfg
         self.blazeface = BlazeFace(cfg, tflite_path)
         self.register_buffer("anchors", torch.from_numpy(ssd_anchors(cfg)), persistent=False)
+        # [M, 16] anchor centres in crop px under the x, y columns of the centre and the 6 keypoints, 0 under the size
+        px = ssd_anchors(cfg) * np.float32(cfg.input_size)
+        rows = np.concatenate([px, np.zeros_like(px), np.tile(px, NUM_KEYPOINTS)], axis=1)
+        self.register_buffer("anchor_rows", torch.from_numpy(rows), persistent=False)
 
     def preprocess(self, image: torch.Tensor):
         """Letterboxed network input [1, S, S, 3] in [-1, 1] and the letterbox affine [1, 2, 3]."""
@@ -176,16 +182,13 @@ class FaceDetector(nn.Module):
 
     def decode(self, raw: torch.Tensor, lb: torch.Tensor) -> torch.Tensor:
         """Raw regressors [M, 16] -> [M, 16] image px: xmin, ymin, xmax, ymax, 6 x (x, y)."""
-        s = float(self.cfg.input_size)
         inv = roi.invert_affine(lb)[0]
-        anchor_px = self.anchors * s
-        centre = raw[:, 0:2] + anchor_px
-        half = raw[:, 2:4] * 0.5
-        # flat [M, 12] / [M, 16] rows with the anchors and the shift tiled to them, not [M, 6, 2] + [M, 1, 2]
-        # and [M, 8, 2] + [2]: the same sums, but ONNX Runtime broadcasts a 2-float innermost axis row by row
-        # (~0.15 ms each on 896 anchors, issue #13)
-        kps = raw[:, 4:] + anchor_px.repeat(1, NUM_KEYPOINTS)  # crop px
-        pts = torch.cat([centre - half, centre + half, kps], dim=1)
+        # one [M, 16] sum with the anchors tiled to the centre and keypoint columns (0 under the box size): the
+        # same sums as centre = raw[:, :2] + anchor, keypoints = raw[:, 4:] + anchor, and flat rows rather than
+        # [M, 6, 2] + [M, 1, 2] (ONNX Runtime broadcasts a 2-float innermost axis row by row, issue #13)
+        t = raw + self.anchor_rows
+        centre, half = t[:, 0:2], t[:, 2:4] * 0.5
+        pts = torch.cat([centre - half, centre + half, t[:, 4:]], dim=1)  # crop px
         return pts * inv[0, 0] + inv[:, 2].repeat(2 + NUM_KEYPOINTS)  # letterbox is scale + translation only
 
     def forward(self, image: torch.Tensor, score_threshold: torch.Tensor):

@@ -117,45 +117,69 @@ class AttentionFaceMesh(nn.Module):
         return torch.cat([xy, z.unsqueeze(-1)], dim=-1), outs[self._flag_out].reshape(-1)
 
 
+# The landmark geometry below works on [N, 3, P] (x, y, z rows; P = 468 or 478): each operation then
+# broadcasts along the P points, not along a 2- or 3-float innermost axis (which ONNX Runtime broadcasts
+# row by row), and x and y share one operation each (fewer ONNX nodes, issue #13). The float operations are
+# those of the point-by-point formulas.
+
+def _unwarp_rows(rows: torch.Tensor, inv: torch.Tensor) -> torch.Tensor:
+    """Crop-px landmark rows [N, 3, P] -> image px rows [N, 3, P] through inv = A^-1 [N, 2, 3]; z is
+    divided by the ROI's crop-per-image scale (multiplied by sqrt |det A^-1|), in the pixel scale of x, y."""
+    x, y, z = rows.split(1, dim=1)
+    c0, c1, c2 = inv.split(1, dim=2)  # [N, 2, 1]: the columns of A^-1
+    xy = c0 * x + c1 * y + c2
+    p, q, r, s = inv[:, :, 0:2].reshape(-1, 4).split(1, dim=1)
+    det = p * s - q * r  # [N, 1]
+    return torch.cat([xy, z * torch.sqrt(torch.abs(det)).unsqueeze(-1)], dim=1)
+
+
 def unwarp_landmarks(lm_crop: torch.Tensor, rois: torch.Tensor) -> torch.Tensor:
     """Crop-px landmarks [N, P, 3] -> image px through the inverse ROI affine; z is divided
     by the ROI's crop-per-image scale so it stays in the same pixel scale as x and y."""
-    inv = roi.invert_affine(rois)
-    xy = roi.apply_affine(inv, lm_crop[..., :2])
-    det = inv[:, 0, 0] * inv[:, 1, 1] - inv[:, 0, 1] * inv[:, 1, 0]
-    z = lm_crop[..., 2] * torch.sqrt(torch.abs(det))[:, None]
-    return torch.cat([xy, z.unsqueeze(-1)], dim=-1)
+    return _unwarp_rows(lm_crop.transpose(1, 2), roi.invert_affine(rois)).transpose(1, 2)
+
+
+def _landmark_rois_rows(rows: torch.Tensor) -> torch.Tensor:
+    xy = rows[:, 0:2]  # [N, 2, P]
+    boxes = torch.cat([torch.amin(xy, dim=2), torch.amax(xy, dim=2)], dim=-1)
+    eyes = xy[:, :, [ROI_EYE_START, ROI_EYE_END]].transpose(1, 2)  # [N, 2 points, 2]
+    return roi.face_roi_affine(boxes, eyes)
 
 
 def landmark_rois(lm_image: torch.Tensor) -> torch.Tensor:
     """The next ROI from landmarks in image px [N, P, 3] (468 or the refined 478, as MediaPipe), as MediaPipe tracks a face between video
     frames: bounding box of all landmarks, rotation from the eye corners (roi.face_roi_affine rules)."""
-    xy = lm_image[..., :2]
-    lo = torch.amin(xy, dim=1)
-    hi = torch.amax(xy, dim=1)
-    boxes = torch.cat([lo, hi], dim=-1)
-    eyes = torch.stack([xy[:, ROI_EYE_START], xy[:, ROI_EYE_END]], dim=1)
-    return roi.face_roi_affine(boxes, eyes)
+    return _landmark_rois_rows(lm_image.transpose(1, 2))
+
+
+def _roll_offset_rows(rows: torch.Tensor) -> torch.Tensor:
+    d = rows[:, 0:2, ROI_EYE_END] - rows[:, 0:2, ROI_EYE_START]  # [N, 2]
+    dd = d * d
+    dx, dy = d.split(1, dim=1)
+    den = torch.sqrt(dd[:, 0:1] + dd[:, 1:2]) + dx
+    den = den + (den <= 0).to(torch.float32) * 1e-12
+    return (torch.atan(dy / den) * (360.0 / torch.pi))[:, 0]
 
 
 def roll_offset_degrees(lm_crop: torch.Tensor) -> torch.Tensor:
     """Signed angle (degrees) of the landmarks' eye line in the crop, i.e. how far the ROI's rotation
     is from the face's roll. Half-angle form 2 atan(dy / (|d| + dx)): exact, no Atan2 in ONNX;
     +-180 only for an eye line pointing straight back, where it degrades to a large finite value."""
-    d = lm_crop[:, ROI_EYE_END, :2] - lm_crop[:, ROI_EYE_START, :2]
-    norm = torch.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
-    den = norm + d[:, 0]
-    den = den + (den <= 0).to(torch.float32) * 1e-12
-    return torch.atan(d[:, 1] / den) * (360.0 / torch.pi)
+    return _roll_offset_rows(lm_crop.transpose(1, 2))
+
+
+def _in_image_rows(rows: torch.Tensor, h: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    xy = rows[:, 0:2]
+    inside = (xy >= 0) & (xy <= torch.stack([w, h]).reshape(1, 2, 1))
+    ix, iy = inside.split(1, dim=1)
+    p = int(rows.shape[2])
+    # a matmul, not ReduceSum (see blazeface.weighted_nms)
+    return (((ix & iy).to(torch.float32) @ torch.ones(p, 1)) / float(p))[:, 0, 0]
 
 
 def in_image_fraction(lm_image: torch.Tensor, h: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """Fraction [N] of the landmarks whose (x, y) lie inside the image [0, W] x [0, H]."""
-    x, y = lm_image[..., 0], lm_image[..., 1]
-    inside = ((x >= 0) & (x <= w) & (y >= 0) & (y <= h)).to(torch.float32)
-    # a matmul, not ReduceSum (see blazeface.weighted_nms)
-    p = int(lm_image.shape[1])
-    return (inside @ torch.ones(p, 1))[:, 0] / float(p)
+    return _in_image_rows(lm_image.transpose(1, 2), h, w)
 
 
 class FaceLandmarker(nn.Module):
@@ -171,14 +195,17 @@ class FaceLandmarker(nn.Module):
         self.facemesh = AttentionFaceMesh(tflite_path) if attention else FaceMesh(tflite_path)
         self.num_landmarks = NUM_REFINED if attention else NUM_LANDMARKS
 
-    def crops(self, image: torch.Tensor, rois: torch.Tensor) -> torch.Tensor:
-        """Network input [N, 192, 192, 3] in [0, 1]."""
+    def crops(self, image: torch.Tensor, rois: torch.Tensor, inv: torch.Tensor | None = None) -> torch.Tensor:
+        """Network input [N, 192, 192, 3] in [0, 1]; inv: roi.invert_affine(rois) when the caller has it."""
+        inv = roi.invert_affine(rois) if inv is None else inv
         # NCHW -> NHWC here and back to NCHW at the network's input: ONNX Runtime cancels the pair
-        return (roi.sample_crops(image, roi.invert_affine(rois), INPUT_SIZE, "border") / 255.0).permute(0, 2, 3, 1)
+        return (roi.sample_crops(image, inv, INPUT_SIZE, "border") / 255.0).permute(0, 2, 3, 1)
 
     def forward(self, image: torch.Tensor, rois: torch.Tensor):
-        lm, logit = self.facemesh(self.crops(image, rois))
-        lm_image = unwarp_landmarks(lm, rois)
+        inv = roi.invert_affine(rois)
+        lm, logit = self.facemesh(self.crops(image, rois, inv))
+        crop_rows = lm.transpose(1, 2)  # [N, 3, P]
+        rows = _unwarp_rows(crop_rows, inv)
         h, w = roi.image_hw(image)
-        return (lm_image, torch.sigmoid(logit), landmark_rois(lm_image), roll_offset_degrees(lm),
-                in_image_fraction(lm_image, h, w))
+        return (rows.transpose(1, 2), torch.sigmoid(logit), _landmark_rois_rows(rows), _roll_offset_rows(crop_rows),
+                _in_image_rows(rows, h, w))

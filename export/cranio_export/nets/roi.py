@@ -190,22 +190,22 @@ def face_roi_affine(boxes: torch.Tensor, keypoints: torch.Tensor,
 
     MediaPipe's rules: centre = box centre; side = scale * max(box width, box height) (square_long);
     rotation = angle of the line right eye (kp 0) -> left eye (kp 1), so the crop shows the eyes
-    level. The crop x axis runs along that eye line."""
-    cx = (boxes[:, 0] + boxes[:, 2]) * 0.5
-    cy = (boxes[:, 1] + boxes[:, 3]) * 0.5
-    side = torch.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]) * scale
+    level. The crop x axis runs along that eye line. Written on [N, 2] pairs (x, y together): the same
+    float operations as coordinate by coordinate, in fewer ONNX nodes (issue #13)."""
+    centre = (boxes[:, 0:2] + boxes[:, 2:4]) * 0.5  # cx, cy
+    extent = boxes[:, 2:4] - boxes[:, 0:2]
+    side = torch.maximum(extent[:, 0:1], extent[:, 1:2]) * scale  # [N, 1]
     d = keypoints[:, 1, :] - keypoints[:, 0, :]
-    norm = torch.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])  # no ReduceSum: ORT mis-shapes it on N = 0
+    dd = d * d
+    norm = torch.sqrt(dd[:, 0:1] + dd[:, 1:2])  # no ReduceSum: ORT mis-shapes it on N = 0
     # coincident eyes: angle 0 as atan2(0, 0) in MediaPipe (arithmetic, no *_like ops, whose
     # traced shapes would be frozen)
     degenerate = (norm <= 0).to(torch.float32)
-    safe = norm + degenerate
-    cos = d[:, 0] / safe + degenerate
-    sin = d[:, 1] / safe
+    cs = d / (norm + degenerate) + degenerate * torch.tensor([1.0, 0.0])  # cos, sin
     k = size / side
-    a, b = k * cos, k * sin
-    c, e = -k * sin, k * cos
-    half = size * 0.5
-    tx = half - (a * cx + b * cy)
-    ty = half - (c * cx + e * cy)
-    return torch.stack([torch.stack([a, b, tx], -1), torch.stack([c, e, ty], -1)], -2)
+    row0 = k * cs  # a = k cos, b = k sin
+    row1 = k * cs.flip(1) * torch.tensor([-1.0, 1.0])  # c = -k sin, e = k cos
+    lin = torch.stack([row0, row1], dim=1)  # [N, 2, 2]
+    prod = lin * centre[:, None, :]
+    shift = size * 0.5 - (prod[..., 0] + prod[..., 1])  # tx = half - (a cx + b cy), ty = half - (c cx + e cy)
+    return torch.cat([lin, shift.unsqueeze(-1)], dim=-1)
