@@ -110,17 +110,15 @@ class SkullDecoder(nn.Module):
             self.register_buffer("sc_phase", torch.tensor([0.0, np.pi / 2], dtype=torch.float64))
             self.register_buffer("rot_coef", torch.from_numpy(np.stack([-k64.reshape(9), -(k64 @ k64).reshape(9)])))
             self.register_buffer("rot_bias", torch.from_numpy((k64 @ k64).reshape(9).copy()))
-            # Both moves reach the vertices in one gather: the union of jaw and risk rows, each with
-            # its row in [0 | jaw deltas] and in [0 | clearance pushes].
+            # Both moves act on the union of the jaw and risk rows: union_jaw_w 1 on its jaw rows,
+            # union_risk_pos the risk rows' places in it, union_risk_slot its rows in [0 | pushes].
             risk = np.asarray(clearance["clear_risk_ids"], np.int64)
             risk_slot = np.zeros(v, np.int32)
             risk_slot[risk] = np.arange(1, len(risk) + 1)
             union = np.union1d(jaw_ids, risk)
-            union_slot = np.zeros(v, np.int32)
-            union_slot[union] = np.arange(1, len(union) + 1)
-            for name, a in (("union_ids", union), ("union_jaw_slot", jaw_slot[union]),
-                            ("union_risk_slot", risk_slot[union]), ("union_slot", union_slot),
-                            ("risk_jaw_slot", jaw_slot[risk])):
+            self.register_buffer("union_jaw_w", torch.from_numpy(np.isin(union, jaw_ids).astype(np.uint8)[:, None]))
+            for name, a in (("union_ids", union), ("union_risk_pos", np.searchsorted(union, risk)),
+                            ("union_risk_slot", risk_slot[union])):
                 self.register_buffer(name, torch.from_numpy(np.asarray(a, np.int32)))
 
     @classmethod
@@ -144,8 +142,8 @@ class SkullDecoder(nn.Module):
         v0 = (self.mean.to(lin) + skull_coeffs.to(lin) @ self.basis.to(lin)).reshape(-1, self.num_vertices, 3)
         out_dtype = skull_coeffs.dtype
         hinge = self.hinge_point.to(d)
-        moving = v0[:, self.jaw_ids.long()].to(d)  # [N,J,3]
         if self.clearance is None:
+            moving = v0[:, self.jaw_ids.long()].to(d)  # [N,J,3]
             t = jaw.to(d).unsqueeze(-1)  # [N,1,1]
             rot = torch.eye(3, dtype=d) + torch.sin(t) * self.rod_k.to(d) + (1.0 - torch.cos(t)) * self.rod_k2.to(d)
             jaw_delta = _zero_row_first((moving - hinge) @ rot.transpose(1, 2) + hinge - moving)
@@ -154,16 +152,21 @@ class SkullDecoder(nn.Module):
         # ~15 ns per row, 5-10x a same-shape op, so constants are expanded to the tensors' own shapes
         # (Expand of constants: folded at load) and per-row scalars stay scalars as long as they can.
         q = (torch.sin(jaw.to(d) + self.sc_phase) @ self.rot_coef + self.rot_bias).reshape(-1, 3, 3)  # R^T - I
-        jaw_delta = _zero_row_first((moving - hinge.expand(self.num_jaw, 3)) @ q)
+        # Everything that moves is in the union of the jaw and risk rows: one gather of them, the jaw
+        # delta on all of them (times 0 off the jaw, exact), the risk rows read from there.
+        u = self.union_ids.shape[0]
+        vu = v0[:, self.union_ids.long()]  # [N,U,3]
+        xu = vu.to(d)
+        delta = self.union_jaw_w.to(d).expand(u, 3) * ((xu - hinge.expand(u, 3)) @ q)
+        p = (xu + delta)[:, self.union_risk_pos.long()]  # [N,R,3] jaw-posed risk rows
         # The face's identity part in `lin` as the skull's (a double GEMV is slow in ONNX Runtime; float32:
         # ~1e-5 mm on a face 100 mm across), posed in float64.
         f0 = (self.face_mean.to(lin) + shape.to(lin) @ self.face_basis.to(lin)).reshape(-1, self.num_face_vertices, 3).to(d)
         fshape = (self.num_face_vertices, 3)
         face = f0 + self.face_jaw_weight.to(d).reshape(fshape[:1] + (1,)).expand(fshape) * ((f0 - hinge.expand(fshape)) @ q)
-        # The clearance sees the jaw-posed risk rows only. ONNX Runtime cannot broadcast its tables
-        # against an empty batch, so it runs on max(N, 1) rows (the mean pair fills in for N = 0).
+        # ONNX Runtime cannot broadcast the clearance's tables against an empty batch, so it runs on
+        # max(N, 1) rows (the mean pair fills in for N = 0).
         risk = self.clearance.clear_risk_ids.long()
-        p = v0[:, risk].to(d) + jaw_delta[:, self.risk_jaw_slot.long()]
         n_t = torch._shape_as_tensor(v0)[0]
         rows = torch.arange(torch.clamp(n_t, min=1))
         face_mean = self.face_mean.to(d).reshape(1, self.num_face_vertices, 3)
@@ -171,11 +174,11 @@ class SkullDecoder(nn.Module):
         push = self.clearance(torch.cat([p, rest_risk], 0).index_select(0, rows),
                               torch.cat([face, face_mean], 0).index_select(0, rows))
         push = _zero_row_first(push.index_select(0, torch.arange(n_t)))
-        moved = jaw_delta[:, self.union_jaw_slot.long()] - push[:, self.union_risk_slot.long()]
+        moved = delta - push[:, self.union_risk_slot.long()]
         # Only the union rows change: written into v0 by one ScatterND on the flattened rows (a gather
-        # of all V rows through union_slot cost ONNX Runtime 3x as much).
+        # of all V rows through a slot table cost ONNX Runtime 3x as much).
         rows_u = (torch.arange(n_t).unsqueeze(1) * self.num_vertices + self.union_ids.long()).reshape(-1)
-        new_u = (v0[:, self.union_ids.long()] + moved.to(lin)).reshape(-1, 3)
+        new_u = (vu + moved.to(lin)).reshape(-1, 3)
         out = v0.reshape(-1, 3).index_put((rows_u,), new_u).reshape(-1, self.num_vertices, 3)
         return out if out.dtype == out_dtype else out.to(out_dtype)  # no Cast node for float32 -> float32
 
