@@ -89,13 +89,13 @@ def _random_h(n, cond, seed):
 
 
 def test_polar_steps_are_the_componentwise_iteration():
-    """The lean Newton step (cofactors by one Gather, [9, N] layout, scripted Loop, no / 2) is the
-    component-wise iteration to rounding, including the tiny-determinant guard; the Loop and the unrolled
-    steps agree bitwise."""
+    """The lean Newton step (cofactors by one Gather, [9, N] layout, scripted Loop, no division by the
+    determinant) is the component-wise iteration up to a positive factor, to rounding; singular inputs stay
+    finite; the Loop and the unrolled steps agree bitwise."""
     from cranio_export.face_fit.rotations import _newton_step, _polar_consts, _polar_newton, nearest_rotation
 
     h = torch.randn(200, 3, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
-    h[:3] = h[:3, :1].transpose(1, 2) * h[:3, 1:2]  # rank 1: the tiny-determinant guard
+    h[:3] = h[:3, :1].transpose(1, 2) * h[:3, 1:2]  # rank 1: cofactors 0
     x0 = h / torch.sqrt((h * h).sum((1, 2), keepdim=True))
     consts = _polar_consts(torch.float64)
     cols = x0.permute(1, 2, 0).reshape(9, -1)
@@ -104,11 +104,12 @@ def test_polar_steps_are_the_componentwise_iteration():
     for _ in range(10):
         unrolled = _newton_step(unrolled, *consts)
     assert torch.equal(looped, unrolled)
-    got = looped.T.reshape(-1, 3, 3) / 2.0  # the lean step leaves Newton's / 2 out: each iterate is 2x (exact)
+    got = looped.T.reshape(-1, 3, 3)
     ref = _polar_reference(x0, 10)
-    ok = torch.isfinite(ref).all(-1).all(-1)
-    assert ok[3:].all()
-    assert (got[ok] - ref[ok]).abs().max() < 1e-13, (got[ok] - ref[ok]).abs().max()
+    assert torch.isfinite(got).all()                    # rank 1 too
+    got, ref = got[3:], ref[3:]                         # the lean step is Newton's up to a factor per step
+    norm = lambda m: m / torch.sqrt((m * m).sum((1, 2), keepdim=True))  # noqa: E731
+    assert (norm(got) - norm(ref)).abs().max() < 1e-13, (norm(got) - norm(ref)).abs().max()
     assert torch.equal(nearest_rotation(h, 6, loop=True), nearest_rotation(h, 6, loop=False))
 
 
@@ -149,7 +150,7 @@ def test_folded_first_layer_is_the_trained_layer(setup):
 
 
 def test_graph_is_lean(setup):
-    """#13: the Newton polar steps export as ONNX Loop nodes with a 16-op body, the alignment's sums as
+    """#13: the Newton polar steps export as ONNX Loop nodes with a 13-op body, the alignment's sums as
     MatMuls and the rest without shape arithmetic: face_fit is ONNX Runtime's per-node cost."""
     _, _, _, exported = setup
     model = onnx.load_from_string(exported["learned"])
@@ -158,7 +159,7 @@ def test_graph_is_lean(setup):
     assert not {"Shape", "ConstantOfShape", "Expand"} & set(ops), ops
     for loop in (n for n in model.graph.node if n.op_type == "Loop"):
         body = [n.op_type for n in loop.attribute[0].g.node if n.op_type not in ("Constant", "Identity")]
-        assert len(body) <= 16, body
+        assert len(body) <= 13, body
 
 
 def test_output_dims_are_named(setup):

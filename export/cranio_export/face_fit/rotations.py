@@ -79,15 +79,16 @@ def matrix_to_axis_angle(r: torch.Tensor) -> torch.Tensor:
 def _newton_step(x: torch.Tensor, cof_idx: torch.Tensor, sign: torch.Tensor, first_row: torch.Tensor,
                  tiny: torch.Tensor) -> torch.Tensor:
     """One scaled Newton step of nearest_rotation on row-major 3x3 matrices stored as the columns of
-    x [9, N] (the batch last, so the cofactor Gather needs no Slice): 16 ONNX nodes."""
-    cof = sign @ x[cof_idx].prod(-2)                          # cofactor matrix, [9, N]
+    x [9, N] (the batch last, so the cofactor Gather needs no Slice), up to a positive factor per matrix:
+    with g = (|X^-T| / |X|)^(1/2), g X + X^-T / g = (|X^-T| |X|)^(1/2) (X / |X| + X^-T / |X^-T|), and
+    X^-T / |X^-T| = sign(det X) C / |C| for the cofactor matrix C. The iteration is scale-invariant and
+    the result's rows are normalised, so the factor changes nothing; the step needs no division by the
+    determinant (13 ONNX nodes). A singular X (det 0: sign 0) or one with C = 0 (rank 1) stays where it
+    is, normalised."""
+    cof = sign @ x[cof_idx].prod(-2)                          # cofactor matrix C, [9, N]
     det = first_row @ (x * cof)                               # [1, N], expansion along the first row
-    det = torch.where(det.abs() < tiny, tiny, det)
-    inv_t = cof / det                                         # X^{-T}
-    g = torch.sqrt(torch.linalg.vector_norm(inv_t, dim=0, keepdim=True) /
-                   torch.linalg.vector_norm(x, dim=0, keepdim=True))
-    return g * x + inv_t / g  # Newton's (...) / 2 left out: the next step and the row normalisation
-    #                           undo any power-of-2 scale of x exactly, so the result has the same bits
+    cof = cof / torch.max(torch.linalg.vector_norm(cof, dim=0, keepdim=True), tiny)
+    return x / torch.linalg.vector_norm(x, dim=0, keepdim=True) + torch.sign(det) * cof
 
 
 @torch.jit.script
@@ -101,24 +102,24 @@ def _polar_newton(x: torch.Tensor, iterations: int, cof_idx: torch.Tensor, sign:
 
 
 def _polar_consts(dtype: torch.dtype) -> tuple[torch.Tensor, ...]:
-    """_newton_step's constants: cofactor table, (1, -1), first-row selector, determinant floor."""
+    """_newton_step's constants: cofactor table, (1, -1), first-row selector, cofactor norm floor."""
     return (torch.tensor(_COF_IDX), torch.tensor([1.0, -1.0], dtype=dtype),
-            torch.tensor([1.0] * 3 + [0.0] * 6, dtype=dtype), torch.tensor(1e-30, dtype=dtype))
+            torch.tensor([1.0] * 3 + [0.0] * 6, dtype=dtype), torch.tensor(1e-300, dtype=dtype))
 
 
 def nearest_rotation(h: torch.Tensor, iterations: int = 10, loop: bool = True) -> torch.Tensor:
     """Orthogonal polar factor of [N, 3, 3] (the Procrustes rotation maximising tr(R^T h)).
 
     Scaled Newton iteration X <- (g X + X^{-T} / g) / 2 with Frobenius scaling g = (|X^-1| / |X|)^(1/2)
-    (Higham), which converges quadratically from any nonsingular start: on random matrices, 5 steps give
-    the 10-step result to 3.3e-16 up to condition number 11 and within 3.1e-10 at any condition number,
-    6 steps to 4.4e-16 (tests/test_face_fit_export.py). If h has negative determinant (a reflection would fit better, which a face never
-    does unless the data are degenerate), the third row is replaced by the cross product of the first
-    two so the result is always a proper rotation that keeps the image-plane rows. loop=False unrolls
-    the steps in an ONNX export (more nodes, no Loop).
+    (Higham), which converges quadratically from any nonsingular start (computed up to a factor per
+    step, _newton_step): on random matrices, 5 steps give the 10-step result to 3.3e-16 up to condition
+    number 11 and within 3.1e-10 at any condition number, 6 steps to 4.4e-16
+    (tests/test_face_fit_export.py). If h has negative determinant (a reflection would fit better, which
+    a face never does unless the data are degenerate), the third row is replaced by the cross product of
+    the first two so the result is always a proper rotation that keeps the image-plane rows. loop=False
+    unrolls the steps in an ONNX export (more nodes, no Loop).
     """
     x = h.permute(1, 2, 0).reshape(9, -1)                     # row-major matrices as columns
-    x = x / torch.clamp(torch.linalg.vector_norm(x, dim=0, keepdim=True), min=1e-30)
     consts = _polar_consts(x.dtype)
     if loop:
         x = _polar_newton(x, iterations, *consts)
