@@ -221,3 +221,84 @@ def test_float32_decoder_agrees_with_float64_to_hundredths_of_a_mm(tmp_path):
     assert 0 < dist.max() <= 0.01, dist.max()  # > 0: the two graphs really compute differently
     with pytest.raises(ValueError, match="precision"):
         SkullDecoder.from_pca(*pca, precision="float16")
+
+
+def _clearance_reference(tables, rest, p, face):
+    """The skin clearance written plainly in numpy float64, one risk vertex at a time (module docstring
+    of cranio_export.skull.clearance), with the SDK's closest-point routine and anatomy.skin.covered:
+    what the graph's gathers, one-hot picks and border-flag tables must reproduce."""
+    from cranio.scan_fit import closest_point_on_triangles
+    from cranio_export.anatomy.skin import COVER_DEPTH_MM, covered
+    from cranio_export.skull.clearance import CLEARANCE_MM, SEARCH
+
+    ff = tables["clear_faces"].astype(np.int64)
+    border = tables["clear_boundary"].astype(bool)
+    a, b, c = face[ff[:, 0]], face[ff[:, 1]], face[ff[:, 2]]
+    tn = np.vstack([np.cross(b - a, c - a), np.zeros((1, 3))])  # the padding triangle has no normal
+    vn = tn[tables["clear_vertex_tris"].astype(np.int64)].sum(1)
+    corners = ff[tables["clear_anchor_tris"].astype(np.int64)]
+    w = tables["clear_anchor_bary"].astype(np.float64)[:, :, None]
+    dirs = (w * vn[corners]).sum(1)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    plane = ((p - (w * face[corners]).sum(1)) * dirs).sum(1)
+    need = np.zeros(len(p))
+    for s in np.argsort(-plane, kind="stable")[:min(SEARCH, len(p))]:
+        cand = tables["clear_candidates"][s].astype(np.int64)
+        q, bary = closest_point_on_triangles(p[s][None], a[cand], b[cand], c[cand], barycentric=True)
+        k = int(np.argmin(((q - p[s]) ** 2).sum(-1)))
+        t = cand[k]
+        nrm = (bary[k][:, None] * vn[ff[t]]).sum(0)
+        signed = np.sign((p[s] - q[k]) @ nrm) * np.linalg.norm(p[s] - q[k])
+        if covered(bary[k][None], np.zeros(1), ff[t][None], border)[0] and abs(signed) <= COVER_DEPTH_MM:
+            need[s] = max(signed + CLEARANCE_MM, 0.0)
+    x = rest.astype(np.float32).astype(np.float64)[tables["clear_risk_ids"].astype(np.int64)]  # as stored
+    nbr = tables["clear_neighbours"].astype(np.int64)
+    dist = np.linalg.norm(x[nbr] - x[:, None], axis=-1) / tables["clear_radius"].astype(np.float64)[:, None]
+    kernel = np.maximum(1 - dist, 0) ** 4 * (4 * dist + 1)
+    return (kernel * need[nbr]).max(1)[:, None] * dirs, need
+
+
+def _real_decoder_pairs(n=6):
+    """The committed decoder checkpoint's tables and n held-out subjects' true skulls and faces at jaw 0,
+    moved 1.5 mm outward so that some bone reaches the skin."""
+    from pathlib import Path
+
+    from cranio_export.skull.train import DECODER_CKPT, TABLE_KEYS, load_decoder_arrays
+
+    repo = Path(__file__).resolve().parents[1]
+    d = load_decoder_arrays(repo / "export" / "checkpoints" / DECODER_CKPT)
+    with np.load(repo / "tests" / "data" / "skull_heldout_small.npz") as z:
+        coeffs, shape = z["skull_coeffs"][:n].astype(np.float64), z["shape"][:n].astype(np.float64)
+    tables = {k: d[k] for k in TABLE_KEYS}
+    verts = d["mean"][None].astype(np.float64) + np.einsum("nc,cvk->nvk", coeffs, d["basis"].astype(np.float64))
+    faces = d["face_mean"][None].astype(np.float64) + np.einsum("nk,kvc->nvc", shape, d["face_shape_basis"].astype(np.float64))
+    p = verts[:, tables["clear_risk_ids"].astype(np.int64)]
+    p = p + 1.5 * p / np.linalg.norm(p, axis=-1, keepdims=True)
+    return tables, d["mean"], p, faces
+
+
+@pytest.mark.parametrize("source", ["synthetic", "checkpoint"])
+def test_skin_clearance_matches_a_plain_numpy_reference(source):
+    """The clearance module (the graph's arithmetic, gathers and one-hot picks, issue #13's lean form)
+    against the plain per-vertex reference: same vertices pushed, same pushes to 1e-9 mm."""
+    from cranio_export.skull.clearance import SkinClearance
+
+    if source == "synthetic":
+        dec, tables, pca, (fmean, fbasis, _) = _clearing_decoder()
+        rng = np.random.default_rng(13)
+        c, s = rng.normal(size=(4, 50)), rng.normal(size=(4, fbasis.shape[0]))
+        p = decode_numpy(*pca, c)[:, tables["clear_risk_ids"].astype(np.int64)]
+        faces = fmean[None] + np.einsum("nk,kvc->nvc", s, fbasis)
+        rest = pca[0]
+    else:
+        tables, rest, p, faces = _real_decoder_pairs()
+    module = SkinClearance(tables, rest)
+    with torch.no_grad():
+        got = module(torch.from_numpy(p), torch.from_numpy(faces)).numpy()
+    pushed = 0
+    for i in range(len(p)):
+        ref, need = _clearance_reference(tables, rest, p[i], faces[i])
+        np.testing.assert_array_equal(np.linalg.norm(got[i], axis=1) > 0, np.linalg.norm(ref, axis=1) > 0)
+        np.testing.assert_allclose(got[i], ref, atol=1e-9, rtol=0)
+        pushed += int((need > 0).sum())
+    assert pushed > 0  # the inputs reach the skin: the comparison is not between zeros
