@@ -16,7 +16,9 @@ default XNNPACK delegate, 1 thread) on the same input tensor, transposed to NHWC
 checked to agree, so both sides run the same arithmetic. MediaPipe's Face Mesh (detection + 468
 landmarks, static_image_mode) runs in its own venv as bench_vs_mediapipe.py's child process.
 
-Images: the 512x512 astronaut (tests/fixtures/photos/astronaut.png), one face. Rounds alternate blocks of
+Images: the 512x512 astronaut (tests/fixtures/photos/astronaut.png), one face. --graphs DIR [DIR ...] instead
+splits the graphs of those folders (the export's output, first folder = reference) the same way, interleaved in one
+process, and prints each part's CPU ms (p50 and min of the per-round p50s) without LiteRT, MediaPipe or the file. Rounds alternate blocks of
 --runs calls of every row; p50 of the per-call CPU time (time.process_time) over all rounds.
 """
 from __future__ import annotations
@@ -108,7 +110,10 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--runs", type=int, default=40)
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks/results/network_floor.md")
+    ap.add_argument("--graphs", type=Path, nargs="+", help="compare the parts of these folders' graphs instead")
     a = ap.parse_args()
+    if a.graphs:
+        return compare_folders(a.graphs, a.rounds, a.runs)
     from bench_vs_mediapipe import MediaPipe
     from cranio.bench import cpu_text, machine_info
 
@@ -188,6 +193,47 @@ def main() -> int:
               ""]
     a.out.write_text("\n".join(lines) + "\n")
     print("wrote", repo_relative(a.out))
+    return 0
+
+
+def compare_folders(folders: list, rounds: int, runs: int) -> int:
+    """Crop / network / rest of each folder's detector and landmarker, interleaved (issue #13 A/B)."""
+    import cv2
+    img = np.ascontiguousarray(cv2.imread(str(REPO / "tests/fixtures/photos/astronaut.png"))[:, :, ::-1])
+    thr = np.array([0.5], np.float32)
+    rois = None
+    rows: dict[str, callable] = {}
+    for f in folders:
+        det_models, _ = sub_models(f / "detector.onnx")
+        lm_models, _ = sub_models(f / "landmarker.onnx")
+        det = {k: ort_session(m) for k, m in det_models.items()}
+        lm = {k: ort_session(m) for k, m in lm_models.items()}
+        if rois is None:  # the first folder's ROI for every landmarker
+            rois = det["whole"].run(None, {"image": img, "score_threshold": thr})[3][:1]
+        det_x = det["pre"].run(None, {"image": img, "score_threshold": thr})[0]
+        lm_x = lm["pre"].run(None, {"image": img, "rois": rois})[0]
+        for key, sess, x, feeds in (("detector", det, det_x, {"image": img, "score_threshold": thr}),
+                                    ("landmarker", lm, lm_x, {"image": img, "rois": rois})):
+            net_in = sess["net"].get_inputs()[0].name
+            rows[f"{f.name} {key} whole"] = (lambda s=sess["whole"], fd=feeds: s.run(None, fd))
+            rows[f"{f.name} {key} crop"] = (lambda s=sess["pre"], fd=feeds: s.run(None, fd))
+            rows[f"{f.name} {key} network"] = (lambda s=sess["net"], n=net_in, x=x: s.run(None, {n: x}))
+    for fn in rows.values():
+        timed(fn, 5)
+    p50s = {k: [] for k in rows}
+    for r in range(rounds):
+        for k in (list(rows) if r % 2 == 0 else list(reversed(list(rows)))):
+            p50s[k].append(float(np.median(timed(rows[k], runs))) * 1e3)
+    load = os.getloadavg()
+    print(f"CPU ms per call (p50 of {runs} calls per round; median / min over {rounds} rounds), load average "
+          f"{load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f}; rest = whole - crop - network")
+    for key in ("detector", "landmarker"):
+        for f in folders:
+            v = {part: (float(np.median(p50s[f"{f.name} {key} {part}"])), float(np.min(p50s[f"{f.name} {key} {part}"])))
+                 for part in ("whole", "crop", "network")}
+            rest = tuple(v["whole"][i] - v["crop"][i] - v["network"][i] for i in range(2))
+            print(f"  {key:<11}{f.name:<14}" + "  ".join(f"{part} {a:.3f} / {b:.3f}" for part, (a, b) in
+                                                       list(v.items()) + [("rest", rest)]))
     return 0
 
 

@@ -10,7 +10,8 @@ folders' sessions are timed interleaved, round by round (a block of --calls call
 per round), so the load of a shared machine falls on all of them alike; the reported number is the
 median (and the minimum: the least disturbed round) over rounds of the per-call CPU time
 (time.process_time), each with its ratio to the first folder.
-Images: the fixture photos (astronaut 512x512, camera 512x512) and the astronaut upscaled to 1440x1440;
+Images: the fixture photos (astronaut 512x512, camera 512x512) and the astronaut upscaled to 1440x1440 (--large: also
+resized to 2000x1500, and to 4000x3000 then downscaled to 2048x1536 as the runtimes do);
 the landmarker gets the base folder's detector ROIs (one face each). --profile adds ONNX Runtime's
 per-op-type profile (ms per call, profiler overhead included) of each graph on the astronaut. --options times
 the last folder's graphs under ONNX Runtime's own options instead (optimisation levels, prepacking off, no CPU
@@ -38,7 +39,7 @@ from recorded import REPO
 sys.path.insert(0, str(REPO / "sdk"))
 
 
-def _images() -> dict[str, np.ndarray]:
+def _images(large: bool = False) -> dict[str, np.ndarray]:
     import cv2
     photos = REPO / "tests" / "fixtures" / "photos"
     out = {}
@@ -48,6 +49,10 @@ def _images() -> dict[str, np.ndarray]:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
         out[name] = np.ascontiguousarray(img[:, :, ::-1])
     out["astronaut_1440"] = cv2.resize(out["astronaut"], (1440, 1440), interpolation=cv2.INTER_LINEAR)
+    if large:  # the crops' cost must not grow with the image: a 2000x1500 photo, a 4000x3000 one as the runtimes hand it over
+        out["astronaut_2000x1500"] = cv2.resize(out["astronaut"], (2000, 1500), interpolation=cv2.INTER_LINEAR)
+        big = cv2.resize(out["astronaut"], (4000, 3000), interpolation=cv2.INTER_LINEAR)
+        out["astronaut_4000x3000_to_2048"] = cv2.resize(big, (2048, 1536), interpolation=cv2.INTER_AREA)
     return out
 
 
@@ -180,12 +185,13 @@ def main() -> int:
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--options", action="store_true", help="ONNX Runtime's own options on the last folder's graphs")
     ap.add_argument("--photos", action="store_true", help="output differences on real photos and large images, no timing")
+    ap.add_argument("--large", action="store_true", help="time 2000x1500 and 2048x1536 images too")
     a = ap.parse_args()
     if a.options:
         return _options(a)
     if a.photos:
         return _photos(a)
-    images = _images()
+    images = _images(a.large)
     models = a.models.split(",")
     sess = {(f, m): _session(f / f"{m}.onnx") for f in a.folders for m in models}
     thr = np.array([0.5], np.float32)

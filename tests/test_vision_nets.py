@@ -308,3 +308,17 @@ def test_attention_mesh_matches_mediapipe_refined_landmarks():
         assert iris.max() <= 0.1, name
         # z: MediaPipe's relative depth in px, the iris z the eye contour's mean
         assert np.abs(lm[0, :, 2] - want[0, :, 2]).max() <= 0.2, name
+
+
+def test_letterbox_inverse_is_the_inverted_letterbox():
+    """roi.letterbox_inverse (the detector graph's, from the image size) has the values of invert_affine(letterbox_affine)
+    to the bit on the translation and the scale, for square, wide, tall and one-pixel images."""
+    from cranio_export.nets import roi
+    for h, w in ((512, 512), (480, 640), (1500, 2000), (2048, 1536), (1, 1), (1, 7), (333, 1)):
+        ht, wt = torch.tensor(float(h)), torch.tensor(float(w))
+        for size in (128, 192):
+            got = roi.letterbox_inverse(ht, wt, size)
+            ref = roi.invert_affine(roi.letterbox_affine(ht, wt, size))
+            assert torch.equal(got[0, 0, 0], ref[0, 0, 0]) and torch.equal(got[0, 1, 1], ref[0, 1, 1])
+            assert torch.equal(got[0, :, 2], ref[0, :, 2]), (h, w, size)
+            assert got[0, 0, 1] == 0 and got[0, 1, 0] == 0

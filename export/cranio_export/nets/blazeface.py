@@ -173,16 +173,17 @@ class FaceDetector(nn.Module):
         self.register_buffer("anchor_rows", torch.from_numpy(rows), persistent=False)
 
     def preprocess(self, image: torch.Tensor):
-        """Letterboxed network input [1, S, S, 3] in [-1, 1] and the letterbox affine [1, 2, 3]."""
+        """Letterboxed network input [1, S, S, 3] in [-1, 1] and the letterbox's inverse [1, 2, 3] (input px -> image px)."""
         h, w = roi.image_hw(image)
         s = self.cfg.input_size
-        lb = roi.letterbox_affine(h, w, s)
-        crop = roi.sample_crops(image, roi.invert_affine(lb), s, "zeros", axis_aligned=True)  # the letterbox has no rotation
-        return (crop / 127.5 - 1.0).permute(0, 2, 3, 1), lb
+        inv = roi.letterbox_inverse(h, w, s)
+        crop = roi.sample_crops(image, inv, s, "zeros", axis_aligned=True)  # the letterbox has no rotation
+        return (crop / 127.5 - 1.0).permute(0, 2, 3, 1), inv
 
-    def decode(self, raw: torch.Tensor, lb: torch.Tensor) -> torch.Tensor:
-        """Raw regressors [M, 16] -> [M, 16] image px: xmin, ymin, xmax, ymax, 6 x (x, y)."""
-        inv = roi.invert_affine(lb)[0]
+    def decode(self, raw: torch.Tensor, inv: torch.Tensor) -> torch.Tensor:
+        """Raw regressors [M, 16] -> [M, 16] image px: xmin, ymin, xmax, ymax, 6 x (x, y); inv: the letterbox's
+        inverse [1, 2, 3]."""
+        inv = inv[0]
         # one [M, 16] sum with the anchors tiled to the centre and keypoint columns (0 under the box size): the
         # same sums as centre = raw[:, :2] + anchor, keypoints = raw[:, 4:] + anchor, and flat rows rather than
         # [M, 6, 2] + [M, 1, 2] (ONNX Runtime broadcasts a 2-float innermost axis row by row, issue #13)
@@ -192,10 +193,10 @@ class FaceDetector(nn.Module):
         return pts * inv[0, 0] + inv[:, 2].repeat(2 + NUM_KEYPOINTS)  # letterbox is scale + translation only
 
     def forward(self, image: torch.Tensor, score_threshold: torch.Tensor):
-        x, lb = self.preprocess(image)
+        x, inv = self.preprocess(image)
         raw, logits = self.blazeface(x)
         scores = torch.sigmoid(logits[0].clamp(-SCORE_CLIP, SCORE_CLIP))
-        coords = self.decode(raw[0], lb)
+        coords = self.decode(raw[0], inv)
         det, det_scores = weighted_nms(coords[:, :4], coords, scores, score_threshold)
         boxes = det[:, :4]
         keypoints = det[:, 4:].reshape(-1, NUM_KEYPOINTS, 2)

@@ -184,6 +184,18 @@ def letterbox_affine(h: torch.Tensor, w: torch.Tensor, size: int) -> torch.Tenso
     return torch.stack([torch.stack([s, zero, tx]), torch.stack([zero, s, ty])]).unsqueeze(0)
 
 
+def letterbox_inverse(h: torch.Tensor, w: torch.Tensor, size: int) -> torch.Tensor:
+    """invert_affine(letterbox_affine(h, w, size)) [1, 2, 3] from the scalars, without building and inverting the
+    [1, 2, 3] affine (~30 ONNX nodes fewer): with q = r = 0 the closed form reduces exactly to 1 / s as
+    s / (s s), and the shift to -(that x the letterbox shift); the same float values."""
+    side = torch.maximum(h, w)
+    s = size / side
+    ip = s / (s * s)
+    shift = -(ip * (torch.stack([s * (side - w), s * (side - h)]) * 0.5))  # -(ip tx), -(ip ty)
+    zero = torch.zeros_like(ip)
+    return torch.stack([torch.stack([ip, zero, shift[0]]), torch.stack([zero, ip, shift[1]])]).unsqueeze(0)
+
+
 def face_roi_affine(boxes: torch.Tensor, keypoints: torch.Tensor,
                     size: int = LANDMARK_INPUT, scale: float = ROI_SCALE) -> torch.Tensor:
     """Landmarker ROI affines [N, 2, 3] (image px -> size x size crop px) from detections in image px.
