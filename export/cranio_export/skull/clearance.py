@@ -134,15 +134,20 @@ def _closest_weights(d1, d2, aa, bc, cc):
     v, w = vb / denom, vc / denom
     # Scalars, not zeros_like: Shape ops on empty batches (N = 0) trip ORT's buffer reuse.
     zero, one = torch.zeros((), dtype=d1.dtype), torch.ones((), dtype=d1.dtype)
-    t = (d4 - d3) / safe((d4 - d3) + (d5 - d6))
-    regions = [((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), 1 - t, t)]  # edge bc
-    t = d2 / safe(d2 - d6)
-    regions.append(((vb <= 0) & (d2 >= 0) & (d6 <= 0), zero, t))  # edge ac
-    t = d1 / safe(d1 - d3)
-    regions.append(((vc <= 0) & (d1 >= 0) & (d3 <= 0), t, zero))  # edge ab
+    # Fewer nodes, the same numbers (issue #13): with e1 = d3 - d4 = -(d4 - d3), e2 = d6 - d5 =
+    # -(d5 - d6), edge bc's t = e1 / (e1 + e2) is bitwise (d4 - d3) / ((d4 - d3) + (d5 - d6)) (negation
+    # is exact); "x <= 0 & y <= 0" is max(x, y) <= 0; and in the lanes where an edge's t is used its
+    # denominator has a known sign (bc: <= 0, ac and ab: >= 0), so safe() there is one Clip.
+    e1, e2 = d3 - d4, d6 - d5
+    t = e1 / torch.clamp(e1 + e2, max=-1e-18)
+    regions = [(torch.maximum(torch.maximum(va, e1), e2) <= 0, 1 - t, t)]  # edge bc
+    t = d2 / torch.clamp(d2 - d6, min=1e-18)
+    regions.append(((torch.maximum(vb, d6) <= 0) & (d2 >= 0), zero, t))  # edge ac
+    t = d1 / torch.clamp(d1 - d3, min=1e-18)
+    regions.append(((torch.maximum(vc, d3) <= 0) & (d1 >= 0), t, zero))  # edge ab
     regions.append(((d6 >= 0) & (d5 <= d6), zero, one))  # vertex c
     regions.append(((d3 >= 0) & (d4 <= d3), one, zero))  # vertex b
-    regions.append(((d1 <= 0) & (d2 <= 0), zero, zero))  # vertex a
+    regions.append((torch.maximum(d1, d2) <= 0, zero, zero))  # vertex a
     for mask, rv, rw in regions:  # later regions take precedence, as in the numpy version
         v, w = torch.where(mask, rv, v), torch.where(mask, rw, w)
     return v, w
