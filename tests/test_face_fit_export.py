@@ -155,7 +155,7 @@ def test_graph_is_lean(setup):
     _, _, _, exported = setup
     model = onnx.load_from_string(exported["learned"])
     ops = [n.op_type for n in model.graph.node if n.op_type != "Constant"]
-    assert ops.count("Loop") == 2 and len(ops) < 200, (len(ops), ops.count("Loop"))
+    assert ops.count("Loop") == 2 and len(ops) < 180, (len(ops), ops.count("Loop"))  # 312 before #13 session 12
     assert not {"Shape", "ConstantOfShape", "Expand"} & set(ops), ops
     for loop in (n for n in model.graph.node if n.op_type == "Loop"):
         body = [n.op_type for n in loop.attribute[0].g.node if n.op_type not in ("Constant", "Identity")]
