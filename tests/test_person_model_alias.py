@@ -40,6 +40,7 @@ def test_alias_takes_the_model_only_for_the_same_outputs(tmp_path):
     assert out == data / f"{new_sha[:16]}.npz"
     with np.load(src) as a, np.load(out) as b:
         assert str(b["face_fit_sha256"]) == new_sha and str(b["aliased_from"]) == sha
+        assert float(b["aliased_max_rel_diff"]) == 0.0
         for k in a.files:
             if k != "face_fit_sha256":
                 np.testing.assert_array_equal(a[k], b[k], err_msg=k)
@@ -54,4 +55,6 @@ def test_alias_takes_the_model_only_for_the_same_outputs(tmp_path):
     onnx.save(m, str(other))
     with pytest.raises(RuntimeError, match="outputs differ"):
         alias(FACE_FIT, other, _landmarks(), log=lambda s: None, data_dir=data)
+    with pytest.raises(RuntimeError, match="outputs differ"):  # scale doubled: far outside any rounding tolerance
+        alias(FACE_FIT, other, _landmarks(), log=lambda s: None, data_dir=data, max_rel=1e-5)
     assert sorted(p.name for p in data.iterdir()) == sorted([src.name, out.name])

@@ -88,11 +88,15 @@ def measure(bundle_dir: Path, anatomy: Path, report: Path, log=print) -> bool:
     return True
 
 
-def alias(old_face_fit: Path, new_face_fit: Path, landmarks: np.ndarray, log=print, data_dir: Path = DATA_DIR) -> Path:
+def alias(old_face_fit: Path, new_face_fit: Path, landmarks: np.ndarray, log=print, data_dir: Path = DATA_DIR,
+          max_rel: float = 0.0) -> Path:
     """The measured error model of ``old_face_fit`` written for ``new_face_fit`` (a re-export of the same
-    checkpoint, e.g. a leaner graph), refused unless the two graphs give bitwise the same outputs on
-    ``landmarks`` [N,468,3] float32. Re-measuring instead would not reproduce the shipped model (a fresh
-    write_model moves cov_ind by ~0.009) nor its threshold raised for real photos (person_real_views.py)."""
+    checkpoint, e.g. a leaner graph), refused unless the two graphs' outputs on ``landmarks`` [N,468,3]
+    float32 agree: bitwise by default, or within ``max_rel`` of each output's largest magnitude (float32
+    rounding of a reordered graph; the error model is a statistic of face_fit's errors, whose SDs are ~1e5
+    times larger). Re-measuring instead would not reproduce the shipped model (a fresh write_model moves
+    cov_ind by ~0.009) nor its threshold raised for real photos (person_real_views.py). The npz records
+    the graph it came from and the largest relative difference."""
     import onnxruntime as ort
 
     old_sha, new_sha = (hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in (old_face_fit, new_face_fit))
@@ -105,17 +109,25 @@ def alias(old_face_fit: Path, new_face_fit: Path, landmarks: np.ndarray, log=pri
     for p in (old_face_fit, new_face_fit):
         s = ort.InferenceSession(str(p), so, providers=["CPUExecutionProvider"])
         runs.append([s.run(None, {"landmarks": landmarks[i:i + 64]}) for i in range(0, len(landmarks), 64)])
-    for a, b in zip(*runs):
-        for x, y in zip(a, b):
-            if x.dtype != y.dtype or not np.array_equal(x, y, equal_nan=True):
-                raise RuntimeError(f"{new_face_fit}: outputs differ from {old_face_fit}'s; measure its model instead "
-                                   "(benchmarks/multiview_eval.py --write-model)")
+    worst = 0.0
+    for k in range(len(runs[0][0])):
+        x, y = (np.concatenate([r[k] for r in run]).astype(np.float64) for run in runs)
+        if x.shape != y.shape or not np.array_equal(np.isnan(x), np.isnan(y)):
+            raise RuntimeError(f"{new_face_fit}: output {k} differs from {old_face_fit}'s in shape or NaNs")
+        ok = ~np.isnan(x)
+        rel = float(np.abs(x[ok] - y[ok]).max(initial=0.0) / max(float(np.abs(x[ok]).max(initial=0.0)), 1e-30))
+        worst = max(worst, rel)
+    if worst > max_rel:
+        raise RuntimeError(f"{new_face_fit}: outputs differ from {old_face_fit}'s by {worst:.3g} of their magnitude "
+                           f"(allowed {max_rel:.3g}); measure its model instead (benchmarks/multiview_eval.py --write-model)")
     with np.load(src, allow_pickle=False) as z:
         data = {k: z[k] for k in z.files}
     data["face_fit_sha256"] = np.asarray(new_sha)
     data["aliased_from"] = np.asarray(old_sha)
+    data["aliased_max_rel_diff"] = np.asarray(worst)
     np.savez(dst, **data)
-    log(f"[person] {dst}: {src.name}'s model, the outputs bitwise equal on {len(landmarks)} landmark sets")
+    log(f"[person] {dst}: {src.name}'s model; outputs on {len(landmarks)} landmark sets "
+        + ("bitwise equal" if worst == 0 else f"within {worst:.3g} of their magnitude"))
     return dst
 
 
@@ -127,8 +139,10 @@ def _alias_main(argv=None) -> int:
     ap.add_argument("old", type=Path)
     ap.add_argument("new", type=Path)
     ap.add_argument("landmarks", type=Path, help="[N,468,3] float32 landmark sets to compare the graphs on")
+    ap.add_argument("--max-rel", type=float, default=0.0,
+                    help="largest allowed difference per output, relative to its largest magnitude (default 0: bitwise)")
     a = ap.parse_args(argv)
-    alias(a.old, a.new, np.load(a.landmarks).astype(np.float32))
+    alias(a.old, a.new, np.load(a.landmarks).astype(np.float32), max_rel=a.max_rel)
     return 0
 
 
