@@ -111,14 +111,6 @@ def _norm(x):
     return torch.sqrt((x * x).sum(-1))
 
 
-def _batch_gather(x, idx):
-    """x [N,F,C], idx [N,...] (per-batch row ids) -> [N,...,C]: one Gather on the flattened rows
-    (cheaper in ONNX Runtime than GatherElements with an expanded index)."""
-    n, f = x.shape[0], x.shape[1]
-    offset = (torch.arange(n) * f).reshape((n,) + (1,) * (idx.dim() - 1))
-    return x.reshape(n * f, x.shape[-1])[idx + offset]
-
-
 def _closest_weights(d1, d2, aa, bc, cc):
     """Barycentric weights (v, w) of b and c of the closest point on triangles (a, b, c), the region
     tests of cranio.scan_fit.closest_point_on_triangles (Ericson 5.1.5) in its precedence, written
