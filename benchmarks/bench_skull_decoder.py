@@ -11,7 +11,8 @@ ONNX Runtime 1 thread, ORT_ENABLE_ALL, on held-out subjects' regressed coefficie
     python benchmarks/bench_skull_decoder.py --ab [--candidate build/hdec/skull_decoder.onnx] [--rounds 7]
 
 issue #13's A/B instead: the decoder exported by the committed code from the committed checkpoint
-(written to --candidate) against the shipped bundle's skull_decoder.onnx, in one process: CPU time per
+(written to --candidate) against the shipped bundle's skull_decoder.onnx, and the same weights without
+the skin clearance (the floor the clearance adds to), in one process: CPU time per
 call (time.process_time, the two graphs alternating, --rounds rounds of --calls calls, min and median),
 session-open CPU time, nodes in the file and executed per call (ORT profiler), file size; and what the
 candidate changes: max vertex distance to the shipped graph and how many "pushed" decisions (a vertex
@@ -148,18 +149,19 @@ def ab(a) -> int:
     cand = export_decoder(decoder_from_arrays(d), a.candidate or tmp / "skull_decoder.onnx")
     plain = export_decoder(SkullDecoder(d["mean"], d["basis"], d["parts"], d["jaw_hinge"]), tmp / "plain.onnx")
     graphs = {"shipped": shipped, "candidate": cand}
+    timed = {**graphs, "without clearance (same weights)": plain}  # the floor the clearance adds to
     with np.load(REPO / "tests" / "data" / "skull_heldout_small.npz") as z:
         shape, sex, true_c = z["shape"], z["sex"].reshape(-1, 1).astype(np.float32), z["skull_coeffs"].astype(np.float32)
     reg = _session(REPO / "sdk" / "cranio" / "models" / "default" / "skull_regressor.onnx")
     coeffs = reg.run(None, {"shape": shape, "sex": sex})[0]
-    opens = {k: [] for k in graphs}
+    opens = {k: [] for k in timed}
     for _ in range(5):
-        for k, g in graphs.items():
+        for k, g in timed.items():
             b = g.read_bytes()
             t = time.process_time()
             _session_bytes(b)
             opens[k].append(time.process_time() - t)
-    sess = {k: _session(g) for k, g in graphs.items()}
+    sess = {k: _session(g) for k, g in timed.items()}
     lines = [f"`python benchmarks/bench_skull_decoder.py --ab` ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; "
              f"candidate sha256 {__import__('hashlib').sha256(cand.read_bytes()).hexdigest()[:12]}):", "",
              "| graph | N | CPU ms per call min / median | open CPU ms min / median | nodes file / run | MiB |",
@@ -167,18 +169,21 @@ def ab(a) -> int:
     for n in (1, 4):
         feeds = [{"skull_coeffs": coeffs[i:i + n], "jaw": np.full((n, 1), 0.05 * (i % 5), np.float32),
                   "shape": shape[i:i + n]} for i in range(0, len(shape) - n + 1, n)]
-        for s in sess.values():
-            for f in feeds[:10]:
+        feeds_of = {k: feeds if k in graphs else [{i: f[i] for i in ("skull_coeffs", "jaw")} for f in feeds]
+                    for k in timed}
+        for k, s in sess.items():
+            for f in feeds_of[k][:10]:
                 s.run(None, f)
-        times = {k: [] for k in graphs}
+        times = {k: [] for k in timed}
         for _ in range(a.rounds):
             for k, s in sess.items():
+                fk = feeds_of[k]
                 t = time.process_time()
                 for c in range(a.calls):
-                    s.run(None, feeds[c % len(feeds)])
+                    s.run(None, fk[c % len(fk)])
                 times[k].append((time.process_time() - t) / a.calls * 1e3)
-        for k, g in graphs.items():
-            nodes = f"{len(onnx.load(str(g)).graph.node)} / {_executed_nodes(g, feeds[0])}"
+        for k, g in timed.items():
+            nodes = f"{len(onnx.load(str(g)).graph.node)} / {_executed_nodes(g, feeds_of[k][0])}"
             lines.append(f"| {k} | {n} | {min(times[k]):.3f} / {np.median(times[k]):.3f} | "
                          f"{min(opens[k]) * 1e3:.1f} / {np.median(opens[k]) * 1e3:.1f} | {nodes} | "
                          f"{g.stat().st_size / 2 ** 20:.2f} |")
@@ -196,7 +201,7 @@ def ab(a) -> int:
             "regressed from N(0,1) shapes (1000)": (reg.run(None, {"shape": reg_s, "sex": rng.choice(
                 [0.0, 0.5, 1.0], size=(1000, 1)).astype(np.float32)})[0], reg_s),
             "wide N(0,1.5^2) samples (1000)": ((1.5 * rng.normal(size=(1000, 50))).astype(np.float32), wide_s)}
-    sp = _session(plain)
+    sp = sess["without clearance (same weights)"]
     worst = 0.0
     for name, (c, s) in sets.items():
         for jn, jw in (("0", np.zeros((len(c), 1), np.float32)),
