@@ -51,10 +51,11 @@ class SkullDecoder(nn.Module):
     measured in docs/bundle.md) and the graph casts it up, so torch and ONNX use the very same
     numbers and parity is unaffected.
 
-    ``precision``: "float32" (default) computes the linear part ``mean + coeffs @ basis`` over all
-    vertices in float32 and only the jaw rows and the skin clearance (a few thousand rows) in
-    float64; "float64" computes everything in float64 (the reference: the float32 decoder agrees
-    with it to 2e-5 mm on the committed checkpoint: benchmarks/skull_decoder_precision.py).
+    ``precision``: "float32" (default) computes the linear parts ``mean + coeffs @ basis`` over all
+    vertices and the face's ``face_mean + shape @ face_basis`` in float32 and only the jaw rows and
+    the skin clearance (a few thousand rows) in float64; "float64" computes everything in float64
+    (the reference: the float32 decoder agrees with it to 2.3e-5 mm on the committed checkpoint:
+    benchmarks/skull_decoder_precision.py).
     """
 
     def __init__(self, mean, basis, parts, hinge, clearance: dict | None = None, precision: str = "float32"):
