@@ -267,13 +267,18 @@ def main() -> int:
         mp.close()
 
     cold = {"cranio": [], "mediapipe": []}
-    for _ in range(args.cold_repeats):
+    # The children may write bytecode (a sandbox's PYTHONDONTWRITEBYTECODE=1 made every fresh process
+    # compile cranio's edited sources, ~100 ms CPU an installed wheel never pays); one untimed run writes it.
+    cold_env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    for i in range(-1, args.cold_repeats):
         r = subprocess.run([sys.executable, "-c", CRANIO_COLD, args.bundle, str(npy[next(iter(images))])],
-                           capture_output=True, text=True, check=True)
+                           capture_output=True, text=True, check=True, env=cold_env)
+        if i < 0:
+            continue
         cold["cranio"].append(json.loads(r.stdout.strip().splitlines()[-1]))
         if Path(args.mediapipe_python).exists():
             r = subprocess.run([args.mediapipe_python, "-c", MP_COLD, str(npy[next(iter(images))])],
-                               capture_output=True, text=True, env={**os.environ, "GLOG_minloglevel": "2"})
+                               capture_output=True, text=True, env={**cold_env, "GLOG_minloglevel": "2"})
             if r.returncode == 0:
                 cold["mediapipe"].append(json.loads(r.stdout.strip().splitlines()[-1]))
     cold_med = {side: {k: float(np.median([c[k] for c in v])) * 1e3 for k in v[0] if k != "faces"}
