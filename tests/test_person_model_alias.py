@@ -42,7 +42,7 @@ def test_alias_takes_the_model_only_for_the_same_outputs(tmp_path):
         assert str(b["face_fit_sha256"]) == new_sha and str(b["aliased_from"]) == sha
         assert float(b["aliased_max_rel_diff"]) == 0.0
         for k in a.files:
-            if k != "face_fit_sha256":
+            if k != "face_fit_sha256" and not k.startswith("aliased_"):  # the shipped model may be an alias itself
                 np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     # a graph whose outputs differ: the scale output doubled
     scale = next(o.name for o in m.graph.output if o.name == "scale")
