@@ -94,6 +94,20 @@ def litert_call(it, x_nhwc: np.ndarray):
     return call
 
 
+def split_graphs(folder: Path, img: np.ndarray, thr: np.ndarray, rois=None):
+    """Sessions of the folder's detector and landmarker cut into whole / pre (crop) / net, the ROI (the
+    detector's first unless given) and each network's input tensor, and the (key, sessions, net input,
+    feeds) pairs the rows are built from."""
+    det = {k: ort_session(m) for k, m in sub_models(folder / "detector.onnx")[0].items()}
+    lm = {k: ort_session(m) for k, m in sub_models(folder / "landmarker.onnx")[0].items()}
+    if rois is None:
+        rois = det["whole"].run(None, {"image": img, "score_threshold": thr})[3][:1]
+    det_x = det["pre"].run(None, {"image": img, "score_threshold": thr})[0]
+    lm_x = lm["pre"].run(None, {"image": img, "rois": rois})[0]
+    return rois, (("detector", det, det_x, {"image": img, "score_threshold": thr}),
+                  ("landmarker", lm, lm_x, {"image": img, "rois": rois}))
+
+
 def timed(fn, runs: int) -> list:
     out = []
     for _ in range(runs):
@@ -123,15 +137,8 @@ def main() -> int:
     thr = np.array([0.5], np.float32)
     rows: dict[str, callable] = {}
     checks = []
-    det_models, _ = sub_models(bundle / "detector.onnx")
-    lm_models, _ = sub_models(bundle / "landmarker.onnx")
-    det = {k: ort_session(m) for k, m in det_models.items()}
-    lm = {k: ort_session(m) for k, m in lm_models.items()}
-    rois = det["whole"].run(None, {"image": img, "score_threshold": thr})[3][:1]
-    det_x = det["pre"].run(None, {"image": img, "score_threshold": thr})[0]
-    lm_x = lm["pre"].run(None, {"image": img, "rois": rois})[0]
-    for key, sess, x, feeds in (("detector", det, det_x, {"image": img, "score_threshold": thr}),
-                                ("landmarker", lm, lm_x, {"image": img, "rois": rois})):
+    _, graphs = split_graphs(bundle, img, thr)
+    for key, sess, x, feeds in graphs:
         net_in = sess["net"].get_inputs()[0].name
         rows[f"{key}: whole graph (ORT)"] = (lambda s=sess["whole"], f=feeds: s.run(None, f))
         rows[f"{key}: in-graph crop only (ORT)"] = (lambda s=sess["pre"], f=feeds: s.run(None, f))
@@ -203,21 +210,15 @@ def compare_folders(folders: list, rounds: int, runs: int) -> int:
     thr = np.array([0.5], np.float32)
     rois = None
     rows: dict[str, callable] = {}
-    for f in folders:
-        det_models, _ = sub_models(f / "detector.onnx")
-        lm_models, _ = sub_models(f / "landmarker.onnx")
-        det = {k: ort_session(m) for k, m in det_models.items()}
-        lm = {k: ort_session(m) for k, m in lm_models.items()}
-        if rois is None:  # the first folder's ROI for every landmarker
-            rois = det["whole"].run(None, {"image": img, "score_threshold": thr})[3][:1]
-        det_x = det["pre"].run(None, {"image": img, "score_threshold": thr})[0]
-        lm_x = lm["pre"].run(None, {"image": img, "rois": rois})[0]
-        for key, sess, x, feeds in (("detector", det, det_x, {"image": img, "score_threshold": thr}),
-                                    ("landmarker", lm, lm_x, {"image": img, "rois": rois})):
+    names = [f.name for f in folders]  # the label of each folder: its name, its path where names repeat
+    labels = [n if names.count(n) == 1 else str(f) for n, f in zip(names, folders)]
+    for f, label in zip(folders, labels):
+        rois, graphs = split_graphs(f, img, thr, rois)  # the first folder's ROI for every landmarker
+        for key, sess, x, feeds in graphs:
             net_in = sess["net"].get_inputs()[0].name
-            rows[f"{f.name} {key} whole"] = (lambda s=sess["whole"], fd=feeds: s.run(None, fd))
-            rows[f"{f.name} {key} crop"] = (lambda s=sess["pre"], fd=feeds: s.run(None, fd))
-            rows[f"{f.name} {key} network"] = (lambda s=sess["net"], n=net_in, x=x: s.run(None, {n: x}))
+            rows[f"{label} {key} whole"] = (lambda s=sess["whole"], fd=feeds: s.run(None, fd))
+            rows[f"{label} {key} crop"] = (lambda s=sess["pre"], fd=feeds: s.run(None, fd))
+            rows[f"{label} {key} network"] = (lambda s=sess["net"], n=net_in, x=x: s.run(None, {n: x}))
     for fn in rows.values():
         timed(fn, 5)
     p50s = {k: [] for k in rows}
@@ -228,11 +229,11 @@ def compare_folders(folders: list, rounds: int, runs: int) -> int:
     print(f"CPU ms per call (p50 of {runs} calls per round; median / min over {rounds} rounds), load average "
           f"{load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f}; rest = whole - crop - network")
     for key in ("detector", "landmarker"):
-        for f in folders:
-            v = {part: (float(np.median(p50s[f"{f.name} {key} {part}"])), float(np.min(p50s[f"{f.name} {key} {part}"])))
+        for label in labels:
+            v = {part: (float(np.median(p50s[f"{label} {key} {part}"])), float(np.min(p50s[f"{label} {key} {part}"])))
                  for part in ("whole", "crop", "network")}
             rest = tuple(v["whole"][i] - v["crop"][i] - v["network"][i] for i in range(2))
-            print(f"  {key:<11}{f.name:<14}" + "  ".join(f"{part} {a:.3f} / {b:.3f}" for part, (a, b) in
+            print(f"  {key:<11}{label:<14} " + "  ".join(f"{part} {a:.3f} / {b:.3f}" for part, (a, b) in
                                                        list(v.items()) + [("rest", rest)]))
     return 0
 
