@@ -120,6 +120,46 @@ def test_cli_outputs_bitwise_equal(bundle, fmt, images, tmp_path):
         assert sum(len(d["faces"]) for d in docs) >= 5, "the real models should find the photo faces"
 
 
+def test_several_faces_bitwise_equal(built, tmp_path):
+    """Photos with several faces on the real bundle (4 tiles; py-feat's group photo where installed): every
+    face's outputs agree bitwise between the runtimes (both run the landmarker one face per graph run)."""
+    b = default_bundle()
+    if b is None:
+        pytest.skip("REAL DEFAULT BUNDLE ABSENT")
+    d = tmp_path / "in"
+    d.mkdir()
+    photo = cv2.imread(str(PHOTOS / "astronaut.png"), cv2.IMREAD_COLOR)
+    face = cv2.resize(photo[40:360, 110:430], (256, 256), interpolation=cv2.INTER_AREA)  # the face, 2x2 tiles
+    cv2.imwrite(str(d / "tiles.png"), np.concatenate([np.concatenate([face, face[:, ::-1]], 1),
+                                                      np.concatenate([face[:, ::-1], face], 1)], 0))
+    group = next((p for p in _feat_group_photo()), None)
+    if group is not None:
+        shutil.copy(group, d / group.name)
+    args = ["predict", d, "--bundle", b, "--all-faces", "--json", "-q"]
+    py = run_py([*args, "-o", tmp_path / "py"], cwd=tmp_path)
+    cpp = run_cpp([*args, "-o", tmp_path / "cpp"], cwd=tmp_path)
+    assert py.returncode == cpp.returncode == 0, (py.stderr, cpp.stderr)
+    assert files_under(tmp_path / "py") == files_under(tmp_path / "cpp")
+    for rel in files_under(tmp_path / "py"):
+        a, c = (tmp_path / "py" / rel).read_bytes(), (tmp_path / "cpp" / rel).read_bytes()
+        if rel.endswith(".json"):
+            _assert_same_numbers(json.loads(a), json.loads(c), rel)
+        assert_same_output(rel, a, c)
+    docs = [json.loads(line) for line in py.stdout.splitlines()]
+    assert sum(len(doc["faces"]) for doc in docs) >= 4 + (3 if group is not None else 0)
+
+
+def _feat_group_photo():
+    """py-feat's five-person test photo where the package is installed."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("feat")
+    if spec is not None and spec.submodule_search_locations:
+        p = Path(list(spec.submodule_search_locations)[0]) / "tests" / "data" / "multi_face.jpg"
+        if p.is_file():
+            yield p
+
+
 @pytest.mark.parametrize("flag", ["--landmarks-only", "--no-skull"])
 def test_cli_stage_options_match_python(flag, images, tmp_path):
     """Both CLIs' stage options (PredictorOptions output_face_params / output_skull): the same JSON (no

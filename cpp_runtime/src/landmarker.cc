@@ -34,7 +34,25 @@ void IrisFromLandmarks(const float* lm, float out[6]) {
   }
 }
 
+// One face per graph run, as the Python runtime (stages/landmarker.py): ONNX Runtime runs 4 crops in one
+// batch ~8 % slower than 4 runs of one (the activations of several crops outgrow the cache), and
+// roll_offset's last bits depend on the batch (vectorised loop tails), so both runtimes must split the same way.
 LandmarkResult Landmarker::Run(const PreparedImage& image, const float* rois, int n) const {
+  if (n <= 1) return RunBatch(image, rois, n);
+  LandmarkResult r;
+  r.n = n;
+  r.num_landmarks = num_landmarks_;
+  for (int i = 0; i < n; ++i) {
+    LandmarkResult one = RunBatch(image, rois + std::size_t(i) * 6, 1);
+    for (auto [to, from] : {std::pair{&r.landmarks, &one.landmarks}, {&r.presence, &one.presence},
+                            {&r.landmark_rois, &one.landmark_rois}, {&r.roll_offset, &one.roll_offset},
+                            {&r.in_image, &one.in_image}})
+      to->insert(to->end(), from->begin(), from->end());
+  }
+  return r;
+}
+
+LandmarkResult Landmarker::RunBatch(const PreparedImage& image, const float* rois, int n) const {
   int64_t ishape[3] = {image.height, image.width, 3};
   int64_t rshape[3] = {n, 2, 3};
   std::vector<Ort::Value> in;

@@ -43,11 +43,12 @@ class Landmarker {
  public:
   // key: "landmarker", or "landmarker_attention" (PredictorOptions::refine_landmarks)
   Landmarker(const Bundle& b, const ModelOptions& options, const std::string& key = "landmarker");
-  // rois: the first n detector rois [n,2,3].
+  // rois: the first n detector rois [n,2,3]; one graph run per roi (landmarker.cc says why).
   LandmarkResult Run(const PreparedImage& image, const float* rois, int n) const;
   bool has_recrop() const { return recrop_; }
   int num_landmarks() const { return num_landmarks_; }
  private:
+  LandmarkResult RunBatch(const PreparedImage& image, const float* rois, int n) const;
   Model model_;
   bool recrop_ = false;
   int num_landmarks_ = 468;

@@ -49,7 +49,14 @@ class Landmarker(Stage):
             return LandmarkResult(np.zeros((0, self.num_landmarks, 3), np.float32), z,
                                   np.zeros((0, 2, 3), np.float32) if self.recrop else None,
                                   z if self.recrop else None, z if self.recrop else None)
-        out = self._run({"image": image, "rois": np.ascontiguousarray(rois, np.float32)})
+        rois = np.ascontiguousarray(rois, np.float32)
+        if n == 1:
+            out = self._run({"image": image, "rois": rois})
+        else:  # one face per graph run: ONNX Runtime runs 4 crops in one batch ~8 % slower than 4 runs of
+            # one (their activations outgrow the cache), and roll_offset's last bits depend on the batch
+            # (vectorised loop tails): the C++ runtime (landmarker.cc) splits the same way
+            runs = [self._run({"image": image, "rois": rois[i:i + 1]}) for i in range(n)]
+            out = {k: np.concatenate([r[k] for r in runs]) for k in self.outputs}
         if not self.recrop:
             return LandmarkResult(out["landmarks"], out["presence"].reshape(-1), None, None, None)
         return LandmarkResult(out["landmarks"], out["presence"].reshape(-1), out["landmark_rois"].reshape(-1, 2, 3),
