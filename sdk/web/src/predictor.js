@@ -336,20 +336,24 @@ export class Predictor {
     return mf !== 0 ? det.slice(0, mf) : det;
   }
 
+  /** One face per graph run, as the native runtimes (sdk/cranio/stages/landmarker.py): roll_offset's last
+   * bits depend on the batch, and ONNX Runtime runs several crops in one batch slower than one at a time. */
   async _runLandmarker(img, rois) {
-    const n = rois.length;
-    const flat = new Float32Array(n * 6);
-    rois.forEach((r, i) => flat.set(r, 6 * i));
-    const out = await this.landmarker.run({ image: ['uint8', img.data, [img.height, img.width, 3]], rois: ['float32', flat, [n, 2, 3]] });
+    const outs = [];
+    for (const roi of rois) {
+      outs.push(await this.landmarker.run({ image: ['uint8', img.data, [img.height, img.width, 3]],
+                                            rois: ['float32', Float32Array.from(roi), [1, 2, 3]] }));
+    }
+    const first = (name) => outs.map((o) => o[name].data);
     const r = {
-      numLandmarks: out.landmarks.dims[1],
-      landmarks: rows(out.landmarks.data, n),
-      presence: Array.from(out.presence.data),
+      numLandmarks: outs.length ? outs[0].landmarks.dims[1] : 0,
+      landmarks: first('landmarks'),
+      presence: first('presence').map((d) => d[0]),
     };
     if (this.landmarkerRecrop) {
-      r.rois = rows(out.landmark_rois.data, n);
-      r.roll = Array.from(out.roll_offset.data);
-      r.inImage = Array.from(out.in_image.data);
+      r.rois = first('landmark_rois');
+      r.roll = first('roll_offset').map((d) => d[0]);
+      r.inImage = first('in_image').map((d) => d[0]);
     }
     return r;
   }
