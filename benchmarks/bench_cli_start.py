@@ -29,13 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recorded import REPO
-
-
-def no_source_compiles(env: dict) -> dict:
-    """The children may write bytecode (a sandbox's PYTHONDONTWRITEBYTECODE=1 would make every run compile
-    cranio's edited modules from source, ~120 ms CPU that no installed copy pays: pip compiles at install)."""
-    return {k: v for k, v in env.items() if k != "PYTHONDONTWRITEBYTECODE"}
+from recorded import REPO, bytecode_env
 
 
 def child(cmd: list, env: dict) -> tuple:
@@ -55,7 +49,7 @@ def main() -> int:
     a = ap.parse_args()
     if a.cache:
         return cache_rounds(a.rounds, a.cpp)
-    base = no_source_compiles({k: v for k, v in os.environ.items() if k != "OPENBLAS_THREAD_TIMEOUT"})
+    base = bytecode_env({k: v for k, v in os.environ.items() if k != "OPENBLAS_THREAD_TIMEOUT"})
     envs = {"CLI as shipped (timeout 4)": base, "OPENBLAS_THREAD_TIMEOUT=28 (OpenBLAS default)":
             {**base, "OPENBLAS_THREAD_TIMEOUT": "28"}}
     photo = REPO / "tests/fixtures/photos/astronaut.png"
@@ -82,7 +76,7 @@ def cache_rounds(rounds: int, cpp) -> int:
         clis["cranio-cli predict"] = [str(cpp)]
     res: dict = {}
     with tempfile.TemporaryDirectory() as td:
-        env = no_source_compiles({k: v for k, v in os.environ.items() if k not in ("CRANIO_SESSION_CACHE", "XDG_CACHE_HOME")})
+        env = bytecode_env({k: v for k, v in os.environ.items() if k not in ("CRANIO_SESSION_CACHE", "XDG_CACHE_HOME")})
         env["PYTHONPATH"] = os.pathsep.join([str(REPO / "sdk"), env.get("PYTHONPATH", "")])
         child([*clis["cranio predict"], "--version"], env)  # bytecode written before the first timed run
         for r in range(rounds):

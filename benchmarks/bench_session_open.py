@@ -45,6 +45,9 @@ import onnxruntime as ort
 from cranio.bundle import Bundle
 from cranio.session import _REUSE_BUFFERS, session_options
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from recorded import bytecode_env  # noqa: E402  (benchmarks/recorded.py)
+
 KEYS = ("detector", "landmarker", "face_fit", "skull_regressor", "skull_decoder")
 L = ort.GraphOptimizationLevel
 
@@ -95,10 +98,9 @@ print(json.dumps({"import": t1 - t0, "from_bundle": t2 - t1, "ready": t2 - t0, "
 """
 
 
-# The children may write bytecode: under a sandbox's PYTHONDONTWRITEBYTECODE=1 every fresh process compiled
-# cranio's edited sources (~100 ms CPU of from_bundle) that an installed wheel never does (pip compiles them).
-# CRANIO_SESSION_CACHE="" keeps cranio-cli's own default cache out of its "no cache" row.
-CHILD_ENV = {**{k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}, "CRANIO_SESSION_CACHE": ""}
+# Children that may write bytecode (recorded.bytecode_env); CRANIO_SESSION_CACHE="" keeps cranio-cli's own
+# default cache out of its "no cache" row.
+CHILD_ENV = {**bytecode_env(), "CRANIO_SESSION_CACHE": ""}
 
 
 def _children_cpu(cmd) -> float:
@@ -109,7 +111,6 @@ def _children_cpu(cmd) -> float:
 
 
 def cold(args) -> int:
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
     from bench_vs_mediapipe import MP_COLD
 
     import cv2

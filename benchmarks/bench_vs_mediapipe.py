@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recorded import REPO, repo_relative  # benchmarks/recorded.py (the script's own folder)
+from recorded import REPO, bytecode_env, repo_relative  # benchmarks/recorded.py (the script's own folder)
 
 MP_SERVER = r"""
 import json, sys, time
@@ -267,9 +267,7 @@ def main() -> int:
         mp.close()
 
     cold = {"cranio": [], "mediapipe": []}
-    # The children may write bytecode (a sandbox's PYTHONDONTWRITEBYTECODE=1 made every fresh process
-    # compile cranio's edited sources, ~100 ms CPU an installed wheel never pays); one untimed run writes it.
-    cold_env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    cold_env = bytecode_env()  # the first, untimed run writes the bytecode
     for i in range(-1, args.cold_repeats):
         r = subprocess.run([sys.executable, "-c", CRANIO_COLD, args.bundle, str(npy[next(iter(images))])],
                            capture_output=True, text=True, check=True, env=cold_env)
