@@ -237,3 +237,15 @@ def c_abi():
                "cranio_options_destroy"):
         getattr(lib, fn).argtypes = [vp]
     return lib
+
+
+def feat_photos() -> List[Path]:
+    """py-feat's test photos where the package is installed (benchmarks/vision_real_photos.py's real faces:
+    five in a group, a turned head, a smile outdoors); [] without it."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("feat")
+    if spec is None or not spec.submodule_search_locations:
+        return []
+    d = Path(list(spec.submodule_search_locations)[0]) / "tests" / "data"
+    return [d / n for n in ("multi_face.jpg", "45-m7-di-ph.jpg", "single_face.jpg") if (d / n).is_file()]

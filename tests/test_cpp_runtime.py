@@ -22,7 +22,8 @@ import numpy as np
 import pytest
 
 from cpp_support import (REPO, assert_same_json, assert_same_json_lines, assert_same_json_text, assert_same_output,
-                         build, default_bundle, files_under, fixture_bundle, run_cpp, run_py, write_scan_fixtures)
+                         build, default_bundle, feat_photos, files_under, fixture_bundle, run_cpp, run_py,
+                         write_scan_fixtures)
 
 pytestmark = [pytest.mark.cpp]
 
@@ -132,7 +133,7 @@ def test_several_faces_bitwise_equal(built, tmp_path):
     face = cv2.resize(photo[40:360, 110:430], (256, 256), interpolation=cv2.INTER_AREA)  # the face, 2x2 tiles
     cv2.imwrite(str(d / "tiles.png"), np.concatenate([np.concatenate([face, face[:, ::-1]], 1),
                                                       np.concatenate([face[:, ::-1], face], 1)], 0))
-    group = next((p for p in _feat_group_photo()), None)
+    group = next((p for p in feat_photos() if p.name == "multi_face.jpg"), None)
     if group is not None:
         shutil.copy(group, d / group.name)
     args = ["predict", d, "--bundle", b, "--all-faces", "--json", "-q"]
@@ -147,17 +148,6 @@ def test_several_faces_bitwise_equal(built, tmp_path):
         assert_same_output(rel, a, c)
     docs = [json.loads(line) for line in py.stdout.splitlines()]
     assert sum(len(doc["faces"]) for doc in docs) >= 4 + (3 if group is not None else 0)
-
-
-def _feat_group_photo():
-    """py-feat's five-person test photo where the package is installed."""
-    import importlib.util
-
-    spec = importlib.util.find_spec("feat")
-    if spec is not None and spec.submodule_search_locations:
-        p = Path(list(spec.submodule_search_locations)[0]) / "tests" / "data" / "multi_face.jpg"
-        if p.is_file():
-            yield p
 
 
 @pytest.mark.parametrize("flag", ["--landmarks-only", "--no-skull"])

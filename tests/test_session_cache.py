@@ -22,22 +22,13 @@ import pytest
 import cranio
 from cranio.errors import OptionsError
 from cranio.session import SessionCache, cache_key_text, cpu_signature
+from cpp_support import feat_photos
 
 REPO = Path(__file__).resolve().parents[1]
 PHOTOS = [REPO / "tests" / "fixtures" / "photos" / "astronaut.png", REPO / "tests" / "fixtures" / "photos" / "camera.png",
           REPO / "sdk" / "cranio" / "samples" / "astronaut_640x480.jpg"]
 
 
-def _feat_photos():
-    """py-feat's test photos where the package is installed (benchmarks/vision_real_photos.py's real faces:
-    five in a group, a turned head, a smile outdoors)."""
-    import importlib.util
-
-    spec = importlib.util.find_spec("feat")
-    if spec is None or not spec.submodule_search_locations:
-        return []
-    d = Path(list(spec.submodule_search_locations)[0]) / "tests" / "data"
-    return [d / n for n in ("multi_face.jpg", "45-m7-di-ph.jpg", "single_face.jpg") if (d / n).is_file()]
 MODELS = {"detector", "detector_full", "landmarker", "face_fit", "skull_regressor", "skull_decoder"}
 
 pytestmark = pytest.mark.skipif(cpu_signature() is None, reason="no /proc/cpuinfo flags: the cache is off here")
@@ -54,7 +45,7 @@ def bundle():
 def _predict_all(pred, more: bool = False):
     """Every number a photo gives, per photo and face (max_faces=0 also opens the lazy detector_full)."""
     out = []
-    for photo in PHOTOS + (_feat_photos() if more else []):
+    for photo in PHOTOS + (feat_photos() if more else []):
         faces = pred.predict(photo)
         assert faces, photo
         for f in faces:
@@ -99,7 +90,7 @@ def test_miss_then_hit_bitwise(bundle, reference, tmp_path):
     got_hit = _predict_all(hit, more=True)
     assert hit.session_cache.events == {k: "hit" for k in MODELS}
     want = reference + _predict_all(cranio.Predictor.from_bundle(bundle, max_faces=0), more=True)[len(reference):]
-    assert len(want) >= len(reference) + (7 if _feat_photos() else 0)
+    assert len(want) >= len(reference) + (7 if feat_photos() else 0)
     _assert_bitwise(want, got_miss)
     _assert_bitwise(want, got_hit)
 
