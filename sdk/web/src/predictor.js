@@ -344,16 +344,16 @@ export class Predictor {
       outs.push(await this.landmarker.run({ image: ['uint8', img.data, [img.height, img.width, 3]],
                                             rois: ['float32', Float32Array.from(roi), [1, 2, 3]] }));
     }
-    const first = (name) => outs.map((o) => o[name].data);
+    const each = (name) => outs.map((o) => o[name].data);  // one row per face
     const r = {
       numLandmarks: outs.length ? outs[0].landmarks.dims[1] : 0,
-      landmarks: first('landmarks'),
-      presence: first('presence').map((d) => d[0]),
+      landmarks: each('landmarks'),
+      presence: each('presence').map((d) => d[0]),
     };
     if (this.landmarkerRecrop) {
-      r.rois = first('landmark_rois');
-      r.roll = first('roll_offset').map((d) => d[0]);
-      r.inImage = first('in_image').map((d) => d[0]);
+      r.rois = each('landmark_rois');
+      r.roll = each('roll_offset').map((d) => d[0]);
+      r.inImage = each('in_image').map((d) => d[0]);
     }
     return r;
   }
