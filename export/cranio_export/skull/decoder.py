@@ -88,7 +88,6 @@ class SkullDecoder(nn.Module):
         jaw_slot = np.zeros(v, np.int32)
         jaw_slot[jaw_ids] = np.arange(1, len(jaw_ids) + 1)
         self.register_buffer("jaw_ids", torch.from_numpy(jaw_ids.astype(np.int32)))
-        self.num_jaw = len(jaw_ids)
         self.register_buffer("jaw_slot", torch.from_numpy(jaw_slot))
         self.clearance_tables = clearance
         self.clearance = None
